@@ -1,0 +1,182 @@
+"""PACT configuration: validated dataclasses and the named presets.
+
+This module is torch-free on purpose: the server and the export loader read a bundle's config
+through it without importing the training stack. It is the one owner of the presets.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+Observation = Literal["lidar", "bev", "rgb"]
+ActionKind = Literal["continuous", "discrete"]
+
+
+class ConfigError(ValueError):
+    """A config that cannot describe a working model; the message says which field and why."""
+
+
+@dataclass(frozen=True)
+class ScanConfig:
+    """Geometry of the 2D LiDAR the lidar tokenizer expects (ROS LaserScan fields).
+
+    The model converts ranges to XY points itself, so a served scan is raw ranges and the
+    server can check a scan's geometry against this before it reaches the model.
+    """
+
+    num_beams: int = 720
+    angle_min: float = -math.pi
+    angle_increment: float = 2 * math.pi / 720
+    range_min: float = 0.0
+    range_max: float = 10.0
+
+    def validate(self) -> None:
+        if self.num_beams < 1:
+            raise ConfigError(f"scan.num_beams must be >= 1, got {self.num_beams}")
+        if not self.angle_increment > 0:
+            raise ConfigError(f"scan.angle_increment must be > 0, got {self.angle_increment}")
+        if not 0 <= self.range_min < self.range_max:
+            raise ConfigError(f"need 0 <= scan.range_min < scan.range_max, got {self.range_min}, {self.range_max}")
+
+
+@dataclass(frozen=True)
+class PactConfig:
+    """Everything needed to build a PACT model; the checkpoint and the bundle both store it."""
+
+    # Causal transformer (GPT-style, pre-LN).
+    n_layer: int = 12
+    n_head: int = 8
+    n_embd: int = 128
+    context_steps: int = 16  # K: the window holds K (state, action) pairs = 2K tokens
+    dropout: float = 0.1
+
+    # State tokenizer.
+    observation: Observation = "lidar"
+    scan: ScanConfig = field(default_factory=ScanConfig)
+    pointnet_point_mlp: tuple[int, ...] = (64, 128, 1024)  # per-point MLP after the 2-D input
+    pointnet_head_mlp: tuple[int, ...] = (256,)  # after max-pool, before the final -> n_embd
+    beam_stride: int = 1  # keep every beam_stride-th beam inside the tokenizer (1 = all)
+    image_size: int = 224  # rgb input side; bev uses bev_size
+    bev_size: int = 200
+    bev_extent_m: float = 15.0
+    resnet_base_width: int = 64  # ResNet-18 stage widths are 1, 2, 4, 8 times this
+
+    # Action tokenizer. Continuous actions are vectors (MuSHR: steering in rad); discrete actions
+    # arrive as one-hot vectors of length num_discrete_actions (Habitat: left/right/forward/stop).
+    action: ActionKind = "continuous"
+    action_dim: int = 1
+    num_discrete_actions: int = 4
+    action_scale: float = 0.3796  # rad; continuous actions are divided by this before the MLP
+
+    # Heads.
+    localization_hidden: tuple[int, ...] = (64, 32)
+    map_size: int = 64
+    map_extent_m: float = 15.0
+
+    preset: str = "custom"
+
+    @property
+    def action_input_dim(self) -> int:
+        """Width of the action vector the trunk takes (one-hot width for discrete actions)."""
+        return self.action_dim if self.action == "continuous" else self.num_discrete_actions
+
+    @property
+    def num_points(self) -> int:
+        """Number of LiDAR points PointNet sees after beam subsampling."""
+        return len(range(0, self.scan.num_beams, self.beam_stride))
+
+    def validate(self) -> PactConfig:
+        checks = [
+            (self.n_layer >= 1, f"n_layer must be >= 1, got {self.n_layer}"),
+            (self.n_head >= 1, f"n_head must be >= 1, got {self.n_head}"),
+            (self.n_embd % max(self.n_head, 1) == 0, f"n_embd ({self.n_embd}) must be divisible by n_head ({self.n_head})"),
+            (self.context_steps >= 2, f"context_steps (K) must be >= 2, got {self.context_steps}"),
+            (0.0 <= self.dropout < 1.0, f"dropout must be in [0, 1), got {self.dropout}"),
+            (self.observation in ("lidar", "bev", "rgb"), f"observation must be lidar|bev|rgb, got {self.observation!r}"),
+            (self.action in ("continuous", "discrete"), f"action must be continuous|discrete, got {self.action!r}"),
+            (self.action_dim >= 1, f"action_dim must be >= 1, got {self.action_dim}"),
+            (self.num_discrete_actions >= 2, f"num_discrete_actions must be >= 2, got {self.num_discrete_actions}"),
+            (self.action_scale > 0, f"action_scale must be > 0, got {self.action_scale}"),
+            (len(self.pointnet_point_mlp) >= 1, "pointnet_point_mlp needs at least one layer"),
+            (all(w >= 1 for w in self.pointnet_point_mlp + self.pointnet_head_mlp), "PointNet widths must be >= 1"),
+            (1 <= self.beam_stride <= self.scan.num_beams, f"beam_stride must be in [1, num_beams], got {self.beam_stride}"),
+            (self.map_size % 4 == 0, f"map_size must be divisible by 4 (two stride-2 deconvolutions), got {self.map_size}"),
+            (self.image_size >= 32 and self.bev_size >= 32, "image_size and bev_size must be >= 32"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ConfigError(message)
+        self.scan.validate()
+        return self
+
+    def replace(self, **changes: Any) -> PactConfig:
+        """A copy with ``changes`` applied and validated (dataclasses are frozen)."""
+        return dataclasses.replace(self, **changes).validate()
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PactConfig:
+        """Build from a dict (a checkpoint's or bundle's config.json); unknown keys are an error."""
+        data = dict(data)
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ConfigError(f"unknown config keys: {', '.join(unknown)}")
+        if isinstance(data.get("scan"), dict):
+            scan_known = {f.name for f in dataclasses.fields(ScanConfig)}
+            scan_unknown = sorted(set(data["scan"]) - scan_known)
+            if scan_unknown:
+                raise ConfigError(f"unknown scan config keys: {', '.join(scan_unknown)}")
+            data["scan"] = ScanConfig(**data["scan"])
+        for name in ("pointnet_point_mlp", "pointnet_head_mlp", "localization_hidden"):
+            if name in data:
+                data[name] = tuple(data[name])
+        return cls(**data).validate()
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+
+    @classmethod
+    def load(cls, path: str | Path) -> PactConfig:
+        try:
+            data = json.loads(Path(path).read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"config file not found: {path}") from None
+        except json.JSONDecodeError as err:
+            raise ConfigError(f"config file {path} is not valid JSON: {err}") from None
+        if not isinstance(data, dict):
+            raise ConfigError(f"config file {path} must hold a JSON object")
+        return cls.from_dict(data)
+
+
+# The paper's MuSHR model (DESIGN.md section 2).
+PAPER = PactConfig(preset="paper").validate()
+
+# CPU-friendly preset for the default checked-in model; see model/README or docs for the
+# measurements behind each choice.
+SMALL = PactConfig(
+    n_layer=3,
+    n_head=4,
+    n_embd=128,
+    context_steps=16,
+    pointnet_point_mlp=(32, 64, 256),
+    pointnet_head_mlp=(128,),
+    beam_stride=2,
+    preset="small",
+).validate()
+
+PRESETS: dict[str, PactConfig] = {"paper": PAPER, "small": SMALL}
+
+
+def preset(name: str, **overrides: Any) -> PactConfig:
+    """A named preset with overrides (e.g. ``preset("paper", n_layer=24)``), validated."""
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+    return PRESETS[name].replace(**overrides) if overrides else PRESETS[name]

@@ -1,0 +1,331 @@
+"""PACT, the whole model top to bottom: tokenizers, causal transformer trunk, heads.
+
+The split matters for serving: the state tokenizer sees one observation at a time and shares
+nothing across time, so a server tokenizes each scan once and keeps the tokens; the trunk takes
+a window of K state tokens and K actions and returns the 2K output embeddings.
+
+Token order in a window: s_0, a_0, s_1, a_1, ... (state token at 2t, action token at 2t+1).
+Causal attention means the output at s_t has seen s_0..s_t and a_0..a_{t-1}, never a_t, so the
+action slot of the newest step may hold anything (the server puts zeros there).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from model.configuration_pact import PactConfig
+
+# ----------------------------------------------------------------------------------------------
+# State tokenizers: one observation -> one n_embd token.
+
+
+def mlp(widths: list[int], *, final_activation: bool = False) -> nn.Sequential:
+    """Linear layers of the given widths with ReLU between them."""
+    layers: list[nn.Module] = []
+    for i, (a, b) in enumerate(zip(widths[:-1], widths[1:], strict=True)):
+        layers.append(nn.Linear(a, b))
+        if i < len(widths) - 2 or final_activation:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+class PointNetTokenizer(nn.Module):
+    """Raw LiDAR ranges -> XY points in the robot frame -> PointNet -> token.
+
+    PointNet without its input/feature transform blocks, so the token keeps the scan's
+    orientation. Beams that are not a valid return (REP 117: +inf no return, -inf too close,
+    NaN invalid, or outside [range_min, range_max]) are masked out of the max-pool; a scan with
+    no valid return pools to zeros.
+    """
+
+    def __init__(self, cfg: PactConfig):
+        super().__init__()
+        scan = cfg.scan
+        angles = scan.angle_min + scan.angle_increment * torch.arange(scan.num_beams, dtype=torch.float64)
+        angles = angles[:: cfg.beam_stride]
+        self.register_buffer("cos", torch.cos(angles).float(), persistent=False)
+        self.register_buffer("sin", torch.sin(angles).float(), persistent=False)
+        self.beam_stride = cfg.beam_stride
+        self.range_min = scan.range_min
+        self.range_max = scan.range_max
+        self.point_mlp = mlp([2, *cfg.pointnet_point_mlp], final_activation=True)
+        self.head_mlp = mlp([cfg.pointnet_point_mlp[-1], *cfg.pointnet_head_mlp, cfg.n_embd])
+
+    def forward(self, ranges: torch.Tensor) -> torch.Tensor:
+        """ranges: [B, num_beams] float32 metres -> [B, n_embd]."""
+        r = ranges[:, :: self.beam_stride]
+        valid = torch.isfinite(r) & (r >= self.range_min) & (r <= self.range_max)
+        r = torch.where(valid, r, torch.zeros_like(r)) / self.range_max
+        points = torch.stack([r * self.cos, r * self.sin], dim=-1)  # [B, N, 2], x forward, y left
+        features = self.point_mlp(points)  # [B, N, C], >= 0 after the final ReLU
+        # Features are non-negative, so zeroing invalid points excludes them from the max.
+        features = features * valid.unsqueeze(-1).to(features.dtype)
+        pooled = features.amax(dim=1)
+        return self.head_mlp(pooled)
+
+
+class BasicBlock(nn.Module):
+    """ResNet basic block: two 3x3 convolutions with a residual connection."""
+
+    def __init__(self, c_in: int, c_out: int, stride: int):
+        super().__init__()
+        self.conv1 = nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(c_out)
+        self.conv2 = nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(c_out)
+        self.shortcut = nn.Identity()
+        if stride != 1 or c_in != c_out:
+            self.shortcut = nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride, bias=False), nn.BatchNorm2d(c_out))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = F.relu(self.bn1(self.conv1(x)))
+        y = self.bn2(self.conv2(y))
+        return F.relu(y + self.shortcut(x))
+
+
+class ResNet18Tokenizer(nn.Module):
+    """ResNet-18 (BasicBlock, [2, 2, 2, 2]) trained from scratch, global pool -> token.
+
+    Used for BEV LiDAR images (1 channel, 200x200) and first-person RGB (3 channels, 224x224);
+    images are float in [0, 1], NCHW.
+    """
+
+    def __init__(self, cfg: PactConfig, in_channels: int):
+        super().__init__()
+        w = cfg.resnet_base_width
+        self.stem = nn.Sequential(
+            nn.Conv2d(in_channels, w, 7, 2, 3, bias=False), nn.BatchNorm2d(w), nn.ReLU(), nn.MaxPool2d(3, 2, 1)
+        )
+        stages, c_in = [], w
+        for i, c_out in enumerate([w, 2 * w, 4 * w, 8 * w]):
+            stride = 1 if i == 0 else 2
+            stages += [BasicBlock(c_in, c_out, stride), BasicBlock(c_out, c_out, 1)]
+            c_in = c_out
+        self.stages = nn.Sequential(*stages)
+        self.proj = nn.Linear(c_in, cfg.n_embd)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """images: [B, C, H, W] in [0, 1] -> [B, n_embd]."""
+        x = self.stages(self.stem(images))
+        return self.proj(x.mean(dim=(2, 3)))
+
+
+def build_state_tokenizer(cfg: PactConfig) -> nn.Module:
+    if cfg.observation == "lidar":
+        return PointNetTokenizer(cfg)
+    return ResNet18Tokenizer(cfg, in_channels=1 if cfg.observation == "bev" else 3)
+
+
+class ActionTokenizer(nn.Module):
+    """Continuous action -> 2-layer MLP; discrete action (one-hot) -> linear embedding."""
+
+    def __init__(self, cfg: PactConfig):
+        super().__init__()
+        self.scale = cfg.action_scale if cfg.action == "continuous" else 1.0
+        if cfg.action == "continuous":
+            self.net = nn.Sequential(nn.Linear(cfg.action_dim, cfg.n_embd), nn.ReLU(), nn.Linear(cfg.n_embd, cfg.n_embd))
+        else:
+            self.net = nn.Linear(cfg.num_discrete_actions, cfg.n_embd, bias=False)
+
+    def forward(self, actions: torch.Tensor) -> torch.Tensor:
+        """actions: [..., action_input_dim] -> [..., n_embd]."""
+        return self.net(actions / self.scale)
+
+
+# ----------------------------------------------------------------------------------------------
+# Causal transformer trunk.
+
+
+class CausalSelfAttention(nn.Module):
+    def __init__(self, cfg: PactConfig):
+        super().__init__()
+        self.n_head = cfg.n_head
+        self.qkv = nn.Linear(cfg.n_embd, 3 * cfg.n_embd)
+        self.proj = nn.Linear(cfg.n_embd, cfg.n_embd)
+        self.dropout = cfg.dropout
+        self.resid_dropout = nn.Dropout(cfg.dropout)
+
+    def forward(self, x: torch.Tensor, need_weights: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+        b, t, c = x.shape
+        q, k, v = self.qkv(x).split(c, dim=2)
+        q, k, v = (z.view(b, t, self.n_head, c // self.n_head).transpose(1, 2) for z in (q, k, v))
+        weights = None
+        if need_weights:  # explicit path for attention maps; same math as SDPA
+            scores = (q @ k.transpose(-2, -1)) / math.sqrt(q.size(-1))
+            mask = torch.ones(t, t, dtype=torch.bool, device=x.device).tril()
+            weights = scores.masked_fill(~mask, float("-inf")).softmax(dim=-1)
+            y = weights @ v
+        else:
+            p = self.dropout if self.training else 0.0
+            y = F.scaled_dot_product_attention(q, k, v, dropout_p=p, is_causal=True)
+        y = y.transpose(1, 2).contiguous().view(b, t, c)
+        return self.resid_dropout(self.proj(y)), weights
+
+
+class Block(nn.Module):
+    """Pre-LN transformer block: x + attn(ln(x)), then x + mlp(ln(x))."""
+
+    def __init__(self, cfg: PactConfig):
+        super().__init__()
+        self.ln_1 = nn.LayerNorm(cfg.n_embd)
+        self.attn = CausalSelfAttention(cfg)
+        self.ln_2 = nn.LayerNorm(cfg.n_embd)
+        self.mlp = nn.Sequential(
+            nn.Linear(cfg.n_embd, 4 * cfg.n_embd), nn.GELU(), nn.Linear(4 * cfg.n_embd, cfg.n_embd), nn.Dropout(cfg.dropout)
+        )
+
+    def forward(self, x: torch.Tensor, need_weights: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+        a, weights = self.attn(self.ln_1(x), need_weights)
+        x = x + a
+        return x + self.mlp(self.ln_2(x)), weights
+
+
+class PactTrunk(nn.Module):
+    """State tokens + actions of a window -> output embeddings of its 2T interleaved tokens.
+
+    Embeddings: token + learned global position (0..2K-1) + learned local timestep (0..K-1).
+    Positions are absolute within the window, so a window shorter than K must start at
+    position 0 (the server pads at the end, which causality makes harmless).
+    """
+
+    def __init__(self, cfg: PactConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.action_tokenizer = ActionTokenizer(cfg)
+        self.global_pos = nn.Embedding(2 * cfg.context_steps, cfg.n_embd)
+        self.local_step = nn.Embedding(cfg.context_steps, cfg.n_embd)
+        self.drop = nn.Dropout(cfg.dropout)
+        self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layer))
+        self.ln_f = nn.LayerNorm(cfg.n_embd)
+
+    def forward(
+        self, state_tokens: torch.Tensor, actions: torch.Tensor, need_weights: bool = False
+    ) -> torch.Tensor | tuple[torch.Tensor, list[torch.Tensor]]:
+        """state_tokens [B, T, D], actions [B, T, A] with T <= K -> embeddings [B, 2T, D].
+
+        With ``need_weights`` also returns each layer's attention weights [B, H, 2T, 2T].
+        """
+        b, t, d = state_tokens.shape
+        action_tokens = self.action_tokenizer(actions)
+        x = torch.stack([state_tokens, action_tokens], dim=2).reshape(b, 2 * t, d)
+        positions = torch.arange(2 * t, device=x.device)
+        x = self.drop(x + self.global_pos(positions) + self.local_step(positions // 2))
+        maps = []
+        for block in self.blocks:
+            x, weights = block(x, need_weights)
+            if need_weights:
+                maps.append(weights)
+        x = self.ln_f(x)
+        return (x, maps) if need_weights else x
+
+
+# ----------------------------------------------------------------------------------------------
+# Heads: small networks on the trunk's output embeddings.
+
+
+class PolicyHead(nn.Module):
+    """h_a(X(s_t)) -> a_t: an action vector (continuous) or action logits (discrete)."""
+
+    def __init__(self, cfg: PactConfig):
+        super().__init__()
+        self.scale = cfg.action_scale if cfg.action == "continuous" else 1.0
+        self.net = mlp([cfg.n_embd, cfg.n_embd, cfg.action_input_dim])
+
+    def forward(self, state_embedding: torch.Tensor) -> torch.Tensor:
+        return self.net(state_embedding) * self.scale
+
+
+class StateHead(nn.Module):
+    """h_s(X(s_t), X(a_t)) -> predicted token of s_{t+1} (pretraining's dynamics objective)."""
+
+    def __init__(self, cfg: PactConfig):
+        super().__init__()
+        self.net = mlp([2 * cfg.n_embd, cfg.n_embd, cfg.n_embd])
+
+    def forward(self, state_embedding: torch.Tensor, action_embedding: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([state_embedding, action_embedding], dim=-1))
+
+
+class LocalizationHead(nn.Module):
+    """MLP [64, 32, 3] on (X(s_{t-1}), X(a_{t-1}), X(s_t)) -> (dx, dy, dtheta) of s_t in the
+    robot frame of s_{t-1}; integrating the deltas gives odometry."""
+
+    def __init__(self, cfg: PactConfig):
+        super().__init__()
+        self.net = mlp([3 * cfg.n_embd, *cfg.localization_hidden, 3])
+
+    def forward(self, prev_state: torch.Tensor, prev_action: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([prev_state, prev_action, state], dim=-1))
+
+
+class MappingHead(nn.Module):
+    """X(s_t) -> logits of the 64x64 local occupancy (15x15 m, robot-centred, heading-aligned):
+    a linear layer to a 16x16 feature map, then two stride-2 transposed convolutions."""
+
+    def __init__(self, cfg: PactConfig, channels: int = 32):
+        super().__init__()
+        self.side = cfg.map_size // 4
+        self.channels = channels
+        self.fc = nn.Linear(cfg.n_embd, channels * self.side * self.side)
+        self.deconv1 = nn.ConvTranspose2d(channels, channels // 2, 4, stride=2, padding=1)
+        self.deconv2 = nn.ConvTranspose2d(channels // 2, 1, 4, stride=2, padding=1)
+
+    def forward(self, state_embedding: torch.Tensor) -> torch.Tensor:
+        """[B, D] -> occupancy logits [B, map_size, map_size] (sigmoid gives probabilities)."""
+        x = F.relu(self.fc(state_embedding)).view(-1, self.channels, self.side, self.side)
+        x = F.relu(self.deconv1(x))
+        return self.deconv2(x).squeeze(1)
+
+
+HEAD_NAMES = ("policy", "localization", "mapping")
+
+
+# ----------------------------------------------------------------------------------------------
+# The whole model.
+
+
+class PactModel(nn.Module):
+    """Tokenizer + trunk + every head. Training code composes the losses; serving uses the
+    parts separately (see export/)."""
+
+    def __init__(self, cfg: PactConfig):
+        super().__init__()
+        self.cfg = cfg.validate()
+        self.state_tokenizer = build_state_tokenizer(cfg)
+        self.trunk = PactTrunk(cfg)
+        self.state_head = StateHead(cfg)
+        self.heads = nn.ModuleDict(
+            {"policy": PolicyHead(cfg), "localization": LocalizationHead(cfg), "mapping": MappingHead(cfg)}
+        )
+        self.apply(self._init_weights)
+
+    @staticmethod
+    def _init_weights(module: nn.Module) -> None:
+        if isinstance(module, nn.Linear):
+            nn.init.normal_(module.weight, std=0.02)
+            if module.bias is not None:
+                nn.init.zeros_(module.bias)
+        elif isinstance(module, nn.Embedding):
+            nn.init.normal_(module.weight, std=0.02)
+
+    def tokenize(self, observations: torch.Tensor) -> torch.Tensor:
+        """[B, T, *obs_shape] -> [B, T, D]: each observation tokenized on its own."""
+        b, t = observations.shape[:2]
+        tokens = self.state_tokenizer(observations.reshape(b * t, *observations.shape[2:]))
+        return tokens.view(b, t, -1)
+
+    def forward(self, observations: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Observations [B, T, ...] and actions [B, T, A] -> embeddings [B, 2T, D]."""
+        return self.trunk(self.tokenize(observations), actions)
+
+    @staticmethod
+    def split(embeddings: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """[B, 2T, D] -> (X(s) [B, T, D], X(a) [B, T, D])."""
+        return embeddings[:, 0::2], embeddings[:, 1::2]
+
+    def num_parameters(self, part: nn.Module | None = None) -> int:
+        return sum(p.numel() for p in (part or self).parameters())

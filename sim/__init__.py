@@ -1,0 +1,6 @@
+"""Robot data: ROS map_server maps and a procedural office generator, a MuSHR-style car
+(kinematic bicycle), a 720-beam 2D LiDAR, an MPC expert over a trajectory library, and the
+dataset recorder and reader.
+
+May import: numpy, scipy, numba, PIL, yaml. Never imports model, export, server or clients.
+"""
