@@ -20,6 +20,19 @@ app = typer.Typer(
     pretty_exceptions_show_locals=False,
 )
 
+
+@app.command()
+def info() -> None:
+    """Print the versions of the stack this install runs on (for bug reports)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    for dist in ("pact-serving", "torch", "onnxruntime", "onnx", "eclipse-zenoh", "fastapi", "numpy"):
+        try:
+            print(f"{dist:14s} {version(dist)}")
+        except PackageNotFoundError:
+            print(f"{dist:14s} not installed")
+
+
 for owner in COMMAND_OWNERS:
     importlib.import_module(f"{owner}.cli").register(app)
 
