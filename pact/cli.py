@@ -21,6 +21,11 @@ app = typer.Typer(
 )
 
 
+@app.callback()
+def root() -> None:
+    """PACT: simulate and record robot data, train, export to ONNX, and serve a shared backbone over Zenoh."""
+
+
 @app.command()
 def info() -> None:
     """Print the versions of the stack this install runs on (for bug reports)."""
