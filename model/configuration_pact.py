@@ -94,18 +94,30 @@ class PactConfig:
         checks = [
             (self.n_layer >= 1, f"n_layer must be >= 1, got {self.n_layer}"),
             (self.n_head >= 1, f"n_head must be >= 1, got {self.n_head}"),
-            (self.n_embd % max(self.n_head, 1) == 0, f"n_embd ({self.n_embd}) must be divisible by n_head ({self.n_head})"),
+            (
+                self.n_embd % max(self.n_head, 1) == 0,
+                f"n_embd ({self.n_embd}) must be divisible by n_head ({self.n_head})",
+            ),
             (self.context_steps >= 2, f"context_steps (K) must be >= 2, got {self.context_steps}"),
             (0.0 <= self.dropout < 1.0, f"dropout must be in [0, 1), got {self.dropout}"),
-            (self.observation in ("lidar", "bev", "rgb"), f"observation must be lidar|bev|rgb, got {self.observation!r}"),
+            (
+                self.observation in ("lidar", "bev", "rgb"),
+                f"observation must be lidar|bev|rgb, got {self.observation!r}",
+            ),
             (self.action in ("continuous", "discrete"), f"action must be continuous|discrete, got {self.action!r}"),
             (self.action_dim >= 1, f"action_dim must be >= 1, got {self.action_dim}"),
             (self.num_discrete_actions >= 2, f"num_discrete_actions must be >= 2, got {self.num_discrete_actions}"),
             (self.action_scale > 0, f"action_scale must be > 0, got {self.action_scale}"),
             (len(self.pointnet_point_mlp) >= 1, "pointnet_point_mlp needs at least one layer"),
             (all(w >= 1 for w in self.pointnet_point_mlp + self.pointnet_head_mlp), "PointNet widths must be >= 1"),
-            (1 <= self.beam_stride <= self.scan.num_beams, f"beam_stride must be in [1, num_beams], got {self.beam_stride}"),
-            (self.map_size % 4 == 0, f"map_size must be divisible by 4 (two stride-2 deconvolutions), got {self.map_size}"),
+            (
+                1 <= self.beam_stride <= self.scan.num_beams,
+                f"beam_stride must be in [1, num_beams], got {self.beam_stride}",
+            ),
+            (
+                self.map_size % 4 == 0,
+                f"map_size must be divisible by 4 (two stride-2 deconvolutions), got {self.map_size}",
+            ),
             (self.image_size >= 32 and self.bev_size >= 32, "image_size and bev_size must be >= 32"),
         ]
         for ok, message in checks:

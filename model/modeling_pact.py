@@ -127,7 +127,9 @@ class ActionTokenizer(nn.Module):
         super().__init__()
         self.scale = cfg.action_scale if cfg.action == "continuous" else 1.0
         if cfg.action == "continuous":
-            self.net = nn.Sequential(nn.Linear(cfg.action_dim, cfg.n_embd), nn.ReLU(), nn.Linear(cfg.n_embd, cfg.n_embd))
+            self.net = nn.Sequential(
+                nn.Linear(cfg.action_dim, cfg.n_embd), nn.ReLU(), nn.Linear(cfg.n_embd, cfg.n_embd)
+            )
         else:
             self.net = nn.Linear(cfg.num_discrete_actions, cfg.n_embd, bias=False)
 
@@ -175,7 +177,10 @@ class Block(nn.Module):
         self.attn = CausalSelfAttention(cfg)
         self.ln_2 = nn.LayerNorm(cfg.n_embd)
         self.mlp = nn.Sequential(
-            nn.Linear(cfg.n_embd, 4 * cfg.n_embd), nn.GELU(), nn.Linear(4 * cfg.n_embd, cfg.n_embd), nn.Dropout(cfg.dropout)
+            nn.Linear(cfg.n_embd, 4 * cfg.n_embd),
+            nn.GELU(),
+            nn.Linear(4 * cfg.n_embd, cfg.n_embd),
+            nn.Dropout(cfg.dropout),
         )
 
     def forward(self, x: torch.Tensor, need_weights: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
