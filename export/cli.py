@@ -1,7 +1,121 @@
-"""Subcommands owned by this package, registered on the root `pact` app."""
+"""`pact export`: write a verified ONNX bundle from a checkpoint; `pact export bench` and
+`pact export inspect` as subcommands of the same group.
+
+Shape: `export` is a typer group whose callback does the export when no subcommand is given,
+so `pact export --checkpoint RUN --out DIR` stays the one obvious command and the benchmark
+lives beside it (`pact export bench`) rather than as a second top-level name.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
 
 import typer
 
+HEADS_DEFAULT = "policy,localization,mapping"
+
+
+def _split(values: list[str]) -> list[str]:
+    """Accept `--heads a,b` and `--heads a --heads b` alike."""
+    return [v.strip() for value in values for v in value.split(",") if v.strip()]
+
 
 def register(app: typer.Typer) -> None:
-    """Add this package's subcommands to ``app`` (none yet)."""
+    """Add `pact export` (with `bench` and `inspect`) to ``app``."""
+    group = typer.Typer(
+        help="Export a checkpoint to an ONNX bundle (tokenizer, trunk, heads), benchmark or inspect bundles.",
+        no_args_is_help=False,
+    )
+
+    @group.callback(invoke_without_command=True)
+    def export(
+        ctx: typer.Context,
+        checkpoint: Path = typer.Option(
+            None, "--checkpoint", "-c", help="Run directory with config.json + model.safetensors (pact train)."
+        ),
+        out: Path = typer.Option(None, "--out", "-o", help="Bundle directory to write (replaced if it is a bundle)."),
+        heads: list[str] = typer.Option(
+            [HEADS_DEFAULT], "--heads", help="Heads to export, comma-separated: policy, localization, mapping."
+        ),
+    ) -> None:
+        """Export RUN to a bundle of ONNX graphs + manifest.json, verified against PyTorch.
+
+        Every graph is compared with PyTorch eager on random and realistic inputs at batch 1 and
+        32; if any differs by more than 1e-4, nothing is written and the command fails.
+        """
+        if ctx.invoked_subcommand is not None:
+            return
+        if checkpoint is None or out is None:
+            typer.echo(ctx.get_help())
+            raise typer.Exit(0 if checkpoint is None and out is None else 2)
+        from export.exporter import ExportError, export_bundle
+        from export.verify import ParityError
+        from model.checkpoint import CheckpointError, load_checkpoint
+
+        try:
+            model, metrics = load_checkpoint(checkpoint)
+            path = export_bundle(model, out, heads=_split(heads), metrics=metrics)
+        except (CheckpointError, ExportError, ParityError) as err:
+            typer.secho(f"export failed: {err}", fg="red", err=True)
+            raise typer.Exit(1) from None
+        _print_summary(path)
+
+    @group.command("inspect")
+    def inspect(bundle: Path = typer.Argument(..., help="Bundle directory.")) -> None:
+        """Validate a bundle the way the server loads it (hashes, opset, shapes) and summarise it."""
+        from export.bundle import BundleError, load_bundle
+
+        try:
+            load_bundle(bundle, cache=False)
+        except BundleError as err:
+            typer.secho(f"invalid bundle: {err}", fg="red", err=True)
+            raise typer.Exit(1) from None
+        _print_summary(bundle)
+
+    @group.command("bench")
+    def bench(
+        layers: str = typer.Option("3,6,12,24", help="Trunk depths of the paper preset to benchmark."),
+        batches: str = typer.Option("1,8,32", help="Batch sizes."),
+        preset_name: str = typer.Option("paper", "--preset", help="Model preset (random weights)."),
+        threads: int = typer.Option(1, help="ONNX Runtime intra-op threads and torch threads."),
+        repeats: int = typer.Option(20, help="Timed runs per cell (after warm-up); the median is reported."),
+        variants: str = typer.Option(
+            "fp32", help="ORT variants to add: fp32, fused (transformer fusion), int8 (dynamic quantization)."
+        ),
+    ) -> None:
+        """Per-graph latency (ms, median) of ONNX Runtime vs PyTorch eager on random-weight models."""
+        from export.bench import run_benchmark
+
+        run_benchmark(
+            preset_name=preset_name,
+            layers=[int(x) for x in _split([layers])],
+            batches=[int(x) for x in _split([batches])],
+            threads=threads,
+            repeats=repeats,
+            variants=_split([variants]),
+        )
+
+    app.add_typer(group, name="export")
+
+
+def _print_summary(path: Path) -> None:
+    import json
+
+    from rich.console import Console
+    from rich.table import Table
+
+    manifest = json.loads((path / "manifest.json").read_text())
+    table = Table(title=f"bundle {path} (preset {manifest['preset']}, opset {manifest['opset']})")
+    for column in ("graph", "inputs", "outputs", "MB", "max |ORT - torch|"):
+        table.add_column(column)
+    worst: dict[str, float] = {}
+    for case in manifest.get("verification", {}).get("cases", []):
+        worst[case["graph"]] = max(worst.get(case["graph"], 0.0), case["max_abs_diff"])
+
+    def fmt(tensors: list[dict]) -> str:
+        return ", ".join(t["name"] + "[" + ",".join(map(str, t["shape"])) + "]" for t in tensors)
+
+    for name, entry in manifest["graphs"].items():
+        diff = f"{worst[name]:.2g}" if name in worst else "-"
+        table.add_row(name, fmt(entry["inputs"]), fmt(entry["outputs"]), f"{entry['bytes'] / 1e6:.2f}", diff)
+    Console().print(table)

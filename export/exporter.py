@@ -1,0 +1,218 @@
+"""Export a PactModel to a bundle: one ONNX graph per part, a manifest, verified before it lands.
+
+Why the TorchScript exporter (``torch.onnx.export(..., dynamo=False)``) with ``dynamic_axes``:
+every op here (masked PointNet max-pool, SDPA with ``is_causal``, LayerNorm, transposed
+convolutions) has a TorchScript symbolic, the dynamic batch is one dict, and it runs in about a
+second per graph; the dynamo exporter needs opset >= 18 and onnxscript and adds nothing these
+static graphs need. Why opset 17: the first opset with a native LayerNormalization op (one
+node per norm instead of a decomposed mean/var chain, which ORT fuses anyway but is easier to
+read and smaller), supported by every ONNX Runtime >= 1.13.
+
+Atomic by construction: graphs and manifest are written into a temporary directory beside the
+target, loaded back through ``export.bundle.load_bundle`` (the server's own loader, so hashes,
+opset and shapes are checked exactly as served), compared with PyTorch, and only then renamed
+into place. A failed verification removes the temporary directory; nothing is written.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as dt
+import json
+import shutil
+import tempfile
+import warnings
+from collections.abc import Iterable, Iterator
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from typing import Any
+
+import onnx
+import torch
+
+from export.bundle import load_bundle, sha256_file
+from export.modules import graph_modules
+from export.spec import (
+    BATCH,
+    FORMAT,
+    FORMAT_VERSION,
+    HEAD_GRAPHS,
+    MANIFEST_FILE,
+    OPSET,
+    TRUNK_GRAPHS,
+    GraphSpec,
+    graph_specs,
+)
+from export.verify import TOLERANCE, ParityError, check_parity
+from model.modeling_pact import PactModel
+
+
+class ExportError(RuntimeError):
+    """The export cannot be written (bad arguments or a target that is not a bundle)."""
+
+
+def _versions() -> dict[str, str]:
+    out = {}
+    for dist in ("pact-serving", "torch", "onnx", "onnxruntime", "numpy"):
+        try:
+            out[dist] = version(dist)
+        except PackageNotFoundError:
+            out[dist] = "not installed"
+    return out
+
+
+def export_graph(module: torch.nn.Module, spec: GraphSpec, path: Path, opset: int) -> None:
+    """Trace ``module`` on zero inputs of batch 2 (so the batch dimension stays symbolic) and
+    write it to ``path`` with the spec's tensor names."""
+    args = tuple(torch.zeros(t.concrete_shape(2)) for t in spec.inputs)
+    tensors = spec.inputs + spec.outputs
+    with warnings.catch_warnings():
+        # The TorchScript exporter warns that it is deprecated in favour of dynamo; see the docstring.
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            module,
+            args,
+            str(path),
+            dynamo=False,
+            input_names=[t.name for t in spec.inputs],
+            output_names=[t.name for t in spec.outputs],
+            dynamic_axes={t.name: {0: BATCH} for t in tensors},
+            opset_version=opset,
+            do_constant_folding=True,
+        )
+    _stamp_shapes(path, spec)
+
+
+def _stamp_shapes(path: Path, spec: GraphSpec) -> None:
+    """Write the spec's shapes onto the graph's inputs and outputs.
+
+    The tracer leaves some fixed dimensions symbolic (the trunk's 2K comes out of a Reshape as
+    'LayerNormalization..._dim_1'); K is fixed by design, so the file says so and the loader
+    can check it.
+    """
+    model = onnx.load(str(path))
+    for values, tensors in ((model.graph.input, spec.inputs), (model.graph.output, spec.outputs)):
+        for value, tensor in zip(values, tensors, strict=True):
+            dims = value.type.tensor_type.shape.dim
+            for dim, want in zip(dims, tensor.shape, strict=True):
+                if want == BATCH:
+                    dim.dim_param = BATCH
+                else:
+                    dim.dim_value = int(want)
+    onnx.checker.check_model(model, full_check=True)
+    onnx.save(model, str(path))
+
+
+def _graph_entry(spec: GraphSpec, path: Path) -> dict[str, Any]:
+    return {
+        "file": spec.file,
+        "bytes": path.stat().st_size,
+        "sha256": sha256_file(path),
+        "inputs": [t.to_dict() for t in spec.inputs],
+        "outputs": [t.to_dict() for t in spec.outputs],
+    }
+
+
+def build_manifest(model: PactModel, directory: Path, names: list[str], opset: int, metrics: dict | None) -> dict:
+    """The manifest of the graphs ``names`` already written in ``directory``."""
+    cfg = model.cfg
+    specs = graph_specs(cfg)
+    for name in names:
+        declared = {o.domain or "ai.onnx": o.version for o in onnx.load(directory / specs[name].file).opset_import}
+        if declared.get("ai.onnx") != opset:
+            raise ExportError(f"{name}: the exporter wrote opset {declared.get('ai.onnx')}, asked for {opset}")
+    return {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "created_utc": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        "preset": cfg.preset,
+        "config": cfg.to_dict(),
+        "context_steps": cfg.context_steps,
+        "n_embd": cfg.n_embd,
+        "action_dim": cfg.action_input_dim,
+        "observation_shape": list(specs["tokenizer"].inputs[0].shape[1:]),
+        "opset": opset,
+        "exporter": "torch.onnx.export (TorchScript, dynamo=False, dynamic_axes on batch)",
+        "versions": _versions(),
+        "parameters": {name: sum(p.numel() for p in graph_modules(model)[name].parameters()) for name in names},
+        "graphs": {name: _graph_entry(specs[name], directory / specs[name].file) for name in names},
+        "metrics": metrics or {},
+    }
+
+
+def _write_json(path: Path, data: dict) -> None:
+    path.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")
+
+
+@contextlib.contextmanager
+def _staging_dir(out_dir: Path) -> Iterator[Path]:
+    """A temporary directory beside ``out_dir`` that replaces it on success and vanishes on failure."""
+    if out_dir.exists() and any(out_dir.iterdir()) and not (out_dir / MANIFEST_FILE).is_file():
+        raise ExportError(f"{out_dir} exists and is not a bundle; refusing to replace it")
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=f".{out_dir.name}.tmp-"))
+    tmp.chmod(0o755)  # mkdtemp makes it private; a bundle is read by other users' server processes
+    try:
+        yield tmp
+        old = None
+        if out_dir.exists():  # directories cannot be renamed over: move the old one aside first
+            old = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=f".{out_dir.name}.old-"))
+            out_dir.rename(old / out_dir.name)
+        tmp.rename(out_dir)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def export_bundle(
+    model: PactModel,
+    out_dir: str | Path,
+    *,
+    heads: Iterable[str] = HEAD_GRAPHS,
+    metrics: dict | None = None,
+    opset: int = OPSET,
+    verify: bool = True,
+) -> Path:
+    """Write the tokenizer, the trunk and ``heads`` of ``model`` as a bundle at ``out_dir``.
+
+    With ``verify`` (the default, and what ``pact export`` always does) the bundle is loaded
+    back and compared with PyTorch; ParityError is raised and nothing written if any graph
+    differs by more than ``export.verify.TOLERANCE``. Returns ``out_dir``.
+    """
+    out_dir = Path(out_dir)
+    heads = list(dict.fromkeys(heads))
+    unknown = [h for h in heads if h not in HEAD_GRAPHS]
+    if unknown:
+        raise ExportError(f"unknown head(s) {', '.join(unknown)}; heads are {', '.join(HEAD_GRAPHS)}")
+    names = [*TRUNK_GRAPHS, *heads]
+    was_training = model.training
+    model.eval()
+    try:
+        specs, modules = graph_specs(model.cfg), graph_modules(model)
+        with _staging_dir(out_dir) as tmp:
+            for name in names:
+                export_graph(modules[name], specs[name], tmp / specs[name].file, opset)
+            manifest = build_manifest(model, tmp, names, opset, metrics)
+            _write_json(tmp / MANIFEST_FILE, manifest)
+            if verify:
+                results = check_parity(model, load_bundle(tmp, cache=False))
+                if not all(r.ok for r in results):
+                    raise ParityError(results)
+                manifest["verification"] = {
+                    "tolerance": TOLERANCE,
+                    "cases": [
+                        {
+                            "graph": r.graph,
+                            "inputs": r.case,
+                            "batch": r.batch,
+                            "max_abs_diff": float(f"{r.max_abs_diff:.3g}"),
+                            "max_abs_output": float(f"{r.scale:.3g}"),
+                        }
+                        for r in results
+                    ],
+                }
+                _write_json(tmp / MANIFEST_FILE, manifest)
+    finally:
+        model.train(was_training)
+    return out_dir

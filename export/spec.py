@@ -1,0 +1,96 @@
+"""The bundle's contract: which graphs it holds, their file names, tensor names, shapes and dtypes.
+
+The exporter writes graphs to this spec and the loader checks them against it, so the server,
+the exporter and the tests all read the names from here. Torch-free on purpose (the loader and
+the server import it).
+
+Shapes use the string ``"B"`` for the dynamic batch dimension; every other dimension is fixed
+by the model config (the trunk's window length K included: positions are absolute within a
+window, so a shorter window is padded to K rather than exported with a dynamic length).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from model.configuration_pact import PactConfig
+
+BATCH = "B"
+DTYPE = "float32"
+MANIFEST_FILE = "manifest.json"
+FORMAT = "pact-bundle"
+FORMAT_VERSION = 1
+
+# The opset every graph is exported at (see docs/export.md for why 17) and the range the
+# loader accepts: 17 is the first with a native LayerNormalization op, and ONNX Runtime 1.18+
+# runs everything up to 21 on CPU.
+OPSET = 17
+SUPPORTED_OPSETS = range(17, 22)
+
+TRUNK_GRAPHS = ("tokenizer", "trunk")
+HEAD_GRAPHS = ("policy", "localization", "mapping")
+ALL_GRAPHS = TRUNK_GRAPHS + HEAD_GRAPHS
+
+
+@dataclass(frozen=True)
+class TensorSpec:
+    name: str
+    shape: tuple[int | str, ...]
+    dtype: str = DTYPE
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "shape": list(self.shape), "dtype": self.dtype}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> TensorSpec:
+        return cls(name=data["name"], shape=tuple(data["shape"]), dtype=data["dtype"])
+
+    def concrete_shape(self, batch: int) -> tuple[int, ...]:
+        return tuple(batch if dim == BATCH else int(dim) for dim in self.shape)
+
+
+@dataclass(frozen=True)
+class GraphSpec:
+    name: str
+    inputs: tuple[TensorSpec, ...]
+    outputs: tuple[TensorSpec, ...]
+
+    @property
+    def file(self) -> str:
+        return f"{self.name}.onnx"
+
+
+def observation_shape(cfg: PactConfig) -> tuple[int, ...]:
+    """Shape of one raw observation as the tokenizer takes it (without the batch dimension)."""
+    if cfg.observation == "lidar":
+        return (cfg.scan.num_beams,)
+    if cfg.observation == "bev":
+        return (1, cfg.bev_size, cfg.bev_size)
+    return (3, cfg.image_size, cfg.image_size)
+
+
+def graph_specs(cfg: PactConfig) -> dict[str, GraphSpec]:
+    """Every graph a bundle of ``cfg`` can hold, keyed by graph name."""
+    b, k, d, a = BATCH, cfg.context_steps, cfg.n_embd, cfg.action_input_dim
+    specs = [
+        GraphSpec(
+            "tokenizer", (TensorSpec("observation", (b, *observation_shape(cfg))),), (TensorSpec("token", (b, d)),)
+        ),
+        GraphSpec(
+            "trunk",
+            (TensorSpec("state_tokens", (b, k, d)), TensorSpec("actions", (b, k, a))),
+            (TensorSpec("embeddings", (b, 2 * k, d)),),
+        ),
+        GraphSpec("policy", (TensorSpec("state", (b, d)),), (TensorSpec("action", (b, a)),)),
+        GraphSpec(
+            "localization",
+            (TensorSpec("prev_state", (b, d)), TensorSpec("prev_action", (b, d)), TensorSpec("state", (b, d))),
+            (TensorSpec("pose_delta", (b, 3)),),
+        ),
+        GraphSpec(
+            "mapping",
+            (TensorSpec("state", (b, d)),),
+            (TensorSpec("occupancy_logits", (b, cfg.map_size, cfg.map_size)),),
+        ),
+    ]
+    return {spec.name: spec for spec in specs}

@@ -1,0 +1,187 @@
+"""Parity of an exported bundle against the PyTorch model it came from.
+
+Every graph runs on two kinds of input at batch 1 and 32:
+
+- ``random``: wide random values (LiDAR ranges spread beyond [range_min, range_max] with +inf,
+  -inf and NaN beams mixed in, unit-normal tokens and embeddings);
+- ``realistic``: what the server feeds in: scans ray-cast in a box room along a driven
+  trajectory (out-of-range returns as +inf, a few NaN and -inf beams), sliding K-step windows of
+  their tokens with the steering actions, and the trunk's own output embeddings for the heads.
+
+The reference is PyTorch eager in eval mode; the check is the max absolute difference.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from export.bundle import Bundle
+from export.modules import graph_modules
+from model.configuration_pact import PactConfig
+from model.modeling_pact import PactModel
+
+TOLERANCE = 1e-4  # max abs difference, fp32
+BATCHES = (1, 32)
+
+
+@dataclass(frozen=True)
+class ParityResult:
+    graph: str
+    case: str  # "random" | "realistic"
+    batch: int
+    max_abs_diff: float
+    scale: float  # max |PyTorch output|, so a tiny diff on tiny outputs reads as what it is
+
+    @property
+    def ok(self) -> bool:
+        return self.max_abs_diff <= TOLERANCE
+
+
+class ParityError(RuntimeError):
+    """ONNX Runtime and PyTorch disagree beyond TOLERANCE; carries every result."""
+
+    def __init__(self, results: list[ParityResult]):
+        self.results = results
+        bad = [r for r in results if not r.ok]
+        lines = [f"{r.graph} {r.case} batch {r.batch}: max abs diff {r.max_abs_diff:.3g}" for r in bad]
+        super().__init__(f"parity above {TOLERANCE:g} for {len(bad)} case(s): " + "; ".join(lines))
+
+
+# ----------------------------------------------------------------------------------------------
+# Inputs.
+
+
+def _sprinkle_invalid(ranges: np.ndarray, rng: np.random.Generator, fraction: float) -> np.ndarray:
+    """Mark a fraction of beams +inf, -inf or NaN (REP 117: no return, too close, invalid)."""
+    ranges = ranges.copy()
+    for value in (np.inf, -np.inf, np.nan):
+        ranges[rng.random(ranges.shape) < fraction / 3] = value
+    return ranges
+
+
+def box_room_scans(cfg: PactConfig, poses: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Ranges of a LiDAR at ``poses`` [N, 3] (x, y, theta) in a 12 x 6 m room with a pillar."""
+    scan = cfg.scan
+    width, height, pillar, pillar_radius = 12.0, 6.0, np.array([7.0, 3.0]), 0.6
+    angles = scan.angle_min + scan.angle_increment * np.arange(scan.num_beams)
+    phi = poses[:, 2:3] + angles[None, :]
+    dx, dy = np.cos(phi), np.sin(phi)
+    x, y = poses[:, 0:1], poses[:, 1:2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tx = np.where(dx > 0, (width - x) / dx, np.where(dx < 0, -x / dx, np.inf))
+        ty = np.where(dy > 0, (height - y) / dy, np.where(dy < 0, -y / dy, np.inf))
+    distance = np.minimum(tx, ty)
+    # Ray-circle intersection for the pillar.
+    ox, oy = x - pillar[0], y - pillar[1]
+    b = ox * dx + oy * dy
+    disc = b**2 - (ox**2 + oy**2 - pillar_radius**2)
+    t_hit = -b - np.sqrt(np.maximum(disc, 0.0))
+    distance = np.where((disc > 0) & (t_hit > 0), np.minimum(distance, t_hit), distance)
+    distance = distance + rng.normal(0.0, 0.01, distance.shape)
+    distance = np.where(distance > scan.range_max, np.inf, distance)
+    return _sprinkle_invalid(distance, rng, 0.02).astype(np.float32)
+
+
+def driven_poses(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """A car-like path of ``n`` poses in the room and the steering angle applied at each."""
+    steering = np.clip(np.cumsum(rng.normal(0.0, 0.05, n)), -0.38, 0.38)
+    theta = rng.uniform(-math.pi, math.pi) + np.cumsum(steering * 0.1)
+    step = 0.1
+    x = 4.0 + np.cumsum(step * np.cos(theta)) * 0.3
+    y = 3.0 + np.cumsum(step * np.sin(theta)) * 0.3
+    return np.stack([np.clip(x, 0.5, 11.5), np.clip(y, 0.5, 5.5), theta], axis=1), steering
+
+
+def random_observations(cfg: PactConfig, batch: int, rng: np.random.Generator) -> np.ndarray:
+    if cfg.observation == "lidar":
+        r = rng.uniform(-0.5, 1.5 * cfg.scan.range_max, (batch, cfg.scan.num_beams))
+        return _sprinkle_invalid(r, rng, 0.1).astype(np.float32)
+    side, channels = (cfg.bev_size, 1) if cfg.observation == "bev" else (cfg.image_size, 3)
+    return rng.random((batch, channels, side, side), dtype=np.float32)
+
+
+def _actions(cfg: PactConfig, steering: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """[..., A] actions: steering for continuous, one-hot of a random choice for discrete."""
+    if cfg.action == "continuous":
+        return np.repeat(steering[..., None], cfg.action_dim, axis=-1).astype(np.float32)
+    choice = rng.integers(0, cfg.num_discrete_actions, steering.shape)
+    return np.eye(cfg.num_discrete_actions, dtype=np.float32)[choice]
+
+
+@torch.no_grad()
+def realistic_inputs(model: PactModel, batch: int, rng: np.random.Generator) -> dict[str, tuple[np.ndarray, ...]]:
+    """Inputs for every graph from one driven trajectory, chained through the PyTorch model."""
+    cfg, k = model.cfg, model.cfg.context_steps
+    poses, steering = driven_poses(batch + k - 1, rng)
+    if cfg.observation == "lidar":
+        observations = box_room_scans(cfg, poses, rng)
+    else:
+        observations = random_observations(cfg, len(poses), rng)
+    tokens = model.state_tokenizer(torch.from_numpy(observations)).numpy()
+    windows = np.stack([tokens[i : i + k] for i in range(batch)])  # sliding windows, as served
+    actions = np.stack([_actions(cfg, steering[i : i + k], rng) for i in range(batch)])
+    actions[:, -1] = 0.0  # the newest action slot is a placeholder
+    embeddings = model.trunk(torch.from_numpy(windows), torch.from_numpy(actions)).numpy()
+    s_t, s_prev, a_prev = embeddings[:, 2 * (k - 1)], embeddings[:, 2 * (k - 2)], embeddings[:, 2 * (k - 2) + 1]
+    return {
+        "tokenizer": (observations[k - 1 :],),
+        "trunk": (windows, actions),
+        "policy": (s_t,),
+        "localization": (s_prev, a_prev, s_t),
+        "mapping": (s_t,),
+    }
+
+
+def random_inputs(cfg: PactConfig, batch: int, rng: np.random.Generator) -> dict[str, tuple[np.ndarray, ...]]:
+    k, d = cfg.context_steps, cfg.n_embd
+    normal = lambda *shape: rng.standard_normal(shape, dtype=np.float32)  # noqa: E731
+    steering = rng.normal(0.0, cfg.action_scale, (batch, k))
+    return {
+        "tokenizer": (random_observations(cfg, batch, rng),),
+        "trunk": (normal(batch, k, d), _actions(cfg, steering, rng)),
+        "policy": (normal(batch, d),),
+        "localization": (normal(batch, d), normal(batch, d), normal(batch, d)),
+        "mapping": (normal(batch, d),),
+    }
+
+
+# ----------------------------------------------------------------------------------------------
+# Comparison.
+
+
+def max_abs_diff(expected: np.ndarray, actual: np.ndarray) -> float:
+    """Max |expected - actual|; inf when shapes differ or either side has a non-finite value
+    the other does not (a NaN leaking out of the tokenizer is a failure, not a tie)."""
+    if expected.shape != actual.shape:
+        return math.inf
+    if not np.array_equal(np.isfinite(expected), np.isfinite(actual)) or not np.isfinite(expected).all():
+        return math.inf
+    return float(np.max(np.abs(expected.astype(np.float64) - actual), initial=0.0))
+
+
+@torch.no_grad()
+def check_parity(model: PactModel, bundle: Bundle, *, seed: int = 0) -> list[ParityResult]:
+    """Run every loaded graph of ``bundle`` against ``model`` in eval mode; never raises on a
+    mismatch (the caller decides), returns one result per graph, case and batch."""
+    was_training = model.training
+    model.eval()
+    modules = graph_modules(model)
+    rng = np.random.default_rng(seed)
+    results = []
+    try:
+        for batch in BATCHES:
+            cases = {"random": random_inputs(model.cfg, batch, rng), "realistic": realistic_inputs(model, batch, rng)}
+            for case, inputs in cases.items():
+                for name, graph in bundle.graphs.items():
+                    args = inputs[name]
+                    expected = modules[name](*(torch.from_numpy(a) for a in args)).numpy()
+                    diff = max_abs_diff(expected, graph(*args))
+                    scale = float(np.max(np.abs(expected), initial=0.0))
+                    results.append(ParityResult(name, case, batch, diff, scale))
+    finally:
+        model.train(was_training)
+    return results
