@@ -1,0 +1,327 @@
+"""PactClient: what a robot (or a tool) needs to talk to the PACT server over Zenoh.
+
+A robot publishes each scan with the action it applied after the previous one, then waits for
+the answers to that scan's sequence number: the action (policy head), the integrated pose
+(odometry head) and the local map (mapping head). It may also follow the monitor's status.
+
+Replies arrive on Zenoh's own threads. The callbacks here only decode and file the reply
+under its sequence number (no Zenoh call, no blocking, per the Zenoh docs); waiting happens in
+the caller's thread (:class:`PactClient`) or event loop (:class:`AsyncPactClient`).
+
+    with PactClient("robot1", ZenohOptions(connect=["tcp/127.0.0.1:7447"])) as robot:
+        robot.publish_scan(seq, ranges, applied_action)
+        reply = robot.wait("action", seq, timeout_s=0.077)   # None when late
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from server import protocol
+from server.transport import ZenohOptions, declare_fast_publisher, open_session
+
+# Reply topic -> (head kind, decoder). The head kinds and decoders are the protocol's.
+OUTPUTS = {topic: (head, protocol.DECODERS[head]) for head, topic in protocol.HEAD_OUTPUT_TOPICS.items()}
+
+
+@dataclass(frozen=True)
+class Reply:
+    """One head output for one scan, and when this client received it (``time.time_ns``,
+    the protocol's stamp clock, so ``received_ns - sent_ns`` is the end-to-end latency)."""
+
+    topic: str  # action | pose | map
+    seq: int
+    message: Any  # protocol.ActionOut | PoseOut | MapOut
+    received_ns: int
+
+
+@dataclass(frozen=True)
+class LaserGeometry:
+    """The LaserScan fields a scan carries besides its ranges (default: the simulated MuSHR
+    LiDAR, whose facts ``sim.lidar`` owns)."""
+
+    angle_min: float
+    angle_increment: float
+    range_min: float
+    range_max: float
+
+    @classmethod
+    def default(cls) -> LaserGeometry:
+        from sim import lidar
+
+        return cls(lidar.ANGLE_MIN, lidar.ANGLE_INCREMENT, lidar.RANGE_MIN, lidar.RANGE_MAX)
+
+
+class _ReplyBook:
+    """Replies filed by (topic, seq), newest ``keep`` per topic, and waiters woken on arrival."""
+
+    def __init__(self, keep: int):
+        self.keep = keep
+        self.lock = threading.Lock()
+        self.replies: dict[str, OrderedDict[int, Reply]] = {t: OrderedDict() for t in OUTPUTS}
+        self.latest: dict[str, Reply | None] = dict.fromkeys(OUTPUTS)
+        self.waiters: dict[tuple[str, int], list[Callable[[Reply], None]]] = {}
+
+    def file(self, reply: Reply) -> None:
+        with self.lock:
+            book = self.replies[reply.topic]
+            book[reply.seq] = reply
+            while len(book) > self.keep:
+                book.popitem(last=False)
+            latest = self.latest[reply.topic]
+            if latest is None or reply.seq >= latest.seq:
+                self.latest[reply.topic] = reply
+            waiters = self.waiters.pop((reply.topic, reply.seq), [])
+        for wake in waiters:
+            wake(reply)
+
+    def get_or_wait(self, topic: str, seq: int, wake: Callable[[Reply], None]) -> Reply | None:
+        """The reply if it is here; otherwise register ``wake`` for it and return None."""
+        with self.lock:
+            reply = self.replies[topic].get(seq)
+            if reply is None:
+                self.waiters.setdefault((topic, seq), []).append(wake)
+            return reply
+
+    def forget(self, topic: str, seq: int, wake: Callable[[Reply], None]) -> None:
+        with self.lock:
+            waiters = self.waiters.get((topic, seq), [])
+            if wake in waiters:
+                waiters.remove(wake)
+            if not waiters:
+                self.waiters.pop((topic, seq), None)
+
+    def clear(self) -> None:
+        with self.lock:
+            for book in self.replies.values():
+                book.clear()
+            self.latest = dict.fromkeys(OUTPUTS)
+
+
+class PactClient:
+    """One robot's connection: publish scans, await that scan's action/pose/map, follow status.
+
+    ``session``: share one Zenoh session between many clients (a fleet in one process);
+    otherwise the client opens its own from ``options`` and closes it on :meth:`close`.
+    ``outputs``: the reply topics to subscribe to (each costs the heads a delivery).
+    """
+
+    def __init__(
+        self,
+        robot_id: str,
+        options: ZenohOptions | None = None,
+        *,
+        session: Any = None,
+        outputs: tuple[str, ...] = ("action", "pose", "map"),
+        geometry: LaserGeometry | None = None,
+        keep: int = 256,
+    ):
+        self.robot_id = protocol.check_robot_id(robot_id)
+        unknown = set(outputs) - set(OUTPUTS)
+        if unknown:
+            raise ValueError(f"unknown outputs {sorted(unknown)}; choose from {sorted(OUTPUTS)}")
+        self.geometry = geometry or LaserGeometry.default()
+        self._own_session = session is None
+        self.session = open_session(options) if session is None else session
+        self._book = _ReplyBook(keep)
+        self.errors: list[protocol.ErrorMsg] = []
+        self.decode_failures = 0
+        self.status: dict[str, Any] | None = None
+        self._status_callbacks: list[Callable[[dict[str, Any]], None]] = []
+        self._status_sub = None
+        self._scan_pub = declare_fast_publisher(self.session, protocol.scan_key(robot_id))
+        self._control_pub = self.session.declare_publisher(protocol.control_key(robot_id))
+        self._subs = [
+            self.session.declare_subscriber(protocol.robot_key(robot_id, topic), self._on_output(topic))
+            for topic in outputs
+        ]
+        self._subs.append(self.session.declare_subscriber(protocol.error_key(robot_id), self._on_error))
+
+    # -- Zenoh callbacks: decode, file, return. -------------------------------------------------
+
+    def _on_output(self, topic: str) -> Callable[[Any], None]:
+        decode = OUTPUTS[topic][1]
+
+        def callback(sample: Any) -> None:
+            received = protocol.now_ns()
+            try:
+                message = decode(sample.payload.to_bytes())
+            except protocol.ProtocolError:
+                self.decode_failures += 1
+                return
+            self._book.file(Reply(topic, message.seq, message, received))
+
+        return callback
+
+    def _on_error(self, sample: Any) -> None:
+        try:
+            self.errors.append(protocol.decode_error(sample.payload.to_bytes()))
+        except protocol.ProtocolError:
+            self.decode_failures += 1
+        del self.errors[:-100]
+
+    def _on_status(self, sample: Any) -> None:
+        try:
+            status = protocol.decode_status(sample.payload.to_bytes())
+        except protocol.ProtocolError:
+            self.decode_failures += 1
+            return
+        self.status = status
+        for callback in self._status_callbacks:
+            callback(status)
+
+    # -- Robot side. ----------------------------------------------------------------------------
+
+    def publish_scan(
+        self, seq: int, ranges: np.ndarray, applied_action: np.ndarray | float, stamp_ns: int | None = None
+    ) -> int:
+        """Publish scan ``seq`` with the action applied after the previous scan; returns sent_ns."""
+        sent = protocol.now_ns()
+        g = self.geometry
+        scan = protocol.Scan(
+            seq=seq,
+            stamp_ns=stamp_ns or sent,
+            angle_min=g.angle_min,
+            angle_increment=g.angle_increment,
+            range_min=g.range_min,
+            range_max=g.range_max,
+            ranges=np.asarray(ranges, dtype=np.float32),
+            action=np.atleast_1d(np.asarray(applied_action, dtype=np.float32)),
+            sent_ns=sent,
+        )
+        self._scan_pub.put(protocol.encode_scan(scan))
+        return sent
+
+    def reset(self, pose: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
+        """Start a new trajectory: the backbone drops this robot's window, odometry restarts at
+        ``pose``. Replies already filed are forgotten (sequence numbers may restart)."""
+        self._control_pub.put(protocol.encode_control(protocol.Control("reset", tuple(pose))))
+        self._book.clear()
+
+    def wait(self, topic: str, seq: int, timeout_s: float) -> Reply | None:
+        """Block until the ``topic`` reply to scan ``seq`` arrives; None after ``timeout_s``."""
+        arrived = threading.Event()
+        box: list[Reply] = []
+
+        def wake(reply: Reply) -> None:
+            box.append(reply)
+            arrived.set()
+
+        reply = self._book.get_or_wait(topic, seq, wake)
+        if reply is not None:
+            return reply
+        if arrived.wait(timeout_s):
+            return box[0]
+        self._book.forget(topic, seq, wake)
+        return box[0] if box else None
+
+    def latest(self, topic: str) -> Reply | None:
+        """The newest reply on ``topic`` (by sequence number), whatever scan it answers."""
+        return self._book.latest[topic]
+
+    def replies(self, topic: str) -> dict[int, Reply]:
+        """A copy of the kept replies on ``topic`` by sequence number (the newest ``keep``)."""
+        with self._book.lock:
+            return dict(self._book.replies[topic])
+
+    # -- Monitor. ------------------------------------------------------------------------------
+
+    def follow_status(self, callback: Callable[[dict[str, Any]], None] | None = None) -> None:
+        """Subscribe to ``pact/monitor/status``; :attr:`status` holds the newest. ``callback``
+        runs on a Zenoh thread: it must return quickly and must not call Zenoh."""
+        if callback is not None:
+            self._status_callbacks.append(callback)
+        if self._status_sub is None:
+            self._status_sub = self.session.declare_subscriber(protocol.MONITOR_STATUS_KEY, self._on_status)
+
+    def robot_status(self) -> dict[str, Any] | None:
+        """This robot's entry of the newest monitor status (rates, misses, stage percentiles)."""
+        return (self.status or {}).get("robots", {}).get(self.robot_id)
+
+    # -- Lifetime. -----------------------------------------------------------------------------
+
+    def close(self) -> None:
+        for sub in [*self._subs, self._status_sub]:
+            if sub is not None:
+                sub.undeclare()
+        self._scan_pub.undeclare()
+        self._control_pub.undeclare()
+        if self._own_session:
+            self.session.close()
+
+    def __enter__(self) -> PactClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class AsyncPactClient:
+    """The same client for asyncio code: ``await robot.wait("action", seq, 0.077)``.
+
+    Publishing does not block (Zenoh puts are quick), so only waiting is a coroutine. Replies
+    reach the loop through ``call_soon_threadsafe``.
+    """
+
+    def __init__(self, robot_id: str, options: ZenohOptions | None = None, **kwargs: Any):
+        self.sync = PactClient(robot_id, options, **kwargs)
+        self.publish_scan = self.sync.publish_scan
+        self.reset = self.sync.reset
+        self.latest = self.sync.latest
+        self.replies = self.sync.replies
+        self.follow_status = self.sync.follow_status
+        self.robot_status = self.sync.robot_status
+
+    async def wait(self, topic: str, seq: int, timeout_s: float) -> Reply | None:
+        loop = asyncio.get_running_loop()
+        future: asyncio.Future[Reply] = loop.create_future()
+
+        def wake(reply: Reply) -> None:
+            loop.call_soon_threadsafe(lambda: future.done() or future.set_result(reply))
+
+        reply = self.sync._book.get_or_wait(topic, seq, wake)
+        if reply is not None:
+            return reply
+        try:
+            return await asyncio.wait_for(future, timeout_s)
+        except TimeoutError:
+            self.sync._book.forget(topic, seq, wake)
+            return None
+
+    async def status_updates(self):
+        """Yield each monitor status as it arrives (subscribes on first use; only the newest
+        is kept when the consumer falls behind)."""
+        loop = asyncio.get_running_loop()
+        queue: asyncio.Queue[dict[str, Any]] = asyncio.Queue(maxsize=1)
+
+        def put_newest(status: dict[str, Any]) -> None:
+            if queue.full():
+                queue.get_nowait()
+            queue.put_nowait(status)
+
+        self.follow_status(lambda status: loop.call_soon_threadsafe(put_newest, status))
+        while True:
+            yield await queue.get()
+
+    def close(self) -> None:
+        self.sync.close()
+
+    async def __aenter__(self) -> AsyncPactClient:
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        self.close()
+
+
+def wait_all(client: PactClient, seq: int, topics: tuple[str, ...], timeout_s: float) -> dict[str, Reply | None]:
+    """Wait for several topics' replies to one scan within one shared deadline."""
+    deadline = time.monotonic() + timeout_s
+    return {t: client.wait(t, seq, max(0.0, deadline - time.monotonic())) for t in topics}

@@ -1,0 +1,76 @@
+"""Turn what the fleet sent and received into the load test's numbers.
+
+End-to-end latency of a scan is ``received_ns - sent_ns`` of its action, both read by the load
+generator with the protocol's clock. A scan is a deadline miss when its action came later than
+the budget or never. The stage breakdown comes from the stamps each stage added to the message
+(see server/protocol.py): each stage's time is the gap between its stamp and the previous one.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+
+from clients.stats import summarize_ms
+from loadtests.traffic import RobotLog
+
+# The stage that ends at each stamp, in pipeline order. Gaps not named here are reported under
+# "<stamp>" so nothing is hidden when the server adds a stage.
+STAGE_OF_STAMP: dict[str, str] = {}
+
+
+def stage_gaps(sent_ns: int, stamps: dict[str, int], received_ns: int) -> dict[str, float]:
+    """Milliseconds between consecutive stamps (sorted by time), named by the stamp that ends
+    each gap; the last gap (head output published -> robot) is ``deliver``."""
+    ordered = sorted(stamps.items(), key=lambda kv: kv[1])
+    gaps: dict[str, float] = {}
+    previous = sent_ns
+    for name, t in ordered:
+        stage = STAGE_OF_STAMP.get(name, name)
+        gaps[stage] = gaps.get(stage, 0.0) + (t - previous) / 1e6
+        previous = t
+    gaps["deliver"] = (received_ns - previous) / 1e6
+    return gaps
+
+
+def analyze(logs: list[RobotLog], start_ns: int, warmup_s: float, duration_s: float, budget_ms: float) -> dict:
+    """Summary over the scans sent after the warm-up: e2e percentiles, misses, rates, stages."""
+    begin = start_ns + int(warmup_s * 1e9)
+    measured_s = max(duration_s - warmup_s, 1e-9)
+    e2e: list[float] = []
+    stages: dict[str, list[float]] = defaultdict(list)
+    sent = received = late = lost = 0
+    rates = {}
+    for log in logs:
+        answered = 0
+        for seq, sent_ns in log.sent_ns.items():
+            if sent_ns < begin:
+                continue
+            sent += 1
+            reply = log.replies.get(seq)
+            if reply is None:
+                lost += 1
+                continue
+            received += 1
+            ms = (reply.received_ns - sent_ns) / 1e6
+            e2e.append(ms)
+            if ms > budget_ms:
+                late += 1
+            else:
+                answered += 1
+            for stage, gap in stage_gaps(sent_ns, reply.message.stamps, reply.received_ns).items():
+                stages[stage].append(gap)
+        rates[log.robot] = answered / measured_s
+    rate_values = list(rates.values()) or [0.0]
+    return {
+        "e2e_ms": summarize_ms(e2e),
+        "deadline_misses": late + lost,
+        "late": late,
+        "lost": lost,
+        "messages": {"sent": sent, "received": received},
+        "stages_ms": {name: summarize_ms(values) for name, values in stages.items()},
+        "rate_hz_per_robot": {
+            "min": round(min(rate_values), 3),
+            "mean": round(sum(rate_values) / len(rate_values), 3),
+            "max": round(max(rate_values), 3),
+        },
+    }

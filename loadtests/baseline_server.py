@@ -1,0 +1,123 @@
+"""The paper-style serving path, for comparison: PyTorch eager, the whole window every step.
+
+This is how the reference deployment runs PACT: for every new scan it re-tokenizes all K
+scans of the window, runs the trunk and the policy head in PyTorch eager mode, one robot at a
+time, and answers with the action. It speaks the same protocol as the real server (scans in
+on ``pact/*/scan``, actions out on ``pact/<robot>/action``), so the load test drives it with
+the same traffic.
+
+When a step takes longer than the scan period, scans queue up; like a robot stack that always
+acts on the newest scan, each robot's backlog is folded into its window and only its newest
+scan is answered. The skipped scans show up as lost (deadline misses) in the load test.
+
+    python -m loadtests.baseline_server --checkpoint RUN --connect tcp/127.0.0.1:7447
+"""
+
+from __future__ import annotations
+
+import argparse
+import queue
+import signal
+import threading
+
+import numpy as np
+
+from server import protocol
+from server.transport import ZenohOptions, declare_fast_publisher, open_session
+
+
+class Window:
+    """One robot's last K raw scans and applied actions (a_t after scan t; the newest is 0)."""
+
+    def __init__(self, k: int, num_beams: int, action_dim: int):
+        self.ranges = np.zeros((0, num_beams), dtype=np.float32)
+        self.actions = np.zeros((0, action_dim), dtype=np.float32)
+        self.k = k
+
+    def push(self, scan: protocol.Scan) -> None:
+        if len(self.actions):
+            self.actions[-1] = scan.action  # the scan reports what was applied after the last one
+        self.ranges = np.concatenate([self.ranges, scan.ranges[None]])[-self.k :]
+        self.actions = np.concatenate([self.actions, np.zeros_like(scan.action)[None]])[-self.k :]
+
+
+def serve(checkpoint: str | None, layers: int | None, options: ZenohOptions, threads: int, stop: threading.Event):
+    import torch
+
+    from model.checkpoint import load_checkpoint
+    from model.configuration_pact import preset
+    from model.modeling_pact import PactModel
+
+    torch.set_num_threads(threads)
+    if checkpoint:
+        model, _ = load_checkpoint(checkpoint)
+    else:
+        model = PactModel(preset("paper", n_layer=layers)).eval()
+    cfg = model.cfg
+    inbox: queue.SimpleQueue[tuple[str, bytes, int]] = queue.SimpleQueue()
+    session = open_session(options)
+    subscriber = session.declare_subscriber(
+        protocol.SCAN_SUBSCRIPTION,
+        lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes(), protocol.now_ns())),
+    )
+    publishers: dict[str, object] = {}
+    windows: dict[str, Window] = {}
+    print(f"baseline ready: paper-style PyTorch eager, {cfg.n_layer} layers, K={cfg.context_steps}", flush=True)
+    while not stop.is_set():
+        try:
+            pending = [inbox.get(timeout=0.1)]
+        except queue.Empty:
+            continue
+        while not inbox.empty():
+            pending.append(inbox.get())
+        newest: dict[str, tuple[protocol.Scan, int]] = {}
+        for key, payload, received in pending:
+            try:
+                robot = protocol.check_robot_id(protocol.robot_from_key(key))
+                scan = protocol.decode_scan(payload)
+            except protocol.ProtocolError as err:
+                print(f"rejected a scan on {key}: {err}", flush=True)
+                continue
+            windows.setdefault(robot, Window(cfg.context_steps, scan.num_beams, cfg.action_input_dim)).push(scan)
+            newest[robot] = (scan, received)
+        for robot, (scan, received) in newest.items():
+            w = windows[robot]
+            start = protocol.now_ns()
+            with torch.no_grad():
+                ranges = torch.from_numpy(w.ranges)[None]
+                actions = torch.from_numpy(w.actions)[None]
+                states, _ = model.split(model(ranges, actions))  # tokenizes all T scans again
+                action = model.heads["policy"](states[:, -1])[0].numpy()
+            done = protocol.now_ns()
+            if robot not in publishers:
+                publishers[robot] = declare_fast_publisher(session, protocol.output_key(robot, "policy"))
+            out = protocol.ActionOut(
+                robot=robot,
+                seq=scan.seq,
+                stamp_ns=scan.stamp_ns,
+                replica="baseline",
+                stamps={"received": received, "inference_start": start, "inference_done": done},
+                action=action.astype(np.float32),
+            )
+            publishers[robot].put(protocol.encode_action(out))
+    subscriber.undeclare()
+    session.close()
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--checkpoint", help="run directory (config.json + model.safetensors)")
+    source.add_argument("--layers", type=int, help="random paper-preset model with this many layers")
+    parser.add_argument("--connect", action="append", default=[], help="Zenoh endpoint to connect to")
+    parser.add_argument("--listen", action="append", default=[], help="Zenoh endpoint to listen on")
+    parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
+    args = parser.parse_args(argv)
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    serve(args.checkpoint, args.layers, ZenohOptions(listen=args.listen, connect=args.connect), args.threads, stop)
+
+
+if __name__ == "__main__":
+    main()

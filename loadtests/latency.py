@@ -1,0 +1,339 @@
+"""Latency and capacity load test of the PACT server against the 13 Hz LiDAR budget.
+
+    python loadtests/latency.py --layers 24                  # 1 robot, 24-layer paper preset
+    python loadtests/latency.py --layers 24 --robots 12 --baseline --json out.json --check
+    python loadtests/latency.py --sweep --png docs/images/loadtest_sweep.png
+
+What one run does: build the ``paper`` preset with ``--layers`` layers (random weights, cached
+under build/loadtests/, unless ``--bundle`` or ``--checkpoint`` is given) and export it;
+measure the GEMM peak of this machine; start the backbone, the three head workers and the
+monitor as separate processes on a free loopback port; drive ``--robots`` simulated robots at
+``--rate`` Hz with real simulated scans for ``--warmup`` + ``--duration`` seconds; stop every
+process it started (also on Ctrl-C or a failed start); print and optionally write the results.
+Only 127.0.0.1 is ever used. See docs/loadtest.md for what each number means.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+if __package__ in (None, ""):  # run as a script: make the repository root importable
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+REPO = Path(__file__).resolve().parent.parent
+CACHE = REPO / "build" / "loadtests"
+SWEEP_LAYERS = (3, 6, 12, 24)
+# The paper's measured inference time on an RTX 3090 (Sec. 5 / DESIGN.md section 2).
+PAPER_RTX3090_MS = {3: 16.0, 24: 23.0}
+TARGETS = {"p99_ms_1_robot_24_layers": 10.0, "baseline_ratio": 10.0, "capacity": {24: 12, 3: 25}}
+
+
+# ----------------------------------------------------------------------------------------------
+# The model under test.
+
+
+def prepare_model(layers: int, seed: int, bundle: Path | None, checkpoint: Path | None) -> tuple[Path, Path | None]:
+    """(bundle, checkpoint-or-None) to serve: given ones, or a random paper preset, cached."""
+    if bundle is not None:
+        return bundle, checkpoint
+    if checkpoint is not None:
+        out = CACHE / f"bundle-of-{checkpoint.resolve().name}"
+        if not (out / "manifest.json").is_file():
+            from export.exporter import export_bundle
+            from model.checkpoint import load_checkpoint
+
+            model, metrics = load_checkpoint(checkpoint)
+            export_bundle(model, out, metrics=metrics)
+        return out, checkpoint
+    root = CACHE / f"paper-L{layers}-seed{seed}"
+    bundle, checkpoint = root / "bundle", root / "checkpoint"
+    if not ((bundle / "manifest.json").is_file() and (checkpoint / "model.safetensors").is_file()):
+        import torch
+
+        from export.exporter import export_bundle
+        from model.checkpoint import save_checkpoint
+        from model.configuration_pact import preset
+        from model.modeling_pact import PactModel
+
+        print(f"building and exporting a random paper-preset model with {layers} layers ...", flush=True)
+        torch.manual_seed(seed)
+        model = PactModel(preset("paper", n_layer=layers))
+        save_checkpoint(checkpoint, model, {"note": "random weights for the load test"})
+        export_bundle(model, bundle, metrics={"note": "random weights for the load test"})
+    return bundle, checkpoint
+
+
+# ----------------------------------------------------------------------------------------------
+# One measurement against running services.
+
+
+def measure(session, services, pool, args, robots: int, tag: str) -> dict:
+    """Drive ``robots`` robots for warmup + duration seconds and summarise what came back."""
+    import psutil
+    from tqdm import tqdm
+
+    from loadtests.analysis import analyze
+    from loadtests.traffic import Fleet
+    from server import protocol
+
+    statuses: list[dict] = []
+
+    def on_status(sample) -> None:
+        try:
+            statuses.append(protocol.decode_status(sample.payload.to_bytes()))
+        except protocol.ProtocolError:
+            pass
+
+    status_sub = session.declare_subscriber(protocol.MONITOR_STATUS_KEY, on_status)
+    fleet = Fleet(session, [f"{tag}-{i}" for i in range(robots)], pool, args.rate, seed=args.seed)
+    total = args.warmup + args.duration
+    watched = {s.name: psutil.Process(s.process.pid) for s in services.services}
+    cpu0 = {name: _cpu_s(p) for name, p in watched.items()}
+    wall0 = time.monotonic()
+    try:
+        with tqdm(total=round(total, 1), desc=f"{tag}: {robots} robot(s)", unit="s", leave=False) as bar:
+            start_ns = fleet.run(total, on_tick=lambda t: bar.update(round(t, 1) - bar.n))
+        wall = time.monotonic() - wall0
+        cpu = {name: (_cpu_s(p) - cpu0[name]) / wall for name, p in watched.items()}
+        logs = fleet.collect(linger_s=args.budget_ms / 1000 + 0.25)
+    finally:
+        fleet.close()
+        status_sub.undeclare()
+    services.check_alive()
+    result = {"robots": robots, **analyze(logs, start_ns, args.warmup, total, args.budget_ms)}
+    result["cpu_cores"] = {name: round(c, 3) for name, c in cpu.items()}
+    if statuses:
+        result["monitor"] = {k: statuses[-1].get(k) for k in ("batch", "alerts") if k in statuses[-1]}
+    return result
+
+
+def _cpu_s(process) -> float:
+    try:
+        t = process.cpu_times()
+        return t.user + t.system
+    except Exception:  # the process is gone; check_alive reports it
+        return 0.0
+
+
+def meets_budget(result: dict, budget_ms: float) -> bool:
+    p99 = result["e2e_ms"]["p99"]
+    return p99 is not None and p99 <= budget_ms and result["deadline_misses"] == 0
+
+
+def capacity_search(run, budget_ms: float, start: int, max_robots: int) -> tuple[int, list[dict]]:
+    """Most robots that meet the budget: double from ``start`` until a failure, then bisect."""
+    trials: list[dict] = []
+    good, bad, n = 0, None, start
+    while n <= max_robots:
+        trials.append(run(n))
+        if not meets_budget(trials[-1], budget_ms):
+            bad = n
+            break
+        good, n = n, n * 2
+    if bad is None and good < max_robots and n > max_robots:
+        trials.append(run(max_robots))
+        if meets_budget(trials[-1], budget_ms):
+            return max_robots, trials
+        bad = max_robots
+    while bad is not None and bad - good > max(1, good // 10):
+        n = (good + bad) // 2
+        trials.append(run(n))
+        if meets_budget(trials[-1], budget_ms):
+            good = n
+        else:
+            bad = n
+    return good, trials
+
+
+# ----------------------------------------------------------------------------------------------
+# Whole runs.
+
+
+def run_serving(bundle: Path, pool, args, robot_counts, log_dir: Path, search: bool = False) -> dict:
+    """Start the services once; measure each robot count (or search the capacity)."""
+    from loadtests.services import serving
+
+    with serving(bundle, log_dir, args.rate) as (services, session, _port):
+        trials = 0
+
+        def run(n: int) -> dict:
+            nonlocal trials
+            trials += 1
+            return measure(session, services, pool, args, n, tag=f"t{trials}")
+
+        if search:
+            cap, found = capacity_search(run, args.budget_ms, args.start_robots, args.max_robots)
+            return {"capacity": cap, "trials": found}
+        return {"runs": [run(n) for n in robot_counts]}
+
+
+def run_baseline(checkpoint: Path | None, layers: int, pool, args, robots: int, log_dir: Path) -> dict:
+    from loadtests.services import serving_baseline
+
+    with serving_baseline(checkpoint, layers, log_dir, threads=os.cpu_count() or 1) as (services, session, _):
+        return measure(session, services, pool, args, robots, tag="baseline")
+
+
+def step_numbers(layers: int, rate_hz: float, peak: dict, result: dict) -> dict:
+    """FLOPs per robot-step, achieved GFLOP/s and the FLOP-bound robot limit at this size."""
+    from loadtests.flops import step_flops
+    from model.configuration_pact import preset
+
+    cfg = preset("paper", n_layer=layers)
+    flops = step_flops(cfg)
+    answered_per_s = result["rate_hz_per_robot"]["mean"] * result["robots"]
+    return {
+        "gflop_per_step": flops.to_dict(cfg.context_steps),
+        "achieved_gflops": round(flops.serving * answered_per_s, 3),
+        "fraction_of_peak": round(flops.serving * answered_per_s / peak["gflops"], 4),
+        "flop_bound_robots": int(peak["gflops"] / (flops.serving * rate_hz)),
+    }
+
+
+def write_json(path: Path, data: dict) -> None:
+    """Write via a temporary file and a rename: a killed run never leaves a half JSON."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump(data, f, indent=2)
+        f.write("\n")
+    os.replace(tmp, path)
+
+
+def print_summary(results: dict) -> None:
+    e = results["e2e_ms"]
+    print(
+        f"\n{results['layers']} layers, {results['robots']} robot(s) at {results['rate_hz']} Hz, "
+        f"budget {results['budget_ms']:.1f} ms"
+    )
+    print(f"  e2e ms   p50 {e['p50']}  p95 {e['p95']}  p99 {e['p99']}  max {e['max']}  (n={e['n']})")
+    print(f"  misses   {results['deadline_misses']}  messages {results['messages']}")
+    print(f"  rate/robot {results['rate_hz_per_robot']}")
+    for stage, s in results["stages_ms"].items():
+        print(f"  stage {stage:18s} p50 {s['p50']}  p99 {s['p99']}")
+    print(f"  backbone CPU {results['backbone_cpu_cores']} cores; achieved {results['achieved_gflops']} GFLOP/s "
+          f"of a {results['gemm_peak']['gflops']:.0f} GFLOP/s GEMM peak")  # fmt: skip
+    if "baseline" in results:
+        b = results["baseline"]
+        print(f"  baseline e2e p50 {b['e2e_ms']['p50']}  p99 {b['e2e_ms']['p99']}  misses {b['deadline_misses']}")
+        print(f"  speed-up (baseline / serving) p50 x{b['ratio_p50']}  p99 x{b['ratio_p99']}")
+    if "capacity" in results:
+        print(f"  capacity {results['capacity']}  (FLOP-bound limit {results.get('flop_bound_robots')})")
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        prog="python loadtests/latency.py",
+        description="Load-test the PACT server on loopback against the 13 Hz budget (see docs/loadtest.md).",
+    )
+    p.add_argument("--layers", type=int, default=24, help="layers of the paper-preset model (default 24)")
+    p.add_argument("--robots", type=int, default=1, help="simulated robots (default 1)")
+    p.add_argument("--rate", type=float, default=13.0, help="scan rate per robot, Hz (default 13)")
+    p.add_argument("--duration", type=float, default=10.0, help="measured seconds per run (default 10)")
+    p.add_argument("--warmup", type=float, default=2.0, help="seconds sent before measuring (default 2)")
+    p.add_argument("--budget-ms", type=float, default=None, help="deadline, ms (default 1000/rate)")
+    p.add_argument("--bundle", type=Path, help="serve this bundle instead of a random model")
+    p.add_argument("--checkpoint", type=Path, help="export and serve this run directory (also used by --baseline)")
+    p.add_argument("--baseline", action="store_true", help="also run the paper-style PyTorch eager path")
+    p.add_argument("--sweep", action="store_true", help=f"capacity search over layers {SWEEP_LAYERS}")
+    p.add_argument("--sweep-layers", type=lambda s: tuple(int(x) for x in s.split(",")), default=SWEEP_LAYERS)
+    p.add_argument("--start-robots", type=int, default=4, help="first robot count of the capacity search")
+    p.add_argument("--max-robots", type=int, default=64, help="largest robot count the search tries")
+    p.add_argument("--json", type=Path, help="write the results here")
+    p.add_argument("--png", type=Path, help="sweep plot (default: beside --json, or build/loadtests/)")
+    p.add_argument("--check", action="store_true", help="exit 1 when the main run misses the budget")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--pool-steps", type=int, default=300, help="simulated steps per pooled trajectory")
+    args = p.parse_args(argv)
+    if args.budget_ms is None:
+        args.budget_ms = 1000.0 / args.rate
+    if min(args.layers, args.robots) < 1 or args.rate <= 0 or args.duration <= 0 or args.warmup < 0:
+        p.error("--layers and --robots must be >= 1, --rate and --duration > 0, --warmup >= 0")
+    if args.bundle is not None and args.sweep:
+        p.error("--sweep builds its own models; it cannot take --bundle")
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    from clients.processes import handle_termination
+    from loadtests.flops import gemm_peak_gflops
+    from loadtests.traffic import scan_pool
+
+    args = parse_args(argv)
+    handle_termination()  # SIGTERM unwinds the `with` blocks, so every service is stopped
+    work = Path(tempfile.mkdtemp(prefix="pact-loadtest-"))
+    print(f"logs of the services: {work}", flush=True)
+    threads = os.cpu_count() or 1
+    peak = {"gflops": round(gemm_peak_gflops(threads), 1), "gflops_1_thread": round(gemm_peak_gflops(1), 1)}
+    peak["threads"] = threads
+    print(f"GEMM peak (ONNX Runtime fp32 MatMul 1024^3): {peak['gflops']} GFLOP/s on {threads} threads", flush=True)
+    pool = scan_pool(trajectories=4, steps=args.pool_steps, seed=args.seed)
+
+    bundle, checkpoint = prepare_model(args.layers, args.seed, args.bundle, args.checkpoint)
+    main_run = run_serving(bundle, pool, args, [args.robots], work / "main")["runs"][0]
+    results = {
+        "layers": args.layers,
+        "rate_hz": args.rate,
+        "budget_ms": round(args.budget_ms, 3),
+        "duration_s": args.duration,
+        "bundle": str(bundle),
+        **main_run,
+        "backbone_cpu_cores": main_run["cpu_cores"].get("backbone"),
+        "gemm_peak": peak,
+        **step_numbers(args.layers, args.rate, peak, main_run),
+        "machine": {"cpus": threads, "note": "shared with other work; see docs/loadtest.md"},
+    }
+    if args.baseline:
+        base = run_baseline(checkpoint, args.layers, pool, args, args.robots, work / "baseline")
+        results["baseline"] = _with_ratio(base, main_run)
+    if args.sweep:
+        results.update(sweep(args, pool, peak, work))
+    print_summary(results)
+    if args.json:
+        write_json(args.json, results)
+        print(f"wrote {args.json}")
+    if args.check and not meets_budget(main_run, args.budget_ms):
+        print(f"FAIL: the budget of {args.budget_ms:.1f} ms was missed", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _with_ratio(base: dict, served: dict) -> dict:
+    def ratio(key: str) -> float | None:
+        a, b = base["e2e_ms"][key], served["e2e_ms"][key]
+        return round(a / b, 2) if a and b else None
+
+    return {**base, "ratio_p50": ratio("p50"), "ratio_p99": ratio("p99")}
+
+
+def sweep(args, pool, peak: dict, work: Path) -> dict:
+    """For each layer count: 1-robot latency (and baseline), then the capacity search; plot."""
+    from loadtests.plots import plot_sweep
+
+    rows = []
+    for layers in args.sweep_layers:
+        bundle, checkpoint = prepare_model(layers, args.seed, None, None)
+        one = run_serving(bundle, pool, args, [1], work / f"L{layers}-one")["runs"][0]
+        row = {"layers": layers, "one_robot": one, **step_numbers(layers, args.rate, peak, one)}
+        if args.baseline:
+            row["baseline"] = _with_ratio(
+                run_baseline(checkpoint, layers, pool, args, 1, work / f"L{layers}-base"), one
+            )
+        row.update(run_serving(bundle, pool, args, [], work / f"L{layers}-cap", search=True))
+        row["fraction_of_flop_bound"] = round(row["capacity"] / max(row["flop_bound_robots"], 1), 3)
+        rows.append(row)
+        print(f"{layers} layers: capacity {row['capacity']} robots (FLOP-bound {row['flop_bound_robots']})", flush=True)
+    png = args.png or (args.json.with_suffix(".png") if args.json else CACHE / "sweep.png")
+    plot_sweep(rows, args.budget_ms, PAPER_RTX3090_MS, TARGETS["capacity"], png)
+    print(f"wrote {png}")
+    return {"capacity": {str(r["layers"]): r["capacity"] for r in rows}, "sweep": rows, "sweep_png": str(png)}
+
+
+if __name__ == "__main__":
+    sys.exit(main())

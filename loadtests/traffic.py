@@ -1,0 +1,128 @@
+"""The load: M simulated robots publishing real simulated scans at a fixed rate, and what came back.
+
+Scans come from the simulator driven by its expert (``scan_pool``), computed before the clock
+starts so the load generator spends its CPU on sending and receiving, not on raycasting, and
+the server is what gets measured. Each robot replays one pooled trajectory from its own offset,
+with the expert's action as the applied action, so the backbone sees coherent windows.
+
+Robots start at random phases within one period (real robots are not synchronised), and each
+publishes on its own schedule ``t0 + phase + n / rate`` without drifting.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from clients.client import PactClient, Reply
+from server import protocol
+
+
+@dataclass
+class ScanPool:
+    """Pre-simulated trajectories: ranges [n, steps, beams] float32, actions [n, steps] float32."""
+
+    ranges: np.ndarray
+    actions: np.ndarray
+
+    def robot_stream(self, index: int, offset: int) -> tuple[np.ndarray, np.ndarray]:
+        """One robot's trajectory, rotated to start at ``offset``."""
+        t = index % self.ranges.shape[0]
+        return np.roll(self.ranges[t], -offset, axis=0), np.roll(self.actions[t], -offset)
+
+
+def scan_pool(trajectories: int = 4, steps: int = 400, seed: int = 0, map_name: str = "procedural") -> ScanPool:
+    """Drive the simulator's expert for ``steps`` per trajectory, restarting after a goal or crash."""
+    from sim.simulator import Simulator, load_map
+
+    occupancy = load_map(map_name, seed)
+    ranges = []
+    actions = []
+    for t in range(trajectories):
+        sim = Simulator(occupancy, seed=seed + t)
+        sim.reset()
+        r = np.empty((steps, sim.scan().shape[0]), dtype=np.float32)
+        a = np.empty(steps, dtype=np.float32)
+        for i in range(steps):
+            r[i] = sim.scan()
+            a[i] = sim.expert_action()
+            result = sim.step(a[i])
+            if result.crashed or result.reached_goal:
+                sim.reset()
+        ranges.append(r)
+        actions.append(a)
+    return ScanPool(np.stack(ranges), np.stack(actions))
+
+
+@dataclass
+class RobotLog:
+    """What one robot sent and got: sent_ns per sequence number, replies by sequence number."""
+
+    robot: str
+    sent_ns: dict[int, int] = field(default_factory=dict)
+    replies: dict[int, Reply] = field(default_factory=dict)
+
+
+class Fleet:
+    """M robots on one Zenoh session, publishing at ``rate_hz`` and collecting their actions."""
+
+    def __init__(self, session, robot_ids: list[str], pool: ScanPool, rate_hz: float, seed: int = 0):
+        self.rate_hz = rate_hz
+        rng = np.random.default_rng(seed)
+        steps = pool.ranges.shape[1]
+        self.streams = [pool.robot_stream(i, int(rng.integers(steps))) for i in range(len(robot_ids))]
+        self.phases = rng.uniform(0.0, 1.0 / rate_hz, len(robot_ids))
+        self.clients = [PactClient(r, session=session, outputs=("action",), keep=1 << 16) for r in robot_ids]
+        self.logs = [RobotLog(r) for r in robot_ids]
+
+    def reset(self) -> None:
+        """Start every robot's trajectory afresh on the server."""
+        for client in self.clients:
+            client.reset()
+
+    def run(self, duration_s: float, stop: threading.Event | None = None, on_tick=None) -> float:
+        """Publish for ``duration_s`` (or until ``stop`` is set); returns the start time (time_ns).
+
+        ``on_tick(elapsed_s)`` is called about every 0.5 s, for progress bars.
+        """
+        period = 1.0 / self.rate_hz
+        m = len(self.clients)
+        seq = [0] * m
+        t0 = time.perf_counter() + 0.05
+        start_ns = protocol.now_ns() + 50_000_000
+        next_due = [t0 + p for p in self.phases]
+        end = t0 + duration_s
+        last_tick = t0
+        while not (stop is not None and stop.is_set()):
+            i = int(np.argmin(next_due))
+            due = next_due[i]
+            if due >= end:
+                break
+            delay = due - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            ranges, actions = self.streams[i]
+            n = seq[i]
+            k = n % ranges.shape[0]
+            applied = actions[k - 1] if n > 0 else 0.0  # a_{t-1}: what the robot did after its last scan
+            self.logs[i].sent_ns[n] = self.clients[i].publish_scan(n, ranges[k], applied)
+            seq[i] = n + 1
+            next_due[i] = due + period
+            if on_tick is not None and due - last_tick > 0.5:
+                on_tick(due - t0)
+                last_tick = due
+        return start_ns
+
+    def collect(self, linger_s: float) -> list[RobotLog]:
+        """Wait ``linger_s`` for answers still in flight, then file every reply by robot."""
+        time.sleep(linger_s)
+        for client, log in zip(self.clients, self.logs, strict=True):
+            log.replies = {s: r for s, r in client.replies("action").items() if s in log.sent_ns}
+        return self.logs
+
+    def close(self) -> None:
+        for client in self.clients:
+            client.close()
