@@ -1,7 +1,94 @@
-"""Subcommands owned by this package, registered on the root `pact` app."""
+"""`pact sim record | view | bench`: record expert datasets, picture an episode, measure speed."""
+
+from __future__ import annotations
+
+from pathlib import Path
 
 import typer
 
+sim_app = typer.Typer(
+    help="Simulated MuSHR-style car with a 720-beam LiDAR: record expert datasets, view them, benchmark.",
+    no_args_is_help=True,
+)
+
+
+def _fail(message: str) -> None:
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(code=2)
+
+
+@sim_app.command()
+def record(
+    map_source: str = typer.Option(..., "--map", help="A map_server YAML file, or 'procedural' for a generated office."),
+    episodes: int = typer.Option(..., "--episodes", min=1, help="Number of expert episodes to record."),
+    out: Path = typer.Option(..., "--out", help="New (or empty) dataset directory."),
+    workers: int = typer.Option(1, "--workers", min=1, help="Parallel worker processes."),
+    seed: int = typer.Option(0, "--seed", help="Seeds the procedural map and every episode (episode i uses (seed, i))."),
+    max_steps: int = typer.Option(1500, "--max-steps", min=1, help="Step limit per episode (13 steps per second)."),
+    min_goal_distance: float = typer.Option(20.0, "--min-goal-distance", help="Metres between start and goal (>= 5)."),
+    speed: float = typer.Option(2.5, "--speed", help="Constant car speed, m/s."),
+    range_noise: float = typer.Option(0.0, "--range-noise", help="Gaussian LiDAR range noise std, m."),
+    dropout: float = typer.Option(0.0, "--dropout", help="Probability that a beam reads no return (+inf)."),
+) -> None:
+    """Record expert episodes on a map into a dataset directory (meta.json + episodes/*/*.npy)."""
+    from sim.dataset import DatasetError
+    from sim.maps import MapError
+    from sim.record import RecordConfig, dataset_size_bytes, record_dataset
+    from sim.simulator import SimError, load_map
+
+    try:
+        cfg = RecordConfig(
+            episodes=episodes, seed=seed, workers=workers, max_steps=max_steps, min_goal_distance=min_goal_distance,
+            speed=speed, range_noise_std=range_noise, dropout=dropout,
+        )  # fmt: skip
+        occ = load_map(map_source, seed)
+        meta = record_dataset(occ, out, cfg, map_source=map_source)
+    except (MapError, SimError, DatasetError, ValueError) as e:
+        _fail(str(e))
+    size = dataset_size_bytes(out)
+    typer.echo(
+        f"recorded {len(meta['episodes'])} episodes, {meta['total_steps']} steps "
+        f"(mean {meta['mean_episode_steps']:.0f}) in {meta['wall_time_s']:.1f} s; "
+        f"status {meta['status_counts']}; {size / 1e6:.1f} MB at {out}"
+    )
+
+
+@sim_app.command()
+def view(
+    dataset: Path = typer.Argument(..., help="Dataset directory written by `pact sim record`."),
+    episode: int = typer.Option(0, "--episode", help="Episode index (position in the sorted episode list)."),
+    step: int = typer.Option(-1, "--step", help="Step whose scan and local map are shown (-1 = middle)."),
+    out: Path = typer.Option(..., "--out", help="PNG file to write."),
+) -> None:
+    """Draw one episode: map, trajectory, goal, one LiDAR scan and its local-map ground truth."""
+    from sim.dataset import DatasetError, open_dataset
+    from sim.view import render_episode
+
+    try:
+        ds = open_dataset(dataset)
+        names = ds.episode_names()
+        if not 0 <= episode < len(names):
+            _fail(f"episode index {episode} out of range: the dataset has {len(names)} episodes")
+        render_episode(ds, names[episode], out, step=step)
+    except DatasetError as e:
+        _fail(str(e))
+    typer.echo(f"wrote {out}")
+
+
+@sim_app.command()
+def bench(
+    steps: int = typer.Option(3000, "--steps", min=100, help="Full steps to time (after a warm-up)."),
+    map_source: str = typer.Option("procedural", "--map", help="Map YAML or 'procedural'."),
+    seed: int = typer.Option(0, "--seed"),
+) -> None:
+    """Time full steps (raycast + expert + local map + dynamics) on one core; prints one JSON line."""
+    import json
+
+    from sim.bench import run_bench
+
+    typer.echo(json.dumps(run_bench(map_source, steps, seed)))
+
 
 def register(app: typer.Typer) -> None:
-    """Add this package's subcommands to ``app`` (none yet)."""
+    """Add `pact sim ...` to the root app."""
+    app.add_typer(sim_app, name="sim")

@@ -1,0 +1,200 @@
+"""Datasets of recorded episodes: the on-disk layout, an atomic writer and a memory-mapped reader.
+
+Layout (one directory per dataset)::
+
+    meta.json               sensor, car, expert, map, seeds, episode list and splits
+    map.yaml, map.png       the map the episodes were driven on (map_server format)
+    episodes/ep_000000/     one directory per episode, one .npy per array + episode.json
+        ranges.npy float32 [T, 720]    action.npy float32 [T, 1]    pose.npy float32 [T, 3]
+        speed.npy float32 [T]          time.npy float64 [T]         local_map.npy uint8 [T, 64, 64]
+
+An episode is written into ``episodes/.tmp-<name>-<pid>/`` and renamed into place in one step,
+so a killed recorder leaves only a ``.tmp-`` directory, which readers skip and report. Step t
+holds the scan taken at pose t and the steering the expert applied after it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from sim.bev import ranges_to_bev
+
+__all__ = ["ARRAYS", "Dataset", "DatasetError", "Episode", "open_dataset", "ranges_to_bev", "split_of"]
+
+FORMAT = "pact-sim-dataset"
+VERSION = 1
+STATUSES = ("goal", "crash", "timeout")
+SPLITS = ("train", "val", "test")
+# name -> (dtype, shape after the leading T)
+ARRAYS: dict[str, tuple[str, tuple[int, ...]]] = {
+    "ranges": ("float32", (720,)),
+    "action": ("float32", (1,)),
+    "pose": ("float32", (3,)),
+    "speed": ("float32", ()),
+    "time": ("float64", ()),
+    "local_map": ("uint8", (64, 64)),
+}
+TMP_PREFIX = ".tmp-"
+
+
+class DatasetError(ValueError):
+    """A dataset directory that cannot be read or written as asked; the message says why."""
+
+
+@dataclass
+class Episode:
+    ranges: np.ndarray  # float32 [T, 720]
+    action: np.ndarray  # float32 [T, 1] steering (rad, + = left) applied after scan t
+    pose: np.ndarray  # float32 [T, 3] (x, y, theta) in the map frame when scan t was taken
+    speed: np.ndarray  # float32 [T] m/s
+    time: np.ndarray  # float64 [T] s since the episode started
+    local_map: np.ndarray  # uint8 [T, 64, 64] (see sim/localmap.py)
+    status: str  # "goal" | "crash" | "timeout"
+    name: str = ""
+    info: dict = field(default_factory=dict)  # episode.json: seed, start, goal, split, ...
+
+    def __len__(self) -> int:
+        return int(self.ranges.shape[0])
+
+
+def split_of(index: int) -> str:
+    """Split by episode index: 90% train, 5% val (index % 20 == 18), 5% test (index % 20 == 19)."""
+    return {18: "val", 19: "test"}.get(index % 20, "train")
+
+
+def episode_name(index: int) -> str:
+    return f"ep_{index:06d}"
+
+
+def _write_json_atomic(path: Path, doc: dict) -> None:
+    tmp = path.with_name(f"{TMP_PREFIX}{path.name}-{os.getpid()}")
+    tmp.write_text(json.dumps(doc, indent=1))
+    os.replace(tmp, path)
+
+
+def check_output_dir(path: Path) -> None:
+    """Refuse to record into a directory that exists and is not empty (nothing gets overwritten)."""
+    if path.exists() and (not path.is_dir() or any(path.iterdir())):
+        raise DatasetError(f"output directory {path} exists and is not empty; choose a new one")
+
+
+def write_meta(root: Path, meta: dict) -> None:
+    _write_json_atomic(root / "meta.json", {"format": FORMAT, "version": VERSION, **meta})
+
+
+def write_episode(root: Path, episode: Episode) -> dict:
+    """Write ``episode`` under ``root/episodes`` atomically; returns its summary (episode.json)."""
+    if episode.status not in STATUSES:
+        raise DatasetError(f"episode status must be one of {STATUSES}, got {episode.status!r}")
+    steps = len(episode)
+    arrays = {}
+    for name, (dtype, shape) in ARRAYS.items():
+        value = np.ascontiguousarray(getattr(episode, name), dtype=dtype)
+        if value.shape != (steps, *shape):
+            raise DatasetError(f"episode {episode.name}: {name} has shape {value.shape}, expected {(steps, *shape)}")
+        arrays[name] = value
+    final = root / "episodes" / episode.name
+    tmp = root / "episodes" / f"{TMP_PREFIX}{episode.name}-{os.getpid()}"
+    tmp.mkdir(parents=True)
+    try:
+        for name, value in arrays.items():
+            with open(tmp / f"{name}.npy", "wb") as f:
+                np.save(f, value)
+                f.flush()
+                os.fsync(f.fileno())
+        info = {**episode.info, "name": episode.name, "steps": steps, "status": episode.status}
+        info["arrays"] = {name: {"dtype": str(v.dtype), "shape": list(v.shape)} for name, v in arrays.items()}
+        (tmp / "episode.json").write_text(json.dumps(info, indent=1))
+        os.rename(tmp, final)  # atomic: the episode appears complete or not at all
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return info
+
+
+def _check_episode(path: Path) -> dict:
+    """episode.json of a finished episode, after checking every array's header against it."""
+    try:
+        info = json.loads((path / "episode.json").read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise DatasetError(f"episode {path.name}: unreadable episode.json ({e})") from e
+    if info.get("status") not in STATUSES or not isinstance(info.get("steps"), int):
+        raise DatasetError(f"episode {path.name}: episode.json lacks a valid status/steps")
+    for name, (dtype, shape) in ARRAYS.items():
+        try:
+            arr = np.load(path / f"{name}.npy", mmap_mode="r")
+        except (OSError, ValueError) as e:
+            raise DatasetError(f"episode {path.name}: {name}.npy is missing or corrupt ({e})") from e
+        if arr.dtype != np.dtype(dtype) or arr.shape != (info["steps"], *shape):
+            raise DatasetError(
+                f"episode {path.name}: {name}.npy is {arr.dtype}{list(arr.shape)}, "
+                f"expected {dtype}{[info['steps'], *shape]}"
+            )
+    return info
+
+
+class Dataset:
+    """A recorded dataset; episodes load as memory-mapped arrays."""
+
+    def __init__(self, root: Path, meta: dict, episodes: dict[str, dict], skipped: list[tuple[str, str]]):
+        self.root = root
+        self.meta = meta
+        self.sensor: dict = meta["sensor"]
+        self.episodes = episodes  # name -> episode.json, sorted by name
+        self.skipped = skipped  # (directory name, reason) of what was not loaded
+
+    def __len__(self) -> int:
+        return len(self.episodes)
+
+    def episode_names(self, split: str | None = None) -> list[str]:
+        if split is not None and split not in SPLITS:
+            raise DatasetError(f"split must be one of {SPLITS} or None, got {split!r}")
+        return [n for n, info in self.episodes.items() if split is None or info.get("split") == split]
+
+    def load(self, name: str) -> Episode:
+        if name not in self.episodes:
+            raise DatasetError(f"no episode {name!r} in {self.root}")
+        info = self.episodes[name]
+        path = self.root / "episodes" / name
+        arrays = {k: np.load(path / f"{k}.npy", mmap_mode="r") for k in ARRAYS}
+        return Episode(**arrays, status=info["status"], name=name, info=info)
+
+    def total_steps(self, split: str | None = None) -> int:
+        return sum(self.episodes[n]["steps"] for n in self.episode_names(split))
+
+
+def open_dataset(path: str | os.PathLike, *, skip_corrupt: bool = False) -> Dataset:
+    """Open a dataset directory. Half-written (``.tmp-``) episodes are skipped with a warning;
+    a corrupt finished episode raises DatasetError, or is skipped too when ``skip_corrupt``."""
+    root = Path(path)
+    try:
+        meta = json.loads((root / "meta.json").read_text())
+    except FileNotFoundError:
+        raise DatasetError(f"{root} is not a dataset: no meta.json") from None
+    except (OSError, json.JSONDecodeError) as e:
+        raise DatasetError(f"{root}/meta.json is unreadable: {e}") from e
+    if meta.get("format") != FORMAT or "sensor" not in meta:
+        raise DatasetError(f"{root}/meta.json is not a {FORMAT} meta file")
+    episodes: dict[str, dict] = {}
+    skipped: list[tuple[str, str]] = []
+    ep_dir = root / "episodes"
+    for entry in sorted(ep_dir.iterdir()) if ep_dir.is_dir() else []:
+        if entry.name.startswith(TMP_PREFIX):
+            skipped.append((entry.name, "half-written episode (recorder stopped while writing it)"))
+            continue
+        try:
+            episodes[entry.name] = _check_episode(entry)
+        except DatasetError as e:
+            if not skip_corrupt:
+                raise
+            skipped.append((entry.name, str(e)))
+    if skipped:
+        warnings.warn(f"{root}: skipped {len(skipped)} episode(s): {skipped[:3]}", stacklevel=2)
+    return Dataset(root, meta, episodes, skipped)

@@ -1,0 +1,56 @@
+"""Ground-truth local occupancy for the mapping head (the one owner of this convention).
+
+``local_map[r, c]`` (uint8, 1 = occupied or unknown, 0 = free) is a 64 x 64 grid covering
+15 x 15 m centred on the robot and aligned with its heading: cell (r, c) has its centre at
+robot-frame x = (r + 0.5) * res - 7.5, y = (c + 0.5) * res - 7.5 with res = 15 / 64, so rows
+run along +x (forward) and columns along +y (left). Each cell samples the map cell under its
+centre; anything off the map is unknown, hence occupied.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+LOCAL_MAP_SIZE = 64
+LOCAL_MAP_EXTENT_M = 15.0
+
+
+def local_map_config() -> dict:
+    return {
+        "size": LOCAL_MAP_SIZE,
+        "extent_m": LOCAL_MAP_EXTENT_M,
+        "resolution": LOCAL_MAP_EXTENT_M / LOCAL_MAP_SIZE,
+        "convention": "local_map[r, c]: centre at robot-frame x=(r+0.5)*res-extent/2, y=(c+0.5)*res-extent/2; "
+        "1 = occupied or unknown",
+    }
+
+
+@numba.njit(cache=True, nogil=True)
+def fill_local_map(blocked, origin_x, origin_y, res, x, y, theta, out):
+    """Write the robot-centred, heading-aligned occupancy around pose (x, y, theta) into ``out``."""
+    n = out.shape[0]
+    cell = LOCAL_MAP_EXTENT_M / n
+    half = LOCAL_MAP_EXTENT_M / 2
+    c = math.cos(theta)
+    s = math.sin(theta)
+    h, w = blocked.shape
+    for r in range(n):
+        xr = (r + 0.5) * cell - half
+        for q in range(n):
+            yr = (q + 0.5) * cell - half
+            j = int(math.floor((x + c * xr - s * yr - origin_x) / res))
+            i = int(math.floor((y + s * xr + c * yr - origin_y) / res))
+            if i < 0 or j < 0 or i >= h or j >= w:
+                out[r, q] = 1
+            else:
+                out[r, q] = blocked[i, j]
+
+
+def local_map_at(blocked: np.ndarray, origin: tuple[float, float], res: float, pose) -> np.ndarray:
+    """uint8 [64, 64] local map at ``pose`` (x, y, theta)."""
+    out = np.empty((LOCAL_MAP_SIZE, LOCAL_MAP_SIZE), dtype=np.uint8)
+    fill_local_map(blocked, origin[0], origin[1], res, float(pose[0]), float(pose[1]), float(pose[2]), out)
+    return out

@@ -1,0 +1,162 @@
+"""Recording: roll the expert out on a map for N episodes, in parallel, into a dataset directory.
+
+Episode i is fully determined by (seed, i), so a dataset is the same whatever the worker count.
+Each step: scan at pose t, ground-truth local map at pose t, the expert's steering, then the
+car drives dt with it. The episode ends at the goal, at a crash or after ``max_steps``.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sim.dataset import Episode, check_output_dir, episode_name, split_of, write_episode, write_meta
+from sim.lidar import sensor_config
+from sim.localmap import local_map_config
+from sim.maps import OccupancyMap, save_map
+from sim.simulator import Simulator
+
+
+@dataclass(frozen=True)
+class RecordConfig:
+    episodes: int = 200
+    seed: int = 0
+    workers: int = 1
+    max_steps: int = 1500
+    min_goal_distance: float = 20.0  # m between random start and goal; long episodes are more useful
+    speed: float = 2.5
+    dt: float = 1 / 13
+    range_noise_std: float = 0.0
+    dropout: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1 or self.workers < 1 or self.max_steps < 1:
+            raise ValueError("episodes, workers and max_steps must be >= 1")
+        if not self.min_goal_distance >= 5.0:
+            raise ValueError(f"min_goal_distance must be >= 5 m, got {self.min_goal_distance}")
+
+
+def make_simulator(occ: OccupancyMap, cfg: RecordConfig, index: int) -> Simulator:
+    return Simulator(
+        occ, speed=cfg.speed, dt=cfg.dt, range_noise_std=cfg.range_noise_std, dropout=cfg.dropout,
+        seed=[cfg.seed, index],
+    )  # fmt: skip
+
+
+def rollout(sim: Simulator, max_steps: int, min_goal_distance: float, name: str = "") -> Episode:
+    """Drive one expert episode from a random start to a random goal."""
+    start = sim.reset(min_distance=min_goal_distance)
+    ranges = np.empty((max_steps, 720), np.float32)
+    action = np.empty((max_steps, 1), np.float32)
+    pose = np.empty((max_steps, 3), np.float32)
+    local_map = np.empty((max_steps, 64, 64), np.uint8)
+    status = "timeout"
+    steps = max_steps
+    for t in range(max_steps):
+        pose[t] = sim.pose
+        ranges[t] = sim.scan()
+        local_map[t] = sim.local_map()
+        action[t, 0] = sim.expert_action()
+        result = sim.step(float(action[t, 0]))
+        if result.crashed or result.reached_goal:
+            status = "crash" if result.crashed else "goal"
+            steps = t + 1
+            break
+    return Episode(
+        ranges=ranges[:steps],
+        action=action[:steps],
+        pose=pose[:steps],
+        speed=np.full(steps, sim.car.speed, np.float32),
+        time=np.arange(steps) * sim.dt,
+        local_map=local_map[:steps],
+        status=status,
+        name=name,
+        info={"start": start.tolist(), "goal": sim.goal.tolist()},
+    )
+
+
+_WORKER: dict = {}
+
+
+def _init_worker(occ: OccupancyMap, cfg: RecordConfig, root: str) -> None:
+    _WORKER.update(occ=occ, cfg=cfg, root=Path(root))
+
+
+def _record_one(index: int) -> dict:
+    occ, cfg, root = _WORKER["occ"], _WORKER["cfg"], _WORKER["root"]
+    episode = rollout(make_simulator(occ, cfg, index), cfg.max_steps, cfg.min_goal_distance, episode_name(index))
+    episode.info.update(index=index, split=split_of(index), seed=[cfg.seed, index])
+    info = write_episode(root, episode)
+    info.pop("arrays")
+    return info
+
+
+def base_meta(occ: OccupancyMap, cfg: RecordConfig, map_source: str, sim: Simulator) -> dict:
+    return {
+        "complete": False,
+        "sensor": sensor_config(),
+        "scan_rate_hz": 1 / cfg.dt,
+        "dt": cfg.dt,
+        "local_map": local_map_config(),
+        "car": sim.car.meta(),
+        "expert": {**sim.expert_params.meta(), "replan": "every step (one decision per scan)"},
+        "map": {**occ.meta(), "source": map_source, "file": "map.yaml"},
+        "record": asdict(cfg),
+        "action": {"names": ["steering"], "units": "rad", "positive": "left", "limit": sim.car.max_steer},
+        "splits_rule": "index % 20 == 18 -> val, == 19 -> test, else train",
+    }
+
+
+def record_dataset(occ: OccupancyMap, out: Path, cfg: RecordConfig, *, map_source: str, progress: bool = True) -> dict:
+    """Record ``cfg.episodes`` expert episodes on ``occ`` into the new directory ``out``; returns meta."""
+    from tqdm import tqdm
+
+    out = Path(out)
+    check_output_dir(out)
+    probe = make_simulator(occ, cfg, 0)  # fails here, before anything is written, on a map with no room
+    probe.reset(min_distance=cfg.min_goal_distance)
+    out.mkdir(parents=True, exist_ok=True)
+    save_map(occ, out / "map.yaml")
+    meta = base_meta(occ, cfg, map_source, probe)
+    write_meta(out, meta)
+
+    summaries: list[dict] = []
+    steps = 0
+    t0 = time.perf_counter()
+    ctx = mp.get_context("spawn")
+    workers = min(cfg.workers, cfg.episodes)
+    with ctx.Pool(workers, initializer=_init_worker, initargs=(occ, cfg, str(out))) as pool:
+        bar = tqdm(total=cfg.episodes, unit="ep", disable=not progress, desc="record")
+        for info in pool.imap_unordered(_record_one, range(cfg.episodes)):
+            summaries.append(info)
+            steps += info["steps"]
+            goals = sum(s["status"] == "goal" for s in summaries)
+            rate = steps / (time.perf_counter() - t0)
+            bar.set_postfix(steps=steps, steps_s=f"{rate:.0f}", goal=f"{goals / len(summaries):.0%}")
+            bar.update()
+        bar.close()
+    summaries.sort(key=lambda s: s["index"])
+    counts = {s: sum(e["status"] == s for e in summaries) for s in ("goal", "crash", "timeout")}
+    meta.update(
+        complete=True,
+        episodes=[{k: e[k] for k in ("name", "steps", "status", "split")} for e in summaries],
+        splits={sp: [e["name"] for e in summaries if e["split"] == sp] for sp in ("train", "val", "test")},
+        total_steps=steps,
+        status_counts=counts,
+        goal_rate=counts["goal"] / len(summaries),
+        wall_time_s=round(time.perf_counter() - t0, 2),
+        mean_episode_steps=steps / len(summaries),
+    )
+    write_meta(out, meta)
+    return meta
+
+
+def dataset_size_bytes(path: Path) -> int:
+    return sum(p.stat().st_size for p in Path(path).rglob("*") if p.is_file())
+
+
+__all__ = ["RecordConfig", "dataset_size_bytes", "record_dataset", "rollout"]

@@ -1,0 +1,233 @@
+"""Closed-loop simulator facade: one car with a LiDAR on a map, plus its expert.
+
+Used by the recorder, by model evaluation and by the simulated robot client. Per-map fields
+(clearance, spawn cells) and per-goal cost-to-go are cached, so building many simulators on
+one map, or resetting to a goal seen before, is cheap.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import weakref
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from sim.car import CarParams, bicycle_step, footprint_clearance
+from sim.expert import ExpertParams, choose_candidate, trajectory_library
+from sim.fields import clearance_field, cost_to_go
+from sim.lidar import NUM_BEAMS, RANGE_MAX, SCAN_RATE_HZ, add_noise, beam_angles, cast_scan
+from sim.localmap import local_map_at
+from sim.maps import OccupancyMap, load_map_yaml
+
+SPAWN_CLEARANCE = 0.5  # m of clearance a random start or goal needs
+HARD_MARGIN = 0.05  # m added to the footprint circle radius for cells the planner may cross
+COLLISION_SUBSTEPS = 4  # footprint checks per step (every ~5 cm at 2.5 m/s, 13 Hz)
+CTG_CACHE_SIZE = 8
+
+
+class SimError(ValueError):
+    """A simulator request that cannot be met (no free space, unreachable goal, bad pose)."""
+
+
+@dataclass
+class StepResult:
+    pose: np.ndarray  # float64 [3] after the step
+    crashed: bool
+    reached_goal: bool
+
+
+@dataclass
+class _MapFields:
+    clearance: np.ndarray
+    spawn_cells: np.ndarray  # int64 [M, 2] (i, j) with clearance >= SPAWN_CLEARANCE
+    ctg: OrderedDict = field(default_factory=OrderedDict)  # goal cell -> cost-to-go, LRU
+
+
+_FIELDS: weakref.WeakKeyDictionary[OccupancyMap, _MapFields] = weakref.WeakKeyDictionary()
+
+
+def _fields(occ: OccupancyMap) -> _MapFields:
+    if occ not in _FIELDS:
+        clearance = clearance_field(occ.blocked, occ.resolution)
+        _FIELDS[occ] = _MapFields(clearance, np.argwhere(clearance >= SPAWN_CLEARANCE))
+    return _FIELDS[occ]
+
+
+def load_map(source: str | os.PathLike, seed: int = 0) -> OccupancyMap:
+    """A map_server YAML path, or ``"procedural"`` for a generated office floor plan (seeded)."""
+    if str(source) == "procedural":
+        from sim.office import generate_office
+
+        return generate_office(seed)
+    return load_map_yaml(Path(source))
+
+
+class Simulator:
+    """The car, its LiDAR and the expert on one map; poses are (x, y, theta) in the map frame."""
+
+    def __init__(
+        self,
+        occupancy_map: OccupancyMap,
+        *,
+        speed: float = 2.5,
+        dt: float = 1 / SCAN_RATE_HZ,
+        range_noise_std: float = 0.0,
+        dropout: float = 0.0,
+        seed: int = 0,
+        car: CarParams | None = None,
+        expert: ExpertParams | None = None,
+    ):
+        if not (dt > 0 and math.isfinite(dt)):
+            raise SimError(f"dt must be a positive number of seconds, got {dt}")
+        if range_noise_std < 0 or not 0 <= dropout <= 1:
+            raise SimError(f"need range_noise_std >= 0 and 0 <= dropout <= 1, got {range_noise_std}, {dropout}")
+        self.map = occupancy_map
+        self.car = CarParams(speed=speed) if car is None else car
+        self.expert_params = expert or ExpertParams()
+        self.dt = dt
+        self.range_noise_std = range_noise_std
+        self.dropout = dropout
+        self.rng = np.random.default_rng(seed)
+        self._fields = _fields(occupancy_map)
+        if len(self._fields.spawn_cells) == 0:
+            raise SimError(
+                f"map {occupancy_map.name!r} has no free space where the car fits "
+                f"(no cell with {SPAWN_CLEARANCE} m clearance from obstacles and unknown space)"
+            )
+        self._angles = beam_angles()
+        self._offsets = self.car.circle_offsets
+        self._radius = self.car.circle_radius
+        self._hard = self._radius + HARD_MARGIN
+        self._steers, self._library = trajectory_library(self.car, self.expert_params)
+        p = self.expert_params
+        self._weights = (p.safe_distance, p.w_clearance, p.w_progress, p.w_steer, p.w_change, p.goal_tolerance)
+        self._ranges = np.empty(NUM_BEAMS, dtype=np.float32)
+        self.pose = np.zeros(3)
+        self.goal = np.zeros(2)
+        self.steering = 0.0  # the steering applied by the last step
+        self._ctg: np.ndarray | None = None
+
+    # --- geometry helpers -------------------------------------------------------------------
+    def _cell(self, x: float, y: float) -> tuple[int, int]:
+        ox, oy, _ = self.map.origin
+        return int(math.floor((y - oy) / self.map.resolution)), int(math.floor((x - ox) / self.map.resolution))
+
+    def _inside(self, cell: tuple[int, int]) -> bool:
+        h, w = self.map.shape
+        return 0 <= cell[0] < h and 0 <= cell[1] < w
+
+    def footprint_clearance(self, pose) -> float:
+        """Smallest distance (m) between the footprint circles and an obstacle; < 0 is a collision."""
+        ox, oy, _ = self.map.origin
+        return footprint_clearance(
+            self._fields.clearance, ox, oy, self.map.resolution, float(pose[0]), float(pose[1]), float(pose[2]),
+            self._offsets, self._radius,
+        )  # fmt: skip
+
+    def cost_to_go(self, goal) -> np.ndarray:
+        """Cost-to-go field for ``goal`` (x, y), cached per goal cell."""
+        cell = self._cell(float(goal[0]), float(goal[1]))
+        if not self._inside(cell) or self._fields.clearance[cell] < self._hard:
+            raise SimError(f"goal {tuple(np.round(goal, 3))} is not in free space where the car fits")
+        cache = self._fields.ctg
+        if cell in cache:
+            cache.move_to_end(cell)
+        else:
+            cache[cell] = cost_to_go(self._fields.clearance, cell, self.map.resolution, hard=self._hard)
+            if len(cache) > CTG_CACHE_SIZE:
+                cache.popitem(last=False)
+        return cache[cell]
+
+    def _random_cell_centre(self) -> np.ndarray:
+        i, j = self._fields.spawn_cells[self.rng.integers(len(self._fields.spawn_cells))]
+        return np.array(self.map.cell_centres(i, j))
+
+    # --- episode control --------------------------------------------------------------------
+    def reset(self, start=None, goal=None, *, min_distance: float = 5.0, max_tries: int = 200) -> np.ndarray:
+        """Start an episode; random start/goal (>= ``min_distance`` m apart, goal reachable) when None.
+
+        A given ``start`` is (x, y, theta); a given ``goal`` is (x, y). Raises SimError when the
+        start collides or the goal is unreachable from it.
+        """
+        goal = self._random_cell_centre() if goal is None else np.asarray(goal, dtype=np.float64)[:2]
+        ctg = self.cost_to_go(goal)
+        if start is None:
+            for _ in range(max_tries):
+                xy = self._random_cell_centre()
+                cell = self._cell(*xy)
+                if np.hypot(*(xy - goal)) >= min_distance and np.isfinite(ctg[cell]):
+                    break
+            else:
+                raise SimError(f"no start >= {min_distance} m from the goal can reach it ({max_tries} tries)")
+            start = (*xy, self._downhill_heading(xy, ctg) + self.rng.uniform(-math.pi / 4, math.pi / 4))
+        start = np.asarray(start, dtype=np.float64)
+        if start.shape != (3,) or not np.isfinite(start).all():
+            raise SimError(f"start must be (x, y, theta) numbers, got {start}")
+        if self.footprint_clearance(start) < 0:
+            raise SimError(f"start pose {tuple(np.round(start, 3))} collides with the map")
+        cell = self._cell(start[0], start[1])
+        if not self._inside(cell) or not np.isfinite(ctg[cell]):
+            raise SimError(f"goal {tuple(np.round(goal, 3))} is unreachable from start {tuple(np.round(start, 3))}")
+        self.pose = start.copy()
+        self.goal = goal.copy()
+        self.steering = 0.0
+        self._ctg = ctg
+        return self.pose.copy()
+
+    def _downhill_heading(self, xy: np.ndarray, ctg: np.ndarray) -> float:
+        """Heading from ``xy`` towards the lowest cost-to-go half a metre away."""
+        headings = np.linspace(-math.pi, math.pi, 16, endpoint=False)
+        best, best_cost = 0.0, math.inf
+        for h in headings:
+            cell = self._cell(xy[0] + 0.5 * math.cos(h), xy[1] + 0.5 * math.sin(h))
+            if self._inside(cell) and ctg[cell] < best_cost:
+                best, best_cost = float(h), float(ctg[cell])
+        return best
+
+    # --- sensing and acting -----------------------------------------------------------------
+    def scan(self) -> np.ndarray:
+        """float32 [720] LiDAR ranges at the current pose (noise and dropout as configured)."""
+        ox, oy, _ = self.map.origin
+        x, y, th = self.pose
+        cast_scan(self.map.blocked, ox, oy, self.map.resolution, x, y, th, self._angles, RANGE_MAX, self._ranges)
+        if self.range_noise_std > 0 or self.dropout > 0:
+            return add_noise(self._ranges, self.rng, self.range_noise_std, self.dropout)
+        return self._ranges.copy()
+
+    def local_map(self) -> np.ndarray:
+        """uint8 [64, 64] ground-truth local occupancy at the current pose (see sim/localmap.py)."""
+        return local_map_at(self.map.blocked, self.map.origin[:2], self.map.resolution, self.pose)
+
+    def expert_action(self) -> float:
+        """The expert's steering (rad, + = left) for the current pose and goal."""
+        if self._ctg is None:
+            raise SimError("call reset() before expert_action()")
+        ox, oy, _ = self.map.origin
+        k = choose_candidate(
+            self.pose[0], self.pose[1], self.pose[2], self.steering, self.goal[0], self.goal[1], self._steers,
+            self._library, self._fields.clearance, self._ctg, ox, oy, self.map.resolution, self._offsets,
+            self._radius, self._weights,
+        )  # fmt: skip
+        return float(self._steers[k])
+
+    def step(self, steering: float) -> StepResult:
+        """Drive ``dt`` with ``steering`` (clamped to the car's limit); checks the footprint on the way."""
+        steering = float(np.clip(steering, -self.car.max_steer, self.car.max_steer))
+        if not math.isfinite(steering):
+            raise SimError(f"steering must be a finite number, got {steering}")
+        x, y, th = self.pose
+        crashed = False
+        sub = self.dt / COLLISION_SUBSTEPS
+        for _ in range(COLLISION_SUBSTEPS):
+            x, y, th = bicycle_step(x, y, th, steering, self.car.speed, self.car.wheelbase, sub)
+            if self.footprint_clearance((x, y, th)) < 0:
+                crashed = True
+                break
+        self.pose = np.array([x, y, th])
+        self.steering = steering
+        reached = not crashed and math.hypot(x - self.goal[0], y - self.goal[1]) < self.expert_params.goal_tolerance
+        return StepResult(pose=self.pose.copy(), crashed=crashed, reached_goal=reached)
