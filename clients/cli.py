@@ -1,7 +1,106 @@
-"""Subcommands owned by this package, registered on the root `pact` app."""
+"""`pact robot sim` and `pact robot replay`: robots that talk to a running PACT server.
+
+Both join the server's Zenoh network as a peer that connects to ``--connect`` (the backbone's
+endpoint, ``tcp/127.0.0.1:7447`` by default) and listens on an ephemeral loopback port.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
 
 import typer
 
+DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+
+
+def _options(connect: list[str], listen: list[str]):
+    from server.transport import ZenohOptions
+
+    return ZenohOptions(mode="peer", listen=listen or ["tcp/127.0.0.1:0"], connect=connect)
+
 
 def register(app: typer.Typer) -> None:
-    """Add this package's subcommands to ``app`` (none yet)."""
+    """Add `pact robot sim|replay` to ``app``."""
+    robot = typer.Typer(help="Robot clients: a closed-loop simulated MuSHR car, or a dataset replay.")
+    app.add_typer(robot, name="robot")
+
+    @robot.command("sim")
+    def sim(
+        map_source: str = typer.Option("procedural", "--map", help="map_server YAML, or 'procedural' (seeded office)"),
+        duration: float = typer.Option(60.0, help="seconds to drive"),
+        rate: float = typer.Option(13.0, help="LiDAR rate, Hz (the action deadline is one period)"),
+        seed: int = typer.Option(0, help="seed of the map (procedural) and of starts and goals"),
+        speed: float = typer.Option(2.5, help="car speed, m/s"),
+        robot_id: str = typer.Option("sim-robot", "--robot-id", help="robot id: A-Z a-z 0-9 _ - (1-64 chars)"),
+        connect: list[str] = typer.Option([DEFAULT_CONNECT], help="Zenoh endpoint(s) of the server"),
+        listen: list[str] = typer.Option([], help="Zenoh endpoint(s) to listen on (default: ephemeral loopback)"),
+        report: Path = typer.Option(None, help="write drive.json, trajectory.png, local_maps.png into this folder"),
+    ) -> None:
+        """Drive the simulated car in closed loop on actions received over Zenoh.
+
+        Each tick publishes a scan with the applied steering and waits up to one period for
+        its action; a late action is counted and the last one received is applied instead.
+        Prints metres driven, crashes, late actions, latency, odometry ATE and map MSE.
+        """
+        import json
+
+        from clients.live import LiveLine
+        from clients.robot import SimRobot
+        from server.protocol import ProtocolError
+
+        try:
+            car = SimRobot(map_source, robot_id=robot_id, options=_options(connect, listen), rate_hz=rate, seed=seed,
+                           speed=speed)  # fmt: skip
+        except (ProtocolError, ValueError, OSError) as err:
+            typer.secho(f"cannot start the robot: {err}", fg="red", err=True)
+            raise typer.Exit(2) from None
+        with car, LiveLine(car.client, rate) as live:
+            result = car.drive(duration, on_step=live.step)
+        typer.echo(json.dumps(result.metrics(), indent=2))
+        if report is not None:
+            from clients.report import write_drive_report
+
+            write_drive_report(report, result, car.sim.map, {"map": map_source, "seed": seed, "rate_hz": rate})
+            typer.echo(f"report written to {report}")
+
+    @robot.command("replay")
+    def replay_cmd(
+        dataset: Path = typer.Argument(..., help="dataset directory (pact sim record)"),
+        split: str = typer.Option("test", help="train, val, test, or 'all'"),
+        episodes: int = typer.Option(None, help="replay at most this many episodes"),
+        speed: float = typer.Option(1.0, help="playback speed relative to the recorded clock"),
+        robot_id: str = typer.Option("replay", "--robot-id", help="robot id: A-Z a-z 0-9 _ - (1-64 chars)"),
+        connect: list[str] = typer.Option([DEFAULT_CONNECT], help="Zenoh endpoint(s) of the server"),
+        listen: list[str] = typer.Option([], help="Zenoh endpoint(s) to listen on (default: ephemeral loopback)"),
+        json_out: Path = typer.Option(None, "--json", help="write the metrics here"),
+    ) -> None:
+        """Publish a recorded dataset at its native rate and compare the answers with it.
+
+        Prints end-to-end latency, action MAE against the recorded expert, odometry ATE
+        against the recorded poses and local-map MSE against the recorded ground truth.
+        """
+        import json
+
+        from tqdm import tqdm
+
+        from clients.replay import replay
+        from clients.report import write_json
+        from sim.dataset import DatasetError
+
+        with tqdm(desc="scans", unit="scan") as bar:
+            try:
+                result = replay(
+                    str(dataset),
+                    robot_id=robot_id,
+                    options=_options(connect, listen),
+                    split=None if split == "all" else split,
+                    max_episodes=episodes,
+                    speed=speed,
+                    on_scan=lambda _seq: bar.update(),
+                )
+            except DatasetError as err:
+                typer.secho(f"cannot replay: {err}", fg="red", err=True)
+                raise typer.Exit(2) from None
+        typer.echo(json.dumps(result.metrics(), indent=2))
+        if json_out is not None:
+            write_json(json_out, result.metrics())

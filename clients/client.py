@@ -200,11 +200,13 @@ class PactClient:
         self._scan_pub.put(protocol.encode_scan(scan))
         return sent
 
-    def reset(self, pose: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
+    def reset(self, pose: tuple[float, float, float] = (0.0, 0.0, 0.0), forget: bool = True) -> None:
         """Start a new trajectory: the backbone drops this robot's window, odometry restarts at
-        ``pose``. Replies already filed are forgotten (sequence numbers may restart)."""
+        ``pose``. With ``forget`` the replies filed so far are dropped (do that when sequence
+        numbers restart; keep them when they keep counting up)."""
         self._control_pub.put(protocol.encode_control(protocol.Control("reset", tuple(pose))))
-        self._book.clear()
+        if forget:
+            self._book.clear()
 
     def wait(self, topic: str, seq: int, timeout_s: float) -> Reply | None:
         """Block until the ``topic`` reply to scan ``seq`` arrives; None after ``timeout_s``."""

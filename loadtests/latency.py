@@ -157,9 +157,10 @@ def capacity_search(run, budget_ms: float, start: int, max_robots: int) -> tuple
 
 def run_serving(bundle: Path, pool, args, robot_counts, log_dir: Path, search: bool = False) -> dict:
     """Start the services once; measure each robot count (or search the capacity)."""
-    from loadtests.services import serving
+    from clients.stack import open_peer, serving
 
-    with serving(bundle, log_dir, args.rate) as (services, session, _port):
+    with serving(bundle, log_dir, args.rate) as (services, port):
+        session = open_peer(port)
         trials = 0
 
         def run(n: int) -> dict:
@@ -167,17 +168,25 @@ def run_serving(bundle: Path, pool, args, robot_counts, log_dir: Path, search: b
             trials += 1
             return measure(session, services, pool, args, n, tag=f"t{trials}")
 
-        if search:
-            cap, found = capacity_search(run, args.budget_ms, args.start_robots, args.max_robots)
-            return {"capacity": cap, "trials": found}
-        return {"runs": [run(n) for n in robot_counts]}
+        try:
+            if search:
+                cap, found = capacity_search(run, args.budget_ms, args.start_robots, args.max_robots)
+                return {"capacity": cap, "trials": found}
+            return {"runs": [run(n) for n in robot_counts]}
+        finally:
+            session.close()
 
 
 def run_baseline(checkpoint: Path | None, layers: int, pool, args, robots: int, log_dir: Path) -> dict:
+    from clients.stack import open_peer
     from loadtests.services import serving_baseline
 
-    with serving_baseline(checkpoint, layers, log_dir, threads=os.cpu_count() or 1) as (services, session, _):
-        return measure(session, services, pool, args, robots, tag="baseline")
+    with serving_baseline(checkpoint, layers, log_dir, threads=os.cpu_count() or 1) as (services, port):
+        session = open_peer(port)
+        try:
+            return measure(session, services, pool, args, robots, tag="baseline")
+        finally:
+            session.close()
 
 
 def step_numbers(layers: int, rate_hz: float, peak: dict, result: dict) -> dict:

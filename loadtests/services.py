@@ -1,111 +1,26 @@
-"""Bring the serving system (or the paper-style baseline) up on loopback for one load test.
-
-Every service is a separate process started through :class:`clients.processes.ServiceGroup`,
-on a Zenoh port picked free for this run (so a load test never meets another run's processes),
-and the system counts as ready only when a probe robot gets its action, pose and map back:
-the whole pipeline answers, not merely "the processes started".
-"""
+"""The paper-style baseline as a service, started like the real stack (see clients/stack.py)."""
 
 from __future__ import annotations
 
 import contextlib
-import socket
 from collections.abc import Iterator
 from pathlib import Path
 
-import numpy as np
-
-from clients.client import PactClient
 from clients.processes import ServiceGroup, python_command
-from server.protocol import HEAD_OUTPUT_TOPICS
-from server.transport import ZenohOptions, open_session
-
-READY_TIMEOUT_S = 180.0
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def endpoint(port: int) -> str:
-    return f"tcp/127.0.0.1:{port}"
-
-
-def client_options(port: int) -> ZenohOptions:
-    """How the load generator joins: a peer that listens on an ephemeral port, connects to the hub."""
-    return ZenohOptions(listen=["tcp/127.0.0.1:0"], connect=[endpoint(port)])
-
-
-def server_commands(bundle: Path, port: int, rate_hz: float, heads: tuple[str, ...]) -> dict[str, list[str]]:
-    """``pact serve ...`` for the backbone (the hub everyone connects to), each head, the monitor."""
-    hub = ["--connect", endpoint(port), "--listen", "tcp/127.0.0.1:0"]
-    commands = {
-        "backbone": python_command("pact", "serve", "backbone", "--bundle", str(bundle), "--listen", endpoint(port))
-    }
-    for head in heads:
-        commands[f"head-{head}"] = python_command("pact", "serve", "head", head, "--bundle", str(bundle), *hub)
-    commands["monitor"] = python_command("pact", "serve", "monitor", "--rate", str(rate_hz), *hub)
-    return commands
-
-
-def wait_for_pipeline(
-    group: ServiceGroup, session, topics: tuple[str, ...], timeout_s: float = READY_TIMEOUT_S
-) -> None:
-    """Publish probe scans until one scan's replies on every topic come back, then reset the probe."""
-    from sim import lidar
-
-    probe = PactClient("loadtest-probe", session=session, outputs=topics)
-    ranges = np.full(lidar.NUM_BEAMS, 4.0, dtype=np.float32)
-    seq = 0
-
-    def answered() -> bool:
-        nonlocal seq
-        probe.publish_scan(seq, ranges, 0.0)
-        ok = all(probe.wait(t, seq, 0.25) is not None for t in topics)
-        seq += 1
-        return ok
-
-    try:
-        group.wait_until(answered, timeout_s, f"replies on {', '.join(topics)} from the pipeline", poll_s=0.0)
-        probe.reset()
-    finally:
-        probe.close()
-
-
-@contextlib.contextmanager
-def serving(
-    bundle: Path, log_dir: Path, rate_hz: float, heads: tuple[str, ...] = ("policy", "odometry", "mapping")
-) -> Iterator[tuple[ServiceGroup, object, int]]:
-    """Start backbone, heads and monitor; yield (group, a Zenoh session joined to them, port)."""
-    port = free_port()
-    with ServiceGroup(log_dir) as group:
-        for name, command in server_commands(bundle, port, rate_hz, heads).items():
-            group.start(name, command)
-        session = open_session(client_options(port))
-        try:
-            wait_for_pipeline(group, session, tuple(HEAD_OUTPUT_TOPICS[h] for h in heads))
-            yield group, session, port
-        finally:
-            session.close()
+from clients.stack import endpoint, free_port, wait_for_pipeline
 
 
 @contextlib.contextmanager
 def serving_baseline(
     checkpoint: Path | None, layers: int, log_dir: Path, threads: int
-) -> Iterator[tuple[ServiceGroup, object, int]]:
-    """Start the paper-style baseline server; yield (group, session, port) like :func:`serving`."""
+) -> Iterator[tuple[ServiceGroup, int]]:
+    """Start loadtests/baseline_server.py; yield (group, port) once it answers a probe."""
     port = free_port()
     source = ["--checkpoint", str(checkpoint)] if checkpoint else ["--layers", str(layers)]
     with ServiceGroup(log_dir) as group:
-        group.start(
-            "baseline",
-            python_command("loadtests.baseline_server", *source, "--listen", endpoint(port), "--threads", str(threads)),
+        command = python_command(
+            "loadtests.baseline_server", *source, "--listen", endpoint(port), "--threads", str(threads)
         )
-        session = open_session(client_options(port))
-        try:
-            wait_for_pipeline(group, session, ("action",))
-            yield group, session, port
-        finally:
-            session.close()
+        group.start("baseline", command)
+        wait_for_pipeline(group, port, ("action",))
+        yield group, port

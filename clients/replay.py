@@ -1,0 +1,107 @@
+"""Replay a recorded dataset to the server at its native rate, as the robot that recorded it.
+
+Each episode starts with a session reset (odometry at the recorded start pose), then its scans
+go out on the recorded clock (``time``), each carrying the action recorded after the previous
+scan. The answers are compared with the recording: action MAE against the expert's steering,
+odometry ATE against the recorded poses, local-map MSE against the recorded ground truth, and
+the end-to-end latency of each action.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from clients.client import PactClient
+from clients.robot import RESET_SETTLE_S, Episode, map_mse, odometry_ate
+from clients.stats import summarize_ms
+from server.transport import ZenohOptions
+
+
+@dataclass
+class ReplayReport:
+    episodes: int
+    scans: int
+    answered: int
+    e2e_ms: dict
+    action_mae: float | None
+    ate_m: float | None
+    map_mse: float | None
+
+    def metrics(self) -> dict:
+        r = lambda v, n: None if v is None else round(v, n)  # noqa: E731
+        return {
+            "episodes": self.episodes,
+            "scans": self.scans,
+            "answered": self.answered,
+            "e2e_ms": self.e2e_ms,
+            "action_mae_rad": r(self.action_mae, 5),
+            "odometry_ate_m": r(self.ate_m, 4),
+            "map_mse": r(self.map_mse, 5),
+        }
+
+
+def replay(
+    dataset_path: str,
+    *,
+    robot_id: str = "replay",
+    options: ZenohOptions | None = None,
+    split: str | None = "test",
+    max_episodes: int | None = None,
+    speed: float = 1.0,
+    on_scan: Callable[[int], None] | None = None,
+) -> ReplayReport:
+    """Publish the episodes of ``split`` (all when None) at ``speed`` x their recorded rate."""
+    from sim.dataset import open_dataset
+
+    dataset = open_dataset(dataset_path)
+    names = dataset.episode_names(split)[:max_episodes]
+    latencies: list[float] = []
+    action_errors: list[float] = []
+    episodes: list[Episode] = []
+    seq = 0
+    with PactClient(robot_id, options, keep=1 << 17) as client:
+        for name in names:
+            recorded = dataset.load(name)
+            episode = Episode(start_seq=seq)
+            episodes.append(episode)
+            client.reset(tuple(float(p) for p in recorded.pose[0]), forget=False)
+            time.sleep(RESET_SETTLE_S)
+            sent_ns: dict[int, int] = {}
+            t0 = time.perf_counter()
+            for t in range(len(recorded)):
+                pause = t0 + float(recorded.time[t] - recorded.time[0]) / speed - time.perf_counter()
+                if pause > 0:
+                    time.sleep(pause)
+                applied = recorded.action[t - 1] if t > 0 else np.zeros_like(recorded.action[0])
+                sent_ns[seq] = client.publish_scan(seq, recorded.ranges[t], applied)
+                episode.truth[seq] = np.asarray(recorded.pose[t], dtype=np.float64)
+                episode.maps[seq] = np.asarray(recorded.local_map[t])
+                if on_scan is not None:
+                    on_scan(seq)
+                seq += 1
+            time.sleep(0.3)  # answers to the last scans
+            actions, poses, maps = (client.replies(topic) for topic in ("action", "pose", "map"))
+            for s, sent in sent_ns.items():
+                if s in actions:
+                    latencies.append((actions[s].received_ns - sent) / 1e6)
+                    expert = float(recorded.action[s - episode.start_seq][0])
+                    action_errors.append(abs(float(actions[s].message.action[0]) - expert))
+                if s in poses:
+                    p = poses[s].message
+                    episode.odometry[s] = (p.x, p.y, p.theta)
+                if s in maps:
+                    episode.predicted_maps[s] = np.asarray(maps[s].message.occupancy)
+            episode.end = recorded.status
+    return ReplayReport(
+        episodes=len(names),
+        scans=seq,
+        answered=len(latencies),
+        e2e_ms=summarize_ms(latencies),
+        action_mae=float(np.mean(action_errors)) if action_errors else None,
+        ate_m=odometry_ate(episodes),
+        map_mse=map_mse(episodes),
+    )

@@ -1,0 +1,91 @@
+"""Run the serving stack on this machine for a demo or a load test: backbone, heads, monitor.
+
+Every service is a separate ``pact serve ...`` process started through
+:class:`clients.processes.ServiceGroup` on a Zenoh port picked free for this run (so a run
+never meets another run's processes; only 127.0.0.1 is used). The stack counts as ready only
+when a probe robot gets its action, pose and map back: the whole pipeline answers, not merely
+"the processes started".
+"""
+
+from __future__ import annotations
+
+import contextlib
+import socket
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from clients.client import PactClient
+from clients.processes import ServiceGroup, python_command
+from server.protocol import HEAD_KINDS, HEAD_OUTPUT_TOPICS
+from server.transport import ZenohOptions, open_session
+
+READY_TIMEOUT_S = 180.0
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def endpoint(port: int) -> str:
+    return f"tcp/127.0.0.1:{port}"
+
+
+def peer_options(port: int) -> ZenohOptions:
+    """How a robot or tool joins: a peer on an ephemeral loopback port, connected to the hub."""
+    return ZenohOptions(listen=["tcp/127.0.0.1:0"], connect=[endpoint(port)])
+
+
+def server_commands(bundle: Path, port: int, rate_hz: float, heads: tuple[str, ...]) -> dict[str, list[str]]:
+    """``pact serve ...`` for the backbone (the hub everyone connects to), each head, the monitor."""
+    hub = ["--connect", endpoint(port), "--listen", "tcp/127.0.0.1:0"]
+    commands = {
+        "backbone": python_command("pact", "serve", "backbone", "--bundle", str(bundle), "--listen", endpoint(port))
+    }
+    for head in heads:
+        commands[f"head-{head}"] = python_command("pact", "serve", "head", head, "--bundle", str(bundle), *hub)
+    commands["monitor"] = python_command("pact", "serve", "monitor", "--rate", str(rate_hz), *hub)
+    return commands
+
+
+def wait_for_pipeline(
+    group: ServiceGroup, port: int, topics: tuple[str, ...], timeout_s: float = READY_TIMEOUT_S
+) -> None:
+    """Publish probe scans until one scan's replies on every topic come back, then reset the probe."""
+    from sim import lidar
+
+    ranges = np.full(lidar.NUM_BEAMS, 4.0, dtype=np.float32)
+    seq = 0
+    with PactClient("probe", peer_options(port), outputs=topics) as probe:
+
+        def answered() -> bool:
+            nonlocal seq
+            probe.publish_scan(seq, ranges, 0.0)
+            ok = all(probe.wait(t, seq, 0.25) is not None for t in topics)
+            seq += 1
+            return ok
+
+        group.wait_until(answered, timeout_s, f"replies on {', '.join(topics)} from the pipeline", poll_s=0.0)
+        probe.reset()
+
+
+@contextlib.contextmanager
+def serving(
+    bundle: Path, log_dir: Path, rate_hz: float = 13.0, heads: tuple[str, ...] = HEAD_KINDS
+) -> Iterator[tuple[ServiceGroup, int]]:
+    """Start backbone, ``heads`` and monitor; yield (the service group, the hub's port) once
+    the pipeline answers; stop everything on exit, however the block ends."""
+    port = free_port()
+    with ServiceGroup(log_dir) as group:
+        for name, command in server_commands(bundle, port, rate_hz, heads).items():
+            group.start(name, command)
+        wait_for_pipeline(group, port, tuple(HEAD_OUTPUT_TOPICS[h] for h in heads))
+        yield group, port
+
+
+def open_peer(port: int):
+    """A Zenoh session joined to the stack on ``port``."""
+    return open_session(peer_options(port))

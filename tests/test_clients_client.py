@@ -1,0 +1,125 @@
+"""PactClient against a real Zenoh peer on loopback speaking the real protocol."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import numpy as np
+import pytest
+from clients_fixtures import Responder
+
+from clients.client import AsyncPactClient, PactClient
+from server import protocol
+
+RANGES = np.full(720, 3.0, dtype=np.float32)
+
+
+@pytest.fixture
+def responder():
+    r = Responder("r1")
+    yield r
+    r.close()
+
+
+def connected(client: PactClient, timeout: float = 10.0) -> None:
+    """Publish until the responder answers once (the peers have found each other)."""
+    deadline = time.monotonic() + timeout
+    seq = 10_000
+    while time.monotonic() < deadline:
+        client.publish_scan(seq, RANGES, 0.0)
+        if client.wait("action", seq, 0.2) is not None:
+            return
+        seq += 1
+    raise AssertionError("never connected")
+
+
+def test_publish_and_wait_for_each_output(responder):
+    with PactClient("r1", responder.client_options()) as client:
+        connected(client)
+        sent = client.publish_scan(7, RANGES, 0.1)
+        replies = {t: client.wait(t, 7, 5.0) for t in ("action", "pose", "map")}
+        assert replies["action"].message.action[0] == pytest.approx(0.007)
+        assert replies["pose"].message.x == 7.0
+        assert replies["map"].message.occupancy.shape == (64, 64)
+        assert all(r.seq == 7 and r.received_ns >= sent for r in replies.values())
+        scan = next(s for s in responder.scans if s.seq == 7)
+        assert scan.action.tolist() == [pytest.approx(0.1)] and scan.num_beams == 720
+        assert scan.sent_ns == sent
+        assert client.latest("action").seq >= 7
+
+
+def test_wait_times_out_without_an_answer():
+    silent = Responder("r1", answer=False)
+    try:
+        with PactClient("r1", silent.client_options()) as client:
+            t0 = time.monotonic()
+            assert client.wait("action", 1, 0.2) is None
+            assert 0.15 < time.monotonic() - t0 < 2.0
+    finally:
+        silent.close()
+
+
+def test_async_wait(responder):
+    async def drive() -> float:
+        async with AsyncPactClient("r1", responder.client_options()) as client:
+            connected(client.sync)
+            client.publish_scan(42, RANGES, 0.0)
+            reply = await client.wait("action", 42, 5.0)
+            missing = await client.wait("action", 43, 0.1)
+            assert missing is None
+            return float(reply.message.action[0])
+
+    assert asyncio.run(drive()) == pytest.approx(0.042)
+
+
+def test_reset_reaches_the_server(responder):
+    with PactClient("r1", responder.client_options()) as client:
+        connected(client)
+        client.reset((1.0, 2.0, 0.5))
+        deadline = time.monotonic() + 5
+        while not responder.controls and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert responder.controls[-1] == protocol.Control("reset", (1.0, 2.0, 0.5))
+        assert client.latest("action") is None  # forgotten by default
+
+
+def test_status_subscription_sync_and_async(responder):
+    status = {"budget_ms": 76.9, "robots": {"r1": {"rate_hz": 13.0, "misses": 0}}, "alerts": []}
+
+    with PactClient("r1", responder.client_options()) as client:
+        connected(client)
+        seen = []
+        client.follow_status(seen.append)
+        deadline = time.monotonic() + 5
+        while client.status is None and time.monotonic() < deadline:
+            responder.publish_status(status)
+            time.sleep(0.05)
+        assert client.robot_status() == {"rate_hz": 13.0, "misses": 0}
+        assert seen and seen[0]["budget_ms"] == 76.9
+
+    async def first_update() -> dict:
+        async with AsyncPactClient("r1", responder.client_options()) as client:
+            connected(client.sync)
+            updates = client.status_updates()
+            task = asyncio.ensure_future(updates.__anext__())
+            while not task.done():
+                responder.publish_status(status)
+                await asyncio.sleep(0.05)
+            return task.result()
+
+    assert asyncio.run(first_update())["robots"]["r1"]["misses"] == 0
+
+
+def test_garbage_reply_is_counted_not_fatal(responder):
+    with PactClient("r1", responder.client_options()) as client:
+        connected(client)
+        responder.send_raw("action", b"\x00garbage")
+        client.publish_scan(3, RANGES, 0.0)
+        assert client.wait("action", 3, 5.0) is not None
+        assert client.decode_failures >= 1
+
+
+def test_bad_robot_id_is_rejected_before_any_network():
+    with pytest.raises(protocol.ProtocolError, match="bad_robot_id"):
+        PactClient("robot/../*")
