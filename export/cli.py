@@ -82,10 +82,28 @@ def register(app: typer.Typer) -> None:
         variants: str = typer.Option(
             "fp32", help="ORT variants to add: fp32, fused (transformer fusion), int8 (dynamic quantization)."
         ),
+        accuracy: bool = typer.Option(
+            False, "--accuracy", help="Instead of latency, measure each variant's accuracy against fp32."
+        ),
+        checkpoint: Path = typer.Option(
+            None, "--checkpoint", "-c", help="With --accuracy: a trained run instead of random weights."
+        ),
     ) -> None:
-        """Per-graph latency (ms, median) of ONNX Runtime vs PyTorch eager on random-weight models."""
-        from export.bench import run_benchmark
+        """Per-graph latency (ms, median) of ONNX Runtime vs PyTorch eager on random-weight models.
 
+        With --accuracy, the token / embedding cosine, action MAE and odometry ATE of each
+        variant (fused, int8) against fp32 ONNX Runtime instead.
+        """
+        from export.bench import run_accuracy, run_benchmark
+
+        if accuracy:
+            run_accuracy(
+                preset_name=preset_name,
+                layers=[int(x) for x in _split([layers])],
+                variants=_split([variants]),
+                checkpoint=checkpoint,
+            )
+            return
         run_benchmark(
             preset_name=preset_name,
             layers=[int(x) for x in _split([layers])],

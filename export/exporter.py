@@ -32,6 +32,7 @@ import torch
 
 from export.bundle import load_bundle, sha256_file
 from export.modules import graph_modules
+from export.passes import unroll_point_max
 from export.spec import (
     BATCH,
     FORMAT,
@@ -61,9 +62,10 @@ def _versions() -> dict[str, str]:
     return out
 
 
-def export_graph(module: torch.nn.Module, spec: GraphSpec, path: Path, opset: int) -> None:
-    """Trace ``module`` on zero inputs of batch 2 (so the batch dimension stays symbolic) and
-    write it to ``path`` with the spec's tensor names."""
+def export_graph(module: torch.nn.Module, spec: GraphSpec, path: Path, opset: int) -> dict[str, int]:
+    """Trace ``module`` on zero inputs of batch 2 (so the batch dimension stays symbolic), write
+    it to ``path`` with the spec's tensor names and shapes, and apply the exact rewrites of
+    ``export.passes``; returns how many nodes each rewrite replaced."""
     args = tuple(torch.zeros(t.concrete_shape(2)) for t in spec.inputs)
     tensors = spec.inputs + spec.outputs
     with warnings.catch_warnings():
@@ -80,17 +82,21 @@ def export_graph(module: torch.nn.Module, spec: GraphSpec, path: Path, opset: in
             opset_version=opset,
             do_constant_folding=True,
         )
-    _stamp_shapes(path, spec)
+    model = onnx.load(str(path))
+    rewrites = {"unroll_point_max": unroll_point_max(model)}
+    _stamp_shapes(model, spec)
+    onnx.checker.check_model(model, full_check=True)
+    onnx.save(model, str(path))
+    return {name: n for name, n in rewrites.items() if n}
 
 
-def _stamp_shapes(path: Path, spec: GraphSpec) -> None:
+def _stamp_shapes(model: onnx.ModelProto, spec: GraphSpec) -> None:
     """Write the spec's shapes onto the graph's inputs and outputs.
 
     The tracer leaves some fixed dimensions symbolic (the trunk's 2K comes out of a Reshape as
     'LayerNormalization..._dim_1'); K is fixed by design, so the file says so and the loader
     can check it.
     """
-    model = onnx.load(str(path))
     for values, tensors in ((model.graph.input, spec.inputs), (model.graph.output, spec.outputs)):
         for value, tensor in zip(values, tensors, strict=True):
             dims = value.type.tensor_type.shape.dim
@@ -99,8 +105,6 @@ def _stamp_shapes(path: Path, spec: GraphSpec) -> None:
                     dim.dim_param = BATCH
                 else:
                     dim.dim_value = int(want)
-    onnx.checker.check_model(model, full_check=True)
-    onnx.save(model, str(path))
 
 
 def _graph_entry(spec: GraphSpec, path: Path) -> dict[str, Any]:
@@ -113,7 +117,9 @@ def _graph_entry(spec: GraphSpec, path: Path) -> dict[str, Any]:
     }
 
 
-def build_manifest(model: PactModel, directory: Path, names: list[str], opset: int, metrics: dict | None) -> dict:
+def build_manifest(
+    model: PactModel, directory: Path, names: list[str], opset: int, metrics: dict | None, rewrites: dict
+) -> dict:
     """The manifest of the graphs ``names`` already written in ``directory``."""
     cfg = model.cfg
     specs = graph_specs(cfg)
@@ -136,6 +142,7 @@ def build_manifest(model: PactModel, directory: Path, names: list[str], opset: i
         "versions": _versions(),
         "parameters": {name: sum(p.numel() for p in graph_modules(model)[name].parameters()) for name in names},
         "graphs": {name: _graph_entry(specs[name], directory / specs[name].file) for name in names},
+        "rewrites": {name: counts for name, counts in rewrites.items() if counts},
         "metrics": metrics or {},
     }
 
@@ -191,9 +198,8 @@ def export_bundle(
     try:
         specs, modules = graph_specs(model.cfg), graph_modules(model)
         with _staging_dir(out_dir) as tmp:
-            for name in names:
-                export_graph(modules[name], specs[name], tmp / specs[name].file, opset)
-            manifest = build_manifest(model, tmp, names, opset, metrics)
+            rewrites = {name: export_graph(modules[name], specs[name], tmp / specs[name].file, opset) for name in names}
+            manifest = build_manifest(model, tmp, names, opset, metrics, rewrites)
             _write_json(tmp / MANIFEST_FILE, manifest)
             if verify:
                 results = check_parity(model, load_bundle(tmp, cache=False))

@@ -1,0 +1,162 @@
+"""`pact export bench`: per-graph latency of ONNX Runtime vs PyTorch eager.
+
+Random-weight models of a preset (latency does not depend on the weights) at several trunk
+depths. Only the trunk depends on the depth, so the tokenizer and heads are timed once. Each
+cell is the median of ``repeats`` runs after a warm-up, single-process, with the thread count
+given (1 by default: the serving layout gives each process one intra-op thread).
+
+ORT sessions come from ``export.bundle.load_bundle``, so the options are the ones served.
+Variants add the optional speed-ups of ``export.optimize`` for the tokenizer and the trunk
+(the two graphs the backbone runs per scan); ``run_accuracy`` measures what they cost.
+"""
+
+from __future__ import annotations
+
+import statistics
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+from rich.console import Console
+from rich.table import Table
+from tqdm import tqdm
+
+from export.bundle import load_bundle
+from export.exporter import export_bundle
+from export.modules import graph_modules
+from export.optimize import OPTIMIZED_GRAPHS, VARIANTS, variant_graph
+from export.spec import HEAD_GRAPHS
+from export.verify import random_inputs
+from model.configuration_pact import preset
+from model.modeling_pact import PactModel
+
+
+def median_ms(fn: Callable[[], object], repeats: int, warmup: int = 3) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return 1e3 * statistics.median(times)
+
+
+def _torch_call(module: torch.nn.Module, args: tuple[np.ndarray, ...]) -> Callable[[], object]:
+    tensors = tuple(torch.from_numpy(a) for a in args)
+
+    def run():
+        with torch.inference_mode():
+            return module(*tensors)
+
+    return run
+
+
+def run_benchmark(
+    *,
+    preset_name: str,
+    layers: list[int],
+    batches: list[int],
+    threads: int,
+    repeats: int,
+    variants: list[str],
+) -> list[dict]:
+    """Time every (graph, depth, batch, runtime) cell, print the table, return the rows."""
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        raise SystemExit(f"unknown variant(s) {', '.join(unknown)}; choose from {', '.join(VARIANTS)}")
+    torch.set_num_threads(threads)
+    rng = np.random.default_rng(0)
+    rows: list[dict] = []
+    cells = [("tokenizer", layers[0], b) for b in batches] + [("trunk", n, b) for n in layers for b in batches]
+    cells += [(h, layers[0], b) for h in HEAD_GRAPHS for b in batches]
+    progress = tqdm(total=len(cells), desc="bench", unit="cell")
+    with tempfile.TemporaryDirectory(prefix="pact-bench-") as tmp:
+        for n_layer in layers:
+            torch.manual_seed(0)
+            model = PactModel(preset(preset_name, n_layer=n_layer)).eval()
+            bundle_dir = export_bundle(model, Path(tmp) / f"L{n_layer}", verify=False)
+            bundle = load_bundle(bundle_dir, intra_op_threads=threads, cache=False)
+            modules = graph_modules(model)
+            names = ["trunk"] if n_layer != layers[0] else ["tokenizer", "trunk", *HEAD_GRAPHS]
+            extra = {
+                (name, v): variant_graph(bundle, name, v, threads)
+                for name in names
+                if name in OPTIMIZED_GRAPHS
+                for v in variants
+                if v != "fp32"
+            }
+            for name in names:
+                for batch in batches:
+                    args = random_inputs(model.cfg, batch, rng)[name]
+                    row = {
+                        "graph": name,
+                        "layers": n_layer if name == "trunk" else None,
+                        "batch": batch,
+                        "torch": median_ms(_torch_call(modules[name], args), repeats),
+                        "ort": median_ms(lambda g=bundle.graphs[name], a=args: g(*a), repeats),
+                    }
+                    for (graph_name, variant), graph in extra.items():
+                        if graph_name == name:
+                            row[variant] = median_ms(lambda g=graph, a=args: g(*a), repeats)
+                    rows.append(row)
+                    progress.update()
+    progress.close()
+    _print_table(rows, preset_name, threads, repeats, [v for v in variants if v != "fp32"])
+    return rows
+
+
+def _print_table(rows: list[dict], preset_name: str, threads: int, repeats: int, extra: list[str]) -> None:
+    table = Table(title=f"latency, ms (median of {repeats}), preset {preset_name}, {threads} thread(s)")
+    for column in ("graph", "layers", "batch", "torch eager", "ORT fp32", "speed-up", *(f"ORT {v}" for v in extra)):
+        table.add_column(column, justify="right")
+    for row in rows:
+        cells = [
+            row["graph"],
+            "-" if row["layers"] is None else str(row["layers"]),
+            str(row["batch"]),
+            f"{row['torch']:.3f}",
+            f"{row['ort']:.3f}",
+            f"{row['torch'] / row['ort']:.1f}x",
+        ]
+        cells += [f"{row[v]:.3f}" if v in row else "" for v in extra]
+        table.add_row(*cells)
+    Console(width=140).print(table)
+
+
+def run_accuracy(*, preset_name: str, layers: list[int], variants: list[str], checkpoint: Path | None) -> list[dict]:
+    """Print and return the accuracy of each variant against fp32 ORT (``export.optimize.accuracy``)."""
+    from export.optimize import accuracy
+
+    table = Table(title="optional speed-ups vs fp32 ORT (realistic 64-step drive)")
+    columns = ("model", "variant", "token cos min", "emb cos mean", "emb cos min", "emb max|d|", "action MAE")
+    for column in (*columns, "mean |action|", "ATE vs fp32 m", "path m"):
+        table.add_column(column, justify="right")
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="pact-acc-") as tmp:
+        sources = []
+        if checkpoint is not None:
+            from model.checkpoint import load_checkpoint
+
+            sources.append((f"checkpoint {checkpoint.name}", load_checkpoint(checkpoint)[0]))
+        else:
+            for n_layer in layers:
+                torch.manual_seed(0)
+                sources.append((f"{preset_name} L{n_layer} random", PactModel(preset(preset_name, n_layer=n_layer))))
+        for label, model in tqdm(sources, desc="accuracy", unit="model"):
+            bundle = load_bundle(export_bundle(model.eval(), Path(tmp) / f"b{len(rows)}", verify=False), cache=False)
+            for row in accuracy(model, bundle, [v for v in variants if v != "fp32"]):
+                row["model"] = label
+                rows.append(row)
+                table.add_row(
+                    label,
+                    row["variant"],
+                    *(f"{row[c]:.6f}" for c in ("token_cos_min", "embedding_cos_mean", "embedding_cos_min")),
+                    *(f"{row[c]:.3g}" for c in ("embedding_max_abs_diff", "action_mae", "action_mean_abs")),
+                    *(f"{row[c]:.3g}" for c in ("ate_vs_fp32_m", "path_length_m")),
+                )
+    Console(width=160).print(table)
+    return rows

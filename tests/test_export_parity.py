@@ -1,0 +1,109 @@
+"""Every exported graph matches PyTorch eager within 1e-4 (fp32), and a bundle that does not is never written."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from export_fixtures import paper_model, small_model
+
+from export.bundle import load_bundle
+from export.exporter import ExportError, export_bundle
+from export.spec import ALL_GRAPHS
+from export.verify import BATCHES, TOLERANCE, ParityError, box_room_scans, check_parity, driven_poses
+
+
+def _assert_full_parity(model, bundle_dir):
+    results = check_parity(model, load_bundle(bundle_dir, cache=False), seed=1)
+    covered = {(r.graph, r.case, r.batch) for r in results}
+    assert covered == {(g, c, b) for g in ALL_GRAPHS for c in ("random", "realistic") for b in BATCHES}
+    bad = [r for r in results if not r.ok]
+    assert not bad, bad
+    assert max(r.max_abs_diff for r in results) <= TOLERANCE
+    return results
+
+
+def test_small_model_every_graph_matches_pytorch(tmp_path):
+    model = small_model()
+    out = export_bundle(model, tmp_path / "bundle", metrics={"val_loss": 0.25})
+    results = _assert_full_parity(model, out)
+    # The check is meaningful: outputs are O(0.1..1), not the ~1e-4 of a std-0.02 init.
+    assert min(r.scale for r in results if r.graph in ("tokenizer", "trunk", "mapping")) > 0.05
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["metrics"] == {"val_loss": 0.25}
+    assert len(manifest["verification"]["cases"]) == len(results)
+
+
+@pytest.mark.timeout(120)
+def test_random_paper_preset_24_layers_every_graph_matches_pytorch(tmp_path):
+    model = paper_model(n_layer=24)
+    out = export_bundle(model, tmp_path / "paper24", verify=False)  # checked here instead, once
+    _assert_full_parity(model, out)
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["preset"] == "paper" and manifest["config"]["n_layer"] == 24
+    assert (manifest["context_steps"], manifest["n_embd"], manifest["action_dim"]) == (16, 128, 1)
+
+
+def test_realistic_scans_contain_every_kind_of_invalid_return():
+    model = small_model()
+    rng = np.random.default_rng(0)
+    poses, _ = driven_poses(64, rng)
+    scans = box_room_scans(model.cfg, poses, rng)
+    assert np.isposinf(scans).any() and np.isneginf(scans).any() and np.isnan(scans).any()
+    finite = scans[np.isfinite(scans)]
+    assert 0 < finite.min() and finite.max() <= model.cfg.scan.range_max + 0.1
+    # ...and the tokenizer turns them into finite tokens in both runtimes.
+    tokens = model.state_tokenizer(torch.from_numpy(scans)).detach().numpy()
+    assert np.isfinite(tokens).all()
+
+
+class _TraceOnlyHook:
+    """A forward hook that changes the eager output but not the traced graph: the kind of
+    Python-side behaviour a tracer silently drops, which verification exists to catch."""
+
+    def __call__(self, module, inputs, output):
+        return output if torch.jit.is_tracing() else output + 1e-3
+
+
+def test_failed_verification_writes_nothing(tmp_path):
+    model = small_model()
+    model.heads["mapping"].register_forward_hook(_TraceOnlyHook())
+    target = tmp_path / "bundle"
+    with pytest.raises(ParityError, match="mapping"):
+        export_bundle(model, target)
+    assert not target.exists()
+    assert list(tmp_path.iterdir()) == []  # no temporary directory left behind either
+
+
+def test_failed_verification_keeps_the_previous_bundle(tmp_path):
+    target = tmp_path / "bundle"
+    export_bundle(small_model(), target, heads=["policy"])
+    before = (target / "manifest.json").read_text()
+    model = small_model(seed=1)
+    model.trunk.register_forward_hook(_TraceOnlyHook())
+    with pytest.raises(ParityError, match="trunk"):
+        export_bundle(model, target)
+    assert (target / "manifest.json").read_text() == before
+    load_bundle(target, cache=False)
+
+
+def test_reexport_replaces_a_bundle_but_never_a_foreign_directory(tmp_path):
+    target = tmp_path / "bundle"
+    export_bundle(small_model(), target, heads=["policy"], verify=False)
+    export_bundle(small_model(), target, heads=["mapping"], verify=False)
+    assert sorted(json.loads((target / "manifest.json").read_text())["graphs"]) == ["mapping", "tokenizer", "trunk"]
+    assert not (target / "policy.onnx").exists()
+    foreign = tmp_path / "notes"
+    foreign.mkdir()
+    (foreign / "keep.txt").write_text("mine")
+    with pytest.raises(ExportError, match="not a bundle"):
+        export_bundle(small_model(), foreign, verify=False)
+    assert (foreign / "keep.txt").read_text() == "mine"
+
+
+def test_unknown_head_is_rejected(tmp_path):
+    with pytest.raises(ExportError, match="unknown head"):
+        export_bundle(small_model(), tmp_path / "b", heads=["dynamics"])
+    assert not (tmp_path / "b").exists()
