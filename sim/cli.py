@@ -19,11 +19,11 @@ def _fail(message: str) -> None:
 
 @sim_app.command()
 def record(
-    map_source: str = typer.Option(..., "--map", help="A map_server YAML file, or 'procedural' for a generated office."),
+    map_source: str = typer.Option(..., "--map", help="A map_server YAML file, or 'procedural' (a generated office)."),
     episodes: int = typer.Option(..., "--episodes", min=1, help="Number of expert episodes to record."),
     out: Path = typer.Option(..., "--out", help="New (or empty) dataset directory."),
     workers: int = typer.Option(1, "--workers", min=1, help="Parallel worker processes."),
-    seed: int = typer.Option(0, "--seed", help="Seeds the procedural map and every episode (episode i uses (seed, i))."),
+    seed: int = typer.Option(0, "--seed", help="Seeds the procedural map and the episodes (episode i uses (seed, i))."),
     max_steps: int = typer.Option(1500, "--max-steps", min=1, help="Step limit per episode (13 steps per second)."),
     min_goal_distance: float = typer.Option(20.0, "--min-goal-distance", help="Metres between start and goal (>= 5)."),
     speed: float = typer.Option(2.5, "--speed", help="Constant car speed, m/s."),

@@ -37,67 +37,82 @@ def beam_angles(sensor: dict | None = None) -> np.ndarray:
     return s["angle_min"] + s["angle_increment"] * np.arange(s["num_beams"], dtype=np.float64)
 
 
+def scan_at(blocked, clearance, origin, res, pose, angles) -> np.ndarray:
+    """float32 ranges of beams at robot-frame ``angles`` from ``pose`` (x, y, theta); see cast_scan."""
+    out = np.empty(len(angles), dtype=np.float32)
+    x, y, th = (float(v) for v in pose)
+    cast_scan(blocked, clearance, origin[0], origin[1], res, x, y, th, np.cos(angles), np.sin(angles), RANGE_MAX, out)
+    return out
+
+
+LEAP_CELLS = 3.0  # clearance (in cells) above which the raycaster leaps instead of stepping
+
+
 @numba.njit(cache=True, nogil=True)
-def cast_scan(blocked, origin_x, origin_y, res, x, y, theta, angles, range_max, out):
-    """Exact grid raycast (Amanatides-Woo DDA) of every beam from (x, y) at heading theta.
+def cast_scan(blocked, clearance, origin_x, origin_y, res, x, y, theta, cos_a, sin_a, range_max, out):
+    """Exact grid raycast of every beam from (x, y) at heading theta into ``out`` (metres).
 
     ``blocked[i, j]`` is the cell whose lower-left corner is (origin_x + j*res, origin_y + i*res);
-    everything outside the grid counts as blocked (unknown). A beam starting inside a blocked
-    cell reads 0.0; one that meets nothing within ``range_max`` reads +inf.
+    off-grid counts as blocked (unknown). Beam k points at robot-frame angle a_k given as
+    ``cos_a[k], sin_a[k]``. In open space the ray leaps ahead by the clearance field (distance to
+    the nearest blocked cell, a safe skip); near obstacles it steps cell by cell (Amanatides-Woo
+    DDA), so the range is exact. A beam starting in a blocked cell reads 0.0; one that meets
+    nothing within ``range_max`` reads +inf.
     """
     h, w = blocked.shape
     gx = (x - origin_x) / res
     gy = (y - origin_y) / res
-    j0 = int(math.floor(gx))
     i0 = int(math.floor(gy))
-    inside0 = 0 <= i0 < h and 0 <= j0 < w
-    for k in range(angles.shape[0]):
-        if not inside0 or blocked[i0, j0]:
+    j0 = int(math.floor(gx))
+    start_free = 0 <= i0 < h and 0 <= j0 < w and blocked[i0, j0] == 0
+    rmax = range_max / res
+    ct = math.cos(theta)
+    st = math.sin(theta)
+    for k in range(cos_a.shape[0]):
+        if not start_free:
             out[k] = 0.0
             continue
-        a = theta + angles[k]
-        dx = math.cos(a)
-        dy = math.sin(a)
-        i = i0
-        j = j0
-        if dx > 0.0:
-            step_j = 1
-            t_max_x = ((j + 1) - gx) * res / dx
-            t_dx = res / dx
-        elif dx < 0.0:
-            step_j = -1
-            t_max_x = (j - gx) * res / dx
-            t_dx = -res / dx
-        else:
-            step_j = 0
-            t_max_x = math.inf
-            t_dx = math.inf
-        if dy > 0.0:
-            step_i = 1
-            t_max_y = ((i + 1) - gy) * res / dy
-            t_dy = res / dy
-        elif dy < 0.0:
-            step_i = -1
-            t_max_y = (i - gy) * res / dy
-            t_dy = -res / dy
-        else:
-            step_i = 0
-            t_max_y = math.inf
-            t_dy = math.inf
+        dx = ct * cos_a[k] - st * sin_a[k]
+        dy = st * cos_a[k] + ct * sin_a[k]
+        t_dx = 1.0 / abs(dx) if dx != 0.0 else math.inf
+        t_dy = 1.0 / abs(dy) if dy != 0.0 else math.inf
+        step_j = 1 if dx > 0.0 else -1
+        step_i = 1 if dy > 0.0 else -1
+        t = 0.0  # distance along the ray, in cells, where the current traversal starts
         r = math.inf
         while True:
-            if t_max_x < t_max_y:
-                t = t_max_x
-                j += step_j
-                t_max_x += t_dx
-            else:
-                t = t_max_y
-                i += step_i
-                t_max_y += t_dy
-            if t > range_max:
-                break
+            px = gx + dx * t
+            py = gy + dy * t
+            j = int(math.floor(px))
+            i = int(math.floor(py))
             if i < 0 or i >= h or j < 0 or j >= w or blocked[i, j]:
-                r = t
+                r = t * res  # unreachable after a safe leap; kept so the loop always ends
+                break
+            t_max_x = t + ((j + 1 - px) / dx if dx > 0.0 else (j - px) / dx) if dx != 0.0 else math.inf
+            t_max_y = t + ((i + 1 - py) / dy if dy > 0.0 else (i - py) / dy) if dy != 0.0 else math.inf
+            t_enter = t
+            leaped = False
+            while True:
+                c = clearance[i, j] / res
+                if c >= LEAP_CELLS:
+                    # Any point of this cell is at least c - 0.92 cells from an obstacle.
+                    t = t_enter + c - 1.0
+                    leaped = True
+                    break
+                if t_max_x < t_max_y:
+                    t_enter = t_max_x
+                    j += step_j
+                    t_max_x += t_dx
+                else:
+                    t_enter = t_max_y
+                    i += step_i
+                    t_max_y += t_dy
+                if t_enter > rmax:
+                    break
+                if i < 0 or i >= h or j < 0 or j >= w or blocked[i, j]:
+                    r = t_enter * res
+                    break
+            if not leaped or t > rmax:
                 break
         out[k] = r
 

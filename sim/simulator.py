@@ -98,13 +98,15 @@ class Simulator:
                 f"map {occupancy_map.name!r} has no free space where the car fits "
                 f"(no cell with {SPAWN_CLEARANCE} m clearance from obstacles and unknown space)"
             )
-        self._angles = beam_angles()
+        self._cos_a, self._sin_a = np.cos(beam_angles()), np.sin(beam_angles())
         self._offsets = self.car.circle_offsets
         self._radius = self.car.circle_radius
         self._hard = self._radius + HARD_MARGIN
-        self._steers, self._library = trajectory_library(self.car, self.expert_params)
+        self._steers, self._first, self._second = trajectory_library(self.car, self.expert_params)
         p = self.expert_params
-        self._weights = (p.safe_distance, p.w_clearance, p.w_progress, p.w_steer, p.w_change, p.goal_tolerance)
+        self._weights = (
+            p.safe_distance, p.plan_margin, p.w_clearance, p.w_progress, p.w_steer, p.w_change, p.goal_tolerance
+        )  # fmt: skip
         self._ranges = np.empty(NUM_BEAMS, dtype=np.float32)
         self.pose = np.zeros(3)
         self.goal = np.zeros(2)
@@ -193,7 +195,10 @@ class Simulator:
         """float32 [720] LiDAR ranges at the current pose (noise and dropout as configured)."""
         ox, oy, _ = self.map.origin
         x, y, th = self.pose
-        cast_scan(self.map.blocked, ox, oy, self.map.resolution, x, y, th, self._angles, RANGE_MAX, self._ranges)
+        cast_scan(
+            self.map.blocked, self._fields.clearance, ox, oy, self.map.resolution, x, y, th, self._cos_a, self._sin_a,
+            RANGE_MAX, self._ranges,
+        )  # fmt: skip
         if self.range_noise_std > 0 or self.dropout > 0:
             return add_noise(self._ranges, self.rng, self.range_noise_std, self.dropout)
         return self._ranges.copy()
@@ -209,7 +214,7 @@ class Simulator:
         ox, oy, _ = self.map.origin
         k = choose_candidate(
             self.pose[0], self.pose[1], self.pose[2], self.steering, self.goal[0], self.goal[1], self._steers,
-            self._library, self._fields.clearance, self._ctg, ox, oy, self.map.resolution, self._offsets,
+            self._first, self._second, self._fields.clearance, self._ctg, ox, oy, self.map.resolution, self._offsets,
             self._radius, self._weights,
         )  # fmt: skip
         return float(self._steers[k])
