@@ -59,7 +59,7 @@ def _plt():
 
 def _plot_trajectory(path: str, report: DriveReport, occupancy_map) -> None:
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(11, 5.5))
+    fig, ax = plt.subplots(figsize=(12.5, 5.5))
     h, w = occupancy_map.blocked.shape
     ox, oy, res = occupancy_map.origin[0], occupancy_map.origin[1], occupancy_map.resolution
     ax.imshow(occupancy_map.blocked, cmap="Greys", origin="lower", extent=(ox, ox + w * res, oy, oy + h * res))
@@ -85,7 +85,7 @@ def _plot_trajectory(path: str, report: DriveReport, occupancy_map) -> None:
     )
     ax.set(xlabel="x (m)", ylabel="y (m)")
     ax.set_aspect("equal")
-    ax.legend(loc="upper right", fontsize=8)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

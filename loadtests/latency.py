@@ -94,6 +94,7 @@ def measure(session, services, pool, args, robots: int, tag: str) -> dict:
     fleet = Fleet(session, [f"{tag}-{i}" for i in range(robots)], pool, args.rate, seed=args.seed)
     total = args.warmup + args.duration
     watched = {s.name: psutil.Process(s.process.pid) for s in services.services}
+    watched["loadgen"] = psutil.Process()  # this process: robots, encoding, receiving
     cpu0 = {name: _cpu_s(p) for name, p in watched.items()}
     wall0 = time.monotonic()
     try:
