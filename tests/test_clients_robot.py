@@ -31,7 +31,8 @@ def test_robot_drives_on_received_actions_and_writes_a_report(tmp_path):
     assert m["e2e_ms"]["n"] >= m["steps"] - m["late_actions"] - 1
     # The responder steers with seq / 1000 rad, so the applied steering follows the replies.
     applied = {s.seq: float(s.action[0]) for s in responder.scans}
-    later = [seq for seq in range(5, 15) if seq in applied]
+    starts = {e.start_seq for e in report.episodes}  # an episode starts with steering 0
+    later = [seq for seq in range(5, 15) if seq in applied and seq not in starts]
     assert later and all(applied[seq] == pytest.approx((seq - 1) / 1000, abs=1e-6) for seq in later)
     # Its odometry says x = seq, its maps are 50 %: ATE and MSE are computed from those replies.
     assert m["odometry_ate_m"] > 0 and m["map_mse"] == pytest.approx(0.25, abs=1e-6)
