@@ -57,6 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--map", default="procedural", help="map_server YAML or 'procedural'")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=REPO / "reports" / "demo", help="report folder")
+    parser.add_argument("--cache", type=Path, default=BUNDLE_CACHE, help="where exported bundles are kept")
     args = parser.parse_args(argv)
 
     from clients.live import LiveLine
@@ -66,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     from clients.stack import peer_options, serving
 
     handle_termination()
-    bundle = cached_bundle(args.checkpoint)
+    bundle = cached_bundle(args.checkpoint, args.cache)
     logs = Path(tempfile.mkdtemp(prefix="pact-demo-"))
     print(f"starting backbone, heads and monitor (logs in {logs}) ...", flush=True)
     try:

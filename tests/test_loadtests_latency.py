@@ -1,0 +1,33 @@
+"""A short real load test: export a 1-layer paper model, start the services, drive 2 robots
+for a few seconds and check the JSON the command writes (fields and their consistency)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+@pytest.mark.timeout(280)
+def test_short_load_test_writes_the_promised_json(tmp_path):
+    out = tmp_path / "latency.json"
+    cmd = [sys.executable, "loadtests/latency.py", "--layers", "1", "--robots", "2", "--duration", "3",
+           "--warmup", "1", "--json", str(out)]  # fmt: skip
+    done = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=260)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    r = json.loads(out.read_text())
+    assert (r["layers"], r["robots"], r["rate_hz"]) == (1, 2, 13.0)
+    assert r["budget_ms"] == pytest.approx(1000 / 13, abs=1e-3)
+    assert set(r["e2e_ms"]) >= {"p50", "p95", "p99", "max"}
+    assert 0 < r["e2e_ms"]["p50"] <= r["e2e_ms"]["p95"] <= r["e2e_ms"]["p99"] <= r["e2e_ms"]["max"]
+    sent = r["messages"]["sent"]
+    assert sent >= 2 * 13 * 3 * 0.8  # two robots, 13 Hz, 3 measured seconds
+    assert 0 <= r["deadline_misses"] <= sent and r["messages"]["received"] <= sent
+    assert r["stages_ms"] and all(s["p50"] is not None for s in r["stages_ms"].values())
+    assert r["gemm_peak"]["gflops"] > 0 and r["gflop_per_step"]["serving_step"] > 0
+    assert r["backbone_cpu_cores"] > 0
