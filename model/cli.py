@@ -1,7 +1,192 @@
-"""Subcommands owned by this package, registered on the root `pact` app."""
+"""`pact train pretrain|finetune|joint` and `pact eval`: the model package's subcommands.
+
+Torch and the training stack are imported inside the commands so `pact --help` stays fast.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
 
 import typer
 
+DATA_HELP = "dataset directory recorded by `pact sim record` (meta.json + episodes/)"
+OUT_HELP = "run directory: config.json, model.safetensors, metrics.json, metrics.jsonl, train_state.pt"
+
+
+def _model_config(preset_name: str, layers: int | None, context: int | None, beam_stride: int | None, dropout):
+    from model.configuration_pact import preset
+
+    overrides = {"n_layer": layers, "context_steps": context, "beam_stride": beam_stride, "dropout": dropout}
+    return preset(preset_name, **{k: v for k, v in overrides.items() if v is not None})
+
+
+def _publish(run: Path, target: Path) -> None:
+    """Copy a run's loadable files (config, weights, metrics) into ``target``."""
+    from model.checkpoint import CONFIG_FILE, METRICS_FILE, WEIGHTS_FILE
+
+    target.mkdir(parents=True, exist_ok=True)
+    for name in (CONFIG_FILE, WEIGHTS_FILE, METRICS_FILE):
+        shutil.copyfile(run / name, target / name)
+    typer.echo(f"published {run} -> {target}")
+
+
+def _store_eval(run: Path, metrics: dict, result: dict) -> None:
+    """Keep an evaluation beside the training metrics in RUN/metrics.json (atomically)."""
+    from model.checkpoint import METRICS_FILE, atomic_write_bytes
+
+    atomic_write_bytes(run / METRICS_FILE, (json.dumps({**metrics, "eval": result}, indent=2) + "\n").encode())
+
+
+def _run(settings, cfg, evaluate: bool, deployments: int, max_steps: int, publish: Path | None) -> None:
+    from model.training import train
+
+    run = train(settings, cfg)
+    if int(os.environ.get("RANK", "0")) != 0:
+        return
+    if evaluate:
+        from model.checkpoint import load_checkpoint
+        from model.evaluation import evaluate_run
+
+        model, metrics = load_checkpoint(run)
+        result = evaluate_run(model, settings.data, deployments=deployments, max_steps=max_steps)
+        _store_eval(run, metrics, result)
+        typer.echo(json.dumps(result, indent=2))
+    if publish:
+        _publish(run, publish)
+
 
 def register(app: typer.Typer) -> None:
-    """Add this package's subcommands to ``app`` (none yet)."""
+    """Add `pact train …` and `pact eval` to the root app."""
+    train_app = typer.Typer(
+        help="Pretrain PACT, finetune its heads, or train every head jointly from scratch. "
+        "Runs under torchrun for data-parallel training (gloo).",
+        no_args_is_help=True,
+    )
+    app.add_typer(train_app, name="train")
+
+    common = {
+        "data": typer.Option(..., "--data", help=DATA_HELP),
+        "out": typer.Option(..., "--out", help=OUT_HELP),
+    }
+
+    @train_app.command("pretrain")
+    def pretrain(
+        data: str = common["data"],
+        out: Path = common["out"],
+        preset_name: str = typer.Option("small", "--preset", help="model preset: small | paper"),
+        layers: int = typer.Option(None, "--layers", help="override the number of transformer layers"),
+        context: int = typer.Option(None, "--context", help="override K, the window length in steps"),
+        beam_stride: int = typer.Option(None, "--beam-stride", help="override the tokenizer's beam subsampling"),
+        dropout: float = typer.Option(None, "--dropout", help="override dropout"),
+        objective: str = typer.Option("state+action", help="state+action | state | action"),
+        steps: int = typer.Option(2000, help="optimizer steps"),
+        batch_size: int = typer.Option(32, help="global batch (split evenly over torchrun processes)"),
+        lr: float = typer.Option(None, help="peak learning rate (default 6e-4)"),
+        seed: int = typer.Option(0),
+        workers: int = typer.Option(1, help="DataLoader worker processes"),
+        ckpt_every: int = typer.Option(200, help="checkpoint every N steps (atomic; --resume continues)"),
+        log_every: int = typer.Option(10, help="append a metrics.jsonl line every N steps"),
+        max_episodes: int = typer.Option(None, help="train on the first N training episodes only"),
+        resume: bool = typer.Option(False, help="continue from OUT/train_state.pt if it exists"),
+    ) -> None:
+        """Self-supervised pretraining: predict a_t from X(s_t) and the token of s_{t+1} from (X(s_t), X(a_t))."""
+        from model.training import TrainSettings
+
+        s = TrainSettings("pretrain", data, str(out), objective=objective, steps=steps, batch_size=batch_size, lr=lr,
+                          seed=seed, workers=workers, ckpt_every=ckpt_every, log_every=log_every,
+                          max_episodes=max_episodes, resume=resume)  # fmt: skip
+        _run(s, _model_config(preset_name, layers, context, beam_stride, dropout), False, 0, 0, None)
+
+    @train_app.command("finetune")
+    def finetune(
+        task: str = typer.Option(..., help="policy | localization | mapping"),
+        init: str = typer.Option(..., help="a pretrained run directory, or `scratch` for random weights"),
+        freeze: bool = typer.Option(True, "--freeze/--trainable", help="F: only the head trains; T: everything"),
+        data: str = common["data"],
+        out: Path = common["out"],
+        preset_name: str = typer.Option("small", "--preset", help="model preset for --init scratch"),
+        layers: int = typer.Option(None, "--layers", help="for --init scratch: number of layers"),
+        context: int = typer.Option(None, "--context", help="for --init scratch: K"),
+        steps: int = typer.Option(1000),
+        batch_size: int = typer.Option(32),
+        lr: float = typer.Option(None, help="peak learning rate (default 6e-5)"),
+        seed: int = typer.Option(0),
+        workers: int = typer.Option(1),
+        ckpt_every: int = typer.Option(200),
+        log_every: int = typer.Option(10),
+        max_episodes: int = typer.Option(None, help="finetune on the first N training episodes (low-data studies)"),
+        resume: bool = typer.Option(False),
+    ) -> None:
+        """Train one head on a pretrained (or random) representation, frozen (F) or trainable (T)."""
+        from model.training import TrainSettings
+
+        scratch = init == "scratch"
+        s = TrainSettings("finetune", data, str(out), task=task, freeze=freeze, init=None if scratch else init,
+                          steps=steps, batch_size=batch_size, lr=lr, seed=seed, workers=workers,
+                          ckpt_every=ckpt_every, log_every=log_every, max_episodes=max_episodes,
+                          resume=resume)  # fmt: skip
+        cfg = _model_config(preset_name, layers, context, None, None) if scratch else None
+        _run(s, cfg, False, 0, 0, None)
+
+    @train_app.command("joint")
+    def joint(
+        data: str = common["data"],
+        out: Path = common["out"],
+        preset_name: str = typer.Option("small", "--preset", help="model preset: small | paper"),
+        layers: int = typer.Option(None, "--layers"),
+        context: int = typer.Option(None, "--context"),
+        beam_stride: int = typer.Option(None, "--beam-stride"),
+        dropout: float = typer.Option(None, "--dropout"),
+        objective: str = typer.Option("state+action", help="pretraining terms trained with the heads"),
+        steps: int = typer.Option(2000),
+        batch_size: int = typer.Option(32),
+        lr: float = typer.Option(None, help="peak learning rate (default 6e-4)"),
+        seed: int = typer.Option(0),
+        workers: int = typer.Option(1),
+        ckpt_every: int = typer.Option(200),
+        log_every: int = typer.Option(10),
+        max_episodes: int = typer.Option(None),
+        resume: bool = typer.Option(False),
+        evaluate: bool = typer.Option(False, "--eval", help="evaluate on val+test at the end (into metrics.json)"),
+        deployments: int = typer.Option(10, help="closed-loop deployments for --eval"),
+        max_steps: int = typer.Option(2600, help="closed-loop step cap per deployment for --eval"),
+        publish: Path = typer.Option(None, help="copy config, weights and metrics here at the end"),
+    ) -> None:
+        """Joint multi-head training from scratch: policy, localization, mapping (+ the pretraining terms)."""
+        from model.training import TrainSettings
+
+        s = TrainSettings("joint", data, str(out), objective=objective, steps=steps, batch_size=batch_size, lr=lr,
+                          seed=seed, workers=workers, ckpt_every=ckpt_every, log_every=log_every,
+                          max_episodes=max_episodes, resume=resume)  # fmt: skip
+        cfg = _model_config(preset_name, layers, context, beam_stride, dropout)
+        _run(s, cfg, evaluate, deployments, max_steps, publish)
+
+    @app.command("eval")
+    def evaluate(
+        run: Path = typer.Argument(..., help="run directory (or model/default)"),
+        data: str = typer.Option(..., "--data", help=DATA_HELP),
+        splits: str = typer.Option("val,test", help="comma-separated held-out splits"),
+        trajectory_steps: int = typer.Option(100, help="steps per localization trajectory"),
+        max_trajectories: int = typer.Option(None, help="use only the first N trajectories"),
+        deployments: int = typer.Option(10, help="closed-loop deployments (0: skip)"),
+        max_steps: int = typer.Option(2600, help="closed-loop step cap per deployment"),
+        delay: float = typer.Option(0.0, help="injected inference delay in seconds (closed loop)"),
+        map_source: str = typer.Option(
+            None, "--map", help="closed-loop map: procedural | YAML (default: the dataset's)"
+        ),
+        figures: Path = typer.Option(None, help="write model_*.png figures into this directory"),
+        save: bool = typer.Option(False, help="store the result under `eval` in RUN/metrics.json"),
+    ) -> None:
+        """Localization ATE, mapping MSE, action MAE and closed-loop metres, each beside its baseline."""
+        from model.checkpoint import load_checkpoint
+        from model.evaluation import evaluate_run
+
+        model, metrics = load_checkpoint(run)
+        result = evaluate_run(model, data, tuple(splits.split(",")), trajectory_steps, max_trajectories, deployments,
+                              max_steps, delay, map_source, figures_dir=str(figures) if figures else None)  # fmt: skip
+        typer.echo(json.dumps(result, indent=2))
+        if save:
+            _store_eval(run, metrics, result)

@@ -75,6 +75,9 @@ class PactConfig:
 
     # Heads.
     localization_hidden: tuple[int, ...] = (64, 32)
+    # Typical size of one step's pose delta (dx m, dy m, dtheta rad) at 2.5 m/s and 13 Hz: the head
+    # predicts in these units and multiplies back, so its output is in metres and radians.
+    localization_scale: tuple[float, float, float] = (0.2, 0.02, 0.1)
     map_size: int = 64
     map_extent_m: float = 15.0
 
@@ -118,6 +121,10 @@ class PactConfig:
                 self.map_size % 4 == 0,
                 f"map_size must be divisible by 4 (two stride-2 deconvolutions), got {self.map_size}",
             ),
+            (
+                len(self.localization_scale) == 3 and all(v > 0 for v in self.localization_scale),
+                f"localization_scale needs 3 positive values, got {self.localization_scale}",
+            ),
             (self.image_size >= 32 and self.bev_size >= 32, "image_size and bev_size must be >= 32"),
         ]
         for ok, message in checks:
@@ -147,7 +154,7 @@ class PactConfig:
             if scan_unknown:
                 raise ConfigError(f"unknown scan config keys: {', '.join(scan_unknown)}")
             data["scan"] = ScanConfig(**data["scan"])
-        for name in ("pointnet_point_mlp", "pointnet_head_mlp", "localization_hidden"):
+        for name in ("pointnet_point_mlp", "pointnet_head_mlp", "localization_hidden", "localization_scale"):
             if name in data:
                 data[name] = tuple(data[name])
         return cls(**data).validate()
@@ -171,16 +178,19 @@ class PactConfig:
 # The paper's MuSHR model (DESIGN.md section 2).
 PAPER = PactConfig(preset="paper").validate()
 
-# CPU-friendly preset for the default checked-in model; see model/README or docs for the
-# measurements behind each choice.
+# CPU-friendly preset for the default checked-in model, chosen by timing a full training step
+# (batch 32, every loss) on this 2-core machine; docs/model.md has the table. The tokenizer is
+# almost all of the cost (it runs on B*K scans), so: every 4th beam (180 points, 2 deg apart),
+# a narrow PointNet (32-64-128, then 128), and K = 8 (0.6 s of history at 13 Hz). The trunk
+# keeps the paper's width (128) with 3 layers, the paper's smallest deployed depth.
 SMALL = PactConfig(
     n_layer=3,
     n_head=4,
     n_embd=128,
-    context_steps=16,
-    pointnet_point_mlp=(32, 64, 256),
+    context_steps=8,
+    pointnet_point_mlp=(32, 64, 128),
     pointnet_head_mlp=(128,),
-    beam_stride=2,
+    beam_stride=4,
     preset="small",
 ).validate()
 

@@ -262,9 +262,11 @@ class LocalizationHead(nn.Module):
     def __init__(self, cfg: PactConfig):
         super().__init__()
         self.net = mlp([3 * cfg.n_embd, *cfg.localization_hidden, 3])
+        self.register_buffer("scale", torch.tensor(cfg.localization_scale, dtype=torch.float32), persistent=False)
 
     def forward(self, prev_state: torch.Tensor, prev_action: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([prev_state, prev_action, state], dim=-1))
+        """Three [B, D] embeddings -> [B, 3] pose delta in metres and radians."""
+        return self.net(torch.cat([prev_state, prev_action, state], dim=-1)) * self.scale
 
 
 class MappingHead(nn.Module):
@@ -306,7 +308,13 @@ class PactModel(nn.Module):
         self.heads = nn.ModuleDict(
             {"policy": PolicyHead(cfg), "localization": LocalizationHead(cfg), "mapping": MappingHead(cfg)}
         )
-        self.apply(self._init_weights)
+        # GPT-style N(0, 0.02) init for the transformer, the embeddings and the heads; the
+        # tokenizers keep PyTorch's fan-in init so their tokens are O(1) next to the position
+        # embeddings instead of vanishing through several 0.02-scaled layers.
+        tokenizers = {id(m) for part in (self.state_tokenizer, self.trunk.action_tokenizer) for m in part.modules()}
+        for module in self.modules():
+            if id(module) not in tokenizers:
+                self._init_weights(module)
 
     @staticmethod
     def _init_weights(module: nn.Module) -> None:

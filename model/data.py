@@ -1,0 +1,169 @@
+"""Training data: recorded episodes (read through ``sim.dataset``) cut into K-step windows.
+
+Every episode is held in memory as a few contiguous arrays; a window is a start index, so the
+windows of all episodes overlap (stride 1) and a multi-process DataLoader forks with the arrays
+shared copy-on-write. Batches are chosen by :class:`StepBatchSampler`, a pure function of
+``(seed, step)``: a run resumed at step N sees exactly the batches an uninterrupted run would,
+and under DDP each rank takes its own slice of the same global batch.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset, Sampler
+
+
+@dataclass
+class EpisodeArrays:
+    """The parts of one recorded episode that training and evaluation read."""
+
+    name: str
+    ranges: np.ndarray  # float32 [T, num_beams], metres (REP 117 inf/NaN kept)
+    action: np.ndarray  # float32 [T, A], applied after scan t
+    pose: np.ndarray  # float32 [T, 3], (x, y, theta) in the map frame
+    local_map: np.ndarray  # uint8 [T, 64, 64], 1 = occupied
+
+    def __len__(self) -> int:
+        return len(self.ranges)
+
+
+def wrap_angle(a: np.ndarray) -> np.ndarray:
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def pose_deltas(pose: np.ndarray) -> np.ndarray:
+    """[T, 3] poses -> [T, 3] deltas; row t is pose t in the robot frame of pose t-1 (row 0 = 0)."""
+    pose = pose.astype(np.float64)
+    d = np.zeros_like(pose)
+    dx, dy = pose[1:, 0] - pose[:-1, 0], pose[1:, 1] - pose[:-1, 1]
+    c, s = np.cos(pose[:-1, 2]), np.sin(pose[:-1, 2])
+    d[1:, 0] = c * dx + s * dy
+    d[1:, 1] = -s * dx + c * dy
+    d[1:, 2] = wrap_angle(pose[1:, 2] - pose[:-1, 2])
+    return d.astype(np.float32)
+
+
+def integrate_deltas(deltas: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`pose_deltas`: chain [T, 3] deltas (row 0 ignored) from ``start`` -> [T, 3] poses."""
+    poses = np.zeros((len(deltas), 3), dtype=np.float64)
+    poses[0] = start
+    for t in range(1, len(deltas)):
+        x, y, th = poses[t - 1]
+        dx, dy, dth = deltas[t]
+        poses[t] = (x + np.cos(th) * dx - np.sin(th) * dy, y + np.sin(th) * dx + np.cos(th) * dy, th + dth)
+    poses[:, 2] = wrap_angle(poses[:, 2])
+    return poses
+
+
+def open_sim_dataset(path: str | Path):
+    """Open a recorded dataset with the sim package's reader (the one owner of the format)."""
+    from sim.dataset import open_dataset
+
+    return open_dataset(path)
+
+
+def load_episodes(path: str | Path, split: str | None, limit: int | None = None) -> list[EpisodeArrays]:
+    """Read the episodes of ``split`` ("train", "val", "test" or None for all) into memory."""
+    ds = open_sim_dataset(path)
+    names = list(ds.episode_names(split))
+    if limit is not None:
+        names = names[:limit]
+    if not names:
+        raise ValueError(f"dataset {path} has no episodes in split {split!r}")
+    episodes = []
+    for name in names:
+        ep = ds.load(name)
+        episodes.append(
+            EpisodeArrays(
+                name=name,
+                ranges=np.array(ep.ranges, dtype=np.float32),
+                action=np.array(ep.action, dtype=np.float32).reshape(len(ep.ranges), -1),
+                pose=np.array(ep.pose, dtype=np.float32),
+                local_map=np.array(ep.local_map, dtype=np.uint8),
+            )
+        )
+    return episodes
+
+
+def dataset_sensor(path: str | Path) -> dict:
+    """The dataset's LiDAR geometry (num_beams, angle_min, angle_increment, range_min, range_max)."""
+    return dict(open_sim_dataset(path).sensor)
+
+
+class WindowDataset(Dataset):
+    """All K-step windows of a list of episodes; item i is a dict of tensors:
+
+    ``ranges`` [K, beams], ``action`` [K, A], ``delta`` [K, 3] (pose of step t in the frame of
+    step t-1; row 0 is zero and never used as a target), ``local_map`` [64, 64] float of the
+    window's last step (the mapping head reads the newest state embedding of a full window).
+    """
+
+    def __init__(self, episodes: list[EpisodeArrays], context_steps: int):
+        self.k = context_steps
+        usable = [e for e in episodes if len(e) >= context_steps]
+        if not usable:
+            raise ValueError(f"no episode has at least K={context_steps} steps")
+        self.ranges = np.concatenate([e.ranges for e in usable])
+        self.action = np.concatenate([e.action for e in usable])
+        self.delta = np.concatenate([pose_deltas(e.pose) for e in usable])
+        self.local_map = np.concatenate([e.local_map for e in usable])
+        starts, offset = [], 0
+        for e in usable:
+            starts.append(np.arange(offset, offset + len(e) - context_steps + 1))
+            offset += len(e)
+        self.starts = np.concatenate(starts)
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        s = int(self.starts[i])
+        w = slice(s, s + self.k)
+        return {
+            "ranges": torch.from_numpy(self.ranges[w]),
+            "action": torch.from_numpy(self.action[w]),
+            "delta": torch.from_numpy(self.delta[w]),
+            "local_map": torch.from_numpy(self.local_map[s + self.k - 1].astype(np.float32)),
+        }
+
+    def mean_map(self) -> np.ndarray:
+        """Per-cell occupancy frequency over every step: the trivial mapping baseline."""
+        return self.local_map.mean(axis=0, dtype=np.float64)
+
+
+class StepBatchSampler(Sampler[list[int]]):
+    """Yields, for steps ``start_step .. steps-1``, this rank's share of the global batch.
+
+    The global batch of step s is a slice of a permutation of all windows seeded by
+    ``(seed, s // batches_per_epoch)``; rank r of world w takes every w-th index from r.
+    """
+
+    def __init__(
+        self, n: int, batch_size: int, steps: int, seed: int, start_step: int = 0, rank: int = 0, world: int = 1
+    ):
+        if batch_size % world:
+            raise ValueError(f"batch size {batch_size} must divide evenly over {world} processes")
+        if n < batch_size:
+            raise ValueError(f"only {n} windows for a batch of {batch_size}")
+        self.n, self.batch_size, self.steps, self.seed = n, batch_size, steps, seed
+        self.start_step, self.rank, self.world = start_step, rank, world
+        self.per_epoch = n // batch_size
+        self._epoch, self._perm = -1, np.arange(0)
+
+    def global_batch(self, step: int) -> np.ndarray:
+        epoch, i = divmod(step, self.per_epoch)
+        if epoch != self._epoch:
+            self._epoch, self._perm = epoch, np.random.default_rng([self.seed, epoch]).permutation(self.n)
+        return self._perm[i * self.batch_size : (i + 1) * self.batch_size]
+
+    def __iter__(self) -> Iterator[list[int]]:
+        for step in range(self.start_step, self.steps):
+            yield self.global_batch(step)[self.rank :: self.world].tolist()
+
+    def __len__(self) -> int:
+        return max(0, self.steps - self.start_step)

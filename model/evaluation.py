@@ -1,0 +1,288 @@
+"""Evaluation: localization ATE, mapping MSE, action MAE on held-out episodes, and closed-loop
+driving in the simulator, each next to a trivial baseline.
+
+Definitions (docs/model.md repeats them):
+
+- The backbone runs as a rolling window: every scan is tokenized once; the embeddings of step t
+  come from the window of the last K steps ending at t (for t < K, from the first K steps, which
+  causality makes the same as a window of t + 1 steps).
+- Localization: the head's deltas are chained from the episode's true first pose. ATE of one
+  trajectory = sqrt(mean_t ||p_t - p^_t||^2) over the xy positions of its first ``ate_steps``
+  steps, in metres, no alignment; the reported ATE is the mean over trajectories. Baseline:
+  integrating zero motion (the estimate stays at the first pose).
+- Mapping: MSE between sigmoid(logits) and the binary 64x64 ground truth, over every cell of
+  every full-window step; baseline: the per-cell mean map of the same episodes (an oracle
+  constant predictor).
+- Action MAE: |policy(X(s_t)) - expert a_t| in radians; baseline: always steering 0.
+- Closed loop: metres driven until a crash (capped at ``max_steps``), averaged over deployments
+  with different start poses; baseline: a policy that drives straight. An injected delay of d
+  seconds applies each action ceil(d / dt) scans late (holding the previous one meanwhile).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from model.data import EpisodeArrays, integrate_deltas
+from model.modeling_pact import PactModel
+
+
+@torch.no_grad()
+def tokenize_all(model: PactModel, ranges: np.ndarray, chunk: int = 512) -> torch.Tensor:
+    """[T, beams] scans -> [T, D] tokens, each scan tokenized once on its own."""
+    r = torch.from_numpy(np.ascontiguousarray(ranges, dtype=np.float32))
+    return torch.cat([model.state_tokenizer(r[i : i + chunk]) for i in range(0, len(r), chunk)])
+
+
+@dataclass
+class RollingOutputs:
+    """Per step t: X(s_t), and X(s_{t-1}), X(a_{t-1}) from the same window (row 0 of those is zero)."""
+
+    state: torch.Tensor  # [T, D]
+    prev_state: torch.Tensor  # [T, D]
+    prev_action: torch.Tensor  # [T, D]
+
+
+@torch.no_grad()
+def rolling_outputs(model: PactModel, tokens: torch.Tensor, actions: torch.Tensor, chunk: int = 256) -> RollingOutputs:
+    """Run the trunk as a rolling window of K over a whole trajectory (tokens [T, D], actions [T, A])."""
+    k, (t_len, d) = model.cfg.context_steps, tokens.shape
+    state, prev_s, prev_a = (torch.zeros(t_len, d) for _ in range(3))
+    first = min(k, t_len)
+    xs, xa = model.split(model.trunk(tokens[None, :first], actions[None, :first]))
+    state[:first] = xs[0]
+    prev_s[1:first], prev_a[1:first] = xs[0, :-1], xa[0, :-1]
+    if t_len > k:
+        win_tok = tokens.unfold(0, k, 1).permute(0, 2, 1)[1:]  # windows starting 1.. end at k..T-1
+        win_act = actions.unfold(0, k, 1).permute(0, 2, 1)[1:]
+        for i in range(0, len(win_tok), chunk):
+            xs, xa = model.split(model.trunk(win_tok[i : i + chunk], win_act[i : i + chunk]))
+            rows = slice(k + i, k + i + len(xs))
+            state[rows], prev_s[rows], prev_a[rows] = xs[:, -1], xs[:, -2], xa[:, -2]
+    return RollingOutputs(state, prev_s, prev_a)
+
+
+def ate(pred_xy: np.ndarray, true_xy: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum((pred_xy - true_xy) ** 2, axis=-1))))
+
+
+@dataclass
+class EpisodeResult:
+    name: str
+    ate_m: float
+    ate_zero_motion_m: float
+    action_abs_err: np.ndarray  # [T]
+    action_abs_zero: np.ndarray  # [T]
+    map_probs: np.ndarray  # float32 [N, 64, 64] for full-window steps
+    map_true: np.ndarray  # uint8 [N, 64, 64]
+    poses_pred: np.ndarray  # [ate_steps, 3]
+    poses_true: np.ndarray  # [ate_steps, 3]
+
+
+@torch.no_grad()
+def evaluate_episode(model: PactModel, ep: EpisodeArrays, ate_steps: int | None = None, map_every: int = 4):
+    """Every open-loop metric of one episode (see the module docstring)."""
+    model.eval()
+    n = len(ep) if ate_steps is None else min(len(ep), ate_steps)
+    tokens = tokenize_all(model, ep.ranges[:n])
+    out = rolling_outputs(model, tokens, torch.from_numpy(ep.action[:n]))
+    actions = model.heads["policy"](out.state).numpy()
+    deltas = np.zeros((n, 3), dtype=np.float32)
+    deltas[1:] = model.heads["localization"](out.prev_state[1:], out.prev_action[1:], out.state[1:]).numpy()
+    poses = integrate_deltas(deltas, ep.pose[0])
+    true = ep.pose[:n].astype(np.float64)
+    k = model.cfg.context_steps
+    map_rows = np.arange(k - 1, n, map_every)
+    probs = torch.sigmoid(model.heads["mapping"](out.state[map_rows])).numpy() if len(map_rows) else np.zeros((0,))
+    return EpisodeResult(
+        name=ep.name,
+        ate_m=ate(poses[:, :2], true[:, :2]),
+        ate_zero_motion_m=ate(np.broadcast_to(true[0, :2], true[:, :2].shape), true[:, :2]),
+        action_abs_err=np.abs(actions - ep.action[:n]).mean(-1),
+        action_abs_zero=np.abs(ep.action[:n]).mean(-1),
+        map_probs=probs.astype(np.float32),
+        map_true=ep.local_map[map_rows],
+        poses_pred=poses,
+        poses_true=true,
+    )
+
+
+def summarize_open_loop(results: list[EpisodeResult]) -> dict[str, float]:
+    """Aggregate per-episode results into the reported metrics and their baselines."""
+    probs = np.concatenate([r.map_probs for r in results]).astype(np.float64)
+    truth = np.concatenate([r.map_true for r in results]).astype(np.float64)
+    mean_map = truth.mean(axis=0, keepdims=True)
+    return {
+        "trajectories": len(results),
+        "ate_m": float(np.mean([r.ate_m for r in results])),
+        "ate_zero_motion_m": float(np.mean([r.ate_zero_motion_m for r in results])),
+        "map_mse": float(np.mean((probs - truth) ** 2)),
+        "map_mse_mean_map": float(np.mean((mean_map - truth) ** 2)),
+        "action_mae_rad": float(np.concatenate([r.action_abs_err for r in results]).mean()),
+        "action_mae_straight_rad": float(np.concatenate([r.action_abs_zero for r in results]).mean()),
+    }
+
+
+def evaluate_open_loop(model: PactModel, episodes: list[EpisodeArrays], ate_steps: int | None = None):
+    """-> (summary dict, per-episode results) over ``episodes``."""
+    results = [evaluate_episode(model, ep, ate_steps) for ep in episodes]
+    return summarize_open_loop(results), results
+
+
+# ----------------------------------------------------------------------------------------------
+# Closed loop.
+
+
+class RollingPolicy:
+    """Drives from raw scans: tokenizes each new scan once, keeps the last K tokens and applied
+    actions, and reads the policy head at the newest state (its action slot is a placeholder)."""
+
+    def __init__(self, model: PactModel):
+        self.model = model.eval()
+        self.k = model.cfg.context_steps
+        self.tokens: deque[torch.Tensor] = deque(maxlen=self.k)
+        self.actions: deque[torch.Tensor] = deque(maxlen=self.k)
+
+    def reset(self) -> None:
+        self.tokens.clear()
+        self.actions.clear()
+
+    @torch.no_grad()
+    def act(self, scan: np.ndarray) -> float:
+        self.tokens.append(self.model.state_tokenizer(torch.as_tensor(scan, dtype=torch.float32)[None])[0])
+        self.actions.append(torch.zeros(self.model.cfg.action_input_dim))
+        emb = self.model.trunk(torch.stack(list(self.tokens))[None], torch.stack(list(self.actions))[None])
+        return float(self.model.heads["policy"](emb[0, -2])[0])
+
+    def applied(self, action: float) -> None:
+        """Record the action the robot really applied after the newest scan."""
+        self.actions[-1] = torch.full((self.model.cfg.action_input_dim,), float(action))
+
+
+class StraightPolicy:
+    """The closed-loop baseline: steering 0 whatever the scan says."""
+
+    def reset(self) -> None: ...
+
+    def act(self, scan: np.ndarray) -> float:
+        return 0.0
+
+    def applied(self, action: float) -> None: ...
+
+
+def drive(sim, policy, max_steps: int, delay_steps: int = 0) -> tuple[float, bool]:
+    """One deployment: metres driven until a crash or ``max_steps``; returns (metres, crashed)."""
+    sim.reset()
+    policy.reset()
+    pending: deque[float] = deque()
+    current, metres = 0.0, 0.0
+    prev = np.asarray(sim.pose, dtype=np.float64)
+    for _ in range(max_steps):
+        pending.append(policy.act(sim.scan()))
+        if len(pending) > delay_steps:
+            current = pending.popleft()
+        policy.applied(current)
+        result = sim.step(current)
+        pose = np.asarray(result.pose, dtype=np.float64)
+        metres += float(np.hypot(*(pose[:2] - prev[:2])))
+        prev = pose
+        if result.crashed:
+            return metres, True
+    return metres, False
+
+
+def closed_loop(
+    make_sim: Callable[[int], object],
+    policy,
+    deployments: int,
+    max_steps: int,
+    delay_s: float = 0.0,
+    dt: float = 1 / 13,
+    seed: int = 0,
+) -> dict[str, float]:
+    """Average metres-until-crash over ``deployments`` simulators built by ``make_sim(seed + i)``."""
+    delay_steps = math.ceil(delay_s / dt - 1e-9) if delay_s > 0 else 0
+    runs = [drive(make_sim(seed + i), policy, max_steps, delay_steps) for i in range(deployments)]
+    metres = [m for m, _ in runs]
+    return {
+        "deployments": deployments,
+        "metres_mean": float(np.mean(metres)),
+        "metres_median": float(np.median(metres)),
+        "crash_rate": float(np.mean([c for _, c in runs])),
+        "max_steps": max_steps,
+        "delay_s": delay_s,
+        "delay_steps": delay_steps,
+    }
+
+
+# ----------------------------------------------------------------------------------------------
+# A whole evaluation of one run directory.
+
+
+def segments(episodes: list[EpisodeArrays], length: int, min_length: int = 32) -> list[EpisodeArrays]:
+    """Cut episodes into non-overlapping trajectories of ``length`` steps (a shorter tail of at
+    least ``min_length`` steps is kept); each trajectory starts from its own true pose."""
+    out = []
+    for ep in episodes:
+        for s in range(0, len(ep), length):
+            e = min(len(ep), s + length)
+            if e - s >= min_length:
+                out.append(
+                    EpisodeArrays(
+                        f"{ep.name}[{s}:{e}]", ep.ranges[s:e], ep.action[s:e], ep.pose[s:e], ep.local_map[s:e]
+                    )
+                )
+    return out
+
+
+def simulator_factory(data: str, map_source: str | None, map_seed: int = 0):
+    """``make_sim(seed)`` for closed-loop runs: the dataset's own map (its map.yaml) unless
+    ``map_source`` names another ("procedural" or a map_server YAML)."""
+    from sim.simulator import Simulator, load_map
+
+    source = map_source or str(Path(data) / "map.yaml")
+    occ = load_map(source, seed=map_seed)
+    return lambda seed: Simulator(occ, seed=seed)
+
+
+def evaluate_run(
+    model: PactModel,
+    data: str,
+    splits: tuple[str, ...] = ("val", "test"),
+    trajectory_steps: int = 100,
+    max_trajectories: int | None = None,
+    deployments: int = 10,
+    max_steps: int = 2600,
+    delay_s: float = 0.0,
+    map_source: str | None = None,
+    seed: int = 10_000,
+    figures_dir: str | None = None,
+) -> dict:
+    """Open-loop metrics over held-out trajectories and closed-loop metres, with baselines."""
+    from model.data import load_episodes
+
+    episodes = [ep for split in splits for ep in load_episodes(data, split)]
+    trajs = segments(episodes, trajectory_steps)[:max_trajectories]
+    open_loop, results = evaluate_open_loop(model, trajs)
+    metrics: dict = {"data": str(data), "splits": list(splits), "trajectory_steps": trajectory_steps, **open_loop}
+    if deployments:
+        make_sim = simulator_factory(data, map_source)
+        metrics["closed_loop"] = closed_loop(make_sim, RollingPolicy(model), deployments, max_steps, delay_s, seed=seed)
+        metrics["closed_loop_straight"] = closed_loop(
+            make_sim, StraightPolicy(), deployments, max_steps, 0.0, seed=seed
+        )
+    if figures_dir:
+        from model import figures
+
+        out = Path(figures_dir)
+        figures.trajectories(results, out / "model_trajectories.png")
+        figures.local_maps(results, out / "model_local_maps.png")
+        figures.attention(model, trajs[0].ranges, trajs[0].action, out / "model_attention.png")
+    return metrics

@@ -1,0 +1,85 @@
+"""Evaluation figures (PNG): integrated odometry vs ground truth, predicted vs true local maps,
+attention maps per layer, and training curves."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from model.evaluation import EpisodeResult  # noqa: E402
+from model.modeling_pact import PactModel  # noqa: E402
+
+
+def trajectories(results: list[EpisodeResult], path: Path, count: int = 4) -> Path:
+    """Ground-truth vs integrated-odometry xy paths of the first ``count`` episodes."""
+    fig, axes = plt.subplots(1, count, figsize=(4 * count, 4), squeeze=False)
+    for ax, r in zip(axes[0], results[:count], strict=False):
+        ax.plot(r.poses_true[:, 0], r.poses_true[:, 1], "k-", label="ground truth")
+        ax.plot(r.poses_pred[:, 0], r.poses_pred[:, 1], "r--", label="PACT odometry")
+        ax.plot(*r.poses_true[0, :2], "go", label="start")
+        ax.set_title(f"{r.name}: ATE {r.ate_m:.2f} m (zero motion {r.ate_zero_motion_m:.2f} m)", fontsize=8)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+    axes[0][0].legend(fontsize=7)
+    return _save(fig, path)
+
+
+def local_maps(results: list[EpisodeResult], path: Path, count: int = 5) -> Path:
+    """True (top) vs predicted (bottom) 64x64 local maps; robot at the centre, +x (forward) up."""
+    picks = [(r, i) for r in results for i in (0, len(r.map_true) // 2) if len(r.map_true)][:count]
+    fig, axes = plt.subplots(2, len(picks), figsize=(2.4 * len(picks), 5), squeeze=False)
+    for col, (r, i) in enumerate(picks):
+        for row, (img, label) in enumerate(((r.map_true[i], "true"), (r.map_probs[i], "predicted"))):
+            ax = axes[row][col]
+            # rows run along +x, columns along +y: flip both so forward is up and left is left
+            ax.imshow(np.asarray(img, dtype=np.float32)[::-1, ::-1], cmap="gray_r", vmin=0, vmax=1)
+            ax.set_title(f"{r.name} {label}", fontsize=7)
+            ax.axis("off")
+    return _save(fig, path)
+
+
+@torch.no_grad()
+def attention(model: PactModel, ranges: np.ndarray, actions: np.ndarray, path: Path) -> Path:
+    """Head-averaged causal attention of each layer over one K-step window (s_t, a_t interleaved)."""
+    model.eval()
+    k = model.cfg.context_steps
+    tokens = model.state_tokenizer(torch.from_numpy(np.ascontiguousarray(ranges[:k], dtype=np.float32)))
+    _, maps = model.trunk(tokens[None], torch.from_numpy(np.ascontiguousarray(actions[:k]))[None], need_weights=True)
+    fig, axes = plt.subplots(1, len(maps), figsize=(3.2 * len(maps), 3.4), squeeze=False)
+    for layer, (ax, w) in enumerate(zip(axes[0], maps, strict=True)):
+        ax.imshow(w[0].mean(0).numpy(), cmap="viridis")
+        ax.set_title(f"layer {layer}", fontsize=8)
+        ax.set_xlabel("key token (s0 a0 s1 a1 ...)", fontsize=7)
+        ax.set_ylabel("query token", fontsize=7)
+    return _save(fig, path)
+
+
+def training_curves(metrics_jsonl: Path, path: Path) -> Path:
+    """Every logged loss term against the step, log scale."""
+    rows = [json.loads(line) for line in Path(metrics_jsonl).read_text().splitlines() if line]
+    terms = [k for k in ("loss", "action", "state", "localization", "mapping") if rows and k in rows[0]]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for k in terms:
+        ax.plot([r["step"] for r in rows], [r[k] for r in rows], label=k)
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel("training loss")
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def _save(fig, path: Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

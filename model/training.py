@@ -1,0 +1,340 @@
+"""Pretraining, finetuning and joint training of PACT, single-process or DDP under torchrun.
+
+Losses (each O(1) at initialisation so they can be summed unweighted):
+
+- ``action``: policy head on X(s_t) -> a_t. Continuous: MSE in units of ``action_scale``;
+  discrete: cross-entropy on the one-hot's index.
+- ``state``: state head on (X(s_t), X(a_t)) -> the tokenizer's token of s_{t+1}, MSE in token
+  space. The target can collapse (a constant tokenizer makes the prediction trivial), so two
+  guards: the target is ``layer_norm(token.detach())`` -- a stop-gradient, so the tokenizer is
+  never pulled towards whatever the predictor finds easy, normalised per token so shrinking
+  every token cannot drive the loss to zero -- and a variance floor (VICReg's hinge),
+  ``mean_d relu(VAR_FLOOR - std_batch(layer_norm(token))_d)``, which a constant tokenizer pays in
+  full. The variance of the raw tokens across the batch is logged as ``token_var``; a value
+  falling towards zero is the sign of collapse.
+- ``localization``: MSE of the pose delta (dx, dy, dtheta) in units of ``localization_scale``.
+- ``mapping``: binary cross-entropy of the newest state's 64x64 occupancy logits (evaluation
+  reports the paper's MSE of the probabilities).
+
+A run directory holds ``config.json`` + ``model.safetensors`` + ``metrics.json`` (what
+``load_checkpoint`` reads), ``train_state.pt`` (model, optimizer, step: what ``--resume``
+reads) and ``metrics.jsonl`` (one line per logged step). Batches are a function of
+``(seed, step)`` and the RNG is re-seeded from ``(seed, step, rank)`` every step, so a run killed
+and resumed from its last checkpoint ends with the same weights as one that never stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+from torch import nn
+from tqdm import tqdm
+
+from model.checkpoint import atomic_write_bytes, load_checkpoint, save_checkpoint, save_torch_state
+from model.configuration_pact import PactConfig, ScanConfig
+from model.data import StepBatchSampler, WindowDataset, dataset_sensor, load_episodes
+from model.modeling_pact import PactModel
+
+MODES = ("pretrain", "finetune", "joint")
+OBJECTIVES = {"state+action": ("state", "action"), "state": ("state",), "action": ("action",)}
+TASK_LOSS = {"policy": "action", "localization": "localization", "mapping": "mapping"}
+TRAIN_STATE_FILE = "train_state.pt"
+VAR_FLOOR = 0.5  # per-dimension std (across the batch) below which normalised tokens are penalised
+METRICS_LOG_FILE = "metrics.jsonl"
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """One training run; stored in the run's metrics so a result says how it was made."""
+
+    mode: str  # pretrain | finetune | joint
+    data: str
+    out: str
+    objective: str = "state+action"  # pretraining terms (pretrain, and joint's extra terms)
+    task: str | None = None  # finetune: policy | localization | mapping
+    freeze: bool = False  # finetune: F (only the head trains) vs T (everything trains)
+    init: str | None = None  # finetune: a run directory, or None for scratch
+    steps: int = 2000
+    batch_size: int = 32
+    lr: float | None = None  # None: 6e-4 for pretrain/joint, 6e-5 for finetune (the paper's)
+    warmup_frac: float = 0.05
+    min_lr_frac: float = 0.1
+    wd_transformer: float = 0.1
+    wd_other: float = 1e-4
+    grad_clip: float = 1.0
+    seed: int = 0
+    workers: int = 2
+    log_every: int = 10
+    ckpt_every: int = 200
+    max_episodes: int | None = None
+    resume: bool = False
+
+    def validate(self) -> TrainSettings:
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"objective must be one of {tuple(OBJECTIVES)}, got {self.objective!r}")
+        if self.mode == "finetune" and self.task not in TASK_LOSS:
+            raise ValueError(f"finetune needs --task in {tuple(TASK_LOSS)}, got {self.task!r}")
+        if self.steps < 1 or self.batch_size < 1:
+            raise ValueError("steps and batch_size must be >= 1")
+        return self
+
+    @property
+    def base_lr(self) -> float:
+        return self.lr if self.lr is not None else (6e-5 if self.mode == "finetune" else 6e-4)
+
+    def loss_terms(self) -> tuple[str, ...]:
+        if self.mode == "pretrain":
+            return OBJECTIVES[self.objective]
+        if self.mode == "finetune":
+            return (TASK_LOSS[self.task],)
+        return (*OBJECTIVES[self.objective], "localization", "mapping")
+
+
+# ----------------------------------------------------------------------------------------------
+# Losses.
+
+
+def token_target(tokens: torch.Tensor) -> torch.Tensor:
+    """The state head's target: stop-gradient, then per-token normalisation (the collapse guard)."""
+    t = tokens.detach()
+    return F.layer_norm(t, t.shape[-1:])
+
+
+def variance_floor(tokens: torch.Tensor) -> torch.Tensor:
+    """Hinge on the across-batch std of each normalised token dimension: 0 for spread-out tokens,
+    up to VAR_FLOOR for a tokenizer that maps every observation to the same token."""
+    z = F.layer_norm(tokens, tokens.shape[-1:]).flatten(0, -2)
+    return F.relu(VAR_FLOOR - z.std(dim=0)).mean()
+
+
+class PactLosses(nn.Module):
+    """Wraps a PactModel so one ``forward(batch)`` returns every loss term (DDP wraps this)."""
+
+    def __init__(self, model: PactModel, terms: tuple[str, ...], frozen_backbone: bool = False):
+        super().__init__()
+        self.model, self.terms, self.frozen_backbone = model, terms, frozen_backbone
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        model, cfg = self.model, self.model.cfg
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen_backbone):
+            tokens = model.tokenize(batch["ranges"])
+            xs, xa = model.split(model.trunk(tokens, batch["action"]))
+        out: dict[str, torch.Tensor] = {}
+        if "action" in self.terms:
+            pred = model.heads["policy"](xs)
+            if cfg.action == "continuous":
+                out["action"] = F.mse_loss(pred / cfg.action_scale, batch["action"] / cfg.action_scale)
+            else:
+                out["action"] = F.cross_entropy(pred.flatten(0, 1), batch["action"].argmax(-1).flatten())
+        if "state" in self.terms:
+            pred = model.state_head(xs[:, :-1], xa[:, :-1])
+            out["state"] = F.mse_loss(pred, token_target(tokens[:, 1:])) + variance_floor(tokens)
+        if "localization" in self.terms:
+            scale = model.heads["localization"].scale
+            pred = model.heads["localization"](xs[:, :-1], xa[:, :-1], xs[:, 1:])
+            out["localization"] = F.mse_loss(pred / scale, batch["delta"][:, 1:] / scale)
+        if "mapping" in self.terms:
+            logits = model.heads["mapping"](xs[:, -1])
+            out["mapping"] = F.binary_cross_entropy_with_logits(logits, batch["local_map"])
+        out["loss"] = sum(out[k] for k in self.terms)
+        out["token_var"] = tokens.detach().var(dim=(0, 1)).mean()
+        return out
+
+
+# ----------------------------------------------------------------------------------------------
+# What trains, with which weight decay, at which learning rate.
+
+
+def trainable_modules(model: PactModel, settings: TrainSettings) -> list[nn.Module]:
+    """The parts of the model a run updates; everything else keeps requires_grad False."""
+    backbone = [model.state_tokenizer, model.trunk]
+    terms = settings.loss_terms()
+    heads = [model.heads[task] for task, term in TASK_LOSS.items() if term in terms]
+    state = [model.state_head] if "state" in terms else []
+    if settings.mode == "finetune" and settings.freeze:
+        return heads
+    return backbone + state + heads
+
+
+def set_trainable(model: PactModel, modules: list[nn.Module]) -> None:
+    model.requires_grad_(False)
+    for m in modules:
+        m.requires_grad_(True)
+
+
+def param_groups(model: PactModel, wd_transformer: float, wd_other: float) -> list[dict[str, Any]]:
+    """The paper's weight-decay split: ``wd_transformer`` on the transformer blocks' weights,
+    ``wd_other`` on every other weight, none on biases, norms and embeddings."""
+    block_params = {id(p) for p in model.trunk.blocks.parameters()}
+    no_decay_types = (nn.LayerNorm, nn.BatchNorm2d, nn.Embedding)
+    groups: dict[str, list[nn.Parameter]] = {"transformer": [], "other": [], "no_decay": []}
+    for module in model.modules():
+        for name, p in module.named_parameters(recurse=False):
+            if not p.requires_grad:
+                continue
+            if name == "bias" or isinstance(module, no_decay_types):
+                groups["no_decay"].append(p)
+            elif id(p) in block_params:
+                groups["transformer"].append(p)
+            else:
+                groups["other"].append(p)
+    decay = {"transformer": wd_transformer, "other": wd_other, "no_decay": 0.0}
+    return [{"params": ps, "weight_decay": decay[k], "name": k} for k, ps in groups.items() if ps]
+
+
+def lr_at(step: int, settings: TrainSettings) -> float:
+    """Linear warm-up over the first ``warmup_frac`` of the steps, then cosine decay to ``min_lr_frac``."""
+    base, warm = settings.base_lr, max(1, int(settings.warmup_frac * settings.steps))
+    if step < warm:
+        return base * (step + 1) / warm
+    progress = (step - warm) / max(1, settings.steps - warm)
+    low = settings.min_lr_frac * base
+    return low + 0.5 * (base - low) * (1 + math.cos(math.pi * min(1.0, progress)))
+
+
+# ----------------------------------------------------------------------------------------------
+# Building the model for a run.
+
+
+def scan_from_sensor(sensor: dict) -> ScanConfig:
+    keys = ("num_beams", "angle_min", "angle_increment", "range_min", "range_max")
+    return ScanConfig(**{k: (int(sensor[k]) if k == "num_beams" else float(sensor[k])) for k in keys})
+
+
+def build_model(settings: TrainSettings, cfg: PactConfig | None) -> PactModel:
+    """The starting model: a finetune's ``init`` run, or ``cfg`` with the dataset's LiDAR geometry."""
+    scan = scan_from_sensor(dataset_sensor(settings.data))
+    if settings.init:
+        model, _ = load_checkpoint(settings.init)
+        if model.cfg.scan != scan:
+            raise ValueError(f"{settings.init} was trained on scan {model.cfg.scan}, the dataset has {scan}")
+        return model.train()
+    if cfg is None:
+        raise ValueError("a run from scratch needs a model config")
+    return PactModel(cfg.replace(scan=scan))
+
+
+# ----------------------------------------------------------------------------------------------
+# The loop.
+
+
+def step_seed(seed: int, step: int, rank: int) -> int:
+    """The RNG seed of one step on one rank (dropout masks), so resuming needs no saved RNG state."""
+    return (seed * 1_000_003 + step) * 1009 + rank
+
+
+def _dist_info() -> tuple[int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("gloo")
+    return (dist.get_rank(), world) if world > 1 else (0, 1)
+
+
+def _append_jsonl(path: Path, record: dict[str, Any]) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+
+
+def _truncate_jsonl(path: Path, after_step: int) -> None:
+    """Drop log lines written after the checkpoint a resumed run restarts from."""
+    if path.is_file():
+        lines = [ln for ln in path.read_text().splitlines() if ln and json.loads(ln)["step"] <= after_step]
+        atomic_write_bytes(path, "".join(ln + "\n" for ln in lines).encode())
+
+
+def _save(out: Path, model: PactModel, optimizer: torch.optim.Optimizer, step: int, record: dict, settings) -> None:
+    save_torch_state(
+        out / TRAIN_STATE_FILE,
+        {"step": step, "model": model.state_dict(), "optimizer": optimizer.state_dict(), "config": model.cfg.to_dict()},
+    )
+    save_checkpoint(out, model, {"train": {"step": step, **record}, "settings": asdict(settings)})
+
+
+def train(settings: TrainSettings, cfg: PactConfig | None = None) -> Path:
+    """Run ``settings`` (with ``cfg`` for runs from scratch); returns the run directory."""
+    settings.validate()
+    rank, world = _dist_info()
+    out = Path(settings.out)
+    torch.manual_seed(settings.seed)
+    model = build_model(settings, cfg)
+    modules = trainable_modules(model, settings)
+    set_trainable(model, modules)
+    optimizer = torch.optim.AdamW(
+        param_groups(model, settings.wd_transformer, settings.wd_other), lr=settings.base_lr, betas=(0.9, 0.95)
+    )
+    start = 0
+    state_path = out / TRAIN_STATE_FILE
+    if settings.resume and state_path.is_file():
+        state = torch.load(state_path, weights_only=False)
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        start = state["step"]
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        if start:
+            _truncate_jsonl(out / METRICS_LOG_FILE, start)
+        else:
+            (out / METRICS_LOG_FILE).unlink(missing_ok=True)
+
+    episodes = load_episodes(settings.data, "train", settings.max_episodes)
+    data = WindowDataset(episodes, model.cfg.context_steps)
+    sampler = StepBatchSampler(len(data), settings.batch_size, settings.steps, settings.seed, start, rank, world)
+    loader = torch.utils.data.DataLoader(
+        data,
+        batch_sampler=sampler,
+        num_workers=settings.workers,
+        generator=torch.Generator().manual_seed(settings.seed),
+        prefetch_factor=4 if settings.workers else None,
+    )
+    frozen = settings.mode == "finetune" and settings.freeze
+    losses = PactLosses(model, settings.loss_terms(), frozen_backbone=frozen)
+    step_fn = torch.nn.parallel.DistributedDataParallel(losses) if world > 1 else losses
+    params = [p for g in optimizer.param_groups for p in g["params"]]
+    tokens_per_step = settings.batch_size * 2 * model.cfg.context_steps
+
+    model.train()
+    if frozen:  # a frozen representation also keeps dropout and batch-norm statistics fixed
+        model.state_tokenizer.eval()
+        model.trunk.eval()
+    bar = tqdm(total=settings.steps, initial=start, disable=rank != 0, desc=f"{settings.mode}", unit="step")
+    record: dict[str, Any] = {}
+    t_last, steps_since = time.perf_counter(), 0
+    for step, batch in enumerate(loader, start=start):
+        torch.manual_seed(step_seed(settings.seed, step, rank))
+        lr = lr_at(step, settings)
+        for g in optimizer.param_groups:
+            g["lr"] = lr
+        parts = step_fn(batch)
+        optimizer.zero_grad(set_to_none=True)
+        parts["loss"].backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(params, settings.grad_clip)
+        optimizer.step()
+        steps_since += 1
+        done = step + 1
+        if done % settings.log_every == 0 or done == settings.steps:
+            now = time.perf_counter()
+            tok_s = tokens_per_step * steps_since / (now - t_last)
+            t_last, steps_since = now, 0
+            record = {k: float(f"{float(v):.5g}") for k, v in parts.items()}
+            record.update(lr=lr, grad_norm=round(float(grad_norm), 4), tokens_per_s=round(tok_s, 1))
+            if rank == 0:
+                _append_jsonl(out / METRICS_LOG_FILE, {"step": done, **record})
+                bar.set_postfix(loss=f"{record['loss']:.4f}", tok_s=f"{tok_s:.0f}")
+        bar.update(1)
+        if rank == 0 and (done % settings.ckpt_every == 0 or done == settings.steps):
+            _save(out, model, optimizer, done, record, settings)
+    bar.close()
+    if world > 1:
+        dist.barrier()
+    return out

@@ -1,0 +1,113 @@
+"""Shapes of every tokenizer and head, invalid LiDAR returns, causality, and config validation."""
+
+import math
+
+import pytest
+import torch
+from model_fixtures import tiny_config
+
+from model.configuration_pact import ConfigError, PactConfig, preset
+from model.modeling_pact import ActionTokenizer, PactModel, ResNet18Tokenizer
+
+B, T = 3, 4
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    return PactModel(tiny_config()).eval()
+
+
+def test_lidar_tokenizer_trunk_and_heads_shapes(model):
+    cfg = model.cfg
+    d = cfg.n_embd
+    tokens = model.state_tokenizer(torch.rand(B, cfg.scan.num_beams) * 10)
+    assert tokens.shape == (B, d)
+    out = model.trunk(tokens[:, None].expand(B, T, d), torch.zeros(B, T, 1))
+    assert out.shape == (B, 2 * T, d)
+    xs, xa = model.split(out)
+    assert model.heads["policy"](xs[:, -1]).shape == (B, 1)
+    assert model.heads["localization"](xs[:, 0], xa[:, 0], xs[:, 1]).shape == (B, 3)
+    assert model.heads["mapping"](xs[:, -1]).shape == (B, 64, 64)
+    assert model.state_head(xs[:, 0], xa[:, 0]).shape == (B, d)
+    assert model(torch.rand(B, T, cfg.scan.num_beams), torch.zeros(B, T, 1)).shape == (B, 2 * T, d)
+
+
+@pytest.mark.parametrize("observation,channels,size", [("bev", 1, 200), ("rgb", 3, 64)])
+def test_resnet18_tokenizers(observation, channels, size):
+    cfg = tiny_config(observation=observation, image_size=size, bev_size=size, resnet_base_width=8)
+    tok = PactModel(cfg).state_tokenizer
+    assert isinstance(tok, ResNet18Tokenizer)
+    assert sum(isinstance(m, torch.nn.Conv2d) for m in tok.modules()) == 1 + 16 + 3  # stem, 8 blocks, 3 shortcuts
+    assert tok(torch.rand(2, channels, size, size)).shape == (2, cfg.n_embd)
+
+
+def test_discrete_action_embedding_and_policy_logits():
+    cfg = tiny_config(action="discrete", num_discrete_actions=4)
+    m = PactModel(cfg)
+    assert isinstance(m.trunk.action_tokenizer.net, torch.nn.Linear)
+    one_hot = torch.nn.functional.one_hot(torch.tensor([0, 3]), 4).float()
+    assert m.trunk.action_tokenizer(one_hot).shape == (2, cfg.n_embd)
+    assert m.heads["policy"](torch.zeros(2, cfg.n_embd)).shape == (2, 4)
+    assert isinstance(ActionTokenizer(tiny_config()).net, torch.nn.Sequential)
+
+
+def test_invalid_returns_are_masked_not_propagated(model):
+    cfg = model.cfg
+    scan = torch.rand(1, cfg.scan.num_beams) * 9 + 0.5
+    with torch.no_grad():
+        base = model.state_tokenizer(scan)
+        bad = scan.clone()
+        bad[0, 1::8] = float("inf")  # beam 1 is dropped by beam_stride=8 anyway; beam 0, 8, ... kept
+        bad[0, 0] = float("nan")
+        bad[0, 8] = -float("inf")
+        bad[0, 16] = 50.0  # beyond range_max
+        token = model.state_tokenizer(bad)
+        empty = model.state_tokenizer(torch.full((1, cfg.scan.num_beams), float("inf")))
+    assert torch.isfinite(token).all() and torch.isfinite(empty).all()
+    assert not torch.allclose(token, base)  # those beams really were removed from the max-pool
+
+
+def test_causality_future_tokens_do_not_change_the_past(model):
+    torch.manual_seed(1)
+    k, d = model.cfg.context_steps, model.cfg.n_embd
+    tokens, actions = torch.randn(2, k, d), torch.randn(2, k, 1)
+    with torch.no_grad():
+        base = model.trunk(tokens, actions)
+        for t in range(k):
+            tok2, act2 = tokens.clone(), actions.clone()
+            tok2[:, t + 1 :] += torch.randn_like(tok2[:, t + 1 :])
+            act2[:, t:] += 1.0  # a_t is after s_t: X(s_t) must not see it
+            out = model.trunk(tok2, act2)
+            assert torch.allclose(out[:, : 2 * t + 1], base[:, : 2 * t + 1], atol=1e-6), t
+            if t + 1 < k:
+                assert not torch.allclose(out[:, 2 * t + 2 :], base[:, 2 * t + 2 :])
+
+
+def test_attention_weights_path_matches_fused_path(model):
+    k, d = model.cfg.context_steps, model.cfg.n_embd
+    tokens, actions = torch.randn(1, k, d), torch.randn(1, k, 1)
+    with torch.no_grad():
+        fused = model.trunk(tokens, actions)
+        explicit, maps = model.trunk(tokens, actions, need_weights=True)
+    assert torch.allclose(fused, explicit, atol=1e-5)
+    assert len(maps) == model.cfg.n_layer and maps[0].shape == (1, model.cfg.n_head, 2 * k, 2 * k)
+    assert torch.all(maps[0][0, :, 0, 1:] == 0)  # the first token attends only to itself
+
+
+def test_presets_and_validation():
+    paper = preset("paper")
+    assert (paper.n_layer, paper.n_head, paper.n_embd, paper.context_steps) == (12, 8, 128, 16)
+    assert paper.pointnet_point_mlp == (64, 128, 1024) and paper.pointnet_head_mlp == (256,)
+    assert preset("paper", n_layer=24).n_layer == 24
+    small = preset("small")
+    assert small.num_points == math.ceil(720 / small.beam_stride)
+    with pytest.raises(ConfigError, match="unknown preset"):
+        preset("huge")
+    with pytest.raises(ConfigError, match="divisible"):
+        preset("small", n_head=5)
+    with pytest.raises(ConfigError, match="context_steps"):
+        preset("small", context_steps=1)
+    with pytest.raises(ConfigError, match="unknown config keys: bogus"):
+        PactConfig.from_dict({**small.to_dict(), "bogus": 1})
+    assert PactConfig.from_dict(small.to_dict()) == small
