@@ -2,7 +2,7 @@
 
 Random-weight models of a preset (latency does not depend on the weights) at several trunk
 depths. Only the trunk depends on the depth, so the tokenizer and heads are timed once. Each
-cell is the median of ``repeats`` runs after a warm-up, single-process, with the thread count
+cell is the median of ``repeats`` runs after a warm-up, runtimes interleaved, with the thread count
 given (1 by default: the serving layout gives each process one intra-op thread).
 
 ORT sessions come from ``export.bundle.load_bundle``, so the options are the ones served.
@@ -12,10 +12,13 @@ Variants add the optional speed-ups of ``export.optimize`` for the tokenizer and
 
 from __future__ import annotations
 
+import json
+import os
 import statistics
 import tempfile
 import time
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -34,15 +37,19 @@ from model.configuration_pact import preset
 from model.modeling_pact import PactModel
 
 
-def median_ms(fn: Callable[[], object], repeats: int, warmup: int = 3) -> float:
-    for _ in range(warmup):
-        fn()
-    times = []
+def interleaved_ms(fns: dict[str, Callable[[], object]], repeats: int, warmup: int = 3) -> dict[str, float]:
+    """Median ms of each callable, run in alternating rounds so that load from other processes
+    (this machine is shared) hits every runtime alike rather than whichever ran during a burst."""
+    for fn in fns.values():
+        for _ in range(warmup):
+            fn()
+    times: dict[str, list[float]] = {name: [] for name in fns}
     for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return 1e3 * statistics.median(times)
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - start)
+    return {name: 1e3 * statistics.median(t) for name, t in times.items()}
 
 
 def _torch_call(module: torch.nn.Module, args: tuple[np.ndarray, ...]) -> Callable[[], object]:
@@ -63,8 +70,10 @@ def run_benchmark(
     threads: int,
     repeats: int,
     variants: list[str],
+    out: Path | None = None,
 ) -> list[dict]:
-    """Time every (graph, depth, batch, runtime) cell, print the table, return the rows."""
+    """Time every (graph, depth, batch, runtime) cell, print the table, return the rows; with
+    ``out``, also write ``bench.json`` and a plot ``bench.png`` of trunk latency vs depth there."""
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown:
         raise SystemExit(f"unknown variant(s) {', '.join(unknown)}; choose from {', '.join(VARIANTS)}")
@@ -92,25 +101,49 @@ def run_benchmark(
             for name in names:
                 for batch in batches:
                     args = random_inputs(model.cfg, batch, rng)[name]
-                    row = {
-                        "graph": name,
-                        "layers": n_layer if name == "trunk" else None,
-                        "batch": batch,
-                        "torch": median_ms(_torch_call(modules[name], args), repeats),
-                        "ort": median_ms(lambda g=bundle.graphs[name], a=args: g(*a), repeats),
-                    }
-                    for (graph_name, variant), graph in extra.items():
-                        if graph_name == name:
-                            row[variant] = median_ms(lambda g=graph, a=args: g(*a), repeats)
+                    fns = {"torch": _torch_call(modules[name], args), "ort": partial(bundle.graphs[name], *args)}
+                    fns |= {v: partial(g, *args) for (graph_name, v), g in extra.items() if graph_name == name}
+                    row = {"graph": name, "layers": n_layer if name == "trunk" else None, "batch": batch}
+                    row |= interleaved_ms(fns, repeats)
                     rows.append(row)
                     progress.update()
     progress.close()
     _print_table(rows, preset_name, threads, repeats, [v for v in variants if v != "fp32"])
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        meta = {"preset": preset_name, "threads": threads, "repeats": repeats, "load_average": os.getloadavg()}
+        (out / "bench.json").write_text(json.dumps({**meta, "rows": rows}, indent=2) + "\n")
+        _plot(rows, [r for r in ("torch", "ort", *variants) if r != "fp32"], out / "bench.png", preset_name)
     return rows
 
 
+def _plot(rows: list[dict], runtimes: list[str], path: Path, preset_name: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    trunk = [r for r in rows if r["graph"] == "trunk"]
+    batches = sorted({r["batch"] for r in trunk})
+    fig, axes = plt.subplots(1, len(batches), figsize=(4 * len(batches), 3.5), squeeze=False)
+    for ax, batch in zip(axes[0], batches, strict=True):
+        cells = sorted((r for r in trunk if r["batch"] == batch), key=lambda r: r["layers"])
+        for runtime in runtimes:
+            label = {"torch": "PyTorch eager", "ort": "ORT fp32"}.get(runtime, f"ORT {runtime}")
+            ax.plot([r["layers"] for r in cells], [r[runtime] for r in cells], marker="o", label=label)
+        ax.set(title=f"trunk, batch {batch}", xlabel="layers", ylabel="ms (median)")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend()
+    fig.suptitle(f"PACT trunk latency, preset {preset_name} (shared 2-core machine)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def _print_table(rows: list[dict], preset_name: str, threads: int, repeats: int, extra: list[str]) -> None:
-    table = Table(title=f"latency, ms (median of {repeats}), preset {preset_name}, {threads} thread(s)")
+    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+    title = f"latency, ms (median of {repeats}), preset {preset_name}, {threads} thread(s), load average {load}"
+    table = Table(title=title)
     for column in ("graph", "layers", "batch", "torch eager", "ORT fp32", "speed-up", *(f"ORT {v}" for v in extra)):
         table.add_column(column, justify="right")
     for row in rows:

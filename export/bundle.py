@@ -23,7 +23,7 @@ import json
 import os
 import tempfile
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -101,10 +101,10 @@ class Bundle:
     manifest: dict[str, Any]
     config: PactConfig
     graphs: dict[str, Graph]
+    heads: dict[str, Graph] = field(init=False)  # the loaded heads by name: bundle.heads["policy"](state)
 
-    @property
-    def heads(self) -> dict[str, Graph]:
-        return _Heads({name: g for name, g in self.graphs.items() if name in HEAD_GRAPHS})
+    def __post_init__(self) -> None:
+        self.heads = _Heads({name: g for name, g in self.graphs.items() if name in HEAD_GRAPHS})
 
     @property
     def tokenizer(self) -> Graph:

@@ -88,6 +88,7 @@ def register(app: typer.Typer) -> None:
         checkpoint: Path = typer.Option(
             None, "--checkpoint", "-c", help="With --accuracy: a trained run instead of random weights."
         ),
+        out: Path = typer.Option(None, "--out", "-o", help="Also write bench.json and bench.png to this directory."),
     ) -> None:
         """Per-graph latency (ms, median) of ONNX Runtime vs PyTorch eager on random-weight models.
 
@@ -111,6 +112,7 @@ def register(app: typer.Typer) -> None:
             threads=threads,
             repeats=repeats,
             variants=_split([variants]),
+            out=out,
         )
 
     app.add_typer(group, name="export")
