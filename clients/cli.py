@@ -1,7 +1,8 @@
 """`pact robot sim` and `pact robot replay`: robots that talk to a running PACT server.
 
 Both join the server's Zenoh network as a peer that connects to ``--connect`` (the backbone's
-endpoint, ``tcp/127.0.0.1:7447`` by default) and listens on an ephemeral loopback port.
+endpoint, ``server.transport.DEFAULT_ENDPOINT`` by default) and listens on an ephemeral
+loopback port.
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ from pathlib import Path
 
 import typer
 
-DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+from server.transport import DEFAULT_ENDPOINT as DEFAULT_CONNECT  # light: zenoh loads only when used
 
 
 def _options(connect: list[str], listen: list[str]):

@@ -345,5 +345,16 @@ def sweep(args, pool, peak: dict, work: Path) -> dict:
     return {"capacity": {str(r["layers"]): r["capacity"] for r in rows}, "sweep": rows, "sweep_png": str(png)}
 
 
+def cli(argv: list[str] | None = None) -> int:
+    """``main`` with a service failure reported as one clear message (exit 2), not a traceback."""
+    from clients.processes import ServiceError
+
+    try:
+        return main(argv)
+    except ServiceError as err:
+        print(f"load test failed: {err}", file=sys.stderr)
+        return 2
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli())
