@@ -56,8 +56,8 @@ def test_raycast_matches_brute_force_on_random_maps(seed):
     free = np.argwhere(occ.blocked == 0)
     for _ in range(4):
         i, j = free[rng.integers(len(free))]
-        pose = (occ.origin[0] + (j + rng.random()) * occ.resolution, occ.origin[1] + (i + rng.random()) * occ.resolution,
-                rng.uniform(-math.pi, math.pi))  # fmt: skip
+        x, y = occ.cell_centres(i + rng.uniform(-0.5, 0.5), j + rng.uniform(-0.5, 0.5))
+        pose = (float(x), float(y), rng.uniform(-math.pi, math.pi))
         fast = scan_at(occ.blocked, clearance, occ.origin, occ.resolution, pose, angles)
         np.testing.assert_allclose(fast, brute_force_ranges(occ, pose, angles), rtol=1e-5, atol=1e-5)
 

@@ -1,0 +1,35 @@
+"""Local-map ground truth: robot-centred, heading-aligned, rows along +x, columns along +y."""
+
+import math
+
+import numpy as np
+from sim_fixtures import box_room
+
+from sim.localmap import LOCAL_MAP_EXTENT_M, LOCAL_MAP_SIZE, local_map_at
+from sim.maps import FREE, OCCUPIED, OccupancyMap
+
+RES = LOCAL_MAP_EXTENT_M / LOCAL_MAP_SIZE
+
+
+def _row(x):  # robot-frame x -> local-map row
+    return int((x + 7.5) / RES)
+
+
+def test_obstacle_ahead_and_left_land_in_the_documented_cells():
+    grid = np.full((400, 400), FREE, dtype=np.int8)  # 20 x 20 m, origin (0, 0)
+    grid[195:205, 295:305] = OCCUPIED  # a 0.5 m block centred at (15, 10)
+    occ = OccupancyMap(grid, 0.05)
+    facing_east = local_map_at(occ.blocked, (0.0, 0.0), 0.05, (10.0, 10.0, 0.0))
+    assert facing_east[_row(5.0), _row(0.0)] == 1  # 5 m ahead
+    assert facing_east.sum() in range(1, 10)
+    facing_north = local_map_at(occ.blocked, (0.0, 0.0), 0.05, (10.0, 10.0, math.pi / 2))
+    assert facing_north[_row(0.0), _row(-5.0)] == 1  # the block is now 5 m to the right (-y)
+    np.testing.assert_array_equal(np.rot90(facing_east, k=-1), facing_north)
+
+
+def test_off_map_is_occupied_and_dtype():
+    occ = box_room(4.0, 4.0)
+    lm = local_map_at(occ.blocked, occ.origin[:2], occ.resolution, (2.0, 2.0, 0.3))
+    assert lm.dtype == np.uint8 and lm.shape == (64, 64)
+    assert lm[0, 0] == 1 and lm[63, 63] == 1  # corners are 10 m away: outside the 4 m room
+    assert lm[32, 32] == 0  # the robot's own cell is free
