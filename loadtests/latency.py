@@ -157,7 +157,7 @@ def capacity_search(run, budget_ms: float, start: int, max_robots: int) -> tuple
 
 
 def run_serving(bundle: Path, pool, args, robot_counts, log_dir: Path, search: bool = False) -> dict:
-    """Start the services once; measure each robot count (or search the capacity)."""
+    """Start the services once; measure each robot count, then (``search``) find the capacity."""
     from clients.stack import open_peer, serving
 
     with serving(bundle, log_dir, args.rate) as (services, port):
@@ -170,10 +170,12 @@ def run_serving(bundle: Path, pool, args, robot_counts, log_dir: Path, search: b
             return measure(session, services, pool, args, n, tag=f"t{trials}")
 
         try:
+            result: dict = {"runs": [run(n) for n in robot_counts]}
             if search:
-                cap, found = capacity_search(run, args.budget_ms, args.start_robots, args.max_robots)
-                return {"capacity": cap, "trials": found}
-            return {"runs": [run(n) for n in robot_counts]}
+                result["capacity"], result["trials"] = capacity_search(
+                    run, args.budget_ms, args.start_robots, args.max_robots
+                )
+            return result
         finally:
             session.close()
 
@@ -285,8 +287,17 @@ def main(argv: list[str] | None = None) -> int:
     print(f"GEMM peak (ONNX Runtime fp32 MatMul 1024^3): {peak['gflops']} GFLOP/s on {threads} threads", flush=True)
     pool = scan_pool(trajectories=4, steps=args.pool_steps, seed=args.seed)
 
-    bundle, checkpoint = prepare_model(args.layers, args.seed, args.bundle, args.checkpoint)
-    main_run = run_serving(bundle, pool, args, [args.robots], work / "main")["runs"][0]
+    swept = sweep(args, pool, peak, work) if args.sweep else {}
+    reuse = next((r for r in swept.get("sweep", []) if r["layers"] == args.layers and args.robots == 1), None)
+    if reuse is not None:  # the sweep already measured the main run: one robot at --layers
+        bundle, checkpoint = prepare_model(args.layers, args.seed, None, None)
+        main_run, base = reuse["one_robot"], reuse.get("baseline")
+    else:
+        bundle, checkpoint = prepare_model(args.layers, args.seed, args.bundle, args.checkpoint)
+        main_run = run_serving(bundle, pool, args, [args.robots], work / "main")["runs"][0]
+        base = None
+        if args.baseline:
+            base = run_baseline(checkpoint, args.layers, pool, args, args.robots, work / "baseline")
     results = {
         "layers": args.layers,
         "rate_hz": args.rate,
@@ -299,11 +310,9 @@ def main(argv: list[str] | None = None) -> int:
         **step_numbers(args.layers, args.rate, peak, main_run),
         "machine": {"cpus": threads, "note": "shared with other work; see docs/loadtest.md"},
     }
-    if args.baseline:
-        base = run_baseline(checkpoint, args.layers, pool, args, args.robots, work / "baseline")
-        results["baseline"] = _with_ratio(base, main_run)
-    if args.sweep:
-        results.update(sweep(args, pool, peak, work))
+    if base is not None:
+        results["baseline"] = base if "ratio_p50" in base else _with_ratio(base, main_run)
+    results.update(swept)
     print_summary(results)
     if args.json:
         write_json(args.json, results)
@@ -329,13 +338,14 @@ def sweep(args, pool, peak: dict, work: Path) -> dict:
     rows = []
     for layers in args.sweep_layers:
         bundle, checkpoint = prepare_model(layers, args.seed, None, None)
-        one = run_serving(bundle, pool, args, [1], work / f"L{layers}-one")["runs"][0]
+        served = run_serving(bundle, pool, args, [1], work / f"L{layers}", search=True)
+        one = served["runs"][0]
         row = {"layers": layers, "one_robot": one, **step_numbers(layers, args.rate, peak, one)}
+        row.update(capacity=served["capacity"], trials=served["trials"])
         if args.baseline:
             row["baseline"] = _with_ratio(
                 run_baseline(checkpoint, layers, pool, args, 1, work / f"L{layers}-base"), one
             )
-        row.update(run_serving(bundle, pool, args, [], work / f"L{layers}-cap", search=True))
         row["fraction_of_flop_bound"] = round(row["capacity"] / max(row["flop_bound_robots"], 1), 3)
         rows.append(row)
         print(f"{layers} layers: capacity {row['capacity']} robots (FLOP-bound {row['flop_bound_robots']})", flush=True)
