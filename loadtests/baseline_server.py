@@ -16,12 +16,17 @@ scan is answered. The skipped scans show up as lost (deadline misses) in the loa
 from __future__ import annotations
 
 import argparse
+import contextlib
 import queue
 import signal
 import threading
+from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 
+from clients.processes import ServiceGroup, python_command
+from clients.stack import endpoint, free_port, wait_for_pipeline
 from server import protocol
 from server.transport import ZenohOptions, declare_fast_publisher, open_session
 
@@ -117,6 +122,23 @@ def main(argv: list[str] | None = None) -> None:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     serve(args.checkpoint, args.layers, ZenohOptions(listen=args.listen, connect=args.connect), args.threads, stop)
+
+
+@contextlib.contextmanager
+def serving_baseline(
+    checkpoint: Path | None, layers: int, log_dir: Path, threads: int
+) -> Iterator[tuple[ServiceGroup, int]]:
+    """Start this server as a service (like clients/stack.py does the real one); yield
+    (group, port) once it answers a probe, stop it on exit."""
+    port = free_port()
+    source = ["--checkpoint", str(checkpoint)] if checkpoint else ["--layers", str(layers)]
+    with ServiceGroup(log_dir) as group:
+        command = python_command(
+            "loadtests.baseline_server", *source, "--listen", endpoint(port), "--threads", str(threads)
+        )
+        group.start("baseline", command)
+        wait_for_pipeline(group, port, ("action",))
+        yield group, port
 
 
 if __name__ == "__main__":

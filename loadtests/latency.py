@@ -182,7 +182,7 @@ def run_serving(bundle: Path, pool, args, robot_counts, log_dir: Path, search: b
 
 def run_baseline(checkpoint: Path | None, layers: int, pool, args, robots: int, log_dir: Path) -> dict:
     from clients.stack import open_peer
-    from loadtests.services import serving_baseline
+    from loadtests.baseline_server import serving_baseline
 
     with serving_baseline(checkpoint, layers, log_dir, threads=os.cpu_count() or 1) as (services, port):
         session = open_peer(port)
