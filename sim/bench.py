@@ -3,6 +3,8 @@
 A full step is what recording does per scan: raycast 720 beams, ground-truth local map, the
 expert's 27-candidate plan, and the car's dynamics with collision checks. Episode set-up
 (random start/goal and the goal's cost-to-go) is timed apart, since it happens once per episode.
+"Per core" is steps per CPU-second of the one benchmark thread, so other load on the machine
+(which stretches wall time) does not count against it; wall-clock figures are printed too.
 """
 
 from __future__ import annotations
@@ -34,9 +36,11 @@ def run_bench(map_source: str = "procedural", steps: int = 3000, seed: int = 0) 
     new_episode()
     resets, reset_time = 0, 0.0
     clock = time.perf_counter
-    done = 0
+    cpu = time.thread_time
+    done, step_cpu = 0, 0.0
     wall0 = clock()
     while done < steps:
+        c0 = cpu()
         t0 = clock()
         sim.scan()
         t1 = clock()
@@ -46,6 +50,7 @@ def run_bench(map_source: str = "procedural", steps: int = 3000, seed: int = 0) 
         t3 = clock()
         result = sim.step(steering)
         t4 = clock()
+        step_cpu += cpu() - c0
         parts["raycast"] += t1 - t0
         parts["local_map"] += t2 - t1
         parts["expert"] += t3 - t2
@@ -55,9 +60,10 @@ def run_bench(map_source: str = "procedural", steps: int = 3000, seed: int = 0) 
             new_episode()
     step_time = sum(parts.values())
     return {
-        "steps_per_s_per_core": round(done / step_time, 1),
+        "steps_per_s_per_core": round(done / step_cpu, 1),
         "steps": done,
-        "us_per_step": round(1e6 * step_time / done, 1),
+        "cpu_us_per_step": round(1e6 * step_cpu / done, 1),
+        "wall_us_per_step": round(1e6 * step_time / done, 1),
         **{f"{k}_us": round(1e6 * v / done, 1) for k, v in parts.items()},
         "episodes_started": resets,
         "reset_ms": round(1e3 * reset_time / max(resets, 1), 1),

@@ -15,6 +15,17 @@ import numba
 import numpy as np
 from scipy import ndimage
 
+CTG_STRIDE = 2  # the cost-to-go is searched on cells this many map cells wide (0.1 m at 0.05 m/cell)
+
+
+def coarse_clearance(clearance: np.ndarray, stride: int = CTG_STRIDE) -> np.ndarray:
+    """Minimum clearance over each ``stride`` x ``stride`` block (the edge is padded with zeros)."""
+    h, w = clearance.shape
+    hp, wp = -(-h // stride) * stride, -(-w // stride) * stride
+    padded = np.zeros((hp, wp), dtype=clearance.dtype)
+    padded[:h, :w] = clearance
+    return padded.reshape(hp // stride, stride, wp // stride, stride).min(axis=(1, 3))
+
 
 def clearance_field(blocked: np.ndarray, res: float) -> np.ndarray:
     """float32 [H, W]: metres from each cell centre to the nearest blocked cell's edge (0 inside one)."""
@@ -24,8 +35,9 @@ def clearance_field(blocked: np.ndarray, res: float) -> np.ndarray:
 
 
 @numba.njit(cache=True, nogil=True)
-def _dijkstra(clearance, goal_i, goal_j, res, hard, soft, soft_weight):
+def _dijkstra(clearance, goal_i, goal_j, res, hard, soft, soft_weight, start_i, start_j, slack_factor, slack_m):
     h, w = clearance.shape
+    limit = math.inf
     cost = np.full((h, w), np.inf, dtype=np.float32)
     done = np.zeros((h, w), dtype=np.uint8)
     di = (-1, -1, -1, 0, 0, 1, 1, 1)
@@ -39,7 +51,11 @@ def _dijkstra(clearance, goal_i, goal_j, res, hard, soft, soft_weight):
         j = idx - i * w
         if done[i, j]:
             continue
+        if d > limit:
+            break
         done[i, j] = 1
+        if i == start_i and j == start_j:
+            limit = d * slack_factor + slack_m
         for k in range(8):
             ni = i + di[k]
             nj = j + dj[k]
@@ -57,18 +73,33 @@ def _dijkstra(clearance, goal_i, goal_j, res, hard, soft, soft_weight):
 
 
 def cost_to_go(
-    clearance: np.ndarray,
+    coarse: np.ndarray,
     goal_cell: tuple[int, int],
     res: float,
+    shape: tuple[int, int],
     *,
     hard: float,
     soft: float = 1.0,
     soft_weight: float = 3.0,
+    start_cell: tuple[int, int] | None = None,
+    slack_factor: float = 1.5,
+    slack_m: float = 5.0,
 ) -> np.ndarray:
-    """float32 [H, W]: weighted path length (m) to ``goal_cell``; +inf where the car cannot get.
+    """float32 ``shape``: weighted path length (m) from each map cell to ``goal_cell``; +inf where
+    the car cannot get. The search runs on ``coarse`` (``coarse_clearance``: blocks of CTG_STRIDE
+    cells, 4x fewer nodes, so a new goal costs tens of milliseconds) and each block's value is
+    copied to its cells. ``res`` and the cells are the map's.
 
-    Cells with clearance below ``hard`` are impassable; below ``soft`` a step costs up to
-    ``1 + soft_weight`` times its length, so the shortest path stays clear of walls.
+    Blocks with clearance below ``hard`` are impassable; below ``soft`` a step costs up to
+    ``1 + soft_weight`` times its length, so the shortest path stays clear of walls. With a
+    ``start_cell`` the search stops once every cell up to ``slack_factor * cost(start) + slack_m``
+    is settled (cells beyond hold upper bounds or +inf): the car never needs the far side of the map.
     """
-    i, j = goal_cell
-    return _dijkstra(clearance, int(i), int(j), float(res), float(hard), float(soft), float(soft_weight))
+    s = CTG_STRIDE
+    i, j = goal_cell[0] // s, goal_cell[1] // s
+    si, sj = (start_cell[0] // s, start_cell[1] // s) if start_cell is not None else (-1, -1)
+    field = _dijkstra(
+        coarse, int(i), int(j), float(res * s), float(hard), float(soft), float(soft_weight), int(si), int(sj),
+        float(slack_factor), float(slack_m),
+    )  # fmt: skip
+    return np.repeat(np.repeat(field, s, axis=0), s, axis=1)[: shape[0], : shape[1]]

@@ -15,10 +15,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy import ndimage
 
 from sim.car import CarParams, bicycle_step, footprint_clearance
 from sim.expert import ExpertParams, choose_candidate, trajectory_library
-from sim.fields import clearance_field, cost_to_go
+from sim.fields import CTG_STRIDE, clearance_field, coarse_clearance, cost_to_go
 from sim.lidar import NUM_BEAMS, RANGE_MAX, SCAN_RATE_HZ, add_noise, beam_angles, cast_scan
 from sim.localmap import local_map_at
 from sim.maps import OccupancyMap, load_map_yaml
@@ -43,17 +44,28 @@ class StepResult:
 @dataclass
 class _MapFields:
     clearance: np.ndarray
-    spawn_cells: np.ndarray  # int64 [M, 2] (i, j) with clearance >= SPAWN_CLEARANCE
-    ctg: OrderedDict = field(default_factory=OrderedDict)  # goal cell -> cost-to-go, LRU
+    coarse: np.ndarray  # clearance on the cost-to-go's coarser blocks
+    spawn_cells: np.ndarray  # int64 [M, 2] (i, j): clearance >= SPAWN_CLEARANCE, in the largest drivable region
+    ctg: OrderedDict = field(default_factory=OrderedDict)  # (goal cell, start cell | None) -> cost-to-go, LRU
 
 
 _FIELDS: weakref.WeakKeyDictionary[OccupancyMap, _MapFields] = weakref.WeakKeyDictionary()
 
 
-def _fields(occ: OccupancyMap) -> _MapFields:
+def _fields(occ: OccupancyMap, hard: float) -> _MapFields:
+    """Clearance and spawn cells of ``occ``, computed once per map object."""
     if occ not in _FIELDS:
         clearance = clearance_field(occ.blocked, occ.resolution)
-        _FIELDS[occ] = _MapFields(clearance, np.argwhere(clearance >= SPAWN_CLEARANCE))
+        coarse = coarse_clearance(clearance)
+        # Random starts and goals come from the largest 8-connected drivable region of the
+        # cost-to-go's grid, so every pair is connected (closed rooms and pockets are left out).
+        labels, count = ndimage.label(coarse >= hard, structure=np.ones((3, 3)))
+        spawn = np.zeros(clearance.shape, dtype=bool)
+        if count:
+            largest = 1 + int(np.argmax(np.bincount(labels.ravel())[1:]))
+            region = np.repeat(np.repeat(labels == largest, CTG_STRIDE, 0), CTG_STRIDE, 1)
+            spawn = region[: clearance.shape[0], : clearance.shape[1]] & (clearance >= SPAWN_CLEARANCE)
+        _FIELDS[occ] = _MapFields(clearance, coarse, np.argwhere(spawn))
     return _FIELDS[occ]
 
 
@@ -92,7 +104,8 @@ class Simulator:
         self.range_noise_std = range_noise_std
         self.dropout = dropout
         self.rng = np.random.default_rng(seed)
-        self._fields = _fields(occupancy_map)
+        self._hard = self.car.circle_radius + HARD_MARGIN
+        self._fields = _fields(occupancy_map, self._hard)
         if len(self._fields.spawn_cells) == 0:
             raise SimError(
                 f"map {occupancy_map.name!r} has no free space where the car fits "
@@ -101,7 +114,6 @@ class Simulator:
         self._cos_a, self._sin_a = np.cos(beam_angles()), np.sin(beam_angles())
         self._offsets = self.car.circle_offsets
         self._radius = self.car.circle_radius
-        self._hard = self._radius + HARD_MARGIN
         self._steers, self._first, self._second = trajectory_library(self.car, self.expert_params)
         p = self.expert_params
         self._weights = (
@@ -130,41 +142,66 @@ class Simulator:
             self._offsets, self._radius,
         )  # fmt: skip
 
-    def cost_to_go(self, goal) -> np.ndarray:
-        """Cost-to-go field for ``goal`` (x, y), cached per goal cell."""
+    def cost_to_go(self, goal, start=None) -> np.ndarray:
+        """Cost-to-go field for ``goal`` (x, y), cached; with a ``start`` (x, y) only the part of
+        the map a drive from there can need is searched (see ``sim.fields.cost_to_go``)."""
         cell = self._cell(float(goal[0]), float(goal[1]))
-        if not self._inside(cell) or self._fields.clearance[cell] < self._hard:
+        if not self._inside(cell) or self._fields.coarse[cell[0] // CTG_STRIDE, cell[1] // CTG_STRIDE] < self._hard:
             raise SimError(f"goal {tuple(np.round(goal, 3))} is not in free space where the car fits")
+        start_cell = None
+        if start is not None and self._inside(self._cell(float(start[0]), float(start[1]))):
+            start_cell = self._cell(float(start[0]), float(start[1]))
+        key = (cell, start_cell)
         cache = self._fields.ctg
-        if cell in cache:
-            cache.move_to_end(cell)
+        if key in cache:
+            cache.move_to_end(key)
         else:
-            cache[cell] = cost_to_go(self._fields.clearance, cell, self.map.resolution, hard=self._hard)
+            res = self.map.resolution
+            fields = self._fields
+            cache[key] = cost_to_go(fields.coarse, cell, res, self.map.shape, hard=self._hard, start_cell=start_cell)
             if len(cache) > CTG_CACHE_SIZE:
                 cache.popitem(last=False)
-        return cache[cell]
+        return cache[key]
 
-    def _random_cell_centre(self) -> np.ndarray:
-        i, j = self._fields.spawn_cells[self.rng.integers(len(self._fields.spawn_cells))]
+    def _random_cell_centre(self, cells: np.ndarray | None = None) -> np.ndarray:
+        cells = self._fields.spawn_cells if cells is None else cells
+        i, j = cells[self.rng.integers(len(cells))]
         return np.array(self.map.cell_centres(i, j))
 
+    def _random_start_goal(self, min_distance: float, max_tries: int) -> tuple[np.ndarray, np.ndarray]:
+        """A goal and a start >= ``min_distance`` m from it, both from the spawn cells."""
+        cells = self._fields.spawn_cells
+        centres = np.stack(self.map.cell_centres(cells[:, 0], cells[:, 1]), axis=1)
+        for _ in range(max_tries):
+            goal = self._random_cell_centre()
+            far = cells[np.hypot(*(centres - goal).T) >= min_distance]
+            if len(far):
+                return self._random_cell_centre(far), goal
+        raise SimError(f"no start >= {min_distance} m from a random goal in {max_tries} tries: the map is too small")
+
     # --- episode control --------------------------------------------------------------------
-    def reset(self, start=None, goal=None, *, min_distance: float = 5.0, max_tries: int = 200) -> np.ndarray:
+    def reset(self, start=None, goal=None, *, min_distance: float = 5.0, max_tries: int = 20) -> np.ndarray:
         """Start an episode; random start/goal (>= ``min_distance`` m apart, goal reachable) when None.
 
         A given ``start`` is (x, y, theta); a given ``goal`` is (x, y). Raises SimError when the
         start collides or the goal is unreachable from it.
         """
-        goal = self._random_cell_centre() if goal is None else np.asarray(goal, dtype=np.float64)[:2]
-        ctg = self.cost_to_go(goal)
+        if start is None and goal is None:
+            xy, goal = self._random_start_goal(min_distance, max_tries)
+        elif start is None:
+            goal = np.asarray(goal, dtype=np.float64)[:2]
+            ctg = self.cost_to_go(goal)
+            cells = self._fields.spawn_cells
+            centres = np.stack(self.map.cell_centres(cells[:, 0], cells[:, 1]), axis=1)
+            ok = np.isfinite(ctg[cells[:, 0], cells[:, 1]]) & (np.hypot(*(centres - goal).T) >= min_distance)
+            if not ok.any():
+                raise SimError(f"no start >= {min_distance} m from goal {tuple(np.round(goal, 3))} can reach it")
+            xy = self._random_cell_centre(cells[ok])
+        else:
+            xy = np.asarray(start, dtype=np.float64)[:2]
+            goal = self._random_cell_centre() if goal is None else np.asarray(goal, dtype=np.float64)[:2]
+        ctg = self.cost_to_go(goal, start=xy)
         if start is None:
-            for _ in range(max_tries):
-                xy = self._random_cell_centre()
-                cell = self._cell(*xy)
-                if np.hypot(*(xy - goal)) >= min_distance and np.isfinite(ctg[cell]):
-                    break
-            else:
-                raise SimError(f"no start >= {min_distance} m from the goal can reach it ({max_tries} tries)")
             start = (*xy, self._downhill_heading(xy, ctg) + self.rng.uniform(-math.pi / 4, math.pi / 4))
         start = np.asarray(start, dtype=np.float64)
         if start.shape != (3,) or not np.isfinite(start).all():

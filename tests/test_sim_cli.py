@@ -48,7 +48,7 @@ def test_map_too_small_for_the_goal_distance_is_refused(tmp_path):
     pixels[0, :] = pixels[-1, :] = pixels[:, 0] = pixels[:, -1] = 0
     out = tmp_path / "out"
     result = pact("record", "--map", str(_write_map(tmp_path, pixels)), "--episodes", "1", "--out", str(out))
-    assert result.returncode == 2 and "from the goal" in result.stderr
+    assert result.returncode == 2 and "too small" in result.stderr
     assert not out.exists()
 
 
