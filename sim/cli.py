@@ -25,7 +25,7 @@ def record(
     workers: int = typer.Option(1, "--workers", min=1, help="Parallel worker processes."),
     seed: int = typer.Option(0, "--seed", help="Seeds the procedural map and the episodes (episode i uses (seed, i))."),
     max_steps: int = typer.Option(1500, "--max-steps", min=1, help="Step limit per episode (13 steps per second)."),
-    min_goal_distance: float = typer.Option(20.0, "--min-goal-distance", help="Metres between start and goal (>= 5)."),
+    min_goal_distance: float = typer.Option(30.0, "--min-goal-distance", help="Metres between start and goal (>= 5)."),
     speed: float = typer.Option(2.5, "--speed", help="Constant car speed, m/s."),
     range_noise: float = typer.Option(0.0, "--range-noise", help="Gaussian LiDAR range noise std, m."),
     dropout: float = typer.Option(0.0, "--dropout", help="Probability that a beam reads no return (+inf)."),

@@ -18,7 +18,7 @@ from sim.dataset import Episode, check_output_dir, episode_name, split_of, write
 from sim.lidar import sensor_config
 from sim.localmap import local_map_config
 from sim.maps import OccupancyMap, save_map
-from sim.simulator import Simulator
+from sim.simulator import SimError, Simulator
 
 
 @dataclass(frozen=True)
@@ -27,7 +27,7 @@ class RecordConfig:
     seed: int = 0
     workers: int = 1
     max_steps: int = 1500
-    min_goal_distance: float = 20.0  # m between random start and goal; long episodes are more useful
+    min_goal_distance: float = 30.0  # m between random start and goal: ~280-step episodes on an office
     speed: float = 2.5
     dt: float = 1 / 13
     range_noise_std: float = 0.0
@@ -118,7 +118,10 @@ def record_dataset(occ: OccupancyMap, out: Path, cfg: RecordConfig, *, map_sourc
     out = Path(out)
     check_output_dir(out)
     probe = make_simulator(occ, cfg, 0)  # fails here, before anything is written, on a map with no room
-    probe.reset(min_distance=cfg.min_goal_distance)
+    try:
+        probe.reset(min_distance=cfg.min_goal_distance)
+    except SimError as e:
+        raise SimError(f"{e} (try a smaller --min-goal-distance)") from e
     out.mkdir(parents=True, exist_ok=True)
     save_map(occ, out / "map.yaml")
     meta = base_meta(occ, cfg, map_source, probe)

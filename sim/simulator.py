@@ -11,6 +11,7 @@ import math
 import os
 import weakref
 from collections import OrderedDict
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -89,7 +90,7 @@ class Simulator:
         dt: float = 1 / SCAN_RATE_HZ,
         range_noise_std: float = 0.0,
         dropout: float = 0.0,
-        seed: int = 0,
+        seed: int | Sequence[int] = 0,
         car: CarParams | None = None,
         expert: ExpertParams | None = None,
     ):
