@@ -2,7 +2,7 @@
 
 ``unroll_point_max``: PointNet's max-pool over points (``features.amax(dim=1)`` on [B, N, C])
 exports as ``ReduceMax(axes=[1])``, which ONNX Runtime 1.32's CPU kernel runs slowly on this
-layout (about 4 ms of the paper tokenizer's 6.5 ms at batch 1, measured here). A balanced tree
+layout (about 4.9 ms of the paper tokenizer's 7.2 ms at batch 1 in an ORT profile here). A balanced tree
 of elementwise ``Max`` over halves of the point axis gives the same values bit for bit (max is
 associative and exact) in about 0.8 ms. N is fixed by the scan geometry, so the tree is static.
 """
