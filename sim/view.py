@@ -68,7 +68,7 @@ def render_episode(ds: Dataset, name: str, out: Path, step: int = -1) -> Path:
     ax_scan.set_rmax(ds.sensor["range_max"])
     ax_scan.set_title(f"scan at step {t} (0 = forward, CCW), {hit.sum()}/{len(ranges)} returns", fontsize=9)
     steer = np.degrees(np.asarray(ep.action[:, 0]))
-    ax_in = ax_map.inset_axes([0.0, -0.28, 1.0, 0.18])
+    ax_in = ax_map.inset_axes([0.0, -0.36, 1.0, 0.17])
     ax_in.plot(np.arange(steps) * ds.meta["dt"], steer, lw=1)
     ax_in.set_ylabel("steer (deg)", fontsize=8)
     ax_in.set_xlabel("time (s)", fontsize=8)
