@@ -16,6 +16,7 @@ import numpy as np
 
 
 def run_bench(map_source: str = "procedural", steps: int = 3000, seed: int = 0) -> dict:
+    from sim.record import RecordConfig
     from sim.simulator import Simulator, load_map
 
     occ = load_map(map_source, seed)
@@ -26,7 +27,7 @@ def run_bench(map_source: str = "procedural", steps: int = 3000, seed: int = 0) 
     def new_episode() -> None:
         nonlocal resets, reset_time
         t = time.perf_counter()
-        sim.reset(min_distance=20.0)
+        sim.reset(min_distance=RecordConfig().min_goal_distance)
         reset_time += time.perf_counter() - t
         resets += 1
 
