@@ -13,7 +13,7 @@ manifest and in the session ONNX Runtime builds.
 Session options are chosen for several processes sharing a few cores: a small fixed intra-op
 thread pool, no spin-waiting (a spinning idle thread burns a core another process needs),
 sequential execution, full graph optimization, and the optimized graph cached on disk so the
-next start skips the optimization passes.
+next start skips most optimization passes.
 """
 
 from __future__ import annotations
@@ -44,6 +44,7 @@ from export.spec import (
 )
 from model.configuration_pact import ConfigError, PactConfig
 
+PROVIDERS = ["CPUExecutionProvider"]
 CACHE_ENV = "PACT_ORT_CACHE"  # where optimized graphs go when the bundle directory is read-only
 _ORT_TYPES = {"tensor(float)": "float32"}
 
@@ -304,34 +305,42 @@ def _cache_dir(bundle_path: Path) -> Path | None:
     return None
 
 
-def _create_session(path: Path, sha256: str, intra_op_threads: int, cache: bool) -> ort.InferenceSession:
-    """Build a session; with ``cache``, reuse (or write) the optimized graph for this file's hash.
+def _write_optimized(source: Path, target: Path, intra_op_threads: int) -> None:
+    """Save ``source`` optimized at ORT_ENABLE_EXTENDED into ``target`` (temporary name, then rename).
 
-    ORT_ENABLE_ALL output may hold CPU-specific fused ops, so the cache key holds the ONNX
-    Runtime version, and a cached graph is loaded with optimizations off (they already ran).
+    EXTENDED, not ALL: ALL adds layout transforms (NCHWc) chosen for this CPU, so a graph saved
+    at ALL is only safe on the machine that wrote it; a bundle directory may be shared. The few
+    ALL-level passes left run again at each load, which is cheap.
     """
     options = session_options(intra_op_threads)
-    cache_dir = _cache_dir(path.parent) if cache else None
-    if cache_dir is None:
-        return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-    cached = cache_dir / f"{path.stem}.{sha256[:16]}.ort{ort.__version__}.onnx"
-    if cached.is_file():
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
-        try:
-            return ort.InferenceSession(str(cached), options, providers=["CPUExecutionProvider"])
-        except Exception:  # a damaged cache file is rebuilt, never fatal
-            cached.unlink(missing_ok=True)
-            options = session_options(intra_op_threads)
-    fd, tmp = tempfile.mkstemp(dir=cache_dir, prefix=f".{cached.name}.", suffix=".tmp")
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED
+    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
     os.close(fd)
     try:
         options.optimized_model_filepath = tmp
-        session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        ort.InferenceSession(str(source), options, providers=PROVIDERS)
         os.chmod(tmp, 0o644)
-        os.replace(tmp, cached)
+        os.replace(tmp, target)
     finally:
         Path(tmp).unlink(missing_ok=True)
-    return session
+
+
+def _create_session(path: Path, sha256: str, intra_op_threads: int, cache: bool) -> ort.InferenceSession:
+    """A session for ``path``; with ``cache``, built from the cached optimized graph of this
+    file's hash and ONNX Runtime version (written on first use). A cache that cannot be
+    written or read is rebuilt or skipped, never fatal."""
+    options = session_options(intra_op_threads)
+    cache_dir = _cache_dir(path.parent) if cache else None
+    if cache_dir is not None:
+        cached = cache_dir / f"{path.stem}.{sha256[:16]}.ort{ort.__version__}.onnx"
+        for _ in range(2):  # a damaged cached graph is deleted and written again once
+            try:
+                if not cached.is_file():
+                    _write_optimized(path, cached, intra_op_threads)
+                return ort.InferenceSession(str(cached), options, providers=PROVIDERS)
+            except Exception:
+                cached.unlink(missing_ok=True)
+    return ort.InferenceSession(str(path), options, providers=PROVIDERS)
 
 
 def load_bundle(

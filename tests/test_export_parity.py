@@ -7,12 +7,14 @@ import json
 import numpy as np
 import pytest
 import torch
-from export_fixtures import paper_model, small_model
+from export_fixtures import lively, paper_model, small_model
 
 from export.bundle import load_bundle
 from export.exporter import ExportError, export_bundle
 from export.spec import ALL_GRAPHS
 from export.verify import BATCHES, TOLERANCE, ParityError, box_room_scans, check_parity, driven_poses
+from model.configuration_pact import preset
+from model.modeling_pact import PactModel
 
 
 def _assert_full_parity(model, bundle_dir):
@@ -107,3 +109,16 @@ def test_unknown_head_is_rejected(tmp_path):
     with pytest.raises(ExportError, match="unknown head"):
         export_bundle(small_model(), tmp_path / "b", heads=["dynamics"])
     assert not (tmp_path / "b").exists()
+
+
+def test_image_observations_and_discrete_actions_export_and_match(tmp_path):
+    """The spec follows the config: a BEV tokenizer takes [B, 1, H, W], a discrete policy
+    returns [B, num_discrete_actions] logits, and both still match PyTorch."""
+    torch.manual_seed(0)
+    cfg = preset("small", observation="bev", bev_size=32, resnet_base_width=8, action="discrete")
+    model = lively(PactModel(cfg))
+    out = export_bundle(model, tmp_path / "bev", verify=False)  # checked below, once
+    bundle = load_bundle(out, cache=False)
+    assert bundle.tokenizer.spec.inputs[0].shape == ("B", 1, 32, 32)
+    assert bundle.heads["policy"].spec.outputs[0].shape == ("B", cfg.num_discrete_actions)
+    assert all(r.ok for r in check_parity(model, bundle, seed=2))
