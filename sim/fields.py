@@ -35,9 +35,8 @@ def clearance_field(blocked: np.ndarray, res: float) -> np.ndarray:
 
 
 @numba.njit(cache=True, nogil=True)
-def _dijkstra(clearance, goal_i, goal_j, res, hard, soft, soft_weight, start_i, start_j, slack_factor, slack_m):
+def _dijkstra(clearance, goal_i, goal_j, res, hard, soft, soft_weight):
     h, w = clearance.shape
-    limit = math.inf
     cost = np.full((h, w), np.inf, dtype=np.float32)
     done = np.zeros((h, w), dtype=np.uint8)
     di = (-1, -1, -1, 0, 0, 1, 1, 1)
@@ -51,11 +50,7 @@ def _dijkstra(clearance, goal_i, goal_j, res, hard, soft, soft_weight, start_i, 
         j = idx - i * w
         if done[i, j]:
             continue
-        if d > limit:
-            break
         done[i, j] = 1
-        if i == start_i and j == start_j:
-            limit = d * slack_factor + slack_m
         for k in range(8):
             ni = i + di[k]
             nj = j + dj[k]
@@ -81,9 +76,6 @@ def cost_to_go(
     hard: float,
     soft: float = 1.0,
     soft_weight: float = 3.0,
-    start_cell: tuple[int, int] | None = None,
-    slack_factor: float = 1.5,
-    slack_m: float = 5.0,
 ) -> np.ndarray:
     """float32 ``shape``: weighted path length (m) from each map cell to ``goal_cell``; +inf where
     the car cannot get. The search runs on ``coarse`` (``coarse_clearance``: blocks of CTG_STRIDE
@@ -91,15 +83,11 @@ def cost_to_go(
     copied to its cells. ``res`` and the cells are the map's.
 
     Blocks with clearance below ``hard`` are impassable; below ``soft`` a step costs up to
-    ``1 + soft_weight`` times its length, so the shortest path stays clear of walls. With a
-    ``start_cell`` the search stops once every cell up to ``slack_factor * cost(start) + slack_m``
-    is settled (cells beyond hold upper bounds or +inf): the car never needs the far side of the map.
+    ``1 + soft_weight`` times its length, so the shortest path stays clear of walls. The whole
+    reachable map is searched, so the expert can guide a car (say, a policy under test) from
+    anywhere, not only from near the shortest path.
     """
     s = CTG_STRIDE
     i, j = goal_cell[0] // s, goal_cell[1] // s
-    si, sj = (start_cell[0] // s, start_cell[1] // s) if start_cell is not None else (-1, -1)
-    field = _dijkstra(
-        coarse, int(i), int(j), float(res * s), float(hard), float(soft), float(soft_weight), int(si), int(sj),
-        float(slack_factor), float(slack_m),
-    )  # fmt: skip
+    field = _dijkstra(coarse, int(i), int(j), float(res * s), float(hard), float(soft), float(soft_weight))
     return np.repeat(np.repeat(field, s, axis=0), s, axis=1)[: shape[0], : shape[1]]

@@ -47,15 +47,17 @@ class _MapFields:
     clearance: np.ndarray
     coarse: np.ndarray  # clearance on the cost-to-go's coarser blocks
     spawn_cells: np.ndarray  # int64 [M, 2] (i, j): clearance >= SPAWN_CLEARANCE, in the largest drivable region
-    ctg: OrderedDict = field(default_factory=OrderedDict)  # (goal cell, start cell | None) -> cost-to-go, LRU
+    ctg: OrderedDict = field(default_factory=OrderedDict)  # goal cell -> cost-to-go, LRU
 
 
-_FIELDS: weakref.WeakKeyDictionary[OccupancyMap, _MapFields] = weakref.WeakKeyDictionary()
+# map -> {drivable clearance threshold (depends on the car) -> fields}
+_FIELDS: weakref.WeakKeyDictionary[OccupancyMap, dict[float, _MapFields]] = weakref.WeakKeyDictionary()
 
 
 def _fields(occ: OccupancyMap, hard: float) -> _MapFields:
-    """Clearance and spawn cells of ``occ``, computed once per map object."""
-    if occ not in _FIELDS:
+    """Clearance and spawn cells of ``occ`` for a car needing ``hard`` m, computed once per map object."""
+    per_car = _FIELDS.setdefault(occ, {})
+    if hard not in per_car:
         clearance = clearance_field(occ.blocked, occ.resolution)
         coarse = coarse_clearance(clearance)
         # Random starts and goals come from the largest 8-connected drivable region of the
@@ -66,8 +68,8 @@ def _fields(occ: OccupancyMap, hard: float) -> _MapFields:
             largest = 1 + int(np.argmax(np.bincount(labels.ravel())[1:]))
             region = np.repeat(np.repeat(labels == largest, CTG_STRIDE, 0), CTG_STRIDE, 1)
             spawn = region[: clearance.shape[0], : clearance.shape[1]] & (clearance >= SPAWN_CLEARANCE)
-        _FIELDS[occ] = _MapFields(clearance, coarse, np.argwhere(spawn))
-    return _FIELDS[occ]
+        per_car[hard] = _MapFields(clearance, coarse, np.argwhere(spawn))
+    return per_car[hard]
 
 
 def load_map(source: str | os.PathLike, seed: int = 0) -> OccupancyMap:
@@ -80,7 +82,10 @@ def load_map(source: str | os.PathLike, seed: int = 0) -> OccupancyMap:
 
 
 class Simulator:
-    """The car, its LiDAR and the expert on one map; poses are (x, y, theta) in the map frame."""
+    """The car, its LiDAR and the expert on one map; poses are (x, y, theta) in the map frame.
+
+    ``car`` (CarParams, its own speed) replaces the default MuSHR car driving at ``speed``.
+    """
 
     def __init__(
         self,
@@ -143,26 +148,19 @@ class Simulator:
             self._offsets, self._radius,
         )  # fmt: skip
 
-    def cost_to_go(self, goal, start=None) -> np.ndarray:
-        """Cost-to-go field for ``goal`` (x, y), cached; with a ``start`` (x, y) only the part of
-        the map a drive from there can need is searched (see ``sim.fields.cost_to_go``)."""
+    def cost_to_go(self, goal) -> np.ndarray:
+        """Cost-to-go field (float32, map cells) for ``goal`` (x, y), cached per goal cell."""
         cell = self._cell(float(goal[0]), float(goal[1]))
         if not self._inside(cell) or self._fields.coarse[cell[0] // CTG_STRIDE, cell[1] // CTG_STRIDE] < self._hard:
             raise SimError(f"goal {tuple(np.round(goal, 3))} is not in free space where the car fits")
-        start_cell = None
-        if start is not None and self._inside(self._cell(float(start[0]), float(start[1]))):
-            start_cell = self._cell(float(start[0]), float(start[1]))
-        key = (cell, start_cell)
         cache = self._fields.ctg
-        if key in cache:
-            cache.move_to_end(key)
+        if cell in cache:
+            cache.move_to_end(cell)
         else:
-            res = self.map.resolution
-            fields = self._fields
-            cache[key] = cost_to_go(fields.coarse, cell, res, self.map.shape, hard=self._hard, start_cell=start_cell)
+            cache[cell] = cost_to_go(self._fields.coarse, cell, self.map.resolution, self.map.shape, hard=self._hard)
             if len(cache) > CTG_CACHE_SIZE:
                 cache.popitem(last=False)
-        return cache[key]
+        return cache[cell]
 
     def _random_cell_centre(self, cells: np.ndarray | None = None) -> np.ndarray:
         cells = self._fields.spawn_cells if cells is None else cells
@@ -201,7 +199,7 @@ class Simulator:
         else:
             xy = np.asarray(start, dtype=np.float64)[:2]
             goal = self._random_cell_centre() if goal is None else np.asarray(goal, dtype=np.float64)[:2]
-        ctg = self.cost_to_go(goal, start=xy)
+        ctg = self.cost_to_go(goal)
         if start is None:
             start = (*xy, self._downhill_heading(xy, ctg) + self.rng.uniform(-math.pi / 4, math.pi / 4))
         start = np.asarray(start, dtype=np.float64)

@@ -21,7 +21,7 @@ def test_random_resets_are_valid_and_seeded(office):
         assert np.array_equal(start, b.reset(min_distance=8.0))
         assert math.dist(start[:2], a.goal) >= 8.0
         assert a.footprint_clearance(start) > 0
-        assert np.isfinite(a.cost_to_go(a.goal, start=start)[a._cell(*start[:2])])
+        assert np.isfinite(a.cost_to_go(a.goal)[a._cell(*start[:2])])
 
 
 def test_scan_local_map_and_step_shapes(office):
