@@ -3,4 +3,8 @@
 dataset recorder and reader.
 
 May import: numpy, scipy, numba, PIL, yaml. Never imports model, export, server or clients.
+Conventions (frames, sensor, local map, dataset layout) are in docs/sim.md.
+
+Entry points: ``sim.simulator.Simulator`` and ``load_map``, ``sim.dataset.open_dataset`` and
+``ranges_to_bev``, ``sim.lidar.sensor_config``, ``sim.record.record_dataset``.
 """

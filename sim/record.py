@@ -160,6 +160,3 @@ def record_dataset(occ: OccupancyMap, out: Path, cfg: RecordConfig, *, map_sourc
 
 def dataset_size_bytes(path: Path) -> int:
     return sum(p.stat().st_size for p in Path(path).rglob("*") if p.is_file())
-
-
-__all__ = ["RecordConfig", "dataset_size_bytes", "record_dataset", "rollout"]
