@@ -37,11 +37,15 @@ def register(app: typer.Typer) -> None:
         heads: list[str] = typer.Option(
             [HEADS_DEFAULT], "--heads", help="Heads to export, comma-separated: policy, localization, mapping."
         ),
+        data: Path = typer.Option(
+            None, "--data", help="A dataset (pact sim record) whose recorded scans are added to the parity check."
+        ),
     ) -> None:
         """Export RUN to a bundle of ONNX graphs + manifest.json, verified against PyTorch.
 
-        Every graph is compared with PyTorch eager on random and realistic inputs at batch 1 and
-        32; if any differs by more than 1e-4, nothing is written and the command fails.
+        Every graph is compared with PyTorch eager on random and realistic inputs (and recorded
+        scans with --data) at batch 1 and 32; if any differs by more than 1e-4, nothing is
+        written and the command fails.
         """
         if ctx.invoked_subcommand is not None:
             return
@@ -54,7 +58,7 @@ def register(app: typer.Typer) -> None:
 
         try:
             model, metrics = load_checkpoint(checkpoint)
-            path = export_bundle(model, out, heads=_split(heads), metrics=metrics)
+            path = export_bundle(model, out, heads=_split(heads), metrics=metrics, data=data)
         except (CheckpointError, ExportError, ParityError) as err:
             typer.secho(f"export failed: {err}", fg="red", err=True)
             raise typer.Exit(1) from None

@@ -44,7 +44,7 @@ from export.spec import (
     GraphSpec,
     graph_specs,
 )
-from export.verify import TOLERANCE, ParityError, check_parity
+from export.verify import TOLERANCE, ParityError, check_parity, load_recording
 from model.modeling_pact import PactModel
 
 
@@ -180,12 +180,14 @@ def export_bundle(
     metrics: dict | None = None,
     opset: int = OPSET,
     verify: bool = True,
+    data: str | Path | None = None,
 ) -> Path:
     """Write the tokenizer, the trunk and ``heads`` of ``model`` as a bundle at ``out_dir``.
 
     With ``verify`` (the default, and what ``pact export`` always does) the bundle is loaded
     back and compared with PyTorch; ParityError is raised and nothing written if any graph
-    differs by more than ``export.verify.TOLERANCE``. Returns ``out_dir``.
+    differs by more than ``export.verify.TOLERANCE``. ``data`` (a dataset directory from
+    ``pact sim record``) adds parity on a recorded episode's scans. Returns ``out_dir``.
     """
     out_dir = Path(out_dir)
     heads = list(dict.fromkeys(heads))
@@ -193,6 +195,12 @@ def export_bundle(
     if unknown:
         raise ExportError(f"unknown head(s) {', '.join(unknown)}; heads are {', '.join(HEAD_GRAPHS)}")
     names = [*TRUNK_GRAPHS, *heads]
+    recording = None
+    if verify and data is not None:
+        try:
+            recording = load_recording(data, model.cfg)
+        except (ValueError, OSError) as err:  # DatasetError is a ValueError
+            raise ExportError(f"cannot verify on {data}: {err}") from None
     was_training = model.training
     model.eval()
     try:
@@ -202,11 +210,12 @@ def export_bundle(
             manifest = build_manifest(model, tmp, names, opset, metrics, rewrites)
             _write_json(tmp / MANIFEST_FILE, manifest)
             if verify:
-                results = check_parity(model, load_bundle(tmp, cache=False))
+                results = check_parity(model, load_bundle(tmp, cache=False), recording=recording)
                 if not all(r.ok for r in results):
                     raise ParityError(results)
                 manifest["verification"] = {
                     "tolerance": TOLERANCE,
+                    "recorded": None if recording is None else {"dataset": str(data), "episode": recording.name},
                     "cases": [
                         {
                             "graph": r.graph,

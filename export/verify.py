@@ -8,6 +8,9 @@ Every graph runs on two kinds of input at batch 1 and 32:
   trajectory (out-of-range returns as +inf, a few NaN and -inf beams), sliding K-step windows of
   their tokens with the steering actions, and the trunk's own output embeddings for the heads.
 
+- ``recorded`` (when a dataset is given): the same chain over the scans and actions of an
+  episode recorded by ``pact sim record``.
+
 The reference is PyTorch eager in eval mode; the check is the max absolute difference.
 """
 
@@ -15,6 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -31,7 +35,7 @@ BATCHES = (1, 32)
 @dataclass(frozen=True)
 class ParityResult:
     graph: str
-    case: str  # "random" | "realistic"
+    case: str  # "random" | "realistic" | "recorded"
     batch: int
     max_abs_diff: float
     scale: float  # max |PyTorch output|, so a tiny diff on tiny outputs reads as what it is
@@ -39,6 +43,37 @@ class ParityResult:
     @property
     def ok(self) -> bool:
         return self.max_abs_diff <= TOLERANCE
+
+
+@dataclass(frozen=True)
+class Recording:
+    """Scans and applied actions of one recorded episode (``pact sim record``), for parity on real data."""
+
+    name: str
+    ranges: np.ndarray  # float32 [T, num_beams]
+    actions: np.ndarray  # float32 [T, A]
+
+
+def load_recording(dataset: str | Path, cfg: PactConfig) -> Recording:
+    """The first of the first few validation (else any) episodes of ``dataset`` long enough for
+    the largest parity batch; ValueError when there is none or its scans or actions do not fit."""
+    from model.data import load_episodes
+
+    need = max(BATCHES) + cfg.context_steps - 1
+    try:
+        episodes = load_episodes(dataset, split="val", limit=5)
+    except ValueError:  # a small dataset may have no validation episode; any recorded one will do
+        episodes = load_episodes(dataset, split=None, limit=5)
+    for episode in episodes:
+        if len(episode) < need:
+            continue
+        if episode.ranges.shape[1] != cfg.scan.num_beams or episode.action.shape[1] != cfg.action_input_dim:
+            raise ValueError(
+                f"dataset {dataset}: scans [T, {episode.ranges.shape[1]}] and actions [T, {episode.action.shape[1]}] "
+                f"do not fit the model (num_beams {cfg.scan.num_beams}, action width {cfg.action_input_dim})"
+            )
+        return Recording(episode.name, np.ascontiguousarray(episode.ranges), np.ascontiguousarray(episode.action))
+    raise ValueError(f"dataset {dataset} has no episode with {need} steps for a parity check")
 
 
 class ParityError(RuntimeError):
@@ -113,27 +148,43 @@ def _actions(cfg: PactConfig, steering: np.ndarray, rng: np.random.Generator) ->
 
 
 @torch.no_grad()
-def realistic_inputs(model: PactModel, batch: int, rng: np.random.Generator) -> dict[str, tuple[np.ndarray, ...]]:
-    """Inputs for every graph from one driven trajectory, chained through the PyTorch model."""
-    cfg, k = model.cfg, model.cfg.context_steps
-    poses, steering = driven_poses(batch + k - 1, rng)
-    if cfg.observation == "lidar":
-        observations = box_room_scans(cfg, poses, rng)
-    else:
-        observations = random_observations(cfg, len(poses), rng)
+def chained_inputs(model: PactModel, observations: np.ndarray, actions: np.ndarray) -> dict[str, tuple]:
+    """Inputs for every graph from one trajectory of ``batch + K - 1`` observations and actions,
+    chained through the PyTorch model the way the server chains the graphs: sliding K-step
+    windows of the trajectory's tokens (newest action slot zero), then the trunk's embeddings
+    X(s_t), X(s_{t-1}), X(a_{t-1}) of each window's newest step for the heads."""
+    k = model.cfg.context_steps
+    batch = len(observations) - k + 1
     tokens = model.state_tokenizer(torch.from_numpy(observations)).numpy()
-    windows = np.stack([tokens[i : i + k] for i in range(batch)])  # sliding windows, as served
-    actions = np.stack([_actions(cfg, steering[i : i + k], rng) for i in range(batch)])
-    actions[:, -1] = 0.0  # the newest action slot is a placeholder
-    embeddings = model.trunk(torch.from_numpy(windows), torch.from_numpy(actions)).numpy()
+    windows = np.stack([tokens[i : i + k] for i in range(batch)])
+    window_actions = np.stack([actions[i : i + k] for i in range(batch)]).astype(np.float32)
+    window_actions[:, -1] = 0.0  # the newest action slot is a placeholder
+    embeddings = model.trunk(torch.from_numpy(windows), torch.from_numpy(window_actions)).numpy()
     s_t, s_prev, a_prev = embeddings[:, 2 * (k - 1)], embeddings[:, 2 * (k - 2)], embeddings[:, 2 * (k - 2) + 1]
     return {
         "tokenizer": (observations[k - 1 :],),
-        "trunk": (windows, actions),
+        "trunk": (windows, window_actions),
         "policy": (s_t,),
         "localization": (s_prev, a_prev, s_t),
         "mapping": (s_t,),
     }
+
+
+def realistic_inputs(model: PactModel, batch: int, rng: np.random.Generator) -> dict[str, tuple[np.ndarray, ...]]:
+    """``chained_inputs`` of a drive through the box room (random images for image tokenizers)."""
+    cfg = model.cfg
+    poses, steering = driven_poses(batch + cfg.context_steps - 1, rng)
+    if cfg.observation == "lidar":
+        observations = box_room_scans(cfg, poses, rng)
+    else:
+        observations = random_observations(cfg, len(poses), rng)
+    return chained_inputs(model, observations, _actions(cfg, steering, rng))
+
+
+def recorded_inputs(model: PactModel, recording: Recording, batch: int) -> dict[str, tuple[np.ndarray, ...]]:
+    """``chained_inputs`` of the first ``batch + K - 1`` steps of a recorded episode."""
+    n = batch + model.cfg.context_steps - 1
+    return chained_inputs(model, recording.ranges[:n], recording.actions[:n])
 
 
 def random_inputs(cfg: PactConfig, batch: int, rng: np.random.Generator) -> dict[str, tuple[np.ndarray, ...]]:
@@ -164,9 +215,12 @@ def max_abs_diff(expected: np.ndarray, actual: np.ndarray) -> float:
 
 
 @torch.no_grad()
-def check_parity(model: PactModel, bundle: Bundle, *, seed: int = 0) -> list[ParityResult]:
+def check_parity(
+    model: PactModel, bundle: Bundle, *, seed: int = 0, recording: Recording | None = None
+) -> list[ParityResult]:
     """Run every loaded graph of ``bundle`` against ``model`` in eval mode; never raises on a
-    mismatch (the caller decides), returns one result per graph, case and batch."""
+    mismatch (the caller decides), returns one result per graph, case and batch. With a
+    ``recording``, recorded scans and actions are a third case ("recorded")."""
     was_training = model.training
     model.eval()
     modules = graph_modules(model)
@@ -175,6 +229,8 @@ def check_parity(model: PactModel, bundle: Bundle, *, seed: int = 0) -> list[Par
     try:
         for batch in BATCHES:
             cases = {"random": random_inputs(model.cfg, batch, rng), "realistic": realistic_inputs(model, batch, rng)}
+            if recording is not None:
+                cases["recorded"] = recorded_inputs(model, recording, batch)
             for case, inputs in cases.items():
                 for name, graph in bundle.graphs.items():
                     args = inputs[name]

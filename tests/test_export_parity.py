@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -122,3 +124,34 @@ def test_image_observations_and_discrete_actions_export_and_match(tmp_path):
     assert bundle.tokenizer.spec.inputs[0].shape == ("B", 1, 32, 32)
     assert bundle.heads["policy"].spec.outputs[0].shape == ("B", cfg.num_discrete_actions)
     assert all(r.ok for r in check_parity(model, bundle, seed=2))
+
+
+def _record(tmp_path, steps: int):
+    out = tmp_path / f"ds{steps}"
+    args = ["record", "--map", "procedural", "--episodes", "1", "--out", str(out), "--max-steps", str(steps)]
+    result = subprocess.run(
+        [sys.executable, "-m", "pact", "sim", *args, "--min-goal-distance", "5"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 0, result.stderr
+    return out
+
+
+def test_parity_on_recorded_scans_from_the_simulator(tmp_path):
+    model = small_model()
+    data = _record(tmp_path, steps=max(BATCHES) + model.cfg.context_steps + 5)
+    out = export_bundle(model, tmp_path / "bundle", data=data)
+    verification = json.loads((out / "manifest.json").read_text())["verification"]
+    assert verification["recorded"] == {"dataset": str(data), "episode": "ep_000000"}
+    recorded = [c for c in verification["cases"] if c["inputs"] == "recorded"]
+    assert {(c["graph"], c["batch"]) for c in recorded} == {(g, b) for g in ALL_GRAPHS for b in BATCHES}
+    assert all(c["max_abs_diff"] <= TOLERANCE for c in recorded)
+
+
+def test_recorded_episode_too_short_is_refused_before_writing(tmp_path):
+    data = _record(tmp_path, steps=10)
+    with pytest.raises(ExportError, match="no episode with"):
+        export_bundle(small_model(), tmp_path / "bundle", data=data)
+    assert not (tmp_path / "bundle").exists()
