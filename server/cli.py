@@ -1,7 +1,132 @@
-"""Subcommands owned by this package, registered on the root `pact` app."""
+"""`pact serve backbone|head|monitor|gateway` and `pact up`.
+
+Heavy imports (onnxruntime, zenoh, fastapi) happen inside the commands so `pact --help` is fast.
+Every server takes the same Zenoh flags: --mode (peer|client|router), --listen, --connect. With
+none, the backbone listens on tcp/127.0.0.1:7447 and every other process connects to it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
 
 import typer
 
+serve_app = typer.Typer(help="Run one serving process (see `pact up` to run them all).", no_args_is_help=True)
+
+MODE = typer.Option("peer", "--mode", help="Zenoh mode: peer (no router), client (towards a router) or router.")
+LISTEN = typer.Option([], "--listen", help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable).")
+CONNECT = typer.Option([], "--connect", help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable).")
+BUNDLE = typer.Option(..., "--bundle", exists=True, file_okay=False, help="Exported bundle directory (pact export).")
+LOG = typer.Option("INFO", "--log-level", help="Python log level.")
+
+
+def _start(mode: str, listen: list[str], connect: list[str], log_level: str, default_listen: bool = False):
+    """Logging, parent-death signal and the stop event, then the Zenoh options for this process."""
+    from server.process import die_with_parent, setup_logging, stop_event_on_signals
+    from server.transport import DEFAULT_ENDPOINT, ZenohOptions
+
+    setup_logging(log_level)
+    die_with_parent()
+    if default_listen and mode == "peer" and not listen and not connect:
+        listen = [DEFAULT_ENDPOINT]
+    return ZenohOptions(mode=mode, listen=listen, connect=connect), stop_event_on_signals()
+
+
+@serve_app.command("backbone")
+def backbone(
+    bundle: Path = BUNDLE,
+    batch_wait_ms: float = typer.Option(2.0, help="Longest wait for other robots' scans to share a batch (ms)."),
+    max_batch: int = typer.Option(64, help="Most robots in one trunk call."),
+    session_ttl_s: float = typer.Option(5.0, help="A robot silent this long loses its window (s)."),
+    max_gap: int = typer.Option(3, help="Missing scans tolerated before a robot's window restarts."),
+    threads: int = typer.Option(2, help="ONNX Runtime intra-op threads."),
+    mode: str = MODE,
+    listen: list[str] = LISTEN,
+    connect: list[str] = CONNECT,
+    log_level: str = LOG,
+) -> None:
+    """The backbone: tokenizer + trunk, per-robot windows, micro-batching; publishes pact/<robot>/embedding."""
+    from server.backbone import BackboneConfig, run_backbone
+
+    options, stop = _start(mode, listen, connect, log_level, default_listen=True)
+    config = BackboneConfig(batch_wait_ms, max_batch, session_ttl_s, max_gap, threads)
+    run_backbone(bundle, options, config, stop)
+
+
+@serve_app.command("head")
+def head(
+    kind: str = typer.Argument(..., help="policy (-> action), odometry (-> pose) or mapping (-> map)."),
+    bundle: Path = BUNDLE,
+    threads: int = typer.Option(1, help="ONNX Runtime intra-op threads."),
+    mode: str = MODE,
+    listen: list[str] = LISTEN,
+    connect: list[str] = CONNECT,
+    log_level: str = LOG,
+) -> None:
+    """A head worker: loads only its head graph; replicas of one kind share robots by rendezvous hashing."""
+    from server.heads import run_head
+    from server.protocol import HEAD_KINDS
+
+    if kind not in HEAD_KINDS:
+        raise typer.BadParameter(f"head must be one of {', '.join(HEAD_KINDS)}")
+    options, stop = _start(mode, listen, connect, log_level)
+    run_head(kind, bundle, options, threads, stop)
+
+
+@serve_app.command("monitor")
+def monitor(
+    rate_hz: float = typer.Option(13.0, help="Nominal LiDAR rate; the budget is 1/rate (13 Hz: 76.9 ms)."),
+    window_s: float = typer.Option(10.0, help="Sliding window of the percentiles (s)."),
+    metrics_host: str = typer.Option("127.0.0.1", help="Prometheus HTTP bind address."),
+    metrics_port: int = typer.Option(9464, help="Prometheus HTTP port (/metrics)."),
+    mode: str = MODE,
+    listen: list[str] = LISTEN,
+    connect: list[str] = CONNECT,
+    log_level: str = LOG,
+) -> None:
+    """Latency-budget monitor: per robot and stage p50/p95/p99, misses, rate; publishes pact/monitor/status."""
+    from server.monitor import MonitorConfig, run_monitor
+
+    options, stop = _start(mode, listen, connect, log_level)
+    run_monitor(options, MonitorConfig(rate_hz=rate_hz, window_s=window_s), metrics_host, metrics_port, stop)
+
+
+@serve_app.command("gateway")
+def gateway(
+    host: str = typer.Option("127.0.0.1", help="HTTP bind address."),
+    port: int = typer.Option(8000, help="HTTP port."),
+    timeout_s: float = typer.Option(2.0, help="How long /predict waits for the backbone and heads (s)."),
+    mode: str = MODE,
+    listen: list[str] = LISTEN,
+    connect: list[str] = CONNECT,
+    log_level: str = LOG,
+) -> None:
+    """HTTP gateway: POST /predict, GET /healthz, /metrics, /model (asks the running servers over Zenoh)."""
+    from server.gateway import run_gateway
+    from server.process import die_with_parent, setup_logging
+    from server.transport import ZenohOptions
+
+    setup_logging(log_level)
+    die_with_parent()  # uvicorn handles SIGINT/SIGTERM itself
+    run_gateway(ZenohOptions(mode=mode, listen=listen, connect=connect), host, port, timeout_s)
+
+
+def up(
+    bundle: Path = BUNDLE,
+    endpoint: str = typer.Option("tcp/127.0.0.1:7447", help="Zenoh endpoint the backbone listens on."),
+    gateway_port: int = typer.Option(8000, help="Gateway HTTP port (127.0.0.1)."),
+    metrics_port: int = typer.Option(9464, help="Monitor's Prometheus port (127.0.0.1)."),
+    log_level: str = LOG,
+) -> None:
+    """Run backbone, policy/odometry/mapping heads, monitor and gateway on this machine (no router)."""
+    from server.process import setup_logging, stop_event_on_signals
+    from server.up import run_up
+
+    setup_logging(log_level)
+    raise typer.Exit(run_up(bundle, endpoint, gateway_port, metrics_port, stop_event_on_signals()))
+
 
 def register(app: typer.Typer) -> None:
-    """Add this package's subcommands to ``app`` (none yet)."""
+    """Add `pact serve ...` and `pact up` to the root app."""
+    app.add_typer(serve_app, name="serve")
+    app.command("up")(up)

@@ -53,6 +53,7 @@ MONITOR_STATUS_KEY = f"{PREFIX}/monitor/status"
 MONITOR_ALERT_KEY = f"{PREFIX}/monitor/alert"
 # Queryables that /predict uses: the backbone answers a window, each head answers embeddings.
 BACKBONE_PREDICT_KEY = f"{PREFIX}/service/backbone/predict"
+BACKBONE_MODEL_KEY = f"{PREFIX}/service/backbone/model"  # replies the bundle manifest (msgpack map)
 LIVELINESS_PREFIX = f"{PREFIX}/alive"
 
 
@@ -357,7 +358,10 @@ class Embedding:
     covers the newest step and the one before it (what odometry needs); when the backbone
     caught up on several pending scans in one trunk call it covers all of them, so odometry
     integrates every step and policy/mapping use only the newest. ``seqs`` are the scans'
-    sequence numbers. ``session`` counts window restarts (reset, gap, expiry, backbone start).
+    sequence numbers. ``session`` identifies the window (a new id on reset, large gap, expiry or
+    backbone restart). ``batch_size`` is how many robots shared the trunk call, ``skipped`` how
+    many scans this message caught up on without their own trunk call, ``dropped`` how many of
+    this robot's scans the backbone has dropped since it started (queue full, older than K).
     """
 
     robot: str
@@ -370,6 +374,7 @@ class Embedding:
     actions: np.ndarray  # [m - 1, D]
     batch_size: int = 1
     skipped: int = 0
+    dropped: int = 0
     stamps: dict[str, int] = field(default_factory=dict)
 
     @property
@@ -393,6 +398,7 @@ def encode_embedding(e: Embedding) -> bytes:
             "actions": f32_bytes(e.actions),
             "batch_size": int(e.batch_size),
             "skipped": int(e.skipped),
+            "dropped": int(e.dropped),
             "stamps": dict(e.stamps),
         }
     )
@@ -416,6 +422,7 @@ def decode_embedding(payload: bytes) -> Embedding:
         actions=_f32_array(m, "actions", (num_states - 1, dim), what),
         batch_size=m.get("batch_size", 1),
         skipped=m.get("skipped", 0),
+        dropped=m.get("dropped", 0),
         stamps=_stamps(m, what),
     )
 

@@ -1,0 +1,322 @@
+"""The backbone: one process that owns the tokenizer and the trunk and serves embeddings.
+
+``BackboneCore`` is the model-side logic, free of Zenoh so it can be tested directly: per-robot
+windows, each scan tokenized once, micro-batches (one tokenizer call for every pending scan of
+every robot, one trunk call for every robot with a new step), a robot that fell behind catching
+up in one trunk call, and the /predict window. ``run_backbone`` wires it to Zenoh: one
+subscriber on ``pact/*/scan``, one on ``pact/*/control``, two queryables, a liveliness token,
+all of them only queueing; a single worker thread does the work.
+
+Batching rule: after the first item arrives the worker takes everything already queued, then
+waits (at most ``batch_wait_ms``) only while some robot that sent a scan within the last second
+has nothing pending yet. A robot that is the only active one is never held back.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from server import protocol as p
+from server.window import RobotWindow
+
+log = logging.getLogger("pact.server.backbone")
+
+ACTIVE_WINDOW_NS = 1_000_000_000  # a robot counts as "active" for batching this long after its last scan
+
+
+@dataclass(frozen=True)
+class BackboneConfig:
+    """Serving knobs of the backbone (CLI flags of ``pact serve backbone``)."""
+
+    batch_wait_ms: float = 2.0
+    max_batch: int = 64
+    session_ttl_s: float = 5.0
+    max_gap: int = 3
+    threads: int = 2
+    queue_size: int = 4096
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.batch_wait_ms <= 50:
+            raise ValueError(f"batch_wait_ms must be in [0, 50], got {self.batch_wait_ms}")
+        if self.max_batch < 1 or self.threads < 1 or self.queue_size < 1:
+            raise ValueError("max_batch, threads and queue_size must be >= 1")
+        if self.session_ttl_s <= 0 or self.max_gap < 0:
+            raise ValueError("session_ttl_s must be > 0 and max_gap >= 0")
+
+
+@dataclass
+class PendingScan:
+    scan: p.Scan
+    recv_ns: int
+
+
+class BackboneCore:
+    """Windows and batching around a loaded bundle (tokenizer + trunk graphs)."""
+
+    def __init__(self, bundle: Any, config: BackboneConfig = BackboneConfig()):
+        self.bundle = bundle
+        self.config = config
+        cfg = bundle.config
+        if cfg.observation != "lidar":
+            raise ValueError(f"the backbone serves LaserScan input; this bundle's observation is {cfg.observation!r}")
+        self.K, self.D, self.A = cfg.context_steps, cfg.n_embd, cfg.action_input_dim
+        self.scan_cfg = cfg.scan
+        self.windows: dict[str, RobotWindow] = {}
+        self.pending: dict[str, list[PendingScan]] = {}
+        self.rejected: dict[str, int] = {}  # by error code
+        self.batches = 0
+        self.batched_robots = 0
+
+    # -- input ---------------------------------------------------------------------------------
+
+    def window(self, robot: str) -> RobotWindow:
+        if robot not in self.windows:
+            self.windows[robot] = RobotWindow(self.K, self.D, self.A, max_gap=self.config.max_gap)
+        return self.windows[robot]
+
+    def add_scan(self, robot: str, payload: bytes, recv_ns: int) -> None:
+        """Validate one scan and queue it for the next batch; raises ProtocolError with the reason."""
+        p.check_robot_id(robot)
+        scan = p.decode_scan(payload)
+        s = self.scan_cfg
+        p.check_scan_geometry(scan, s.num_beams, s.angle_min, s.angle_increment, self.A)
+        window = self.window(robot)
+        if window.admit(scan.seq):
+            self.pending.pop(robot, None)  # admitted before the restart: they belong to the old window
+        self.pending.setdefault(robot, []).append(PendingScan(scan, recv_ns))
+
+    def control(self, robot: str, payload: bytes) -> None:
+        p.check_robot_id(robot)
+        command = p.decode_control(payload)
+        if command.op == "reset":
+            self.window(robot).reset()
+            self.pending.pop(robot, None)
+
+    def reject(self, code: str) -> None:
+        self.rejected[code] = self.rejected.get(code, 0) + 1
+
+    def active_robots(self, now: int) -> set[str]:
+        return {r for r, w in self.windows.items() if now - w.last_seen_ns < ACTIVE_WINDOW_NS}
+
+    def expire(self, now: int) -> list[str]:
+        """Forget robots silent for ``session_ttl_s``; their next scan starts a new window."""
+        ttl = int(self.config.session_ttl_s * 1e9)
+        gone = [r for r, w in self.windows.items() if now - w.last_seen_ns > ttl and r not in self.pending]
+        for robot in gone:
+            del self.windows[robot]
+        return gone
+
+    # -- one micro-batch -----------------------------------------------------------------------
+
+    def step(self, batch_ns: int) -> list[p.Embedding]:
+        """Tokenize every pending scan (one call), run the trunk once for every robot that got a
+        new step, and return one Embedding per such robot."""
+        robots = list(self.pending)[: self.config.max_batch]
+        if not robots:
+            return []
+        work: list[tuple[str, list[PendingScan]]] = []
+        for robot in robots:
+            scans = self.pending.pop(robot)
+            keep = scans[-self.K :]  # older ones would leave the window before the trunk sees them
+            self.window(robot).dropped += len(scans) - len(keep)
+            work.append((robot, keep))
+        observations = np.stack([ps.scan.ranges for _, scans in work for ps in scans]).astype(np.float32)
+        tokens = self.bundle.tokenizer(observations)
+        tokenized_ns = p.now_ns()
+
+        i = 0
+        for robot, scans in work:
+            window = self.windows[robot]
+            for ps in scans:
+                window.push(ps.scan.seq, tokens[i], ps.scan.action)
+                i += 1
+        state_tokens = np.stack([self.windows[r].tokens for r, _ in work])
+        actions = np.stack([self.windows[r].actions for r, _ in work])
+        embeddings = self.bundle.trunk(state_tokens, actions)
+        trunk_ns = p.now_ns()
+        self.batches += 1
+        self.batched_robots += len(work)
+
+        out = []
+        for b, (robot, scans) in enumerate(work):
+            window = self.windows[robot]
+            newest = scans[-1]
+            t = window.length - 1
+            first = max(0, t - len(scans))
+            stamps = {
+                "scan_sent": newest.scan.sent_ns,
+                "bb_recv": newest.recv_ns,
+                "bb_batch": batch_ns,
+                "bb_tokenized": tokenized_ns,
+                "bb_trunk": trunk_ns,
+            }
+            out.append(
+                p.Embedding(
+                    robot=robot,
+                    seq=newest.scan.seq,
+                    stamp_ns=newest.scan.stamp_ns,
+                    session=window.session,
+                    first_step=first,
+                    seqs=window.seqs[first : t + 1],
+                    states=embeddings[b, 2 * first : 2 * t + 1 : 2],
+                    actions=embeddings[b, 2 * first + 1 : 2 * t : 2],
+                    batch_size=len(work),
+                    skipped=len(scans) - 1,
+                    dropped=window.dropped,
+                    stamps=stamps,
+                )
+            )
+        return out
+
+    # -- /predict ------------------------------------------------------------------------------
+
+    def predict(self, payload: bytes) -> p.Embedding:
+        """Embeddings of a whole window sent at once (no session): every step's X(s), X(a)."""
+        request = p.decode_predict_request(payload)
+        steps, beams = request.ranges.shape
+        if beams != self.scan_cfg.num_beams:
+            raise p.ProtocolError(
+                "beam_count", f"predict window has {beams} beams; the model expects {self.scan_cfg.num_beams}"
+            )
+        if request.actions.shape[1] != self.A:
+            raise p.ProtocolError("bad_shape", f"predict actions have {request.actions.shape[1]} values; need {self.A}")
+        if steps > self.K:
+            raise p.ProtocolError("bad_shape", f"predict window has {steps} steps; the model's window is K={self.K}")
+        tokens = np.zeros((1, self.K, self.D), np.float32)
+        actions = np.zeros((1, self.K, self.A), np.float32)
+        tokens[0, :steps] = self.bundle.tokenizer(request.ranges)
+        actions[0, : steps - 1] = request.actions[1:]  # scan t carries a_{t-1}
+        embeddings = self.bundle.trunk(tokens, actions)[0]
+        t = steps - 1
+        return p.Embedding(
+            robot="",
+            seq=t,
+            stamp_ns=p.now_ns(),
+            session=0,
+            first_step=0,
+            seqs=list(range(steps)),
+            states=embeddings[0 : 2 * t + 1 : 2],
+            actions=embeddings[1 : 2 * t : 2],
+        )
+
+
+# ----------------------------------------------------------------------------------------------
+# The Zenoh process.
+
+
+def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, stop: threading.Event) -> None:
+    """Serve until ``stop`` is set: subscribe, batch, publish embeddings, answer queries."""
+    from export.bundle import load_bundle
+    from server.process import enqueue_queries, enqueue_samples, instance_id
+    from server.transport import declare_fast_publisher, open_session
+
+    bundle = load_bundle(bundle_path, graphs=["tokenizer", "trunk"], intra_op_threads=config.threads)
+    core = BackboneCore(bundle, config)
+    warm_up(core)
+    me = instance_id("backbone")
+    q: queue.Queue = queue.Queue(maxsize=config.queue_size)
+    session = open_session(zenoh_options)
+    try:
+        publishers: dict[str, Any] = {}
+        errors: dict[str, Any] = {}
+
+        def publish_error(robot: str, err: p.ProtocolError, seq: int | None = None) -> None:
+            core.reject(err.code)
+            log.warning("rejected message from %r: %s", robot, err)
+            if robot not in errors:
+                errors[robot] = session.declare_publisher(p.error_key(robot))
+            errors[robot].put(p.encode_error(p.ErrorMsg(robot, err.code, err.reason, "backbone", seq)))
+
+        session.declare_subscriber(p.SCAN_SUBSCRIPTION, enqueue_samples(q, "scan"))
+        session.declare_subscriber(p.CONTROL_SUBSCRIPTION, enqueue_samples(q, "control"))
+        session.declare_queryable(p.BACKBONE_PREDICT_KEY, enqueue_queries(q, "predict"))
+        session.declare_queryable(p.BACKBONE_MODEL_KEY, enqueue_queries(q, "model"))
+        token = session.liveliness().declare_token(p.liveliness_key("backbone", me))
+        log.info("backbone %s serving %s (K=%d, D=%d) on %s", me, bundle_path, core.K, core.D, p.SCAN_SUBSCRIPTION)
+
+        def handle(item: tuple) -> None:
+            kind, key_or_query, payload, recv_ns = item
+            if kind in ("predict", "model"):
+                answer_query(core, kind, key_or_query, payload)
+                return
+            robot = key_or_query.split("/")[1]
+            try:
+                if kind == "scan":
+                    core.add_scan(robot, payload, recv_ns)
+                else:
+                    core.control(robot, payload)
+            except p.ProtocolError as err:
+                publish_error(robot, err)
+
+        last_expiry = p.now_ns()
+        while not stop.is_set():
+            try:
+                first = q.get(timeout=0.1)
+            except queue.Empty:
+                first = None
+            if first is not None:
+                handle(first)
+                collect_batch(core, q, handle, first[3])
+            if core.pending:
+                for emb in core.step(p.now_ns()):
+                    if emb.robot not in publishers:
+                        publishers[emb.robot] = declare_fast_publisher(session, p.embedding_key(emb.robot))
+                    emb.stamps["bb_pub"] = p.now_ns()
+                    publishers[emb.robot].put(p.encode_embedding(emb))
+            now = p.now_ns()
+            if now - last_expiry > 1e9:
+                last_expiry = now
+                for robot in core.expire(now):
+                    log.info("robot %s silent for %.1f s: session expired", robot, config.session_ttl_s)
+                    publishers.pop(robot, None)
+        token.undeclare()
+    finally:
+        session.close()
+
+
+def collect_batch(core: BackboneCore, q: queue.Queue, handle: Any, first_ns: int) -> None:
+    """Take what is queued; then wait (bounded) only while an active robot has nothing pending."""
+    deadline = first_ns + int(core.config.batch_wait_ms * 1e6)
+    while True:
+        try:
+            handle(q.get_nowait())
+            continue
+        except queue.Empty:
+            pass
+        now = p.now_ns()
+        if now >= deadline or len(core.pending) >= core.config.max_batch:
+            return
+        waiting_for = core.active_robots(now) - set(core.pending)
+        if not waiting_for:
+            return
+        try:
+            handle(q.get(timeout=(deadline - now) / 1e9))
+        except queue.Empty:
+            return
+
+
+def answer_query(core: BackboneCore, kind: str, query: Any, payload: bytes) -> None:
+    try:
+        if kind == "model":
+            query.reply(p.BACKBONE_MODEL_KEY, p.encode_status({"manifest": core.bundle.manifest}))
+        else:
+            query.reply(p.BACKBONE_PREDICT_KEY, p.encode_embedding(core.predict(payload)))
+    except p.ProtocolError as err:
+        core.reject(err.code)
+        query.reply_err(p.encode_reply_error(err.code, err.reason))
+    finally:
+        query.drop()
+
+
+def warm_up(core: BackboneCore) -> None:
+    """Run both graphs once per batch size up to 4, so the first robots do not pay ORT's first-call cost."""
+    for batch in (1, 2, 4):
+        core.bundle.tokenizer(np.ones((batch, core.scan_cfg.num_beams), np.float32))
+        core.bundle.trunk(np.zeros((batch, core.K, core.D), np.float32), np.zeros((batch, core.K, core.A), np.float32))

@@ -1,0 +1,218 @@
+"""HTTP gateway for tooling: /predict, /healthz, /metrics, /model (FastAPI under uvicorn).
+
+It holds no model: ``/predict`` asks the running backbone (``pact/service/backbone/predict``)
+for the window's embeddings and then every head's queryable for its output, over Zenoh. Bodies
+are JSON or msgpack (``Content-Type: application/msgpack``); answers are JSON unless the client
+sends ``Accept: application/msgpack``. Bad input answers 4xx with a reason; a backbone or head
+that does not answer is a 503/504 with the reason, never a 500.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from contextlib import asynccontextmanager
+from typing import Any
+
+import msgpack
+import numpy as np
+from fastapi import FastAPI, HTTPException, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import JSONResponse, Response
+from pydantic import BaseModel, Field, ValidationError
+
+from server import protocol as p
+
+log = logging.getLogger("pact.server.gateway")
+
+MSGPACK = "application/msgpack"
+
+
+class PredictRequest(BaseModel):
+    """A window of T <= K steps, oldest first. ``actions[t]`` is the action applied after scan
+    t-1 (as in a scan message; row 0 is ignored). Ranges may hold NaN and +-Infinity (REP 117)."""
+
+    ranges: list[list[float]] = Field(..., min_length=1, description="[T][num_beams] metres")
+    actions: list[list[float]] = Field(..., min_length=1, description="[T][action_dim]")
+
+
+class Pose(BaseModel):
+    x: float
+    y: float
+    theta: float
+    delta: list[float] = Field(..., description="last step's (dx, dy, dtheta) in the previous step's frame")
+    steps: int
+
+
+class OccupancyMap(BaseModel):
+    size: int
+    extent_m: float
+    occupancy: list[list[int]] = Field(..., description="percent 0..100, row-major as the mapping head outputs")
+
+
+class PredictResponse(BaseModel):
+    step: int = Field(..., description="index of the last step in the window")
+    state_embedding: list[float] = Field(..., description="X(s_t) of the last step")
+    action: list[float] | None = None
+    pose: Pose | None = Field(None, description="integrated over the window from (0, 0, 0)")
+    map: OccupancyMap | None = None
+    missing_heads: list[str] = Field(default_factory=list, description="heads that did not answer in time")
+    latency_ms: float
+
+
+class Health(BaseModel):
+    ok: bool
+    backbone: list[str]
+    heads: dict[str, list[str]]
+    monitor: list[str]
+
+
+def create_app(zenoh_options: Any, timeout_s: float = 2.0, max_body_bytes: int = p.MAX_PREDICT_BYTES) -> FastAPI:
+    """The gateway app; its Zenoh session opens at start-up (after uvicorn is running)."""
+    from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Histogram, generate_latest
+
+    from server.process import instance_id
+    from server.transport import open_session
+
+    registry = CollectorRegistry()
+    requests = Histogram(
+        "pact_gateway_request_seconds", "gateway requests by path and status", ["path", "status"], registry=registry
+    )
+    state: dict[str, Any] = {}
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        session = open_session(zenoh_options)
+        state["session"] = session
+        state["token"] = session.liveliness().declare_token(p.liveliness_key("gateway", instance_id("gateway")))
+        try:
+            yield
+        finally:
+            state["token"].undeclare()
+            session.close()
+
+    app = FastAPI(title="PACT gateway", version=str(p.SCHEMA_VERSION), lifespan=lifespan)
+
+    @app.middleware("http")
+    async def limit_and_time(request: Request, call_next):
+        start = time.perf_counter()
+        length = request.headers.get("content-length")
+        if length is not None and length.isdigit() and int(length) > max_body_bytes:
+            response: Response = JSONResponse(
+                {"detail": f"body is {length} bytes; the limit is {max_body_bytes}"}, status_code=413
+            )
+        else:
+            response = await call_next(request)
+        requests.labels(request.url.path, str(response.status_code)).observe(time.perf_counter() - start)
+        return response
+
+    def query(key: str, payload: bytes | None = None) -> bytes:
+        """The first good reply to a Zenoh query, or an HTTPException saying what went wrong."""
+        replies = state["session"].get(key, payload=payload, timeout=timeout_s)
+        for reply in replies:
+            if reply.ok is not None:
+                return reply.ok.payload.to_bytes()
+            err = p.decode_reply_error(reply.err.payload.to_bytes())
+            raise HTTPException(422 if err.code != "garbage" else 400, f"{err.code}: {err.reason}")
+        raise HTTPException(503, f"no answer on {key} within {timeout_s:.1f} s (is it running? see /healthz)")
+
+    def predict_window(window: PredictRequest) -> PredictResponse:
+        start = time.perf_counter()
+        ranges, actions = np.asarray(window.ranges, np.float32), np.asarray(window.actions, np.float32)
+        if ranges.ndim != 2 or actions.ndim != 2 or ranges.shape[0] != actions.shape[0]:
+            raise HTTPException(422, "ranges [T][beams] and actions [T][action_dim] need equal T and rectangular rows")
+        request = p.encode_predict_request(p.PredictRequest(ranges=ranges, actions=actions))
+        embedding_bytes = query(p.BACKBONE_PREDICT_KEY, request)
+        embedding = p.decode_embedding(embedding_bytes)
+        session = state["session"]
+        pending = {
+            head: session.get(p.head_predict_key(head), payload=embedding_bytes, timeout=timeout_s)
+            for head in p.HEAD_KINDS
+        }
+        outputs, missing = {}, []
+        for head, replies in pending.items():
+            reply = next((r for r in replies if r.ok is not None), None)
+            if reply is None:
+                missing.append(head)
+            else:
+                outputs[head] = p.DECODERS[head](reply.ok.payload.to_bytes())
+        pose = outputs.get("odometry")
+        grid = outputs.get("mapping")
+        return PredictResponse(
+            step=embedding.step,
+            state_embedding=embedding.states[-1].tolist(),
+            action=outputs["policy"].action.tolist() if "policy" in outputs else None,
+            pose=Pose(x=pose.x, y=pose.y, theta=pose.theta, delta=list(pose.delta), steps=pose.steps) if pose else None,
+            map=OccupancyMap(size=grid.occupancy.shape[0], extent_m=grid.extent_m, occupancy=grid.occupancy.tolist())
+            if grid
+            else None,
+            missing_heads=missing,
+            latency_ms=(time.perf_counter() - start) * 1e3,
+        )
+
+    @app.post(
+        "/predict",
+        response_model=PredictResponse,
+        openapi_extra={
+            "requestBody": {
+                "required": True,
+                "content": {
+                    "application/json": {"schema": PredictRequest.model_json_schema()},
+                    MSGPACK: {"schema": PredictRequest.model_json_schema()},
+                },
+            }
+        },
+    )
+    async def predict(request: Request):
+        """Embeddings of the window's last step and every head's output, from the running servers."""
+        body = await request.body()
+        if len(body) > max_body_bytes:
+            raise HTTPException(413, f"body is {len(body)} bytes; the limit is {max_body_bytes}")
+        is_msgpack = request.headers.get("content-type", "").split(";")[0].strip() == MSGPACK
+        try:
+            data = msgpack.unpackb(body, raw=False) if is_msgpack else json.loads(body)
+        except Exception as err:  # both parsers raise several types for garbage
+            raise HTTPException(400, f"body is not valid {'msgpack' if is_msgpack else 'JSON'}: {err}") from None
+        try:
+            window = PredictRequest.model_validate(data)
+        except ValidationError as err:
+            raise HTTPException(422, err.errors(include_url=False, include_context=False)) from None
+        result = await run_in_threadpool(predict_window, window)
+        if MSGPACK in request.headers.get("accept", ""):
+            return Response(msgpack.packb(result.model_dump(), use_bin_type=True), media_type=MSGPACK)
+        return result
+
+    @app.get("/healthz", response_model=Health, responses={503: {"model": Health}})
+    def healthz():
+        """Which backbone, head and monitor processes are alive (their Zenoh liveliness tokens)."""
+        alive: dict[str, list[str]] = {}
+        for reply in state["session"].liveliness().get(f"{p.LIVELINESS_PREFIX}/**", timeout=timeout_s):
+            if reply.ok is not None:
+                role, _, instance = str(reply.ok.key_expr)[len(p.LIVELINESS_PREFIX) + 1 :].rpartition("/")
+                alive.setdefault(role, []).append(instance)
+        health = Health(
+            ok=bool(alive.get("backbone")) and all(alive.get(f"head/{h}") for h in p.HEAD_KINDS),
+            backbone=sorted(alive.get("backbone", [])),
+            heads={h: sorted(alive.get(f"head/{h}", [])) for h in p.HEAD_KINDS},
+            monitor=sorted(alive.get("monitor", [])),
+        )
+        return health if health.ok else JSONResponse(health.model_dump(), status_code=503)
+
+    @app.get("/model")
+    def model() -> dict[str, Any]:
+        """The manifest of the bundle the running backbone serves."""
+        return p.decode_status(query(p.BACKBONE_MODEL_KEY))["manifest"]
+
+    @app.get("/metrics")
+    def metrics() -> Response:
+        """Prometheus metrics of the gateway itself (the monitor serves the serving stages')."""
+        return Response(generate_latest(registry), media_type=CONTENT_TYPE_LATEST)
+
+    return app
+
+
+def run_gateway(zenoh_options: Any, host: str, port: int, timeout_s: float) -> None:
+    import uvicorn
+
+    uvicorn.run(create_app(zenoh_options, timeout_s=timeout_s), host=host, port=port, log_level="info")

@@ -1,0 +1,240 @@
+"""Head workers: policy -> action, odometry -> integrated pose, mapping -> local occupancy.
+
+Each worker process loads only its own head graph and subscribes to ``pact/*/embedding``.
+
+Replicas: several workers of one head type may run. Every worker declares a liveliness token
+``pact/alive/head/<kind>/<replica>`` and watches the others' tokens, and a robot belongs to the
+live replica with the highest rendezvous hash of (robot, replica) (highest-random-weight
+hashing). Only the owner publishes, so outputs are not doubled, and when a replica dies its
+robots move to the others as soon as its token disappears (while replicas join or leave, for
+the moment their views of the token set differ, a robot may get one doubled or one missing
+output). Odometry replicas integrate every robot's pose but only the owner publishes it, so a
+takeover continues the same pose instead of restarting at zero.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import math
+import queue
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from server import protocol as p
+
+log = logging.getLogger("pact.server.heads")
+
+
+def rendezvous_owner(robot: str, replicas: set[str]) -> str | None:
+    """The replica that serves ``robot``: highest hash of (robot, replica); None if no replica."""
+
+    def weight(replica: str) -> bytes:
+        return hashlib.blake2b(f"{robot}\0{replica}".encode(), digest_size=8).digest()
+
+    return max(replicas, key=weight) if replicas else None
+
+
+def integrate_pose(pose: tuple[float, float, float], delta: np.ndarray) -> tuple[float, float, float]:
+    """Compose ``pose`` with a delta (dx, dy, dtheta) given in the robot frame of ``pose``."""
+    x, y, theta = pose
+    dx, dy, dtheta = (float(v) for v in delta)
+    c, s = math.cos(theta), math.sin(theta)
+    theta = math.atan2(math.sin(theta + dtheta), math.cos(theta + dtheta))
+    return x + c * dx - s * dy, y + s * dx + c * dy, theta
+
+
+def occupancy_percent(logits: np.ndarray) -> np.ndarray:
+    """Occupancy logits -> probability in percent as uint8 (nav_msgs/OccupancyGrid's 0..100)."""
+    return np.rint(100.0 / (1.0 + np.exp(-np.clip(logits, -30, 30)))).astype(np.uint8)
+
+
+@dataclass
+class OdometryTrack:
+    pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    session: int | None = None
+    last_seq: int = -1
+
+
+@dataclass
+class HeadCore:
+    """One head type's computation over embedding messages (no Zenoh, so it can be tested)."""
+
+    kind: str
+    graph: Any  # the bundle's head graph: numpy in, numpy out
+    replica: str
+    map_extent_m: float = 15.0
+    tracks: dict[str, OdometryTrack] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.kind not in p.HEAD_KINDS:
+            raise ValueError(f"head kind must be one of {', '.join(p.HEAD_KINDS)}, got {self.kind!r}")
+
+    def reset(self, robot: str, pose: tuple[float, float, float]) -> None:
+        self.tracks[robot] = OdometryTrack(pose=pose)
+
+    def run(self, embeddings: list[p.Embedding], recv_ns: list[int]) -> list[p.HeadOutput]:
+        """One batched head call for all ``embeddings``; returns one output each."""
+        if self.kind == "odometry":
+            return self._odometry(embeddings, recv_ns)
+        newest = np.stack([e.states[-1] for e in embeddings])
+        result = self.graph(newest)
+        done = p.now_ns()
+        outputs: list[p.HeadOutput] = []
+        for e, r, row in zip(embeddings, recv_ns, result, strict=True):
+            common = self._common(e, r, done)
+            if self.kind == "policy":
+                outputs.append(p.ActionOut(**common, action=np.asarray(row, np.float32)))
+            else:
+                outputs.append(p.MapOut(**common, occupancy=occupancy_percent(row), extent_m=self.map_extent_m))
+        return outputs
+
+    def _common(self, e: p.Embedding, recv_ns: int, done_ns: int) -> dict[str, Any]:
+        stamps = {**e.stamps, f"{self.kind}_recv": recv_ns, f"{self.kind}_done": done_ns}
+        return {"robot": e.robot, "seq": e.seq, "stamp_ns": e.stamp_ns, "replica": self.replica, "stamps": stamps}
+
+    def _odometry(self, embeddings: list[p.Embedding], recv_ns: list[int]) -> list[p.HeadOutput]:
+        # Only the steps this replica has not integrated yet (a duplicate message adds nothing).
+        pairs: list[tuple[int, int]] = []  # (message index, index of the newer state)
+        for m, e in enumerate(embeddings):
+            track = self.tracks.setdefault(e.robot, OdometryTrack())
+            if track.session != e.session:
+                track.session, track.last_seq = e.session, -1
+            for i in range(1, e.states.shape[0]):
+                if e.seqs[i] > track.last_seq:
+                    pairs.append((m, i))
+            track.last_seq = max(track.last_seq, e.seqs[-1])
+        deltas = np.zeros((0, 3), np.float32)
+        if pairs:
+            prev = np.stack([embeddings[m].states[i - 1] for m, i in pairs])
+            prev_action = np.stack([embeddings[m].actions[i - 1] for m, i in pairs])
+            state = np.stack([embeddings[m].states[i] for m, i in pairs])
+            deltas = self.graph(prev, prev_action, state)
+        done = p.now_ns()
+        by_message: dict[int, list[np.ndarray]] = {}
+        for (m, _), delta in zip(pairs, deltas, strict=True):
+            by_message.setdefault(m, []).append(delta)
+        outputs: list[p.HeadOutput] = []
+        for m, e in enumerate(embeddings):
+            track = self.tracks[e.robot]
+            steps = by_message.get(m, [])
+            for delta in steps:
+                track.pose = integrate_pose(track.pose, delta)
+            last = tuple(float(v) for v in steps[-1]) if steps else (0.0, 0.0, 0.0)
+            x, y, theta = track.pose
+            outputs.append(
+                p.PoseOut(**self._common(e, recv_ns[m], done), x=x, y=y, theta=theta, delta=last, steps=len(steps))
+            )
+        return outputs
+
+
+ENCODERS = {"policy": p.encode_action, "odometry": p.encode_pose, "mapping": p.encode_map}
+
+
+def run_head(kind: str, bundle_path: Path, zenoh_options: Any, threads: int, stop: threading.Event) -> None:
+    """Serve one head until ``stop`` is set."""
+    import zenoh
+
+    from export.bundle import load_bundle
+    from server.process import enqueue_queries, enqueue_samples, instance_id
+    from server.transport import declare_fast_publisher, open_session
+
+    graph_name = p.HEAD_GRAPHS[kind]
+    bundle = load_bundle(bundle_path, graphs=[graph_name], intra_op_threads=threads)
+    me = instance_id(kind)
+    core = HeadCore(kind, bundle.heads[graph_name], me, map_extent_m=bundle.config.map_extent_m)
+    encode = ENCODERS[kind]
+    q: queue.Queue = queue.Queue(maxsize=4096)
+    replicas: set[str] = set()
+    lock = threading.Lock()
+
+    def on_replica(sample: Any) -> None:  # only a set update under a lock: no Zenoh calls here
+        replica = p.instance_from_liveliness_key(sample.key_expr)
+        with lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                replicas.add(replica)
+            else:
+                replicas.discard(replica)
+
+    session = open_session(zenoh_options)
+    try:
+        role = f"head/{kind}"
+        token = session.liveliness().declare_token(p.liveliness_key(role, me))
+        session.liveliness().declare_subscriber(p.liveliness_selector(role), on_replica, history=True)
+        session.declare_subscriber(p.EMBEDDING_SUBSCRIPTION, enqueue_samples(q, "embedding"))
+        session.declare_queryable(p.head_predict_key(kind), enqueue_queries(q, "predict"))
+        if kind == "odometry":
+            session.declare_subscriber(p.CONTROL_SUBSCRIPTION, enqueue_samples(q, "control"))
+        publishers: dict[str, Any] = {}
+        log.info("head %s (%s) serving %s", kind, me, p.EMBEDDING_SUBSCRIPTION)
+        while not stop.is_set():
+            try:
+                items = [q.get(timeout=0.1)]
+            except queue.Empty:
+                continue
+            while True:
+                try:
+                    items.append(q.get_nowait())
+                except queue.Empty:
+                    break
+            with lock:
+                live = set(replicas) | {me}
+            batch, recv = [], []
+            for kind_, key, payload, recv_ns in items:
+                if kind_ == "predict":
+                    answer_predict(core, encode, key, payload, recv_ns)
+                elif kind_ == "control":
+                    handle_control(core, key, payload)
+                else:
+                    try:
+                        e = p.decode_embedding(payload)
+                    except p.ProtocolError as err:
+                        log.warning("dropping a bad embedding on %s: %s", key, err)
+                        continue
+                    # Odometry keeps every robot's pose current, in case it takes the robot over.
+                    if kind == "odometry" or rendezvous_owner(e.robot, live) == me:
+                        batch.append(e)
+                        recv.append(recv_ns)
+            if not batch:
+                continue
+            for out in core.run(batch, recv):
+                if rendezvous_owner(out.robot, live) != me:
+                    continue
+                if out.robot not in publishers:
+                    publishers[out.robot] = declare_fast_publisher(session, p.output_key(out.robot, kind))
+                out.stamps[f"{kind}_pub"] = p.now_ns()
+                publishers[out.robot].put(encode(out))
+        token.undeclare()
+    finally:
+        session.close()
+
+
+def handle_control(core: HeadCore, key: str, payload: bytes) -> None:
+    try:
+        robot = p.check_robot_id(p.robot_from_key(key))
+        command = p.decode_control(payload)
+    except p.ProtocolError as err:
+        log.warning("ignoring a bad control message on %s: %s", key, err)  # the backbone reports it
+        return
+    core.reset(robot, command.pose)
+
+
+def answer_predict(core: HeadCore, encode: Any, query: Any, payload: bytes, recv_ns: int) -> None:
+    """Head output for an embedding sent in a query (gateway /predict); odometry integrates the
+    window from (0, 0, 0) in a scratch track, leaving the robots' poses alone."""
+    try:
+        e = p.decode_embedding(payload)
+        if core.kind == "odometry":
+            scratch = HeadCore(core.kind, core.graph, core.replica)
+            out = scratch.run([e], [recv_ns])[0]
+        else:
+            out = core.run([e], [recv_ns])[0]
+        query.reply(p.head_predict_key(core.kind), encode(out))
+    except p.ProtocolError as err:
+        query.reply_err(p.encode_reply_error(err.code, err.reason))
+    finally:
+        query.drop()

@@ -1,0 +1,274 @@
+"""Latency-budget monitor: follows each scan through the serving stages and checks the budget.
+
+It subscribes to every robot's scans (input rate), embeddings (backbone stages, batch sizes,
+drops), head outputs (head stages, delivery) and errors, and computes per robot and per stage
+p50/p95/p99 over a sliding window. Stages come from the ``stamps`` each message carries
+(``server.protocol``): ``queue`` = bb_batch - bb_recv, ``tokenize``, ``trunk``, ``publish``,
+``to_head`` = <head>_recv - bb_pub, ``<head>`` = its compute, ``deliver`` = arrival here -
+<head>_pub, ``e2e_<head>`` = arrival here - scan_sent. Arrival at the monitor stands in for
+arrival at the robot, exact when both are on one host; ``e2e`` also assumes the robot's clock
+is this host's clock. A deadline miss is an ``e2e_policy`` over the budget (1/rate).
+
+Every second it publishes ``pact/monitor/status``; when a robot's e2e p99 exceeds the budget
+or its input rate falls below ``rate_alert_fraction`` of the nominal rate it logs a warning and
+publishes an alert on ``pact/monitor/alert``. Prometheus metrics are served over HTTP.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from server import protocol as p
+
+log = logging.getLogger("pact.server.monitor")
+
+BACKBONE_STAGES = (("queue", "bb_recv", "bb_batch"), ("tokenize", "bb_batch", "bb_tokenized"))
+BACKBONE_STAGES += (("trunk", "bb_tokenized", "bb_trunk"), ("publish", "bb_trunk", "bb_pub"))
+BACKBONE_STAGES += (("transport_in", "scan_sent", "bb_recv"),)
+
+
+@dataclass(frozen=True)
+class MonitorConfig:
+    rate_hz: float = 13.0
+    window_s: float = 10.0
+    rate_alert_fraction: float = 0.8
+    publish_every_s: float = 1.0
+
+    @property
+    def budget_ms(self) -> float:
+        return 1000.0 / self.rate_hz
+
+    def __post_init__(self) -> None:
+        if self.rate_hz <= 0 or self.window_s <= 0 or self.publish_every_s <= 0:
+            raise ValueError("rate_hz, window_s and publish_every_s must be > 0")
+
+
+@dataclass
+class RobotStats:
+    stages: dict[str, deque] = field(default_factory=dict)  # stage -> deque[(t_ns, ms)]
+    scans: deque = field(default_factory=deque)  # arrival times of scans
+    scan_total: int = 0
+    steps: int = 0
+    misses: int = 0
+    errors: int = 0
+    dropped: int = 0
+
+    def add(self, stage: str, t_ns: int, ms: float) -> None:
+        self.stages.setdefault(stage, deque()).append((t_ns, ms))
+
+
+class MonitorCore:
+    """The statistics, fed by decoded messages (no Zenoh, so it can be tested)."""
+
+    def __init__(self, config: MonitorConfig = MonitorConfig()):
+        self.config = config
+        self.robots: dict[str, RobotStats] = {}
+        self.batches: deque = deque()  # (t_ns, batch size) per embedding
+        self.alerting: set[tuple[str, str]] = set()
+
+    def robot(self, robot: str) -> RobotStats:
+        return self.robots.setdefault(robot, RobotStats())
+
+    def on_scan(self, robot: str, now: int) -> None:
+        r = self.robot(robot)
+        r.scans.append(now)
+        r.scan_total += 1
+
+    def on_embedding(self, e: p.Embedding, now: int) -> None:
+        r = self.robot(e.robot)
+        r.steps += 1 + e.skipped
+        r.dropped = e.dropped
+        self.batches.append((now, e.batch_size))
+        for stage, start, end in BACKBONE_STAGES:
+            if start in e.stamps and end in e.stamps and e.stamps[start] > 0:
+                r.add(stage, now, (e.stamps[end] - e.stamps[start]) / 1e6)
+
+    def on_output(self, head: str, out: p.HeadOutput, now: int) -> None:
+        r = self.robot(out.robot)
+        s = out.stamps
+        if "bb_pub" in s and f"{head}_recv" in s:
+            r.add(f"to_{head}", now, (s[f"{head}_recv"] - s["bb_pub"]) / 1e6)
+            r.add(head, now, (s[f"{head}_done"] - s[f"{head}_recv"]) / 1e6)
+        if f"{head}_pub" in s:
+            r.add(f"deliver_{head}", now, (now - s[f"{head}_pub"]) / 1e6)
+        if s.get("scan_sent", 0) > 0:
+            e2e = (now - s["scan_sent"]) / 1e6
+            r.add(f"e2e_{head}", now, e2e)
+            if head == "policy" and e2e > self.config.budget_ms:
+                r.misses += 1
+
+    def on_error(self, robot: str) -> None:
+        self.robot(robot).errors += 1
+
+    def _trim(self, now: int) -> None:
+        horizon = now - int(self.config.window_s * 1e9)
+        for r in self.robots.values():
+            for d in (*r.stages.values(),):
+                while d and d[0][0] < horizon:
+                    d.popleft()
+            while r.scans and r.scans[0] < horizon:
+                r.scans.popleft()
+        while self.batches and self.batches[0][0] < horizon:
+            self.batches.popleft()
+
+    def status(self, now: int) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+        """The status map and the alerts that are new since the last call."""
+        self._trim(now)
+        cfg = self.config
+        robots, alerts = {}, []
+        for name, r in self.robots.items():
+            stages = {}
+            for stage, d in r.stages.items():
+                if d:
+                    values = np.fromiter((ms for _, ms in d), float, len(d))
+                    p50, p95, p99 = np.percentile(values, [50, 95, 99])
+                    stages[stage] = {"p50": p50, "p95": p95, "p99": p99, "n": len(d)}
+            span_s = min(cfg.window_s, (now - r.scans[0]) / 1e9) if len(r.scans) > 1 else 0.0
+            rate = (len(r.scans) - 1) / span_s if span_s > 0 else 0.0
+            robots[name] = {
+                "rate_hz": rate,
+                "scans": r.scan_total,
+                "steps": r.steps,
+                "drops": r.dropped,
+                "misses": r.misses,
+                "errors": r.errors,
+                "stages": stages,
+            }
+            p99 = stages.get("e2e_policy", {}).get("p99")
+            checks = [
+                ("p99_over_budget", p99 is not None and p99 > cfg.budget_ms, p99, cfg.budget_ms),
+                # Only robots that are sending at all: one that stopped is expired, not slow.
+                (
+                    "rate_low",
+                    0 < rate < cfg.rate_alert_fraction * cfg.rate_hz and len(r.scans) > 2,
+                    rate,
+                    cfg.rate_alert_fraction * cfg.rate_hz,
+                ),
+            ]
+            for kind, bad, value, limit in checks:
+                if bad and (name, kind) not in self.alerting:
+                    self.alerting.add((name, kind))
+                    alerts.append(
+                        {
+                            "robot": name,
+                            "kind": kind,
+                            "value": value,
+                            "limit": limit,
+                            "sent_ns": now,
+                            "message": f"robot {name}: {kind.replace('_', ' ')} ({value:.1f} vs {limit:.1f})",
+                        }
+                    )
+                elif not bad:
+                    self.alerting.discard((name, kind))
+        sizes = [b for _, b in self.batches]
+        status = {
+            "sent_ns": now,
+            "budget_ms": cfg.budget_ms,
+            "window_s": cfg.window_s,
+            "robots": robots,
+            "batch": {"mean": float(np.mean(sizes)) if sizes else 0.0, "max": max(sizes, default=0), "n": len(sizes)},
+            "alerts": sorted(f"{r}:{k}" for r, k in self.alerting),
+        }
+        return status, alerts
+
+
+class PrometheusExporter:
+    """Gauges and counters mirroring the status map, on their own registry."""
+
+    def __init__(self) -> None:
+        from prometheus_client import CollectorRegistry, Gauge
+
+        self.registry = CollectorRegistry()
+        self.latency = Gauge(
+            "pact_stage_latency_ms",
+            "stage latency percentile over the window",
+            ["robot", "stage", "quantile"],
+            registry=self.registry,
+        )
+        self.rate = Gauge("pact_input_rate_hz", "scans per second per robot", ["robot"], registry=self.registry)
+        self.counts = Gauge(
+            "pact_robot_total",
+            "per-robot totals (scans, steps, drops, misses, errors)",
+            ["robot", "what"],
+            registry=self.registry,
+        )
+        self.batch = Gauge("pact_batch_size", "robots per trunk call over the window", ["stat"], registry=self.registry)
+
+    def update(self, status: dict[str, Any]) -> None:
+        for robot, r in status["robots"].items():
+            self.rate.labels(robot).set(r["rate_hz"])
+            for what in ("scans", "steps", "drops", "misses", "errors"):
+                self.counts.labels(robot, what).set(r[what])
+            for stage, q in r["stages"].items():
+                for quantile in ("p50", "p95", "p99"):
+                    self.latency.labels(robot, stage, quantile).set(q[quantile])
+        self.batch.labels("mean").set(status["batch"]["mean"])
+        self.batch.labels("max").set(status["batch"]["max"])
+
+
+def run_monitor(
+    zenoh_options: Any, config: MonitorConfig, http_host: str, http_port: int, stop: threading.Event
+) -> None:
+    """Watch every stage until ``stop`` is set; serve Prometheus metrics on http_host:http_port."""
+    from prometheus_client import start_http_server
+
+    from server.process import enqueue_samples, instance_id
+    from server.transport import open_session
+
+    core = MonitorCore(config)
+    exporter = PrometheusExporter()
+    server, thread = start_http_server(http_port, addr=http_host, registry=exporter.registry)
+    q: queue.Queue = queue.Queue(maxsize=65536)
+    session = open_session(zenoh_options)
+    try:
+        session.declare_subscriber(p.SCAN_SUBSCRIPTION, enqueue_samples(q, "scan"))
+        session.declare_subscriber(p.EMBEDDING_SUBSCRIPTION, enqueue_samples(q, "embedding"))
+        session.declare_subscriber(p.ERROR_SUBSCRIPTION, enqueue_samples(q, "error"))
+        for head in p.HEAD_KINDS:
+            session.declare_subscriber(p.output_subscription(head), enqueue_samples(q, head))
+        token = session.liveliness().declare_token(p.liveliness_key("monitor", instance_id("monitor")))
+        status_pub = session.declare_publisher(p.MONITOR_STATUS_KEY)
+        alert_pub = session.declare_publisher(p.MONITOR_ALERT_KEY)
+        log.info("monitor: budget %.1f ms, metrics on http://%s:%d/metrics", config.budget_ms, http_host, http_port)
+        next_status = p.now_ns() + int(config.publish_every_s * 1e9)
+        while not stop.is_set():
+            timeout = max(0.0, (next_status - p.now_ns()) / 1e9)
+            try:
+                kind, key, payload, now = q.get(timeout=timeout)
+                feed(core, kind, key, payload, now)
+            except queue.Empty:
+                pass
+            if p.now_ns() >= next_status:
+                next_status += int(config.publish_every_s * 1e9)
+                status, alerts = core.status(p.now_ns())
+                exporter.update(status)
+                status_pub.put(p.encode_status(status))
+                for alert in alerts:
+                    log.warning("ALERT %s", alert["message"])
+                    alert_pub.put(p.encode_status(alert))
+        token.undeclare()
+    finally:
+        session.close()
+        server.shutdown()
+
+
+def feed(core: MonitorCore, kind: str, key: str, payload: bytes, now: int) -> None:
+    try:
+        robot = p.robot_from_key(key)
+        if kind == "scan":
+            core.on_scan(robot, now)
+        elif kind == "error":
+            core.on_error(robot)
+        elif kind == "embedding":
+            core.on_embedding(p.decode_embedding(payload), now)
+        else:
+            core.on_output(kind, p.DECODERS[kind](payload), now)
+    except p.ProtocolError as err:
+        log.debug("monitor ignores a message on %s: %s", key, err)  # the backbone reports bad input

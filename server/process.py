@@ -1,0 +1,78 @@
+"""What every server process shares: stopping on SIGINT/SIGTERM, dying with its parent,
+handing Zenoh callbacks' work to a queue, and announcing itself with a liveliness token."""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import os
+import queue
+import signal
+import threading
+import uuid
+from collections.abc import Callable
+from typing import Any
+
+log = logging.getLogger("pact.server")
+
+
+def setup_logging(level: str = "INFO") -> None:
+    logging.basicConfig(level=level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+
+
+def instance_id(role: str) -> str:
+    """A process's id in liveliness keys and outputs: ``<role>-<pid>-<random>`` (one key chunk)."""
+    return f"{role}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+
+
+def stop_event_on_signals() -> threading.Event:
+    """An event set by SIGINT or SIGTERM, so the main thread can close Zenoh cleanly.
+
+    (A Python process that exits with a Zenoh session still open can hang at interpreter exit,
+    so every process closes its session in a ``finally``.)
+    """
+    stop = threading.Event()
+
+    def handler(signum, frame):  # noqa: ARG001 - signal handler signature
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return stop
+
+
+def die_with_parent() -> None:
+    """Ask Linux to SIGTERM this process when its parent dies (``pact up`` killed hard: no orphans)."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+def enqueue_samples(q: queue.Queue, kind: str) -> Callable[[Any], None]:
+    """A Zenoh callback that only copies the sample out and queues it: no work in the callback.
+
+    Items are ``(kind, key, payload bytes, received ns)``. A full queue drops the sample (the
+    consumer counts it from the queue's ``dropped`` attribute) rather than stalling Zenoh.
+    """
+    from server.protocol import now_ns
+
+    def callback(sample: Any) -> None:
+        item = (kind, str(sample.key_expr), sample.payload.to_bytes(), now_ns())
+        try:
+            q.put_nowait(item)
+        except queue.Full:
+            q.dropped = getattr(q, "dropped", 0) + 1
+
+    return callback
+
+
+def enqueue_queries(q: queue.Queue, kind: str) -> Callable[[Any], None]:
+    """A queryable callback that queues the query; the worker replies and then drops it."""
+    from server.protocol import now_ns
+
+    def callback(query: Any) -> None:
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        q.put((kind, query, payload, now_ns()))
+
+    return callback

@@ -1,0 +1,94 @@
+"""A robot's rolling window of state tokens and actions, and the rules for its sequence numbers.
+
+Layout (ARCHITECTURE.md): step i of the window holds the state token of scan i and a_i, the
+action applied after scan i, which arrives with scan i+1. A window shorter than K starts at
+position 0 and is padded at the end; the newest step's action slot is zeros. Once K steps are
+held, each new scan drops the oldest step (the trunk recomputes the whole window: positions are
+absolute within it, so there is no KV cache to keep).
+
+Sequence rules, applied to each scan in arrival order:
+- first scan (or after reset/expiry): starts a new window at step 0; its action is ignored
+  (the step it follows is not in the window);
+- ``seq == last + 1``: the next step;
+- a gap of up to ``max_gap`` missing scans: the next step anyway (counted in ``gaps``); the
+  model sees consecutive steps where time jumped a little;
+- a larger gap: the window restarts (the old steps are too far in the past to be context);
+- ``seq == 0`` after higher numbers: the robot restarted, the window restarts;
+- any other ``seq <= last``: a duplicate or reordered scan, rejected as ``stale_seq``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from server.protocol import ProtocolError, now_ns
+
+
+@dataclass
+class RobotWindow:
+    """The last K state tokens and actions of one robot, plus its counters."""
+
+    context_steps: int
+    n_embd: int
+    action_dim: int
+    max_gap: int = 3
+    session: int = 0
+    length: int = 0  # steps held (0..K)
+    last_seq: int | None = None
+    last_seen_ns: int = 0
+    gaps: int = 0
+    restarts: int = 0
+    dropped: int = 0
+    tokens: np.ndarray = field(init=False)
+    actions: np.ndarray = field(init=False)
+    seqs: list[int] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.tokens = np.zeros((self.context_steps, self.n_embd), np.float32)
+        self.actions = np.zeros((self.context_steps, self.action_dim), np.float32)
+
+    def reset(self) -> None:
+        """Forget the steps; the next scan starts a new window (a new ``session`` id)."""
+        self.length = 0
+        self.last_seq = None
+        self.seqs.clear()
+        self.tokens[:] = 0
+        self.actions[:] = 0
+        self.session = 0
+
+    def admit(self, seq: int) -> bool:
+        """Apply the sequence rules to a scan before it is tokenized; raises ``stale_seq``.
+
+        Returns True when the window restarted (scans admitted before it no longer belong).
+        """
+        last, restarted = self.last_seq, False
+        if last is not None:
+            if (seq == 0 and last > 0) or seq > last + 1 + self.max_gap:
+                self.reset()
+                self.restarts += 1
+                restarted = True
+            elif seq <= last:
+                raise ProtocolError("stale_seq", f"scan seq {seq} is not after the last one ({last})")
+            elif seq > last + 1:
+                self.gaps += 1
+        self.last_seq = seq
+        self.last_seen_ns = now_ns()
+        return restarted
+
+    def push(self, seq: int, token: np.ndarray, action: np.ndarray) -> None:
+        """Append scan ``seq``'s token; ``action`` (a_{t-1}) fills the previous step's slot."""
+        if self.length == 0:
+            self.session = now_ns()  # unique across backbone restarts, so heads see a new window
+        elif self.length == self.context_steps:
+            self.tokens[:-1] = self.tokens[1:]
+            self.actions[:-1] = self.actions[1:]
+            del self.seqs[0]
+            self.length -= 1
+        if self.length > 0:
+            self.actions[self.length - 1] = action
+        self.tokens[self.length] = token
+        self.actions[self.length] = 0.0
+        self.seqs.append(seq)
+        self.length += 1
