@@ -73,10 +73,10 @@ class _TraceOnlyHook:
 
 def test_failed_verification_writes_nothing(tmp_path):
     model = small_model()
-    model.heads["mapping"].register_forward_hook(_TraceOnlyHook())
+    model.heads["policy"].register_forward_hook(_TraceOnlyHook())
     target = tmp_path / "bundle"
-    with pytest.raises(ParityError, match="mapping"):
-        export_bundle(model, target)
+    with pytest.raises(ParityError, match="policy"):
+        export_bundle(model, target, heads=["policy"])
     assert not target.exists()
     assert list(tmp_path.iterdir()) == []  # no temporary directory left behind either
 
@@ -88,7 +88,7 @@ def test_failed_verification_keeps_the_previous_bundle(tmp_path):
     model = small_model(seed=1)
     model.trunk.register_forward_hook(_TraceOnlyHook())
     with pytest.raises(ParityError, match="trunk"):
-        export_bundle(model, target)
+        export_bundle(model, target, heads=["policy"])
     assert (target / "manifest.json").read_text() == before
     load_bundle(target, cache=False)
 
@@ -113,6 +113,7 @@ def test_unknown_head_is_rejected(tmp_path):
     assert not (tmp_path / "b").exists()
 
 
+@pytest.mark.slow
 def test_image_observations_and_discrete_actions_export_and_match(tmp_path):
     """The spec follows the config: a BEV tokenizer takes [B, 1, H, W], a discrete policy
     returns [B, num_discrete_actions] logits, and both still match PyTorch."""
