@@ -130,8 +130,9 @@ class MonitorCore:
                     values = np.fromiter((ms for _, ms in d), float, len(d))
                     p50, p95, p99 = np.percentile(values, [50, 95, 99])
                     stages[stage] = {"p50": p50, "p95": p95, "p99": p99, "n": len(d)}
-            span_s = min(cfg.window_s, (now - r.scans[0]) / 1e9) if len(r.scans) > 1 else 0.0
-            rate = (len(r.scans) - 1) / span_s if span_s > 0 else 0.0
+            # Scans per second over the window; a robot silent for a second reads 0.
+            recent = len(r.scans) > 1 and now - r.scans[-1] < 1e9
+            rate = (len(r.scans) - 1) / ((r.scans[-1] - r.scans[0]) / 1e9) if recent else 0.0
             robots[name] = {
                 "rate_hz": rate,
                 "scans": r.scan_total,
@@ -144,10 +145,10 @@ class MonitorCore:
             p99 = stages.get("e2e_policy", {}).get("p99")
             checks = [
                 ("p99_over_budget", p99 is not None and p99 > cfg.budget_ms, p99, cfg.budget_ms),
-                # Only robots that are sending at all: one that stopped is expired, not slow.
+                # Any robot heard from within the window, including one that went silent.
                 (
                     "rate_low",
-                    0 < rate < cfg.rate_alert_fraction * cfg.rate_hz and len(r.scans) > 2,
+                    len(r.scans) >= 3 and rate < cfg.rate_alert_fraction * cfg.rate_hz,
                     rate,
                     cfg.rate_alert_fraction * cfg.rate_hz,
                 ),

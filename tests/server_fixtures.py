@@ -1,0 +1,185 @@
+"""Shared pieces of the server tests: a small exported bundle, free ports, real server
+processes, and a test robot speaking the protocol over real Zenoh on loopback."""
+
+from __future__ import annotations
+
+import math
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from server import protocol as p
+from server.transport import zenoh_config
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="session")
+def small_bundle(tmp_path_factory) -> Path:
+    """A random ``small`` model with one layer, exported with every head (verified by export)."""
+    import torch
+
+    from export.exporter import export_bundle
+    from model.configuration_pact import preset
+    from model.modeling_pact import PactModel
+
+    torch.manual_seed(0)
+    return export_bundle(PactModel(preset("small", n_layer=1)), tmp_path_factory.mktemp("bundle") / "small")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_until(condition, timeout: float, what: str, every: float = 0.05):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = condition()
+        if value:
+            return value
+        time.sleep(every)
+    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+
+
+class Stack:
+    """Real `pact serve ...` processes around one backbone endpoint; restartable one by one."""
+
+    def __init__(self, bundle: Path, tmp: Path, batch_wait_ms: float = 2.0):
+        self.bundle = bundle
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.gateway_port = free_port()
+        self.metrics_port = free_port()
+        self.batch_wait_ms = batch_wait_ms
+        self.tmp = tmp
+        self.procs: dict[str, subprocess.Popen] = {}
+
+    def argv(self, name: str) -> list[str]:
+        serve = [sys.executable, "-m", "pact", "serve"]
+        peer = ["--connect", self.endpoint]
+        if name == "backbone":
+            return [
+                *serve,
+                "backbone",
+                "--bundle",
+                str(self.bundle),
+                "--listen",
+                self.endpoint,
+                "--batch-wait-ms",
+                str(self.batch_wait_ms),
+                "--threads",
+                "1",
+                "--session-ttl-s",
+                "3",
+            ]
+        if name in p.HEAD_KINDS:
+            return [*serve, "head", name, "--bundle", str(self.bundle), *peer]
+        if name == "monitor":
+            return [*serve, "monitor", "--metrics-port", str(self.metrics_port), "--window-s", "5", *peer]
+        return [*serve, "gateway", "--port", str(self.gateway_port), *peer]
+
+    def start(self, name: str) -> None:
+        log = open(self.tmp / f"{name}.log", "ab")
+        self.procs[name] = subprocess.Popen(self.argv(name), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+
+    def stop(self, name: str, sig: str = "term") -> int:
+        proc = self.procs.pop(name)
+        proc.terminate() if sig == "term" else proc.kill()
+        return proc.wait(20)
+
+    def start_all(self) -> None:
+        self.start("backbone")
+        time.sleep(0.3)
+        for name in (*p.HEAD_KINDS, "monitor", "gateway"):
+            self.start(name)
+        wait_until(self.healthy, 60, "every server to be alive (see the logs in " + str(self.tmp) + ")", 0.3)
+
+    def healthy(self) -> bool:
+        try:
+            return httpx.get(f"{self.url}/healthz", timeout=2).status_code == 200
+        except httpx.HTTPError:
+            return False
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.gateway_port}"
+
+    def stop_all(self) -> dict[str, int]:
+        return {name: self.stop(name) for name in list(self.procs)}
+
+    def log(self, name: str) -> str:
+        return (self.tmp / f"{name}.log").read_text(errors="replace")
+
+
+def make_scan(seq: int, rng: np.random.Generator, beams: int = 720, action: float = 0.05) -> p.Scan:
+    ranges = rng.uniform(0.5, 9.5, beams).astype(np.float32)
+    ranges[rng.integers(0, beams, 8)] = np.inf  # REP 117 no-return beams are data
+    return p.Scan(
+        seq=seq,
+        stamp_ns=time.time_ns(),
+        angle_min=-math.pi,
+        angle_increment=2 * math.pi / beams,
+        range_min=0.0,
+        range_max=10.0,
+        ranges=ranges,
+        action=np.array([action], np.float32),
+    )
+
+
+class RobotFleet:
+    """One Zenoh session publishing scans for some robots and recording every output they get."""
+
+    def __init__(self, endpoint: str, robots: list[str]):
+        import zenoh
+
+        self.session = zenoh.open(zenoh_config("peer", listen=["tcp/127.0.0.1:0"], connect=[endpoint]))
+        self.lock = threading.Lock()
+        self.got: dict[tuple[str, str], list[bytes]] = defaultdict(list)
+        self.subscribers = []
+        self.publishers = {}
+        for robot in robots:
+            self.add(robot)
+
+    def add(self, robot: str) -> None:
+        for topic in ("action", "pose", "map", "error", "embedding"):
+            self.subscribers.append(
+                self.session.declare_subscriber(f"pact/{robot}/{topic}", self._record(robot, topic))
+            )
+        self.publishers[robot] = self.session.declare_publisher(f"pact/{robot}/scan")
+
+    def _record(self, robot: str, topic: str):
+        def callback(sample) -> None:
+            with self.lock:
+                self.got[(robot, topic)].append(sample.payload.to_bytes())
+
+        return callback
+
+    def put(self, robot: str, payload: bytes) -> None:
+        self.publishers[robot].put(payload)
+
+    def outputs(self, robot: str, topic: str) -> list:
+        decode = {
+            "action": p.decode_action,
+            "pose": p.decode_pose,
+            "map": p.decode_map,
+            "error": p.decode_error,
+            "embedding": p.decode_embedding,
+        }[topic]
+        with self.lock:
+            return [decode(b) for b in self.got[(robot, topic)]]
+
+    def count(self, robot: str, topic: str) -> int:
+        with self.lock:
+            return len(self.got[(robot, topic)])
+
+    def close(self) -> None:
+        self.session.close()

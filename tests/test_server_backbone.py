@@ -1,0 +1,131 @@
+"""Backbone windows, micro-batching, catch-up and /predict, on a real exported bundle (no Zenoh)."""
+
+import numpy as np
+import pytest
+from server_fixtures import make_scan, small_bundle  # noqa: F401 - pytest fixture
+
+from server import protocol as p
+from server.backbone import BackboneConfig, BackboneCore
+from server.heads import HeadCore, integrate_pose, rendezvous_owner
+from server.window import RobotWindow
+
+
+@pytest.fixture(scope="module")
+def bundle(small_bundle):  # noqa: F811
+    from export.bundle import load_bundle
+
+    return load_bundle(small_bundle)
+
+
+def test_window_layout_rolls_and_keeps_the_newest_action_slot_zero():
+    w = RobotWindow(context_steps=3, n_embd=2, action_dim=1)
+    for seq in range(5):
+        w.admit(seq)
+        w.push(seq, np.full(2, seq, np.float32), np.array([seq * 10], np.float32))
+    assert w.seqs == [2, 3, 4] and w.tokens[:, 0].tolist() == [2, 3, 4]
+    # a_t arrives with scan t+1: step 2's action is 30 (sent with scan 3), newest slot zero.
+    assert w.actions[:, 0].tolist() == [30, 40, 0]
+
+
+def test_sequence_rules():
+    w = RobotWindow(context_steps=4, n_embd=2, action_dim=1, max_gap=2)
+    assert not w.admit(5)
+    with pytest.raises(p.ProtocolError, match="stale_seq"):
+        w.admit(5)
+    assert not w.admit(8) and w.gaps == 1  # 2 missing: tolerated
+    assert w.admit(12) and w.restarts == 1  # 3 missing: the window restarts
+    assert w.admit(0) and w.restarts == 2  # the robot restarted counting
+
+
+def test_stepwise_embeddings_match_the_whole_window_and_roll(bundle):
+    core = BackboneCore(bundle, BackboneConfig())
+    rng = np.random.default_rng(1)
+    K = core.K
+    scans = [make_scan(i, rng, action=0.01 * i) for i in range(K + 3)]
+    for s in scans:
+        core.add_scan("r1", p.encode_scan(s), 0)
+        (e,) = core.step(0)
+    assert e.step == K - 1 and e.states.shape == (2, core.D) and e.seqs == [K + 1, K + 2]
+    window = scans[-K:]
+    request = p.encode_predict_request(
+        p.PredictRequest(np.stack([s.ranges for s in window]), np.stack([s.action for s in window]))
+    )
+    whole = core.predict(request)
+    np.testing.assert_allclose(e.states, whole.states[-2:], atol=1e-4)
+    np.testing.assert_allclose(e.actions, whole.actions[-1:], atol=1e-4)
+
+
+def test_robots_share_one_trunk_call_and_stay_isolated(bundle):
+    core = BackboneCore(bundle, BackboneConfig())
+    alone = BackboneCore(bundle, BackboneConfig())
+    rng = np.random.default_rng(2)
+    for seq in range(3):
+        a, b = make_scan(seq, rng), make_scan(seq, rng)
+        core.add_scan("a", p.encode_scan(a), 0)
+        core.add_scan("b", p.encode_scan(b), 0)
+        alone.add_scan("a", p.encode_scan(a), 0)
+        out = {e.robot: e for e in core.step(0)}
+        (solo,) = alone.step(0)
+    assert out["a"].batch_size == 2 and core.batches == 3 and core.batched_robots == 6
+    np.testing.assert_allclose(out["a"].states, solo.states, atol=1e-4)
+    assert not np.allclose(out["a"].states, out["b"].states)
+
+
+def test_a_robot_that_fell_behind_catches_up_in_one_trunk_call(bundle):
+    core = BackboneCore(bundle, BackboneConfig())
+    rng = np.random.default_rng(3)
+    for seq in range(4):
+        core.add_scan("r", p.encode_scan(make_scan(seq, rng)), 0)
+    (e,) = core.step(0)
+    assert core.batches == 1 and e.skipped == 3 and e.seqs == [0, 1, 2, 3] and e.actions.shape[0] == 3
+    odometry = HeadCore("odometry", bundle.heads["localization"], "me")
+    (pose,) = odometry.run([e], [0])
+    assert pose.steps == 3  # every caught-up step is integrated
+    (again,) = odometry.run([e], [0])
+    assert again.steps == 0 and (again.x, again.y) == (pose.x, pose.y)  # a duplicate adds nothing
+
+
+@pytest.mark.parametrize(
+    "robot, payload, code",
+    [
+        ("r.1", None, "bad_robot_id"),
+        ("r", p.encode_scan(make_scan(0, np.random.default_rng(0), beams=360)), "beam_count"),
+        ("r", b"junk", "garbage"),
+    ],
+)
+def test_bad_scans_leave_other_robots_alone(bundle, robot, payload, code):
+    core = BackboneCore(bundle, BackboneConfig())
+    good = p.encode_scan(make_scan(0, np.random.default_rng(0)))
+    with pytest.raises(p.ProtocolError, match=code):
+        core.add_scan(robot, payload or good, 0)
+    core.add_scan("good", good, 0)
+    assert [e.robot for e in core.step(0)] == ["good"]
+
+
+def test_reset_and_expiry_start_a_new_window(bundle):
+    core = BackboneCore(bundle, BackboneConfig(session_ttl_s=1.0))
+    rng = np.random.default_rng(4)
+    core.add_scan("r", p.encode_scan(make_scan(0, rng)), 0)
+    core.add_scan("r", p.encode_scan(make_scan(1, rng)), 0)
+    first = core.step(0)[0]
+    core.control("r", p.encode_control(p.Control("reset")))
+    core.add_scan("r", p.encode_scan(make_scan(2, rng)), 0)
+    after = core.step(0)[0]
+    assert after.step == 0 and after.session != first.session
+    assert core.expire(p.now_ns() + int(2e9)) == ["r"] and "r" not in core.windows
+
+
+def test_rendezvous_ownership_is_spread_and_stable():
+    replicas = {"a", "b", "c"}
+    robots = [f"r{i}" for i in range(300)]
+    owners = {r: rendezvous_owner(r, replicas) for r in robots}
+    assert all(80 < sum(o == x for o in owners.values()) < 120 for x in replicas)
+    # When "c" dies only its robots move.
+    after = {r: rendezvous_owner(r, {"a", "b"}) for r in robots}
+    assert all(after[r] == owners[r] for r in robots if owners[r] != "c")
+    assert rendezvous_owner("r1", set()) is None
+
+
+def test_pose_integration_is_in_the_robot_frame():
+    x, y, theta = integrate_pose((1.0, 0.0, np.pi / 2), np.array([1.0, 0.0, 0.0]))
+    assert np.allclose([x, y, theta], [1.0, 1.0, np.pi / 2])

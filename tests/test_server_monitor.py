@@ -1,0 +1,69 @@
+"""Monitor statistics: stage percentiles from stamps, misses, rate, batch sizes, alerts."""
+
+import numpy as np
+
+from server import protocol as p
+from server.monitor import MonitorConfig, MonitorCore, PrometheusExporter
+
+MS = 1_000_000
+
+
+def embedding(seq: int, t0: int, batch: int = 1) -> p.Embedding:
+    stamps = {
+        "scan_sent": t0,
+        "bb_recv": t0 + 1 * MS,
+        "bb_batch": t0 + 2 * MS,
+        "bb_tokenized": t0 + 3 * MS,
+        "bb_trunk": t0 + 8 * MS,
+        "bb_pub": t0 + 8 * MS,
+    }
+    return p.Embedding(
+        robot="r",
+        seq=seq,
+        stamp_ns=t0,
+        session=1,
+        first_step=0,
+        seqs=[seq],
+        states=np.zeros((1, 4), np.float32),
+        actions=np.zeros((0, 4), np.float32),
+        batch_size=batch,
+        stamps=stamps,
+    )
+
+
+def action(e: p.Embedding, t0: int) -> p.ActionOut:
+    stamps = {**e.stamps, "policy_recv": t0 + 9 * MS, "policy_done": t0 + 10 * MS, "policy_pub": t0 + 10 * MS}
+    return p.ActionOut(robot="r", seq=e.seq, stamp_ns=t0, replica="x", stamps=stamps, action=np.zeros(1, np.float32))
+
+
+def test_stages_rate_misses_and_alerts():
+    core = MonitorCore(MonitorConfig(rate_hz=13.0, window_s=10.0))
+    t = 10**18
+    period = int(1e9 / 13)
+    for i in range(26):  # two seconds at 13 Hz; the last 3 answers take 100 ms (over budget)
+        t0 = t + i * period
+        core.on_scan("r", t0)
+        e = embedding(i, t0, batch=3)
+        core.on_embedding(e, t0 + 8 * MS)
+        core.on_output("policy", action(e, t0), t0 + (100 if i >= 23 else 11) * MS)
+    core.on_error("r")
+    status, alerts = core.status(t + 26 * period)
+    r = status["robots"]["r"]
+    assert abs(r["rate_hz"] - 13.0) < 0.1 and r["misses"] == 3 and r["errors"] == 1
+    assert r["stages"]["trunk"]["p50"] == 5.0 and r["stages"]["queue"]["p99"] == 1.0
+    assert r["stages"]["e2e_policy"]["p50"] == 11.0 and r["stages"]["e2e_policy"]["p99"] > 76.9
+    assert status["batch"]["mean"] == 3.0
+    assert [a["kind"] for a in alerts] == ["p99_over_budget"]
+    assert core.status(t + 26 * period)[1] == []  # an alert is raised once, not every second
+    exporter = PrometheusExporter()
+    exporter.update(status)
+    assert exporter.latency.labels("r", "trunk", "p50")._value.get() == 5.0
+
+
+def test_rate_alert_when_a_robot_slows_down():
+    core = MonitorCore(MonitorConfig(rate_hz=13.0, window_s=5.0))
+    t = 10**18
+    for i in range(10):
+        core.on_scan("slow", t + i * int(1e9 / 5))  # 5 Hz
+    status, alerts = core.status(t + 10 * int(1e9 / 5))
+    assert status["robots"]["slow"]["rate_hz"] < 6 and [a["kind"] for a in alerts] == ["rate_low"]

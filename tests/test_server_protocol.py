@@ -1,0 +1,127 @@
+"""The wire protocol: round trips, and every kind of bad input rejected with its reason."""
+
+import math
+
+import msgpack
+import numpy as np
+import pytest
+
+from server import protocol as p
+
+
+def scan(**changes) -> p.Scan:
+    fields = dict(
+        seq=3,
+        stamp_ns=10,
+        angle_min=-math.pi,
+        angle_increment=2 * math.pi / 720,
+        range_min=0.0,
+        range_max=10.0,
+        ranges=np.linspace(0.5, 9, 720, dtype=np.float32),
+        action=np.array([0.1], np.float32),
+    )
+    return p.Scan(**{**fields, **changes})
+
+
+def raw_scan(**changes) -> bytes:
+    message = msgpack.unpackb(p.encode_scan(scan()))
+    message.update(changes)
+    return msgpack.packb({k: v for k, v in message.items() if v is not None}, use_bin_type=True)
+
+
+def test_scan_round_trip_keeps_rep117_values():
+    ranges = np.linspace(0.5, 9, 720, dtype=np.float32)
+    ranges[:3] = [np.nan, np.inf, -np.inf]
+    out = p.decode_scan(p.encode_scan(scan(ranges=ranges)))
+    assert out.seq == 3 and out.num_beams == 720 and out.sent_ns > 0
+    np.testing.assert_array_equal(out.ranges, ranges)  # NaN/inf are data, not errors
+    assert out.ranges.dtype == np.dtype("<f4")
+
+
+@pytest.mark.parametrize(
+    "payload, code",
+    [
+        (b"\xc1\xff garbage", "garbage"),
+        (msgpack.packb([1, 2, 3]), "garbage"),
+        (raw_scan(v=2), "schema_version"),
+        (raw_scan(v=None), "schema_version"),
+        (raw_scan(seq="three"), "bad_field"),
+        (raw_scan(seq=True), "bad_field"),
+        (raw_scan(seq=-1), "bad_field"),
+        (raw_scan(ranges=[1.0, 2.0]), "bad_field"),
+        (raw_scan(ranges=b"\x00" * 7), "bad_shape"),
+        (raw_scan(angle_min=float("nan")), "bad_field"),
+        (raw_scan(range_min=5.0, range_max=1.0), "bad_field"),
+        (raw_scan(action=p.f32_bytes([float("nan")])), "bad_field"),
+        (raw_scan(stamp_ns=None), "bad_field"),
+        (raw_scan(ranges=b"\x00" * (p.MAX_SCAN_BYTES + 4)), "too_large"),
+    ],
+)
+def test_bad_scans_are_rejected_with_a_reason(payload, code):
+    with pytest.raises(p.ProtocolError) as err:
+        p.decode_scan(payload)
+    assert err.value.code == code and err.value.reason
+
+
+def test_scan_geometry_is_checked_against_the_model():
+    s = p.decode_scan(p.encode_scan(scan()))
+    p.check_scan_geometry(s, 720, -math.pi, 2 * math.pi / 720, 1)
+    for args, code in [
+        ((360, -math.pi, 2 * math.pi / 720, 1), "beam_count"),
+        ((720, 0.0, 2 * math.pi / 720, 1), "geometry"),
+        ((720, -math.pi, 2 * math.pi / 720, 2), "bad_shape"),
+    ]:
+        with pytest.raises(p.ProtocolError, match=code):
+            p.check_scan_geometry(s, *args)
+
+
+@pytest.mark.parametrize("robot", ["r1", "robot_7-b", "A" * 64])
+def test_valid_robot_ids(robot):
+    assert p.scan_key(robot) == f"pact/{robot}/scan"
+
+
+@pytest.mark.parametrize("robot", ["", "a/b", "r*", "robot.1", "é", "A" * 65, "r 1", "$r"])
+def test_invalid_robot_ids(robot):
+    with pytest.raises(p.ProtocolError, match="bad_robot_id"):
+        p.scan_key(robot)
+
+
+def test_robot_from_key():
+    assert p.robot_from_key("pact/r9/scan") == "r9"
+    with pytest.raises(p.ProtocolError):
+        p.robot_from_key("other/r9/scan")
+
+
+def test_output_round_trips():
+    stamps = {"scan_sent": 1, "bb_pub": 2}
+    common = dict(robot="r1", seq=4, stamp_ns=9, replica="policy-1", stamps=stamps)
+    a = p.decode_action(p.encode_action(p.ActionOut(**common, action=np.array([0.25], np.float32))))
+    assert a.action.tolist() == [0.25] and a.stamps == stamps
+    pose = p.decode_pose(p.encode_pose(p.PoseOut(**common, x=1.0, y=2.0, theta=0.5, delta=(0.1, 0, 0), steps=1)))
+    assert (pose.x, pose.y, pose.theta, pose.steps) == (1.0, 2.0, 0.5, 1)
+    grid = np.arange(64 * 64, dtype=np.uint8).reshape(64, 64) % 101
+    m = p.decode_map(p.encode_map(p.MapOut(**common, occupancy=grid, extent_m=15.0)))
+    np.testing.assert_array_equal(m.occupancy, grid)
+    e = p.Embedding(
+        robot="r1",
+        seq=4,
+        stamp_ns=9,
+        session=7,
+        first_step=2,
+        seqs=[3, 4],
+        states=np.ones((2, 8), np.float32),
+        actions=np.full((1, 8), 2, np.float32),
+        batch_size=3,
+    )
+    out = p.decode_embedding(p.encode_embedding(e))
+    assert out.step == 3 and out.batch_size == 3 and out.actions.shape == (1, 8) and out.seqs == [3, 4]
+    err = p.decode_error(p.encode_error(p.ErrorMsg("r1", "beam_count", "why", "backbone", 4)))
+    assert (err.code, err.seq) == ("beam_count", 4)
+
+
+def test_control_and_predict_request():
+    assert p.decode_control(p.encode_control(p.Control("reset", (1.0, 2.0, 0.0)))).pose == (1.0, 2.0, 0.0)
+    with pytest.raises(p.ProtocolError, match="bad_field"):
+        p.decode_control(msgpack.packb({"v": 1, "op": "explode"}))
+    r = p.decode_predict_request(p.encode_predict_request(p.PredictRequest(np.ones((3, 5)), np.zeros((3, 1)))))
+    assert r.ranges.shape == (3, 5) and r.actions.shape == (3, 1)
