@@ -2,8 +2,8 @@
 
 Why the TorchScript exporter (``torch.onnx.export(..., dynamo=False)``) with ``dynamic_axes``:
 every op here (masked PointNet max-pool, SDPA with ``is_causal``, LayerNorm, transposed
-convolutions) has a TorchScript symbolic, the dynamic batch is one dict, and it runs in about a
-second per graph; the dynamo exporter needs opset >= 18 and onnxscript and adds nothing these
+convolutions) has a TorchScript symbolic, the dynamic batch is one dict, and the 24-layer paper
+model exports and verifies in a few seconds; the dynamo exporter needs opset >= 18 and onnxscript and adds nothing these
 static graphs need. Why opset 17: the first opset with a native LayerNormalization op (one
 node per norm instead of a decomposed mean/var chain, which ORT fuses anyway but is easier to
 read and smaller), supported by every ONNX Runtime >= 1.13.
@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import datetime as dt
 import json
+import math
 import shutil
 import tempfile
 import warnings
@@ -147,8 +148,20 @@ def build_manifest(
     }
 
 
+def _json_safe(value: Any) -> Any:
+    """``value`` with non-finite floats as None: a diverged run's NaN loss must not make the
+    manifest invalid JSON (strict parsers reject NaN)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    return value
+
+
 def _write_json(path: Path, data: dict) -> None:
-    path.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")
+    path.write_text(json.dumps(_json_safe(data), indent=2, allow_nan=False) + "\n")
 
 
 @contextlib.contextmanager

@@ -1,13 +1,12 @@
 """Parity of an exported bundle against the PyTorch model it came from.
 
-Every graph runs on two kinds of input at batch 1 and 32:
+Every graph runs on these inputs at batch 1 and 32:
 
 - ``random``: wide random values (LiDAR ranges spread beyond [range_min, range_max] with +inf,
   -inf and NaN beams mixed in, unit-normal tokens and embeddings);
 - ``realistic``: what the server feeds in: scans ray-cast in a box room along a driven
   trajectory (out-of-range returns as +inf, a few NaN and -inf beams), sliding K-step windows of
-  their tokens with the steering actions, and the trunk's own output embeddings for the heads.
-
+  their tokens with the steering actions, and the trunk's own output embeddings for the heads;
 - ``recorded`` (when a dataset is given): the same chain over the scans and actions of an
   episode recorded by ``pact sim record``.
 
