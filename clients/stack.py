@@ -47,7 +47,8 @@ def server_commands(bundle: Path, port: int, rate_hz: float, heads: tuple[str, .
     }
     for head in heads:
         commands[f"head-{head}"] = python_command("pact", "serve", "head", head, "--bundle", str(bundle), *hub)
-    commands["monitor"] = python_command("pact", "serve", "monitor", "--rate", str(rate_hz), *hub)
+    monitor = ["--rate-hz", str(rate_hz), "--metrics-port", str(free_port())]  # never the default 9464
+    commands["monitor"] = python_command("pact", "serve", "monitor", *monitor, *hub)
     return commands
 
 

@@ -13,9 +13,20 @@ from collections import defaultdict
 from clients.stats import summarize_ms
 from loadtests.traffic import RobotLog
 
-# The stage that ends at each stamp, in pipeline order. Gaps not named here are reported under
-# "<stamp>" so nothing is hidden when the server adds a stage.
-STAGE_OF_STAMP: dict[str, str] = {}
+# The stage that ends at each stamp the server writes (server/backbone.py, server/heads.py; the
+# monitor reads the same stamps). Stamps not named here report their gap under their own name,
+# so nothing is hidden when the server adds a stage. ``scan_sent`` is the robot's send time.
+STAGE_OF_STAMP: dict[str, str] = {
+    "scan_sent": "sent",
+    "bb_recv": "transport_in",  # robot -> backbone
+    "bb_batch": "queue",  # waiting for the batch to close and the previous batch to finish
+    "bb_tokenized": "tokenize",
+    "bb_trunk": "trunk",
+    "bb_pub": "publish",
+    "policy_recv": "transport",  # backbone -> policy head
+    "policy_done": "head",
+    "policy_pub": "head_publish",
+}
 
 
 def stage_gaps(sent_ns: int, stamps: dict[str, int], received_ns: int) -> dict[str, float]:
@@ -25,6 +36,8 @@ def stage_gaps(sent_ns: int, stamps: dict[str, int], received_ns: int) -> dict[s
     gaps: dict[str, float] = {}
     previous = sent_ns
     for name, t in ordered:
+        if name == "scan_sent":
+            continue  # the same instant as sent_ns
         stage = STAGE_OF_STAMP.get(name, name)
         gaps[stage] = gaps.get(stage, 0.0) + (t - previous) / 1e6
         previous = t
