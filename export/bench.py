@@ -30,8 +30,8 @@ from tqdm import tqdm
 from export.bundle import load_bundle
 from export.exporter import export_bundle
 from export.modules import graph_modules
-from export.optimize import OPTIMIZED_GRAPHS, VARIANTS, variant_graph
-from export.spec import HEAD_GRAPHS
+from export.optimize import VARIANTS, variant_graph
+from export.spec import HEAD_GRAPHS, VARIANT_GRAPHS
 from export.verify import random_inputs
 from model.configuration_pact import preset
 from model.modeling_pact import PactModel
@@ -94,7 +94,7 @@ def run_benchmark(
             extra = {
                 (name, v): variant_graph(bundle, name, v, threads)
                 for name in names
-                if name in OPTIMIZED_GRAPHS
+                if name in VARIANT_GRAPHS
                 for v in variants
                 if v != "fp32"
             }

@@ -33,14 +33,17 @@ import onnxruntime as ort
 from export.spec import (
     ALL_GRAPHS,
     BATCH,
+    BUNDLE_VARIANTS,
     FORMAT,
     FORMAT_VERSION,
     HEAD_GRAPHS,
     MANIFEST_FILE,
     SUPPORTED_OPSETS,
+    VARIANT_GRAPHS,
     GraphSpec,
     TensorSpec,
     graph_specs,
+    variant_file,
 )
 from model.configuration_pact import ConfigError, PactConfig
 
@@ -102,6 +105,7 @@ class Bundle:
     manifest: dict[str, Any]
     config: PactConfig
     graphs: dict[str, Graph]
+    variant: str = "fp32"  # of the tokenizer and trunk; heads are always fp32
     heads: dict[str, Graph] = field(init=False)  # the loaded heads by name: bundle.heads["policy"](state)
 
     def __post_init__(self) -> None:
@@ -349,10 +353,13 @@ def load_bundle(
     graphs: Iterable[str] | None = None,
     intra_op_threads: int = 1,
     cache: bool = True,
+    variant: str = "fp32",
 ) -> Bundle:
     """Validate the bundle at ``path`` and build sessions for ``graphs`` (default: all it holds).
 
-    A head worker passes only its head, e.g. ``graphs=["policy"]``. Raises BundleError with the
+    A head worker passes only its head, e.g. ``graphs=["policy"]``. ``variant="int8"`` loads
+    the int8 tokenizer and trunk of a bundle exported with them (``pact export --int8``; the
+    manifest's ``variants.int8.accuracy`` says what they cost). Raises BundleError with the
     file and the reason when anything is missing, corrupt or mismatched.
     """
     path = Path(path)
@@ -360,6 +367,9 @@ def load_bundle(
     cfg = manifest_config(manifest, path)
     specs = graph_specs(cfg)
     recorded = manifest["graphs"]
+    if variant not in BUNDLE_VARIANTS:
+        raise BundleError(f"unknown variant {variant!r}; variants are {', '.join(BUNDLE_VARIANTS)}")
+    variant_files = manifest.get("variants", {}).get(variant, {}).get("graphs", {})
     wanted = list(recorded) if graphs is None else list(dict.fromkeys(graphs))
     for name in wanted:
         if name not in ALL_GRAPHS:
@@ -373,12 +383,19 @@ def load_bundle(
             raise BundleError(f"{path / MANIFEST_FILE}: graph {name!r} file is {entry.get('file')!r}, not {spec.file}")
         _check_io(name, "inputs", entry.get("inputs", []), spec.inputs, path)
         _check_io(name, "outputs", entry.get("outputs", []), spec.outputs, path)
-        file = path / spec.file
-        _check_file(file, entry, manifest["opset"])
+        use = variant if name in VARIANT_GRAPHS else "fp32"  # heads have no variants
+        file_entry = entry if use == "fp32" else variant_files.get(name)
+        if file_entry is None:
+            raise BundleError(f"bundle {path} has no {use} {name}; re-export it with `pact export --{use}`")
+        file = path / variant_file(name, use)
+        if file_entry.get("file") != file.name:
+            listed = file_entry.get("file")
+            raise BundleError(f"{path / MANIFEST_FILE}: {use} {name} file is {listed!r}, not {file.name}")
+        _check_file(file, file_entry, manifest["opset"])
         try:
             session = _create_session(file, entry["sha256"], intra_op_threads, cache)
         except Exception as err:  # ORT raises its own exception types for bad models
             raise BundleError(f"{file}: ONNX Runtime cannot load it: {err}") from None
         _check_session(spec, session, file)
         loaded[name] = Graph(spec, session, file)
-    return Bundle(path=path, manifest=manifest, config=cfg, graphs=loaded)
+    return Bundle(path=path, manifest=manifest, config=cfg, graphs=loaded, variant=variant)

@@ -40,6 +40,9 @@ def register(app: typer.Typer) -> None:
         data: Path = typer.Option(
             None, "--data", help="A dataset (pact sim record) whose recorded scans are added to the parity check."
         ),
+        int8: bool = typer.Option(
+            False, "--int8", help="Also write int8 tokenizer + trunk, with their accuracy vs fp32 in the manifest."
+        ),
     ) -> None:
         """Export RUN to a bundle of ONNX graphs + manifest.json, verified against PyTorch.
 
@@ -58,7 +61,7 @@ def register(app: typer.Typer) -> None:
 
         try:
             model, metrics = load_checkpoint(checkpoint)
-            path = export_bundle(model, out, heads=_split(heads), metrics=metrics, data=data)
+            path = export_bundle(model, out, heads=_split(heads), metrics=metrics, data=data, int8=int8)
         except (CheckpointError, ExportError, ParityError) as err:
             typer.secho(f"export failed: {err}", fg="red", err=True)
             raise typer.Exit(1) from None

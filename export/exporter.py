@@ -33,6 +33,7 @@ import torch
 
 from export.bundle import load_bundle, sha256_file
 from export.modules import graph_modules
+from export.optimize import INT8_MIN_COSINE, accuracy
 from export.passes import unroll_point_max
 from export.spec import (
     BATCH,
@@ -42,8 +43,10 @@ from export.spec import (
     MANIFEST_FILE,
     OPSET,
     TRUNK_GRAPHS,
+    VARIANT_GRAPHS,
     GraphSpec,
     graph_specs,
+    variant_file,
 )
 from export.verify import TOLERANCE, ParityError, check_parity, load_recording
 from model.modeling_pact import PactModel
@@ -108,11 +111,13 @@ def _stamp_shapes(model: onnx.ModelProto, spec: GraphSpec) -> None:
                     dim.dim_value = int(want)
 
 
+def _file_entry(path: Path) -> dict[str, Any]:
+    return {"file": path.name, "bytes": path.stat().st_size, "sha256": sha256_file(path)}
+
+
 def _graph_entry(spec: GraphSpec, path: Path) -> dict[str, Any]:
     return {
-        "file": spec.file,
-        "bytes": path.stat().st_size,
-        "sha256": sha256_file(path),
+        **_file_entry(path),
         "inputs": [t.to_dict() for t in spec.inputs],
         "outputs": [t.to_dict() for t in spec.outputs],
     }
@@ -185,6 +190,23 @@ def _staging_dir(out_dir: Path) -> Iterator[Path]:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+def _int8_variant(model: PactModel, directory: Path) -> dict[str, Any]:
+    """Write the int8 tokenizer and trunk into ``directory``, measure them against its fp32
+    graphs, and return their manifest entry; ExportError when they are not accurate enough."""
+    (row,) = accuracy(model, load_bundle(directory, cache=False), ["int8"])  # heads give action MAE, ATE
+    for name in VARIANT_GRAPHS:  # the fused intermediates are not part of the bundle
+        (directory / f"{name}.fused.onnx").unlink(missing_ok=True)
+    if row["embedding_cos_min"] < INT8_MIN_COSINE:
+        raise ExportError(
+            f"int8 embedding cosine vs fp32 is {row['embedding_cos_min']:.4f} < {INT8_MIN_COSINE}; not writing it"
+        )
+    return {
+        "method": "ORT transformer fusion (bert), then quantize_dynamic(weight_type=QInt8)",
+        "graphs": {name: _file_entry(directory / variant_file(name, "int8")) for name in VARIANT_GRAPHS},
+        "accuracy_vs_fp32": {k: v for k, v in row.items() if k != "variant"},
+    }
+
+
 def export_bundle(
     model: PactModel,
     out_dir: str | Path,
@@ -194,13 +216,16 @@ def export_bundle(
     opset: int = OPSET,
     verify: bool = True,
     data: str | Path | None = None,
+    int8: bool = False,
 ) -> Path:
     """Write the tokenizer, the trunk and ``heads`` of ``model`` as a bundle at ``out_dir``.
 
     With ``verify`` (the default, and what ``pact export`` always does) the bundle is loaded
     back and compared with PyTorch; ParityError is raised and nothing written if any graph
     differs by more than ``export.verify.TOLERANCE``. ``data`` (a dataset directory from
-    ``pact sim record``) adds parity on a recorded episode's scans. Returns ``out_dir``.
+    ``pact sim record``) adds parity on a recorded episode's scans. ``int8`` adds int8
+    variants of the tokenizer and trunk (``export.optimize``) with their measured accuracy, and
+    raises ExportError instead of writing if they fall below ``INT8_MIN_COSINE``. Returns ``out_dir``.
     """
     out_dir = Path(out_dir)
     heads = list(dict.fromkeys(heads))
@@ -240,6 +265,9 @@ def export_bundle(
                         for r in results
                     ],
                 }
+                _write_json(tmp / MANIFEST_FILE, manifest)
+            if int8:
+                manifest["variants"] = {"int8": _int8_variant(model, tmp)}
                 _write_json(tmp / MANIFEST_FILE, manifest)
     finally:
         model.train(was_training)

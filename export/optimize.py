@@ -10,7 +10,9 @@ Two variants of a bundle graph, built on demand from its fp32 file:
   per call) of the fused graph's MatMuls.
 
 Neither is in a default bundle; ``accuracy`` measures each against the fp32 graph on the
-realistic inputs of ``export.verify`` so a decision to ship one rests on numbers.
+realistic inputs of ``export.verify`` so a decision to ship one rests on numbers. int8 can be
+added to a bundle (``pact export --int8``): the export measures its accuracy, records it in the
+manifest and refuses when the embedding cosine falls below ``INT8_MIN_COSINE``.
 """
 
 from __future__ import annotations
@@ -23,9 +25,10 @@ import numpy as np
 import onnxruntime as ort
 
 from export.bundle import Bundle, Graph, session_options
+from export.spec import variant_file
 
 VARIANTS = ("fp32", "fused", "int8")
-OPTIMIZED_GRAPHS = ("tokenizer", "trunk")  # the backbone's per-scan graphs
+INT8_MIN_COSINE = 0.99  # lowest per-token embedding cosine vs fp32 an int8 bundle may ship with
 
 
 def fuse(src: Path, dst: Path, num_heads: int, hidden_size: int) -> dict[str, int]:
@@ -62,7 +65,7 @@ def variant_graph(bundle: Bundle, name: str, variant: str, threads: int = 1, wor
         fuse(graph.path, fused, cfg.n_head, cfg.n_embd)
     path = fused
     if variant == "int8":
-        path = workdir / f"{name}.int8.onnx"
+        path = workdir / variant_file(name, "int8")
         if not path.is_file():
             quantize_int8(fused, path)
     elif variant != "fused":

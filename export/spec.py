@@ -31,6 +31,15 @@ TRUNK_GRAPHS = ("tokenizer", "trunk")
 HEAD_GRAPHS = ("policy", "localization", "mapping")
 ALL_GRAPHS = TRUNK_GRAPHS + HEAD_GRAPHS
 
+# Optional variants of the backbone's per-scan graphs a bundle may also hold (see export/optimize.py).
+# Same tensor names and shapes as the fp32 graph; file `<graph>.<variant>.onnx`.
+BUNDLE_VARIANTS = ("fp32", "int8")
+VARIANT_GRAPHS = TRUNK_GRAPHS
+
+
+def variant_file(graph: str, variant: str) -> str:
+    return f"{graph}.onnx" if variant == "fp32" else f"{graph}.{variant}.onnx"
+
 
 @dataclass(frozen=True)
 class TensorSpec:
