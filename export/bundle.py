@@ -158,6 +158,9 @@ def read_manifest(path: Path) -> dict[str, Any]:
     for key in ("config", "opset", "graphs", "context_steps", "n_embd", "action_dim"):
         if key not in manifest:
             raise BundleError(f"{manifest_path} lacks {key!r}")
+    graphs = manifest["graphs"]
+    if not isinstance(graphs, dict) or not all(isinstance(e, dict) for e in graphs.values()):
+        raise BundleError(f"{manifest_path}: 'graphs' must map graph names to file entries")
     if manifest["opset"] not in SUPPORTED_OPSETS:
         raise BundleError(
             f"{manifest_path} says opset {manifest['opset']}; this loader supports opsets "
@@ -228,6 +231,8 @@ def onnx_opsets(data: bytes) -> dict[str, int]:
 
 
 def _check_file(path: Path, entry: dict[str, Any], opset: int) -> None:
+    if not isinstance(entry.get("bytes"), int) or not isinstance(entry.get("sha256"), str):
+        raise BundleError(f"{path.parent / MANIFEST_FILE}: the entry for {path.name} lacks its bytes or sha256")
     if not path.is_file():
         raise BundleError(f"{path} is missing (the manifest lists it)")
     size = path.stat().st_size
@@ -359,7 +364,7 @@ def load_bundle(
 
     A head worker passes only its head, e.g. ``graphs=["policy"]``. ``variant="int8"`` loads
     the int8 tokenizer and trunk of a bundle exported with them (``pact export --int8``; the
-    manifest's ``variants.int8.accuracy`` says what they cost). Raises BundleError with the
+    manifest's ``variants.int8.accuracy_vs_fp32`` says what they cost). Raises BundleError with the
     file and the reason when anything is missing, corrupt or mismatched.
     """
     path = Path(path)
@@ -393,7 +398,7 @@ def load_bundle(
             raise BundleError(f"{path / MANIFEST_FILE}: {use} {name} file is {listed!r}, not {file.name}")
         _check_file(file, file_entry, manifest["opset"])
         try:
-            session = _create_session(file, entry["sha256"], intra_op_threads, cache)
+            session = _create_session(file, file_entry["sha256"], intra_op_threads, cache)
         except Exception as err:  # ORT raises its own exception types for bad models
             raise BundleError(f"{file}: ONNX Runtime cannot load it: {err}") from None
         _check_session(spec, session, file)

@@ -190,3 +190,15 @@ def test_loader_never_imports_torch():
     code = "import sys, export.bundle; assert 'torch' not in sys.modules, 'torch imported'"
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, result.stderr
+
+
+def test_malformed_graph_entries_are_rejected(bundle_dir):
+    _edit_manifest(bundle_dir, lambda m: m.update(graphs=["tokenizer.onnx"]))
+    with pytest.raises(BundleError, match="'graphs' must map"):
+        load_bundle(bundle_dir, cache=False)
+
+
+def test_graph_entry_without_a_hash_is_rejected(bundle_dir):
+    _edit_manifest(bundle_dir, lambda m: m["graphs"]["policy"].pop("sha256"))
+    with pytest.raises(BundleError, match="policy.onnx lacks its bytes or sha256"):
+        load_bundle(bundle_dir, graphs=["policy"], cache=False)
