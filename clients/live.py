@@ -51,10 +51,14 @@ class LiveLine:
         line.append(f" ({self.budget_ms:.1f} ms)")
         mine = self.client.robot_status()
         if mine is not None:
-            misses = mine.get("misses")
-            rate = mine.get("rate_hz")
-            line.append(f"  | monitor: rate {rate if rate is None else round(rate, 1)} Hz, misses {misses}")
-        alerts = (self.client.status or {}).get("alerts") or []
-        if alerts:
-            line.append(f"  alerts: {len(alerts)} ({alerts[-1].get('kind')})", style="yellow")
+            p99 = (mine.get("stages") or {}).get("e2e_policy", {}).get("p99")
+            line.append(f"  | monitor: rate {float(mine.get('rate_hz', 0)):.1f} Hz, misses {mine.get('misses')}")
+            if p99 is not None:
+                line.append(f", p99 {float(p99):.1f} ms")
+        # Active alerts are "robot:kind" strings (server/monitor.py).
+        mine_alerts = [
+            a for a in (self.client.status or {}).get("alerts") or [] if str(a).startswith(f"{self.client.robot_id}:")
+        ]
+        if mine_alerts:
+            line.append(f"  ALERT {', '.join(str(a).split(':', 1)[1] for a in mine_alerts)}", style="bold yellow")
         return line
