@@ -13,6 +13,7 @@ from pathlib import Path
 import typer
 
 DATA_HELP = "dataset directory recorded by `pact sim record` (meta.json + episodes/)"
+NOISE_HELP = "std (rad) of noise on the trunk's input actions while training: stops the policy copying a_{t-1}"
 OUT_HELP = "run directory: config.json, model.safetensors, metrics.json, metrics.jsonl, train_state.pt"
 
 
@@ -33,6 +34,17 @@ def _publish(run: Path, target: Path) -> None:
     typer.echo(f"published {run} -> {target}")
 
 
+def _load(run: Path):
+    """Load a run directory or exit with the checkpoint's own error message."""
+    from model.checkpoint import CheckpointError, load_checkpoint
+
+    try:
+        return load_checkpoint(run)
+    except CheckpointError as err:
+        typer.echo(f"error: {err}", err=True)
+        raise typer.Exit(code=2) from None
+
+
 def _store_eval(run: Path, metrics: dict, result: dict) -> None:
     """Keep an evaluation beside the training metrics in RUN/metrics.json (atomically)."""
     from model.checkpoint import METRICS_FILE, atomic_write_bytes
@@ -47,10 +59,9 @@ def _run(settings, cfg, evaluate: bool, deployments: int, max_steps: int, publis
     if int(os.environ.get("RANK", "0")) != 0:
         return
     if evaluate:
-        from model.checkpoint import load_checkpoint
         from model.evaluation import evaluate_run
 
-        model, metrics = load_checkpoint(run)
+        model, metrics = _load(run)
         result = evaluate_run(model, settings.data, deployments=deployments, max_steps=max_steps)
         _store_eval(run, metrics, result)
         typer.echo(json.dumps(result, indent=2))
@@ -91,13 +102,14 @@ def register(app: typer.Typer) -> None:
         log_every: int = typer.Option(10, help="append a metrics.jsonl line every N steps"),
         max_episodes: int = typer.Option(None, help="train on the first N training episodes only"),
         resume: bool = typer.Option(False, help="continue from OUT/train_state.pt if it exists"),
+        action_noise: float = typer.Option(0.2, help=NOISE_HELP),
     ) -> None:
         """Self-supervised pretraining: predict a_t from X(s_t) and the token of s_{t+1} from (X(s_t), X(a_t))."""
         from model.training import TrainSettings
 
         s = TrainSettings("pretrain", data, str(out), objective=objective, steps=steps, batch_size=batch_size, lr=lr,
                           seed=seed, workers=workers, ckpt_every=ckpt_every, log_every=log_every,
-                          max_episodes=max_episodes, resume=resume)  # fmt: skip
+                          max_episodes=max_episodes, resume=resume, action_noise=action_noise)  # fmt: skip
         _run(s, _model_config(preset_name, layers, context, beam_stride, dropout), False, 0, 0, None)
 
     @train_app.command("finetune")
@@ -119,6 +131,7 @@ def register(app: typer.Typer) -> None:
         log_every: int = typer.Option(10),
         max_episodes: int = typer.Option(None, help="finetune on the first N training episodes (low-data studies)"),
         resume: bool = typer.Option(False),
+        action_noise: float = typer.Option(0.2, help=NOISE_HELP),
     ) -> None:
         """Train one head on a pretrained (or random) representation, frozen (F) or trainable (T)."""
         from model.training import TrainSettings
@@ -127,7 +140,7 @@ def register(app: typer.Typer) -> None:
         s = TrainSettings("finetune", data, str(out), task=task, freeze=freeze, init=None if scratch else init,
                           steps=steps, batch_size=batch_size, lr=lr, seed=seed, workers=workers,
                           ckpt_every=ckpt_every, log_every=log_every, max_episodes=max_episodes,
-                          resume=resume)  # fmt: skip
+                          resume=resume, action_noise=action_noise)  # fmt: skip
         cfg = _model_config(preset_name, layers, context, None, None) if scratch else None
         _run(s, cfg, False, 0, 0, None)
 
@@ -150,6 +163,7 @@ def register(app: typer.Typer) -> None:
         log_every: int = typer.Option(10),
         max_episodes: int = typer.Option(None),
         resume: bool = typer.Option(False),
+        action_noise: float = typer.Option(0.2, help=NOISE_HELP),
         evaluate: bool = typer.Option(False, "--eval", help="evaluate on val+test at the end (into metrics.json)"),
         deployments: int = typer.Option(10, help="closed-loop deployments for --eval"),
         max_steps: int = typer.Option(2600, help="closed-loop step cap per deployment for --eval"),
@@ -160,9 +174,19 @@ def register(app: typer.Typer) -> None:
 
         s = TrainSettings("joint", data, str(out), objective=objective, steps=steps, batch_size=batch_size, lr=lr,
                           seed=seed, workers=workers, ckpt_every=ckpt_every, log_every=log_every,
-                          max_episodes=max_episodes, resume=resume)  # fmt: skip
+                          max_episodes=max_episodes, resume=resume, action_noise=action_noise)  # fmt: skip
         cfg = _model_config(preset_name, layers, context, beam_stride, dropout)
         _run(s, cfg, evaluate, deployments, max_steps, publish)
+
+    @train_app.command("bench")
+    def bench(
+        only: list[str] = typer.Option(None, "--only", help="first word of a candidate to time (repeatable)"),
+        repeats: int = typer.Option(5, help="timed steps per config (median reported)"),
+    ) -> None:
+        """Time one training step (batch 32, all losses) of the paper config, `small`, and its variants."""
+        from model.bench import run
+
+        run(only, repeats)
 
     @app.command("eval")
     def evaluate(
@@ -181,10 +205,9 @@ def register(app: typer.Typer) -> None:
         save: bool = typer.Option(False, help="store the result under `eval` in RUN/metrics.json"),
     ) -> None:
         """Localization ATE, mapping MSE, action MAE and closed-loop metres, each beside its baseline."""
-        from model.checkpoint import load_checkpoint
         from model.evaluation import evaluate_run
 
-        model, metrics = load_checkpoint(run)
+        model, metrics = _load(run)
         result = evaluate_run(model, data, tuple(splits.split(",")), trajectory_steps, max_trajectories, deployments,
                               max_steps, delay, map_source, figures_dir=str(figures) if figures else None)  # fmt: skip
         typer.echo(json.dumps(result, indent=2))

@@ -95,12 +95,18 @@ def dataset_sensor(path: str | Path) -> dict:
     return dict(open_sim_dataset(path).sensor)
 
 
+def mapped_steps(k: int) -> int:
+    """How many of a window's newest steps carry a mapping target during training."""
+    return k - k // 2
+
+
 class WindowDataset(Dataset):
     """All K-step windows of a list of episodes; item i is a dict of tensors:
 
     ``ranges`` [K, beams], ``action`` [K, A], ``delta`` [K, 3] (pose of step t in the frame of
-    step t-1; row 0 is zero and never used as a target), ``local_map`` [64, 64] float of the
-    window's last step (the mapping head reads the newest state embedding of a full window).
+    step t-1; row 0 is zero and never used as a target), ``local_map`` [M, 64, 64] float of the
+    window's last M = :func:`mapped_steps` steps (the mapping head reads state embeddings with at
+    least half a window of history; evaluation reads the newest one of a full window).
     """
 
     def __init__(self, episodes: list[EpisodeArrays], context_steps: int):
@@ -128,12 +134,8 @@ class WindowDataset(Dataset):
             "ranges": torch.from_numpy(self.ranges[w]),
             "action": torch.from_numpy(self.action[w]),
             "delta": torch.from_numpy(self.delta[w]),
-            "local_map": torch.from_numpy(self.local_map[s + self.k - 1].astype(np.float32)),
+            "local_map": torch.from_numpy(self.local_map[s + self.k - mapped_steps(self.k) : s + self.k] * 1.0).float(),
         }
-
-    def mean_map(self) -> np.ndarray:
-        """Per-cell occupancy frequency over every step: the trivial mapping baseline."""
-        return self.local_map.mean(axis=0, dtype=np.float64)
 
 
 class StepBatchSampler(Sampler[list[int]]):

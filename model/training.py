@@ -13,8 +13,14 @@ Losses (each O(1) at initialisation so they can be summed unweighted):
   full. The variance of the raw tokens across the batch is logged as ``token_var``; a value
   falling towards zero is the sign of collapse.
 - ``localization``: MSE of the pose delta (dx, dy, dtheta) in units of ``localization_scale``.
-- ``mapping``: binary cross-entropy of the newest state's 64x64 occupancy logits (evaluation
-  reports the paper's MSE of the probabilities).
+- ``mapping``: binary cross-entropy of the 64x64 occupancy logits of the newest half of the
+  window's states (evaluation reports the paper's MSE of the probabilities at the newest state).
+
+Causal-confusion guard: the expert steers smoothly, so a policy that sees a_{t-1} can score well
+by copying it and never learn to read the scan (measured: with the history zeroed, such a
+policy is no better than driving straight, and it crashes as soon as it drives itself). With
+``action_noise`` > 0 the trunk's *input* actions get Gaussian noise of that std (rad) during
+training, so copying stops paying; the targets stay clean.
 
 A run directory holds ``config.json`` + ``model.safetensors`` + ``metrics.json`` (what
 ``load_checkpoint`` reads), ``train_state.pt`` (model, optimizer, step: what ``--resume``
@@ -76,6 +82,7 @@ class TrainSettings:
     log_every: int = 10
     ckpt_every: int = 200
     max_episodes: int | None = None
+    action_noise: float = 0.0  # std (rad) of noise on the trunk's input actions (see module docstring)
     resume: bool = False
 
     def validate(self) -> TrainSettings:
@@ -121,15 +128,21 @@ def variance_floor(tokens: torch.Tensor) -> torch.Tensor:
 class PactLosses(nn.Module):
     """Wraps a PactModel so one ``forward(batch)`` returns every loss term (DDP wraps this)."""
 
-    def __init__(self, model: PactModel, terms: tuple[str, ...], frozen_backbone: bool = False):
+    def __init__(
+        self, model: PactModel, terms: tuple[str, ...], frozen_backbone: bool = False, action_noise: float = 0.0
+    ):
         super().__init__()
         self.model, self.terms, self.frozen_backbone = model, terms, frozen_backbone
+        self.action_noise = action_noise
 
     def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         model, cfg = self.model, self.model.cfg
+        actions_in = batch["action"]
+        if self.training and self.action_noise > 0:
+            actions_in = actions_in + self.action_noise * torch.randn_like(actions_in)
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen_backbone):
             tokens = model.tokenize(batch["ranges"])
-            xs, xa = model.split(model.trunk(tokens, batch["action"]))
+            xs, xa = model.split(model.trunk(tokens, actions_in))
         out: dict[str, torch.Tensor] = {}
         if "action" in self.terms:
             pred = model.heads["policy"](xs)
@@ -145,8 +158,9 @@ class PactLosses(nn.Module):
             pred = model.heads["localization"](xs[:, :-1], xa[:, :-1], xs[:, 1:])
             out["localization"] = F.mse_loss(pred / scale, batch["delta"][:, 1:] / scale)
         if "mapping" in self.terms:
-            logits = model.heads["mapping"](xs[:, -1])
-            out["mapping"] = F.binary_cross_entropy_with_logits(logits, batch["local_map"])
+            target = batch["local_map"]  # [B, M, 64, 64]
+            logits = model.heads["mapping"](xs[:, -target.shape[1] :].flatten(0, 1))
+            out["mapping"] = F.binary_cross_entropy_with_logits(logits, target.flatten(0, 1))
         out["loss"] = sum(out[k] for k in self.terms)
         out["token_var"] = tokens.detach().var(dim=(0, 1)).mean()
         return out
@@ -298,7 +312,7 @@ def train(settings: TrainSettings, cfg: PactConfig | None = None) -> Path:
         prefetch_factor=4 if settings.workers else None,
     )
     frozen = settings.mode == "finetune" and settings.freeze
-    losses = PactLosses(model, settings.loss_terms(), frozen_backbone=frozen)
+    losses = PactLosses(model, settings.loss_terms(), frozen_backbone=frozen, action_noise=settings.action_noise)
     step_fn = torch.nn.parallel.DistributedDataParallel(losses) if world > 1 else losses
     params = [p for g in optimizer.param_groups for p in g["params"]]
     tokens_per_step = settings.batch_size * 2 * model.cfg.context_steps

@@ -1,0 +1,40 @@
+"""The checked-in default model (model/default/): its stored metrics beat the trivial baselines,
+and so does the model itself on freshly generated held-out episodes."""
+
+import json
+from pathlib import Path
+
+import pytest
+from model_fixtures import record
+
+from model.checkpoint import load_checkpoint
+from model.evaluation import evaluate_run
+
+DEFAULT = Path(__file__).parents[1] / "model" / "default"
+
+
+def beats_baselines(m: dict, closed_loop_factor: float) -> None:
+    assert m["ate_m"] < 0.5 * m["ate_zero_motion_m"], (m["ate_m"], m["ate_zero_motion_m"])
+    assert m["map_mse"] < 0.9 * m["map_mse_mean_map"], (m["map_mse"], m["map_mse_mean_map"])
+    assert m["action_mae_rad"] < 0.8 * m["action_mae_straight_rad"]
+    driven, straight = m["closed_loop"]["metres_mean"], m["closed_loop_straight"]["metres_mean"]
+    assert driven > closed_loop_factor * straight, (driven, straight)
+
+
+def test_checked_in_metrics_beat_the_baselines():
+    metrics = json.loads((DEFAULT / "metrics.json").read_text())
+    m = metrics["eval"]
+    assert m["trajectories"] >= 30 and metrics["settings"]["mode"] == "joint"
+    beats_baselines(m, closed_loop_factor=5.0)
+    assert m["closed_loop"]["metres_mean"] >= 100
+
+
+@pytest.mark.timeout(240)
+def test_default_model_on_fresh_held_out_data(tmp_path):
+    model, stored = load_checkpoint(DEFAULT)
+    assert model.cfg.preset == "small"
+    # Same office as the training data (procedural seed 0), episodes it never saw (seed 999).
+    data = record(tmp_path / "held_out", episodes=20, max_steps=300, map_seed=0, seed=999)
+    m = evaluate_run(model, str(data), splits=("train", "val", "test"), deployments=3, max_steps=600, seed=50_000)
+    assert m["trajectories"] >= 30
+    beats_baselines(m, closed_loop_factor=2.0)

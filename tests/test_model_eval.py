@@ -1,0 +1,118 @@
+"""Evaluation: the rolling window, ATE, closed-loop driving with delay, and the CLI end to end."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from model_fixtures import record, tiny_config
+
+from model.data import load_episodes
+from model.evaluation import (
+    RollingPolicy,
+    StraightPolicy,
+    closed_loop,
+    drive,
+    evaluate_run,
+    rolling_outputs,
+    segments,
+    simulator_factory,
+    tokenize_all,
+)
+from model.modeling_pact import PactModel
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    return record(tmp_path_factory.mktemp("data") / "ds", episodes=20, max_steps=60)
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    return PactModel(tiny_config()).eval()
+
+
+def test_rolling_window_equals_each_window_run_on_its_own(model, dataset):
+    ep = load_episodes(dataset, "val")[0]
+    k = model.cfg.context_steps
+    tokens, actions = tokenize_all(model, ep.ranges), torch.from_numpy(ep.action)
+    out = rolling_outputs(model, tokens, actions, chunk=5)
+    with torch.no_grad():
+        for t in (1, k - 1, k, k + 3, len(ep) - 1):
+            s = max(0, t - k + 1)
+            xs, xa = model.split(model.trunk(tokens[None, s : t + 1], actions[None, s : t + 1]))
+            assert torch.allclose(out.state[t], xs[0, -1], atol=1e-5)
+            assert torch.allclose(out.prev_state[t], xs[0, -2], atol=1e-5)
+            assert torch.allclose(out.prev_action[t], xa[0, -2], atol=1e-5)
+
+
+def test_open_loop_metrics_and_baselines(model, dataset):
+    metrics = evaluate_run(model, str(dataset), trajectory_steps=30, deployments=0)
+    assert metrics["trajectories"] == len(segments(load_episodes(dataset, "val") + load_episodes(dataset, "test"), 30))
+    for key in ("ate_m", "ate_zero_motion_m", "map_mse", "map_mse_mean_map", "action_mae_rad"):
+        assert np.isfinite(metrics[key]) and metrics[key] >= 0, key
+    assert metrics["ate_zero_motion_m"] > 1.0  # the car really moved over 30 steps at 2.5 m/s
+
+
+def test_closed_loop_drives_until_a_crash_and_delay_holds_actions(dataset):
+    make_sim = simulator_factory(str(dataset), None)
+    metres, crashed = drive(make_sim(3), StraightPolicy(), max_steps=2000)
+    assert crashed and 0 < metres < 2000 * 2.5 / 13  # straight ahead always meets a wall in an office
+
+    class Recorder(StraightPolicy):
+        def __init__(self):
+            self.applied_actions, self.n = [], 0
+
+        def act(self, scan):
+            self.n += 1
+            return 0.01 * self.n
+
+        def applied(self, action):
+            self.applied_actions.append(action)
+
+    rec = Recorder()
+    drive(make_sim(3), rec, max_steps=5, delay_steps=2)
+    assert rec.applied_actions == pytest.approx([0.0, 0.0, 0.01, 0.02, 0.03])
+    result = closed_loop(make_sim, StraightPolicy(), deployments=2, max_steps=50, delay_s=0.03)
+    assert result["delay_steps"] == 1 and result["deployments"] == 2
+
+
+def test_rolling_policy_tokenizes_each_scan_once(model, dataset):
+    policy = RollingPolicy(model)
+    sim = simulator_factory(str(dataset), None)(0)
+    sim.reset()
+    for _ in range(model.cfg.context_steps + 2):
+        a = policy.act(sim.scan())
+        policy.applied(a)
+        sim.step(a)
+    assert len(policy.tokens) == model.cfg.context_steps and np.isfinite(a)
+
+
+@pytest.mark.timeout(240)
+def test_cli_pretrain_finetune_eval_end_to_end(dataset, tmp_path):
+    pact = [sys.executable, "-m", "pact"]
+    small = ["--layers", "1", "--context", "4", "--steps", "3", "--batch-size", "8", "--workers", "2"]
+
+    def run(*args):
+        done = subprocess.run([*pact, *args], capture_output=True, text=True, timeout=200)
+        assert done.returncode == 0, done.stderr[-2000:]
+        return done.stdout
+
+    run("train", "pretrain", "--data", str(dataset), "--out", str(tmp_path / "pre"), *small)
+    run("train", "finetune", "--task", "mapping", "--init", str(tmp_path / "pre"), "--freeze", "--data", str(dataset),
+        "--out", str(tmp_path / "ft"), "--steps", "2", "--batch-size", "8")  # fmt: skip
+    out = run("eval", str(tmp_path / "ft"), "--data", str(dataset), "--deployments", "1", "--max-steps", "30",
+              "--figures", str(tmp_path / "fig"), "--save")  # fmt: skip
+    result = json.loads(out[out.index("{") :])
+    assert result["closed_loop"]["deployments"] == 1 and "closed_loop_straight" in result
+    assert json.loads((tmp_path / "ft" / "metrics.json").read_text())["eval"]["ate_m"] == result["ate_m"]
+    assert {p.name for p in (tmp_path / "fig").iterdir()} >= {"model_trajectories.png", "model_local_maps.png",
+                                                                "model_attention.png"}  # fmt: skip
+    bad = subprocess.run(
+        [*pact, "eval", str(tmp_path / "nope"), "--data", str(dataset)], capture_output=True, text=True
+    )
+    assert bad.returncode != 0 and "checkpoint directory not found" in bad.stderr + bad.stdout

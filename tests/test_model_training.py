@@ -1,0 +1,160 @@
+"""Training: windows and batches, the weight-decay split, the schedule, the collapse guard,
+overfitting a tiny batch, frozen finetuning, and resuming after a kill."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from model_fixtures import record, tiny_config
+from safetensors.torch import load_file
+
+from model.checkpoint import load_checkpoint
+from model.data import StepBatchSampler, WindowDataset, integrate_deltas, load_episodes, pose_deltas
+from model.modeling_pact import PactModel
+from model.training import PactLosses, TrainSettings, lr_at, param_groups, train, variance_floor
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    return record(tmp_path_factory.mktemp("data") / "ds", episodes=20, max_steps=60)
+
+
+def test_pose_deltas_integrate_back_to_the_trajectory():
+    rng = np.random.default_rng(0)
+    pose = np.cumsum(rng.normal(0, 0.2, (50, 3)), axis=0)
+    pose[:, 2] = (pose[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    back = integrate_deltas(pose_deltas(pose), pose[0])
+    assert np.allclose(back[:, :2], pose[:, :2], atol=1e-4)
+
+
+def test_windows_are_k_steps_of_one_episode(dataset):
+    episodes = load_episodes(dataset, "train")
+    data = WindowDataset(episodes, 4)
+    assert len(data) == sum(len(e) - 3 for e in episodes)
+    item = data[len(episodes[0]) - 4]  # the last window of episode 0
+    assert item["ranges"].shape == (4, 720) and item["action"].shape == (4, 1) and item["local_map"].shape == (64, 64)
+    assert np.array_equal(item["ranges"].numpy(), episodes[0].ranges[-4:])
+    assert np.allclose(item["delta"][1:].numpy(), pose_deltas(episodes[0].pose)[-3:])
+
+
+def test_batches_are_a_function_of_seed_and_step_and_ranks_split_them():
+    full = list(StepBatchSampler(100, 8, steps=30, seed=3))
+    assert full == list(StepBatchSampler(100, 8, steps=30, seed=3))
+    assert full[17:] == list(StepBatchSampler(100, 8, steps=30, seed=3, start_step=17))  # resume
+    ranks = [list(StepBatchSampler(100, 8, steps=30, seed=3, rank=r, world=2)) for r in range(2)]
+    for step in range(30):
+        assert sorted(ranks[0][step] + ranks[1][step]) == sorted(full[step])
+    assert full[0] != list(StepBatchSampler(100, 8, steps=1, seed=4))[0]
+
+
+def test_weight_decay_split_follows_the_paper():
+    model = PactModel(tiny_config())
+    groups = {g["name"]: g for g in param_groups(model, 0.1, 1e-4)}
+    ids = {name: {id(p) for p in g["params"]} for name, g in groups.items()}
+    assert groups["transformer"]["weight_decay"] == 0.1 and groups["other"]["weight_decay"] == 1e-4
+    assert groups["no_decay"]["weight_decay"] == 0.0
+    block = model.trunk.blocks[0]
+    assert id(block.attn.qkv.weight) in ids["transformer"] and id(block.mlp[0].weight) in ids["transformer"]
+    assert id(block.attn.qkv.bias) in ids["no_decay"] and id(block.ln_1.weight) in ids["no_decay"]
+    assert id(model.trunk.global_pos.weight) in ids["no_decay"] and id(model.trunk.ln_f.weight) in ids["no_decay"]
+    assert id(model.heads["mapping"].fc.weight) in ids["other"]
+    assert id(model.state_tokenizer.point_mlp[0].weight) in ids["other"]
+    assert sum(len(v) for v in ids.values()) == len(list(model.parameters()))
+
+
+def test_schedule_warms_up_over_five_percent_then_decays():
+    s = TrainSettings("pretrain", "d", "o", steps=1000)
+    lrs = [lr_at(i, s) for i in range(1000)]
+    assert lrs[0] < lrs[25] < lrs[49] == pytest.approx(6e-4)
+    assert all(a >= b for a, b in zip(lrs[49:], lrs[50:], strict=False))
+    assert lrs[-1] == pytest.approx(6e-5, rel=0.01)
+    assert TrainSettings("finetune", "d", "o", task="mapping").base_lr == 6e-5
+
+
+def test_constant_tokenizer_cannot_zero_the_state_loss():
+    tokens = torch.randn(1, 1, 32).expand(16, 8, 32)  # every observation -> the same token
+    assert variance_floor(tokens).item() == pytest.approx(0.5, abs=1e-4)
+    assert variance_floor(torch.randn(16, 8, 32)).item() < 0.05
+
+
+def _batch(dataset, k, n=16):
+    data = WindowDataset(load_episodes(dataset, "train"), k)
+    return torch.utils.data.default_collate([data[i] for i in range(0, 8 * n, 8)])
+
+
+def test_tiny_model_overfits_a_tiny_batch(dataset):
+    torch.manual_seed(0)
+    model = PactModel(tiny_config())
+    losses = PactLosses(model, ("state", "action", "localization", "mapping"))
+    batch = _batch(dataset, model.cfg.context_steps)
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    first = {k: float(v) for k, v in losses(batch).items()}
+    for _ in range(150):
+        out = losses(batch)
+        opt.zero_grad()
+        out["loss"].backward()
+        opt.step()
+    last = {k: float(v) for k, v in losses(batch).items()}
+    for term in ("action", "localization", "mapping", "loss"):
+        assert last[term] < 0.5 * first[term], (term, first[term], last[term])
+
+
+def _weights(run: Path) -> dict[str, torch.Tensor]:
+    return load_file(run / "model.safetensors")
+
+
+def test_frozen_finetune_changes_only_the_head(dataset, tmp_path):
+    common = dict(batch_size=8, workers=0, log_every=1, ckpt_every=100)
+    pre = train(TrainSettings("pretrain", str(dataset), str(tmp_path / "pre"), steps=4, **common), tiny_config())
+    ft = train(TrainSettings("finetune", str(dataset), str(tmp_path / "ft"), task="localization", freeze=True,
+                             init=str(pre), steps=4, lr=1e-3, **common))  # fmt: skip
+    before, after = _weights(pre), _weights(ft)
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+    assert changed and all(k.startswith("heads.localization.") for k in changed), changed
+    assert all(torch.equal(before[k], after[k]) for k in before if k.startswith(("state_tokenizer.", "trunk.")))
+    rows = [json.loads(line) for line in (ft / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2, 3, 4] and "localization" in rows[0] and rows[0]["tokens_per_s"] > 0
+
+
+TRAIN_SCRIPT = """
+import sys
+sys.path.insert(0, {tests!r})
+from model_fixtures import tiny_config
+from model.training import TrainSettings, train
+train(TrainSettings("joint", {data!r}, sys.argv[1], steps=300, batch_size=8, workers=2, log_every=5, ckpt_every=5,
+                    resume=True, seed=7), tiny_config(dropout=0.1))
+"""
+
+
+@pytest.mark.timeout(240)
+def test_resume_after_kill_matches_an_uninterrupted_run(dataset, tmp_path):
+    script = TRAIN_SCRIPT.format(tests=str(Path(__file__).parent), data=str(dataset))
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])}
+    run = [sys.executable, "-c", script]
+    subprocess.run([*run, str(tmp_path / "whole")], check=True, env=env, capture_output=True, timeout=200)
+
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen([*run, str(killed)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        if (killed / "train_state.pt").exists() and (killed / "metrics.jsonl").read_text().count("\n") >= 8:
+            break
+        time.sleep(0.02)
+    os.kill(proc.pid, signal.SIGKILL)  # children (DataLoader workers) exit when their parent dies
+    proc.wait()
+    interrupted_at = torch.load(killed / "train_state.pt", weights_only=False)["step"]
+    assert 0 < interrupted_at < 300, "the kill should land mid-run"
+    load_checkpoint(killed)  # what is on disk after a kill is a whole checkpoint
+    subprocess.run([*run, str(killed)], check=True, env=env, capture_output=True, timeout=200)
+
+    a, b = _weights(tmp_path / "whole"), _weights(killed)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    strip = lambda p: [{k: v for k, v in json.loads(x).items() if k != "tokens_per_s"} for x in p.read_text().split()]  # noqa: E731
+    assert strip(tmp_path / "whole" / "metrics.jsonl") == strip(killed / "metrics.jsonl")
