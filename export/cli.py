@@ -68,12 +68,15 @@ def register(app: typer.Typer) -> None:
         _print_summary(path)
 
     @group.command("inspect")
-    def inspect(bundle: Path = typer.Argument(..., help="Bundle directory.")) -> None:
+    def inspect(
+        bundle: Path = typer.Argument(..., help="Bundle directory."),
+        variant: str = typer.Option("fp32", help="Check the fp32 graphs or the int8 tokenizer + trunk."),
+    ) -> None:
         """Validate a bundle the way the server loads it (hashes, opset, shapes) and summarise it."""
         from export.bundle import BundleError, load_bundle
 
         try:
-            load_bundle(bundle, cache=False)
+            load_bundle(bundle, cache=False, variant=variant)
         except BundleError as err:
             typer.secho(f"invalid bundle: {err}", fg="red", err=True)
             raise typer.Exit(1) from None
@@ -145,4 +148,11 @@ def _print_summary(path: Path) -> None:
     for name, entry in manifest["graphs"].items():
         diff = f"{worst[name]:.2g}" if name in worst else "-"
         table.add_row(name, fmt(entry["inputs"]), fmt(entry["outputs"]), f"{entry['bytes'] / 1e6:.2f}", diff)
-    Console().print(table)
+    console = Console()
+    console.print(table)
+    for variant, info in manifest.get("variants", {}).items():
+        acc = info["accuracy_vs_fp32"]
+        console.print(
+            f"variant {variant}: {', '.join(info['graphs'])}; embedding cosine vs fp32 "
+            f"min {acc['embedding_cos_min']:.5f}, mean {acc['embedding_cos_mean']:.5f}"
+        )
