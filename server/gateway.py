@@ -20,7 +20,7 @@ import numpy as np
 from fastapi import FastAPI, HTTPException, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, Response
-from pydantic import BaseModel, Field, ValidationError
+from pydantic import BaseModel, Field, ValidationError, model_validator
 
 from server import protocol as p
 
@@ -35,6 +35,15 @@ class PredictRequest(BaseModel):
 
     ranges: list[list[float]] = Field(..., min_length=1, description="[T][num_beams] metres")
     actions: list[list[float]] = Field(..., min_length=1, description="[T][action_dim]")
+
+    @model_validator(mode="after")
+    def rectangular(self) -> PredictRequest:
+        if len(self.ranges) != len(self.actions):
+            raise ValueError(f"ranges has {len(self.ranges)} steps but actions has {len(self.actions)}")
+        for name, rows in (("ranges", self.ranges), ("actions", self.actions)):
+            if len({len(row) for row in rows}) != 1 or not rows[0]:
+                raise ValueError(f"{name} rows must all have the same non-zero length")
+        return self
 
 
 class Pose(BaseModel):
@@ -120,8 +129,6 @@ def create_app(zenoh_options: Any, timeout_s: float = 2.0, max_body_bytes: int =
     def predict_window(window: PredictRequest) -> PredictResponse:
         start = time.perf_counter()
         ranges, actions = np.asarray(window.ranges, np.float32), np.asarray(window.actions, np.float32)
-        if ranges.ndim != 2 or actions.ndim != 2 or ranges.shape[0] != actions.shape[0]:
-            raise HTTPException(422, "ranges [T][beams] and actions [T][action_dim] need equal T and rectangular rows")
         request = p.encode_predict_request(p.PredictRequest(ranges=ranges, actions=actions))
         embedding_bytes = query(p.BACKBONE_PREDICT_KEY, request)
         embedding = p.decode_embedding(embedding_bytes)

@@ -104,6 +104,9 @@ class Stack:
         wait_until(self.healthy, 60, "every server to be alive (see the logs in " + str(self.tmp) + ")", 0.3)
 
     def healthy(self) -> bool:
+        dead = {n: c.returncode for n, c in self.procs.items() if c.poll() is not None}
+        if dead:
+            raise AssertionError(f"servers exited: {dead}; logs in {self.tmp}: {self.log(next(iter(dead)))[-2000:]}")
         try:
             return httpx.get(f"{self.url}/healthz", timeout=2).status_code == 200
         except httpx.HTTPError:

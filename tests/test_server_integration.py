@@ -1,0 +1,268 @@
+"""The serving system as real processes over real Zenoh on loopback: backbone, three heads,
+monitor and gateway (`pact serve ...`), with test robots publishing scans.
+
+One stack is shared by the tests of this module (starting processes costs seconds); the tests
+that kill and restart servers come last and leave it running again.
+"""
+
+import math
+import time
+
+import httpx
+import msgpack
+import numpy as np
+import pytest
+from server_fixtures import RobotFleet, Stack, make_scan, small_bundle, wait_until  # noqa: F401
+
+from server import protocol as p
+
+pytestmark = pytest.mark.timeout(120)
+
+
+@pytest.fixture(scope="module")
+def stack(small_bundle, tmp_path_factory):  # noqa: F811
+    s = Stack(small_bundle, tmp_path_factory.mktemp("stack"))
+    s.start_all()
+    yield s
+    codes = s.stop_all()
+    # uvicorn shuts down cleanly on SIGTERM and then re-raises it, so the gateway reads -15.
+    assert codes.pop("gateway") in (0, -15) and "Application shutdown complete" in s.log("gateway")
+    assert all(code == 0 for code in codes.values()), f"servers exited with {codes}"
+
+
+@pytest.fixture
+def fleet(stack):
+    f = RobotFleet(stack.endpoint, [])
+    yield f
+    f.close()
+
+
+class Driver:
+    """Publishes numbered scans per robot, like a LiDAR at ``rate_hz``."""
+
+    def __init__(self, fleet: RobotFleet, seed: int = 0):
+        self.fleet, self.rng, self.seq, self.sent = fleet, np.random.default_rng(seed), {}, {}
+
+    def scans(self, robots: list[str], rounds: int, rate_hz: float = 13.0) -> None:
+        new = [r for r in robots if r not in self.fleet.publishers]
+        for robot in new:
+            self.fleet.add(robot)
+        if new:
+            time.sleep(0.3)  # let the new subscriptions reach the servers
+        for _ in range(rounds):
+            for robot in robots:
+                seq = self.seq.get(robot, 0)
+                scan = make_scan(seq, self.rng, action=0.02 * math.sin(seq))
+                self.sent.setdefault(robot, []).append(scan)
+                self.fleet.put(robot, p.encode_scan(scan))
+                self.seq[robot] = seq + 1
+            time.sleep(1 / rate_hz)
+
+    def wait_outputs(self, robots: list[str], topics=("action", "pose", "map"), timeout: float = 10) -> None:
+        def done():
+            return all(self.fleet.count(r, t) >= self.seq[r] for r in robots for t in topics)
+
+        wait_until(done, timeout, f"{topics} for every scan of {robots}")
+
+
+def test_a_robot_gets_action_pose_and_map(stack, fleet):
+    d = Driver(fleet)
+    d.scans(["solo"], 20)
+    d.wait_outputs(["solo"])
+    actions = fleet.outputs("solo", "action")
+    assert [a.seq for a in actions] == list(range(20))  # one action per scan, in order, none doubled
+    assert all(a.action.shape == (1,) and np.isfinite(a.action).all() for a in actions)
+    poses, maps = fleet.outputs("solo", "pose"), fleet.outputs("solo", "map")
+    assert poses[-1].seq == 19 and sum(q.steps for q in poses) == 19  # every step integrated once
+    assert maps[-1].occupancy.shape == (64, 64) and maps[-1].occupancy.max() <= 100
+    assert {"bb_trunk", "policy_pub", "scan_sent"} <= set(actions[-1].stamps)
+
+
+def test_two_robots_stay_isolated_and_predict_matches_the_zenoh_path(stack, fleet):
+    d = Driver(fleet, seed=5)
+    d.scans(["alpha", "beta"], 8)
+    d.wait_outputs(["alpha", "beta"])
+    for robot in ("alpha", "beta"):
+        window = d.sent[robot]
+        body = {"ranges": [s.ranges.tolist() for s in window], "actions": [s.action.tolist() for s in window]}
+        # JSON cannot hold inf; msgpack carries REP 117 values exactly.
+        r = httpx.post(
+            f"{stack.url}/predict",
+            content=msgpack.packb(body),
+            headers={"content-type": "application/msgpack"},
+            timeout=10,
+        )
+        assert r.status_code == 200, r.text
+        got = r.json()
+        assert got["missing_heads"] == [] and got["step"] == 7
+        action = fleet.outputs(robot, "action")[-1]
+        pose = fleet.outputs(robot, "pose")[-1]
+        grid = fleet.outputs(robot, "map")[-1]
+        np.testing.assert_allclose(got["action"], action.action, atol=1e-4)
+        np.testing.assert_allclose(
+            [got["pose"]["x"], got["pose"]["y"], got["pose"]["theta"]], [pose.x, pose.y, pose.theta], atol=1e-4
+        )
+        assert np.abs(np.asarray(got["map"]["occupancy"]) - grid.occupancy.astype(int)).max() <= 1
+    a, b = fleet.outputs("alpha", "action")[-1], fleet.outputs("beta", "action")[-1]
+    assert a.robot == "alpha" and b.robot == "beta" and not np.allclose(a.action, b.action)
+
+
+def test_micro_batching_batches_robots_that_arrive_together(stack, fleet):
+    robots = [f"m{i}" for i in range(6)]
+    d = Driver(fleet, seed=7)
+    d.scans(robots, 15)
+    d.wait_outputs(robots, topics=("embedding", "action"))
+    sizes = [e.batch_size for r in robots for e in fleet.outputs(r, "embedding")]
+    assert max(sizes) > 1, sizes
+    time.sleep(1.5)  # the monitor publishes its metrics every second
+
+    def batch_metric():
+        text = httpx.get(f"http://127.0.0.1:{stack.metrics_port}/metrics", timeout=5).text
+        line = next((x for x in text.splitlines() if x.startswith('pact_batch_size{stat="max"}')), None)
+        return line and float(line.split()[-1]) > 1
+
+    wait_until(batch_metric, 5, "pact_batch_size max > 1 on the monitor's /metrics")
+
+
+def nan_scan(seq: int) -> bytes:
+    scan = make_scan(seq, np.random.default_rng(seq))
+    scan.ranges[::7] = np.nan
+    scan.ranges[1::7] = -np.inf
+    return p.encode_scan(scan)
+
+
+def bad_payloads() -> dict[str, tuple[str, bytes]]:
+    rng = np.random.default_rng(9)
+    good = msgpack.unpackb(p.encode_scan(make_scan(0, rng)))
+    return {
+        "beams": ("beam_count", p.encode_scan(make_scan(0, rng, beams=360))),
+        "oversize": ("too_large", b"\x00" * (p.MAX_SCAN_BYTES + 1)),
+        "types": ("bad_field", msgpack.packb({**good, "seq": "zero"})),
+        "schema": ("schema_version", msgpack.packb({**good, "v": 99})),
+        "garbage": ("garbage", b"\xc1 definitely not msgpack"),
+        "bad.id": ("bad_robot_id", p.encode_scan(make_scan(0, rng))),
+        "nanrobot": (None, b""),  # NaN and -inf ranges are data: served, not rejected (nan_scan below)
+    }
+
+
+def test_bad_input_is_rejected_with_a_reason_while_a_good_robot_keeps_its_rate(stack, fleet):
+    bad = bad_payloads()
+    for robot in bad:
+        for topic in ("error", "action"):
+            fleet.subscribers.append(
+                fleet.session.declare_subscriber(f"pact/{robot}/{topic}", fleet._record(robot, topic))
+            )
+    publishers = {robot: fleet.session.declare_publisher(f"pact/{robot}/scan") for robot in bad}
+    d = Driver(fleet, seed=11)
+    d.scans(["steady"], 1)
+    start = time.monotonic()
+    for i in range(26):
+        for robot, (_, payload) in bad.items():
+            if i % 5 == 0:
+                publishers[robot].put(nan_scan(i // 5) if robot == "nanrobot" else payload)
+        d.scans(["steady"], 1)
+    elapsed = time.monotonic() - start
+    d.wait_outputs(["steady"], topics=("action",))
+    assert [a.seq for a in fleet.outputs("steady", "action")] == list(range(27))
+    assert 26 / elapsed > 0.8 * 13  # it kept its ~13 Hz and got an action for every scan
+    for robot, (code, _) in bad.items():
+        if code is None:
+            wait_until(lambda r=robot: fleet.count(r, "action") >= 1, 5, f"{robot} served")
+            assert fleet.count(robot, "error") == 0
+            continue
+        wait_until(lambda r=robot: fleet.count(r, "error") >= 5, 5, f"errors on pact/{robot}/error")
+        errors = fleet.outputs(robot, "error")
+        assert {e.code for e in errors} == {code} and all(e.reason and e.source == "backbone" for e in errors)
+        assert fleet.count(robot, "action") == 0
+    time.sleep(1.2)
+    status = wait_until(lambda: monitor_status(fleet, "garbage"), 5, "the monitor's status")
+    assert status["robots"]["garbage"]["errors"] >= 5
+
+
+def monitor_status(fleet: RobotFleet, robot: str):
+    replies = []
+    sub = fleet.session.declare_subscriber(p.MONITOR_STATUS_KEY, lambda s: replies.append(s.payload.to_bytes()))
+    try:
+        wait_until(lambda: replies, 3, "pact/monitor/status")
+    finally:
+        sub.undeclare()
+    status = p.decode_status(replies[-1])
+    return status if robot in status["robots"] else None
+
+
+@pytest.mark.parametrize(
+    "body, content_type, status",
+    [
+        (b"{not json", "application/json", 400),
+        (b"\xc1", "application/msgpack", 400),
+        (b'{"ranges": "x", "actions": [[0]]}', "application/json", 422),
+        (b'{"ranges": [[1, 2, 3]], "actions": [[0]]}', "application/json", 422),  # 3 beams
+        (b'{"ranges": [[1, 2], [1]], "actions": [[0], [0]]}', "application/json", 422),  # ragged
+        (b"0" * (p.MAX_PREDICT_BYTES + 1), "application/json", 413),
+    ],
+)
+def test_predict_answers_4xx_with_a_reason(stack, body, content_type, status):
+    r = httpx.post(f"{stack.url}/predict", content=body, headers={"content-type": content_type}, timeout=10)
+    assert r.status_code == status, r.text
+    assert r.json()["detail"]
+
+
+def test_gateway_model_health_and_openapi(stack):
+    manifest = httpx.get(f"{stack.url}/model", timeout=5).json()
+    assert manifest["config"]["n_layer"] == 1
+    health = httpx.get(f"{stack.url}/healthz", timeout=5).json()
+    assert health["ok"] and len(health["backbone"]) == 1 and all(len(v) == 1 for v in health["heads"].values())
+    schema = httpx.get(f"{stack.url}/openapi.json", timeout=5).json()
+    assert "PredictResponse" in schema["components"]["schemas"]
+    assert "pact_gateway_request_seconds" in httpx.get(f"{stack.url}/metrics", timeout=5).text
+
+
+def test_head_replicas_share_robots_and_a_killed_head_is_taken_over_and_restarts(stack, fleet):
+    robots = [f"h{i}" for i in range(6)]
+    stack.procs["policy2"] = stack.procs.pop("policy")
+    stack.start("policy")  # a second replica
+    wait_until(
+        lambda: len(httpx.get(f"{stack.url}/healthz", timeout=5).json()["heads"]["policy"]) == 2,
+        30,
+        "two policy replicas",
+    )
+    d = Driver(fleet, seed=13)
+    d.scans(robots, 10)
+    d.wait_outputs(robots, topics=("action",))
+    time.sleep(0.3)
+    replicas = set()
+    for r in robots:
+        actions = fleet.outputs(r, "action")
+        assert [a.seq for a in actions] == list(range(10)), "doubled or missing outputs with two replicas"
+        replicas.add(actions[-1].replica)
+    assert len(replicas) == 2  # both replicas serve some robots
+    stack.stop("policy2", sig="kill")
+    wait_until(
+        lambda: len(httpx.get(f"{stack.url}/healthz", timeout=5).json()["heads"]["policy"]) == 1,
+        30,
+        "the killed replica's liveliness token to go",
+    )
+    d.scans(robots, 5)
+    d.wait_outputs(robots, topics=("action",))  # the survivor took every robot over
+    stack.stop("policy", sig="kill")
+    d.scans(robots, 3)
+    time.sleep(0.5)
+    assert all(fleet.count(r, "action") == 15 for r in robots)  # no policy head, no actions
+    stack.start("policy")
+    wait_until(stack.healthy, 30, "the restarted policy head")
+    d.scans(robots, 3)
+    wait_until(lambda: all(fleet.outputs(r, "action")[-1].seq == 20 for r in robots), 10, "actions to resume")
+
+
+def test_backbone_restart_and_robots_recover(stack, fleet):
+    d = Driver(fleet, seed=17)
+    d.scans(["phoenix"], 5)
+    d.wait_outputs(["phoenix"], topics=("action",))
+    assert stack.stop("backbone", sig="kill") != 0
+    stack.start("backbone")
+    wait_until(stack.healthy, 30, "the restarted backbone")
+    time.sleep(1.0)  # the robot's and heads' links to the new backbone
+    d.scans(["phoenix"], 10)
+    wait_until(lambda: fleet.outputs("phoenix", "action")[-1].seq == 14, 10, "actions after the restart")
+    sessions = {e.session for e in fleet.outputs("phoenix", "embedding")}
+    assert len(sessions) == 2  # the new backbone started a new window
