@@ -1,0 +1,61 @@
+"""`pact up` runs every server with no router and stops them all, leaving no orphans."""
+
+import signal
+import subprocess
+import sys
+
+import httpx
+import psutil
+import pytest
+from server_fixtures import ROOT, free_port, small_bundle, wait_until  # noqa: F401
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def start_up(bundle, tmp_path):
+    port = free_port()
+    argv = [
+        sys.executable,
+        "-m",
+        "pact",
+        "up",
+        "--bundle",
+        str(bundle),
+        "--endpoint",
+        f"tcp/127.0.0.1:{free_port()}",
+        "--gateway-port",
+        str(port),
+        "--metrics-port",
+        str(free_port()),
+    ]
+    log = open(tmp_path / "up.log", "wb")
+    proc = subprocess.Popen(argv, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+
+    def healthy():
+        assert proc.poll() is None, (tmp_path / "up.log").read_text()
+        try:
+            return httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=2).status_code == 200
+        except httpx.HTTPError:
+            return False
+
+    wait_until(healthy, 60, "pact up to be healthy", 0.3)
+    children = psutil.Process(proc.pid).children(recursive=True)
+    assert len(children) == 6  # backbone, three heads, monitor, gateway
+    return proc, children
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_pact_up_stops_everything_on_a_signal(small_bundle, tmp_path, sig):  # noqa: F811
+    proc, children = start_up(small_bundle, tmp_path)
+    proc.send_signal(sig)
+    assert proc.wait(30) == 0, (tmp_path / "up.log").read_text()
+    gone, alive = psutil.wait_procs(children, timeout=5)
+    assert not alive, f"orphans: {alive}"
+
+
+def test_children_die_with_a_killed_pact_up(small_bundle, tmp_path):  # noqa: F811
+    proc, children = start_up(small_bundle, tmp_path)
+    proc.kill()
+    proc.wait(10)
+    gone, alive = psutil.wait_procs(children, timeout=20)
+    assert not alive, f"orphans: {alive}"
