@@ -160,14 +160,37 @@ def _print_table(rows: list[dict], preset_name: str, threads: int, repeats: int,
     Console(width=140).print(table)
 
 
-def run_accuracy(*, preset_name: str, layers: list[int], variants: list[str], checkpoint: Path | None) -> list[dict]:
-    """Print and return the accuracy of each variant against fp32 ORT (``export.optimize.accuracy``)."""
-    from export.optimize import accuracy
+ACCURACY_COLUMNS = {  # row key -> (column title, format)
+    "token_cos_min": ("token cos min", ".6f"),
+    "embedding_cos_mean": ("emb cos mean", ".6f"),
+    "embedding_cos_min": ("emb cos min", ".6f"),
+    "embedding_max_abs_diff": ("emb max|d|", ".3g"),
+    "action_mae": ("action MAE vs fp32", ".3g"),
+    "action_mean_abs": ("mean |action|", ".3g"),
+    "ate_vs_fp32_m": ("ATE vs fp32 m", ".3g"),
+    "path_length_m": ("path m", ".3g"),
+    "action_mae_vs_expert_fp32": ("fp32 MAE vs expert", ".4g"),
+    "action_mae_vs_expert": ("MAE vs expert", ".4g"),
+    "ate_fp32_m": ("fp32 ATE m", ".4g"),
+    "ate_m": ("ATE m", ".4g"),
+}
 
-    table = Table(title="optional speed-ups vs fp32 ORT (realistic 64-step drive)")
-    columns = ("model", "variant", "token cos min", "emb cos mean", "emb cos min", "emb max|d|", "action MAE")
-    for column in (*columns, "mean |action|", "ATE vs fp32 m", "path m"):
-        table.add_column(column, justify="right")
+
+def run_accuracy(
+    *,
+    preset_name: str,
+    layers: list[int],
+    variants: list[str],
+    checkpoint: Path | None,
+    data: Path | None = None,
+    steps: int = 64,
+) -> list[dict]:
+    """Print and return the accuracy of each variant against fp32 ORT (``export.optimize.accuracy``),
+    on a realistic drive or, with ``data``, on a recorded episode (then also against the expert
+    and the recorded poses)."""
+    from export.optimize import accuracy
+    from export.verify import load_recording
+
     rows = []
     with tempfile.TemporaryDirectory(prefix="pact-acc-") as tmp:
         sources = []
@@ -180,16 +203,17 @@ def run_accuracy(*, preset_name: str, layers: list[int], variants: list[str], ch
                 torch.manual_seed(0)
                 sources.append((f"{preset_name} L{n_layer} random", PactModel(preset(preset_name, n_layer=n_layer))))
         for label, model in tqdm(sources, desc="accuracy", unit="model"):
+            recording = None if data is None else load_recording(data, model.cfg)
             bundle = load_bundle(export_bundle(model.eval(), Path(tmp) / f"b{len(rows)}", verify=False), cache=False)
-            for row in accuracy(model, bundle, [v for v in variants if v != "fp32"]):
-                row["model"] = label
-                rows.append(row)
-                table.add_row(
-                    label,
-                    row["variant"],
-                    *(f"{row[c]:.6f}" for c in ("token_cos_min", "embedding_cos_mean", "embedding_cos_min")),
-                    *(f"{row[c]:.3g}" for c in ("embedding_max_abs_diff", "action_mae", "action_mean_abs")),
-                    *(f"{row[c]:.3g}" for c in ("ate_vs_fp32_m", "path_length_m")),
-                )
-    Console(width=160).print(table)
+            for row in accuracy(model, bundle, [v for v in variants if v != "fp32"], recording=recording, steps=steps):
+                rows.append({"model": label, **row})
+    title = f"optional speed-ups vs fp32 ORT ({rows[0]['inputs']}, {rows[0]['steps']} steps)" if rows else "no rows"
+    table = Table(title=title)
+    keys = [key for key in ACCURACY_COLUMNS if any(key in row for row in rows)]
+    for column in ("model", "variant", *(ACCURACY_COLUMNS[key][0] for key in keys)):
+        table.add_column(column, justify="right")
+    for row in rows:
+        cells = [format(row[key], ACCURACY_COLUMNS[key][1]) if key in row else "" for key in keys]
+        table.add_row(row["model"], row["variant"], *cells)
+    Console(width=200).print(table)
     return rows

@@ -99,6 +99,10 @@ def register(app: typer.Typer) -> None:
             None, "--checkpoint", "-c", help="With --accuracy: a trained run instead of random weights."
         ),
         out: Path = typer.Option(None, "--out", "-o", help="Also write bench.json and bench.png to this directory."),
+        data: Path = typer.Option(
+            None, "--data", help="With --accuracy: measure on a recorded episode of this dataset (vs expert, poses)."
+        ),
+        steps: int = typer.Option(64, help="With --accuracy: trajectory length (windows) to measure on."),
     ) -> None:
         """Per-graph latency (ms, median) of ONNX Runtime vs PyTorch eager on random-weight models.
 
@@ -113,6 +117,8 @@ def register(app: typer.Typer) -> None:
                 layers=[int(x) for x in _split([layers])],
                 variants=_split([variants]),
                 checkpoint=checkpoint,
+                data=data,
+                steps=steps,
             )
             return
         run_benchmark(

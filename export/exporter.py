@@ -48,7 +48,7 @@ from export.spec import (
     graph_specs,
     variant_file,
 )
-from export.verify import TOLERANCE, ParityError, check_parity, load_recording
+from export.verify import TOLERANCE, ParityError, Recording, check_parity, load_recording
 from model.modeling_pact import PactModel
 
 
@@ -190,10 +190,12 @@ def _staging_dir(out_dir: Path) -> Iterator[Path]:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _int8_variant(model: PactModel, directory: Path) -> dict[str, Any]:
+def _int8_variant(model: PactModel, directory: Path, recording: Recording | None) -> dict[str, Any]:
     """Write the int8 tokenizer and trunk into ``directory``, measure them against its fp32
-    graphs, and return their manifest entry; ExportError when they are not accurate enough."""
-    (row,) = accuracy(model, load_bundle(directory, cache=False), ["int8"])  # heads give action MAE, ATE
+    graphs (on ``recording`` when given), and return their manifest entry; ExportError when they
+    are not accurate enough."""
+    bundle = load_bundle(directory, cache=False)  # with the heads, for action MAE and ATE
+    (row,) = accuracy(model, bundle, ["int8"], recording=recording)
     for name in VARIANT_GRAPHS:  # the fused intermediates are not part of the bundle
         (directory / f"{name}.fused.onnx").unlink(missing_ok=True)
     if row["embedding_cos_min"] < INT8_MIN_COSINE:
@@ -223,7 +225,8 @@ def export_bundle(
     With ``verify`` (the default, and what ``pact export`` always does) the bundle is loaded
     back and compared with PyTorch; ParityError is raised and nothing written if any graph
     differs by more than ``export.verify.TOLERANCE``. ``data`` (a dataset directory from
-    ``pact sim record``) adds parity on a recorded episode's scans. ``int8`` adds int8
+    ``pact sim record``) adds parity on a recorded episode's scans (and is what int8 accuracy is
+    measured on). ``int8`` adds int8
     variants of the tokenizer and trunk (``export.optimize``) with their measured accuracy, and
     raises ExportError instead of writing if they fall below ``INT8_MIN_COSINE``. Returns ``out_dir``.
     """
@@ -234,7 +237,7 @@ def export_bundle(
         raise ExportError(f"unknown head(s) {', '.join(unknown)}; heads are {', '.join(HEAD_GRAPHS)}")
     names = [*TRUNK_GRAPHS, *heads]
     recording = None
-    if verify and data is not None:
+    if data is not None:
         try:
             recording = load_recording(data, model.cfg)
         except (ValueError, OSError) as err:  # DatasetError is a ValueError
@@ -267,7 +270,7 @@ def export_bundle(
                 }
                 _write_json(tmp / MANIFEST_FILE, manifest)
             if int8:
-                manifest["variants"] = {"int8": _int8_variant(model, tmp)}
+                manifest["variants"] = {"int8": _int8_variant(model, tmp, recording)}
                 _write_json(tmp / MANIFEST_FILE, manifest)
     finally:
         model.train(was_training)

@@ -90,24 +90,47 @@ def _integrate(deltas: np.ndarray) -> np.ndarray:
     return np.array(out)
 
 
-def accuracy(model, bundle: Bundle, variants: list[str], *, steps: int = 64, threads: int = 1) -> list[dict]:
-    """Each variant of tokenizer + trunk against fp32 ORT on one realistic driven trajectory.
+def _in_frame_of_first(poses: np.ndarray) -> np.ndarray:
+    """Positions [N, 2] of map-frame ``poses`` [N, 3] in the robot frame of ``poses[0]``."""
+    c, s = np.cos(poses[0, 2]), np.sin(poses[0, 2])
+    d = poses[:, :2].astype(np.float64) - poses[0, :2]
+    return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=1)
+
+
+def _rms(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.sqrt(((a - b) ** 2).sum(-1).mean()))
+
+
+def accuracy(
+    model, bundle: Bundle, variants: list[str], *, steps: int = 64, threads: int = 1, recording=None
+) -> list[dict]:
+    """Each variant of tokenizer + trunk against fp32 ORT on one trajectory: a realistic drive
+    (``export.verify``), or the first ``steps`` windows of ``recording`` (an
+    ``export.verify.Recording`` of a recorded episode).
 
     Reports token and embedding cosine (mean, min), the policy's action MAE when it reads the
-    variant's embeddings instead of fp32's, and the ATE (RMS position error) between the
-    trajectories obtained by integrating the localization head over the run with each.
+    variant's embeddings instead of fp32's, and the ATE (RMS position error) between the paths
+    obtained by integrating the localization head with each. With a recording, also each one's
+    action MAE against the expert and ATE against the recorded poses.
     """
-    from export.verify import realistic_inputs
+    from export.verify import chained_inputs, realistic_inputs
 
-    inputs = realistic_inputs(model, steps, np.random.default_rng(0))
     k = bundle.config.context_steps
-    observations = inputs["tokenizer"][0]  # the newest scan of each sliding window
+    if recording is not None:
+        n = min(steps + k - 1, len(recording.ranges))
+        inputs = chained_inputs(model, recording.ranges[:n], recording.actions[:n])
+        steps = n - k + 1
+        expert = recording.actions[k - 1 : n]
+        truth = _in_frame_of_first(recording.poses[k - 2 : n])  # path from s_{t-1} of the first window
+    else:
+        inputs = realistic_inputs(model, steps, np.random.default_rng(0))
+    observations = inputs["tokenizer"][0]  # the newest observation of each sliding window
     full = np.concatenate([inputs["trunk"][0][0, : k - 1], np.zeros((steps, bundle.config.n_embd), np.float32)])
     actions = inputs["trunk"][1]
 
     def run(tokenizer: Graph, trunk: Graph) -> dict[str, np.ndarray]:
         tokens = tokenizer(observations)
-        # Rebuild the sliding windows from this runtime's own tokens (first K-1 from the fp32 reference).
+        # Rebuild the sliding windows from this runtime's own tokens (the first K-1 are shared).
         history = full.copy()
         history[k - 1 :] = tokens
         windows = np.stack([history[i : i + k] for i in range(steps)])
@@ -123,13 +146,14 @@ def accuracy(model, bundle: Bundle, variants: list[str], *, steps: int = 64, thr
     reference = run(bundle.tokenizer, bundle.trunk)
     rows = []
     for variant in variants:
-        tokenizer = variant_graph(bundle, "tokenizer", variant, threads)
-        trunk = variant_graph(bundle, "trunk", variant, threads)
+        tokenizer, trunk = (variant_graph(bundle, name, variant, threads) for name in ("tokenizer", "trunk"))
         got = run(tokenizer, trunk)
         token_cos = cosine_rows(got["tokens"], reference["tokens"])
         emb_cos = cosine_rows(got["embeddings"], reference["embeddings"]).ravel()
         row = {
             "variant": variant,
+            "steps": steps,
+            "inputs": "realistic" if recording is None else f"recorded {recording.name}",
             "token_cos_mean": float(token_cos.mean()),
             "token_cos_min": float(token_cos.min()),
             "embedding_cos_mean": float(emb_cos.mean()),
@@ -139,8 +163,14 @@ def accuracy(model, bundle: Bundle, variants: list[str], *, steps: int = 64, thr
         if "action" in got:
             row["action_mae"] = float(np.abs(got["action"] - reference["action"]).mean())
             row["action_mean_abs"] = float(np.abs(reference["action"]).mean())
+            if recording is not None:
+                row["action_mae_vs_expert_fp32"] = float(np.abs(reference["action"] - expert).mean())
+                row["action_mae_vs_expert"] = float(np.abs(got["action"] - expert).mean())
         if "path" in got:
-            row["ate_vs_fp32_m"] = float(np.sqrt(((got["path"] - reference["path"]) ** 2).sum(-1).mean()))
+            row["ate_vs_fp32_m"] = _rms(got["path"], reference["path"])
             row["path_length_m"] = float(np.linalg.norm(np.diff(reference["path"], axis=0), axis=-1).sum())
+            if recording is not None:
+                row["ate_fp32_m"] = _rms(reference["path"], truth)
+                row["ate_m"] = _rms(got["path"], truth)
         rows.append(row)
     return rows

@@ -51,6 +51,7 @@ class Recording:
     name: str
     ranges: np.ndarray  # float32 [T, num_beams]
     actions: np.ndarray  # float32 [T, A]
+    poses: np.ndarray  # float32 [T, 3] (x, y, theta) in the map frame, when scan t was taken
 
 
 def load_recording(dataset: str | Path, cfg: PactConfig) -> Recording:
@@ -71,7 +72,12 @@ def load_recording(dataset: str | Path, cfg: PactConfig) -> Recording:
                 f"dataset {dataset}: scans [T, {episode.ranges.shape[1]}] and actions [T, {episode.action.shape[1]}] "
                 f"do not fit the model (num_beams {cfg.scan.num_beams}, action width {cfg.action_input_dim})"
             )
-        return Recording(episode.name, np.ascontiguousarray(episode.ranges), np.ascontiguousarray(episode.action))
+        return Recording(
+            episode.name,
+            np.ascontiguousarray(episode.ranges),
+            np.ascontiguousarray(episode.action),
+            np.ascontiguousarray(episode.pose),
+        )
     raise ValueError(f"dataset {dataset} has no episode with {need} steps for a parity check")
 
 
