@@ -5,11 +5,16 @@ windows, each scan tokenized once, micro-batches (one tokenizer call for every p
 every robot, one trunk call for every robot with a new step), a robot that fell behind catching
 up in one trunk call, and the /predict window. ``run_backbone`` wires it to Zenoh: one
 subscriber on ``pact/*/scan``, one on ``pact/*/control``, two queryables, a liveliness token,
-all of them only queueing; a single worker thread does the work.
+all of them only queueing. Two threads do the work: the intake thread decodes, validates and
+tokenizes; the trunk thread runs the trunk over every robot whose tokens are ready and
+publishes. ONNX Runtime releases the GIL, so with many robots tokenizing batch n+1 overlaps the
+trunk of batch n on two cores; a robot whose scans were tokenized while the trunk was busy
+catches up in the next trunk call.
 
-Batching rule: after the first item arrives the worker takes everything already queued, then
-waits (at most ``batch_wait_ms``) only while some robot that sent a scan within the last second
-has nothing pending yet. A robot that is the only active one is never held back.
+Batching rule: after the first item arrives the intake thread takes everything already queued,
+then waits (at most ``batch_wait_ms``) only while some robot that sent a scan within the last
+second has nothing pending yet. A robot that is the only active one is never held back. The
+trunk batch is every robot that became ready meanwhile.
 """
 
 from __future__ import annotations
@@ -41,6 +46,7 @@ class BackboneConfig:
     max_gap: int = 3
     threads: int = 2
     queue_size: int = 4096
+    variant: str = "fp32"  # of the tokenizer and trunk: fp32, or int8 when the bundle has it (pact export --int8)
 
     def __post_init__(self) -> None:
         if not 0 <= self.batch_wait_ms <= 50:
@@ -57,6 +63,16 @@ class PendingScan:
     recv_ns: int
 
 
+@dataclass
+class Ready:
+    """A robot whose newest tokens wait for the trunk: how many new steps, and the newest scan."""
+
+    newest: PendingScan
+    new_steps: int
+    batch_ns: int
+    tokenized_ns: int
+
+
 class BackboneCore:
     """Windows and batching around a loaded bundle (tokenizer + trunk graphs)."""
 
@@ -69,7 +85,11 @@ class BackboneCore:
         self.K, self.D, self.A = cfg.context_steps, cfg.n_embd, cfg.action_input_dim
         self.scan_cfg = cfg.scan
         self.windows: dict[str, RobotWindow] = {}
-        self.pending: dict[str, list[PendingScan]] = {}
+        self.pending: dict[str, list[PendingScan]] = {}  # validated, not yet tokenized
+        self.ready: dict[str, Ready] = {}  # tokenized, waiting for the trunk
+        # Windows and ``ready`` are shared by the tokenizer and trunk threads; model calls run
+        # outside the lock.
+        self.lock = threading.Lock()
         self.rejected: dict[str, int] = {}  # by error code
         self.batches = 0
         self.batched_robots = 0
@@ -77,6 +97,7 @@ class BackboneCore:
     # -- input ---------------------------------------------------------------------------------
 
     def window(self, robot: str) -> RobotWindow:
+        """The robot's window, created on first use (call with ``self.lock`` held)."""
         if robot not in self.windows:
             self.windows[robot] = RobotWindow(self.K, self.D, self.A, max_gap=self.config.max_gap)
         return self.windows[robot]
@@ -87,16 +108,19 @@ class BackboneCore:
         scan = p.decode_scan(payload)
         s = self.scan_cfg
         p.check_scan_geometry(scan, s.num_beams, s.angle_min, s.angle_increment, self.A)
-        window = self.window(robot)
-        if window.admit(scan.seq):
-            self.pending.pop(robot, None)  # admitted before the restart: they belong to the old window
+        with self.lock:
+            if self.window(robot).admit(scan.seq):  # the window restarted: what came before is void
+                self.pending.pop(robot, None)
+                self.ready.pop(robot, None)
         self.pending.setdefault(robot, []).append(PendingScan(scan, recv_ns))
 
     def control(self, robot: str, payload: bytes) -> None:
         p.check_robot_id(robot)
         command = p.decode_control(payload)
         if command.op == "reset":
-            self.window(robot).reset()
+            with self.lock:
+                self.window(robot).reset()
+                self.ready.pop(robot, None)
             self.pending.pop(robot, None)
 
     def reject(self, code: str) -> None:
@@ -108,68 +132,93 @@ class BackboneCore:
     def expire(self, now: int) -> list[str]:
         """Forget robots silent for ``session_ttl_s``; their next scan starts a new window."""
         ttl = int(self.config.session_ttl_s * 1e9)
-        gone = [r for r, w in self.windows.items() if now - w.last_seen_ns > ttl and r not in self.pending]
-        for robot in gone:
-            del self.windows[robot]
+        with self.lock:
+            busy = set(self.pending) | set(self.ready)
+            gone = [r for r, w in self.windows.items() if now - w.last_seen_ns > ttl and r not in busy]
+            for robot in gone:
+                del self.windows[robot]
         return gone
 
-    # -- one micro-batch -----------------------------------------------------------------------
+    # -- one micro-batch: tokenize, then trunk ---------------------------------------------------
 
     def step(self, batch_ns: int) -> list[p.Embedding]:
-        """Tokenize every pending scan (one call), run the trunk once for every robot that got a
-        new step, and return one Embedding per such robot."""
-        robots = list(self.pending)[: self.config.max_batch]
-        if not robots:
-            return []
+        """Tokenize every pending scan and run the trunk for every robot with a new step."""
+        self.tokenize(batch_ns)
+        return self.run_trunk()
+
+    def tokenize(self, batch_ns: int) -> int:
+        """One tokenizer call for every pending scan of every robot; the tokens join the robots'
+        windows and the robots become ready for the trunk. Returns the number of scans."""
         work: list[tuple[str, list[PendingScan]]] = []
-        for robot in robots:
+        for robot in list(self.pending):
             scans = self.pending.pop(robot)
             keep = scans[-self.K :]  # older ones would leave the window before the trunk sees them
             self.window(robot).dropped += len(scans) - len(keep)
             work.append((robot, keep))
-        observations = np.stack([ps.scan.ranges for _, scans in work for ps in scans]).astype(np.float32)
+        if not work:
+            return 0
+        observations = np.stack([ps.scan.ranges for _, scans in work for ps in scans])
         tokens = self.bundle.tokenizer(observations)
         tokenized_ns = p.now_ns()
-
         i = 0
-        for robot, scans in work:
-            window = self.windows[robot]
-            for ps in scans:
-                window.push(ps.scan.seq, tokens[i], ps.scan.action)
-                i += 1
-        state_tokens = np.stack([self.windows[r].tokens for r, _ in work])
-        actions = np.stack([self.windows[r].actions for r, _ in work])
+        with self.lock:
+            for robot, scans in work:
+                window = self.window(robot)
+                for ps in scans:
+                    window.push(ps.scan.seq, tokens[i], ps.scan.action)
+                    i += 1
+                previous = self.ready.get(robot)
+                self.ready[robot] = Ready(
+                    newest=scans[-1],
+                    new_steps=len(scans) + (previous.new_steps if previous else 0),
+                    batch_ns=batch_ns,
+                    tokenized_ns=tokenized_ns,
+                )
+        return len(observations)
+
+    def run_trunk(self) -> list[p.Embedding]:
+        """One trunk call over the windows of (up to max_batch) ready robots, newest step each; a
+        robot whose several scans were tokenized since its last trunk call catches up here."""
+        with self.lock:
+            robots = list(self.ready)[: self.config.max_batch]
+            if not robots:
+                return []
+            ready = [self.ready.pop(r) for r in robots]
+            windows = [self.windows[r] for r in robots]
+            state_tokens = np.stack([w.tokens for w in windows])
+            actions = np.stack([w.actions for w in windows])
+            held = [(w.length, list(w.seqs), w.session, w.dropped) for w in windows]
+        start_ns = p.now_ns()
         embeddings = self.bundle.trunk(state_tokens, actions)
         trunk_ns = p.now_ns()
         self.batches += 1
-        self.batched_robots += len(work)
-
+        self.batched_robots += len(robots)
         out = []
-        for b, (robot, scans) in enumerate(work):
-            window = self.windows[robot]
-            newest = scans[-1]
-            t = window.length - 1
-            first = max(0, t - len(scans))
+        for b, (robot, r, (length, seqs, session, dropped)) in enumerate(zip(robots, ready, held, strict=True)):
+            t = length - 1
+            first = max(0, t - r.new_steps)
+            scan = r.newest.scan
             stamps = {
-                "scan_sent": newest.scan.sent_ns,
-                "bb_recv": newest.recv_ns,
-                "bb_batch": batch_ns,
-                "bb_tokenized": tokenized_ns,
+                "scan_sent": scan.sent_ns,
+                "bb_recv": r.newest.recv_ns,
+                "bb_batch": r.batch_ns,
+                "bb_tokenized": r.tokenized_ns,
+                "bb_trunk_start": start_ns,
                 "bb_trunk": trunk_ns,
             }
             out.append(
                 p.Embedding(
                     robot=robot,
-                    seq=newest.scan.seq,
-                    stamp_ns=newest.scan.stamp_ns,
-                    session=window.session,
+                    seq=scan.seq,
+                    stamp_ns=scan.stamp_ns,
+                    session=session,
                     first_step=first,
-                    seqs=window.seqs[first : t + 1],
+                    seqs=seqs[first : t + 1],
                     states=embeddings[b, 2 * first : 2 * t + 1 : 2],
                     actions=embeddings[b, 2 * first + 1 : 2 * t : 2],
-                    batch_size=len(work),
-                    skipped=len(scans) - 1,
-                    dropped=window.dropped,
+                    batch_size=len(robots),
+                    skipped=min(r.new_steps, length) - 1,
+                    dropped=dropped,
                     stamps=stamps,
                 )
             )
@@ -215,9 +264,11 @@ def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, 
     """Serve until ``stop`` is set: subscribe, batch, publish embeddings, answer queries."""
     from export.bundle import load_bundle
     from server.process import enqueue_queries, enqueue_samples, instance_id
-    from server.transport import declare_fast_publisher, open_session
+    from server.transport import open_session
 
-    bundle = load_bundle(bundle_path, graphs=["tokenizer", "trunk"], intra_op_threads=config.threads)
+    bundle = load_bundle(
+        bundle_path, graphs=["tokenizer", "trunk"], intra_op_threads=config.threads, variant=config.variant
+    )
     core = BackboneCore(bundle, config)
     warm_up(core)
     me = instance_id("backbone")
@@ -255,6 +306,11 @@ def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, 
             except p.ProtocolError as err:
                 publish_error(robot, err)
 
+        trunk_wanted = threading.Event()
+        trunk = threading.Thread(
+            target=trunk_loop, args=(core, session, publishers, trunk_wanted, stop), name="trunk", daemon=True
+        )
+        trunk.start()
         last_expiry = p.now_ns()
         while not stop.is_set():
             try:
@@ -264,21 +320,36 @@ def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, 
             if first is not None:
                 handle(first)
                 collect_batch(core, q, handle, first[3])
-            if core.pending:
-                for emb in core.step(p.now_ns()):
-                    if emb.robot not in publishers:
-                        publishers[emb.robot] = declare_fast_publisher(session, p.embedding_key(emb.robot))
-                    emb.stamps["bb_pub"] = p.now_ns()
-                    publishers[emb.robot].put(p.encode_embedding(emb))
+            if core.pending and core.tokenize(p.now_ns()):
+                trunk_wanted.set()
             now = p.now_ns()
             if now - last_expiry > 1e9:
                 last_expiry = now
                 for robot in core.expire(now):
                     log.info("robot %s silent for %.1f s: session expired", robot, config.session_ttl_s)
-                    publishers.pop(robot, None)
+                if getattr(q, "dropped", 0):
+                    log.warning("input queue full: %d messages dropped so far", q.dropped)
+        trunk.join(timeout=5)
         token.undeclare()
     finally:
         session.close()
+
+
+def trunk_loop(core: BackboneCore, session: Any, publishers: dict, wanted: threading.Event, stop: threading.Event):
+    """The trunk thread: runs while the intake thread tokenizes the next scans (ORT releases the
+    GIL), so with many robots the two stages overlap on two cores; publishes the embeddings."""
+    from server.transport import declare_fast_publisher
+
+    while not stop.is_set():
+        if not wanted.wait(timeout=0.1):
+            continue
+        wanted.clear()
+        while embeddings := core.run_trunk():
+            for emb in embeddings:
+                if emb.robot not in publishers:
+                    publishers[emb.robot] = declare_fast_publisher(session, p.embedding_key(emb.robot))
+                emb.stamps["bb_pub"] = p.now_ns()
+                publishers[emb.robot].put(p.encode_embedding(emb))
 
 
 def collect_batch(core: BackboneCore, q: queue.Queue, handle: Any, first_ns: int) -> None:

@@ -39,7 +39,8 @@ def backbone(
     max_batch: int = typer.Option(64, help="Most robots in one trunk call."),
     session_ttl_s: float = typer.Option(5.0, help="A robot silent this long loses its window (s)."),
     max_gap: int = typer.Option(3, help="Missing scans tolerated before a robot's window restarts."),
-    threads: int = typer.Option(2, help="ONNX Runtime intra-op threads."),
+    threads: int = typer.Option(2, help="ONNX Runtime intra-op threads (per graph)."),
+    variant: str = typer.Option("fp32", help="Tokenizer/trunk variant: fp32, or int8 if exported with --int8."),
     mode: str = MODE,
     listen: list[str] = LISTEN,
     connect: list[str] = CONNECT,
@@ -49,7 +50,7 @@ def backbone(
     from server.backbone import BackboneConfig, run_backbone
 
     options, stop = _start(mode, listen, connect, log_level, default_listen=True)
-    config = BackboneConfig(batch_wait_ms, max_batch, session_ttl_s, max_gap, threads)
+    config = BackboneConfig(batch_wait_ms, max_batch, session_ttl_s, max_gap, threads, variant=variant)
     run_backbone(bundle, options, config, stop)
 
 

@@ -3,7 +3,8 @@
 It subscribes to every robot's scans (input rate), embeddings (backbone stages, batch sizes,
 drops), head outputs (head stages, delivery) and errors, and computes per robot and per stage
 p50/p95/p99 over a sliding window. Stages come from the ``stamps`` each message carries
-(``server.protocol``): ``queue`` = bb_batch - bb_recv, ``tokenize``, ``trunk``, ``publish``,
+(``server.protocol``): ``queue`` = bb_batch - bb_recv, ``tokenize``, ``wait_trunk`` (tokens
+ready, trunk busy), ``trunk``, ``publish``,
 ``to_head`` = <head>_recv - bb_pub, ``<head>`` = its compute, ``deliver`` = arrival here -
 <head>_pub, ``e2e_<head>`` = arrival here - scan_sent. Arrival at the monitor stands in for
 arrival at the robot, exact when both are on one host; ``e2e`` also assumes the robot's clock
@@ -30,7 +31,8 @@ from server import protocol as p
 log = logging.getLogger("pact.server.monitor")
 
 BACKBONE_STAGES = (("queue", "bb_recv", "bb_batch"), ("tokenize", "bb_batch", "bb_tokenized"))
-BACKBONE_STAGES += (("trunk", "bb_tokenized", "bb_trunk"), ("publish", "bb_trunk", "bb_pub"))
+BACKBONE_STAGES += (("wait_trunk", "bb_tokenized", "bb_trunk_start"), ("trunk", "bb_trunk_start", "bb_trunk"))
+BACKBONE_STAGES += (("publish", "bb_trunk", "bb_pub"),)
 BACKBONE_STAGES += (("transport_in", "scan_sent", "bb_recv"),)
 
 

@@ -14,6 +14,7 @@ def embedding(seq: int, t0: int, batch: int = 1) -> p.Embedding:
         "bb_recv": t0 + 1 * MS,
         "bb_batch": t0 + 2 * MS,
         "bb_tokenized": t0 + 3 * MS,
+        "bb_trunk_start": t0 + 3 * MS,
         "bb_trunk": t0 + 8 * MS,
         "bb_pub": t0 + 8 * MS,
     }
