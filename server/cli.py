@@ -117,6 +117,8 @@ def up(
     endpoint: str = typer.Option("tcp/127.0.0.1:7447", help="Zenoh endpoint the backbone listens on."),
     gateway_port: int = typer.Option(8000, help="Gateway HTTP port (127.0.0.1)."),
     metrics_port: int = typer.Option(9464, help="Monitor's Prometheus port (127.0.0.1)."),
+    threads: int = typer.Option(2, help="Backbone's ONNX Runtime intra-op threads."),
+    variant: str = typer.Option("fp32", help="Backbone's tokenizer/trunk variant: fp32 or int8."),
     log_level: str = LOG,
 ) -> None:
     """Run backbone, policy/odometry/mapping heads, monitor and gateway on this machine (no router)."""
@@ -124,7 +126,8 @@ def up(
     from server.up import run_up
 
     setup_logging(log_level)
-    raise typer.Exit(run_up(bundle, endpoint, gateway_port, metrics_port, stop_event_on_signals()))
+    backbone_args = ["--threads", str(threads), "--variant", variant]
+    raise typer.Exit(run_up(bundle, endpoint, gateway_port, metrics_port, backbone_args, stop_event_on_signals()))
 
 
 def register(app: typer.Typer) -> None:

@@ -22,11 +22,13 @@ from server.process import die_with_parent
 log = logging.getLogger("pact.server.up")
 
 
-def commands(bundle: Path, endpoint: str, gateway_port: int, metrics_port: int) -> dict[str, list[str]]:
+def commands(
+    bundle: Path, endpoint: str, gateway_port: int, metrics_port: int, backbone_args: list[str]
+) -> dict[str, list[str]]:
     """The command line of every process ``pact up`` starts, by name."""
     pact = [sys.executable, "-m", "pact", "serve"]
     peer = ["--connect", endpoint]
-    out = {"backbone": [*pact, "backbone", "--bundle", str(bundle), "--listen", endpoint]}
+    out = {"backbone": [*pact, "backbone", "--bundle", str(bundle), "--listen", endpoint, *backbone_args]}
     for head in ("policy", "odometry", "mapping"):
         out[head] = [*pact, "head", head, "--bundle", str(bundle), *peer]
     out["monitor"] = [*pact, "monitor", "--metrics-port", str(metrics_port), *peer]
@@ -34,13 +36,15 @@ def commands(bundle: Path, endpoint: str, gateway_port: int, metrics_port: int) 
     return out
 
 
-def run_up(bundle: Path, endpoint: str, gateway_port: int, metrics_port: int, stop: threading.Event) -> int:
+def run_up(
+    bundle: Path, endpoint: str, gateway_port: int, metrics_port: int, backbone_args: list[str], stop: threading.Event
+) -> int:
     """Start everything, wait for ``stop`` or a child's death, stop everything. Returns 0 on a
     requested stop, 1 if a child died on its own."""
     children: dict[str, subprocess.Popen] = {}
     code = 0
     try:
-        for name, argv in commands(bundle, endpoint, gateway_port, metrics_port).items():
+        for name, argv in commands(bundle, endpoint, gateway_port, metrics_port, backbone_args).items():
             children[name] = subprocess.Popen(argv, preexec_fn=die_with_parent)
             log.info("started %s (pid %d)", name, children[name].pid)
             if name == "backbone":
