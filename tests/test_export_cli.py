@@ -46,3 +46,29 @@ def test_bench_prints_a_latency_table():
     assert result.returncode == 0, result.stderr
     for word in ("tokenizer", "trunk", "policy", "localization", "mapping", "torch eager", "ORT fp32"):
         assert word in result.stdout
+
+
+def test_killed_export_leaves_the_old_bundle_whole(tmp_path):
+    """SIGKILL an export while it writes its staging directory: the target is still the
+    previous bundle, complete and valid, never a half one."""
+    import signal
+    import time
+
+    from export.exporter import export_bundle
+
+    run = save_checkpoint(tmp_path / "run", small_model(), {})
+    out = export_bundle(small_model(), tmp_path / "bundle", heads=["policy"], verify=False)
+    before = (out / "manifest.json").read_text()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pact", "export", "--checkpoint", str(run), "--out", str(out)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    deadline = time.monotonic() + 120
+    while not list(tmp_path.glob(".bundle.tmp-*")) and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL, "the export finished before it could be killed"
+    assert (out / "manifest.json").read_text() == before
+    assert sorted(load_bundle(out, cache=False).graphs) == ["policy", "tokenizer", "trunk"]

@@ -142,7 +142,7 @@ def _record(tmp_path, steps: int):
 
 def test_parity_on_recorded_scans_from_the_simulator(tmp_path):
     model = small_model()
-    data = _record(tmp_path, steps=max(BATCHES) + model.cfg.context_steps + 5)
+    data = _record(tmp_path, steps=max(BATCHES) + model.cfg.context_steps + 2)
     out = export_bundle(model, tmp_path / "bundle", data=data)
     verification = json.loads((out / "manifest.json").read_text())["verification"]
     assert verification["recorded"] == {"dataset": str(data), "episode": "ep_000000"}
@@ -150,9 +150,7 @@ def test_parity_on_recorded_scans_from_the_simulator(tmp_path):
     assert {(c["graph"], c["batch"]) for c in recorded} == {(g, b) for g in ALL_GRAPHS for b in BATCHES}
     assert all(c["max_abs_diff"] <= TOLERANCE for c in recorded)
 
-
-def test_recorded_episode_too_short_is_refused_before_writing(tmp_path):
-    data = _record(tmp_path, steps=10)
+    # The paper preset's K = 16 needs more steps than this episode has: refused before writing.
     with pytest.raises(ExportError, match="no episode with"):
-        export_bundle(small_model(), tmp_path / "bundle", data=data)
-    assert not (tmp_path / "bundle").exists()
+        export_bundle(PactModel(preset("paper", n_layer=1)), tmp_path / "paper", data=data)
+    assert not (tmp_path / "paper").exists()
