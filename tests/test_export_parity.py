@@ -131,7 +131,7 @@ def _record(tmp_path, steps: int):
     out = tmp_path / f"ds{steps}"
     args = ["record", "--map", "procedural", "--episodes", "1", "--out", str(out), "--max-steps", str(steps)]
     result = subprocess.run(
-        [sys.executable, "-m", "pact", "sim", *args, "--min-goal-distance", "5"],
+        [sys.executable, "-m", "pact", "sim", *args],  # default 30 m goal: not reached in these few steps
         capture_output=True,
         text=True,
         timeout=120,
