@@ -66,20 +66,22 @@ def probe(connect: str, robots: int, scans: int, rate_hz: float, beams: int, act
             s.undeclare()
         with lock:
             latencies = np.array([(received[k] - t) / 1e6 for k, t in sent.items() if k in received])
-            trunk = np.array([(s["bb_trunk"] - s["bb_tokenized"]) / 1e6 for s in stages])
+            gaps = stage_medians(stages)
         warm = latencies[min(len(latencies) // 10, 20) :]  # skip the first scans (first puts, ORT warm-up)
         p50, p95, p99 = np.percentile(warm, [50, 95, 99])
-        return {
-            "sent": len(sent),
-            "received": len(latencies),
-            "p50_ms": p50,
-            "p95_ms": p95,
-            "p99_ms": p99,
-            "max_ms": warm.max(),
-            "trunk_p50_ms": float(np.median(trunk)),
-        }
+        result = {"sent": len(sent), "received": len(latencies), "p50_ms": p50, "p95_ms": p95, "p99_ms": p99}
+        return {**result, "max_ms": warm.max(), **gaps}
     finally:
         session.close()
+
+
+def stage_medians(stages: list[dict[str, int]]) -> dict[str, float]:
+    """Median ms from each stamp to the next (named by the later stamp), over the actions."""
+    order = sorted(stages[-1], key=stages[-1].get) if stages else []
+    return {
+        f"{b}_ms": float(np.median([(s[b] - s[a]) / 1e6 for s in stages if a in s and b in s]))
+        for a, b in zip(order, order[1:], strict=False)
+    }
 
 
 def main() -> None:
