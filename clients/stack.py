@@ -39,12 +39,14 @@ def peer_options(port: int) -> ZenohOptions:
     return ZenohOptions(listen=["tcp/127.0.0.1:0"], connect=[endpoint(port)])
 
 
-def server_commands(bundle: Path, port: int, rate_hz: float, heads: tuple[str, ...]) -> dict[str, list[str]]:
-    """``pact serve ...`` for the backbone (the hub everyone connects to), each head, the monitor."""
+def server_commands(
+    bundle: Path, port: int, rate_hz: float, heads: tuple[str, ...], backbone_args: tuple[str, ...] = ()
+) -> dict[str, list[str]]:
+    """``pact serve ...`` for the backbone (the hub everyone connects to), each head, the monitor.
+    ``backbone_args`` are extra ``pact serve backbone`` options (e.g. ``--threads 1``)."""
     hub = ["--connect", endpoint(port), "--listen", "tcp/127.0.0.1:0"]
-    commands = {
-        "backbone": python_command("pact", "serve", "backbone", "--bundle", str(bundle), "--listen", endpoint(port))
-    }
+    backbone = ["--bundle", str(bundle), "--listen", endpoint(port), *backbone_args]
+    commands = {"backbone": python_command("pact", "serve", "backbone", *backbone)}
     for head in heads:
         commands[f"head-{head}"] = python_command("pact", "serve", "head", head, "--bundle", str(bundle), *hub)
     monitor = ["--rate-hz", str(rate_hz), "--metrics-port", str(free_port())]  # never the default 9464
@@ -75,13 +77,17 @@ def wait_for_pipeline(
 
 @contextlib.contextmanager
 def serving(
-    bundle: Path, log_dir: Path, rate_hz: float = 13.0, heads: tuple[str, ...] = HEAD_KINDS
+    bundle: Path,
+    log_dir: Path,
+    rate_hz: float = 13.0,
+    heads: tuple[str, ...] = HEAD_KINDS,
+    backbone_args: tuple[str, ...] = (),
 ) -> Iterator[tuple[ServiceGroup, int]]:
     """Start backbone, ``heads`` and monitor; yield (the service group, the hub's port) once
     the pipeline answers; stop everything on exit, however the block ends."""
     port = free_port()
     with ServiceGroup(log_dir) as group:
-        for name, command in server_commands(bundle, port, rate_hz, heads).items():
+        for name, command in server_commands(bundle, port, rate_hz, heads, backbone_args).items():
             group.start(name, command)
         wait_for_pipeline(group, port, tuple(HEAD_OUTPUT_TOPICS[h] for h in heads))
         yield group, port

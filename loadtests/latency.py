@@ -96,9 +96,10 @@ def measure(session, services, pool, args, robots: int, tag: str) -> dict:
     watched = {s.name: psutil.Process(s.process.pid) for s in services.services}
     watched["loadgen"] = psutil.Process()  # this process: robots, encoding, receiving
     cpu0 = {name: _cpu_s(p) for name, p in watched.items()}
+    load0 = os.getloadavg()[0]
     wall0 = time.monotonic()
     try:
-        with tqdm(total=round(total, 1), desc=f"{tag}: {robots} robot(s)", unit="s", leave=False) as bar:
+        with tqdm(total=round(total, 1), desc=f"{tag}: {robots} robot(s)", unit="s", leave=False, disable=None) as bar:
             start_ns = fleet.run(total, on_tick=lambda t: bar.update(round(t, 1) - bar.n))
         wall = time.monotonic() - wall0
         cpu = {name: (_cpu_s(p) - cpu0[name]) / wall for name, p in watched.items()}
@@ -109,6 +110,8 @@ def measure(session, services, pool, args, robots: int, tag: str) -> dict:
     services.check_alive()
     result = {"robots": robots, **analyze(logs, start_ns, args.warmup, total, args.budget_ms)}
     result["cpu_cores"] = {name: round(c, 3) for name, c in cpu.items()}
+    # How busy the machine was besides us: the 1-minute load average before and after the run.
+    result["load_average_1m"] = [round(load0, 2), round(os.getloadavg()[0], 2)]
     if statuses:
         result["monitor"] = {k: statuses[-1].get(k) for k in ("batch", "alerts") if k in statuses[-1]}
     return result
@@ -160,14 +163,20 @@ def run_serving(bundle: Path, pool, args, robot_counts, log_dir: Path, search: b
     """Start the services once; measure each robot count, then (``search``) find the capacity."""
     from clients.stack import open_peer, serving
 
-    with serving(bundle, log_dir, args.rate) as (services, port):
+    backbone_args = ("--threads", str(args.backbone_threads)) if args.backbone_threads else ()
+    with serving(bundle, log_dir, args.rate, backbone_args=backbone_args) as (services, port):
         session = open_peer(port)
         trials = 0
 
         def run(n: int) -> dict:
             nonlocal trials
             trials += 1
-            return measure(session, services, pool, args, n, tag=f"t{trials}")
+            r = measure(session, services, pool, args, n, tag=f"t{trials}")
+            verdict = "within budget" if meets_budget(r, args.budget_ms) else "MISSED"
+            print(f"  {n:3d} robot(s): e2e p50 {r['e2e_ms']['p50']} p99 {r['e2e_ms']['p99']} ms, "
+                  f"misses {r['deadline_misses']}/{r['messages']['sent']}: {verdict} (load {r['load_average_1m']})",
+                  flush=True)  # fmt: skip
+            return r
 
         try:
             result: dict = {"runs": [run(n) for n in robot_counts]}
@@ -226,6 +235,8 @@ def print_summary(results: dict) -> None:
     )
     print(f"  e2e ms   p50 {e['p50']}  p95 {e['p95']}  p99 {e['p99']}  max {e['max']}  (n={e['n']})")
     print(f"  misses   {results['deadline_misses']}  messages {results['messages']}")
+    load, cpus = results["load_average_1m"], results["machine"]["cpus"]
+    print(f"  machine load average (1 min) before/after: {load} on {cpus} cores")
     print(f"  rate/robot {results['rate_hz_per_robot']}")
     for stage, s in results["stages_ms"].items():
         print(f"  stage {stage:18s} p50 {s['p50']}  p99 {s['p99']}")
@@ -260,6 +271,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--json", type=Path, help="write the results here")
     p.add_argument("--png", type=Path, help="sweep plot (default: beside --json, or build/loadtests/)")
     p.add_argument("--check", action="store_true", help="exit 1 when the main run misses the budget")
+    p.add_argument("--backbone-threads", type=int, help="ONNX Runtime threads of the backbone (default: its own)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--pool-steps", type=int, default=300, help="simulated steps per pooled trajectory")
     args = p.parse_args(argv)
@@ -318,7 +330,7 @@ def main(argv: list[str] | None = None) -> int:
         write_json(args.json, results)
         print(f"wrote {args.json}")
     if args.check and not meets_budget(main_run, args.budget_ms):
-        print(f"FAIL: the budget of {args.budget_ms:.1f} ms was missed", file=sys.stderr)
+        print(f"FAIL: the budget of {args.budget_ms:.4g} ms was missed", file=sys.stderr)
         return 1
     return 0
 

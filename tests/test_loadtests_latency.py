@@ -1,5 +1,8 @@
 """A short real load test: export a 1-layer paper model, start the services, drive 2 robots
-for a few seconds and check the JSON the command writes (fields and their consistency)."""
+for a few seconds and check the JSON the command writes (fields and their consistency).
+
+The budget is set impossibly tight (10 microseconds) so that ``--check`` must fail and every
+answered scan must count as a deadline miss; the JSON is still written."""
 
 from __future__ import annotations
 
@@ -17,17 +20,19 @@ REPO = Path(__file__).resolve().parent.parent
 def test_short_load_test_writes_the_promised_json(tmp_path):
     out = tmp_path / "latency.json"
     cmd = [sys.executable, "loadtests/latency.py", "--layers", "1", "--robots", "2", "--duration", "3",
-           "--warmup", "1", "--json", str(out)]  # fmt: skip
+           "--warmup", "1", "--json", str(out), "--check", "--budget-ms", "0.01"]  # fmt: skip
     done = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=260)
-    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    assert done.returncode == 1, done.stdout[-3000:] + done.stderr[-3000:]
+    assert "FAIL: the budget of 0.01 ms was missed" in done.stderr
     r = json.loads(out.read_text())
     assert (r["layers"], r["robots"], r["rate_hz"]) == (1, 2, 13.0)
-    assert r["budget_ms"] == pytest.approx(1000 / 13, abs=1e-3)
+    assert r["budget_ms"] == 0.01
     assert set(r["e2e_ms"]) >= {"p50", "p95", "p99", "max"}
     assert 0 < r["e2e_ms"]["p50"] <= r["e2e_ms"]["p95"] <= r["e2e_ms"]["p99"] <= r["e2e_ms"]["max"]
     sent = r["messages"]["sent"]
     assert sent >= 2 * 13 * 3 * 0.8  # two robots, 13 Hz, 3 measured seconds
-    assert 0 <= r["deadline_misses"] <= sent and r["messages"]["received"] <= sent
+    assert r["deadline_misses"] == sent  # every action was later than 10 us, or lost
+    assert 0.9 * sent <= r["messages"]["received"] <= sent
     assert r["stages_ms"] and all(s["p50"] is not None for s in r["stages_ms"].values())
     assert r["gemm_peak"]["gflops"] > 0 and r["gflop_per_step"]["serving_step"] > 0
     assert r["backbone_cpu_cores"] > 0
