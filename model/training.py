@@ -120,8 +120,16 @@ def token_target(tokens: torch.Tensor) -> torch.Tensor:
 
 def variance_floor(tokens: torch.Tensor) -> torch.Tensor:
     """Hinge on the across-batch std of each normalised token dimension: 0 for spread-out tokens,
-    up to VAR_FLOOR for a tokenizer that maps every observation to the same token."""
+    up to VAR_FLOOR for a tokenizer that maps every observation to the same token.
+
+    A batch statistic, so under DDP the tokens of every rank are gathered first (with autograd):
+    the loss and its gradient are then those of the whole global batch, as in one process.
+    """
     z = F.layer_norm(tokens, tokens.shape[-1:]).flatten(0, -2)
+    if dist.is_initialized() and dist.get_world_size() > 1:
+        from torch.distributed.nn.functional import all_gather
+
+        z = torch.cat(all_gather(z))
     return F.relu(VAR_FLOOR - z.std(dim=0)).mean()
 
 

@@ -27,9 +27,10 @@ def test_two_process_ddp_matches_single_process(tmp_path):
     ddp, single = torch.load(tmp_path / "grads_ddp.pt"), gradients(data)
     assert ddp.keys() == single.keys()
     for name in single:
-        assert torch.allclose(ddp[name], single[name], rtol=1e-4, atol=1e-7), name
+        # float32 sums in another order: agree to 1e-3 of the gradient's own size
+        assert (ddp[name] - single[name]).norm() <= 1e-3 * single[name].norm() + 1e-7, name
 
     one = train(settings(data, str(tmp_path / "single_run")), tiny_config())
     a, b = load_file(one / "model.safetensors"), load_file(tmp_path / "ddp_run" / "model.safetensors")
-    for name in a:
-        assert torch.allclose(a[name], b[name], rtol=1e-4, atol=1e-6), name
+    for name in a:  # Adam turns float noise on ~0 gradients into lr-sized steps on a few elements
+        assert (a[name] - b[name]).norm() <= 1e-3 * a[name].norm() + 1e-6, name

@@ -54,18 +54,21 @@ def test_discrete_action_embedding_and_policy_logits():
 
 def test_invalid_returns_are_masked_not_propagated(model):
     cfg = model.cfg
-    scan = torch.rand(1, cfg.scan.num_beams) * 9 + 0.5
+    torch.manual_seed(0)
+    scan = torch.rand(1, cfg.scan.num_beams) * 4 + 0.5
+    kept = [0, 8, 16, 24]  # beam_stride=8 keeps these
+    far = scan.clone()
+    far[0, kept] = 9.5  # valid far returns: extreme points of the cloud
+    bad = scan.clone()
+    bad[0, kept] = torch.tensor([float("nan"), float("inf"), -float("inf"), 50.0])  # REP 117 + beyond range_max
+    nan = scan.clone()
+    nan[0, kept] = float("nan")
     with torch.no_grad():
-        base = model.state_tokenizer(scan)
-        bad = scan.clone()
-        bad[0, 1::8] = float("inf")  # beam 1 is dropped by beam_stride=8 anyway; beam 0, 8, ... kept
-        bad[0, 0] = float("nan")
-        bad[0, 8] = -float("inf")
-        bad[0, 16] = 50.0  # beyond range_max
-        token = model.state_tokenizer(bad)
+        t_far, t_bad, t_nan = (model.state_tokenizer(x) for x in (far, bad, nan))
         empty = model.state_tokenizer(torch.full((1, cfg.scan.num_beams), float("inf")))
-    assert torch.isfinite(token).all() and torch.isfinite(empty).all()
-    assert not torch.allclose(token, base)  # those beams really were removed from the max-pool
+    assert torch.isfinite(t_bad).all() and torch.isfinite(empty).all()
+    assert torch.allclose(t_bad, t_nan)  # every kind of invalid return is simply left out
+    assert not torch.allclose(t_bad, t_far)  # and leaving them out is not a no-op
 
 
 def test_causality_future_tokens_do_not_change_the_past(model):

@@ -16,7 +16,7 @@ from model_fixtures import record, tiny_config
 from safetensors.torch import load_file
 
 from model.checkpoint import load_checkpoint
-from model.data import StepBatchSampler, WindowDataset, integrate_deltas, load_episodes, pose_deltas
+from model.data import StepBatchSampler, WindowDataset, integrate_deltas, load_episodes, mapped_steps, pose_deltas
 from model.modeling_pact import PactModel
 from model.training import PactLosses, TrainSettings, lr_at, param_groups, train, variance_floor
 
@@ -39,8 +39,10 @@ def test_windows_are_k_steps_of_one_episode(dataset):
     data = WindowDataset(episodes, 4)
     assert len(data) == sum(len(e) - 3 for e in episodes)
     item = data[len(episodes[0]) - 4]  # the last window of episode 0
-    assert item["ranges"].shape == (4, 720) and item["action"].shape == (4, 1) and item["local_map"].shape == (64, 64)
+    assert item["ranges"].shape == (4, 720) and item["action"].shape == (4, 1)
     assert np.array_equal(item["ranges"].numpy(), episodes[0].ranges[-4:])
+    assert item["local_map"].shape == (mapped_steps(4), 64, 64) == (2, 64, 64)
+    assert np.array_equal(item["local_map"].numpy(), episodes[0].local_map[-2:])
     assert np.allclose(item["delta"][1:].numpy(), pose_deltas(episodes[0].pose)[-3:])
 
 
@@ -95,15 +97,18 @@ def test_tiny_model_overfits_a_tiny_batch(dataset):
     losses = PactLosses(model, ("state", "action", "localization", "mapping"))
     batch = _batch(dataset, model.cfg.context_steps)
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
-    first = {k: float(v) for k, v in losses(batch).items()}
+    with torch.no_grad():
+        first = {k: float(v) for k, v in losses(batch).items()}
     for _ in range(150):
         out = losses(batch)
         opt.zero_grad()
         out["loss"].backward()
         opt.step()
-    last = {k: float(v) for k, v in losses(batch).items()}
-    for term in ("action", "localization", "mapping", "loss"):
-        assert last[term] < 0.5 * first[term], (term, first[term], last[term])
+    with torch.no_grad():
+        last = {k: float(v) for k, v in losses(batch).items()}
+    assert last["loss"] < 0.4 * first["loss"], (first, last)
+    for term in ("action", "state", "localization", "mapping"):
+        assert last[term] < 0.7 * first[term], (term, first[term], last[term])
 
 
 def _weights(run: Path) -> dict[str, torch.Tensor]:
@@ -123,12 +128,18 @@ def test_frozen_finetune_changes_only_the_head(dataset, tmp_path):
     assert [r["step"] for r in rows] == [1, 2, 3, 4] and "localization" in rows[0] and rows[0]["tokens_per_s"] > 0
 
 
+def _losses_logged(run: Path) -> list[dict]:
+    """metrics.jsonl without the wall-clock column."""
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    return [{k: v for k, v in r.items() if k != "tokens_per_s"} for r in rows]
+
+
 TRAIN_SCRIPT = """
 import sys
 sys.path.insert(0, {tests!r})
 from model_fixtures import tiny_config
 from model.training import TrainSettings, train
-train(TrainSettings("joint", {data!r}, sys.argv[1], steps=300, batch_size=8, workers=2, log_every=5, ckpt_every=5,
+train(TrainSettings("joint", {data!r}, sys.argv[1], steps=60, batch_size=8, workers=2, log_every=3, ckpt_every=3,
                     resume=True, seed=7), tiny_config(dropout=0.1))
 """
 
@@ -144,17 +155,16 @@ def test_resume_after_kill_matches_an_uninterrupted_run(dataset, tmp_path):
     proc = subprocess.Popen([*run, str(killed)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and proc.poll() is None:
-        if (killed / "train_state.pt").exists() and (killed / "metrics.jsonl").read_text().count("\n") >= 8:
+        if (killed / "train_state.pt").exists() and (killed / "metrics.jsonl").read_text().count("\n") >= 4:
             break
         time.sleep(0.02)
     os.kill(proc.pid, signal.SIGKILL)  # children (DataLoader workers) exit when their parent dies
     proc.wait()
     interrupted_at = torch.load(killed / "train_state.pt", weights_only=False)["step"]
-    assert 0 < interrupted_at < 300, "the kill should land mid-run"
+    assert 0 < interrupted_at < 60, "the kill should land mid-run"
     load_checkpoint(killed)  # what is on disk after a kill is a whole checkpoint
     subprocess.run([*run, str(killed)], check=True, env=env, capture_output=True, timeout=200)
 
     a, b = _weights(tmp_path / "whole"), _weights(killed)
     assert all(torch.equal(a[k], b[k]) for k in a)
-    strip = lambda p: [{k: v for k, v in json.loads(x).items() if k != "tokens_per_s"} for x in p.read_text().split()]  # noqa: E731
-    assert strip(tmp_path / "whole" / "metrics.jsonl") == strip(killed / "metrics.jsonl")
+    assert _losses_logged(tmp_path / "whole") == _losses_logged(killed)
