@@ -22,6 +22,7 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -41,7 +42,8 @@ class BackboneConfig:
     """Serving knobs of the backbone (CLI flags of ``pact serve backbone``)."""
 
     batch_wait_ms: float = 2.0
-    max_batch: int = 64
+    max_batch: int = 64  # robots per trunk call
+    max_tokenize: int = 16  # scans per tokenizer call
     session_ttl_s: float = 5.0
     max_gap: int = 3
     threads: int = 2
@@ -51,8 +53,8 @@ class BackboneConfig:
     def __post_init__(self) -> None:
         if not 0 <= self.batch_wait_ms <= 50:
             raise ValueError(f"batch_wait_ms must be in [0, 50], got {self.batch_wait_ms}")
-        if self.max_batch < 1 or self.threads < 1 or self.queue_size < 1:
-            raise ValueError("max_batch, threads and queue_size must be >= 1")
+        if min(self.max_batch, self.max_tokenize, self.threads, self.queue_size) < 1:
+            raise ValueError("max_batch, max_tokenize, threads and queue_size must be >= 1")
         if self.session_ttl_s <= 0 or self.max_gap < 0:
             raise ValueError("session_ttl_s must be > 0 and max_gap >= 0")
 
@@ -146,17 +148,31 @@ class BackboneCore:
         self.tokenize(batch_ns)
         return self.run_trunk()
 
-    def tokenize(self, batch_ns: int) -> int:
-        """One tokenizer call for every pending scan of every robot; the tokens join the robots'
-        windows and the robots become ready for the trunk. Returns the number of scans."""
-        work: list[tuple[str, list[PendingScan]]] = []
+    def tokenize(self, batch_ns: int, on_ready: Callable[[], None] | None = None) -> int:
+        """Tokenize every pending scan of every robot, in calls of at most ``max_tokenize`` scans
+        (a robot's scans stay in one call); after each call the tokens join the robots' windows,
+        those robots become ready and ``on_ready`` tells the trunk thread, so under heavy load
+        the trunk starts on the first robots while the rest are tokenized. Returns the scan count."""
+        chunks: list[list[tuple[str, list[PendingScan]]]] = [[]]
+        size = 0
         for robot in list(self.pending):
             scans = self.pending.pop(robot)
             keep = scans[-self.K :]  # older ones would leave the window before the trunk sees them
             self.window(robot).dropped += len(scans) - len(keep)
-            work.append((robot, keep))
-        if not work:
-            return 0
+            if size and size + len(keep) > self.config.max_tokenize:
+                chunks.append([])
+                size = 0
+            chunks[-1].append((robot, keep))
+            size += len(keep)
+        total = 0
+        for work in chunks:
+            if work:
+                total += self._tokenize_chunk(work, batch_ns)
+                if on_ready is not None:
+                    on_ready()
+        return total
+
+    def _tokenize_chunk(self, work: list[tuple[str, list[PendingScan]]], batch_ns: int) -> int:
         observations = np.stack([ps.scan.ranges for _, scans in work for ps in scans])
         tokens = self.bundle.tokenizer(observations)
         tokenized_ns = p.now_ns()
@@ -320,8 +336,8 @@ def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, 
             if first is not None:
                 handle(first)
                 collect_batch(core, q, handle, first[3])
-            if core.pending and core.tokenize(p.now_ns()):
-                trunk_wanted.set()
+            if core.pending:
+                core.tokenize(p.now_ns(), on_ready=trunk_wanted.set)
             now = p.now_ns()
             if now - last_expiry > 1e9:
                 last_expiry = now

@@ -37,6 +37,7 @@ def backbone(
     bundle: Path = BUNDLE,
     batch_wait_ms: float = typer.Option(2.0, help="Longest wait for other robots' scans to share a batch (ms)."),
     max_batch: int = typer.Option(64, help="Most robots in one trunk call."),
+    max_tokenize: int = typer.Option(16, help="Most scans in one tokenizer call (a robot's scans share one)."),
     session_ttl_s: float = typer.Option(5.0, help="A robot silent this long loses its window (s)."),
     max_gap: int = typer.Option(3, help="Missing scans tolerated before a robot's window restarts."),
     threads: int = typer.Option(2, help="ONNX Runtime intra-op threads (per graph)."),
@@ -50,7 +51,15 @@ def backbone(
     from server.backbone import BackboneConfig, run_backbone
 
     options, stop = _start(mode, listen, connect, log_level, default_listen=True)
-    config = BackboneConfig(batch_wait_ms, max_batch, session_ttl_s, max_gap, threads, variant=variant)
+    config = BackboneConfig(
+        batch_wait_ms=batch_wait_ms,
+        max_batch=max_batch,
+        max_tokenize=max_tokenize,
+        session_ttl_s=session_ttl_s,
+        max_gap=max_gap,
+        threads=threads,
+        variant=variant,
+    )
     run_backbone(bundle, options, config, stop)
 
 

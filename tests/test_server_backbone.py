@@ -129,3 +129,15 @@ def test_rendezvous_ownership_is_spread_and_stable():
 def test_pose_integration_is_in_the_robot_frame():
     x, y, theta = integrate_pose((1.0, 0.0, np.pi / 2), np.array([1.0, 0.0, 0.0]))
     assert np.allclose([x, y, theta], [1.0, 1.0, np.pi / 2])
+
+
+def test_tokenizer_calls_are_chunked_and_each_chunk_makes_robots_ready(bundle):
+    core = BackboneCore(bundle, BackboneConfig(max_tokenize=4))
+    rng = np.random.default_rng(6)
+    for robot in ("a", "b", "c"):
+        for seq in range(3):
+            core.add_scan(robot, p.encode_scan(make_scan(seq, rng)), 0)
+    ready_after_each_call = []
+    assert core.tokenize(0, on_ready=lambda: ready_after_each_call.append(sorted(core.ready))) == 9
+    assert ready_after_each_call == [["a"], ["a", "b"], ["a", "b", "c"]]  # 3 scans each, 4 per call
+    assert sorted(e.robot for e in core.run_trunk()) == ["a", "b", "c"] and core.batches == 1
