@@ -21,6 +21,7 @@ STAGE_OF_STAMP: dict[str, str] = {
     "bb_recv": "transport_in",  # robot -> backbone
     "bb_batch": "queue",  # waiting for the batch to close and the previous batch to finish
     "bb_tokenized": "tokenize",
+    "bb_trunk_start": "window",  # assembling the batch of windows for the trunk
     "bb_trunk": "trunk",
     "bb_pub": "publish",
     "policy_recv": "transport",  # backbone -> policy head
