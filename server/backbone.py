@@ -46,7 +46,7 @@ class BackboneConfig:
     max_tokenize: int = 16  # scans per tokenizer call
     session_ttl_s: float = 5.0
     max_gap: int = 3
-    threads: int = 2
+    threads: int = 1  # per graph; the two threads already use both cores, more only contend
     queue_size: int = 4096
     variant: str = "fp32"  # of the tokenizer and trunk: fp32, or int8 when the bundle has it (pact export --int8)
 

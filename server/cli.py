@@ -40,7 +40,9 @@ def backbone(
     max_tokenize: int = typer.Option(16, help="Most scans in one tokenizer call (a robot's scans share one)."),
     session_ttl_s: float = typer.Option(5.0, help="A robot silent this long loses its window (s)."),
     max_gap: int = typer.Option(3, help="Missing scans tolerated before a robot's window restarts."),
-    threads: int = typer.Option(2, help="ONNX Runtime intra-op threads (per graph)."),
+    threads: int = typer.Option(
+        1, help="ONNX Runtime intra-op threads per graph (tokenizer and trunk run on two threads already)."
+    ),
     variant: str = typer.Option("fp32", help="Tokenizer/trunk variant: fp32, or int8 if exported with --int8."),
     mode: str = MODE,
     listen: list[str] = LISTEN,
@@ -126,7 +128,7 @@ def up(
     endpoint: str = typer.Option("tcp/127.0.0.1:7447", help="Zenoh endpoint the backbone listens on."),
     gateway_port: int = typer.Option(8000, help="Gateway HTTP port (127.0.0.1)."),
     metrics_port: int = typer.Option(9464, help="Monitor's Prometheus port (127.0.0.1)."),
-    threads: int = typer.Option(2, help="Backbone's ONNX Runtime intra-op threads."),
+    threads: int = typer.Option(1, help="Backbone's ONNX Runtime intra-op threads per graph."),
     variant: str = typer.Option("fp32", help="Backbone's tokenizer/trunk variant: fp32 or int8."),
     log_level: str = LOG,
 ) -> None:
