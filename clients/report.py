@@ -1,7 +1,8 @@
 """The drive report folder: what a closed-loop run did, as PNGs and one JSON file.
 
     <dir>/drive.json        driving metrics, latencies, monitor budget status, run settings
-    <dir>/trajectory.png    the map, the driven path (ground truth) and integrated odometry
+    <dir>/trajectory.png    the map, the driven path (ground truth) and integrated odometry (goals
+                            are not drawn: the PACT policy is not goal-conditioned)
     <dir>/local_maps.png    a few predicted local maps beside their ground truth
 
 Every file is written to a temporary name and renamed, so a killed run leaves no half file.
@@ -75,7 +76,6 @@ def _plot_trajectory(path: str, report: DriveReport, occupancy_map) -> None:
                 odo[:, 0], odo[:, 1], "--", color="tab:orange", lw=1.2, label="integrated odometry" if i == 0 else None
             )
         ax.plot(*truth[0], "o", color="tab:green", ms=5, label="start" if i == 0 else None)
-        ax.plot(*e.goal, "*", color="tab:red", ms=9, label="goal" if i == 0 else None)
         if e.end == "crashed":
             ax.plot(*truth[-1], "x", color="k", ms=9, mew=2, label="crash" if i == 0 else None)
     m = report.metrics()
