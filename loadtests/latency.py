@@ -294,8 +294,10 @@ def main(argv: list[str] | None = None) -> int:
     work = Path(tempfile.mkdtemp(prefix="pact-loadtest-"))
     print(f"logs of the services: {work}", flush=True)
     threads = os.cpu_count() or 1
-    peak = {"gflops": round(gemm_peak_gflops(threads), 1), "gflops_1_thread": round(gemm_peak_gflops(1), 1)}
-    peak["threads"] = threads
+    all_threads, one_thread = gemm_peak_gflops(threads), gemm_peak_gflops(1)
+    # On a busy machine all threads can be slower than one: the peak is the better of the two.
+    peak = {"gflops": round(max(all_threads, one_thread), 1), "gflops_all_threads": round(all_threads, 1)}
+    peak.update(gflops_1_thread=round(one_thread, 1), threads=threads)
     print(f"GEMM peak (ONNX Runtime fp32 MatMul 1024^3): {peak['gflops']} GFLOP/s on {threads} threads", flush=True)
     pool = scan_pool(trajectories=4, steps=args.pool_steps, seed=args.seed)
 
