@@ -31,6 +31,8 @@ class LiveLine:
     def __exit__(self, *exc: object) -> None:
         self.live.update(self.render())
         self.live.__exit__(*exc)
+        if not self.live.console.is_terminal:
+            self.live.console.line()  # the final line is printed without a newline off a terminal
 
     def step(self, seq: int, e2e_ms: float, late: bool) -> None:
         self.steps += 1
