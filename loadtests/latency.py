@@ -193,7 +193,7 @@ def run_baseline(checkpoint: Path | None, layers: int, pool, args, robots: int, 
     from clients.stack import open_peer
     from loadtests.baseline_server import serving_baseline
 
-    with serving_baseline(checkpoint, layers, log_dir, threads=os.cpu_count() or 1) as (services, port):
+    with serving_baseline(checkpoint, layers, log_dir, threads=args.baseline_threads) as (services, port):
         session = open_peer(port)
         try:
             return measure(session, services, pool, args, robots, tag="baseline")
@@ -272,6 +272,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--png", type=Path, help="sweep plot (default: beside --json, or build/loadtests/)")
     p.add_argument("--check", action="store_true", help="exit 1 when the main run misses the budget")
     p.add_argument("--backbone-threads", type=int, help="ONNX Runtime threads of the backbone (default: its own)")
+    p.add_argument(
+        "--baseline-threads",
+        type=int,
+        default=1,
+        help="torch threads of the baseline (default 1: on 2 busy cores 2 threads were 2.5x slower, see docs)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--pool-steps", type=int, default=300, help="simulated steps per pooled trajectory")
     args = p.parse_args(argv)
