@@ -48,16 +48,7 @@ def probe(connect: str, robots: int, scans: int, rate_hz: float, beams: int, act
                 # Robots spread over the period, as independent LiDARs would be.
                 time.sleep(max(0.0, start + (seq + i / robots) * period - time.perf_counter()))
                 ranges = rng.uniform(0.3, 9.5, beams).astype(np.float32)
-                scan = p.Scan(
-                    seq=seq,
-                    stamp_ns=time.time_ns(),
-                    angle_min=-math.pi,
-                    angle_increment=2 * math.pi / beams,
-                    range_min=0.0,
-                    range_max=10.0,
-                    ranges=ranges,
-                    action=np.full(action_dim, 0.01 * math.sin(seq), np.float32),
-                )
+                scan = p.full_circle_scan(seq, ranges, np.full(action_dim, 0.01 * math.sin(seq)))
                 scan.sent_ns = time.time_ns()
                 pubs[name].put(p.encode_scan(scan))
                 sent[(name, seq)] = scan.sent_ns

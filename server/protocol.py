@@ -17,6 +17,7 @@ Conventions:
 
 from __future__ import annotations
 
+import math
 import re
 import time
 from dataclasses import dataclass, field
@@ -237,6 +238,21 @@ class Scan:
     @property
     def num_beams(self) -> int:
         return int(self.ranges.shape[0])
+
+
+def full_circle_scan(seq: int, ranges: np.ndarray, action: np.ndarray, range_max: float = 10.0) -> Scan:
+    """A scan over [-pi, pi) with ``len(ranges)`` beams (the presets' geometry), stamped now."""
+    ranges = np.asarray(ranges, np.float32)
+    return Scan(
+        seq=seq,
+        stamp_ns=now_ns(),
+        angle_min=-math.pi,
+        angle_increment=2 * math.pi / ranges.shape[0],
+        range_min=0.0,
+        range_max=range_max,
+        ranges=ranges,
+        action=np.asarray(action, np.float32),
+    )
 
 
 def encode_scan(scan: Scan) -> bytes:

@@ -3,7 +3,6 @@ processes, and a test robot speaking the protocol over real Zenoh on loopback.""
 
 from __future__ import annotations
 
-import math
 import socket
 import subprocess
 import sys
@@ -126,16 +125,7 @@ class Stack:
 def make_scan(seq: int, rng: np.random.Generator, beams: int = 720, action: float = 0.05) -> p.Scan:
     ranges = rng.uniform(0.5, 9.5, beams).astype(np.float32)
     ranges[rng.integers(0, beams, 8)] = np.inf  # REP 117 no-return beams are data
-    return p.Scan(
-        seq=seq,
-        stamp_ns=time.time_ns(),
-        angle_min=-math.pi,
-        angle_increment=2 * math.pi / beams,
-        range_min=0.0,
-        range_max=10.0,
-        ranges=ranges,
-        action=np.array([action], np.float32),
-    )
+    return p.full_circle_scan(seq, ranges, [action])
 
 
 class RobotFleet:
