@@ -291,15 +291,17 @@ def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, 
     q: queue.Queue = queue.Queue(maxsize=config.queue_size)
     session = open_session(zenoh_options)
     try:
-        publishers: dict[str, Any] = {}
-        errors: dict[str, Any] = {}
+        logged: set[tuple[str, str]] = set()
 
         def publish_error(robot: str, err: p.ProtocolError, seq: int | None = None) -> None:
+            # A plain put, no publisher kept: senders of bad messages may use any number of ids.
             core.reject(err.code)
-            log.warning("rejected message from %r: %s", robot, err)
-            if robot not in errors:
-                errors[robot] = session.declare_publisher(p.error_key(robot))
-            errors[robot].put(p.encode_error(p.ErrorMsg(robot, err.code, err.reason, "backbone", seq)))
+            if len(logged) > 10_000:
+                logged.clear()
+            if (robot, err.code) not in logged:  # log once per robot and reason, count always
+                logged.add((robot, err.code))
+                log.warning("rejected message from %r: %s", robot, err)
+            session.put(p.error_key(robot), p.encode_error(p.ErrorMsg(robot, err.code, err.reason, "backbone", seq)))
 
         session.declare_subscriber(p.SCAN_SUBSCRIPTION, enqueue_samples(q, "scan"))
         session.declare_subscriber(p.CONTROL_SUBSCRIPTION, enqueue_samples(q, "control"))
@@ -323,9 +325,7 @@ def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, 
                 publish_error(robot, err)
 
         trunk_wanted = threading.Event()
-        trunk = threading.Thread(
-            target=trunk_loop, args=(core, session, publishers, trunk_wanted, stop), name="trunk", daemon=True
-        )
+        trunk = threading.Thread(target=trunk_loop, args=(core, session, trunk_wanted, stop), name="trunk", daemon=True)
         trunk.start()
         last_expiry = p.now_ns()
         while not stop.is_set():
@@ -351,13 +351,16 @@ def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, 
         session.close()
 
 
-def trunk_loop(core: BackboneCore, session: Any, publishers: dict, wanted: threading.Event, stop: threading.Event):
+def trunk_loop(core: BackboneCore, session: Any, wanted: threading.Event, stop: threading.Event) -> None:
     """The trunk thread: runs while the intake thread tokenizes the next scans (ORT releases the
     GIL), so with many robots the two stages overlap on two cores; publishes the embeddings."""
     from server.transport import declare_fast_publisher
 
+    publishers: dict[str, Any] = {}  # one per robot, kept: a new publisher's first put is slow
     while not stop.is_set():
         if not wanted.wait(timeout=0.1):
+            for robot in [r for r in publishers if r not in core.windows]:  # expired robots
+                publishers.pop(robot).undeclare()
             continue
         wanted.clear()
         while embeddings := core.run_trunk():

@@ -119,6 +119,10 @@ class MonitorCore:
                 r.scans.popleft()
         while self.batches and self.batches[0][0] < horizon:
             self.batches.popleft()
+        # Forget robots with nothing left in the window (ids come and go; the dict must not grow).
+        for name in [n for n, r in self.robots.items() if not r.scans and not any(r.stages.values())]:
+            del self.robots[name]
+            self.alerting -= {(name, "p99_over_budget"), (name, "rate_low")}
 
     def status(self, now: int) -> tuple[dict[str, Any], list[dict[str, Any]]]:
         """The status map and the alerts that are new since the last call."""
