@@ -229,11 +229,11 @@ def closed_loop(
 def segments(episodes: list[EpisodeArrays], length: int, min_length: int = 32) -> list[EpisodeArrays]:
     """Cut episodes into non-overlapping trajectories of ``length`` steps (a shorter tail of at
     least ``min_length`` steps is kept); each trajectory starts from its own true pose."""
-    out = []
+    out, shortest = [], min(length, min_length)
     for ep in episodes:
         for s in range(0, len(ep), length):
             e = min(len(ep), s + length)
-            if e - s >= min_length:
+            if e - s >= shortest:
                 out.append(
                     EpisodeArrays(
                         f"{ep.name}[{s}:{e}]", ep.ranges[s:e], ep.action[s:e], ep.pose[s:e], ep.local_map[s:e]
@@ -270,6 +270,8 @@ def evaluate_run(
 
     episodes = [ep for split in splits for ep in load_episodes(data, split)]
     trajs = segments(episodes, trajectory_steps)[:max_trajectories]
+    if not trajs:
+        raise ValueError(f"no held-out trajectory of >= {min(trajectory_steps, 32)} steps in {data} {splits}")
     open_loop, results = evaluate_open_loop(model, trajs)
     metrics: dict = {"data": str(data), "splits": list(splits), "trajectory_steps": trajectory_steps, **open_loop}
     if deployments:

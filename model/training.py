@@ -20,7 +20,9 @@ Causal-confusion guard: the expert steers smoothly, so a policy that sees a_{t-1
 by copying it and never learn to read the scan (measured: with the history zeroed, such a
 policy is no better than driving straight, and it crashes as soon as it drives itself). With
 ``action_noise`` > 0 the trunk's *input* actions get Gaussian noise of that std (rad) during
-training, so copying stops paying; the targets stay clean.
+training, so copying stops paying; the targets stay clean. Noise goes on every other window of
+the batch only: the policy loss reads the noisy windows, the state and localization losses the
+clean ones (they need the true actions: odometry from a steering angle is most of the signal).
 
 A run directory holds ``config.json`` + ``model.safetensors`` + ``metrics.json`` (what
 ``load_checkpoint`` reads), ``train_state.pt`` (model, optimizer, step: what ``--resume``
@@ -145,26 +147,30 @@ class PactLosses(nn.Module):
 
     def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         model, cfg = self.model, self.model.cfg
-        actions_in = batch["action"]
-        if self.training and self.action_noise > 0:
-            actions_in = actions_in + self.action_noise * torch.randn_like(actions_in)
+        actions, actions_in = batch["action"], batch["action"]
+        policy_rows = dynamics_rows = slice(None)
+        if self.training and self.action_noise > 0 and len(actions) >= 2:
+            noisy = torch.arange(len(actions)) % 2 == 0
+            actions_in = actions + self.action_noise * torch.randn_like(actions) * noisy.view(-1, 1, 1)
+            policy_rows, dynamics_rows = noisy, ~noisy
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen_backbone):
             tokens = model.tokenize(batch["ranges"])
             xs, xa = model.split(model.trunk(tokens, actions_in))
         out: dict[str, torch.Tensor] = {}
         if "action" in self.terms:
-            pred = model.heads["policy"](xs)
+            pred, target = model.heads["policy"](xs[policy_rows]), actions[policy_rows]
             if cfg.action == "continuous":
-                out["action"] = F.mse_loss(pred / cfg.action_scale, batch["action"] / cfg.action_scale)
+                out["action"] = F.mse_loss(pred / cfg.action_scale, target / cfg.action_scale)
             else:
-                out["action"] = F.cross_entropy(pred.flatten(0, 1), batch["action"].argmax(-1).flatten())
+                out["action"] = F.cross_entropy(pred.flatten(0, 1), target.argmax(-1).flatten())
+        xs_d, xa_d = xs[dynamics_rows], xa[dynamics_rows]
         if "state" in self.terms:
-            pred = model.state_head(xs[:, :-1], xa[:, :-1])
-            out["state"] = F.mse_loss(pred, token_target(tokens[:, 1:])) + variance_floor(tokens)
+            pred = model.state_head(xs_d[:, :-1], xa_d[:, :-1])
+            out["state"] = F.mse_loss(pred, token_target(tokens[dynamics_rows][:, 1:])) + variance_floor(tokens)
         if "localization" in self.terms:
             scale = model.heads["localization"].scale
-            pred = model.heads["localization"](xs[:, :-1], xa[:, :-1], xs[:, 1:])
-            out["localization"] = F.mse_loss(pred / scale, batch["delta"][:, 1:] / scale)
+            pred = model.heads["localization"](xs_d[:, :-1], xa_d[:, :-1], xs_d[:, 1:])
+            out["localization"] = F.mse_loss(pred / scale, batch["delta"][dynamics_rows][:, 1:] / scale)
         if "mapping" in self.terms:
             target = batch["local_map"]  # [B, M, 64, 64]
             logits = model.heads["mapping"](xs[:, -target.shape[1] :].flatten(0, 1))

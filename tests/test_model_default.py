@@ -35,6 +35,14 @@ def test_default_model_on_fresh_held_out_data(tmp_path):
     assert model.cfg.preset == "small"
     # Same office as the training data (procedural seed 0), episodes it never saw (seed 999).
     data = record(tmp_path / "held_out", episodes=20, max_steps=300, map_seed=0, seed=999)
-    m = evaluate_run(model, str(data), splits=("train", "val", "test"), deployments=3, max_steps=600, seed=50_000)
+    m = evaluate_run(
+        model,
+        str(data),
+        splits=("train", "val", "test"),
+        trajectory_steps=50,
+        deployments=3,
+        max_steps=600,
+        seed=50_000,
+    )
     assert m["trajectories"] >= 30
     beats_baselines(m, closed_loop_factor=2.0)

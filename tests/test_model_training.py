@@ -144,6 +144,7 @@ train(TrainSettings("joint", {data!r}, sys.argv[1], steps=60, batch_size=8, work
 """
 
 
+@pytest.mark.slow  # ~20 s on an idle 2-core machine, ~60 s on a loaded one
 @pytest.mark.timeout(240)
 def test_resume_after_kill_matches_an_uninterrupted_run(dataset, tmp_path):
     script = TRAIN_SCRIPT.format(tests=str(Path(__file__).parent), data=str(dataset))
@@ -168,3 +169,16 @@ def test_resume_after_kill_matches_an_uninterrupted_run(dataset, tmp_path):
     a, b = _weights(tmp_path / "whole"), _weights(killed)
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert _losses_logged(tmp_path / "whole") == _losses_logged(killed)
+
+
+def test_action_noise_trains_the_policy_on_noisy_windows_and_odometry_on_clean_ones(dataset):
+    model = PactModel(tiny_config())
+    losses = PactLosses(model, ("action", "localization"), action_noise=0.2)
+    batch = _batch(dataset, model.cfg.context_steps, n=4)
+    changed = {**batch, "action": batch["action"].clone()}
+    changed["action"][1::2] += 0.1  # odd windows: clean inputs, localization only
+    torch.manual_seed(0)
+    a = losses(batch)
+    torch.manual_seed(0)
+    b = losses(changed)
+    assert torch.equal(a["action"], b["action"]) and not torch.equal(a["localization"], b["localization"])
