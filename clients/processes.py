@@ -29,8 +29,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-# Runs as ``python -c LAUNCHER PARENT_PID CMD...``: set the parent-death signal, give up if the
-# parent already died before that took effect, then become CMD (same pid, same session).
+# Runs as ``python -c LAUNCHER PARENT_PID NICE CMD...``: set the parent-death signal, give up if
+# the parent already died before that took effect, apply the nice value (before any thread
+# exists, so every thread inherits it), then become CMD (same pid, same session).
 _LAUNCHER = """
 import ctypes, os, signal, sys
 try:
@@ -39,7 +40,9 @@ except (OSError, AttributeError):
     pass
 if os.getppid() != int(sys.argv[1]):
     sys.exit(1)
-os.execvp(sys.argv[2], sys.argv[2:])
+if int(sys.argv[2]):
+    os.setpriority(os.PRIO_PROCESS, 0, int(sys.argv[2]))
+os.execvp(sys.argv[3], sys.argv[3:])
 """
 
 
@@ -83,7 +86,9 @@ class Service:
 class ServiceGroup:
     """Child processes that live exactly as long as this object's ``with`` block."""
 
-    def __init__(self, log_dir: str | Path, env: dict[str, str] | None = None, grace_s: float = 5.0):
+    def __init__(self, log_dir: str | Path, env: dict[str, str] | None = None, grace_s: float = 5.0, nice: int = 0):
+        """``nice``: scheduling priority of every service (0: unchanged; negative needs root)."""
+        self.nice = nice
         self.log_dir = Path(log_dir)
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
@@ -101,7 +106,7 @@ class ServiceGroup:
         log_path = self.log_dir / f"{name}.log"
         with open(log_path, "wb") as log:
             process = subprocess.Popen(
-                [sys.executable, "-c", _LAUNCHER, str(os.getpid()), *command],
+                [sys.executable, "-c", _LAUNCHER, str(os.getpid()), str(self.nice), *command],
                 stdin=subprocess.DEVNULL,
                 stdout=log,
                 stderr=subprocess.STDOUT,

@@ -82,11 +82,13 @@ def serving(
     rate_hz: float = 13.0,
     heads: tuple[str, ...] = HEAD_KINDS,
     backbone_args: tuple[str, ...] = (),
+    nice: int = 0,
 ) -> Iterator[tuple[ServiceGroup, int]]:
-    """Start backbone, ``heads`` and monitor; yield (the service group, the hub's port) once
-    the pipeline answers; stop everything on exit, however the block ends."""
+    """Start backbone, ``heads`` and monitor (at scheduling priority ``nice``); yield (the
+    service group, the hub's port) once the pipeline answers; stop everything on exit,
+    however the block ends."""
     port = free_port()
-    with ServiceGroup(log_dir) as group:
+    with ServiceGroup(log_dir, nice=nice) as group:
         for name, command in server_commands(bundle, port, rate_hz, heads, backbone_args).items():
             group.start(name, command)
         wait_for_pipeline(group, port, tuple(HEAD_OUTPUT_TOPICS[h] for h in heads))

@@ -126,13 +126,13 @@ def main(argv: list[str] | None = None) -> None:
 
 @contextlib.contextmanager
 def serving_baseline(
-    checkpoint: Path | None, layers: int, log_dir: Path, threads: int
+    checkpoint: Path | None, layers: int, log_dir: Path, threads: int, nice: int = 0
 ) -> Iterator[tuple[ServiceGroup, int]]:
     """Start this server as a service (like clients/stack.py does the real one); yield
     (group, port) once it answers a probe, stop it on exit."""
     port = free_port()
     source = ["--checkpoint", str(checkpoint)] if checkpoint else ["--layers", str(layers)]
-    with ServiceGroup(log_dir) as group:
+    with ServiceGroup(log_dir, nice=nice) as group:
         command = python_command(
             "loadtests.baseline_server", *source, "--listen", endpoint(port), "--threads", str(threads)
         )

@@ -164,7 +164,7 @@ def run_serving(bundle: Path, pool, args, robot_counts, log_dir: Path, search: b
     from clients.stack import open_peer, serving
 
     backbone_args = ("--threads", str(args.backbone_threads)) if args.backbone_threads else ()
-    with serving(bundle, log_dir, args.rate, backbone_args=backbone_args) as (services, port):
+    with serving(bundle, log_dir, args.rate, backbone_args=backbone_args, nice=args.nice) as (services, port):
         session = open_peer(port)
         trials = 0
 
@@ -193,7 +193,10 @@ def run_baseline(checkpoint: Path | None, layers: int, pool, args, robots: int, 
     from clients.stack import open_peer
     from loadtests.baseline_server import serving_baseline
 
-    with serving_baseline(checkpoint, layers, log_dir, threads=args.baseline_threads) as (services, port):
+    with serving_baseline(checkpoint, layers, log_dir, threads=args.baseline_threads, nice=args.nice) as (
+        services,
+        port,
+    ):
         session = open_peer(port)
         try:
             return measure(session, services, pool, args, robots, tag="baseline")
@@ -278,6 +281,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         default=1,
         help="torch threads of the baseline (default 1: on 2 busy cores 2 threads were 2.5x slower, see docs)",
     )
+    p.add_argument(
+        "--nice",
+        type=int,
+        default=0,
+        help="scheduling priority of the services and the robots (e.g. -10, needs root; default 0: unchanged)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--pool-steps", type=int, default=300, help="simulated steps per pooled trajectory")
     args = p.parse_args(argv)
@@ -297,6 +306,8 @@ def main(argv: list[str] | None = None) -> int:
 
     args = parse_args(argv)
     handle_termination()  # SIGTERM unwinds the `with` blocks, so every service is stopped
+    if args.nice:  # before any thread starts, so Zenoh's and ONNX Runtime's threads inherit it
+        os.setpriority(os.PRIO_PROCESS, 0, args.nice)
     work = Path(tempfile.mkdtemp(prefix="pact-loadtest-"))
     print(f"logs of the services: {work}", flush=True)
     threads = os.cpu_count() or 1
@@ -328,7 +339,7 @@ def main(argv: list[str] | None = None) -> int:
         "backbone_cpu_cores": main_run["cpu_cores"].get("backbone"),
         "gemm_peak": peak,
         **step_numbers(args.layers, args.rate, peak, main_run),
-        "machine": {"cpus": threads, "note": "shared with other work; see docs/loadtest.md"},
+        "machine": {"cpus": threads, "nice": args.nice, "note": "shared with other work; see docs/loadtest.md"},
     }
     if base is not None:
         results["baseline"] = base if "ratio_p50" in base else _with_ratio(base, main_run)
