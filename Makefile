@@ -4,16 +4,21 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install test test-slow lint clean
+.PHONY: install test test-slow lint clean constraints
 
 install: $(STAMP)
 
-# Reinstall only when the project's dependency list changes: a second run takes seconds.
-$(STAMP): pyproject.toml
+# Reinstall only when the dependency list or the pins change: a second run takes seconds.
+# constraints.txt pins every package but torch to the versions the suite passed with (the
+# Docker image installs with the same file); `make constraints` refreshes it.
+$(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e '.[test]'
+	$(BIN)/python -m pip install -q -c constraints.txt -e '.[test]'
 	touch $(STAMP)
+
+constraints:
+	$(BIN)/python -m pip freeze --exclude-editable | grep -v -i -E '^(torch|pact-serving)==' > constraints.txt
 
 lint: install
 	$(BIN)/ruff check .

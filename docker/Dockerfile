@@ -33,13 +33,15 @@ FROM ${BASE_IMAGE} AS runtime
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     PACT_BUNDLE=/bundle
-RUN groupadd --system pact && useradd --system --gid pact --home-dir /home/pact --create-home pact
+RUN groupadd --system --gid 10001 pact \
+ && useradd --system --uid 10001 --gid pact --home-dir /home/pact --create-home pact
 COPY --from=build /opt/venv /opt/venv
 # The default bundle is exported from the checked-in default model at build time; mount a
 # volume on /bundle to serve your own.
-RUN pact export --checkpoint /opt/venv/lib/python3.11/site-packages/model/default --out /bundle \
- && chown -R pact:pact /bundle
-USER pact
+RUN pact export --checkpoint "$(python -c 'import model, pathlib; print(pathlib.Path(model.__file__).parent / "default")')" \
+       --out /bundle \
+ && chown -R 10001:10001 /bundle
+USER 10001:10001
 WORKDIR /home/pact
 VOLUME ["/bundle"]
 # Zenoh (router/peer listen port) and the HTTP gateway.

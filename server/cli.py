@@ -123,6 +123,39 @@ def gateway(
     run_gateway(ZenohOptions(mode=mode, listen=listen, connect=connect), host, port, timeout_s)
 
 
+@serve_app.command("router")
+def router(
+    listen: list[str] = typer.Option(["tcp/0.0.0.0:7447"], "--listen", help="Endpoint(s) to listen on."),
+    log_level: str = LOG,
+) -> None:
+    """A Zenoh router for multi-host deployments (no zenohd needed): servers and robots connect in client mode."""
+    from server.router import run_router
+
+    options, stop = _start("router", listen, [], log_level)
+    run_router(options, stop)
+
+
+@serve_app.command("health")
+def health(
+    role: str = typer.Argument(
+        ..., help="backbone, head/policy, head/odometry, head/mapping, monitor, gateway or router."
+    ),
+    any_host: bool = typer.Option(False, "--any-host", help="Accept an instance on any host, not only this one."),
+    timeout_s: float = typer.Option(2.0, help="How long to wait for liveliness replies (s)."),
+    mode: str = typer.Option("client", "--mode", help="Zenoh mode of the probe session."),
+    connect: list[str] = CONNECT,
+) -> None:
+    """Exit 0 when a process of ROLE on this host is alive on the Zenoh network (a container HEALTHCHECK)."""
+    from server.health import is_healthy
+    from server.transport import ZenohOptions
+
+    options = ZenohOptions(mode=mode, connect=connect)
+    if not is_healthy(options, role, this_host=not any_host, timeout_s=timeout_s):
+        typer.echo(f"unhealthy: no live {role} instance{'' if any_host else ' on this host'}", err=True)
+        raise typer.Exit(1)
+    typer.echo(f"healthy: {role}")
+
+
 def up(
     bundle: Path = BUNDLE,
     endpoint: str = typer.Option("tcp/127.0.0.1:7447", help="Zenoh endpoint the backbone listens on."),

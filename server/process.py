@@ -7,7 +7,9 @@ import ctypes
 import logging
 import os
 import queue
+import re
 import signal
+import socket
 import threading
 import uuid
 from collections.abc import Callable
@@ -20,9 +22,15 @@ def setup_logging(level: str = "INFO") -> None:
     logging.basicConfig(level=level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
 
 
+def host_chunk(hostname: str) -> str:
+    """``hostname`` made safe for one key-expression chunk (no ``/ * $ ? #``)."""
+    return re.sub(r"[^A-Za-z0-9_.]", "_", hostname) or "host"
+
+
 def instance_id(role: str) -> str:
-    """A process's id in liveliness keys and outputs: ``<role>-<pid>-<random>`` (one key chunk)."""
-    return f"{role}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+    """A process's id in liveliness keys and outputs: ``<role>-<host>-<pid>-<random>`` (one key
+    chunk). The host part lets a container's health check find its own process."""
+    return f"{role}-{host_chunk(socket.gethostname())}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
 
 
 def stop_event_on_signals() -> threading.Event:

@@ -1,0 +1,115 @@
+"""docker/: what can be checked without a Docker engine.
+
+- hadolint passes on every Dockerfile;
+- every compose service's command exists (`pact <command> --help` exits 0);
+- the compose topology itself, run as local processes: the router service's command, then
+  every server service's command with the router's address pointed at loopback, their
+  healthcheck commands, and a robot in client mode that gets an action back for each scan.
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from server_fixtures import ROOT, free_port, small_bundle, wait_until  # noqa: F401
+
+from clients.client import PactClient
+from server.transport import ZenohOptions
+
+DOCKER = ROOT / "docker"
+COMPOSE = yaml.safe_load((DOCKER / "compose.yaml").read_text())
+SERVICES = COMPOSE["services"]
+ROUTER_ADDRESS = "tcp/router:7447"
+
+
+def pact_argv(args: list[str]) -> list[str]:
+    return [sys.executable, "-m", "pact", *args]
+
+
+def test_hadolint_passes_on_every_dockerfile():
+    hadolint = shutil.which("hadolint") or str(Path(sys.executable).parent / "hadolint")
+    dockerfiles = sorted(DOCKER.glob("Dockerfile*"))
+    assert dockerfiles
+    for dockerfile in dockerfiles:
+        result = subprocess.run([hadolint, str(dockerfile)], capture_output=True, text=True, timeout=60)
+        assert result.returncode == 0, f"{dockerfile.name}:\n{result.stdout}{result.stderr}"
+
+
+def test_compose_services_are_complete_and_stated():
+    expected = {"router", "backbone", "head-policy", "head-odometry", "head-mapping", "monitor", "gateway", "robot"}
+    assert expected <= set(SERVICES)
+    for name, service in SERVICES.items():
+        assert service["command"][0] in {"serve", "robot"}, name
+        assert service.get("restart"), f"{name} states no restart policy"
+        assert service.get("deploy", {}).get("resources", {}).get("limits") or name == "robot", name
+    assert SERVICES["robot"]["profiles"] == ["smoke"]
+    for name in expected - {"router", "robot"}:
+        assert ROUTER_ADDRESS in SERVICES[name]["command"], f"{name} does not connect to the router"
+
+
+@pytest.mark.parametrize("name", sorted(SERVICES))
+def test_each_service_command_exists(name):
+    command = SERVICES[name]["command"]
+    result = subprocess.run(pact_argv([*command, "--help"]), capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "Usage" in result.stdout
+
+
+def local_command(command: list[str], router: str, bundle: Path, ports: dict[str, int]) -> list[str]:
+    """A compose command as it runs on this machine: loopback router, test bundle, free ports."""
+    out = []
+    for arg in command:
+        for address in (ROUTER_ADDRESS, "tcp/0.0.0.0:7447", "tcp/127.0.0.1:7447"):
+            arg = arg.replace(address, router)
+        arg = {"/bundle": str(bundle), "0.0.0.0": "127.0.0.1"}.get(arg, arg)
+        out.append(arg)
+    for flag, port in ports.items():
+        if flag in out:
+            out[out.index(flag) + 1] = str(port)
+    return out
+
+
+@pytest.mark.timeout(150)
+def test_compose_topology_as_local_processes_serves_a_robot(small_bundle, tmp_path):  # noqa: F811
+    router = f"tcp/127.0.0.1:{free_port()}"
+    ports = {"--port": free_port(), "--metrics-port": free_port()}
+    names = ["router", "backbone", "head-policy", "head-odometry", "head-mapping", "monitor", "gateway"]
+    procs: dict[str, subprocess.Popen] = {}
+    try:
+        for name in names:
+            argv = pact_argv(local_command(SERVICES[name]["command"], router, small_bundle, ports))
+            log = open(tmp_path / f"{name}.log", "wb")
+            procs[name] = subprocess.Popen(argv, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+
+        def healthy(name: str) -> bool:
+            test = SERVICES[name]["healthcheck"]["test"]
+            assert test[0] == "CMD" and test[1] == "pact"
+            argv = pact_argv(local_command(test[2:], router, small_bundle, ports))
+            return subprocess.run(argv, cwd=ROOT, capture_output=True, timeout=30).returncode == 0
+
+        for name in names:
+            wait_until(lambda name=name: healthy(name), 60, f"{name} healthcheck", every=0.5)
+
+        with PactClient("lan-robot", ZenohOptions(mode="client", connect=[router]), outputs=("action",)) as robot:
+            rng = np.random.default_rng(0)
+            got = []
+            for seq in range(5):
+                robot.publish_scan(seq, rng.uniform(0.5, 9.5, 720).astype(np.float32), 0.0)
+                reply = robot.wait("action", seq, timeout_s=10.0)
+                got.append(reply is not None)
+            assert all(got), f"actions received per scan: {got}"
+    finally:
+        for proc in procs.values():
+            proc.terminate()
+        for name, proc in procs.items():
+            try:
+                proc.wait(20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                pytest.fail(f"{name} did not stop on SIGTERM:\n{(tmp_path / f'{name}.log').read_text()[-2000:]}")
