@@ -40,6 +40,9 @@ def plot_sweep(rows: list[dict], budget_ms: float, paper_ms: dict[int, float], t
     right.set_title("Capacity of one backbone")
     right.legend(fontsize=8)
 
+    loads = [x for r in rows for t in (r["one_robot"], *r.get("trials", [])) for x in t.get("load_average_1m", [])]
+    if loads:  # say how busy the machine was: these numbers are only as quiet as it was
+        fig.suptitle(f"1-minute load average during the runs: {min(loads):.1f}-{max(loads):.1f}", fontsize=9)
     fig.tight_layout()
     png = Path(png)
     png.parent.mkdir(parents=True, exist_ok=True)
