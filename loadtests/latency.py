@@ -91,7 +91,7 @@ def measure(session, services, pool, args, robots: int, tag: str) -> dict:
             pass
 
     status_sub = session.declare_subscriber(protocol.MONITOR_STATUS_KEY, on_status)
-    fleet = Fleet(session, [f"{tag}-{i}" for i in range(robots)], pool, args.rate, seed=args.seed)
+    fleet = Fleet(session, [f"{tag}-{i}" for i in range(robots)], pool, args.rate, seed=args.seed, aligned=args.aligned)
     total = args.warmup + args.duration
     watched = {s.name: psutil.Process(s.process.pid) for s in services.services}
     watched["loadgen"] = psutil.Process()  # this process: robots, encoding, receiving
@@ -287,6 +287,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         default=0,
         help="scheduling priority of the services and the robots (e.g. -10, needs root; default 0: unchanged)",
     )
+    p.add_argument("--aligned", action="store_true", help="robots publish together (best case for batching)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--pool-steps", type=int, default=300, help="simulated steps per pooled trajectory")
     args = p.parse_args(argv)
@@ -339,6 +340,7 @@ def main(argv: list[str] | None = None) -> int:
         "backbone_cpu_cores": main_run["cpu_cores"].get("backbone"),
         "gemm_peak": peak,
         **step_numbers(args.layers, args.rate, peak, main_run),
+        "phases": "aligned" if args.aligned else "random",
         "machine": {"cpus": threads, "nice": args.nice, "note": "shared with other work; see docs/loadtest.md"},
     }
     if base is not None:

@@ -5,8 +5,9 @@ starts so the load generator spends its CPU on sending and receiving, not on ray
 the server is what gets measured. Each robot replays one pooled trajectory from its own offset,
 with the expert's action as the applied action, so the backbone sees coherent windows.
 
-Robots start at random phases within one period (real robots are not synchronised), and each
-publishes on its own schedule ``t0 + phase + n / rate`` without drifting.
+Robots start at random phases within one period (real robots are not synchronised; ``aligned``
+makes them publish together, the best case for batching), and each publishes on its own
+schedule ``t0 + phase + n / rate`` without drifting.
 """
 
 from __future__ import annotations
@@ -69,12 +70,17 @@ class RobotLog:
 class Fleet:
     """M robots on one Zenoh session, publishing at ``rate_hz`` and collecting their actions."""
 
-    def __init__(self, session, robot_ids: list[str], pool: ScanPool, rate_hz: float, seed: int = 0):
+    def __init__(
+        self, session, robot_ids: list[str], pool: ScanPool, rate_hz: float, seed: int = 0, aligned: bool = False
+    ):
+        """``aligned``: every robot publishes at the same instant (a synchronised fleet, the best
+        case for micro-batching) instead of at a random phase."""
         self.rate_hz = rate_hz
         rng = np.random.default_rng(seed)
         steps = pool.ranges.shape[1]
         self.streams = [pool.robot_stream(i, int(rng.integers(steps))) for i in range(len(robot_ids))]
-        self.phases = rng.uniform(0.0, 1.0 / rate_hz, len(robot_ids))
+        phases = rng.uniform(0.0, 1.0 / rate_hz, len(robot_ids))
+        self.phases = np.zeros_like(phases) if aligned else phases
         self.clients = [PactClient(r, session=session, outputs=("action",), keep=1 << 16) for r in robot_ids]
         self.logs = [RobotLog(r) for r in robot_ids]
 
