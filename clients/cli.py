@@ -58,11 +58,16 @@ def register(app: typer.Typer) -> None:
         with car, LiveLine(car.client, rate) as live:
             result = car.drive(duration, on_step=live.step)
         typer.echo(json.dumps(result.metrics(), indent=2))
+        if result.e2e_ms["n"] == 0:
+            typer.secho(f"no action arrived in {result.steps} scans: is the server reachable at {', '.join(connect)}?",
+                        fg="red", err=True)  # fmt: skip
         if report is not None:
             from clients.report import write_drive_report
 
             write_drive_report(report, result, car.sim.map, {"map": map_source, "seed": seed, "rate_hz": rate})
             typer.echo(f"report written to {report}")
+        if result.e2e_ms["n"] == 0:
+            raise typer.Exit(1)
 
     @robot.command("replay")
     def replay_cmd(
