@@ -14,10 +14,17 @@ import typer
 from server.transport import DEFAULT_ENDPOINT as DEFAULT_CONNECT  # light: zenoh loads only when used
 
 
-def _options(connect: list[str], listen: list[str]):
+def _options(mode: str, connect: list[str], listen: list[str]):
+    """Peer mode listens on an ephemeral loopback port unless told otherwise; client mode (towards
+    a router, e.g. the compose deployment) listens on nothing."""
     from server.transport import ZenohOptions
 
+    if mode == "client":
+        return ZenohOptions(mode="client", connect=connect)
     return ZenohOptions(mode="peer", listen=listen or ["tcp/127.0.0.1:0"], connect=connect)
+
+
+MODE = typer.Option("peer", "--mode", help="Zenoh mode: peer (next to the server) or client (towards a router)")
 
 
 def register(app: typer.Typer) -> None:
@@ -33,6 +40,7 @@ def register(app: typer.Typer) -> None:
         seed: int = typer.Option(0, help="seed of the map (procedural) and of starts and goals"),
         speed: float = typer.Option(2.5, help="car speed, m/s"),
         robot_id: str = typer.Option("sim-robot", "--robot-id", help="robot id: A-Z a-z 0-9 _ - (1-64 chars)"),
+        mode: str = MODE,
         connect: list[str] = typer.Option([DEFAULT_CONNECT], help="Zenoh endpoint(s) of the server"),
         listen: list[str] = typer.Option([], help="Zenoh endpoint(s) to listen on (default: ephemeral loopback)"),
         report: Path = typer.Option(None, help="write drive.json, trajectory.png, local_maps.png into this folder"),
@@ -50,8 +58,8 @@ def register(app: typer.Typer) -> None:
         from server.protocol import ProtocolError
 
         try:
-            car = SimRobot(map_source, robot_id=robot_id, options=_options(connect, listen), rate_hz=rate, seed=seed,
-                           speed=speed)  # fmt: skip
+            options = _options(mode, connect, listen)
+            car = SimRobot(map_source, robot_id=robot_id, options=options, rate_hz=rate, seed=seed, speed=speed)
         except (ProtocolError, ValueError, OSError) as err:
             typer.secho(f"cannot start the robot: {err}", fg="red", err=True)
             raise typer.Exit(2) from None
@@ -76,6 +84,7 @@ def register(app: typer.Typer) -> None:
         episodes: int = typer.Option(None, help="replay at most this many episodes"),
         speed: float = typer.Option(1.0, help="playback speed relative to the recorded clock"),
         robot_id: str = typer.Option("replay", "--robot-id", help="robot id: A-Z a-z 0-9 _ - (1-64 chars)"),
+        mode: str = MODE,
         connect: list[str] = typer.Option([DEFAULT_CONNECT], help="Zenoh endpoint(s) of the server"),
         listen: list[str] = typer.Option([], help="Zenoh endpoint(s) to listen on (default: ephemeral loopback)"),
         json_out: Path = typer.Option(None, "--json", help="write the metrics here"),
@@ -98,7 +107,7 @@ def register(app: typer.Typer) -> None:
                 result = replay(
                     str(dataset),
                     robot_id=robot_id,
-                    options=_options(connect, listen),
+                    options=_options(mode, connect, listen),
                     split=None if split == "all" else split,
                     max_episodes=episodes,
                     speed=speed,
