@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install test test-slow lint clean constraints
+.PHONY: install test test-slow lint demo bench clean constraints
 
 install: $(STAMP)
 
@@ -28,6 +28,16 @@ test: lint
 
 test-slow: install
 	$(BIN)/python -m pytest -m slow
+
+# The main job: the whole system (default model, backbone, heads, monitor) and one closed-loop
+# simulated robot for about a minute; report in reports/demo/. Ends by itself.
+demo: install
+	$(BIN)/python -m clients.demo
+
+# Latency and capacity sweep over layers {3, 6, 12, 24} and robot counts, with the paper-style
+# baseline; minutes. Results in reports/loadtest/ and docs/images/loadtest_sweep.png.
+bench: install
+	$(BIN)/python loadtests/latency.py --sweep --baseline --json reports/loadtest/sweep.json --png docs/images/loadtest_sweep.png
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache build *.egg-info
