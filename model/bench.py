@@ -8,6 +8,7 @@ import time
 import torch
 
 from model.configuration_pact import PactConfig, preset
+from model.data import mapped_steps
 from model.modeling_pact import PactModel
 from model.training import PactLosses
 
@@ -29,7 +30,7 @@ def synthetic_batch(cfg: PactConfig, batch_size: int) -> dict[str, torch.Tensor]
         "ranges": torch.rand(batch_size, k, beams) * cfg.scan.range_max,
         "action": (torch.rand(batch_size, k, cfg.action_dim) - 0.5) * 0.6,
         "delta": torch.rand(batch_size, k, 3) * 0.1,
-        "local_map": (torch.rand(batch_size, cfg.map_size, cfg.map_size) < 0.1).float(),
+        "local_map": (torch.rand(batch_size, mapped_steps(k), cfg.map_size, cfg.map_size) < 0.1).float(),
     }
 
 

@@ -354,7 +354,7 @@ def train(settings: TrainSettings, cfg: PactConfig | None = None) -> Path:
             now = time.perf_counter()
             tok_s = tokens_per_step * steps_since / (now - t_last)
             t_last, steps_since = now, 0
-            record = {k: float(f"{float(v):.5g}") for k, v in parts.items()}
+            record = {k: float(f"{float(v.detach()):.5g}") for k, v in parts.items()}
             record.update(lr=lr, grad_norm=round(float(grad_norm), 4), tokens_per_s=round(tok_s, 1))
             if rank == 0:
                 _append_jsonl(out / METRICS_LOG_FILE, {"step": done, **record})

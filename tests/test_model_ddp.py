@@ -14,7 +14,7 @@ from safetensors.torch import load_file
 from model.training import train
 
 
-@pytest.mark.slow  # ~20 s on an idle 2-core machine, ~60 s on a loaded one
+@pytest.mark.slow  # 13 s on a lightly loaded 2-core machine, ~60 s on a busy one
 @pytest.mark.timeout(240)
 def test_two_process_ddp_matches_single_process(tmp_path):
     data = str(record(tmp_path / "ds", episodes=20, max_steps=40))

@@ -92,7 +92,7 @@ def test_rolling_policy_tokenizes_each_scan_once(model, dataset):
     assert len(policy.tokens) == model.cfg.context_steps and np.isfinite(a)
 
 
-@pytest.mark.slow  # ~20 s on an idle 2-core machine, ~60 s on a loaded one
+@pytest.mark.slow  # 13 s on a lightly loaded 2-core machine, ~60 s on a busy one
 @pytest.mark.timeout(240)
 def test_cli_pretrain_finetune_eval_end_to_end(dataset, tmp_path):
     pact = [sys.executable, "-m", "pact"]

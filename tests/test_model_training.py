@@ -144,7 +144,7 @@ train(TrainSettings("joint", {data!r}, sys.argv[1], steps=60, batch_size=8, work
 """
 
 
-@pytest.mark.slow  # ~20 s on an idle 2-core machine, ~60 s on a loaded one
+@pytest.mark.slow  # 13 s on a lightly loaded 2-core machine, ~60 s on a busy one
 @pytest.mark.timeout(240)
 def test_resume_after_kill_matches_an_uninterrupted_run(dataset, tmp_path):
     script = TRAIN_SCRIPT.format(tests=str(Path(__file__).parent), data=str(dataset))
