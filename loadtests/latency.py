@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import sys
 import tempfile
 import time
@@ -164,6 +165,7 @@ def run_serving(bundle: Path, pool, args, robot_counts, log_dir: Path, search: b
     from clients.stack import open_peer, serving
 
     backbone_args = ("--threads", str(args.backbone_threads)) if args.backbone_threads else ()
+    backbone_args += tuple(shlex.split(args.backbone_args))
     with serving(bundle, log_dir, args.rate, backbone_args=backbone_args, nice=args.nice) as (services, port):
         session = open_peer(port)
         trials = 0
@@ -276,6 +278,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--check", action="store_true", help="exit 1 when the main run misses the budget")
     p.add_argument("--backbone-threads", type=int, help="ONNX Runtime threads of the backbone (default: its own)")
     p.add_argument(
+        "--backbone-args",
+        default="",
+        help="more `pact serve backbone` flags, one string, e.g. '--solo-threads 1 --max-tokenize 16'",
+    )
+    p.add_argument(
         "--baseline-threads",
         type=int,
         default=1,
@@ -341,6 +348,7 @@ def main(argv: list[str] | None = None) -> int:
         "gemm_peak": peak,
         **step_numbers(args.layers, args.rate, peak, main_run),
         "phases": "aligned" if args.aligned else "random",
+        "backbone_args": args.backbone_args,
         "machine": {"cpus": threads, "nice": args.nice, "note": "shared with other work; see docs/loadtest.md"},
     }
     if base is not None:

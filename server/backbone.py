@@ -11,6 +11,10 @@ publishes. ONNX Runtime releases the GIL, so with many robots tokenizing batch n
 trunk of batch n on two cores; a robot whose scans were tokenized while the trunk was busy
 catches up in the next trunk call.
 
+Threads per graph: one by default, since the two pipeline threads already fill both cores. When
+only one robot is active the stages run one after the other and the second core is idle, so
+those calls go to a second pair of sessions with ``solo_threads`` spinning intra-op threads.
+
 Batching rule: after the first item arrives the intake thread takes everything already queued,
 then waits (at most ``batch_wait_ms``) only while some robot that sent a scan within the last
 second has nothing pending yet. A robot that is the only active one is never held back. The
@@ -43,10 +47,11 @@ class BackboneConfig:
 
     batch_wait_ms: float = 2.0
     max_batch: int = 64  # robots per trunk call
-    max_tokenize: int = 16  # scans per tokenizer call
+    max_tokenize: int = 1  # scans per tokenizer call: per scan, the tokenizer is slowest in big calls
     session_ttl_s: float = 5.0
     max_gap: int = 3
     threads: int = 1  # per graph; the two threads already use both cores, more only contend
+    solo_threads: int = 2  # per graph while one robot is active (<= threads: no second sessions)
     queue_size: int = 4096
     variant: str = "fp32"  # of the tokenizer and trunk: fp32, or int8 when the bundle has it (pact export --int8)
 
@@ -78,8 +83,9 @@ class Ready:
 class BackboneCore:
     """Windows and batching around a loaded bundle (tokenizer + trunk graphs)."""
 
-    def __init__(self, bundle: Any, config: BackboneConfig = BackboneConfig()):
+    def __init__(self, bundle: Any, config: BackboneConfig = BackboneConfig(), solo: Any = None):
         self.bundle = bundle
+        self.solo = solo  # the same graphs with more threads, for calls while one robot is active
         self.config = config
         cfg = bundle.config
         if cfg.observation != "lidar":
@@ -131,6 +137,14 @@ class BackboneCore:
     def active_robots(self, now: int) -> set[str]:
         return {r for r, w in self.windows.items() if now - w.last_seen_ns < ACTIVE_WINDOW_NS}
 
+    def graphs(self, robots: int) -> Any:
+        """The sessions for a call over ``robots`` robots: the solo ones (more threads) when that
+        is the only active robot, since the other stage then has nothing to overlap; the shared
+        ones otherwise. Call from the intake thread or with ``self.lock`` held."""
+        if self.solo is not None and robots == 1 and len(self.active_robots(p.now_ns())) <= 1:
+            return self.solo
+        return self.bundle
+
     def expire(self, now: int) -> list[str]:
         """Forget robots silent for ``session_ttl_s``; their next scan starts a new window."""
         ttl = int(self.config.session_ttl_s * 1e9)
@@ -174,7 +188,7 @@ class BackboneCore:
 
     def _tokenize_chunk(self, work: list[tuple[str, list[PendingScan]]], batch_ns: int) -> int:
         observations = np.stack([ps.scan.ranges for _, scans in work for ps in scans])
-        tokens = self.bundle.tokenizer(observations)
+        tokens = self.graphs(len(work)).tokenizer(observations)
         tokenized_ns = p.now_ns()
         i = 0
         with self.lock:
@@ -204,8 +218,9 @@ class BackboneCore:
             state_tokens = np.stack([w.tokens for w in windows])
             actions = np.stack([w.actions for w in windows])
             held = [(w.length, list(w.seqs), w.session, w.dropped) for w in windows]
+            graphs = self.graphs(len(robots))
         start_ns = p.now_ns()
-        embeddings = self.bundle.trunk(state_tokens, actions)
+        embeddings = graphs.trunk(state_tokens, actions)
         trunk_ns = p.now_ns()
         self.batches += 1
         self.batched_robots += len(robots)
@@ -282,11 +297,16 @@ def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, 
     from server.process import enqueue_queries, enqueue_samples, instance_id
     from server.transport import open_session
 
-    bundle = load_bundle(
-        bundle_path, graphs=["tokenizer", "trunk"], intra_op_threads=config.threads, variant=config.variant
-    )
-    core = BackboneCore(bundle, config)
-    warm_up(core)
+    def load(threads: int, spinning: bool) -> Any:
+        graphs = ["tokenizer", "trunk"]
+        variant = config.variant
+        return load_bundle(bundle_path, graphs=graphs, intra_op_threads=threads, variant=variant, spinning=spinning)
+
+    solo = load(config.solo_threads, spinning=True) if config.solo_threads > config.threads else None
+    core = BackboneCore(load(config.threads, spinning=False), config, solo)
+    warm_up(core.bundle, core)
+    if solo is not None:
+        warm_up(solo, core)
     me = instance_id("backbone")
     q: queue.Queue = queue.Queue(maxsize=config.queue_size)
     session = open_session(zenoh_options)
@@ -405,8 +425,8 @@ def answer_query(core: BackboneCore, kind: str, query: Any, payload: bytes) -> N
         query.drop()
 
 
-def warm_up(core: BackboneCore) -> None:
+def warm_up(bundle: Any, core: BackboneCore) -> None:
     """Run both graphs once per batch size up to 4, so the first robots do not pay ORT's first-call cost."""
     for batch in (1, 2, 4):
-        core.bundle.tokenizer(np.ones((batch, core.scan_cfg.num_beams), np.float32))
-        core.bundle.trunk(np.zeros((batch, core.K, core.D), np.float32), np.zeros((batch, core.K, core.A), np.float32))
+        bundle.tokenizer(np.ones((batch, core.scan_cfg.num_beams), np.float32))
+        bundle.trunk(np.zeros((batch, core.K, core.D), np.float32), np.zeros((batch, core.K, core.A), np.float32))

@@ -37,11 +37,16 @@ def backbone(
     bundle: Path = BUNDLE,
     batch_wait_ms: float = typer.Option(2.0, help="Longest wait for other robots' scans to share a batch (ms)."),
     max_batch: int = typer.Option(64, help="Most robots in one trunk call."),
-    max_tokenize: int = typer.Option(16, help="Most scans in one tokenizer call (a robot's scans share one)."),
+    max_tokenize: int = typer.Option(
+        1, help="Most scans in one tokenizer call (a robot's scans share one); per scan, big calls are slower."
+    ),
     session_ttl_s: float = typer.Option(5.0, help="A robot silent this long loses its window (s)."),
     max_gap: int = typer.Option(3, help="Missing scans tolerated before a robot's window restarts."),
     threads: int = typer.Option(
         1, help="ONNX Runtime intra-op threads per graph (tokenizer and trunk run on two threads already)."
+    ),
+    solo_threads: int = typer.Option(
+        2, help="Intra-op threads (spinning) per graph while only one robot is active; <= --threads: off."
     ),
     variant: str = typer.Option("fp32", help="Tokenizer/trunk variant: fp32, or int8 if exported with --int8."),
     mode: str = MODE,
@@ -60,6 +65,7 @@ def backbone(
         session_ttl_s=session_ttl_s,
         max_gap=max_gap,
         threads=threads,
+        solo_threads=solo_threads,
         variant=variant,
     )
     run_backbone(bundle, options, config, stop)

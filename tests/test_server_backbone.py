@@ -141,3 +141,21 @@ def test_tokenizer_calls_are_chunked_and_each_chunk_makes_robots_ready(bundle):
     assert core.tokenize(0, on_ready=lambda: ready_after_each_call.append(sorted(core.ready))) == 9
     assert ready_after_each_call == [["a"], ["a", "b"], ["a", "b", "c"]]  # 3 scans each, 4 per call
     assert sorted(e.robot for e in core.run_trunk()) == ["a", "b", "c"] and core.batches == 1
+
+
+def test_a_lone_robot_runs_on_the_solo_sessions_with_the_same_embeddings(bundle, small_bundle):  # noqa: F811
+    from export.bundle import load_bundle
+
+    solo = load_bundle(small_bundle, graphs=["tokenizer", "trunk"], intra_op_threads=2, spinning=True)
+    with_solo, plain = BackboneCore(bundle, BackboneConfig(), solo=solo), BackboneCore(bundle, BackboneConfig())
+    rng = np.random.default_rng(7)
+    for seq in range(3):
+        payload = p.encode_scan(make_scan(seq, rng))
+        with_solo.add_scan("a", payload, 0)
+        plain.add_scan("a", payload, 0)
+        assert with_solo.graphs(1) is solo and plain.graphs(1) is bundle
+        (lone,), (reference,) = with_solo.step(0), plain.step(0)
+        assert np.allclose(lone.states, reference.states, atol=1e-5)
+    with_solo.add_scan("b", p.encode_scan(make_scan(0, rng)), 0)
+    # Two active robots: the pipeline's two threads share the cores, one thread per graph each.
+    assert with_solo.graphs(1) is bundle and with_solo.graphs(2) is bundle
