@@ -13,7 +13,9 @@ catches up in the next trunk call.
 
 Threads per graph: one by default, since the two pipeline threads already fill both cores. When
 only one robot is active the stages run one after the other and the second core is idle, so
-those calls go to a second pair of sessions with ``solo_threads`` spinning intra-op threads.
+those calls may go to a second pair of sessions with ``solo_threads`` spinning intra-op threads.
+Spinning threads lose badly when other processes hold the cores, so ``LoneChoice`` keeps
+whichever pair has been faster lately, trying the other one now and then.
 
 Batching rule: after the first item arrives the intake thread takes everything already queued,
 then waits (at most ``batch_wait_ms``) only while some robot that sent a scan within the last
@@ -26,6 +28,7 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -64,6 +67,32 @@ class BackboneConfig:
             raise ValueError("session_ttl_s must be > 0 and max_gap >= 0")
 
 
+class LoneChoice:
+    """Shared (one thread) or solo (``solo_threads``, spinning) sessions for one graph's calls
+    while one robot is active: whichever has the lower recent mean call time; every
+    ``explore``-th call tries the other, so a choice made while the machine was busy (or quiet)
+    is revisited. Each graph has its own, used only by the thread that calls that graph."""
+
+    def __init__(self, explore: int = 128, alpha: float = 0.1):
+        self.explore, self.alpha = explore, alpha
+        self.mean_ms: dict[str, float] = {}
+        self.calls = 0
+
+    def pick(self) -> str:
+        self.calls += 1
+        for which in ("solo", "shared"):  # measure both before comparing
+            if which not in self.mean_ms:
+                return which
+        best = min(self.mean_ms, key=self.mean_ms.__getitem__)
+        if self.calls % self.explore == 0:
+            return "shared" if best == "solo" else "solo"
+        return best
+
+    def record(self, which: str, ms: float) -> None:
+        old = self.mean_ms.get(which)
+        self.mean_ms[which] = ms if old is None else old + self.alpha * (ms - old)
+
+
 @dataclass
 class PendingScan:
     scan: p.Scan
@@ -86,6 +115,7 @@ class BackboneCore:
     def __init__(self, bundle: Any, config: BackboneConfig = BackboneConfig(), solo: Any = None):
         self.bundle = bundle
         self.solo = solo  # the same graphs with more threads, for calls while one robot is active
+        self.lone = {"tokenizer": LoneChoice(), "trunk": LoneChoice()}
         self.config = config
         cfg = bundle.config
         if cfg.observation != "lidar":
@@ -137,13 +167,22 @@ class BackboneCore:
     def active_robots(self, now: int) -> set[str]:
         return {r for r, w in self.windows.items() if now - w.last_seen_ns < ACTIVE_WINDOW_NS}
 
-    def graphs(self, robots: int) -> Any:
-        """The sessions for a call over ``robots`` robots: the solo ones (more threads) when that
-        is the only active robot, since the other stage then has nothing to overlap; the shared
-        ones otherwise. Call from the intake thread or with ``self.lock`` held."""
+    def sessions(self, graph: str, robots: int) -> str | None:
+        """The sessions of a lone-robot call of ``graph`` ("shared" or "solo", by its
+        ``LoneChoice``), or None (shared, untimed) when other robots are active or ``robots`` > 1:
+        then the other stage has work to overlap. Call from the intake thread or with the lock held."""
         if self.solo is not None and robots == 1 and len(self.active_robots(p.now_ns())) <= 1:
-            return self.solo
-        return self.bundle
+            return self.lone[graph].pick()
+        return None
+
+    def call(self, graph: str, lone: str | None, *arrays: np.ndarray) -> np.ndarray:
+        """Run ``graph`` on the sessions ``sessions`` chose; a lone-robot call's time feeds its choice."""
+        if lone is None:
+            return getattr(self.bundle, graph)(*arrays)
+        start = time.perf_counter()
+        out = getattr(self.solo if lone == "solo" else self.bundle, graph)(*arrays)
+        self.lone[graph].record(lone, (time.perf_counter() - start) * 1e3)
+        return out
 
     def expire(self, now: int) -> list[str]:
         """Forget robots silent for ``session_ttl_s``; their next scan starts a new window."""
@@ -188,7 +227,7 @@ class BackboneCore:
 
     def _tokenize_chunk(self, work: list[tuple[str, list[PendingScan]]], batch_ns: int) -> int:
         observations = np.stack([ps.scan.ranges for _, scans in work for ps in scans])
-        tokens = self.graphs(len(work)).tokenizer(observations)
+        tokens = self.call("tokenizer", self.sessions("tokenizer", len(work)), observations)
         tokenized_ns = p.now_ns()
         i = 0
         with self.lock:
@@ -218,9 +257,9 @@ class BackboneCore:
             state_tokens = np.stack([w.tokens for w in windows])
             actions = np.stack([w.actions for w in windows])
             held = [(w.length, list(w.seqs), w.session, w.dropped) for w in windows]
-            graphs = self.graphs(len(robots))
+            which = self.sessions("trunk", len(robots))
         start_ns = p.now_ns()
-        embeddings = graphs.trunk(state_tokens, actions)
+        embeddings = self.call("trunk", which, state_tokens, actions)
         trunk_ns = p.now_ns()
         self.batches += 1
         self.batched_robots += len(robots)
