@@ -11,11 +11,9 @@ itself, and its tensor names, shapes and dtypes match the spec (``export.spec``)
 manifest and in the session ONNX Runtime builds.
 
 Session options are chosen for several processes sharing a few cores: a small fixed intra-op
-thread pool, no spin-waiting by default (a spinning idle thread burns a core another process
-needs; ``spinning=True`` is for a pool of several threads on a latency path, where waking
-sleeping threads at every op costs more than the op), sequential execution, full graph
-optimization, and the optimized graph cached on disk so the next start skips most
-optimization passes.
+thread pool, no spin-waiting (a spinning idle thread burns a core another process needs),
+sequential execution, full graph optimization, and the optimized graph cached on disk so the
+next start skips most optimization passes.
 """
 
 from __future__ import annotations
@@ -289,13 +287,13 @@ def _check_session(spec: GraphSpec, session: ort.InferenceSession, path: Path) -
 # Sessions.
 
 
-def session_options(intra_op_threads: int, spinning: bool = False) -> ort.SessionOptions:
+def session_options(intra_op_threads: int) -> ort.SessionOptions:
     options = ort.SessionOptions()
     options.intra_op_num_threads = intra_op_threads
     options.inter_op_num_threads = 1
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    options.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     options.add_session_config_entry("session.inter_op.allow_spinning", "0")
     options.log_severity_level = 3  # errors only; ORT's warnings about unused initializers are noise here
     return options
@@ -336,13 +334,11 @@ def _write_optimized(source: Path, target: Path, intra_op_threads: int) -> None:
         Path(tmp).unlink(missing_ok=True)
 
 
-def _create_session(
-    path: Path, sha256: str, intra_op_threads: int, cache: bool, spinning: bool = False
-) -> ort.InferenceSession:
+def _create_session(path: Path, sha256: str, intra_op_threads: int, cache: bool) -> ort.InferenceSession:
     """A session for ``path``; with ``cache``, built from the cached optimized graph of this
     file's hash and ONNX Runtime version (written on first use). A cache that cannot be
     written or read is rebuilt or skipped, never fatal."""
-    options = session_options(intra_op_threads, spinning)
+    options = session_options(intra_op_threads)
     cache_dir = _cache_dir(path.parent) if cache else None
     if cache_dir is not None:
         cached = cache_dir / f"{path.stem}.{sha256[:16]}.ort{ort.__version__}.onnx"
@@ -363,15 +359,13 @@ def load_bundle(
     intra_op_threads: int = 1,
     cache: bool = True,
     variant: str = "fp32",
-    spinning: bool = False,
 ) -> Bundle:
     """Validate the bundle at ``path`` and build sessions for ``graphs`` (default: all it holds).
 
     A head worker passes only its head, e.g. ``graphs=["policy"]``. ``variant="int8"`` loads
     the int8 tokenizer and trunk of a bundle exported with them (``pact export --int8``; the
     manifest's ``variants.int8.accuracy_vs_fp32`` says what they cost). Raises BundleError with the
-    file and the reason when anything is missing, corrupt or mismatched. ``spinning`` lets the
-    intra-op threads spin-wait between ops (only worth it with ``intra_op_threads`` > 1).
+    file and the reason when anything is missing, corrupt or mismatched.
     """
     path = Path(path)
     manifest = read_manifest(path)
@@ -404,7 +398,7 @@ def load_bundle(
             raise BundleError(f"{path / MANIFEST_FILE}: {use} {name} file is {listed!r}, not {file.name}")
         _check_file(file, file_entry, manifest["opset"])
         try:
-            session = _create_session(file, file_entry["sha256"], intra_op_threads, cache, spinning)
+            session = _create_session(file, file_entry["sha256"], intra_op_threads, cache)
         except Exception as err:  # ORT raises its own exception types for bad models
             raise BundleError(f"{file}: ONNX Runtime cannot load it: {err}") from None
         _check_session(spec, session, file)

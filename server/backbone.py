@@ -11,12 +11,6 @@ publishes. ONNX Runtime releases the GIL, so with many robots tokenizing batch n
 trunk of batch n on two cores; a robot whose scans were tokenized while the trunk was busy
 catches up in the next trunk call.
 
-Threads per graph: one by default, since the two pipeline threads already fill both cores. When
-only one robot is active the stages run one after the other and the second core is idle, so
-those calls may go to a second pair of sessions with ``solo_threads`` spinning intra-op threads.
-Spinning threads lose badly when other processes hold the cores, so ``LoneChoice`` keeps
-whichever pair has been faster lately, trying the other one now and then.
-
 Batching rule: after the first item arrives the intake thread takes everything already queued,
 then waits (at most ``batch_wait_ms``) only while some robot that sent a scan within the last
 second has nothing pending yet. A robot that is the only active one is never held back. The
@@ -25,10 +19,10 @@ trunk batch is every robot that became ready meanwhile.
 
 from __future__ import annotations
 
+import gc
 import logging
 import queue
 import threading
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -50,11 +44,10 @@ class BackboneConfig:
 
     batch_wait_ms: float = 2.0
     max_batch: int = 64  # robots per trunk call
-    max_tokenize: int = 1  # scans per tokenizer call: per scan, the tokenizer is slowest in big calls
+    max_tokenize: int = 1  # scans per tokenizer call: per scan, a call of 12 took 1.4-1.9x one of 1
     session_ttl_s: float = 5.0
     max_gap: int = 3
     threads: int = 1  # per graph; the two threads already use both cores, more only contend
-    solo_threads: int = 2  # per graph while one robot is active (<= threads: no second sessions)
     queue_size: int = 4096
     variant: str = "fp32"  # of the tokenizer and trunk: fp32, or int8 when the bundle has it (pact export --int8)
 
@@ -65,32 +58,6 @@ class BackboneConfig:
             raise ValueError("max_batch, max_tokenize, threads and queue_size must be >= 1")
         if self.session_ttl_s <= 0 or self.max_gap < 0:
             raise ValueError("session_ttl_s must be > 0 and max_gap >= 0")
-
-
-class LoneChoice:
-    """Shared (one thread) or solo (``solo_threads``, spinning) sessions for one graph's calls
-    while one robot is active: whichever has the lower recent mean call time; every
-    ``explore``-th call tries the other, so a choice made while the machine was busy (or quiet)
-    is revisited. Each graph has its own, used only by the thread that calls that graph."""
-
-    def __init__(self, explore: int = 128, alpha: float = 0.1):
-        self.explore, self.alpha = explore, alpha
-        self.mean_ms: dict[str, float] = {}
-        self.calls = 0
-
-    def pick(self) -> str:
-        self.calls += 1
-        for which in ("solo", "shared"):  # measure both before comparing
-            if which not in self.mean_ms:
-                return which
-        best = min(self.mean_ms, key=self.mean_ms.__getitem__)
-        if self.calls % self.explore == 0:
-            return "shared" if best == "solo" else "solo"
-        return best
-
-    def record(self, which: str, ms: float) -> None:
-        old = self.mean_ms.get(which)
-        self.mean_ms[which] = ms if old is None else old + self.alpha * (ms - old)
 
 
 @dataclass
@@ -112,10 +79,8 @@ class Ready:
 class BackboneCore:
     """Windows and batching around a loaded bundle (tokenizer + trunk graphs)."""
 
-    def __init__(self, bundle: Any, config: BackboneConfig = BackboneConfig(), solo: Any = None):
+    def __init__(self, bundle: Any, config: BackboneConfig = BackboneConfig()):
         self.bundle = bundle
-        self.solo = solo  # the same graphs with more threads, for calls while one robot is active
-        self.lone = {"tokenizer": LoneChoice(), "trunk": LoneChoice()}
         self.config = config
         cfg = bundle.config
         if cfg.observation != "lidar":
@@ -167,23 +132,6 @@ class BackboneCore:
     def active_robots(self, now: int) -> set[str]:
         return {r for r, w in self.windows.items() if now - w.last_seen_ns < ACTIVE_WINDOW_NS}
 
-    def sessions(self, graph: str, robots: int) -> str | None:
-        """The sessions of a lone-robot call of ``graph`` ("shared" or "solo", by its
-        ``LoneChoice``), or None (shared, untimed) when other robots are active or ``robots`` > 1:
-        then the other stage has work to overlap. Call from the intake thread or with the lock held."""
-        if self.solo is not None and robots == 1 and len(self.active_robots(p.now_ns())) <= 1:
-            return self.lone[graph].pick()
-        return None
-
-    def call(self, graph: str, lone: str | None, *arrays: np.ndarray) -> np.ndarray:
-        """Run ``graph`` on the sessions ``sessions`` chose; a lone-robot call's time feeds its choice."""
-        if lone is None:
-            return getattr(self.bundle, graph)(*arrays)
-        start = time.perf_counter()
-        out = getattr(self.solo if lone == "solo" else self.bundle, graph)(*arrays)
-        self.lone[graph].record(lone, (time.perf_counter() - start) * 1e3)
-        return out
-
     def expire(self, now: int) -> list[str]:
         """Forget robots silent for ``session_ttl_s``; their next scan starts a new window."""
         ttl = int(self.config.session_ttl_s * 1e9)
@@ -227,7 +175,7 @@ class BackboneCore:
 
     def _tokenize_chunk(self, work: list[tuple[str, list[PendingScan]]], batch_ns: int) -> int:
         observations = np.stack([ps.scan.ranges for _, scans in work for ps in scans])
-        tokens = self.call("tokenizer", self.sessions("tokenizer", len(work)), observations)
+        tokens = self.bundle.tokenizer(observations)
         tokenized_ns = p.now_ns()
         i = 0
         with self.lock:
@@ -257,9 +205,8 @@ class BackboneCore:
             state_tokens = np.stack([w.tokens for w in windows])
             actions = np.stack([w.actions for w in windows])
             held = [(w.length, list(w.seqs), w.session, w.dropped) for w in windows]
-            which = self.sessions("trunk", len(robots))
         start_ns = p.now_ns()
-        embeddings = self.call("trunk", which, state_tokens, actions)
+        embeddings = self.bundle.trunk(state_tokens, actions)
         trunk_ns = p.now_ns()
         self.batches += 1
         self.batched_robots += len(robots)
@@ -336,16 +283,14 @@ def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, 
     from server.process import enqueue_queries, enqueue_samples, instance_id
     from server.transport import open_session
 
-    def load(threads: int, spinning: bool) -> Any:
-        graphs = ["tokenizer", "trunk"]
-        variant = config.variant
-        return load_bundle(bundle_path, graphs=graphs, intra_op_threads=threads, variant=variant, spinning=spinning)
-
-    solo = load(config.solo_threads, spinning=True) if config.solo_threads > config.threads else None
-    core = BackboneCore(load(config.threads, spinning=False), config, solo)
-    warm_up(core.bundle, core)
-    if solo is not None:
-        warm_up(solo, core)
+    bundle = load_bundle(
+        bundle_path, graphs=["tokenizer", "trunk"], intra_op_threads=config.threads, variant=config.variant
+    )
+    core = BackboneCore(bundle, config)
+    warm_up(core)
+    # Move the start-up objects (modules, ORT and Zenoh bindings) out of the collector's sight: a
+    # full collection over them took 3-5 ms here, a pause in whichever scan's path it falls.
+    gc.freeze()
     me = instance_id("backbone")
     q: queue.Queue = queue.Queue(maxsize=config.queue_size)
     session = open_session(zenoh_options)
@@ -464,8 +409,8 @@ def answer_query(core: BackboneCore, kind: str, query: Any, payload: bytes) -> N
         query.drop()
 
 
-def warm_up(bundle: Any, core: BackboneCore) -> None:
+def warm_up(core: BackboneCore) -> None:
     """Run both graphs once per batch size up to 4, so the first robots do not pay ORT's first-call cost."""
     for batch in (1, 2, 4):
-        bundle.tokenizer(np.ones((batch, core.scan_cfg.num_beams), np.float32))
-        bundle.trunk(np.zeros((batch, core.K, core.D), np.float32), np.zeros((batch, core.K, core.A), np.float32))
+        core.bundle.tokenizer(np.ones((batch, core.scan_cfg.num_beams), np.float32))
+        core.bundle.trunk(np.zeros((batch, core.K, core.D), np.float32), np.zeros((batch, core.K, core.A), np.float32))

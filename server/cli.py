@@ -45,9 +45,6 @@ def backbone(
     threads: int = typer.Option(
         1, help="ONNX Runtime intra-op threads per graph (tokenizer and trunk run on two threads already)."
     ),
-    solo_threads: int = typer.Option(
-        2, help="Intra-op threads (spinning) per graph while only one robot is active; <= --threads: off."
-    ),
     variant: str = typer.Option("fp32", help="Tokenizer/trunk variant: fp32, or int8 if exported with --int8."),
     mode: str = MODE,
     listen: list[str] = LISTEN,
@@ -65,7 +62,6 @@ def backbone(
         session_ttl_s=session_ttl_s,
         max_gap=max_gap,
         threads=threads,
-        solo_threads=solo_threads,
         variant=variant,
     )
     run_backbone(bundle, options, config, stop)

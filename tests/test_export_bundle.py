@@ -202,12 +202,3 @@ def test_graph_entry_without_a_hash_is_rejected(bundle_dir):
     _edit_manifest(bundle_dir, lambda m: m["graphs"]["policy"].pop("sha256"))
     with pytest.raises(BundleError, match="policy.onnx lacks its bytes or sha256"):
         load_bundle(bundle_dir, graphs=["policy"], cache=False)
-
-
-def test_spinning_is_off_unless_asked_for():
-    from export.bundle import session_options
-
-    assert session_options(1).get_session_config_entry("session.intra_op.allow_spinning") == "0"
-    spinning = session_options(2, spinning=True)
-    assert spinning.get_session_config_entry("session.intra_op.allow_spinning") == "1"
-    assert spinning.intra_op_num_threads == 2

@@ -5,7 +5,7 @@ import pytest
 from server_fixtures import make_scan, small_bundle  # noqa: F401 - pytest fixture
 
 from server import protocol as p
-from server.backbone import BackboneConfig, BackboneCore, LoneChoice
+from server.backbone import BackboneConfig, BackboneCore
 from server.heads import HeadCore, integrate_pose, rendezvous_owner
 from server.window import RobotWindow
 
@@ -141,34 +141,3 @@ def test_tokenizer_calls_are_chunked_and_each_chunk_makes_robots_ready(bundle):
     assert core.tokenize(0, on_ready=lambda: ready_after_each_call.append(sorted(core.ready))) == 9
     assert ready_after_each_call == [["a"], ["a", "b"], ["a", "b", "c"]]  # 3 scans each, 4 per call
     assert sorted(e.robot for e in core.run_trunk()) == ["a", "b", "c"] and core.batches == 1
-
-
-def test_a_lone_robot_gets_the_same_embeddings_on_either_sessions(bundle, small_bundle):  # noqa: F811
-    from export.bundle import load_bundle
-
-    solo = load_bundle(small_bundle, graphs=["tokenizer", "trunk"], intra_op_threads=2, spinning=True)
-    with_solo, plain = BackboneCore(bundle, BackboneConfig(), solo=solo), BackboneCore(bundle, BackboneConfig())
-    rng = np.random.default_rng(7)
-    for seq in range(4):  # the first two calls of each graph try both sessions
-        payload = p.encode_scan(make_scan(seq, rng))
-        with_solo.add_scan("a", payload, 0)
-        plain.add_scan("a", payload, 0)
-        (lone,), (reference,) = with_solo.step(0), plain.step(0)
-        assert np.allclose(lone.states, reference.states, atol=1e-5)
-    assert all(set(choice.mean_ms) == {"solo", "shared"} for choice in with_solo.lone.values())
-    assert plain.sessions("trunk", 1) is None  # no solo sessions loaded
-    with_solo.add_scan("b", p.encode_scan(make_scan(0, rng)), 0)
-    # Two active robots: the pipeline's two threads share the cores, one thread per graph each.
-    assert with_solo.sessions("tokenizer", 1) is None and with_solo.sessions("trunk", 2) is None
-
-
-def test_lone_choice_keeps_the_faster_sessions_and_revisits_the_other():
-    choice = LoneChoice(explore=4, alpha=1.0)
-    picks = []
-    for _ in range(8):
-        which = choice.pick()
-        picks.append(which)
-        choice.record(which, {"solo": 2.0, "shared": 5.0}[which])
-    assert picks == ["solo", "shared", "solo", "shared", "solo", "solo", "solo", "shared"]
-    choice.record("solo", 9.0)  # the machine got busy: spinning threads lost
-    assert choice.pick() == "shared"
