@@ -280,7 +280,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument(
         "--backbone-args",
         default="",
-        help="more `pact serve backbone` flags, one string, e.g. '--solo-threads 1 --max-tokenize 16'",
+        help="more `pact serve backbone` flags, one string: --backbone-args='--max-tokenize 16' (note the =)",
     )
     p.add_argument(
         "--baseline-threads",

@@ -9,7 +9,8 @@ all of them only queueing. Two threads do the work: the intake thread decodes, v
 tokenizes; the trunk thread runs the trunk over every robot whose tokens are ready and
 publishes. ONNX Runtime releases the GIL, so with many robots tokenizing batch n+1 overlaps the
 trunk of batch n on two cores; a robot whose scans were tokenized while the trunk was busy
-catches up in the next trunk call.
+catches up in the next trunk call. With ``trunk_tokenizes`` the trunk thread also takes
+tokenizer calls when it has no trunk work (for an overloaded backbone with a shallow trunk).
 
 Batching rule: after the first item arrives the intake thread takes everything already queued,
 then waits (at most ``batch_wait_ms``) only while some robot that sent a scan within the last
@@ -48,6 +49,10 @@ class BackboneConfig:
     session_ttl_s: float = 5.0
     max_gap: int = 3
     threads: int = 1  # per graph; the two threads already use both cores, more only contend
+    # The trunk thread tokenizes pending scans when it has no trunk work. Off by default: at 3
+    # layers, 25 robots (overloaded) it answered 7x more scans, but at 12 robots (keeping up) it
+    # turned 2 misses in 1560 into 126: two busy threads starve the heads of the second core.
+    trunk_tokenizes: bool = False
     queue_size: int = 4096
     variant: str = "fp32"  # of the tokenizer and trunk: fp32, or int8 when the bundle has it (pact export --int8)
 
@@ -89,6 +94,7 @@ class BackboneCore:
         self.scan_cfg = cfg.scan
         self.windows: dict[str, RobotWindow] = {}
         self.pending: dict[str, list[PendingScan]] = {}  # validated, not yet tokenized
+        self.tokenizing: set[str] = set()  # robots with a tokenizer call in flight (one at a time each)
         self.ready: dict[str, Ready] = {}  # tokenized, waiting for the trunk
         # Windows and ``ready`` are shared by the tokenizer and trunk threads; model calls run
         # outside the lock.
@@ -115,7 +121,7 @@ class BackboneCore:
             if self.window(robot).admit(scan.seq):  # the window restarted: what came before is void
                 self.pending.pop(robot, None)
                 self.ready.pop(robot, None)
-        self.pending.setdefault(robot, []).append(PendingScan(scan, recv_ns))
+            self.pending.setdefault(robot, []).append(PendingScan(scan, recv_ns))
 
     def control(self, robot: str, payload: bytes) -> None:
         p.check_robot_id(robot)
@@ -124,7 +130,7 @@ class BackboneCore:
             with self.lock:
                 self.window(robot).reset()
                 self.ready.pop(robot, None)
-            self.pending.pop(robot, None)
+                self.pending.pop(robot, None)
 
     def reject(self, code: str) -> None:
         self.rejected[code] = self.rejected.get(code, 0) + 1
@@ -136,7 +142,7 @@ class BackboneCore:
         """Forget robots silent for ``session_ttl_s``; their next scan starts a new window."""
         ttl = int(self.config.session_ttl_s * 1e9)
         with self.lock:
-            busy = set(self.pending) | set(self.ready)
+            busy = set(self.pending) | set(self.ready) | self.tokenizing
             gone = [r for r, w in self.windows.items() if now - w.last_seen_ns > ttl and r not in busy]
             for robot in gone:
                 del self.windows[robot]
@@ -154,33 +160,53 @@ class BackboneCore:
         (a robot's scans stay in one call); after each call the tokens join the robots' windows,
         those robots become ready and ``on_ready`` tells the trunk thread, so under heavy load
         the trunk starts on the first robots while the rest are tokenized. Returns the scan count."""
-        chunks: list[list[tuple[str, list[PendingScan]]]] = [[]]
-        size = 0
-        for robot in list(self.pending):
-            scans = self.pending.pop(robot)
-            keep = scans[-self.K :]  # older ones would leave the window before the trunk sees them
-            self.window(robot).dropped += len(scans) - len(keep)
-            if size and size + len(keep) > self.config.max_tokenize:
-                chunks.append([])
-                size = 0
-            chunks[-1].append((robot, keep))
-            size += len(keep)
         total = 0
-        for work in chunks:
-            if work:
-                total += self._tokenize_chunk(work, batch_ns)
-                if on_ready is not None:
-                    on_ready()
+        while count := self.tokenize_chunk(batch_ns):
+            total += count
+            if on_ready is not None:
+                on_ready()
         return total
 
-    def _tokenize_chunk(self, work: list[tuple[str, list[PendingScan]]], batch_ns: int) -> int:
-        observations = np.stack([ps.scan.ranges for _, scans in work for ps in scans])
-        tokens = self.bundle.tokenizer(observations)
+    def _take_chunk(self) -> list[tuple[str, list[PendingScan], int]]:
+        """Pop the next tokenizer call's work: robots with pending scans and no call in flight,
+        up to ``max_tokenize`` scans (a robot's scans stay together), with their window epochs."""
+        work, size = [], 0
+        with self.lock:
+            for robot in [r for r in self.pending if r not in self.tokenizing]:
+                scans = self.pending[robot]
+                keep = scans[-self.K :]  # older ones would leave the window before the trunk sees them
+                if size and size + len(keep) > self.config.max_tokenize:
+                    break
+                del self.pending[robot]
+                window = self.window(robot)
+                window.dropped += len(scans) - len(keep)
+                self.tokenizing.add(robot)
+                work.append((robot, keep, window.epoch))
+                size += len(keep)
+        return work
+
+    def tokenize_chunk(self, batch_ns: int) -> int:
+        """One tokenizer call over the next pending scans; either thread may run it (ORT releases
+        the GIL, so two calls overlap), one call per robot at a time so its steps stay in order.
+        Returns how many scans it tokenized (0: nothing to take)."""
+        work = self._take_chunk()
+        if not work:
+            return 0
+        try:
+            tokens = self.bundle.tokenizer(np.stack([ps.scan.ranges for _, scans, _ in work for ps in scans]))
+        except BaseException:
+            with self.lock:
+                self.tokenizing.difference_update(robot for robot, _, _ in work)
+            raise
         tokenized_ns = p.now_ns()
         i = 0
         with self.lock:
-            for robot, scans in work:
+            for robot, scans, epoch in work:
+                self.tokenizing.discard(robot)
                 window = self.window(robot)
+                if window.epoch != epoch:  # reset or restarted meanwhile: these scans are void
+                    i += len(scans)
+                    continue
                 for ps in scans:
                     window.push(ps.scan.seq, tokens[i], ps.scan.action)
                     i += 1
@@ -191,7 +217,7 @@ class BackboneCore:
                     batch_ns=batch_ns,
                     tokenized_ns=tokenized_ns,
                 )
-        return len(observations)
+        return i
 
     def run_trunk(self) -> list[p.Embedding]:
         """One trunk call over the windows of (up to max_batch) ready robots, newest step each; a
@@ -367,12 +393,17 @@ def trunk_loop(core: BackboneCore, session: Any, wanted: threading.Event, stop: 
                 publishers.pop(robot).undeclare()
             continue
         wanted.clear()
-        while embeddings := core.run_trunk():
+        while True:
+            embeddings = core.run_trunk()
             for emb in embeddings:
                 if emb.robot not in publishers:
                     publishers[emb.robot] = declare_fast_publisher(session, p.embedding_key(emb.robot))
                 emb.stamps["bb_pub"] = p.now_ns()
                 publishers[emb.robot].put(p.encode_embedding(emb))
+            # No trunk work: help the intake thread with the tokenizer backlog, one call at a time,
+            # so a robot that becomes ready waits at most one tokenizer call for the trunk.
+            if not embeddings and not (core.config.trunk_tokenizes and core.tokenize_chunk(p.now_ns())):
+                break
 
 
 def collect_batch(core: BackboneCore, q: queue.Queue, handle: Any, first_ns: int) -> None:

@@ -45,6 +45,9 @@ def backbone(
     threads: int = typer.Option(
         1, help="ONNX Runtime intra-op threads per graph (tokenizer and trunk run on two threads already)."
     ),
+    trunk_tokenizes: bool = typer.Option(
+        False, help="The trunk thread also tokenizes when it has no trunk work (helps only when overloaded)."
+    ),
     variant: str = typer.Option("fp32", help="Tokenizer/trunk variant: fp32, or int8 if exported with --int8."),
     mode: str = MODE,
     listen: list[str] = LISTEN,
@@ -62,6 +65,7 @@ def backbone(
         session_ttl_s=session_ttl_s,
         max_gap=max_gap,
         threads=threads,
+        trunk_tokenizes=trunk_tokenizes,
         variant=variant,
     )
     run_backbone(bundle, options, config, stop)

@@ -41,6 +41,7 @@ class RobotWindow:
     gaps: int = 0
     restarts: int = 0
     dropped: int = 0
+    epoch: int = 0  # counts resets, so tokens of scans admitted before one are not pushed after it
     tokens: np.ndarray = field(init=False)
     actions: np.ndarray = field(init=False)
     seqs: list[int] = field(default_factory=list)
@@ -57,6 +58,7 @@ class RobotWindow:
         self.tokens[:] = 0
         self.actions[:] = 0
         self.session = 0
+        self.epoch += 1
 
     def admit(self, seq: int) -> bool:
         """Apply the sequence rules to a scan before it is tokenized; raises ``stale_seq``.

@@ -141,3 +141,24 @@ def test_tokenizer_calls_are_chunked_and_each_chunk_makes_robots_ready(bundle):
     assert core.tokenize(0, on_ready=lambda: ready_after_each_call.append(sorted(core.ready))) == 9
     assert ready_after_each_call == [["a"], ["a", "b"], ["a", "b", "c"]]  # 3 scans each, 4 per call
     assert sorted(e.robot for e in core.run_trunk()) == ["a", "b", "c"] and core.batches == 1
+
+
+def test_a_reset_during_a_tokenizer_call_voids_its_tokens(bundle):
+    """Either thread may tokenize; a reset that lands while a robot's call is in flight wins."""
+
+    class ResetWhileTokenizing:  # the real bundle, with robot "a" reset in the middle of the call
+        config = bundle.config
+        trunk = bundle.trunk
+
+        def tokenizer(self, observations):
+            tokens = bundle.tokenizer(observations)
+            core.control("a", p.encode_control(p.Control("reset")))
+            return tokens
+
+    core = BackboneCore(ResetWhileTokenizing(), BackboneConfig())
+    rng = np.random.default_rng(8)
+    for seq in range(3):
+        core.add_scan("a", p.encode_scan(make_scan(seq, rng)), 0)
+    assert core.tokenize_chunk(0) == 3
+    assert core.windows["a"].length == 0 and not core.ready and not core.tokenizing
+    assert core.tokenize_chunk(0) == 0  # nothing left to take
