@@ -66,3 +66,10 @@ def test_bad_config_is_a_clear_error(saved, text, message):
     (run / "config.json").write_text(text)
     with pytest.raises(CheckpointError, match=message):
         load_checkpoint(run)
+
+
+def test_checkpoint_files_are_readable_by_other_users(saved):
+    """Atomic writes go through mkstemp (mode 0600); a server run by another user must still read them."""
+    run_dir, _ = saved
+    for name in ("config.json", "model.safetensors", "metrics.json"):
+        assert (run_dir / name).stat().st_mode & 0o044 == 0o044, name
