@@ -81,18 +81,25 @@ def test_compose_topology_as_local_processes_serves_a_robot(small_bundle, tmp_pa
     ports = {"--port": free_port(), "--metrics-port": free_port()}
     names = ["router", "backbone", "head-policy", "head-odometry", "head-mapping", "monitor", "gateway"]
     procs: dict[str, subprocess.Popen] = {}
+
+    def start(name: str) -> None:
+        argv = pact_argv(local_command(SERVICES[name]["command"], router, small_bundle, ports))
+        log = open(tmp_path / f"{name}.log", "wb")
+        procs[name] = subprocess.Popen(argv, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+
+    def healthy(name: str) -> bool:
+        test = SERVICES[name]["healthcheck"]["test"]
+        assert test[0] == "CMD" and test[1] == "pact"
+        argv = pact_argv(local_command(test[2:], router, small_bundle, ports))
+        return subprocess.run(argv, cwd=ROOT, capture_output=True, timeout=30).returncode == 0
+
     try:
-        for name in names:
-            argv = pact_argv(local_command(SERVICES[name]["command"], router, small_bundle, ports))
-            log = open(tmp_path / f"{name}.log", "wb")
-            procs[name] = subprocess.Popen(argv, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
-
-        def healthy(name: str) -> bool:
-            test = SERVICES[name]["healthcheck"]["test"]
-            assert test[0] == "CMD" and test[1] == "pact"
-            argv = pact_argv(local_command(test[2:], router, small_bundle, ports))
-            return subprocess.run(argv, cwd=ROOT, capture_output=True, timeout=30).returncode == 0
-
+        # As compose orders it: every service `depends_on` the router being healthy (a client-mode
+        # Zenoh session fails to open when its router is not listening yet).
+        start("router")
+        wait_until(lambda: healthy("router"), 60, "router healthcheck", every=0.5)
+        for name in names[1:]:
+            start(name)
         for name in names:
             wait_until(lambda name=name: healthy(name), 60, f"{name} healthcheck", every=0.5)
 
