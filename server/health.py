@@ -8,6 +8,7 @@ a container's HEALTHCHECK asks for its own instances, not just any replica of th
 
 from __future__ import annotations
 
+import dataclasses
 import socket
 
 from server import protocol as p
@@ -17,7 +18,12 @@ from server.transport import ZenohOptions, open_session
 
 def live_instances(options: ZenohOptions, role: str, timeout_s: float = 2.0) -> list[str]:
     """Instance ids of ``role`` (``backbone``, ``head/policy``, ``monitor``, ``gateway``, ``router``)."""
-    session = open_session(options)
+    import zenoh
+
+    try:
+        session = open_session(dataclasses.replace(options, router_timeout_s=timeout_s))
+    except zenoh.ZError:  # nothing answers at the endpoint: no router, so nothing is alive
+        return []
     try:
         replies = session.liveliness().get(p.liveliness_selector(role), timeout=timeout_s)
         return sorted(p.instance_from_liveliness_key(r.ok.key_expr) for r in replies if r.ok is not None)

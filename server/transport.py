@@ -35,12 +35,17 @@ class ZenohOptions:
     mode: Mode = "peer"
     listen: Sequence[str] = field(default_factory=list)
     connect: Sequence[str] = field(default_factory=list)
+    # Client mode only: how long opening the session waits for the router (None = until it is
+    # up, so a server started before its router waits instead of exiting).
+    router_timeout_s: float | None = None
 
     def config(self) -> zenoh.Config:
-        return zenoh_config(self.mode, listen=self.listen, connect=self.connect)
+        return zenoh_config(self.mode, listen=self.listen, connect=self.connect, router_timeout_s=self.router_timeout_s)
 
 
-def zenoh_config(mode: Mode = "peer", listen: Sequence[str] = (), connect: Sequence[str] = ()) -> zenoh.Config:
+def zenoh_config(
+    mode: Mode = "peer", listen: Sequence[str] = (), connect: Sequence[str] = (), router_timeout_s: float | None = None
+) -> zenoh.Config:
     """A Zenoh config with explicit endpoints and multicast scouting off.
 
     Peer mode with neither endpoint given listens on an ephemeral loopback port and connects
@@ -66,6 +71,9 @@ def zenoh_config(mode: Mode = "peer", listen: Sequence[str] = (), connect: Seque
         conf.insert_json5("listen/endpoints", json.dumps(listen))
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
+    if mode == "client":  # Zenoh's client default is to fail at once when no router answers
+        timeout_ms = -1 if router_timeout_s is None else int(router_timeout_s * 1000)
+        conf.insert_json5("connect/timeout_ms", json.dumps(timeout_ms))
     return conf
 
 

@@ -94,11 +94,13 @@ def test_compose_topology_as_local_processes_serves_a_robot(small_bundle, tmp_pa
         return subprocess.run(argv, cwd=ROOT, capture_output=True, timeout=30).returncode == 0
 
     try:
-        # As compose orders it: every service `depends_on` the router being healthy (a client-mode
-        # Zenoh session fails to open when its router is not listening yet).
+        # Compose starts the router first (`depends_on: service_healthy`); the backbone is started
+        # before it here to show that a client-mode server waits for its router instead of exiting.
+        start("backbone")
+        assert not healthy("router")
         start("router")
         wait_until(lambda: healthy("router"), 60, "router healthcheck", every=0.5)
-        for name in names[1:]:
+        for name in names[2:]:
             start(name)
         for name in names:
             wait_until(lambda name=name: healthy(name), 60, f"{name} healthcheck", every=0.5)
