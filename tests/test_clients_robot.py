@@ -21,7 +21,8 @@ def test_robot_drives_on_received_actions_and_writes_a_report(tmp_path):
     responder = Responder("car")
     try:
         with SimRobot("procedural", robot_id="car", options=responder.client_options(), seed=3) as car:
-            report = car.drive(2.0)
+            late_seqs: set[int] = set()
+            report = car.drive(2.0, on_step=lambda seq, _e2e, late: late and late_seqs.add(seq))
             occupancy = car.sim.map
     finally:
         responder.close()
@@ -29,10 +30,11 @@ def test_robot_drives_on_received_actions_and_writes_a_report(tmp_path):
     assert 20 <= m["steps"] <= 27  # 13 Hz for 2 s (connection set-up may cost a tick or two)
     assert m["metres_driven"] > 2.0  # 2.5 m/s, minus ticks lost to crashes and set-up
     assert m["e2e_ms"]["n"] >= m["steps"] - m["late_actions"] - 1
-    # The responder steers with seq / 1000 rad, so the applied steering follows the replies.
+    # The responder steers with seq / 1000 rad, so the applied steering follows the replies; after a
+    # late reply the robot keeps an older action by design, so those ticks are left out.
     applied = {s.seq: float(s.action[0]) for s in responder.scans}
     starts = {e.start_seq for e in report.episodes}  # an episode starts with steering 0
-    later = [seq for seq in range(5, 15) if seq in applied and seq not in starts]
+    later = [seq for seq in range(5, 20) if seq in applied and seq not in starts and seq - 1 not in late_seqs]
     assert later and all(applied[seq] == pytest.approx((seq - 1) / 1000, abs=1e-6) for seq in later)
     # Its odometry says x = seq, its maps are 50 %: ATE and MSE are computed from those replies.
     assert m["odometry_ate_m"] > 0 and m["map_mse"] == pytest.approx(0.25, abs=1e-6)
