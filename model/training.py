@@ -37,6 +37,7 @@ import json
 import math
 import os
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -289,8 +290,16 @@ def _save(out: Path, model: PactModel, optimizer: torch.optim.Optimizer, step: i
     save_checkpoint(out, model, {"train": {"step": step, **record}, "settings": asdict(settings)})
 
 
-def train(settings: TrainSettings, cfg: PactConfig | None = None) -> Path:
-    """Run ``settings`` (with ``cfg`` for runs from scratch); returns the run directory."""
+def train(
+    settings: TrainSettings,
+    cfg: PactConfig | None = None,
+    on_checkpoint: Callable[[int, PactModel], None] | None = None,
+) -> Path:
+    """Run ``settings`` (with ``cfg`` for runs from scratch); returns the run directory.
+
+    ``on_checkpoint(step, model)`` runs on rank 0 after each checkpoint is saved (convergence
+    curves evaluate there); it must leave the model's train/eval modes as it found them.
+    """
     settings.validate()
     rank, world = _dist_info()
     out = Path(settings.out)
@@ -362,6 +371,8 @@ def train(settings: TrainSettings, cfg: PactConfig | None = None) -> Path:
         bar.update(1)
         if rank == 0 and (done % settings.ckpt_every == 0 or done == settings.steps):
             _save(out, model, optimizer, done, record, settings)
+            if on_checkpoint is not None:
+                on_checkpoint(done, model)
     bar.close()
     if world > 1:
         dist.barrier()
