@@ -138,7 +138,7 @@ class PactClient:
         self._status_callbacks: list[Callable[[dict[str, Any]], None]] = []
         self._status_sub = None
         self._scan_pub = declare_fast_publisher(self.session, protocol.scan_key(robot_id))
-        self._control_pub = self.session.declare_publisher(protocol.control_key(robot_id))
+        self._reset_pose: tuple[float, float, float] | None = None  # carried by the next scan
         self._subs = [
             self.session.declare_subscriber(protocol.robot_key(robot_id, topic), self._on_output(topic))
             for topic in outputs
@@ -183,7 +183,8 @@ class PactClient:
     def publish_scan(
         self, seq: int, ranges: np.ndarray, applied_action: np.ndarray | float, stamp_ns: int | None = None
     ) -> int:
-        """Publish scan ``seq`` with the action applied after the previous scan; returns sent_ns."""
+        """Publish scan ``seq`` with the action applied after the previous scan; returns sent_ns.
+        After :meth:`reset` this scan carries the reset (and starts the new trajectory)."""
         sent = protocol.now_ns()
         g = self.geometry
         scan = protocol.Scan(
@@ -196,15 +197,19 @@ class PactClient:
             ranges=np.asarray(ranges, dtype=np.float32),
             action=np.atleast_1d(np.asarray(applied_action, dtype=np.float32)),
             sent_ns=sent,
+            reset_pose=self._reset_pose,
         )
         self._scan_pub.put(protocol.encode_scan(scan))
+        self._reset_pose = None
         return sent
 
     def reset(self, pose: tuple[float, float, float] = (0.0, 0.0, 0.0), forget: bool = True) -> None:
-        """Start a new trajectory: the backbone drops this robot's window, odometry restarts at
-        ``pose``. With ``forget`` the replies filed so far are dropped (do that when sequence
-        numbers restart; keep them when they keep counting up)."""
-        self._control_pub.put(protocol.encode_control(protocol.Control("reset", tuple(pose))))
+        """Start a new trajectory with the next scan: the backbone starts a new window with it and
+        odometry restarts at ``pose``. The reset travels inside that scan, so it can never reach
+        the server after it (a control message would: Zenoh orders per publisher only). With
+        ``forget`` the replies filed so far are dropped (do that when sequence numbers restart;
+        keep them when they keep counting up)."""
+        self._reset_pose = tuple(float(v) for v in pose)
         if forget:
             self._book.clear()
 
@@ -255,7 +260,6 @@ class PactClient:
             if sub is not None:
                 sub.undeclare()
         self._scan_pub.undeclare()
-        self._control_pub.undeclare()
         if self._own_session:
             self.session.close()
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from clients.client import PactClient
-from clients.robot import RESET_SETTLE_S, Episode, map_mse, odometry_ate
+from clients.robot import Episode, map_mse, odometry_ate
 from clients.stats import summarize_ms
 from server.transport import ZenohOptions
 
@@ -69,7 +69,6 @@ def replay(
             episode = Episode(start_seq=seq)
             episodes.append(episode)
             client.reset(tuple(float(p) for p in recorded.pose[0]), forget=False)
-            time.sleep(RESET_SETTLE_S)
             sent_ns: dict[int, int] = {}
             t0 = time.perf_counter()
             for t in range(len(recorded)):

@@ -29,9 +29,6 @@ from server.transport import ZenohOptions
 
 # Time the robot keeps for itself each tick (stepping the simulator, publishing).
 STEP_MARGIN_S = 0.004
-# Pause after a session reset so the reset reaches the server before the next scan does (the
-# scan and control publishers have different priorities, and Zenoh orders per publisher only).
-RESET_SETTLE_S = 0.02
 
 
 @dataclass
@@ -109,8 +106,7 @@ class SimRobot:
 
     def _new_episode(self, seq: int) -> Episode:
         pose = self.sim.reset()
-        self.client.reset(tuple(float(p) for p in pose), forget=False)
-        time.sleep(RESET_SETTLE_S)
+        self.client.reset(tuple(float(p) for p in pose), forget=False)  # carried by the next scan
         return Episode(start_seq=seq, goal=(float(self.sim.goal[0]), float(self.sim.goal[1])))
 
     def drive(self, duration_s: float, on_step: Callable[[int, float, bool], None] | None = None) -> DriveReport:

@@ -57,7 +57,8 @@ def server_commands(
 def wait_for_pipeline(
     group: ServiceGroup, port: int, topics: tuple[str, ...], timeout_s: float = READY_TIMEOUT_S
 ) -> None:
-    """Publish probe scans until one scan's replies on every topic come back, then reset the probe."""
+    """Publish probe scans until one scan's replies on every topic come back (the probe robot's
+    window then expires on the server like any silent robot's)."""
     from sim import lidar
 
     ranges = np.full(lidar.NUM_BEAMS, 4.0, dtype=np.float32)
@@ -72,7 +73,6 @@ def wait_for_pipeline(
             return ok
 
         group.wait_until(answered, timeout_s, f"replies on {', '.join(topics)} from the pipeline", poll_s=0.0)
-        probe.reset()
 
 
 @contextlib.contextmanager

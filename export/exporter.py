@@ -20,6 +20,7 @@ import contextlib
 import datetime as dt
 import json
 import math
+import os
 import shutil
 import tempfile
 import warnings
@@ -169,19 +170,54 @@ def _write_json(path: Path, data: dict) -> None:
     path.write_text(json.dumps(_json_safe(data), indent=2, allow_nan=False) + "\n")
 
 
+def _staging_prefix(out_dir: Path, kind: str, pid: int | None = None) -> str:
+    """``.<bundle>.tmp-<pid>-`` (being written) or ``.<bundle>.old-<pid>-`` (the previous
+    bundle, moved aside for the swap): the pid tells a later export whether its writer died."""
+    return f".{out_dir.name}.{kind}-{os.getpid() if pid is None else pid}-"
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, another user's
+        return True
+    return True
+
+
+def remove_stale_staging(out_dir: Path) -> list[Path]:
+    """Clean up after exports that were killed (SIGKILL skips ``finally``): delete their staging
+    directories, and if one died mid-swap with no bundle left at ``out_dir``, put the previous
+    bundle back. Directories of exports still running are left alone. Returns what was removed."""
+    removed = []
+    for kind in ("old", "tmp"):  # restore an old bundle before a half-written one is considered
+        for path in sorted(out_dir.parent.glob(f".{out_dir.name}.{kind}-*")):
+            pid = path.name.removeprefix(f".{out_dir.name}.{kind}-").split("-", 1)[0]
+            if not pid.isdigit() or _pid_alive(int(pid)):
+                continue
+            previous = path / out_dir.name
+            if kind == "old" and not out_dir.exists() and (previous / MANIFEST_FILE).is_file():
+                previous.rename(out_dir)
+            shutil.rmtree(path, ignore_errors=True)
+            removed.append(path)
+    return removed
+
+
 @contextlib.contextmanager
 def _staging_dir(out_dir: Path) -> Iterator[Path]:
     """A temporary directory beside ``out_dir`` that replaces it on success and vanishes on failure."""
+    remove_stale_staging(out_dir)
     if out_dir.exists() and any(out_dir.iterdir()) and not (out_dir / MANIFEST_FILE).is_file():
         raise ExportError(f"{out_dir} exists and is not a bundle; refusing to replace it")
     out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=f".{out_dir.name}.tmp-"))
+    tmp = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=_staging_prefix(out_dir, "tmp")))
     tmp.chmod(0o755)  # mkdtemp makes it private; a bundle is read by other users' server processes
     try:
         yield tmp
         old = None
         if out_dir.exists():  # directories cannot be renamed over: move the old one aside first
-            old = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=f".{out_dir.name}.old-"))
+            old = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=_staging_prefix(out_dir, "old")))
             out_dir.rename(old / out_dir.name)
         tmp.rename(out_dir)
         if old is not None:

@@ -12,21 +12,22 @@ from collections import defaultdict
 
 from clients.stats import summarize_ms
 from loadtests.traffic import RobotLog
+from server import protocol as p
 
 # The stage that ends at each stamp the server writes (server/backbone.py, server/heads.py; the
 # monitor reads the same stamps). Stamps not named here report their gap under their own name,
 # so nothing is hidden when the server adds a stage. ``scan_sent`` is the robot's send time.
 STAGE_OF_STAMP: dict[str, str] = {
-    "scan_sent": "sent",
-    "bb_recv": "transport_in",  # robot -> backbone
-    "bb_batch": "queue",  # waiting for the batch to close and the previous batch to finish
-    "bb_tokenized": "tokenize",
-    "bb_trunk_start": "window",  # assembling the batch of windows for the trunk
-    "bb_trunk": "trunk",
-    "bb_pub": "publish",
-    "policy_recv": "transport",  # backbone -> policy head
-    "policy_done": "head",
-    "policy_pub": "head_publish",
+    p.STAMP_SCAN_SENT: "sent",
+    p.STAMP_BB_RECV: "transport_in",  # robot -> backbone
+    p.STAMP_BB_BATCH: "queue",  # waiting for the batch to close and the previous batch to finish
+    p.STAMP_BB_TOKENIZED: "tokenize",
+    p.STAMP_BB_TRUNK_START: "window",  # assembling the batch of windows for the trunk
+    p.STAMP_BB_TRUNK: "trunk",
+    p.STAMP_BB_PUB: "publish",
+    p.head_stamp("policy", "recv"): "transport",  # backbone -> policy head
+    p.head_stamp("policy", "done"): "head",
+    p.head_stamp("policy", "pub"): "head_publish",
 }
 
 
@@ -37,7 +38,7 @@ def stage_gaps(sent_ns: int, stamps: dict[str, int], received_ns: int) -> dict[s
     gaps: dict[str, float] = {}
     previous = sent_ns
     for name, t in ordered:
-        if name == "scan_sent":
+        if name == p.STAMP_SCAN_SENT:
             continue  # the same instant as sent_ns
         stage = STAGE_OF_STAMP.get(name, name)
         gaps[stage] = gaps.get(stage, 0.0) + (t - previous) / 1e6

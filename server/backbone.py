@@ -67,8 +67,12 @@ class BackboneConfig:
 
 @dataclass
 class PendingScan:
-    scan: p.Scan
+    """A validated scan or camera frame waiting for the tokenizer, in the model's terms."""
+
+    scan: p.Scan | p.Image  # the message: seq, stamps
     recv_ns: int
+    observation: np.ndarray  # what the tokenizer takes: ranges [num_beams], or pixels uint8 [H, W, 3]
+    action: np.ndarray  # a_{t-1} as the trunk takes it: [action_dim], one-hot for discrete actions
 
 
 @dataclass
@@ -88,9 +92,13 @@ class BackboneCore:
         self.bundle = bundle
         self.config = config
         cfg = bundle.config
-        if cfg.observation != "lidar":
-            raise ValueError(f"the backbone serves LaserScan input; this bundle's observation is {cfg.observation!r}")
+        if cfg.observation not in ("lidar", "rgb"):
+            raise ValueError(f"the backbone serves LaserScan or RGB input; this bundle's is {cfg.observation!r}")
+        if cfg.observation == "rgb" and cfg.action != "discrete":
+            raise ValueError("image messages carry a discrete action index; this rgb bundle's actions are continuous")
         self.K, self.D, self.A = cfg.context_steps, cfg.n_embd, cfg.action_input_dim
+        self.observation = cfg.observation
+        self.image_size = cfg.image_size
         self.scan_cfg = cfg.scan
         self.windows: dict[str, RobotWindow] = {}
         self.pending: dict[str, list[PendingScan]] = {}  # validated, not yet tokenized
@@ -117,11 +125,27 @@ class BackboneCore:
         scan = p.decode_scan(payload)
         s = self.scan_cfg
         p.check_scan_geometry(scan, s.num_beams, s.angle_min, s.angle_increment, self.A)
+        self._queue(robot, PendingScan(scan, recv_ns, scan.ranges, scan.action))
+
+    def add_image(self, robot: str, payload: bytes, recv_ns: int) -> None:
+        """Validate and decode one camera frame (size checked before decompressing) and queue it;
+        raises ProtocolError with the reason. The action index becomes the trunk's one-hot."""
+        p.check_robot_id(robot)
+        image = p.decode_image(payload)
+        if image.action is not None and image.action >= self.A:
+            raise p.ProtocolError("bad_field", f"image action index {image.action} is not below {self.A} actions")
+        pixels = p.decode_pixels(image, self.image_size, self.image_size)
+        action = np.zeros(self.A, np.float32)
+        if image.action is not None:
+            action[image.action] = 1.0
+        self._queue(robot, PendingScan(image, recv_ns, pixels, action))
+
+    def _queue(self, robot: str, pending: PendingScan) -> None:
         with self.lock:
-            if self.window(robot).admit(scan.seq):  # the window restarted: what came before is void
+            if self.window(robot).admit(pending.scan.seq, pending.scan.reset_pose):  # restarted: earlier ones are void
                 self.pending.pop(robot, None)
                 self.ready.pop(robot, None)
-            self.pending.setdefault(robot, []).append(PendingScan(scan, recv_ns))
+            self.pending.setdefault(robot, []).append(pending)
 
     def control(self, robot: str, payload: bytes) -> None:
         p.check_robot_id(robot)
@@ -193,7 +217,7 @@ class BackboneCore:
         if not work:
             return 0
         try:
-            tokens = self.bundle.tokenizer(np.stack([ps.scan.ranges for _, scans, _ in work for ps in scans]))
+            tokens = self.bundle.tokenizer(np.stack([ps.observation for _, scans, _ in work for ps in scans]))
         except BaseException:
             with self.lock:
                 self.tokenizing.difference_update(robot for robot, _, _ in work)
@@ -208,7 +232,7 @@ class BackboneCore:
                     i += len(scans)
                     continue
                 for ps in scans:
-                    window.push(ps.scan.seq, tokens[i], ps.scan.action)
+                    window.push(ps.scan.seq, tokens[i], ps.action)
                     i += 1
                 previous = self.ready.get(robot)
                 self.ready[robot] = Ready(
@@ -230,24 +254,24 @@ class BackboneCore:
             windows = [self.windows[r] for r in robots]
             state_tokens = np.stack([w.tokens for w in windows])
             actions = np.stack([w.actions for w in windows])
-            held = [(w.length, list(w.seqs), w.session, w.dropped) for w in windows]
+            held = [(w.length, list(w.seqs), w.session, w.dropped, w.origin_pose) for w in windows]
         start_ns = p.now_ns()
         embeddings = self.bundle.trunk(state_tokens, actions)
         trunk_ns = p.now_ns()
         self.batches += 1
         self.batched_robots += len(robots)
         out = []
-        for b, (robot, r, (length, seqs, session, dropped)) in enumerate(zip(robots, ready, held, strict=True)):
+        for b, (robot, r, (length, seqs, session, dropped, origin)) in enumerate(zip(robots, ready, held, strict=True)):
             t = length - 1
             first = max(0, t - r.new_steps)
             scan = r.newest.scan
             stamps = {
-                "scan_sent": scan.sent_ns,
-                "bb_recv": r.newest.recv_ns,
-                "bb_batch": r.batch_ns,
-                "bb_tokenized": r.tokenized_ns,
-                "bb_trunk_start": start_ns,
-                "bb_trunk": trunk_ns,
+                p.STAMP_SCAN_SENT: scan.sent_ns,
+                p.STAMP_BB_RECV: r.newest.recv_ns,
+                p.STAMP_BB_BATCH: r.batch_ns,
+                p.STAMP_BB_TOKENIZED: r.tokenized_ns,
+                p.STAMP_BB_TRUNK_START: start_ns,
+                p.STAMP_BB_TRUNK: trunk_ns,
             }
             out.append(
                 p.Embedding(
@@ -263,6 +287,7 @@ class BackboneCore:
                     skipped=min(r.new_steps, length) - 1,
                     dropped=dropped,
                     stamps=stamps,
+                    origin_pose=origin,
                 )
             )
         return out
@@ -271,6 +296,10 @@ class BackboneCore:
 
     def predict(self, payload: bytes) -> p.Embedding:
         """Embeddings of a whole window sent at once (no session): every step's X(s), X(a)."""
+        if self.observation != "lidar":
+            raise p.ProtocolError(
+                "bad_field", f"/predict takes LaserScan windows; this backbone serves {self.observation!r}"
+            )
         request = p.decode_predict_request(payload)
         steps, beams = request.ranges.shape
         if beams != self.scan_cfg.num_beams:
@@ -333,12 +362,14 @@ def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, 
                 log.warning("rejected message from %r: %s", robot, err)
             session.put(p.error_key(robot), p.encode_error(p.ErrorMsg(robot, err.code, err.reason, "backbone", seq)))
 
-        session.declare_subscriber(p.SCAN_SUBSCRIPTION, enqueue_samples(q, "scan"))
+        # One input kind per bundle: LaserScans for lidar, camera frames for rgb.
+        inputs = p.IMAGE_SUBSCRIPTION if core.observation == "rgb" else p.SCAN_SUBSCRIPTION
+        session.declare_subscriber(inputs, enqueue_samples(q, "image" if core.observation == "rgb" else "scan"))
         session.declare_subscriber(p.CONTROL_SUBSCRIPTION, enqueue_samples(q, "control"))
         session.declare_queryable(p.BACKBONE_PREDICT_KEY, enqueue_queries(q, "predict"))
         session.declare_queryable(p.BACKBONE_MODEL_KEY, enqueue_queries(q, "model"))
         token = session.liveliness().declare_token(p.liveliness_key("backbone", me))
-        log.info("backbone %s serving %s (K=%d, D=%d) on %s", me, bundle_path, core.K, core.D, p.SCAN_SUBSCRIPTION)
+        log.info("backbone %s serving %s (K=%d, D=%d) on %s", me, bundle_path, core.K, core.D, inputs)
 
         def handle(item: tuple) -> None:
             kind, key_or_query, payload, recv_ns = item
@@ -349,6 +380,8 @@ def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, 
             try:
                 if kind == "scan":
                     core.add_scan(robot, payload, recv_ns)
+                elif kind == "image":  # decoded here on the intake thread, never on Zenoh's
+                    core.add_image(robot, payload, recv_ns)
                 else:
                     core.control(robot, payload)
             except p.ProtocolError as err:
@@ -398,7 +431,7 @@ def trunk_loop(core: BackboneCore, session: Any, wanted: threading.Event, stop: 
             for emb in embeddings:
                 if emb.robot not in publishers:
                     publishers[emb.robot] = declare_fast_publisher(session, p.embedding_key(emb.robot))
-                emb.stamps["bb_pub"] = p.now_ns()
+                emb.stamps[p.STAMP_BB_PUB] = p.now_ns()
                 publishers[emb.robot].put(p.encode_embedding(emb))
             # No trunk work: help the intake thread with the tokenizer backlog, one call at a time,
             # so a robot that becomes ready waits at most one tokenizer call for the trunk.
@@ -443,5 +476,5 @@ def answer_query(core: BackboneCore, kind: str, query: Any, payload: bytes) -> N
 def warm_up(core: BackboneCore) -> None:
     """Run both graphs once per batch size up to 4, so the first robots do not pay ORT's first-call cost."""
     for batch in (1, 2, 4):
-        core.bundle.tokenizer(np.ones((batch, core.scan_cfg.num_beams), np.float32))
+        core.bundle.tokenizer(np.ones(core.bundle.tokenizer.spec.inputs[0].concrete_shape(batch), np.float32))
         core.bundle.trunk(np.zeros((batch, core.K, core.D), np.float32), np.zeros((batch, core.K, core.A), np.float32))

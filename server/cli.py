@@ -76,6 +76,9 @@ def head(
     kind: str = typer.Argument(..., help="policy (-> action), odometry (-> pose) or mapping (-> map)."),
     bundle: Path = BUNDLE,
     threads: int = typer.Option(1, help="ONNX Runtime intra-op threads."),
+    state_ttl_s: float = typer.Option(
+        60.0, min=1.0, help="Drop a robot's state (publisher; odometry: its pose) after this long without input (s)."
+    ),
     mode: str = MODE,
     listen: list[str] = LISTEN,
     connect: list[str] = CONNECT,
@@ -88,7 +91,7 @@ def head(
     if kind not in HEAD_KINDS:
         raise typer.BadParameter(f"head must be one of {', '.join(HEAD_KINDS)}")
     options, stop = _start(mode, listen, connect, log_level)
-    run_head(kind, bundle, options, threads, stop)
+    run_head(kind, bundle, options, threads, stop, state_ttl_s)
 
 
 @serve_app.command("monitor")

@@ -58,6 +58,7 @@ class OdometryTrack:
     pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
     session: int | None = None
     last_seq: int = -1
+    last_seen_ns: int = 0
 
 
 @dataclass
@@ -68,6 +69,7 @@ class HeadCore:
     graph: Any  # the bundle's head graph: numpy in, numpy out
     replica: str
     map_extent_m: float = 15.0
+    discrete: bool = False  # policy of a discrete-action bundle: the logits and their argmax index
     tracks: dict[str, OdometryTrack] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -75,7 +77,15 @@ class HeadCore:
             raise ValueError(f"head kind must be one of {', '.join(p.HEAD_KINDS)}, got {self.kind!r}")
 
     def reset(self, robot: str, pose: tuple[float, float, float]) -> None:
-        self.tracks[robot] = OdometryTrack(pose=pose)
+        self.tracks[robot] = OdometryTrack(pose=pose, last_seen_ns=p.now_ns())
+
+    def expire(self, now_ns: int, ttl_s: float) -> list[str]:
+        """Forget the odometry of robots not heard from for ``ttl_s``: a robot that comes back
+        after that long starts again from its reset pose or (0, 0, 0), not from a stale one."""
+        gone = [r for r, t in self.tracks.items() if now_ns - t.last_seen_ns > ttl_s * 1e9]
+        for robot in gone:
+            del self.tracks[robot]
+        return gone
 
     def run(self, embeddings: list[p.Embedding], recv_ns: list[int]) -> list[p.HeadOutput]:
         """One batched head call for all ``embeddings``; returns one output each."""
@@ -88,13 +98,14 @@ class HeadCore:
         for e, r, row in zip(embeddings, recv_ns, result, strict=True):
             common = self._common(e, r, done)
             if self.kind == "policy":
-                outputs.append(p.ActionOut(**common, action=np.asarray(row, np.float32)))
+                index = int(np.argmax(row)) if self.discrete else None
+                outputs.append(p.ActionOut(**common, action=np.asarray(row, np.float32), index=index))
             else:
                 outputs.append(p.MapOut(**common, occupancy=occupancy_percent(row), extent_m=self.map_extent_m))
         return outputs
 
     def _common(self, e: p.Embedding, recv_ns: int, done_ns: int) -> dict[str, Any]:
-        stamps = {**e.stamps, f"{self.kind}_recv": recv_ns, f"{self.kind}_done": done_ns}
+        stamps = {**e.stamps, p.head_stamp(self.kind, "recv"): recv_ns, p.head_stamp(self.kind, "done"): done_ns}
         return {"robot": e.robot, "seq": e.seq, "stamp_ns": e.stamp_ns, "replica": self.replica, "stamps": stamps}
 
     def _odometry(self, embeddings: list[p.Embedding], recv_ns: list[int]) -> list[p.HeadOutput]:
@@ -102,8 +113,11 @@ class HeadCore:
         pairs: list[tuple[int, int]] = []  # (message index, index of the newer state)
         for m, e in enumerate(embeddings):
             track = self.tracks.setdefault(e.robot, OdometryTrack())
+            track.last_seen_ns = recv_ns[m]
             if track.session != e.session:
                 track.session, track.last_seq = e.session, -1
+                if e.origin_pose is not None:  # the robot reset: this session starts there
+                    track.pose = e.origin_pose
             for i in range(1, e.states.shape[0]):
                 if e.seqs[i] > track.last_seq:
                     pairs.append((m, i))
@@ -135,8 +149,18 @@ class HeadCore:
 ENCODERS = {"policy": p.encode_action, "odometry": p.encode_pose, "mapping": p.encode_map}
 
 
-def run_head(kind: str, bundle_path: Path, zenoh_options: Any, threads: int, stop: threading.Event) -> None:
-    """Serve one head until ``stop`` is set."""
+DEFAULT_STATE_TTL_S = 60.0  # per-robot state (publisher, odometry track) of a robot silent this long is dropped
+
+
+def run_head(
+    kind: str,
+    bundle_path: Path,
+    zenoh_options: Any,
+    threads: int,
+    stop: threading.Event,
+    state_ttl_s: float = DEFAULT_STATE_TTL_S,
+) -> None:
+    """Serve one head until ``stop`` is set; forget robots silent for ``state_ttl_s``."""
     import zenoh
 
     from export.bundle import load_bundle
@@ -146,7 +170,9 @@ def run_head(kind: str, bundle_path: Path, zenoh_options: Any, threads: int, sto
     graph_name = p.HEAD_GRAPHS[kind]
     bundle = load_bundle(bundle_path, graphs=[graph_name], intra_op_threads=threads)
     me = instance_id(kind)
-    core = HeadCore(kind, bundle.heads[graph_name], me, map_extent_m=bundle.config.map_extent_m)
+    cfg = bundle.config
+    discrete = cfg.action == "discrete"
+    core = HeadCore(kind, bundle.heads[graph_name], me, map_extent_m=cfg.map_extent_m, discrete=discrete)
     encode = ENCODERS[kind]
     q: queue.Queue = queue.Queue(maxsize=4096)
     replicas: set[str] = set()
@@ -170,8 +196,15 @@ def run_head(kind: str, bundle_path: Path, zenoh_options: Any, threads: int, sto
         if kind == "odometry":
             session.declare_subscriber(p.CONTROL_SUBSCRIPTION, enqueue_samples(q, "control"))
         publishers: dict[str, Any] = {}
+        last_seen: dict[str, int] = {}  # robot -> newest embedding's arrival, for expiry
+        last_expiry = p.now_ns()
         log.info("head %s (%s) serving %s", kind, me, p.EMBEDDING_SUBSCRIPTION)
         while not stop.is_set():
+            now = p.now_ns()
+            if now - last_expiry > 1e9:
+                last_expiry = now
+                for robot in forget_silent(core, publishers, last_seen, now, state_ttl_s):
+                    log.info("robot %s silent for %.0f s: its %s state is dropped", robot, state_ttl_s, kind)
             try:
                 items = [q.get(timeout=0.1)]
             except queue.Empty:
@@ -195,6 +228,7 @@ def run_head(kind: str, bundle_path: Path, zenoh_options: Any, threads: int, sto
                     except p.ProtocolError as err:
                         log.warning("dropping a bad embedding on %s: %s", key, err)
                         continue
+                    last_seen[e.robot] = recv_ns
                     # Odometry keeps every robot's pose current, in case it takes the robot over.
                     if kind == "odometry" or rendezvous_owner(e.robot, live) == me:
                         batch.append(e)
@@ -206,11 +240,23 @@ def run_head(kind: str, bundle_path: Path, zenoh_options: Any, threads: int, sto
                     continue
                 if out.robot not in publishers:
                     publishers[out.robot] = declare_fast_publisher(session, p.output_key(out.robot, kind))
-                out.stamps[f"{kind}_pub"] = p.now_ns()
+                out.stamps[p.head_stamp(kind, "pub")] = p.now_ns()
                 publishers[out.robot].put(encode(out))
         token.undeclare()
     finally:
         session.close()
+
+
+def forget_silent(core: HeadCore, publishers: dict[str, Any], last_seen: dict[str, int], now: int, ttl_s: float):
+    """Drop the publishers and odometry tracks of robots with no embedding for ``ttl_s``, so a
+    head serving a changing fleet does not grow without bound; returns the robots dropped."""
+    gone = [r for r, t in last_seen.items() if now - t > ttl_s * 1e9]
+    for robot in gone:
+        del last_seen[robot]
+        if robot in publishers:
+            publishers.pop(robot).undeclare()
+    core.expire(now, ttl_s)
+    return gone
 
 
 def handle_control(core: HeadCore, key: str, payload: bytes) -> None:

@@ -30,10 +30,15 @@ from server import protocol as p
 
 log = logging.getLogger("pact.server.monitor")
 
-BACKBONE_STAGES = (("queue", "bb_recv", "bb_batch"), ("tokenize", "bb_batch", "bb_tokenized"))
-BACKBONE_STAGES += (("wait_trunk", "bb_tokenized", "bb_trunk_start"), ("trunk", "bb_trunk_start", "bb_trunk"))
-BACKBONE_STAGES += (("publish", "bb_trunk", "bb_pub"),)
-BACKBONE_STAGES += (("transport_in", "scan_sent", "bb_recv"),)
+# (stage, stamp where it starts, stamp where it ends)
+BACKBONE_STAGES = (
+    ("transport_in", p.STAMP_SCAN_SENT, p.STAMP_BB_RECV),
+    ("queue", p.STAMP_BB_RECV, p.STAMP_BB_BATCH),
+    ("tokenize", p.STAMP_BB_BATCH, p.STAMP_BB_TOKENIZED),
+    ("wait_trunk", p.STAMP_BB_TOKENIZED, p.STAMP_BB_TRUNK_START),
+    ("trunk", p.STAMP_BB_TRUNK_START, p.STAMP_BB_TRUNK),
+    ("publish", p.STAMP_BB_TRUNK, p.STAMP_BB_PUB),
+)
 
 
 @dataclass(frozen=True)
@@ -95,13 +100,14 @@ class MonitorCore:
     def on_output(self, head: str, out: p.HeadOutput, now: int) -> None:
         r = self.robot(out.robot)
         s = out.stamps
-        if "bb_pub" in s and f"{head}_recv" in s:
-            r.add(f"to_{head}", now, (s[f"{head}_recv"] - s["bb_pub"]) / 1e6)
-            r.add(head, now, (s[f"{head}_done"] - s[f"{head}_recv"]) / 1e6)
-        if f"{head}_pub" in s:
-            r.add(f"deliver_{head}", now, (now - s[f"{head}_pub"]) / 1e6)
-        if s.get("scan_sent", 0) > 0:
-            e2e = (now - s["scan_sent"]) / 1e6
+        recv, done, pub = (p.head_stamp(head, event) for event in p.HEAD_STAMP_EVENTS)
+        if p.STAMP_BB_PUB in s and recv in s:
+            r.add(f"to_{head}", now, (s[recv] - s[p.STAMP_BB_PUB]) / 1e6)
+            r.add(head, now, (s[done] - s[recv]) / 1e6)
+        if pub in s:
+            r.add(f"deliver_{head}", now, (now - s[pub]) / 1e6)
+        if s.get(p.STAMP_SCAN_SENT, 0) > 0:
+            e2e = (now - s[p.STAMP_SCAN_SENT]) / 1e6
             r.add(f"e2e_{head}", now, e2e)
             if head == "policy" and e2e > self.config.budget_ms:
                 r.misses += 1
@@ -236,6 +242,7 @@ def run_monitor(
     session = open_session(zenoh_options)
     try:
         session.declare_subscriber(p.SCAN_SUBSCRIPTION, enqueue_samples(q, "scan"))
+        session.declare_subscriber(p.IMAGE_SUBSCRIPTION, enqueue_samples(q, "scan"))  # rgb robots' input rate
         session.declare_subscriber(p.EMBEDDING_SUBSCRIPTION, enqueue_samples(q, "embedding"))
         session.declare_subscriber(p.ERROR_SUBSCRIPTION, enqueue_samples(q, "error"))
         for head in p.HEAD_KINDS:

@@ -37,6 +37,12 @@ ROBOT_ID_PATTERN = re.compile(r"[A-Za-z0-9_-]{1,64}")
 MAX_SCAN_BYTES = 64 * 1024
 MAX_CONTROL_BYTES = 4 * 1024
 MAX_PREDICT_BYTES = 4 * 1024 * 1024
+# A compressed camera frame: 224x224 RGB is ~10-30 kB as JPEG and at most ~150 kB as PNG.
+MAX_IMAGE_BYTES = 1024 * 1024
+# Declared width x height above this is rejected before any pixel is decoded (a small PNG can
+# declare a huge canvas: a decompression bomb). The backbone's own check is the model's size.
+MAX_IMAGE_PIXELS = 1024 * 1024
+IMAGE_ENCODINGS = ("png", "jpeg")
 
 HEAD_KINDS = ("policy", "odometry", "mapping")
 # The bundle names the odometry head's graph "localization".
@@ -47,6 +53,7 @@ HEAD_OUTPUT_TOPICS = {"policy": "action", "odometry": "pose", "mapping": "map"}
 # Key expressions.
 
 SCAN_SUBSCRIPTION = f"{PREFIX}/*/scan"
+IMAGE_SUBSCRIPTION = f"{PREFIX}/*/image"  # what a backbone serving an rgb bundle subscribes to
 EMBEDDING_SUBSCRIPTION = f"{PREFIX}/*/embedding"
 CONTROL_SUBSCRIPTION = f"{PREFIX}/*/control"
 ERROR_SUBSCRIPTION = f"{PREFIX}/*/error"
@@ -57,6 +64,25 @@ BACKBONE_PREDICT_KEY = f"{PREFIX}/service/backbone/predict"
 BACKBONE_MODEL_KEY = f"{PREFIX}/service/backbone/model"  # replies the bundle manifest (msgpack map)
 LIVELINESS_PREFIX = f"{PREFIX}/alive"
 
+# Stage stamps: the names in a message's ``stamps`` map, in pipeline order. The robot stamps
+# ``scan_sent``; the backbone adds the ``bb_*`` stamps; each head adds ``<head>_recv``,
+# ``<head>_done`` and ``<head>_pub`` (:func:`head_stamp`). The monitor and the load test read them.
+STAMP_SCAN_SENT = "scan_sent"
+STAMP_BB_RECV = "bb_recv"  # the scan reached the backbone process
+STAMP_BB_BATCH = "bb_batch"  # its micro-batch closed
+STAMP_BB_TOKENIZED = "bb_tokenized"
+STAMP_BB_TRUNK_START = "bb_trunk_start"
+STAMP_BB_TRUNK = "bb_trunk"  # the trunk call returned
+STAMP_BB_PUB = "bb_pub"
+HEAD_STAMP_EVENTS = ("recv", "done", "pub")
+
+
+def head_stamp(head: str, event: str) -> str:
+    """``policy_recv``, ``odometry_done``, ``mapping_pub``...: a head's stamp for ``event``."""
+    if head not in HEAD_KINDS or event not in HEAD_STAMP_EVENTS:
+        raise ValueError(f"no stamp for head {head!r} event {event!r}")
+    return f"{head}_{event}"
+
 
 def robot_key(robot: str, topic: str) -> str:
     """``pact/<robot>/<topic>`` for a valid robot id (topic: scan, embedding, action, ...)."""
@@ -66,6 +92,10 @@ def robot_key(robot: str, topic: str) -> str:
 
 def scan_key(robot: str) -> str:
     return robot_key(robot, "scan")
+
+
+def image_key(robot: str) -> str:
+    return robot_key(robot, "image")
 
 
 def embedding_key(robot: str) -> str:
@@ -205,6 +235,17 @@ def _f32_array(message: dict[str, Any], name: str, shape: tuple[int, ...], what:
     return np.frombuffer(raw, dtype="<f4").reshape(shape)
 
 
+def _pose(value: Any, name: str, what: str) -> tuple[float, float, float]:
+    """A pose [x, y, theta] of three finite numbers."""
+    if not (
+        isinstance(value, list)
+        and len(value) == 3
+        and all(isinstance(v, int | float) and not isinstance(v, bool) and np.isfinite(v) for v in value)
+    ):
+        raise ProtocolError("bad_field", f"{what} {name} must be 3 finite numbers [x, y, theta], got {value!r}")
+    return (float(value[0]), float(value[1]), float(value[2]))
+
+
 def _stamps(message: dict[str, Any], what: str) -> dict[str, int]:
     stamps = message.get("stamps", {})
     if not isinstance(stamps, dict) or not all(isinstance(k, str) and isinstance(v, int) for k, v in stamps.items()):
@@ -223,6 +264,11 @@ class Scan:
     ``action`` is a_{t-1} for this scan s_t (zeros for a robot's first scan). ``stamp_ns`` is
     the sensor time (LaserScan header.stamp, the robot's clock); ``sent_ns`` is when the robot
     published it (its clock too) and is what end-to-end latency is measured from.
+
+    ``reset_pose`` makes this scan the first of a new trajectory: the backbone starts a new
+    window with it and odometry restarts at that pose. Carrying the reset inside the scan keeps
+    it in order with the scans (a separate control message travels on another publisher, and
+    Zenoh orders messages per publisher only).
     """
 
     seq: int
@@ -234,6 +280,7 @@ class Scan:
     ranges: np.ndarray  # [num_beams] float32, REP 117: +inf no return, -inf too close, NaN invalid
     action: np.ndarray  # [action_dim] float32
     sent_ns: int = 0
+    reset_pose: tuple[float, float, float] | None = None
 
     @property
     def num_beams(self) -> int:
@@ -267,6 +314,7 @@ def encode_scan(scan: Scan) -> bytes:
             "range_max": float(scan.range_max),
             "ranges": f32_bytes(scan.ranges),
             "action": f32_bytes(scan.action),
+            **({"reset_pose": [float(v) for v in scan.reset_pose]} if scan.reset_pose is not None else {}),
         }
     )
 
@@ -304,6 +352,7 @@ def decode_scan(payload: bytes) -> Scan:
         range_max=range_max,
         ranges=np.frombuffer(ranges_raw, dtype="<f4"),
         action=action,
+        reset_pose=_pose(m["reset_pose"], "field 'reset_pose'", what) if m.get("reset_pose") is not None else None,
     )
 
 
@@ -327,6 +376,145 @@ def check_scan_geometry(scan: Scan, num_beams: int, angle_min: float, angle_incr
 
 
 # ----------------------------------------------------------------------------------------------
+# Image: robot -> backbone on pact/<robot>/image (bundles whose observation is rgb).
+
+
+@dataclass
+class Image:
+    """One compressed camera frame (uint8 RGB) and the discrete action applied after the previous one.
+
+    ``action`` is the index of a_{t-1} (None on a trajectory's first frame); ``stamp_ns`` is the
+    capture time and ``sent_ns`` the publish time (robot clock), as in :class:`Scan`, and so is
+    ``reset_pose``. ``width`` and ``height`` are what the sender encoded; the backbone checks
+    them, and the decoded header, against the model's image size before decoding any pixel.
+    """
+
+    seq: int
+    stamp_ns: int
+    encoding: str  # one of IMAGE_ENCODINGS
+    width: int
+    height: int
+    data: bytes
+    action: int | None = None
+    sent_ns: int = 0
+    reset_pose: tuple[float, float, float] | None = None
+
+
+def compress_pixels(pixels: np.ndarray, encoding: str = "jpeg", quality: int = 90) -> bytes:
+    """PNG (lossless) or JPEG bytes of uint8 RGB pixels [H, W, 3]: what a robot puts in ``data``."""
+    import io
+
+    from PIL import Image as PILImage
+
+    if encoding not in IMAGE_ENCODINGS:
+        raise ValueError(f"encoding must be one of {', '.join(IMAGE_ENCODINGS)}, got {encoding!r}")
+    pixels = np.asarray(pixels)
+    if pixels.dtype != np.uint8 or pixels.ndim != 3 or pixels.shape[2] != 3:
+        raise ValueError(f"pixels must be uint8 [H, W, 3], got {pixels.dtype} {list(pixels.shape)}")
+    out = io.BytesIO()
+    options = {"quality": quality} if encoding == "jpeg" else {"compress_level": 1}  # fastest deflate level
+    PILImage.fromarray(pixels, "RGB").save(out, format=encoding.upper(), **options)
+    return out.getvalue()
+
+
+def image_message(
+    seq: int,
+    pixels: np.ndarray,
+    action: int | None,
+    encoding: str = "jpeg",
+    quality: int = 90,
+    reset_pose: tuple[float, float, float] | None = None,
+) -> Image:
+    """An :class:`Image` of uint8 RGB ``pixels`` [H, W, 3], compressed and stamped now."""
+    data = compress_pixels(pixels, encoding, quality)
+    height, width = np.asarray(pixels).shape[:2]
+    return Image(seq, now_ns(), encoding, int(width), int(height), data, action, reset_pose=reset_pose)
+
+
+def encode_image(image: Image) -> bytes:
+    return _pack(
+        {
+            "seq": int(image.seq),
+            "stamp_ns": int(image.stamp_ns),
+            "sent_ns": int(image.sent_ns or now_ns()),
+            "encoding": image.encoding,
+            "width": int(image.width),
+            "height": int(image.height),
+            "data": bytes(image.data),
+            "action": None if image.action is None else int(image.action),
+            **({"reset_pose": [float(v) for v in image.reset_pose]} if image.reset_pose is not None else {}),
+        }
+    )
+
+
+def decode_image(payload: bytes) -> Image:
+    """Schema-level checks only (no pixel is decoded here); :func:`decode_pixels` decodes."""
+    what = "image"
+    m = _unpack(payload, MAX_IMAGE_BYTES, what)
+    seq = _field(m, "seq", int, what)
+    if seq < 0:
+        raise ProtocolError("bad_field", f"image field 'seq' must be >= 0, got {seq}")
+    encoding = _field(m, "encoding", str, what)
+    if encoding not in IMAGE_ENCODINGS:
+        raise ProtocolError("bad_encoding", f"image encoding {encoding!r} is not one of {', '.join(IMAGE_ENCODINGS)}")
+    width, height = _field(m, "width", int, what), _field(m, "height", int, what)
+    if width < 1 or height < 1:
+        raise ProtocolError("image_size", f"image width and height must be >= 1, got {width}x{height}")
+    if width * height > MAX_IMAGE_PIXELS:
+        raise ProtocolError("too_large", f"image is {width}x{height}; the limit is {MAX_IMAGE_PIXELS} pixels")
+    action = m.get("action")
+    if action is not None and (isinstance(action, bool) or not isinstance(action, int) or action < 0):
+        raise ProtocolError("bad_field", f"image field 'action' must be an action index >= 0 or nil, got {action!r}")
+    sent = m.get("sent_ns", 0)
+    return Image(
+        seq=seq,
+        stamp_ns=_field(m, "stamp_ns", int, what),
+        encoding=encoding,
+        width=width,
+        height=height,
+        data=_field(m, "data", bytes, what),
+        action=action,
+        sent_ns=sent if isinstance(sent, int) and not isinstance(sent, bool) else 0,
+        reset_pose=_pose(m["reset_pose"], "field 'reset_pose'", what) if m.get("reset_pose") is not None else None,
+    )
+
+
+def decode_pixels(image: Image, height: int, width: int) -> np.ndarray:
+    """The frame as uint8 RGB [height, width, 3], or ProtocolError: ``image_size`` when the
+    declared or encoded size is not the model's (checked from the header, before the pixels are
+    decompressed, so a bomb never expands), ``undecodable`` when the bytes are not a whole
+    8-bit RGB image in the declared encoding."""
+    import io
+
+    from PIL import Image as PILImage
+
+    if (image.height, image.width) != (height, width):
+        raise ProtocolError(
+            "image_size", f"image is {image.width}x{image.height}; the model takes {width}x{height} (width x height)"
+        )
+    try:
+        frame = PILImage.open(io.BytesIO(image.data), formats=[image.encoding.upper()])
+    except Exception as err:  # PIL raises UnidentifiedImageError, OSError, SyntaxError...
+        raise ProtocolError(
+            "undecodable", f"image data is not {image.encoding} ({type(err).__name__}: {err})"
+        ) from None
+    with frame:
+        if frame.size != (width, height):
+            raise ProtocolError(
+                "image_size", f"the {image.encoding} data is {frame.size[0]}x{frame.size[1]}; declared {width}x{height}"
+            )
+        if frame.mode != "RGB":
+            raise ProtocolError("undecodable", f"image is mode {frame.mode}; the model takes 8-bit RGB")
+        try:
+            frame.load()
+        except Exception as err:  # truncated or corrupt data
+            raise ProtocolError(
+                "undecodable", f"image data does not decode as {image.encoding} ({type(err).__name__}: {err})"
+            ) from None
+        return np.asarray(frame, dtype=np.uint8)
+
+
+# ----------------------------------------------------------------------------------------------
 # Control: anyone -> backbone and heads on pact/<robot>/control.
 
 CONTROL_OPS = ("reset",)
@@ -335,7 +523,10 @@ CONTROL_OPS = ("reset",)
 @dataclass
 class Control:
     """``reset``: the backbone drops the robot's window (the next scan starts step 0) and the
-    odometry head sets the robot's pose to ``pose`` (default 0, 0, 0)."""
+    odometry head sets the robot's pose to ``pose`` (default 0, 0, 0).
+
+    This is for tools that reset a robot from outside. A robot that publishes scans resets with
+    :attr:`Scan.reset_pose` instead, which cannot overtake (or be overtaken by) its scans."""
 
     op: str
     pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -351,14 +542,7 @@ def decode_control(payload: bytes) -> Control:
     op = _field(m, "op", str, what)
     if op not in CONTROL_OPS:
         raise ProtocolError("bad_field", f"control op {op!r} is not one of {', '.join(CONTROL_OPS)}")
-    pose = m.get("pose", [0.0, 0.0, 0.0])
-    if not (
-        isinstance(pose, list)
-        and len(pose) == 3
-        and all(isinstance(p, int | float) and not isinstance(p, bool) and np.isfinite(p) for p in pose)
-    ):
-        raise ProtocolError("bad_field", f"control pose must be 3 finite numbers [x, y, theta], got {pose!r}")
-    return Control(op=op, pose=tuple(float(p) for p in pose))
+    return Control(op=op, pose=_pose(m.get("pose", [0.0, 0.0, 0.0]), "pose", what))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -378,6 +562,8 @@ class Embedding:
     backbone restart). ``batch_size`` is how many robots shared the trunk call, ``skipped`` how
     many scans this message caught up on without their own trunk call, ``dropped`` how many of
     this robot's scans the backbone has dropped since it started (queue full, older than K).
+    ``origin_pose`` is the pose the robot's reset scan set for this window (odometry starts the
+    session there); None when the window began without one (first contact, gap, expiry).
     """
 
     robot: str
@@ -392,6 +578,7 @@ class Embedding:
     skipped: int = 0
     dropped: int = 0
     stamps: dict[str, int] = field(default_factory=dict)
+    origin_pose: tuple[float, float, float] | None = None
 
     @property
     def step(self) -> int:
@@ -416,6 +603,7 @@ def encode_embedding(e: Embedding) -> bytes:
             "skipped": int(e.skipped),
             "dropped": int(e.dropped),
             "stamps": dict(e.stamps),
+            **({"origin_pose": [float(v) for v in e.origin_pose]} if e.origin_pose is not None else {}),
         }
     )
 
@@ -440,6 +628,7 @@ def decode_embedding(payload: bytes) -> Embedding:
         skipped=m.get("skipped", 0),
         dropped=m.get("dropped", 0),
         stamps=_stamps(m, what),
+        origin_pose=_pose(m["origin_pose"], "field 'origin_pose'", what) if m.get("origin_pose") is not None else None,
     )
 
 
@@ -461,6 +650,7 @@ class HeadOutput:
 @dataclass
 class ActionOut(HeadOutput):
     action: np.ndarray  # [action_dim] float32 (continuous: steering rad; discrete: logits)
+    index: int | None = None  # discrete bundles: the chosen action (argmax of the logits)
 
 
 @dataclass
@@ -498,13 +688,15 @@ def _decode_head_fields(m: dict[str, Any], what: str) -> dict[str, Any]:
 
 
 def encode_action(o: ActionOut) -> bytes:
-    return _pack({**_head_fields(o), "dim": int(o.action.shape[0]), "action": f32_bytes(o.action)})
+    index = {} if o.index is None else {"index": int(o.index)}
+    return _pack({**_head_fields(o), "dim": int(o.action.shape[0]), "action": f32_bytes(o.action), **index})
 
 
 def decode_action(payload: bytes) -> ActionOut:
     m = _unpack(payload, MAX_PREDICT_BYTES, "action")
     dim = _field(m, "dim", int, "action")
-    return ActionOut(**_decode_head_fields(m, "action"), action=_f32_array(m, "action", (dim,), "action"))
+    index = _field(m, "index", int, "action") if m.get("index") is not None else None
+    return ActionOut(**_decode_head_fields(m, "action"), action=_f32_array(m, "action", (dim,), "action"), index=index)
 
 
 def encode_pose(o: PoseOut) -> bytes:

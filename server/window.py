@@ -9,6 +9,8 @@ absolute within it, so there is no KV cache to keep).
 Sequence rules, applied to each scan in arrival order:
 - first scan (or after reset/expiry): starts a new window at step 0; its action is ignored
   (the step it follows is not in the window);
+- a scan carrying ``reset_pose``: the window restarts with it, whatever its ``seq``, and the
+  window remembers the pose as the odometry origin of the new session;
 - ``seq == last + 1``: the next step;
 - a gap of up to ``max_gap`` missing scans: the next step anyway (counted in ``gaps``); the
   model sees consecutive steps where time jumped a little;
@@ -42,6 +44,7 @@ class RobotWindow:
     restarts: int = 0
     dropped: int = 0
     epoch: int = 0  # counts resets, so tokens of scans admitted before one are not pushed after it
+    origin_pose: tuple[float, float, float] | None = None  # set by a reset scan, for odometry
     tokens: np.ndarray = field(init=False)
     actions: np.ndarray = field(init=False)
     seqs: list[int] = field(default_factory=list)
@@ -50,8 +53,10 @@ class RobotWindow:
         self.tokens = np.zeros((self.context_steps, self.n_embd), np.float32)
         self.actions = np.zeros((self.context_steps, self.action_dim), np.float32)
 
-    def reset(self) -> None:
-        """Forget the steps; the next scan starts a new window (a new ``session`` id)."""
+    def reset(self, origin_pose: tuple[float, float, float] | None = None) -> None:
+        """Forget the steps; the next scan starts a new window (a new ``session`` id) whose
+        odometry origin is ``origin_pose`` (None: odometry carries on from where it was)."""
+        self.origin_pose = origin_pose
         self.length = 0
         self.last_seq = None
         self.seqs.clear()
@@ -60,13 +65,16 @@ class RobotWindow:
         self.session = 0
         self.epoch += 1
 
-    def admit(self, seq: int) -> bool:
+    def admit(self, seq: int, reset_pose: tuple[float, float, float] | None = None) -> bool:
         """Apply the sequence rules to a scan before it is tokenized; raises ``stale_seq``.
 
         Returns True when the window restarted (scans admitted before it no longer belong).
         """
         last, restarted = self.last_seq, False
-        if last is not None:
+        if reset_pose is not None:
+            self.reset(reset_pose)
+            restarted = True
+        elif last is not None:
             if (seq == 0 and last > 0) or seq > last + 1 + self.max_gap:
                 self.reset()
                 self.restarts += 1

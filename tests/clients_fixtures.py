@@ -16,25 +16,19 @@ from server.transport import ZenohOptions, open_session
 
 class Responder:
     """Listens on a free port; answers each scan of ``robot`` with action = seq / 1000, pose
-    (seq, 0, 0) and an all-50 % map; records control messages. Work runs on its own thread."""
+    (seq, 0, 0) and an all-50 % map; records the scans. Work runs on its own thread."""
 
     def __init__(self, robot: str, answer: bool = True):
         self.port = free_port()
         self.session = open_session(ZenohOptions(listen=[endpoint(self.port)]))
         self.robot = robot
         self.answer = answer
-        self.controls: list[protocol.Control] = []
         self.scans: list[protocol.Scan] = []
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
         self.pubs = {t: self.session.declare_publisher(protocol.robot_key(robot, t)) for t in ("action", "pose", "map")}
         self.status_pub = self.session.declare_publisher(protocol.MONITOR_STATUS_KEY)
         self.subs = [
-            self.session.declare_subscriber(
-                protocol.scan_key(robot), lambda s: self.inbox.put(("scan", s.payload.to_bytes()))
-            ),
-            self.session.declare_subscriber(
-                protocol.control_key(robot), lambda s: self.inbox.put(("control", s.payload.to_bytes()))
-            ),
+            self.session.declare_subscriber(protocol.scan_key(robot), lambda s: self.inbox.put(s.payload.to_bytes())),
         ]
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._work, daemon=True)
@@ -43,11 +37,8 @@ class Responder:
     def _work(self) -> None:
         while not self.stop.is_set():
             try:
-                kind, payload = self.inbox.get(timeout=0.05)
+                payload = self.inbox.get(timeout=0.05)
             except queue.Empty:
-                continue
-            if kind == "control":
-                self.controls.append(protocol.decode_control(payload))
                 continue
             scan = protocol.decode_scan(payload)
             self.scans.append(scan)

@@ -73,15 +73,17 @@ def test_async_wait(responder):
     assert asyncio.run(drive()) == pytest.approx(0.042)
 
 
-def test_reset_reaches_the_server(responder):
+def test_reset_travels_in_the_next_scan_only(responder):
     with PactClient("r1", responder.client_options()) as client:
         connected(client)
         client.reset((1.0, 2.0, 0.5))
-        deadline = time.monotonic() + 5
-        while not responder.controls and time.monotonic() < deadline:
-            time.sleep(0.02)
-        assert responder.controls[-1] == protocol.Control("reset", (1.0, 2.0, 0.5))
         assert client.latest("action") is None  # forgotten by default
+        client.publish_scan(0, RANGES, 0.0)
+        client.publish_scan(1, RANGES, 0.0)
+        assert client.wait("action", 1, 5.0) is not None
+        by_seq = {s.seq: s for s in responder.scans}
+        assert by_seq[0].reset_pose == (1.0, 2.0, 0.5)
+        assert by_seq[1].reset_pose is None
 
 
 def test_status_subscription_sync_and_async(responder):

@@ -115,6 +115,42 @@ def test_reset_and_expiry_start_a_new_window(bundle):
     assert core.expire(p.now_ns() + int(2e9)) == ["r"] and "r" not in core.windows
 
 
+def test_a_reset_scan_restarts_the_window_and_odometry_starts_at_its_pose(bundle):
+    """The reset travels inside the scan, so it is ordered with the scans by construction."""
+    core = BackboneCore(bundle, BackboneConfig())
+    odometry = HeadCore("odometry", bundle.heads["localization"], "test")
+    rng = np.random.default_rng(5)
+    for seq in range(3):
+        core.add_scan("r", p.encode_scan(make_scan(seq, rng)), 0)
+        (before,) = core.step(0)
+        odometry.run([before], [p.now_ns()])
+    moved = odometry.tracks["r"].pose
+    reset = make_scan(3, rng)  # seq keeps counting up: the reset, not the seq, restarts the window
+    reset.reset_pose = (5.0, -2.0, 1.0)
+    core.add_scan("r", p.encode_scan(reset), 0)
+    (first,) = core.step(0)
+    assert first.step == 0 and first.session != before.session and first.origin_pose == (5.0, -2.0, 1.0)
+    (pose,) = odometry.run([first], [p.now_ns()])
+    assert (pose.x, pose.y, pose.theta) == (5.0, -2.0, 1.0) and pose.steps == 0 and moved != (5.0, -2.0, 1.0)
+    core.add_scan("r", p.encode_scan(make_scan(4, rng)), 0)
+    (second,) = core.step(0)
+    assert second.session == first.session and second.origin_pose == (5.0, -2.0, 1.0)
+    (pose,) = odometry.run([second], [p.now_ns()])
+    assert pose.steps == 1 and (pose.x, pose.y) != (5.0, -2.0)  # integrates on from the reset pose
+
+
+def test_heads_forget_silent_robots(bundle):
+    odometry = HeadCore("odometry", bundle.heads["localization"], "test")
+    core = BackboneCore(bundle, BackboneConfig())
+    rng = np.random.default_rng(9)
+    now = p.now_ns()
+    for robot in ("quiet", "busy"):
+        core.add_scan(robot, p.encode_scan(make_scan(0, rng)), 0)
+    embeddings = core.step(0)
+    odometry.run(embeddings, [now - int(120e9) if e.robot == "quiet" else now for e in embeddings])
+    assert odometry.expire(now, ttl_s=60.0) == ["quiet"] and set(odometry.tracks) == {"busy"}
+
+
 def test_rendezvous_ownership_is_spread_and_stable():
     replicas = {"a", "b", "c"}
     robots = [f"r{i}" for i in range(300)]

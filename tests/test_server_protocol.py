@@ -36,6 +36,8 @@ def test_scan_round_trip_keeps_rep117_values():
     assert out.seq == 3 and out.num_beams == 720 and out.sent_ns > 0
     np.testing.assert_array_equal(out.ranges, ranges)  # NaN/inf are data, not errors
     assert out.ranges.dtype == np.dtype("<f4")
+    assert out.reset_pose is None
+    assert p.decode_scan(p.encode_scan(scan(reset_pose=(1.0, -2.0, 0.5)))).reset_pose == (1.0, -2.0, 0.5)
 
 
 @pytest.mark.parametrize(
@@ -55,6 +57,8 @@ def test_scan_round_trip_keeps_rep117_values():
         (raw_scan(action=p.f32_bytes([float("nan")])), "bad_field"),
         (raw_scan(stamp_ns=None), "bad_field"),
         (raw_scan(ranges=b"\x00" * (p.MAX_SCAN_BYTES + 4)), "too_large"),
+        (raw_scan(reset_pose=[1.0, 2.0]), "bad_field"),
+        (raw_scan(reset_pose=[1.0, float("inf"), 0.0]), "bad_field"),
     ],
 )
 def test_bad_scans_are_rejected_with_a_reason(payload, code):
