@@ -29,6 +29,13 @@ def record(
     speed: float = typer.Option(2.5, "--speed", help="Constant car speed, m/s."),
     range_noise: float = typer.Option(0.0, "--range-noise", help="Gaussian LiDAR range noise std, m."),
     dropout: float = typer.Option(0.0, "--dropout", help="Probability that a beam reads no return (+inf)."),
+    dart_noise: float = typer.Option(
+        0.0,
+        "--dart-noise",
+        help="DART: std (rad) of a perturbation added to the EXECUTED steering; the expert's "
+        "clean steering is still the recorded action (recoveries from off-course states). 0: none.",
+    ),
+    dart_hold: float = typer.Option(0.5, "--dart-hold", help="DART: correlation time (s) of that perturbation."),
 ) -> None:
     """Record expert episodes on a map into a dataset directory (meta.json + episodes/*/*.npy)."""
     from sim.dataset import DatasetError
@@ -39,7 +46,7 @@ def record(
     try:
         cfg = RecordConfig(
             episodes=episodes, seed=seed, workers=workers, max_steps=max_steps, min_goal_distance=min_goal_distance,
-            speed=speed, range_noise_std=range_noise, dropout=dropout,
+            speed=speed, range_noise_std=range_noise, dropout=dropout, dart_noise=dart_noise, dart_hold_s=dart_hold,
         )  # fmt: skip
         occ = load_map(map_source, seed)
         meta = record_dataset(occ, out, cfg, map_source=map_source)
@@ -87,6 +94,11 @@ def bench(
     from sim.bench import run_bench
 
     typer.echo(json.dumps(run_bench(map_source, steps, seed)))
+
+
+from sim.habitat.cli import habitat_app  # noqa: E402  (the `pact sim habitat ...` sub-app)
+
+sim_app.add_typer(habitat_app, name="habitat")
 
 
 def register(app: typer.Typer) -> None:

@@ -3,10 +3,19 @@
 Episode i is fully determined by (seed, i), so a dataset is the same whatever the worker count.
 Each step: scan at pose t, ground-truth local map at pose t, the expert's steering, then the
 car drives dt with it. The episode ends at the goal, at a crash or after ``max_steps``.
+
+DART (Laskey et al. 2017, "DART: Noise Injection for Robust Imitation Learning"): with
+``dart_noise`` > 0 the car executes the expert's steering plus a temporally correlated
+perturbation, while ``action[t]`` stays the expert's clean steering. The perturbation drives
+the car into the off-course states (near walls, skewed in a corridor) that an imperfect policy
+reaches, and the labels there are the expert's recoveries -- data that clean expert rollouts
+never contain. The perturbation is an AR(1) process with std ``dart_noise`` rad and correlation
+time ``dart_hold_s``: i.i.d. noise at 13 Hz would average out within a car length.
 """
 
 from __future__ import annotations
 
+import math
 import multiprocessing as mp
 import time
 from dataclasses import asdict, dataclass
@@ -32,12 +41,30 @@ class RecordConfig:
     dt: float = 1 / 13
     range_noise_std: float = 0.0
     dropout: float = 0.0
+    dart_noise: float = 0.0  # rad std of the executed steering perturbation (0: pure expert rollouts)
+    dart_hold_s: float = 0.5  # correlation time of that perturbation
 
     def __post_init__(self) -> None:
         if self.episodes < 1 or self.workers < 1 or self.max_steps < 1:
             raise ValueError("episodes, workers and max_steps must be >= 1")
         if not self.min_goal_distance >= 5.0:
             raise ValueError(f"min_goal_distance must be >= 5 m, got {self.min_goal_distance}")
+        if not (self.dart_noise >= 0 and self.dart_hold_s > 0):
+            raise ValueError(f"need dart_noise >= 0 and dart_hold_s > 0, got {self.dart_noise}, {self.dart_hold_s}")
+
+
+class SteeringPerturbation:
+    """AR(1) steering offsets with a stationary std of ``std`` rad and correlation time ``hold_s``."""
+
+    def __init__(self, std: float, hold_s: float, dt: float, rng: np.random.Generator):
+        self.std, self.rho, self.rng = std, math.exp(-dt / hold_s), rng
+        self.value = std * rng.standard_normal()
+
+    def __call__(self) -> float:
+        """The offset for this step (then advances the process)."""
+        value = self.value
+        self.value = self.rho * value + self.std * math.sqrt(1 - self.rho**2) * self.rng.standard_normal()
+        return value
 
 
 def make_simulator(occ: OccupancyMap, cfg: RecordConfig, index: int) -> Simulator:
@@ -47,8 +74,15 @@ def make_simulator(occ: OccupancyMap, cfg: RecordConfig, index: int) -> Simulato
     )  # fmt: skip
 
 
-def rollout(sim: Simulator, max_steps: int, min_goal_distance: float, name: str = "") -> Episode:
-    """Drive one expert episode from a random start to a random goal."""
+def rollout(
+    sim: Simulator,
+    max_steps: int,
+    min_goal_distance: float,
+    name: str = "",
+    perturbation: SteeringPerturbation | None = None,
+) -> Episode:
+    """Drive one expert episode from a random start to a random goal; with ``perturbation`` the
+    car executes the expert's steering plus its offset, and the expert's steering is recorded."""
     start = sim.reset(min_distance=min_goal_distance)
     ranges = np.empty((max_steps, 720), np.float32)
     action = np.empty((max_steps, 1), np.float32)
@@ -61,7 +95,7 @@ def rollout(sim: Simulator, max_steps: int, min_goal_distance: float, name: str 
         ranges[t] = sim.scan()
         local_map[t] = sim.local_map()
         action[t, 0] = sim.expert_action()
-        result = sim.step(float(action[t, 0]))
+        result = sim.step(float(action[t, 0]) + (perturbation() if perturbation else 0.0))
         if result.crashed or result.reached_goal:
             status = "crash" if result.crashed else "goal"
             steps = t + 1
@@ -86,9 +120,20 @@ def _init_worker(occ: OccupancyMap, cfg: RecordConfig, root: str) -> None:
     _WORKER.update(occ=occ, cfg=cfg, root=Path(root))
 
 
+def make_perturbation(cfg: RecordConfig, index: int) -> SteeringPerturbation | None:
+    """Episode ``index``'s DART perturbation, from its own stream (seed, index, 1): the simulator's
+    stream is untouched, so the episode's start, goal and sensor noise do not depend on DART."""
+    if cfg.dart_noise == 0:
+        return None
+    return SteeringPerturbation(cfg.dart_noise, cfg.dart_hold_s, cfg.dt, np.random.default_rng([cfg.seed, index, 1]))
+
+
 def _record_one(index: int) -> dict:
     occ, cfg, root = _WORKER["occ"], _WORKER["cfg"], _WORKER["root"]
-    episode = rollout(make_simulator(occ, cfg, index), cfg.max_steps, cfg.min_goal_distance, episode_name(index))
+    episode = rollout(
+        make_simulator(occ, cfg, index), cfg.max_steps, cfg.min_goal_distance, episode_name(index),
+        make_perturbation(cfg, index),
+    )  # fmt: skip
     episode.info.update(index=index, split=split_of(index), seed=[cfg.seed, index])
     info = write_episode(root, episode)
     info.pop("arrays")

@@ -1,0 +1,87 @@
+"""DART recording (`pact sim record --dart-noise`): the car executes a perturbed steering, the
+dataset keeps the expert's clean steering, and the data are a function of (seed, episode)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from sim.car import CarParams, bicycle_step
+from sim.dataset import open_dataset
+from sim.maps import load_map_yaml
+from sim.office import generate_office
+from sim.record import RecordConfig, SteeringPerturbation, make_perturbation, record_dataset
+from sim.simulator import Simulator
+
+DART = {"episodes": 3, "seed": 11, "max_steps": 200, "min_goal_distance": 8.0, "dart_noise": 0.1, "dart_hold_s": 0.5}
+
+
+@pytest.fixture(scope="module")
+def small_office():
+    return generate_office(7, width_m=30.0, height_m=15.0)
+
+
+@pytest.fixture(scope="module")
+def dart(tmp_path_factory, small_office):
+    out = tmp_path_factory.mktemp("dart") / "office"
+    record_dataset(small_office, out, RecordConfig(workers=1, **DART), map_source="procedural", progress=False)
+    return out
+
+
+def executed_steering(cfg: RecordConfig, index: int, action: np.ndarray) -> np.ndarray:
+    """What the recorder drove with: the label plus the episode's own perturbation, clamped."""
+    perturbation = make_perturbation(cfg, index)
+    offsets = np.array([perturbation() for _ in range(len(action))])
+    limit = CarParams().max_steer
+    return np.clip(action[:, 0].astype(np.float64) + offsets, -limit, limit)
+
+
+def test_the_car_drives_the_perturbed_steering_and_the_label_is_the_experts(dart):
+    ds = open_dataset(dart)
+    cfg = RecordConfig(workers=1, **DART)
+    assert ds.meta["record"]["dart_noise"] == 0.1 and ds.meta["record"]["dart_hold_s"] == 0.5
+    ep = ds.load("ep_000000")
+    pose = np.asarray(ep.pose, dtype=np.float64)
+    executed = executed_steering(cfg, 0, np.asarray(ep.action))
+    sim = Simulator(load_map_yaml(dart / "map.yaml"), seed=0)
+    sim.reset(start=pose[0], goal=ep.info["goal"])
+    label_matches, moved_by_label = [], []
+    for t in range(len(ep) - 1):
+        nxt = bicycle_step(*pose[t], executed[t], 2.5, 0.33, 1 / 13)
+        assert np.allclose(nxt[:2], pose[t + 1, :2], atol=1e-4)  # the executed steering moved the car
+        by_label = bicycle_step(*pose[t], float(ep.action[t, 0]), 2.5, 0.33, 1 / 13)
+        moved_by_label.append(np.allclose(by_label[:2], pose[t + 1, :2], atol=1e-4))
+        sim.pose, sim.steering = pose[t].copy(), (executed[t - 1] if t else 0.0)
+        label_matches.append(sim.expert_action() == pytest.approx(float(ep.action[t, 0])))
+    assert np.mean(label_matches) > 0.95  # float32 poses may tip a near-tie between two candidates
+    assert np.mean(moved_by_label) < 0.2  # the label is not what moved the car
+
+
+def test_same_data_with_more_workers_and_the_same_starts_as_without_dart(tmp_path, dart, small_office):
+    two = RecordConfig(workers=2, **DART)
+    record_dataset(small_office, tmp_path / "w2", two, map_source="procedural", progress=False)
+    clean = RecordConfig(workers=1, **{**DART, "dart_noise": 0.0})
+    record_dataset(small_office, tmp_path / "clean", clean, map_source="procedural", progress=False)
+    a, b, c = open_dataset(dart), open_dataset(tmp_path / "w2"), open_dataset(tmp_path / "clean")
+    for name in a.episode_names():
+        np.testing.assert_array_equal(a.load(name).ranges, b.load(name).ranges)
+        np.testing.assert_array_equal(a.load(name).action, b.load(name).action)
+        assert a.load(name).info["start"] == c.load(name).info["start"]  # DART draws from its own stream
+        assert a.load(name).info["goal"] == c.load(name).info["goal"]
+    assert not np.array_equal(a.load("ep_000000").pose, c.load("ep_000000").pose)
+    assert make_perturbation(clean, 0) is None
+
+
+def test_perturbation_has_the_configured_std_and_correlation_time():
+    dt, hold = 1 / 13, 0.5
+    p = SteeringPerturbation(0.1, hold, dt, np.random.default_rng(0))
+    x = np.array([p() for _ in range(100_000)])
+    assert x.std() == pytest.approx(0.1, rel=0.05)
+    lag1 = np.corrcoef(x[:-1], x[1:])[0, 1]
+    assert lag1 == pytest.approx(math.exp(-dt / hold), abs=0.01)
+
+
+@pytest.mark.parametrize("bad", [{"dart_noise": -0.1}, {"dart_hold_s": 0.0}])
+def test_bad_dart_settings_are_refused(bad):
+    with pytest.raises(ValueError, match="dart"):
+        RecordConfig(**bad)
