@@ -2,11 +2,16 @@
 
 Layout (one directory per dataset)::
 
-    meta.json               sensor, car, expert, map, seeds, episode list and splits
+    meta.json               observation, sensor, car/agent, expert, map, seeds, episode list and splits
     map.yaml, map.png       the map the episodes were driven on (map_server format)
     episodes/ep_000000/     one directory per episode, one .npy per array + episode.json
+        lidar (the default):
         ranges.npy float32 [T, 720]    action.npy float32 [T, 1]    pose.npy float32 [T, 3]
         speed.npy float32 [T]          time.npy float64 [T]         local_map.npy uint8 [T, 64, 64]
+        rgb (meta.json "observation": "rgb", sim/habitat/):
+        image.npy uint8 [T, H, W, 3]   action.npy int64 [T] (index)  pose, time, local_map as above
+
+``meta.json`` without ``"observation"`` is a lidar dataset (every dataset written before rgb).
 
 An episode is written into ``episodes/.tmp-<name>-<pid>/`` and renamed into place in one step,
 so a killed recorder leaves only a ``.tmp-`` directory, which readers skip and report. Step t
@@ -26,13 +31,15 @@ import numpy as np
 
 from sim.bev import ranges_to_bev
 
-__all__ = ["ARRAYS", "Dataset", "DatasetError", "Episode", "open_dataset", "ranges_to_bev", "split_of"]
+__all__ = [
+    "ARRAYS", "OBSERVATIONS", "Dataset", "DatasetError", "Episode", "open_dataset", "ranges_to_bev", "split_of"
+]  # fmt: skip
 
 FORMAT = "pact-sim-dataset"
 VERSION = 1
 STATUSES = ("goal", "crash", "timeout")
 SPLITS = ("train", "val", "test")
-# name -> (dtype, shape after the leading T)
+# name -> (dtype, shape after the leading T); -1 = any size, the same in every step
 ARRAYS: dict[str, tuple[str, tuple[int, ...]]] = {
     "ranges": ("float32", (720,)),
     "action": ("float32", (1,)),
@@ -41,6 +48,14 @@ ARRAYS: dict[str, tuple[str, tuple[int, ...]]] = {
     "time": ("float64", ()),
     "local_map": ("uint8", (64, 64)),
 }
+RGB_ARRAYS: dict[str, tuple[str, tuple[int, ...]]] = {
+    "image": ("uint8", (-1, -1, 3)),
+    "action": ("int64", ()),
+    "pose": ("float32", (3,)),
+    "time": ("float64", ()),
+    "local_map": ("uint8", (64, 64)),
+}
+OBSERVATIONS = {"lidar": ARRAYS, "rgb": RGB_ARRAYS}  # meta.json "observation" -> its episode arrays
 TMP_PREFIX = ".tmp-"
 
 
@@ -48,20 +63,28 @@ class DatasetError(ValueError):
     """A dataset directory that cannot be read or written as asked; the message says why."""
 
 
-@dataclass
+@dataclass(kw_only=True)
 class Episode:
-    ranges: np.ndarray  # float32 [T, 720]
-    action: np.ndarray  # float32 [T, 1] steering (rad, + = left) applied after scan t
-    pose: np.ndarray  # float32 [T, 3] (x, y, theta) in the map frame when scan t was taken
-    speed: np.ndarray  # float32 [T] m/s
-    time: np.ndarray  # float64 [T] s since the episode started
+    """One episode; lidar episodes have ranges + speed, rgb episodes an image instead."""
+
+    action: np.ndarray  # lidar: float32 [T, 1] steering (rad, + = left) applied after scan t; rgb: int64 [T] index
+    pose: np.ndarray  # float32 [T, 3] (x, y, theta) in the map frame when observation t was taken
+    time: np.ndarray  # float64 [T] s since the episode started (rgb: the step index)
     local_map: np.ndarray  # uint8 [T, 64, 64] (see sim/localmap.py)
     status: str  # "goal" | "crash" | "timeout"
+    ranges: np.ndarray | None = None  # lidar: float32 [T, 720]
+    speed: np.ndarray | None = None  # lidar: float32 [T] m/s
+    image: np.ndarray | None = None  # rgb: uint8 [T, H, W, 3]
     name: str = ""
     info: dict = field(default_factory=dict)  # episode.json: seed, start, goal, split, ...
 
+    @property
+    def observation(self) -> str:
+        return "rgb" if self.image is not None else "lidar"
+
     def __len__(self) -> int:
-        return int(self.ranges.shape[0])
+        first = next(a for a in (self.image, self.ranges, self.action) if a is not None)
+        return int(first.shape[0])
 
 
 def split_of(index: int) -> str:
@@ -77,6 +100,22 @@ def _write_json_atomic(path: Path, doc: dict) -> None:
     tmp = path.with_name(f"{TMP_PREFIX}{path.name}-{os.getpid()}")
     tmp.write_text(json.dumps(doc, indent=1))
     os.replace(tmp, path)
+
+
+def summarize(summaries: list[dict]) -> dict:
+    """The meta.json fields a finished recording adds, from its episodes' summaries (any order)."""
+    summaries = sorted(summaries, key=lambda s: s["name"])
+    steps = sum(s["steps"] for s in summaries)
+    counts = {s: sum(e["status"] == s for e in summaries) for s in STATUSES}
+    return {
+        "complete": True,
+        "episodes": [{k: e[k] for k in ("name", "steps", "status", "split")} for e in summaries],
+        "splits": {sp: [e["name"] for e in summaries if e["split"] == sp] for sp in SPLITS},
+        "total_steps": steps,
+        "status_counts": counts,
+        "goal_rate": counts["goal"] / len(summaries),
+        "mean_episode_steps": steps / len(summaries),
+    }
 
 
 def check_output_dir(path: Path) -> None:
@@ -95,9 +134,11 @@ def write_episode(root: Path, episode: Episode) -> dict:
         raise DatasetError(f"episode status must be one of {STATUSES}, got {episode.status!r}")
     steps = len(episode)
     arrays = {}
-    for name, (dtype, shape) in ARRAYS.items():
+    for name, (dtype, shape) in OBSERVATIONS[episode.observation].items():
+        if getattr(episode, name) is None:
+            raise DatasetError(f"episode {episode.name}: a {episode.observation} episode needs {name}")
         value = np.ascontiguousarray(getattr(episode, name), dtype=dtype)
-        if value.shape != (steps, *shape):
+        if not _shape_ok(value.shape, steps, shape):
             raise DatasetError(f"episode {episode.name}: {name} has shape {value.shape}, expected {(steps, *shape)}")
         arrays[name] = value
     final = root / "episodes" / episode.name
@@ -119,7 +160,13 @@ def write_episode(root: Path, episode: Episode) -> dict:
     return info
 
 
-def _check_episode(path: Path) -> dict:
+def _shape_ok(actual: tuple[int, ...], steps: int, shape: tuple[int, ...]) -> bool:
+    """``actual`` is (steps, *shape), a -1 in ``shape`` matching any size."""
+    expected = (steps, *shape)
+    return len(actual) == len(expected) and all(e in (-1, a) for a, e in zip(actual, expected, strict=True))
+
+
+def _check_episode(path: Path, arrays: dict[str, tuple[str, tuple[int, ...]]]) -> dict:
     """episode.json of a finished episode, after checking every array's header against it."""
     try:
         info = json.loads((path / "episode.json").read_text())
@@ -127,12 +174,12 @@ def _check_episode(path: Path) -> dict:
         raise DatasetError(f"episode {path.name}: unreadable episode.json ({e})") from e
     if info.get("status") not in STATUSES or not isinstance(info.get("steps"), int):
         raise DatasetError(f"episode {path.name}: episode.json lacks a valid status/steps")
-    for name, (dtype, shape) in ARRAYS.items():
+    for name, (dtype, shape) in arrays.items():
         try:
             arr = np.load(path / f"{name}.npy", mmap_mode="r")
         except (OSError, ValueError) as e:
             raise DatasetError(f"episode {path.name}: {name}.npy is missing or corrupt ({e})") from e
-        if arr.dtype != np.dtype(dtype) or arr.shape != (info["steps"], *shape):
+        if arr.dtype != np.dtype(dtype) or not _shape_ok(arr.shape, info["steps"], shape):
             raise DatasetError(
                 f"episode {path.name}: {name}.npy is {arr.dtype}{list(arr.shape)}, "
                 f"expected {dtype}{[info['steps'], *shape]}"
@@ -147,6 +194,7 @@ class Dataset:
         self.root = root
         self.meta = meta
         self.sensor: dict = meta["sensor"]
+        self.observation: str = meta.get("observation", "lidar")  # "lidar" | "rgb"
         self.episodes = episodes  # name -> episode.json, sorted by name
         self.skipped = skipped  # (directory name, reason) of what was not loaded
 
@@ -163,7 +211,7 @@ class Dataset:
             raise DatasetError(f"no episode {name!r} in {self.root}")
         info = self.episodes[name]
         path = self.root / "episodes" / name
-        arrays = {k: np.load(path / f"{k}.npy", mmap_mode="r") for k in ARRAYS}
+        arrays = {k: np.load(path / f"{k}.npy", mmap_mode="r") for k in OBSERVATIONS[self.observation]}
         return Episode(**arrays, status=info["status"], name=name, info=info)
 
     def total_steps(self, split: str | None = None) -> int:
@@ -182,6 +230,11 @@ def open_dataset(path: str | os.PathLike, *, skip_corrupt: bool = False) -> Data
         raise DatasetError(f"{root}/meta.json is unreadable: {e}") from e
     if meta.get("format") != FORMAT or "sensor" not in meta:
         raise DatasetError(f"{root}/meta.json is not a {FORMAT} meta file")
+    observation = meta.get("observation", "lidar")
+    if observation not in OBSERVATIONS:
+        raise DatasetError(
+            f"{root}/meta.json: unknown observation {observation!r}, expected one of {list(OBSERVATIONS)}"
+        )
     episodes: dict[str, dict] = {}
     skipped: list[tuple[str, str]] = []
     ep_dir = root / "episodes"
@@ -190,7 +243,7 @@ def open_dataset(path: str | os.PathLike, *, skip_corrupt: bool = False) -> Data
             skipped.append((entry.name, "half-written episode (recorder stopped while writing it)"))
             continue
         try:
-            episodes[entry.name] = _check_episode(entry)
+            episodes[entry.name] = _check_episode(entry, OBSERVATIONS[observation])
         except DatasetError as e:
             if not skip_corrupt:
                 raise
