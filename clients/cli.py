@@ -1,6 +1,6 @@
-"""`pact robot sim` and `pact robot replay`: robots that talk to a running PACT server.
+"""`pact robot sim`, `pact robot replay` and `pact robot habitat`: robots that talk to a running PACT server.
 
-Both join the server's Zenoh network as a peer that connects to ``--connect`` (the backbone's
+All join the server's Zenoh network as a peer that connects to ``--connect`` (the backbone's
 endpoint, ``server.transport.DEFAULT_ENDPOINT`` by default) and listens on an ephemeral
 loopback port.
 """
@@ -28,8 +28,10 @@ MODE = typer.Option("peer", "--mode", help="Zenoh mode: peer (next to the server
 
 
 def register(app: typer.Typer) -> None:
-    """Add `pact robot sim|replay` to ``app``."""
-    robot = typer.Typer(help="Robot clients: a closed-loop simulated MuSHR car, or a dataset replay.")
+    """Add `pact robot sim|replay|habitat` to ``app``."""
+    robot = typer.Typer(
+        help="Robot clients: a closed-loop simulated MuSHR car, a dataset replay, or the Habitat-style RGB agent."
+    )
     app.add_typer(robot, name="robot")
 
     @robot.command("sim")
@@ -119,3 +121,67 @@ def register(app: typer.Typer) -> None:
         typer.echo(json.dumps(result.metrics(), indent=2))
         if json_out is not None:
             write_json(json_out, result.metrics())
+
+    @robot.command("habitat")
+    def habitat(
+        map_source: str = typer.Option("procedural", "--map", help="map_server YAML, or 'procedural' (seeded office)"),
+        episodes: int = typer.Option(10, min=1, help="PointNav episodes to run"),
+        seed: int = typer.Option(0, help="seed of the map (procedural) and of starts and goals"),
+        image_size: int = typer.Option(None, help="frame side in pixels (default: the served model's)"),
+        encoding: str = typer.Option("png", help="frame compression on the wire: png (lossless, as trained) or jpeg"),
+        quality: int = typer.Option(90, min=1, max=100, help="JPEG quality"),
+        max_steps: int = typer.Option(500, min=1, help="step limit per episode (Habitat PointNav: 500)"),
+        min_distance: float = typer.Option(3.0, help="least start-goal distance, m"),
+        max_distance: float = typer.Option(10.0, help="largest start-goal distance, m"),
+        timeout: float = typer.Option(2.0, help="seconds to wait for each frame's action before giving up the episode"),
+        robot_id: str = typer.Option("habitat-agent", "--robot-id", help="robot id: A-Z a-z 0-9 _ - (1-64 chars)"),
+        mode: str = MODE,
+        connect: list[str] = typer.Option([DEFAULT_CONNECT], help="Zenoh endpoint(s) of the server"),
+        listen: list[str] = typer.Option([], help="Zenoh endpoint(s) to listen on (default: ephemeral loopback)"),
+        json_out: Path = typer.Option(None, "--json", help="write the metrics here"),
+    ) -> None:
+        """Run the Habitat-style RGB agent closed loop on discrete actions received over Zenoh.
+
+        Each step renders the first-person view, publishes it (JPEG or PNG) with the action
+        applied after the previous frame, waits for that frame's action and applies it; an
+        episode ends at stop or after --max-steps. Needs a server with an rgb/discrete bundle.
+        Prints success rate, SPL, steps, latency, odometry ATE and map MSE.
+        """
+        import json
+
+        from tqdm import tqdm
+
+        from clients.habitat import AgentError, HabitatAgent
+        from clients.report import write_json
+        from server.protocol import ProtocolError
+        from sim.simulator import SimError
+
+        try:
+            agent = HabitatAgent(
+                map_source,
+                robot_id=robot_id,
+                options=_options(mode, connect, listen),
+                image_size=image_size,
+                seed=seed,
+                encoding=encoding,
+                quality=quality,
+                max_steps=max_steps,
+                min_distance=min_distance,
+                max_distance=max_distance,
+                reply_timeout_s=timeout,
+            )
+        except (AgentError, ProtocolError, SimError, ValueError, OSError) as err:
+            typer.secho(f"cannot start the agent: {err}", fg="red", err=True)
+            raise typer.Exit(2) from None
+        with agent, tqdm(desc="frames", unit="frame") as bar:
+            try:
+                result = agent.run(episodes, on_step=lambda *_: bar.update())
+            except AgentError as err:
+                typer.secho(f"cannot drive the agent: {err}", fg="red", err=True)
+                raise typer.Exit(2) from None
+        typer.echo(json.dumps(result.metrics(), indent=2))
+        if json_out is not None:
+            write_json(json_out, result.metrics())
+        if result.e2e_ms["n"] == 0:
+            typer.secho(f"no action arrived: is the server reachable at {', '.join(connect)}?", fg="red", err=True)
+            raise typer.Exit(1)

@@ -20,7 +20,7 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -138,6 +138,7 @@ class PactClient:
         self._status_callbacks: list[Callable[[dict[str, Any]], None]] = []
         self._status_sub = None
         self._scan_pub = declare_fast_publisher(self.session, protocol.scan_key(robot_id))
+        self._image_pub = None  # declared by the first publish_image (rgb robots)
         self._reset_pose: tuple[float, float, float] | None = None  # carried by the next scan
         self._subs = [
             self.session.declare_subscriber(protocol.robot_key(robot_id, topic), self._on_output(topic))
@@ -203,6 +204,17 @@ class PactClient:
         self._reset_pose = None
         return sent
 
+    def publish_image(self, image: protocol.Image) -> int:
+        """Publish a camera frame (``protocol.image_message(seq, pixels, applied_action_index)``)
+        for an rgb model; returns sent_ns. After :meth:`reset` it carries the reset, as a scan does."""
+        if self._image_pub is None:
+            self._image_pub = declare_fast_publisher(self.session, protocol.image_key(self.robot_id))
+        sent = protocol.now_ns()
+        reset_pose = self._reset_pose if self._reset_pose is not None else image.reset_pose
+        self._image_pub.put(protocol.encode_image(replace(image, sent_ns=sent, reset_pose=reset_pose)))
+        self._reset_pose = None
+        return sent
+
     def reset(self, pose: tuple[float, float, float] = (0.0, 0.0, 0.0), forget: bool = True) -> None:
         """Start a new trajectory with the next scan: the backbone starts a new window with it and
         odometry restarts at ``pose``. The reset travels inside that scan, so it can never reach
@@ -260,6 +272,8 @@ class PactClient:
             if sub is not None:
                 sub.undeclare()
         self._scan_pub.undeclare()
+        if self._image_pub is not None:
+            self._image_pub.undeclare()
         if self._own_session:
             self.session.close()
 

@@ -156,7 +156,7 @@ class SimRobot:
                 next_tick = time.perf_counter()
         seconds = time.perf_counter() - t_start
         time.sleep(0.2)  # the last pose and map replies are still in flight
-        self._attach_replies(episodes)
+        attach_replies(self.client, episodes)
         return DriveReport(
             steps=seq,
             seconds=seconds,
@@ -170,16 +170,18 @@ class SimRobot:
             episodes=episodes,
         )
 
-    def _attach_replies(self, episodes: list[Episode]) -> None:
-        poses = self.client.replies("pose")
-        maps = self.client.replies("map")
-        for e in episodes:
-            for s in e.truth:
-                if s in poses:
-                    p = poses[s].message
-                    e.odometry[s] = (p.x, p.y, p.theta)
-                if s in maps and s in e.maps:
-                    e.predicted_maps[s] = np.asarray(maps[s].message.occupancy)
+
+def attach_replies(client: PactClient, episodes: list[Episode]) -> None:
+    """File the pose and map replies the client kept into each episode, by sequence number."""
+    poses = client.replies("pose")
+    maps = client.replies("map")
+    for e in episodes:
+        for s in e.truth:
+            if s in poses:
+                p = poses[s].message
+                e.odometry[s] = (p.x, p.y, p.theta)
+            if s in maps and s in e.maps:
+                e.predicted_maps[s] = np.asarray(maps[s].message.occupancy)
 
 
 def odometry_ate(episodes: list[Episode]) -> float | None:

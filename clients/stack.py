@@ -18,7 +18,7 @@ import numpy as np
 
 from clients.client import PactClient
 from clients.processes import ServiceGroup, python_command
-from server.protocol import HEAD_KINDS, HEAD_OUTPUT_TOPICS
+from server.protocol import HEAD_KINDS, HEAD_OUTPUT_TOPICS, image_message
 from server.transport import ZenohOptions, open_session
 
 READY_TIMEOUT_S = 180.0
@@ -55,19 +55,28 @@ def server_commands(
 
 
 def wait_for_pipeline(
-    group: ServiceGroup, port: int, topics: tuple[str, ...], timeout_s: float = READY_TIMEOUT_S
+    group: ServiceGroup,
+    port: int,
+    topics: tuple[str, ...],
+    timeout_s: float = READY_TIMEOUT_S,
+    image_size: int | None = None,
 ) -> None:
-    """Publish probe scans until one scan's replies on every topic come back (the probe robot's
-    window then expires on the server like any silent robot's)."""
+    """Publish probe scans (grey ``image_size`` frames for an rgb model) until one probe's replies
+    on every topic come back (the probe robot's window then expires on the server like any
+    silent robot's)."""
     from sim import lidar
 
     ranges = np.full(lidar.NUM_BEAMS, 4.0, dtype=np.float32)
+    grey = None if image_size is None else np.full((image_size, image_size, 3), 128, np.uint8)
     seq = 0
     with PactClient("probe", peer_options(port), outputs=topics) as probe:
 
         def answered() -> bool:
             nonlocal seq
-            probe.publish_scan(seq, ranges, 0.0)
+            if grey is None:
+                probe.publish_scan(seq, ranges, 0.0)
+            else:
+                probe.publish_image(image_message(seq, grey, None if seq == 0 else 0, "png"))
             ok = all(probe.wait(t, seq, 0.25) is not None for t in topics)
             seq += 1
             return ok
@@ -83,15 +92,16 @@ def serving(
     heads: tuple[str, ...] = HEAD_KINDS,
     backbone_args: tuple[str, ...] = (),
     nice: int = 0,
+    image_size: int | None = None,
 ) -> Iterator[tuple[ServiceGroup, int]]:
     """Start backbone, ``heads`` and monitor (at scheduling priority ``nice``); yield (the
-    service group, the hub's port) once the pipeline answers; stop everything on exit,
-    however the block ends."""
+    service group, the hub's port) once the pipeline answers (``image_size``: the bundle is an
+    rgb model taking frames of that side); stop everything on exit, however the block ends."""
     port = free_port()
     with ServiceGroup(log_dir, nice=nice) as group:
         for name, command in server_commands(bundle, port, rate_hz, heads, backbone_args).items():
             group.start(name, command)
-        wait_for_pipeline(group, port, tuple(HEAD_OUTPUT_TOPICS[h] for h in heads))
+        wait_for_pipeline(group, port, tuple(HEAD_OUTPUT_TOPICS[h] for h in heads), image_size=image_size)
         yield group, port
 
 

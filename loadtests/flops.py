@@ -76,12 +76,12 @@ def step_flops(cfg) -> StepFlops:
 
 
 def _one_observation(cfg):
+    """[1, 1, *observation] as the tokenizer graph takes it (export.spec owns the shapes)."""
     import torch
 
-    if cfg.observation == "lidar":
-        return torch.full((1, 1, cfg.scan.num_beams), 5.0)
-    channels, side = (1, cfg.bev_size) if cfg.observation == "bev" else (3, cfg.image_size)
-    return torch.zeros(1, 1, channels, side, side)
+    from export.spec import observation_shape
+
+    return torch.full((1, 1, *observation_shape(cfg)), 5.0)
 
 
 def gemm_peak_gflops(threads: int, n: int = 1024, seconds: float = 1.0) -> float:

@@ -3,13 +3,16 @@
     python loadtests/latency.py --layers 24                  # 1 robot, 24-layer paper preset
     python loadtests/latency.py --layers 24 --robots 12 --baseline --json out.json --check
     python loadtests/latency.py --sweep --png docs/images/loadtest_sweep.png
+    python loadtests/latency.py --modality rgb --layers 3 --robots 4   # camera frames, rgb_small preset
 
-What one run does: build the ``paper`` preset with ``--layers`` layers (random weights, cached
-under build/loadtests/, unless ``--bundle`` or ``--checkpoint`` is given) and export it;
-measure the GEMM peak of this machine; start the backbone, the three head workers and the
-monitor as separate processes on a free loopback port; drive ``--robots`` simulated robots at
-``--rate`` Hz with real simulated scans for ``--warmup`` + ``--duration`` seconds; stop every
-process it started (also on Ctrl-C or a failed start); print and optionally write the results.
+What one run does: build the ``--preset`` (``paper`` for LiDAR, ``rgb_small`` for rgb) with
+``--layers`` layers (random weights, cached under build/loadtests/, unless ``--bundle`` or
+``--checkpoint`` is given) and export it; measure the GEMM peak of this machine; start the
+backbone, the three head workers and the monitor as separate processes on a free loopback port;
+drive ``--robots`` simulated robots at ``--rate`` Hz with real simulated scans (``--modality
+rgb``: rendered camera frames, compressed once, with discrete expert actions) for ``--warmup`` +
+``--duration`` seconds; stop every process it started (also on Ctrl-C or a failed start);
+print and optionally write the results.
 Only 127.0.0.1 is ever used. See docs/loadtest.md for what each number means.
 """
 
@@ -33,14 +36,32 @@ SWEEP_LAYERS = (3, 6, 12, 24)
 # The paper's measured inference time on an RTX 3090 (Sec. 5 / DESIGN.md section 2).
 PAPER_RTX3090_MS = {3: 16.0, 24: 23.0}
 TARGETS = {"p99_ms_1_robot_24_layers": 10.0, "baseline_ratio": 10.0, "capacity": {24: 12, 3: 25}}
+# What a modality changes in a preset: the observation and the action space (Habitat: the four
+# discrete actions). The rgb_small preset already is rgb/discrete.
+MODALITIES = {"lidar": {}, "rgb": {"observation": "rgb", "action": "discrete"}}
+DEFAULT_PRESET = {"lidar": "paper", "rgb": "rgb_small"}
+
+
+def model_config(preset_name: str, modality: str, layers: int):
+    """The PactConfig under test: ``preset_name`` with ``layers`` layers, in ``modality``."""
+    from model.configuration_pact import preset
+
+    return preset(preset_name, n_layer=layers, **MODALITIES[modality])
 
 
 # ----------------------------------------------------------------------------------------------
 # The model under test.
 
 
-def prepare_model(layers: int, seed: int, bundle: Path | None, checkpoint: Path | None) -> tuple[Path, Path | None]:
-    """(bundle, checkpoint-or-None) to serve: given ones, or a random paper preset, cached."""
+def prepare_model(
+    layers: int,
+    seed: int,
+    bundle: Path | None,
+    checkpoint: Path | None,
+    preset_name: str = "paper",
+    modality: str = "lidar",
+) -> tuple[Path, Path | None]:
+    """(bundle, checkpoint-or-None) to serve: given ones, or a random ``preset_name`` model, cached."""
     if bundle is not None:
         return bundle, checkpoint
     if checkpoint is not None:
@@ -52,19 +73,19 @@ def prepare_model(layers: int, seed: int, bundle: Path | None, checkpoint: Path 
             model, metrics = load_checkpoint(checkpoint)
             export_bundle(model, out, metrics=metrics)
         return out, checkpoint
-    root = CACHE / f"paper-L{layers}-seed{seed}"
+    name = "paper" if (preset_name, modality) == ("paper", "lidar") else f"{preset_name}-{modality}"
+    root = CACHE / f"{name}-L{layers}-seed{seed}"
     bundle, checkpoint = root / "bundle", root / "checkpoint"
     if not ((bundle / "manifest.json").is_file() and (checkpoint / "model.safetensors").is_file()):
         import torch
 
         from export.exporter import export_bundle
         from model.checkpoint import save_checkpoint
-        from model.configuration_pact import preset
         from model.modeling_pact import PactModel
 
-        print(f"building and exporting a random paper-preset model with {layers} layers ...", flush=True)
+        print(f"building and exporting a random {name} model with {layers} layers ...", flush=True)
         torch.manual_seed(seed)
-        model = PactModel(preset("paper", n_layer=layers))
+        model = PactModel(model_config(preset_name, modality, layers))
         save_checkpoint(checkpoint, model, {"note": "random weights for the load test"})
         export_bundle(model, bundle, metrics={"note": "random weights for the load test"})
     return bundle, checkpoint
@@ -166,7 +187,12 @@ def run_serving(bundle: Path, pool, args, robot_counts, log_dir: Path, search: b
 
     backbone_args = ("--threads", str(args.backbone_threads)) if args.backbone_threads else ()
     backbone_args += tuple(shlex.split(args.backbone_args))
-    with serving(bundle, log_dir, args.rate, backbone_args=backbone_args, nice=args.nice) as (services, port):
+    cfg = bundle_config(bundle)
+    image_size = cfg.image_size if cfg.observation == "rgb" else None
+    with serving(bundle, log_dir, args.rate, backbone_args=backbone_args, nice=args.nice, image_size=image_size) as (
+        services,
+        port,
+    ):
         session = open_peer(port)
         trials = 0
 
@@ -206,12 +232,29 @@ def run_baseline(checkpoint: Path | None, layers: int, pool, args, robots: int, 
             session.close()
 
 
-def step_numbers(layers: int, rate_hz: float, peak: dict, result: dict) -> dict:
-    """FLOPs per robot-step, achieved GFLOP/s and the FLOP-bound robot limit at this size."""
-    from loadtests.flops import step_flops
-    from model.configuration_pact import preset
+def bundle_config(bundle: Path):
+    """The PactConfig a bundle was exported from (its manifest)."""
+    from export.bundle import manifest_config, read_manifest
 
-    cfg = preset("paper", n_layer=layers)
+    return manifest_config(read_manifest(bundle), bundle)
+
+
+def traffic_pool(cfg, args):
+    """Pre-simulated traffic the served model takes: LiDAR scans, or compressed camera frames."""
+    from loadtests.traffic import image_pool, scan_pool
+
+    if cfg.observation == "rgb":
+        print(
+            f"rendering and compressing {4 * args.pool_steps} {cfg.image_size}x{cfg.image_size} frames ...", flush=True
+        )
+        return image_pool(4, args.pool_steps, args.seed, size=cfg.image_size, encoding=args.encoding)
+    return scan_pool(trajectories=4, steps=args.pool_steps, seed=args.seed)
+
+
+def step_numbers(cfg, rate_hz: float, peak: dict, result: dict) -> dict:
+    """FLOPs per robot-step of model ``cfg``, achieved GFLOP/s and the FLOP-bound robot limit."""
+    from loadtests.flops import step_flops
+
     flops = step_flops(cfg)
     answered_per_s = result["rate_hz_per_robot"]["mean"] * result["robots"]
     return {
@@ -260,7 +303,15 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         prog="python loadtests/latency.py",
         description="Load-test the PACT server on loopback against the 13 Hz budget (see docs/loadtest.md).",
     )
-    p.add_argument("--layers", type=int, default=24, help="layers of the paper-preset model (default 24)")
+    p.add_argument("--layers", type=int, default=24, help="layers of the model under test (default 24)")
+    p.add_argument(
+        "--modality",
+        choices=sorted(MODALITIES),
+        default="lidar",
+        help="lidar: LaserScans; rgb: camera frames and discrete actions (Habitat-style agent)",
+    )
+    p.add_argument("--preset", help="model preset (default: paper for lidar, rgb_small for rgb)")
+    p.add_argument("--encoding", choices=("png", "jpeg"), default="png", help="rgb frame compression (default png)")
     p.add_argument("--robots", type=int, default=1, help="simulated robots (default 1)")
     p.add_argument("--rate", type=float, default=13.0, help="scan rate per robot, Hz (default 13)")
     p.add_argument("--duration", type=float, default=10.0, help="measured seconds per run (default 10)")
@@ -304,13 +355,15 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         p.error("--layers and --robots must be >= 1, --rate and --duration > 0, --warmup >= 0")
     if args.bundle is not None and args.sweep:
         p.error("--sweep builds its own models; it cannot take --bundle")
+    if args.baseline and args.modality != "lidar":
+        p.error("--baseline (the paper-style PyTorch server) speaks LaserScans only")
+    args.preset = args.preset or DEFAULT_PRESET[args.modality]
     return args
 
 
 def main(argv: list[str] | None = None) -> int:
     from clients.processes import handle_termination
     from loadtests.flops import gemm_peak_gflops
-    from loadtests.traffic import scan_pool
 
     args = parse_args(argv)
     handle_termination()  # SIGTERM unwinds the `with` blocks, so every service is stopped
@@ -324,15 +377,15 @@ def main(argv: list[str] | None = None) -> int:
     peak = {"gflops": round(max(all_threads, one_thread), 1), "gflops_all_threads": round(all_threads, 1)}
     peak.update(gflops_1_thread=round(one_thread, 1), threads=threads)
     print(f"GEMM peak (ONNX Runtime fp32 MatMul 1024^3): {peak['gflops']} GFLOP/s on {threads} threads", flush=True)
-    pool = scan_pool(trajectories=4, steps=args.pool_steps, seed=args.seed)
+    bundle, checkpoint = prepare_model(args.layers, args.seed, args.bundle, args.checkpoint, args.preset, args.modality)
+    cfg = bundle_config(bundle)
+    pool = traffic_pool(cfg, args)
 
     swept = sweep(args, pool, peak, work) if args.sweep else {}
     reuse = next((r for r in swept.get("sweep", []) if r["layers"] == args.layers and args.robots == 1), None)
-    if reuse is not None:  # the sweep already measured the main run: one robot at --layers
-        bundle, checkpoint = prepare_model(args.layers, args.seed, None, None)
+    if reuse is not None and args.checkpoint is None:  # the sweep already measured the main run: one robot
         main_run, base = reuse["one_robot"], reuse.get("baseline")
     else:
-        bundle, checkpoint = prepare_model(args.layers, args.seed, args.bundle, args.checkpoint)
         main_run = run_serving(bundle, pool, args, [args.robots], work / "main")["runs"][0]
         base = None
         if args.baseline:
@@ -346,7 +399,9 @@ def main(argv: list[str] | None = None) -> int:
         **main_run,
         "backbone_cpu_cores": main_run["cpu_cores"].get("backbone"),
         "gemm_peak": peak,
-        **step_numbers(args.layers, args.rate, peak, main_run),
+        **step_numbers(cfg, args.rate, peak, main_run),
+        "modality": cfg.observation,
+        "preset": cfg.preset,
         "phases": "aligned" if args.aligned else "random",
         "backbone_args": args.backbone_args,
         "machine": {"cpus": threads, "nice": args.nice, "note": "shared with other work; see docs/loadtest.md"},
@@ -378,10 +433,10 @@ def sweep(args, pool, peak: dict, work: Path) -> dict:
 
     rows = []
     for layers in args.sweep_layers:
-        bundle, checkpoint = prepare_model(layers, args.seed, None, None)
+        bundle, checkpoint = prepare_model(layers, args.seed, None, None, args.preset, args.modality)
         served = run_serving(bundle, pool, args, [1], work / f"L{layers}", search=True)
         one = served["runs"][0]
-        row = {"layers": layers, "one_robot": one, **step_numbers(layers, args.rate, peak, one)}
+        row = {"layers": layers, "one_robot": one, **step_numbers(bundle_config(bundle), args.rate, peak, one)}
         row.update(capacity=served["capacity"], trials=served["trials"])
         if args.baseline:
             row["baseline"] = _with_ratio(

@@ -1,9 +1,12 @@
-"""The load: M simulated robots publishing real simulated scans at a fixed rate, and what came back.
+"""The load: M simulated robots publishing real simulated scans (or camera frames) at a fixed
+rate, and what came back.
 
-Scans come from the simulator driven by its expert (``scan_pool``), computed before the clock
-starts so the load generator spends its CPU on sending and receiving, not on raycasting, and
-the server is what gets measured. Each robot replays one pooled trajectory from its own offset,
-with the expert's action as the applied action, so the backbone sees coherent windows.
+Scans come from the simulator driven by its expert (``scan_pool``); for rgb models, frames come
+from the Habitat-style simulator driven by its A* expert, each compressed once (``image_pool``).
+Both are computed before the clock starts so the load generator spends its CPU on sending and
+receiving, not on raycasting or encoding, and the server is what gets measured. Each robot
+replays one pooled trajectory from its own offset, with the expert's action as the applied
+action, so the backbone sees coherent windows.
 
 Robots start at random phases within one period (real robots are not synchronised; ``aligned``
 makes them publish together, the best case for batching), and each publishes on its own
@@ -29,10 +32,74 @@ class ScanPool:
     ranges: np.ndarray
     actions: np.ndarray
 
+    @property
+    def steps(self) -> int:
+        return self.ranges.shape[1]
+
     def robot_stream(self, index: int, offset: int) -> tuple[np.ndarray, np.ndarray]:
         """One robot's trajectory, rotated to start at ``offset``."""
         t = index % self.ranges.shape[0]
         return np.roll(self.ranges[t], -offset, axis=0), np.roll(self.actions[t], -offset)
+
+    def publish(self, client: PactClient, stream: tuple[np.ndarray, np.ndarray], seq: int) -> int:
+        """Publish step ``seq`` of a robot's stream with a_{t-1}; returns sent_ns."""
+        ranges, actions = stream
+        k = seq % ranges.shape[0]
+        applied = actions[k - 1] if seq > 0 else 0.0  # a_{t-1}: what the robot did after its last scan
+        return client.publish_scan(seq, ranges[k], applied)
+
+
+@dataclass
+class ImagePool:
+    """Pre-rendered, pre-compressed frames: ``frames[t][i]`` bytes of trajectory t, step i, and
+    the expert's action index after each, ``actions`` int64 [n, steps]."""
+
+    frames: list[list[bytes]]
+    actions: np.ndarray
+    encoding: str
+    size: int
+
+    @property
+    def steps(self) -> int:
+        return self.actions.shape[1]
+
+    def robot_stream(self, index: int, offset: int) -> tuple[list[bytes], np.ndarray]:
+        t = index % len(self.frames)
+        return self.frames[t][offset:] + self.frames[t][:offset], np.roll(self.actions[t], -offset)
+
+    def publish(self, client: PactClient, stream: tuple[list[bytes], np.ndarray], seq: int) -> int:
+        frames, actions = stream
+        k = seq % len(frames)
+        applied = int(actions[k - 1]) if seq > 0 else None
+        image = protocol.Image(seq, protocol.now_ns(), self.encoding, self.size, self.size, frames[k], applied)
+        return client.publish_image(image)
+
+
+def image_pool(
+    trajectories: int = 4,
+    steps: int = 400,
+    seed: int = 0,
+    size: int = 64,
+    encoding: str = "png",
+    map_name: str = "procedural",
+) -> ImagePool:
+    """Drive the Habitat-style expert for ``steps`` per trajectory (a new episode after each
+    stop), rendering ``size`` x ``size`` frames, each compressed once as ``encoding``."""
+    from sim.habitat import HabitatSim
+    from sim.simulator import load_map
+
+    occupancy = load_map(map_name, seed)
+    frames, actions = [], np.empty((trajectories, steps), np.int64)
+    for t in range(trajectories):
+        sim = HabitatSim(occupancy, image_size=size, seed=seed + t)
+        sim.reset()
+        frames.append([])
+        for i in range(steps):
+            frames[t].append(protocol.compress_pixels(sim.image(), encoding))
+            actions[t, i] = sim.expert_action()
+            if sim.step(int(actions[t, i])).done:
+                sim.reset()
+    return ImagePool(frames, actions, encoding, size)
 
 
 def scan_pool(trajectories: int = 4, steps: int = 400, seed: int = 0, map_name: str = "procedural") -> ScanPool:
@@ -71,13 +138,20 @@ class Fleet:
     """M robots on one Zenoh session, publishing at ``rate_hz`` and collecting their actions."""
 
     def __init__(
-        self, session, robot_ids: list[str], pool: ScanPool, rate_hz: float, seed: int = 0, aligned: bool = False
+        self,
+        session,
+        robot_ids: list[str],
+        pool: ScanPool | ImagePool,
+        rate_hz: float,
+        seed: int = 0,
+        aligned: bool = False,
     ):
         """``aligned``: every robot publishes at the same instant (a synchronised fleet, the best
         case for micro-batching) instead of at a random phase."""
         self.rate_hz = rate_hz
         rng = np.random.default_rng(seed)
-        steps = pool.ranges.shape[1]
+        steps = pool.steps
+        self.pool = pool
         self.streams = [pool.robot_stream(i, int(rng.integers(steps))) for i in range(len(robot_ids))]
         phases = rng.uniform(0.0, 1.0 / rate_hz, len(robot_ids))
         self.phases = np.zeros_like(phases) if aligned else phases
@@ -110,11 +184,8 @@ class Fleet:
             delay = due - time.perf_counter()
             if delay > 0:
                 time.sleep(delay)
-            ranges, actions = self.streams[i]
             n = seq[i]
-            k = n % ranges.shape[0]
-            applied = actions[k - 1] if n > 0 else 0.0  # a_{t-1}: what the robot did after its last scan
-            self.logs[i].sent_ns[n] = self.clients[i].publish_scan(n, ranges[k], applied)
+            self.logs[i].sent_ns[n] = self.pool.publish(self.clients[i], self.streams[i], n)
             seq[i] = n + 1
             next_due[i] = due + period
             if on_tick is not None and due - last_tick > 0.5:
