@@ -75,7 +75,7 @@ def observation_shape(cfg: PactConfig) -> tuple[int, ...]:
         return (cfg.scan.num_beams,)
     if cfg.observation == "bev":
         return (1, cfg.bev_size, cfg.bev_size)
-    return (3, cfg.image_size, cfg.image_size)
+    return (cfg.image_size, cfg.image_size, 3)  # rgb: a decoded frame, HWC, float32 0..255 (RgbTokenizer)
 
 
 def graph_specs(cfg: PactConfig) -> dict[str, GraphSpec]:

@@ -114,10 +114,30 @@ class ResNet18Tokenizer(nn.Module):
         return self.proj(x.mean(dim=(2, 3)))
 
 
+class RgbTokenizer(nn.Module):
+    """First-person camera frames as a server decodes them -> ResNet-18 token.
+
+    Takes [B, H, W, 3] RGB, uint8 or float, 0..255 (HWC, what PNG/JPEG decoding gives) and makes
+    the [0, 1] NCHW tensor itself, as the PointNet tokenizer turns raw ranges into points: the
+    exported graph then takes the decoded frame (float32 HWC 0..255) and nothing is converted
+    twice or differently between training and serving.
+    """
+
+    def __init__(self, cfg: PactConfig):
+        super().__init__()
+        self.resnet = ResNet18Tokenizer(cfg, in_channels=3)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """images: [B, H, W, 3] 0..255 -> [B, n_embd]."""
+        return self.resnet(images.permute(0, 3, 1, 2).float() / 255.0)
+
+
 def build_state_tokenizer(cfg: PactConfig) -> nn.Module:
     if cfg.observation == "lidar":
         return PointNetTokenizer(cfg)
-    return ResNet18Tokenizer(cfg, in_channels=1 if cfg.observation == "bev" else 3)
+    if cfg.observation == "rgb":
+        return RgbTokenizer(cfg)
+    return ResNet18Tokenizer(cfg, in_channels=1)
 
 
 class ActionTokenizer(nn.Module):
