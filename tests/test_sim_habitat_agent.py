@@ -103,3 +103,20 @@ def test_same_seed_same_episode(office):
     a, b = HabitatSim(office, image_size=32, seed=[1, 2]), HabitatSim(office, image_size=32, seed=[1, 2])
     assert np.array_equal(a.reset(), b.reset()) and np.array_equal(a.goal, b.goal)
     assert np.array_equal(a.image(), b.image()) and a.local_map().shape == (64, 64)
+
+
+def test_a_blocked_agent_turns_steadily_to_a_free_heading():
+    """Forward blocked along the target's bearing: the expert turns one way to the nearest free
+    heading and goes, instead of dithering left-right (seen on the recorder before the fix)."""
+    from sim.habitat.expert import turn_or_forward
+
+    def fits(heading: float) -> bool:  # only headings more than 25 deg off +x are free
+        return abs(math.remainder(heading, 2 * math.pi)) > math.radians(25)
+
+    pose, actions = np.array([0.0, 0.0, math.radians(3)]), []
+    for _ in range(10):
+        actions.append(turn_or_forward(pose, np.array([5.0, 0.0]), fits))
+        if actions[-1] == FORWARD:
+            break
+        pose[2] += math.radians(10) * (1 if actions[-1] == LEFT else -1)
+    assert actions == [LEFT, LEFT, LEFT, FORWARD]  # 3 -> 33 deg, the free heading nearest 0

@@ -6,14 +6,16 @@ field's 0.1 m blocks (``sim.fields.coarse_clearance``) where the agent's disc pl
 fits. The follower tracks its progress along the path and aims at the farthest path point up to
 LOOKAHEAD_M further on that it can drive straight to (as Habitat's follower aims at the next
 navmesh corner), turns in 10 deg steps until that point lies within TURN_TOLERANCE_DEG of its
-heading, then steps forward; within GOAL_RADIUS of the goal it stops (``HabitatSim.expert_action``).
-It replans from where it stands when it drifts more than REPLAN_DISTANCE_M off the path.
+heading (blocked, to the nearest free heading), then steps forward; within GOAL_RADIUS of the
+goal it stops (``HabitatSim.expert_action``). It replans from where it stands when it drifts
+more than REPLAN_DISTANCE_M off the path.
 """
 
 from __future__ import annotations
 
 import heapq
 import math
+from collections.abc import Callable
 
 import numba
 import numpy as np
@@ -24,7 +26,7 @@ from sim.habitat.agent import AGENT_RADIUS, FORWARD, LEFT, RIGHT, TURN_STEP_DEG
 PLAN_MARGIN = 0.07  # m added to the agent radius for cells the plan may cross
 LOOKAHEAD_M = 1.0
 SIGHT_MARGIN = 0.03  # m beyond the agent radius a straight run to the target must keep
-TURN_TOLERANCE_DEG = TURN_STEP_DEG / 2 + 0.5  # reachable with 10 deg turns from any heading
+TURN_TOLERANCE_DEG = TURN_STEP_DEG / 2  # the nearest heading on the 10 deg grid is this close
 REPLAN_DISTANCE_M = 0.4
 PLAN_RADIUS = AGENT_RADIUS + PLAN_MARGIN
 
@@ -144,15 +146,22 @@ def segment_clear(clearance: np.ndarray, origin: tuple[float, float], res: float
     return bool((clearance[i, j] >= radius).all())
 
 
-def turn_or_forward(pose: np.ndarray, target: np.ndarray, forward_fits: bool) -> int:
-    """Turn (10 deg steps) until ``target`` is within TURN_TOLERANCE_DEG of the heading, then forward.
+def turn_or_forward(pose: np.ndarray, target: np.ndarray, fits: Callable[[float], bool]) -> int:
+    """Turn (10 deg steps) towards ``target``, forward once it is within TURN_TOLERANCE_DEG.
 
-    When a forward step would collide although the heading is right, turn towards the side the
-    target lies on (left when dead ahead); the next step re-aims."""
-    err = math.remainder(math.atan2(target[1] - pose[1], target[0] - pose[0]) - pose[2], 2 * math.pi)
-    if abs(err) > math.radians(TURN_TOLERANCE_DEG) or not forward_fits:
-        return LEFT if err >= 0 else RIGHT
-    return FORWARD
+    The agent heads for the heading it can turn to (its own plus multiples of 10 deg) nearest
+    the target's bearing -- within 5 deg of it -- among those along which ``fits(heading)`` says
+    a forward step is free. The choice depends on the position only (turning keeps the heading
+    grid), so a blocked agent turns steadily towards a free heading instead of dithering."""
+    bearing = math.atan2(target[1] - pose[1], target[0] - pose[0])
+    step, half = math.radians(TURN_STEP_DEG), round(180 / TURN_STEP_DEG)
+    turns = sorted(
+        range(-half + 1, half + 1), key=lambda k: abs(math.remainder(pose[2] + k * step - bearing, 2 * math.pi))
+    )
+    for k in turns:
+        if fits(pose[2] + k * step):
+            return FORWARD if k == 0 else LEFT if k > 0 else RIGHT
+    return LEFT  # boxed in: nowhere to go, keep turning
 
 
 def taut_length(points: np.ndarray, clear) -> float:

@@ -185,8 +185,10 @@ class HabitatSim:
             if path is not None:
                 self._follower = PathFollower(path)
         target = self._follower.target(xy, lambda p, q: self._clear(p, q, SIGHT_MARGIN))
-        forward_fits = not self._act(FORWARD)[1]
-        return turn_or_forward(self.pose, target, forward_fits)
+        clearance, res, (x, y) = self._fields.clearance, self.map.resolution, xy
+        return turn_or_forward(
+            self.pose, target, lambda h: not apply_action((x, y, h), FORWARD, clearance, self._origin, res)[1]
+        )
 
     def step(self, action: int) -> StepResult:
         """Apply one discrete action (index into ACTIONS)."""
