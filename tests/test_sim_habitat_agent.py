@@ -119,4 +119,4 @@ def test_a_blocked_agent_turns_steadily_to_a_free_heading():
         if actions[-1] == FORWARD:
             break
         pose[2] += math.radians(10) * (1 if actions[-1] == LEFT else -1)
-    assert actions == [LEFT, LEFT, LEFT, FORWARD]  # 3 -> 33 deg, the free heading nearest 0
+    assert actions == [RIGHT, RIGHT, RIGHT, FORWARD]  # 3 -> -27 deg: the free heading nearest 0 (33 is farther)
