@@ -132,12 +132,8 @@ class BackboneCore:
         raises ProtocolError with the reason. The action index becomes the trunk's one-hot."""
         p.check_robot_id(robot)
         image = p.decode_image(payload)
-        if image.action is not None and image.action >= self.A:
-            raise p.ProtocolError("bad_field", f"image action index {image.action} is not below {self.A} actions")
+        action = self._one_hot(image.action)
         pixels = p.decode_pixels(image, self.image_size, self.image_size)
-        action = np.zeros(self.A, np.float32)
-        if image.action is not None:
-            action[image.action] = 1.0
         self._queue(robot, PendingScan(image, recv_ns, pixels, action))
 
     def _queue(self, robot: str, pending: PendingScan) -> None:
@@ -296,24 +292,14 @@ class BackboneCore:
 
     def predict(self, payload: bytes) -> p.Embedding:
         """Embeddings of a whole window sent at once (no session): every step's X(s), X(a)."""
-        if self.observation != "lidar":
-            raise p.ProtocolError(
-                "bad_field", f"/predict takes LaserScan windows; this backbone serves {self.observation!r}"
-            )
-        request = p.decode_predict_request(payload)
-        steps, beams = request.ranges.shape
-        if beams != self.scan_cfg.num_beams:
-            raise p.ProtocolError(
-                "beam_count", f"predict window has {beams} beams; the model expects {self.scan_cfg.num_beams}"
-            )
-        if request.actions.shape[1] != self.A:
-            raise p.ProtocolError("bad_shape", f"predict actions have {request.actions.shape[1]} values; need {self.A}")
+        observations, applied = self._image_window(payload) if self.observation == "rgb" else self._scan_window(payload)
+        steps = len(observations)
         if steps > self.K:
             raise p.ProtocolError("bad_shape", f"predict window has {steps} steps; the model's window is K={self.K}")
         tokens = np.zeros((1, self.K, self.D), np.float32)
         actions = np.zeros((1, self.K, self.A), np.float32)
-        tokens[0, :steps] = self.bundle.tokenizer(request.ranges)
-        actions[0, : steps - 1] = request.actions[1:]  # scan t carries a_{t-1}
+        tokens[0, :steps] = self.bundle.tokenizer(observations)
+        actions[0, : steps - 1] = applied[1:]  # step t carries a_{t-1}
         embeddings = self.bundle.trunk(tokens, actions)[0]
         t = steps - 1
         return p.Embedding(
@@ -326,6 +312,36 @@ class BackboneCore:
             states=embeddings[0 : 2 * t + 1 : 2],
             actions=embeddings[1 : 2 * t : 2],
         )
+
+    def _scan_window(self, payload: bytes) -> tuple[np.ndarray, np.ndarray]:
+        request = p.decode_predict_request(payload)
+        beams = request.ranges.shape[1]
+        if beams != self.scan_cfg.num_beams:
+            raise p.ProtocolError(
+                "beam_count", f"predict window has {beams} beams; the model expects {self.scan_cfg.num_beams}"
+            )
+        if request.actions.shape[1] != self.A:
+            raise p.ProtocolError("bad_shape", f"predict actions have {request.actions.shape[1]} values; need {self.A}")
+        return request.ranges, request.actions
+
+    def _image_window(self, payload: bytes) -> tuple[np.ndarray, np.ndarray]:
+        frames = p.decode_image_predict_request(payload).frames
+        if len(frames) > self.K:  # before decoding any of them
+            raise p.ProtocolError(
+                "bad_shape", f"predict window has {len(frames)} steps; the model's window is K={self.K}"
+            )
+        pixels = np.stack([p.decode_pixels(f, self.image_size, self.image_size) for f in frames])
+        return pixels, np.stack([self._one_hot(f.action) for f in frames])
+
+    def _one_hot(self, index: int | None) -> np.ndarray:
+        """The trunk's action input for a discrete action index (zeros for none); bad_field when
+        the index is not one of the model's actions."""
+        action = np.zeros(self.A, np.float32)
+        if index is not None:
+            if not 0 <= index < self.A:
+                raise p.ProtocolError("bad_field", f"action index {index} is not below {self.A} actions")
+            action[index] = 1.0
+        return action
 
 
 # ----------------------------------------------------------------------------------------------

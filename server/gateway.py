@@ -9,18 +9,20 @@ that does not answer is a 503/504 with the reason, never a 500.
 
 from __future__ import annotations
 
+import base64
+import binascii
 import json
 import logging
 import time
 from contextlib import asynccontextmanager
-from typing import Any
+from typing import Any, Literal
 
 import msgpack
 import numpy as np
 from fastapi import FastAPI, HTTPException, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, Response
-from pydantic import BaseModel, Field, ValidationError, model_validator
+from pydantic import BaseModel, Field, ValidationError, field_validator, model_validator
 
 from server import protocol as p
 
@@ -46,6 +48,43 @@ class PredictRequest(BaseModel):
         return self
 
 
+class ImagePredictRequest(BaseModel):
+    """A window of T <= K camera frames, oldest first, for a backbone serving an rgb bundle.
+    ``actions[t]`` is the action index applied after frame t-1 (entry 0 is ignored)."""
+
+    images: list[bytes] = Field(
+        ..., min_length=1, description="[T] compressed frames: base64 strings in JSON, bin in msgpack"
+    )
+    encoding: Literal["png", "jpeg"] = "png"
+    width: int = Field(..., ge=1, description="frame width in pixels (the model's image_size)")
+    height: int = Field(..., ge=1, description="frame height in pixels (the model's image_size)")
+    actions: list[int | None] = Field(..., description="[T] action index applied after frame t-1; entry 0 ignored")
+
+    @field_validator("images", mode="before")
+    @classmethod
+    def base64_in_json(cls, images: Any) -> Any:
+        """JSON has no bytes: frames arrive base64-encoded there (msgpack sends bin as is)."""
+        if isinstance(images, list):
+            try:
+                return [base64.b64decode(i, validate=True) if isinstance(i, str) else i for i in images]
+            except binascii.Error as err:
+                raise ValueError(f"images must be base64 strings in JSON: {err}") from None
+        return images
+
+    @model_validator(mode="after")
+    def one_action_per_frame(self) -> ImagePredictRequest:
+        if len(self.images) != len(self.actions):
+            raise ValueError(f"images has {len(self.images)} frames but actions has {len(self.actions)}")
+        return self
+
+    def to_protocol(self) -> p.ImagePredictRequest:
+        frames = [
+            p.Image(t, 0, self.encoding, self.width, self.height, data, None if t == 0 else self.actions[t])
+            for t, data in enumerate(self.images)
+        ]
+        return p.ImagePredictRequest(frames)
+
+
 class Pose(BaseModel):
     x: float
     y: float
@@ -63,11 +102,15 @@ class OccupancyMap(BaseModel):
 class PredictResponse(BaseModel):
     step: int = Field(..., description="index of the last step in the window")
     state_embedding: list[float] = Field(..., description="X(s_t) of the last step")
-    action: list[float] | None = None
+    action: list[float] | None = Field(None, description="continuous: the action; discrete: the logits")
+    action_index: int | None = Field(None, description="discrete bundles: the chosen action (argmax)")
     pose: Pose | None = Field(None, description="integrated over the window from (0, 0, 0)")
     map: OccupancyMap | None = None
     missing_heads: list[str] = Field(default_factory=list, description="heads that did not answer in time")
     latency_ms: float
+
+
+WINDOW_SCHEMA = {"oneOf": [PredictRequest.model_json_schema(), ImagePredictRequest.model_json_schema()]}
 
 
 class Health(BaseModel):
@@ -126,10 +169,13 @@ def create_app(zenoh_options: Any, timeout_s: float = 2.0, max_body_bytes: int =
             raise HTTPException(422 if err.code != "garbage" else 400, f"{err.code}: {err.reason}")
         raise HTTPException(503, f"no answer on {key} within {timeout_s:.1f} s (is it running? see /healthz)")
 
-    def predict_window(window: PredictRequest) -> PredictResponse:
+    def predict_window(window: PredictRequest | ImagePredictRequest) -> PredictResponse:
         start = time.perf_counter()
-        ranges, actions = np.asarray(window.ranges, np.float32), np.asarray(window.actions, np.float32)
-        request = p.encode_predict_request(p.PredictRequest(ranges=ranges, actions=actions))
+        if isinstance(window, ImagePredictRequest):
+            request = p.encode_image_predict_request(window.to_protocol())
+        else:
+            ranges, actions = np.asarray(window.ranges, np.float32), np.asarray(window.actions, np.float32)
+            request = p.encode_predict_request(p.PredictRequest(ranges=ranges, actions=actions))
         embedding_bytes = query(p.BACKBONE_PREDICT_KEY, request)
         embedding = p.decode_embedding(embedding_bytes)
         session = state["session"]
@@ -150,6 +196,7 @@ def create_app(zenoh_options: Any, timeout_s: float = 2.0, max_body_bytes: int =
             step=embedding.step,
             state_embedding=embedding.states[-1].tolist(),
             action=outputs["policy"].action.tolist() if "policy" in outputs else None,
+            action_index=outputs["policy"].index if "policy" in outputs else None,
             pose=Pose(x=pose.x, y=pose.y, theta=pose.theta, delta=list(pose.delta), steps=pose.steps) if pose else None,
             map=OccupancyMap(size=grid.occupancy.shape[0], extent_m=grid.extent_m, occupancy=grid.occupancy.tolist())
             if grid
@@ -165,14 +212,15 @@ def create_app(zenoh_options: Any, timeout_s: float = 2.0, max_body_bytes: int =
             "requestBody": {
                 "required": True,
                 "content": {
-                    "application/json": {"schema": PredictRequest.model_json_schema()},
-                    MSGPACK: {"schema": PredictRequest.model_json_schema()},
+                    "application/json": {"schema": WINDOW_SCHEMA},
+                    MSGPACK: {"schema": WINDOW_SCHEMA},
                 },
             }
         },
     )
     async def predict(request: Request):
-        """Embeddings of the window's last step and every head's output, from the running servers."""
+        """Embeddings of the window's last step and every head's output, from the running servers.
+        A LaserScan window (``ranges``) or, for an rgb bundle, a window of frames (``images``)."""
         body = await request.body()
         if len(body) > max_body_bytes:
             raise HTTPException(413, f"body is {len(body)} bytes; the limit is {max_body_bytes}")
@@ -182,7 +230,8 @@ def create_app(zenoh_options: Any, timeout_s: float = 2.0, max_body_bytes: int =
         except Exception as err:  # both parsers raise several types for garbage
             raise HTTPException(400, f"body is not valid {'msgpack' if is_msgpack else 'JSON'}: {err}") from None
         try:
-            window = PredictRequest.model_validate(data)
+            kind = ImagePredictRequest if isinstance(data, dict) and "images" in data else PredictRequest
+            window = kind.model_validate(data)
         except ValidationError as err:
             raise HTTPException(422, err.errors(include_url=False, include_context=False)) from None
         result = await run_in_threadpool(predict_window, window)

@@ -432,39 +432,43 @@ def image_message(
 
 
 def encode_image(image: Image) -> bytes:
-    return _pack(
-        {
-            "seq": int(image.seq),
-            "stamp_ns": int(image.stamp_ns),
-            "sent_ns": int(image.sent_ns or now_ns()),
-            "encoding": image.encoding,
-            "width": int(image.width),
-            "height": int(image.height),
-            "data": bytes(image.data),
-            "action": None if image.action is None else int(image.action),
-            **({"reset_pose": [float(v) for v in image.reset_pose]} if image.reset_pose is not None else {}),
-        }
-    )
+    return _pack(_image_map(image))
+
+
+def _image_map(image: Image) -> dict[str, Any]:
+    return {
+        "seq": int(image.seq),
+        "stamp_ns": int(image.stamp_ns),
+        "sent_ns": int(image.sent_ns or now_ns()),
+        "encoding": image.encoding,
+        "width": int(image.width),
+        "height": int(image.height),
+        "data": bytes(image.data),
+        "action": None if image.action is None else int(image.action),
+        **({"reset_pose": [float(v) for v in image.reset_pose]} if image.reset_pose is not None else {}),
+    }
 
 
 def decode_image(payload: bytes) -> Image:
     """Schema-level checks only (no pixel is decoded here); :func:`decode_pixels` decodes."""
-    what = "image"
-    m = _unpack(payload, MAX_IMAGE_BYTES, what)
+    return _image_fields(_unpack(payload, MAX_IMAGE_BYTES, "image"), "image")
+
+
+def _image_fields(m: dict[str, Any], what: str) -> Image:
     seq = _field(m, "seq", int, what)
     if seq < 0:
-        raise ProtocolError("bad_field", f"image field 'seq' must be >= 0, got {seq}")
+        raise ProtocolError("bad_field", f"{what} field 'seq' must be >= 0, got {seq}")
     encoding = _field(m, "encoding", str, what)
     if encoding not in IMAGE_ENCODINGS:
-        raise ProtocolError("bad_encoding", f"image encoding {encoding!r} is not one of {', '.join(IMAGE_ENCODINGS)}")
+        raise ProtocolError("bad_encoding", f"{what} encoding {encoding!r} is not one of {', '.join(IMAGE_ENCODINGS)}")
     width, height = _field(m, "width", int, what), _field(m, "height", int, what)
     if width < 1 or height < 1:
-        raise ProtocolError("image_size", f"image width and height must be >= 1, got {width}x{height}")
+        raise ProtocolError("image_size", f"{what} width and height must be >= 1, got {width}x{height}")
     if width * height > MAX_IMAGE_PIXELS:
-        raise ProtocolError("too_large", f"image is {width}x{height}; the limit is {MAX_IMAGE_PIXELS} pixels")
+        raise ProtocolError("too_large", f"{what} is {width}x{height}; the limit is {MAX_IMAGE_PIXELS} pixels")
     action = m.get("action")
     if action is not None and (isinstance(action, bool) or not isinstance(action, int) or action < 0):
-        raise ProtocolError("bad_field", f"image field 'action' must be an action index >= 0 or nil, got {action!r}")
+        raise ProtocolError("bad_field", f"{what} field 'action' must be an action index >= 0 or nil, got {action!r}")
     sent = m.get("sent_ns", 0)
     return Image(
         seq=seq,
@@ -834,6 +838,35 @@ def decode_predict_request(payload: bytes) -> PredictRequest:
     if not np.all(np.isfinite(actions[1:])):
         raise ProtocolError("bad_field", "predict request actions must be finite")
     return PredictRequest(ranges=_f32_array(m, "ranges", (steps, num_beams), what), actions=actions)
+
+
+@dataclass
+class ImagePredictRequest:
+    """A window of T <= K camera frames, oldest first, in the image message's convention:
+    ``frames[t].action`` is the index applied after frame t-1 (frame 0's is ignored)."""
+
+    frames: list[Image]
+
+
+def encode_image_predict_request(r: ImagePredictRequest) -> bytes:
+    return _pack({"steps": len(r.frames), "frames": [_image_map(frame) for frame in r.frames]})
+
+
+def decode_image_predict_request(payload: bytes) -> ImagePredictRequest:
+    """Schema checks of every frame (as :func:`decode_image`); an action index is needed from frame 1 on."""
+    what = "predict request"
+    m = _unpack(payload, MAX_PREDICT_BYTES, what)
+    frames = _field(m, "frames", list, what)
+    if not frames or _field(m, "steps", int, what) != len(frames):
+        raise ProtocolError("bad_shape", f"{what} needs steps >= 1 equal to the number of frames")
+    if not all(isinstance(frame, dict) for frame in frames):
+        raise ProtocolError("bad_field", f"{what} frames must be maps")
+    decoded = [_image_fields(frame, f"predict frame {t}") for t, frame in enumerate(frames)]
+    if any(frame.action is None for frame in decoded[1:]):
+        raise ProtocolError(
+            "bad_field", f"{what}: every frame after the first needs the action index applied before it"
+        )
+    return ImagePredictRequest(decoded)
 
 
 def encode_reply_error(code: str, reason: str) -> bytes:
