@@ -71,6 +71,12 @@ def test_an_rgb_robot_gets_a_discrete_action_pose_and_map(stack, fleet):
     assert maps[-1].occupancy.shape == (64, 64) and maps[-1].occupancy.max() <= 100
     assert not fleet.outputs("cam", "error")
 
+    def monitor_counted_frames() -> bool:  # the monitor follows images as a robot's input
+        text = httpx.get(f"http://127.0.0.1:{stack.metrics_port}/metrics", timeout=2).text
+        return 'pact_robot_total{robot="cam",what="scans"} 12.0' in text and 'stage="e2e_policy"' in text
+
+    wait_until(monitor_counted_frames, 10, "the monitor to count the 12 frames")
+
 
 def test_bad_frames_are_rejected_with_a_reason_while_a_good_robot_is_served(stack, fleet):
     for robot in ("good", "bad"):
