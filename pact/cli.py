@@ -10,7 +10,7 @@ import importlib
 import typer
 
 # The packages that own subcommands, in the order `pact --help` lists them.
-COMMAND_OWNERS = ("sim", "model", "export", "server", "clients")
+COMMAND_OWNERS = ("sim", "model", "export", "server", "clients", "pact.reproduce")
 
 app = typer.Typer(
     name="pact",

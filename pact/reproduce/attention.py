@@ -1,0 +1,41 @@
+"""Attention maps of the checked-in default model (``model/default``) over one held-out window:
+each layer averaged over heads (the paper's MuSHR figure sums them) and every head of the last
+layer (its Habitat figure). Stored as numbers so the figure is redrawn from JSON."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pact.reproduce.common import Context, Unit
+from pact.reproduce.scale import Scale
+
+UNIT = "attention"
+DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "model" / "default"
+
+
+def run(ctx: Context) -> dict[str, Any]:
+    import torch
+
+    from pact.reproduce.common import load
+
+    model = load(DEFAULT_MODEL).eval()
+    k = model.cfg.context_steps
+    traj = ctx.heldout()[0]
+    with torch.no_grad():
+        tokens = model.state_tokenizer(torch.from_numpy(np.ascontiguousarray(traj.ranges[:k], dtype=np.float32)))
+        actions = torch.from_numpy(np.ascontiguousarray(traj.action[:k]))
+        _, maps = model.trunk(tokens[None], actions[None], need_weights=True)
+    return {
+        "model": "model/default",
+        "window": traj.name,
+        "context_steps": k,
+        "layers_head_mean": [np.round(w[0].mean(0).numpy(), 4).tolist() for w in maps],
+        "last_layer_heads": np.round(maps[-1][0].numpy(), 4).tolist(),
+    }
+
+
+def units(scale: Scale) -> list[Unit]:
+    return [Unit(UNIT, "attention", run)]

@@ -1,0 +1,59 @@
+"""`pact reproduce`: run the paper's experiments on our simulator and write docs/results/REPORT.md."""
+
+from __future__ import annotations
+
+import shlex
+import sys
+from pathlib import Path
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("reproduce")
+    def reproduce(
+        out: Path = typer.Option(Path("docs/results"), help="REPORT.md, figures, and the result JSONs (data/)"),
+        scale: str = typer.Option(
+            "default", help="tiny (~1 min, tests) | default (~1 h on a quiet 2-core CPU) | large (4x) | a multiplier"
+        ),
+        seed: int = typer.Option(0, help="seeds the recording, model init, batches and dropout"),
+        work_dir: Path = typer.Option(
+            Path("runs/reproduce"), help="recorded data and training runs (checkpoints, resumable)"
+        ),
+        data: Path = typer.Option(None, help="use this recorded dataset instead of recording WORK_DIR/data"),
+        only: list[str] = typer.Option(
+            None, help="run only these groups (repeatable): pretrain h1 h2 h3 model_size prompting attention"
+        ),
+        report_only: bool = typer.Option(False, help="rewrite REPORT.md and the figures from OUT/data/*.json"),
+        estimate: bool = typer.Option(True, help="time a few training steps first and print the estimate"),
+    ) -> None:
+        """Reproduce PACT's claims (H1-H3, model size, K, prompting, attention) as a report with figures.
+
+        Resumable: each finished experiment is a JSON under OUT/data/; run the same command again
+        after a kill and it continues (training runs resume from their last checkpoint).
+        """
+        from pact.reproduce.report import write_report
+
+        if report_only:
+            try:
+                typer.echo(f"wrote {write_report(out)}")
+            except FileNotFoundError as err:
+                typer.echo(f"error: {err}", err=True)
+                raise typer.Exit(code=2) from None
+            return
+        from pact.reproduce.runner import ReproduceError
+        from pact.reproduce.runner import reproduce as run
+        from pact.reproduce.scale import get_scale
+
+        try:
+            sc = get_scale(scale)
+        except ValueError as err:
+            typer.echo(f"error: {err}", err=True)
+            raise typer.Exit(code=2) from None
+        command = "pact " + shlex.join(sys.argv[1:]) if sys.argv[1:2] == ["reproduce"] else "pact reproduce"
+        try:
+            path = run(sc, out, work_dir, seed, data, only, estimate, command)
+        except ReproduceError as err:
+            typer.echo(f"error: {err}", err=True)
+            raise typer.Exit(code=2) from None
+        typer.echo(f"wrote {path}")
