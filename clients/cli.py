@@ -139,6 +139,7 @@ def register(app: typer.Typer) -> None:
         connect: list[str] = typer.Option([DEFAULT_CONNECT], help="Zenoh endpoint(s) of the server"),
         listen: list[str] = typer.Option([], help="Zenoh endpoint(s) to listen on (default: ephemeral loopback)"),
         json_out: Path = typer.Option(None, "--json", help="write the metrics here"),
+        report: Path = typer.Option(None, help="write agent.json, episodes.png, local_maps.png into this folder"),
     ) -> None:
         """Run the Habitat-style RGB agent closed loop on discrete actions received over Zenoh.
 
@@ -182,6 +183,12 @@ def register(app: typer.Typer) -> None:
         typer.echo(json.dumps(result.metrics(), indent=2))
         if json_out is not None:
             write_json(json_out, result.metrics())
+        if report is not None:
+            from clients.habitat_report import write_habitat_report
+
+            settings = {"map": map_source, "seed": seed, "encoding": encoding, "max_steps": max_steps}
+            write_habitat_report(report, result, agent.sim.map, {"settings": settings})
+            typer.echo(f"report written to {report}")
         if result.e2e_ms["n"] == 0:
             typer.secho(f"no action arrived: is the server reachable at {', '.join(connect)}?", fg="red", err=True)
             raise typer.Exit(1)

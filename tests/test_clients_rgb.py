@@ -53,14 +53,19 @@ def pact(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
     )
 
 
-def test_pact_robot_habitat_prints_and_writes_its_metrics(stack_port, tmp_path):
-    out = tmp_path / "agent.json"
+def test_pact_robot_habitat_prints_its_metrics_and_writes_a_report(stack_port, tmp_path):
     connect = f"tcp/127.0.0.1:{stack_port}"
-    done = pact("robot", "habitat", "--episodes", "1", "--max-steps", "8", "--connect", connect, "--json", str(out))
+    done = pact(
+        "robot", "habitat", "--episodes", "1", "--max-steps", "8", "--connect", connect, "--report", str(tmp_path)
+    )
     assert done.returncode == 0, done.stderr
-    written = json.loads(out.read_text())
+    written = json.loads((tmp_path / "agent.json").read_text())
     assert written["episodes"] == 1 and written["steps"] >= 1 and written["no_reply"] == 0
-    assert json.loads(done.stdout[done.stdout.index("{") :]) == written
+    assert written["settings"]["max_steps"] == 8
+    printed = json.loads(done.stdout[done.stdout.index("{") : done.stdout.rindex("}") + 1])
+    assert printed == {k: v for k, v in written.items() if k != "settings"}
+    for png in ("episodes.png", "local_maps.png"):
+        assert (tmp_path / png).read_bytes()[:4] == b"\x89PNG"
 
 
 def test_pact_robot_habitat_without_a_server_fails_clearly():
