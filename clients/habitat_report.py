@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from clients.habitat import HabitatReport
-from clients.report import _atomic, _plot_local_maps, _plt, write_json
+from clients.report import _atomic, _plot_local_maps, map_figure, save_map_figure, write_json
 
 
 def write_habitat_report(out_dir: str | Path, report: HabitatReport, occupancy_map, extra: dict | None = None) -> Path:
@@ -29,11 +29,7 @@ def write_habitat_report(out_dir: str | Path, report: HabitatReport, occupancy_m
 
 
 def _plot_episodes(path: str, report: HabitatReport, occupancy_map) -> None:
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(12.5, 5.5))
-    h, w = occupancy_map.blocked.shape
-    ox, oy, res = occupancy_map.origin[0], occupancy_map.origin[1], occupancy_map.resolution
-    ax.imshow(occupancy_map.blocked, cmap="Greys", origin="lower", extent=(ox, ox + w * res, oy, oy + h * res))
+    fig, ax = map_figure(occupancy_map)
     labelled: set[str] = set()
 
     def label(name: str) -> str | None:
@@ -56,13 +52,8 @@ def _plot_episodes(path: str, report: HabitatReport, occupancy_map) -> None:
         ax.plot(*truth[0], "o", color="tab:blue", ms=5, label=label("start"))
         ax.plot(*e.goal, "*", color="magenta", ms=11, label=label("goal (the beacon)"))
     m = report.metrics()
-    ax.set_title(
+    title = (
         f"{m['episodes']} episodes on served actions: success {m['success_rate']:.2f}, SPL {m['spl']:.2f}, "
         f"mean steps {m['mean_steps']}, no reply {m['no_reply']}; odometry ATE {m['odometry_ate_m']} m"
     )
-    ax.set(xlabel="x (m)", ylabel="y (m)")
-    ax.set_aspect("equal")
-    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_map_figure(fig, ax, path, title)

@@ -58,12 +58,27 @@ def _plt():
     return plt
 
 
-def _plot_trajectory(path: str, report: DriveReport, occupancy_map) -> None:
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(12.5, 5.5))
+def map_figure(occupancy_map):
+    """A figure with the map drawn in metres: (fig, ax) for paths on top (see :func:`save_map_figure`)."""
+    fig, ax = _plt().subplots(figsize=(12.5, 5.5))
     h, w = occupancy_map.blocked.shape
     ox, oy, res = occupancy_map.origin[0], occupancy_map.origin[1], occupancy_map.resolution
     ax.imshow(occupancy_map.blocked, cmap="Greys", origin="lower", extent=(ox, ox + w * res, oy, oy + h * res))
+    return fig, ax
+
+
+def save_map_figure(fig, ax, path: str, title: str) -> None:
+    ax.set_title(title)
+    ax.set(xlabel="x (m)", ylabel="y (m)")
+    ax.set_aspect("equal")
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    _plt().close(fig)
+
+
+def _plot_trajectory(path: str, report: DriveReport, occupancy_map) -> None:
+    fig, ax = map_figure(occupancy_map)
     for i, e in enumerate(report.episodes):
         seqs = sorted(e.truth)
         truth = np.array([e.truth[s][:2] for s in seqs])
@@ -79,16 +94,11 @@ def _plot_trajectory(path: str, report: DriveReport, occupancy_map) -> None:
         if e.end == "crashed":
             ax.plot(*truth[-1], "x", color="k", ms=9, mew=2, label="crash" if i == 0 else None)
     m = report.metrics()
-    ax.set_title(
+    title = (
         f"{m['metres_driven']} m driven on received actions in {m['seconds']} s; crashes {m['crashes']}, "
         f"goals {m['goals_reached']}, late actions {m['late_actions']}; odometry ATE {m['odometry_ate_m']} m"
     )
-    ax.set(xlabel="x (m)", ylabel="y (m)")
-    ax.set_aspect("equal")
-    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_map_figure(fig, ax, path, title)
 
 
 def _plot_local_maps(path: str, report: DriveReport, count: int = 4) -> None:
