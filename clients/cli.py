@@ -126,7 +126,11 @@ def register(app: typer.Typer) -> None:
     def habitat(
         map_source: str = typer.Option("procedural", "--map", help="map_server YAML, or 'procedural' (seeded office)"),
         episodes: int = typer.Option(10, min=1, help="PointNav episodes to run"),
-        seed: int = typer.Option(0, help="seed of the map (procedural) and of starts and goals"),
+        seed: int = typer.Option(
+            0, help="episode i's start and goal are HabitatSim(seed=SEED+i)'s (evaluation_rgb deploys from 10000)"
+        ),
+        map_seed: int = typer.Option(0, help="seed of a procedural map"),
+        fov: float = typer.Option(90.0, help="camera horizontal field of view, degrees (as recorded)"),
         image_size: int = typer.Option(None, help="frame side in pixels (default: the served model's)"),
         encoding: str = typer.Option("png", help="frame compression on the wire: png (lossless, as trained) or jpeg"),
         quality: int = typer.Option(90, min=1, max=100, help="JPEG quality"),
@@ -163,7 +167,9 @@ def register(app: typer.Typer) -> None:
                 robot_id=robot_id,
                 options=_options(mode, connect, listen),
                 image_size=image_size,
+                fov_deg=fov,
                 seed=seed,
+                map_seed=map_seed,
                 encoding=encoding,
                 quality=quality,
                 max_steps=max_steps,
@@ -186,7 +192,13 @@ def register(app: typer.Typer) -> None:
         if report is not None:
             from clients.habitat_report import write_habitat_report
 
-            settings = {"map": map_source, "seed": seed, "encoding": encoding, "max_steps": max_steps}
+            settings = {
+                "map": map_source,
+                "seed": seed,
+                "map_seed": map_seed,
+                "encoding": encoding,
+                "max_steps": max_steps,
+            }
             write_habitat_report(report, result, agent.sim.map, {"settings": settings})
             typer.echo(f"report written to {report}")
         if result.e2e_ms["n"] == 0:

@@ -7,8 +7,10 @@ action. It applies the action's ``index`` (the policy head's argmax) and renders
 Habitat is step-based, not a real-time loop: the agent waits for each reply (up to
 ``reply_timeout_s``); an action that never comes ends the episode as ``no_reply``, counted.
 
-An episode starts at a random start and reachable goal (``HabitatSim.reset``) and ends when the
-policy calls stop or after ``max_steps`` (500, Habitat PointNav's limit). Its first frame
+Episode i runs in a fresh ``HabitatSim(map, seed=seed + i)`` reset to a random start and reachable
+goal ``min_distance``..``max_distance`` m apart, the start/goal pairs ``model.evaluation_rgb``
+deploys the policy on in-process (same map, seed and distances: same episodes), and ends when
+the policy calls stop or after ``max_steps`` (500, Habitat PointNav's limit). Its first frame
 carries the reset (a new window on the server; odometry restarts at the true start pose, so
 integrated odometry and ground truth share the map frame). Reported: success rate and SPL (the
 simulator's PointNav metrics), steps, collisions, end-to-end latency (frame published -> action
@@ -99,6 +101,7 @@ class HabitatAgent:
         image_size: int | None = None,
         fov_deg: float = 90.0,
         seed: int = 0,
+        map_seed: int = 0,
         encoding: str = "png",
         quality: int = 90,
         max_steps: int = MAX_STEPS,
@@ -107,7 +110,8 @@ class HabitatAgent:
         reply_timeout_s: float = REPLY_TIMEOUT_S,
         keep_maps_every: int = 1,
     ):
-        """``image_size`` None: ask the running backbone for its model's size."""
+        """``image_size`` None: ask the running backbone for its model's size. ``seed``: of the first
+        episode (episode i uses seed + i); ``map_seed``: of a procedural map."""
         from sim.habitat import HabitatSim
         from sim.simulator import load_map
 
@@ -118,11 +122,12 @@ class HabitatAgent:
         self.client = PactClient(robot_id, options, keep=1 << 16)
         try:
             size = image_size or served_image_size(self.client)
-            self.sim = HabitatSim(load_map(map_source, seed), image_size=size, fov_deg=fov_deg, seed=seed)
+            self.sim_args = {"occ": load_map(map_source, map_seed), "image_size": size, "fov_deg": fov_deg}
+            self.sim = HabitatSim(**self.sim_args, seed=seed)
         except BaseException:
             self.client.close()
             raise
-        self.encoding, self.quality = encoding, quality
+        self.seed, self.encoding, self.quality = seed, encoding, quality
         self.max_steps, self.reply_timeout_s = max_steps, reply_timeout_s
         self.distances = (min_distance, max_distance)
         self.keep_maps_every = keep_maps_every
@@ -138,12 +143,15 @@ class HabitatAgent:
 
     def run(self, episodes: int, on_step: Callable[[int, float, bool], None] | None = None) -> HabitatReport:
         """Drive ``episodes`` episodes; ``on_step(seq, e2e_ms_or_nan, no_reply)`` after each frame."""
+        from sim.habitat import HabitatSim
+
         latencies: list[float] = []
         results: list[dict[str, Any]] = []
         kept: list[Episode] = []
         seq = no_reply = 0
         t_start = time.perf_counter()
-        for _ in range(episodes):
+        for i in range(episodes):
+            self.sim = HabitatSim(**self.sim_args, seed=self.seed + i)
             start = self.sim.reset(min_distance=self.distances[0], max_distance=self.distances[1])
             self.client.reset(tuple(float(v) for v in start), forget=False)  # carried by the next frame
             episode = Episode(start_seq=seq, goal=(float(self.sim.goal[0]), float(self.sim.goal[1])))
@@ -172,7 +180,8 @@ class HabitatAgent:
                     break
             metrics = self.sim.metrics().as_dict()
             episode.end = "goal" if metrics["success"] else end
-            results.append({**metrics, "end": episode.end})
+            where = {"start": [round(float(v), 3) for v in start], "goal": [round(v, 3) for v in episode.goal]}
+            results.append({**metrics, "end": episode.end, "seed": self.seed + i, **where})
             kept.append(episode)
         seconds = time.perf_counter() - t_start
         time.sleep(0.2)  # the last pose and map replies are still in flight

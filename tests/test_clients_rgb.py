@@ -13,7 +13,8 @@ from rgb_fixtures import SIZE, rgb_bundle, rgb_model_bundle  # noqa: F401 - fixt
 
 from clients.habitat import HabitatAgent
 from clients.stack import peer_options, serving
-from sim.habitat import ACTIONS
+from sim.habitat import ACTIONS, HabitatSim
+from sim.simulator import load_map
 
 pytestmark = pytest.mark.timeout(180)
 ROOT = Path(__file__).resolve().parents[1]
@@ -45,6 +46,12 @@ def test_the_agent_applies_served_actions_closed_loop(stack_port):
     for episode in report.episodes:
         first = episode.start_seq
         assert episode.odometry[first][:2] == pytest.approx(tuple(episode.truth[first][:2]), abs=1e-4)
+    # Episode i is HabitatSim(seed=3 + i)'s start and goal: the in-process evaluation's deployments.
+    occupancy = load_map("procedural", 0)
+    for i, row in enumerate(m["per_episode"]):
+        sim = HabitatSim(occupancy, image_size=SIZE, seed=3 + i)
+        assert row["seed"] == 3 + i and row["start"] == pytest.approx(sim.reset().tolist(), abs=1e-3)
+        assert row["goal"] == pytest.approx(sim.goal.tolist(), abs=1e-3)
 
 
 def pact(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
