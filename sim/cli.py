@@ -36,6 +36,12 @@ def record(
         "clean steering is still the recorded action (recoveries from off-course states). 0: none.",
     ),
     dart_hold: float = typer.Option(0.5, "--dart-hold", help="DART: correlation time (s) of that perturbation."),
+    waypoint_radius: float = typer.Option(
+        0.0,
+        "--waypoint-radius",
+        help="> 0: goals are waypoints; within this many metres of one the expert gets a new random goal, so "
+        "episodes end only at a crash or --max-steps (the expert never drives its final approach into a wall).",
+    ),
 ) -> None:
     """Record expert episodes on a map into a dataset directory (meta.json + episodes/*/*.npy)."""
     from sim.dataset import DatasetError
@@ -47,6 +53,7 @@ def record(
         cfg = RecordConfig(
             episodes=episodes, seed=seed, workers=workers, max_steps=max_steps, min_goal_distance=min_goal_distance,
             speed=speed, range_noise_std=range_noise, dropout=dropout, dart_noise=dart_noise, dart_hold_s=dart_hold,
+            waypoint_radius=waypoint_radius,
         )  # fmt: skip
         occ = load_map(map_source, seed)
         meta = record_dataset(occ, out, cfg, map_source=map_source)

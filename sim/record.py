@@ -11,6 +11,12 @@ the car into the off-course states (near walls, skewed in a corridor) that an im
 reaches, and the labels there are the expert's recoveries -- data that clean expert rollouts
 never contain. The perturbation is an AR(1) process with std ``dart_noise`` rad and correlation
 time ``dart_hold_s``: i.i.d. noise at 13 Hz would average out within a car length.
+
+Waypoints: with ``waypoint_radius`` > 0 a goal is only a waypoint -- once the car is that close
+to it the expert gets a new random goal, so an episode ends only at a crash or ``max_steps``.
+A policy deployed without a goal must keep driving; an episode that ends at its goal instead
+teaches it the expert's last approach, which often runs straight at a wall (goals need only
+0.5 m of clearance), and never shows it turning away from a dead end.
 """
 
 from __future__ import annotations
@@ -43,12 +49,15 @@ class RecordConfig:
     dropout: float = 0.0
     dart_noise: float = 0.0  # rad std of the executed steering perturbation (0: pure expert rollouts)
     dart_hold_s: float = 0.5  # correlation time of that perturbation
+    waypoint_radius: float = 0.0  # m; > 0: a new goal when this close to the current one (no goal ends)
 
     def __post_init__(self) -> None:
         if self.episodes < 1 or self.workers < 1 or self.max_steps < 1:
             raise ValueError("episodes, workers and max_steps must be >= 1")
         if not self.min_goal_distance >= 5.0:
             raise ValueError(f"min_goal_distance must be >= 5 m, got {self.min_goal_distance}")
+        if not self.waypoint_radius >= 0:
+            raise ValueError(f"waypoint_radius must be >= 0 m, got {self.waypoint_radius}")
         if not (self.dart_noise >= 0 and self.dart_hold_s > 0):
             raise ValueError(f"need dart_noise >= 0 and dart_hold_s > 0, got {self.dart_noise}, {self.dart_hold_s}")
 
@@ -80,10 +89,13 @@ def rollout(
     min_goal_distance: float,
     name: str = "",
     perturbation: SteeringPerturbation | None = None,
+    waypoint_radius: float = 0.0,
 ) -> Episode:
     """Drive one expert episode from a random start to a random goal; with ``perturbation`` the
-    car executes the expert's steering plus its offset, and the expert's steering is recorded."""
+    car executes the expert's steering plus its offset, and the expert's steering is recorded;
+    with ``waypoint_radius`` > 0 the goal moves on whenever the car comes that close to it."""
     start = sim.reset(min_distance=min_goal_distance)
+    goals = [sim.goal.tolist()]
     ranges = np.empty((max_steps, 720), np.float32)
     action = np.empty((max_steps, 1), np.float32)
     pose = np.empty((max_steps, 3), np.float32)
@@ -96,6 +108,12 @@ def rollout(
         local_map[t] = sim.local_map()
         action[t, 0] = sim.expert_action()
         result = sim.step(float(action[t, 0]) + (perturbation() if perturbation else 0.0))
+        if waypoint_radius > 0 and not result.crashed and np.hypot(*(sim.pose[:2] - sim.goal)) < waypoint_radius:
+            goal = next_goal(sim, min_goal_distance)
+            if goal is not None:
+                goals.append(goal)
+                continue
+            result.reached_goal = True  # no new goal from here: the episode ends at this waypoint
         if result.crashed or result.reached_goal:
             status = "crash" if result.crashed else "goal"
             steps = t + 1
@@ -109,8 +127,24 @@ def rollout(
         local_map=local_map[:steps],
         status=status,
         name=name,
-        info={"start": start.tolist(), "goal": sim.goal.tolist()},
+        info={"start": start.tolist(), "goal": goals[-1], **({"goals": goals} if waypoint_radius > 0 else {})},
     )
+
+
+def next_goal(sim: Simulator, min_distance: float, tries: int = 10) -> list[float] | None:
+    """Give the expert a new random goal (drawn as an episode's is, from the simulator's stream)
+    while the car stays where it is, steering as it was; returns the goal, or None when no goal's
+    cost-to-go reaches the car's cell (it passes a wall closer than the planner's grid allows)."""
+    pose, steering = sim.pose.copy(), sim.steering
+    for _ in range(tries):
+        sim.reset(min_distance=min_distance)
+        try:
+            sim.reset(start=pose, goal=sim.goal.copy())
+        except SimError:
+            continue
+        sim.steering = steering
+        return sim.goal.tolist()
+    return None
 
 
 _WORKER: dict = {}
@@ -132,7 +166,7 @@ def _record_one(index: int) -> dict:
     occ, cfg, root = _WORKER["occ"], _WORKER["cfg"], _WORKER["root"]
     episode = rollout(
         make_simulator(occ, cfg, index), cfg.max_steps, cfg.min_goal_distance, episode_name(index),
-        make_perturbation(cfg, index),
+        make_perturbation(cfg, index), cfg.waypoint_radius,
     )  # fmt: skip
     episode.info.update(index=index, split=split_of(index), seed=[cfg.seed, index])
     info = write_episode(root, episode)

@@ -1,5 +1,6 @@
-"""DART recording (`pact sim record --dart-noise`): the car executes a perturbed steering, the
-dataset keeps the expert's clean steering, and the data are a function of (seed, episode)."""
+"""Recording options for imitation data: DART (`--dart-noise`: the car executes a perturbed
+steering, the dataset keeps the expert's clean steering) and waypoints (`--waypoint-radius`: a
+reached goal is replaced, so an episode never ends at a goal); data stay a function of (seed, episode)."""
 
 import math
 
@@ -81,7 +82,22 @@ def test_perturbation_has_the_configured_std_and_correlation_time():
     assert lag1 == pytest.approx(math.exp(-dt / hold), abs=0.01)
 
 
-@pytest.mark.parametrize("bad", [{"dart_noise": -0.1}, {"dart_hold_s": 0.0}])
-def test_bad_dart_settings_are_refused(bad):
-    with pytest.raises(ValueError, match="dart"):
+@pytest.mark.parametrize("bad", [{"dart_noise": -0.1}, {"dart_hold_s": 0.0}, {"waypoint_radius": -1.0}])
+def test_bad_settings_are_refused(bad):
+    with pytest.raises(ValueError, match="dart|waypoint"):
         RecordConfig(**bad)
+
+
+def test_waypoints_replace_the_goal_so_episodes_end_only_at_a_crash_or_the_step_limit(tmp_path, small_office):
+    cfg = RecordConfig(episodes=2, seed=3, workers=1, max_steps=400, min_goal_distance=8.0, waypoint_radius=2.0)
+    record_dataset(small_office, tmp_path / "wp", cfg, map_source="procedural", progress=False)
+    ds = open_dataset(tmp_path / "wp")
+    assert ds.meta["record"]["waypoint_radius"] == 2.0
+    for name in ds.episode_names():
+        ep = ds.load(name)
+        goals, pose = np.array(ep.info["goals"]), np.asarray(ep.pose, dtype=np.float64)
+        assert len(goals) >= 2 and ep.info["goal"] == ep.info["goals"][-1]
+        assert ep.status == "timeout" and len(ep) == 400
+        for goal in goals[:-1]:  # every goal but the last was driven to, then replaced
+            assert np.hypot(*(pose[:, :2] - goal).T).min() < 2.0 + 0.2  # one step is 0.19 m
+        assert np.hypot(*(pose[-1, :2] - goals[-1])) > 2.0 - 0.2
