@@ -52,7 +52,9 @@ def _store_eval(run: Path, metrics: dict, result: dict) -> None:
     atomic_write_bytes(run / METRICS_FILE, (json.dumps({**metrics, "eval": result}, indent=2) + "\n").encode())
 
 
-def _run(settings, cfg, evaluate: bool, deployments: int, max_steps: int, publish: Path | None) -> None:
+def _run(
+    settings, cfg, evaluate: bool, deployments: int, max_steps: int, publish: Path | None, eval_data: str | None = None
+) -> None:
     from model.training import train
 
     run = train(settings, cfg)
@@ -62,7 +64,7 @@ def _run(settings, cfg, evaluate: bool, deployments: int, max_steps: int, publis
         from model.evaluation import evaluate_run
 
         model, metrics = _load(run)
-        result = evaluate_run(model, settings.data, deployments=deployments, max_steps=max_steps)
+        result = evaluate_run(model, eval_data or settings.data, deployments=deployments, max_steps=max_steps)
         _store_eval(run, metrics, result)
         typer.echo(json.dumps(result, indent=2))
     if publish:
@@ -172,6 +174,11 @@ def register(app: typer.Typer) -> None:
         resume: bool = common["resume"],
         action_noise: float = typer.Option(0.2, help=NOISE_HELP),
         evaluate: bool = typer.Option(False, "--eval", help="evaluate on val+test at the end (into metrics.json)"),
+        eval_data: str = typer.Option(
+            None,
+            help="dataset whose val+test splits (and map) --eval uses (default: --data); e.g. clean expert "
+            "data when --data was recorded with --dart-noise",
+        ),
         deployments: int = typer.Option(10, help="closed-loop deployments for --eval"),
         max_steps: int = typer.Option(2600, help="closed-loop step cap per deployment for --eval"),
         publish: Path = typer.Option(None, help="copy config, weights and metrics here at the end"),
@@ -183,7 +190,7 @@ def register(app: typer.Typer) -> None:
                           seed=seed, workers=workers, ckpt_every=ckpt_every, log_every=log_every,
                           max_episodes=max_episodes, resume=resume, action_noise=action_noise)  # fmt: skip
         cfg = _model_config(preset_name, layers, context, beam_stride, dropout)
-        _run(s, cfg, evaluate, deployments, max_steps, publish)
+        _run(s, cfg, evaluate, deployments, max_steps, publish, eval_data)
 
     @train_app.command("bench")
     def bench(
