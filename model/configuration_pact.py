@@ -194,7 +194,28 @@ SMALL = PactConfig(
     preset="small",
 ).validate()
 
-PRESETS: dict[str, PactConfig] = {"paper": PAPER, "small": SMALL}
+# CPU preset for the Habitat stand-in (sim/habitat/): first-person RGB and the four discrete
+# actions. Habitat's 224x224 frames are scaled down to 64x64 and the ResNet-18 to stage widths
+# 16-32-64-128 (base 16): on this shared 2-core machine a joint training step (batch 32, K = 8,
+# so 256 frames) took ~1-3 s at base 16 and 2-4x that at base 24-32, and the ResNet is nearly all
+# of it; 64x64 still shows the goal pillar and wall edges a few metres out. The trunk is `small`'s
+# (3 layers, 128 wide, K = 8). One forward step is 0.25 m and a turn 10 deg, so the localization
+# head's units are those (dy is always 0 for this agent).
+RGB_SMALL = PactConfig(
+    n_layer=3,
+    n_head=4,
+    n_embd=128,
+    context_steps=8,
+    observation="rgb",
+    image_size=64,
+    resnet_base_width=16,
+    action="discrete",
+    num_discrete_actions=4,
+    localization_scale=(0.25, 0.05, 0.175),
+    preset="rgb_small",
+).validate()
+
+PRESETS: dict[str, PactConfig] = {"paper": PAPER, "small": SMALL, "rgb_small": RGB_SMALL}
 
 
 def preset(name: str, **overrides: Any) -> PactConfig:

@@ -17,19 +17,27 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
+OBSERVATION_KEYS = {"lidar": "ranges", "rgb": "image"}  # a batch's key for each observation kind
+
 
 @dataclass
 class EpisodeArrays:
     """The parts of one recorded episode that training and evaluation read."""
 
     name: str
-    ranges: np.ndarray  # float32 [T, num_beams], metres (REP 117 inf/NaN kept)
-    action: np.ndarray  # float32 [T, A], applied after scan t
+    ranges: np.ndarray | None  # lidar: float32 [T, num_beams], metres (REP 117 inf/NaN kept)
+    action: np.ndarray  # float32 [T, A], applied after observation t (discrete: one-hot of the index)
     pose: np.ndarray  # float32 [T, 3], (x, y, theta) in the map frame
     local_map: np.ndarray  # uint8 [T, 64, 64], 1 = occupied
+    image: np.ndarray | None = None  # rgb: uint8 [T, H, W, 3]
+
+    @property
+    def observations(self) -> np.ndarray:
+        """What the state tokenizer reads: the images of an rgb episode, else the scans."""
+        return self.image if self.image is not None else self.ranges
 
     def __len__(self) -> int:
-        return len(self.ranges)
+        return len(self.action)
 
 
 def wrap_angle(a: np.ndarray) -> np.ndarray:
@@ -75,24 +83,34 @@ def load_episodes(path: str | Path, split: str | None, limit: int | None = None)
         names = names[:limit]
     if not names:
         raise ValueError(f"dataset {path} has no episodes in split {split!r}")
+    rgb = ds.observation == "rgb"
+    one_hot = np.eye(len(ds.meta["action"]["names"]), dtype=np.float32) if rgb else None
     episodes = []
     for name in names:
         ep = ds.load(name)
         episodes.append(
             EpisodeArrays(
                 name=name,
-                ranges=np.array(ep.ranges, dtype=np.float32),
-                action=np.array(ep.action, dtype=np.float32).reshape(len(ep.ranges), -1),
+                ranges=None if rgb else np.array(ep.ranges, dtype=np.float32),
+                action=one_hot[np.asarray(ep.action)] if rgb else np.array(ep.action, np.float32).reshape(len(ep), -1),
                 pose=np.array(ep.pose, dtype=np.float32),
                 local_map=np.array(ep.local_map, dtype=np.uint8),
+                image=np.array(ep.image, dtype=np.uint8) if rgb else None,
             )
         )
     return episodes
 
 
 def dataset_sensor(path: str | Path) -> dict:
-    """The dataset's LiDAR geometry (num_beams, angle_min, angle_increment, range_min, range_max)."""
+    """The dataset's sensor: LiDAR geometry (num_beams, angle_min, angle_increment, range_min,
+    range_max), or for rgb datasets the camera (height, width, fov_deg, ...)."""
     return dict(open_sim_dataset(path).sensor)
+
+
+def dataset_observation(path: str | Path) -> tuple[str, dict, list[str]]:
+    """(observation kind "lidar" | "rgb", sensor dict, action names) of a recorded dataset."""
+    ds = open_sim_dataset(path)
+    return ds.observation, dict(ds.sensor), list(ds.meta.get("action", {}).get("names", []))
 
 
 def mapped_steps(k: int) -> int:
@@ -103,10 +121,11 @@ def mapped_steps(k: int) -> int:
 class WindowDataset(Dataset):
     """All K-step windows of a list of episodes; item i is a dict of tensors:
 
-    ``ranges`` [K, beams], ``action`` [K, A], ``delta`` [K, 3] (pose of step t in the frame of
-    step t-1; row 0 is zero and never used as a target), ``local_map`` [M, 64, 64] float of the
-    window's last M = :func:`mapped_steps` steps (the mapping head reads state embeddings with at
-    least half a window of history; evaluation reads the newest one of a full window).
+    ``ranges`` [K, beams] (rgb: ``image`` uint8 [K, H, W, 3]), ``action`` [K, A], ``delta`` [K, 3]
+    (pose of step t in the frame of step t-1; row 0 is zero and never used as a target),
+    ``local_map`` [M, 64, 64] float of the window's last M = :func:`mapped_steps` steps (the
+    mapping head reads state embeddings with at least half a window of history; evaluation reads
+    the newest one of a full window).
     """
 
     def __init__(self, episodes: list[EpisodeArrays], context_steps: int):
@@ -114,7 +133,8 @@ class WindowDataset(Dataset):
         usable = [e for e in episodes if len(e) >= context_steps]
         if not usable:
             raise ValueError(f"no episode has at least K={context_steps} steps")
-        self.ranges = np.concatenate([e.ranges for e in usable])
+        self.obs_key = OBSERVATION_KEYS["rgb" if usable[0].image is not None else "lidar"]
+        self.observations = np.concatenate([e.observations for e in usable])
         self.action = np.concatenate([e.action for e in usable])
         self.delta = np.concatenate([pose_deltas(e.pose) for e in usable])
         self.local_map = np.concatenate([e.local_map for e in usable])
@@ -131,7 +151,7 @@ class WindowDataset(Dataset):
         s = int(self.starts[i])
         w = slice(s, s + self.k)
         return {
-            "ranges": torch.from_numpy(self.ranges[w]),
+            self.obs_key: torch.from_numpy(self.observations[w]),
             "action": torch.from_numpy(self.action[w]),
             "delta": torch.from_numpy(self.delta[w]),
             "local_map": torch.from_numpy(self.local_map[s + self.k - mapped_steps(self.k) : s + self.k] * 1.0).float(),

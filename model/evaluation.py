@@ -91,9 +91,16 @@ def evaluate_episode(model: PactModel, ep: EpisodeArrays, ate_steps: int | None 
     """Every open-loop metric of one episode (see the module docstring)."""
     model.eval()
     n = len(ep) if ate_steps is None else min(len(ep), ate_steps)
-    tokens = tokenize_all(model, ep.ranges[:n])
+    tokens = tokenize_all(model, ep.observations[:n])
     out = rolling_outputs(model, tokens, torch.from_numpy(ep.action[:n]))
     actions = model.heads["policy"](out.state).numpy()
+    if model.cfg.action == "discrete":  # error rate of the argmax vs the expert's, and of always forward
+        from sim.habitat.agent import FORWARD
+
+        expert = ep.action[:n].argmax(-1)
+        action_err, action_base = (actions.argmax(-1) != expert) * 1.0, (expert != FORWARD) * 1.0
+    else:
+        action_err, action_base = np.abs(actions - ep.action[:n]).mean(-1), np.abs(ep.action[:n]).mean(-1)
     deltas = np.zeros((n, 3), dtype=np.float32)
     deltas[1:] = model.heads["localization"](out.prev_state[1:], out.prev_action[1:], out.state[1:]).numpy()
     poses = integrate_deltas(deltas, ep.pose[0])
@@ -105,8 +112,8 @@ def evaluate_episode(model: PactModel, ep: EpisodeArrays, ate_steps: int | None 
         name=ep.name,
         ate_m=ate(poses[:, :2], true[:, :2]),
         ate_zero_motion_m=ate(np.broadcast_to(true[0, :2], true[:, :2].shape), true[:, :2]),
-        action_abs_err=np.abs(actions - ep.action[:n]).mean(-1),
-        action_abs_zero=np.abs(ep.action[:n]).mean(-1),
+        action_abs_err=action_err,
+        action_abs_zero=action_base,
         map_probs=probs.astype(np.float32),
         map_true=ep.local_map[map_rows],
         poses_pred=poses,
@@ -234,10 +241,15 @@ def segments(episodes: list[EpisodeArrays], length: int, min_length: int = 32) -
         for s in range(0, len(ep), length):
             e = min(len(ep), s + length)
             if e - s >= shortest:
+                cut = {k: None if v is None else v[s:e] for k, v in (("ranges", ep.ranges), ("image", ep.image))}
                 out.append(
                     EpisodeArrays(
-                        f"{ep.name}[{s}:{e}]", ep.ranges[s:e], ep.action[s:e], ep.pose[s:e], ep.local_map[s:e]
-                    )
+                        f"{ep.name}[{s}:{e}]",
+                        action=ep.action[s:e],
+                        pose=ep.pose[s:e],
+                        local_map=ep.local_map[s:e],
+                        **cut,
+                    )  # fmt: skip
                 )
     return out
 
@@ -265,8 +277,15 @@ def evaluate_run(
     seed: int = 10_000,
     figures_dir: str | None = None,
 ) -> dict:
-    """Open-loop metrics over held-out trajectories and closed-loop metres, with baselines."""
+    """Open-loop metrics over held-out trajectories and closed-loop metres, with baselines
+    (rgb/discrete models: ``model.evaluation_rgb.evaluate_rgb_run``, PointNav success and SPL)."""
     from model.data import load_episodes
+
+    if model.cfg.observation == "rgb":
+        from model.evaluation_rgb import evaluate_rgb_run
+
+        return evaluate_rgb_run(model, data, splits, trajectory_steps, max_trajectories, deployments, max_steps,
+                                delay_s, map_source, seed, figures_dir)  # fmt: skip
 
     episodes = [ep for split in splits for ep in load_episodes(data, split)]
     trajs = segments(episodes, trajectory_steps)[:max_trajectories]

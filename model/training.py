@@ -50,7 +50,14 @@ from tqdm import tqdm
 
 from model.checkpoint import atomic_write_bytes, load_checkpoint, save_checkpoint, save_torch_state
 from model.configuration_pact import PactConfig, ScanConfig
-from model.data import StepBatchSampler, WindowDataset, dataset_sensor, load_episodes
+from model.data import (
+    OBSERVATION_KEYS,
+    StepBatchSampler,
+    WindowDataset,
+    dataset_observation,
+    dataset_sensor,
+    load_episodes,
+)
 from model.modeling_pact import PactModel
 
 MODES = ("pretrain", "finetune", "joint")
@@ -136,6 +143,17 @@ def variance_floor(tokens: torch.Tensor) -> torch.Tensor:
     return F.relu(VAR_FLOOR - z.std(dim=0)).mean()
 
 
+def corrupt_actions(actions: torch.Tensor, noise: float, cfg: PactConfig) -> torch.Tensor:
+    """The causal-confusion guard's input actions: continuous ones plus Gaussian noise of std
+    ``noise`` (rad); discrete (one-hot) ones each replaced, with probability ``noise``, by a
+    uniformly random action -- an expert's runs of 'forward' are as easy to copy as smooth steering."""
+    if cfg.action == "continuous":
+        return actions + noise * torch.randn_like(actions)
+    swap = torch.rand(actions.shape[:-1], device=actions.device) < noise
+    random = F.one_hot(torch.randint_like(swap, cfg.num_discrete_actions, dtype=torch.long), cfg.num_discrete_actions)
+    return torch.where(swap.unsqueeze(-1), random.to(actions.dtype), actions)
+
+
 class PactLosses(nn.Module):
     """Wraps a PactModel so one ``forward(batch)`` returns every loss term (DDP wraps this)."""
 
@@ -152,10 +170,10 @@ class PactLosses(nn.Module):
         policy_rows = dynamics_rows = slice(None)
         if self.training and self.action_noise > 0 and len(actions) >= 2:
             noisy = torch.arange(len(actions)) % 2 == 0
-            actions_in = actions + self.action_noise * torch.randn_like(actions) * noisy.view(-1, 1, 1)
+            actions_in = torch.where(noisy.view(-1, 1, 1), corrupt_actions(actions, self.action_noise, cfg), actions)
             policy_rows, dynamics_rows = noisy, ~noisy
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen_backbone):
-            tokens = model.tokenize(batch["ranges"])
+            tokens = model.tokenize(batch[OBSERVATION_KEYS[cfg.observation]])
             xs, xa = model.split(model.trunk(tokens, actions_in))
         out: dict[str, torch.Tensor] = {}
         if "action" in self.terms:
@@ -241,8 +259,32 @@ def scan_from_sensor(sensor: dict) -> ScanConfig:
     return ScanConfig(**{k: (int(sensor[k]) if k == "num_beams" else float(sensor[k])) for k in keys})
 
 
+def check_rgb_dataset(cfg: PactConfig, data: str) -> None:
+    """An rgb/discrete model trains only on an rgb dataset of its image size and action count."""
+    kind, sensor, actions = dataset_observation(data)
+    if kind != cfg.observation:
+        raise ValueError(f"the model takes {cfg.observation} observations but {data} is a {kind} dataset")
+    if (sensor["height"], sensor["width"]) != (cfg.image_size, cfg.image_size):
+        raise ValueError(
+            f"{data} holds {sensor['height']}x{sensor['width']} images, the model takes {cfg.image_size}x"
+            f"{cfg.image_size} (record with --image-size {cfg.image_size} or set image_size)"
+        )
+    if cfg.action != "discrete" or len(actions) != cfg.num_discrete_actions:
+        raise ValueError(f"{data} has {len(actions)} discrete actions; the model needs action='discrete' with as many")
+
+
 def build_model(settings: TrainSettings, cfg: PactConfig | None) -> PactModel:
-    """The starting model: a finetune's ``init`` run, or ``cfg`` with the dataset's LiDAR geometry."""
+    """The starting model: a finetune's ``init`` run, or ``cfg`` with the dataset's LiDAR geometry
+    (rgb: checked against the dataset's camera and actions instead)."""
+    if dataset_observation(settings.data)[0] == "rgb":
+        if settings.init:
+            model, _ = load_checkpoint(settings.init)
+            check_rgb_dataset(model.cfg, settings.data)
+            return model.train()
+        if cfg is None:
+            raise ValueError("a run from scratch needs a model config")
+        check_rgb_dataset(cfg, settings.data)
+        return PactModel(cfg)
     scan = scan_from_sensor(dataset_sensor(settings.data))
     if settings.init:
         model, _ = load_checkpoint(settings.init)
