@@ -13,7 +13,10 @@ from pathlib import Path
 import typer
 
 DATA_HELP = "dataset directory recorded by `pact sim record` (meta.json + episodes/)"
-NOISE_HELP = "std (rad) of noise on the trunk's input actions while training: stops the policy copying a_{t-1}"
+NOISE_HELP = (
+    "std (rad) of noise on the trunk's input actions while training (discrete actions: the probability each is "
+    "swapped for a random one): stops the policy copying a_{t-1}"
+)
 OUT_HELP = "run directory: config.json, model.safetensors, metrics.json, metrics.jsonl, train_state.pt"
 
 
@@ -96,7 +99,7 @@ def register(app: typer.Typer) -> None:
     def pretrain(
         data: str = common["data"],
         out: Path = common["out"],
-        preset_name: str = typer.Option("small", "--preset", help="model preset: small | paper"),
+        preset_name: str = typer.Option("small", "--preset", help="model preset: small | paper | rgb_small"),
         layers: int = typer.Option(None, "--layers", help="override the number of transformer layers"),
         context: int = typer.Option(None, "--context", help="override K, the window length in steps"),
         beam_stride: int = typer.Option(None, "--beam-stride", help="override the tokenizer's beam subsampling"),
@@ -157,7 +160,7 @@ def register(app: typer.Typer) -> None:
     def joint(
         data: str = common["data"],
         out: Path = common["out"],
-        preset_name: str = typer.Option("small", "--preset", help="model preset: small | paper"),
+        preset_name: str = typer.Option("small", "--preset", help="model preset: small | paper | rgb_small"),
         layers: int = typer.Option(None, "--layers"),
         context: int = typer.Option(None, "--context"),
         beam_stride: int = typer.Option(None, "--beam-stride"),
