@@ -26,6 +26,7 @@ def register(app: typer.Typer) -> None:
         ),
         report_only: bool = typer.Option(False, help="rewrite REPORT.md and the figures from OUT/data/*.json"),
         estimate: bool = typer.Option(True, help="time a few training steps first and print the estimate"),
+        threads: int = typer.Option(1, help="PyTorch threads (1 is faster on a shared machine; 2 on a quiet one)"),
     ) -> None:
         """Reproduce PACT's claims (H1-H3, model size, K, prompting, attention) as a report with figures.
 
@@ -52,7 +53,7 @@ def register(app: typer.Typer) -> None:
             raise typer.Exit(code=2) from None
         command = "pact " + shlex.join(sys.argv[1:]) if sys.argv[1:2] == ["reproduce"] else "pact reproduce"
         try:
-            path = run(sc, out, work_dir, seed, data, only, estimate, command)
+            path = run(sc, out, work_dir, seed, data, only, estimate, command, threads)
         except ReproduceError as err:
             typer.echo(f"error: {err}", err=True)
             raise typer.Exit(code=2) from None

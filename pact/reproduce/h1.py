@@ -44,4 +44,6 @@ def finetune_unit(scale: Scale, task: str, variant: str, episodes: int, uid: str
 
 
 def units(scale: Scale) -> list[Unit]:
-    return [finetune_unit(scale, t, v, n) for t in TASKS for n in scale.data_sizes for v in VARIANTS]
+    """Frozen variants first (a head only: minutes), then the trainable ones (the whole network)."""
+    order = [v for v in VARIANTS if v.endswith("F")] + [v for v in VARIANTS if v.endswith("T")]
+    return [finetune_unit(scale, t, v, n) for v in order for t in TASKS for n in scale.data_sizes]

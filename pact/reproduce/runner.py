@@ -6,6 +6,7 @@ killed run resumes where it stopped; then writes the report."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import sys
 import time
@@ -37,7 +38,7 @@ GROUPS = {
 
 # Run order: the paper's main claims first, so a run cut short has them; a unit's dependencies
 # (the pretraining runs) run when it first asks for them.
-RUN_ORDER = ("data", "attention", "h1", "h3", "h2", "prompting", "model_size", "pretrain")
+RUN_ORDER = ("data", "attention", "prompting", "h1", "h3", "h2", "model_size", "pretrain")
 
 
 def all_units(scale: Scale) -> list[Unit]:
@@ -115,13 +116,21 @@ def reproduce(
     only: list[str] | None = None,
     estimate: bool = True,
     command: str = "pact reproduce",
+    threads: int = 1,
 ) -> Path:
-    """Run (or resume) every unit into ``out``/data, then write ``out``/REPORT.md and figures."""
+    """Run (or resume) every unit into ``out``/data, then write ``out``/REPORT.md and figures.
+
+    ``threads``: PyTorch intra-op threads. One by default: on a shared 2-core machine a 2-thread
+    step spends most of its time waiting for its descheduled twin (measured at load average 7:
+    1.05 s per `small` training step with 1 thread, 5.2 s with 2)."""
+    import torch
+
     from pact.reproduce.report import write_report
 
+    torch.set_num_threads(threads)
     store = ResultStore(out)
     previous = store.manifest()
-    settings = {"scale": dataclasses.asdict(scale), "seed": seed}
+    settings = json.loads(json.dumps({"scale": dataclasses.asdict(scale), "seed": seed}))  # as stored
     if previous and {k: previous.get(k) for k in settings} != settings:
         raise ReproduceError(
             f"{store.dir} holds results of scale {previous['scale']['name']!r}, seed {previous['seed']}: "

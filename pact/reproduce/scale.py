@@ -68,7 +68,7 @@ TINY = Scale(
 
 DEFAULT = Scale(
     name="default", episodes=200, max_episode_steps=1500, min_goal_distance=30.0, data_sizes=(10, 40, 180),
-    pretrain_steps=1000, finetune_steps=300, joint_steps=1000, finetune_lr=6e-4, curve_points=5,
+    pretrain_steps=800, finetune_steps=300, joint_steps=800, finetune_lr=6e-4, curve_points=5,
     curve_trajectories=16, eval_trajectories=None, deployments=10, max_closed_loop_steps=1300, prompt_runs=20,
     prompt_steps=130, latency_repeats=50,
 )  # fmt: skip

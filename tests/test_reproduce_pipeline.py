@@ -1,0 +1,119 @@
+"""`pact reproduce` end to end at the tiny scale: real recording, training, evaluation, export,
+closed loop and report, into tmp_path; then resume (nothing re-runs), --report-only, and the
+guard against mixing scales in one output directory."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import pytest
+
+from pact.reproduce import h1, h2, model_size
+from pact.reproduce.report import REPORT, _f
+from pact.reproduce.runner import ReproduceError, all_units, reproduce
+from pact.reproduce.scale import get_scale
+from pact.reproduce.store import ResultStore
+
+SECTIONS = (
+    "## Verdicts",
+    "## H1: PACT representation vs training from scratch",
+    "## H2: frozen PACT with heads vs joint multi-head training from scratch",
+    "## H3: pretraining objective",
+    "## Model size",
+    "## Sequence length K",
+    "## Prompting: the generative property",
+    "## Attention maps of the default model",
+    "## Wall time",
+)
+FIGURES = (
+    "h1_convergence.png",
+    "model_size.png",
+    "model_size_action_mae.png",
+    "seq_len_action_mae.png",
+    "prompting_heatmaps.png",
+    "attention.png",
+)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("reproduce")
+    out, work = root / "out", root / "work"
+    reproduce(get_scale("tiny"), out, work, seed=0, estimate=False, command="pact reproduce --scale tiny")
+    return out, work
+
+
+def test_report_has_every_section_figure_and_stored_number(tiny_run):
+    out, _ = tiny_run
+    text = (out / REPORT).read_text()
+    for heading in SECTIONS:
+        assert heading in text, heading
+    assert "Pending" not in text
+    for name in FIGURES:
+        assert (out / name).stat().st_size > 1000, name
+        assert f"]({name})" in text
+    scale = get_scale("tiny")
+    store = ResultStore(out)
+    assert set(store.all()) == {u.id for u in all_units(scale)}
+    # numbers in the tables are the stored ones
+    for task in h1.TASKS:
+        for variant in h1.VARIANTS:
+            value = store.get(h1.unit_id(task, variant, scale.data_sizes[0]))["result"]["value"]
+            assert _f(value) in text
+    joint = store.get(h2.unit_id(scale.data_sizes[-1]))["result"]["joint"]
+    assert f"| {_f(joint['ate_m'])} / " in text
+    lat = store.get(model_size.LATENCY_UNIT)["result"]["rows"][0]
+    assert lat["paper_way"] > 0 and lat["server"] > 0 and lat["paper_model"] > 0
+    assert _f(lat["paper_way"]) in text
+    manifest = store.manifest()
+    assert manifest["seed"] == 0 and manifest["scale"]["name"] == "tiny" and manifest["hardware"]["cpu_count"] >= 1
+    assert "pact reproduce --scale tiny" in text
+    # every verdict is computed, none pending
+    verdicts = re.findall(r"^\| (H[123]|Model size|Sequence length|Prompting)[^|]*\| (.+) \|$", text, re.M)
+    assert len(verdicts) >= 7 and not [v for v in verdicts if "pending" in v[1]]
+
+
+def test_resume_reruns_nothing_and_report_only_redraws(tiny_run):
+    out, work = tiny_run
+    store = ResultStore(out)
+    before = {p.name: p.stat().st_mtime_ns for p in store.dir.glob("*.json") if p.name != "manifest.json"}
+    runs_before = {p: p.stat().st_mtime_ns for p in (work / "runs").glob("*/model.safetensors")}
+    reproduce(get_scale("tiny"), out, work, seed=0, estimate=False)
+    after = {p.name: p.stat().st_mtime_ns for p in store.dir.glob("*.json") if p.name != "manifest.json"}
+    assert after == before
+    assert {p: p.stat().st_mtime_ns for p in (work / "runs").glob("*/model.safetensors")} == runs_before
+    assert len(store.manifest()["sessions"]) == 2
+
+    (out / "attention.png").unlink()
+    from pact.reproduce.report import write_report
+
+    write_report(out)
+    assert (out / "attention.png").is_file()
+
+
+def test_other_scale_or_seed_in_the_same_out_dir_is_refused(tiny_run):
+    out, work = tiny_run
+    with pytest.raises(ReproduceError, match="use another --out"):
+        reproduce(get_scale("tiny"), out, work, seed=1, estimate=False)
+
+
+def test_killed_unit_leaves_no_result_and_is_redone(tiny_run, tmp_path):
+    """A unit whose JSON is missing (killed before its atomic write) runs again; others do not."""
+    out, work = tiny_run
+    store = ResultStore(out)
+    victim = "prompting"
+    first = json.loads(store.path(victim).read_text())
+    store.path(victim).unlink()
+    reproduce(get_scale("tiny"), out, work, seed=0, estimate=False)
+    again = json.loads(store.path(victim).read_text())
+    assert again["result"]["straight"]["runs"][0]["xy"] == first["result"]["straight"]["runs"][0]["xy"]
+    assert not list(store.dir.glob(".*.tmp"))
+
+
+def test_scale_specs():
+    assert get_scale("2").pretrain_steps == 2 * get_scale("default").pretrain_steps
+    assert get_scale("large").data_sizes[-1] == sum(1 for i in range(800) if i % 20 < 18)
+    with pytest.raises(ValueError, match="--scale"):
+        get_scale("huge")
