@@ -130,3 +130,19 @@ def test_cli_record_view_bench(tmp_path):
     r = runner.invoke(app, ["sim", "habitat", "bench", "--frames", "10", "--size", "16"])
     assert r.exit_code == 0, r.output
     assert json.loads(r.output)["fps_16x16_per_core"] > 0
+
+
+def test_dart_perturbs_the_executed_moves_but_keeps_expert_labels(recorded, small_office, tmp_path):
+    cfg = HabitatRecordConfig(episodes=3, seed=4, image_size=32, min_goal_distance=3.0, max_goal_distance=8.0,
+                              dart_prob=0.3)  # fmt: skip
+    record_dataset(small_office, tmp_path / "dart", cfg, map_source="procedural", progress=False)
+    clean, dart = open_dataset(recorded), open_dataset(tmp_path / "dart")
+    for name in clean.episode_names():
+        a, b = clean.load(name), dart.load(name)
+        assert a.info["start"] == b.info["start"] and a.info["goal"] == b.info["goal"]  # own RNG stream
+        assert b.info["perturbed_steps"] > 0 and b.action[-1] == STOP
+        pose = np.asarray(b.pose, np.float64)
+        moved = np.hypot(*np.diff(pose[:, :2], axis=0).T) > 1e-6
+        assert (moved != (np.asarray(b.action[:-1]) == FORWARD)).any()  # some moves were not the label's
+    with pytest.raises(ValueError, match="dart_prob"):
+        HabitatRecordConfig(dart_prob=1.0)

@@ -30,6 +30,9 @@ def record(
     max_steps: int = typer.Option(500, "--max-steps", min=1, help="Step limit per episode (Habitat: 500)."),
     min_goal_distance: float = typer.Option(3.0, "--min-goal-distance", help="Min metres start-goal (straight line)."),
     max_goal_distance: float = typer.Option(12.0, "--max-goal-distance", help="Max metres start-goal (straight line)."),
+    dart_prob: float = typer.Option(
+        0.0, "--dart-prob", help="DART: probability a step executes a random move (the label stays the expert's)."
+    ),
 ) -> None:
     """Record PointNav expert episodes (rgb dataset: image, action index, pose, local map)."""
     from sim.dataset import DatasetError
@@ -41,7 +44,7 @@ def record(
     try:
         cfg = HabitatRecordConfig(
             episodes=episodes, seed=seed, workers=workers, max_steps=max_steps, image_size=image_size, fov_deg=fov,
-            min_goal_distance=min_goal_distance, max_goal_distance=max_goal_distance,
+            min_goal_distance=min_goal_distance, max_goal_distance=max_goal_distance, dart_prob=dart_prob,
         )  # fmt: skip
         occ = load_map(map_source, seed)
         meta = record_dataset(occ, out, cfg, map_source=map_source)

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from sim.dataset import Episode, check_output_dir, episode_name, split_of, summarize, write_episode, write_meta
-from sim.habitat.agent import ACTIONS, agent_config
+from sim.habitat.agent import ACTIONS, FORWARD, LEFT, RIGHT, STOP, agent_config
 from sim.habitat.expert import LOOKAHEAD_M, PLAN_MARGIN, REPLAN_DISTANCE_M, TURN_TOLERANCE_DEG
 from sim.habitat.simulator import HabitatSim, SimError
 from sim.localmap import local_map_config
@@ -34,10 +34,13 @@ class HabitatRecordConfig:
     fov_deg: float = 90.0
     min_goal_distance: float = 3.0  # m, straight line between start and goal
     max_goal_distance: float = 12.0
+    dart_prob: float = 0.0  # probability that a step executes a random move instead of the expert's (DART)
 
     def __post_init__(self) -> None:
         if self.episodes < 1 or self.workers < 1 or self.max_steps < 1:
             raise ValueError("episodes, workers and max_steps must be >= 1")
+        if not 0 <= self.dart_prob < 1:
+            raise ValueError(f"dart_prob must be in [0, 1), got {self.dart_prob}")
         if not 0 < self.min_goal_distance <= self.max_goal_distance:
             raise ValueError(f"need 0 < min_goal_distance <= max_goal_distance, got {self.min_goal_distance}, "
                              f"{self.max_goal_distance}")  # fmt: skip
@@ -47,9 +50,18 @@ def make_sim(occ: OccupancyMap, cfg: HabitatRecordConfig, index: int) -> Habitat
     return HabitatSim(occ, image_size=cfg.image_size, fov_deg=cfg.fov_deg, seed=[cfg.seed, index])
 
 
-def rollout(sim: HabitatSim, cfg: HabitatRecordConfig, name: str = "") -> Episode:
-    """One expert episode from a random start to a random goal, until stop or ``cfg.max_steps``."""
+def rollout(sim: HabitatSim, cfg: HabitatRecordConfig, name: str = "", dart_seed=(0,)) -> Episode:
+    """One expert episode from a random start to a random goal, until stop or ``cfg.max_steps``.
+
+    With ``cfg.dart_prob`` > 0 (DART, as ``pact sim record --dart-noise`` for the car), each
+    non-stop step executes, with that probability, a random forward/left/right instead of the
+    expert's action, while the dataset keeps the expert's action as the label: the data then
+    shows states off the expert's path (facing a wall, bumping into one) with the expert's way
+    back. The perturbations have their own RNG (``dart_seed``), so they do not change the episode's
+    start and goal."""
     start = sim.reset(min_distance=cfg.min_goal_distance, max_distance=cfg.max_goal_distance)
+    rng = np.random.default_rng(dart_seed)
+    perturbed = 0
     n, (h, w) = cfg.max_steps, (sim.camera.height, sim.camera.width)
     image = np.empty((n, h, w, 3), np.uint8)
     action = np.empty(n, np.int64)
@@ -60,15 +72,17 @@ def rollout(sim: HabitatSim, cfg: HabitatRecordConfig, name: str = "") -> Episod
         pose[t] = sim.pose
         image[t] = sim.image()
         local_map[t] = sim.local_map()
-        action[t] = sim.expert_action()
-        if sim.step(int(action[t])).done:
+        action[t] = executed = sim.expert_action()
+        if action[t] != STOP and cfg.dart_prob > 0 and rng.random() < cfg.dart_prob:
+            executed, perturbed = int(rng.choice([FORWARD, LEFT, RIGHT])), perturbed + 1
+        if sim.step(int(executed)).done:
             steps = t + 1
             break
     m = sim.metrics()
     return Episode(
         image=image[:steps], action=action[:steps], pose=pose[:steps], time=np.arange(steps, dtype=np.float64),
         local_map=local_map[:steps], status="goal" if m.success else "timeout", name=name,
-        info={"start": start.tolist(), "goal": sim.goal.tolist(), **m.as_dict()},
+        info={"start": start.tolist(), "goal": sim.goal.tolist(), **m.as_dict(), "perturbed_steps": perturbed},
     )  # fmt: skip
 
 
@@ -81,7 +95,7 @@ def _init_worker(occ: OccupancyMap, cfg: HabitatRecordConfig, root: str) -> None
 
 def _record_one(index: int) -> dict:
     occ, cfg, root = _WORKER["occ"], _WORKER["cfg"], _WORKER["root"]
-    episode = rollout(make_sim(occ, cfg, index), cfg, episode_name(index))
+    episode = rollout(make_sim(occ, cfg, index), cfg, episode_name(index), dart_seed=(cfg.seed, index, 1))
     episode.info.update(index=index, split=split_of(index), seed=[cfg.seed, index])
     info = write_episode(root, episode)
     info.pop("arrays")

@@ -43,7 +43,7 @@ def render_episode(ds: Dataset, name: str, out: Path, frames: int = 5) -> Path:
     ax.set_xlim(pose[:, 0].min() - pad, pose[:, 0].max() + pad)
     ax.set_ylim(pose[:, 1].min() - pad, pose[:, 1].max() + pad)
     ax.set_aspect("equal")
-    ax.legend(loc="upper right", fontsize=8)
+    ax.legend(loc="best", fontsize=8)
     info = ep.info
     ax.set_title(f"{name}: {ep.status}, {len(ep)} steps, SPL {info.get('spl', float('nan')):.2f}", fontsize=10)
     fig.tight_layout()
