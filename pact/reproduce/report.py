@@ -133,7 +133,7 @@ def h1_section(r: Results, verdicts: list[str]) -> list[str]:
         verdicts.append("| H1: PACT F/T beat Scratch | pending |")
         return _pending("H1: PACT representation vs training from scratch", missing)
     lines = ["## H1: PACT representation vs training from scratch", "", f"Paper: {paper.CONVERGENCE_CLAIM}.", ""]
-    beats_f = beats_t = cells = 0
+    beats_f = beats_t = cells = t_over_f = t_cells = 0
     for task, table, unit in (("localization", paper.H1_LOCALIZATION_ATE, "ATE m"),
                               ("mapping", paper.H1_MAPPING_MSE, "MSE")):  # fmt: skip
         lines += [f"### {task} ({unit}, lower is better; ours / paper)", ""]
@@ -154,6 +154,8 @@ def h1_section(r: Results, verdicts: list[str]) -> list[str]:
                 cells += 1
                 beats_f += min(vals["pact-F"], vals["pact-T"]) < vals["scratch-F"]
                 beats_t += vals["pact-T"] <= vals["scratch-T"]
+                t_cells += 2
+                t_over_f += (vals["pact-T"] < vals["pact-F"]) + (vals["scratch-T"] < vals["scratch-F"])
         lines.append("")
     lines += [
         f"Best PACT (F or T) below Scratch F: {beats_f} of {cells} cells; PACT T at or below Scratch T: "
@@ -163,11 +165,23 @@ def h1_section(r: Results, verdicts: list[str]) -> list[str]:
     ]
     verdicts.append(f"| H1: PACT (F/T) beats Scratch F (localization, mapping) | {_verdict(beats_f, cells)} |")
     verdicts.append(f"| H1: PACT T at least as good as Scratch T | {_verdict(beats_t, cells)} |")
+    verdicts.append(f"| H1: trainable (T) better than frozen (F), the paper's \"generally\" | "
+                    f"{_verdict(t_over_f, t_cells)} |")  # fmt: skip
     n = r.scale.data_sizes[-1]
     curves = {
         task: {v: (r.get(h1.unit_id(task, v, n)) or {}).get("curve", []) for v in h1.VARIANTS} for task in h1.TASKS
     }
     if any(p for by in curves.values() for p in by.values()):
+        head_start = head_cells = 0
+        for task, by in curves.items():
+            key = h1.TASKS[task]
+            for mode in ("F", "T"):
+                pact, scratch = by.get(f"pact-{mode}"), by.get(f"scratch-{mode}")
+                if pact and scratch:
+                    head_cells += 1
+                    head_start += pact[0][key] < scratch[0][key]
+        verdicts.append(f"| H1 (convergence): PACT starts better (first checkpoint, largest data size) | "
+                        f"{_verdict(head_start, head_cells)} |")  # fmt: skip
         ep = _epochs(r, r.scale.finetune_steps, r.scale.batch_size, n)
         lines += [
             f"Convergence (held-out metric on {r.scale.curve_trajectories} trajectories at each checkpoint, "
@@ -179,6 +193,11 @@ def h1_section(r: Results, verdicts: list[str]) -> list[str]:
     if missing:
         lines += [f"Pending cells: {len(missing)} ({', '.join(missing[:4])}{' …' if len(missing) > 4 else ''}).", ""]
     return lines
+
+
+def _gap(res: dict[str, Any], key: str) -> float:
+    """Percent by which frozen PACT is below joint training from scratch (positive: PACT better)."""
+    return (res["joint"][key] - res["pact-F"][key]) / res["joint"][key] * 100
 
 
 def h2_section(r: Results, verdicts: list[str]) -> list[str]:
@@ -213,7 +232,18 @@ def h2_section(r: Results, verdicts: list[str]) -> list[str]:
         cells += 2
         wins += (f["ate_m"] < j["ate_m"]) + (f["map_mse"] < j["map_mse"])
     lines += ["", "Each cell: ours / paper.", ""]
+    gaps = [(n, x) for n in r.scale.data_sizes if (x := r.get(h2.unit_id(n)))]
+    if len(gaps) >= 2:
+        txt = "; ".join(f"{n} episodes: ATE {_gap(x, 'ate_m'):+.0f}%, map MSE {_gap(x, 'map_mse'):+.0f}%"
+                        for n, x in gaps)  # fmt: skip
+        lines += [f"How much lower frozen PACT is than joint training (positive = PACT better): {txt}. "
+                  "The paper's gap is largest at the smallest size (ATE +44%, +33%, +21%).", ""]  # fmt: skip
+        low = _gap(gaps[0][1], "ate_m") + _gap(gaps[0][1], "map_mse")
+        high = _gap(gaps[-1][1], "ate_m") + _gap(gaps[-1][1], "map_mse")
+        gap_verdict = f"| H2: the gap is largest in the low-data regime | {_verdict(int(low > high), 1)} |"
     verdicts.append(f"| H2: frozen PACT + heads beats joint training from scratch | {_verdict(wins, cells)} |")
+    if len(gaps) >= 2:
+        verdicts.append(gap_verdict)
     return lines
 
 
