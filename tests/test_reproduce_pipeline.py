@@ -117,3 +117,21 @@ def test_scale_specs():
     assert get_scale("large").data_sizes[-1] == sum(1 for i in range(800) if i % 20 < 18)
     with pytest.raises(ValueError, match="--scale"):
         get_scale("huge")
+
+
+def test_partial_results_give_a_report_with_pending_sections(tiny_run, tmp_path):
+    import shutil
+
+    out, _ = tiny_run
+    partial = tmp_path / "partial"
+    shutil.copytree(out / "data", partial / "data")
+    for name in ("prompting", *(u.id for u in all_units(get_scale("tiny")) if u.group == "h2")):
+        (partial / "data" / f"{name}.json").unlink()
+    from pact.reproduce.report import write_report
+
+    text = write_report(partial).read_text()
+    assert "**incomplete**" in text
+    h2_section = text.split("## H2")[1].split("## ")[0]
+    assert "**Pending**" in h2_section and "h2.joint.n2" in h2_section
+    assert "| Prompting: straight prompts give straighter courses | pending |" in text
+    assert "## H1: PACT representation vs training from scratch" in text and "h1_convergence.png" in text

@@ -107,9 +107,21 @@ def header(r: Results) -> list[str]:
         "times are upper bounds.",
         f"- **Wall time**: {total / 60:.1f} min over {len(r.records)} finished experiments "
         f"in {len(sessions)} session(s); per experiment in [Wall time](#wall-time).",
+        _status(r),
         "",
     ]
     return lines
+
+
+def _status(r: Results) -> str:
+    planned = r.manifest.get("units", {})
+    done = sum(u in r.records for u in planned)
+    if done == len(planned):
+        return f"- **Status**: complete, all {done} experiments finished."
+    return (
+        f"- **Status**: **incomplete**, {done} of {len(planned)} experiments finished; sections and verdicts "
+        "marked *pending* wait for the rest (the command above resumes where it stopped)."
+    )
 
 
 def _model_line(s: Scale) -> str:
@@ -126,12 +138,21 @@ def _heldout_count(r: Results) -> str:
     return f"{pre['eval']['trajectories']} trajectories" if pre else "—"
 
 
+def _none_done(r: Results, ids: list[str], title: str, claim: str, verdicts: list[str]) -> list[str] | None:
+    """The pending section (and a pending verdict) when none of ``ids`` has finished, else None."""
+    missing = r.missing(ids)
+    if len(missing) < len(ids):
+        return None
+    verdicts.append(f"| {claim} | pending |")
+    return _pending(title, missing)
+
+
 def h1_section(r: Results, verdicts: list[str]) -> list[str]:
     ids = [u.id for u in h1.units(r.scale)]
+    title = "H1: PACT representation vs training from scratch"
+    if (pending := _none_done(r, ids, title, "H1: PACT F/T beat Scratch", verdicts)) is not None:
+        return pending
     missing = r.missing(ids)
-    if len(missing) == len(ids):
-        verdicts.append("| H1: PACT F/T beat Scratch | pending |")
-        return _pending("H1: PACT representation vs training from scratch", missing)
     lines = ["## H1: PACT representation vs training from scratch", "", f"Paper: {paper.CONVERGENCE_CLAIM}.", ""]
     beats_f = beats_t = cells = t_over_f = t_cells = 0
     for task, table, unit in (("localization", paper.H1_LOCALIZATION_ATE, "ATE m"),
@@ -202,10 +223,10 @@ def _gap(res: dict[str, Any], key: str) -> float:
 
 def h2_section(r: Results, verdicts: list[str]) -> list[str]:
     ids = [u.id for u in h2.units(r.scale)]
-    missing = r.missing(ids)
-    if len(missing) == len(ids):
-        verdicts.append("| H2: frozen PACT + heads beats joint training from scratch | pending |")
-        return _pending("H2: frozen PACT with heads vs joint multi-head training from scratch", missing)
+    title = "H2: frozen PACT with heads vs joint multi-head training from scratch"
+    claim = "H2: frozen PACT + heads beats joint training from scratch"
+    if (pending := _none_done(r, ids, title, claim, verdicts)) is not None:
+        return pending
     lines = [
         "## H2: frozen PACT with heads vs joint multi-head training from scratch",
         "",
