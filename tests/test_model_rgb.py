@@ -9,12 +9,13 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from typer.testing import CliRunner
 
 from model.configuration_pact import preset
 from model.data import WindowDataset, load_episodes
-from model.evaluation import evaluate_run
 from model.modeling_pact import PactModel
 from model.training import PactLosses, TrainSettings, corrupt_actions, train
+from pact.cli import app
 from sim.habitat.record import HabitatRecordConfig, record_dataset
 from sim.simulator import load_map
 
@@ -117,10 +118,10 @@ def test_tiny_end_to_end_train_and_eval(rgb_data, tmp_path):
     assert (run / "model.safetensors").is_file()
     log = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert {"action", "state", "localization", "mapping"} <= set(log[-1])
-    from model.checkpoint import load_checkpoint
-
-    model, _ = load_checkpoint(run)
-    result = evaluate_run(model, str(rgb_data), trajectory_steps=20, deployments=2, max_steps=20)
+    cli = CliRunner().invoke(app, ["eval", str(run), "--data", str(rgb_data), "--trajectory-steps", "20",
+                                   "--deployments", "2", "--max-steps", "20", "--save"])  # fmt: skip
+    assert cli.exit_code == 0, cli.output
+    result = json.loads((run / "metrics.json").read_text())["eval"]
     assert result["trajectories"] >= 2 and 0 <= result["action_error_rate"] <= 1
     assert result["map_mse"] > 0 and result["ate_zero_motion_m"] > 0
     expert = result["closed_loop_expert"]
