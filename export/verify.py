@@ -24,6 +24,7 @@ import torch
 
 from export.bundle import Bundle
 from export.modules import graph_modules
+from export.spec import observation_shape
 from model.configuration_pact import PactConfig
 from model.modeling_pact import PactModel
 
@@ -67,14 +68,16 @@ def load_recording(dataset: str | Path, cfg: PactConfig) -> Recording:
     for episode in episodes:
         if len(episode) < need:
             continue
-        if episode.ranges.shape[1] != cfg.scan.num_beams or episode.action.shape[1] != cfg.action_input_dim:
+        obs = episode.observations  # scans, or rgb frames (HWC 0..255, as the tokenizer graph takes them)
+        if obs.shape[1:] != observation_shape(cfg) or episode.action.shape[1] != cfg.action_input_dim:
             raise ValueError(
-                f"dataset {dataset}: scans [T, {episode.ranges.shape[1]}] and actions [T, {episode.action.shape[1]}] "
-                f"do not fit the model (num_beams {cfg.scan.num_beams}, action width {cfg.action_input_dim})"
+                f"dataset {dataset}: observations [T, {', '.join(map(str, obs.shape[1:]))}] and actions "
+                f"[T, {episode.action.shape[1]}] do not fit the model (observation {list(observation_shape(cfg))}, "
+                f"action width {cfg.action_input_dim})"
             )
         return Recording(
             episode.name,
-            np.ascontiguousarray(episode.ranges),
+            np.ascontiguousarray(obs, dtype=np.float32),
             np.ascontiguousarray(episode.action),
             np.ascontiguousarray(episode.pose),
         )
