@@ -4,16 +4,14 @@ layer (its Habitat figure). Stored as numbers so the figure is redrawn from JSON
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from pact.reproduce.common import Context, Unit
+from pact.reproduce.common import DEFAULT_MODEL, Context, Unit
 from pact.reproduce.scale import Scale
 
 UNIT = "attention"
-DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "model" / "default"
 
 
 def run(ctx: Context) -> dict[str, Any]:

@@ -15,6 +15,7 @@ from pact.reproduce.scale import Scale
 from pact.reproduce.store import ResultStore, write_json_atomic
 
 CURVE_FILE = "curve.json"
+DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "model" / "default"  # the checked-in default model
 
 
 @dataclass(frozen=True)

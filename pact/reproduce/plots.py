@@ -73,6 +73,9 @@ def model_size(rows: list[dict[str, Any]], straight_m: float | None, path: Path)
     b.set_xticks(layers, [str(n) for n in layers])
     b.set_xlabel("transformer layers")
     b.set_ylabel("metres until a crash (mean)")
+    b.set_ylim(bottom=0)
+    for ax in (a, b):
+        ax.ticklabel_format(axis="y", useOffset=False)
     b.legend(fontsize=8)
     return _save(fig, path)
 

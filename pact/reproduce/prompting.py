@@ -4,8 +4,15 @@ then the default pretrained policy drives on, its window still holding the promp
 distributions of the two prompt kinds are what the paper's heatmaps show.
 
 Runs differ only in their prompt: straight = N(0, 0.02) rad per step; turning = a constant
-steer of 0.15-0.35 rad, left and right alternating. Poses are stored in the start pose's frame
-(x forward, y left), so the heatmap needs no map.
+steer of 0.08-0.2 rad (a 40-100 degree turn over the prompt's ~2.9 m), left and right
+alternating. The start is the most open of 50 random poses (highest 20th percentile of the
+ranges in the front half of the scan), so a turning prompt has room to finish. Poses are
+stored in the start pose's frame (x forward, y left), so the heatmap needs no map.
+
+The model is the checked-in default (``model/default``: PACT trained with the pretraining
+terms plus the heads for 3000 steps; 13.9 m per deployment vs 5.3 m driving straight). The
+reproduction's own pretrained policy (a few hundred steps) is barely better than steering 0
+in open loop, so it would drive into the nearest wall whatever the prompt.
 """
 
 from __future__ import annotations
@@ -14,20 +21,36 @@ from typing import Any
 
 import numpy as np
 
-from pact.reproduce.common import Context, Unit, load
-from pact.reproduce.pretraining import default_pretrain_id
+from pact.reproduce.common import DEFAULT_MODEL, Context, Unit, load
 from pact.reproduce.scale import Scale
 
 UNIT = "prompting"
 PROMPT_STEPS = 15
 KINDS = ("straight", "turning")
+TURN_RAD = (0.08, 0.2)
+START_TRIES = 50
 
 
 def prompt(kind: str, i: int, rng: np.random.Generator) -> np.ndarray:
     if kind == "straight":
         return rng.normal(0.0, 0.02, PROMPT_STEPS)
     sign = 1.0 if i % 2 == 0 else -1.0
-    return np.full(PROMPT_STEPS, sign * rng.uniform(0.15, 0.35))
+    return np.full(PROMPT_STEPS, sign * rng.uniform(*TURN_RAD))
+
+
+def open_start(sim, tries: int = START_TRIES) -> tuple[np.ndarray, np.ndarray]:
+    """(start, goal) of the random pose with the most room ahead: the farthest 20th-percentile
+    range over the beams within 90 degrees of forward."""
+    best = (-1.0, None, None)
+    for _ in range(tries):
+        start = sim.reset()
+        r = sim.scan()
+        n = len(r)
+        r = np.where(np.isposinf(r), 10.0, r)[n // 4 : 3 * n // 4]  # REP 117: +inf = no return; beam n/2 = ahead
+        score = float(np.percentile(np.where(np.isfinite(r), r, 0.0), 20))
+        if score > best[0]:
+            best = (score, start, sim.goal.copy())
+    return best[1], best[2]
 
 
 def to_start_frame(poses: np.ndarray, start: np.ndarray) -> np.ndarray:
@@ -59,13 +82,13 @@ def run(ctx: Context) -> dict[str, Any]:
     from model.evaluation import RollingPolicy, simulator_factory
 
     s = ctx.scale
-    policy = RollingPolicy(load(ctx.result(default_pretrain_id(s))["run"]))
+    policy = RollingPolicy(load(DEFAULT_MODEL))
     make_sim = simulator_factory(str(ctx.data), None)
     sim = make_sim(ctx.seed + 20_000)
-    start = sim.reset(min_distance=10.0)
-    goal = sim.goal.copy()
+    start, goal = open_start(sim)
     rng = np.random.default_rng(ctx.seed)
-    out: dict[str, Any] = {"start_pose": start.tolist(), "prompt_steps": PROMPT_STEPS, "steps_after": s.prompt_steps}
+    out: dict[str, Any] = {"model": "model/default", "start_pose": start.tolist(), "prompt_steps": PROMPT_STEPS,
+                           "steps_after": s.prompt_steps}  # fmt: skip
     for kind in KINDS:
         runs = []
         for i in range(s.prompt_runs):
@@ -74,9 +97,12 @@ def run(ctx: Context) -> dict[str, Any]:
             runs.append({"prompt": np.round(p, 4).tolist(), "xy": np.round(xy, 3).tolist(),
                          "generated": np.round(generated, 4).tolist(), "crashed": crashed})  # fmt: skip
         gen = [abs(a) for r in runs for a in r["generated"][:PROMPT_STEPS]]
+        # > 0: the model keeps steering the way the prompt did
+        along = [a * np.sign(np.mean(r["prompt"])) for r in runs for a in r["generated"][:PROMPT_STEPS]]
         out[kind] = {
             "runs": runs,
             "mean_abs_steer_next15_rad": float(np.mean(gen)) if gen else None,
+            "mean_steer_along_prompt_next15_rad": float(np.mean(along)) if along else None,
             "crash_rate": float(np.mean([r["crashed"] for r in runs])),
             "mean_abs_lateral_m": float(np.mean([abs(y) for r in runs for _, y in r["xy"]])),
         }

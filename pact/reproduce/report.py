@@ -417,25 +417,33 @@ def prompting_section(r: Results, verdicts: list[str]) -> list[str]:
     lines = [
         "## Prompting: the generative property",
         "",
-        f"Paper: {paper.PROMPT_CLAIM}. Ours: the default pretrained model drives {res['steps_after']} steps after "
+        f"Paper: {paper.PROMPT_CLAIM}. Ours: `{res.get('model', 'model/default')}` (the checked-in default model: "
+        "pretraining terms + heads, 3000 steps; the few-hundred-step pretrained policy of this run is barely "
+        "better than steering 0 and hits the nearest wall whatever the prompt) drives "
+        f"{res['steps_after']} steps after "
         f"a {res['prompt_steps']}-action prompt that the car executes, {len(s['runs'])} runs per kind, all from "
-        f"start pose {[round(v, 2) for v in res['start_pose']]} (straight prompt: N(0, 0.02) rad; turning: a "
-        "constant 0.15-0.35 rad, alternating left and right).",
+        f"start pose {[round(v, 2) for v in res['start_pose']]}, the one with the most room ahead of "
+        f"{prompting.START_TRIES} random poses (straight prompt: N(0, 0.02) rad per step; turning: a constant "
+        f"{prompting.TURN_RAD[0]}-{prompting.TURN_RAD[1]} rad, alternating left and right).",
         "",
-        "| prompt | mean abs steering of the 15 generated actions after the prompt (rad) | mean abs lateral offset (m) "
-        "| crash rate |",
-        "|---|---|---|---|",
-        f"| straight | {_f(s['mean_abs_steer_next15_rad'])} | {_f(s['mean_abs_lateral_m'])} | {_f(s['crash_rate'])} |",
-        f"| turning | {_f(t['mean_abs_steer_next15_rad'])} | {_f(t['mean_abs_lateral_m'])} | {_f(t['crash_rate'])} |",
+        "| prompt | the 15 generated actions after the prompt: mean abs steering (rad) | … mean steering in the "
+        "prompt's direction (rad) | mean abs lateral offset (m) | crash rate |",
+        "|---|---|---|---|---|",
+        *(
+            f"| {k} | {_f(x['mean_abs_steer_next15_rad'])} | {_f(x.get('mean_steer_along_prompt_next15_rad'))} | "
+            f"{_f(x['mean_abs_lateral_m'])} | {_f(x['crash_rate'])} |"
+            for k, x in (("straight", s), ("turning", t))
+        ),
         "",
         r.figure("prompting_heatmaps.png", lambda p: plots.prompting(res, p)),
         "",
     ]
-    holds = (s["mean_abs_steer_next15_rad"] or 0) < (t["mean_abs_steer_next15_rad"] or 0)
-    verdicts.append(
-        f"| Prompting: turning prompts make the model keep turning more than straight prompts | "
-        f"{_verdict(int(holds), 1)} |"
-    )
+    straighter = s["mean_abs_lateral_m"] < t["mean_abs_lateral_m"]
+    verdicts.append(f"| Prompting: straight prompts give straighter courses (smaller mean lateral offset) | "
+                    f"{_verdict(int(straighter), 1)} |")  # fmt: skip
+    along = t.get("mean_steer_along_prompt_next15_rad")
+    verdicts.append(f"| Prompting: after a turning prompt the model keeps turning the same way | "
+                    f"{_verdict(int(along is not None and along > 0), 1)} |")  # fmt: skip
     return lines
 
 
