@@ -183,6 +183,7 @@ def h1_section(r: Results, verdicts: list[str]) -> list[str]:
         f"{beats_t} of {cells} cells. Trivial baselines: localization = integrating zero motion, mapping = "
         "the per-cell mean map of the held-out steps.",
         "",
+        *h1_notes(r),
     ]
     verdicts.append(f"| H1: PACT (F/T) beats Scratch F (localization, mapping) | {_verdict(beats_f, cells)} |")
     verdicts.append(f"| H1: PACT T at least as good as Scratch T | {_verdict(beats_t, cells)} |")
@@ -219,6 +220,37 @@ def h1_section(r: Results, verdicts: list[str]) -> list[str]:
 def _gap(res: dict[str, Any], key: str) -> float:
     """Percent by which frozen PACT is below joint training from scratch (positive: PACT better)."""
     return (res["joint"][key] - res["pact-F"][key]) / res["joint"][key] * 100
+
+
+def h1_notes(r: Results) -> list[str]:
+    """What the H1 numbers say about our task itself, stated only when the numbers show it."""
+    n = r.scale.data_sizes[-1]
+    get = {(t, v): x for t in h1.TASKS for v in h1.VARIANTS if (x := r.get(h1.unit_id(t, v, n)))}
+    notes = []
+    sf, pf = get.get(("localization", "scratch-F")), get.get(("localization", "pact-F"))
+    if sf and pf and sf["value"] < pf["value"]:
+        notes.append(
+            f"- **Localization is mostly dead reckoning here.** The car drives at a constant 2.5 m/s in every "
+            f"recording, so a step's pose delta is a function of the steering the trunk receives as its action "
+            f"input. A frozen *random* trunk keeps that input readable (Scratch F: {_f(sf['value'])} m at {n} "
+            f"episodes), the pretrained one less so (PACT F: {_f(pf['value'])} m); our reading, not measured "
+            "separately: its residual stream passes the action embedding through nearly unchanged, while "
+            "pretraining (with noise on half the windows' input actions, the causal-confusion guard) reshapes it. "
+            "So on our data localization tests how well a representation keeps the action token more than "
+            "perception."
+        )
+    maps = {v: x for (t, v), x in get.items() if t == "mapping"}
+    if maps:
+        best = min(x["value"] for x in maps.values())
+        mean_map = next(iter(maps.values()))["eval"]["map_mse_mean_map"]
+        if best > 0.97 * mean_map:
+            notes.append(
+                f"- **No variant maps better than the per-cell mean map** (best {_f(best)} vs {_f(mean_map)} at "
+                f"{n} episodes): at this budget the 128-d token of a 32-64-128 PointNet over 180 points does not "
+                "carry a 64x64 map (the 3000-step default model gets only 7% under the mean map, docs/model.md), "
+                "so the mapping comparison is between models that have not learned the task."
+            )
+    return [*notes, ""] if notes else []
 
 
 def h2_section(r: Results, verdicts: list[str]) -> list[str]:
