@@ -28,6 +28,7 @@ def _save(fig, path: Path) -> Path:
 def convergence(curves: dict[str, dict[str, list[dict]]], episodes: int, path: Path) -> Path:
     """H1: held-out metric vs finetuning step, pretrained vs scratch (task -> variant -> points)."""
     labels = {"localization": ("ate_m", "localization ATE (m)"), "mapping": ("map_mse", "mapping MSE")}
+    baselines = {"localization": ("ate_zero_motion_m", "zero motion"), "mapping": ("map_mse_mean_map", "mean map")}
     fig, axes = plt.subplots(1, len(curves), figsize=(5.5 * len(curves), 4), squeeze=False)
     for ax, (task, by_variant) in zip(axes[0], curves.items(), strict=True):
         key, label = labels[task]
@@ -35,6 +36,10 @@ def convergence(curves: dict[str, dict[str, list[dict]]], episodes: int, path: P
             pts = by_variant.get(variant) or []
             if pts:
                 ax.plot([p["step"] for p in pts], [p[key] for p in pts], STYLE[variant], marker="o", label=variant)
+        first = next((pts[0] for pts in by_variant.values() if pts), None)
+        base_key, base_label = baselines[task]
+        if first and base_key in first:
+            ax.axhline(first[base_key], color="gray", ls=":", label=f"{base_label} (same trajectories)")
         ax.set_xlabel("finetuning step")
         ax.set_ylabel(label)
         ax.set_title(f"{task}, {episodes} training episodes", fontsize=9)
