@@ -157,7 +157,7 @@ def reproduce(
         print(
             f"estimate: {est['training_s'] / 60:.0f} min of training left at the current load (load average "
             f"{est['load_average'][0]:.1f}), ~{est['training_quiet_s'] / 60:.0f} min on a quiet machine; "
-            "evaluation and closed loop add ~15%",
+            "evaluation, export and closed loop come on top",
             flush=True,
         )
     manifest["sessions"] = [*manifest["sessions"], session]
