@@ -64,6 +64,41 @@ def _verdict(holds: int, total: int) -> str:
     return "**does not hold**" if holds == 0 else f"**holds in {holds} of {total} cells**"
 
 
+@dataclass
+class Tally:
+    """One claim tested cell by cell: how many measured cells agree, how many are still pending."""
+
+    holds: int = 0
+    total: int = 0
+    pending: int = 0
+
+    def add(self, ok: bool | None) -> None:
+        if ok is None:
+            self.pending += 1
+        else:
+            self.total += 1
+            self.holds += bool(ok)
+
+    def verdict(self) -> str:
+        if self.total == 0 and self.pending:
+            return "pending"
+        return _verdict(self.holds, self.total) + (f" ({self.pending} cells pending)" if self.pending else "")
+
+
+def _lt(a: float | None, b: float | None, or_equal: bool = False) -> bool | None:
+    if a is None or b is None:
+        return None
+    return a <= b if or_equal else a < b
+
+
+# H1 claims, each a test on one row of a table (variant -> value): (name, test).
+H1_CLAIMS: tuple[tuple[str, Callable[[dict], bool | None]], ...] = (
+    ("PACT F beats Scratch F", lambda v: _lt(v["pact-F"], v["scratch-F"])),
+    ("PACT T at least as good as Scratch T", lambda v: _lt(v["pact-T"], v["scratch-T"], or_equal=True)),
+    ("trainable beats frozen (PACT T < PACT F)", lambda v: _lt(v["pact-T"], v["pact-F"])),
+)
+
+
 def _epochs(r: Results, steps: int, batch: int, episodes: int) -> float | None:
     data = r.get(DATA_UNIT)
     if not data:
@@ -138,23 +173,26 @@ def _heldout_count(r: Results) -> str:
     return f"{pre['eval']['trajectories']} trajectories" if pre else "—"
 
 
-def _none_done(r: Results, ids: list[str], title: str, claim: str, verdicts: list[str]) -> list[str] | None:
+def _none_done(
+    r: Results, ids: list[str], title: str, claim: str, verdicts: list[str], paper_says: str = "holds"
+) -> list[str] | None:
     """The pending section (and a pending verdict) when none of ``ids`` has finished, else None."""
     missing = r.missing(ids)
     if len(missing) < len(ids):
         return None
-    verdicts.append(f"| {claim} | pending |")
+    verdicts.append(f"| {claim} | pending | {paper_says} |")
     return _pending(title, missing)
 
 
 def h1_section(r: Results, verdicts: list[str]) -> list[str]:
     ids = [u.id for u in h1.units(r.scale)]
     title = "H1: PACT representation vs training from scratch"
-    if (pending := _none_done(r, ids, title, "H1: PACT F/T beat Scratch", verdicts)) is not None:
+    if (pending := _none_done(r, ids, title, "H1: PACT F/T beat Scratch", verdicts, "see H1")) is not None:
         return pending
     missing = r.missing(ids)
     lines = ["## H1: PACT representation vs training from scratch", "", f"Paper: {paper.CONVERGENCE_CLAIM}.", ""]
-    beats_f = beats_t = cells = t_over_f = t_cells = 0
+    tally_ours = {(task, c): Tally() for task in h1.TASKS for c, _ in H1_CLAIMS}
+    tally_paper = {(task, c): Tally() for task in h1.TASKS for c, _ in H1_CLAIMS}
     for task, table, unit in (("localization", paper.H1_LOCALIZATION_ATE, "ATE m"),
                               ("mapping", paper.H1_MAPPING_MSE, "MSE")):  # fmt: skip
         lines += [f"### {task} ({unit}, lower is better; ours / paper)", ""]
@@ -171,24 +209,18 @@ def h1_section(r: Results, verdicts: list[str]) -> list[str]:
                 ours = f"**{ours}**" if vals[v] is not None and vals[v] == best else ours
                 cells_txt.append(f"{ours} / {_f(table[pn][v])}")
             lines.append(f"| {n} / {pn} | " + " | ".join(cells_txt) + f" | {_f(base)} |")
-            if all(vals[v] is not None for v in h1.VARIANTS):
-                cells += 1
-                beats_f += min(vals["pact-F"], vals["pact-T"]) < vals["scratch-F"]
-                beats_t += vals["pact-T"] <= vals["scratch-T"]
-                t_cells += 2
-                t_over_f += (vals["pact-T"] < vals["pact-F"]) + (vals["scratch-T"] < vals["scratch-F"])
+            for claim, test in H1_CLAIMS:
+                tally_ours[(task, claim)].add(test(vals))
+                tally_paper[(task, claim)].add(test(table[pn]))
         lines.append("")
     lines += [
-        f"Best PACT (F or T) below Scratch F: {beats_f} of {cells} cells; PACT T at or below Scratch T: "
-        f"{beats_t} of {cells} cells. Trivial baselines: localization = integrating zero motion, mapping = "
-        "the per-cell mean map of the held-out steps.",
+        "Trivial baselines: localization = integrating zero motion, mapping = the per-cell mean map of the "
+        "held-out steps. Bold: the best of our four.",
         "",
         *h1_notes(r),
     ]
-    verdicts.append(f"| H1: PACT (F/T) beats Scratch F (localization, mapping) | {_verdict(beats_f, cells)} |")
-    verdicts.append(f"| H1: PACT T at least as good as Scratch T | {_verdict(beats_t, cells)} |")
-    verdicts.append(f"| H1: trainable (T) better than frozen (F), the paper's \"generally\" | "
-                    f"{_verdict(t_over_f, t_cells)} |")  # fmt: skip
+    for (task, claim), tally in tally_ours.items():
+        verdicts.append(f"| H1 {task}: {claim} | {tally.verdict()} | {tally_paper[(task, claim)].verdict()} |")
     n = r.scale.data_sizes[-1]
     curves = {
         task: {v: (r.get(h1.unit_id(task, v, n)) or {}).get("curve", []) for v in h1.VARIANTS} for task in h1.TASKS
@@ -203,7 +235,7 @@ def h1_section(r: Results, verdicts: list[str]) -> list[str]:
                     head_cells += 1
                     head_start += pact[0][key] < scratch[0][key]
         verdicts.append(f"| H1 (convergence): PACT starts better (first checkpoint, largest data size) | "
-                        f"{_verdict(head_start, head_cells)} |")  # fmt: skip
+                        f"{_verdict(head_start, head_cells)} | figure only |")  # fmt: skip
         ep = _epochs(r, r.scale.finetune_steps, r.scale.batch_size, n)
         lines += [
             f"Convergence (held-out metric on {r.scale.curve_trajectories} trajectories at each checkpoint, "
@@ -270,9 +302,12 @@ def h2_section(r: Results, verdicts: list[str]) -> list[str]:
         "| train episodes (ours / paper) | joint ATE m | joint map MSE | frozen PACT ATE m | frozen PACT map MSE |",
         "|---|---|---|---|---|",
     ]
-    wins = cells = 0
+    ours, theirs = Tally(), Tally()
     for n, pn in zip(r.scale.data_sizes, paper.PAPER_SIZES, strict=True):
         res, p = r.get(h2.unit_id(n)), paper.H2_JOINT[pn]
+        for k in ("ate_m", "map_mse"):
+            theirs.add(p["pact-F"][k] < p["joint"][k])
+            ours.add(res["pact-F"][k] < res["joint"][k] if res else None)
         if not res:
             lines.append(f"| {n} / {pn} | pending | | | |")
             continue
@@ -282,8 +317,6 @@ def h2_section(r: Results, verdicts: list[str]) -> list[str]:
             f"{_f(p['joint']['map_mse'])} | {_f(f['ate_m'])} / {_f(p['pact-F']['ate_m'])} | "
             f"{_f(f['map_mse'])} / {_f(p['pact-F']['map_mse'])} |"
         )
-        cells += 2
-        wins += (f["ate_m"] < j["ate_m"]) + (f["map_mse"] < j["map_mse"])
     lines += ["", "Each cell: ours / paper.", ""]
     gaps = [(n, x) for n in r.scale.data_sizes if (x := r.get(h2.unit_id(n)))]
     if len(gaps) >= 2:
@@ -293,8 +326,9 @@ def h2_section(r: Results, verdicts: list[str]) -> list[str]:
                   "The paper's gap is largest at the smallest size (ATE +44%, +33%, +21%).", ""]  # fmt: skip
         low = _gap(gaps[0][1], "ate_m") + _gap(gaps[0][1], "map_mse")
         high = _gap(gaps[-1][1], "ate_m") + _gap(gaps[-1][1], "map_mse")
-        gap_verdict = f"| H2: the gap is largest in the low-data regime | {_verdict(int(low > high), 1)} |"
-    verdicts.append(f"| H2: frozen PACT + heads beats joint training from scratch | {_verdict(wins, cells)} |")
+        gap_verdict = f"| H2: the gap is largest in the low-data regime | {_verdict(int(low > high), 1)} | holds |"
+    verdicts.append(f"| H2: frozen PACT + heads beats joint training from scratch | {ours.verdict()} | "
+                    f"{theirs.verdict()} |")  # fmt: skip
     if len(gaps) >= 2:
         verdicts.append(gap_verdict)
     return lines
@@ -303,7 +337,7 @@ def h2_section(r: Results, verdicts: list[str]) -> list[str]:
 def h3_section(r: Results, verdicts: list[str]) -> list[str]:
     res = r.get(h3.SUMMARY_UNIT)
     if not res:
-        verdicts.append("| H3: state+action pretraining beats state-only and action-only | pending |")
+        verdicts.append("| H3: state+action pretraining beats state-only and action-only | pending | holds |")
         ids = [h3.cell_id(r.scale, o, t) for o in h3.OBJECTIVES for t in h1.TASKS] + [h3.SUMMARY_UNIT]
         return _pending("H3: pretraining objective", r.missing(ids))
     t = res["table"]
@@ -321,7 +355,7 @@ def h3_section(r: Results, verdicts: list[str]) -> list[str]:
         lines.append(f"| {o} | {_f(t[o]['ate_m'])} / {_f(p['ate_m'])} | {_f(t[o]['map_mse'])} / {_f(p['map_mse'])} |")
     wins = sum(t["state+action"][k] <= min(t["state"][k], t["action"][k]) for k in ("ate_m", "map_mse"))
     lines.append("")
-    verdicts.append(f"| H3: state+action pretraining beats state-only and action-only | {_verdict(wins, 2)} |")
+    verdicts.append(f"| H3: state+action pretraining beats state-only and action-only | {_verdict(wins, 2)} | holds |")
     return lines
 
 
@@ -333,7 +367,7 @@ def model_size_section(r: Results, verdicts: list[str]) -> list[str]:
     ids = [model_size.closed_loop_id(n) for n in r.scale.layers]
     rows = [x for i in ids if (x := r.get(i))]
     if not rows:
-        verdicts.append("| Model size: deeper models crash earlier because of their delay | pending |")
+        verdicts.append("| Model size: deeper models crash earlier because of their delay | pending | holds (figure) |")
         return _pending("Model size", r.missing([model_size.LATENCY_UNIT, *ids]))
     lat = r.get(model_size.LATENCY_UNIT) or {}
     straight = r.get(model_size.STRAIGHT_UNIT)
@@ -383,11 +417,11 @@ def model_size_section(r: Results, verdicts: list[str]) -> list[str]:
             ),
             "",
         ]
-        verdicts.append(f"| Model size: deeper models have lower action MAE | {_verdict(int(mae_down), 1)} |")
+        verdicts.append(f"| Model size: deeper models have lower action MAE | {_verdict(int(mae_down), 1)} | "
+                        "holds (figure) |")  # fmt: skip
         earlier = last["metres_mean"] < first["metres_mean"]
-        verdicts.append(
-            f"| Model size: deeper models crash earlier with their paper-way delay | {_verdict(int(earlier), 1)} |"
-        )
+        verdicts.append(f"| Model size: deeper models crash earlier with their paper-way delay | "
+                        f"{_verdict(int(earlier), 1)} | holds (figure) |")  # fmt: skip
     series = {}
     for n in r.scale.layers:
         pre = r.get(pretrain_id("state+action", n, default_layers_k(r.scale)[1]))
@@ -408,7 +442,7 @@ def seq_len_section(r: Results, verdicts: list[str]) -> list[str]:
     ids = [pretrain_id("state+action", layers0, k) for k in r.scale.contexts]
     done = [(k, x) for k, i in zip(r.scale.contexts, ids, strict=True) if (x := r.get(i))]
     if not done:
-        verdicts.append("| Sequence length: longer K gives lower action MAE | pending |")
+        verdicts.append("| Sequence length: longer K gives lower action MAE | pending | holds (figure) |")
         return _pending("Sequence length K", r.missing(ids))
     lines = [
         "## Sequence length K",
@@ -435,7 +469,7 @@ def seq_len_section(r: Results, verdicts: list[str]) -> list[str]:
     if len(done) >= 2:
         verdicts.append(
             f"| Sequence length: longer K gives lower action MAE | {_verdict(int(monotone), 1)}"
-            f"{'' if monotone else ' (not monotone)'} |"
+            f"{'' if monotone else ' (not monotone)'} | holds (figure) |"
         )
     return lines
 
@@ -443,7 +477,7 @@ def seq_len_section(r: Results, verdicts: list[str]) -> list[str]:
 def prompting_section(r: Results, verdicts: list[str]) -> list[str]:
     res = r.get(prompting.UNIT)
     if not res:
-        verdicts.append("| Prompting: straight prompts give straighter courses | pending |")
+        verdicts.append("| Prompting: straight prompts give straighter courses | pending | holds (figure) |")
         return _pending("Prompting", [prompting.UNIT])
     s, t = res["straight"], res["turning"]
     lines = [
@@ -472,10 +506,10 @@ def prompting_section(r: Results, verdicts: list[str]) -> list[str]:
     ]
     straighter = s["mean_abs_lateral_m"] < t["mean_abs_lateral_m"]
     verdicts.append(f"| Prompting: straight prompts give straighter courses (smaller mean lateral offset) | "
-                    f"{_verdict(int(straighter), 1)} |")  # fmt: skip
+                    f"{_verdict(int(straighter), 1)} | holds (figure) |")  # fmt: skip
     along = t.get("mean_steer_along_prompt_next15_rad")
     verdicts.append(f"| Prompting: after a turning prompt the model keeps turning the same way | "
-                    f"{_verdict(int(along is not None and along > 0), 1)} |")  # fmt: skip
+                    f"{_verdict(int(along is not None and along > 0), 1)} | holds (figure) |")  # fmt: skip
     return lines
 
 
@@ -557,7 +591,17 @@ def write_report(out: Path) -> Path:
         + prompting_section(r, verdicts)
         + attention_section(r)
     )
-    summary = ["## Verdicts", "", "| claim (paper) | on our data |", "|---|---|", *verdicts, ""]
+    summary = [
+        "## Verdicts",
+        "",
+        "Each claim tested cell by cell on our numbers and, with the same test, on the paper's own tables "
+        '("figure": the paper shows it in a figure only, so its verdict is the paper\'s statement).',
+        "",
+        "| claim | our data | the paper's numbers |",
+        "|---|---|---|",
+        *verdicts,
+        "",
+    ]
     text = header(r) + summary + why_section(r) + body + wall_times(r)
     path = Path(out) / REPORT
     tmp = path.with_name(f".{REPORT}.tmp")
