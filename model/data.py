@@ -30,6 +30,7 @@ class EpisodeArrays:
     pose: np.ndarray  # float32 [T, 3], (x, y, theta) in the map frame
     local_map: np.ndarray  # uint8 [T, 64, 64], 1 = occupied
     image: np.ndarray | None = None  # rgb: uint8 [T, H, W, 3]
+    target: np.ndarray | None = None  # the policy's label when it is not ``action`` (rgb DART: the expert's)
 
     @property
     def observations(self) -> np.ndarray:
@@ -96,6 +97,7 @@ def load_episodes(path: str | Path, split: str | None, limit: int | None = None)
                 pose=np.array(ep.pose, dtype=np.float32),
                 local_map=np.array(ep.local_map, dtype=np.uint8),
                 image=np.array(ep.image, dtype=np.uint8) if rgb else None,
+                target=None if ep.expert_action is None else one_hot[np.asarray(ep.expert_action)],
             )
         )
     return episodes
@@ -136,6 +138,8 @@ class WindowDataset(Dataset):
         self.obs_key = OBSERVATION_KEYS["rgb" if usable[0].image is not None else "lidar"]
         self.observations = np.concatenate([e.observations for e in usable])
         self.action = np.concatenate([e.action for e in usable])
+        labelled = any(e.target is not None for e in usable)  # then "action_target" is the policy's label
+        self.target = np.concatenate([e.action if e.target is None else e.target for e in usable]) if labelled else None
         self.delta = np.concatenate([pose_deltas(e.pose) for e in usable])
         self.local_map = np.concatenate([e.local_map for e in usable])
         starts, offset = [], 0
@@ -153,6 +157,7 @@ class WindowDataset(Dataset):
         return {
             self.obs_key: torch.from_numpy(self.observations[w]),
             "action": torch.from_numpy(self.action[w]),
+            **({} if self.target is None else {"action_target": torch.from_numpy(self.target[w])}),
             "delta": torch.from_numpy(self.delta[w]),
             "local_map": torch.from_numpy(self.local_map[s + self.k - mapped_steps(self.k) : s + self.k] * 1.0).float(),
         }

@@ -177,7 +177,8 @@ class PactLosses(nn.Module):
             xs, xa = model.split(model.trunk(tokens, actions_in))
         out: dict[str, torch.Tensor] = {}
         if "action" in self.terms:
-            pred, target = model.heads["policy"](xs[policy_rows]), actions[policy_rows]
+            labels = batch.get("action_target", actions)  # rgb DART data: the expert's, not the executed action
+            pred, target = model.heads["policy"](xs[policy_rows]), labels[policy_rows]
             if cfg.action == "continuous":
                 out["action"] = F.mse_loss(pred / cfg.action_scale, target / cfg.action_scale)
             else:

@@ -56,6 +56,11 @@ RGB_ARRAYS: dict[str, tuple[str, tuple[int, ...]]] = {
     "local_map": ("uint8", (64, 64)),
 }
 OBSERVATIONS = {"lidar": ARRAYS, "rgb": RGB_ARRAYS}  # meta.json "observation" -> its episode arrays
+# Arrays an episode may hold besides those; written only when present, listed in episode.json.
+OPTIONAL_ARRAYS: dict[str, dict[str, tuple[str, tuple[int, ...]]]] = {
+    "lidar": {},
+    "rgb": {"expert_action": ("int64", ())},  # DART: the expert's label when ``action`` is what was executed
+}
 TMP_PREFIX = ".tmp-"
 
 
@@ -75,6 +80,7 @@ class Episode:
     ranges: np.ndarray | None = None  # lidar: float32 [T, 720]
     speed: np.ndarray | None = None  # lidar: float32 [T] m/s
     image: np.ndarray | None = None  # rgb: uint8 [T, H, W, 3]
+    expert_action: np.ndarray | None = None  # rgb with DART: int64 [T] the expert's action (label)
     name: str = ""
     info: dict = field(default_factory=dict)  # episode.json: seed, start, goal, split, ...
 
@@ -134,7 +140,8 @@ def write_episode(root: Path, episode: Episode) -> dict:
         raise DatasetError(f"episode status must be one of {STATUSES}, got {episode.status!r}")
     steps = len(episode)
     arrays = {}
-    for name, (dtype, shape) in OBSERVATIONS[episode.observation].items():
+    optional = {k: v for k, v in OPTIONAL_ARRAYS[episode.observation].items() if getattr(episode, k) is not None}
+    for name, (dtype, shape) in {**OBSERVATIONS[episode.observation], **optional}.items():
         if getattr(episode, name) is None:
             raise DatasetError(f"episode {episode.name}: a {episode.observation} episode needs {name}")
         value = np.ascontiguousarray(getattr(episode, name), dtype=dtype)
@@ -166,7 +173,7 @@ def _shape_ok(actual: tuple[int, ...], steps: int, shape: tuple[int, ...]) -> bo
     return len(actual) == len(expected) and all(e in (-1, a) for a, e in zip(actual, expected, strict=True))
 
 
-def _check_episode(path: Path, arrays: dict[str, tuple[str, tuple[int, ...]]]) -> dict:
+def _check_episode(path: Path, observation: str) -> dict:
     """episode.json of a finished episode, after checking every array's header against it."""
     try:
         info = json.loads((path / "episode.json").read_text())
@@ -174,6 +181,7 @@ def _check_episode(path: Path, arrays: dict[str, tuple[str, tuple[int, ...]]]) -
         raise DatasetError(f"episode {path.name}: unreadable episode.json ({e})") from e
     if info.get("status") not in STATUSES or not isinstance(info.get("steps"), int):
         raise DatasetError(f"episode {path.name}: episode.json lacks a valid status/steps")
+    arrays = {**OBSERVATIONS[observation], **_optional_in(info, observation)}
     for name, (dtype, shape) in arrays.items():
         try:
             arr = np.load(path / f"{name}.npy", mmap_mode="r")
@@ -185,6 +193,11 @@ def _check_episode(path: Path, arrays: dict[str, tuple[str, tuple[int, ...]]]) -
                 f"expected {dtype}{[info['steps'], *shape]}"
             )
     return info
+
+
+def _optional_in(info: dict, observation: str) -> dict[str, tuple[str, tuple[int, ...]]]:
+    """The optional arrays an episode's episode.json lists."""
+    return {k: v for k, v in OPTIONAL_ARRAYS[observation].items() if k in info.get("arrays", {})}
 
 
 class Dataset:
@@ -211,7 +224,8 @@ class Dataset:
             raise DatasetError(f"no episode {name!r} in {self.root}")
         info = self.episodes[name]
         path = self.root / "episodes" / name
-        arrays = {k: np.load(path / f"{k}.npy", mmap_mode="r") for k in OBSERVATIONS[self.observation]}
+        names = [*OBSERVATIONS[self.observation], *_optional_in(info, self.observation)]
+        arrays = {k: np.load(path / f"{k}.npy", mmap_mode="r") for k in names}
         return Episode(**arrays, status=info["status"], name=name, info=info)
 
     def total_steps(self, split: str | None = None) -> int:
@@ -243,7 +257,7 @@ def open_dataset(path: str | os.PathLike, *, skip_corrupt: bool = False) -> Data
             skipped.append((entry.name, "half-written episode (recorder stopped while writing it)"))
             continue
         try:
-            episodes[entry.name] = _check_episode(entry, OBSERVATIONS[observation])
+            episodes[entry.name] = _check_episode(entry, observation)
         except DatasetError as e:
             if not skip_corrupt:
                 raise

@@ -136,3 +136,19 @@ def test_bad_model_dataset_pairs_are_refused(rgb_data, tmp_path):
         train(settings, tiny_rgb(image_size=64))
     with pytest.raises(ValueError, match="takes lidar observations but .* is a rgb dataset"):
         train(settings, preset("small"))
+
+
+def test_dart_data_train_the_policy_on_expert_labels(tmp_path):
+    cfg = HabitatRecordConfig(episodes=3, seed=3, image_size=SIZE, max_steps=60, min_goal_distance=2.0,
+                              max_goal_distance=5.0, dart_prob=0.4)  # fmt: skip
+    record_dataset(load_map("procedural", seed=1), tmp_path / "dart", cfg, map_source="procedural", progress=False)
+    data = WindowDataset(load_episodes(tmp_path / "dart", None), 4)
+    assert not np.array_equal(data.target, data.action)  # executed moves (trunk input) != expert labels
+    batch = torch.utils.data.default_collate([data[i] for i in range(8)])
+    torch.manual_seed(0)
+    model = PactModel(tiny_rgb())
+    with torch.no_grad():
+        out = PactLosses(model, ("action",)).eval()(batch)
+        xs, _ = model.split(model(batch["image"], batch["action"]))
+        logits = model.heads["policy"](xs).flatten(0, 1)
+    assert torch.isclose(out["action"], F.cross_entropy(logits, batch["action_target"].argmax(-1).flatten()))

@@ -132,17 +132,20 @@ def test_cli_record_view_bench(tmp_path):
     assert json.loads(r.output)["fps_16x16_per_core"] > 0
 
 
-def test_dart_perturbs_the_executed_moves_but_keeps_expert_labels(recorded, small_office, tmp_path):
+def test_dart_perturbs_the_executed_moves_and_keeps_expert_labels(recorded, small_office, tmp_path):
     cfg = HabitatRecordConfig(episodes=3, seed=4, image_size=32, min_goal_distance=3.0, max_goal_distance=8.0,
                               dart_prob=0.3)  # fmt: skip
     record_dataset(small_office, tmp_path / "dart", cfg, map_source="procedural", progress=False)
     clean, dart = open_dataset(recorded), open_dataset(tmp_path / "dart")
     for name in clean.episode_names():
         a, b = clean.load(name), dart.load(name)
+        assert a.expert_action is None and b.expert_action.dtype == np.int64 and len(b.expert_action) == len(b)
         assert a.info["start"] == b.info["start"] and a.info["goal"] == b.info["goal"]  # own RNG stream
-        assert b.info["perturbed_steps"] > 0 and b.action[-1] == STOP
+        swapped = int((np.asarray(b.action) != np.asarray(b.expert_action)).sum())
+        assert 0 < swapped <= b.info["perturbed_steps"] and b.expert_action[-1] == b.action[-1] == STOP
         pose = np.asarray(b.pose, np.float64)
         moved = np.hypot(*np.diff(pose[:, :2], axis=0).T) > 1e-6
-        assert (moved != (np.asarray(b.action[:-1]) == FORWARD)).any()  # some moves were not the label's
+        blocked = moved != (np.asarray(b.action[:-1]) == FORWARD)  # executed actions explain the motion,
+        assert blocked.sum() <= b.info["collisions"]  # except forward steps a wall stopped
     with pytest.raises(ValueError, match="dart_prob"):
         HabitatRecordConfig(dart_prob=1.0)

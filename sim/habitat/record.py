@@ -55,16 +55,18 @@ def rollout(sim: HabitatSim, cfg: HabitatRecordConfig, name: str = "", dart_seed
 
     With ``cfg.dart_prob`` > 0 (DART, as ``pact sim record --dart-noise`` for the car), each
     non-stop step executes, with that probability, a random forward/left/right instead of the
-    expert's action, while the dataset keeps the expert's action as the label: the data then
-    shows states off the expert's path (facing a wall, bumping into one) with the expert's way
-    back. The perturbations have their own RNG (``dart_seed``), so they do not change the episode's
-    start and goal."""
+    expert's action: ``action`` holds what was executed (so every step's action explains the next
+    pose, as the trunk and the localization head need) and ``expert_action`` the expert's label
+    (what the policy learns): the data then show states off the expert's path (facing a wall,
+    bumping into one) with the expert's way back. The perturbations have their own RNG
+    (``dart_seed``), so they do not change the episode's start and goal."""
     start = sim.reset(min_distance=cfg.min_goal_distance, max_distance=cfg.max_goal_distance)
     rng = np.random.default_rng(dart_seed)
     perturbed = 0
     n, (h, w) = cfg.max_steps, (sim.camera.height, sim.camera.width)
     image = np.empty((n, h, w, 3), np.uint8)
     action = np.empty(n, np.int64)
+    label = np.empty(n, np.int64)
     pose = np.empty((n, 3), np.float32)
     local_map = np.empty((n, 64, 64), np.uint8)
     steps = n
@@ -72,16 +74,17 @@ def rollout(sim: HabitatSim, cfg: HabitatRecordConfig, name: str = "", dart_seed
         pose[t] = sim.pose
         image[t] = sim.image()
         local_map[t] = sim.local_map()
-        action[t] = executed = sim.expert_action()
-        if action[t] != STOP and cfg.dart_prob > 0 and rng.random() < cfg.dart_prob:
-            executed, perturbed = int(rng.choice([FORWARD, LEFT, RIGHT])), perturbed + 1
-        if sim.step(int(executed)).done:
+        label[t] = action[t] = sim.expert_action()
+        if label[t] != STOP and cfg.dart_prob > 0 and rng.random() < cfg.dart_prob:
+            action[t], perturbed = int(rng.choice([FORWARD, LEFT, RIGHT])), perturbed + 1
+        if sim.step(int(action[t])).done:
             steps = t + 1
             break
     m = sim.metrics()
     return Episode(
         image=image[:steps], action=action[:steps], pose=pose[:steps], time=np.arange(steps, dtype=np.float64),
         local_map=local_map[:steps], status="goal" if m.success else "timeout", name=name,
+        expert_action=label[:steps] if cfg.dart_prob > 0 else None,
         info={"start": start.tolist(), "goal": sim.goal.tolist(), **m.as_dict(), "perturbed_steps": perturbed},
     )  # fmt: skip
 
