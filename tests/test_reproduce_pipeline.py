@@ -135,3 +135,22 @@ def test_partial_results_give_a_report_with_pending_sections(tiny_run, tmp_path)
     assert "**Pending**" in h2_section and "h2.joint.n2" in h2_section
     assert "| Prompting: straight prompts give straighter courses | pending |" in text
     assert "## H1: PACT representation vs training from scratch" in text and "h1_convergence.png" in text
+
+
+def test_cli_report_only_and_bad_scale(tiny_run, tmp_path):
+    import subprocess
+    import sys
+
+    out, _ = tiny_run
+
+    def pact(*args: str) -> subprocess.CompletedProcess:
+        cmd = [sys.executable, "-m", "pact", "reproduce", *args]
+        return subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+
+    done = pact("--report-only", "--out", str(out))
+    assert done.returncode == 0, done.stderr
+    assert f"wrote {out / REPORT}" in done.stdout
+    bad = pact("--scale", "huge", "--out", str(tmp_path))
+    assert bad.returncode == 2 and "--scale must be" in bad.stderr
+    empty = pact("--report-only", "--out", str(tmp_path))
+    assert empty.returncode == 2 and "no results" in empty.stderr
