@@ -97,7 +97,7 @@ def evaluate_episode(model: PactModel, ep: EpisodeArrays, ate_steps: int | None 
     if model.cfg.action == "discrete":  # error rate of the argmax vs the expert's, and of always forward
         from sim.habitat.agent import FORWARD
 
-        expert = ep.action[:n].argmax(-1)
+        expert = (ep.action if ep.target is None else ep.target)[:n].argmax(-1)  # DART data: the expert's label
         action_err, action_base = (actions.argmax(-1) != expert) * 1.0, (expert != FORWARD) * 1.0
     else:
         action_err, action_base = np.abs(actions - ep.action[:n]).mean(-1), np.abs(ep.action[:n]).mean(-1)
@@ -241,7 +241,8 @@ def segments(episodes: list[EpisodeArrays], length: int, min_length: int = 32) -
         for s in range(0, len(ep), length):
             e = min(len(ep), s + length)
             if e - s >= shortest:
-                cut = {k: None if v is None else v[s:e] for k, v in (("ranges", ep.ranges), ("image", ep.image))}
+                parts = (("ranges", ep.ranges), ("image", ep.image), ("target", ep.target))
+                cut = {k: None if v is None else v[s:e] for k, v in parts}
                 out.append(
                     EpisodeArrays(
                         f"{ep.name}[{s}:{e}]",
