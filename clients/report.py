@@ -64,6 +64,7 @@ def map_figure(occupancy_map):
     h, w = occupancy_map.blocked.shape
     ox, oy, res = occupancy_map.origin[0], occupancy_map.origin[1], occupancy_map.resolution
     ax.imshow(occupancy_map.blocked, cmap="Greys", origin="lower", extent=(ox, ox + w * res, oy, oy + h * res))
+    ax.autoscale(False)  # the map's extent: odometry that drifts off the map is clipped, not zoomed out to
     return fig, ax
 
 
