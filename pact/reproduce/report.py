@@ -45,7 +45,7 @@ class Results:
         return f"![{name}]({name})"
 
 
-def _f(v: float | None, digits: int = 3) -> str:
+def _f(v: float | None, digits: int = 4) -> str:
     if v is None:
         return "—"
     return f"{v:.{digits}g}" if abs(v) < 1 else f"{v:.{max(1, digits - 1)}f}"
