@@ -559,6 +559,10 @@ def why_section(r: Results) -> list[str]:
         "mapping for every variant alike.",
         f"- **Finetuning lr**: {s.finetune_lr:g} for every variant instead of the paper's 6e-5 (a choice, not "
         f"tuned: in {s.finetune_steps} steps 6e-5 would move a freshly initialised head ten times less).",
+        "- **Absolute numbers are not comparable, orderings are**: ATE grows with trajectory length (ours: "
+        "100-step pieces, ~19 m; the paper: 30 trajectories of a length it does not state), and map MSE depends "
+        "on how much of a local map is occupied and how it is scored (our per-cell mean map already scores "
+        "~0.10, below every MuSHR number in the paper). Compare which variant wins, not the values.",
         "- **Noise**: held-out metrics average a few dozen 100-step trajectories and closed loop averages "
         f"{s.deployments} deployments per condition; differences of a few percent are within run-to-run noise "
         "(one seed per cell).",
