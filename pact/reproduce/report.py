@@ -545,6 +545,8 @@ def why_section(r: Results) -> list[str]:
     s = r.scale
     data = r.get(DATA_UNIT)
     pre_ep = _epochs(r, s.pretrain_steps, s.batch_size, s.data_sizes[-1])
+    pre = r.get(default_pretrain_id(s))
+    mean_map = pre["eval"]["map_mse_mean_map"] if pre else None
     return [
         "## Where a claim does not hold, why it may not (read before the verdicts)",
         "",
@@ -562,7 +564,7 @@ def why_section(r: Results) -> list[str]:
         "- **Absolute numbers are not comparable, orderings are**: ATE grows with trajectory length (ours: "
         "100-step pieces, ~19 m; the paper: 30 trajectories of a length it does not state), and map MSE depends "
         "on how much of a local map is occupied and how it is scored (our per-cell mean map already scores "
-        "~0.10, below every MuSHR number in the paper). Compare which variant wins, not the values.",
+        f"{_f(mean_map)}; the paper's MuSHR numbers are 0.13-0.61). Compare which variant wins, not the values.",
         "- **Noise**: held-out metrics average a few dozen 100-step trajectories and closed loop averages "
         f"{s.deployments} deployments per condition; differences of a few percent are within run-to-run noise "
         "(one seed per cell).",
