@@ -97,10 +97,17 @@ def load_episodes(path: str | Path, split: str | None, limit: int | None = None)
                 pose=np.array(ep.pose, dtype=np.float32),
                 local_map=np.array(ep.local_map, dtype=np.uint8),
                 image=np.array(ep.image, dtype=np.uint8) if rgb else None,
-                target=None if ep.expert_action is None else one_hot[np.asarray(ep.expert_action)],
+                target=None if ep.expert_action is None else _labels(ep.expert_action, one_hot),
             )
         )
     return episodes
+
+
+def _labels(expert_action: np.ndarray, one_hot: np.ndarray | None) -> np.ndarray:
+    """A DART episode's expert actions as policy targets: one-hot (rgb) or float32 [T, A] (lidar)."""
+    if one_hot is not None:
+        return one_hot[np.asarray(expert_action)]
+    return np.array(expert_action, np.float32).reshape(len(expert_action), -1)
 
 
 def dataset_sensor(path: str | Path) -> dict:

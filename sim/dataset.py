@@ -58,7 +58,7 @@ RGB_ARRAYS: dict[str, tuple[str, tuple[int, ...]]] = {
 OBSERVATIONS = {"lidar": ARRAYS, "rgb": RGB_ARRAYS}  # meta.json "observation" -> its episode arrays
 # Arrays an episode may hold besides those; written only when present, listed in episode.json.
 OPTIONAL_ARRAYS: dict[str, dict[str, tuple[str, tuple[int, ...]]]] = {
-    "lidar": {},
+    "lidar": {"expert_action": ("float32", (1,))},  # DART (sim/record.py): the expert's steering (label)
     "rgb": {"expert_action": ("int64", ())},  # DART: the expert's label when ``action`` is what was executed
 }
 TMP_PREFIX = ".tmp-"
@@ -80,7 +80,7 @@ class Episode:
     ranges: np.ndarray | None = None  # lidar: float32 [T, 720]
     speed: np.ndarray | None = None  # lidar: float32 [T] m/s
     image: np.ndarray | None = None  # rgb: uint8 [T, H, W, 3]
-    expert_action: np.ndarray | None = None  # rgb with DART: int64 [T] the expert's action (label)
+    expert_action: np.ndarray | None = None  # DART: the expert's action (label); rgb int64 [T], lidar float32 [T, 1]
     name: str = ""
     info: dict = field(default_factory=dict)  # episode.json: seed, start, goal, split, ...
 

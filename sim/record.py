@@ -6,7 +6,9 @@ car drives dt with it. The episode ends at the goal, at a crash or after ``max_s
 
 DART (Laskey et al. 2017, "DART: Noise Injection for Robust Imitation Learning"): with
 ``dart_noise`` > 0 the car executes the expert's steering plus a temporally correlated
-perturbation, while ``action[t]`` stays the expert's clean steering. The perturbation drives
+perturbation; ``action[t]`` is that executed steering (so (state, action, next state) stay
+consistent: the trunk's input and odometry see what really moved the car) and the optional
+``expert_action[t]`` the expert's clean steering, the policy's label. The perturbation drives
 the car into the off-course states (near walls, skewed in a corridor) that an imperfect policy
 reaches, and the labels there are the expert's recoveries -- data that clean expert rollouts
 never contain. The perturbation is an AR(1) process with std ``dart_noise`` rad and correlation
@@ -92,12 +94,14 @@ def rollout(
     waypoint_radius: float = 0.0,
 ) -> Episode:
     """Drive one expert episode from a random start to a random goal; with ``perturbation`` the
-    car executes the expert's steering plus its offset, and the expert's steering is recorded;
+    car executes the expert's steering plus its offset (``action``, what moved the car) and the
+    expert's own steering is kept as the label (``expert_action``);
     with ``waypoint_radius`` > 0 the goal moves on whenever the car comes that close to it."""
     start = sim.reset(min_distance=min_goal_distance)
     goals = [sim.goal.tolist()]
     ranges = np.empty((max_steps, 720), np.float32)
     action = np.empty((max_steps, 1), np.float32)
+    label = np.empty((max_steps, 1), np.float32)
     pose = np.empty((max_steps, 3), np.float32)
     local_map = np.empty((max_steps, 64, 64), np.uint8)
     status = "timeout"
@@ -106,8 +110,9 @@ def rollout(
         pose[t] = sim.pose
         ranges[t] = sim.scan()
         local_map[t] = sim.local_map()
-        action[t, 0] = sim.expert_action()
-        result = sim.step(float(action[t, 0]) + (perturbation() if perturbation else 0.0))
+        label[t, 0] = sim.expert_action()
+        result = sim.step(float(label[t, 0]) + (perturbation() if perturbation else 0.0))
+        action[t, 0] = sim.steering  # what moved the car (clamped to the car's limit)
         if waypoint_radius > 0 and not result.crashed and np.hypot(*(sim.pose[:2] - sim.goal)) < waypoint_radius:
             goal = next_goal(sim, min_goal_distance)
             if goal is not None:
@@ -125,6 +130,7 @@ def rollout(
         speed=np.full(steps, sim.car.speed, np.float32),
         time=np.arange(steps) * sim.dt,
         local_map=local_map[:steps],
+        expert_action=label[:steps] if perturbation else None,
         status=status,
         name=name,
         info={"start": start.tolist(), "goal": goals[-1], **({"goals": goals} if waypoint_radius > 0 else {})},

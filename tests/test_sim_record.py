@@ -1,6 +1,7 @@
 """Recording options for imitation data: DART (`--dart-noise`: the car executes a perturbed
-steering, the dataset keeps the expert's clean steering) and waypoints (`--waypoint-radius`: a
-reached goal is replaced, so an episode never ends at a goal); data stay a function of (seed, episode)."""
+steering, recorded as `action`; the expert's clean steering is kept as `expert_action`) and
+waypoints (`--waypoint-radius`: a reached goal is replaced, so an episode never ends at a goal).
+Data stay a function of (seed, episode)."""
 
 import math
 
@@ -29,33 +30,27 @@ def dart(tmp_path_factory, small_office):
     return out
 
 
-def executed_steering(cfg: RecordConfig, index: int, action: np.ndarray) -> np.ndarray:
-    """What the recorder drove with: the label plus the episode's own perturbation, clamped."""
-    perturbation = make_perturbation(cfg, index)
-    offsets = np.array([perturbation() for _ in range(len(action))])
-    limit = CarParams().max_steer
-    return np.clip(action[:, 0].astype(np.float64) + offsets, -limit, limit)
-
-
 def test_the_car_drives_the_perturbed_steering_and_the_label_is_the_experts(dart):
+    """action = what moved the car (expert + the episode's own perturbation, clamped);
+    expert_action = the expert's steering at the pose the car was really in."""
     ds = open_dataset(dart)
     cfg = RecordConfig(workers=1, **DART)
     assert ds.meta["record"]["dart_noise"] == 0.1 and ds.meta["record"]["dart_hold_s"] == 0.5
     ep = ds.load("ep_000000")
-    pose = np.asarray(ep.pose, dtype=np.float64)
-    executed = executed_steering(cfg, 0, np.asarray(ep.action))
+    pose, action, label = (np.asarray(a, dtype=np.float64) for a in (ep.pose, ep.action[:, 0], ep.expert_action[:, 0]))
+    perturbation = make_perturbation(cfg, 0)
+    limit = CarParams().max_steer
+    np.testing.assert_allclose(action, np.clip(label + [perturbation() for _ in label], -limit, limit), atol=1e-6)
+    assert np.abs(action - label).mean() > 0.03
     sim = Simulator(load_map_yaml(dart / "map.yaml"), seed=0)
     sim.reset(start=pose[0], goal=ep.info["goal"])
-    label_matches, moved_by_label = [], []
+    label_matches = []
     for t in range(len(ep) - 1):
-        nxt = bicycle_step(*pose[t], executed[t], 2.5, 0.33, 1 / 13)
+        nxt = bicycle_step(*pose[t], action[t], 2.5, 0.33, 1 / 13)
         assert np.allclose(nxt[:2], pose[t + 1, :2], atol=1e-4)  # the executed steering moved the car
-        by_label = bicycle_step(*pose[t], float(ep.action[t, 0]), 2.5, 0.33, 1 / 13)
-        moved_by_label.append(np.allclose(by_label[:2], pose[t + 1, :2], atol=1e-4))
-        sim.pose, sim.steering = pose[t].copy(), (executed[t - 1] if t else 0.0)
-        label_matches.append(sim.expert_action() == pytest.approx(float(ep.action[t, 0])))
+        sim.pose, sim.steering = pose[t].copy(), (action[t - 1] if t else 0.0)
+        label_matches.append(sim.expert_action() == pytest.approx(label[t]))
     assert np.mean(label_matches) > 0.95  # float32 poses may tip a near-tie between two candidates
-    assert np.mean(moved_by_label) < 0.2  # the label is not what moved the car
 
 
 def test_same_data_with_more_workers_and_the_same_starts_as_without_dart(tmp_path, dart, small_office):
@@ -67,10 +62,11 @@ def test_same_data_with_more_workers_and_the_same_starts_as_without_dart(tmp_pat
     for name in a.episode_names():
         np.testing.assert_array_equal(a.load(name).ranges, b.load(name).ranges)
         np.testing.assert_array_equal(a.load(name).action, b.load(name).action)
+        np.testing.assert_array_equal(a.load(name).expert_action, b.load(name).expert_action)
         assert a.load(name).info["start"] == c.load(name).info["start"]  # DART draws from its own stream
         assert a.load(name).info["goal"] == c.load(name).info["goal"]
     assert not np.array_equal(a.load("ep_000000").pose, c.load("ep_000000").pose)
-    assert make_perturbation(clean, 0) is None
+    assert make_perturbation(clean, 0) is None and c.load("ep_000000").expert_action is None
 
 
 def test_perturbation_has_the_configured_std_and_correlation_time():
@@ -101,3 +97,12 @@ def test_waypoints_replace_the_goal_so_episodes_end_only_at_a_crash_or_the_step_
         for goal in goals[:-1]:  # every goal but the last was driven to, then replaced
             assert np.hypot(*(pose[:, :2] - goal).T).min() < 2.0 + 0.2  # one step is 0.19 m
         assert np.hypot(*(pose[-1, :2] - goals[-1])) > 2.0 - 0.2
+
+
+def test_training_windows_feed_the_executed_steering_and_target_the_label(dart):
+    from model.data import WindowDataset, load_episodes
+
+    window = WindowDataset(load_episodes(dart, None), context_steps=4)[0]
+    ep = open_dataset(dart).load("ep_000000")
+    np.testing.assert_array_equal(window["action"].numpy(), ep.action[:4])  # the trunk's input
+    np.testing.assert_array_equal(window["action_target"].numpy(), ep.expert_action[:4])  # the policy's label
