@@ -66,33 +66,45 @@ def _verdict(holds: int, total: int) -> str:
 
 @dataclass
 class Tally:
-    """One claim tested cell by cell: how many measured cells agree, how many are still pending."""
+    """One claim tested cell by cell: how many measured cells agree, how many are ties (within
+    TIE of each other, which one seed cannot order), how many are still pending."""
 
     holds: int = 0
     total: int = 0
+    ties: int = 0
     pending: int = 0
 
-    def add(self, ok: bool | None) -> None:
+    def add(self, ok: bool | str | None) -> None:
         if ok is None:
             self.pending += 1
-        else:
-            self.total += 1
-            self.holds += bool(ok)
+            return
+        self.total += 1
+        self.ties += ok == "tie"
+        self.holds += ok is True
 
     def verdict(self) -> str:
         if self.total == 0 and self.pending:
             return "pending"
-        return _verdict(self.holds, self.total) + (f" ({self.pending} cells pending)" if self.pending else "")
+        notes = [f"{self.ties} of {self.total} within {TIE:.0%}, a tie"] if self.ties else []
+        notes += [f"{self.pending} cells pending"] if self.pending else []
+        return _verdict(self.holds, self.total) + (f" ({'; '.join(notes)})" if notes else "")
 
 
-def _lt(a: float | None, b: float | None, or_equal: bool = False) -> bool | None:
+TIE = 0.01  # relative difference below which "a beats b" is not claimed either way
+
+
+def _lt(a: float | None, b: float | None, or_equal: bool = False) -> bool | str | None:
+    """a < b (a <= b with ``or_equal``); within TIE of each other: "tie" (True with ``or_equal``:
+    "at least as good" includes a tie); None while either is missing."""
     if a is None or b is None:
         return None
-    return a <= b if or_equal else a < b
+    if abs(a - b) <= TIE * max(abs(a), abs(b)):
+        return True if or_equal else "tie"
+    return a < b
 
 
 # H1 claims, each a test on one row of a table (variant -> value): (name, test).
-H1_CLAIMS: tuple[tuple[str, Callable[[dict], bool | None]], ...] = (
+H1_CLAIMS: tuple[tuple[str, Callable[[dict], bool | str | None]], ...] = (
     ("PACT F beats Scratch F", lambda v: _lt(v["pact-F"], v["scratch-F"])),
     ("PACT T at least as good as Scratch T", lambda v: _lt(v["pact-T"], v["scratch-T"], or_equal=True)),
     ("trainable beats frozen (PACT T < PACT F)", lambda v: _lt(v["pact-T"], v["pact-F"])),
@@ -207,7 +219,7 @@ def h1_section(r: Results, verdicts: list[str]) -> list[str]:
             for v in h1.VARIANTS:
                 ours = _f(vals[v])
                 ours = f"**{ours}**" if vals[v] is not None and vals[v] == best else ours
-                cells_txt.append(f"{ours} / {_f(table[pn][v])}")
+                cells_txt.append(f"{ours} / {table[pn][v]:g}")
             lines.append(f"| {n} / {pn} | " + " | ".join(cells_txt) + f" | {_f(base)} |")
             for claim, test in H1_CLAIMS:
                 tally_ours[(task, claim)].add(test(vals))
@@ -226,16 +238,14 @@ def h1_section(r: Results, verdicts: list[str]) -> list[str]:
         task: {v: (r.get(h1.unit_id(task, v, n)) or {}).get("curve", []) for v in h1.VARIANTS} for task in h1.TASKS
     }
     if any(p for by in curves.values() for p in by.values()):
-        head_start = head_cells = 0
+        head_start = Tally()
         for task, by in curves.items():
-            key = h1.TASKS[task]
             for mode in ("F", "T"):
                 pact, scratch = by.get(f"pact-{mode}"), by.get(f"scratch-{mode}")
-                if pact and scratch:
-                    head_cells += 1
-                    head_start += pact[0][key] < scratch[0][key]
+                key = h1.TASKS[task]
+                head_start.add(_lt(pact[0][key], scratch[0][key]) if pact and scratch else None)
         verdicts.append(f"| H1 (convergence): PACT starts better (first checkpoint, largest data size) | "
-                        f"{_verdict(head_start, head_cells)} | figure only |")  # fmt: skip
+                        f"{head_start.verdict()} | holds (figure) |")  # fmt: skip
         ep = _epochs(r, r.scale.finetune_steps, r.scale.batch_size, n)
         lines += [
             f"Convergence (held-out metric on {r.scale.curve_trajectories} trajectories at each checkpoint, "
@@ -313,9 +323,9 @@ def h2_section(r: Results, verdicts: list[str]) -> list[str]:
             continue
         j, f = res["joint"], res["pact-F"]
         lines.append(
-            f"| {n} / {pn} | {_f(j['ate_m'])} / {_f(p['joint']['ate_m'])} | {_f(j['map_mse'])} / "
-            f"{_f(p['joint']['map_mse'])} | {_f(f['ate_m'])} / {_f(p['pact-F']['ate_m'])} | "
-            f"{_f(f['map_mse'])} / {_f(p['pact-F']['map_mse'])} |"
+            f"| {n} / {pn} | {_f(j['ate_m'])} / {p['joint']['ate_m']:g} | {_f(j['map_mse'])} / "
+            f"{p['joint']['map_mse']:g} | {_f(f['ate_m'])} / {p['pact-F']['ate_m']:g} | "
+            f"{_f(f['map_mse'])} / {p['pact-F']['map_mse']:g} |"
         )
     lines += ["", "Each cell: ours / paper.", ""]
     gaps = [(n, x) for n in r.scale.data_sizes if (x := r.get(h2.unit_id(n)))]
@@ -352,7 +362,7 @@ def h3_section(r: Results, verdicts: list[str]) -> list[str]:
     ]
     for o in h3.OBJECTIVES:
         p = paper.H3_OBJECTIVES[o]
-        lines.append(f"| {o} | {_f(t[o]['ate_m'])} / {_f(p['ate_m'])} | {_f(t[o]['map_mse'])} / {_f(p['map_mse'])} |")
+        lines.append(f"| {o} | {_f(t[o]['ate_m'])} / {p['ate_m']:g} | {_f(t[o]['map_mse'])} / {p['map_mse']:g} |")
     wins = sum(t["state+action"][k] <= min(t["state"][k], t["action"][k]) for k in ("ate_m", "map_mse"))
     lines.append("")
     verdicts.append(f"| H3: state+action pretraining beats state-only and action-only | {_verdict(wins, 2)} | holds |")
