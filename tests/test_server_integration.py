@@ -15,6 +15,7 @@ import pytest
 from server_fixtures import RobotFleet, Stack, make_scan, small_bundle, wait_until  # noqa: F401
 
 from server import protocol as p
+from server.heads import rendezvous_owner
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -218,7 +219,9 @@ def test_gateway_model_health_and_openapi(stack):
 
 
 def test_head_replicas_share_robots_and_a_killed_head_is_taken_over_and_restarts(stack, fleet):
-    robots = [f"h{i}" for i in range(6)]
+    # 12 robots: replica ids are random, and with 12 the chance that rendezvous hashing gives
+    # every robot to one replica is 2 / 2**12 (it was 3% with 6 robots, and that flaked).
+    robots = [f"h{i}" for i in range(12)]
     stack.procs["policy2"] = stack.procs.pop("policy")
     stack.start("policy")  # a second replica
     wait_until(
@@ -226,16 +229,16 @@ def test_head_replicas_share_robots_and_a_killed_head_is_taken_over_and_restarts
         30,
         "two policy replicas",
     )
+    live = set(httpx.get(f"{stack.url}/healthz", timeout=5).json()["heads"]["policy"])
     d = Driver(fleet, seed=13)
     d.scans(robots, 10)
     d.wait_outputs(robots, topics=("action",))
     time.sleep(0.3)
-    replicas = set()
     for r in robots:
         actions = fleet.outputs(r, "action")
         assert [a.seq for a in actions] == list(range(10)), "doubled or missing outputs with two replicas"
-        replicas.add(actions[-1].replica)
-    assert len(replicas) == 2  # both replicas serve some robots
+        assert {a.replica for a in actions} == {rendezvous_owner(r, live)}  # its owner, and only it
+    assert {rendezvous_owner(r, live) for r in robots} == live  # both replicas serve some robots
     stack.stop("policy2", sig="kill")
     wait_until(
         lambda: len(httpx.get(f"{stack.url}/healthz", timeout=5).json()["heads"]["policy"]) == 1,
