@@ -363,9 +363,15 @@ def h3_section(r: Results, verdicts: list[str]) -> list[str]:
     for o in h3.OBJECTIVES:
         p = paper.H3_OBJECTIVES[o]
         lines.append(f"| {o} | {_f(t[o]['ate_m'])} / {p['ate_m']:g} | {_f(t[o]['map_mse'])} / {p['map_mse']:g} |")
-    wins = sum(t["state+action"][k] <= min(t["state"][k], t["action"][k]) for k in ("ate_m", "map_mse"))
-    lines.append("")
-    verdicts.append(f"| H3: state+action pretraining beats state-only and action-only | {_verdict(wins, 2)} | holds |")
+    ours, theirs = Tally(), Tally()
+    for k in ("ate_m", "map_mse"):
+        ours.add(_lt(t["state+action"][k], min(t["state"][k], t["action"][k])))
+        p = paper.H3_OBJECTIVES
+        theirs.add(_lt(p["state+action"][k], min(p["state"][k], p["action"][k])))
+    best = {k: min(h3.OBJECTIVES, key=lambda o: t[o][k]) for k in ("ate_m", "map_mse")}
+    lines += ["", f"Best objective on our data: localization `{best['ate_m']}`, mapping `{best['map_mse']}`.", ""]
+    verdicts.append(f"| H3: state+action pretraining beats state-only and action-only | {ours.verdict()} | "
+                    f"{theirs.verdict()} |")  # fmt: skip
     return lines
 
 
