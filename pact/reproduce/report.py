@@ -316,8 +316,8 @@ def h2_section(r: Results, verdicts: list[str]) -> list[str]:
     for n, pn in zip(r.scale.data_sizes, paper.PAPER_SIZES, strict=True):
         res, p = r.get(h2.unit_id(n)), paper.H2_JOINT[pn]
         for k in ("ate_m", "map_mse"):
-            theirs.add(p["pact-F"][k] < p["joint"][k])
-            ours.add(res["pact-F"][k] < res["joint"][k] if res else None)
+            theirs.add(_lt(p["pact-F"][k], p["joint"][k]))
+            ours.add(_lt(res["pact-F"][k], res["joint"][k]) if res else None)
         if not res:
             lines.append(f"| {n} / {pn} | pending | | | |")
             continue
