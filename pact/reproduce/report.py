@@ -328,6 +328,18 @@ def h2_section(r: Results, verdicts: list[str]) -> list[str]:
             f"{_f(f['map_mse'])} / {p['pact-F']['map_mse']:g} |"
         )
     lines += ["", "Each cell: ours / paper.", ""]
+    done = [x for n in r.scale.data_sizes if (x := r.get(h2.unit_id(n)))]
+    if done and all(x["joint"]["ate_m"] < x["pact-F"]["ate_m"] for x in done):
+        n0 = r.scale.data_sizes[0]
+        ep = _epochs(r, r.scale.joint_steps, r.scale.batch_size, n0)
+        lines += [
+            f"Why joint training wins localization here: it optimises the odometry loss through the whole network "
+            f"for {r.scale.joint_steps} steps ({_f(ep, 2)} epochs even of the {n0}-episode set), while the frozen "
+            f"side gets {r.scale.finetune_steps} head steps on a representation whose action token is less "
+            "readable (see the H1 note on dead reckoning); a task that is nearly a function of the action input "
+            "does not need much data, so the low-data advantage the paper reports has nothing to work on.",
+            "",
+        ]
     gaps = [(n, x) for n in r.scale.data_sizes if (x := r.get(h2.unit_id(n)))]
     if len(gaps) >= 2:
         txt = "; ".join(f"{n} episodes: ATE {_gap(x, 'ate_m'):+.0f}%, map MSE {_gap(x, 'map_mse'):+.0f}%"
