@@ -337,7 +337,7 @@ def h2_section(r: Results, verdicts: list[str]) -> list[str]:
             f"for {r.scale.joint_steps} steps ({_f(ep, 2)} epochs even of the {n0}-episode set), while the frozen "
             f"side gets {r.scale.finetune_steps} head steps on a representation whose action token is less "
             "readable (see the H1 note on dead reckoning); a task that is nearly a function of the action input "
-            "does not need much data, so the low-data advantage the paper reports has nothing to work on.",
+            "does not need much data, so a low-data advantage of pretraining has little room to show.",
             "",
         ]
     gaps = [(n, x) for n in r.scale.data_sizes if (x := r.get(h2.unit_id(n)))]
@@ -462,6 +462,8 @@ def model_size_section(r: Results, verdicts: list[str]) -> list[str]:
             series, "action_mae_rad", "held-out action MAE (rad)", "action MAE during pretraining, by depth", p)),
         "",
     ]  # fmt: skip
+    if missing := r.missing(ids):
+        lines += [f"**Pending**: {', '.join(f'`{m}`' for m in missing)}.", ""]
     return lines
 
 
@@ -494,11 +496,16 @@ def seq_len_section(r: Results, verdicts: list[str]) -> list[str]:
             "action MAE during pretraining, by K", p)),
         "",
     ]  # fmt: skip
+    missing = r.missing(ids)
+    if missing:
+        lines += [f"**Pending**: {', '.join(f'`{m}`' for m in missing)}.", ""]
     if len(done) >= 2:
         verdicts.append(
             f"| Sequence length: longer K gives lower action MAE | {_verdict(int(monotone), 1)}"
-            f"{'' if monotone else ' (not monotone)'} | holds (figure) |"
+            f"{'' if monotone else ' (not monotone)'}{' (partial)' if missing else ''} | holds (figure) |"
         )
+    else:
+        verdicts.append("| Sequence length: longer K gives lower action MAE | pending | holds (figure) |")
     return lines
 
 
