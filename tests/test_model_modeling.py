@@ -33,13 +33,24 @@ def test_lidar_tokenizer_trunk_and_heads_shapes(model):
     assert model(torch.rand(B, T, cfg.scan.num_beams), torch.zeros(B, T, 1)).shape == (B, 2 * T, d)
 
 
-@pytest.mark.parametrize("observation,channels,size", [("bev", 1, 200), ("rgb", 3, 64)])
-def test_resnet18_tokenizers(observation, channels, size):
-    cfg = tiny_config(observation=observation, image_size=size, bev_size=size, resnet_base_width=8)
+def test_resnet18_bev_tokenizer():
+    cfg = tiny_config(observation="bev", bev_size=200, resnet_base_width=8)
     tok = PactModel(cfg).state_tokenizer
     assert isinstance(tok, ResNet18Tokenizer)
     assert sum(isinstance(m, torch.nn.Conv2d) for m in tok.modules()) == 1 + 16 + 3  # stem, 8 blocks, 3 shortcuts
-    assert tok(torch.rand(2, channels, size, size)).shape == (2, cfg.n_embd)
+    assert tok(torch.rand(2, 1, 200, 200)).shape == (2, cfg.n_embd)
+
+
+def test_rgb_tokenizer_takes_decoded_frames_and_scales_them_inside():
+    cfg = tiny_config(observation="rgb", image_size=64, resnet_base_width=8)
+    tok = PactModel(cfg).state_tokenizer.eval()
+    assert isinstance(tok.resnet, ResNet18Tokenizer)
+    assert sum(isinstance(m, torch.nn.Conv2d) for m in tok.modules()) == 1 + 16 + 3  # stem, 8 blocks, 3 shortcuts
+    frames = torch.randint(0, 256, (2, 64, 64, 3), dtype=torch.uint8)  # [B, H, W, 3] as PNG decoding gives
+    with torch.no_grad():
+        token = tok(frames)
+        assert token.shape == (2, cfg.n_embd)
+        torch.testing.assert_close(token, tok.resnet(frames.permute(0, 3, 1, 2).float() / 255))
 
 
 def test_discrete_action_embedding_and_policy_logits():
