@@ -128,7 +128,7 @@ def header(r: Results) -> list[str]:
     hw = m.get("hardware", {})
     data = r.get(DATA_UNIT) or {}
     sessions = m.get("sessions", [])
-    total = sum(rec.get("wall_s", 0) for rec in r.records.values())
+    total = sum(x.get("wall_s", 0) for x in sessions)
     lines = [
         "# Reproducing PACT's findings on our simulator",
         "",
@@ -150,10 +150,10 @@ def header(r: Results) -> list[str]:
         f"- **Held-out**: the val + test episodes cut into 100-step trajectories ({_heldout_count(r)}); "
         f"closed loop: {s.deployments} deployments per condition, cap {s.max_closed_loop_steps} steps.",
         f"- **Hardware**: {hw.get('platform', '—')}, {hw.get('cpu_count', '—')} CPU cores, Python "
-        f"{hw.get('python', '—')}, torch {hw.get('torch', '—')}; the cores were shared with other jobs, so wall "
-        "times are upper bounds.",
-        f"- **Wall time**: {total / 60:.1f} min over {len(r.records)} finished experiments "
-        f"in {len(sessions)} session(s); per experiment in [Wall time](#wall-time).",
+        f"{hw.get('python', '—')}, torch {hw.get('torch', '—')} with {hw.get('torch_threads', '—')} intra-op "
+        "thread(s); the cores were shared with other jobs, so wall times are upper bounds.",
+        f"- **Wall time**: {total / 60:.1f} min in {len(sessions)} session(s) for {len(r.records)} finished "
+        "experiments; per experiment in [Wall time](#wall-time).",
         _status(r),
         "",
     ]
@@ -565,7 +565,15 @@ def attention_section(r: Results) -> list[str]:
 
 
 def wall_times(r: Results) -> list[str]:
-    lines = ["## Wall time", "", "| experiment | wall s | finished (UTC) |", "|---|---|---|"]
+    lines = [
+        "## Wall time",
+        "",
+        "A unit's time includes the dependencies it started (e.g. the first H3 cell of an objective trains its "
+        "pretraining run), so the column does not add up to the total.",
+        "",
+        "| experiment | wall s | finished (UTC) |",
+        "|---|---|---|",
+    ]
     order = list(r.manifest.get("units", {})) or list(r.records)
     for uid in sorted(r.records, key=lambda u: order.index(u) if u in order else len(order)):
         rec = r.records[uid]
