@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from pact.reproduce.common import DEFAULT_MODEL, Context, Unit
+from pact.reproduce.common import DEFAULT_MODEL, Context, Unit, default_model_identity
 from pact.reproduce.scale import Scale
 
 UNIT = "attention"
@@ -28,6 +28,7 @@ def run(ctx: Context) -> dict[str, Any]:
         _, maps = model.trunk(tokens[None], actions[None], need_weights=True)
     return {
         "model": "model/default",
+        "model_identity": default_model_identity(),
         "window": traj.name,
         "context_steps": k,
         "layers_head_mean": [np.round(w[0].mean(0).numpy(), 4).tolist() for w in maps],

@@ -140,6 +140,20 @@ def run_summary(run: Path) -> dict[str, Any]:
     return out
 
 
+def default_model_identity() -> dict[str, Any]:
+    """Which checked-in default model a result used (it gets retrained): weights hash and how it was made."""
+    import hashlib
+
+    metrics = json.loads((DEFAULT_MODEL / "metrics.json").read_text())
+    settings, ev = metrics.get("settings", {}), metrics.get("eval", {})
+    return {
+        "sha256": hashlib.sha256((DEFAULT_MODEL / "model.safetensors").read_bytes()).hexdigest()[:16],
+        "mode": settings.get("mode"), "data": settings.get("data"), "steps": settings.get("steps"),
+        "closed_loop_m_mean": (ev.get("closed_loop") or {}).get("metres_mean"),
+        "closed_loop_straight_m_mean": (ev.get("closed_loop_straight") or {}).get("metres_mean"),
+    }  # fmt: skip
+
+
 def load(run: Path):
     from model.checkpoint import load_checkpoint
 

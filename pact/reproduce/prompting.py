@@ -10,9 +10,9 @@ ranges in the front half of the scan), so a turning prompt has room to finish. P
 stored in the start pose's frame (x forward, y left), so the heatmap needs no map.
 
 The model is the checked-in default (``model/default``: PACT trained with the pretraining
-terms plus the heads for 3000 steps; 13.9 m per deployment vs 5.3 m driving straight). The
-reproduction's own pretrained policy (a few hundred steps) is barely better than steering 0
-in open loop, so it would drive into the nearest wall whatever the prompt.
+terms plus the heads; the result records which version). The reproduction's own pretrained
+policy (a few hundred steps) is barely better than steering 0 in open loop, so it would drive
+into the nearest wall whatever the prompt.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from pact.reproduce.common import DEFAULT_MODEL, Context, Unit, load
+from pact.reproduce.common import DEFAULT_MODEL, Context, Unit, default_model_identity, load
 from pact.reproduce.scale import Scale
 
 UNIT = "prompting"
@@ -87,7 +87,8 @@ def run(ctx: Context) -> dict[str, Any]:
     sim = make_sim(ctx.seed + 20_000)
     start, goal = open_start(sim)
     rng = np.random.default_rng(ctx.seed)
-    out: dict[str, Any] = {"model": "model/default", "start_pose": start.tolist(), "prompt_steps": PROMPT_STEPS,
+    out: dict[str, Any] = {"model": "model/default", "model_identity": default_model_identity(),
+                           "start_pose": start.tolist(), "prompt_steps": PROMPT_STEPS,
                            "steps_after": s.prompt_steps}  # fmt: skip
     for kind in KINDS:
         runs = []

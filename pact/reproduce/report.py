@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from pact.reproduce import h1, h2, h3, model_size, paper, plots, prompting
 from pact.reproduce.attention import UNIT as ATTENTION_UNIT
 from pact.reproduce.pretraining import DATA_UNIT, default_layers_k, default_pretrain_id, pretrain_batch, pretrain_id
@@ -73,6 +75,7 @@ class Tally:
     total: int = 0
     ties: int = 0
     pending: int = 0
+    tie_rule: str = "within 1%"  # how a tie is defined, for the verdict text (see TIE)
 
     def add(self, ok: bool | str | None) -> None:
         if ok is None:
@@ -85,7 +88,7 @@ class Tally:
     def verdict(self) -> str:
         if self.total == 0 and self.pending:
             return "pending"
-        notes = [f"{self.ties} of {self.total} within {TIE:.0%}, a tie"] if self.ties else []
+        notes = [f"{self.ties} of {self.total} {self.tie_rule}, a tie"] if self.ties else []
         notes += [f"{self.pending} cells pending"] if self.pending else []
         return _verdict(self.holds, self.total) + (f" ({'; '.join(notes)})" if notes else "")
 
@@ -509,6 +512,17 @@ def seq_len_section(r: Results, verdicts: list[str]) -> list[str]:
     return lines
 
 
+def _identity(res: dict[str, Any]) -> str:
+    i = res.get("model_identity")
+    if not i:
+        return "the checked-in default model"
+    return (
+        f"the checked-in default model, weights sha256 {i['sha256']}…: {i['mode']} training, {i['steps']} steps on "
+        f"`{i['data']}`; {_f(i['closed_loop_m_mean'])} m per deployment vs {_f(i['closed_loop_straight_m_mean'])} m "
+        "driving straight by its own metrics"
+    )
+
+
 def prompting_section(r: Results, verdicts: list[str]) -> list[str]:
     res = r.get(prompting.UNIT)
     if not res:
@@ -518,9 +532,9 @@ def prompting_section(r: Results, verdicts: list[str]) -> list[str]:
     lines = [
         "## Prompting: the generative property",
         "",
-        f"Paper: {paper.PROMPT_CLAIM}. Ours: `{res.get('model', 'model/default')}` (the checked-in default model: "
-        "pretraining terms + heads, 3000 steps; the few-hundred-step pretrained policy of this run is barely "
-        "better than steering 0 and hits the nearest wall whatever the prompt) drives "
+        f"Paper: {paper.PROMPT_CLAIM}. Ours: `{res.get('model', 'model/default')}` ({_identity(res)}; the "
+        "few-hundred-step pretrained policy of this run is barely better than steering 0 and hits the nearest "
+        "wall whatever the prompt) drives "
         f"{res['steps_after']} steps after "
         f"a {res['prompt_steps']}-action prompt that the car executes, {len(s['runs'])} runs per kind, all from "
         f"start pose {[round(v, 2) for v in res['start_pose']]}, the one with the most room ahead of "
@@ -543,8 +557,13 @@ def prompting_section(r: Results, verdicts: list[str]) -> list[str]:
     verdicts.append(f"| Prompting: straight prompts give straighter courses (smaller mean lateral offset) | "
                     f"{_verdict(int(straighter), 1)} | holds (figure) |")  # fmt: skip
     along = t.get("mean_steer_along_prompt_next15_rad")
-    verdicts.append(f"| Prompting: after a turning prompt the model keeps turning the same way | "
-                    f"{_verdict(int(along is not None and along > 0), 1)} | holds (figure) |")  # fmt: skip
+    prompt_steer = float(np.mean([abs(a) for x in t["runs"] for a in x["prompt"]]))
+    # "keeps turning" needs more than a tenth of the prompt's own steering, else it is a tie
+    keeps = None if along is None else ("tie" if abs(along) < 0.1 * prompt_steer else along > 0)
+    tally = Tally(tie_rule="steering less than 0.1 x the prompt's")
+    tally.add(keeps if keeps is not None else False)
+    claim = f"after a turning prompt the model keeps turning the same way (> 0.1 x its {_f(prompt_steer)} rad)"
+    verdicts.append(f"| Prompting: {claim} | {tally.verdict()} | holds (figure) |")
     return lines
 
 
@@ -555,7 +574,8 @@ def attention_section(r: Results) -> list[str]:
     return [
         "## Attention maps of the default model",
         "",
-        f"`{res['model']}` over the first {res['context_steps']} steps of held-out trajectory `{res['window']}`; "
+        f"`{res['model']}` ({_identity(res)}) over the first {res['context_steps']} steps of held-out trajectory "
+        f"`{res['window']}`; "
         "row i attends to column j, tokens s0 a0 s1 a1 … (ticks mark the state tokens). Top: each layer averaged "
         "over heads (the paper sums its MuSHR heads); bottom: each head of the last layer.",
         "",
