@@ -24,17 +24,16 @@ teaches it the expert's last approach, which often runs straight at a wall (goal
 from __future__ import annotations
 
 import math
-import multiprocessing as mp
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
-from sim.dataset import Episode, check_output_dir, episode_name, split_of, write_episode, write_meta
+from sim.dataset import Episode, check_output_dir, episode_name, split_of, write_episode
 from sim.lidar import sensor_config
 from sim.localmap import local_map_config
-from sim.maps import OccupancyMap, save_map
+from sim.maps import OccupancyMap
+from sim.recording import record_episodes
 from sim.simulator import SimError, Simulator
 
 
@@ -198,8 +197,6 @@ def base_meta(occ: OccupancyMap, cfg: RecordConfig, map_source: str, sim: Simula
 
 def record_dataset(occ: OccupancyMap, out: Path, cfg: RecordConfig, *, map_source: str, progress: bool = True) -> dict:
     """Record ``cfg.episodes`` expert episodes on ``occ`` into the new directory ``out``; returns meta."""
-    from tqdm import tqdm
-
     out = Path(out)
     check_output_dir(out)
     probe = make_simulator(occ, cfg, 0)  # fails here, before anything is written, on a map with no room
@@ -207,39 +204,10 @@ def record_dataset(occ: OccupancyMap, out: Path, cfg: RecordConfig, *, map_sourc
         probe.reset(min_distance=cfg.min_goal_distance)
     except SimError as e:
         raise SimError(f"{e} (try a smaller --min-goal-distance)") from e
-    out.mkdir(parents=True, exist_ok=True)
-    save_map(occ, out / "map.yaml")
-    meta = base_meta(occ, cfg, map_source, probe)
-    write_meta(out, meta)
-
-    summaries: list[dict] = []
-    steps = 0
-    t0 = time.perf_counter()
-    ctx = mp.get_context("spawn")
-    workers = min(cfg.workers, cfg.episodes)
-    with ctx.Pool(workers, initializer=_init_worker, initargs=(occ, cfg, str(out))) as pool:
-        bar = tqdm(total=cfg.episodes, unit="ep", disable=not progress, desc="record")
-        for info in pool.imap_unordered(_record_one, range(cfg.episodes)):
-            summaries.append(info)
-            steps += info["steps"]
-            goals = sum(s["status"] == "goal" for s in summaries)
-            rate = steps / (time.perf_counter() - t0)
-            bar.set_postfix(steps=steps, steps_s=f"{rate:.0f}", goal=f"{goals / len(summaries):.0%}")
-            bar.update()
-        bar.close()
-    summaries.sort(key=lambda s: s["index"])
-    counts = {s: sum(e["status"] == s for e in summaries) for s in ("goal", "crash", "timeout")}
-    meta.update(
-        complete=True,
-        episodes=[{k: e[k] for k in ("name", "steps", "status", "split")} for e in summaries],
-        splits={sp: [e["name"] for e in summaries if e["split"] == sp] for sp in ("train", "val", "test")},
-        total_steps=steps,
-        status_counts=counts,
-        goal_rate=counts["goal"] / len(summaries),
-        wall_time_s=round(time.perf_counter() - t0, 2),
-        mean_episode_steps=steps / len(summaries),
-    )
-    write_meta(out, meta)
+    meta, _ = record_episodes(
+        out, occ, base_meta(occ, cfg, map_source, probe), episodes=cfg.episodes, workers=cfg.workers,
+        init_worker=_init_worker, initargs=(occ, cfg, str(out)), record_one=_record_one, progress=progress,
+    )  # fmt: skip
     return meta
 
 

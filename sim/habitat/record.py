@@ -9,19 +9,18 @@ recorded size (``image_size``), which is the size the model is trained and serve
 
 from __future__ import annotations
 
-import multiprocessing as mp
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
-from sim.dataset import Episode, check_output_dir, episode_name, split_of, summarize, write_episode, write_meta
+from sim.dataset import Episode, check_output_dir, episode_name, split_of, write_episode, write_meta
 from sim.habitat.agent import ACTIONS, FORWARD, LEFT, RIGHT, STOP, agent_config
 from sim.habitat.expert import LOOKAHEAD_M, PLAN_MARGIN, REPLAN_DISTANCE_M, TURN_TOLERANCE_DEG
 from sim.habitat.simulator import HabitatSim, SimError
 from sim.localmap import local_map_config
-from sim.maps import OccupancyMap, save_map
+from sim.maps import OccupancyMap
+from sim.recording import record_episodes
 
 
 @dataclass(frozen=True)
@@ -130,8 +129,6 @@ def record_dataset(
     occ: OccupancyMap, out: Path, cfg: HabitatRecordConfig, *, map_source: str, progress: bool = True
 ) -> dict:
     """Record ``cfg.episodes`` expert episodes on ``occ`` into the new directory ``out``; returns meta."""
-    from tqdm import tqdm
-
     out = Path(out)
     check_output_dir(out)
     probe = make_sim(occ, cfg, 0)  # fails here, before anything is written, on a map with no room
@@ -139,24 +136,11 @@ def record_dataset(
         probe.reset(min_distance=cfg.min_goal_distance, max_distance=cfg.max_goal_distance)
     except SimError as e:
         raise SimError(f"{e} (try other --min-goal-distance / --max-goal-distance)") from e
-    out.mkdir(parents=True, exist_ok=True)
-    save_map(occ, out / "map.yaml")
-    meta = base_meta(occ, cfg, map_source, probe)
-    write_meta(out, meta)
-    summaries: list[dict] = []
-    t0 = time.perf_counter()
-    workers = min(cfg.workers, cfg.episodes)
-    with mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(occ, cfg, str(out))) as pool:
-        bar = tqdm(total=cfg.episodes, unit="ep", disable=not progress, desc="record rgb")
-        for info in pool.imap_unordered(_record_one, range(cfg.episodes)):
-            summaries.append(info)
-            steps = sum(s["steps"] for s in summaries)
-            goals = sum(s["status"] == "goal" for s in summaries)
-            bar.set_postfix(steps=steps, steps_s=f"{steps / (time.perf_counter() - t0):.0f}",
-                            success=f"{goals / len(summaries):.0%}")  # fmt: skip
-            bar.update()
-        bar.close()
-    meta.update(summarize(summaries), wall_time_s=round(time.perf_counter() - t0, 2))
+    meta, summaries = record_episodes(
+        out, occ, base_meta(occ, cfg, map_source, probe), episodes=cfg.episodes, workers=cfg.workers,
+        init_worker=_init_worker, initargs=(occ, cfg, str(out)), record_one=_record_one, desc="record rgb",
+        progress=progress,
+    )  # fmt: skip
     meta["mean_spl"] = float(np.mean([s["spl"] for s in summaries]))
     write_meta(out, meta)
     return meta
