@@ -6,24 +6,21 @@ from pathlib import Path
 
 import typer
 
+from sim.cli_options import DATASET_OUT, EPISODES, MAP, PNG_OUT, SEED, WORKERS, fail
+
 sim_app = typer.Typer(
     help="Simulated MuSHR-style car with a 720-beam LiDAR: record expert datasets, view them, benchmark.",
     no_args_is_help=True,
 )
 
 
-def _fail(message: str) -> None:
-    typer.echo(f"error: {message}", err=True)
-    raise typer.Exit(code=2)
-
-
 @sim_app.command()
 def record(
-    map_source: str = typer.Option(..., "--map", help="A map_server YAML file, or 'procedural' (a generated office)."),
-    episodes: int = typer.Option(..., "--episodes", min=1, help="Number of expert episodes to record."),
-    out: Path = typer.Option(..., "--out", help="New (or empty) dataset directory."),
-    workers: int = typer.Option(1, "--workers", min=1, help="Parallel worker processes."),
-    seed: int = typer.Option(0, "--seed", help="Seeds the procedural map and the episodes (episode i uses (seed, i))."),
+    map_source: str = MAP,
+    episodes: int = EPISODES,
+    out: Path = DATASET_OUT,
+    workers: int = WORKERS,
+    seed: int = SEED,
     max_steps: int = typer.Option(1500, "--max-steps", min=1, help="Step limit per episode (13 steps per second)."),
     min_goal_distance: float = typer.Option(30.0, "--min-goal-distance", help="Metres between start and goal (>= 5)."),
     speed: float = typer.Option(2.5, "--speed", help="Constant car speed, m/s."),
@@ -58,7 +55,7 @@ def record(
         occ = load_map(map_source, seed)
         meta = record_dataset(occ, out, cfg, map_source=map_source)
     except (MapError, SimError, DatasetError, ValueError) as e:
-        _fail(str(e))
+        fail(str(e))
     size = dataset_size_bytes(out)
     typer.echo(
         f"recorded {len(meta['episodes'])} episodes, {meta['total_steps']} steps "
@@ -72,7 +69,7 @@ def view(
     dataset: Path = typer.Argument(..., help="Dataset directory written by `pact sim record`."),
     episode: int = typer.Option(0, "--episode", help="Episode index (position in the sorted episode list)."),
     step: int = typer.Option(-1, "--step", help="Step whose scan and local map are shown (-1 = middle)."),
-    out: Path = typer.Option(..., "--out", help="PNG file to write."),
+    out: Path = PNG_OUT,
 ) -> None:
     """Draw one episode: map, trajectory, goal, one LiDAR scan and its local-map ground truth."""
     from sim.dataset import DatasetError, open_dataset
@@ -82,10 +79,10 @@ def view(
         ds = open_dataset(dataset)
         names = ds.episode_names()
         if not 0 <= episode < len(names):
-            _fail(f"episode index {episode} out of range: the dataset has {len(names)} episodes")
+            fail(f"episode index {episode} out of range: the dataset has {len(names)} episodes")
         render_episode(ds, names[episode], out, step=step)
     except DatasetError as e:
-        _fail(str(e))
+        fail(str(e))
     typer.echo(f"wrote {out}")
 
 

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.dataset import Episode, check_output_dir, episode_name, split_of, write_episode
+from sim.dataset import Episode, check_output_dir
 from sim.lidar import sensor_config
 from sim.localmap import local_map_config
 from sim.maps import OccupancyMap
@@ -152,13 +152,6 @@ def next_goal(sim: Simulator, min_distance: float, tries: int = 10) -> list[floa
     return None
 
 
-_WORKER: dict = {}
-
-
-def _init_worker(occ: OccupancyMap, cfg: RecordConfig, root: str) -> None:
-    _WORKER.update(occ=occ, cfg=cfg, root=Path(root))
-
-
 def make_perturbation(cfg: RecordConfig, index: int) -> SteeringPerturbation | None:
     """Episode ``index``'s DART perturbation, from its own stream (seed, index, 1): the simulator's
     stream is untouched, so the episode's start, goal and sensor noise do not depend on DART."""
@@ -167,16 +160,10 @@ def make_perturbation(cfg: RecordConfig, index: int) -> SteeringPerturbation | N
     return SteeringPerturbation(cfg.dart_noise, cfg.dart_hold_s, cfg.dt, np.random.default_rng([cfg.seed, index, 1]))
 
 
-def _record_one(index: int) -> dict:
-    occ, cfg, root = _WORKER["occ"], _WORKER["cfg"], _WORKER["root"]
-    episode = rollout(
-        make_simulator(occ, cfg, index), cfg.max_steps, cfg.min_goal_distance, episode_name(index),
-        make_perturbation(cfg, index), cfg.waypoint_radius,
-    )  # fmt: skip
-    episode.info.update(index=index, split=split_of(index), seed=[cfg.seed, index])
-    info = write_episode(root, episode)
-    info.pop("arrays")
-    return info
+def record_episode(occ: OccupancyMap, cfg: RecordConfig, index: int, name: str) -> Episode:
+    """Episode ``index`` of a recording (what each worker process runs)."""
+    sim = make_simulator(occ, cfg, index)
+    return rollout(sim, cfg.max_steps, cfg.min_goal_distance, name, make_perturbation(cfg, index), cfg.waypoint_radius)
 
 
 def base_meta(occ: OccupancyMap, cfg: RecordConfig, map_source: str, sim: Simulator) -> dict:
@@ -204,10 +191,7 @@ def record_dataset(occ: OccupancyMap, out: Path, cfg: RecordConfig, *, map_sourc
         probe.reset(min_distance=cfg.min_goal_distance)
     except SimError as e:
         raise SimError(f"{e} (try a smaller --min-goal-distance)") from e
-    meta, _ = record_episodes(
-        out, occ, base_meta(occ, cfg, map_source, probe), episodes=cfg.episodes, workers=cfg.workers,
-        init_worker=_init_worker, initargs=(occ, cfg, str(out)), record_one=_record_one, progress=progress,
-    )  # fmt: skip
+    meta, _ = record_episodes(out, occ, cfg, base_meta(occ, cfg, map_source, probe), record_episode, progress=progress)
     return meta
 
 

@@ -7,26 +7,23 @@ from pathlib import Path
 
 import typer
 
+from sim.cli_options import DATASET_OUT, EPISODES, MAP, PNG_OUT, SEED, WORKERS, fail
+
 habitat_app = typer.Typer(
     help="Habitat stand-in: first-person RGB, discrete actions, A* PointNav expert on the same floor plans.",
     no_args_is_help=True,
 )
 
 
-def _fail(message: str) -> None:
-    typer.echo(f"error: {message}", err=True)
-    raise typer.Exit(code=2)
-
-
 @habitat_app.command()
 def record(
-    map_source: str = typer.Option(..., "--map", help="A map_server YAML file, or 'procedural' (a generated office)."),
-    episodes: int = typer.Option(..., "--episodes", min=1, help="Number of expert episodes to record."),
-    out: Path = typer.Option(..., "--out", help="New (or empty) dataset directory."),
+    map_source: str = MAP,
+    episodes: int = EPISODES,
+    out: Path = DATASET_OUT,
     image_size: int = typer.Option(64, "--image-size", min=8, help="Square image side recorded (Habitat: 224)."),
     fov: float = typer.Option(90.0, "--fov", help="Horizontal field of view, degrees."),
-    workers: int = typer.Option(1, "--workers", min=1, help="Parallel worker processes."),
-    seed: int = typer.Option(0, "--seed", help="Seeds the procedural map and the episodes (episode i uses (seed, i))."),
+    workers: int = WORKERS,
+    seed: int = SEED,
     max_steps: int = typer.Option(500, "--max-steps", min=1, help="Step limit per episode (Habitat: 500)."),
     min_goal_distance: float = typer.Option(3.0, "--min-goal-distance", help="Min metres start-goal (straight line)."),
     max_goal_distance: float = typer.Option(12.0, "--max-goal-distance", help="Max metres start-goal (straight line)."),
@@ -49,7 +46,7 @@ def record(
         occ = load_map(map_source, seed)
         meta = record_dataset(occ, out, cfg, map_source=map_source)
     except (MapError, SimError, DatasetError, ValueError) as e:
-        _fail(str(e))
+        fail(str(e))
     typer.echo(
         f"recorded {len(meta['episodes'])} episodes, {meta['total_steps']} steps "
         f"(mean {meta['mean_episode_steps']:.0f}) in {meta['wall_time_s']:.1f} s; status {meta['status_counts']}, "
@@ -62,7 +59,7 @@ def view(
     dataset: Path = typer.Argument(..., help="rgb dataset directory written by `pact sim habitat record`."),
     episode: int = typer.Option(0, "--episode", help="Episode index (position in the sorted episode list)."),
     frames: int = typer.Option(5, "--frames", min=1, max=12, help="First-person frames shown."),
-    out: Path = typer.Option(..., "--out", help="PNG file to write."),
+    out: Path = PNG_OUT,
 ) -> None:
     """Draw one episode: a strip of first-person frames and the top-down path to the goal."""
     from sim.dataset import DatasetError, open_dataset
@@ -71,13 +68,13 @@ def view(
     try:
         ds = open_dataset(dataset)
         if ds.observation != "rgb":
-            _fail(f"{dataset} is a {ds.observation} dataset; use `pact sim view`")
+            fail(f"{dataset} is a {ds.observation} dataset; use `pact sim view`")
         names = ds.episode_names()
         if not 0 <= episode < len(names):
-            _fail(f"episode index {episode} out of range: the dataset has {len(names)} episodes")
+            fail(f"episode index {episode} out of range: the dataset has {len(names)} episodes")
         render_episode(ds, names[episode], out, frames=frames)
     except DatasetError as e:
-        _fail(str(e))
+        fail(str(e))
     typer.echo(f"wrote {out}")
 
 

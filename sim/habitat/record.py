@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.dataset import Episode, check_output_dir, episode_name, split_of, write_episode, write_meta
+from sim.dataset import Episode, check_output_dir, write_meta
 from sim.habitat.agent import ACTIONS, FORWARD, LEFT, RIGHT, STOP, agent_config
 from sim.habitat.expert import LOOKAHEAD_M, PLAN_MARGIN, REPLAN_DISTANCE_M, TURN_TOLERANCE_DEG
 from sim.habitat.simulator import HabitatSim, SimError
@@ -88,20 +88,9 @@ def rollout(sim: HabitatSim, cfg: HabitatRecordConfig, name: str = "", dart_seed
     )  # fmt: skip
 
 
-_WORKER: dict = {}
-
-
-def _init_worker(occ: OccupancyMap, cfg: HabitatRecordConfig, root: str) -> None:
-    _WORKER.update(occ=occ, cfg=cfg, root=Path(root))
-
-
-def _record_one(index: int) -> dict:
-    occ, cfg, root = _WORKER["occ"], _WORKER["cfg"], _WORKER["root"]
-    episode = rollout(make_sim(occ, cfg, index), cfg, episode_name(index), dart_seed=(cfg.seed, index, 1))
-    episode.info.update(index=index, split=split_of(index), seed=[cfg.seed, index])
-    info = write_episode(root, episode)
-    info.pop("arrays")
-    return info
+def record_episode(occ: OccupancyMap, cfg: HabitatRecordConfig, index: int, name: str) -> Episode:
+    """Episode ``index`` of a recording (what each worker process runs)."""
+    return rollout(make_sim(occ, cfg, index), cfg, name, dart_seed=(cfg.seed, index, 1))
 
 
 def base_meta(occ: OccupancyMap, cfg: HabitatRecordConfig, map_source: str, sim: HabitatSim) -> dict:
@@ -137,10 +126,8 @@ def record_dataset(
     except SimError as e:
         raise SimError(f"{e} (try other --min-goal-distance / --max-goal-distance)") from e
     meta, summaries = record_episodes(
-        out, occ, base_meta(occ, cfg, map_source, probe), episodes=cfg.episodes, workers=cfg.workers,
-        init_worker=_init_worker, initargs=(occ, cfg, str(out)), record_one=_record_one, desc="record rgb",
-        progress=progress,
-    )  # fmt: skip
+        out, occ, cfg, base_meta(occ, cfg, map_source, probe), record_episode, desc="record rgb", progress=progress
+    )
     meta["mean_spl"] = float(np.mean([s["spl"] for s in summaries]))
     write_meta(out, meta)
     return meta
