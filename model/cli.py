@@ -20,10 +20,10 @@ NOISE_HELP = (
 OUT_HELP = "run directory: config.json, model.safetensors, metrics.json, metrics.jsonl, train_state.pt"
 
 
-def _model_config(preset_name: str, layers: int | None, context: int | None, beam_stride: int | None, dropout):
+def _model_config(preset_name: str, **overrides: object):
+    """The preset with the CLI's overrides (an option left unset is None and keeps the preset's)."""
     from model.configuration_pact import preset
 
-    overrides = {"n_layer": layers, "context_steps": context, "beam_stride": beam_stride, "dropout": dropout}
     return preset(preset_name, **{k: v for k, v in overrides.items() if v is not None})
 
 
@@ -93,6 +93,11 @@ def register(app: typer.Typer) -> None:
         "ckpt_every": typer.Option(200, help="checkpoint every N steps (atomic; --resume continues)"),
         "log_every": typer.Option(10, help="append a metrics.jsonl line every N steps"),
         "resume": typer.Option(False, help="continue from OUT/train_state.pt if it exists"),
+        "policy_bins": typer.Option(
+            None,
+            "--policy-bins",
+            help="continuous actions: classify over N steering angles (27 = the expert's) instead of regressing",
+        ),
     }
 
     @train_app.command("pretrain")
@@ -104,6 +109,7 @@ def register(app: typer.Typer) -> None:
         context: int = typer.Option(None, "--context", help="override K, the window length in steps"),
         beam_stride: int = typer.Option(None, "--beam-stride", help="override the tokenizer's beam subsampling"),
         dropout: float = typer.Option(None, "--dropout", help="override dropout"),
+        policy_bins: int = common["policy_bins"],
         objective: str = typer.Option("state+action", help="state+action | state | action"),
         steps: int = typer.Option(2000, help="optimizer steps"),
         batch_size: int = common["batch_size"],
@@ -122,7 +128,9 @@ def register(app: typer.Typer) -> None:
         s = TrainSettings("pretrain", data, str(out), objective=objective, steps=steps, batch_size=batch_size, lr=lr,
                           seed=seed, workers=workers, ckpt_every=ckpt_every, log_every=log_every,
                           max_episodes=max_episodes, resume=resume, action_noise=action_noise)  # fmt: skip
-        _run(s, _model_config(preset_name, layers, context, beam_stride, dropout), False, 0, 0, None)
+        cfg = _model_config(preset_name, n_layer=layers, context_steps=context, beam_stride=beam_stride,
+                            dropout=dropout, policy_bins=policy_bins)  # fmt: skip
+        _run(s, cfg, False, 0, 0, None)
 
     @train_app.command("finetune")
     def finetune(
@@ -134,6 +142,7 @@ def register(app: typer.Typer) -> None:
         preset_name: str = typer.Option("small", "--preset", help="model preset for --init scratch"),
         layers: int = typer.Option(None, "--layers", help="for --init scratch: number of layers"),
         context: int = typer.Option(None, "--context", help="for --init scratch: K"),
+        policy_bins: int = common["policy_bins"],
         steps: int = typer.Option(1000),
         batch_size: int = common["batch_size"],
         lr: float = typer.Option(None, help="peak learning rate (default 6e-5)"),
@@ -153,7 +162,9 @@ def register(app: typer.Typer) -> None:
                           steps=steps, batch_size=batch_size, lr=lr, seed=seed, workers=workers,
                           ckpt_every=ckpt_every, log_every=log_every, max_episodes=max_episodes,
                           resume=resume, action_noise=action_noise)  # fmt: skip
-        cfg = _model_config(preset_name, layers, context, None, None) if scratch else None
+        cfg = None
+        if scratch:
+            cfg = _model_config(preset_name, n_layer=layers, context_steps=context, policy_bins=policy_bins)
         _run(s, cfg, False, 0, 0, None)
 
     @train_app.command("joint")
@@ -165,6 +176,7 @@ def register(app: typer.Typer) -> None:
         context: int = typer.Option(None, "--context"),
         beam_stride: int = typer.Option(None, "--beam-stride"),
         dropout: float = typer.Option(None, "--dropout"),
+        policy_bins: int = common["policy_bins"],
         objective: str = typer.Option("state+action", help="pretraining terms trained with the heads"),
         steps: int = typer.Option(2000),
         batch_size: int = common["batch_size"],
@@ -192,7 +204,8 @@ def register(app: typer.Typer) -> None:
         s = TrainSettings("joint", data, str(out), objective=objective, steps=steps, batch_size=batch_size, lr=lr,
                           seed=seed, workers=workers, ckpt_every=ckpt_every, log_every=log_every,
                           max_episodes=max_episodes, resume=resume, action_noise=action_noise)  # fmt: skip
-        cfg = _model_config(preset_name, layers, context, beam_stride, dropout)
+        cfg = _model_config(preset_name, n_layer=layers, context_steps=context, beam_stride=beam_stride,
+                            dropout=dropout, policy_bins=policy_bins)  # fmt: skip
         _run(s, cfg, evaluate, deployments, max_steps, publish, eval_data)
 
     @train_app.command("bench")

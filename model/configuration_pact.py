@@ -72,6 +72,11 @@ class PactConfig:
     action_dim: int = 1
     num_discrete_actions: int = 4
     action_scale: float = 0.3796  # rad; continuous actions are divided by this before the MLP
+    # Policy output for continuous actions. 0: regress the action with MSE (the paper). N >= 2:
+    # classify over N evenly spaced steering angles in [-action_scale, action_scale] and act with
+    # the most likely one. The expert picks from 27 such angles and turns left or right at a fork
+    # by a goal the policy never sees; regression averages the two into "straight", into the wall.
+    policy_bins: int = 0
 
     # Heads.
     localization_hidden: tuple[int, ...] = (64, 32)
@@ -111,6 +116,12 @@ class PactConfig:
             (self.action_dim >= 1, f"action_dim must be >= 1, got {self.action_dim}"),
             (self.num_discrete_actions >= 2, f"num_discrete_actions must be >= 2, got {self.num_discrete_actions}"),
             (self.action_scale > 0, f"action_scale must be > 0, got {self.action_scale}"),
+            (
+                self.policy_bins == 0
+                or (self.policy_bins >= 2 and self.action == "continuous" and self.action_dim == 1),
+                f"policy_bins must be 0 or >= 2 with one continuous action, got {self.policy_bins} "
+                f"({self.action}, action_dim {self.action_dim})",
+            ),
             (len(self.pointnet_point_mlp) >= 1, "pointnet_point_mlp needs at least one layer"),
             (all(w >= 1 for w in self.pointnet_point_mlp + self.pointnet_head_mlp), "PointNet widths must be >= 1"),
             (

@@ -253,15 +253,33 @@ class PactTrunk(nn.Module):
 
 
 class PolicyHead(nn.Module):
-    """h_a(X(s_t)) -> a_t: an action vector (continuous) or action logits (discrete)."""
+    """h_a(X(s_t)) -> a_t. Discrete actions: logits. Continuous: the action vector, either
+    regressed or (``cfg.policy_bins`` > 0) the angle of the most likely steering bin, so every
+    consumer (evaluation, export, the policy worker) gets an action either way; training reads
+    ``logits`` for the bins' cross-entropy."""
 
     def __init__(self, cfg: PactConfig):
         super().__init__()
         self.scale = cfg.action_scale if cfg.action == "continuous" else 1.0
-        self.net = mlp([cfg.n_embd, cfg.n_embd, cfg.action_input_dim])
+        self.bins = cfg.policy_bins
+        self.net = mlp([cfg.n_embd, cfg.n_embd, self.bins or cfg.action_input_dim])
+        if self.bins:
+            values = torch.linspace(-cfg.action_scale, cfg.action_scale, self.bins)
+            self.register_buffer("bin_values", values, persistent=False)
+
+    def logits(self, state_embedding: torch.Tensor) -> torch.Tensor:
+        return self.net(state_embedding)
+
+    def bin_index(self, actions: torch.Tensor) -> torch.Tensor:
+        """[..., 1] actions (rad) -> [...] index of the nearest steering bin (the training label)."""
+        position = (actions[..., 0] / self.scale + 1) * (self.bins - 1) / 2
+        return position.round().clamp(0, self.bins - 1).long()
 
     def forward(self, state_embedding: torch.Tensor) -> torch.Tensor:
-        return self.net(state_embedding) * self.scale
+        out = self.net(state_embedding)
+        if self.bins:
+            return self.bin_values[out.argmax(-1)].unsqueeze(-1)
+        return out * self.scale
 
 
 class StateHead(nn.Module):

@@ -2,8 +2,9 @@
 
 Losses (each O(1) at initialisation so they can be summed unweighted):
 
-- ``action``: policy head on X(s_t) -> a_t. Continuous: MSE in units of ``action_scale``;
-  discrete: cross-entropy on the one-hot's index.
+- ``action``: policy head on X(s_t) -> a_t. Continuous: MSE in units of ``action_scale``, or
+  with ``policy_bins`` cross-entropy on the nearest steering bin's index; discrete:
+  cross-entropy on the one-hot's index.
 - ``state``: state head on (X(s_t), X(a_t)) -> the tokenizer's token of s_{t+1}, MSE in token
   space. The target can collapse (a constant tokenizer makes the prediction trivial), so two
   guards: the target is ``layer_norm(token.detach())`` -- a stop-gradient, so the tokenizer is
@@ -178,11 +179,12 @@ class PactLosses(nn.Module):
         out: dict[str, torch.Tensor] = {}
         if "action" in self.terms:
             labels = batch.get("action_target", actions)  # rgb DART data: the expert's, not the executed action
-            pred, target = model.heads["policy"](xs[policy_rows]), labels[policy_rows]
-            if cfg.action == "continuous":
-                out["action"] = F.mse_loss(pred / cfg.action_scale, target / cfg.action_scale)
-            else:
-                out["action"] = F.cross_entropy(pred.flatten(0, 1), target.argmax(-1).flatten())
+            head, x, target = model.heads["policy"], xs[policy_rows], labels[policy_rows]
+            if cfg.action == "continuous" and not cfg.policy_bins:
+                out["action"] = F.mse_loss(head(x) / cfg.action_scale, target / cfg.action_scale)
+            else:  # classes: the discrete action, or the nearest steering bin
+                classes = target.argmax(-1) if cfg.action == "discrete" else head.bin_index(target)
+                out["action"] = F.cross_entropy(head.logits(x).flatten(0, 1), classes.flatten())
         xs_d, xa_d = xs[dynamics_rows], xa[dynamics_rows]
         if "state" in self.terms:
             pred = model.state_head(xs_d[:, :-1], xa_d[:, :-1])

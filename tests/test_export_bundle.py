@@ -12,12 +12,15 @@ from pathlib import Path
 import numpy as np
 import onnx
 import pytest
-from export_fixtures import small_model
+import torch
+from export_fixtures import lively, small_model
 
 from export.bundle import BundleError, load_bundle, onnx_opsets
 from export.exporter import export_bundle, export_graph
 from export.modules import graph_modules
 from export.spec import graph_specs
+from model.configuration_pact import preset
+from model.modeling_pact import PactModel
 
 
 @pytest.fixture(scope="module")
@@ -56,6 +59,19 @@ def test_loaded_graphs_have_spec_shapes_and_agree_with_each_other(exported):
     assert bundle.heads["policy"](s_t).shape == (3, a)
     assert bundle.heads["localization"](s_prev, a_prev, s_t).shape == (3, 3)
     assert bundle.heads["mapping"](s_t).shape == (3, cfg.map_size, cfg.map_size)
+
+
+def test_binned_policy_graph_acts_with_the_same_angle_as_torch(tmp_path):
+    torch.manual_seed(0)
+    model = lively(PactModel(preset("small", policy_bins=27)))
+    bundle = load_bundle(export_bundle(model, tmp_path / "bundle", heads=["policy"], verify=False), cache=False)
+    states = np.random.default_rng(0).normal(size=(64, model.cfg.n_embd)).astype(np.float32)
+    action = bundle.heads["policy"](states)
+    with torch.no_grad():
+        expected = model.heads["policy"](torch.from_numpy(states)).numpy()
+    assert action.shape == (64, 1)
+    np.testing.assert_array_equal(action, expected)  # an angle from the 27, not a regression
+    assert len(np.unique(action)) > 1 and set(np.unique(action)) <= set(model.heads["policy"].bin_values.tolist())
 
 
 def test_a_head_worker_loads_only_its_head(exported):

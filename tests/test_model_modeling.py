@@ -63,6 +63,21 @@ def test_discrete_action_embedding_and_policy_logits():
     assert isinstance(ActionTokenizer(tiny_config()).net, torch.nn.Sequential)
 
 
+def test_binned_policy_acts_with_the_angle_of_its_most_likely_bin():
+    cfg = tiny_config(policy_bins=27)
+    head = PactModel(cfg).heads["policy"]
+    angles = torch.linspace(-cfg.action_scale, cfg.action_scale, 27)[:, None]
+    assert torch.equal(head.bin_index(angles), torch.arange(27))
+    assert head.bin_index(torch.tensor([[1.0], [-1.0]])).tolist() == [26, 0]  # out of range: the end bins
+    x = torch.randn(B, cfg.n_embd)
+    assert head.logits(x).shape == (B, 27)
+    torch.testing.assert_close(head(x), angles[head.logits(x).argmax(-1)])
+    with pytest.raises(ConfigError, match="policy_bins"):
+        tiny_config(action="discrete", policy_bins=27)
+    with pytest.raises(ConfigError, match="policy_bins"):
+        tiny_config(policy_bins=1)
+
+
 def test_invalid_returns_are_masked_not_propagated(model):
     cfg = model.cfg
     torch.manual_seed(0)

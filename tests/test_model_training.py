@@ -91,9 +91,10 @@ def _batch(dataset, k, n=16):
     return torch.utils.data.default_collate([data[i] for i in range(0, 8 * n, 8)])
 
 
-def test_tiny_model_overfits_a_tiny_batch(dataset):
+@pytest.mark.parametrize("policy_bins", [0, 27], ids=["regressed-policy", "binned-policy"])
+def test_tiny_model_overfits_a_tiny_batch(dataset, policy_bins):
     torch.manual_seed(0)
-    model = PactModel(tiny_config())
+    model = PactModel(tiny_config(policy_bins=policy_bins))
     losses = PactLosses(model, ("state", "action", "localization", "mapping"))
     batch = _batch(dataset, model.cfg.context_steps)
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
