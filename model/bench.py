@@ -25,10 +25,18 @@ CANDIDATES: dict[str, PactConfig] = {
 
 
 def synthetic_batch(cfg: PactConfig, batch_size: int) -> dict[str, torch.Tensor]:
-    k, beams = cfg.context_steps, cfg.scan.num_beams
+    """A random batch of the shapes training sees (rgb: uint8 frames and one-hot discrete actions)."""
+    k = cfg.context_steps
+    if cfg.observation == "rgb":
+        obs = {"image": torch.randint(0, 256, (batch_size, k, cfg.image_size, cfg.image_size, 3), dtype=torch.uint8)}
+        index = torch.randint(0, cfg.num_discrete_actions, (batch_size, k))
+        action = torch.nn.functional.one_hot(index, cfg.num_discrete_actions).float()
+    else:
+        obs = {"ranges": torch.rand(batch_size, k, cfg.scan.num_beams) * cfg.scan.range_max}
+        action = (torch.rand(batch_size, k, cfg.action_dim) - 0.5) * 0.6
     return {
-        "ranges": torch.rand(batch_size, k, beams) * cfg.scan.range_max,
-        "action": (torch.rand(batch_size, k, cfg.action_dim) - 0.5) * 0.6,
+        **obs,
+        "action": action,
         "delta": torch.rand(batch_size, k, 3) * 0.1,
         "local_map": (torch.rand(batch_size, mapped_steps(k), cfg.map_size, cfg.map_size) < 0.1).float(),
     }

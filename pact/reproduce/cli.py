@@ -8,17 +8,31 @@ from pathlib import Path
 
 import typer
 
+# Where each modality's report and work go unless --out / --work-dir say otherwise.
+DEFAULT_DIRS = {
+    "lidar": (Path("docs/results"), Path("runs/reproduce")),
+    "rgb": (Path("docs/results/habitat"), Path("runs/reproduce_rgb")),
+}
+
 
 def register(app: typer.Typer) -> None:
     @app.command("reproduce")
     def reproduce(
-        out: Path = typer.Option(Path("docs/results"), help="REPORT.md, figures, and the result JSONs (data/)"),
+        modality: str = typer.Option(
+            "lidar", help="lidar: the MuSHR rows (all groups) | rgb: the Habitat rows (pretrain, h1, h2, h3)"
+        ),
+        out: Path = typer.Option(
+            None,
+            help="REPORT.md, figures, and the result JSONs (data/) [default: docs/results; rgb: docs/results/habitat]",
+        ),
         scale: str = typer.Option(
             "default", help="tiny (~1 min, tests) | default (~1 h on a quiet 2-core CPU) | large (4x) | a multiplier"
         ),
         seed: int = typer.Option(0, help="seeds the recording, model init, batches and dropout"),
         work_dir: Path = typer.Option(
-            Path("runs/reproduce"), help="recorded data and training runs (checkpoints, resumable)"
+            None,
+            help="recorded data and training runs (checkpoints, resumable) [default: runs/reproduce; rgb: "
+            "runs/reproduce_rgb]",
         ),
         data: Path = typer.Option(None, help="use this recorded dataset instead of recording WORK_DIR/data"),
         only: list[str] = typer.Option(
@@ -30,11 +44,19 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Reproduce PACT's claims (H1-H3, model size, K, prompting, attention) as a report with figures.
 
+        `--modality rgb` runs the Habitat rows (H1-H3 on the first-person RGB stand-in, sim/habitat)
+        into their own report (docs/results/habitat/REPORT.md).
+
         Resumable: each finished experiment is a JSON under OUT/data/; run the same command again
         after a kill and it continues (training runs resume from their last checkpoint).
         """
         from pact.reproduce.report import write_report
 
+        if modality not in DEFAULT_DIRS:
+            typer.echo(f"error: --modality must be one of {', '.join(DEFAULT_DIRS)}, got {modality!r}", err=True)
+            raise typer.Exit(code=2)
+        out = out or DEFAULT_DIRS[modality][0]
+        work_dir = work_dir or DEFAULT_DIRS[modality][1]
         if report_only:
             try:
                 typer.echo(f"wrote {write_report(out)}")
@@ -47,7 +69,7 @@ def register(app: typer.Typer) -> None:
         from pact.reproduce.scale import get_scale
 
         try:
-            sc = get_scale(scale)
+            sc = get_scale(scale, modality)
         except ValueError as err:
             typer.echo(f"error: {err}", err=True)
             raise typer.Exit(code=2) from None

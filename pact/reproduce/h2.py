@@ -12,7 +12,7 @@ from typing import Any
 
 from pact.reproduce import h1
 from pact.reproduce.common import Context, Unit, load, open_loop, run_summary, train_run
-from pact.reproduce.pretraining import ACTION_NOISE, DATA_UNIT
+from pact.reproduce.pretraining import DATA_UNIT
 from pact.reproduce.scale import Scale
 
 
@@ -26,7 +26,7 @@ def _joint_unit(scale: Scale, episodes: int) -> Unit:
     def run(ctx: Context) -> dict[str, Any]:
         ctx.result(DATA_UNIT)
         path = train_run(ctx, uid, cfg=cfg, curve=False, mode="joint", steps=ctx.scale.joint_steps,
-                         max_episodes=episodes, action_noise=ACTION_NOISE)  # fmt: skip
+                         max_episodes=episodes, action_noise=ctx.scale.action_noise)  # fmt: skip
         metrics = open_loop(load(path), ctx.heldout())
         frozen = {t: ctx.result(h1.unit_id(t, "pact-F", episodes))["value"] for t in h1.TASKS}
         return {

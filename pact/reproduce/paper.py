@@ -1,7 +1,9 @@
-"""The paper's MuSHR numbers (Bonatti et al. 2022, /work/shared/paper), the one place they are
-typed in; the report puts ours beside them."""
+"""The paper's MuSHR and Habitat numbers (Bonatti et al. 2022, /work/shared/paper), the one place
+they are typed in; the report puts ours beside them (``TABLES`` picks a modality's set)."""
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 # Finetuning episode counts of the paper's tables (5500 = all its MuSHR data).
 PAPER_SIZES = (100, 1000, 5500)
@@ -46,3 +48,71 @@ PROMPT_CLAIM = (
     "on straighter courses than prompts with turns (state-distribution heatmaps, figure only)"
 )
 CONVERGENCE_CLAIM = "pre-training offers a better starting point, even if training from scratch eventually surpasses it"
+
+# Habitat (first-person RGB, 4 discrete actions, PointNav expert; ~800K pairs over 10 environments).
+HABITAT_SIZES = (800, 2400, 4000, 8000)
+
+# Table "Localization ATE averaged over 30 trajectories (meters)", Habitat.
+HABITAT_H1_LOCALIZATION_ATE = {
+    800: {"scratch-F": 1.94, "scratch-T": 0.22, "pact-F": 2.64, "pact-T": 0.16},
+    2400: {"scratch-F": 1.30, "scratch-T": 0.13, "pact-F": 1.72, "pact-T": 0.03},
+    4000: {"scratch-F": 1.27, "scratch-T": 0.08, "pact-F": 1.47, "pact-T": 0.03},
+    8000: {"scratch-F": 1.14, "scratch-T": 0.04, "pact-F": 1.01, "pact-T": 0.02},
+}
+
+# Table "Local map reconstruction performance MSE", Habitat.
+HABITAT_H1_MAPPING_MSE = {
+    800: {"scratch-F": 0.368, "scratch-T": 6.4e-4, "pact-F": 0.166, "pact-T": 5.2e-4},
+    2400: {"scratch-F": 0.326, "scratch-T": 2.61e-4, "pact-F": 0.1, "pact-T": 2.78e-4},
+    4000: {"scratch-F": 0.297, "scratch-T": 1.72e-4, "pact-F": 0.075, "pact-T": 1.98e-4},
+    8000: {"scratch-F": 0.26, "scratch-T": 1.56e-4, "pact-F": 0.053, "pact-T": 1.78e-4},
+}
+
+# Table "Joint multi-head training from scratch versus training from frozen PACT", Habitat
+# (the paper prints the 4000-episode frozen ATE as "0.0.126"; read as 0.126).
+HABITAT_H2_JOINT = {
+    800: {"joint": {"ate_m": 1.233, "map_mse": 0.173}, "pact-F": {"ate_m": 0.802, "map_mse": 0.055}},
+    2400: {"joint": {"ate_m": 0.263, "map_mse": 0.023}, "pact-F": {"ate_m": 0.185, "map_mse": 0.010}},
+    4000: {"joint": {"ate_m": 0.239, "map_mse": 0.016}, "pact-F": {"ate_m": 0.126, "map_mse": 0.008}},
+    8000: {"joint": {"ate_m": 0.119, "map_mse": 0.007}, "pact-F": {"ate_m": 0.105, "map_mse": 0.006}},
+}
+
+# Table "Pre-training comparison", Habitat.
+HABITAT_H3_OBJECTIVES = {
+    "state": {"ate_m": 2.92, "map_mse": 0.596},
+    "action": {"ate_m": 3.218, "map_mse": 0.110},
+    "state+action": {"ate_m": 1.512, "map_mse": 0.053},
+}
+HABITAT_FT_GAP_CLAIM = (
+    "the gap in performance between F and T is especially large for the Habitat environment, likely due "
+    "to the high dimensionality of the image perception modality"
+)
+
+
+@dataclass(frozen=True)
+class PaperTables:
+    """One robot's sub-tables of the paper's Tables I-IV, and the rows ours are set against."""
+
+    robot: str
+    sizes: tuple[int, ...]  # the rows compared with our data sizes, smallest first (one per size)
+    all_sizes: tuple[int, ...]  # every row the paper's tables have
+    data: str  # the paper's dataset, in words
+    pairs: float  # perception-action pairs of the paper's dataset (the report's "our share of it")
+    h1_localization_ate: dict[int, dict[str, float]]
+    h1_mapping_mse: dict[int, dict[str, float]]
+    h2_joint: dict[int, dict[str, dict[str, float]]]
+    h3_objectives: dict[str, dict[str, float]]
+
+
+MUSHR = PaperTables(
+    "MuSHR", PAPER_SIZES, PAPER_SIZES, "~5500 episodes, ~3M pairs", 3e6,
+    H1_LOCALIZATION_ATE, H1_MAPPING_MSE, H2_JOINT, H3_OBJECTIVES,
+)  # fmt: skip
+# Our three rgb data sizes are in the ratio 1 : 3 : 9, so they face the 800 / 2400 / 8000 rows
+# (1 : 3 : 10); the 4000 row has no counterpart.
+HABITAT = PaperTables(
+    "Habitat", (800, 2400, 8000), HABITAT_SIZES,
+    "~8000 episodes, ~800K pairs of 224x224 RGB and 4 discrete actions in 10 environments", 8e5,
+    HABITAT_H1_LOCALIZATION_ATE, HABITAT_H1_MAPPING_MSE, HABITAT_H2_JOINT, HABITAT_H3_OBJECTIVES,
+)  # fmt: skip
+TABLES = {"lidar": MUSHR, "rgb": HABITAT}

@@ -14,7 +14,17 @@ from pact.reproduce.common import Context, Unit, load, open_loop, run_summary, t
 from pact.reproduce.scale import Scale
 
 DATA_UNIT = "data.record"
-ACTION_NOISE = 0.2  # the default recipe's causal-confusion guard (docs/model.md)
+
+
+def _recorder(modality: str):
+    """(config class, record_dataset) of the simulator that records ``modality``."""
+    if modality == "rgb":
+        from sim.habitat.record import HabitatRecordConfig, record_dataset
+
+        return HabitatRecordConfig, record_dataset
+    from sim.record import RecordConfig, record_dataset
+
+    return RecordConfig, record_dataset
 
 
 def record(ctx: Context) -> dict[str, Any]:
@@ -23,7 +33,6 @@ def record(ctx: Context) -> dict[str, Any]:
 
     meta_path = ctx.data / "meta.json"
     if not (meta_path.is_file() and json.loads(meta_path.read_text()).get("complete")):
-        from sim.record import RecordConfig, record_dataset
         from sim.simulator import load_map
 
         if ctx.data.exists():  # a half-recorded dataset from a killed run: start it again
@@ -31,8 +40,9 @@ def record(ctx: Context) -> dict[str, Any]:
 
             shutil.rmtree(ctx.data)
         s = ctx.scale
-        cfg = RecordConfig(episodes=s.episodes, seed=ctx.seed, workers=2, max_steps=s.max_episode_steps,
-                           min_goal_distance=s.min_goal_distance)  # fmt: skip
+        config, record_dataset = _recorder(s.modality)
+        cfg = config(episodes=s.episodes, seed=ctx.seed, workers=2, max_steps=s.max_episode_steps,
+                     min_goal_distance=s.min_goal_distance, **dict(s.record_options))  # fmt: skip
         record_dataset(load_map("procedural", seed=ctx.seed), ctx.data, cfg, map_source="procedural")
     meta = json.loads(meta_path.read_text())
     return {
@@ -64,7 +74,8 @@ def _pretrain_unit(scale: Scale, objective: str, layers: int, k: int) -> Unit:
     def run(ctx: Context) -> dict[str, Any]:
         ctx.result(DATA_UNIT)
         path = train_run(ctx, uid, cfg=cfg, curve=True, mode="pretrain", objective=objective,
-                         steps=ctx.scale.pretrain_steps, batch_size=batch, action_noise=ACTION_NOISE)  # fmt: skip
+                         steps=ctx.scale.pretrain_steps, batch_size=batch,
+                         action_noise=ctx.scale.action_noise)  # fmt: skip
         metrics = open_loop(load(path), ctx.heldout())
         return {"objective": objective, "layers": layers, "context_steps": k, "batch_size": batch,
                 "steps": ctx.scale.pretrain_steps, "eval": metrics, **run_summary(path)}  # fmt: skip

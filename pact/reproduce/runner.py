@@ -36,14 +36,18 @@ GROUPS = {
 }
 
 
+# The groups each modality runs: the Habitat rows are H1-H3 (and the pretraining they need); the
+# depth / K sweeps, prompting and attention are MuSHR-only figures in the paper.
+MODALITY_GROUPS = {"lidar": tuple(GROUPS), "rgb": ("pretrain", "h1", "h2", "h3")}
+
 # Run order: the paper's main claims first, so a run cut short has them; a unit's dependencies
 # (the pretraining runs) run when it first asks for them.
 RUN_ORDER = ("data", "attention", "prompting", "h1", "h3", "h2", "model_size", "pretrain")
 
 
 def all_units(scale: Scale) -> list[Unit]:
-    """Every unit, in RUN_ORDER."""
-    units = [u for module in GROUPS.values() for u in module.units(scale)]
+    """Every unit of the scale's modality, in RUN_ORDER."""
+    units = [u for g in MODALITY_GROUPS[scale.modality] for u in GROUPS[g].units(scale)]
     return sorted(units, key=lambda u: RUN_ORDER.index(u.group))
 
 
@@ -98,13 +102,22 @@ def estimate_s(units: list[Unit], store: ResultStore) -> dict[str, Any]:
             "load_average": os.getloadavg()}  # fmt: skip
 
 
-def _select(units: list[Unit], only: list[str] | None) -> list[Unit]:
+def _select(units: list[Unit], only: list[str] | None, modality: str = "lidar") -> list[Unit]:
     if not only:
         return units
-    unknown = [g for g in only if g not in GROUPS]
+    groups = MODALITY_GROUPS[modality]
+    unknown = [g for g in only if g not in groups]
     if unknown:
-        raise ReproduceError(f"unknown group(s) {', '.join(unknown)}; groups are {', '.join(GROUPS)}")
+        raise ReproduceError(f"unknown group(s) {', '.join(unknown)} for {modality}; groups are {', '.join(groups)}")
     return [u for u in units if u.group in only or (u.group == "data")]
+
+
+def _stored_settings(manifest: dict[str, Any]) -> dict[str, Any]:
+    """The scale and seed a manifest holds, with Scale fields added since it was written at their
+    defaults (so a results dir of an older version still resumes)."""
+    defaults = {f.name: f.default for f in dataclasses.fields(Scale) if f.default is not dataclasses.MISSING}
+    scale = {**json.loads(json.dumps(defaults)), **(manifest.get("scale") or {})}
+    return {"scale": scale, "seed": manifest.get("seed")}
 
 
 def reproduce(
@@ -131,7 +144,7 @@ def reproduce(
     store = ResultStore(out)
     previous = store.manifest()
     settings = json.loads(json.dumps({"scale": dataclasses.asdict(scale), "seed": seed}))  # as stored
-    if previous and {k: previous.get(k) for k in settings} != settings:
+    if previous and _stored_settings(previous) != settings:
         raise ReproduceError(
             f"{store.dir} holds results of scale {previous['scale']['name']!r}, seed {previous['seed']}: "
             "use another --out (and --work-dir), or the same --scale and --seed to resume"
@@ -139,7 +152,7 @@ def reproduce(
     data_dir = Path(data) if data else work / "data"
     units = all_units(scale)
     ctx = Context(scale, seed, out, work, data_dir, store, units={u.id: u for u in units})
-    todo = _select(units, only)
+    todo = _select(units, only, scale.modality)
     manifest: dict[str, Any] = {
         **settings,
         "command": previous.get("command") or command,

@@ -5,6 +5,10 @@ deployment count the experiments use.
 own estimate from timed steps before it starts); ``tiny`` runs the whole pipeline in about a
 minute for the test; ``large`` (or any float, a multiplier on ``default``'s steps, episodes and
 deployments) is for bigger machines.
+
+Each modality has its own family: ``lidar`` (the MuSHR rows, ``sim.record``) and ``rgb`` (the
+Habitat rows, ``sim.habitat.record``, preset ``rgb_small``); ``modality`` on the scale is what
+the recorder, the runner's groups and the report dispatch on.
 """
 
 from __future__ import annotations
@@ -39,6 +43,11 @@ class Scale:
     contexts: tuple[int, ...] = (4, 8, 16, 32)
     preset: str = "small"
     model_overrides: tuple[tuple[str, object], ...] = ()  # preset overrides (tiny: a millisecond model)
+    modality: str = "lidar"  # lidar: MuSHR stand-in (sim.record); rgb: Habitat stand-in (sim.habitat.record)
+    # trunk input-action noise of pretraining and joint runs (the causal-confusion guard, docs/model.md):
+    # lidar: std in rad of the steering; rgb: probability that a one-hot action is replaced by a random one
+    action_noise: float = 0.2
+    record_options: tuple[tuple[str, object], ...] = ()  # extra recorder config fields (rgb: dart_prob, image_size)
 
     def model_config(self, **changes: object):
         """The preset every run of this scale starts from, with ``changes`` (n_layer, K) applied."""
@@ -47,6 +56,8 @@ class Scale:
         return preset(self.preset, **{**dict(self.model_overrides), **changes})
 
     def validate(self) -> Scale:
+        if self.modality not in MODALITIES:
+            raise ValueError(f"modality must be one of {', '.join(MODALITIES)}, got {self.modality!r}")
         if not 1 <= self.data_sizes[0] <= self.data_sizes[1] <= self.data_sizes[2]:
             raise ValueError(f"data_sizes must be increasing and >= 1, got {self.data_sizes}")
         train_eps = sum(1 for i in range(self.episodes) if i % 20 < 18)
@@ -73,14 +84,36 @@ DEFAULT = Scale(
     prompt_steps=130, latency_repeats=50,
 )  # fmt: skip
 
-SCALES = {"tiny": TINY, "default": DEFAULT}
+RGB_TINY = dataclasses.replace(
+    TINY, name="tiny", episodes=20, max_episode_steps=40, min_goal_distance=2.0, preset="rgb_small",
+    modality="rgb", layers=(1,), contexts=(4,), record_options=(("image_size", 32),),
+    model_overrides=(("n_layer", 1), ("n_head", 2), ("n_embd", 32), ("context_steps", 4), ("image_size", 32),
+                     ("resnet_base_width", 4)),
+)  # fmt: skip
+
+# The Habitat rows at CPU scale: the 400-episode DART recording of data/rgb_office_dart2_400
+# (expert labels, 20% random executed moves), data sizes in the paper's 800 : 2400 : 8000 ratio,
+# only the default depth and K (no depth / K sweep, prompting or attention for rgb). Steps sized so
+# the whole run takes ~1 h on one thread of the loaded 2-core machine (a full rgb_small step, batch
+# 32 = 256 frames, measured 0.6-1.1 s wall / 0.55 s CPU at load average 2-3; a frozen-backbone step
+# 0.15-0.19 s; held-out evaluation ~0.25 s per 100-step trajectory).
+RGB_DEFAULT = Scale(
+    name="default", episodes=400, max_episode_steps=500, min_goal_distance=3.0, data_sizes=(40, 120, 360),
+    pretrain_steps=320, finetune_steps=100, joint_steps=320, finetune_lr=6e-4, curve_points=4,
+    curve_trajectories=8, eval_trajectories=32, deployments=0, max_closed_loop_steps=0, prompt_runs=0,
+    prompt_steps=0, latency_repeats=0, layers=(3,), contexts=(8,), preset="rgb_small", modality="rgb",
+    record_options=(("dart_prob", 0.2),),
+)  # fmt: skip
+
+MODALITIES = ("lidar", "rgb")
+SCALES = {"lidar": {"tiny": TINY, "default": DEFAULT}, "rgb": {"tiny": RGB_TINY, "default": RGB_DEFAULT}}
 
 
-def multiplied(factor: float, name: str | None = None) -> Scale:
-    """``default`` with steps, episodes, data sizes and deployments multiplied by ``factor``."""
+def multiplied(factor: float, name: str | None = None, modality: str = "lidar") -> Scale:
+    """``default`` of ``modality`` with steps, episodes, data sizes and deployments multiplied by ``factor``."""
     if not factor > 0:
         raise ValueError(f"scale multiplier must be > 0, got {factor}")
-    d = DEFAULT
+    d = SCALES[modality]["default"]
 
     def n(v: int, lo: int = 1) -> int:
         return max(lo, round(v * factor))
@@ -95,14 +128,16 @@ def multiplied(factor: float, name: str | None = None) -> Scale:
     ).validate()  # fmt: skip
 
 
-def get_scale(spec: str) -> Scale:
-    """``tiny`` | ``default`` | ``large`` (= 4x default) | a float multiplier on ``default``."""
-    if spec in SCALES:
-        return SCALES[spec].validate()
+def get_scale(spec: str, modality: str = "lidar") -> Scale:
+    """``tiny`` | ``default`` | ``large`` (= 4x default) | a float multiplier on ``default``, of ``modality``."""
+    if modality not in SCALES:
+        raise ValueError(f"--modality must be one of {', '.join(MODALITIES)}, got {modality!r}")
+    if spec in SCALES[modality]:
+        return SCALES[modality][spec].validate()
     if spec == "large":
-        return multiplied(4.0, "large")
+        return multiplied(4.0, "large", modality)
     try:
         factor = float(spec)
     except ValueError:
         raise ValueError(f"--scale must be tiny, default, large or a number, got {spec!r}") from None
-    return multiplied(factor)
+    return multiplied(factor, modality=modality)
