@@ -172,9 +172,18 @@ def header(r: Results) -> list[str]:
         f"- **Wall time**: {total / 60:.1f} min in {len(sessions)} session(s) for {len(r.records)} finished "
         "experiments; per experiment in [Wall time](#wall-time).",
         _status(r),
+        *_habitat_link(r),
         "",
     ]
     return lines
+
+
+def _habitat_link(r: Results) -> list[str]:
+    """The lidar report points to the Habitat rows when they were written beside it (the CLI's default)."""
+    if r.rgb or not (r.figures / "habitat" / REPORT).is_file():
+        return []
+    return ["- **Habitat rows** (H1-H3 on first-person RGB): [habitat/REPORT.md](habitat/REPORT.md), written by "
+            "`pact reproduce --modality rgb`."]  # fmt: skip
 
 
 def _status(r: Results) -> str:
