@@ -12,7 +12,11 @@ Definitions (docs/model.md repeats them):
   integrating zero motion (the estimate stays at the first pose).
 - Mapping: MSE between sigmoid(logits) and the binary 64x64 ground truth, over every cell of
   every full-window step; baseline: the per-cell mean map of the same episodes (an oracle
-  constant predictor).
+  constant predictor). LiDAR models also get the error on the cells the newest scan observes
+  (a return in the cell, or a beam through it; most of the map lies behind walls) and a second
+  baseline, the scan lookup: every cell predicted by the occupancy rate, over the same steps, of
+  the cells in its class (hit / passed through / unobserved), which is what one raycast scan
+  gives without learning anything.
 - Action MAE: |policy(X(s_t)) - expert a_t| in radians; baseline: always steering 0.
 - Closed loop: metres driven until a crash (capped at ``max_steps``), averaged over deployments
   with different start poses; baseline: a policy that drives straight. An injected delay of d
@@ -32,6 +36,7 @@ import torch
 
 from model.data import EpisodeArrays, integrate_deltas
 from model.modeling_pact import PactModel
+from sim.localmap import scan_cells
 
 
 @torch.no_grad()
@@ -82,6 +87,7 @@ class EpisodeResult:
     action_abs_zero: np.ndarray  # [T]
     map_probs: np.ndarray  # float32 [N, 64, 64] for full-window steps
     map_true: np.ndarray  # uint8 [N, 64, 64]
+    map_cells: np.ndarray | None  # uint8 [N, 64, 64] what the newest scan says (sim.localmap); None for rgb
     poses_pred: np.ndarray  # [ate_steps, 3]
     poses_true: np.ndarray  # [ate_steps, 3]
 
@@ -116,6 +122,7 @@ def evaluate_episode(model: PactModel, ep: EpisodeArrays, ate_steps: int | None 
         action_abs_zero=action_base,
         map_probs=probs.astype(np.float32),
         map_true=ep.local_map[map_rows],
+        map_cells=None if ep.ranges is None else np.array([scan_cells(ep.ranges[t], model.cfg.scan) for t in map_rows]),
         poses_pred=poses,
         poses_true=true,
     )
@@ -126,7 +133,7 @@ def summarize_open_loop(results: list[EpisodeResult]) -> dict[str, float]:
     probs = np.concatenate([r.map_probs for r in results]).astype(np.float64)
     truth = np.concatenate([r.map_true for r in results]).astype(np.float64)
     mean_map = truth.mean(axis=0, keepdims=True)
-    return {
+    summary = {
         "trajectories": len(results),
         "ate_m": float(np.mean([r.ate_m for r in results])),
         "ate_zero_motion_m": float(np.mean([r.ate_zero_motion_m for r in results])),
@@ -134,6 +141,27 @@ def summarize_open_loop(results: list[EpisodeResult]) -> dict[str, float]:
         "map_mse_mean_map": float(np.mean((mean_map - truth) ** 2)),
         "action_mae_rad": float(np.concatenate([r.action_abs_err for r in results]).mean()),
         "action_mae_straight_rad": float(np.concatenate([r.action_abs_zero for r in results]).mean()),
+    }
+    if results and all(r.map_cells is not None for r in results):
+        summary |= _observed_map_errors(probs, truth, mean_map, np.concatenate([r.map_cells for r in results]))
+    return summary
+
+
+def _observed_map_errors(probs, truth, mean_map, cells) -> dict[str, float]:
+    """Mapping error on the cells the scan observes, and the scan-lookup baseline (module docstring)."""
+    from sim.localmap import UNOBSERVED
+
+    rates = np.zeros(int(cells.max()) + 1)
+    for c in np.unique(cells):
+        rates[c] = truth[cells == c].mean()
+    lookup, seen = rates[cells], cells != UNOBSERVED
+    mean_map = np.broadcast_to(mean_map, truth.shape)
+    return {
+        "map_observed_fraction": float(seen.mean()),
+        "map_mse_observed": float(np.mean((probs[seen] - truth[seen]) ** 2)),
+        "map_mse_observed_mean_map": float(np.mean((mean_map[seen] - truth[seen]) ** 2)),
+        "map_mse_scan_lookup": float(np.mean((lookup - truth) ** 2)),
+        "map_mse_observed_scan_lookup": float(np.mean((lookup[seen] - truth[seen]) ** 2)),
     }
 
 

@@ -54,3 +54,51 @@ def local_map_at(blocked: np.ndarray, origin: tuple[float, float], res: float, p
     out = np.empty((LOCAL_MAP_SIZE, LOCAL_MAP_SIZE), dtype=np.uint8)
     fill_local_map(blocked, origin[0], origin[1], res, float(pose[0]), float(pose[1]), float(pose[2]), out)
     return out
+
+
+# What one scan says about each local-map cell (evaluation splits the mapping error by it).
+UNOBSERVED, FREE, HIT = 0, 1, 2
+
+
+@numba.njit(cache=True, nogil=True)
+def fill_scan_cells(ranges, angle_min, angle_increment, range_min, range_max, out):
+    """Write, per local-map cell, HIT if a valid return lies in it, FREE if a beam passes through
+    it, else UNOBSERVED (behind a wall or out of range). The scan is taken at the robot's pose,
+    the map's centre. REP 117: +inf is no return within range_max (free along the whole beam);
+    NaN, -inf and out-of-range values say nothing."""
+    n = out.shape[0]
+    cell = LOCAL_MAP_EXTENT_M / n
+    half = LOCAL_MAP_EXTENT_M / 2
+    out[:] = UNOBSERVED
+    for b in range(ranges.shape[0]):
+        r = ranges[b]
+        hit = math.isfinite(r) and range_min <= r <= range_max
+        if not hit and r != math.inf:
+            continue
+        free_to = r if hit else range_max
+        a = angle_min + b * angle_increment
+        c = math.cos(a)
+        s = math.sin(a)
+        d = cell / 4
+        while d < free_to:
+            i = int(math.floor((d * c + half) / cell))
+            j = int(math.floor((d * s + half) / cell))
+            if i < 0 or j < 0 or i >= n or j >= n:
+                break
+            if out[i, j] == UNOBSERVED:
+                out[i, j] = FREE
+            d += cell / 2
+        if hit:
+            i = int(math.floor((r * c + half) / cell))
+            j = int(math.floor((r * s + half) / cell))
+            if 0 <= i < n and 0 <= j < n:
+                out[i, j] = HIT
+
+
+def scan_cells(ranges: np.ndarray, scan) -> np.ndarray:
+    """uint8 [64, 64] UNOBSERVED / FREE / HIT of each local-map cell for one scan (``scan``: a
+    ScanConfig or anything with its angle and range fields)."""
+    out = np.empty((LOCAL_MAP_SIZE, LOCAL_MAP_SIZE), dtype=np.uint8)
+    r = np.ascontiguousarray(ranges, dtype=np.float64)
+    fill_scan_cells(r, scan.angle_min, scan.angle_increment, scan.range_min, scan.range_max, out)
+    return out

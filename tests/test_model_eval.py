@@ -56,6 +56,9 @@ def test_open_loop_metrics_and_baselines(model, dataset):
     for key in ("ate_m", "ate_zero_motion_m", "map_mse", "map_mse_mean_map", "action_mae_rad"):
         assert np.isfinite(metrics[key]) and metrics[key] >= 0, key
     assert metrics["ate_zero_motion_m"] > 1.0  # the car really moved over 30 steps at 2.5 m/s
+    # The scan lookup (a raycast, calibrated on the same steps) knows the cells the scan sees.
+    assert 0.1 < metrics["map_observed_fraction"] < 0.9
+    assert metrics["map_mse_observed_scan_lookup"] < 0.8 * metrics["map_mse_observed_mean_map"]
 
 
 def test_closed_loop_drives_until_a_crash_and_delay_holds_actions(dataset):

@@ -33,3 +33,35 @@ def test_off_map_is_occupied_and_dtype():
     assert lm.dtype == np.uint8 and lm.shape == (64, 64)
     assert lm[0, 0] == 1 and lm[63, 63] == 1  # corners are 10 m away: outside the 4 m room
     assert lm[32, 32] == 0  # the robot's own cell is free
+
+
+def test_scan_cells_mark_walls_hit_the_room_free_and_beyond_unobserved():
+    from model.configuration_pact import ScanConfig
+    from sim.fields import clearance_field
+    from sim.lidar import beam_angles, scan_at
+    from sim.localmap import FREE as SEEN_FREE
+    from sim.localmap import HIT, UNOBSERVED, scan_cells
+
+    occ = box_room(6.0, 4.0)  # walls 3 m ahead/behind and 2 m left/right of the centre
+    pose = (3.0, 2.0, 0.0)
+    clearance = clearance_field(occ.blocked, occ.resolution)
+    ranges = scan_at(occ.blocked, clearance, occ.origin[:2], occ.resolution, pose, beam_angles())
+    cells = scan_cells(ranges, ScanConfig())
+    truth = local_map_at(occ.blocked, occ.origin[:2], occ.resolution, pose)
+    assert cells[_row(0.0), _row(0.0)] == SEEN_FREE and cells[_row(2.5), _row(0.0)] == SEEN_FREE
+    assert cells[_row(2.99), _row(0.0)] == HIT and cells[_row(0.0), _row(1.99)] == HIT  # the walls' faces
+    assert cells[_row(5.0), _row(0.0)] == UNOBSERVED and cells[_row(0.0), _row(-4.0)] == UNOBSERVED
+    assert truth[cells == SEEN_FREE].mean() < 0.02  # what a beam passed through is free
+    assert (truth[cells == UNOBSERVED] == 1).all()  # everything outside the room is unknown
+
+
+def test_scan_cells_follow_rep117_no_return_is_free_to_range_max_and_nan_says_nothing():
+    from model.configuration_pact import ScanConfig
+    from sim.localmap import FREE as SEEN_FREE
+    from sim.localmap import UNOBSERVED, scan_cells
+
+    scan = ScanConfig(num_beams=4, angle_min=0.0, angle_increment=math.pi / 2, range_min=0.0, range_max=10.0)
+    cells = scan_cells(np.array([np.inf, np.nan, -np.inf, 0.5], np.float32), scan)  # +x, +y, -x, -y
+    assert cells[_row(7.0), _row(0.0)] == SEEN_FREE  # no return ahead: free to the map's edge
+    assert cells[_row(0.0), _row(3.0)] == UNOBSERVED and cells[_row(-3.0), _row(0.0)] == UNOBSERVED
+    assert cells[_row(0.0), _row(-2.0)] == UNOBSERVED  # beyond the 0.5 m return on the right
