@@ -38,8 +38,13 @@ class PointNetTokenizer(nn.Module):
 
     PointNet without its input/feature transform blocks, so the token keeps the scan's
     orientation. Beams that are not a valid return (REP 117: +inf no return, -inf too close,
-    NaN invalid, or outside [range_min, range_max]) are masked out of the max-pool; a scan with
-    no valid return pools to zeros.
+    NaN invalid, or outside [range_min, range_max]) do not take part in the max-pool; a scan
+    with no valid return pools to zeros.
+
+    The last point layer's bias and ReLU are applied after the max-pool, which is the same
+    function (max_i ReLU(w.h_i + b) = ReLU(max_i w.h_i + b): both are monotonic) and saves
+    passes over the [B, N, C] activations, the tokenizer's largest tensor (measured in
+    docs/server.md: 0.54-0.69x the time at 4-32 scans per call, bit-identical tokens).
     """
 
     def __init__(self, cfg: PactConfig):
@@ -61,10 +66,14 @@ class PointNetTokenizer(nn.Module):
         valid = torch.isfinite(r) & (r >= self.range_min) & (r <= self.range_max)
         r = torch.where(valid, r, torch.zeros_like(r)) / self.range_max
         points = torch.stack([r * self.cos, r * self.sin], dim=-1)  # [B, N, 2], x forward, y left
-        features = self.point_mlp(points)  # [B, N, C], >= 0 after the final ReLU
-        # Features are non-negative, so zeroing invalid points excludes them from the max.
-        features = features * valid.unsqueeze(-1).to(features.dtype)
-        pooled = features.amax(dim=1)
+        # An invalid beam becomes a copy of the scan's first valid point: a duplicate cannot change a max.
+        first = valid.to(torch.int64).argmax(dim=1)
+        first_point = torch.gather(points, 1, first.view(-1, 1, 1).expand(-1, 1, 2))
+        points = torch.where(valid.unsqueeze(-1), points, first_point)
+        last = self.point_mlp[-2]  # the final Linear (its ReLU follows)
+        features = self.point_mlp[:-2](points) @ last.weight.T  # [B, N, C] before bias and ReLU
+        pooled = F.relu(features.amax(dim=1) + last.bias)
+        pooled = pooled * valid.any(dim=1, keepdim=True).to(pooled.dtype)
         return self.head_mlp(pooled)
 
 
