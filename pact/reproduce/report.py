@@ -463,16 +463,36 @@ def h3_section(r: Results, verdicts: list[str]) -> list[str]:
     for o in h3.OBJECTIVES:
         p = r.paper.h3_objectives[o]
         lines.append(f"| {o} | {_f(t[o]['ate_m'])} / {p['ate_m']:g} | {_f(t[o]['map_mse'])} / {p['map_mse']:g} |")
+    base = {k: (r.get(h3.cell_id(r.scale, "state", task)) or {}).get("eval", {}).get(key)
+            for k, task, key in (("ate_m", "localization", "ate_zero_motion_m"),
+                                 ("map_mse", "mapping", "map_mse_mean_map"))}  # fmt: skip
+    lines.append(f"| trivial baseline (zero motion / mean map) | {_f(base['ate_m'])} | {_f(base['map_mse'])} |")
     ours, theirs = Tally(), Tally()
     for k in ("ate_m", "map_mse"):
         ours.add(_lt(t["state+action"][k], min(t["state"][k], t["action"][k])))
         p = r.paper.h3_objectives
         theirs.add(_lt(p["state+action"][k], min(p["state"][k], p["action"][k])))
-    best = {k: min(h3.OBJECTIVES, key=lambda o: t[o][k]) for k in ("ate_m", "map_mse")}
-    lines += ["", f"Best objective on our data: localization `{best['ate_m']}`, mapping `{best['map_mse']}`.", ""]
+    best = {k: _best(t, k) for k in ("ate_m", "map_mse")}
+    lines += ["", f"Best objective on our data: localization {best['ate_m']}, mapping {best['map_mse']}.", ""]
+    trivial = [o for o in h3.OBJECTIVES if base["ate_m"] and t[o]["ate_m"] >= 0.97 * base["ate_m"]]
+    if trivial:
+        lines += [
+            f"- {', '.join(f'`{o}`' for o in trivial)} localizes no better than integrating zero motion "
+            f"({', '.join(_f(t[o]['ate_m']) for o in trivial)} vs {_f(base['ate_m'])} m); our reading, not measured "
+            "separately: without the action-prediction term nothing in pretraining asks the trunk to keep the "
+            "action input readable for a frozen head.",
+            "",
+        ]
     verdicts.append(f"| H3: state+action pretraining beats state-only and action-only | {ours.verdict()} | "
                     f"{theirs.verdict()} |")  # fmt: skip
     return lines
+
+
+def _best(table: dict[str, dict[str, float]], key: str) -> str:
+    """The best objective for ``key``, and the ones within TIE of it (one seed cannot order those)."""
+    best = min(h3.OBJECTIVES, key=lambda o: table[o][key])
+    ties = [o for o in h3.OBJECTIVES if o != best and _lt(table[best][key], table[o][key]) == "tie"]
+    return f"`{best}`" + (f" (tied within 1% with {', '.join(f'`{o}`' for o in ties)})" if ties else "")
 
 
 def _metres(c: dict[str, Any]) -> str:
