@@ -35,7 +35,7 @@ import torch
 from export.bundle import load_bundle, sha256_file
 from export.modules import graph_modules
 from export.optimize import INT8_MIN_COSINE, accuracy
-from export.passes import unroll_point_max
+from export.passes import point_max_channels_first
 from export.spec import (
     BATCH,
     FORMAT,
@@ -88,7 +88,7 @@ def export_graph(module: torch.nn.Module, spec: GraphSpec, path: Path, opset: in
             do_constant_folding=True,
         )
     model = onnx.load(str(path))
-    rewrites = {"unroll_point_max": unroll_point_max(model)}
+    rewrites = {"point_max_channels_first": point_max_channels_first(model)}
     _stamp_shapes(model, spec)
     onnx.checker.check_model(model, full_check=True)
     onnx.save(model, str(path))

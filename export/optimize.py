@@ -42,21 +42,14 @@ def fuse(src: Path, dst: Path, num_heads: int, hidden_size: int) -> dict[str, in
 
 
 def quantize_int8(src: Path, dst: Path) -> None:
-    """Dynamic int8 quantization of ``src``'s MatMul weights into ``dst``, then the exact
-    ``max_before_dequantize`` rewrite (the PointNet max-pool reads the integer products)."""
-    import onnx
+    """Dynamic int8 quantization of ``src``'s MatMul weights into ``dst``."""
     from onnx import TensorProto
     from onnxruntime.quantization import QuantType, quantize_dynamic
-
-    from export.passes import max_before_dequantize
 
     # The fused ops (com.microsoft domain) defeat ONNX shape inference; their outputs are float.
     quantize_dynamic(
         str(src), str(dst), weight_type=QuantType.QInt8, extra_options={"DefaultTensorType": TensorProto.FLOAT}
     )
-    model = onnx.load(str(dst))
-    if max_before_dequantize(model):
-        onnx.save(model, str(dst))
 
 
 def variant_graph(bundle: Bundle, name: str, variant: str, threads: int = 1, workdir: Path | None = None) -> Graph:

@@ -55,32 +55,3 @@ def test_int8_file_is_checked_and_missing_variant_is_explained(int8_bundle, tmp_
         load_bundle(plain, variant="int8")
     with pytest.raises(BundleError, match="unknown variant"):
         load_bundle(plain, variant="fp16")
-
-
-def test_int8_max_pool_reads_the_integer_products_and_gives_the_same_tokens(int8_bundle, tmp_path):
-    import onnx
-    import onnxruntime as ort
-    from onnxruntime.quantization import QuantType, quantize_dynamic
-
-    from export.optimize import fuse
-    from export.passes import max_before_dequantize
-
-    _, path = int8_bundle
-    graph = onnx.load(str(path / "tokenizer.int8.onnx")).graph
-    producer = {out: node.op_type for node in graph.node for out in node.output}
-    level0 = [n for n in graph.node if "/tree/l0/Slice" in n.name]
-    assert level0 and {producer[n.input[0]] for n in level0} == {"MatMulInteger"}
-    # Against quantize_dynamic's own graph, without the rewrite: the same tokens bit for bit.
-    cfg = load_bundle(path, cache=False).config
-    fuse(path / "tokenizer.onnx", tmp_path / "fused.onnx", cfg.n_head, cfg.n_embd)
-    quantize_dynamic(str(tmp_path / "fused.onnx"), str(tmp_path / "plain.onnx"), weight_type=QuantType.QInt8)
-    plain = onnx.load(str(tmp_path / "plain.onnx"))
-    assert max_before_dequantize(onnx.load(str(tmp_path / "plain.onnx"))) == 1
-    scans = np.random.default_rng(1).uniform(0.2, 9.0, (5, cfg.scan.num_beams)).astype(np.float32)
-    scans[0, :7] = [np.inf, -np.inf, np.nan, 0.0, 11.0, np.inf, np.nan]
-    scans[1] = np.inf  # no valid return
-    tokens = []
-    for model in (plain, onnx.load(str(path / "tokenizer.int8.onnx"))):
-        session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
-        tokens.append(session.run(None, {session.get_inputs()[0].name: scans})[0])
-    np.testing.assert_array_equal(tokens[0], tokens[1])
