@@ -8,10 +8,13 @@ given (1 by default: the serving layout gives each process one intra-op thread).
 ORT sessions come from ``export.bundle.load_bundle``, so the options are the ones served.
 Variants add the optional speed-ups of ``export.optimize`` for the tokenizer and the trunk
 (the two graphs the backbone runs per scan); ``run_accuracy`` measures what they cost.
+``torch_bf16`` adds PyTorch eager in bfloat16 (a copy of each graph's module and its float
+inputs cast), the runtime this CPU's AMX units accelerate and ONNX Runtime's CPU provider lacks.
 """
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import statistics
@@ -52,8 +55,12 @@ def interleaved_ms(fns: dict[str, Callable[[], object]], repeats: int, warmup: i
     return {name: 1e3 * statistics.median(t) for name, t in times.items()}
 
 
-def _torch_call(module: torch.nn.Module, args: tuple[np.ndarray, ...]) -> Callable[[], object]:
-    tensors = tuple(torch.from_numpy(a) for a in args)
+def _torch_call(
+    module: torch.nn.Module, args: tuple[np.ndarray, ...], dtype: torch.dtype = torch.float32
+) -> Callable[[], object]:
+    if dtype != torch.float32:
+        module = copy.deepcopy(module).to(dtype)
+    tensors = tuple(torch.from_numpy(a).to(dtype) if a.dtype == np.float32 else torch.from_numpy(a) for a in args)
 
     def run():
         with torch.inference_mode():
@@ -71,6 +78,7 @@ def run_benchmark(
     repeats: int,
     variants: list[str],
     out: Path | None = None,
+    torch_bf16: bool = False,
 ) -> list[dict]:
     """Time every (graph, depth, batch, runtime) cell, print the table, return the rows; with
     ``out``, also write ``bench.json`` and a plot ``bench.png`` of trunk latency vs depth there."""
@@ -102,18 +110,21 @@ def run_benchmark(
                 for batch in batches:
                     args = random_inputs(model.cfg, batch, rng)[name]
                     fns = {"torch": _torch_call(modules[name], args), "ort": partial(bundle.graphs[name], *args)}
+                    if torch_bf16:
+                        fns["torch bf16"] = _torch_call(modules[name], args, torch.bfloat16)
                     fns |= {v: partial(g, *args) for (graph_name, v), g in extra.items() if graph_name == name}
                     row = {"graph": name, "layers": n_layer if name == "trunk" else None, "batch": batch}
                     row |= interleaved_ms(fns, repeats)
                     rows.append(row)
                     progress.update()
     progress.close()
-    _print_table(rows, preset_name, threads, repeats, [v for v in variants if v != "fp32"])
+    extra = [v for v in variants if v != "fp32"] + (["torch bf16"] if torch_bf16 else [])
+    _print_table(rows, preset_name, threads, repeats, extra)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         meta = {"preset": preset_name, "threads": threads, "repeats": repeats, "load_average": os.getloadavg()}
         (out / "bench.json").write_text(json.dumps({**meta, "rows": rows}, indent=2) + "\n")
-        _plot(rows, [r for r in ("torch", "ort", *variants) if r != "fp32"], out / "bench.png", preset_name)
+        _plot(rows, ["torch", "ort", *extra], out / "bench.png", preset_name)
     return rows
 
 
@@ -129,7 +140,8 @@ def _plot(rows: list[dict], runtimes: list[str], path: Path, preset_name: str) -
     for ax, batch in zip(axes[0], batches, strict=True):
         cells = sorted((r for r in trunk if r["batch"] == batch), key=lambda r: r["layers"])
         for runtime in runtimes:
-            label = {"torch": "PyTorch eager", "ort": "ORT fp32"}.get(runtime, f"ORT {runtime}")
+            names = {"torch": "PyTorch eager", "ort": "ORT fp32", "torch bf16": "PyTorch eager bf16"}
+            label = names.get(runtime, f"ORT {runtime}")
             ax.plot([r["layers"] for r in cells], [r[runtime] for r in cells], marker="o", label=label)
         ax.set(title=f"trunk, batch {batch}", xlabel="layers", ylabel="ms (median)")
         ax.grid(alpha=0.3)
@@ -144,7 +156,8 @@ def _print_table(rows: list[dict], preset_name: str, threads: int, repeats: int,
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     title = f"latency, ms (median of {repeats}), preset {preset_name}, {threads} thread(s), load average {load}"
     table = Table(title=title)
-    for column in ("graph", "layers", "batch", "torch eager", "ORT fp32", "speed-up", *(f"ORT {v}" for v in extra)):
+    titles = [v if v.startswith("torch") else f"ORT {v}" for v in extra]
+    for column in ("graph", "layers", "batch", "torch eager", "ORT fp32", "speed-up", *titles):
         table.add_column(column, justify="right")
     for row in rows:
         cells = [

@@ -103,6 +103,9 @@ def register(app: typer.Typer) -> None:
             None, "--data", help="With --accuracy: measure on a recorded episode of this dataset (vs expert, poses)."
         ),
         steps: int = typer.Option(64, help="With --accuracy: trajectory length (windows) to measure on."),
+        torch_bf16: bool = typer.Option(
+            False, "--torch-bf16", help="Also time PyTorch eager in bfloat16 (AMX on CPUs that have it)."
+        ),
     ) -> None:
         """Per-graph latency (ms, median) of ONNX Runtime vs PyTorch eager on random-weight models.
 
@@ -129,6 +132,7 @@ def register(app: typer.Typer) -> None:
             repeats=repeats,
             variants=_split([variants]),
             out=out,
+            torch_bf16=torch_bf16,
         )
 
     app.add_typer(group, name="export")
