@@ -293,6 +293,22 @@ def simulator_factory(data: str, map_source: str | None, map_seed: int = 0):
     return lambda seed: Simulator(occ, seed=seed)
 
 
+def heldout_open_loop(
+    model: PactModel, data: str, splits: tuple[str, ...], trajectory_steps: int, max_trajectories: int | None
+) -> tuple[dict, list[EpisodeArrays], list[EpisodeResult]]:
+    """The held-out trajectories of ``data``'s ``splits`` and the open-loop metrics on them:
+    (metrics with the data's description, trajectories, per-trajectory results)."""
+    from model.data import load_episodes
+
+    episodes = [ep for split in splits for ep in load_episodes(data, split)]
+    trajs = segments(episodes, trajectory_steps)[:max_trajectories]
+    if not trajs:
+        raise ValueError(f"no held-out trajectory of >= {min(trajectory_steps, 32)} steps in {data} {splits}")
+    open_loop, results = evaluate_open_loop(model, trajs)
+    metrics = {"data": str(data), "splits": list(splits), "trajectory_steps": trajectory_steps, **open_loop}
+    return metrics, trajs, results
+
+
 def evaluate_run(
     model: PactModel,
     data: str,
@@ -308,20 +324,13 @@ def evaluate_run(
 ) -> dict:
     """Open-loop metrics over held-out trajectories and closed-loop metres, with baselines
     (rgb/discrete models: ``model.evaluation_rgb.evaluate_rgb_run``, PointNav success and SPL)."""
-    from model.data import load_episodes
-
     if model.cfg.observation == "rgb":
         from model.evaluation_rgb import evaluate_rgb_run
 
         return evaluate_rgb_run(model, data, splits, trajectory_steps, max_trajectories, deployments, max_steps,
                                 delay_s, map_source, seed, figures_dir)  # fmt: skip
 
-    episodes = [ep for split in splits for ep in load_episodes(data, split)]
-    trajs = segments(episodes, trajectory_steps)[:max_trajectories]
-    if not trajs:
-        raise ValueError(f"no held-out trajectory of >= {min(trajectory_steps, 32)} steps in {data} {splits}")
-    open_loop, results = evaluate_open_loop(model, trajs)
-    metrics: dict = {"data": str(data), "splits": list(splits), "trajectory_steps": trajectory_steps, **open_loop}
+    metrics, trajs, results = heldout_open_loop(model, data, splits, trajectory_steps, max_trajectories)
     if deployments:
         make_sim = simulator_factory(data, map_source)
         metrics["closed_loop"] = closed_loop(make_sim, RollingPolicy(model), deployments, max_steps, delay_s, seed=seed)
@@ -332,7 +341,6 @@ def evaluate_run(
         from model import figures
 
         out = Path(figures_dir)
-        figures.trajectories(results, out / "model_trajectories.png")
-        figures.local_maps(results, out / "model_local_maps.png")
+        figures.open_loop(results, out)
         figures.attention(model, trajs[0].ranges, trajs[0].action, out / "model_attention.png")
     return metrics

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from model.evaluation import RollingPolicy, evaluate_open_loop, segments
+from model.evaluation import RollingPolicy, heldout_open_loop
 from model.modeling_pact import PactModel
 
 RGB_MAX_STEPS = 500  # Habitat PointNav's episode step limit
@@ -160,7 +160,7 @@ def evaluate_rgb_run(
 ) -> dict:
     """Open-loop ATE / map MSE / action error rate on held-out trajectories and closed-loop
     PointNav, each beside its baseline (see the module docstring); ``max_steps`` is capped at 500."""
-    from model.data import dataset_observation, load_episodes
+    from model.data import dataset_observation
     from sim.habitat import HabitatSim
     from sim.simulator import load_map
 
@@ -169,14 +169,9 @@ def evaluate_rgb_run(
     kind, sensor, _ = dataset_observation(data)
     if kind != "rgb" or sensor["height"] != model.cfg.image_size:
         raise ValueError(f"{data} is not an rgb dataset of {model.cfg.image_size}x{model.cfg.image_size} images")
-    episodes = [ep for split in splits for ep in load_episodes(data, split)]
-    trajs = segments(episodes, trajectory_steps)[:max_trajectories]
-    if not trajs:
-        raise ValueError(f"no held-out trajectory of >= {min(trajectory_steps, 32)} steps in {data} {splits}")
-    open_loop, results = evaluate_open_loop(model, trajs)
-    open_loop["action_error_rate"] = open_loop.pop("action_mae_rad")
-    open_loop["action_error_rate_always_forward"] = open_loop.pop("action_mae_straight_rad")
-    metrics: dict = {"data": str(data), "splits": list(splits), "trajectory_steps": trajectory_steps, **open_loop}
+    metrics, _, results = heldout_open_loop(model, data, splits, trajectory_steps, max_trajectories)
+    metrics["action_error_rate"] = metrics.pop("action_mae_rad")
+    metrics["action_error_rate_always_forward"] = metrics.pop("action_mae_straight_rad")
     if deployments:
         from model.data import open_sim_dataset
 
@@ -191,7 +186,5 @@ def evaluate_rgb_run(
     if figures_dir:
         from model import figures
 
-        out = Path(figures_dir)
-        figures.trajectories(results, out / "model_trajectories.png")
-        figures.local_maps(results, out / "model_local_maps.png")
+        figures.open_loop(results, Path(figures_dir))
     return metrics

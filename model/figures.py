@@ -46,6 +46,11 @@ def local_maps(results: list[EpisodeResult], path: Path, count: int = 5) -> Path
     return _save(fig, path)
 
 
+def open_loop(results: list[EpisodeResult], out: Path) -> list[Path]:
+    """The figures of an open-loop evaluation, into ``out``: model_trajectories.png and model_local_maps.png."""
+    return [trajectories(results, out / "model_trajectories.png"), local_maps(results, out / "model_local_maps.png")]
+
+
 @torch.no_grad()
 def attention(model: PactModel, ranges: np.ndarray, actions: np.ndarray, path: Path) -> Path:
     """Head-averaged causal attention of each layer over one K-step window (s_t, a_t interleaved)."""

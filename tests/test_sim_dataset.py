@@ -11,13 +11,7 @@ from sim.dataset import DatasetError, Episode, check_output_dir, open_dataset, s
 from sim.lidar import sensor_config
 from sim.localmap import local_map_at
 from sim.maps import load_map_yaml
-from sim.office import generate_office
 from sim.record import RecordConfig, record_dataset
-
-
-@pytest.fixture(scope="module")
-def small_office():
-    return generate_office(7, width_m=30.0, height_m=15.0)
 
 
 @pytest.fixture(scope="module")

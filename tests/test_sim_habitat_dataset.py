@@ -13,14 +13,8 @@ from sim.dataset import DatasetError, Episode, open_dataset, write_episode
 from sim.habitat.agent import ACTIONS, FORWARD, FORWARD_STEP_M, LEFT, RIGHT, STOP
 from sim.habitat.record import HabitatRecordConfig, record_dataset
 from sim.localmap import local_map_at
-from sim.office import generate_office
 from sim.record import RecordConfig
 from sim.record import record_dataset as record_lidar
-
-
-@pytest.fixture(scope="module")
-def small_office():
-    return generate_office(7, width_m=30.0, height_m=15.0)
 
 
 def _record(out, occ, workers=1):

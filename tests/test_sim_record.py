@@ -11,16 +11,10 @@ import pytest
 from sim.car import CarParams, bicycle_step
 from sim.dataset import open_dataset
 from sim.maps import load_map_yaml
-from sim.office import generate_office
 from sim.record import RecordConfig, SteeringPerturbation, make_perturbation, record_dataset
 from sim.simulator import Simulator
 
 DART = {"episodes": 3, "seed": 11, "max_steps": 200, "min_goal_distance": 8.0, "dart_noise": 0.1, "dart_hold_s": 0.5}
-
-
-@pytest.fixture(scope="module")
-def small_office():
-    return generate_office(7, width_m=30.0, height_m=15.0)
 
 
 @pytest.fixture(scope="module")
