@@ -8,13 +8,12 @@ given (1 by default: the serving layout gives each process one intra-op thread).
 ORT sessions come from ``export.bundle.load_bundle``, so the options are the ones served.
 Variants add the optional speed-ups of ``export.optimize`` for the tokenizer and the trunk
 (the two graphs the backbone runs per scan); ``run_accuracy`` measures what they cost.
-``torch_bf16`` adds PyTorch eager in bfloat16 (a copy of each graph's module and its float
-inputs cast), the runtime this CPU's AMX units accelerate and ONNX Runtime's CPU provider lacks.
+The ``bf16`` variant is the AOTInductor package ``pact export --bf16`` writes (``export.compiled``):
+bfloat16 on this CPU's AMX units, which ONNX Runtime's CPU provider lacks.
 """
 
 from __future__ import annotations
 
-import copy
 import json
 import os
 import statistics
@@ -55,12 +54,15 @@ def interleaved_ms(fns: dict[str, Callable[[], object]], repeats: int, warmup: i
     return {name: 1e3 * statistics.median(t) for name, t in times.items()}
 
 
-def _torch_call(
-    module: torch.nn.Module, args: tuple[np.ndarray, ...], dtype: torch.dtype = torch.float32
-) -> Callable[[], object]:
-    if dtype != torch.float32:
-        module = copy.deepcopy(module).to(dtype)
-    tensors = tuple(torch.from_numpy(a).to(dtype) if a.dtype == np.float32 else torch.from_numpy(a) for a in args)
+RUNTIME_LABELS = {"torch": "PyTorch eager", "ort": "ORT fp32", "bf16": "AOTInductor bf16"}
+
+
+def runtime_label(runtime: str) -> str:
+    return RUNTIME_LABELS.get(runtime, f"ORT {runtime}")
+
+
+def _torch_call(module: torch.nn.Module, args: tuple[np.ndarray, ...]) -> Callable[[], object]:
+    tensors = tuple(torch.from_numpy(a) for a in args)
 
     def run():
         with torch.inference_mode():
@@ -78,7 +80,6 @@ def run_benchmark(
     repeats: int,
     variants: list[str],
     out: Path | None = None,
-    torch_bf16: bool = False,
 ) -> list[dict]:
     """Time every (graph, depth, batch, runtime) cell, print the table, return the rows; with
     ``out``, also write ``bench.json`` and a plot ``bench.png`` of trunk latency vs depth there."""
@@ -95,7 +96,7 @@ def run_benchmark(
         for n_layer in layers:
             torch.manual_seed(0)
             model = PactModel(preset(preset_name, n_layer=n_layer)).eval()
-            bundle_dir = export_bundle(model, Path(tmp) / f"L{n_layer}", verify=False)
+            bundle_dir = export_bundle(model, Path(tmp) / f"L{n_layer}", verify=False, bf16="bf16" in variants)
             bundle = load_bundle(bundle_dir, intra_op_threads=threads, cache=False)
             modules = graph_modules(model)
             names = ["trunk"] if n_layer != layers[0] else ["tokenizer", "trunk", *HEAD_GRAPHS]
@@ -110,15 +111,13 @@ def run_benchmark(
                 for batch in batches:
                     args = random_inputs(model.cfg, batch, rng)[name]
                     fns = {"torch": _torch_call(modules[name], args), "ort": partial(bundle.graphs[name], *args)}
-                    if torch_bf16:
-                        fns["torch bf16"] = _torch_call(modules[name], args, torch.bfloat16)
                     fns |= {v: partial(g, *args) for (graph_name, v), g in extra.items() if graph_name == name}
                     row = {"graph": name, "layers": n_layer if name == "trunk" else None, "batch": batch}
                     row |= interleaved_ms(fns, repeats)
                     rows.append(row)
                     progress.update()
     progress.close()
-    extra = [v for v in variants if v != "fp32"] + (["torch bf16"] if torch_bf16 else [])
+    extra = [v for v in variants if v != "fp32"]
     _print_table(rows, preset_name, threads, repeats, extra)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
@@ -140,8 +139,7 @@ def _plot(rows: list[dict], runtimes: list[str], path: Path, preset_name: str) -
     for ax, batch in zip(axes[0], batches, strict=True):
         cells = sorted((r for r in trunk if r["batch"] == batch), key=lambda r: r["layers"])
         for runtime in runtimes:
-            names = {"torch": "PyTorch eager", "ort": "ORT fp32", "torch bf16": "PyTorch eager bf16"}
-            label = names.get(runtime, f"ORT {runtime}")
+            label = runtime_label(runtime)
             ax.plot([r["layers"] for r in cells], [r[runtime] for r in cells], marker="o", label=label)
         ax.set(title=f"trunk, batch {batch}", xlabel="layers", ylabel="ms (median)")
         ax.grid(alpha=0.3)
@@ -156,7 +154,7 @@ def _print_table(rows: list[dict], preset_name: str, threads: int, repeats: int,
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     title = f"latency, ms (median of {repeats}), preset {preset_name}, {threads} thread(s), load average {load}"
     table = Table(title=title)
-    titles = [v if v.startswith("torch") else f"ORT {v}" for v in extra]
+    titles = [runtime_label(v) for v in extra]
     for column in ("graph", "layers", "batch", "torch eager", "ORT fp32", "speed-up", *titles):
         table.add_column(column, justify="right")
     for row in rows:
@@ -217,7 +215,8 @@ def run_accuracy(
                 sources.append((f"{preset_name} L{n_layer} random", PactModel(preset(preset_name, n_layer=n_layer))))
         for label, model in tqdm(sources, desc="accuracy", unit="model"):
             recording = None if data is None else load_recording(data, model.cfg)
-            bundle = load_bundle(export_bundle(model.eval(), Path(tmp) / f"b{len(rows)}", verify=False), cache=False)
+            path = export_bundle(model.eval(), Path(tmp) / f"b{len(rows)}", verify=False, bf16="bf16" in variants)
+            bundle = load_bundle(path, cache=False)
             for row in accuracy(model, bundle, [v for v in variants if v != "fp32"], recording=recording, steps=steps):
                 rows.append({"model": label, **row})
     title = f"optional speed-ups vs fp32 ORT ({rows[0]['inputs']}, {rows[0]['steps']} steps)" if rows else "no rows"

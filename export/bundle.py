@@ -2,6 +2,8 @@
 
 Torch-free on purpose: this module imports onnxruntime, numpy and the standard library, plus
 the torch-free config and bundle spec, so a backbone or head worker never pulls in training code.
+The one exception is opt-in: the bf16 variant is a PyTorch AOTInductor package
+(``export.compiled``), imported only when ``variant="bf16"`` is asked for.
 
 What loading checks, so a bad bundle fails at start-up with a message rather than at the first
 scan: the manifest parses and names a known format; its config builds a valid PactConfig; K, D
@@ -75,17 +77,7 @@ class Graph:
         return self.spec.name
 
     def __call__(self, *arrays: np.ndarray) -> np.ndarray:
-        if len(arrays) != len(self.spec.inputs):
-            names = ", ".join(self._input_names)
-            raise ValueError(f"{self.name} takes {len(self.spec.inputs)} inputs ({names}), got {len(arrays)}")
-        feed = {}
-        arrays = [np.ascontiguousarray(a, dtype=np.float32) for a in arrays]
-        batch = arrays[0].shape[0] if arrays[0].ndim else 0
-        for tensor, array in zip(self.spec.inputs, arrays, strict=True):
-            if array.shape != tensor.concrete_shape(batch):
-                want = "[" + ", ".join(str(d) for d in tensor.shape) + "]"
-                raise ValueError(f"{self.name} input {tensor.name!r} must have shape {want}, got {list(array.shape)}")
-            feed[tensor.name] = array
+        feed = dict(zip(self._input_names, self.spec.checked_inputs(arrays), strict=True))
         return self.session.run(self._output_names, feed)[0]
 
 
@@ -230,7 +222,9 @@ def onnx_opsets(data: bytes) -> dict[str, int]:
     return opsets
 
 
-def _check_file(path: Path, entry: dict[str, Any], opset: int) -> None:
+def _check_file(path: Path, entry: dict[str, Any], opset: int | None) -> None:
+    """Size and sha256 against the manifest ``entry``, and for an ONNX file (``opset`` given) the
+    opset the file itself declares."""
     if not isinstance(entry.get("bytes"), int) or not isinstance(entry.get("sha256"), str):
         raise BundleError(f"{path.parent / MANIFEST_FILE}: the entry for {path.name} lacks its bytes or sha256")
     if not path.is_file():
@@ -242,6 +236,8 @@ def _check_file(path: Path, entry: dict[str, Any], opset: int) -> None:
     digest = hashlib.sha256(data).hexdigest()
     if digest != entry["sha256"]:
         raise BundleError(f"{path} sha256 {digest[:12]}... does not match the manifest's {entry['sha256'][:12]}...")
+    if opset is None:
+        return
     try:
         file_opset = onnx_opsets(data).get("ai.onnx")
     except ValueError as err:
@@ -362,9 +358,10 @@ def load_bundle(
 ) -> Bundle:
     """Validate the bundle at ``path`` and build sessions for ``graphs`` (default: all it holds).
 
-    A head worker passes only its head, e.g. ``graphs=["policy"]``. ``variant="int8"`` loads
-    the int8 tokenizer and trunk of a bundle exported with them (``pact export --int8``; the
-    manifest's ``variants.int8.accuracy_vs_fp32`` says what they cost). Raises BundleError with the
+    A head worker passes only its head, e.g. ``graphs=["policy"]``. ``variant="int8"`` or
+    ``"bf16"`` loads that tokenizer and trunk of a bundle exported with them (``pact export
+    --int8`` / ``--bf16``; the manifest's ``variants.<variant>.accuracy_vs_fp32`` says what they
+    cost; bf16 runs through PyTorch, the one path that imports it). Raises BundleError with the
     file and the reason when anything is missing, corrupt or mismatched.
     """
     path = Path(path)
@@ -396,6 +393,10 @@ def load_bundle(
         if file_entry.get("file") != file.name:
             listed = file_entry.get("file")
             raise BundleError(f"{path / MANIFEST_FILE}: {use} {name} file is {listed!r}, not {file.name}")
+        if use == "bf16":
+            _check_file(file, file_entry, None)
+            loaded[name] = _compiled_graph(spec, file, manifest["variants"]["bf16"], intra_op_threads)
+            continue
         _check_file(file, file_entry, manifest["opset"])
         try:
             session = _create_session(file, file_entry["sha256"], intra_op_threads, cache)
@@ -404,3 +405,17 @@ def load_bundle(
         _check_session(spec, session, file)
         loaded[name] = Graph(spec, session, file)
     return Bundle(path=path, manifest=manifest, config=cfg, graphs=loaded, variant=variant)
+
+
+def _compiled_graph(spec: GraphSpec, file: Path, entry: dict[str, Any], threads: int):
+    """The bf16 package ``file`` loaded through PyTorch (imported only here), after checking it
+    was compiled for this machine: foreign generated code could die on an illegal instruction."""
+    from export.compiled import CompiledGraph, incompatibility
+
+    reason = incompatibility(entry.get("compiled_for", {}))
+    if reason:
+        raise BundleError(f"{file} was compiled for another machine: {reason}; re-export it here (pact export --bf16)")
+    try:
+        return CompiledGraph(spec, file, threads)
+    except Exception as err:  # the AOTInductor loader raises RuntimeError and friends
+        raise BundleError(f"{file}: PyTorch cannot run it: {err}") from None

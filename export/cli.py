@@ -43,6 +43,12 @@ def register(app: typer.Typer) -> None:
         int8: bool = typer.Option(
             False, "--int8", help="Also write int8 tokenizer + trunk, with their accuracy vs fp32 in the manifest."
         ),
+        bf16: bool = typer.Option(
+            False,
+            "--bf16",
+            help="Also compile bf16 tokenizer + trunk (PyTorch AOTInductor, AMX) for THIS machine, with their "
+            "accuracy vs fp32 in the manifest. Needs a C++ compiler; serve with --variant bf16.",
+        ),
     ) -> None:
         """Export RUN to a bundle of ONNX graphs + manifest.json, verified against PyTorch.
 
@@ -61,7 +67,7 @@ def register(app: typer.Typer) -> None:
 
         try:
             model, metrics = load_checkpoint(checkpoint)
-            path = export_bundle(model, out, heads=_split(heads), metrics=metrics, data=data, int8=int8)
+            path = export_bundle(model, out, heads=_split(heads), metrics=metrics, data=data, int8=int8, bf16=bf16)
         except (CheckpointError, ExportError, ParityError) as err:
             typer.secho(f"export failed: {err}", fg="red", err=True)
             raise typer.Exit(1) from None
@@ -70,7 +76,7 @@ def register(app: typer.Typer) -> None:
     @group.command("inspect")
     def inspect(
         bundle: Path = typer.Argument(..., help="Bundle directory."),
-        variant: str = typer.Option("fp32", help="Check the fp32 graphs or the int8 tokenizer + trunk."),
+        variant: str = typer.Option("fp32", help="Check the fp32 graphs, or the int8 or bf16 tokenizer + trunk."),
     ) -> None:
         """Validate a bundle the way the server loads it (hashes, opset, shapes) and summarise it."""
         from export.bundle import BundleError, load_bundle
@@ -90,7 +96,9 @@ def register(app: typer.Typer) -> None:
         threads: int = typer.Option(1, help="ONNX Runtime intra-op threads and torch threads."),
         repeats: int = typer.Option(20, help="Timed runs per cell (after warm-up); the median is reported."),
         variants: str = typer.Option(
-            "fp32", help="ORT variants to add: fp32, fused (transformer fusion), int8 (dynamic quantization)."
+            "fp32",
+            help="Variants to add: fused (ORT transformer fusion), int8 (ORT dynamic quantization), "
+            "bf16 (AOTInductor, what `pact export --bf16` writes; compiling adds ~1 min per depth).",
         ),
         accuracy: bool = typer.Option(
             False, "--accuracy", help="Instead of latency, measure each variant's accuracy against fp32."
@@ -103,14 +111,11 @@ def register(app: typer.Typer) -> None:
             None, "--data", help="With --accuracy: measure on a recorded episode of this dataset (vs expert, poses)."
         ),
         steps: int = typer.Option(64, help="With --accuracy: trajectory length (windows) to measure on."),
-        torch_bf16: bool = typer.Option(
-            False, "--torch-bf16", help="Also time PyTorch eager in bfloat16 (AMX on CPUs that have it)."
-        ),
     ) -> None:
         """Per-graph latency (ms, median) of ONNX Runtime vs PyTorch eager on random-weight models.
 
         With --accuracy, the token / embedding cosine, action MAE and odometry ATE of each
-        variant (fused, int8) against fp32 ONNX Runtime instead.
+        variant (fused, int8, bf16) against fp32 ONNX Runtime instead.
         """
         from export.bench import run_accuracy, run_benchmark
 
@@ -132,7 +137,6 @@ def register(app: typer.Typer) -> None:
             repeats=repeats,
             variants=_split([variants]),
             out=out,
-            torch_bf16=torch_bf16,
         )
 
     app.add_typer(group, name="export")

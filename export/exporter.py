@@ -29,12 +29,13 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import onnx
 import torch
 
 from export.bundle import load_bundle, sha256_file
 from export.modules import graph_modules
-from export.optimize import INT8_MIN_COSINE, accuracy
+from export.optimize import VARIANT_MIN_COSINE, accuracy
 from export.passes import point_max_channels_first
 from export.spec import (
     BATCH,
@@ -226,21 +227,36 @@ def _staging_dir(out_dir: Path) -> Iterator[Path]:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _int8_variant(model: PactModel, directory: Path, recording: Recording | None) -> dict[str, Any]:
-    """Write the int8 tokenizer and trunk into ``directory``, measure them against its fp32
-    graphs (on ``recording`` when given), and return their manifest entry; ExportError when they
-    are not accurate enough."""
+def _write_variant(model: PactModel, directory: Path, variant: str, recording: Recording | None) -> dict[str, Any]:
+    """Write ``variant`` (int8 or bf16) of the tokenizer and trunk into ``directory``, measure it
+    against its fp32 graphs (on ``recording`` when given), and return its manifest entry;
+    ExportError when it is not accurate enough."""
     bundle = load_bundle(directory, cache=False)  # with the heads, for action MAE and ATE
-    (row,) = accuracy(model, bundle, ["int8"], recording=recording)
+    if variant == "bf16":
+        from export.compiled import METHOD, compile_graph, compiled_for
+        from export.verify import random_inputs
+
+        modules, examples = graph_modules(model), random_inputs(model.cfg, 2, np.random.default_rng(0))
+        for name in VARIANT_GRAPHS:
+            try:
+                path = directory / variant_file(name, "bf16")
+                compile_graph(modules[name], bundle.graphs[name].spec, examples[name], path)
+            except Exception as err:  # Inductor raises many types, e.g. when no C++ compiler is found
+                raise ExportError(f"cannot compile the bf16 {name} (AOTInductor needs a C++ compiler): {err}") from None
+        extra = {"method": METHOD, "compiled_for": compiled_for()}
+    else:
+        extra = {"method": "ORT transformer fusion (bert), then quantize_dynamic(weight_type=QInt8)"}
+    (row,) = accuracy(model, bundle, [variant], recording=recording)
     for name in VARIANT_GRAPHS:  # the fused intermediates are not part of the bundle
         (directory / f"{name}.fused.onnx").unlink(missing_ok=True)
-    if row["embedding_cos_min"] < INT8_MIN_COSINE:
+    if row["embedding_cos_min"] < VARIANT_MIN_COSINE:
         raise ExportError(
-            f"int8 embedding cosine vs fp32 is {row['embedding_cos_min']:.4f} < {INT8_MIN_COSINE}; not writing it"
+            f"{variant} embedding cosine vs fp32 is {row['embedding_cos_min']:.4f} < {VARIANT_MIN_COSINE}; "
+            "not writing it"
         )
     return {
-        "method": "ORT transformer fusion (bert), then quantize_dynamic(weight_type=QInt8)",
-        "graphs": {name: _file_entry(directory / variant_file(name, "int8")) for name in VARIANT_GRAPHS},
+        **extra,
+        "graphs": {name: _file_entry(directory / variant_file(name, variant)) for name in VARIANT_GRAPHS},
         "accuracy_vs_fp32": {k: v for k, v in row.items() if k != "variant"},
     }
 
@@ -255,6 +271,7 @@ def export_bundle(
     verify: bool = True,
     data: str | Path | None = None,
     int8: bool = False,
+    bf16: bool = False,
 ) -> Path:
     """Write the tokenizer, the trunk and ``heads`` of ``model`` as a bundle at ``out_dir``.
 
@@ -262,9 +279,10 @@ def export_bundle(
     back and compared with PyTorch; ParityError is raised and nothing written if any graph
     differs by more than ``export.verify.TOLERANCE``. ``data`` (a dataset directory from
     ``pact sim record``) adds parity on a recorded episode's scans (and is what int8 accuracy is
-    measured on). ``int8`` adds int8
-    variants of the tokenizer and trunk (``export.optimize``) with their measured accuracy, and
-    raises ExportError instead of writing if they fall below ``INT8_MIN_COSINE``. Returns ``out_dir``.
+    measured on). ``int8`` adds int8 variants of the tokenizer and trunk (``export.optimize``),
+    ``bf16`` AOTInductor bf16 packages of them compiled for this machine (``export.compiled``),
+    each with its measured accuracy; ExportError instead of writing if one falls below
+    ``VARIANT_MIN_COSINE``. Returns ``out_dir``.
     """
     out_dir = Path(out_dir)
     heads = list(dict.fromkeys(heads))
@@ -305,8 +323,9 @@ def export_bundle(
                     ],
                 }
                 _write_json(tmp / MANIFEST_FILE, manifest)
-            if int8:
-                manifest["variants"] = {"int8": _int8_variant(model, tmp, recording)}
+            variants = [v for v, wanted in (("int8", int8), ("bf16", bf16)) if wanted]
+            if variants:
+                manifest["variants"] = {v: _write_variant(model, tmp, v, recording) for v in variants}
                 _write_json(tmp / MANIFEST_FILE, manifest)
     finally:
         model.train(was_training)

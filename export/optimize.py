@@ -9,10 +9,11 @@ Two variants of a bundle graph, built on demand from its fp32 file:
 - ``int8``: dynamic quantization (``quantize_dynamic``, int8 weights, activations quantized
   per call) of the fused graph's MatMuls.
 
-Neither is in a default bundle; ``accuracy`` measures each against the fp32 graph on the
+Neither is in a default bundle; ``accuracy`` measures each (and the bf16 variant of
+``export.compiled``) against the fp32 graph on the
 realistic inputs of ``export.verify`` so a decision to ship one rests on numbers. int8 can be
 added to a bundle (``pact export --int8``): the export measures its accuracy, records it in the
-manifest and refuses when the embedding cosine falls below ``INT8_MIN_COSINE``.
+manifest and refuses when the embedding cosine falls below ``VARIANT_MIN_COSINE``.
 """
 
 from __future__ import annotations
@@ -27,8 +28,8 @@ import onnxruntime as ort
 from export.bundle import Bundle, Graph, session_options
 from export.spec import variant_file
 
-VARIANTS = ("fp32", "fused", "int8")
-INT8_MIN_COSINE = 0.99  # lowest per-token embedding cosine vs fp32 an int8 bundle may ship with
+VARIANTS = ("fp32", "fused", "int8", "bf16")
+VARIANT_MIN_COSINE = 0.99  # lowest per-token embedding cosine vs fp32 an int8 or bf16 variant may ship with
 
 
 def fuse(src: Path, dst: Path, num_heads: int, hidden_size: int) -> dict[str, int]:
@@ -54,12 +55,17 @@ def quantize_int8(src: Path, dst: Path) -> None:
 
 def variant_graph(bundle: Bundle, name: str, variant: str, threads: int = 1, workdir: Path | None = None) -> Graph:
     """A session for ``variant`` of graph ``name`` in ``bundle`` (files go to ``workdir``,
-    default the bundle directory), with the loader's session options."""
+    default the bundle directory), with the loader's session options. ``bf16`` must already be
+    there (``export.compiled.compile_graph``); the ONNX variants are built when missing."""
     graph = bundle.graphs[name]
     workdir = workdir or bundle.path
     cfg = bundle.config
     if variant == "fp32":
         return graph
+    if variant == "bf16":  # compiled from the PyTorch module, not the ONNX graph: see exporter
+        from export.compiled import CompiledGraph
+
+        return CompiledGraph(graph.spec, workdir / variant_file(name, "bf16"), threads)
     fused = workdir / f"{name}.fused.onnx"
     if not fused.is_file():
         fuse(graph.path, fused, cfg.n_head, cfg.n_embd)

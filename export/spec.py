@@ -13,6 +13,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 from model.configuration_pact import PactConfig
 
 BATCH = "B"
@@ -31,14 +33,16 @@ TRUNK_GRAPHS = ("tokenizer", "trunk")
 HEAD_GRAPHS = ("policy", "localization", "mapping")
 ALL_GRAPHS = TRUNK_GRAPHS + HEAD_GRAPHS
 
-# Optional variants of the backbone's per-scan graphs a bundle may also hold (see export/optimize.py).
-# Same tensor names and shapes as the fp32 graph; file `<graph>.<variant>.onnx`.
-BUNDLE_VARIANTS = ("fp32", "int8")
+# Optional variants of the backbone's per-scan graphs a bundle may also hold, with the same
+# tensor names and shapes as the fp32 graph: int8 is ONNX (`<graph>.int8.onnx`, export/optimize.py),
+# bf16 an AOTInductor package compiled for the exporting machine (`<graph>.bf16.pt2`, export/compiled.py).
+BUNDLE_VARIANTS = ("fp32", "int8", "bf16")
 VARIANT_GRAPHS = TRUNK_GRAPHS
+_VARIANT_SUFFIX = {"fp32": ".onnx", "int8": ".int8.onnx", "bf16": ".bf16.pt2"}
 
 
 def variant_file(graph: str, variant: str) -> str:
-    return f"{graph}.onnx" if variant == "fp32" else f"{graph}.{variant}.onnx"
+    return graph + _VARIANT_SUFFIX[variant]
 
 
 @dataclass(frozen=True)
@@ -67,6 +71,20 @@ class GraphSpec:
     @property
     def file(self) -> str:
         return f"{self.name}.onnx"
+
+    def checked_inputs(self, arrays: tuple[np.ndarray, ...]) -> list[np.ndarray]:
+        """``arrays`` as contiguous float32, or ValueError naming the input whose count or shape
+        is not this graph's (the batch dimension is taken from the first input)."""
+        if len(arrays) != len(self.inputs):
+            names = ", ".join(t.name for t in self.inputs)
+            raise ValueError(f"{self.name} takes {len(self.inputs)} inputs ({names}), got {len(arrays)}")
+        arrays = [np.ascontiguousarray(a, dtype=np.float32) for a in arrays]
+        batch = arrays[0].shape[0] if arrays[0].ndim else 0
+        for tensor, array in zip(self.inputs, arrays, strict=True):
+            if array.shape != tensor.concrete_shape(batch):
+                want = "[" + ", ".join(str(d) for d in tensor.shape) + "]"
+                raise ValueError(f"{self.name} input {tensor.name!r} must have shape {want}, got {list(array.shape)}")
+        return arrays
 
 
 def observation_shape(cfg: PactConfig) -> tuple[int, ...]:

@@ -54,7 +54,7 @@ class BackboneConfig:
     # turned 2 misses in 1560 into 126: two busy threads starve the heads of the second core.
     trunk_tokenizes: bool = False
     queue_size: int = 4096
-    variant: str = "fp32"  # of the tokenizer and trunk: fp32, or int8 when the bundle has it (pact export --int8)
+    variant: str = "fp32"  # tokenizer + trunk: fp32, or int8 / bf16 if the bundle has it (pact export --int8 / --bf16)
 
     def __post_init__(self) -> None:
         if not 0 <= self.batch_wait_ms <= 50:

@@ -48,7 +48,7 @@ def backbone(
     trunk_tokenizes: bool = typer.Option(
         False, help="The trunk thread also tokenizes when it has no trunk work (helps only when overloaded)."
     ),
-    variant: str = typer.Option("fp32", help="Tokenizer/trunk variant: fp32, or int8 if exported with --int8."),
+    variant: str = typer.Option("fp32", help="Tokenizer/trunk variant: fp32, int8 or bf16 (see pact export --help)."),
     mode: str = MODE,
     listen: list[str] = LISTEN,
     connect: list[str] = CONNECT,
@@ -171,7 +171,7 @@ def up(
     gateway_port: int = typer.Option(8000, help="Gateway HTTP port (127.0.0.1)."),
     metrics_port: int = typer.Option(9464, help="Monitor's Prometheus port (127.0.0.1)."),
     threads: int = typer.Option(1, help="Backbone's ONNX Runtime intra-op threads per graph."),
-    variant: str = typer.Option("fp32", help="Backbone's tokenizer/trunk variant: fp32 or int8."),
+    variant: str = typer.Option("fp32", help="Backbone's tokenizer/trunk variant: fp32, int8 or bf16."),
     log_level: str = LOG,
 ) -> None:
     """Run backbone, policy/odometry/mapping heads, monitor and gateway on this machine (no router)."""
