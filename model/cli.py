@@ -98,6 +98,11 @@ def register(app: typer.Typer) -> None:
             "--policy-bins",
             help="continuous actions: classify over N steering angles (27 = the expert's) instead of regressing",
         ),
+        "mapping_decoder": typer.Option(
+            None,
+            "--mapping-decoder",
+            help="mapping head: deconv (default) | polar (per-direction free distance drawn into the grid)",
+        ),
     }
 
     @train_app.command("pretrain")
@@ -110,6 +115,7 @@ def register(app: typer.Typer) -> None:
         beam_stride: int = typer.Option(None, "--beam-stride", help="override the tokenizer's beam subsampling"),
         dropout: float = typer.Option(None, "--dropout", help="override dropout"),
         policy_bins: int = common["policy_bins"],
+        mapping_decoder: str = common["mapping_decoder"],
         objective: str = typer.Option("state+action", help="state+action | state | action"),
         steps: int = typer.Option(2000, help="optimizer steps"),
         batch_size: int = common["batch_size"],
@@ -129,7 +135,7 @@ def register(app: typer.Typer) -> None:
                           seed=seed, workers=workers, ckpt_every=ckpt_every, log_every=log_every,
                           max_episodes=max_episodes, resume=resume, action_noise=action_noise)  # fmt: skip
         cfg = _model_config(preset_name, n_layer=layers, context_steps=context, beam_stride=beam_stride,
-                            dropout=dropout, policy_bins=policy_bins)  # fmt: skip
+                            dropout=dropout, policy_bins=policy_bins, mapping_decoder=mapping_decoder)  # fmt: skip
         _run(s, cfg, False, 0, 0, None)
 
     @train_app.command("finetune")
@@ -143,6 +149,7 @@ def register(app: typer.Typer) -> None:
         layers: int = typer.Option(None, "--layers", help="for --init scratch: number of layers"),
         context: int = typer.Option(None, "--context", help="for --init scratch: K"),
         policy_bins: int = common["policy_bins"],
+        mapping_decoder: str = common["mapping_decoder"],
         steps: int = typer.Option(1000),
         batch_size: int = common["batch_size"],
         lr: float = typer.Option(None, help="peak learning rate (default 6e-5)"),
@@ -164,7 +171,8 @@ def register(app: typer.Typer) -> None:
                           resume=resume, action_noise=action_noise)  # fmt: skip
         cfg = None
         if scratch:
-            cfg = _model_config(preset_name, n_layer=layers, context_steps=context, policy_bins=policy_bins)
+            cfg = _model_config(preset_name, n_layer=layers, context_steps=context, policy_bins=policy_bins,
+                                mapping_decoder=mapping_decoder)  # fmt: skip
         _run(s, cfg, False, 0, 0, None)
 
     @train_app.command("joint")
@@ -177,6 +185,7 @@ def register(app: typer.Typer) -> None:
         beam_stride: int = typer.Option(None, "--beam-stride"),
         dropout: float = typer.Option(None, "--dropout"),
         policy_bins: int = common["policy_bins"],
+        mapping_decoder: str = common["mapping_decoder"],
         objective: str = typer.Option("state+action", help="pretraining terms trained with the heads"),
         steps: int = typer.Option(2000),
         batch_size: int = common["batch_size"],
@@ -205,7 +214,7 @@ def register(app: typer.Typer) -> None:
                           seed=seed, workers=workers, ckpt_every=ckpt_every, log_every=log_every,
                           max_episodes=max_episodes, resume=resume, action_noise=action_noise)  # fmt: skip
         cfg = _model_config(preset_name, n_layer=layers, context_steps=context, beam_stride=beam_stride,
-                            dropout=dropout, policy_bins=policy_bins)  # fmt: skip
+                            dropout=dropout, policy_bins=policy_bins, mapping_decoder=mapping_decoder)  # fmt: skip
         _run(s, cfg, evaluate, deployments, max_steps, publish, eval_data)
 
     @train_app.command("bench")

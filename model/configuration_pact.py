@@ -15,6 +15,8 @@ from typing import Any, Literal
 
 Observation = Literal["lidar", "bev", "rgb"]
 ActionKind = Literal["continuous", "discrete"]
+MappingDecoder = Literal["deconv", "polar"]
+MAPPING_DECODERS: tuple[str, ...] = ("deconv", "polar")
 
 
 class ConfigError(ValueError):
@@ -85,6 +87,13 @@ class PactConfig:
     localization_scale: tuple[float, float, float] = (0.2, 0.02, 0.1)
     map_size: int = 64
     map_extent_m: float = 15.0
+    # How the mapping head decodes X(s_t) into the map. "deconv": a linear layer and two transposed
+    # convolutions (the paper). "polar": the embedding predicts the free distance along each of
+    # mapping_polar_bins directions and a fixed renderer draws it into the grid (free before it,
+    # occupied at it, the deconv prior behind it; model/modeling_pact.py, docs/model.md). A config
+    # without the key (every checkpoint and bundle written before it existed) means "deconv".
+    mapping_decoder: MappingDecoder = "deconv"
+    mapping_polar_bins: int = 90
 
     preset: str = "custom"
 
@@ -132,6 +141,11 @@ class PactConfig:
                 self.map_size % 4 == 0,
                 f"map_size must be divisible by 4 (two stride-2 deconvolutions), got {self.map_size}",
             ),
+            (
+                self.mapping_decoder in MAPPING_DECODERS,
+                f"mapping_decoder must be {'|'.join(MAPPING_DECODERS)}, got {self.mapping_decoder!r}",
+            ),
+            (self.mapping_polar_bins >= 8, f"mapping_polar_bins must be >= 8, got {self.mapping_polar_bins}"),
             (
                 len(self.localization_scale) == 3 and all(v > 0 for v in self.localization_scale),
                 f"localization_scale needs 3 positive values, got {self.localization_scale}",

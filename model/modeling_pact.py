@@ -335,6 +335,100 @@ class MappingHead(nn.Module):
         return self.deconv2(x).squeeze(1)
 
 
+class PolarMappingHead(nn.Module):
+    """X(s_t) -> the same 64x64 occupancy logits, drawn from a predicted scan instead of decoded.
+
+    A deconv head must learn, from one global vector, the free-space polygon a scan sweeps out,
+    which it barely does (docs/model.md). Here an MLP predicts only the free distance r_k along
+    each of N directions (angle bins; theta_k = -pi + k 2pi/N, the scan's convention) and a deconv
+    head a prior for what the scan cannot see; a fixed renderer combines them per cell, from each
+    cell's constant distance d and bin position (precomputed, so no atan2 at run time):
+
+        r(cell) = linear interpolation of r_k between the cell's two neighbouring bins
+        a       = (r(cell) - d) / tau                         tau = half a cell
+        w_free  = sigmoid(a)                                   in front of the return
+        w_back  = sigmoid(-a - h / tau)                        more than h = 2 cells behind it
+        logits  = w_free * l_free + (1 - w_free - w_back) * l_hit + w_back * prior
+
+    with learned scalars l_free, l_hit (w_free + w_back <= 1, so the hit weight is never
+    negative). Everything is smooth in r, but the BCE alone hardly moves it: only cells within a
+    few tau of r give it a gradient, and near the robot the prior is as good as "free" (measured
+    in docs/model.md: ranges optimised per scan by the BCE stay where they start). So training
+    also fits r to the scan itself (``range_loss``: per bin, the nearest return of its beams) and
+    the BCE then only has to learn the logits and the prior. r = cap * sigmoid(z) with cap = the
+    map's half-diagonal, so "no return" (free to the edge) is r near the cap, reached smoothly.
+    """
+
+    init_range_m = 3.0
+
+    def __init__(self, cfg: PactConfig):
+        super().__init__()
+        n, size, extent = cfg.mapping_polar_bins, cfg.map_size, cfg.map_extent_m
+        res = extent / size
+        self.bins, self.size, self.tau, self.back = n, size, res / 2, 2 * res
+        self.cap = extent / 2 * math.sqrt(2)
+        self.range_offset = math.log(self.init_range_m / (self.cap - self.init_range_m))  # logit(init / cap)
+        self.ranges = mlp([cfg.n_embd, 2 * cfg.n_embd, n])
+        self.prior = MappingHead(cfg)
+        self.free_logit = nn.Parameter(torch.tensor(-2.0))
+        self.hit_logit = nn.Parameter(torch.tensor(2.0))
+        # Cell centres in the robot frame (sim/localmap.py): rows along +x, columns along +y.
+        centre = (torch.arange(size, dtype=torch.float64) + 0.5) * res - extent / 2
+        x, y = centre[:, None].expand(size, size), centre[None, :].expand(size, size)
+        position = (torch.atan2(y, x) + math.pi) * n / (2 * math.pi)  # in bins, [0, n]
+        lower = position.floor()
+        self.register_buffer("distance", torch.hypot(x, y).float(), persistent=False)
+        self.register_buffer("bin_lower", (lower.long() % n).flatten(), persistent=False)
+        self.register_buffer("bin_upper", ((lower.long() + 1) % n).flatten(), persistent=False)
+        self.register_buffer("upper_weight", (position - lower).float(), persistent=False)
+        # Training only: each beam's nearest bin, for the scan's own per-bin free distance.
+        scan = cfg.scan
+        beams = scan.angle_min + scan.angle_increment * torch.arange(scan.num_beams, dtype=torch.float64)
+        self.register_buffer("beam_bin", ((beams + math.pi) * n / (2 * math.pi)).round().long() % n, persistent=False)
+        self.range_min, self.range_max = scan.range_min, scan.range_max
+
+    def free_range(self, state_embedding: torch.Tensor) -> torch.Tensor:
+        """[B, D] -> [B, N] predicted free distance (m) along each angle bin."""
+        return self.cap * torch.sigmoid(self.ranges(state_embedding) + self.range_offset)
+
+    def scan_range(self, ranges: torch.Tensor) -> torch.Tensor:
+        """[B, num_beams] raw scan -> [B, N] free distance per bin: the nearest return among its
+        beams (REP 117: +inf = free to range_max, -inf = an obstacle closer than range_min), +inf
+        where no beam of the bin says anything (NaN, out of range)."""
+        hit = torch.isfinite(ranges) & (ranges >= self.range_min) & (ranges <= self.range_max)
+        value = torch.where(hit, ranges, torch.full_like(ranges, math.inf))
+        value = torch.where(ranges == math.inf, torch.full_like(ranges, self.range_max), value)
+        value = torch.where(ranges == -math.inf, torch.full_like(ranges, self.range_min), value)
+        out = torch.full((len(ranges), self.bins), math.inf, dtype=ranges.dtype, device=ranges.device)
+        return out.scatter_reduce(1, self.beam_bin.expand_as(value), value, "amin")
+
+    def range_loss(self, state_embedding: torch.Tensor, ranges: torch.Tensor) -> torch.Tensor:
+        """Mean |r_pred - scan_range| over the bins the scan says something about, as a fraction
+        of range_max (so it is O(0.01-0.1), beside the map BCE)."""
+        target = self.scan_range(ranges)
+        known = torch.isfinite(target)
+        error = (self.free_range(state_embedding) - torch.where(known, target, 0.0)).abs()
+        return (error * known).sum() / known.sum().clamp(min=1) / self.range_max
+
+    def render(self, ranges: torch.Tensor, prior: torch.Tensor) -> torch.Tensor:
+        """[B, N] ranges and [B, S, S] prior logits -> [B, S, S] occupancy logits."""
+        shape = (-1, self.size, self.size)
+        lower = ranges.index_select(1, self.bin_lower).view(shape)
+        upper = ranges.index_select(1, self.bin_upper).view(shape)
+        a = (torch.lerp(lower, upper, self.upper_weight) - self.distance) / self.tau
+        w_free = torch.sigmoid(a)
+        w_back = torch.sigmoid(-a - self.back / self.tau)
+        return w_free * self.free_logit + (1 - w_free - w_back) * self.hit_logit + w_back * prior
+
+    def forward(self, state_embedding: torch.Tensor) -> torch.Tensor:
+        """[B, D] -> occupancy logits [B, map_size, map_size] (sigmoid gives probabilities)."""
+        return self.render(self.free_range(state_embedding), self.prior(state_embedding))
+
+
+def build_mapping_head(cfg: PactConfig) -> nn.Module:
+    return PolarMappingHead(cfg) if cfg.mapping_decoder == "polar" else MappingHead(cfg)
+
+
 HEAD_NAMES = ("policy", "localization", "mapping")
 
 
@@ -353,7 +447,7 @@ class PactModel(nn.Module):
         self.trunk = PactTrunk(cfg)
         self.state_head = StateHead(cfg)
         self.heads = nn.ModuleDict(
-            {"policy": PolicyHead(cfg), "localization": LocalizationHead(cfg), "mapping": MappingHead(cfg)}
+            {"policy": PolicyHead(cfg), "localization": LocalizationHead(cfg), "mapping": build_mapping_head(cfg)}
         )
         # GPT-style N(0, 0.02) init for the transformer, the embeddings and the heads; the
         # tokenizers keep PyTorch's fan-in init so their tokens are O(1) next to the position

@@ -59,7 +59,7 @@ from model.data import (
     dataset_sensor,
     load_episodes,
 )
-from model.modeling_pact import PactModel
+from model.modeling_pact import PactModel, PolarMappingHead
 
 MODES = ("pretrain", "finetune", "joint")
 OBJECTIVES = {"state+action": ("state", "action"), "state": ("state",), "action": ("action",)}
@@ -195,9 +195,13 @@ class PactLosses(nn.Module):
             out["localization"] = F.mse_loss(pred / scale, batch["delta"][dynamics_rows][:, 1:] / scale)
         if "mapping" in self.terms:
             target = batch["local_map"]  # [B, M, 64, 64]
-            logits = model.heads["mapping"](xs[:, -target.shape[1] :].flatten(0, 1))
-            out["mapping"] = F.binary_cross_entropy_with_logits(logits, target.flatten(0, 1))
+            head, x = model.heads["mapping"], xs[:, -target.shape[1] :].flatten(0, 1)
+            out["mapping"] = F.binary_cross_entropy_with_logits(head(x), target.flatten(0, 1))
+            if isinstance(head, PolarMappingHead) and cfg.observation == "lidar":  # its ranges also fit the scan
+                out["mapping_range"] = head.range_loss(x, batch["ranges"][:, -target.shape[1] :].flatten(0, 1))
         out["loss"] = sum(out[k] for k in self.terms)
+        if "mapping_range" in out:
+            out["loss"] = out["loss"] + out["mapping_range"]
         out["token_var"] = tokens.detach().var(dim=(0, 1)).mean()
         return out
 

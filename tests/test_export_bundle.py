@@ -74,6 +74,23 @@ def test_binned_policy_graph_acts_with_the_same_angle_as_torch(tmp_path):
     assert len(np.unique(action)) > 1 and set(np.unique(action)) <= set(model.heads["policy"].bin_values.tolist())
 
 
+def test_polar_mapping_graph_exports_verified_and_draws_the_same_map_as_torch(tmp_path):
+    torch.manual_seed(0)
+    model = lively(PactModel(preset("small", mapping_decoder="polar")))
+    out = export_bundle(model, tmp_path / "bundle", heads=["mapping"])  # verify: ParityError if any graph is off
+    bundle = load_bundle(out, cache=False)
+    assert bundle.config.mapping_decoder == "polar"
+    states = np.random.default_rng(0).normal(size=(16, model.cfg.n_embd)).astype(np.float32)
+    logits = bundle.heads["mapping"](states)
+    with torch.no_grad():
+        expected = model.heads["mapping"](torch.from_numpy(states)).numpy()
+    assert logits.shape == (16, 64, 64)
+    np.testing.assert_allclose(logits, expected, atol=1e-4, rtol=0)
+    assert logits.std() > 0.1  # the drawn ranges vary, so the comparison is not of constants
+    ops = {node.op_type for node in onnx.load(out / "mapping.onnx").graph.node}
+    assert "Gather" in ops and "Atan" not in ops  # the cells' bins are constants, not computed at run time
+
+
 def test_a_head_worker_loads_only_its_head(exported):
     bundle = load_bundle(exported[1], graphs=["policy"], cache=False)
     assert list(bundle.graphs) == ["policy"]

@@ -7,7 +7,7 @@ import torch
 from model_fixtures import tiny_config
 
 from model.configuration_pact import ConfigError, PactConfig, preset
-from model.modeling_pact import ActionTokenizer, PactModel, ResNet18Tokenizer
+from model.modeling_pact import ActionTokenizer, MappingHead, PactModel, PolarMappingHead, ResNet18Tokenizer
 
 B, T = 3, 4
 
@@ -76,6 +76,53 @@ def test_binned_policy_acts_with_the_angle_of_its_most_likely_bin():
         tiny_config(action="discrete", policy_bins=27)
     with pytest.raises(ConfigError, match="policy_bins"):
         tiny_config(policy_bins=1)
+
+
+def test_polar_mapping_head_draws_free_space_up_to_its_ranges():
+    cfg = tiny_config(mapping_decoder="polar", mapping_polar_bins=64)
+    head = PactModel(cfg).heads["mapping"].eval()
+    assert isinstance(head, PolarMappingHead)
+    x = torch.randn(B, cfg.n_embd)
+    assert head(x).shape == (B, 64, 64) and head.free_range(x).shape == (B, 64)
+    assert ((head.free_range(x) > 0) & (head.free_range(x) < head.cap)).all()
+    with torch.no_grad():
+        head.free_logit.fill_(-5.0)
+        head.hit_logit.fill_(5.0)
+        ranges = torch.full((1, 64), 1.0)
+        ranges[0, 32] = head.cap  # bin 32 is angle 0: straight ahead (+x, the rows) free to the edge
+        logits = head.render(ranges, torch.full((1, 64, 64), 1.5))[0]
+    ahead, left = logits[32 + 21, 31:33], logits[31:33, 32 + 21]  # ~5 m forward, ~5 m to the left
+    torch.testing.assert_close(ahead, torch.full((2,), -5.0), atol=0.05, rtol=0)
+    torch.testing.assert_close(left, torch.full((2,), 1.5), atol=0.05, rtol=0)  # behind its 1 m return: the prior
+    assert logits[32, 32:].argmax() in (5, 6) and logits[32, 32:].max() > 3  # the return: ~1.3 m to the left
+    assert (logits[31:33, 31:33] < -4.9).all()  # the robot's own cells are free
+
+
+def test_polar_scan_range_is_the_nearest_return_of_each_bin():
+    cfg = tiny_config(mapping_decoder="polar", mapping_polar_bins=90)  # 8 beams of 720 per bin
+    head = PactModel(cfg).heads["mapping"]
+    scans = torch.full((1, 720), 6.0)  # bin k holds beams 8k-4 .. 8k+3 (the edge beams are ties: left at 6 m)
+    scans[0, 0:3] = torch.tensor([2.0, 7.0, float("nan")])  # bin 0 (-pi)
+    scans[0, 5:12] = float("nan")  # bin 1 says nothing...
+    scans[0, 13:20] = float("inf")  # bin 2: no return, free to range_max
+    scans[0, 21:28] = torch.tensor([float("-inf")] + [5.0] * 6)  # bin 3: something closer than range_min
+    scans[0, 29:36] = 50.0  # bin 4: beyond range_max says nothing either
+    scans[0, [4, 12, 20, 28, 36]] = float("nan")  # ...and neither do the ties between bins
+    target = head.scan_range(scans)[0]
+    assert target[:5].tolist() == [2.0, math.inf, cfg.scan.range_max, cfg.scan.range_min, math.inf]
+    assert (target[5:] == 6.0).all()
+    assert head.range_loss(torch.zeros(1, cfg.n_embd), scans).item() > 0
+
+
+def test_mapping_decoder_config_defaults_to_deconv_for_old_checkpoints():
+    old = {k: v for k, v in tiny_config().to_dict().items() if not k.startswith("mapping_")}
+    cfg = PactConfig.from_dict(old)
+    assert cfg.mapping_decoder == "deconv" and type(PactModel(cfg).heads["mapping"]) is MappingHead
+    assert PactConfig.from_dict(tiny_config(mapping_decoder="polar").to_dict()).mapping_decoder == "polar"
+    with pytest.raises(ConfigError, match="mapping_decoder"):
+        tiny_config(mapping_decoder="bev")
+    with pytest.raises(ConfigError, match="mapping_polar_bins"):
+        tiny_config(mapping_decoder="polar", mapping_polar_bins=4)
 
 
 def test_invalid_returns_are_masked_not_propagated(model):

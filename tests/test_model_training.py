@@ -91,10 +91,14 @@ def _batch(dataset, k, n=16):
     return torch.utils.data.default_collate([data[i] for i in range(0, 8 * n, 8)])
 
 
-@pytest.mark.parametrize("policy_bins", [0, 27], ids=["regressed-policy", "binned-policy"])
-def test_tiny_model_overfits_a_tiny_batch(dataset, policy_bins):
+@pytest.mark.parametrize(
+    "overrides",
+    [{}, {"policy_bins": 27}, {"mapping_decoder": "polar"}],
+    ids=["regressed-policy", "binned-policy", "polar-map"],
+)
+def test_tiny_model_overfits_a_tiny_batch(dataset, overrides):
     torch.manual_seed(0)
-    model = PactModel(tiny_config(policy_bins=policy_bins))
+    model = PactModel(tiny_config(**overrides))
     losses = PactLosses(model, ("state", "action", "localization", "mapping"))
     batch = _batch(dataset, model.cfg.context_steps)
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
@@ -108,7 +112,14 @@ def test_tiny_model_overfits_a_tiny_batch(dataset, policy_bins):
     with torch.no_grad():
         last = {k: float(v) for k, v in losses(batch).items()}
     assert last["loss"] < 0.4 * first["loss"], (first, last)
-    for term in ("action", "state", "localization", "mapping"):
+    terms = (
+        "action",
+        "state",
+        "localization",
+        "mapping",
+        *(["mapping_range"] if "mapping_decoder" in overrides else []),
+    )
+    for term in terms:
         assert last[term] < 0.7 * first[term], (term, first[term], last[term])
 
 
