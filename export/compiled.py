@@ -24,8 +24,11 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import ctypes
 import io
+import tempfile
 import warnings
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -73,6 +76,64 @@ def compile_graph(module: nn.Module, spec: GraphSpec, example: tuple[np.ndarray,
         torch._inductor.aoti_compile_and_package(program, package_path=str(path))
 
 
+class _Container:
+    """The model container of a package's compiled library, run through AOTInductor's C ABI.
+
+    Why not ``torch._inductor.aoti_load_package``: its Python binding holds the GIL for the
+    whole run (measured: a Python thread beside a 24-layer trunk call ran at a quarter of its
+    speed), which would stall the backbone's intake thread and every Zenoh callback for the
+    length of each trunk call. A ``ctypes.CDLL`` call releases the GIL, as ONNX Runtime does.
+    The calls follow the ABI's ownership rules: input handles are stolen by the run, output
+    handles are stolen back by the caller.
+    """
+
+    def __init__(self, package: Path):
+        with zipfile.ZipFile(package) as archive:
+            libraries = [n for n in archive.namelist() if n.endswith(".so")]
+            if len(libraries) != 1:
+                raise ValueError(f"{package}: expected one compiled library in the package, found {len(libraries)}")
+            with tempfile.TemporaryDirectory(prefix="pact-bf16-") as tmp:  # the mapping outlives the file
+                self._lib = ctypes.CDLL(archive.extract(libraries[0], tmp))
+        self._handle = ctypes.c_void_p()
+        self._check(
+            self._lib.AOTInductorModelContainerCreateWithDevice(ctypes.byref(self._handle), 1, b"cpu", None), "create"
+        )
+        count = ctypes.c_size_t()
+        self._check(self._lib.AOTInductorModelContainerGetNumOutputs(self._handle, ctypes.byref(count)), "outputs")
+        self._outputs = count.value
+
+    @staticmethod
+    def _check(code: int, what: str) -> None:
+        if code != 0:
+            raise RuntimeError(f"AOTInductor {what} failed (error {code}; details on stderr)")
+
+    def run(self, inputs: list[torch.Tensor]) -> list[torch.Tensor]:
+        handles = [_capsule_pointer(c, None) for c in torch._C._aoti.unsafe_alloc_void_ptrs_from_tensors(inputs)]
+        input_array = (ctypes.c_void_p * len(handles))(*handles)
+        output_array = (ctypes.c_void_p * self._outputs)()
+        code = self._lib.AOTInductorModelContainerRun(
+            self._handle, input_array, len(handles), output_array, self._outputs, None, None
+        )
+        self._check(code, "run")
+        capsules = [_capsule(pointer) for pointer in output_array]
+        return torch._C._aoti.alloc_tensors_by_stealing_from_void_ptrs(capsules)
+
+    def __del__(self) -> None:
+        if getattr(self, "_handle", None) and self._handle.value:
+            self._lib.AOTInductorModelContainerDelete(self._handle)
+
+
+_capsule_pointer = ctypes.pythonapi.PyCapsule_GetPointer
+_capsule_pointer.restype, _capsule_pointer.argtypes = ctypes.c_void_p, [ctypes.py_object, ctypes.c_char_p]
+_new_capsule = ctypes.pythonapi.PyCapsule_New
+_new_capsule.restype, _new_capsule.argtypes = ctypes.py_object, [ctypes.c_void_p, ctypes.c_char_p, ctypes.c_void_p]
+
+
+def _capsule(pointer: int):
+    """A tensor handle as the unnamed PyCapsule torch's AOTI helpers take."""
+    return _new_capsule(pointer, None, None)
+
+
 class CompiledGraph:
     """A loaded bf16 package, called like ``export.bundle.Graph``: float32 arrays in spec order
     in, the single output as float32 out."""
@@ -81,7 +142,7 @@ class CompiledGraph:
         self.threads = threads
         self.spec = spec
         self.path = path
-        self._runner = torch._inductor.aoti_load_package(str(path))
+        self._container = _Container(path)
         example = [np.zeros(t.concrete_shape(1), np.float32) for t in spec.inputs]
         got = self(*example).shape
         want = spec.outputs[0].concrete_shape(1)
@@ -96,5 +157,5 @@ class CompiledGraph:
         if torch.get_num_threads() != self.threads:  # OpenMP's count is per calling thread
             torch.set_num_threads(self.threads)
         tensors = [torch.from_numpy(a).to(torch.bfloat16) for a in self.spec.checked_inputs(arrays)]
-        with torch.inference_mode():
-            return self._runner(*tensors).float().numpy()
+        (output,) = self._container.run(tensors)
+        return output.float().numpy()
