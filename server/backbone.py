@@ -38,6 +38,11 @@ log = logging.getLogger("pact.server.backbone")
 
 ACTIVE_WINDOW_NS = 1_000_000_000  # a robot counts as "active" for batching this long after its last scan
 
+# Scans per tokenizer call unless set, by variant. ONNX Runtime: per scan, a call of 12 took
+# 1.4-1.9x one of 1. bf16 (AOTInductor): a call of 4 takes 0.6x per scan of a call of 1, and
+# served at 3 layers with 25 robots it missed 301-627 of 3250 deadlines against 2063-2950.
+DEFAULT_MAX_TOKENIZE = {"fp32": 1, "int8": 1, "bf16": 4}
+
 
 @dataclass(frozen=True)
 class BackboneConfig:
@@ -45,7 +50,7 @@ class BackboneConfig:
 
     batch_wait_ms: float = 2.0
     max_batch: int = 64  # robots per trunk call
-    max_tokenize: int = 1  # scans per tokenizer call: per scan, a call of 12 took 1.4-1.9x one of 1
+    max_tokenize: int | None = None  # scans per tokenizer call; None: DEFAULT_MAX_TOKENIZE[variant]
     session_ttl_s: float = 5.0
     max_gap: int = 3
     threads: int = 1  # per graph; the two threads already use both cores, more only contend
@@ -57,6 +62,8 @@ class BackboneConfig:
     variant: str = "fp32"  # tokenizer + trunk: fp32, or int8 / bf16 if the bundle has it (pact export --int8 / --bf16)
 
     def __post_init__(self) -> None:
+        if self.max_tokenize is None:
+            object.__setattr__(self, "max_tokenize", DEFAULT_MAX_TOKENIZE.get(self.variant, 1))
         if not 0 <= self.batch_wait_ms <= 50:
             raise ValueError(f"batch_wait_ms must be in [0, 50], got {self.batch_wait_ms}")
         if min(self.max_batch, self.max_tokenize, self.threads, self.queue_size) < 1:
@@ -385,7 +392,9 @@ def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, 
         session.declare_queryable(p.BACKBONE_PREDICT_KEY, enqueue_queries(q, "predict"))
         session.declare_queryable(p.BACKBONE_MODEL_KEY, enqueue_queries(q, "model"))
         token = session.liveliness().declare_token(p.liveliness_key("backbone", me))
-        log.info("backbone %s serving %s (K=%d, D=%d) on %s", me, bundle_path, core.K, core.D, inputs)
+        log.info(
+            "backbone %s serving %s (%s, K=%d, D=%d) on %s", me, bundle_path, config.variant, core.K, core.D, inputs
+        )
 
         def handle(item: tuple) -> None:
             kind, key_or_query, payload, recv_ns = item

@@ -38,7 +38,10 @@ def backbone(
     batch_wait_ms: float = typer.Option(2.0, help="Longest wait for other robots' scans to share a batch (ms)."),
     max_batch: int = typer.Option(64, help="Most robots in one trunk call."),
     max_tokenize: int = typer.Option(
-        1, help="Most scans in one tokenizer call (a robot's scans share one); per scan, big calls are slower."
+        None,
+        help="Most scans in one tokenizer call (a robot's scans share one). Default: 1, or 4 with --variant bf16 "
+        "(per scan, ONNX Runtime is slower in big calls, the bf16 package faster).",
+        show_default=False,
     ),
     session_ttl_s: float = typer.Option(5.0, help="A robot silent this long loses its window (s)."),
     max_gap: int = typer.Option(3, help="Missing scans tolerated before a robot's window restarts."),

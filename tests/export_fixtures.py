@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from torch import nn
 
@@ -30,3 +31,13 @@ def small_model(seed: int = 0) -> PactModel:
 def paper_model(n_layer: int = 24, seed: int = 0) -> PactModel:
     torch.manual_seed(seed)
     return PactModel(preset("paper", n_layer=n_layer)).eval()
+
+
+@pytest.fixture(scope="session")
+def variant_bundle(tmp_path_factory):
+    """A small bundle holding both optional variants (int8, bf16), shared by the export and
+    server tests because the bf16 compile takes ~30 s."""
+    from export.exporter import export_bundle
+
+    path = tmp_path_factory.mktemp("variants") / "bundle"
+    return export_bundle(small_model(), path, int8=True, bf16=True, verify=False)

@@ -53,8 +53,9 @@ def wait_until(condition, timeout: float, what: str, every: float = 0.05):
 class Stack:
     """Real `pact serve ...` processes around one backbone endpoint; restartable one by one."""
 
-    def __init__(self, bundle: Path, tmp: Path, batch_wait_ms: float = 2.0):
+    def __init__(self, bundle: Path, tmp: Path, batch_wait_ms: float = 2.0, backbone_args: tuple[str, ...] = ()):
         self.bundle = bundle
+        self.backbone_args = list(backbone_args)
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         self.gateway_port = free_port()
         self.metrics_port = free_port()
@@ -79,6 +80,7 @@ class Stack:
                 "1",
                 "--session-ttl-s",
                 "3",
+                *self.backbone_args,
             ]
         if name in p.HEAD_KINDS:
             return [*serve, "head", name, "--bundle", str(self.bundle), *peer]

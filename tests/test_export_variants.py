@@ -8,7 +8,7 @@ import shutil
 
 import numpy as np
 import pytest
-from export_fixtures import small_model
+from export_fixtures import small_model, variant_bundle  # noqa: F401 - pytest fixture
 
 from export.bundle import BundleError, load_bundle
 from export.exporter import export_bundle
@@ -16,15 +16,8 @@ from export.optimize import VARIANT_MIN_COSINE, cosine_rows
 from export.spec import variant_file
 
 
-@pytest.fixture(scope="module")
-def variant_bundle(tmp_path_factory):
-    """One small bundle holding both variants (the bf16 compile takes ~30 s, so it is shared)."""
-    path = tmp_path_factory.mktemp("variants") / "bundle"
-    return export_bundle(small_model(), path, int8=True, bf16=True, verify=False)
-
-
 @pytest.mark.parametrize("variant", ["int8", "bf16"])
-def test_variant_is_measured_and_close_to_fp32(variant_bundle, variant):
+def test_variant_is_measured_and_close_to_fp32(variant_bundle, variant):  # noqa: F811
     recorded = json.loads((variant_bundle / "manifest.json").read_text())["variants"][variant]
     assert sorted(recorded["graphs"]) == ["tokenizer", "trunk"]
     accuracy = recorded["accuracy_vs_fp32"]
@@ -49,7 +42,7 @@ def test_variant_is_measured_and_close_to_fp32(variant_bundle, variant):
 
 
 @pytest.mark.parametrize("variant", ["int8", "bf16"])
-def test_variant_file_is_checked_and_missing_variant_is_explained(variant_bundle, variant, tmp_path):
+def test_variant_file_is_checked_and_missing_variant_is_explained(variant_bundle, variant, tmp_path):  # noqa: F811
     copy = shutil.copytree(variant_bundle, tmp_path / "bundle", ignore=shutil.ignore_patterns(".ort_cache"))
     target = copy / variant_file("trunk", variant)
     data = bytearray(target.read_bytes())
@@ -65,7 +58,7 @@ def test_variant_file_is_checked_and_missing_variant_is_explained(variant_bundle
         load_bundle(plain, variant="fp16")
 
 
-def test_bf16_compiled_for_another_machine_is_refused_before_loading(variant_bundle, tmp_path):
+def test_bf16_compiled_for_another_machine_is_refused_before_loading(variant_bundle, tmp_path):  # noqa: F811
     copy = shutil.copytree(variant_bundle, tmp_path / "bundle", ignore=shutil.ignore_patterns(".ort_cache"))
     manifest = json.loads((copy / "manifest.json").read_text())
     manifest["variants"]["bf16"]["compiled_for"]["cpu_isa"] = "neon"

@@ -83,19 +83,23 @@ def test_polar_mapping_head_draws_free_space_up_to_its_ranges():
     head = PactModel(cfg).heads["mapping"].eval()
     assert isinstance(head, PolarMappingHead)
     x = torch.randn(B, cfg.n_embd)
-    assert head(x).shape == (B, 64, 64) and head.free_range(x).shape == (B, 64)
-    assert ((head.free_range(x) > 0) & (head.free_range(x) < head.cap)).all()
+    r, s = head.free_range(x)
+    assert head(x).shape == (B, 64, 64) and r.shape == s.shape == (B, 64)
+    assert ((r > 0) & (r < head.cap) & (s >= head.min_scale)).all()
     with torch.no_grad():
         head.free_logit.fill_(-5.0)
         head.hit_logit.fill_(5.0)
-        ranges = torch.full((1, 64), 1.0)
-        ranges[0, 32] = head.cap  # bin 32 is angle 0: straight ahead (+x, the rows) free to the edge
-        logits = head.render(ranges, torch.full((1, 64, 64), 1.5))[0]
+        r = torch.full((1, 64), 1.0)
+        r[0, 32] = head.cap  # bin 32 is angle 0: straight ahead (+x, the rows) free to the edge
+        sharp = torch.full((1, 64), head.min_scale)
+        logits = head.render(r, sharp, torch.full((1, 64, 64), 1.5))[0]
+        blurred = head.render(r, sharp * 8, torch.full((1, 64, 64), 1.5))[0]
     ahead, left = logits[32 + 21, 31:33], logits[31:33, 32 + 21]  # ~5 m forward, ~5 m to the left
     torch.testing.assert_close(ahead, torch.full((2,), -5.0), atol=0.05, rtol=0)
     torch.testing.assert_close(left, torch.full((2,), 1.5), atol=0.05, rtol=0)  # behind its 1 m return: the prior
     assert logits[32, 32:].argmax() in (5, 6) and logits[32, 32:].max() > 3  # the return: ~1.3 m to the left
     assert (logits[31:33, 31:33] < -4.9).all()  # the robot's own cells are free
+    assert blurred[32, 32:].max() < logits[32, 32:].max() - 1  # an uncertain range draws a soft edge
 
 
 def test_polar_scan_range_is_the_nearest_return_of_each_bin():
@@ -111,7 +115,9 @@ def test_polar_scan_range_is_the_nearest_return_of_each_bin():
     target = head.scan_range(scans)[0]
     assert target[:5].tolist() == [2.0, math.inf, cfg.scan.range_max, cfg.scan.range_min, math.inf]
     assert (target[5:] == 6.0).all()
-    assert head.range_loss(torch.zeros(1, cfg.n_embd), scans).item() > 0
+    x = torch.randn(1, cfg.n_embd, requires_grad=True)
+    head.range_loss(x, scans).backward()  # the unknown bins' +inf must not reach the gradient
+    assert torch.isfinite(x.grad).all() and x.grad.abs().sum() > 0
 
 
 def test_mapping_decoder_config_defaults_to_deconv_for_old_checkpoints():

@@ -91,14 +91,10 @@ def _batch(dataset, k, n=16):
     return torch.utils.data.default_collate([data[i] for i in range(0, 8 * n, 8)])
 
 
-@pytest.mark.parametrize(
-    "overrides",
-    [{}, {"policy_bins": 27}, {"mapping_decoder": "polar"}],
-    ids=["regressed-policy", "binned-policy", "polar-map"],
-)
-def test_tiny_model_overfits_a_tiny_batch(dataset, overrides):
+@pytest.mark.parametrize("policy_bins", [0, 27], ids=["regressed-policy", "binned-policy"])
+def test_tiny_model_overfits_a_tiny_batch(dataset, policy_bins):
     torch.manual_seed(0)
-    model = PactModel(tiny_config(**overrides))
+    model = PactModel(tiny_config(policy_bins=policy_bins))
     losses = PactLosses(model, ("state", "action", "localization", "mapping"))
     batch = _batch(dataset, model.cfg.context_steps)
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
@@ -112,15 +108,28 @@ def test_tiny_model_overfits_a_tiny_batch(dataset, overrides):
     with torch.no_grad():
         last = {k: float(v) for k, v in losses(batch).items()}
     assert last["loss"] < 0.4 * first["loss"], (first, last)
-    terms = (
-        "action",
-        "state",
-        "localization",
-        "mapping",
-        *(["mapping_range"] if "mapping_decoder" in overrides else []),
-    )
-    for term in terms:
+    for term in ("action", "state", "localization", "mapping"):
         assert last[term] < 0.7 * first[term], (term, first[term], last[term])
+
+
+def test_tiny_polar_mapping_head_fits_a_tiny_batch_through_its_renderer(dataset):
+    torch.manual_seed(0)
+    model = PactModel(tiny_config(mapping_decoder="polar"))
+    losses = PactLosses(model, ("mapping",))
+    batch = _batch(dataset, model.cfg.context_steps, n=8)
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    with torch.no_grad():
+        first = {k: float(v) for k, v in losses(batch).items()}
+    for _ in range(40):
+        out = losses(batch)
+        opt.zero_grad()
+        out["loss"].backward()
+        opt.step()
+    with torch.no_grad():
+        last = {k: float(v) for k, v in losses(batch).items()}
+    assert last["loss"] == pytest.approx(last["mapping"] + last["mapping_range"])  # both terms train
+    assert last["mapping"] < 0.7 * first["mapping"], (first, last)
+    assert last["mapping_range"] < first["mapping_range"] - 0.5, (first, last)  # nats: ranges placed, scales shrunk
 
 
 def _weights(run: Path) -> dict[str, torch.Tensor]:
