@@ -339,36 +339,36 @@ class PolarMappingHead(nn.Module):
     """X(s_t) -> the same 64x64 occupancy logits, drawn from a predicted scan instead of decoded.
 
     A deconv head must learn, from one global vector, the free-space polygon a scan sweeps out,
-    which it barely does (docs/model.md). Here an MLP predicts only the free distance r_k along
-    each of N directions (angle bins; theta_k = -pi + k 2pi/N, the scan's convention) and a deconv
-    head a prior for what the scan cannot see; a fixed renderer combines them per cell, from each
-    cell's constant distance d and bin position (precomputed, so no atan2 at run time):
+    which it barely does (docs/model.md). Here an MLP predicts, along each of N directions (angle
+    bins; theta_k = -pi + k 2pi/N, the scan's convention), the distance R_k to the first obstacle
+    as a logistic distribution (location r_k, scale s_k), and a deconv head a prior for what the
+    scan cannot see. A fixed renderer draws each cell from its constant distance d and bin
+    position (precomputed, so no atan2 at run time) as the expected zone the cell falls in:
 
-        r(cell) = linear interpolation of r_k between the cell's two neighbouring bins
-        a       = (r(cell) - d) / tau                         tau = half a cell
-        w_free  = sigmoid(a)                                   in front of the return
-        w_back  = sigmoid(-a - h / tau)                        more than h = 2 cells behind it
+        r, s    = linear interpolation of r_k, s_k between the cell's two neighbouring bins
+        w_free  = P(R > d)         = sigmoid((r - d) / s)      in front of the first return
+        w_back  = P(R < d - h)     = sigmoid((d - h - r) / s)  more than h = 2 cells behind it
         logits  = w_free * l_free + (1 - w_free - w_back) * l_hit + w_back * prior
 
-    with learned scalars l_free, l_hit (w_free + w_back <= 1, so the hit weight is never
-    negative). Everything is smooth in r, but the BCE alone hardly moves it: only cells within a
-    few tau of r give it a gradient, and near the robot the prior is as good as "free" (measured
-    in docs/model.md: ranges optimised per scan by the BCE stay where they start). So training
-    also fits r to the scan itself (``range_loss``: per bin, the nearest return of its beams) and
-    the BCE then only has to learn the logits and the prior. r = cap * sigmoid(z) with cap = the
-    map's half-diagonal, so "no return" (free to the edge) is r near the cap, reached smoothly.
+    with learned scalars l_free, l_hit. Training fits (r_k, s_k) to the scan itself (``range_loss``:
+    the logistic negative log-likelihood of each bin's nearest return) besides the map BCE: the BCE
+    alone hardly moves r, since only cells within a few s of it give a gradient (measured in
+    docs/model.md). The scale is what the NLL learns as the range's uncertainty, so a direction the
+    embedding cannot place draws a soft edge rather than a confident wrong one. r = cap *
+    sigmoid(z), cap = the map's half-diagonal: "no return" (free to the edge) is r near the cap.
     """
 
-    init_range_m = 3.0
+    init_range_m = 3.0  # r starts here; s starts at 1 m and stays above half a cell
 
     def __init__(self, cfg: PactConfig):
         super().__init__()
         n, size, extent = cfg.mapping_polar_bins, cfg.map_size, cfg.map_extent_m
         res = extent / size
-        self.bins, self.size, self.tau, self.back = n, size, res / 2, 2 * res
+        self.bins, self.size, self.back, self.min_scale = n, size, 2 * res, res / 2
         self.cap = extent / 2 * math.sqrt(2)
         self.range_offset = math.log(self.init_range_m / (self.cap - self.init_range_m))  # logit(init / cap)
-        self.ranges = mlp([cfg.n_embd, 2 * cfg.n_embd, n])
+        self.scale_offset = math.log(math.expm1(1.0 - self.min_scale))  # softplus^-1(1 m - min_scale)
+        self.ranges = mlp([cfg.n_embd, 2 * cfg.n_embd, 2 * n])
         self.prior = MappingHead(cfg)
         self.free_logit = nn.Parameter(torch.tensor(-2.0))
         self.hit_logit = nn.Parameter(torch.tensor(2.0))
@@ -387,9 +387,11 @@ class PolarMappingHead(nn.Module):
         self.register_buffer("beam_bin", ((beams + math.pi) * n / (2 * math.pi)).round().long() % n, persistent=False)
         self.range_min, self.range_max = scan.range_min, scan.range_max
 
-    def free_range(self, state_embedding: torch.Tensor) -> torch.Tensor:
-        """[B, D] -> [B, N] predicted free distance (m) along each angle bin."""
-        return self.cap * torch.sigmoid(self.ranges(state_embedding) + self.range_offset)
+    def free_range(self, state_embedding: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """[B, D] -> location r and scale s (m), each [B, N], of the free distance along each bin."""
+        z_range, z_scale = self.ranges(state_embedding).chunk(2, dim=-1)
+        r = self.cap * torch.sigmoid(z_range + self.range_offset)
+        return r, self.min_scale + F.softplus(z_scale + self.scale_offset)
 
     def scan_range(self, ranges: torch.Tensor) -> torch.Tensor:
         """[B, num_beams] raw scan -> [B, N] free distance per bin: the nearest return among its
@@ -403,26 +405,31 @@ class PolarMappingHead(nn.Module):
         return out.scatter_reduce(1, self.beam_bin.expand_as(value), value, "amin")
 
     def range_loss(self, state_embedding: torch.Tensor, ranges: torch.Tensor) -> torch.Tensor:
-        """Mean |r_pred - scan_range| over the bins the scan says something about, as a fraction
-        of range_max (so it is O(0.01-0.1), beside the map BCE)."""
+        """Mean logistic negative log-likelihood (nats, up to a constant) of the scan's per-bin
+        free distance under the predicted (r, s), over the bins the scan says something about."""
         target = self.scan_range(ranges)
         known = torch.isfinite(target)
-        error = (self.free_range(state_embedding) - torch.where(known, target, 0.0)).abs()
-        return (error * known).sum() / known.sum().clamp(min=1) / self.range_max
+        r, s = self.free_range(state_embedding)
+        z = (torch.where(known, target, r) - r) / s
+        nll = torch.log(s) + 2 * F.softplus(z) - z
+        return (nll * known).sum() / known.sum().clamp(min=1)
 
-    def render(self, ranges: torch.Tensor, prior: torch.Tensor) -> torch.Tensor:
-        """[B, N] ranges and [B, S, S] prior logits -> [B, S, S] occupancy logits."""
+    def render(self, r: torch.Tensor, s: torch.Tensor, prior: torch.Tensor) -> torch.Tensor:
+        """[B, N] range locations and scales and [B, S, S] prior logits -> [B, S, S] logits."""
         shape = (-1, self.size, self.size)
-        lower = ranges.index_select(1, self.bin_lower).view(shape)
-        upper = ranges.index_select(1, self.bin_upper).view(shape)
-        a = (torch.lerp(lower, upper, self.upper_weight) - self.distance) / self.tau
-        w_free = torch.sigmoid(a)
-        w_back = torch.sigmoid(-a - self.back / self.tau)
+
+        def per_cell(v: torch.Tensor) -> torch.Tensor:
+            lower, upper = v.index_select(1, self.bin_lower).view(shape), v.index_select(1, self.bin_upper).view(shape)
+            return torch.lerp(lower, upper, self.upper_weight)
+
+        r_cell, s_cell = per_cell(r), per_cell(s)
+        w_free = torch.sigmoid((r_cell - self.distance) / s_cell)
+        w_back = torch.sigmoid((self.distance - self.back - r_cell) / s_cell)
         return w_free * self.free_logit + (1 - w_free - w_back) * self.hit_logit + w_back * prior
 
     def forward(self, state_embedding: torch.Tensor) -> torch.Tensor:
         """[B, D] -> occupancy logits [B, map_size, map_size] (sigmoid gives probabilities)."""
-        return self.render(self.free_range(state_embedding), self.prior(state_embedding))
+        return self.render(*self.free_range(state_embedding), self.prior(state_embedding))
 
 
 def build_mapping_head(cfg: PactConfig) -> nn.Module:
