@@ -103,6 +103,9 @@ def register(app: typer.Typer) -> None:
             "--mapping-decoder",
             help="mapping head: deconv (default) | polar (per-direction free distance drawn into the grid)",
         ),
+        "mapping_range_weight": typer.Option(
+            None, "--mapping-range-weight", help="polar mapping head: weight of its range loss (default 1)"
+        ),
     }
 
     @train_app.command("pretrain")
@@ -116,6 +119,7 @@ def register(app: typer.Typer) -> None:
         dropout: float = typer.Option(None, "--dropout", help="override dropout"),
         policy_bins: int = common["policy_bins"],
         mapping_decoder: str = common["mapping_decoder"],
+        mapping_range_weight: float = common["mapping_range_weight"],
         objective: str = typer.Option("state+action", help="state+action | state | action"),
         steps: int = typer.Option(2000, help="optimizer steps"),
         batch_size: int = common["batch_size"],
@@ -135,7 +139,8 @@ def register(app: typer.Typer) -> None:
                           seed=seed, workers=workers, ckpt_every=ckpt_every, log_every=log_every,
                           max_episodes=max_episodes, resume=resume, action_noise=action_noise)  # fmt: skip
         cfg = _model_config(preset_name, n_layer=layers, context_steps=context, beam_stride=beam_stride,
-                            dropout=dropout, policy_bins=policy_bins, mapping_decoder=mapping_decoder)  # fmt: skip
+                            dropout=dropout, policy_bins=policy_bins, mapping_decoder=mapping_decoder,
+                            mapping_range_weight=mapping_range_weight)  # fmt: skip
         _run(s, cfg, False, 0, 0, None)
 
     @train_app.command("finetune")
@@ -150,6 +155,7 @@ def register(app: typer.Typer) -> None:
         context: int = typer.Option(None, "--context", help="for --init scratch: K"),
         policy_bins: int = common["policy_bins"],
         mapping_decoder: str = common["mapping_decoder"],
+        mapping_range_weight: float = common["mapping_range_weight"],
         steps: int = typer.Option(1000),
         batch_size: int = common["batch_size"],
         lr: float = typer.Option(None, help="peak learning rate (default 6e-5)"),
@@ -172,7 +178,7 @@ def register(app: typer.Typer) -> None:
         cfg = None
         if scratch:
             cfg = _model_config(preset_name, n_layer=layers, context_steps=context, policy_bins=policy_bins,
-                                mapping_decoder=mapping_decoder)  # fmt: skip
+                                mapping_decoder=mapping_decoder, mapping_range_weight=mapping_range_weight)  # fmt: skip
         _run(s, cfg, False, 0, 0, None)
 
     @train_app.command("joint")
@@ -186,6 +192,7 @@ def register(app: typer.Typer) -> None:
         dropout: float = typer.Option(None, "--dropout"),
         policy_bins: int = common["policy_bins"],
         mapping_decoder: str = common["mapping_decoder"],
+        mapping_range_weight: float = common["mapping_range_weight"],
         objective: str = typer.Option("state+action", help="pretraining terms trained with the heads"),
         steps: int = typer.Option(2000),
         batch_size: int = common["batch_size"],
@@ -214,7 +221,8 @@ def register(app: typer.Typer) -> None:
                           seed=seed, workers=workers, ckpt_every=ckpt_every, log_every=log_every,
                           max_episodes=max_episodes, resume=resume, action_noise=action_noise)  # fmt: skip
         cfg = _model_config(preset_name, n_layer=layers, context_steps=context, beam_stride=beam_stride,
-                            dropout=dropout, policy_bins=policy_bins, mapping_decoder=mapping_decoder)  # fmt: skip
+                            dropout=dropout, policy_bins=policy_bins, mapping_decoder=mapping_decoder,
+                            mapping_range_weight=mapping_range_weight)  # fmt: skip
         _run(s, cfg, evaluate, deployments, max_steps, publish, eval_data)
 
     @train_app.command("bench")

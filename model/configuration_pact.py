@@ -94,6 +94,7 @@ class PactConfig:
     # without the key (every checkpoint and bundle written before it existed) means "deconv".
     mapping_decoder: MappingDecoder = "deconv"
     mapping_polar_bins: int = 90
+    mapping_range_weight: float = 1.0  # polar: weight of its ranges' NLL against the scan in the training loss
 
     preset: str = "custom"
 
@@ -146,6 +147,7 @@ class PactConfig:
                 f"mapping_decoder must be {'|'.join(MAPPING_DECODERS)}, got {self.mapping_decoder!r}",
             ),
             (self.mapping_polar_bins >= 8, f"mapping_polar_bins must be >= 8, got {self.mapping_polar_bins}"),
+            (self.mapping_range_weight >= 0, f"mapping_range_weight must be >= 0, got {self.mapping_range_weight}"),
             (
                 len(self.localization_scale) == 3 and all(v > 0 for v in self.localization_scale),
                 f"localization_scale needs 3 positive values, got {self.localization_scale}",

@@ -201,7 +201,7 @@ class PactLosses(nn.Module):
                 out["mapping_range"] = head.range_loss(x, batch["ranges"][:, -target.shape[1] :].flatten(0, 1))
         out["loss"] = sum(out[k] for k in self.terms)
         if "mapping_range" in out:
-            out["loss"] = out["loss"] + out["mapping_range"]
+            out["loss"] = out["loss"] + cfg.mapping_range_weight * out["mapping_range"]
         out["token_var"] = tokens.detach().var(dim=(0, 1)).mean()
         return out
 

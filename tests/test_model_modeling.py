@@ -129,6 +129,8 @@ def test_mapping_decoder_config_defaults_to_deconv_for_old_checkpoints():
         tiny_config(mapping_decoder="bev")
     with pytest.raises(ConfigError, match="mapping_polar_bins"):
         tiny_config(mapping_decoder="polar", mapping_polar_bins=4)
+    with pytest.raises(ConfigError, match="mapping_range_weight"):
+        tiny_config(mapping_decoder="polar", mapping_range_weight=-1.0)
 
 
 def test_invalid_returns_are_masked_not_propagated(model):
