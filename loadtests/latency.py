@@ -30,6 +30,8 @@ from pathlib import Path
 if __package__ in (None, ""):  # run as a script: make the repository root importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from export.spec import BUNDLE_VARIANTS  # noqa: E402 - after the path fix above
+
 REPO = Path(__file__).resolve().parent.parent
 CACHE = REPO / "build" / "loadtests"
 SWEEP_LAYERS = (3, 6, 12, 24)
@@ -89,6 +91,26 @@ def prepare_model(
         save_checkpoint(checkpoint, model, {"note": "random weights for the load test"})
         export_bundle(model, bundle, metrics={"note": "random weights for the load test"})
     return bundle, checkpoint
+
+
+def with_variant(bundle: Path, checkpoint: Path | None, variant: str) -> Path:
+    """``bundle`` if it holds ``variant`` (int8, bf16), else a re-export of ``checkpoint`` that
+    does, cached beside the bundle (a bf16 compile takes about a minute)."""
+    from export.bundle import read_manifest
+
+    if variant == "fp32" or variant in read_manifest(bundle).get("variants", {}):
+        return bundle
+    if checkpoint is None:
+        raise SystemExit(f"{bundle} has no {variant} variant: re-export it with `pact export --{variant}`")
+    out = bundle.parent / f"{bundle.name}-{variant}"
+    if variant not in (read_manifest(out).get("variants", {}) if (out / "manifest.json").is_file() else {}):
+        from export.exporter import export_bundle
+        from model.checkpoint import load_checkpoint
+
+        print(f"exporting {checkpoint} with its {variant} variant to {out} ...", flush=True)
+        model, metrics = load_checkpoint(checkpoint)
+        export_bundle(model, out, metrics=metrics, **{variant: True})
+    return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -186,7 +208,7 @@ def run_serving(bundle: Path, pool, args, robot_counts, log_dir: Path, search: b
     from clients.stack import open_peer, serving
 
     backbone_args = ("--threads", str(args.backbone_threads)) if args.backbone_threads else ()
-    backbone_args += tuple(shlex.split(args.backbone_args))
+    backbone_args += ("--variant", args.variant, *shlex.split(args.backbone_args))
     cfg = bundle_config(bundle)
     image_size = cfg.image_size if cfg.observation == "rgb" else None
     with serving(bundle, log_dir, args.rate, backbone_args=backbone_args, nice=args.nice, image_size=image_size) as (
@@ -329,6 +351,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--check", action="store_true", help="exit 1 when the main run misses the budget")
     p.add_argument("--backbone-threads", type=int, help="ONNX Runtime threads of the backbone (default: its own)")
     p.add_argument(
+        "--variant",
+        choices=BUNDLE_VARIANTS,
+        default="fp32",
+        help="tokenizer/trunk variant the backbone serves; the model is re-exported with it when needed "
+        "(bf16: AOTInductor for this CPU's AMX, see docs/export.md)",
+    )
+    p.add_argument(
         "--backbone-args",
         default="",
         help="more `pact serve backbone` flags, one string: --backbone-args='--max-tokenize 16' (note the =)",
@@ -378,6 +407,7 @@ def main(argv: list[str] | None = None) -> int:
     peak.update(gflops_1_thread=round(one_thread, 1), threads=threads)
     print(f"GEMM peak (ONNX Runtime fp32 MatMul 1024^3): {peak['gflops']} GFLOP/s on {threads} threads", flush=True)
     bundle, checkpoint = prepare_model(args.layers, args.seed, args.bundle, args.checkpoint, args.preset, args.modality)
+    bundle = with_variant(bundle, checkpoint, args.variant)
     cfg = bundle_config(bundle)
     pool = traffic_pool(cfg, args)
 
@@ -404,6 +434,7 @@ def main(argv: list[str] | None = None) -> int:
         "preset": cfg.preset,
         "phases": "aligned" if args.aligned else "random",
         "backbone_args": args.backbone_args,
+        "variant": args.variant,
         "machine": {"cpus": threads, "nice": args.nice, "note": "shared with other work; see docs/loadtest.md"},
     }
     if base is not None:
@@ -434,6 +465,7 @@ def sweep(args, pool, peak: dict, work: Path) -> dict:
     rows = []
     for layers in args.sweep_layers:
         bundle, checkpoint = prepare_model(layers, args.seed, None, None, args.preset, args.modality)
+        bundle = with_variant(bundle, checkpoint, args.variant)
         served = run_serving(bundle, pool, args, [1], work / f"L{layers}", search=True)
         one = served["runs"][0]
         row = {"layers": layers, "one_robot": one, **step_numbers(bundle_config(bundle), args.rate, peak, one)}
