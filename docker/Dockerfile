@@ -30,6 +30,12 @@ COPY loadtests/ loadtests/
 RUN pip install -c constraints.txt .
 
 FROM ${BASE_IMAGE} AS runtime
+# `pact export --bf16` compiles C++ (AOTInductor) on the machine that will serve the bundle, so
+# it runs in the container there: build with --build-arg WITH_CXX=1 to have g++ in the image.
+ARG WITH_CXX=0
+RUN if [ "${WITH_CXX}" = 1 ]; then \
+      apt-get update && apt-get install -y --no-install-recommends g++ && rm -rf /var/lib/apt/lists/*; \
+    fi
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     PACT_BUNDLE=/bundle
