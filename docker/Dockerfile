@@ -33,6 +33,8 @@ FROM ${BASE_IMAGE} AS runtime
 # `pact export --bf16` compiles C++ (AOTInductor) on the machine that will serve the bundle, so
 # it runs in the container there: build with --build-arg WITH_CXX=1 to have g++ in the image.
 ARG WITH_CXX=0
+# Unpinned on purpose: bookworm's g++ moves with its security updates, a pinned version vanishes.
+# hadolint ignore=DL3008
 RUN if [ "${WITH_CXX}" = 1 ]; then \
       apt-get update && apt-get install -y --no-install-recommends g++ && rm -rf /var/lib/apt/lists/*; \
     fi
