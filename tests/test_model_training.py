@@ -91,22 +91,27 @@ def _batch(dataset, k, n=16):
     return torch.utils.data.default_collate([data[i] for i in range(0, 8 * n, 8)])
 
 
-@pytest.mark.parametrize("policy_bins", [0, 27], ids=["regressed-policy", "binned-policy"])
-def test_tiny_model_overfits_a_tiny_batch(dataset, policy_bins):
-    torch.manual_seed(0)
-    model = PactModel(tiny_config(policy_bins=policy_bins))
-    losses = PactLosses(model, ("state", "action", "localization", "mapping"))
-    batch = _batch(dataset, model.cfg.context_steps)
-    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+def _fit(losses: PactLosses, batch: dict, steps: int) -> tuple[dict[str, float], dict[str, float]]:
+    """Every loss term before and after ``steps`` AdamW steps on one batch."""
+    opt = torch.optim.AdamW(losses.parameters(), lr=3e-3)
     with torch.no_grad():
         first = {k: float(v) for k, v in losses(batch).items()}
-    for _ in range(150):
+    for _ in range(steps):
         out = losses(batch)
         opt.zero_grad()
         out["loss"].backward()
         opt.step()
     with torch.no_grad():
         last = {k: float(v) for k, v in losses(batch).items()}
+    return first, last
+
+
+@pytest.mark.parametrize("policy_bins", [0, 27], ids=["regressed-policy", "binned-policy"])
+def test_tiny_model_overfits_a_tiny_batch(dataset, policy_bins):
+    torch.manual_seed(0)
+    model = PactModel(tiny_config(policy_bins=policy_bins))
+    losses = PactLosses(model, ("state", "action", "localization", "mapping"))
+    first, last = _fit(losses, _batch(dataset, model.cfg.context_steps), 150)
     assert last["loss"] < 0.4 * first["loss"], (first, last)
     for term in ("action", "state", "localization", "mapping"):
         assert last[term] < 0.7 * first[term], (term, first[term], last[term])
@@ -115,18 +120,7 @@ def test_tiny_model_overfits_a_tiny_batch(dataset, policy_bins):
 def test_tiny_polar_mapping_head_fits_a_tiny_batch_through_its_renderer(dataset):
     torch.manual_seed(0)
     model = PactModel(tiny_config(mapping_decoder="polar"))
-    losses = PactLosses(model, ("mapping",))
-    batch = _batch(dataset, model.cfg.context_steps, n=8)
-    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
-    with torch.no_grad():
-        first = {k: float(v) for k, v in losses(batch).items()}
-    for _ in range(40):
-        out = losses(batch)
-        opt.zero_grad()
-        out["loss"].backward()
-        opt.step()
-    with torch.no_grad():
-        last = {k: float(v) for k, v in losses(batch).items()}
+    first, last = _fit(PactLosses(model, ("mapping",)), _batch(dataset, model.cfg.context_steps, n=8), 40)
     assert last["loss"] == pytest.approx(last["mapping"] + last["mapping_range"])  # both terms train
     assert last["mapping"] < 0.7 * first["mapping"], (first, last)
     assert last["mapping_range"] < first["mapping_range"] - 0.5, (first, last)  # nats: ranges placed, scales shrunk
