@@ -16,6 +16,9 @@ Losses (each O(1) at initialisation so they can be summed unweighted):
 - ``localization``: MSE of the pose delta (dx, dy, dtheta) in units of ``localization_scale``.
 - ``mapping``: binary cross-entropy of the 64x64 occupancy logits of the newest half of the
   window's states (evaluation reports the paper's MSE of the probabilities at the newest state).
+- ``mapping_range`` (polar mapping head on LiDAR only): the logistic NLL of each angle bin's
+  nearest return in those states' scans under the head's predicted range, times
+  ``mapping_range_weight`` (the BCE alone barely moves the ranges; docs/model.md).
 
 Causal-confusion guard: the expert steers smoothly, so a policy that sees a_{t-1} can score well
 by copying it and never learn to read the scan (measured: with the history zeroed, such a
