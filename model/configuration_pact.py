@@ -11,12 +11,12 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 Observation = Literal["lidar", "bev", "rgb"]
 ActionKind = Literal["continuous", "discrete"]
 MappingDecoder = Literal["deconv", "polar"]
-MAPPING_DECODERS: tuple[str, ...] = ("deconv", "polar")
+MAPPING_DECODERS: tuple[str, ...] = get_args(MappingDecoder)
 
 
 class ConfigError(ValueError):
