@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import shutil
+
 import pytest
 import torch
 from torch import nn
@@ -33,11 +35,17 @@ def paper_model(n_layer: int = 24, seed: int = 0) -> PactModel:
     return PactModel(preset("paper", n_layer=n_layer)).eval()
 
 
+# AOTInductor compiles the bf16 variant with the system's g++ (a system package, not a Python
+# one); on a machine without it the bf16 tests say so and skip, the int8 ones still run.
+HAS_CXX = shutil.which("g++") is not None
+needs_cxx = pytest.mark.skipif(not HAS_CXX, reason="no g++ on PATH: AOTInductor cannot compile the bf16 variant")
+
+
 @pytest.fixture(scope="session")
 def variant_bundle(tmp_path_factory):
-    """A small bundle holding both optional variants (int8, bf16), shared by the export and
-    server tests because the bf16 compile takes ~30 s."""
+    """A small bundle holding the optional variants (int8, and bf16 where g++ exists), shared by
+    the export and server tests because the bf16 compile takes ~30 s."""
     from export.exporter import export_bundle
 
     path = tmp_path_factory.mktemp("variants") / "bundle"
-    return export_bundle(small_model(), path, int8=True, bf16=True, verify=False)
+    return export_bundle(small_model(), path, int8=True, bf16=HAS_CXX, verify=False)

@@ -8,7 +8,7 @@ import shutil
 
 import numpy as np
 import pytest
-from export_fixtures import small_model, variant_bundle  # noqa: F401 - pytest fixture
+from export_fixtures import needs_cxx, small_model, variant_bundle  # noqa: F401 - pytest fixture
 
 from export.bundle import BundleError, load_bundle
 from export.exporter import export_bundle
@@ -16,7 +16,7 @@ from export.optimize import VARIANT_MIN_COSINE, cosine_rows
 from export.spec import variant_file
 
 
-@pytest.mark.parametrize("variant", ["int8", "bf16"])
+@pytest.mark.parametrize("variant", ["int8", pytest.param("bf16", marks=needs_cxx)])
 def test_variant_is_measured_and_close_to_fp32(variant_bundle, variant):  # noqa: F811
     recorded = json.loads((variant_bundle / "manifest.json").read_text())["variants"][variant]
     assert sorted(recorded["graphs"]) == ["tokenizer", "trunk"]
@@ -41,7 +41,7 @@ def test_variant_is_measured_and_close_to_fp32(variant_bundle, variant):  # noqa
         other.tokenizer(scans[:, :10])
 
 
-@pytest.mark.parametrize("variant", ["int8", "bf16"])
+@pytest.mark.parametrize("variant", ["int8", pytest.param("bf16", marks=needs_cxx)])
 def test_variant_file_is_checked_and_missing_variant_is_explained(variant_bundle, variant, tmp_path):  # noqa: F811
     copy = shutil.copytree(variant_bundle, tmp_path / "bundle", ignore=shutil.ignore_patterns(".ort_cache"))
     target = copy / variant_file("trunk", variant)
@@ -58,6 +58,7 @@ def test_variant_file_is_checked_and_missing_variant_is_explained(variant_bundle
         load_bundle(plain, variant="fp16")
 
 
+@needs_cxx
 def test_bf16_compiled_for_another_machine_is_refused_before_loading(variant_bundle, tmp_path):  # noqa: F811
     copy = shutil.copytree(variant_bundle, tmp_path / "bundle", ignore=shutil.ignore_patterns(".ort_cache"))
     manifest = json.loads((copy / "manifest.json").read_text())

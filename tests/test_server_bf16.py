@@ -5,7 +5,7 @@ import time
 
 import numpy as np
 import pytest
-from export_fixtures import variant_bundle  # noqa: F401 - pytest fixture
+from export_fixtures import needs_cxx, variant_bundle  # noqa: F401 - pytest fixture
 from server_fixtures import RobotFleet, Stack, make_scan, wait_until
 
 from export.bundle import load_bundle
@@ -13,7 +13,7 @@ from export.optimize import VARIANT_MIN_COSINE, cosine_rows
 from server import protocol as p
 from server.backbone import BackboneConfig, BackboneCore
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = [pytest.mark.timeout(120), needs_cxx]
 
 
 def test_a_bf16_backbone_serves_embeddings_close_to_fp32(variant_bundle, tmp_path):  # noqa: F811
