@@ -51,13 +51,17 @@ class ServiceError(RuntimeError):
 
 
 def handle_termination() -> None:
-    """Make SIGTERM and SIGHUP raise SystemExit in the main thread, so ``with`` blocks unwind."""
+    """Make SIGTERM and SIGHUP raise SystemExit and SIGINT KeyboardInterrupt in the main thread,
+    so ``with`` blocks unwind. SIGINT is set explicitly because a process started in the
+    background of a non-interactive shell inherits it ignored, and Python then keeps it ignored:
+    ``kill -INT`` (or a supervisor's Ctrl-C) would leave the services running."""
 
     def _raise(signum: int, _frame: object) -> None:
         raise SystemExit(128 + signum)
 
     for sig in (signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, _raise)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def python_command(module: str, *args: str) -> list[str]:

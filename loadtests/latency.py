@@ -19,6 +19,7 @@ Only 127.0.0.1 is ever used. See docs/loadtest.md for what each number means.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import shlex
@@ -55,6 +56,31 @@ def model_config(preset_name: str, modality: str, layers: int):
 # The model under test.
 
 
+# The sources that decide what an exported bundle holds: a cached bundle written by other
+# versions of them is exported again, so an exporter change is never compared against stale graphs.
+EXPORT_SOURCES = ("export/exporter.py", "export/passes.py", "export/compiled.py", "model/modeling_pact.py")
+
+
+def export_fingerprint() -> str:
+    digest = hashlib.sha256()
+    for name in EXPORT_SOURCES:
+        digest.update((REPO / name).read_bytes())
+    return digest.hexdigest()[:16]
+
+
+def cached(bundle: Path) -> bool:
+    """``bundle`` exists and was exported by the current exporter and model code."""
+    stamp = bundle / "export.fingerprint"
+    return (bundle / "manifest.json").is_file() and stamp.is_file() and stamp.read_text() == export_fingerprint()
+
+
+def export_cached(model, bundle: Path, **kwargs) -> None:
+    from export.exporter import export_bundle
+
+    export_bundle(model, bundle, **kwargs)
+    (bundle / "export.fingerprint").write_text(export_fingerprint())
+
+
 def prepare_model(
     layers: int,
     seed: int,
@@ -68,28 +94,30 @@ def prepare_model(
         return bundle, checkpoint
     if checkpoint is not None:
         out = CACHE / f"bundle-of-{checkpoint.resolve().name}"
-        if not (out / "manifest.json").is_file():
-            from export.exporter import export_bundle
+        if not cached(out):
             from model.checkpoint import load_checkpoint
 
             model, metrics = load_checkpoint(checkpoint)
-            export_bundle(model, out, metrics=metrics)
+            export_cached(model, out, metrics=metrics)
         return out, checkpoint
     name = "paper" if (preset_name, modality) == ("paper", "lidar") else f"{preset_name}-{modality}"
     root = CACHE / f"{name}-L{layers}-seed{seed}"
     bundle, checkpoint = root / "bundle", root / "checkpoint"
-    if not ((bundle / "manifest.json").is_file() and (checkpoint / "model.safetensors").is_file()):
+    if not (checkpoint / "model.safetensors").is_file():
         import torch
 
-        from export.exporter import export_bundle
         from model.checkpoint import save_checkpoint
         from model.modeling_pact import PactModel
 
-        print(f"building and exporting a random {name} model with {layers} layers ...", flush=True)
+        print(f"building a random {name} model with {layers} layers ...", flush=True)
         torch.manual_seed(seed)
         model = PactModel(model_config(preset_name, modality, layers))
         save_checkpoint(checkpoint, model, {"note": "random weights for the load test"})
-        export_bundle(model, bundle, metrics={"note": "random weights for the load test"})
+    if not cached(bundle):
+        from model.checkpoint import load_checkpoint
+
+        print(f"exporting {checkpoint} to {bundle} ...", flush=True)
+        export_cached(load_checkpoint(checkpoint)[0], bundle, metrics={"note": "random weights for the load test"})
     return bundle, checkpoint
 
 
@@ -103,13 +131,12 @@ def with_variant(bundle: Path, checkpoint: Path | None, variant: str) -> Path:
     if checkpoint is None:
         raise SystemExit(f"{bundle} has no {variant} variant: re-export it with `pact export --{variant}`")
     out = bundle.parent / f"{bundle.name}-{variant}"
-    if variant not in (read_manifest(out).get("variants", {}) if (out / "manifest.json").is_file() else {}):
-        from export.exporter import export_bundle
+    if not (cached(out) and variant in read_manifest(out).get("variants", {})):
         from model.checkpoint import load_checkpoint
 
         print(f"exporting {checkpoint} with its {variant} variant to {out} ...", flush=True)
         model, metrics = load_checkpoint(checkpoint)
-        export_bundle(model, out, metrics=metrics, **{variant: True})
+        export_cached(model, out, metrics=metrics, **{variant: True})
     return out
 
 
