@@ -39,6 +39,13 @@ def record(
         help="> 0: goals are waypoints; within this many metres of one the expert gets a new random goal, so "
         "episodes end only at a crash or --max-steps (the expert never drives its final approach into a wall).",
     ),
+    expert: str = typer.Option(
+        "goal",
+        "--expert",
+        help="The expert's objective: 'goal' (drive to random goals, the paper's recipe) or 'wander' (no goal: head "
+        "for the most open space ahead, so every turn is one the scan explains; episodes end at a crash or "
+        "--max-steps).",
+    ),
 ) -> None:
     """Record expert episodes on a map into a dataset directory (meta.json + episodes/*/*.npy)."""
     from sim.dataset import DatasetError
@@ -50,7 +57,7 @@ def record(
         cfg = RecordConfig(
             episodes=episodes, seed=seed, workers=workers, max_steps=max_steps, min_goal_distance=min_goal_distance,
             speed=speed, range_noise_std=range_noise, dropout=dropout, dart_noise=dart_noise, dart_hold_s=dart_hold,
-            waypoint_radius=waypoint_radius,
+            waypoint_radius=waypoint_radius, expert=expert,
         )  # fmt: skip
         occ = load_map(map_source, seed)
         meta = record_dataset(occ, out, cfg, map_source=map_source)

@@ -4,8 +4,14 @@ Candidate k steers ``steers[k]`` for a first segment (the action it would apply 
 follows the best of a few constant-steering second segments (so it can see S-curves: swing
 wide, then turn into a doorway). Each two-segment path is scored: a crash is ruled out (if
 every path crashes, the latest crash wins), footprint clearance below ``safe_distance`` costs
-quadratically, the path's end is scored by the cost-to-go to the goal, and steering effort and
-change cost a little. The candidate's cost is that of its best continuation.
+quadratically, the path's end is scored by the objective, and steering effort and change cost
+a little. The candidate's cost is that of its best continuation.
+
+Two objectives score the path's end:
+- ``goal``: the cost-to-go to a goal (the paper's random-goal expert).
+- ``wander``: no goal; the free distance straight ahead of the end pose (capped), so the expert
+  heads for open space: along corridors, out of dead ends. Every input to that choice is local
+  geometry a scan shows, so a policy that never sees a goal can learn it (docs/sim.md).
 """
 
 from __future__ import annotations
@@ -16,7 +22,9 @@ from dataclasses import asdict, dataclass
 import numba
 import numpy as np
 
-from sim.car import CarParams, bicycle_step, footprint_clearance
+from sim.car import CarParams, bicycle_step, clearance_at, footprint_clearance
+
+OBJECTIVES = ("goal", "wander")
 
 
 @dataclass(frozen=True)
@@ -34,6 +42,22 @@ class ExpertParams:
     w_steer: float = 0.2
     w_change: float = 0.5
     goal_tolerance: float = 0.5  # m; the episode ends when the rear axle is this close to the goal
+    objective: str = "goal"  # "goal" (cost-to-go) or "wander" (free distance ahead, no goal)
+    w_open: float = 1.0  # wander: cost per metre of free distance ahead of the path's end
+    open_cap: float = 6.0  # m; wander: free distance beyond this earns nothing
+
+    def __post_init__(self) -> None:
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"expert objective must be one of {', '.join(OBJECTIVES)}, got {self.objective!r}")
+        if not (self.w_open >= 0 and self.open_cap > 0):
+            raise ValueError(f"need w_open >= 0 and open_cap > 0, got {self.w_open}, {self.open_cap}")
+
+    def weights(self) -> tuple[float, ...]:
+        """The flat tuple ``choose_candidate`` takes (numba wants numbers, not a dataclass)."""
+        return (
+            self.safe_distance, self.plan_margin, self.w_clearance, self.w_progress, self.w_steer, self.w_change,
+            self.goal_tolerance, float(self.objective == "wander"), self.w_open, self.open_cap,
+        )  # fmt: skip
 
     def meta(self) -> dict:
         return asdict(self)
@@ -81,6 +105,21 @@ def _score_segment(x, y, th, seg, clearance, origin_x, origin_y, res, offsets, r
 
 
 @numba.njit(cache=True, nogil=True)
+def free_distance(clearance, origin_x, origin_y, res, x, y, th, radius, cap):
+    """Metres a circle of ``radius`` can move from (x, y) along heading ``th`` before it touches an
+    obstacle, up to ``cap``. Sphere tracing: each step is the clearance where the circle stands."""
+    c = math.cos(th)
+    s = math.sin(th)
+    d = 0.0
+    while d < cap:
+        room = clearance_at(clearance, origin_x, origin_y, res, x + d * c, y + d * s) - radius
+        if room <= 0.0:
+            return d
+        d += max(room, res)
+    return cap
+
+
+@numba.njit(cache=True, nogil=True)
 def _ctg_at(ctg, origin_x, origin_y, res, x, y):
     j = int(math.floor((x - origin_x) / res))
     i = int(math.floor((y - origin_y) / res))
@@ -94,12 +133,9 @@ def choose_candidate(
     x, y, theta, prev_steer, goal_x, goal_y, steers, first, second, clearance, ctg, origin_x, origin_y, res,
     offsets, radius, weights,
 ):  # fmt: skip
-    """Index of the cheapest candidate.
-
-    ``weights`` = (safe, margin, w_clear, w_progress, w_steer, w_change, goal_tol).
-    """
-    safe, margin, w_clear, w_prog, w_steer, w_change, goal_tol = weights
-    goal = (goal_x, goal_y, goal_tol)
+    """Index of the cheapest candidate; ``weights`` is ``ExpertParams.weights()``."""
+    safe, margin, w_clear, w_prog, w_steer, w_change, goal_tol, wander, w_open, open_cap = weights
+    goal = (goal_x, goal_y, 0.0 if wander else goal_tol)  # a wandering expert never arrives
     n1 = first.shape[1]
     n_total = n1 + second.shape[1]
     best = 0
@@ -116,7 +152,7 @@ def choose_candidate(
         else:
             cost = math.inf
             for m in range(second.shape[0]):
-                c2, crash2, goal2, fx, fy, _ = _score_segment(
+                c2, crash2, goal2, fx, fy, fth = _score_segment(
                     ex, ey, eth, second[m], clearance, origin_x, origin_y, res, offsets, radius, safe, margin,
                     w_clear, goal,
                 )  # fmt: skip
@@ -124,6 +160,9 @@ def choose_candidate(
                     total = 1e6 + 1e4 * (n_total - n1 - crash2)
                 elif goal2 >= 0:
                     total = c2 - w_prog * (n_total - n1 - goal2)
+                elif wander:
+                    ahead = free_distance(clearance, origin_x, origin_y, res, fx, fy, fth, radius, open_cap)
+                    total = c2 - w_open * ahead
                 else:
                     total = c2 + w_prog * _ctg_at(ctg, origin_x, origin_y, res, fx, fy)
                 if total < cost:

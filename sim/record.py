@@ -19,6 +19,9 @@ to it the expert gets a new random goal, so an episode ends only at a crash or `
 A policy deployed without a goal must keep driving; an episode that ends at its goal instead
 teaches it the expert's last approach, which often runs straight at a wall (goals need only
 0.5 m of clearance), and never shows it turning away from a dead end.
+
+A wandering expert (``expert="wander"``, sim/expert.py) has no goal at all: it heads for open
+space, so its every turn is one the scan explains. An episode ends at a crash or ``max_steps``.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from sim.dataset import Episode, check_output_dir
+from sim.expert import OBJECTIVES, ExpertParams
 from sim.lidar import sensor_config
 from sim.localmap import local_map_config
 from sim.maps import OccupancyMap
@@ -51,8 +55,11 @@ class RecordConfig:
     dart_noise: float = 0.0  # rad std of the executed steering perturbation (0: pure expert rollouts)
     dart_hold_s: float = 0.5  # correlation time of that perturbation
     waypoint_radius: float = 0.0  # m; > 0: a new goal when this close to the current one (no goal ends)
+    expert: str = "goal"  # the expert's objective (sim.expert.OBJECTIVES); "wander" drives with no goal
 
     def __post_init__(self) -> None:
+        if self.expert not in OBJECTIVES:
+            raise ValueError(f"expert must be one of {', '.join(OBJECTIVES)}, got {self.expert!r}")
         if self.episodes < 1 or self.workers < 1 or self.max_steps < 1:
             raise ValueError("episodes, workers and max_steps must be >= 1")
         if not self.min_goal_distance >= 5.0:
@@ -80,7 +87,7 @@ class SteeringPerturbation:
 def make_simulator(occ: OccupancyMap, cfg: RecordConfig, index: int) -> Simulator:
     return Simulator(
         occ, speed=cfg.speed, dt=cfg.dt, range_noise_std=cfg.range_noise_std, dropout=cfg.dropout,
-        seed=[cfg.seed, index],
+        seed=[cfg.seed, index], expert=ExpertParams(objective=cfg.expert),
     )  # fmt: skip
 
 

@@ -121,10 +121,7 @@ class Simulator:
         self._offsets = self.car.circle_offsets
         self._radius = self.car.circle_radius
         self._steers, self._first, self._second = trajectory_library(self.car, self.expert_params)
-        p = self.expert_params
-        self._weights = (
-            p.safe_distance, p.plan_margin, p.w_clearance, p.w_progress, p.w_steer, p.w_change, p.goal_tolerance
-        )  # fmt: skip
+        self._weights = self.expert_params.weights()
         self._ranges = np.empty(NUM_BEAMS, dtype=np.float32)
         self.pose = np.zeros(3)
         self.goal = np.zeros(2)
@@ -244,7 +241,7 @@ class Simulator:
         return local_map_at(self.map.blocked, self.map.origin[:2], self.map.resolution, self.pose)
 
     def expert_action(self) -> float:
-        """The expert's steering (rad, + = left) for the current pose and goal."""
+        """The expert's steering (rad, + = left) for the current pose (and goal, unless it wanders)."""
         if self._ctg is None:
             raise SimError("call reset() before expert_action()")
         ox, oy, _ = self.map.origin
@@ -270,5 +267,6 @@ class Simulator:
                 break
         self.pose = np.array([x, y, th])
         self.steering = steering
-        reached = not crashed and math.hypot(x - self.goal[0], y - self.goal[1]) < self.expert_params.goal_tolerance
+        near = math.hypot(x - self.goal[0], y - self.goal[1]) < self.expert_params.goal_tolerance
+        reached = not crashed and near and self.expert_params.objective == "goal"  # a wandering expert has no goal
         return StepResult(pose=self.pose.copy(), crashed=crashed, reached_goal=reached)

@@ -72,9 +72,11 @@ def test_perturbation_has_the_configured_std_and_correlation_time():
     assert lag1 == pytest.approx(math.exp(-dt / hold), abs=0.01)
 
 
-@pytest.mark.parametrize("bad", [{"dart_noise": -0.1}, {"dart_hold_s": 0.0}, {"waypoint_radius": -1.0}])
+@pytest.mark.parametrize(
+    "bad", [{"dart_noise": -0.1}, {"dart_hold_s": 0.0}, {"waypoint_radius": -1.0}, {"expert": "explore"}]
+)
 def test_bad_settings_are_refused(bad):
-    with pytest.raises(ValueError, match="dart|waypoint"):
+    with pytest.raises(ValueError, match="dart|waypoint|expert"):
         RecordConfig(**bad)
 
 
@@ -91,6 +93,13 @@ def test_waypoints_replace_the_goal_so_episodes_end_only_at_a_crash_or_the_step_
         for goal in goals[:-1]:  # every goal but the last was driven to, then replaced
             assert np.hypot(*(pose[:, :2] - goal).T).min() < 2.0 + 0.2  # one step is 0.19 m
         assert np.hypot(*(pose[-1, :2] - goals[-1])) > 2.0 - 0.2
+
+
+def test_a_wandering_recording_says_so_and_has_no_goal_endings(tmp_path, small_office):
+    cfg = RecordConfig(episodes=2, seed=3, workers=1, max_steps=200, min_goal_distance=8.0, expert="wander")
+    meta = record_dataset(small_office, tmp_path / "wander", cfg, map_source="procedural", progress=False)
+    assert meta["expert"]["objective"] == "wander" and meta["record"]["expert"] == "wander"
+    assert meta["status_counts"]["goal"] == 0
 
 
 def test_training_windows_feed_the_executed_steering_and_target_the_label(dart):
