@@ -85,6 +85,12 @@ def register(app: typer.Typer) -> None:
 
     common = {
         "data": typer.Option(..., "--data", help=DATA_HELP),
+        "add_data": typer.Option(
+            None,
+            "--add-data",
+            help="another dataset whose training episodes join --data's (same sensor; repeatable), e.g. a DAgger "
+            "round recorded with `pact sim record --policy RUN`",
+        ),
         "out": typer.Option(..., "--out", help=OUT_HELP),
         # The loop options every training command shares (one definition, one help text).
         "batch_size": typer.Option(32, help="global batch (split evenly over torchrun processes)"),
@@ -111,6 +117,7 @@ def register(app: typer.Typer) -> None:
     @train_app.command("pretrain")
     def pretrain(
         data: str = common["data"],
+        add_data: list[str] = common["add_data"],
         out: Path = common["out"],
         preset_name: str = typer.Option("small", "--preset", help="model preset: small | paper | rgb_small"),
         layers: int = typer.Option(None, "--layers", help="override the number of transformer layers"),
@@ -137,7 +144,8 @@ def register(app: typer.Typer) -> None:
 
         s = TrainSettings("pretrain", data, str(out), objective=objective, steps=steps, batch_size=batch_size, lr=lr,
                           seed=seed, workers=workers, ckpt_every=ckpt_every, log_every=log_every,
-                          max_episodes=max_episodes, resume=resume, action_noise=action_noise)  # fmt: skip
+                          max_episodes=max_episodes, resume=resume, action_noise=action_noise,
+                          add_data=tuple(add_data or ()))  # fmt: skip
         cfg = _model_config(preset_name, n_layer=layers, context_steps=context, beam_stride=beam_stride,
                             dropout=dropout, policy_bins=policy_bins, mapping_decoder=mapping_decoder,
                             mapping_range_weight=mapping_range_weight)  # fmt: skip
@@ -149,6 +157,7 @@ def register(app: typer.Typer) -> None:
         init: str = typer.Option(..., help="a pretrained run directory, or `scratch` for random weights"),
         freeze: bool = typer.Option(True, "--freeze/--trainable", help="F: only the head trains; T: everything"),
         data: str = common["data"],
+        add_data: list[str] = common["add_data"],
         out: Path = common["out"],
         preset_name: str = typer.Option("small", "--preset", help="model preset for --init scratch"),
         layers: int = typer.Option(None, "--layers", help="for --init scratch: number of layers"),
@@ -174,7 +183,8 @@ def register(app: typer.Typer) -> None:
         s = TrainSettings("finetune", data, str(out), task=task, freeze=freeze, init=None if scratch else init,
                           steps=steps, batch_size=batch_size, lr=lr, seed=seed, workers=workers,
                           ckpt_every=ckpt_every, log_every=log_every, max_episodes=max_episodes,
-                          resume=resume, action_noise=action_noise)  # fmt: skip
+                          resume=resume, action_noise=action_noise,
+                          add_data=tuple(add_data or ()))  # fmt: skip
         cfg = None
         if scratch:
             cfg = _model_config(preset_name, n_layer=layers, context_steps=context, policy_bins=policy_bins,
@@ -184,6 +194,7 @@ def register(app: typer.Typer) -> None:
     @train_app.command("joint")
     def joint(
         data: str = common["data"],
+        add_data: list[str] = common["add_data"],
         out: Path = common["out"],
         preset_name: str = typer.Option("small", "--preset", help="model preset: small | paper | rgb_small"),
         layers: int = typer.Option(None, "--layers"),
@@ -219,7 +230,8 @@ def register(app: typer.Typer) -> None:
 
         s = TrainSettings("joint", data, str(out), objective=objective, steps=steps, batch_size=batch_size, lr=lr,
                           seed=seed, workers=workers, ckpt_every=ckpt_every, log_every=log_every,
-                          max_episodes=max_episodes, resume=resume, action_noise=action_noise)  # fmt: skip
+                          max_episodes=max_episodes, resume=resume, action_noise=action_noise,
+                          add_data=tuple(add_data or ()))  # fmt: skip
         cfg = _model_config(preset_name, n_layer=layers, context_steps=context, beam_stride=beam_stride,
                             dropout=dropout, policy_bins=policy_bins, mapping_decoder=mapping_decoder,
                             mapping_range_weight=mapping_range_weight)  # fmt: skip

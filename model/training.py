@@ -79,6 +79,7 @@ class TrainSettings:
     mode: str  # pretrain | finetune | joint
     data: str
     out: str
+    add_data: tuple[str, ...] = ()  # more training episodes on the same sensor (e.g. DAgger rounds)
     objective: str = "state+action"  # pretraining terms (pretrain, and joint's extra terms)
     task: str | None = None  # finetune: policy | localization | mapping
     freeze: bool = False  # finetune: F (only the head trains) vs T (everything trains)
@@ -334,12 +335,14 @@ def _truncate_jsonl(path: Path, after_step: int) -> None:
         atomic_write_bytes(path, "".join(ln + "\n" for ln in lines).encode())
 
 
-def _save(out: Path, model: PactModel, optimizer: torch.optim.Optimizer, step: int, record: dict, settings) -> None:
+def _save(
+    out: Path, model: PactModel, optimizer: torch.optim.Optimizer, step: int, record: dict, settings, data: dict
+) -> None:
     save_torch_state(
         out / TRAIN_STATE_FILE,
         {"step": step, "model": model.state_dict(), "optimizer": optimizer.state_dict(), "config": model.cfg.to_dict()},
     )
-    save_checkpoint(out, model, {"train": {"step": step, **record}, "settings": asdict(settings)})
+    save_checkpoint(out, model, {"train": {"step": step, **record}, "settings": asdict(settings), "data": data})
 
 
 def train(
@@ -377,7 +380,12 @@ def train(
             (out / METRICS_LOG_FILE).unlink(missing_ok=True)
 
     episodes = load_episodes(settings.data, "train", settings.max_episodes)
+    for extra in settings.add_data:
+        if dataset_observation(extra)[:2] != dataset_observation(settings.data)[:2]:
+            raise ValueError(f"--add-data {extra} was recorded with another sensor than {settings.data}")
+        episodes += load_episodes(extra, "train")
     data = WindowDataset(episodes, model.cfg.context_steps)
+    data_summary = {"train_episodes": len(episodes), "train_windows": len(data)}  # what the run learned from
     sampler = StepBatchSampler(len(data), settings.batch_size, settings.steps, settings.seed, start, rank, world)
     loader = torch.utils.data.DataLoader(
         data,
@@ -422,7 +430,7 @@ def train(
                 bar.set_postfix(loss=f"{record['loss']:.4f}", tok_s=f"{tok_s:.0f}")
         bar.update(1)
         if rank == 0 and (done % settings.ckpt_every == 0 or done == settings.steps):
-            _save(out, model, optimizer, done, record, settings)
+            _save(out, model, optimizer, done, record, settings, data_summary)
             if on_checkpoint is not None:
                 on_checkpoint(done, model)
     bar.close()

@@ -46,21 +46,39 @@ def record(
         "for the most open space ahead, so every turn is one the scan explains; episodes end at a crash or "
         "--max-steps).",
     ),
+    policy: str = typer.Option(
+        None,
+        "--policy",
+        help="DAgger: a trained run directory whose policy drives; the expert only labels every state it visits "
+        "(expert_action). Train the next policy on the union with `pact train ... --add-data`.",
+    ),
+    beta: float = typer.Option(
+        0.0, "--beta", help="DAgger: share of steps that execute the expert's steering instead of the policy's."
+    ),
 ) -> None:
-    """Record expert episodes on a map into a dataset directory (meta.json + episodes/*/*.npy)."""
+    """Record expert episodes on a map into a dataset directory (meta.json + episodes/*/*.npy).
+
+    With --policy, a DAgger round: the policy drives and the expert labels (model/dagger.py)."""
     from sim.dataset import DatasetError
     from sim.maps import MapError
     from sim.record import RecordConfig, dataset_size_bytes, record_dataset
     from sim.simulator import SimError, load_map
 
+    settings = dict(
+        episodes=episodes, seed=seed, workers=workers, max_steps=max_steps, min_goal_distance=min_goal_distance,
+        speed=speed, range_noise_std=range_noise, dropout=dropout, dart_noise=dart_noise, dart_hold_s=dart_hold,
+        waypoint_radius=waypoint_radius, expert=expert,
+    )  # fmt: skip
+    if policy is None and beta:
+        fail("--beta mixes the expert into a DAgger round: it needs --policy RUN")
     try:
-        cfg = RecordConfig(
-            episodes=episodes, seed=seed, workers=workers, max_steps=max_steps, min_goal_distance=min_goal_distance,
-            speed=speed, range_noise_std=range_noise, dropout=dropout, dart_noise=dart_noise, dart_hold_s=dart_hold,
-            waypoint_radius=waypoint_radius, expert=expert,
-        )  # fmt: skip
         occ = load_map(map_source, seed)
-        meta = record_dataset(occ, out, cfg, map_source=map_source)
+        if policy is None:
+            meta = record_dataset(occ, out, RecordConfig(**settings), map_source=map_source)
+        else:
+            from model.dagger import DaggerConfig, record_dagger  # torch only for a DAgger round
+
+            meta = record_dagger(occ, out, DaggerConfig(**settings, policy=policy, beta=beta), map_source=map_source)
     except (MapError, SimError, DatasetError, ValueError) as e:
         fail(str(e))
     size = dataset_size_bytes(out)

@@ -27,8 +27,10 @@ space, so its every turn is one the scan explains. An episode ends at a crash or
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
@@ -83,6 +85,23 @@ class SteeringPerturbation:
         self.value = self.rho * value + self.std * math.sqrt(1 - self.rho**2) * self.rng.standard_normal()
         return value
 
+    def steer(self, scan: np.ndarray, label: float) -> float:
+        """As a ``Driver``: the expert's steering plus this step's offset."""
+        return label + self()
+
+    def applied(self, steering: float) -> None:
+        """As a ``Driver``: the offsets do not depend on what the car did."""
+
+
+class Driver(Protocol):
+    """Who steers while the expert labels every step: DART's perturbed expert, or a trained
+    policy (DAgger, model/dagger.py). ``steer`` gets the step's scan and the expert's steering and
+    returns the steering to execute; ``applied`` then hears what the car really did (clamped)."""
+
+    def steer(self, scan: np.ndarray, label: float) -> float: ...
+
+    def applied(self, steering: float) -> None: ...
+
 
 def make_simulator(occ: OccupancyMap, cfg: RecordConfig, index: int) -> Simulator:
     return Simulator(
@@ -96,12 +115,12 @@ def rollout(
     max_steps: int,
     min_goal_distance: float,
     name: str = "",
-    perturbation: SteeringPerturbation | None = None,
+    driver: Driver | None = None,
     waypoint_radius: float = 0.0,
 ) -> Episode:
-    """Drive one expert episode from a random start to a random goal; with ``perturbation`` the
-    car executes the expert's steering plus its offset (``action``, what moved the car) and the
-    expert's own steering is kept as the label (``expert_action``);
+    """Drive one expert episode from a random start to a random goal; with a ``driver`` the car
+    executes the driver's steering (``action``, what moved the car) and the expert's own steering
+    is kept as the label (``expert_action``);
     with ``waypoint_radius`` > 0 the goal moves on whenever the car comes that close to it."""
     start = sim.reset(min_distance=min_goal_distance)
     goals = [sim.goal.tolist()]
@@ -117,8 +136,10 @@ def rollout(
         ranges[t] = sim.scan()
         local_map[t] = sim.local_map()
         label[t, 0] = sim.expert_action()
-        result = sim.step(float(label[t, 0]) + (perturbation() if perturbation else 0.0))
+        result = sim.step(driver.steer(ranges[t], float(label[t, 0])) if driver else float(label[t, 0]))
         action[t, 0] = sim.steering  # what moved the car (clamped to the car's limit)
+        if driver:
+            driver.applied(sim.steering)
         if waypoint_radius > 0 and not result.crashed and np.hypot(*(sim.pose[:2] - sim.goal)) < waypoint_radius:
             goal = next_goal(sim, min_goal_distance)
             if goal is not None:
@@ -136,7 +157,7 @@ def rollout(
         speed=np.full(steps, sim.car.speed, np.float32),
         time=np.arange(steps) * sim.dt,
         local_map=local_map[:steps],
-        expert_action=label[:steps] if perturbation else None,
+        expert_action=label[:steps] if driver else None,
         status=status,
         name=name,
         info={"start": start.tolist(), "goal": goals[-1], **({"goals": goals} if waypoint_radius > 0 else {})},
@@ -189,8 +210,17 @@ def base_meta(occ: OccupancyMap, cfg: RecordConfig, map_source: str, sim: Simula
     }
 
 
-def record_dataset(occ: OccupancyMap, out: Path, cfg: RecordConfig, *, map_source: str, progress: bool = True) -> dict:
-    """Record ``cfg.episodes`` expert episodes on ``occ`` into the new directory ``out``; returns meta."""
+def record_dataset(
+    occ: OccupancyMap,
+    out: Path,
+    cfg: RecordConfig,
+    *,
+    map_source: str,
+    progress: bool = True,
+    make_episode: Callable[[OccupancyMap, RecordConfig, int, str], Episode] = record_episode,
+) -> dict:
+    """Record ``cfg.episodes`` episodes on ``occ`` into the new directory ``out``; returns meta.
+    ``make_episode`` (module level, for the spawn pool) records one: the expert's by default."""
     out = Path(out)
     check_output_dir(out)
     probe = make_simulator(occ, cfg, 0)  # fails here, before anything is written, on a map with no room
@@ -198,7 +228,7 @@ def record_dataset(occ: OccupancyMap, out: Path, cfg: RecordConfig, *, map_sourc
         probe.reset(min_distance=cfg.min_goal_distance)
     except SimError as e:
         raise SimError(f"{e} (try a smaller --min-goal-distance)") from e
-    meta, _ = record_episodes(out, occ, cfg, base_meta(occ, cfg, map_source, probe), record_episode, progress=progress)
+    meta, _ = record_episodes(out, occ, cfg, base_meta(occ, cfg, map_source, probe), make_episode, progress=progress)
     return meta
 
 
