@@ -245,7 +245,7 @@ def _write_variant(model: PactModel, directory: Path, variant: str, recording: R
                 raise ExportError(f"cannot compile the bf16 {name} (AOTInductor needs a C++ compiler): {err}") from None
         extra = {"method": METHOD, "compiled_for": compiled_for()}
     else:
-        extra = {"method": "ORT transformer fusion (bert), then quantize_dynamic(weight_type=QInt8)"}
+        extra = {"method": "ORT transformer fusion (bert), then quantize_dynamic(weight_type=QInt8, reduce_range=True)"}
     (row,) = accuracy(model, bundle, [variant], recording=recording)
     for name in VARIANT_GRAPHS:  # the fused intermediates are not part of the bundle
         (directory / f"{name}.fused.onnx").unlink(missing_ok=True)

@@ -48,9 +48,13 @@ def quantize_int8(src: Path, dst: Path) -> None:
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     # The fused ops (com.microsoft domain) defeat ONNX shape inference; their outputs are float.
+    # reduce_range: 7-bit weights. On x86 without VNNI (AVX2, AVX-512F) ORT's u8s8 kernels sum
+    # pairs of u8 x s8 products in int16 and saturate; with 8-bit weights the embedding cosine
+    # of the test model fell to 0.92 on an AVX2-only EPYC. A bundle may be served on either kind.
     quantize_dynamic(
-        str(src), str(dst), weight_type=QuantType.QInt8, extra_options={"DefaultTensorType": TensorProto.FLOAT}
-    )
+        str(src), str(dst), weight_type=QuantType.QInt8, reduce_range=True,
+        extra_options={"DefaultTensorType": TensorProto.FLOAT},
+    )  # fmt: skip
 
 
 def variant_graph(bundle: Bundle, name: str, variant: str, threads: int = 1, workdir: Path | None = None) -> Graph:

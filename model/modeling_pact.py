@@ -138,7 +138,10 @@ class RgbTokenizer(nn.Module):
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """images: [B, H, W, 3] 0..255 -> [B, n_embd]."""
-        return self.resnet(images.permute(0, 3, 1, 2).float() / 255.0)
+        # contiguous: the permuted frame is channels-last in memory, and oneDNN (torch 2.13 CPU)
+        # then runs the whole ResNet channels-last, whose 1x1 stride-2 shortcut convolution's
+        # backward corrupts the heap on one thread (measured on an AVX2-only EPYC). A free no-op in ONNX.
+        return self.resnet(images.permute(0, 3, 1, 2).contiguous().float() / 255.0)
 
 
 def build_state_tokenizer(cfg: PactConfig) -> nn.Module:

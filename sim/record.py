@@ -68,6 +68,8 @@ class RecordConfig:
             raise ValueError(f"min_goal_distance must be >= 5 m, got {self.min_goal_distance}")
         if not self.waypoint_radius >= 0:
             raise ValueError(f"waypoint_radius must be >= 0 m, got {self.waypoint_radius}")
+        if self.expert == "wander" and self.waypoint_radius:
+            raise ValueError("the wander expert has no goal, so waypoints do not apply: leave waypoint_radius at 0")
         if not (self.dart_noise >= 0 and self.dart_hold_s > 0):
             raise ValueError(f"need dart_noise >= 0 and dart_hold_s > 0, got {self.dart_noise}, {self.dart_hold_s}")
 
