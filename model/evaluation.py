@@ -241,8 +241,10 @@ def closed_loop(
     delay_s: float = 0.0,
     dt: float = 1 / 13,
     seed: int = 0,
-) -> dict[str, float]:
-    """Average metres-until-crash over ``deployments`` simulators built by ``make_sim(seed + i)``."""
+) -> dict:
+    """Average metres-until-crash over ``deployments`` simulators built by ``make_sim(seed + i)``.
+    Each deployment's metres are kept (``metres``, in seed order), so two policies run from the same
+    seeds can be compared deployment by deployment; ``metres_sem`` is the mean's standard error."""
     delay_steps = math.ceil(delay_s / dt - 1e-9) if delay_s > 0 else 0
     runs = [drive(make_sim(seed + i), policy, max_steps, delay_steps) for i in range(deployments)]
     metres = [m for m, _ in runs]
@@ -250,6 +252,8 @@ def closed_loop(
         "deployments": deployments,
         "metres_mean": float(np.mean(metres)),
         "metres_median": float(np.median(metres)),
+        "metres_sem": float(np.std(metres, ddof=1) / math.sqrt(deployments)) if deployments > 1 else None,
+        "metres": [round(m, 2) for m in metres],
         "crash_rate": float(np.mean([c for _, c in runs])),
         "max_steps": max_steps,
         "delay_s": delay_s,

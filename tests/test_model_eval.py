@@ -82,6 +82,8 @@ def test_closed_loop_drives_until_a_crash_and_delay_holds_actions(dataset):
     assert rec.applied_actions == pytest.approx([0.0, 0.0, 0.01, 0.02, 0.03])
     result = closed_loop(make_sim, StraightPolicy(), deployments=2, max_steps=50, delay_s=0.03)
     assert result["delay_steps"] == 1 and result["deployments"] == 2
+    assert len(result["metres"]) == 2 and result["metres_mean"] == pytest.approx(np.mean(result["metres"]), abs=0.01)
+    assert result["metres_sem"] == pytest.approx(np.std(result["metres"], ddof=1) / np.sqrt(2), abs=0.01)
 
 
 def test_rolling_policy_tokenizes_each_scan_once(model, dataset):
