@@ -112,6 +112,12 @@ def register(app: typer.Typer) -> None:
         "mapping_range_weight": typer.Option(
             None, "--mapping-range-weight", help="polar mapping head: weight of its range loss (default 1)"
         ),
+        "mapping_polar_bins": typer.Option(
+            None, "--mapping-polar-bins", help="polar mapping head: number of directions (default 90, 4 deg)"
+        ),
+        "sectors": typer.Option(
+            None, "--sectors", help="PointNet: max-pool each of S angular sectors of the scan on its own (1 = global)"
+        ),
     }
 
     @train_app.command("pretrain")
@@ -123,10 +129,12 @@ def register(app: typer.Typer) -> None:
         layers: int = typer.Option(None, "--layers", help="override the number of transformer layers"),
         context: int = typer.Option(None, "--context", help="override K, the window length in steps"),
         beam_stride: int = typer.Option(None, "--beam-stride", help="override the tokenizer's beam subsampling"),
+        sectors: int = common["sectors"],
         dropout: float = typer.Option(None, "--dropout", help="override dropout"),
         policy_bins: int = common["policy_bins"],
         mapping_decoder: str = common["mapping_decoder"],
         mapping_range_weight: float = common["mapping_range_weight"],
+        mapping_polar_bins: int = common["mapping_polar_bins"],
         objective: str = typer.Option("state+action", help="state+action | state | action"),
         steps: int = typer.Option(2000, help="optimizer steps"),
         batch_size: int = common["batch_size"],
@@ -147,8 +155,9 @@ def register(app: typer.Typer) -> None:
                           max_episodes=max_episodes, resume=resume, action_noise=action_noise,
                           add_data=tuple(add_data or ()))  # fmt: skip
         cfg = _model_config(preset_name, n_layer=layers, context_steps=context, beam_stride=beam_stride,
-                            dropout=dropout, policy_bins=policy_bins, mapping_decoder=mapping_decoder,
-                            mapping_range_weight=mapping_range_weight)  # fmt: skip
+                            pointnet_sectors=sectors, dropout=dropout, policy_bins=policy_bins,
+                            mapping_decoder=mapping_decoder, mapping_range_weight=mapping_range_weight,
+                            mapping_polar_bins=mapping_polar_bins)  # fmt: skip
         _run(s, cfg, False, 0, 0, None)
 
     @train_app.command("finetune")
@@ -165,6 +174,7 @@ def register(app: typer.Typer) -> None:
         policy_bins: int = common["policy_bins"],
         mapping_decoder: str = common["mapping_decoder"],
         mapping_range_weight: float = common["mapping_range_weight"],
+        mapping_polar_bins: int = common["mapping_polar_bins"],
         steps: int = typer.Option(1000),
         batch_size: int = common["batch_size"],
         lr: float = typer.Option(None, help="peak learning rate (default 6e-5)"),
@@ -188,7 +198,8 @@ def register(app: typer.Typer) -> None:
         cfg = None
         if scratch:
             cfg = _model_config(preset_name, n_layer=layers, context_steps=context, policy_bins=policy_bins,
-                                mapping_decoder=mapping_decoder, mapping_range_weight=mapping_range_weight)  # fmt: skip
+                                mapping_decoder=mapping_decoder, mapping_range_weight=mapping_range_weight,
+                                mapping_polar_bins=mapping_polar_bins)  # fmt: skip
         _run(s, cfg, False, 0, 0, None)
 
     @train_app.command("joint")
@@ -200,10 +211,12 @@ def register(app: typer.Typer) -> None:
         layers: int = typer.Option(None, "--layers"),
         context: int = typer.Option(None, "--context"),
         beam_stride: int = typer.Option(None, "--beam-stride"),
+        sectors: int = common["sectors"],
         dropout: float = typer.Option(None, "--dropout"),
         policy_bins: int = common["policy_bins"],
         mapping_decoder: str = common["mapping_decoder"],
         mapping_range_weight: float = common["mapping_range_weight"],
+        mapping_polar_bins: int = common["mapping_polar_bins"],
         objective: str = typer.Option("state+action", help="pretraining terms trained with the heads"),
         steps: int = typer.Option(2000),
         batch_size: int = common["batch_size"],
@@ -233,8 +246,9 @@ def register(app: typer.Typer) -> None:
                           max_episodes=max_episodes, resume=resume, action_noise=action_noise,
                           add_data=tuple(add_data or ()))  # fmt: skip
         cfg = _model_config(preset_name, n_layer=layers, context_steps=context, beam_stride=beam_stride,
-                            dropout=dropout, policy_bins=policy_bins, mapping_decoder=mapping_decoder,
-                            mapping_range_weight=mapping_range_weight)  # fmt: skip
+                            pointnet_sectors=sectors, dropout=dropout, policy_bins=policy_bins,
+                            mapping_decoder=mapping_decoder, mapping_range_weight=mapping_range_weight,
+                            mapping_polar_bins=mapping_polar_bins)  # fmt: skip
         _run(s, cfg, evaluate, deployments, max_steps, publish, eval_data)
 
     @train_app.command("bench")

@@ -63,6 +63,12 @@ class PactConfig:
     pointnet_point_mlp: tuple[int, ...] = (64, 128, 1024)  # per-point MLP after the 2-D input
     pointnet_head_mlp: tuple[int, ...] = (256,)  # after max-pool, before the final -> n_embd
     beam_stride: int = 1  # keep every beam_stride-th beam inside the tokenizer (1 = all)
+    # PointNet's max-pool over the whole scan keeps, per feature, one extreme of the point set: the
+    # token says little about where things are (docs/model.md). With S > 1 the kept beams are cut
+    # into S equal angular sectors (contiguous beams, from angle_min) and each is pooled on its own;
+    # the S pooled vectors, concatenated, go to the head MLP. 1 is the paper's global pool; a config
+    # without the key (every checkpoint and bundle written before it existed) means 1.
+    pointnet_sectors: int = 1
     image_size: int = 224  # rgb input side; bev uses bev_size
     bev_size: int = 200
     bev_extent_m: float = 15.0
@@ -137,6 +143,11 @@ class PactConfig:
             (
                 1 <= self.beam_stride <= self.scan.num_beams,
                 f"beam_stride must be in [1, num_beams], got {self.beam_stride}",
+            ),
+            (
+                self.pointnet_sectors >= 1 and self.num_points % self.pointnet_sectors == 0,
+                f"pointnet_sectors must be >= 1 and divide the {self.num_points} kept beams, "
+                f"got {self.pointnet_sectors}",
             ),
             (
                 self.map_size % 4 == 0,

@@ -39,7 +39,9 @@ class PointNetTokenizer(nn.Module):
     PointNet without its input/feature transform blocks, so the token keeps the scan's
     orientation. Beams that are not a valid return (REP 117: +inf no return, -inf too close,
     NaN invalid, or outside [range_min, range_max]) do not take part in the max-pool; a scan
-    with no valid return pools to zeros.
+    (or, with ``pointnet_sectors`` > 1, an angular sector of it) with no valid return pools to
+    zeros. With S sectors the max-pool runs over each sector's contiguous beams on its own and the
+    S pooled vectors are concatenated, so the token keeps which direction a feature came from.
 
     The last point layer's bias and ReLU are applied after the max-pool, which is the same
     function (max_i ReLU(w.h_i + b) = ReLU(max_i w.h_i + b): both are monotonic) and saves
@@ -55,26 +57,29 @@ class PointNetTokenizer(nn.Module):
         self.register_buffer("cos", torch.cos(angles).float(), persistent=False)
         self.register_buffer("sin", torch.sin(angles).float(), persistent=False)
         self.beam_stride = cfg.beam_stride
+        self.sectors = cfg.pointnet_sectors
         self.range_min = scan.range_min
         self.range_max = scan.range_max
         self.point_mlp = mlp([2, *cfg.pointnet_point_mlp], final_activation=True)
-        self.head_mlp = mlp([cfg.pointnet_point_mlp[-1], *cfg.pointnet_head_mlp, cfg.n_embd])
+        self.head_mlp = mlp([cfg.pointnet_sectors * cfg.pointnet_point_mlp[-1], *cfg.pointnet_head_mlp, cfg.n_embd])
 
     def forward(self, ranges: torch.Tensor) -> torch.Tensor:
         """ranges: [B, num_beams] float32 metres -> [B, n_embd]."""
         r = ranges[:, :: self.beam_stride]
+        b, n = r.shape
         valid = torch.isfinite(r) & (r >= self.range_min) & (r <= self.range_max)
         r = torch.where(valid, r, torch.zeros_like(r)) / self.range_max
-        points = torch.stack([r * self.cos, r * self.sin], dim=-1)  # [B, N, 2], x forward, y left
-        # An invalid beam becomes a copy of the scan's first valid point: a duplicate cannot change a max.
-        first = valid.to(torch.int64).argmax(dim=1)
-        first_point = torch.gather(points, 1, first.view(-1, 1, 1).expand(-1, 1, 2))
+        points = torch.stack([r * self.cos, r * self.sin], dim=-1).view(b, self.sectors, n // self.sectors, 2)
+        valid = valid.view(b, self.sectors, n // self.sectors)  # [B, S, N/S]: x forward, y left
+        # An invalid beam becomes a copy of its sector's first valid point: a duplicate cannot change a max.
+        first = valid.to(torch.int64).argmax(dim=2)
+        first_point = torch.gather(points, 2, first.view(b, self.sectors, 1, 1).expand(-1, -1, 1, 2))
         points = torch.where(valid.unsqueeze(-1), points, first_point)
         last = self.point_mlp[-2]  # the final Linear (its ReLU follows)
-        features = self.point_mlp[:-2](points) @ last.weight.T  # [B, N, C] before bias and ReLU
-        pooled = F.relu(features.amax(dim=1) + last.bias)
-        pooled = pooled * valid.any(dim=1, keepdim=True).to(pooled.dtype)
-        return self.head_mlp(pooled)
+        features = self.point_mlp[:-2](points) @ last.weight.T  # [B, S, N/S, C] before bias and ReLU
+        pooled = F.relu(features.amax(dim=2) + last.bias)
+        pooled = pooled * valid.any(dim=2, keepdim=True).to(pooled.dtype)
+        return self.head_mlp(pooled.flatten(1))
 
 
 class BasicBlock(nn.Module):

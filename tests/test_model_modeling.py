@@ -152,6 +152,30 @@ def test_invalid_returns_are_masked_not_propagated(model):
     assert not torch.allclose(t_bad, t_far)  # and leaving them out is not a no-op
 
 
+def test_sector_pooling_keeps_each_sector_to_itself():
+    """With S sectors, beams of one sector change only that sector's pooled vector; a sector
+    with no valid return pools to zeros; S = 1 is the global pool (old configs lack the key)."""
+    cfg = tiny_config(pointnet_sectors=3)  # 720 beams / stride 8 = 90 kept, 30 per sector
+    tok = PactModel(cfg).state_tokenizer.eval()
+    pooled: list[torch.Tensor] = []
+    tok.head_mlp.register_forward_hook(lambda _m, args, _out: pooled.append(args[0].view(len(args[0]), 3, -1)))
+    torch.manual_seed(0)
+    scan = torch.rand(1, cfg.scan.num_beams) * 4 + 0.5
+    moved, blind = scan.clone(), scan.clone()
+    second = slice(240, 480)  # the raw beams of sector 1
+    moved[0, second] = 9.0
+    blind[0, second] = float("nan")
+    with torch.no_grad():
+        tok(scan), tok(moved), tok(blind)
+    base, after, none = pooled
+    assert torch.equal(after[:, [0, 2]], base[:, [0, 2]]) and not torch.equal(after[:, 1], base[:, 1])
+    assert torch.equal(none[:, [0, 2]], base[:, [0, 2]]) and torch.all(none[:, 1] == 0)
+    old = {k: v for k, v in tiny_config().to_dict().items() if k != "pointnet_sectors"}
+    assert PactConfig.from_dict(old).pointnet_sectors == 1
+    with pytest.raises(ConfigError, match="pointnet_sectors"):
+        tiny_config(pointnet_sectors=7)  # does not divide the 90 kept beams
+
+
 def test_causality_future_tokens_do_not_change_the_past(model):
     torch.manual_seed(1)
     k, d = model.cfg.context_steps, model.cfg.n_embd
