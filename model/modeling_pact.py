@@ -69,17 +69,18 @@ class PointNetTokenizer(nn.Module):
         b, n = r.shape
         valid = torch.isfinite(r) & (r >= self.range_min) & (r <= self.range_max)
         r = torch.where(valid, r, torch.zeros_like(r)) / self.range_max
-        points = torch.stack([r * self.cos, r * self.sin], dim=-1).view(b, self.sectors, n // self.sectors, 2)
-        valid = valid.view(b, self.sectors, n // self.sectors)  # [B, S, N/S]: x forward, y left
+        points = torch.stack([r * self.cos, r * self.sin], dim=-1)  # [B, N, 2], x forward, y left
+        # Sectors fold into the batch: [B * S, N / S, 2], each row one sector's contiguous beams.
+        points, valid = points.view(b * self.sectors, -1, 2), valid.view(b * self.sectors, -1)
         # An invalid beam becomes a copy of its sector's first valid point: a duplicate cannot change a max.
-        first = valid.to(torch.int64).argmax(dim=2)
-        first_point = torch.gather(points, 2, first.view(b, self.sectors, 1, 1).expand(-1, -1, 1, 2))
+        first = valid.to(torch.int64).argmax(dim=1)
+        first_point = torch.gather(points, 1, first.view(-1, 1, 1).expand(-1, 1, 2))
         points = torch.where(valid.unsqueeze(-1), points, first_point)
         last = self.point_mlp[-2]  # the final Linear (its ReLU follows)
-        features = self.point_mlp[:-2](points) @ last.weight.T  # [B, S, N/S, C] before bias and ReLU
-        pooled = F.relu(features.amax(dim=2) + last.bias)
-        pooled = pooled * valid.any(dim=2, keepdim=True).to(pooled.dtype)
-        return self.head_mlp(pooled.flatten(1))
+        features = self.point_mlp[:-2](points) @ last.weight.T  # [B * S, N / S, C] before bias and ReLU
+        pooled = F.relu(features.amax(dim=1) + last.bias)
+        pooled = pooled * valid.any(dim=1, keepdim=True).to(pooled.dtype)
+        return self.head_mlp(pooled.view(b, -1))  # [B, S * C], sector by sector
 
 
 class BasicBlock(nn.Module):

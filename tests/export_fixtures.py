@@ -25,9 +25,9 @@ def lively(model: PactModel, seed: int = 0) -> PactModel:
     return model.eval()
 
 
-def small_model(seed: int = 0) -> PactModel:
+def small_model(seed: int = 0, **overrides) -> PactModel:
     torch.manual_seed(seed)
-    return lively(PactModel(preset("small")), seed)
+    return lively(PactModel(preset("small", **overrides)), seed)
 
 
 def paper_model(n_layer: int = 24, seed: int = 0) -> PactModel:

@@ -8,6 +8,7 @@ import json
 import numpy as np
 import onnx
 import onnxruntime as ort
+import pytest
 import torch
 from export_fixtures import small_model
 from onnx import TensorProto, helper, numpy_helper
@@ -16,8 +17,9 @@ from export.exporter import export_bundle
 from export.passes import point_max_channels_first
 
 
-def test_tokenizer_max_pool_is_reduced_over_the_contiguous_axis_with_the_same_tokens(tmp_path):
-    model = small_model()
+@pytest.mark.parametrize("sectors", [1, 36])  # the paper's global pool; the default model's 36 sectors
+def test_tokenizer_max_pool_is_reduced_over_the_contiguous_axis_with_the_same_tokens(tmp_path, sectors):
+    model = small_model(pointnet_sectors=sectors)
     bundle = export_bundle(model, tmp_path / "bundle", heads=["policy"], verify=False)
     rewrites = json.loads((bundle / "manifest.json").read_text())["rewrites"]
     assert rewrites["tokenizer"] == {"point_max_channels_first": 1}

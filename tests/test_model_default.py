@@ -35,7 +35,7 @@ def test_checked_in_metrics_beat_the_baselines():
     assert m["trajectories"] >= 30 and m["closed_loop"]["deployments"] >= 20
     assert metrics["settings"]["mode"] == "joint" and metrics["settings"]["data"] == "data/office_dart_200"
     assert m["data"] == "data/office_200"  # held out: clean expert episodes the training never saw
-    # measured: ATE 0.024 x zero motion, 29x the metres of driving straight, action MAE 1.15 x steering 0
+    # measured: ATE 0.028 x zero motion, 46x the metres of driving straight, action MAE 1.00 x steering 0
     beats_baselines(m, ate_factor=0.05, closed_loop_factor=10.0, action_factor=1.2)
 
 
@@ -55,5 +55,5 @@ def test_default_model_on_fresh_held_out_data(tmp_path):
         seed=50_000,
     )
     assert m["trajectories"] >= 30
-    # measured: ATE 0.019 x zero motion, 4.6x the metres of driving straight, action MAE 1.01 x steering 0
+    # measured: ATE 0.024 x zero motion, 15x the metres of driving straight, action MAE 0.91 x steering 0
     beats_baselines(m, ate_factor=0.1, closed_loop_factor=3.0, action_factor=1.1)
