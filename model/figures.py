@@ -70,7 +70,8 @@ def attention(model: PactModel, ranges: np.ndarray, actions: np.ndarray, path: P
 def training_curves(metrics_jsonl: Path, path: Path) -> Path:
     """Every logged loss term against the step, log scale."""
     rows = [json.loads(line) for line in Path(metrics_jsonl).read_text().splitlines() if line]
-    terms = [k for k in ("loss", "action", "state", "localization", "mapping") if rows and k in rows[0]]
+    names = ("loss", "action", "state", "localization", "mapping", "mapping_range")
+    terms = [k for k in names if rows and k in rows[0]]
     fig, ax = plt.subplots(figsize=(6, 4))
     for k in terms:
         ax.plot([r["step"] for r in rows], [r[k] for r in rows], label=k)
