@@ -86,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"drove {m['metres_driven']} m in {m['seconds']} s: {m['crashes']} crash(es), {m['goals_reached']} goal(s), "
         f"{m['late_actions']} late action(s); e2e p99 {m['e2e_ms']['p99']} ms; odometry ATE {m['odometry_ate_m']} m; "
-        f"map MSE {m['map_mse']}"
+        f"map MSE {m['map_mse']} (this drive's mean map: {m['map_mse_mean_map']})"
     )
     print(f"report: {args.out}/drive.json, trajectory.png, local_maps.png")
     return 0

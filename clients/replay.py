@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from clients.client import PactClient
-from clients.robot import Episode, map_mse, odometry_ate
+from clients.robot import Episode, map_mse, mean_map_mse, odometry_ate
 from clients.stats import summarize_ms
 from server.transport import ZenohOptions
 
@@ -30,6 +30,7 @@ class ReplayReport:
     action_mae: float | None
     ate_m: float | None
     map_mse: float | None
+    map_mse_mean_map: float | None
 
     def metrics(self) -> dict:
         r = lambda v, n: None if v is None else round(v, n)  # noqa: E731
@@ -41,6 +42,7 @@ class ReplayReport:
             "action_mae_rad": r(self.action_mae, 5),
             "odometry_ate_m": r(self.ate_m, 4),
             "map_mse": r(self.map_mse, 5),
+            "map_mse_mean_map": r(self.map_mse_mean_map, 5),
         }
 
 
@@ -103,4 +105,5 @@ def replay(
         action_mae=float(np.mean(action_errors)) if action_errors else None,
         ate_m=odometry_ate(episodes),
         map_mse=map_mse(episodes),
+        map_mse_mean_map=mean_map_mse(episodes),
     )

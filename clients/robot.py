@@ -11,7 +11,10 @@ An episode ends at a crash or at the goal; the robot then starts a new one (new 
 and resets its server session, with odometry restarted at the true start pose so integrated
 odometry and ground truth share the map frame. Reported: metres driven, crashes, goals, late
 actions, end-to-end latencies, odometry ATE (RMSE of position against ground truth, no
-alignment fitted) and local-map MSE (predicted occupancy probability vs the 0/1 ground truth).
+alignment fitted) and local-map MSE (predicted occupancy probability vs the 0/1 ground truth),
+beside the MSE of the drive's own mean map (each cell's mean over the answered scans' ground
+truths, the baseline `pact eval` reports): a drive along an outer wall has a different map MSE
+than the held-out episodes, and the mean map says how hard its maps were.
 """
 
 from __future__ import annotations
@@ -55,6 +58,7 @@ class DriveReport:
     e2e_ms: dict
     ate_m: float | None
     map_mse: float | None
+    map_mse_mean_map: float | None
     episodes: list[Episode]
 
     def metrics(self) -> dict:
@@ -70,6 +74,7 @@ class DriveReport:
             "e2e_ms": self.e2e_ms,
             "odometry_ate_m": None if self.ate_m is None else round(self.ate_m, 4),
             "map_mse": None if self.map_mse is None else round(self.map_mse, 5),
+            "map_mse_mean_map": None if self.map_mse_mean_map is None else round(self.map_mse_mean_map, 5),
             "episodes": len(self.episodes),
         }
 
@@ -167,6 +172,7 @@ class SimRobot:
             e2e_ms=summarize_ms(latencies),
             ate_m=odometry_ate(episodes),
             map_mse=map_mse(episodes),
+            map_mse_mean_map=mean_map_mse(episodes),
             episodes=episodes,
         )
 
@@ -202,3 +208,13 @@ def map_mse(episodes: list[Episode]) -> float | None:
         for s in e.predicted_maps
     ]
     return float(np.mean(errors)) if errors else None
+
+
+def mean_map_mse(episodes: list[Episode]) -> float | None:
+    """The trivial baseline for :func:`map_mse`: the MSE of predicting every answered scan's map as
+    the per-cell mean of all their ground truths."""
+    truth = [e.maps[s] for e in episodes for s in e.predicted_maps]
+    if not truth:
+        return None
+    stack = np.stack(truth).astype(np.float32)
+    return float(np.mean((stack - stack.mean(axis=0)) ** 2))

@@ -118,6 +118,16 @@ def register(app: typer.Typer) -> None:
         "sectors": typer.Option(
             None, "--sectors", help="PointNet: max-pool each of S angular sectors of the scan on its own (1 = global)"
         ),
+        # What happens after training (joint and finetune).
+        "evaluate": typer.Option(False, "--eval", help="evaluate on val+test at the end (into metrics.json)"),
+        "eval_data": typer.Option(
+            None,
+            help="dataset whose val+test splits (and map) --eval uses (default: --data); e.g. clean expert "
+            "data when --data was recorded with --dart-noise",
+        ),
+        "deployments": typer.Option(10, help="closed-loop deployments for --eval"),
+        "max_steps": typer.Option(2600, help="closed-loop step cap per deployment for --eval"),
+        "publish": typer.Option(None, help="copy config, weights and metrics here at the end"),
     }
 
     @train_app.command("pretrain")
@@ -185,11 +195,29 @@ def register(app: typer.Typer) -> None:
         max_episodes: int = typer.Option(None, help="finetune on the first N training episodes (low-data studies)"),
         resume: bool = common["resume"],
         action_noise: float = typer.Option(0.2, help=NOISE_HELP),
+        evaluate: bool = common["evaluate"],
+        eval_data: str = common["eval_data"],
+        deployments: int = common["deployments"],
+        max_steps: int = common["max_steps"],
+        publish: Path = common["publish"],
     ) -> None:
         """Train one head on a pretrained (or random) representation, frozen (F) or trainable (T)."""
         from model.training import TrainSettings
 
         scratch = init == "scratch"
+        architecture = {
+            "--preset": preset_name != "small",
+            "--layers": layers,
+            "--context": context,
+            "--policy-bins": policy_bins,
+            "--mapping-decoder": mapping_decoder,
+            "--mapping-range-weight": mapping_range_weight,
+            "--mapping-polar-bins": mapping_polar_bins,
+        }
+        ignored = [flag for flag, value in architecture.items() if value not in (None, False)]
+        if ignored and not scratch:
+            typer.echo(f"error: {', '.join(ignored)} shape a model from scratch; --init {init} keeps its own", err=True)
+            raise typer.Exit(code=2)
         s = TrainSettings("finetune", data, str(out), task=task, freeze=freeze, init=None if scratch else init,
                           steps=steps, batch_size=batch_size, lr=lr, seed=seed, workers=workers,
                           ckpt_every=ckpt_every, log_every=log_every, max_episodes=max_episodes,
@@ -200,7 +228,7 @@ def register(app: typer.Typer) -> None:
             cfg = _model_config(preset_name, n_layer=layers, context_steps=context, policy_bins=policy_bins,
                                 mapping_decoder=mapping_decoder, mapping_range_weight=mapping_range_weight,
                                 mapping_polar_bins=mapping_polar_bins)  # fmt: skip
-        _run(s, cfg, False, 0, 0, None)
+        _run(s, cfg, evaluate, deployments, max_steps, publish, eval_data)
 
     @train_app.command("joint")
     def joint(
@@ -228,15 +256,11 @@ def register(app: typer.Typer) -> None:
         max_episodes: int = typer.Option(None),
         resume: bool = common["resume"],
         action_noise: float = typer.Option(0.2, help=NOISE_HELP),
-        evaluate: bool = typer.Option(False, "--eval", help="evaluate on val+test at the end (into metrics.json)"),
-        eval_data: str = typer.Option(
-            None,
-            help="dataset whose val+test splits (and map) --eval uses (default: --data); e.g. clean expert "
-            "data when --data was recorded with --dart-noise",
-        ),
-        deployments: int = typer.Option(10, help="closed-loop deployments for --eval"),
-        max_steps: int = typer.Option(2600, help="closed-loop step cap per deployment for --eval"),
-        publish: Path = typer.Option(None, help="copy config, weights and metrics here at the end"),
+        evaluate: bool = common["evaluate"],
+        eval_data: str = common["eval_data"],
+        deployments: int = common["deployments"],
+        max_steps: int = common["max_steps"],
+        publish: Path = common["publish"],
     ) -> None:
         """Joint multi-head training from scratch: policy, localization, mapping (+ the pretraining terms)."""
         from model.training import TrainSettings

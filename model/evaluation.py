@@ -13,7 +13,8 @@ Definitions (docs/model.md repeats them):
 - Mapping: MSE between sigmoid(logits) and the binary 64x64 ground truth, over every cell of
   every full-window step; baseline: the per-cell mean map of the same episodes (an oracle
   constant predictor). LiDAR models also get the error on the cells the newest scan observes
-  (a return in the cell, or a beam through it; most of the map lies behind walls) and a second
+  (a return in the cell, or a beam through it; most of the map lies behind walls), on each of
+  those two kinds apart (``hit``, ``free``), and a second
   baseline, the scan lookup: every cell predicted by the occupancy rate, over the same steps, of
   the cells in its class (hit / passed through / unobserved), which is what one raycast scan
   gives without learning anything.
@@ -148,21 +149,22 @@ def summarize_open_loop(results: list[EpisodeResult]) -> dict[str, float]:
 
 
 def _observed_map_errors(probs, truth, mean_map, cells) -> dict[str, float]:
-    """Mapping error on the cells the scan observes, and the scan-lookup baseline (module docstring)."""
-    from sim.localmap import UNOBSERVED
+    """Mapping error on the cells the scan observes, split into the cells a beam passes through
+    (free) and those holding a return (hit), and the scan-lookup baseline (module docstring)."""
+    from sim.localmap import FREE, HIT, UNOBSERVED
 
     rates = np.zeros(int(cells.max()) + 1)
     for c in np.unique(cells):
         rates[c] = truth[cells == c].mean()
     lookup, seen = rates[cells], cells != UNOBSERVED
     mean_map = np.broadcast_to(mean_map, truth.shape)
-    return {
-        "map_observed_fraction": float(seen.mean()),
-        "map_mse_observed": float(np.mean((probs[seen] - truth[seen]) ** 2)),
-        "map_mse_observed_mean_map": float(np.mean((mean_map[seen] - truth[seen]) ** 2)),
-        "map_mse_scan_lookup": float(np.mean((lookup - truth) ** 2)),
-        "map_mse_observed_scan_lookup": float(np.mean((lookup[seen] - truth[seen]) ** 2)),
-    }
+    out = {"map_observed_fraction": float(seen.mean()), "map_hit_fraction": float((cells == HIT).mean())}
+    for name, where in (("observed", seen), ("free", cells == FREE), ("hit", cells == HIT)):
+        if where.any():
+            out[f"map_mse_{name}"] = float(np.mean((probs[where] - truth[where]) ** 2))
+            out[f"map_mse_{name}_mean_map"] = float(np.mean((mean_map[where] - truth[where]) ** 2))
+            out[f"map_mse_{name}_scan_lookup"] = float(np.mean((lookup[where] - truth[where]) ** 2))
+    return out | {"map_mse_scan_lookup": float(np.mean((lookup - truth) ** 2))}
 
 
 def evaluate_open_loop(model: PactModel, episodes: list[EpisodeArrays], ate_steps: int | None = None):

@@ -52,7 +52,7 @@ import torch.nn.functional as F
 from torch import nn
 from tqdm import tqdm
 
-from model.checkpoint import atomic_write_bytes, load_checkpoint, save_checkpoint, save_torch_state
+from model.checkpoint import METRICS_FILE, atomic_write_bytes, load_checkpoint, save_checkpoint, save_torch_state
 from model.configuration_pact import PactConfig, ScanConfig
 from model.data import (
     OBSERVATION_KEYS,
@@ -335,14 +335,27 @@ def _truncate_jsonl(path: Path, after_step: int) -> None:
         atomic_write_bytes(path, "".join(ln + "\n" for ln in lines).encode())
 
 
+def init_lineage(init: str | None) -> dict | None:
+    """What a finetune started from: the ``init`` run's own training record (settings, data, last
+    logged step and its init's, recursively; not its evaluation, which the finetune changes), so a
+    finetuned run's metrics.json still says how its backbone was made."""
+    if not init:
+        return None
+    path = Path(init) / METRICS_FILE
+    metrics = json.loads(path.read_text()) if path.is_file() else {}
+    return {"run": str(init), **{k: metrics[k] for k in ("settings", "data", "train", "init_run") if k in metrics}}
+
+
 def _save(
-    out: Path, model: PactModel, optimizer: torch.optim.Optimizer, step: int, record: dict, settings, data: dict
-) -> None:
+    out: Path, model: PactModel, optimizer: torch.optim.Optimizer, step: int, record: dict, settings, data: dict,
+    lineage: dict | None,
+) -> None:  # fmt: skip
     save_torch_state(
         out / TRAIN_STATE_FILE,
         {"step": step, "model": model.state_dict(), "optimizer": optimizer.state_dict(), "config": model.cfg.to_dict()},
     )
-    save_checkpoint(out, model, {"train": {"step": step, **record}, "settings": asdict(settings), "data": data})
+    metrics = {"train": {"step": step, **record}, "settings": asdict(settings), "data": data}
+    save_checkpoint(out, model, metrics | ({"init_run": lineage} if lineage else {}))
 
 
 def train(
@@ -360,6 +373,7 @@ def train(
     out = Path(settings.out)
     torch.manual_seed(settings.seed)
     model = build_model(settings, cfg)
+    lineage = init_lineage(settings.init)
     modules = trainable_modules(model, settings)
     set_trainable(model, modules)
     optimizer = torch.optim.AdamW(
@@ -430,7 +444,7 @@ def train(
                 bar.set_postfix(loss=f"{record['loss']:.4f}", tok_s=f"{tok_s:.0f}")
         bar.update(1)
         if rank == 0 and (done % settings.ckpt_every == 0 or done == settings.steps):
-            _save(out, model, optimizer, done, record, settings, data_summary)
+            _save(out, model, optimizer, done, record, settings, data_summary, lineage)
             if on_checkpoint is not None:
                 on_checkpoint(done, model)
     bar.close()

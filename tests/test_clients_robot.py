@@ -38,6 +38,8 @@ def test_robot_drives_on_received_actions_and_writes_a_report(tmp_path):
     assert later and all(applied[seq] == pytest.approx((seq - 1) / 1000, abs=1e-6) for seq in later)
     # Its odometry says x = seq, its maps are 50 %: ATE and MSE are computed from those replies.
     assert m["odometry_ate_m"] > 0 and m["map_mse"] == pytest.approx(0.25, abs=1e-6)
+    truth = np.stack([e.maps[s] for e in report.episodes for s in e.predicted_maps]).astype(np.float64)
+    assert m["map_mse_mean_map"] == pytest.approx(truth.var(axis=0).mean(), abs=1e-5) and m["map_mse_mean_map"] > 0
     out = write_drive_report(tmp_path / "report", report, occupancy, {"note": "test"})
     assert json.loads((out / "drive.json").read_text())["note"] == "test"
     for png in ("trajectory.png", "local_maps.png"):

@@ -3,10 +3,10 @@ and so does the model itself on freshly generated held-out episodes.
 
 The margins asserted are the ones the model really has (docs/model.md, measured on the run that
 was published and on the fresh data below): odometry far better than integrating zero motion,
-closed-loop driving many times longer than driving straight, the local map slightly better than
-the mean map. The policy was trained on DART data (recoveries from perturbed states), and its
-open-loop error on clean expert steps is no better than steering 0 (within 10%): closed loop,
-not the open-loop error, is what it was made for.
+closed-loop driving many times longer than driving straight, the local map better than the mean
+map, clearly so on the cells the scan observes. The policy was trained on DART data (recoveries
+from perturbed states), and its open-loop error on clean expert steps is no better than steering
+0 (within 10%): closed loop, not the open-loop error, is what it was made for.
 """
 
 import json
@@ -21,9 +21,13 @@ from model.evaluation import evaluate_run
 DEFAULT = Path(__file__).parents[1] / "model" / "default"
 
 
-def beats_baselines(m: dict, ate_factor: float, closed_loop_factor: float, action_factor: float) -> None:
+def beats_baselines(
+    m: dict, ate_factor: float, closed_loop_factor: float, action_factor: float, observed_map_factor: float
+) -> None:
     assert m["ate_m"] < ate_factor * m["ate_zero_motion_m"], (m["ate_m"], m["ate_zero_motion_m"])
     assert m["map_mse"] < m["map_mse_mean_map"], (m["map_mse"], m["map_mse_mean_map"])
+    observed, mean_map = m["map_mse_observed"], m["map_mse_observed_mean_map"]
+    assert observed < observed_map_factor * mean_map, (observed, mean_map)
     assert m["action_mae_rad"] < action_factor * m["action_mae_straight_rad"]
     driven, straight = m["closed_loop"]["metres_mean"], m["closed_loop_straight"]["metres_mean"]
     assert driven > closed_loop_factor * straight, (driven, straight)
@@ -33,10 +37,15 @@ def test_checked_in_metrics_beat_the_baselines():
     metrics = json.loads((DEFAULT / "metrics.json").read_text())
     m = metrics["eval"]
     assert m["trajectories"] >= 30 and m["closed_loop"]["deployments"] >= 20
-    assert metrics["settings"]["mode"] == "joint" and metrics["settings"]["data"] == "data/office_dart_200"
+    # The backbone and the other heads come from a joint run; the mapping head was then finetuned on
+    # that frozen backbone (docs/model.md, "The default model").
+    settings = metrics["settings"]
+    assert (settings["mode"], settings["task"], settings["freeze"]) == ("finetune", "mapping", True)
+    assert settings["data"] == "data/office_dart_200"
     assert m["data"] == "data/office_200"  # held out: clean expert episodes the training never saw
-    # measured: ATE 0.028 x zero motion, 46x the metres of driving straight, action MAE 1.00 x steering 0
-    beats_baselines(m, ate_factor=0.05, closed_loop_factor=10.0, action_factor=1.2)
+    # measured: ATE 0.028 x zero motion, 46x the metres of driving straight, action MAE 1.00 x steering 0,
+    # observed-cell map MSE 0.82 x the mean map's
+    beats_baselines(m, ate_factor=0.05, closed_loop_factor=10.0, action_factor=1.2, observed_map_factor=0.9)
 
 
 @pytest.mark.timeout(240)
@@ -55,5 +64,6 @@ def test_default_model_on_fresh_held_out_data(tmp_path):
         seed=50_000,
     )
     assert m["trajectories"] >= 30
-    # measured: ATE 0.024 x zero motion, 15x the metres of driving straight, action MAE 0.91 x steering 0
-    beats_baselines(m, ate_factor=0.1, closed_loop_factor=3.0, action_factor=1.1)
+    # measured: ATE 0.024 x zero motion, 15x the metres of driving straight, action MAE 0.91 x steering 0,
+    # observed-cell map MSE 0.82 x the mean map's
+    beats_baselines(m, ate_factor=0.1, closed_loop_factor=3.0, action_factor=1.1, observed_map_factor=0.9)

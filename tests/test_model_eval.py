@@ -59,6 +59,12 @@ def test_open_loop_metrics_and_baselines(model, dataset):
     # The scan lookup (a raycast, calibrated on the same steps) knows the cells the scan sees.
     assert 0.1 < metrics["map_observed_fraction"] < 0.9
     assert metrics["map_mse_observed_scan_lookup"] < 0.8 * metrics["map_mse_observed_mean_map"]
+    # Cells a beam passes through are free (bar a cell a wall corner pokes into): the lookup is
+    # nearly exact there, and the split's two kinds add up to the observed cells' error.
+    assert metrics["map_mse_free_scan_lookup"] < 0.02
+    hit_share = metrics["map_hit_fraction"] / metrics["map_observed_fraction"]
+    split = hit_share * metrics["map_mse_hit"] + (1 - hit_share) * metrics["map_mse_free"]
+    assert split == pytest.approx(metrics["map_mse_observed"], rel=1e-6)
 
 
 def test_closed_loop_drives_until_a_crash_and_delay_holds_actions(dataset):
@@ -110,7 +116,13 @@ def test_cli_pretrain_finetune_eval_end_to_end(dataset, tmp_path):
 
     run("train", "pretrain", "--data", str(dataset), "--out", str(tmp_path / "pre"), *small)
     run("train", "finetune", "--task", "mapping", "--init", str(tmp_path / "pre"), "--freeze", "--data", str(dataset),
-        "--out", str(tmp_path / "ft"), "--steps", "2", "--batch-size", "8")  # fmt: skip
+        "--out", str(tmp_path / "ft"), "--steps", "2", "--batch-size", "8",
+        "--publish", str(tmp_path / "pub"))  # fmt: skip
+    assert {p.name for p in (tmp_path / "pub").iterdir()} == {"config.json", "model.safetensors", "metrics.json"}
+    reshaped = subprocess.run([*pact, "train", "finetune", "--task", "mapping", "--init", str(tmp_path / "pre"),
+                               "--data", str(dataset), "--out", str(tmp_path / "ft2"), "--mapping-decoder", "polar"],
+                              capture_output=True, text=True)  # fmt: skip
+    assert reshaped.returncode == 2 and "--mapping-decoder shape a model from scratch" in reshaped.stderr
     out = run("eval", str(tmp_path / "ft"), "--data", str(dataset), "--deployments", "1", "--max-steps", "30",
               "--figures", str(tmp_path / "fig"), "--save")  # fmt: skip
     result = json.loads(out[out.index("{") :])

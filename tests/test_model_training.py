@@ -141,6 +141,8 @@ def test_frozen_finetune_changes_only_the_head(dataset, tmp_path):
     assert all(torch.equal(before[k], after[k]) for k in before if k.startswith(("state_tokenizer.", "trunk.")))
     rows = [json.loads(line) for line in (ft / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [1, 2, 3, 4] and "localization" in rows[0] and rows[0]["tokens_per_s"] > 0
+    lineage = json.loads((ft / "metrics.json").read_text())["init_run"]  # how the frozen backbone was made
+    assert lineage["run"] == str(pre) and lineage["settings"]["mode"] == "pretrain" and lineage["train"]["step"] == 4
 
 
 def _losses_logged(run: Path) -> list[dict]:
