@@ -158,8 +158,9 @@ def _observed_map_errors(probs, truth, mean_map, cells) -> dict[str, float]:
         rates[c] = truth[cells == c].mean()
     lookup, seen = rates[cells], cells != UNOBSERVED
     mean_map = np.broadcast_to(mean_map, truth.shape)
-    out = {"map_observed_fraction": float(seen.mean()), "map_hit_fraction": float((cells == HIT).mean())}
-    for name, where in (("observed", seen), ("free", cells == FREE), ("hit", cells == HIT)):
+    kinds = (("observed", seen), ("free", cells == FREE), ("hit", cells == HIT))
+    out = {f"map_{name}_fraction": float(where.mean()) for name, where in kinds}
+    for name, where in kinds:
         if where.any():
             out[f"map_mse_{name}"] = float(np.mean((probs[where] - truth[where]) ** 2))
             out[f"map_mse_{name}_mean_map"] = float(np.mean((mean_map[where] - truth[where]) ** 2))
@@ -349,4 +350,6 @@ def evaluate_run(
         out = Path(figures_dir)
         figures.open_loop(results, out)
         figures.attention(model, trajs[0].ranges, trajs[0].action, out / "model_attention.png")
+        if "map_mse_observed" in metrics:
+            figures.map_errors(metrics, out / "model_map_errors.png")
     return metrics

@@ -1,5 +1,5 @@
 """Evaluation figures (PNG): integrated odometry vs ground truth, predicted vs true local maps,
-attention maps per layer, and training curves."""
+the map error by kind of cell beside its baselines, attention maps per layer, and training curves."""
 
 from __future__ import annotations
 
@@ -43,6 +43,28 @@ def local_maps(results: list[EpisodeResult], path: Path, count: int = 5) -> Path
             ax.imshow(np.asarray(img, dtype=np.float32)[::-1, ::-1], cmap="gray_r", vmin=0, vmax=1)
             ax.set_title(f"{r.name} {label}", fontsize=7)
             ax.axis("off")
+    return _save(fig, path)
+
+
+MAP_CELLS = (("all", "all cells"), ("observed", "observed"), ("free", "a beam passes"), ("hit", "a return"))
+
+
+def map_errors(metrics: dict, path: Path) -> Path:
+    """Map MSE of the model, the mean map and the scan lookup on all cells and on each kind the
+    newest scan observes (``pact eval``'s ``map_mse*`` keys; LiDAR models)."""
+    kinds = [(key, label) for key, label in MAP_CELLS if key == "all" or f"map_mse_{key}" in metrics]
+    fig, axes = plt.subplots(1, len(kinds), figsize=(3 * len(kinds), 3.2), squeeze=False)
+    for ax, (key, label) in zip(axes[0], kinds, strict=True):
+        stem = "map_mse" if key == "all" else f"map_mse_{key}"
+        lookup = "map_mse_scan_lookup" if key == "all" else f"{stem}_scan_lookup"
+        values = [metrics[stem], metrics[f"{stem}_mean_map"], metrics[lookup]]
+        ax.bar(["model", "mean map", "scan lookup"], values, color=["tab:red", "tab:gray", "tab:blue"])
+        for x, v in enumerate(values):
+            ax.text(x, v, f"{v:.4f}" if v < 0.1 else f"{v:.3f}", ha="center", va="bottom", fontsize=7)
+        ax.set_title(f"{label} ({metrics.get(f'map_{key}_fraction', 1.0):.0%} of cells)", fontsize=8)
+        ax.tick_params(labelsize=7)
+    axes[0][0].set_ylabel("local-map MSE")
+    fig.suptitle(f"Local-map error by cell, {metrics['data']} ({metrics['trajectories']} trajectories)", fontsize=9)
     return _save(fig, path)
 
 

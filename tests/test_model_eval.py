@@ -128,8 +128,8 @@ def test_cli_pretrain_finetune_eval_end_to_end(dataset, tmp_path):
     result = json.loads(out[out.index("{") :])
     assert result["closed_loop"]["deployments"] == 1 and "closed_loop_straight" in result
     assert json.loads((tmp_path / "ft" / "metrics.json").read_text())["eval"]["ate_m"] == result["ate_m"]
-    assert {p.name for p in (tmp_path / "fig").iterdir()} >= {"model_trajectories.png", "model_local_maps.png",
-                                                                "model_attention.png"}  # fmt: skip
+    figures = {"model_trajectories.png", "model_local_maps.png", "model_attention.png", "model_map_errors.png"}
+    assert {p.name for p in (tmp_path / "fig").iterdir()} >= figures
     bad = subprocess.run(
         [*pact, "eval", str(tmp_path / "nope"), "--data", str(dataset)], capture_output=True, text=True
     )
