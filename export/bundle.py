@@ -410,11 +410,12 @@ def load_bundle(
 def _compiled_graph(spec: GraphSpec, file: Path, entry: dict[str, Any], threads: int):
     """The bf16 package ``file`` loaded through PyTorch (imported only here), after checking it
     was compiled for this machine: foreign generated code could die on an illegal instruction."""
-    from export.compiled import CompiledGraph, incompatibility
+    from export.compiled import CompiledGraph, incompatibility, warn_if_emulated
 
     reason = incompatibility(entry.get("compiled_for", {}))
     if reason:
         raise BundleError(f"{file} was compiled for another machine: {reason}; re-export it here (pact export --bf16)")
+    warn_if_emulated()
     try:
         return CompiledGraph(spec, file, threads)
     except Exception as err:  # the AOTInductor loader raises RuntimeError and friends

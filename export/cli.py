@@ -47,7 +47,8 @@ def register(app: typer.Typer) -> None:
             False,
             "--bf16",
             help="Also compile bf16 tokenizer + trunk (PyTorch AOTInductor, AMX) for THIS machine, with their "
-            "accuracy vs fp32 in the manifest. Needs a C++ compiler; serve with --variant bf16.",
+            "accuracy vs fp32 in the manifest. Needs a C++ compiler; serve with --variant bf16. Only for a CPU with "
+            "AMX or AVX512-BF16: elsewhere bf16 runs emulated, ~10x slower than fp32 (a warning says so).",
         ),
     ) -> None:
         """Export RUN to a bundle of ONNX graphs + manifest.json, verified against PyTorch.

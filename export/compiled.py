@@ -25,7 +25,9 @@ from __future__ import annotations
 import contextlib
 import copy
 import ctypes
+import functools
 import io
+import logging
 import tempfile
 import warnings
 import zipfile
@@ -47,6 +49,26 @@ def compiled_for() -> dict[str, str]:
     from torch._inductor.cpu_vec_isa import pick_vec_isa
 
     return {"torch": torch.__version__, "cpu_isa": str(pick_vec_isa())}
+
+
+def native_bf16() -> bool | None:
+    """Whether this CPU multiplies bf16 matrices in hardware (AMX tiles or AVX512-BF16); None when
+    torch cannot tell. Without either, oneDNN emulates bf16 through fp32 and the variant is far
+    slower than the fp32 ONNX graphs: 10-14x measured on an AVX2-only AMD EPYC (docs/export.md)."""
+    checks = [getattr(torch.cpu, name, None) for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported")]
+    if None in checks:
+        return None
+    return any(check() for check in checks)
+
+
+@functools.cache  # once per process: a bundle loads two bf16 graphs
+def warn_if_emulated() -> None:
+    """Say so when bf16 would run emulated here: a user asked for it to be faster, and it is not."""
+    if native_bf16() is False:
+        logging.getLogger("pact.export").warning(
+            "this CPU has neither AMX nor AVX512-BF16: the bf16 variant runs emulated, about 10x slower than "
+            "fp32 (measured on AVX2, docs/export.md); serve fp32 (the default) or int8 on this machine"
+        )
 
 
 def incompatibility(recorded: dict) -> str | None:

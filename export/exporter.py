@@ -233,9 +233,10 @@ def _write_variant(model: PactModel, directory: Path, variant: str, recording: R
     ExportError when it is not accurate enough."""
     bundle = load_bundle(directory, cache=False)  # with the heads, for action MAE and ATE
     if variant == "bf16":
-        from export.compiled import METHOD, compile_graph, compiled_for
+        from export.compiled import METHOD, compile_graph, compiled_for, native_bf16, warn_if_emulated
         from export.verify import random_inputs
 
+        warn_if_emulated()
         modules, examples = graph_modules(model), random_inputs(model.cfg, 2, np.random.default_rng(0))
         for name in VARIANT_GRAPHS:
             try:
@@ -243,7 +244,7 @@ def _write_variant(model: PactModel, directory: Path, variant: str, recording: R
                 compile_graph(modules[name], bundle.graphs[name].spec, examples[name], path)
             except Exception as err:  # Inductor raises many types, e.g. when no C++ compiler is found
                 raise ExportError(f"cannot compile the bf16 {name} (AOTInductor needs a C++ compiler): {err}") from None
-        extra = {"method": METHOD, "compiled_for": compiled_for()}
+        extra = {"method": METHOD, "compiled_for": compiled_for(), "native_bf16": native_bf16()}
     else:
         extra = {"method": "ORT transformer fusion (bert), then quantize_dynamic(weight_type=QInt8, reduce_range=True)"}
     (row,) = accuracy(model, bundle, [variant], recording=recording)

@@ -325,6 +325,8 @@ def write_json(path: Path, data: dict) -> None:
 
 
 def print_summary(results: dict) -> None:
+    from loadtests.floor import describe
+
     e = results["e2e_ms"]
     print(
         f"\n{results['layers']} layers, {results['robots']} robot(s) at {results['rate_hz']} Hz, "
@@ -337,6 +339,7 @@ def print_summary(results: dict) -> None:
     print(f"  rate/robot {results['rate_hz_per_robot']}")
     for stage, s in results["stages_ms"].items():
         print(f"  stage {stage:18s} p50 {s['p50']}  p99 {s['p99']}")
+    print(f"  {describe(results['compute_floor'], cpus)}")
     print(f"  backbone CPU {results['backbone_cpu_cores']} cores; achieved {results['achieved_gflops']} GFLOP/s "
           f"of a {results['gemm_peak']['gflops']:.0f} GFLOP/s GEMM peak")  # fmt: skip
     if "baseline" in results:
@@ -419,6 +422,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     from clients.processes import handle_termination
+    from loadtests.floor import compute_floor, describe
     from loadtests.flops import gemm_peak_gflops
 
     args = parse_args(argv)
@@ -436,6 +440,8 @@ def main(argv: list[str] | None = None) -> int:
     bundle, checkpoint = prepare_model(args.layers, args.seed, args.bundle, args.checkpoint, args.preset, args.modality)
     bundle = with_variant(bundle, checkpoint, args.variant)
     cfg = bundle_config(bundle)
+    floor = compute_floor(bundle, args.variant, args.robots, args.rate)
+    print(describe(floor, threads), flush=True)
     pool = traffic_pool(cfg, args)
 
     swept = sweep(args, pool, peak, work) if args.sweep else {}
@@ -457,6 +463,7 @@ def main(argv: list[str] | None = None) -> int:
         "backbone_cpu_cores": main_run["cpu_cores"].get("backbone"),
         "gemm_peak": peak,
         **step_numbers(cfg, args.rate, peak, main_run),
+        "compute_floor": floor,
         "modality": cfg.observation,
         "preset": cfg.preset,
         "phases": "aligned" if args.aligned else "random",

@@ -27,6 +27,24 @@ def _model_config(preset_name: str, **overrides: object):
     return preset(preset_name, **{k: v for k, v in overrides.items() if v is not None})
 
 
+def _from_scratch(mode: str, o: dict):
+    """The TrainSettings and model config of `pretrain` or `joint` from the command's options ``o``
+    (the two commands take the same loop and architecture options)."""
+    from model.training import TrainSettings
+
+    settings = TrainSettings(mode, o["data"], str(o["out"]), objective=o["objective"], steps=o["steps"],
+                             batch_size=o["batch_size"], lr=o["lr"], seed=o["seed"], workers=o["workers"],
+                             ckpt_every=o["ckpt_every"], log_every=o["log_every"], max_episodes=o["max_episodes"],
+                             resume=o["resume"], action_noise=o["action_noise"],
+                             add_data=tuple(o["add_data"] or ()))  # fmt: skip
+    cfg = _model_config(o["preset_name"], n_layer=o["layers"], context_steps=o["context"],
+                        beam_stride=o["beam_stride"], pointnet_sectors=o["sectors"], dropout=o["dropout"],
+                        policy_bins=o["policy_bins"], mapping_decoder=o["mapping_decoder"],
+                        mapping_range_weight=o["mapping_range_weight"],
+                        mapping_polar_bins=o["mapping_polar_bins"])  # fmt: skip
+    return settings, cfg
+
+
 def _publish(run: Path, target: Path) -> None:
     """Copy a run's loadable files (config, weights, metrics) into ``target``."""
     from model.checkpoint import CONFIG_FILE, METRICS_FILE, WEIGHTS_FILE
@@ -158,17 +176,7 @@ def register(app: typer.Typer) -> None:
         action_noise: float = typer.Option(0.2, help=NOISE_HELP),
     ) -> None:
         """Self-supervised pretraining: predict a_t from X(s_t) and the token of s_{t+1} from (X(s_t), X(a_t))."""
-        from model.training import TrainSettings
-
-        s = TrainSettings("pretrain", data, str(out), objective=objective, steps=steps, batch_size=batch_size, lr=lr,
-                          seed=seed, workers=workers, ckpt_every=ckpt_every, log_every=log_every,
-                          max_episodes=max_episodes, resume=resume, action_noise=action_noise,
-                          add_data=tuple(add_data or ()))  # fmt: skip
-        cfg = _model_config(preset_name, n_layer=layers, context_steps=context, beam_stride=beam_stride,
-                            pointnet_sectors=sectors, dropout=dropout, policy_bins=policy_bins,
-                            mapping_decoder=mapping_decoder, mapping_range_weight=mapping_range_weight,
-                            mapping_polar_bins=mapping_polar_bins)  # fmt: skip
-        _run(s, cfg, False, 0, 0, None)
+        _run(*_from_scratch("pretrain", locals()), False, 0, 0, None)
 
     @train_app.command("finetune")
     def finetune(
@@ -263,17 +271,7 @@ def register(app: typer.Typer) -> None:
         publish: Path = common["publish"],
     ) -> None:
         """Joint multi-head training from scratch: policy, localization, mapping (+ the pretraining terms)."""
-        from model.training import TrainSettings
-
-        s = TrainSettings("joint", data, str(out), objective=objective, steps=steps, batch_size=batch_size, lr=lr,
-                          seed=seed, workers=workers, ckpt_every=ckpt_every, log_every=log_every,
-                          max_episodes=max_episodes, resume=resume, action_noise=action_noise,
-                          add_data=tuple(add_data or ()))  # fmt: skip
-        cfg = _model_config(preset_name, n_layer=layers, context_steps=context, beam_stride=beam_stride,
-                            pointnet_sectors=sectors, dropout=dropout, policy_bins=policy_bins,
-                            mapping_decoder=mapping_decoder, mapping_range_weight=mapping_range_weight,
-                            mapping_polar_bins=mapping_polar_bins)  # fmt: skip
-        _run(s, cfg, evaluate, deployments, max_steps, publish, eval_data)
+        _run(*_from_scratch("joint", locals()), evaluate, deployments, max_steps, publish, eval_data)
 
     @train_app.command("bench")
     def bench(

@@ -67,3 +67,18 @@ def test_bf16_compiled_for_another_machine_is_refused_before_loading(variant_bun
     with pytest.raises(BundleError, match=r"compiled for another machine: cpu_isa 'neon'.*--bf16"):
         load_bundle(copy, cache=False, variant="bf16")
     load_bundle(copy, cache=False, variant="int8")  # the other variants are unaffected
+
+
+@needs_cxx
+def test_loading_bf16_says_when_this_cpu_would_emulate_it(variant_bundle, caplog):  # noqa: F811
+    from export.compiled import native_bf16, warn_if_emulated
+
+    native = native_bf16()
+    recorded = json.loads((variant_bundle / "manifest.json").read_text())["variants"]["bf16"]
+    assert recorded["native_bf16"] == native  # written at export, on this machine
+    warn_if_emulated.cache_clear()
+    with caplog.at_level("WARNING", logger="pact.export"):
+        load_bundle(variant_bundle, cache=False, variant="bf16")
+        load_bundle(variant_bundle, cache=False, variant="bf16")
+    warnings = [r.getMessage() for r in caplog.records if "runs emulated" in r.getMessage()]
+    assert len(warnings) == (1 if native is False else 0)  # once per process, and only where it is true

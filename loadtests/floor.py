@@ -1,0 +1,82 @@
+"""The compute floor: what N robots cost in the served graphs alone, on this machine.
+
+Before any service starts, the load test times the graphs the server runs for N robots, in this
+process, one intra-op thread each (the serving layout), with nothing else of the test running
+and perfect batching granted:
+
+- ``tokenize``: N scans through the tokenizer, the better of N calls of one scan and one call of N;
+- ``trunk``: one trunk call over N windows;
+- ``heads``: each head once over N embeddings (policy, localization, mapping; one process each).
+
+Their sum is the core-milliseconds one rate period of N robots needs; over the period it is the
+cores the model alone keeps busy (``cores_busy``), before Zenoh, the heads' and the monitor's
+processes, or the robots themselves take any CPU. ``one_robot_ms`` is one scan's compute path:
+tokenizer, trunk and the slowest head at batch 1. When ``cores_busy`` nears the machine's cores,
+or ``one_robot_ms`` passes a latency target, no serving design meets that target here: the
+numbers are the hardware's, and the load test prints them beside what it measured.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+
+
+def compute_floor(bundle_path: Path, variant: str, robots: int, rate_hz: float, repeats: int = 15) -> dict:
+    """Median milliseconds of each graph for ``robots`` robots (see the module docstring)."""
+    from export.bench import interleaved_ms
+    from export.bundle import load_bundle
+    from export.spec import HEAD_GRAPHS
+    from export.verify import random_inputs
+
+    bundle = load_bundle(bundle_path, intra_op_threads=1, cache=False, variant=variant)
+    rng = np.random.default_rng(0)
+    one, many = random_inputs(bundle.config, 1, rng), random_inputs(bundle.config, robots, rng)
+    graphs = bundle.graphs
+
+    def tokenize_singly() -> None:
+        for _ in range(robots):
+            graphs["tokenizer"](*one["tokenizer"])
+
+    calls = {
+        "tokenize_singly": tokenize_singly,
+        "tokenize_batched": partial(graphs["tokenizer"], *many["tokenizer"]),
+        "tokenize_1": partial(graphs["tokenizer"], *one["tokenizer"]),
+        "trunk": partial(graphs["trunk"], *many["trunk"]),
+        "trunk_1": partial(graphs["trunk"], *one["trunk"]),
+    }
+    for head in HEAD_GRAPHS:
+        calls[head] = partial(graphs[head], *many[head])
+        calls[f"{head}_1"] = partial(graphs[head], *one[head])
+    ms = interleaved_ms(calls, repeats)
+
+    tokenize = min(ms["tokenize_singly"], ms["tokenize_batched"])
+    heads = {head: round(ms[head], 3) for head in HEAD_GRAPHS}
+    core_ms = tokenize + ms["trunk"] + sum(heads.values())
+    period_ms = 1000.0 / rate_hz
+    return {
+        "robots": robots,
+        "threads": 1,
+        "tokenize_ms": round(tokenize, 3),
+        "tokenize_batched": ms["tokenize_batched"] < ms["tokenize_singly"],
+        "trunk_ms": round(ms["trunk"], 3),
+        "heads_ms": heads,
+        "core_ms_per_period": round(core_ms, 3),
+        "period_ms": round(period_ms, 3),
+        "cores_busy": round(core_ms / period_ms, 3),
+        "one_robot_ms": round(ms["tokenize_1"] + ms["trunk_1"] + max(ms[f"{h}_1"] for h in HEAD_GRAPHS), 3),
+    }
+
+
+def describe(floor: dict, cpus: int) -> str:
+    """Two lines for the load test's output."""
+    heads = sum(floor["heads_ms"].values())
+    return (
+        f"compute floor, {floor['robots']} robot(s), 1 thread, nothing else running: tokenizer "
+        f"{floor['tokenize_ms']} + trunk {floor['trunk_ms']} + heads {heads:.3f} = "
+        f"{floor['core_ms_per_period']} core-ms per {floor['period_ms']} ms period "
+        f"({floor['cores_busy']} of {cpus} cores)\n"
+        f"  one scan's compute (tokenizer + trunk + slowest head, batch 1): {floor['one_robot_ms']} ms"
+    )
