@@ -385,11 +385,16 @@ class PolarMappingHead(nn.Module):
         centre = (torch.arange(size, dtype=torch.float64) + 0.5) * res - extent / 2
         x, y = centre[:, None].expand(size, size), centre[None, :].expand(size, size)
         position = (torch.atan2(y, x) + math.pi) * n / (2 * math.pi)  # in bins, [0, n]
-        lower = position.floor()
+        lower, upper_weight = position.floor(), (position - position.floor()).flatten()
         self.register_buffer("distance", torch.hypot(x, y).float(), persistent=False)
-        self.register_buffer("bin_lower", (lower.long() % n).flatten(), persistent=False)
-        self.register_buffer("bin_upper", ((lower.long() + 1) % n).flatten(), persistent=False)
-        self.register_buffer("upper_weight", (position - lower).float(), persistent=False)
+        # Linear interpolation between each cell's two neighbouring bins as one [N, S*S] matrix:
+        # column c holds 1 - w at bin floor(position) and w at the next bin (mod N). A matrix
+        # product draws all cells at once; served, two gathers and a lerp per input took 4x as long.
+        cells = torch.arange(size * size)
+        interpolation = torch.zeros(n, size * size, dtype=torch.float64)
+        interpolation.index_put_((lower.long().flatten() % n, cells), 1 - upper_weight, accumulate=True)
+        interpolation.index_put_(((lower.long().flatten() + 1) % n, cells), upper_weight, accumulate=True)
+        self.register_buffer("interpolation", interpolation.float(), persistent=False)
         # Training only: each beam's nearest bin, for the scan's own per-bin free distance.
         scan = cfg.scan
         beams = scan.angle_min + scan.angle_increment * torch.arange(scan.num_beams, dtype=torch.float64)
@@ -425,13 +430,8 @@ class PolarMappingHead(nn.Module):
 
     def render(self, r: torch.Tensor, s: torch.Tensor, prior: torch.Tensor) -> torch.Tensor:
         """[B, N] range locations and scales and [B, S, S] prior logits -> [B, S, S] logits."""
-        shape = (-1, self.size, self.size)
-
-        def per_cell(v: torch.Tensor) -> torch.Tensor:
-            lower, upper = v.index_select(1, self.bin_lower).view(shape), v.index_select(1, self.bin_upper).view(shape)
-            return torch.lerp(lower, upper, self.upper_weight)
-
-        r_cell, s_cell = per_cell(r), per_cell(s)
+        cell = (torch.cat([r, s]) @ self.interpolation).view(2, -1, self.size, self.size)
+        r_cell, s_cell = cell[0], cell[1]
         w_free = torch.sigmoid((r_cell - self.distance) / s_cell)
         w_back = torch.sigmoid((self.distance - self.back - r_cell) / s_cell)
         return w_free * self.free_logit + (1 - w_free - w_back) * self.hit_logit + w_back * prior

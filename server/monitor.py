@@ -41,6 +41,19 @@ BACKBONE_STAGES = (
 )
 
 
+def percentiles(values: np.ndarray, quantiles: tuple[float, ...] = (0.50, 0.95, 0.99)) -> list[float]:
+    """``np.percentile``'s default (linear) percentiles of a 1-D array, from one sort.
+
+    The status makes one call per robot and stage every second (450 at 25 robots); np.percentile
+    spends ~0.2 ms a call on its own machinery here, which made the status 84 ms of a core.
+    """
+    a = np.sort(values)
+    positions = np.asarray(quantiles) * (a.size - 1)
+    below = np.floor(positions).astype(int)
+    above = np.minimum(below + 1, a.size - 1)
+    return (a[below] + (a[above] - a[below]) * (positions - below)).tolist()
+
+
 @dataclass(frozen=True)
 class MonitorConfig:
     rate_hz: float = 13.0
@@ -139,8 +152,7 @@ class MonitorCore:
             stages = {}
             for stage, d in r.stages.items():
                 if d:
-                    values = np.fromiter((ms for _, ms in d), float, len(d))
-                    p50, p95, p99 = np.percentile(values, [50, 95, 99])
+                    p50, p95, p99 = percentiles(np.fromiter((ms for _, ms in d), float, len(d)))
                     stages[stage] = {"p50": p50, "p95": p95, "p99": p99, "n": len(d)}
             # Scans per second over the window; a robot silent for a second reads 0.
             recent = len(r.scans) > 1 and now - r.scans[-1] < 1e9

@@ -227,7 +227,7 @@ def _finite_float(message: dict[str, Any], name: str, what: str) -> float:
 
 def _f32_array(message: dict[str, Any], name: str, shape: tuple[int, ...], what: str) -> np.ndarray:
     raw = _field(message, name, bytes, what)
-    expected = int(np.prod(shape)) * 4
+    expected = math.prod(shape) * 4
     if len(raw) != expected:
         raise ProtocolError(
             "bad_shape", f"{what} field {name!r} has {len(raw)} bytes; shape {list(shape)} float32 needs {expected}"

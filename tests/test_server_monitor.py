@@ -68,3 +68,12 @@ def test_rate_alert_when_a_robot_slows_down():
         core.on_scan("slow", t + i * int(1e9 / 5))  # 5 Hz
     status, alerts = core.status(t + 10 * int(1e9 / 5))
     assert status["robots"]["slow"]["rate_hz"] < 6 and [a["kind"] for a in alerts] == ["rate_low"]
+
+
+def test_percentiles_are_numpys_linear_percentiles():
+    from server.monitor import percentiles
+
+    rng = np.random.default_rng(0)
+    for n in (1, 2, 3, 10, 130, 1000):
+        values = rng.exponential(20.0, n)
+        np.testing.assert_allclose(percentiles(values), np.percentile(values, [50, 95, 99]), rtol=0, atol=1e-9)
