@@ -454,7 +454,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.baseline:
             base = run_baseline(checkpoint, args.layers, pool, args, args.robots, work / "baseline")
     results = {
-        "layers": args.layers,
+        "layers": cfg.n_layer,  # the served model's (--layers only shapes a random model)
         "rate_hz": args.rate,
         "budget_ms": round(args.budget_ms, 3),
         "duration_s": args.duration,
