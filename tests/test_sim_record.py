@@ -75,7 +75,10 @@ def test_perturbation_has_the_configured_std_and_correlation_time():
 @pytest.mark.parametrize(
     "bad",
     [
-        {"dart_noise": -0.1}, {"dart_hold_s": 0.0}, {"waypoint_radius": -1.0}, {"expert": "explore"},
+        {"dart_noise": -0.1},
+        {"dart_hold_s": 0.0},
+        {"waypoint_radius": -1.0},
+        {"expert": "explore"},
         {"expert": "wander", "waypoint_radius": 3.0},
     ],  # fmt: skip
 )
