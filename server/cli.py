@@ -127,11 +127,14 @@ def gateway(
 ) -> None:
     """HTTP gateway: POST /predict, GET /healthz, /metrics, /model (asks the running servers over Zenoh)."""
     from server.gateway import run_gateway
-    from server.process import die_with_parent, setup_logging
+    from server.process import die_with_parent, setup_logging, stop_event_on_signals
     from server.transport import ZenohOptions
 
     setup_logging(log_level)
-    die_with_parent()  # uvicorn handles SIGINT/SIGTERM itself
+    die_with_parent()
+    # uvicorn handles SIGINT/SIGTERM itself, then re-raises the signal to the handler it found.
+    # Finding this one, a requested stop exits 0 like every other server (not killed by SIGTERM, -15).
+    stop_event_on_signals()
     run_gateway(ZenohOptions(mode=mode, listen=listen, connect=connect), host, port, timeout_s)
 
 

@@ -37,7 +37,8 @@ def stop_event_on_signals() -> threading.Event:
     """An event set by SIGINT or SIGTERM, so the main thread can close Zenoh cleanly.
 
     (A Python process that exits with a Zenoh session still open can hang at interpreter exit,
-    so every process closes its session in a ``finally``.)
+    so every process closes its session in a ``finally``.) Wait on it with a timeout, as
+    `wait_until_stopped` does: the handler runs only in the main thread.
     """
     stop = threading.Event()
 
@@ -47,6 +48,18 @@ def stop_event_on_signals() -> threading.Event:
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
     return stop
+
+
+def wait_until_stopped(stop: threading.Event, poll_s: float = 0.2) -> None:
+    """Block until ``stop`` is set, waking every ``poll_s`` seconds.
+
+    A bare ``stop.wait()`` can sleep through SIGTERM for ever: the kernel may deliver the signal
+    to one of Zenoh's threads, where the C handler only marks it pending, and Python runs the
+    handler in the main thread only between bytecodes, which a main thread blocked on a lock
+    with no timeout never reaches.
+    """
+    while not stop.wait(poll_s):
+        pass
 
 
 def die_with_parent() -> None:

@@ -11,7 +11,7 @@ import logging
 import threading
 
 from server import protocol as p
-from server.process import instance_id
+from server.process import instance_id, wait_until_stopped
 from server.transport import ZenohOptions, open_session
 
 log = logging.getLogger("pact.router")
@@ -23,7 +23,7 @@ def run_router(options: ZenohOptions, stop: threading.Event) -> None:
     try:
         token = session.liveliness().declare_token(p.liveliness_key("router", instance_id("router")))
         log.info("zenoh router listening on %s", ", ".join(options.listen))
-        stop.wait()
+        wait_until_stopped(stop)
         token.undeclare()
     finally:
         session.close()
