@@ -40,15 +40,22 @@ def peer_options(port: int) -> ZenohOptions:
 
 
 def server_commands(
-    bundle: Path, port: int, rate_hz: float, heads: tuple[str, ...], backbone_args: tuple[str, ...] = ()
+    bundle: Path,
+    port: int,
+    rate_hz: float,
+    heads: tuple[str, ...],
+    backbone_args: tuple[str, ...] = (),
+    heads_together: bool = False,
 ) -> dict[str, list[str]]:
-    """``pact serve ...`` for the backbone (the hub everyone connects to), each head, the monitor.
-    ``backbone_args`` are extra ``pact serve backbone`` options (e.g. ``--threads 1``)."""
+    """``pact serve ...`` for the backbone (the hub everyone connects to), each head (or, with
+    ``heads_together``, one process of all ``heads``), the monitor. ``backbone_args`` are extra
+    ``pact serve backbone`` options (e.g. ``--threads 1``)."""
     hub = ["--connect", endpoint(port), "--listen", "tcp/127.0.0.1:0"]
     backbone = ["--bundle", str(bundle), "--listen", endpoint(port), *backbone_args]
     commands = {"backbone": python_command("pact", "serve", "backbone", *backbone)}
-    for head in heads:
-        commands[f"head-{head}"] = python_command("pact", "serve", "head", head, "--bundle", str(bundle), *hub)
+    processes = {"heads": heads} if heads_together else {f"head-{h}": (h,) for h in heads}
+    for name, kinds in processes.items():
+        commands[name] = python_command("pact", "serve", "head", *kinds, "--bundle", str(bundle), *hub)
     monitor = ["--rate-hz", str(rate_hz), "--metrics-port", str(free_port())]  # never the default 9464
     commands["monitor"] = python_command("pact", "serve", "monitor", *monitor, *hub)
     return commands
@@ -93,13 +100,15 @@ def serving(
     backbone_args: tuple[str, ...] = (),
     nice: int = 0,
     image_size: int | None = None,
+    heads_together: bool = False,
 ) -> Iterator[tuple[ServiceGroup, int]]:
-    """Start backbone, ``heads`` and monitor (at scheduling priority ``nice``); yield (the
-    service group, the hub's port) once the pipeline answers (``image_size``: the bundle is an
-    rgb model taking frames of that side); stop everything on exit, however the block ends."""
+    """Start backbone, ``heads`` (in one process with ``heads_together``) and monitor (at
+    scheduling priority ``nice``); yield (the service group, the hub's port) once the pipeline
+    answers (``image_size``: the bundle is an rgb model taking frames of that side); stop
+    everything on exit, however the block ends."""
     port = free_port()
     with ServiceGroup(log_dir, nice=nice) as group:
-        for name, command in server_commands(bundle, port, rate_hz, heads, backbone_args).items():
+        for name, command in server_commands(bundle, port, rate_hz, heads, backbone_args, heads_together).items():
             group.start(name, command)
         wait_for_pipeline(group, port, tuple(HEAD_OUTPUT_TOPICS[h] for h in heads), image_size=image_size)
         yield group, port

@@ -238,10 +238,8 @@ def run_serving(bundle: Path, pool, args, robot_counts, log_dir: Path, search: b
     backbone_args += ("--variant", args.variant, *shlex.split(args.backbone_args))
     cfg = bundle_config(bundle)
     image_size = cfg.image_size if cfg.observation == "rgb" else None
-    with serving(bundle, log_dir, args.rate, backbone_args=backbone_args, nice=args.nice, image_size=image_size) as (
-        services,
-        port,
-    ):
+    stack = {"backbone_args": backbone_args, "nice": args.nice, "image_size": image_size}
+    with serving(bundle, log_dir, args.rate, **stack, heads_together=args.heads_together) as (services, port):
         session = open_peer(port)
         trials = 0
 
@@ -340,6 +338,8 @@ def print_summary(results: dict) -> None:
     for stage, s in results["stages_ms"].items():
         print(f"  stage {stage:18s} p50 {s['p50']}  p99 {s['p99']}")
     print(f"  {describe(results['compute_floor'], cpus)}")
+    cores = results["cpu_cores"]
+    print(f"  CPU cores {sum(cores.values()):.2f} in all: " + ", ".join(f"{n} {c}" for n, c in cores.items()))
     print(f"  backbone CPU {results['backbone_cpu_cores']} cores; achieved {results['achieved_gflops']} GFLOP/s "
           f"of a {results['gemm_peak']['gflops']:.0f} GFLOP/s GEMM peak")  # fmt: skip
     if "baseline" in results:
@@ -405,6 +405,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="scheduling priority of the services and the robots (e.g. -10, needs root; default 0: unchanged)",
     )
     p.add_argument("--aligned", action="store_true", help="robots publish together (best case for batching)")
+    p.add_argument(
+        "--heads-together",
+        action="store_true",
+        help="the three heads in one process (`pact serve head policy odometry mapping`) instead of one each",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--pool-steps", type=int, default=300, help="simulated steps per pooled trajectory")
     args = p.parse_args(argv)
@@ -467,6 +472,7 @@ def main(argv: list[str] | None = None) -> int:
         "modality": cfg.observation,
         "preset": cfg.preset,
         "phases": "aligned" if args.aligned else "random",
+        "heads_together": args.heads_together,
         "backbone_args": args.backbone_args,
         "variant": args.variant,
         "machine": {"cpus": threads, "nice": args.nice, "note": "shared with other work; see docs/loadtest.md"},

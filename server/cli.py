@@ -76,7 +76,12 @@ def backbone(
 
 @serve_app.command("head")
 def head(
-    kind: str = typer.Argument(..., help="policy (-> action), odometry (-> pose) or mapping (-> map)."),
+    kinds: list[str] = typer.Argument(
+        ...,
+        help="policy (-> action), odometry (-> pose), mapping (-> map); several kinds in one process share one "
+        "embedding subscription (fewer deliveries on a small machine), each still a replica of its own kind.",
+        show_default=False,
+    ),
     bundle: Path = BUNDLE,
     threads: int = typer.Option(1, help="ONNX Runtime intra-op threads."),
     state_ttl_s: float = typer.Option(
@@ -87,14 +92,15 @@ def head(
     connect: list[str] = CONNECT,
     log_level: str = LOG,
 ) -> None:
-    """A head worker: loads only its head graph; replicas of one kind share robots by rendezvous hashing."""
+    """A head worker: loads only its heads' graphs; replicas of one kind share robots by rendezvous hashing."""
     from server.heads import run_head
     from server.protocol import HEAD_KINDS
 
-    if kind not in HEAD_KINDS:
-        raise typer.BadParameter(f"head must be one of {', '.join(HEAD_KINDS)}")
+    unknown = sorted(set(kinds) - set(HEAD_KINDS))
+    if unknown or len(set(kinds)) != len(kinds):
+        raise typer.BadParameter(f"heads must be distinct, among {', '.join(HEAD_KINDS)}; got {' '.join(kinds)}")
     options, stop = _start(mode, listen, connect, log_level)
-    run_head(kind, bundle, options, threads, stop, state_ttl_s)
+    run_head(kinds, bundle, options, threads, stop, state_ttl_s)
 
 
 @serve_app.command("monitor")
@@ -178,6 +184,12 @@ def up(
     metrics_port: int = typer.Option(9464, help="Monitor's Prometheus port (127.0.0.1)."),
     threads: int = typer.Option(1, help="Backbone's ONNX Runtime intra-op threads per graph."),
     variant: str = typer.Option("fp32", help="Backbone's tokenizer/trunk variant: fp32, int8 or bf16."),
+    heads_together: bool = typer.Option(
+        False,
+        "--heads-together",
+        help="The three heads as one process sharing one embedding subscription: fewer cores per robot on a "
+        "small machine (docs/server.md).",
+    ),
     log_level: str = LOG,
 ) -> None:
     """Run backbone, policy/odometry/mapping heads, monitor and gateway on this machine (no router)."""
@@ -186,7 +198,8 @@ def up(
 
     setup_logging(log_level)
     backbone_args = ["--threads", str(threads), "--variant", variant]
-    raise typer.Exit(run_up(bundle, endpoint, gateway_port, metrics_port, backbone_args, stop_event_on_signals()))
+    stop = stop_event_on_signals()
+    raise typer.Exit(run_up(bundle, endpoint, gateway_port, metrics_port, backbone_args, stop, heads_together))
 
 
 def register(app: typer.Typer) -> None:

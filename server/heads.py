@@ -1,6 +1,7 @@
 """Head workers: policy -> action, odometry -> integrated pose, mapping -> local occupancy.
 
-Each worker process loads only its own head graph and subscribes to ``pact/*/embedding``.
+Each worker process loads only the head graphs it serves (one kind, or several kinds sharing
+one ``pact/*/embedding`` subscription) and subscribes to the embeddings.
 
 Replicas: several workers of one head type may run. Every worker declares a liveliness token
 ``pact/alive/head/<kind>/<replica>`` and watches the others' tokens, and a robot belongs to the
@@ -19,6 +20,7 @@ import logging
 import math
 import queue
 import threading
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -152,59 +154,95 @@ ENCODERS = {"policy": p.encode_action, "odometry": p.encode_pose, "mapping": p.e
 DEFAULT_STATE_TTL_S = 60.0  # per-robot state (publisher, odometry track) of a robot silent this long is dropped
 
 
+@dataclass
+class ServedKind:
+    """One head kind in a worker process: its computation, its replica id and the live replicas
+    of its kind (updated by the liveliness callback, under the worker's lock)."""
+
+    core: HeadCore
+    me: str
+    replicas: set[str] = field(default_factory=set)
+
+    def owns(self, robot: str, live: set[str]) -> bool:
+        return rendezvous_owner(robot, live) == self.me
+
+
 def run_head(
-    kind: str,
+    kinds: Sequence[str],
     bundle_path: Path,
     zenoh_options: Any,
     threads: int,
     stop: threading.Event,
     state_ttl_s: float = DEFAULT_STATE_TTL_S,
 ) -> None:
-    """Serve one head until ``stop`` is set; forget robots silent for ``state_ttl_s``."""
+    """Serve one or more head kinds until ``stop`` is set; forget robots silent for ``state_ttl_s``.
+
+    Kinds in one process share one embedding subscription: a robot-step is one delivery and one
+    decode instead of one per kind, which on a small machine is most of a light head's cost
+    (docs/server.md). Each kind still has its own liveliness token, replica set and queryable,
+    so to the rest of the system it is the same as a process of its own. Kinds run in
+    ``HEAD_KINDS`` order, policy first: the action is published before the map is computed.
+    """
     import zenoh
 
     from export.bundle import load_bundle
     from server.process import enqueue_queries, enqueue_samples, instance_id
     from server.transport import declare_fast_publisher, open_session
 
-    graph_name = p.HEAD_GRAPHS[kind]
-    bundle = load_bundle(bundle_path, graphs=[graph_name], intra_op_threads=threads)
-    me = instance_id(kind)
+    kinds = [k for k in p.HEAD_KINDS if k in kinds]
+    if not kinds:
+        raise ValueError(f"head kinds must be among {', '.join(p.HEAD_KINDS)}")
+    bundle = load_bundle(bundle_path, graphs=[p.HEAD_GRAPHS[k] for k in kinds], intra_op_threads=threads)
     cfg = bundle.config
-    discrete = cfg.action == "discrete"
-    core = HeadCore(kind, bundle.heads[graph_name], me, map_extent_m=cfg.map_extent_m, discrete=discrete)
-    encode = ENCODERS[kind]
+    served: dict[str, ServedKind] = {}
+    for kind in kinds:
+        me = instance_id(kind)
+        graph = bundle.heads[p.HEAD_GRAPHS[kind]]
+        discrete = cfg.action == "discrete"
+        served[kind] = ServedKind(HeadCore(kind, graph, me, map_extent_m=cfg.map_extent_m, discrete=discrete), me)
     q: queue.Queue = queue.Queue(maxsize=4096)
-    replicas: set[str] = set()
     lock = threading.Lock()
 
-    def on_replica(sample: Any) -> None:  # only a set update under a lock: no Zenoh calls here
-        replica = p.instance_from_liveliness_key(sample.key_expr)
-        with lock:
-            if sample.kind == zenoh.SampleKind.PUT:
-                replicas.add(replica)
-            else:
-                replicas.discard(replica)
+    def watch_replicas(replicas: set[str]) -> Any:
+        def on_replica(sample: Any) -> None:  # only a set update under a lock: no Zenoh calls here
+            replica = p.instance_from_liveliness_key(sample.key_expr)
+            with lock:
+                if sample.kind == zenoh.SampleKind.PUT:
+                    replicas.add(replica)
+                else:
+                    replicas.discard(replica)
+
+        return on_replica
 
     session = open_session(zenoh_options)
     try:
-        role = f"head/{kind}"
-        token = session.liveliness().declare_token(p.liveliness_key(role, me))
-        session.liveliness().declare_subscriber(p.liveliness_selector(role), on_replica, history=True)
+        tokens = []
+        for kind, head in served.items():
+            role = f"head/{kind}"
+            tokens.append(session.liveliness().declare_token(p.liveliness_key(role, head.me)))
+            session.liveliness().declare_subscriber(
+                p.liveliness_selector(role), watch_replicas(head.replicas), history=True
+            )
+            session.declare_queryable(p.head_predict_key(kind), enqueue_queries(q, f"predict/{kind}"))
         session.declare_subscriber(p.EMBEDDING_SUBSCRIPTION, enqueue_samples(q, "embedding"))
-        session.declare_queryable(p.head_predict_key(kind), enqueue_queries(q, "predict"))
-        if kind == "odometry":
+        if "odometry" in served:
             session.declare_subscriber(p.CONTROL_SUBSCRIPTION, enqueue_samples(q, "control"))
-        publishers: dict[str, Any] = {}
+        publishers: dict[tuple[str, str], Any] = {}  # (robot, kind) -> publisher
         last_seen: dict[str, int] = {}  # robot -> newest embedding's arrival, for expiry
         last_expiry = p.now_ns()
-        log.info("head %s (%s) serving %s", kind, me, p.EMBEDDING_SUBSCRIPTION)
+        log.info(
+            "heads %s (%s) serving %s",
+            ", ".join(kinds),
+            ", ".join(head.me for head in served.values()),
+            p.EMBEDDING_SUBSCRIPTION,
+        )
         while not stop.is_set():
             now = p.now_ns()
             if now - last_expiry > 1e9:
                 last_expiry = now
-                for robot in forget_silent(core, publishers, last_seen, now, state_ttl_s):
-                    log.info("robot %s silent for %.0f s: its %s state is dropped", robot, state_ttl_s, kind)
+                cores = [head.core for head in served.values()]
+                for robot in forget_silent(cores, publishers, last_seen, now, state_ttl_s):
+                    log.info("robot %s silent for %.0f s: its %s state is dropped", robot, state_ttl_s, "/".join(kinds))
             try:
                 items = [q.get(timeout=0.1)]
             except queue.Empty:
@@ -215,13 +253,14 @@ def run_head(
                 except queue.Empty:
                     break
             with lock:
-                live = set(replicas) | {me}
-            batch, recv = [], []
-            for kind_, key, payload, recv_ns in items:
-                if kind_ == "predict":
-                    answer_predict(core, encode, key, payload, recv_ns)
-                elif kind_ == "control":
-                    handle_control(core, key, payload)
+                live = {kind: head.replicas | {head.me} for kind, head in served.items()}
+            embeddings, recv = [], []
+            for item_kind, key, payload, recv_ns in items:
+                if item_kind.startswith("predict/"):
+                    core = served[item_kind.removeprefix("predict/")].core
+                    answer_predict(core, ENCODERS[core.kind], key, payload, recv_ns)
+                elif item_kind == "control":
+                    handle_control(served["odometry"].core, key, payload)
                 else:
                     try:
                         e = p.decode_embedding(payload)
@@ -229,33 +268,38 @@ def run_head(
                         log.warning("dropping a bad embedding on %s: %s", key, err)
                         continue
                     last_seen[e.robot] = recv_ns
-                    # Odometry keeps every robot's pose current, in case it takes the robot over.
-                    if kind == "odometry" or rendezvous_owner(e.robot, live) == me:
-                        batch.append(e)
-                        recv.append(recv_ns)
-            if not batch:
-                continue
-            for out in core.run(batch, recv):
-                if rendezvous_owner(out.robot, live) != me:
+                    embeddings.append(e)
+                    recv.append(recv_ns)
+            for kind, head in served.items():
+                # Odometry keeps every robot's pose current, in case it takes the robot over.
+                mine = [i for i, e in enumerate(embeddings) if kind == "odometry" or head.owns(e.robot, live[kind])]
+                if not mine:
                     continue
-                if out.robot not in publishers:
-                    publishers[out.robot] = declare_fast_publisher(session, p.output_key(out.robot, kind))
-                out.stamps[p.head_stamp(kind, "pub")] = p.now_ns()
-                publishers[out.robot].put(encode(out))
-        token.undeclare()
+                for out in head.core.run([embeddings[i] for i in mine], [recv[i] for i in mine]):
+                    if not head.owns(out.robot, live[kind]):
+                        continue
+                    if (out.robot, kind) not in publishers:
+                        publishers[out.robot, kind] = declare_fast_publisher(session, p.output_key(out.robot, kind))
+                    out.stamps[p.head_stamp(kind, "pub")] = p.now_ns()
+                    publishers[out.robot, kind].put(ENCODERS[kind](out))
+        for token in tokens:
+            token.undeclare()
     finally:
         session.close()
 
 
-def forget_silent(core: HeadCore, publishers: dict[str, Any], last_seen: dict[str, int], now: int, ttl_s: float):
+def forget_silent(
+    cores: list[HeadCore], publishers: dict[tuple[str, str], Any], last_seen: dict[str, int], now: int, ttl_s: float
+) -> list[str]:
     """Drop the publishers and odometry tracks of robots with no embedding for ``ttl_s``, so a
     head serving a changing fleet does not grow without bound; returns the robots dropped."""
     gone = [r for r, t in last_seen.items() if now - t > ttl_s * 1e9]
     for robot in gone:
         del last_seen[robot]
-        if robot in publishers:
-            publishers.pop(robot).undeclare()
-    core.expire(now, ttl_s)
+        for key in [k for k in publishers if k[0] == robot]:
+            publishers.pop(key).undeclare()
+    for core in cores:
+        core.expire(now, ttl_s)
     return gone
 
 

@@ -18,33 +18,48 @@ import time
 from pathlib import Path
 
 from server.process import die_with_parent
+from server.protocol import HEAD_KINDS
 
 log = logging.getLogger("pact.server.up")
 
 
 def commands(
-    bundle: Path, endpoint: str, gateway_port: int, metrics_port: int, backbone_args: list[str]
+    bundle: Path,
+    endpoint: str,
+    gateway_port: int,
+    metrics_port: int,
+    backbone_args: list[str],
+    heads_together: bool = False,
 ) -> dict[str, list[str]]:
-    """The command line of every process ``pact up`` starts, by name."""
+    """The command line of every process ``pact up`` starts, by name (``heads_together``: the
+    three heads as one process)."""
     pact = [sys.executable, "-m", "pact", "serve"]
     peer = ["--connect", endpoint]
     out = {"backbone": [*pact, "backbone", "--bundle", str(bundle), "--listen", endpoint, *backbone_args]}
-    for head in ("policy", "odometry", "mapping"):
-        out[head] = [*pact, "head", head, "--bundle", str(bundle), *peer]
+    heads = {"heads": HEAD_KINDS} if heads_together else {head: (head,) for head in HEAD_KINDS}
+    for name, kinds in heads.items():
+        out[name] = [*pact, "head", *kinds, "--bundle", str(bundle), *peer]
     out["monitor"] = [*pact, "monitor", "--metrics-port", str(metrics_port), *peer]
     out["gateway"] = [*pact, "gateway", "--port", str(gateway_port), *peer]
     return out
 
 
 def run_up(
-    bundle: Path, endpoint: str, gateway_port: int, metrics_port: int, backbone_args: list[str], stop: threading.Event
+    bundle: Path,
+    endpoint: str,
+    gateway_port: int,
+    metrics_port: int,
+    backbone_args: list[str],
+    stop: threading.Event,
+    heads_together: bool = False,
 ) -> int:
     """Start everything, wait for ``stop`` or a child's death, stop everything. Returns 0 on a
     requested stop, 1 if a child died on its own."""
     children: dict[str, subprocess.Popen] = {}
     code = 0
     try:
-        for name, argv in commands(bundle, endpoint, gateway_port, metrics_port, backbone_args).items():
+        argvs = commands(bundle, endpoint, gateway_port, metrics_port, backbone_args, heads_together)
+        for name, argv in argvs.items():
             children[name] = subprocess.Popen(argv, preexec_fn=die_with_parent)
             log.info("started %s (pid %d)", name, children[name].pid)
             if name == "backbone":

@@ -3,6 +3,7 @@ processes, and a test robot speaking the protocol over real Zenoh on loopback.""
 
 from __future__ import annotations
 
+import math
 import socket
 import subprocess
 import sys
@@ -12,6 +13,7 @@ from collections import defaultdict
 from pathlib import Path
 
 import httpx
+import msgpack
 import numpy as np
 import pytest
 
@@ -84,6 +86,8 @@ class Stack:
             ]
         if name in p.HEAD_KINDS:
             return [*serve, "head", name, "--bundle", str(self.bundle), *peer]
+        if name == "heads":  # every head kind in one process
+            return [*serve, "head", *p.HEAD_KINDS, "--bundle", str(self.bundle), *peer]
         if name == "monitor":
             return [*serve, "monitor", "--metrics-port", str(self.metrics_port), "--window-s", "5", *peer]
         return [*serve, "gateway", "--port", str(self.gateway_port), *peer]
@@ -97,10 +101,10 @@ class Stack:
         proc.terminate() if sig == "term" else proc.kill()
         return proc.wait(20)
 
-    def start_all(self) -> None:
+    def start_all(self, heads: tuple[str, ...] = p.HEAD_KINDS) -> None:
         self.start("backbone")
         time.sleep(0.3)
-        for name in (*p.HEAD_KINDS, "monitor", "gateway"):
+        for name in (*heads, "monitor", "gateway"):
             self.start(name)
         wait_until(self.healthy, 60, "every server to be alive (see the logs in " + str(self.tmp) + ")", 0.3)
 
@@ -178,3 +182,39 @@ class RobotFleet:
 
     def close(self) -> None:
         self.session.close()
+
+
+class Driver:
+    """Publishes numbered scans per robot, like a LiDAR at ``rate_hz``."""
+
+    def __init__(self, fleet: RobotFleet, seed: int = 0):
+        self.fleet, self.rng, self.seq, self.sent = fleet, np.random.default_rng(seed), {}, {}
+
+    def scans(self, robots: list[str], rounds: int, rate_hz: float = 13.0) -> None:
+        new = [r for r in robots if r not in self.fleet.publishers]
+        for robot in new:
+            self.fleet.add(robot)
+        if new:
+            time.sleep(0.3)  # let the new subscriptions reach the servers
+        for _ in range(rounds):
+            for robot in robots:
+                seq = self.seq.get(robot, 0)
+                scan = make_scan(seq, self.rng, action=0.02 * math.sin(seq))
+                self.sent.setdefault(robot, []).append(scan)
+                self.fleet.put(robot, p.encode_scan(scan))
+                self.seq[robot] = seq + 1
+            time.sleep(1 / rate_hz)
+
+    def wait_outputs(self, robots: list[str], topics=("action", "pose", "map"), timeout: float = 10) -> None:
+        def done():
+            return all(self.fleet.count(r, t) >= self.seq[r] for r in robots for t in topics)
+
+        wait_until(done, timeout, f"{topics} for every scan of {robots}")
+
+
+def post_predict(url: str, window: list[p.Scan]) -> httpx.Response:
+    """POST a window of scans to the gateway's /predict as msgpack (JSON cannot hold inf; msgpack
+    carries REP 117 values exactly)."""
+    body = {"ranges": [s.ranges.tolist() for s in window], "actions": [s.action.tolist() for s in window]}
+    headers = {"content-type": "application/msgpack"}
+    return httpx.post(f"{url}/predict", content=msgpack.packb(body), headers=headers, timeout=10)

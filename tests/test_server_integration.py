@@ -5,14 +5,21 @@ One stack is shared by the tests of this module (starting processes costs second
 that kill and restart servers come last and leave it running again.
 """
 
-import math
 import time
 
 import httpx
 import msgpack
 import numpy as np
 import pytest
-from server_fixtures import RobotFleet, Stack, make_scan, small_bundle, wait_until  # noqa: F401
+from server_fixtures import (  # noqa: F401
+    Driver,
+    RobotFleet,
+    Stack,
+    make_scan,
+    post_predict,
+    small_bundle,
+    wait_until,
+)
 
 from server import protocol as p
 from server.heads import rendezvous_owner
@@ -26,8 +33,7 @@ def stack(small_bundle, tmp_path_factory):  # noqa: F811
     s.start_all()
     yield s
     codes = s.stop_all()
-    # uvicorn shuts down cleanly on SIGTERM and then re-raises it, so the gateway reads -15.
-    assert codes.pop("gateway") in (0, -15) and "Application shutdown complete" in s.log("gateway")
+    assert "Application shutdown complete" in s.log("gateway")
     assert all(code == 0 for code in codes.values()), f"servers exited with {codes}"
 
 
@@ -36,34 +42,6 @@ def fleet(stack):
     f = RobotFleet(stack.endpoint, [])
     yield f
     f.close()
-
-
-class Driver:
-    """Publishes numbered scans per robot, like a LiDAR at ``rate_hz``."""
-
-    def __init__(self, fleet: RobotFleet, seed: int = 0):
-        self.fleet, self.rng, self.seq, self.sent = fleet, np.random.default_rng(seed), {}, {}
-
-    def scans(self, robots: list[str], rounds: int, rate_hz: float = 13.0) -> None:
-        new = [r for r in robots if r not in self.fleet.publishers]
-        for robot in new:
-            self.fleet.add(robot)
-        if new:
-            time.sleep(0.3)  # let the new subscriptions reach the servers
-        for _ in range(rounds):
-            for robot in robots:
-                seq = self.seq.get(robot, 0)
-                scan = make_scan(seq, self.rng, action=0.02 * math.sin(seq))
-                self.sent.setdefault(robot, []).append(scan)
-                self.fleet.put(robot, p.encode_scan(scan))
-                self.seq[robot] = seq + 1
-            time.sleep(1 / rate_hz)
-
-    def wait_outputs(self, robots: list[str], topics=("action", "pose", "map"), timeout: float = 10) -> None:
-        def done():
-            return all(self.fleet.count(r, t) >= self.seq[r] for r in robots for t in topics)
-
-        wait_until(done, timeout, f"{topics} for every scan of {robots}")
 
 
 def test_a_robot_gets_action_pose_and_map(stack, fleet):
@@ -84,15 +62,7 @@ def test_two_robots_stay_isolated_and_predict_matches_the_zenoh_path(stack, flee
     d.scans(["alpha", "beta"], 8)
     d.wait_outputs(["alpha", "beta"])
     for robot in ("alpha", "beta"):
-        window = d.sent[robot]
-        body = {"ranges": [s.ranges.tolist() for s in window], "actions": [s.action.tolist() for s in window]}
-        # JSON cannot hold inf; msgpack carries REP 117 values exactly.
-        r = httpx.post(
-            f"{stack.url}/predict",
-            content=msgpack.packb(body),
-            headers={"content-type": "application/msgpack"},
-            timeout=10,
-        )
+        r = post_predict(stack.url, d.sent[robot])
         assert r.status_code == 200, r.text
         got = r.json()
         assert got["missing_heads"] == [] and got["step"] == 7

@@ -12,7 +12,7 @@ from server_fixtures import ROOT, free_port, small_bundle, wait_until  # noqa: F
 pytestmark = pytest.mark.timeout(120)
 
 
-def start_up(bundle, tmp_path):
+def start_up(bundle, tmp_path, extra: tuple[str, ...] = (), processes: int = 6):
     port = free_port()
     argv = [
         sys.executable,
@@ -27,6 +27,7 @@ def start_up(bundle, tmp_path):
         str(port),
         "--metrics-port",
         str(free_port()),
+        *extra,
     ]
     log = open(tmp_path / "up.log", "wb")
     proc = subprocess.Popen(argv, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
@@ -40,7 +41,7 @@ def start_up(bundle, tmp_path):
 
     wait_until(healthy, 60, "pact up to be healthy", 0.3)
     children = psutil.Process(proc.pid).children(recursive=True)
-    assert len(children) == 6  # backbone, three heads, monitor, gateway
+    assert len(children) == processes  # backbone, three heads (or one process of them), monitor, gateway
     return proc, children
 
 
@@ -59,3 +60,11 @@ def test_children_die_with_a_killed_pact_up(small_bundle, tmp_path):  # noqa: F8
     proc.wait(10)
     gone, alive = psutil.wait_procs(children, timeout=20)
     assert not alive, f"orphans: {alive}"
+
+
+def test_pact_up_heads_together_is_one_head_process_serving_every_kind(small_bundle, tmp_path):  # noqa: F811
+    proc, children = start_up(small_bundle, tmp_path, ("--heads-together",), processes=4)
+    heads = [c for c in children if "head" in c.cmdline()]
+    assert len(heads) == 1 and {"policy", "odometry", "mapping"} <= set(heads[0].cmdline())
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(30) == 0, (tmp_path / "up.log").read_text()
