@@ -27,6 +27,7 @@ import numpy as np
 
 from server import protocol
 from server.transport import ZenohOptions, declare_fast_publisher, open_session
+from sim.sensor import BeamLayout
 
 # Reply topic -> (head kind, decoder). The head kinds and decoders are the protocol's.
 OUTPUTS = {topic: (head, protocol.DECODERS[head]) for head, topic in protocol.HEAD_OUTPUT_TOPICS.items()}
@@ -41,23 +42,6 @@ class Reply:
     seq: int
     message: Any  # protocol.ActionOut | PoseOut | MapOut
     received_ns: int
-
-
-@dataclass(frozen=True)
-class LaserGeometry:
-    """The LaserScan fields a scan carries besides its ranges (default: the simulated MuSHR
-    LiDAR, whose facts ``sim.lidar`` owns)."""
-
-    angle_min: float
-    angle_increment: float
-    range_min: float
-    range_max: float
-
-    @classmethod
-    def default(cls) -> LaserGeometry:
-        from sim import lidar
-
-        return cls(lidar.ANGLE_MIN, lidar.ANGLE_INCREMENT, lidar.RANGE_MIN, lidar.RANGE_MAX)
 
 
 class _ReplyBook:
@@ -121,14 +105,14 @@ class PactClient:
         *,
         session: Any = None,
         outputs: tuple[str, ...] = ("action", "pose", "map"),
-        geometry: LaserGeometry | None = None,
+        geometry: BeamLayout | None = None,
         keep: int = 256,
     ):
         self.robot_id = protocol.check_robot_id(robot_id)
         unknown = set(outputs) - set(OUTPUTS)
         if unknown:
             raise ValueError(f"unknown outputs {sorted(unknown)}; choose from {sorted(OUTPUTS)}")
-        self.geometry = geometry or LaserGeometry.default()
+        self.geometry = geometry or BeamLayout.default()
         self._own_session = session is None
         self.session = open_session(options) if session is None else session
         self._book = _ReplyBook(keep)

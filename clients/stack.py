@@ -71,9 +71,9 @@ def wait_for_pipeline(
     """Publish probe scans (grey ``image_size`` frames for an rgb model) until one probe's replies
     on every topic come back (the probe robot's window then expires on the server like any
     silent robot's)."""
-    from sim import lidar
+    from sim.sensor import NUM_BEAMS
 
-    ranges = np.full(lidar.NUM_BEAMS, 4.0, dtype=np.float32)
+    ranges = np.full(NUM_BEAMS, 4.0, dtype=np.float32)
     grey = None if image_size is None else np.full((image_size, image_size, 3), 128, np.uint8)
     seq = 0
     with PactClient("probe", peer_options(port), outputs=topics) as probe:

@@ -27,7 +27,7 @@ COPY export/ export/
 COPY server/ server/
 COPY clients/ clients/
 COPY loadtests/ loadtests/
-RUN pip install -c constraints.txt .
+RUN pip install -c constraints.txt '.[serve,train]'
 
 FROM ${BASE_IMAGE} AS runtime
 # `pact export --bf16` compiles C++ (AOTInductor) on the machine that will serve the bundle, so

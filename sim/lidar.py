@@ -1,8 +1,8 @@
-"""The 2D LiDAR: its geometry (the one owner of these facts) and a compiled raycaster.
+"""The simulated 2D LiDAR: a compiled raycaster and range noise.
 
-Beam i points at ``angle_min + i * angle_increment`` in the robot frame, counter-clockwise,
-0 = +x forward (ROS LaserScan). Ranges follow REP 117: ``+inf`` means no return within
-``range_max``. The sensor sits at the robot-frame origin (the rear axle, see ``sim/car.py``).
+Its beam layout (720 beams over the full circle, 10 m) is ``sim/sensor.py``'s. Ranges follow
+REP 117: ``+inf`` means no return within ``range_max``. The sensor sits at the robot-frame
+origin (the rear axle, see ``sim/car.py``).
 """
 
 from __future__ import annotations
@@ -12,29 +12,7 @@ import math
 import numba
 import numpy as np
 
-NUM_BEAMS = 720
-ANGLE_MIN = -math.pi
-ANGLE_INCREMENT = 2 * math.pi / NUM_BEAMS
-RANGE_MIN = 0.0
-RANGE_MAX = 10.0
-SCAN_RATE_HZ = 13.0
-
-
-def sensor_config() -> dict:
-    """The LaserScan geometry as a plain dict; datasets store a copy and the model reads it."""
-    return {
-        "num_beams": NUM_BEAMS,
-        "angle_min": ANGLE_MIN,
-        "angle_increment": ANGLE_INCREMENT,
-        "range_min": RANGE_MIN,
-        "range_max": RANGE_MAX,
-    }
-
-
-def beam_angles(sensor: dict | None = None) -> np.ndarray:
-    """Robot-frame angle of every beam (float64[num_beams])."""
-    s = sensor or sensor_config()
-    return s["angle_min"] + s["angle_increment"] * np.arange(s["num_beams"], dtype=np.float64)
+from sim.sensor import RANGE_MAX, RANGE_MIN
 
 
 def scan_at(blocked, clearance, origin, res, pose, angles) -> np.ndarray:

@@ -36,10 +36,10 @@ import numpy as np
 
 from sim.dataset import Episode, check_output_dir
 from sim.expert import OBJECTIVES, ExpertParams
-from sim.lidar import sensor_config
 from sim.localmap import local_map_config
 from sim.maps import OccupancyMap
 from sim.recording import record_episodes
+from sim.sensor import sensor_config
 from sim.simulator import SimError, Simulator
 
 

@@ -21,9 +21,10 @@ from scipy import ndimage
 from sim.car import CarParams, bicycle_step, footprint_clearance
 from sim.expert import ExpertParams, choose_candidate, trajectory_library
 from sim.fields import CTG_STRIDE, clearance_field, coarse_clearance, cost_to_go
-from sim.lidar import NUM_BEAMS, RANGE_MAX, SCAN_RATE_HZ, add_noise, beam_angles, cast_scan
+from sim.lidar import add_noise, cast_scan
 from sim.localmap import local_map_at
 from sim.maps import OccupancyMap, load_map_yaml
+from sim.sensor import NUM_BEAMS, RANGE_MAX, SCAN_RATE_HZ, beam_angles
 
 SPAWN_CLEARANCE = 0.5  # m of clearance a random start or goal needs
 HARD_MARGIN = 0.05  # m added to the footprint circle radius for cells the planner may cross

@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 
 from sim.dataset import Dataset, ranges_to_bev
-from sim.lidar import beam_angles
 from sim.localmap import LOCAL_MAP_EXTENT_M
 from sim.maps import load_map_yaml
+from sim.sensor import beam_angles
 
 
 def render_episode(ds: Dataset, name: str, out: Path, step: int = -1) -> Path:

@@ -8,10 +8,10 @@ import pytest
 
 from sim.car import bicycle_step
 from sim.dataset import DatasetError, Episode, check_output_dir, open_dataset, split_of, write_episode
-from sim.lidar import sensor_config
 from sim.localmap import local_map_at
 from sim.maps import load_map_yaml
 from sim.record import RecordConfig, record_dataset
+from sim.sensor import sensor_config
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,8 @@ from sim_fixtures import box_room, random_grid
 
 from sim.bev import ranges_to_bev
 from sim.fields import clearance_field
-from sim.lidar import RANGE_MAX, add_noise, beam_angles, scan_at, sensor_config
+from sim.lidar import add_noise, scan_at
+from sim.sensor import RANGE_MAX, beam_angles, sensor_config
 
 
 def brute_force_ranges(occ, pose, angles, range_max=RANGE_MAX):

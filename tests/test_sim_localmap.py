@@ -38,9 +38,10 @@ def test_off_map_is_occupied_and_dtype():
 def test_scan_cells_mark_walls_hit_the_room_free_and_beyond_unobserved():
     from model.configuration_pact import ScanConfig
     from sim.fields import clearance_field
-    from sim.lidar import beam_angles, scan_at
+    from sim.lidar import scan_at
     from sim.localmap import FREE as SEEN_FREE
     from sim.localmap import HIT, UNOBSERVED, scan_cells
+    from sim.sensor import beam_angles
 
     occ = box_room(6.0, 4.0)  # walls 3 m ahead/behind and 2 m left/right of the centre
     pose = (3.0, 2.0, 0.0)
