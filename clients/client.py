@@ -96,6 +96,8 @@ class PactClient:
     ``session``: share one Zenoh session between many clients (a fleet in one process);
     otherwise the client opens its own from ``options`` and closes it on :meth:`close`.
     ``outputs``: the reply topics to subscribe to (each costs the heads a delivery).
+    ``on_reply``: called with every reply as it is filed, on a Zenoh thread (for code that acts
+    on replies as they come, such as the ROS bridge; it must return quickly and not call Zenoh).
     """
 
     def __init__(
@@ -107,6 +109,7 @@ class PactClient:
         outputs: tuple[str, ...] = ("action", "pose", "map"),
         geometry: BeamLayout | None = None,
         keep: int = 256,
+        on_reply: Callable[[Reply], None] | None = None,
     ):
         self.robot_id = protocol.check_robot_id(robot_id)
         unknown = set(outputs) - set(OUTPUTS)
@@ -116,6 +119,7 @@ class PactClient:
         self._own_session = session is None
         self.session = open_session(options) if session is None else session
         self._book = _ReplyBook(keep)
+        self._on_reply = on_reply
         self.errors: list[protocol.ErrorMsg] = []
         self.decode_failures = 0
         self.status: dict[str, Any] | None = None
@@ -142,7 +146,10 @@ class PactClient:
             except protocol.ProtocolError:
                 self.decode_failures += 1
                 return
-            self._book.file(Reply(topic, message.seq, message, received))
+            reply = Reply(topic, message.seq, message, received)
+            self._book.file(reply)
+            if self._on_reply is not None:
+                self._on_reply(reply)
 
         return callback
 

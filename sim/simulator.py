@@ -24,7 +24,7 @@ from sim.fields import CTG_STRIDE, clearance_field, coarse_clearance, cost_to_go
 from sim.lidar import add_noise, cast_scan
 from sim.localmap import local_map_at
 from sim.maps import OccupancyMap, load_map_yaml
-from sim.sensor import NUM_BEAMS, RANGE_MAX, SCAN_RATE_HZ, beam_angles
+from sim.sensor import NUM_BEAMS, RANGE_MAX, SCAN_RATE_HZ, BeamLayout, beam_angles
 
 SPAWN_CLEARANCE = 0.5  # m of clearance a random start or goal needs
 HARD_MARGIN = 0.05  # m added to the footprint circle radius for cells the planner may cross
@@ -236,6 +236,19 @@ class Simulator:
         if self.range_noise_std > 0 or self.dropout > 0:
             return add_noise(self._ranges, self.rng, self.range_noise_std, self.dropout)
         return self._ranges.copy()
+
+    def scan_of(self, layout: BeamLayout) -> np.ndarray:
+        """float32 ranges of another LiDAR at the current pose, noise-free (a robot whose sensor is
+        not the model's, such as a 270-degree one: see the ROS bridge's resampling)."""
+        ox, oy, _ = self.map.origin
+        x, y, th = self.pose
+        angles = layout.angles()
+        out = np.empty(layout.num_beams, dtype=np.float32)
+        cast_scan(
+            self.map.blocked, self._fields.clearance, ox, oy, self.map.resolution, x, y, th, np.cos(angles),
+            np.sin(angles), layout.range_max, out,
+        )  # fmt: skip
+        return out
 
     def local_map(self) -> np.ndarray:
         """uint8 [64, 64] ground-truth local occupancy at the current pose (see sim/localmap.py)."""

@@ -1,0 +1,272 @@
+"""The bridge node: one robot's LaserScans in, its served action, odometry, map and health out.
+
+Threads: LaserScans arrive on the ROS executor's thread, which checks, resamples and publishes
+them to PACT. Answers arrive on Zenoh's threads and go straight out as ROS messages (rclpy's
+publishers are thread-safe), so the bridge adds no wait of its own. A 100 Hz timer runs the
+fail-safe and a 1 Hz timer publishes diagnostics.
+
+Bookkeeping the protocol needs: sequence numbers count the scans this bridge forwarded; each
+scan's stamp is its LaserScan header's; a_{t-1} is the steering of the command last sent to the
+base (0 after a stop). A LaserScan stamp that goes back in time (a bag looping, a simulator
+reset) starts a new trajectory on the server.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import Counter, OrderedDict
+from typing import Any
+
+import rclpy
+from geometry_msgs.msg import TwistStamped
+from nav_msgs.msg import OccupancyGrid, Odometry
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import QoSProfile, qos_profile_sensor_data
+from sensor_msgs.msg import LaserScan
+
+from clients.client import PactClient, Reply
+from clients.ros import convert
+from clients.ros.failsafe import FailSafe
+from clients.ros.params import NODE_NAME, declare
+from server import protocol
+from server.transport import EPHEMERAL_ENDPOINT, ZenohOptions
+from sim.sensor import BeamLayout, resample_ranges
+
+try:  # a system ROS install has these; the PyPI wheels do not
+    from ackermann_msgs.msg import AckermannDriveStamped
+except ImportError:
+    AckermannDriveStamped = None
+try:
+    from tf2_msgs.msg import TFMessage
+except ImportError:
+    TFMessage = None
+from diagnostic_msgs.msg import DiagnosticArray
+
+FAILSAFE_TICK_S = 0.01
+REJECT_LOG_EVERY_S = 5.0
+MODEL_QUERY_TIMEOUT_S = 2.0
+
+
+def fetch_model_layout(client: PactClient) -> BeamLayout:
+    """The served model's beam layout, from the backbone's manifest (so the robot needs no copy
+    of the bundle). Raises TimeoutError while no backbone answers, ValueError for a model the
+    bridge cannot serve (camera or discrete-action models)."""
+    for reply in client.session.get(protocol.BACKBONE_MODEL_KEY, timeout=MODEL_QUERY_TIMEOUT_S):
+        if reply.ok is not None:
+            config = protocol.decode_status(reply.ok.payload.to_bytes())["manifest"]["config"]
+            if config.get("observation", "lidar") != "lidar" or config.get("action", "continuous") != "continuous":
+                raise ValueError(
+                    f"the served model takes {config.get('observation')} observations and "
+                    f"{config.get('action')} actions; the ROS bridge serves LiDAR models that steer"
+                )
+            return BeamLayout.from_config(config["scan"])
+    raise TimeoutError("no backbone answered the model query")
+
+
+class PactBridge(Node):
+    """`pact ros bridge`: one robot's ROS 2 graph on the PACT server."""
+
+    def __init__(self, overrides: dict[str, Any] | None = None):
+        super().__init__(NODE_NAME, parameter_overrides=[Parameter(k, value=v) for k, v in (overrides or {}).items()])
+        self.params = params = declare(self)
+        self.log = self.get_logger()
+        self.failsafe = FailSafe(params.budget_ms / 1000, params.command_timeout_s, time.monotonic_ns())
+        self._lock = threading.Lock()
+        self.seq = 0
+        self.applied_steering = 0.0  # a_{t-1}: the steering of the command last sent to the base
+        self.model_layout: BeamLayout | None = None
+        self.fatal: str | None = None  # why the bridge gave up (a model it cannot serve)
+        self.last_stamp_ns: int | None = None
+        self.stamps: OrderedDict[int, int] = OrderedDict()  # seq -> LaserScan stamp, for the odometry twist
+        self.rejected: Counter[str] = Counter()
+        self._last_logged: dict[str, float] = {}
+        self.forwarded = 0
+        self.stops = 0
+        self._next_stop_ns = 0
+
+        self.cmd_pub = self.create_publisher(TwistStamped, params.cmd_vel_topic, QoSProfile(depth=1))
+        self.ackermann_pub = (
+            self.create_publisher(AckermannDriveStamped, params.ackermann_topic, QoSProfile(depth=1))
+            if AckermannDriveStamped is not None
+            else None
+        )
+        self.odom_pub = self.create_publisher(Odometry, params.odom_topic, QoSProfile(depth=10))
+        self.tf_pub = (
+            self.create_publisher(TFMessage, "/tf", QoSProfile(depth=10))
+            if TFMessage is not None and params.publish_tf
+            else None
+        )
+        self.map_pub = self.create_publisher(OccupancyGrid, params.map_topic, QoSProfile(depth=1))
+        self.diag_pub = self.create_publisher(DiagnosticArray, params.diagnostics_topic, QoSProfile(depth=10))
+
+        options = ZenohOptions(listen=[EPHEMERAL_ENDPOINT], connect=params.endpoints)
+        self.client = PactClient(params.robot_id, options, keep=64, on_reply=self._on_reply)
+        self.client.follow_status()
+        self.create_subscription(LaserScan, params.scan_topic, self._on_scan, qos_profile_sensor_data)
+        self.create_timer(FAILSAFE_TICK_S, self._check_failsafe)
+        self.create_timer(1.0, self._publish_diagnostics)
+        threading.Thread(target=self._learn_model_layout, name="model-layout", daemon=True).start()
+        self.log.info(
+            f"robot {params.robot_id}: {self.resolve_topic_name(params.scan_topic)} -> PACT at "
+            f"{', '.join(params.endpoints)} -> {self.resolve_topic_name(params.cmd_vel_topic)}"
+            + (f", {params.ackermann_topic}" if self.ackermann_pub else " (no ackermann_msgs here)")
+        )
+
+    # -- LaserScan in (ROS executor thread). ---------------------------------------------------
+
+    def _learn_model_layout(self) -> None:
+        """Ask the backbone for its beam layout until one answers (scans wait for it)."""
+        waited = False
+        while self.model_layout is None and rclpy.ok():
+            try:
+                self.model_layout = fetch_model_layout(self.client)
+            except TimeoutError:
+                if not waited:
+                    self.log.warning("waiting for a PACT backbone to answer (the base is kept stopped)")
+                waited = True
+                time.sleep(1.0)
+            except ValueError as error:
+                self.fatal = str(error)
+                self.log.fatal(self.fatal)
+                rclpy.try_shutdown()
+                return
+        self.log.info(f"served model's beams: {self.model_layout}")
+
+    def _on_scan(self, msg: LaserScan) -> None:
+        try:
+            sensor = convert.scan_layout(msg)
+        except convert.ScanRejected as rejected:
+            self._reject(rejected.code, str(rejected))
+            return
+        model = self.model_layout
+        if model is None:
+            self._reject("no_model", "no PACT backbone answers yet, so the model's beam layout is unknown")
+            return
+        ranges = resample_ranges(convert.ranges_of(msg), sensor, model)
+        stamp = convert.stamp_ns(msg.header.stamp)
+        with self._lock:
+            if self.last_stamp_ns is not None and stamp < self.last_stamp_ns:
+                self.log.warning("LaserScan stamps went back in time: starting a new trajectory")
+                self.client.reset(forget=True)
+                self.failsafe.forget_pending()
+                self.seq, self.applied_steering = 0, 0.0
+            self.last_stamp_ns = stamp
+            seq, applied = self.seq, self.applied_steering
+            self.seq += 1
+            self.stamps[seq] = stamp
+            while len(self.stamps) > 64:
+                self.stamps.popitem(last=False)
+        self.failsafe.scan_sent(seq, time.monotonic_ns())
+        self.client.publish_scan(seq, ranges, applied, stamp_ns=stamp or None)
+        self.forwarded += 1
+
+    def _reject(self, code: str, reason: str) -> None:
+        """Count the drop; log each kind of reason at most every few seconds (a driver that sends
+        one bad scan sends thousands)."""
+        self.rejected[code] += 1
+        now = time.monotonic()
+        if now - self._last_logged.get(code, -math.inf) >= REJECT_LOG_EVERY_S:
+            self._last_logged[code] = now
+            self.log.warning(f"dropped a LaserScan ({code}, {self.rejected[code]} so far): {reason}")
+
+    # -- Answers out (Zenoh threads). ----------------------------------------------------------
+
+    def _on_reply(self, reply: Reply) -> None:
+        message = reply.message
+        if reply.topic == "action":
+            self._drive(message)
+        elif reply.topic == "pose":
+            self._publish_odometry(message)
+        elif reply.topic == "map":
+            self.map_pub.publish(convert.occupancy_grid(message, self.params))
+
+    def _drive(self, action: protocol.ActionOut) -> None:
+        if not self.failsafe.action(action.seq, time.monotonic_ns()):
+            return  # stale, or still overdue: the fail-safe keeps the base stopped
+        limit = self.params.max_steering
+        steering = min(max(float(action.action[0]), -limit), limit)
+        with self._lock:
+            if self.failsafe.stopped:
+                self.failsafe.stopped = False
+                self.log.info(f"actions are back (scan {action.seq}): driving again")
+            self.applied_steering = steering
+        self._send(steering, self.params.speed, action.stamp_ns)
+
+    def _send(self, steering: float, speed: float, stamp_ns: int) -> None:
+        """A drive command stamped with the LaserScan it answers (a stop: the time it is sent),
+        so the base can tell its age and which scan it came from."""
+        self.cmd_pub.publish(convert.drive_command(steering, speed, self.params, stamp_ns))
+        if self.ackermann_pub is not None:
+            cmd = AckermannDriveStamped()
+            cmd.header.stamp = convert.ros_time(stamp_ns)
+            cmd.header.frame_id = self.params.base_frame
+            cmd.drive.steering_angle = float(steering)
+            cmd.drive.speed = float(speed)
+            self.ackermann_pub.publish(cmd)
+
+    def _publish_odometry(self, pose: protocol.PoseOut) -> None:
+        with self._lock:
+            now, before = self.stamps.get(pose.seq), self.stamps.get(pose.seq - 1)
+        dt = (now - before) / 1e9 if now is not None and before is not None and pose.steps > 0 else None
+        odom = convert.odometry(pose, dt, self.params)
+        self.odom_pub.publish(odom)
+        if self.tf_pub is not None:
+            self.tf_pub.publish(TFMessage(transforms=[convert.odom_transform(odom)]))
+
+    # -- Timers (ROS executor thread). ---------------------------------------------------------
+
+    def _check_failsafe(self) -> None:
+        now = time.monotonic_ns()
+        if not self.failsafe.must_stop(now):
+            return
+        with self._lock:
+            if not self.failsafe.stopped:
+                self.failsafe.stopped = True
+                self.stops += 1
+                self.log.error(
+                    f"no action within {self.params.budget_ms:.0f} ms (PACT stack down or restarting?): "
+                    "stopping the base until actions return"
+                )
+            self.applied_steering = 0.0
+            due = now >= self._next_stop_ns
+            if due:
+                self._next_stop_ns = now + int(1e9 / self.params.stop_rate_hz)
+        if due:
+            self._send(0.0, 0.0, time.time_ns())
+
+    def _publish_diagnostics(self) -> None:
+        status = self.client.status
+        robot = self.client.robot_status()
+        mine = f"{self.params.robot_id}:"
+        alerts = [a.split(":", 1)[1] for a in (status or {}).get("alerts", []) if a.startswith(mine)]
+        values = {
+            "scans_forwarded": str(self.forwarded),
+            "fail_safe_stops": str(self.stops),
+            **{f"scans_dropped_{code}": str(n) for code, n in self.rejected.items()},
+        }
+        message = convert.diagnostics(
+            self.params.robot_id, robot, alerts, values, self.failsafe.stopped, time.time_ns()
+        )
+        self.diag_pub.publish(message)
+
+    def destroy_node(self) -> None:
+        self.client.close()
+        super().destroy_node()
+
+
+def run(overrides: dict[str, Any], ros_args: list[str]) -> None:
+    """Spin one bridge until SIGINT/SIGTERM (rclpy's handlers shut the context down)."""
+    rclpy.init(args=["pact_bridge", "--ros-args", *ros_args] if ros_args else None)
+    node = PactBridge(overrides)
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    if node.fatal:
+        raise SystemExit(f"error: {node.fatal}")

@@ -1,0 +1,63 @@
+"""The bridge's ROS parameters: names, defaults and what each means (the one owner of them).
+
+Set them in a params YAML (``clients/ros/bridge.params.yaml`` is the example), with
+``--ros-args -p name:=value``, or for the robot id and endpoint with `pact ros bridge` flags.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+from server.transport import DEFAULT_ENDPOINT
+from sim.sensor import SCAN_RATE_HZ
+
+NODE_NAME = "pact_bridge"
+
+
+@dataclass(frozen=True)
+class BridgeParams:
+    """Everything the bridge reads at start-up. Topic names are relative, so a node started in
+    a namespace (``-r __ns:=/robot1``) serves ``/robot1/scan`` and so on."""
+
+    robot_id: str = "robot1"
+    connect: str = DEFAULT_ENDPOINT  # Zenoh endpoint(s) of the PACT stack, comma-separated
+    scan_topic: str = "scan"
+    cmd_vel_topic: str = "cmd_vel"
+    ackermann_topic: str = "ackermann_cmd"  # used only where ackermann_msgs is importable
+    odom_topic: str = "pact/odom"
+    map_topic: str = "pact/local_map"
+    diagnostics_topic: str = "/diagnostics"
+    publish_tf: bool = True  # odom -> base_link on /tf, where tf2_msgs is importable
+    odom_frame: str = "odom"
+    base_frame: str = "base_link"
+    wheelbase: float = 0.33  # m, front to rear axle (MuSHR)
+    speed: float = 2.5  # m/s, the speed every drive command carries (the model steers only)
+    max_steering: float = math.radians(21.75)  # rad; the model's steering is clamped to this
+    budget_ms: float = 1000.0 / SCAN_RATE_HZ  # an action later than this after its scan is a miss
+    command_timeout_s: float = 0.25  # no action at all for this long (no scans either) -> stop
+    stop_rate_hz: float = SCAN_RATE_HZ  # how often the stop is repeated while stopped
+    # Odometry covariance: the integrated pose is dead reckoning, so its variance grows with
+    # every step; per-step standard deviations fitted to the default model's held-out drift
+    # (ATE 0.26 m over 100 steps). z, roll and pitch are not measured (a planar model).
+    odom_step_std_xy: float = 0.03  # m per step
+    odom_step_std_yaw: float = 0.01  # rad per step
+
+    def __post_init__(self) -> None:
+        for name in ("wheelbase", "speed", "max_steering", "budget_ms", "command_timeout_s", "stop_rate_hz"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"parameter {name} must be a positive number, got {value}")
+
+    @property
+    def endpoints(self) -> list[str]:
+        return [e.strip() for e in self.connect.split(",") if e.strip()]
+
+
+def declare(node) -> BridgeParams:
+    """Declare every parameter on ``node`` (so `ros2 param list` shows them) and read them back;
+    the node's parameter overrides (`pact ros bridge` flags) win over the params file."""
+    defaults = BridgeParams()
+    return BridgeParams(
+        **{f.name: node.declare_parameter(f.name, getattr(defaults, f.name)).value for f in fields(BridgeParams)}
+    )

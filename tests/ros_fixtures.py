@@ -1,0 +1,130 @@
+"""A real ROS 2 graph for the bridge tests: an isolated domain on loopback and a plain rclpy
+robot node (written here, not the bridge's code) that publishes LaserScans and records every
+message the bridge sends back."""
+
+from __future__ import annotations
+
+import array
+import os
+import random
+import threading
+import time
+from collections import defaultdict
+
+import numpy as np
+
+
+def isolate_ros() -> dict[str, str]:
+    """A random ROS_DOMAIN_ID and localhost-only discovery, set in this process (before rclpy
+    starts) and returned for the processes it spawns."""
+    os.environ["ROS_DOMAIN_ID"] = str(random.randint(1, 100))
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    os.environ["RMW_IMPLEMENTATION"] = "rmw_fastrtps_cpp"
+    return dict(os.environ)
+
+
+def laser_scan(
+    ranges: np.ndarray,
+    angle_min: float,
+    angle_increment: float,
+    stamp_ns: int,
+    range_max: float = 10.0,
+    intensities: np.ndarray | None = None,
+    angle_max: float | None = None,
+):
+    from builtin_interfaces.msg import Time
+    from sensor_msgs.msg import LaserScan
+
+    msg = LaserScan()
+    msg.header.stamp = Time(sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000)
+    msg.header.frame_id = "laser"
+    msg.angle_min = float(angle_min)
+    msg.angle_increment = float(angle_increment)
+    msg.angle_max = float(angle_max if angle_max is not None else angle_min + angle_increment * (len(ranges) - 1))
+    msg.scan_time = 1 / 13
+    msg.range_min = 0.0
+    msg.range_max = float(range_max)
+    msg.ranges = array.array("f", np.asarray(ranges, dtype=np.float32).tobytes())
+    if intensities is not None:
+        msg.intensities = array.array("f", np.asarray(intensities, dtype=np.float32).tobytes())
+    return msg
+
+
+def stamp_of(header) -> int:
+    return header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
+
+
+class RosRobot:
+    """A plain rclpy node in the test process: LaserScan out on ``scan``, and everything the
+    bridge publishes in, each message with its arrival time (``time.monotonic``)."""
+
+    def __init__(self, name: str = "test_robot"):
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import TwistStamped
+        from nav_msgs.msg import OccupancyGrid, Odometry
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.qos import qos_profile_sensor_data
+        from sensor_msgs.msg import LaserScan
+
+        rclpy.init()
+        self.node = rclpy.create_node(name)
+        self.scan_pub = self.node.create_publisher(LaserScan, "scan", qos_profile_sensor_data)
+        self.lock = threading.Lock()
+        self.got: dict[str, list[tuple[float, object]]] = defaultdict(list)
+        self.arrived = threading.Condition(self.lock)
+        for topic, kind in (
+            ("cmd_vel", TwistStamped),
+            ("pact/odom", Odometry),
+            ("pact/local_map", OccupancyGrid),
+            ("/diagnostics", DiagnosticArray),
+        ):
+            self.node.create_subscription(kind, topic, self._record(topic), 10)
+        self.executor = SingleThreadedExecutor()
+        self.executor.add_node(self.node)
+        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self.thread.start()
+
+    def _record(self, topic: str):
+        def callback(msg) -> None:
+            with self.arrived:
+                self.got[topic].append((time.monotonic(), msg))
+                self.arrived.notify_all()
+
+        return callback
+
+    def messages(self, topic: str) -> list[tuple[float, object]]:
+        with self.lock:
+            return list(self.got[topic])
+
+    def wait_command(self, stamp_ns: int, timeout_s: float):
+        """The /cmd_vel answering the scan stamped ``stamp_ns``, or None after ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        with self.arrived:
+            while True:
+                for _, msg in reversed(self.got["cmd_vel"]):
+                    if stamp_of(msg.header) == stamp_ns:
+                        return msg
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self.arrived.wait(left)
+
+    def wait_for(self, topic: str, condition, timeout_s: float, what: str):
+        deadline = time.monotonic() + timeout_s
+        with self.arrived:
+            while True:
+                for arrival, msg in self.got[topic]:
+                    if condition(arrival, msg):
+                        return arrival, msg
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+                self.arrived.wait(left)
+
+    def close(self) -> None:
+        import rclpy
+
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown()
