@@ -4,14 +4,11 @@ message the bridge sends back."""
 
 from __future__ import annotations
 
-import array
 import os
 import random
 import threading
 import time
 from collections import defaultdict
-
-import numpy as np
 
 
 def isolate_ros() -> dict[str, str]:
@@ -21,33 +18,6 @@ def isolate_ros() -> dict[str, str]:
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     os.environ["RMW_IMPLEMENTATION"] = "rmw_fastrtps_cpp"
     return dict(os.environ)
-
-
-def laser_scan(
-    ranges: np.ndarray,
-    angle_min: float,
-    angle_increment: float,
-    stamp_ns: int,
-    range_max: float = 10.0,
-    intensities: np.ndarray | None = None,
-    angle_max: float | None = None,
-):
-    from builtin_interfaces.msg import Time
-    from sensor_msgs.msg import LaserScan
-
-    msg = LaserScan()
-    msg.header.stamp = Time(sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000)
-    msg.header.frame_id = "laser"
-    msg.angle_min = float(angle_min)
-    msg.angle_increment = float(angle_increment)
-    msg.angle_max = float(angle_max if angle_max is not None else angle_min + angle_increment * (len(ranges) - 1))
-    msg.scan_time = 1 / 13
-    msg.range_min = 0.0
-    msg.range_max = float(range_max)
-    msg.ranges = array.array("f", np.asarray(ranges, dtype=np.float32).tobytes())
-    if intensities is not None:
-        msg.intensities = array.array("f", np.asarray(intensities, dtype=np.float32).tobytes())
-    return msg
 
 
 def stamp_of(header) -> int:

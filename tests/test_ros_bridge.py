@@ -15,15 +15,16 @@ import math
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pytest
-from ros_fixtures import RosRobot, isolate_ros, laser_scan, stamp_of
+from ros_fixtures import RosRobot, isolate_ros, stamp_of
 from server_fixtures import ROOT, Stack, wait_until
 
 pytest.importorskip("rclpy", reason="the ROS 2 wheels are installed by `make install` (the ros extra)")
 
+from clients.ros.convert import laser_scan  # noqa: E402
 from sim.ackermann import steering_angle  # noqa: E402
 from sim.car import CarParams  # noqa: E402
 from sim.sensor import BeamLayout  # noqa: E402
@@ -90,7 +91,7 @@ def step(robot: RosRobot, drive: Drive) -> bool:
     tick = time.monotonic()
     stamp = time.time_ns()
     drive.truth[stamp] = drive.sim.pose.copy()
-    robot.scan_pub.publish(laser_scan(drive.sim.scan(), MODEL.angle_min, MODEL.angle_increment, stamp))
+    robot.scan_pub.publish(laser_scan(drive.sim.scan(), MODEL, stamp))
     drive.answered += robot.wait_command(stamp, PERIOD_S - 0.005) is not None
     drive.steps += 1
     crashed = False
@@ -190,32 +191,27 @@ def test_any_scan_geometry_is_served_and_broken_scans_are_dropped_with_a_reason(
     s270 = BeamLayout(1081, -math.radians(135), math.radians(0.25), 0.02, 30.0)
     stamp = time.time_ns()
     ranges = drive.sim.scan_of(s270)
-    assert answered(laser_scan(ranges, s270.angle_min, s270.angle_increment, stamp, range_max=30.0), stamp)
+    assert answered(laser_scan(ranges, s270, stamp), stamp)
     # REP 117 values are data.
     ranges = drive.sim.scan().copy()
     ranges[:30] = [np.inf, -np.inf, np.nan] * 10
     stamp = time.time_ns()
-    assert answered(laser_scan(ranges, MODEL.angle_min, MODEL.angle_increment, stamp), stamp)
+    assert answered(laser_scan(ranges, MODEL, stamp), stamp)
 
     good = drive.sim.scan()
+    still = replace(MODEL, angle_increment=0.0)
     broken = {
-        "no_beams": laser_scan(
-            np.zeros(0), MODEL.angle_min, MODEL.angle_increment, time.time_ns(), angle_max=MODEL.angle_min
-        ),
-        "bad_angles": laser_scan(good, MODEL.angle_min, 0.0, time.time_ns(), angle_max=math.pi),
-        "intensities": laser_scan(
-            good, MODEL.angle_min, MODEL.angle_increment, time.time_ns(), intensities=np.ones(100)
-        ),
-        "beam_count": laser_scan(good, MODEL.angle_min, MODEL.angle_increment, time.time_ns(), angle_max=0.0),
+        "no_beams": laser_scan(np.zeros(0), MODEL, time.time_ns(), angle_max=MODEL.angle_min),
+        "bad_angles": laser_scan(good, still, time.time_ns(), angle_max=math.pi),
+        "intensities": laser_scan(good, MODEL, time.time_ns(), intensities=np.ones(100)),
+        "beam_count": laser_scan(good, MODEL, time.time_ns(), angle_max=0.0),
     }
     for code, msg in broken.items():
         robot.scan_pub.publish(msg)
         assert robot.wait_command(stamp_of(msg.header), 0.3) is None, f"a {code} scan was answered"
         wait_until(lambda code=code: f"dropped a LaserScan ({code}" in bridge_log(), 5, f"the {code} reason in the log")
     stamp = time.time_ns()
-    assert answered(laser_scan(good, MODEL.angle_min, MODEL.angle_increment, stamp), stamp), (
-        "the bridge stopped serving"
-    )
+    assert answered(laser_scan(good, MODEL, stamp), stamp), "the bridge stopped serving"
 
     # /diagnostics carries the monitor's view of r1 and the bridge's drop counters.
     def reports_drops(_, msg) -> bool:

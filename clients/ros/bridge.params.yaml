@@ -7,6 +7,7 @@ pact_bridge:
     connect: tcp/127.0.0.1:7447        # Zenoh endpoint(s) of the PACT stack, comma-separated
     scan_topic: scan                   # sensor_msgs/LaserScan in (sensor-data QoS), any geometry
     cmd_vel_topic: cmd_vel             # geometry_msgs/TwistStamped out
+    cmd_vel_stamped: true              # false: geometry_msgs/Twist (bases of ROS 2 Humble)
     ackermann_topic: ackermann_cmd     # ackermann_msgs/AckermannDriveStamped out, where installed
     odom_topic: pact/odom              # nav_msgs/Odometry out, odom -> base_link
     map_topic: pact/local_map          # nav_msgs/OccupancyGrid out, in base_link

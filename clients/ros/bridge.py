@@ -20,7 +20,7 @@ from collections import Counter, OrderedDict
 from typing import Any
 
 import rclpy
-from geometry_msgs.msg import TwistStamped
+from geometry_msgs.msg import Twist, TwistStamped
 from nav_msgs.msg import OccupancyGrid, Odometry
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -87,7 +87,8 @@ class PactBridge(Node):
         self.stops = 0
         self._next_stop_ns = 0
 
-        self.cmd_pub = self.create_publisher(TwistStamped, params.cmd_vel_topic, QoSProfile(depth=1))
+        cmd_type = TwistStamped if params.cmd_vel_stamped else Twist
+        self.cmd_pub = self.create_publisher(cmd_type, params.cmd_vel_topic, QoSProfile(depth=1))
         self.ackermann_pub = (
             self.create_publisher(AckermannDriveStamped, params.ackermann_topic, QoSProfile(depth=1))
             if AckermannDriveStamped is not None
@@ -198,7 +199,8 @@ class PactBridge(Node):
     def _send(self, steering: float, speed: float, stamp_ns: int) -> None:
         """A drive command stamped with the LaserScan it answers (a stop: the time it is sent),
         so the base can tell its age and which scan it came from."""
-        self.cmd_pub.publish(convert.drive_command(steering, speed, self.params, stamp_ns))
+        command = convert.drive_command(steering, speed, self.params, stamp_ns)
+        self.cmd_pub.publish(command if self.params.cmd_vel_stamped else command.twist)
         if self.ackermann_pub is not None:
             cmd = AckermannDriveStamped()
             cmd.header.stamp = convert.ros_time(stamp_ns)

@@ -71,6 +71,31 @@ def ranges_of(msg: LaserScan) -> np.ndarray:
     return np.frombuffer(r, dtype=np.float32) if isinstance(r, array.array) else np.asarray(r, dtype=np.float32)
 
 
+def laser_scan(
+    ranges: np.ndarray,
+    layout: BeamLayout,
+    stamp_ns: int,
+    *,
+    intensities: np.ndarray | None = None,
+    angle_max: float | None = None,
+    frame_id: str = "laser",
+) -> LaserScan:
+    """A LaserScan of ``layout`` (what a LiDAR driver publishes; load tests and tests send these).
+    ``angle_max`` defaults to the last beam's angle."""
+    msg = LaserScan()
+    msg.header.stamp = ros_time(stamp_ns)
+    msg.header.frame_id = frame_id
+    msg.angle_min = layout.angle_min
+    msg.angle_increment = layout.angle_increment
+    last = layout.angle_min + layout.angle_increment * (len(ranges) - 1)
+    msg.angle_max = float(last if angle_max is None else angle_max)
+    msg.range_min, msg.range_max = layout.range_min, layout.range_max
+    msg.ranges = array.array("f", np.asarray(ranges, dtype=np.float32).tobytes())
+    if intensities is not None:
+        msg.intensities = array.array("f", np.asarray(intensities, dtype=np.float32).tobytes())
+    return msg
+
+
 def yaw_quaternion(theta: float) -> Quaternion:
     return Quaternion(x=0.0, y=0.0, z=math.sin(theta / 2), w=math.cos(theta / 2))
 

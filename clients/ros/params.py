@@ -24,6 +24,7 @@ class BridgeParams:
     connect: str = DEFAULT_ENDPOINT  # Zenoh endpoint(s) of the PACT stack, comma-separated
     scan_topic: str = "scan"
     cmd_vel_topic: str = "cmd_vel"
+    cmd_vel_stamped: bool = True  # TwistStamped (Nav2 on Jazzy and later); False: Twist (Humble bases)
     ackermann_topic: str = "ackermann_cmd"  # used only where ackermann_msgs is importable
     odom_topic: str = "pact/odom"
     map_topic: str = "pact/local_map"
