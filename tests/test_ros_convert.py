@@ -41,7 +41,17 @@ def test_the_fail_safe_stops_on_a_late_action_and_resumes_on_a_timely_one():
 
 def test_a_bridge_that_never_hears_an_action_stops_the_base():
     f = FailSafe(budget_s=0.077, command_timeout_s=0.25, start_ns=0)
+    assert f.next_deadline_ns() == 250 * MS
     assert not f.must_stop(200 * MS) and f.must_stop(300 * MS)
+
+
+def test_the_watchdog_sleeps_until_the_oldest_unanswered_scan_is_due():
+    f = FailSafe(budget_s=0.077, command_timeout_s=0.25, start_ns=0)
+    f.scan_sent(0, 10 * MS)
+    f.scan_sent(1, 87 * MS)
+    assert f.next_deadline_ns() == 87 * MS
+    f.action(0, 20 * MS)
+    assert f.next_deadline_ns() == 164 * MS
 
 
 def test_a_drive_command_is_the_bicycle_model_and_inverts():

@@ -2,8 +2,9 @@
 
 Threads: LaserScans arrive on the ROS executor's thread, which checks, resamples and publishes
 them to PACT. Answers arrive on Zenoh's threads and go straight out as ROS messages (rclpy's
-publishers are thread-safe), so the bridge adds no wait of its own. A 100 Hz timer runs the
-fail-safe and a 1 Hz timer publishes diagnostics.
+publishers are thread-safe), so the bridge adds no wait of its own. A watchdog thread sleeps
+until the fail-safe's next deadline (no polling timer: a bridge costs little CPU beside the
+stack), and a 1 Hz timer publishes diagnostics.
 
 Bookkeeping the protocol needs: sequence numbers count the scans this bridge forwarded; each
 scan's stamp is its LaserScan header's; a_{t-1} is the steering of the command last sent to the
@@ -45,7 +46,6 @@ except ImportError:
     TFMessage = None
 from diagnostic_msgs.msg import DiagnosticArray
 
-FAILSAFE_TICK_S = 0.01
 REJECT_LOG_EVERY_S = 5.0
 MODEL_QUERY_TIMEOUT_S = 2.0
 
@@ -107,9 +107,11 @@ class PactBridge(Node):
         self.client = PactClient(params.robot_id, options, keep=64, on_reply=self._on_reply)
         self.client.follow_status()
         self.create_subscription(LaserScan, params.scan_topic, self._on_scan, qos_profile_sensor_data)
-        self.create_timer(FAILSAFE_TICK_S, self._check_failsafe)
         self.create_timer(1.0, self._publish_diagnostics)
+        self._wake = threading.Event()
+        self._closing = threading.Event()
         threading.Thread(target=self._learn_model_layout, name="model-layout", daemon=True).start()
+        threading.Thread(target=self._watch, name="fail-safe", daemon=True).start()
         self.log.info(
             f"robot {params.robot_id}: {self.resolve_topic_name(params.scan_topic)} -> PACT at "
             f"{', '.join(params.endpoints)} -> {self.resolve_topic_name(params.cmd_vel_topic)}"
@@ -161,6 +163,7 @@ class PactBridge(Node):
             while len(self.stamps) > 64:
                 self.stamps.popitem(last=False)
         self.failsafe.scan_sent(seq, time.monotonic_ns())
+        self._wake.set()  # its deadline may come before the one the watchdog sleeps towards
         self.client.publish_scan(seq, ranges, applied, stamp_ns=stamp or None)
         self.forwarded += 1
 
@@ -218,7 +221,17 @@ class PactBridge(Node):
         if self.tf_pub is not None:
             self.tf_pub.publish(TFMessage(transforms=[convert.odom_transform(odom)]))
 
-    # -- Timers (ROS executor thread). ---------------------------------------------------------
+    # -- The watchdog (its own thread) and diagnostics (a ROS timer). -----------------------------
+
+    def _watch(self) -> None:
+        """Sleep until the fail-safe's next deadline (or a new scan), then check it; while stopped,
+        wake at ``stop_rate_hz`` to repeat the stop."""
+        repeat_s = 1.0 / self.params.stop_rate_hz
+        while not self._closing.is_set():
+            wait_s = (self.failsafe.next_deadline_ns() - time.monotonic_ns()) / 1e9
+            self._wake.wait(repeat_s if self.failsafe.stopped else max(wait_s + 1e-4, 0.0))
+            self._wake.clear()
+            self._check_failsafe()
 
     def _check_failsafe(self) -> None:
         now = time.monotonic_ns()
@@ -255,6 +268,8 @@ class PactBridge(Node):
         self.diag_pub.publish(message)
 
     def destroy_node(self) -> None:
+        self._closing.set()
+        self._wake.set()
         self.client.close()
         super().destroy_node()
 

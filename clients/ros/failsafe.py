@@ -52,6 +52,12 @@ class FailSafe:
                 self._pending.popleft()
             return not self._overdue(now_ns)
 
+    def next_deadline_ns(self) -> int:
+        """When the robot must stop if no action comes first (it may be in the past)."""
+        with self._lock:
+            silent = self._last_action_ns + self.timeout_ns
+            return min(silent, self._pending[0][1] + self.budget_ns) if self._pending else silent
+
     def must_stop(self, now_ns: int) -> bool:
         with self._lock:
             return self._overdue(now_ns)
