@@ -28,7 +28,7 @@ class EpisodeArrays:
     ranges: np.ndarray | None  # lidar: float32 [T, num_beams], metres (REP 117 inf/NaN kept)
     action: np.ndarray  # float32 [T, A], applied after observation t (discrete: one-hot of the index)
     pose: np.ndarray  # float32 [T, 3], (x, y, theta) in the map frame
-    local_map: np.ndarray  # uint8 [T, 64, 64], 1 = occupied
+    local_map: np.ndarray | None  # uint8 [T, 64, 64], 1 = occupied; None: the dataset has no map labels
     image: np.ndarray | None = None  # rgb: uint8 [T, H, W, 3]
     target: np.ndarray | None = None  # the policy's label when it is not ``action`` (rgb DART: the expert's)
 
@@ -95,7 +95,7 @@ def load_episodes(path: str | Path, split: str | None, limit: int | None = None)
                 ranges=None if rgb else np.array(ep.ranges, dtype=np.float32),
                 action=one_hot[np.asarray(ep.action)] if rgb else np.array(ep.action, np.float32).reshape(len(ep), -1),
                 pose=np.array(ep.pose, dtype=np.float32),
-                local_map=np.array(ep.local_map, dtype=np.uint8),
+                local_map=None if ep.local_map is None else np.array(ep.local_map, dtype=np.uint8),
                 image=np.array(ep.image, dtype=np.uint8) if rgb else None,
                 target=None if ep.expert_action is None else _labels(ep.expert_action, one_hot),
             )
@@ -134,7 +134,9 @@ class WindowDataset(Dataset):
     (pose of step t in the frame of step t-1; row 0 is zero and never used as a target),
     ``local_map`` [M, 64, 64] float of the window's last M = :func:`mapped_steps` steps (the
     mapping head reads state embeddings with at least half a window of history; evaluation reads
-    the newest one of a full window).
+    the newest one of a full window). Episodes without map labels (an imported robot log with no
+    map) give no ``local_map``, so the mapping loss is skipped instead of fitting invented maps;
+    mixing them with labelled episodes is refused (a batch would have labels for some rows only).
     """
 
     def __init__(self, episodes: list[EpisodeArrays], context_steps: int):
@@ -148,7 +150,10 @@ class WindowDataset(Dataset):
         labelled = any(e.target is not None for e in usable)  # then "action_target" is the policy's label
         self.target = np.concatenate([e.action if e.target is None else e.target for e in usable]) if labelled else None
         self.delta = np.concatenate([pose_deltas(e.pose) for e in usable])
-        self.local_map = np.concatenate([e.local_map for e in usable])
+        labelled_maps = {e.local_map is not None for e in usable}
+        if len(labelled_maps) > 1:
+            raise ValueError("some episodes have map labels and some do not: train them in separate runs")
+        self.local_map = np.concatenate([e.local_map for e in usable]) if labelled_maps == {True} else None
         starts, offset = [], 0
         for e in usable:
             starts.append(np.arange(offset, offset + len(e) - context_steps + 1))
@@ -166,8 +171,11 @@ class WindowDataset(Dataset):
             "action": torch.from_numpy(self.action[w]),
             **({} if self.target is None else {"action_target": torch.from_numpy(self.target[w])}),
             "delta": torch.from_numpy(self.delta[w]),
-            "local_map": torch.from_numpy(self.local_map[s + self.k - mapped_steps(self.k) : s + self.k] * 1.0).float(),
+            **({} if self.local_map is None else {"local_map": self._maps(s)}),
         }
+
+    def _maps(self, s: int) -> torch.Tensor:
+        return torch.from_numpy(self.local_map[s + self.k - mapped_steps(self.k) : s + self.k] * 1.0).float()
 
 
 class StepBatchSampler(Sampler[list[int]]):

@@ -87,7 +87,7 @@ class EpisodeResult:
     action_abs_err: np.ndarray  # [T]
     action_abs_zero: np.ndarray  # [T]
     map_probs: np.ndarray  # float32 [N, 64, 64] for full-window steps
-    map_true: np.ndarray  # uint8 [N, 64, 64]
+    map_true: np.ndarray  # uint8 [N, 64, 64]; N = 0 for data without map labels
     map_cells: np.ndarray | None  # uint8 [N, 64, 64] what the newest scan says (sim.localmap); None for rgb
     poses_pred: np.ndarray  # [ate_steps, 3]
     poses_true: np.ndarray  # [ate_steps, 3]
@@ -113,7 +113,7 @@ def evaluate_episode(model: PactModel, ep: EpisodeArrays, ate_steps: int | None 
     poses = integrate_deltas(deltas, ep.pose[0])
     true = ep.pose[:n].astype(np.float64)
     k = model.cfg.context_steps
-    map_rows = np.arange(k - 1, n, map_every)
+    map_rows = np.arange(k - 1, n, map_every) if ep.local_map is not None else np.zeros(0, np.int64)
     probs = torch.sigmoid(model.heads["mapping"](out.state[map_rows])).numpy() if len(map_rows) else np.zeros((0,))
     return EpisodeResult(
         name=ep.name,
@@ -122,7 +122,7 @@ def evaluate_episode(model: PactModel, ep: EpisodeArrays, ate_steps: int | None 
         action_abs_err=action_err,
         action_abs_zero=action_base,
         map_probs=probs.astype(np.float32),
-        map_true=ep.local_map[map_rows],
+        map_true=ep.local_map[map_rows] if ep.local_map is not None else np.zeros((0, *probs.shape[1:]), np.uint8),
         map_cells=None if ep.ranges is None else np.array([scan_cells(ep.ranges[t], model.cfg.scan) for t in map_rows]),
         poses_pred=poses,
         poses_true=true,
@@ -130,19 +130,22 @@ def evaluate_episode(model: PactModel, ep: EpisodeArrays, ate_steps: int | None 
 
 
 def summarize_open_loop(results: list[EpisodeResult]) -> dict[str, float]:
-    """Aggregate per-episode results into the reported metrics and their baselines."""
-    probs = np.concatenate([r.map_probs for r in results]).astype(np.float64)
-    truth = np.concatenate([r.map_true for r in results]).astype(np.float64)
-    mean_map = truth.mean(axis=0, keepdims=True)
+    """Aggregate per-episode results into the reported metrics and their baselines (no map
+    metrics for data without map labels)."""
     summary = {
         "trajectories": len(results),
         "ate_m": float(np.mean([r.ate_m for r in results])),
         "ate_zero_motion_m": float(np.mean([r.ate_zero_motion_m for r in results])),
-        "map_mse": float(np.mean((probs - truth) ** 2)),
-        "map_mse_mean_map": float(np.mean((mean_map - truth) ** 2)),
         "action_mae_rad": float(np.concatenate([r.action_abs_err for r in results]).mean()),
         "action_mae_straight_rad": float(np.concatenate([r.action_abs_zero for r in results]).mean()),
     }
+    truth = np.concatenate([r.map_true for r in results]).astype(np.float64)
+    if not truth.size:
+        return summary
+    probs = np.concatenate([r.map_probs for r in results]).astype(np.float64)
+    mean_map = truth.mean(axis=0, keepdims=True)
+    summary["map_mse"] = float(np.mean((probs - truth) ** 2))
+    summary["map_mse_mean_map"] = float(np.mean((mean_map - truth) ** 2))
     if results and all(r.map_cells is not None for r in results):
         summary |= _observed_map_errors(probs, truth, mean_map, np.concatenate([r.map_cells for r in results]))
     return summary
@@ -283,7 +286,7 @@ def segments(episodes: list[EpisodeArrays], length: int, min_length: int = 32) -
                         f"{ep.name}[{s}:{e}]",
                         action=ep.action[s:e],
                         pose=ep.pose[s:e],
-                        local_map=ep.local_map[s:e],
+                        local_map=None if ep.local_map is None else ep.local_map[s:e],
                         **cut,
                     )  # fmt: skip
                 )

@@ -16,6 +16,8 @@ Losses (each O(1) at initialisation so they can be summed unweighted):
 - ``localization``: MSE of the pose delta (dx, dy, dtheta) in units of ``localization_scale``.
 - ``mapping``: binary cross-entropy of the 64x64 occupancy logits of the newest half of the
   window's states (evaluation reports the paper's MSE of the probabilities at the newest state).
+  Skipped for data without map labels (``"map_labels": false``, a robot log imported with no map):
+  zeros there would teach the head that the world is empty.
 - ``mapping_range`` (polar mapping head on LiDAR only): the logistic NLL of each angle bin's
   nearest return in those states' scans under the head's predicted range, times
   ``mapping_range_weight`` (the BCE alone barely moves the ranges; docs/model.md).
@@ -197,13 +199,13 @@ class PactLosses(nn.Module):
             scale = model.heads["localization"].scale
             pred = model.heads["localization"](xs_d[:, :-1], xa_d[:, :-1], xs_d[:, 1:])
             out["localization"] = F.mse_loss(pred / scale, batch["delta"][dynamics_rows][:, 1:] / scale)
-        if "mapping" in self.terms:
+        if "mapping" in self.terms and "local_map" in batch:
             target = batch["local_map"]  # [B, M, 64, 64]
             head, x = model.heads["mapping"], xs[:, -target.shape[1] :].flatten(0, 1)
             out["mapping"] = F.binary_cross_entropy_with_logits(head(x), target.flatten(0, 1))
             if isinstance(head, PolarMappingHead) and cfg.observation == "lidar":  # its ranges also fit the scan
                 out["mapping_range"] = head.range_loss(x, batch["ranges"][:, -target.shape[1] :].flatten(0, 1))
-        out["loss"] = sum(out[k] for k in self.terms)
+        out["loss"] = sum(out[k] for k in self.terms if k in out)
         if "mapping_range" in out:
             out["loss"] = out["loss"] + cfg.mapping_range_weight * out["mapping_range"]
         out["token_var"] = tokens.detach().var(dim=(0, 1)).mean()
@@ -399,7 +401,10 @@ def train(
             raise ValueError(f"--add-data {extra} was recorded with another sensor than {settings.data}")
         episodes += load_episodes(extra, "train")
     data = WindowDataset(episodes, model.cfg.context_steps)
-    data_summary = {"train_episodes": len(episodes), "train_windows": len(data)}  # what the run learned from
+    if data.local_map is None and settings.loss_terms() == ("mapping",):
+        raise ValueError(f"{settings.data} has no map labels (imported without --map): nothing to finetune mapping on")
+    maps = data.local_map is not None
+    data_summary = {"train_episodes": len(episodes), "train_windows": len(data), "map_labels": maps}
     sampler = StepBatchSampler(len(data), settings.batch_size, settings.steps, settings.seed, start, rank, world)
     loader = torch.utils.data.DataLoader(
         data,

@@ -12,6 +12,9 @@ Layout (one directory per dataset)::
         image.npy uint8 [T, H, W, 3]   action.npy int64 [T] (index)  pose, time, local_map as above
 
 ``meta.json`` without ``"observation"`` is a lidar dataset (every dataset written before rgb).
+``"map_labels": false`` says its episodes have no ``local_map.npy`` (a robot log imported with
+no map to render them from, ``pact data import``): training then skips the mapping loss rather
+than learn from invented labels. Without the key every episode has one.
 
 An episode is written into ``episodes/.tmp-<name>-<pid>/`` and renamed into place in one step,
 so a killed recorder leaves only a ``.tmp-`` directory, which readers skip and report. Step t
@@ -75,11 +78,11 @@ class Episode:
     action: np.ndarray  # lidar: float32 [T, 1] steering (rad, + = left) applied after scan t; rgb: int64 [T] index
     pose: np.ndarray  # float32 [T, 3] (x, y, theta) in the map frame when observation t was taken
     time: np.ndarray  # float64 [T] s since the episode started (rgb: the step index)
-    local_map: np.ndarray  # uint8 [T, 64, 64] (see sim/localmap.py)
     status: str  # "goal" | "crash" | "timeout"
     ranges: np.ndarray | None = None  # lidar: float32 [T, 720]
     speed: np.ndarray | None = None  # lidar: float32 [T] m/s
     image: np.ndarray | None = None  # rgb: uint8 [T, H, W, 3]
+    local_map: np.ndarray | None = None  # uint8 [T, 64, 64] (see sim/localmap.py); None: no map labels
     expert_action: np.ndarray | None = None  # DART: the expert's action (label); rgb int64 [T], lidar float32 [T, 1]
     name: str = ""
     info: dict = field(default_factory=dict)  # episode.json: seed, start, goal, split, ...
@@ -91,6 +94,11 @@ class Episode:
     def __len__(self) -> int:
         first = next(a for a in (self.image, self.ranges, self.action) if a is not None)
         return int(first.shape[0])
+
+
+def episode_arrays(observation: str, map_labels: bool = True) -> dict[str, tuple[str, tuple[int, ...]]]:
+    """The arrays every episode of a dataset holds (``local_map`` only with map labels)."""
+    return {k: v for k, v in OBSERVATIONS[observation].items() if map_labels or k != "local_map"}
 
 
 def split_of(index: int) -> str:
@@ -134,14 +142,15 @@ def write_meta(root: Path, meta: dict) -> None:
     _write_json_atomic(root / "meta.json", {"format": FORMAT, "version": VERSION, **meta})
 
 
-def write_episode(root: Path, episode: Episode) -> dict:
-    """Write ``episode`` under ``root/episodes`` atomically; returns its summary (episode.json)."""
+def write_episode(root: Path, episode: Episode, *, map_labels: bool = True) -> dict:
+    """Write ``episode`` under ``root/episodes`` atomically; returns its summary (episode.json).
+    ``map_labels=False``: the dataset has no local maps (meta.json ``"map_labels": false``)."""
     if episode.status not in STATUSES:
         raise DatasetError(f"episode status must be one of {STATUSES}, got {episode.status!r}")
     steps = len(episode)
     arrays = {}
     optional = {k: v for k, v in OPTIONAL_ARRAYS[episode.observation].items() if getattr(episode, k) is not None}
-    for name, (dtype, shape) in {**OBSERVATIONS[episode.observation], **optional}.items():
+    for name, (dtype, shape) in {**episode_arrays(episode.observation, map_labels), **optional}.items():
         if getattr(episode, name) is None:
             raise DatasetError(f"episode {episode.name}: a {episode.observation} episode needs {name}")
         value = np.ascontiguousarray(getattr(episode, name), dtype=dtype)
@@ -173,7 +182,7 @@ def _shape_ok(actual: tuple[int, ...], steps: int, shape: tuple[int, ...]) -> bo
     return len(actual) == len(expected) and all(e in (-1, a) for a, e in zip(actual, expected, strict=True))
 
 
-def _check_episode(path: Path, observation: str) -> dict:
+def _check_episode(path: Path, observation: str, map_labels: bool) -> dict:
     """episode.json of a finished episode, after checking every array's header against it."""
     try:
         info = json.loads((path / "episode.json").read_text())
@@ -181,7 +190,7 @@ def _check_episode(path: Path, observation: str) -> dict:
         raise DatasetError(f"episode {path.name}: unreadable episode.json ({e})") from e
     if info.get("status") not in STATUSES or not isinstance(info.get("steps"), int):
         raise DatasetError(f"episode {path.name}: episode.json lacks a valid status/steps")
-    arrays = {**OBSERVATIONS[observation], **_optional_in(info, observation)}
+    arrays = {**episode_arrays(observation, map_labels), **_optional_in(info, observation)}
     for name, (dtype, shape) in arrays.items():
         try:
             arr = np.load(path / f"{name}.npy", mmap_mode="r")
@@ -208,6 +217,7 @@ class Dataset:
         self.meta = meta
         self.sensor: dict = meta["sensor"]
         self.observation: str = meta.get("observation", "lidar")  # "lidar" | "rgb"
+        self.map_labels: bool = bool(meta.get("map_labels", True))  # False: episodes have no local_map
         self.episodes = episodes  # name -> episode.json, sorted by name
         self.skipped = skipped  # (directory name, reason) of what was not loaded
 
@@ -224,7 +234,7 @@ class Dataset:
             raise DatasetError(f"no episode {name!r} in {self.root}")
         info = self.episodes[name]
         path = self.root / "episodes" / name
-        names = [*OBSERVATIONS[self.observation], *_optional_in(info, self.observation)]
+        names = [*episode_arrays(self.observation, self.map_labels), *_optional_in(info, self.observation)]
         arrays = {k: np.load(path / f"{k}.npy", mmap_mode="r") for k in names}
         return Episode(**arrays, status=info["status"], name=name, info=info)
 
@@ -257,7 +267,7 @@ def open_dataset(path: str | os.PathLike, *, skip_corrupt: bool = False) -> Data
             skipped.append((entry.name, "half-written episode (recorder stopped while writing it)"))
             continue
         try:
-            episodes[entry.name] = _check_episode(entry, observation)
+            episodes[entry.name] = _check_episode(entry, observation, bool(meta.get("map_labels", True)))
         except DatasetError as e:
             if not skip_corrupt:
                 raise
