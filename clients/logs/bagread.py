@@ -1,0 +1,285 @@
+"""Read the scan, command and pose streams of any bag rosbags opens (ROS 1 ``.bag``, ROS 2
+sqlite3 or MCAP; one file or a folder) into arrays.
+
+Scans are resampled onto the dataset's beam layout as they are read (``sim.sensor``, shared with
+the ROS bridge). Stamps are the messages' ``header.stamp``, or the bag's receive time for the
+types that have no header. A bag that stops being readable (truncated, corrupt chunk) gives the
+messages read so far and says where it stopped.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from contextlib import closing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from rosbags.highlevel import AnyReader
+
+from clients.logs import rosmsgs
+from clients.logs.frames import quaternion_yaw, stamp_ns
+from sim.sensor import BeamLayout, resample_ranges
+
+COMMAND_TYPES = (rosmsgs.ACKERMANN_STAMPED, rosmsgs.ACKERMANN, rosmsgs.TWIST, rosmsgs.TWIST_STAMPED)
+POSE_TYPES = {"odom": (rosmsgs.ODOMETRY,), "tf": (rosmsgs.TF_MESSAGE,)}
+TF_TOPICS = ("/tf", "/tf_static")
+
+
+class BagError(ValueError):
+    """A bag that cannot be imported as asked; the message names the bag's topics and types."""
+
+
+@dataclass
+class Streams:
+    """What the importer needs from a bag, each stream sorted by its stamp (ns)."""
+
+    scan_ns: np.ndarray  # int64 [N]
+    ranges: np.ndarray  # float32 [N, beams] on the target layout
+    cmd_ns: np.ndarray  # int64 [C]
+    steering: np.ndarray  # float64 [C] rad, + = left
+    cmd_speed: np.ndarray  # float64 [C] m/s
+    pose_ns: np.ndarray  # int64 [P]
+    pose: np.ndarray  # float64 [P, 3] x, y, yaw
+    pose_speed: np.ndarray | None  # float64 [P] forward speed (odometry twist); None from TF
+    topics: dict[str, str] = field(default_factory=dict)  # role -> "topic (type)"
+    scan_geometries: list[dict] = field(default_factory=list)
+    stopped: str | None = None  # where and why reading ended early
+
+
+def bag_paths(bag: Path) -> list[Path]:
+    """What AnyReader opens: a ROS 2 bag (folder or file), or the ``.bag`` files of a ROS 1 folder."""
+    if bag.is_dir() and not (bag / "metadata.yaml").exists():
+        ros1 = sorted(bag.glob("*.bag"))
+        if ros1:
+            return ros1
+    return [bag]
+
+
+@dataclass(frozen=True)
+class Topic:
+    """One topic of a bag: what the importer picks its streams from."""
+
+    id: int
+    topic: str
+    msgtype: str
+    msgcount: int | None  # None: unknown (a damaged MCAP read front to back)
+
+
+class BagSource:
+    """A bag's topics and decoded messages: rosbags' AnyReader, or for an MCAP file whose end is
+    missing (rosbags needs its summary) the ``mcap`` stream reader from the front."""
+
+    def __init__(self, bag: Path):
+        from rosbags.highlevel import AnyReaderError
+
+        self.reader: AnyReader | None = None
+        self.mcap_file: Path | None = None
+        self.note: str | None = None
+        paths = bag_paths(bag)
+        try:
+            reader = AnyReader(paths, default_typestore=rosmsgs.typestore())
+            reader.open()
+        except (AnyReaderError, OSError) as err:
+            self.mcap_file = _mcap_file(paths[0])
+            if self.mcap_file is None:
+                raise BagError(f"{bag} is not a bag rosbags can open: {err}") from None
+            self.note = f"rosbags cannot open it ({err}), so it was read front to back"
+            self.topics = _mcap_topics(self.mcap_file)
+            return
+        self.reader = reader
+        self.topics = [Topic(c.id, c.topic, c.msgtype, c.msgcount) for c in reader.connections]
+
+    def close(self) -> None:
+        if self.reader is not None:
+            self.reader.close()
+
+    def messages(self, topics: list[Topic]) -> Iterator[tuple[Topic, int, object]]:
+        """(topic, receive time ns, decoded message) in the bag's order."""
+        by_id = {t.id: t for t in topics}
+        if self.reader is not None:
+            wanted = [c for c in self.reader.connections if c.id in by_id]
+            for conn, t, raw in self.reader.messages(connections=wanted):
+                yield by_id[conn.id], t, self.reader.deserialize(raw, conn.msgtype)
+            return
+        from mcap.stream_reader import Message, StreamReader
+
+        store = rosmsgs.typestore()
+        with open(self.mcap_file, "rb") as f:
+            for record in StreamReader(f).records:
+                topic = by_id.get(record.channel_id) if isinstance(record, Message) else None
+                if topic is not None:
+                    yield topic, record.log_time, store.deserialize_cdr(record.data, topic.msgtype)
+
+
+def _mcap_file(path: Path) -> Path | None:
+    if path.suffix == ".mcap":
+        return path
+    found = sorted(path.glob("*.mcap")) if path.is_dir() else []
+    return found[0] if found else None
+
+
+def _mcap_topics(path: Path) -> list[Topic]:
+    """The channels of an MCAP file up to where it breaks off (a channel precedes its messages)."""
+    from mcap.stream_reader import Channel, Schema, StreamReader
+
+    schemas: dict[int, str] = {}
+    topics: list[Topic] = []
+    with open(path, "rb") as f:
+        try:
+            for record in StreamReader(f).records:
+                if isinstance(record, Schema):
+                    schemas[record.id] = record.name
+                elif isinstance(record, Channel):
+                    topics.append(Topic(record.id, record.topic, schemas.get(record.schema_id, "?"), None))
+        except Exception:  # noqa: BLE001 - the damaged end: the channels before it are all there is
+            pass
+    return topics
+
+
+def describe_topics(topics: list[Topic]) -> str:
+    return ", ".join(f"{t.topic} ({t.msgtype})" for t in sorted(topics, key=lambda t: t.topic)) or "none"
+
+
+def _pick(topics: list[Topic], topic: str, types: tuple[str, ...], role: str) -> list[Topic]:
+    found = [t for t in topics if t.topic == topic]
+    if not found:
+        raise BagError(f"the {role} topic {topic} is not in the bag; its topics: {describe_topics(topics)}")
+    bad = [t.msgtype for t in found if t.msgtype not in types]
+    if bad:
+        raise BagError(
+            f"the {role} topic {topic} has type {bad[0]}, which the importer does not read (it reads "
+            f"{', '.join(types)}); the bag's topics: {describe_topics(topics)}"
+        )
+    return found
+
+
+def steering_of(msg: object, msgtype: str, wheelbase: float) -> tuple[float, float]:
+    """(steering rad, speed m/s) of a command; a twist's steering is atan(wheelbase * w / v),
+    0 when the car stands (no steering follows from a turn rate at v = 0)."""
+    if msgtype in (rosmsgs.ACKERMANN_STAMPED, rosmsgs.ACKERMANN):
+        drive = msg.drive if msgtype == rosmsgs.ACKERMANN_STAMPED else msg
+        return float(drive.steering_angle), float(drive.speed)
+    twist = msg.twist if msgtype == rosmsgs.TWIST_STAMPED else msg
+    v, w = float(twist.linear.x), float(twist.angular.z)
+    return (math.atan(wheelbase * w / v) if abs(v) > 1e-6 else 0.0), v
+
+
+def _header_ns(msg: object, fallback: int) -> int:
+    header = getattr(msg, "header", None)
+    ns = stamp_ns(header.stamp.sec, header.stamp.nanosec) if header is not None else 0
+    return ns or fallback
+
+
+class _Collector:
+    """Accumulates the three streams message by message."""
+
+    def __init__(self, target: BeamLayout, wheelbase: float, tf_frame: str | None):
+        self.target, self.wheelbase, self.tf_frame = target, wheelbase, tf_frame
+        self.layouts: dict[tuple, BeamLayout] = {}
+        self.scan_ns: list[int] = []
+        self.ranges: list[np.ndarray] = []
+        self.cmd: list[tuple[int, float, float]] = []
+        self.pose: list[tuple[int, float, float, float, float]] = []
+
+    def scan(self, msg: object, msgtype: str, t: int) -> None:
+        key = (len(msg.ranges), msg.angle_min, msg.angle_increment, msg.range_min, msg.range_max)
+        layout = self.layouts.get(key)
+        if layout is None:
+            layout = self.layouts[key] = BeamLayout(*key)
+        self.scan_ns.append(_header_ns(msg, t))
+        self.ranges.append(resample_ranges(msg.ranges, layout, self.target))
+
+    def command(self, msg: object, msgtype: str, t: int) -> None:
+        self.cmd.append((_header_ns(msg, t), *steering_of(msg, msgtype, self.wheelbase)))
+
+    def odometry(self, msg: object, msgtype: str, t: int) -> None:
+        p, q = msg.pose.pose.position, msg.pose.pose.orientation
+        speed = float(msg.twist.twist.linear.x)
+        self.pose.append((_header_ns(msg, t), p.x, p.y, quaternion_yaw(q.x, q.y, q.z, q.w), speed))
+
+    def transforms(self, msg: object, msgtype: str, t: int) -> None:
+        for tf in msg.transforms:
+            if tf.child_frame_id.lstrip("/") == self.tf_frame:
+                p, q = tf.transform.translation, tf.transform.rotation
+                self.pose.append((_header_ns(tf, t), p.x, p.y, quaternion_yaw(q.x, q.y, q.z, q.w), math.nan))
+
+    def streams(self, topics: dict[str, str], stopped: str | None) -> Streams:
+        order = np.argsort(np.asarray(self.scan_ns, np.int64), kind="stable")
+        cmd, pose = sorted(self.cmd), sorted(self.pose)
+        cmd_values = np.asarray([c[1:] for c in cmd], np.float64).reshape(-1, 2)
+        pose_values = np.asarray([p[1:] for p in pose], np.float64).reshape(-1, 4)
+        beams = self.target.num_beams
+        ranges = np.stack(self.ranges)[order] if self.ranges else np.zeros((0, beams), np.float32)
+        return Streams(
+            scan_ns=np.asarray(self.scan_ns, np.int64)[order],
+            ranges=ranges,
+            cmd_ns=np.array([c[0] for c in cmd], np.int64),
+            steering=cmd_values[:, 0],
+            cmd_speed=cmd_values[:, 1],
+            pose_ns=np.array([p[0] for p in pose], np.int64),
+            pose=pose_values[:, :3],
+            pose_speed=None if self.tf_frame else pose_values[:, 3],
+            topics=topics,
+            scan_geometries=[
+                dict(zip(("num_beams", "angle_min", "angle_increment", "range_min", "range_max"), k, strict=True))
+                for k in self.layouts
+            ],
+            stopped=stopped,
+        )
+
+
+def read_bag(
+    bag: Path,
+    *,
+    scan_topic: str,
+    cmd_topic: str,
+    odom_topic: str | None,
+    tf_frame: str | None,
+    target: BeamLayout,
+    wheelbase: float,
+    progress: bool = True,
+) -> Streams:
+    """The scan, command and pose streams of ``bag`` (poses from ``odom_topic`` or, with
+    ``tf_frame``, from the /tf transforms whose child is that frame)."""
+    from tqdm import tqdm
+
+    if (odom_topic is None) == (tf_frame is None):
+        raise BagError("give exactly one pose source: --odom-topic TOPIC or --tf FRAME")
+    source = BagSource(Path(bag))
+    with closing(source):
+        scans = _pick(source.topics, scan_topic, (rosmsgs.LASER_SCAN,), "scan")
+        cmds = _pick(source.topics, cmd_topic, COMMAND_TYPES, "command")
+        if odom_topic is not None:
+            poses = _pick(source.topics, odom_topic, POSE_TYPES["odom"], "odometry")
+        else:
+            poses = [t for t in source.topics if t.topic in TF_TOPICS and t.msgtype == rosmsgs.TF_MESSAGE]
+            if not poses:
+                raise BagError(f"--tf {tf_frame}: no /tf topic; the bag's topics: {describe_topics(source.topics)}")
+        collector = _Collector(target, wheelbase, tf_frame.lstrip("/") if tf_frame else None)
+        handlers = {c.id: collector.scan for c in scans} | {c.id: collector.command for c in cmds}
+        handlers |= {c.id: collector.odometry if odom_topic else collector.transforms for c in poses}
+        counts = [c.msgcount for c in (*scans, *cmds, *poses)]
+        stopped, count, last = None, 0, 0
+        with tqdm(
+            total=None if None in counts else sum(counts), unit="msg", desc="import", disable=not progress
+        ) as bar:
+            try:
+                for topic, last, msg in source.messages([*scans, *cmds, *poses]):
+                    handlers[topic.id](msg, topic.msgtype, last)
+                    count += 1
+                    if count % 2000 == 0:
+                        bar.update(2000)
+            except Exception as err:  # noqa: BLE001 - any decoder or storage error ends a damaged bag
+                stopped = (
+                    f"stopped after {count} messages (last read at bag time {last} ns): {type(err).__name__}: {err}"
+                )
+        if source.note:
+            stopped = f"{source.note}; {stopped or 'it read to the end'}"
+        topics = {
+            "scan": f"{scan_topic} ({scans[0].msgtype})",
+            "command": f"{cmd_topic} ({cmds[0].msgtype})",
+            "pose": f"{odom_topic} ({poses[0].msgtype})" if odom_topic else f"/tf -> {tf_frame}",
+        }
+        return collector.streams(topics, stopped)

@@ -1,0 +1,126 @@
+"""``pact data import``: a ROS bag into a dataset in the project's format (sim/dataset.py).
+
+Everything is written under ``.tmp-<name>-<pid>/`` beside the output and renamed to it in one
+step once complete, so a killed import leaves only that folder (its meta.json says
+``"complete": false``), never a directory that reads as a finished dataset. Local-map labels are
+rendered from ``--map`` at each pose (sim.localmap, the poses must then be in that map's frame);
+without a map the dataset says ``"map_labels": false`` and holds no local maps.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from clients.logs.align import AlignSettings, Piece, align
+from clients.logs.bagread import read_bag
+from sim.car import CarParams
+from sim.dataset import (
+    TMP_PREFIX,
+    Episode,
+    check_output_dir,
+    episode_name,
+    split_of,
+    summarize,
+    write_episode,
+    write_meta,
+)
+from sim.localmap import local_map_config
+from sim.sensor import BeamLayout, sensor_config
+
+
+@dataclass(frozen=True)
+class ImportSettings:
+    bag: str
+    out: str
+    scan_topic: str = "/scan"
+    cmd_topic: str = "/ackermann_cmd"
+    odom_topic: str | None = None
+    tf_frame: str | None = None
+    map_yaml: str | None = None
+    speed_from: str = "cmd"
+    max_gap_periods: float = 3.0
+    max_jump_m: float = 1.0
+    min_steps: int = 8
+    wheelbase: float = CarParams().wheelbase
+
+
+def _episode(piece: Piece, index: int, occ, map_labels) -> Episode:
+    local_map = None if occ is None else np.stack([map_labels(occ.blocked, occ.origin[:2], occ.resolution, p)
+                                                   for p in piece.pose])  # fmt: skip
+    return Episode(
+        ranges=piece.ranges, action=piece.action, pose=piece.pose, speed=piece.speed, time=piece.time,
+        local_map=local_map, status="timeout", name=episode_name(index),
+        info={"index": index, "split": split_of(index), "bag_stamp_ns": piece.start_ns, "end": "end of log segment"},
+    )  # fmt: skip
+
+
+def import_bag(settings: ImportSettings, *, progress: bool = True) -> dict:
+    """Import ``settings.bag`` into the new directory ``settings.out``; returns the summary."""
+    t0 = time.perf_counter()
+    out = Path(settings.out)
+    check_output_dir(out)
+    occ = map_labels = None
+    if settings.map_yaml:
+        from sim.localmap import local_map_at
+        from sim.maps import load_map_yaml
+
+        occ, map_labels = load_map_yaml(settings.map_yaml), local_map_at
+    car = CarParams()
+    target = BeamLayout.default()
+    streams = read_bag(
+        Path(settings.bag), scan_topic=settings.scan_topic, cmd_topic=settings.cmd_topic,
+        odom_topic=settings.odom_topic, tf_frame=settings.tf_frame, target=target, wheelbase=settings.wheelbase,
+        progress=progress,
+    )  # fmt: skip
+    align_settings = AlignSettings(car.max_steer, settings.max_gap_periods, settings.max_jump_m, settings.min_steps,
+                                   settings.speed_from)  # fmt: skip
+    pieces, dropped, period = align(streams, align_settings)
+    if not pieces:
+        raise ValueError(f"no episode of >= {settings.min_steps} steps in {settings.bag}: dropped {dict(dropped)}"
+                         + (f"; {streams.stopped}" if streams.stopped else ""))  # fmt: skip
+    tmp = out.parent / f"{TMP_PREFIX}{out.name}-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    source = {
+        "bag": str(settings.bag), "topics": streams.topics, "scan_geometries": streams.scan_geometries,
+        "settings": asdict(settings), "dropped": dict(dropped), "stopped": streams.stopped,
+    }  # fmt: skip
+    try:
+        if occ is not None:
+            from sim.maps import save_map
+
+            save_map(occ, tmp / "map.yaml")
+        meta = {
+            "complete": False, "sensor": sensor_config(), "scan_rate_hz": 1 / period, "dt": period,
+            "local_map": local_map_config(), "map_labels": occ is not None, "car": car.meta(),
+            "map": {**occ.meta(), "source": settings.map_yaml, "file": "map.yaml"} if occ is not None else None,
+            "action": {"names": ["steering"], "units": "rad", "positive": "left", "limit": car.max_steer},
+            "splits_rule": "index % 20 == 18 -> val, == 19 -> test, else train", "import": source,
+        }  # fmt: skip
+        write_meta(tmp, meta)
+        summaries = []
+        for i, piece in enumerate(pieces):
+            info = write_episode(tmp, _episode(piece, i, occ, map_labels), map_labels=occ is not None)
+            summaries.append({k: v for k, v in info.items() if k != "arrays"})
+        meta |= summarize(summaries)
+        meta["wall_time_s"] = round(time.perf_counter() - t0, 2)
+        write_meta(tmp, meta)
+        os.rename(tmp, out)  # the dataset appears complete or not at all
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    steps = meta["total_steps"]
+    return {
+        "out": str(out), "episodes": len(pieces), "steps": steps, "duration_s": round(steps * period, 2),
+        "log_span_s": round(float(streams.scan_ns[-1] - streams.scan_ns[0]) / 1e9, 2) if len(streams.scan_ns) else 0,
+        "scans_read": int(len(streams.scan_ns)), "scan_rate_hz": round(1 / period, 3), "topics": streams.topics,
+        "map_labels": occ is not None, "dropped": dict(dropped), "stopped": streams.stopped,
+        "splits": {k: len(v) for k, v in meta["splits"].items()}, "seconds": meta["wall_time_s"],
+        "scans_per_s": round(len(streams.scan_ns) / max(meta["wall_time_s"], 1e-9), 1),
+    }  # fmt: skip

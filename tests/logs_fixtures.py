@@ -1,0 +1,122 @@
+"""Bags written with rosbags' own writers from recorded simulator episodes, for the log tests.
+
+The writer is independent of the importer: its own typestore, ackermann_msgs registered from the
+package's .msg text here, its own quaternions and stamps.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+from rosbags.rosbag1 import Writer as Writer1
+from rosbags.rosbag2 import StoragePlugin
+from rosbags.rosbag2 import Writer as Writer2
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+from sim.dataset import Episode
+
+ACKERMANN_DRIVE_MSG = """
+## Driving command for a car-like vehicle using Ackermann steering.
+float32 steering_angle          # desired virtual angle (radians)
+float32 steering_angle_velocity # desired rate of change (radians/s)
+float32 speed                   # desired forward speed (m/s)
+float32 acceleration            # desired acceleration (m/s^2)
+float32 jerk                    # desired jerk (m/s^3)
+"""
+ACKERMANN_STAMPED_MSG = """
+## Time stamped drive command for robots with Ackermann steering.
+std_msgs/Header header
+AckermannDrive  drive
+"""
+EPISODE_GAP_S = 60.0
+BAG_START_NS = 1_700_000_000_000_000_000
+
+
+def writer_typestore():
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    types = get_types_from_msg(ACKERMANN_DRIVE_MSG, "ackermann_msgs/msg/AckermannDrive")
+    types |= get_types_from_msg(ACKERMANN_STAMPED_MSG, "ackermann_msgs/msg/AckermannDriveStamped")
+    store.register(types)
+    return store
+
+
+def with_rep117(ranges: np.ndarray) -> np.ndarray:
+    """The scans with the REP 117 specials a real driver writes: -inf (too close) and NaN."""
+    out = np.array(ranges, np.float32)
+    out[::7, 3] = -np.inf
+    out[::5, 11] = np.nan
+    return out
+
+
+def messages(store, episodes: list[Episode], dt: float, command: str = "ackermann", wheelbase: float = 0.33):
+    """(topic, msgtype, stamp_ns, message) of every scan, command and odometry, in time order.
+
+    Scan t and odometry t are stamped at the scan's time; command t half a period later (the
+    controller answering scan t)."""
+    m = store.types
+    t_, h_ = m["builtin_interfaces/msg/Time"], m["std_msgs/msg/Header"]
+    p_, q_, v_ = m["geometry_msgs/msg/Point"], m["geometry_msgs/msg/Quaternion"], m["geometry_msgs/msg/Vector3"]
+    out = []
+    for e, ep in enumerate(episodes):
+        ranges = with_rep117(ep.ranges)
+        for t in range(len(ep)):
+            ns = BAG_START_NS + int(round((e * EPISODE_GAP_S + t * dt) * 1e9))
+            cmd_ns = ns + int(dt * 0.5e9)
+
+            def header(stamp: int, frame: str):
+                return h_(stamp=t_(sec=stamp // 10**9, nanosec=stamp % 10**9), frame_id=frame)
+
+            scan = m["sensor_msgs/msg/LaserScan"](
+                header=header(ns, "laser"), angle_min=-math.pi, angle_max=math.pi - 2 * math.pi / 720,
+                angle_increment=2 * math.pi / 720, time_increment=0.0, scan_time=dt, range_min=0.0,
+                range_max=10.0, ranges=ranges[t], intensities=np.zeros(0, np.float32),
+            )  # fmt: skip
+            out.append(("/scan", "sensor_msgs/msg/LaserScan", ns, scan))
+            x, y, yaw = (float(v) for v in ep.pose[t])
+            pose = m["geometry_msgs/msg/Pose"](
+                position=p_(x=x, y=y, z=0.0), orientation=q_(x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2))
+            )
+            cov = np.zeros(36)
+            speed, steer = float(ep.speed[t]), float(ep.action[t, 0])
+            twist = m["geometry_msgs/msg/Twist"](linear=v_(x=speed, y=0.0, z=0.0),
+                                                 angular=v_(x=0.0, y=0.0, z=speed * math.tan(steer) / wheelbase))  # fmt: skip
+            odom = m["nav_msgs/msg/Odometry"](
+                header=header(ns, "odom"), child_frame_id="base_link",
+                pose=m["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=cov),
+                twist=m["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=cov),
+            )  # fmt: skip
+            out.append(("/odom", "nav_msgs/msg/Odometry", ns, odom))
+            if command == "ackermann":
+                drive = m["ackermann_msgs/msg/AckermannDrive"](
+                    steering_angle=steer, steering_angle_velocity=0.0, speed=speed, acceleration=0.0, jerk=0.0
+                )
+                cmd = m["ackermann_msgs/msg/AckermannDriveStamped"](header=header(cmd_ns, "base_link"), drive=drive)
+                out.append(("/ackermann_cmd", "ackermann_msgs/msg/AckermannDriveStamped", cmd_ns, cmd))
+            else:
+                out.append(("/cmd_vel", "geometry_msgs/msg/Twist", cmd_ns, twist))
+    return sorted(out, key=lambda r: r[2])
+
+
+def write_ros2(path: Path, episodes: list[Episode], dt: float, storage: str, **kw) -> Path:
+    store = writer_typestore()
+    plugin = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}[storage]
+    with Writer2(path, version=9, storage_plugin=plugin) as writer:
+        conns = {}
+        for topic, msgtype, ns, msg in messages(store, episodes, dt, **kw):
+            if topic not in conns:
+                conns[topic] = writer.add_connection(topic, msgtype, typestore=store)
+            writer.write(conns[topic], ns, store.serialize_cdr(msg, msgtype))
+    return path
+
+
+def write_ros1(path: Path, episodes: list[Episode], dt: float, **kw) -> Path:
+    store = writer_typestore()
+    with Writer1(path) as writer:
+        conns = {}
+        for topic, msgtype, ns, msg in messages(store, episodes, dt, **kw):
+            if topic not in conns:
+                conns[topic] = writer.add_connection(topic, msgtype, typestore=store)
+            writer.write(conns[topic], ns, store.serialize_ros1(msg, msgtype))
+    return path

@@ -1,0 +1,116 @@
+"""`pact data import`: bags written by rosbags' own writers from simulator episodes import back to
+the same scans, actions and poses; damaged and mismatched bags say what they hold; the imported
+data trains and evaluates."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from logs_fixtures import write_ros1, write_ros2
+from model_fixtures import record
+
+from clients.logs.bagread import BagError
+from clients.logs.importer import ImportSettings, import_bag
+from sim.dataset import open_dataset
+
+
+@pytest.fixture(scope="module")
+def original(tmp_path_factory):
+    """20 recorded expert episodes (episode 18 is val, 19 test) and their arrays."""
+    root = record(tmp_path_factory.mktemp("logs") / "sim", episodes=20, max_steps=30)
+    ds = open_dataset(root)
+    return root, ds, [ds.load(n) for n in ds.episode_names()]
+
+
+def _bag(kind: str, path: Path, original, **kw) -> Path:
+    _, ds, episodes = original
+    if kind == "ros1":
+        return write_ros1(path / "run.bag", episodes, ds.meta["dt"], **kw)
+    return write_ros2(path / f"run_{kind}", episodes, ds.meta["dt"], kind, **kw)
+
+
+@pytest.mark.parametrize("kind", ["mcap", "sqlite3", "ros1"])
+def test_a_bag_of_sim_episodes_imports_back_to_the_same_steps(kind, original, tmp_path):
+    from logs_fixtures import with_rep117
+
+    _, ds, episodes = original
+    bag = _bag(kind, tmp_path, original)
+    summary = import_bag(ImportSettings(bag=str(bag), out=str(tmp_path / "ds"), odom_topic="/odom"), progress=False)
+    assert summary["episodes"] == 20 and summary["stopped"] is None and not summary["map_labels"]
+    assert summary["dropped"] == {"splits at a gap in the scans": 19}
+    got = open_dataset(tmp_path / "ds")
+    assert got.map_labels is False and got.meta["complete"] and got.episode_names("test") == ds.episode_names("test")
+    assert got.sensor == ds.sensor
+    for want, name in zip(episodes, got.episode_names(), strict=True):
+        ep = got.load(name)
+        assert ep.local_map is None and ep.ranges.dtype == np.float32
+        np.testing.assert_array_equal(ep.ranges, with_rep117(want.ranges))  # NaN == NaN, +-inf kept, bit-exact
+        np.testing.assert_array_equal(ep.action, want.action)
+        np.testing.assert_array_equal(ep.pose[:, :2], want.pose[:, :2])
+        yaw_err = (ep.pose[:, 2] - want.pose[:, 2] + math.pi) % (2 * math.pi) - math.pi
+        assert np.abs(yaw_err).max() < 1e-6
+        np.testing.assert_allclose(ep.time, want.time, atol=1e-6)
+        np.testing.assert_array_equal(ep.speed, want.speed)
+
+
+def test_a_map_gives_the_local_map_labels_and_twist_commands_give_the_steering(original, tmp_path):
+    root, _, episodes = original
+    bag = _bag("mcap", tmp_path, original, command="twist")
+    settings = ImportSettings(bag=str(bag), out=str(tmp_path / "ds"), cmd_topic="/cmd_vel", odom_topic="/odom",
+                              map_yaml=str(root / "map.yaml"), speed_from="odom")  # fmt: skip
+    assert import_bag(settings, progress=False)["map_labels"]
+    got = open_dataset(tmp_path / "ds")
+    for want, name in zip(episodes, got.episode_names(), strict=True):
+        ep = got.load(name)
+        np.testing.assert_allclose(ep.action, want.action, atol=1e-6)  # atan(L w / v) of w = v tan(delta) / L
+        np.testing.assert_allclose(ep.speed, want.speed, atol=1e-6)
+        assert (ep.local_map == want.local_map).mean() > 0.999  # float32 poses may move a cell on its border
+
+
+def test_wrong_topics_name_what_the_bag_holds_and_nothing_is_written(original, tmp_path):
+    bag = _bag("sqlite3", tmp_path, original)
+    with pytest.raises(BagError, match=r"/scann is not in the bag; its topics: /ackermann_cmd \(ackermann_msgs"):
+        import_bag(ImportSettings(bag=str(bag), out=str(tmp_path / "a"), scan_topic="/scann", odom_topic="/odom"))
+    with pytest.raises(BagError, match=r"/odom has type nav_msgs/msg/Odometry, which the importer does not read"):
+        import_bag(ImportSettings(bag=str(bag), out=str(tmp_path / "b"), cmd_topic="/odom", odom_topic="/odom"))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run_sqlite3"]
+
+
+def test_a_truncated_bag_imports_what_is_readable_and_says_where_it_stopped(original, tmp_path):
+    bag = _bag("mcap", tmp_path, original)
+    file = next(bag.glob("*.mcap"))
+    with open(file, "r+b") as f:
+        f.truncate(file.stat().st_size * 6 // 10)
+    summary = import_bag(ImportSettings(bag=str(bag), out=str(tmp_path / "ds"), odom_topic="/odom"), progress=False)
+    assert 5 <= summary["episodes"] < 20 and "stopped after" in summary["stopped"]
+    assert open_dataset(tmp_path / "ds").meta["complete"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds", "run_mcap"]  # no .tmp- left
+
+
+@pytest.mark.timeout(280)
+def test_train_joint_and_eval_run_on_an_imported_dataset_without_map_labels(original, tmp_path):
+    bag = _bag("ros1", tmp_path, original)
+    pact = [sys.executable, "-m", "pact"]
+
+    def run(*args: str) -> str:
+        done = subprocess.run([*pact, *args], capture_output=True, text=True, timeout=250)
+        assert done.returncode == 0, done.stderr[-3000:]
+        return done.stdout
+
+    out = run("data", "import", str(bag), "--out", str(tmp_path / "ds"), "--odom-topic", "/odom", "--no-progress")
+    assert json.loads(out)["episodes"] == 20
+    run("train", "joint", "--data", str(tmp_path / "ds"), "--out", str(tmp_path / "run"), "--layers", "1",
+        "--context", "4", "--steps", "2", "--batch-size", "4", "--workers", "0")  # fmt: skip
+    logged = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert logged and all("mapping" not in r and {"action", "localization"} <= r.keys() for r in logged)
+    assert json.loads((tmp_path / "run" / "metrics.json").read_text())["data"]["map_labels"] is False
+    result = run("eval", str(tmp_path / "run"), "--data", str(tmp_path / "ds"), "--deployments", "0",
+                 "--trajectory-steps", "20")  # fmt: skip
+    metrics = json.loads(result[result.index("{") :])
+    assert np.isfinite(metrics["ate_m"]) and "map_mse" not in metrics
