@@ -80,8 +80,8 @@ def messages(store, episodes: list[Episode], dt: float, command: str = "ackerman
             )
             cov = np.zeros(36)
             speed, steer = float(ep.speed[t]), float(ep.action[t, 0])
-            twist = m["geometry_msgs/msg/Twist"](linear=v_(x=speed, y=0.0, z=0.0),
-                                                 angular=v_(x=0.0, y=0.0, z=speed * math.tan(steer) / wheelbase))  # fmt: skip
+            turn = speed * math.tan(steer) / wheelbase
+            twist = m["geometry_msgs/msg/Twist"](linear=v_(x=speed, y=0.0, z=0.0), angular=v_(x=0.0, y=0.0, z=turn))
             odom = m["nav_msgs/msg/Odometry"](
                 header=header(ns, "odom"), child_frame_id="base_link",
                 pose=m["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=cov),
