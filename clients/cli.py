@@ -24,6 +24,17 @@ def _options(mode: str, connect: list[str], listen: list[str]):
     return ZenohOptions(mode="peer", listen=listen or ["tcp/127.0.0.1:0"], connect=connect)
 
 
+def recording(out: Path | None, robot_id: str, options):
+    """A recorder of ``robot_id``'s traffic into ``out`` while the block runs (nothing when None)."""
+    from contextlib import nullcontext
+
+    if out is None:
+        return nullcontext()
+    from clients.logs.recorder import Recorder
+
+    return Recorder(out, [robot_id], options)
+
+
 MODE = typer.Option("peer", "--mode", help="Zenoh mode: peer (next to the server) or client (towards a router)")
 
 
@@ -46,6 +57,11 @@ def register(app: typer.Typer) -> None:
         connect: list[str] = typer.Option([DEFAULT_CONNECT], help="Zenoh endpoint(s) of the server"),
         listen: list[str] = typer.Option([], help="Zenoh endpoint(s) to listen on (default: ephemeral loopback)"),
         report: Path = typer.Option(None, help="write drive.json, trajectory.png, local_maps.png into this folder"),
+        record: Path = typer.Option(
+            None,
+            help="also record the served traffic (scan, action, pose, map, latency) "
+            "to this MCAP file (Foxglove opens it)",
+        ),
     ) -> None:
         """Drive the simulated car in closed loop on actions received over Zenoh.
 
@@ -65,7 +81,7 @@ def register(app: typer.Typer) -> None:
         except (ProtocolError, ValueError, OSError) as err:
             typer.secho(f"cannot start the robot: {err}", fg="red", err=True)
             raise typer.Exit(2) from None
-        with car, LiveLine(car.client, rate) as live:
+        with car, recording(record, robot_id, _options(mode, connect, listen)), LiveLine(car.client, rate) as live:
             result = car.drive(duration, on_step=live.step)
         typer.echo(json.dumps(result.metrics(), indent=2))
         if result.e2e_ms["n"] == 0:

@@ -49,7 +49,7 @@ class Responder:
                 seq=scan.seq,
                 stamp_ns=scan.stamp_ns,
                 replica="test",
-                stamps={"head_done": protocol.now_ns()},
+                stamps={protocol.STAMP_SCAN_SENT: scan.sent_ns, "head_done": protocol.now_ns()},
             )
             self.pubs["action"].put(
                 protocol.encode_action(protocol.ActionOut(**common, action=np.array([scan.seq / 1000], np.float32)))

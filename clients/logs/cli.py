@@ -7,6 +7,8 @@ from pathlib import Path
 
 import typer
 
+from server.transport import DEFAULT_ENDPOINT
+
 
 def _fail(message: str) -> None:
     typer.secho(message, fg="red", err=True)
@@ -59,3 +61,77 @@ def register(app: typer.Typer) -> None:
         typer.echo(json.dumps(summary, indent=2))
         if summary["stopped"]:
             typer.secho(f"the bag is damaged: imported what was readable; {summary['stopped']}", fg="yellow", err=True)
+
+    @data.command("export")
+    def export_cmd(
+        dataset: Path = typer.Argument(..., help="dataset directory (pact sim record, pact data import)"),
+        episode: int = typer.Option(0, "--episode", min=0, help="episode index (in name order)"),
+        out: Path = typer.Option(..., "--out", help="MCAP file to write (e.g. ep.mcap)"),
+    ) -> None:
+        """Write one episode as MCAP (ROS 2 LaserScan, Odometry + /tf, OccupancyGrid, Ackermann)
+        for Foxglove: scan, path and local map in odom -> base_link."""
+        from clients.logs.export import export_episode
+        from sim.dataset import DatasetError
+
+        try:
+            summary = export_episode(dataset, episode, out)
+        except (DatasetError, IndexError) as err:
+            _fail(f"cannot export episode {episode} of {dataset}: {err}")
+        typer.echo(json.dumps(summary, indent=2))
+
+    @data.command("record")
+    def record_cmd(
+        out: Path = typer.Option(..., "--out", help="MCAP file to write (e.g. run.mcap)"),
+        robot: list[str] = typer.Option([], "--robot", help="robot id(s) to record (default: every robot)"),
+        duration: float = typer.Option(None, help="seconds to record (default: until Ctrl-C)"),
+        connect: list[str] = typer.Option([DEFAULT_ENDPOINT], help="Zenoh endpoint(s) of the server"),
+    ) -> None:
+        """Record served robots' traffic over Zenoh into MCAP: scan, action, pose, predicted
+        local map and per-stage latency; Ctrl-C (or --duration) finishes the file."""
+        import time
+
+        from clients.logs.recorder import Recorder
+        from server.protocol import ProtocolError
+        from server.transport import ZenohOptions
+
+        try:
+            recorder = Recorder(out, robot or None, ZenohOptions(listen=["tcp/127.0.0.1:0"], connect=connect))
+        except (ProtocolError, ValueError) as err:
+            _fail(f"cannot record: {err}")
+        try:
+            time.sleep(duration) if duration is not None else threading_wait()
+        except KeyboardInterrupt:
+            pass
+        recorder.close()
+        typer.echo(json.dumps({"out": str(out), "messages": recorder.counts}, indent=2))
+
+    @view.command("live")
+    def live_cmd(
+        port: int = typer.Option(
+            8765, help="WebSocket port on 127.0.0.1 (Foxglove: open connection, ws://127.0.0.1:PORT)"
+        ),
+        robot: list[str] = typer.Option([], "--robot", help="robot id(s) to show (default: every robot)"),
+        duration: float = typer.Option(None, help="seconds to serve (default: until Ctrl-C)"),
+        connect: list[str] = typer.Option([DEFAULT_ENDPOINT], help="Zenoh endpoint(s) of the server"),
+    ) -> None:
+        """Serve every robot's scan, pose, predicted map, action and latency live to Foxglove
+        (a Foxglove WebSocket server on 127.0.0.1), straight from the Zenoh topics."""
+        import time
+
+        from clients.logs.liveview import LiveView
+        from server.transport import ZenohOptions
+
+        view_ = LiveView(port, robot or None, ZenohOptions(listen=["tcp/127.0.0.1:0"], connect=connect))
+        typer.echo(f"Foxglove: open ws://127.0.0.1:{view_.port}", err=True)
+        try:
+            time.sleep(duration) if duration is not None else threading_wait()
+        except KeyboardInterrupt:
+            pass
+        view_.close()
+
+
+def threading_wait() -> None:
+    """Block until Ctrl-C."""
+    import threading
+
+    threading.Event().wait()
