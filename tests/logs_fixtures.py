@@ -99,24 +99,24 @@ def messages(store, episodes: list[Episode], dt: float, command: str = "ackerman
     return sorted(out, key=lambda r: r[2])
 
 
+def _fill(writer, store, serialize, episodes: list[Episode], dt: float, **kw) -> None:
+    conns = {}
+    for topic, msgtype, ns, msg in messages(store, episodes, dt, **kw):
+        if topic not in conns:
+            conns[topic] = writer.add_connection(topic, msgtype, typestore=store)
+        writer.write(conns[topic], ns, serialize(msg, msgtype))
+
+
 def write_ros2(path: Path, episodes: list[Episode], dt: float, storage: str, **kw) -> Path:
     store = writer_typestore()
     plugin = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}[storage]
     with Writer2(path, version=9, storage_plugin=plugin) as writer:
-        conns = {}
-        for topic, msgtype, ns, msg in messages(store, episodes, dt, **kw):
-            if topic not in conns:
-                conns[topic] = writer.add_connection(topic, msgtype, typestore=store)
-            writer.write(conns[topic], ns, store.serialize_cdr(msg, msgtype))
+        _fill(writer, store, store.serialize_cdr, episodes, dt, **kw)
     return path
 
 
 def write_ros1(path: Path, episodes: list[Episode], dt: float, **kw) -> Path:
     store = writer_typestore()
     with Writer1(path) as writer:
-        conns = {}
-        for topic, msgtype, ns, msg in messages(store, episodes, dt, **kw):
-            if topic not in conns:
-                conns[topic] = writer.add_connection(topic, msgtype, typestore=store)
-            writer.write(conns[topic], ns, store.serialize_ros1(msg, msgtype))
+        _fill(writer, store, store.serialize_ros1, episodes, dt, **kw)
     return path
