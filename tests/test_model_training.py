@@ -199,3 +199,20 @@ def test_action_noise_trains_the_policy_on_noisy_windows_and_odometry_on_clean_o
     torch.manual_seed(0)
     b = losses(changed)
     assert torch.equal(a["action"], b["action"]) and not torch.equal(a["localization"], b["localization"])
+
+
+def test_episodes_without_map_labels_train_every_term_but_mapping(dataset):
+    from dataclasses import replace
+
+    episodes = load_episodes(dataset, "train", limit=3)
+    unlabelled = [replace(e, local_map=None) for e in episodes]
+    with pytest.raises(ValueError, match="some episodes have map labels and some do not"):
+        WindowDataset([*episodes[:1], *unlabelled[1:]], 4)
+    data = WindowDataset(unlabelled, 4)
+    assert "local_map" not in data[0]
+    batch = torch.utils.data.default_collate([data[i] for i in range(8)])
+    model = PactModel(tiny_config())
+    out = PactLosses(model, ("state", "action", "localization", "mapping"))(batch)
+    assert "mapping" not in out and torch.isclose(out["loss"], out["state"] + out["action"] + out["localization"])
+    out["loss"].backward()
+    assert all(p.grad is None for p in model.heads["mapping"].parameters())
