@@ -88,8 +88,6 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Record served robots' traffic over Zenoh into MCAP: scan, action, pose, predicted
         local map and per-stage latency; Ctrl-C (or --duration) finishes the file."""
-        import time
-
         from clients.logs.recorder import Recorder
         from server.protocol import ProtocolError
         from server.transport import ZenohOptions
@@ -98,10 +96,7 @@ def register(app: typer.Typer) -> None:
             recorder = Recorder(out, robot or None, ZenohOptions(listen=["tcp/127.0.0.1:0"], connect=connect))
         except (ProtocolError, ValueError) as err:
             _fail(f"cannot record: {err}")
-        try:
-            time.sleep(duration) if duration is not None else threading_wait()
-        except KeyboardInterrupt:
-            pass
+        wait(duration)
         recorder.close()
         typer.echo(json.dumps({"out": str(out), "messages": recorder.counts}, indent=2))
 
@@ -116,22 +111,20 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Serve every robot's scan, pose, predicted map, action and latency live to Foxglove
         (a Foxglove WebSocket server on 127.0.0.1), straight from the Zenoh topics."""
-        import time
-
         from clients.logs.liveview import LiveView
         from server.transport import ZenohOptions
 
         view_ = LiveView(port, robot or None, ZenohOptions(listen=["tcp/127.0.0.1:0"], connect=connect))
         typer.echo(f"Foxglove: open ws://127.0.0.1:{view_.port}", err=True)
-        try:
-            time.sleep(duration) if duration is not None else threading_wait()
-        except KeyboardInterrupt:
-            pass
+        wait(duration)
         view_.close()
 
 
-def threading_wait() -> None:
-    """Block until Ctrl-C."""
+def wait(duration: float | None) -> None:
+    """Block for ``duration`` seconds, or until Ctrl-C when None (Ctrl-C ends either early)."""
     import threading
 
-    threading.Event().wait()
+    try:
+        threading.Event().wait(duration)
+    except KeyboardInterrupt:
+        pass
