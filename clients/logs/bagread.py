@@ -18,8 +18,9 @@ from pathlib import Path
 import numpy as np
 from rosbags.highlevel import AnyReader
 
+from clients.frames import quaternion_yaw, stamp_ns
 from clients.logs import rosmsgs
-from clients.logs.frames import quaternion_yaw, stamp_ns
+from sim.ackermann import steering_angle
 from sim.sensor import BeamLayout, resample_ranges
 
 COMMAND_TYPES = (rosmsgs.ACKERMANN_STAMPED, rosmsgs.ACKERMANN, rosmsgs.TWIST, rosmsgs.TWIST_STAMPED)
@@ -162,8 +163,8 @@ def steering_of(msg: object, msgtype: str, wheelbase: float) -> tuple[float, flo
         drive = msg.drive if msgtype == rosmsgs.ACKERMANN_STAMPED else msg
         return float(drive.steering_angle), float(drive.speed)
     twist = msg.twist if msgtype == rosmsgs.TWIST_STAMPED else msg
-    v, w = float(twist.linear.x), float(twist.angular.z)
-    return (math.atan(wheelbase * w / v) if abs(v) > 1e-6 else 0.0), v
+    v = float(twist.linear.x)
+    return steering_angle(float(twist.angular.z), v if abs(v) > 1e-6 else 0.0, wheelbase), v
 
 
 def _header_ns(msg: object, fallback: int) -> int:

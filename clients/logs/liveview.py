@@ -5,7 +5,7 @@ Per robot, in Foxglove's own schemas: ``/<robot>/scan`` (LaserScan in ``base_lin
 ``/<robot>/tf`` (FrameTransform ``<robot>/odom`` -> ``<robot>/base_link`` from the served
 odometry, so the 3D panel draws the scan where the robot is), ``/<robot>/pose`` (PoseInFrame, the
 path), ``/<robot>/map`` (Grid of the predicted local map, REP 103 cells as in
-clients/logs/frames.py) and JSON ``/<robot>/action`` and ``/<robot>/latency`` (ms per stage).
+clients/frames.py) and JSON ``/<robot>/action`` and ``/<robot>/latency`` (ms per stage).
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import numpy as np
 from foxglove import channels
 from foxglove import messages as fm
 
-from clients.logs.frames import BASE_FRAME, ODOM_FRAME, grid_from_local_map, split_stamp, yaw_quaternion
+from clients.frames import BASE_FRAME, ODOM_FRAME, grid_from_local_map, split_stamp, yaw_quaternion
 from clients.logs.traffic import Follower, Message, stage_latency_ms
 from server.transport import ZenohOptions
 

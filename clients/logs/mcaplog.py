@@ -2,7 +2,7 @@
 
 Topics: ``/scan`` (sensor_msgs/LaserScan in ``base_link``), ``/odom`` (nav_msgs/Odometry,
 ``odom`` -> ``base_link``) with the same transform on ``/tf`` so the 3D panel places the scan,
-``/local_map`` (nav_msgs/OccupancyGrid in ``base_link``, see clients/logs/frames.py),
+``/local_map`` (nav_msgs/OccupancyGrid in ``base_link``, see clients/frames.py),
 ``/ackermann_cmd`` (the action) and ``/latency`` (diagnostic_msgs/DiagnosticArray, one value per
 pipeline stage in ms). The file is written under a temporary name and renamed when closed, so a
 killed writer leaves no file that reads as a finished log.
@@ -17,8 +17,8 @@ from types import TracebackType
 import numpy as np
 from mcap_ros2.writer import Writer
 
+from clients.frames import BASE_FRAME, ODOM_FRAME, grid_from_local_map, split_stamp, yaw_quaternion
 from clients.logs import rosmsgs
-from clients.logs.frames import BASE_FRAME, ODOM_FRAME, grid_from_local_map, split_stamp, yaw_quaternion
 from sim.sensor import BeamLayout
 
 TOPICS = {

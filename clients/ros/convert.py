@@ -16,6 +16,7 @@ from geometry_msgs.msg import Quaternion, TransformStamped, TwistStamped
 from nav_msgs.msg import OccupancyGrid, Odometry
 from sensor_msgs.msg import LaserScan
 
+from clients import frames
 from clients.ros.params import BridgeParams
 from server import protocol
 from sim.ackermann import yaw_rate
@@ -34,11 +35,12 @@ class ScanRejected(ValueError):
 
 
 def stamp_ns(stamp: Time) -> int:
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+    return frames.stamp_ns(stamp.sec, stamp.nanosec)
 
 
 def ros_time(ns: int) -> Time:
-    return Time(sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
+    sec, nanosec = frames.split_stamp(ns)
+    return Time(sec=sec, nanosec=nanosec)
 
 
 def scan_layout(msg: LaserScan) -> BeamLayout:
@@ -97,7 +99,8 @@ def laser_scan(
 
 
 def yaw_quaternion(theta: float) -> Quaternion:
-    return Quaternion(x=0.0, y=0.0, z=math.sin(theta / 2), w=math.cos(theta / 2))
+    x, y, z, w = frames.yaw_quaternion(theta)
+    return Quaternion(x=x, y=y, z=z, w=w)
 
 
 def drive_command(steering: float, speed: float, params: BridgeParams, stamp_ns: int) -> TwistStamped:
@@ -157,26 +160,18 @@ def odom_transform(odom: Odometry) -> TransformStamped:
 
 
 def occupancy_grid(local_map: protocol.MapOut, params: BridgeParams) -> OccupancyGrid:
-    """The mapping head's local map as a REP 103 grid on the robot.
-
-    PACT's ``occupancy[r, c]`` has rows along +x (forward) and columns along +y (left), centred
-    on the robot. An OccupancyGrid's ``data`` is row-major with rows along +y and columns along
-    +x from ``info.origin`` (the corner of cell (0, 0)), so the grid is the transpose, with its
-    origin half the extent behind and to the right of ``base_link``.
-    """
-    size = int(local_map.occupancy.shape[0])
-    half = float(local_map.extent_m) / 2
+    """The mapping head's local map as a REP 103 grid on the robot (``clients.frames`` says how:
+    the transpose of PACT's rows-along-+x map, its origin half the extent behind and right)."""
+    cells, resolution, (x0, y0) = frames.grid_from_local_map(local_map.occupancy, float(local_map.extent_m))
     msg = OccupancyGrid()
     msg.header.stamp = ros_time(local_map.stamp_ns)
     msg.header.frame_id = params.base_frame
     msg.info.map_load_time = msg.header.stamp
-    msg.info.resolution = float(local_map.extent_m) / size
-    msg.info.width = size
-    msg.info.height = size
-    msg.info.origin.position.x = -half
-    msg.info.origin.position.y = -half
+    msg.info.resolution = resolution
+    msg.info.height, msg.info.width = cells.shape
+    msg.info.origin.position.x, msg.info.origin.position.y = x0, y0
     msg.info.origin.orientation.w = 1.0
-    msg.data = array.array("b", np.ascontiguousarray(local_map.occupancy.T, dtype=np.int8).tobytes())
+    msg.data = array.array("b", cells.astype(np.int8).tobytes())
     return msg
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 
+from clients.frames import BASE_FRAME, ODOM_FRAME
 from server.transport import DEFAULT_ENDPOINT
 from sim.sensor import SCAN_RATE_HZ
 
@@ -30,8 +31,8 @@ class BridgeParams:
     map_topic: str = "pact/local_map"
     diagnostics_topic: str = "/diagnostics"
     publish_tf: bool = True  # odom -> base_link on /tf, where tf2_msgs is importable
-    odom_frame: str = "odom"
-    base_frame: str = "base_link"
+    odom_frame: str = ODOM_FRAME
+    base_frame: str = BASE_FRAME
     wheelbase: float = 0.33  # m, front to rear axle (MuSHR)
     speed: float = 2.5  # m/s, the speed every drive command carries (the model steers only)
     max_steering: float = math.radians(21.75)  # rad; the model's steering is clamped to this

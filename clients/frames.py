@@ -1,4 +1,5 @@
-"""Our poses, stamps and local maps in ROS's conventions (REP 103, REP 105), both ways.
+"""Our poses, stamps and local maps in ROS's conventions (REP 103, REP 105), both ways (the one
+owner of them: the ROS bridge and the log tools both use it; numpy only).
 
 Frames: poses are ``odom`` -> ``base_link`` (REP 105; the dataset's map frame or the served
 odometry's frame is the ``odom`` frame). A local map (sim/localmap.py: rows along +x, columns
