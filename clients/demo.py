@@ -61,10 +61,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     from clients.live import LiveLine
-    from clients.processes import ServiceError, handle_termination
     from clients.report import write_drive_report
     from clients.robot import SimRobot
     from clients.stack import peer_options, serving
+    from server.supervisor import ServiceError, handle_termination
 
     handle_termination()
     bundle = cached_bundle(args.checkpoint, args.cache)

@@ -1,7 +1,7 @@
 """Run the serving stack on this machine for a demo or a load test: backbone, heads, monitor.
 
 Every service is a separate ``pact serve ...`` process started through
-:class:`clients.processes.ServiceGroup` on a Zenoh port picked free for this run (so a run
+:class:`server.supervisor.ServiceGroup` on a Zenoh port picked free for this run (so a run
 never meets another run's processes; only 127.0.0.1 is used). The stack counts as ready only
 when a probe robot gets its action, pose and map back: the whole pipeline answers, not merely
 "the processes started".
@@ -17,8 +17,9 @@ from pathlib import Path
 import numpy as np
 
 from clients.client import PactClient
-from clients.processes import ServiceGroup, python_command
+from server.launch import StackPlan
 from server.protocol import HEAD_KINDS, HEAD_OUTPUT_TOPICS, image_message
+from server.supervisor import ServiceGroup
 from server.transport import ZenohOptions, open_session
 
 READY_TIMEOUT_S = 180.0
@@ -39,26 +40,28 @@ def peer_options(port: int) -> ZenohOptions:
     return ZenohOptions(listen=["tcp/127.0.0.1:0"], connect=[endpoint(port)])
 
 
-def server_commands(
+def stack_plan(
     bundle: Path,
     port: int,
     rate_hz: float,
     heads: tuple[str, ...],
     backbone_args: tuple[str, ...] = (),
     heads_together: bool = False,
-) -> dict[str, list[str]]:
-    """``pact serve ...`` for the backbone (the hub everyone connects to), each head (or, with
-    ``heads_together``, one process of all ``heads``), the monitor. ``backbone_args`` are extra
-    ``pact serve backbone`` options (e.g. ``--threads 1``)."""
-    hub = ["--connect", endpoint(port), "--listen", "tcp/127.0.0.1:0"]
-    backbone = ["--bundle", str(bundle), "--listen", endpoint(port), *backbone_args]
-    commands = {"backbone": python_command("pact", "serve", "backbone", *backbone)}
-    processes = {"heads": heads} if heads_together else {f"head-{h}": (h,) for h in heads}
-    for name, kinds in processes.items():
-        commands[name] = python_command("pact", "serve", "head", *kinds, "--bundle", str(bundle), *hub)
-    monitor = ["--rate-hz", str(rate_hz), "--metrics-port", str(free_port())]  # never the default 9464
-    commands["monitor"] = python_command("pact", "serve", "monitor", *monitor, *hub)
-    return commands
+) -> StackPlan:
+    """Backbone (the hub on ``port``), ``heads`` (in one process with ``heads_together``) and the
+    monitor at ``rate_hz``; no gateway. ``backbone_args`` are extra ``pact serve backbone``
+    options (e.g. ``--threads 1``)."""
+    return StackPlan(
+        bundle,
+        endpoint(port),
+        heads,
+        heads_together,
+        metrics_port=free_port(),  # never the default 9464
+        gateway_port=None,
+        backbone_args=backbone_args,
+        monitor_args=("--rate-hz", str(rate_hz)),
+        listen_ephemeral=True,
+    )
 
 
 def wait_for_pipeline(
@@ -108,7 +111,7 @@ def serving(
     everything on exit, however the block ends."""
     port = free_port()
     with ServiceGroup(log_dir, nice=nice) as group:
-        for name, command in server_commands(bundle, port, rate_hz, heads, backbone_args, heads_together).items():
+        for name, command in stack_plan(bundle, port, rate_hz, heads, backbone_args, heads_together).commands().items():
             group.start(name, command)
         wait_for_pipeline(group, port, tuple(HEAD_OUTPUT_TOPICS[h] for h in heads), image_size=image_size)
         yield group, port

@@ -25,9 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from clients.processes import ServiceGroup, python_command
 from clients.stack import endpoint, free_port, wait_for_pipeline
 from server import protocol
+from server.supervisor import ServiceGroup, python_command
 from server.transport import ZenohOptions, declare_fast_publisher, open_session
 
 

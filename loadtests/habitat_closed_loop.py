@@ -104,11 +104,11 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from clients.habitat_report import write_habitat_report
-    from clients.processes import handle_termination
     from clients.report import write_json
     from export.exporter import export_bundle
     from model.checkpoint import load_checkpoint
     from model.data import open_sim_dataset
+    from server.supervisor import handle_termination
     from sim.simulator import load_map
 
     handle_termination()

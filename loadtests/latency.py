@@ -426,9 +426,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from clients.processes import handle_termination
     from loadtests.floor import compute_floor, describe
     from loadtests.flops import gemm_peak_gflops
+    from server.supervisor import handle_termination
 
     args = parse_args(argv)
     handle_termination()  # SIGTERM unwinds the `with` blocks, so every service is stopped
@@ -525,7 +525,7 @@ def sweep(args, pool, peak: dict, work: Path) -> dict:
 
 def cli(argv: list[str] | None = None) -> int:
     """``main`` with a service failure reported as one clear message (exit 2), not a traceback."""
-    from clients.processes import ServiceError
+    from server.supervisor import ServiceError
 
     try:
         return main(argv)

@@ -28,10 +28,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from clients.client import PactClient, Reply  # noqa: E402
-from clients.processes import python_command  # noqa: E402
 from clients.stack import endpoint, peer_options, serving  # noqa: E402
 from clients.stats import summarize_ms  # noqa: E402
 from loadtests.latency import prepare_model  # noqa: E402
+from server.supervisor import python_command  # noqa: E402
 from sim.sensor import SCAN_RATE_HZ, BeamLayout  # noqa: E402
 
 WARMUP_S = 2.0

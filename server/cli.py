@@ -190,16 +190,33 @@ def up(
         help="The three heads as one process sharing one embedding subscription: fewer cores per robot on a "
         "small machine (docs/server.md).",
     ),
+    restart: str = typer.Option(
+        "on-failure",
+        help="on-failure: restart a server that exits on its own (backoff from 0.5 s doubling to 10 s, at most 5 "
+        "restarts in 120 s, then stop everything); never: stop everything when one exits.",
+    ),
     log_level: str = LOG,
 ) -> None:
-    """Run backbone, policy/odometry/mapping heads, monitor and gateway on this machine (no router)."""
+    """Run backbone, policy/odometry/mapping heads, monitor and gateway on this machine (no router),
+    restarting any that fails."""
+    from server.launch import StackPlan
     from server.process import setup_logging, stop_event_on_signals
+    from server.supervisor import RestartPolicy
     from server.up import run_up
 
+    if restart not in ("on-failure", "never"):
+        raise typer.BadParameter(f"--restart must be on-failure or never, got {restart!r}")
     setup_logging(log_level)
-    backbone_args = ["--threads", str(threads), "--variant", variant]
+    plan = StackPlan(
+        bundle,
+        endpoint,
+        heads_together=heads_together,
+        metrics_port=metrics_port,
+        gateway_port=gateway_port,
+        backbone_args=("--threads", str(threads), "--variant", variant),
+    )
     stop = stop_event_on_signals()
-    raise typer.Exit(run_up(bundle, endpoint, gateway_port, metrics_port, backbone_args, stop, heads_together))
+    raise typer.Exit(run_up(plan, stop, RestartPolicy(mode=restart)))
 
 
 def register(app: typer.Typer) -> None:

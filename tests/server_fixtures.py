@@ -6,7 +6,6 @@ from __future__ import annotations
 import math
 import socket
 import subprocess
-import sys
 import threading
 import time
 from collections import defaultdict
@@ -18,6 +17,8 @@ import numpy as np
 import pytest
 
 from server import protocol as p
+from server.launch import StackPlan
+from server.supervisor import ServiceGroup
 from server.transport import zenoh_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -53,48 +54,39 @@ def wait_until(condition, timeout: float, what: str, every: float = 0.05):
 
 
 class Stack:
-    """Real `pact serve ...` processes around one backbone endpoint; restartable one by one."""
+    """Real `pact serve ...` processes around one backbone endpoint; restartable one by one.
+
+    The command lines are `pact up`'s (:class:`server.launch.StackPlan`), with a short session
+    expiry and monitor window so tests can watch them; the processes are started by the one
+    supervisor (:class:`server.supervisor.ServiceGroup`), logs in ``tmp/<name>.log``.
+    """
 
     def __init__(self, bundle: Path, tmp: Path, batch_wait_ms: float = 2.0, backbone_args: tuple[str, ...] = ()):
-        self.bundle = bundle
-        self.backbone_args = list(backbone_args)
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         self.gateway_port = free_port()
         self.metrics_port = free_port()
-        self.batch_wait_ms = batch_wait_ms
-        self.tmp = tmp
-        self.procs: dict[str, subprocess.Popen] = {}
-
-    def argv(self, name: str) -> list[str]:
-        serve = [sys.executable, "-m", "pact", "serve"]
-        peer = ["--connect", self.endpoint]
-        if name == "backbone":
-            return [
-                *serve,
-                "backbone",
-                "--bundle",
-                str(self.bundle),
-                "--listen",
-                self.endpoint,
+        self.plan = StackPlan(
+            bundle,
+            f"tcp/127.0.0.1:{free_port()}",
+            metrics_port=self.metrics_port,
+            gateway_port=self.gateway_port,
+            backbone_args=(
                 "--batch-wait-ms",
-                str(self.batch_wait_ms),
+                str(batch_wait_ms),
                 "--threads",
                 "1",
                 "--session-ttl-s",
                 "3",
-                *self.backbone_args,
-            ]
-        if name in p.HEAD_KINDS:
-            return [*serve, "head", name, "--bundle", str(self.bundle), *peer]
-        if name == "heads":  # every head kind in one process
-            return [*serve, "head", *p.HEAD_KINDS, "--bundle", str(self.bundle), *peer]
-        if name == "monitor":
-            return [*serve, "monitor", "--metrics-port", str(self.metrics_port), "--window-s", "5", *peer]
-        return [*serve, "gateway", "--port", str(self.gateway_port), *peer]
+                *backbone_args,
+            ),  # fmt: skip
+            monitor_args=("--window-s", "5"),
+        )
+        self.endpoint = self.plan.endpoint
+        self.tmp = tmp
+        self.group = ServiceGroup(tmp)
+        self.procs: dict[str, subprocess.Popen] = {}
 
     def start(self, name: str) -> None:
-        log = open(self.tmp / f"{name}.log", "ab")
-        self.procs[name] = subprocess.Popen(self.argv(name), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+        self.procs[name] = self.group.start(name, self.plan.command(name)).process
 
     def stop(self, name: str, sig: str = "term") -> int:
         proc = self.procs.pop(name)
@@ -122,7 +114,9 @@ class Stack:
         return f"http://127.0.0.1:{self.gateway_port}"
 
     def stop_all(self) -> dict[str, int]:
-        return {name: self.stop(name) for name in list(self.procs)}
+        codes = {name: self.stop(name) for name in list(self.procs)}
+        self.group.stop_all()  # anything a test left behind
+        return codes
 
     def log(self, name: str) -> str:
         return (self.tmp / f"{name}.log").read_text(errors="replace")

@@ -40,6 +40,7 @@ def start_up(bundle, tmp_path, extra: tuple[str, ...] = (), processes: int = 6):
             return False
 
     wait_until(healthy, 60, "pact up to be healthy", 0.3)
+    proc.gateway_url = f"http://127.0.0.1:{port}"
     children = psutil.Process(proc.pid).children(recursive=True)
     assert len(children) == processes  # backbone, three heads (or one process of them), monitor, gateway
     return proc, children
@@ -68,3 +69,26 @@ def test_pact_up_heads_together_is_one_head_process_serving_every_kind(small_bun
     assert len(heads) == 1 and {"policy", "odometry", "mapping"} <= set(heads[0].cmdline())
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(30) == 0, (tmp_path / "up.log").read_text()
+
+
+def test_pact_up_restarts_a_killed_backbone_and_serves_again(small_bundle, tmp_path):  # noqa: F811
+    proc, children = start_up(small_bundle, tmp_path)
+    backbone = next(c for c in children if "backbone" in c.cmdline())
+    backbone.kill()
+    log = tmp_path / "up.log"
+    wait_until(lambda: "restarted backbone" in log.read_text(), 30, "the backbone's restart")
+    wait_until(lambda: httpx.get(f"{proc.gateway_url}/healthz", timeout=2).status_code == 200, 60, "health again", 0.3)
+    assert "backbone exited (code -9)" in log.read_text()
+    children = psutil.Process(proc.pid).children(recursive=True)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(30) == 0, log.read_text()
+    gone, alive = psutil.wait_procs(children, timeout=5)
+    assert not alive, f"orphans: {alive}"
+
+
+def test_pact_up_restart_never_stops_everything_when_one_dies(small_bundle, tmp_path):  # noqa: F811
+    proc, children = start_up(small_bundle, tmp_path, ("--restart", "never"))
+    next(c for c in children if "monitor" in c.cmdline()).kill()
+    assert proc.wait(30) == 1
+    gone, alive = psutil.wait_procs(children, timeout=10)
+    assert not alive, f"orphans: {alive}"

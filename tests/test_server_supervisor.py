@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from clients.processes import ServiceError, ServiceGroup, python_command
+from server.supervisor import ServiceError, ServiceGroup, python_command
 
 SLEEPER = [sys.executable, "-c", "import time; time.sleep(120)"]
 
@@ -93,7 +93,7 @@ def test_wait_until_times_out_with_a_clear_message(tmp_path):
 
 PARENT = textwrap.dedent("""
     import sys, time
-    from clients.processes import ServiceGroup, handle_termination
+    from server.supervisor import ServiceGroup, handle_termination
     handle_termination()
     with ServiceGroup(sys.argv[1]) as group:
         s = group.start("child", [sys.executable, "-c", "import time; time.sleep(120)"])
@@ -118,3 +118,31 @@ def test_no_orphan_when_the_parent_is_signalled(tmp_path, sig):
 
 def test_python_command_uses_this_interpreter():
     assert python_command("pact", "--help") == [sys.executable, "-m", "pact", "--help"]
+
+
+def test_a_failing_service_is_restarted_with_backoff_until_its_budget_is_spent(tmp_path, caplog):
+    import threading
+
+    from server.supervisor import RestartPolicy
+
+    policy = RestartPolicy(backoff_s=0.05, max_backoff_s=0.2, budget=3, window_s=60)
+    crash = [sys.executable, "-c", "import sys; print('started', flush=True); sys.exit(3)"]
+    with ServiceGroup(tmp_path) as group, caplog.at_level("INFO", "pact.server.supervisor"):
+        group.start("flaky", crash)
+        group.start("steady", SLEEPER)
+        steady = group.get("steady").process.pid
+        assert group.supervise(threading.Event(), policy) == 1
+        assert alive(steady)  # the others are left alone until the group stops them
+    assert (tmp_path / "flaky.log").read_text().count("started") == 4  # the first start and 3 restarts
+    assert "restart budget spent" in caplog.text and "restarting it in 0.1 s" in caplog.text
+
+
+def test_a_service_that_exits_is_not_restarted_under_never(tmp_path):
+    import threading
+
+    from server.supervisor import RestartPolicy
+
+    with ServiceGroup(tmp_path) as group:
+        group.start("once", [sys.executable, "-c", "pass"])
+        assert group.supervise(threading.Event(), RestartPolicy(mode="never")) == 1
+        assert (tmp_path / "once.log").exists()

@@ -20,14 +20,18 @@ failed start can show the tail of its log.
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 # Runs as ``python -c LAUNCHER PARENT_PID NICE CMD...``: set the parent-death signal, give up if
 # the parent already died before that took effect, apply the nice value (before any thread
@@ -44,6 +48,9 @@ if int(sys.argv[2]):
     os.setpriority(os.PRIO_PROCESS, 0, int(sys.argv[2]))
 os.execvp(sys.argv[3], sys.argv[3:])
 """
+
+
+log = logging.getLogger("pact.server.supervisor")
 
 
 class ServiceError(RuntimeError):
@@ -73,9 +80,14 @@ def python_command(module: str, *args: str) -> list[str]:
 class Service:
     name: str
     process: subprocess.Popen
-    log_path: Path
+    log_path: Path | None  # None: the service writes to this process's stdout/stderr
+    command: Sequence[str] = ()
+    env: dict[str, str] | None = None
+    started: float = field(default_factory=time.monotonic)
 
     def log_tail(self, lines: int = 30) -> str:
+        if self.log_path is None:
+            return "(its output went to this terminal)"
         try:
             text = self.log_path.read_text(errors="replace")
         except OSError:
@@ -87,14 +99,39 @@ class Service:
         return self.process.poll() is None
 
 
+@dataclass(frozen=True)
+class RestartPolicy:
+    """What happens when a service exits on its own (systemd's ``Restart=`` with a start limit).
+
+    ``on-failure``: restart it after a backoff that doubles from ``backoff_s`` up to
+    ``max_backoff_s`` (reset once it has run ``stable_s``), at most ``budget`` times within
+    ``window_s``; past that, stop everything. ``never``: stop everything at the first exit.
+    """
+
+    mode: Literal["on-failure", "never"] = "on-failure"
+    backoff_s: float = 0.5
+    max_backoff_s: float = 10.0
+    stable_s: float = 30.0
+    budget: int = 5
+    window_s: float = 120.0
+
+    def backoff(self, failures_in_a_row: int) -> float:
+        return min(self.max_backoff_s, self.backoff_s * 2 ** max(0, failures_in_a_row - 1))
+
+
 class ServiceGroup:
     """Child processes that live exactly as long as this object's ``with`` block."""
 
-    def __init__(self, log_dir: str | Path, env: dict[str, str] | None = None, grace_s: float = 5.0, nice: int = 0):
-        """``nice``: scheduling priority of every service (0: unchanged; negative needs root)."""
+    def __init__(
+        self, log_dir: str | Path | None, env: dict[str, str] | None = None, grace_s: float = 5.0, nice: int = 0
+    ):
+        """``log_dir``: one ``<name>.log`` per service there (None: they share this process's
+        stdout and stderr, as `pact up` wants). ``nice``: scheduling priority of every service
+        (0: unchanged; negative needs root)."""
         self.nice = nice
-        self.log_dir = Path(log_dir)
-        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.log_dir = None if log_dir is None else Path(log_dir)
+        if self.log_dir is not None:
+            self.log_dir.mkdir(parents=True, exist_ok=True)
         self.env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
         self.grace_s = grace_s
         self.services: list[Service] = []
@@ -106,20 +143,73 @@ class ServiceGroup:
         self.stop_all()
 
     def start(self, name: str, command: Sequence[str], env: dict[str, str] | None = None) -> Service:
-        """Start ``command`` as service ``name``; its output goes to ``<log_dir>/<name>.log``."""
-        log_path = self.log_dir / f"{name}.log"
-        with open(log_path, "wb") as log:
+        """Start ``command`` as service ``name`` (its output to ``<log_dir>/<name>.log``, appended
+        to across restarts)."""
+        log_path = None if self.log_dir is None else self.log_dir / f"{name}.log"
+        with open(log_path, "ab") if log_path is not None else contextlib.nullcontext() as log:
             process = subprocess.Popen(
                 [sys.executable, "-c", _LAUNCHER, str(os.getpid()), str(self.nice), *command],
                 stdin=subprocess.DEVNULL,
                 stdout=log,
-                stderr=subprocess.STDOUT,
+                stderr=subprocess.STDOUT if log is not None else None,
                 env={**self.env, **(env or {})},
                 start_new_session=True,
             )
-        service = Service(name, process, log_path)
+        service = Service(name, process, log_path, list(command), env)
         self.services.append(service)
         return service
+
+    def get(self, name: str) -> Service:
+        for service in self.services:
+            if service.name == name:
+                return service
+        raise KeyError(f"no service {name!r}; running: {[s.name for s in self.services]}")
+
+    def restart(self, name: str) -> Service:
+        """Start service ``name`` again with its command (after it exited or was stopped)."""
+        old = self.get(name)
+        self.services.remove(old)
+        if old.running:
+            self.stop(old)
+        return self.start(name, old.command, old.env)
+
+    def supervise(self, stop: threading.Event, policy: RestartPolicy) -> int:
+        """Watch every service until ``stop`` is set, restarting those that exit as ``policy``
+        says. Returns 0 on a requested stop, 1 when a service exited and was not restarted."""
+        history: dict[str, list[float]] = {}  # name -> restart times within the window
+        in_a_row: dict[str, int] = {}
+        due: dict[str, float] = {}
+        while not stop.wait(0.2):
+            now = time.monotonic()
+            for service in list(self.services):
+                code = service.process.poll()
+                if code is None or service.name in due:
+                    continue
+                if policy.mode == "never":
+                    log.error("%s exited (code %s): stopping everything (--restart never)", service.name, code)
+                    return 1
+                recent = [t for t in history.get(service.name, []) if now - t < policy.window_s]
+                history[service.name] = recent
+                if len(recent) >= policy.budget:
+                    log.error(
+                        "%s exited (code %s) after %d restarts in %.0f s: restart budget spent, stopping everything",
+                        service.name, code, len(recent), policy.window_s,
+                    )  # fmt: skip
+                    return 1
+                ran = now - service.started
+                in_a_row[service.name] = 1 if ran >= policy.stable_s else in_a_row.get(service.name, 0) + 1
+                delay = policy.backoff(in_a_row[service.name])
+                log.warning(
+                    "%s exited (code %s) after %.1f s: restarting it in %.1f s (restart %d of %d within %.0f s)",
+                    service.name, code, ran, delay, len(recent) + 1, policy.budget, policy.window_s,
+                )  # fmt: skip
+                due[service.name] = now + delay
+            for name, when in list(due.items()):
+                if now >= when:
+                    del due[name]
+                    history[name].append(now)
+                    log.info("restarted %s (pid %d)", name, self.restart(name).process.pid)
+        return 0
 
     def check_alive(self) -> None:
         """Raise ServiceError naming the first service that has exited, with its log tail."""
