@@ -36,7 +36,7 @@ from export.spec import BUNDLE_VARIANTS  # noqa: E402 - after the path fix above
 REPO = Path(__file__).resolve().parent.parent
 CACHE = REPO / "build" / "loadtests"
 SWEEP_LAYERS = (3, 6, 12, 24)
-# The paper's measured inference time on an RTX 3090 (Sec. 5 / DESIGN.md section 2).
+# The paper's measured inference time on an RTX 3090 (Sec. 5; docs/design.md#the-model-from-the-paper).
 PAPER_RTX3090_MS = {3: 16.0, 24: 23.0}
 TARGETS = {"p99_ms_1_robot_24_layers": 10.0, "baseline_ratio": 10.0, "capacity": {24: 12, 3: 25}}
 # What a modality changes in a preset: the observation and the action space (Habitat: the four

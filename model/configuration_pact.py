@@ -213,7 +213,7 @@ class PactConfig:
         return cls.from_dict(data)
 
 
-# The paper's MuSHR model (DESIGN.md section 2).
+# The paper's MuSHR model (docs/design.md#the-model-from-the-paper).
 PAPER = PactConfig(preset="paper").validate()
 
 # CPU-friendly preset for the default checked-in model, chosen by timing a full training step

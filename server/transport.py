@@ -1,6 +1,6 @@
 """One way to build a Zenoh config and open a session, shared by every process and test.
 
-Modes (DESIGN.md section 4):
+Modes (docs/design.md#zenoh):
 - ``peer`` (default): explicit ``listen``/``connect`` endpoints, multicast scouting off. On one
   machine the backbone listens on a known endpoint (``DEFAULT_ENDPOINT``) and every other
   process connects to it and listens on an ephemeral loopback port; gossip scouting (on by

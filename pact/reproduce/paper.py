@@ -1,5 +1,5 @@
-"""The paper's MuSHR and Habitat numbers (Bonatti et al. 2022, /work/shared/paper), the one place
-they are typed in; the report puts ours beside them (``TABLES`` picks a modality's set)."""
+"""The paper's MuSHR and Habitat numbers (Bonatti et al. 2022; docs/design.md), the one place they
+are typed in; the report puts ours beside them (``TABLES`` picks a modality's set)."""
 
 from __future__ import annotations
 
