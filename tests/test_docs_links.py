@@ -64,9 +64,7 @@ def broken_links(doc: str) -> list[str]:
 
 
 def test_slug_follows_github() -> None:
-    assert slug("The checked-in model served (18 December 2026)") == (
-        "the-checked-in-model-served-18-december-2026"
-    )
+    assert slug("The checked-in model served (18 December 2026)") == ("the-checked-in-model-served-18-december-2026")
     assert slug("A polar mapping decoder (`--mapping-decoder polar`): measured") == (
         "a-polar-mapping-decoder---mapping-decoder-polar-measured"
     )
@@ -79,9 +77,7 @@ def test_relative_links_resolve(doc: str) -> None:
 
 def test_nothing_tracked_points_outside_the_repository() -> None:
     try:
-        listed = subprocess.run(
-            ["git", "ls-files", "-z"], cwd=REPO, capture_output=True, check=True
-        ).stdout
+        listed = subprocess.run(["git", "ls-files", "-z"], cwd=REPO, capture_output=True, check=True).stdout
     except (OSError, subprocess.CalledProcessError):
         pytest.skip("not a git checkout")
     me = Path(__file__).resolve().relative_to(REPO)
