@@ -3,7 +3,7 @@
 End-to-end latency of a scan is ``received_ns - sent_ns`` of its action, both read by the load
 generator with the protocol's clock. A scan is a deadline miss when its action came later than
 the budget or never. The stage breakdown comes from the stamps each stage added to the message
-(see server/protocol.py): each stage's time is the gap between its stamp and the previous one.
+(see server/protocol/keys.py): each stage's time is the gap between its stamp and the previous one.
 """
 
 from __future__ import annotations

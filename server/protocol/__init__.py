@@ -1,0 +1,202 @@
+"""The wire protocol: every Zenoh key expression and every msgpack schema, in one package.
+
+Every process (backbone, heads, monitor, gateway, clients, load tests) imports this package
+(``from server import protocol as p``) instead of spelling keys or field names itself; each
+module owns one job (keys, codec, one message each) and this file re-exports their names.
+`docs/protocol.md` documents it with examples.
+
+Conventions:
+- Payloads are msgpack maps carrying ``"v": SCHEMA_VERSION``; unknown extra fields are ignored
+  (so a newer sender can add fields), a missing or different ``v`` is rejected.
+- Float arrays travel as little-endian float32 bytes, their shape given by sibling fields.
+- Stage timestamps are ``time.time_ns()`` (CLOCK_REALTIME, ns since the epoch) read by the
+  process that passes the stage; they are gathered in a ``stamps`` map that each stage copies
+  forward and adds to. Differences between stamps are exact when both come from one machine;
+  across machines they are only as good as the hosts' clock sync (see docs/protocol.md).
+- Decoders raise :class:`ProtocolError` with a short machine-readable ``code`` and a reason a
+  person can act on; the server publishes both on ``pact/<robot>/error``.
+"""
+
+from __future__ import annotations
+
+from server.protocol.codec import (
+    MAX_CONTROL_BYTES,
+    MAX_IMAGE_BYTES,
+    MAX_IMAGE_PIXELS,
+    MAX_PREDICT_BYTES,
+    MAX_SCAN_BYTES,
+    SCHEMA_VERSION,
+    ProtocolError,
+    f32_bytes,
+)
+from server.protocol.control import CONTROL_OPS, Control, decode_control, encode_control
+from server.protocol.embedding import Embedding, decode_embedding, encode_embedding
+from server.protocol.error import ErrorMsg, decode_error, encode_error
+from server.protocol.image import (
+    IMAGE_ENCODINGS,
+    Image,
+    compress_pixels,
+    decode_image,
+    decode_pixels,
+    encode_image,
+    image_message,
+)
+from server.protocol.keys import (
+    BACKBONE_MODEL_KEY,
+    BACKBONE_PREDICT_KEY,
+    CONTROL_SUBSCRIPTION,
+    EMBEDDING_SUBSCRIPTION,
+    ERROR_SUBSCRIPTION,
+    HEAD_GRAPHS,
+    HEAD_KINDS,
+    HEAD_OUTPUT_TOPICS,
+    HEAD_STAMP_EVENTS,
+    IMAGE_SUBSCRIPTION,
+    LIVELINESS_PREFIX,
+    MONITOR_ALERT_KEY,
+    MONITOR_STATUS_KEY,
+    PREFIX,
+    ROBOT_ID_PATTERN,
+    SCAN_SUBSCRIPTION,
+    STAMP_BB_BATCH,
+    STAMP_BB_PUB,
+    STAMP_BB_RECV,
+    STAMP_BB_TOKENIZED,
+    STAMP_BB_TRUNK,
+    STAMP_BB_TRUNK_START,
+    STAMP_SCAN_SENT,
+    check_robot_id,
+    control_key,
+    embedding_key,
+    error_key,
+    head_predict_key,
+    head_stamp,
+    image_key,
+    instance_from_liveliness_key,
+    liveliness_key,
+    liveliness_selector,
+    now_ns,
+    output_key,
+    output_subscription,
+    robot_from_key,
+    robot_key,
+    scan_key,
+)
+from server.protocol.outputs import (
+    DECODERS,
+    ActionOut,
+    HeadOutput,
+    MapOut,
+    PoseOut,
+    decode_action,
+    decode_map,
+    decode_pose,
+    encode_action,
+    encode_map,
+    encode_pose,
+)
+from server.protocol.predict import (
+    ImagePredictRequest,
+    PredictRequest,
+    decode_image_predict_request,
+    decode_predict_request,
+    decode_reply_error,
+    encode_image_predict_request,
+    encode_predict_request,
+    encode_reply_error,
+)
+from server.protocol.scan import Scan, check_scan_geometry, decode_scan, encode_scan, full_circle_scan
+from server.protocol.status import decode_status, encode_status
+
+__all__ = [
+    "ActionOut",
+    "BACKBONE_MODEL_KEY",
+    "BACKBONE_PREDICT_KEY",
+    "CONTROL_OPS",
+    "CONTROL_SUBSCRIPTION",
+    "Control",
+    "DECODERS",
+    "EMBEDDING_SUBSCRIPTION",
+    "ERROR_SUBSCRIPTION",
+    "Embedding",
+    "ErrorMsg",
+    "HEAD_GRAPHS",
+    "HEAD_KINDS",
+    "HEAD_OUTPUT_TOPICS",
+    "HEAD_STAMP_EVENTS",
+    "HeadOutput",
+    "IMAGE_ENCODINGS",
+    "IMAGE_SUBSCRIPTION",
+    "Image",
+    "ImagePredictRequest",
+    "LIVELINESS_PREFIX",
+    "MAX_CONTROL_BYTES",
+    "MAX_IMAGE_BYTES",
+    "MAX_IMAGE_PIXELS",
+    "MAX_PREDICT_BYTES",
+    "MAX_SCAN_BYTES",
+    "MONITOR_ALERT_KEY",
+    "MONITOR_STATUS_KEY",
+    "MapOut",
+    "PREFIX",
+    "PoseOut",
+    "PredictRequest",
+    "ProtocolError",
+    "ROBOT_ID_PATTERN",
+    "SCAN_SUBSCRIPTION",
+    "SCHEMA_VERSION",
+    "STAMP_BB_BATCH",
+    "STAMP_BB_PUB",
+    "STAMP_BB_RECV",
+    "STAMP_BB_TOKENIZED",
+    "STAMP_BB_TRUNK",
+    "STAMP_BB_TRUNK_START",
+    "STAMP_SCAN_SENT",
+    "Scan",
+    "check_robot_id",
+    "check_scan_geometry",
+    "compress_pixels",
+    "control_key",
+    "decode_action",
+    "decode_control",
+    "decode_embedding",
+    "decode_error",
+    "decode_image",
+    "decode_image_predict_request",
+    "decode_map",
+    "decode_pixels",
+    "decode_pose",
+    "decode_predict_request",
+    "decode_reply_error",
+    "decode_scan",
+    "decode_status",
+    "embedding_key",
+    "encode_action",
+    "encode_control",
+    "encode_embedding",
+    "encode_error",
+    "encode_image",
+    "encode_image_predict_request",
+    "encode_map",
+    "encode_pose",
+    "encode_predict_request",
+    "encode_reply_error",
+    "encode_scan",
+    "encode_status",
+    "error_key",
+    "f32_bytes",
+    "full_circle_scan",
+    "head_predict_key",
+    "head_stamp",
+    "image_key",
+    "image_message",
+    "instance_from_liveliness_key",
+    "liveliness_key",
+    "liveliness_selector",
+    "now_ns",
+    "output_key",
+    "output_subscription",
+    "robot_from_key",
+    "robot_key",
+    "scan_key",
+]

@@ -1,0 +1,104 @@
+"""Embedding: backbone -> heads on ``pact/<robot>/embedding`` (and the backbone's /predict reply)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from server.protocol.codec import (
+    MAX_PREDICT_BYTES,
+    ProtocolError,
+    f32_array,
+    f32_bytes,
+    get_field,
+    pack,
+    pose_field,
+    stamps_field,
+    unpack,
+)
+
+
+@dataclass
+class Embedding:
+    """Trunk outputs for the newest steps of a robot's window.
+
+    ``states[i]`` is X(s) and ``actions[i]`` is X(a) of step ``first_step + i``; there is one
+    action fewer than states (the newest action slot is a placeholder). Normally the message
+    covers the newest step and the one before it (what odometry needs); when the backbone
+    caught up on several pending scans in one trunk call it covers all of them, so odometry
+    integrates every step and policy/mapping use only the newest. ``seqs`` are the scans'
+    sequence numbers. ``session`` identifies the window (a new id on reset, large gap, expiry or
+    backbone restart). ``batch_size`` is how many robots shared the trunk call, ``skipped`` how
+    many scans this message caught up on without their own trunk call, ``dropped`` how many of
+    this robot's scans the backbone has dropped since it started (queue full, older than K).
+    ``origin_pose`` is the pose the robot's reset scan set for this window (odometry starts the
+    session there); None when the window began without one (first contact, gap, expiry).
+    """
+
+    robot: str
+    seq: int
+    stamp_ns: int
+    session: int
+    first_step: int
+    seqs: list[int]
+    states: np.ndarray  # [m, D]
+    actions: np.ndarray  # [m - 1, D]
+    batch_size: int = 1
+    skipped: int = 0
+    dropped: int = 0
+    stamps: dict[str, int] = field(default_factory=dict)
+    origin_pose: tuple[float, float, float] | None = None
+
+    @property
+    def step(self) -> int:
+        """Index of the newest step inside the window (0..K-1)."""
+        return self.first_step + self.states.shape[0] - 1
+
+
+def encode_embedding(e: Embedding) -> bytes:
+    return pack(
+        {
+            "robot": e.robot,
+            "seq": int(e.seq),
+            "stamp_ns": int(e.stamp_ns),
+            "session": int(e.session),
+            "first_step": int(e.first_step),
+            "seqs": [int(s) for s in e.seqs],
+            "num_states": int(e.states.shape[0]),
+            "dim": int(e.states.shape[1]),
+            "states": f32_bytes(e.states),
+            "actions": f32_bytes(e.actions),
+            "batch_size": int(e.batch_size),
+            "skipped": int(e.skipped),
+            "dropped": int(e.dropped),
+            "stamps": dict(e.stamps),
+            **({"origin_pose": [float(v) for v in e.origin_pose]} if e.origin_pose is not None else {}),
+        }
+    )
+
+
+def decode_embedding(payload: bytes) -> Embedding:
+    what = "embedding"
+    m = unpack(payload, MAX_PREDICT_BYTES, what)
+    num_states = get_field(m, "num_states", int, what)
+    dim = get_field(m, "dim", int, what)
+    if num_states < 1 or dim < 1:
+        raise ProtocolError("bad_shape", f"embedding needs num_states >= 1 and dim >= 1, got {num_states}, {dim}")
+    return Embedding(
+        robot=get_field(m, "robot", str, what),
+        seq=get_field(m, "seq", int, what),
+        stamp_ns=get_field(m, "stamp_ns", int, what),
+        session=get_field(m, "session", int, what),
+        first_step=get_field(m, "first_step", int, what),
+        seqs=list(get_field(m, "seqs", list, what)),
+        states=f32_array(m, "states", (num_states, dim), what),
+        actions=f32_array(m, "actions", (num_states - 1, dim), what),
+        batch_size=m.get("batch_size", 1),
+        skipped=m.get("skipped", 0),
+        dropped=m.get("dropped", 0),
+        stamps=stamps_field(m, what),
+        origin_pose=pose_field(m["origin_pose"], "field 'origin_pose'", what)
+        if m.get("origin_pose") is not None
+        else None,
+    )
