@@ -1,4 +1,4 @@
-"""`pact train pretrain|finetune|joint` and `pact eval`: the model package's subcommands.
+"""`pact train pretrain|finetune|joint|dagger|bench` and `pact eval`: the model package's subcommands.
 
 Torch and the training stack are imported inside the commands so `pact --help` stays fast.
 """
@@ -11,6 +11,22 @@ import shutil
 from pathlib import Path
 
 import typer
+
+from sim.cli_options import (
+    DATASET_OUT,
+    DROPOUT,
+    EPISODES,
+    EXPERT,
+    MAP,
+    MAX_STEPS,
+    MIN_GOAL_DISTANCE,
+    RANGE_NOISE,
+    SEED,
+    SPEED,
+    WAYPOINT_RADIUS,
+    WORKERS,
+    record_car,
+)
 
 DATA_HELP = "dataset directory recorded by `pact sim record` (meta.json + episodes/)"
 NOISE_HELP = (
@@ -107,7 +123,7 @@ def register(app: typer.Typer) -> None:
             None,
             "--add-data",
             help="another dataset whose training episodes join --data's (same sensor; repeatable), e.g. a DAgger "
-            "round recorded with `pact sim record --policy RUN`",
+            "round recorded with `pact train dagger --policy RUN`",
         ),
         "out": typer.Option(..., "--out", help=OUT_HELP),
         # The loop options every training command shares (one definition, one help text).
@@ -272,6 +288,40 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Joint multi-head training from scratch: policy, localization, mapping (+ the pretraining terms)."""
         _run(*_from_scratch("joint", locals()), evaluate, deployments, max_steps, publish, eval_data)
+
+    @train_app.command("dagger")
+    def dagger(
+        policy: Path = typer.Option(
+            ..., "--policy", help="run directory whose policy drives; the expert labels every state it visits"
+        ),
+        beta: float = typer.Option(
+            0.0, "--beta", help="share of steps that execute the expert's steering instead of the policy's"
+        ),
+        map_source: str = MAP,
+        episodes: int = EPISODES,
+        out: Path = DATASET_OUT,
+        workers: int = WORKERS,
+        seed: int = SEED,
+        max_steps: int = MAX_STEPS,
+        min_goal_distance: float = MIN_GOAL_DISTANCE,
+        speed: float = SPEED,
+        range_noise: float = RANGE_NOISE,
+        dropout: float = DROPOUT,
+        waypoint_radius: float = WAYPOINT_RADIUS,
+        expert: str = EXPERT,
+    ) -> None:
+        """Record a DAgger round: the --policy run drives the simulated car, the expert labels
+        (expert_action); train the next policy on the union with `--add-data`."""
+        from model.dagger import DaggerConfig, record_dagger
+
+        settings = dict(
+            episodes=episodes, seed=seed, workers=workers, max_steps=max_steps, min_goal_distance=min_goal_distance,
+            speed=speed, range_noise_std=range_noise, dropout=dropout, waypoint_radius=waypoint_radius,
+            expert=expert, policy=str(policy), beta=beta,
+        )  # fmt: skip
+        record_car(
+            map_source, seed, out, lambda occ: record_dagger(occ, out, DaggerConfig(**settings), map_source=map_source)
+        )
 
     @train_app.command("bench")
     def bench(

@@ -6,7 +6,23 @@ from pathlib import Path
 
 import typer
 
-from sim.cli_options import DATASET_OUT, EPISODES, MAP, PNG_OUT, SEED, WORKERS, fail
+from sim.cli_options import (
+    DATASET_OUT,
+    DROPOUT,
+    EPISODES,
+    EXPERT,
+    MAP,
+    MAX_STEPS,
+    MIN_GOAL_DISTANCE,
+    PNG_OUT,
+    RANGE_NOISE,
+    SEED,
+    SPEED,
+    WAYPOINT_RADIUS,
+    WORKERS,
+    fail,
+    record_car,
+)
 
 sim_app = typer.Typer(
     help="Simulated MuSHR-style car with a 720-beam LiDAR: record expert datasets, view them, benchmark.",
@@ -21,11 +37,11 @@ def record(
     out: Path = DATASET_OUT,
     workers: int = WORKERS,
     seed: int = SEED,
-    max_steps: int = typer.Option(1500, "--max-steps", min=1, help="Step limit per episode (13 steps per second)."),
-    min_goal_distance: float = typer.Option(30.0, "--min-goal-distance", help="Metres between start and goal (>= 5)."),
-    speed: float = typer.Option(2.5, "--speed", help="Constant car speed, m/s."),
-    range_noise: float = typer.Option(0.0, "--range-noise", help="Gaussian LiDAR range noise std, m."),
-    dropout: float = typer.Option(0.0, "--dropout", help="Probability that a beam reads no return (+inf)."),
+    max_steps: int = MAX_STEPS,
+    min_goal_distance: float = MIN_GOAL_DISTANCE,
+    speed: float = SPEED,
+    range_noise: float = RANGE_NOISE,
+    dropout: float = DROPOUT,
     dart_noise: float = typer.Option(
         0.0,
         "--dart-noise",
@@ -33,59 +49,22 @@ def record(
         "clean steering is still the recorded action (recoveries from off-course states). 0: none.",
     ),
     dart_hold: float = typer.Option(0.5, "--dart-hold", help="DART: correlation time (s) of that perturbation."),
-    waypoint_radius: float = typer.Option(
-        0.0,
-        "--waypoint-radius",
-        help="> 0: goals are waypoints; within this many metres of one the expert gets a new random goal, so "
-        "episodes end only at a crash or --max-steps (the expert never drives its final approach into a wall).",
-    ),
-    expert: str = typer.Option(
-        "goal",
-        "--expert",
-        help="The expert's objective: 'goal' (drive to random goals, the paper's recipe) or 'wander' (no goal: head "
-        "for the most open space ahead, so every turn is one the scan explains; episodes end at a crash or "
-        "--max-steps).",
-    ),
-    policy: str = typer.Option(
-        None,
-        "--policy",
-        help="DAgger: a trained run directory whose policy drives; the expert only labels every state it visits "
-        "(expert_action). Train the next policy on the union with `pact train ... --add-data`.",
-    ),
-    beta: float = typer.Option(
-        0.0, "--beta", help="DAgger: share of steps that execute the expert's steering instead of the policy's."
-    ),
+    waypoint_radius: float = WAYPOINT_RADIUS,
+    expert: str = EXPERT,
 ) -> None:
     """Record expert episodes on a map into a dataset directory (meta.json + episodes/*/*.npy).
 
-    With --policy, a DAgger round: the policy drives and the expert labels (model/dagger.py)."""
-    from sim.dataset import DatasetError
-    from sim.maps import MapError
-    from sim.record import RecordConfig, dataset_size_bytes, record_dataset
-    from sim.simulator import SimError, load_map
+    A DAgger round, where a trained policy drives and the expert labels, is `pact train dagger`."""
+    from sim.record import RecordConfig, record_dataset
 
     settings = dict(
         episodes=episodes, seed=seed, workers=workers, max_steps=max_steps, min_goal_distance=min_goal_distance,
         speed=speed, range_noise_std=range_noise, dropout=dropout, dart_noise=dart_noise, dart_hold_s=dart_hold,
         waypoint_radius=waypoint_radius, expert=expert,
     )  # fmt: skip
-    if policy is None and beta:
-        fail("--beta mixes the expert into a DAgger round: it needs --policy RUN")
-    try:
-        occ = load_map(map_source, seed)
-        if policy is None:
-            meta = record_dataset(occ, out, RecordConfig(**settings), map_source=map_source)
-        else:
-            from model.dagger import DaggerConfig, record_dagger  # torch only for a DAgger round
-
-            meta = record_dagger(occ, out, DaggerConfig(**settings, policy=policy, beta=beta), map_source=map_source)
-    except (MapError, SimError, DatasetError, ValueError) as e:
-        fail(str(e))
-    size = dataset_size_bytes(out)
-    typer.echo(
-        f"recorded {len(meta['episodes'])} episodes, {meta['total_steps']} steps "
-        f"(mean {meta['mean_episode_steps']:.0f}) in {meta['wall_time_s']:.1f} s; "
-        f"status {meta['status_counts']}; {size / 1e6:.1f} MB at {out}"
+    # The config is built inside record_car, so a setting it refuses is a usage error too.
+    record_car(
+        map_source, seed, out, lambda occ: record_dataset(occ, out, RecordConfig(**settings), map_source=map_source)
     )
 
 

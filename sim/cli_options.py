@@ -3,6 +3,10 @@ plain values, so one definition serves every command that records a dataset)."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
 import typer
 
 MAP = typer.Option(..., "--map", help="A map_server YAML file, or 'procedural' (a generated office).")
@@ -11,9 +15,48 @@ DATASET_OUT = typer.Option(..., "--out", help="New (or empty) dataset directory.
 PNG_OUT = typer.Option(..., "--out", help="PNG file to write.")
 WORKERS = typer.Option(1, "--workers", min=1, help="Parallel worker processes.")
 SEED = typer.Option(0, "--seed", help="Seeds the procedural map and the episodes (episode i uses (seed, i)).")
+# The car's recordings (`pact sim record`, and a DAgger round's `pact train dagger`).
+MAX_STEPS = typer.Option(1500, "--max-steps", min=1, help="Step limit per episode (13 steps per second).")
+MIN_GOAL_DISTANCE = typer.Option(30.0, "--min-goal-distance", help="Metres between start and goal (>= 5).")
+SPEED = typer.Option(2.5, "--speed", help="Constant car speed, m/s.")
+RANGE_NOISE = typer.Option(0.0, "--range-noise", help="Gaussian LiDAR range noise std, m.")
+DROPOUT = typer.Option(0.0, "--dropout", help="Probability that a beam reads no return (+inf).")
+WAYPOINT_RADIUS = typer.Option(
+    0.0,
+    "--waypoint-radius",
+    help="> 0: goals are waypoints; within this many metres of one the expert gets a new random goal, so "
+    "episodes end only at a crash or --max-steps (the expert never drives its final approach into a wall).",
+)
+EXPERT = typer.Option(
+    "goal",
+    "--expert",
+    help="The expert's objective: 'goal' (drive to random goals, the paper's recipe) or 'wander' (no goal: head "
+    "for the most open space ahead, so every turn is one the scan explains; episodes end at a crash or "
+    "--max-steps).",
+)
 
 
 def fail(message: str) -> None:
     """A usage error the user can act on: the message on stderr, exit status 2, no traceback."""
     typer.echo(f"error: {message}", err=True)
     raise typer.Exit(code=2)
+
+
+def record_car(map_source: str, seed: int, out: Path, record: Callable[[Any], dict]) -> None:
+    """Load the map, run ``record(occupancy)`` and report the dataset it wrote; what the user can
+    fix (a bad map, a bad setting, a non-empty directory) is a usage error, not a traceback."""
+    from sim.dataset import DatasetError
+    from sim.maps import MapError
+    from sim.record import dataset_size_bytes
+    from sim.simulator import SimError, load_map
+
+    try:
+        meta = record(load_map(map_source, seed))
+    except (MapError, SimError, DatasetError, ValueError) as e:
+        fail(str(e))
+    size = dataset_size_bytes(out)
+    typer.echo(
+        f"recorded {len(meta['episodes'])} episodes, {meta['total_steps']} steps "
+        f"(mean {meta['mean_episode_steps']:.0f}) in {meta['wall_time_s']:.1f} s; "
+        f"status {meta['status_counts']}; {size / 1e6:.1f} MB at {out}"
+    )

@@ -3,6 +3,8 @@ which weights drove, and a later run trains on the union (``--add-data``)."""
 
 import json
 import shutil
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -89,3 +91,25 @@ def test_added_data_from_another_sensor_is_refused(tmp_path):
     settings = TrainSettings("joint", str(lidar), str(tmp_path / "run"), add_data=(str(other),), steps=1, workers=0)
     with pytest.raises(ValueError, match="another sensor"):
         train(settings, tiny_config())
+
+
+def _pact_train_dagger(*args):
+    return subprocess.run([sys.executable, "-m", "pact", "train", "dagger", *args], capture_output=True, text=True,
+                          timeout=180)  # fmt: skip
+
+
+def test_pact_train_dagger_records_a_round(policy_run, tmp_path):
+    out = tmp_path / "round"
+    result = _pact_train_dagger("--policy", str(policy_run), "--beta", "0.5", "--map", "procedural", "--episodes", "1",
+                                "--out", str(out), "--max-steps", "20", "--expert", "wander")  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    record = json.loads((out / "meta.json").read_text())["record"]
+    assert record["policy"] == str(policy_run) and record["beta"] == 0.5 and len(record["policy_sha256"]) == 64
+
+
+def test_pact_train_dagger_refuses_a_missing_run_as_a_usage_error(tmp_path):
+    out = tmp_path / "never"
+    result = _pact_train_dagger("--policy", str(tmp_path / "no_such_run"), "--map", "procedural", "--episodes", "1",
+                                "--out", str(out))  # fmt: skip
+    assert result.returncode == 2 and "not found" in result.stderr
+    assert not out.exists()
