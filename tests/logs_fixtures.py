@@ -115,8 +115,15 @@ def write_ros2(path: Path, episodes: list[Episode], dt: float, storage: str, **k
     return path
 
 
-def write_ros1(path: Path, episodes: list[Episode], dt: float, **kw) -> Path:
+def write_ros1(
+    path: Path, episodes: list[Episode], dt: float, compression: str = "none", chunk_bytes: int = 1 << 20, **kw
+) -> Path:
+    """``compression``: none, bz2 or lz4; ``chunk_bytes``: the uncompressed size that ends a chunk."""
     store = writer_typestore()
-    with Writer1(path) as writer:
+    writer = Writer1(path)
+    if compression != "none":
+        writer.set_compression(Writer1.CompressionFormat[compression.upper()])
+    writer.chunk_threshold = chunk_bytes
+    with writer:
         _fill(writer, store, store.serialize_ros1, episodes, dt, **kw)
     return path

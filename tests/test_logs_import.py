@@ -37,8 +37,6 @@ def _bag(kind: str, path: Path, original, **kw) -> Path:
 
 @pytest.mark.parametrize("kind", ["mcap", "sqlite3", "ros1"])
 def test_a_bag_of_sim_episodes_imports_back_to_the_same_steps(kind, original, tmp_path):
-    from logs_fixtures import with_rep117
-
     _, ds, episodes = original
     bag = _bag(kind, tmp_path, original)
     summary = import_bag(ImportSettings(bag=str(bag), out=str(tmp_path / "ds"), odom_topic="/odom"), progress=False)
@@ -48,15 +46,22 @@ def test_a_bag_of_sim_episodes_imports_back_to_the_same_steps(kind, original, tm
     assert got.map_labels is False and got.meta["complete"] and got.episode_names("test") == ds.episode_names("test")
     assert got.sensor == ds.sensor
     for want, name in zip(episodes, got.episode_names(), strict=True):
-        ep = got.load(name)
-        assert ep.local_map is None and ep.ranges.dtype == np.float32
-        np.testing.assert_array_equal(ep.ranges, with_rep117(want.ranges))  # NaN == NaN, +-inf kept, bit-exact
-        np.testing.assert_array_equal(ep.action, want.action)
-        np.testing.assert_array_equal(ep.pose[:, :2], want.pose[:, :2])
-        yaw_err = (ep.pose[:, 2] - want.pose[:, 2] + math.pi) % (2 * math.pi) - math.pi
-        assert np.abs(yaw_err).max() < 1e-6
-        np.testing.assert_allclose(ep.time, want.time, atol=1e-6)
-        np.testing.assert_array_equal(ep.speed, want.speed)
+        assert_same_steps(got.load(name), want)
+
+
+def assert_same_steps(ep, want) -> None:
+    """``ep`` is ``want``'s first len(ep) steps as a bag carries them (REP 117 specials added)."""
+    from logs_fixtures import with_rep117
+
+    n = len(ep)
+    assert ep.local_map is None and ep.ranges.dtype == np.float32 and n <= len(want)
+    np.testing.assert_array_equal(ep.ranges, with_rep117(want.ranges)[:n])  # NaN == NaN, +-inf kept, bit-exact
+    np.testing.assert_array_equal(ep.action, want.action[:n])
+    np.testing.assert_array_equal(ep.pose[:, :2], want.pose[:n, :2])
+    yaw_err = (ep.pose[:, 2] - want.pose[:n, 2] + math.pi) % (2 * math.pi) - math.pi
+    assert np.abs(yaw_err).max() < 1e-6
+    np.testing.assert_allclose(ep.time, want.time[:n], atol=1e-6)
+    np.testing.assert_array_equal(ep.speed, want.speed[:n])
 
 
 def test_a_map_gives_the_local_map_labels_and_twist_commands_give_the_steering(original, tmp_path):
@@ -82,15 +87,36 @@ def test_wrong_topics_name_what_the_bag_holds_and_nothing_is_written(original, t
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run_sqlite3"]
 
 
-def test_a_truncated_bag_imports_what_is_readable_and_says_where_it_stopped(original, tmp_path):
-    bag = _bag("mcap", tmp_path, original)
-    file = next(bag.glob("*.mcap"))
+@pytest.mark.parametrize("kind", ["mcap", "ros1", "ros1-bz2", "ros1-lz4"])
+def test_a_truncated_bag_imports_what_is_readable_and_says_where_it_stopped(kind, original, tmp_path):
+    """rosbags needs the end of both (MCAP summary, ROS 1 index): they are read front to back."""
+    _, _, episodes = original
+    storage, _, compression = kind.partition("-")
+    extra = {"compression": compression or "none", "chunk_bytes": 1 << 18} if storage == "ros1" else {}
+    bag = _bag(storage, tmp_path, original, **extra)
+    file = bag if storage == "ros1" else next(bag.glob("*.mcap"))
     with open(file, "r+b") as f:
         f.truncate(file.stat().st_size * 6 // 10)
     summary = import_bag(ImportSettings(bag=str(bag), out=str(tmp_path / "ds"), odom_topic="/odom"), progress=False)
-    assert 5 <= summary["episodes"] < 20 and "stopped after" in summary["stopped"]
-    assert open_dataset(tmp_path / "ds").meta["complete"]
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds", "run_mcap"]  # no .tmp- left
+    assert 5 <= summary["episodes"] < 20 and "read front to back; stopped after" in summary["stopped"]
+    if storage == "ros1":
+        assert f"the file breaks off at byte {file.stat().st_size}" in summary["stopped"]
+    got = open_dataset(tmp_path / "ds")
+    assert got.meta["complete"] and got.meta["import"]["stopped"] == summary["stopped"]
+    for want, name in zip(episodes, got.episode_names(), strict=False):  # the readable ones, in time order
+        assert_same_steps(got.load(name), want)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds", bag.name]  # no .tmp- left
+
+
+def test_a_truncated_sqlite3_bag_fails_naming_the_file_and_how_much_is_missing(original, tmp_path):
+    bag = _bag("sqlite3", tmp_path, original)
+    file = next(bag.glob("*.db3"))
+    size = file.stat().st_size
+    with open(file, "r+b") as f:
+        f.truncate(size * 6 // 10)
+    with pytest.raises(BagError, match=rf"{file} is truncated: {size * 6 // 10} of its {size} bytes; sqlite reads no"):
+        import_bag(ImportSettings(bag=str(bag), out=str(tmp_path / "ds"), odom_topic="/odom"), progress=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [bag.name]
 
 
 @pytest.mark.timeout(280)

@@ -19,7 +19,8 @@ import numpy as np
 from rosbags.highlevel import AnyReader
 
 from clients.frames import quaternion_yaw, stamp_ns
-from clients.logs import rosmsgs
+from clients.logs import rosmsgs, sqlitecheck
+from clients.logs.streamread import McapStream, Ros1Stream, Topic, front_to_back
 from sim.ackermann import steering_angle
 from sim.sensor import BeamLayout, resample_ranges
 
@@ -58,36 +59,29 @@ def bag_paths(bag: Path) -> list[Path]:
     return [bag]
 
 
-@dataclass(frozen=True)
-class Topic:
-    """One topic of a bag: what the importer picks its streams from."""
-
-    id: int
-    topic: str
-    msgtype: str
-    msgcount: int | None  # None: unknown (a damaged MCAP read front to back)
-
-
 class BagSource:
-    """A bag's topics and decoded messages: rosbags' AnyReader, or for an MCAP file whose end is
-    missing (rosbags needs its summary) the ``mcap`` stream reader from the front."""
+    """A bag's topics and decoded messages: rosbags' AnyReader, or for a file whose end is
+    missing (rosbags needs it) a front-to-back reader (clients/logs/streamread.py)."""
 
     def __init__(self, bag: Path):
         from rosbags.highlevel import AnyReaderError
 
         self.reader: AnyReader | None = None
-        self.mcap_file: Path | None = None
+        self.stream: Ros1Stream | McapStream | None = None
         self.note: str | None = None
         paths = bag_paths(bag)
         try:
             reader = AnyReader(paths, default_typestore=rosmsgs.typestore())
             reader.open()
         except (AnyReaderError, OSError) as err:
-            self.mcap_file = _mcap_file(paths[0])
-            if self.mcap_file is None:
+            self.stream = front_to_back(paths)
+            if self.stream is None:
+                why = sqlitecheck.damage(bag)
+                if why:
+                    raise BagError(f"{why}; sqlite reads no row of a truncated database, so nothing imports") from None
                 raise BagError(f"{bag} is not a bag rosbags can open: {err}") from None
             self.note = f"rosbags cannot open it ({err}), so it was read front to back"
-            self.topics = _mcap_topics(self.mcap_file)
+            self.topics = self.stream.topics
             return
         self.reader = reader
         self.topics = [Topic(c.id, c.topic, c.msgtype, c.msgcount) for c in reader.connections]
@@ -99,44 +93,13 @@ class BagSource:
     def messages(self, topics: list[Topic]) -> Iterator[tuple[Topic, int, object]]:
         """(topic, receive time ns, decoded message) in the bag's order."""
         by_id = {t.id: t for t in topics}
-        if self.reader is not None:
-            wanted = [c for c in self.reader.connections if c.id in by_id]
-            for conn, t, raw in self.reader.messages(connections=wanted):
-                yield by_id[conn.id], t, self.reader.deserialize(raw, conn.msgtype)
+        if self.reader is None:
+            for topic_id, t, msg in self.stream.messages(set(by_id)):
+                yield by_id[topic_id], t, msg
             return
-        from mcap.stream_reader import Message, StreamReader
-
-        store = rosmsgs.typestore()
-        with open(self.mcap_file, "rb") as f:
-            for record in StreamReader(f).records:
-                topic = by_id.get(record.channel_id) if isinstance(record, Message) else None
-                if topic is not None:
-                    yield topic, record.log_time, store.deserialize_cdr(record.data, topic.msgtype)
-
-
-def _mcap_file(path: Path) -> Path | None:
-    if path.suffix == ".mcap":
-        return path
-    found = sorted(path.glob("*.mcap")) if path.is_dir() else []
-    return found[0] if found else None
-
-
-def _mcap_topics(path: Path) -> list[Topic]:
-    """The channels of an MCAP file up to where it breaks off (a channel precedes its messages)."""
-    from mcap.stream_reader import Channel, Schema, StreamReader
-
-    schemas: dict[int, str] = {}
-    topics: list[Topic] = []
-    with open(path, "rb") as f:
-        try:
-            for record in StreamReader(f).records:
-                if isinstance(record, Schema):
-                    schemas[record.id] = record.name
-                elif isinstance(record, Channel):
-                    topics.append(Topic(record.id, record.topic, schemas.get(record.schema_id, "?"), None))
-        except Exception:  # noqa: BLE001 - the damaged end: the channels before it are all there is
-            pass
-    return topics
+        wanted = [c for c in self.reader.connections if c.id in by_id]
+        for conn, t, raw in self.reader.messages(connections=wanted):
+            yield by_id[conn.id], t, self.reader.deserialize(raw, conn.msgtype)
 
 
 def describe_topics(topics: list[Topic]) -> str:
