@@ -30,11 +30,14 @@ def decoder(channel: dict):
     return message_factory.GetMessageClass(pool.FindMessageTypeByName(channel["schemaName"]))
 
 
-async def first_scan(port: int, topic: str, publish) -> tuple[str, object]:
+async def first_messages(port: int, topics: list[str], publish) -> tuple[str, dict[str, object]]:
+    """(the negotiated subprotocol, topic -> its first decoded message) for channels ``topics``."""
     url = f"ws://127.0.0.1:{port}"
     async with websockets.connect(url, subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"]) as ws:
         channels: dict[str, dict] = {}
-        while topic not in channels:
+        got: dict[str, object] = {}
+        subscribed: dict[int, str] = {}
+        while len(got) < len(topics):
             publish()  # the robot's channels appear with its first message
             try:
                 frame = await asyncio.wait_for(ws.recv(), 0.2)
@@ -42,23 +45,21 @@ async def first_scan(port: int, topic: str, publish) -> tuple[str, object]:
                 continue
             if isinstance(frame, str) and json.loads(frame).get("op") == "advertise":
                 channels |= {c["topic"]: c for c in json.loads(frame)["channels"]}
-        channel = channels[topic]
-        await ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 7, "channelId": channel["id"]}]}))
-        while True:
-            publish()
-            try:
-                frame = await asyncio.wait_for(ws.recv(), 0.2)
-            except TimeoutError:
-                continue
-            if isinstance(frame, bytes) and frame[0] == MESSAGE_DATA:
+                new = [t for t in topics if t in channels and t not in subscribed.values()]
+                subs = [{"id": len(subscribed) + i, "channelId": channels[t]["id"]} for i, t in enumerate(new)]
+                subscribed |= {s["id"]: t for s, t in zip(subs, new, strict=True)}
+                if subs:
+                    await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+            elif isinstance(frame, bytes) and frame[0] == MESSAGE_DATA:
                 sub, _log_time = struct.unpack_from("<IQ", frame, 1)
-                assert sub == 7
-                return ws.subprotocol, decoder(channel).FromString(frame[13:])
+                topic = subscribed[sub]
+                got.setdefault(topic, decoder(channels[topic]).FromString(frame[13:]))
+        return ws.subprotocol, got
 
 
 @pytest.mark.timeout(60)
-def test_a_foxglove_client_subscribes_to_a_robot_scan_and_decodes_it():
-    responder = Responder("car")
+def test_a_foxglove_client_subscribes_to_a_robot_scan_pose_and_map_and_decodes_them():
+    responder = Responder("car")  # answers scan seq with pose (seq, 0, 0) and an all-50 % map
     options = responder.client_options()
     view = LiveView(0, None, ZenohOptions(listen=["tcp/127.0.0.1:0"], connect=list(options.connect)))
     client = PactClient("car", options)
@@ -66,13 +67,21 @@ def test_a_foxglove_client_subscribes_to_a_robot_scan_and_decodes_it():
     ranges[::90] = np.inf
     seq = iter(range(10**6))
     try:
-        protocol, scan = asyncio.run(
-            first_scan(view.port, "/car/scan", lambda: client.publish_scan(next(seq), ranges, 0.0))
-        )
+        protocol, got = asyncio.run(
+            first_messages(view.port, ["/car/scan", "/car/pose", "/car/map"],
+                           lambda: client.publish_scan(next(seq), ranges, 0.0))
+        )  # fmt: skip
+        sent = {s.stamp_ns: s.seq for s in responder.scans}
     finally:
         client.close()
         view.close()
         responder.close()
     assert protocol in ("foxglove.sdk.v1", "foxglove.websocket.v1")
+    scan, pose, grid = got["/car/scan"], got["/car/pose"], got["/car/map"]
     assert scan.frame_id == "car/base_link" and scan.start_angle == pytest.approx(-np.pi)
     np.testing.assert_array_equal(np.asarray(scan.ranges, np.float32), ranges)
+    pose_seq = sent[pose.timestamp.seconds * 10**9 + pose.timestamp.nanos]  # the pose of the scan it answers
+    assert pose.frame_id == "car/odom" and pose.pose.position.x == pose_seq and pose.pose.orientation.w == 1.0
+    assert grid.frame_id == "car/base_link" and grid.column_count == 64
+    assert grid.cell_size.x == pytest.approx(15 / 64) and (grid.pose.position.x, grid.pose.position.y) == (-7.5, -7.5)
+    assert grid.data == bytes([50]) * 64 * 64 and grid.cell_stride == 1 and grid.row_stride == 64

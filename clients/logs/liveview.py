@@ -27,9 +27,15 @@ def _time(ns: int) -> fm.Timestamp:
     return fm.Timestamp(sec=sec, nsec=nsec)
 
 
-def _pose(x: float, y: float, yaw: float) -> fm.Pose:
+def _placement(x: float, y: float, yaw: float) -> tuple[fm.Vector3, fm.Quaternion]:
+    """Position and rotation apart: foxglove's Pose does not give its fields back to read."""
     qx, qy, qz, qw = yaw_quaternion(yaw)
-    return fm.Pose(position=fm.Vector3(x=x, y=y, z=0.0), orientation=fm.Quaternion(x=qx, y=qy, z=qz, w=qw))
+    return fm.Vector3(x=x, y=y, z=0.0), fm.Quaternion(x=qx, y=qy, z=qz, w=qw)
+
+
+def _pose(x: float, y: float, yaw: float) -> fm.Pose:
+    position, orientation = _placement(x, y, yaw)
+    return fm.Pose(position=position, orientation=orientation)
 
 
 class RobotChannels:
@@ -53,10 +59,11 @@ class RobotChannels:
                                        start_angle=v.angle_min, end_angle=end, ranges=v.ranges.tolist(),
                                        intensities=[]), log_time=v.stamp_ns)  # fmt: skip
         elif m.topic == "pose":
-            pose = _pose(v.x, v.y, v.theta)
+            position, rotation = _placement(v.x, v.y, v.theta)
             self.tf.log(fm.FrameTransform(timestamp=t, parent_frame_id=self.odom, child_frame_id=self.base,
-                                          translation=pose.position, rotation=pose.orientation),
+                                          translation=position, rotation=rotation),
                         log_time=v.stamp_ns)  # fmt: skip
+            pose = fm.Pose(position=position, orientation=rotation)
             self.pose.log(fm.PoseInFrame(timestamp=t, frame_id=self.odom, pose=pose), log_time=v.stamp_ns)
         elif m.topic == "map":
             cells, resolution, (ox, oy) = grid_from_local_map(v.occupancy, v.extent_m)
