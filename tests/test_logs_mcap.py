@@ -3,9 +3,12 @@ and decoded by mcap-ros2-support to the values that went in."""
 
 from __future__ import annotations
 
+import json
 import math
+import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -13,9 +16,11 @@ from clients_fixtures import Responder
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from model_fixtures import record
+from server_fixtures import Driver, RobotFleet, Stack, small_bundle, wait_until  # noqa: F401
 
 from clients.logs.export import START_NS, export_episode
 from clients.stack import endpoint
+from server.protocol import STAMP_SCAN_SENT
 from sim.dataset import open_dataset
 
 
@@ -90,3 +95,64 @@ def test_a_recorded_served_run_reads_back_with_its_scans_actions_poses_maps_and_
     assert all(set(np.asarray(g.data).tolist()) == {50} for g in got["/local_map"])
     latency = [float(v.value) for m in got["/latency"] for v in m.status[0].values if v.key == "head_done"]
     assert len(latency) == len(got["/ackermann_cmd"]) and all(0 < ms < 1000 for ms in latency)
+
+
+def _ns(header) -> int:
+    return header.stamp.sec * 10**9 + header.stamp.nanosec
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_a_recording_of_the_real_serving_stack_holds_what_the_robot_sent_and_got(small_bundle, tmp_path):  # noqa: F811
+    """`pact data record` beside backbone, heads and monitor: each recorded message is the scan
+    the robot sent or the reply it got, at that scan's stamp, once."""
+    stack, out = Stack(small_bundle, tmp_path), tmp_path / "run.mcap"
+    stack.start_all()
+    fleet = RobotFleet(stack.endpoint, ["car"])
+    try:
+        recorder = subprocess.Popen(
+            [sys.executable, "-m", "pact", "data", "record", "--robot", "car", "--out", str(out),
+             "--connect", stack.endpoint], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        wait_until(lambda: list(tmp_path.glob(".tmp-run.mcap-*")), 60, "the recorder to start")
+        time.sleep(1.0)  # its subscriptions reach the stack
+        driver = Driver(fleet)
+        driver.scans(["car"], 30)
+        driver.wait_outputs(["car"], timeout=60)
+        time.sleep(0.5)  # the recorder gets the last replies as the robot did
+        recorder.send_signal(signal.SIGINT)  # Ctrl-C finishes the file
+        printed, err = recorder.communicate(timeout=60)
+        replies = {t: {m.stamp_ns: m for m in fleet.outputs("car", t)} for t in ("action", "pose", "map")}
+    finally:
+        fleet.close()
+        stack.stop_all()
+    assert recorder.returncode == 0, err[-3000:]
+    got = read_back(out)
+    assert json.loads(printed)["messages"] == {
+        kind: len(got[topic]) for kind, topic in (("scan", "/scan"), ("action", "/ackermann_cmd"), ("odom", "/odom"),
+                                                  ("tf", "/tf"), ("map", "/local_map"), ("latency", "/latency"))
+    }  # fmt: skip
+    sent = driver.sent["car"]
+    stamps = [_ns(m.header) for m in got["/scan"]]
+    assert len(stamps) >= len(sent) - 3 and stamps == [s.stamp_ns for s in sent[-len(stamps) :]]  # a suffix, once
+    for msg, scan in zip(got["/scan"], sent[-len(stamps) :], strict=True):
+        np.testing.assert_array_equal(np.asarray(msg.ranges, np.float32), scan.ranges)
+    for topic, kind in (("/ackermann_cmd", "action"), ("/odom", "pose"), ("/local_map", "map"), ("/latency", "action")):
+        recorded = [_ns(m.header) for m in got[topic]]
+        assert len(set(recorded)) == len(recorded) and set(recorded) <= replies[kind].keys()
+        assert {s for s in replies[kind] if s >= stamps[0]} <= set(recorded), topic  # every reply once recording
+    for cmd in got["/ackermann_cmd"]:
+        assert cmd.drive.steering_angle == float(replies["action"][_ns(cmd.header)].action[0])
+    for odom, tf in zip(got["/odom"], got["/tf"], strict=True):
+        pose = replies["pose"][_ns(odom.header)]
+        assert (odom.pose.pose.position.x, odom.pose.pose.position.y) == (pose.x, pose.y)
+        assert _yaw(odom.pose.pose.orientation) == pytest.approx(pose.theta, abs=1e-6)
+        assert tf.transforms[0].transform.translation.x == pose.x and _ns(tf.transforms[0].header) == pose.stamp_ns
+    for grid in got["/local_map"]:
+        cells = np.asarray(grid.data, np.int8).reshape(grid.info.height, grid.info.width)
+        np.testing.assert_array_equal(cells, replies["map"][_ns(grid.header)].occupancy.T.astype(np.int8))
+    for diag in got["/latency"]:
+        stamps_of = replies["action"][_ns(diag.header)].stamps
+        sent_ns = stamps_of[STAMP_SCAN_SENT]
+        want = {k: f"{(v - sent_ns) / 1e6:.3f}" for k, v in stamps_of.items() if k != STAMP_SCAN_SENT}
+        assert {v.key: v.value for v in diag.status[0].values} == want and len(want) >= 3
