@@ -140,3 +140,28 @@ def test_train_joint_and_eval_run_on_an_imported_dataset_without_map_labels(orig
                  "--trajectory-steps", "20")  # fmt: skip
     metrics = json.loads(result[result.index("{") :])
     assert np.isfinite(metrics["ate_m"]) and "map_mse" not in metrics
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_a_killed_import_leaves_no_dataset_and_a_rerun_deletes_its_leftover(original, tmp_path):
+    from server_fixtures import wait_until
+
+    _, ds, episodes = original
+    bag = write_ros2(tmp_path / "big", episodes * 15, ds.meta["dt"], "mcap")  # 300 episodes: a while to write
+    argv = [sys.executable, "-m", "pact", "data", "import", str(bag), "--out", str(tmp_path / "ds"),
+            "--odom-topic", "/odom", "--no-progress"]  # fmt: skip
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        leftover = wait_until(lambda: list(tmp_path.glob(".tmp-ds-*")), 180, "the import's temp folder", 0.005)[0]
+        wait_until(lambda: (leftover / "meta.json").exists(), 30, "its meta.json", 0.005)
+        assert proc.poll() is None, "the import finished before it could be killed"
+    finally:
+        proc.kill()
+        proc.wait(30)
+    assert not (tmp_path / "ds").exists() and leftover.exists()
+    assert json.loads((leftover / "meta.json").read_text())["complete"] is False
+    done = subprocess.run(argv, capture_output=True, text=True, timeout=180)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert json.loads(done.stdout)["episodes"] == 300 and open_dataset(tmp_path / "ds").meta["complete"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["big", "ds"]  # the killed one's folder is gone

@@ -18,6 +18,7 @@ from mcap_ros2.decoder import DecoderFactory
 from model_fixtures import record
 from server_fixtures import Driver, RobotFleet, Stack, small_bundle, wait_until  # noqa: F401
 
+from clients.client import PactClient
 from clients.logs.export import START_NS, export_episode
 from clients.stack import endpoint
 from server.protocol import STAMP_SCAN_SENT
@@ -156,3 +157,31 @@ def test_a_recording_of_the_real_serving_stack_holds_what_the_robot_sent_and_got
         sent_ns = stamps_of[STAMP_SCAN_SENT]
         want = {k: f"{(v - sent_ns) / 1e6:.3f}" for k, v in stamps_of.items() if k != STAMP_SCAN_SENT}
         assert {v.key: v.value for v in diag.status[0].values} == want and len(want) >= 3
+
+
+@pytest.mark.timeout(120)
+def test_a_killed_recorder_leaves_no_log_under_its_name_and_a_rerun_writes_one(tmp_path):
+    responder = Responder("car")
+    out = tmp_path / "run.mcap"
+    argv = [sys.executable, "-m", "pact", "data", "record", "--robot", "car", "--out", str(out),
+            "--connect", endpoint(responder.port)]  # fmt: skip
+    client = PactClient("car", responder.client_options())
+    try:
+        proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        leftover = wait_until(lambda: list(tmp_path.glob(".tmp-run.mcap-*")), 60, "the recorder's temp file")[0]
+        for seq in range(20):  # traffic to record while it is killed
+            client.publish_scan(seq, np.full(720, 3.0, np.float32), 0.0)
+            time.sleep(1 / 13)
+        proc.kill()
+        proc.wait(30)
+        assert not out.exists() and leftover.exists()  # kept: it may be a recording's only copy
+        with open(leftover, "rb") as f, pytest.raises(Exception):  # noqa: B017, PT011 - no footer, no summary
+            make_reader(f).get_summary()
+        done = subprocess.run([*argv, "--duration", "1"], capture_output=True, text=True, timeout=60)
+    finally:
+        client.close()
+        responder.close()
+    assert done.returncode == 0, done.stderr[-3000:]
+    with open(out, "rb") as f:
+        assert make_reader(f).get_summary() is not None
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([leftover.name, "run.mcap"])

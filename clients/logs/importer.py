@@ -2,7 +2,8 @@
 
 Everything is written under ``.tmp-<name>-<pid>/`` beside the output and renamed to it in one
 step once complete, so a killed import leaves only that folder (its meta.json says
-``"complete": false``), never a directory that reads as a finished dataset. Local-map labels are
+``"complete": false``), never a directory that reads as a finished dataset; the next import into
+the same output deletes such leftovers of processes that are gone. Local-map labels are
 rendered from ``--map`` at each pose (sim.localmap, the poses must then be in that map's frame);
 without a map the dataset says ``"map_labels": false`` and holds no local maps.
 """
@@ -60,6 +61,28 @@ def _episode(piece: Piece, index: int, occ, map_labels) -> Episode:
     )  # fmt: skip
 
 
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process
+        return True
+    return True
+
+
+def remove_stale_temps(out: Path) -> list[Path]:
+    """Delete the half-written imports into ``out`` left by killed processes (their pid in the
+    name is gone): everything in them comes from the bag again, so they would only pile up.
+    Those of imports still running are kept. Returns what was deleted."""
+    prefix = f"{TMP_PREFIX}{out.name}-"
+    stale = [p for p in out.parent.glob(f"{prefix}*")
+             if p.name[len(prefix):].isdigit() and not _alive(int(p.name[len(prefix):]))]  # fmt: skip
+    for path in stale:
+        shutil.rmtree(path, ignore_errors=True)
+    return stale
+
+
 def import_bag(settings: ImportSettings, *, progress: bool = True) -> dict:
     """Import ``settings.bag`` into the new directory ``settings.out``; returns the summary."""
     t0 = time.perf_counter()
@@ -84,9 +107,11 @@ def import_bag(settings: ImportSettings, *, progress: bool = True) -> dict:
     if not pieces:
         raise ValueError(f"no episode of >= {settings.min_steps} steps in {settings.bag}: dropped {dict(dropped)}"
                          + (f"; {streams.stopped}" if streams.stopped else ""))  # fmt: skip
+    out.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temps(out)
     tmp = out.parent / f"{TMP_PREFIX}{out.name}-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
+    tmp.mkdir()
     source = {
         "bag": str(settings.bag), "topics": streams.topics, "scan_geometries": streams.scan_geometries,
         "settings": asdict(settings), "dropped": dict(dropped), "stopped": streams.stopped,

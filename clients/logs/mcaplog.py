@@ -5,7 +5,9 @@ Topics: ``/scan`` (sensor_msgs/LaserScan in ``base_link``), ``/odom`` (nav_msgs/
 ``/local_map`` (nav_msgs/OccupancyGrid in ``base_link``, see clients/frames.py),
 ``/ackermann_cmd`` (the action) and ``/latency`` (diagnostic_msgs/DiagnosticArray, one value per
 pipeline stage in ms). The file is written under a temporary name and renamed when closed, so a
-killed writer leaves no file that reads as a finished log.
+killed writer leaves no file that reads as a finished log; the leftover ``.tmp-<name>-<pid>`` is
+kept (it may hold the only copy of a recording, and ``pact data import`` reads such a file front
+to back) and never blocks a rerun, which writes under its own pid.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from mcap_ros2.writer import Writer
 
 from clients.frames import BASE_FRAME, ODOM_FRAME, grid_from_local_map, split_stamp, yaw_quaternion
 from clients.logs import rosmsgs
+from sim.dataset import TMP_PREFIX
 from sim.sensor import BeamLayout
 
 TOPICS = {
@@ -50,7 +53,7 @@ class McapLog:
 
     def __init__(self, path: str | os.PathLike):
         self.path = Path(path)
-        self.tmp = self.path.with_name(f".tmp-{self.path.name}-{os.getpid()}")
+        self.tmp = self.path.with_name(f"{TMP_PREFIX}{self.path.name}-{os.getpid()}")
         self.file = open(self.tmp, "wb")  # noqa: SIM115 - closed in close(), renamed only when complete
         self.writer = Writer(self.file)
         self.schemas: dict[str, object] = {}
