@@ -54,7 +54,9 @@ WORKDIR /home/pact
 VOLUME ["/bundle"]
 # Zenoh (router/peer listen port) and the HTTP gateway.
 EXPOSE 7447 8000
+# Healthy = this container's own backbone announces its liveliness token (`pact serve health`);
+# docker/compose.yaml sets each service's own role (head/policy, monitor, ...).
 HEALTHCHECK --interval=10s --timeout=5s --start-period=20s --retries=3 \
-  CMD ["pact", "health"]
+  CMD ["pact", "serve", "health", "backbone", "--connect", "tcp/127.0.0.1:7447"]
 ENTRYPOINT ["pact"]
 CMD ["--help"]

@@ -9,6 +9,8 @@
 
 from __future__ import annotations
 
+import json
+import re
 import shutil
 import subprocess
 import sys
@@ -122,3 +124,11 @@ def test_compose_topology_as_local_processes_serves_a_robot(small_bundle, tmp_pa
             except subprocess.TimeoutExpired:
                 proc.kill()
                 pytest.fail(f"{name} did not stop on SIGTERM:\n{(tmp_path / f'{name}.log').read_text()[-2000:]}")
+
+
+def test_the_dockerfile_healthcheck_is_a_real_pact_command():
+    text = (DOCKER / "Dockerfile").read_text()
+    command = json.loads(re.search(r"HEALTHCHECK[^\n]*\\\n\s*CMD (\[.*\])", text).group(1))
+    assert command[0] == "pact"
+    result = subprocess.run([sys.executable, "-m", "pact", *command[1:], "--help"], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr

@@ -79,9 +79,14 @@ def world(default_bundle, tmp_path_factory):
         yield stack, robot, drive, lambda: (tmp / "bridge.log").read_text(errors="replace")
     finally:
         robot.close()
-        bridge.terminate()
-        assert bridge.wait(20) == 0, (tmp / "bridge.log").read_text(errors="replace")[-3000:]
         stack.stop_all()
+        bridge.terminate()
+        try:
+            code = bridge.wait(20)
+        except subprocess.TimeoutExpired:
+            bridge.kill()
+            code = "no exit 20 s after SIGTERM"
+        assert code == 0, (tmp / "bridge.log").read_text(errors="replace")[-3000:]
 
 
 def step(robot: RosRobot, drive: Drive) -> bool:
