@@ -128,11 +128,10 @@ class PactClient:
         self._scan_pub = declare_fast_publisher(self.session, protocol.scan_key(robot_id))
         self._image_pub = None  # declared by the first publish_image (rgb robots)
         self._reset_pose: tuple[float, float, float] | None = None  # carried by the next scan
-        self._subs = [
-            self.session.declare_subscriber(protocol.robot_key(robot_id, topic), self._on_output(topic))
-            for topic in outputs
-        ]
-        self._subs.append(self.session.declare_subscriber(protocol.error_key(robot_id), self._on_error))
+        self._outputs: dict[str, Any] = {}  # reply topic -> its subscriber
+        for topic in outputs:
+            self.follow(topic)
+        self._error_sub = self.session.declare_subscriber(protocol.error_key(robot_id), self._on_error)
 
     # -- Zenoh callbacks: decode, file, return. -------------------------------------------------
 
@@ -169,6 +168,17 @@ class PactClient:
         self.status = status
         for callback in self._status_callbacks:
             callback(status)
+
+    def follow(self, topic: str, on: bool = True) -> None:
+        """Subscribe to (or, with ``on`` False, drop) one reply topic while running: a reply nobody
+        reads costs its head a delivery and this process a decode."""
+        if topic not in OUTPUTS:
+            raise ValueError(f"unknown output {topic!r}; choose from {sorted(OUTPUTS)}")
+        if on and topic not in self._outputs:
+            key = protocol.robot_key(self.robot_id, topic)
+            self._outputs[topic] = self.session.declare_subscriber(key, self._on_output(topic))
+        elif not on and topic in self._outputs:
+            self._outputs.pop(topic).undeclare()
 
     # -- Robot side. ----------------------------------------------------------------------------
 
@@ -259,7 +269,7 @@ class PactClient:
     # -- Lifetime. -----------------------------------------------------------------------------
 
     def close(self) -> None:
-        for sub in [*self._subs, self._status_sub]:
+        for sub in [*self._outputs.values(), self._error_sub, self._status_sub]:
             if sub is not None:
                 sub.undeclare()
         self._scan_pub.undeclare()

@@ -104,10 +104,11 @@ class PactBridge(Node):
         self.diag_pub = self.create_publisher(DiagnosticArray, params.diagnostics_topic, QoSProfile(depth=10))
 
         options = ZenohOptions(listen=[EPHEMERAL_ENDPOINT], connect=params.endpoints)
-        self.client = PactClient(params.robot_id, options, keep=64, on_reply=self._on_reply)
+        self.client = PactClient(params.robot_id, options, outputs=("action",), keep=64, on_reply=self._on_reply)
         self.client.follow_status()
         self.create_subscription(LaserScan, params.scan_topic, self._on_scan, qos_profile_sensor_data)
         self.create_timer(1.0, self._publish_diagnostics)
+        self.create_timer(0.5, self._follow_listeners)
         self._wake = threading.Event()
         self._closing = threading.Event()
         threading.Thread(target=self._learn_model_layout, name="model-layout", daemon=True).start()
@@ -251,6 +252,16 @@ class PactBridge(Node):
                 self._next_stop_ns = now + int(1e9 / self.params.stop_rate_hz)
         if due:
             self._send(0.0, 0.0, time.time_ns())
+
+    def _follow_listeners(self) -> None:
+        """Ask PACT for the pose and the map only while someone on the ROS side listens (RViz,
+        Nav2, a recorder): an unread map costs the mapping head a delivery and this bridge a
+        decode and a 4 kB message per scan."""
+        pose_wanted = self.odom_pub.get_subscription_count() > 0 or (
+            self.tf_pub is not None and self.tf_pub.get_subscription_count() > 0
+        )
+        self.client.follow("pose", pose_wanted)
+        self.client.follow("map", self.map_pub.get_subscription_count() > 0)
 
     def _publish_diagnostics(self) -> None:
         status = self.client.status
