@@ -94,6 +94,8 @@ class MonitorCore:
         self.robots: dict[str, RobotStats] = {}
         self.batches: deque = deque()  # (t_ns, batch size) per embedding
         self.alerting: set[tuple[str, str]] = set()
+        self.roles: dict[str, set[str]] = {}  # role -> its live instances (liveliness tokens)
+        self.role_events: list[dict[str, Any]] = []  # alerts about roles, published with the next status
 
     def robot(self, robot: str) -> RobotStats:
         return self.robots.setdefault(robot, RobotStats())
@@ -126,6 +128,25 @@ class MonitorCore:
             r.add(f"e2e_{head}", now, e2e)
             if head == "policy" and e2e > self.config.budget_ms:
                 r.misses += 1
+
+    def on_liveliness(self, role: str, instance: str, alive: bool, now: int) -> None:
+        """A server's token appeared or went. The last instance of a role going is an alert (a
+        crash, or a supervisor restarting it); a role coming back after that is one too."""
+        live = self.roles.setdefault(role, set())
+        if alive:
+            if not live and (role, "role_down") in self.alerting:
+                self.alerting.discard((role, "role_down"))
+                self.role_events.append(self._role_alert(role, "role_up", f"{role} is back ({instance})", now))
+            live.add(instance)
+        else:
+            live.discard(instance)
+            if not live:
+                self.alerting.add((role, "role_down"))
+                self.role_events.append(self._role_alert(role, "role_down", f"no live {role} instance", now))
+
+    @staticmethod
+    def _role_alert(role: str, kind: str, message: str, now: int) -> dict[str, Any]:
+        return {"role": role, "kind": kind, "sent_ns": now, "message": message}
 
     def on_error(self, robot: str) -> None:
         self.robot(robot).errors += 1
@@ -194,6 +215,8 @@ class MonitorCore:
                     )
                 elif not bad:
                     self.alerting.discard((name, kind))
+        alerts += self.role_events
+        self.role_events = []
         sizes = [b for _, b in self.batches]
         status = {
             "sent_ns": now,
@@ -202,6 +225,7 @@ class MonitorCore:
             "robots": robots,
             "batch": {"mean": float(np.mean(sizes)) if sizes else 0.0, "max": max(sizes, default=0), "n": len(sizes)},
             "alerts": sorted(f"{r}:{k}" for r, k in self.alerting),
+            "roles": {role: len(live) for role, live in sorted(self.roles.items())},
         }
         return status, alerts
 
@@ -261,6 +285,7 @@ def run_monitor(
         session.declare_subscriber(p.ERROR_SUBSCRIPTION, enqueue_samples(q, "error"))
         for head in p.HEAD_KINDS:
             session.declare_subscriber(p.output_subscription(head), enqueue_samples(q, head))
+        session.liveliness().declare_subscriber(f"{p.LIVELINESS_PREFIX}/**", enqueue_liveliness(q), history=True)
         token = session.liveliness().declare_token(p.liveliness_key("monitor", instance_id("monitor")))
         status_pub = session.declare_publisher(p.MONITOR_STATUS_KEY)
         alert_pub = session.declare_publisher(p.MONITOR_ALERT_KEY)
@@ -288,7 +313,24 @@ def run_monitor(
         server.shutdown()
 
 
+def enqueue_liveliness(q: queue.Queue):
+    """Liveliness samples into the monitor's queue as ("alive", key, b"1" or b"", now)."""
+    import zenoh
+
+    def callback(sample) -> None:
+        alive = b"1" if sample.kind == zenoh.SampleKind.PUT else b""
+        try:
+            q.put_nowait(("alive", str(sample.key_expr), alive, p.now_ns()))
+        except queue.Full:
+            pass
+
+    return callback
+
+
 def feed(core: MonitorCore, kind: str, key: str, payload: bytes, now: int) -> None:
+    if kind == "alive":
+        core.on_liveliness(p.role_from_liveliness_key(key), p.instance_from_liveliness_key(key), bool(payload), now)
+        return
     try:
         robot = p.robot_from_key(key)
         if kind == "scan":

@@ -77,3 +77,23 @@ def test_percentiles_are_numpys_linear_percentiles():
     for n in (1, 2, 3, 10, 130, 1000):
         values = rng.exponential(20.0, n)
         np.testing.assert_allclose(percentiles(values), np.percentile(values, [50, 95, 99]), rtol=0, atol=1e-9)
+
+
+def test_a_role_losing_its_last_instance_raises_an_alert_and_its_return_another():
+    core = MonitorCore(MonitorConfig())
+    core.on_liveliness("backbone", "bb-1", True, 0)
+    core.on_liveliness("head/policy", "p-1", True, 0)
+    core.on_liveliness("head/policy", "p-2", True, 0)
+    core.on_liveliness("head/policy", "p-1", False, 1)  # a replica is left: no alert
+    status, alerts = core.status(2)
+    assert alerts == [] and status["roles"] == {"backbone": 1, "head/policy": 1}
+    core.on_liveliness("backbone", "bb-1", False, 3)
+    status, alerts = core.status(4)
+    assert [(a["role"], a["kind"]) for a in alerts] == [("backbone", "role_down")]
+    assert "backbone:role_down" in status["alerts"] and status["roles"]["backbone"] == 0
+    core.on_liveliness("backbone", "bb-2", True, 5)
+    status, alerts = core.status(6)
+    assert [(a["role"], a["kind"], a["message"]) for a in alerts] == [
+        ("backbone", "role_up", "backbone is back (bb-2)")
+    ]
+    assert "backbone:role_down" not in status["alerts"]

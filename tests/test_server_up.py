@@ -79,6 +79,8 @@ def test_pact_up_restarts_a_killed_backbone_and_serves_again(small_bundle, tmp_p
     wait_until(lambda: "restarted backbone" in log.read_text(), 30, "the backbone's restart")
     wait_until(lambda: httpx.get(f"{proc.gateway_url}/healthz", timeout=2).status_code == 200, 60, "health again", 0.3)
     assert "backbone exited (code -9)" in log.read_text()
+    wait_until(lambda: "ALERT backbone is back" in log.read_text(), 30, "the monitor's alerts")
+    assert "ALERT no live backbone instance" in log.read_text()
     children = psutil.Process(proc.pid).children(recursive=True)
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(30) == 0, log.read_text()

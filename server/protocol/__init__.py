@@ -80,6 +80,7 @@ from server.protocol.keys import (
     output_subscription,
     robot_from_key,
     robot_key,
+    role_from_liveliness_key,
     scan_key,
 )
 from server.protocol.outputs import (
@@ -191,6 +192,7 @@ __all__ = [
     "image_key",
     "image_message",
     "instance_from_liveliness_key",
+    "role_from_liveliness_key",
     "liveliness_key",
     "liveliness_selector",
     "now_ns",

@@ -115,6 +115,11 @@ def instance_from_liveliness_key(key: str) -> str:
     return str(key).rsplit("/", 1)[-1]
 
 
+def role_from_liveliness_key(key: str) -> str:
+    """``backbone`` of ``pact/alive/backbone/<id>``, ``head/policy`` of ``pact/alive/head/policy/<id>``."""
+    return str(key)[len(LIVELINESS_PREFIX) + 1 :].rsplit("/", 1)[0]
+
+
 def check_robot_id(robot: str) -> str:
     if not isinstance(robot, str) or not ROBOT_ID_PATTERN.fullmatch(robot):
         raise ProtocolError(
