@@ -11,9 +11,13 @@ from pathlib import Path
 
 import typer
 
+from server.backbone import BackboneConfig
+
 serve_app = typer.Typer(help="Run one serving process (see `pact up` to run them all).", no_args_is_help=True)
 
 MODE = typer.Option("peer", "--mode", help="Zenoh mode: peer (no router), client (towards a router) or router.")
+BACKBONE = BackboneConfig()  # the one owner of the backbone's defaults; its flags read them
+
 LISTEN = typer.Option([], "--listen", help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable).")
 CONNECT = typer.Option([], "--connect", help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable).")
 BUNDLE = typer.Option(..., "--bundle", exists=True, file_okay=False, help="Exported bundle directory (pact export).")
@@ -35,30 +39,36 @@ def _start(mode: str, listen: list[str], connect: list[str], log_level: str, def
 @serve_app.command("backbone")
 def backbone(
     bundle: Path = BUNDLE,
-    batch_wait_ms: float = typer.Option(2.0, help="Longest wait for other robots' scans to share a batch (ms)."),
-    max_batch: int = typer.Option(64, help="Most robots in one trunk call."),
+    batch_wait_ms: float = typer.Option(
+        BACKBONE.batch_wait_ms, help="Longest wait for other robots' scans to share a batch (ms)."
+    ),
+    max_batch: int = typer.Option(BACKBONE.max_batch, help="Most robots in one trunk call."),
     max_tokenize: int = typer.Option(
         None,
         help="Most scans in one tokenizer call (a robot's scans share one). Default: 1, or 4 with --variant bf16 "
         "(per scan, ONNX Runtime is slower in big calls, the bf16 package faster).",
         show_default=False,
     ),
-    session_ttl_s: float = typer.Option(5.0, help="A robot silent this long loses its window (s)."),
-    max_gap: int = typer.Option(3, help="Missing scans tolerated before a robot's window restarts."),
+    session_ttl_s: float = typer.Option(BACKBONE.session_ttl_s, help="A robot silent this long loses its window (s)."),
+    max_gap: int = typer.Option(BACKBONE.max_gap, help="Missing scans tolerated before a robot's window restarts."),
     threads: int = typer.Option(
-        1, help="ONNX Runtime intra-op threads per graph (tokenizer and trunk run on two threads already)."
+        BACKBONE.threads,
+        help="ONNX Runtime intra-op threads per graph (tokenizer and trunk run on two threads already).",
     ),
     trunk_tokenizes: bool = typer.Option(
-        False, help="The trunk thread also tokenizes when it has no trunk work (helps only when overloaded)."
+        BACKBONE.trunk_tokenizes,
+        help="The trunk thread also tokenizes when it has no trunk work (helps only when overloaded).",
     ),
-    variant: str = typer.Option("fp32", help="Tokenizer/trunk variant: fp32, int8 or bf16 (see pact export --help)."),
+    variant: str = typer.Option(
+        BACKBONE.variant, help="Tokenizer/trunk variant: fp32, int8 or bf16 (see pact export --help)."
+    ),
     mode: str = MODE,
     listen: list[str] = LISTEN,
     connect: list[str] = CONNECT,
     log_level: str = LOG,
 ) -> None:
     """The backbone: tokenizer + trunk, per-robot windows, micro-batching; publishes pact/<robot>/embedding."""
-    from server.backbone import BackboneConfig, run_backbone
+    from server.backbone import run_backbone
 
     options, stop = _start(mode, listen, connect, log_level, default_listen=True)
     config = BackboneConfig(
