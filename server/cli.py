@@ -1,8 +1,10 @@
 """`pact serve backbone|head|monitor|gateway` and `pact up`.
 
 Heavy imports (onnxruntime, zenoh, fastapi) happen inside the commands so `pact --help` is fast.
-Every server takes the same Zenoh flags: --mode (peer|client|router), --listen, --connect. With
-none, the backbone listens on tcp/127.0.0.1:7447 and every other process connects to it.
+Every server takes the same Zenoh flags: --mode (peer|client|router), --listen, --connect and
+--zenoh-config FILE (or $ZENOH_CONFIG), merged as server/transport.py says: embedded defaults <
+the file < the flags. With none, the backbone listens on tcp/127.0.0.1:7447 and every other
+process connects to it.
 """
 
 from __future__ import annotations
@@ -13,23 +15,51 @@ import typer
 
 serve_app = typer.Typer(help="Run one serving process (see `pact up` to run them all).", no_args_is_help=True)
 
-MODE = typer.Option("peer", "--mode", help="Zenoh mode: peer (no router), client (towards a router) or router.")
+MODE = typer.Option(
+    None,
+    "--mode",
+    help="Zenoh mode: peer (no router), client (towards a router) or router [default: the config file's, or peer].",
+    show_default=False,
+)
 LISTEN = typer.Option([], "--listen", help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable).")
 CONNECT = typer.Option([], "--connect", help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable).")
+ZENOH_CONFIG = typer.Option(
+    None,
+    "--zenoh-config",
+    exists=True,
+    dir_okay=False,
+    help="A Zenoh JSON5 config (TLS, access control; `pact security init` writes them); the flags above win over "
+    "it. Default: $ZENOH_CONFIG, if set.",
+)
 BUNDLE = typer.Option(..., "--bundle", exists=True, file_okay=False, help="Exported bundle directory (pact export).")
 LOG = typer.Option("INFO", "--log-level", help="Python log level.")
 
 
-def _start(mode: str, listen: list[str], connect: list[str], log_level: str, default_listen: bool = False):
-    """Logging, parent-death signal and the stop event, then the Zenoh options for this process."""
+def _start(
+    mode: str | None,
+    listen: list[str],
+    connect: list[str],
+    zenoh_config: Path | None,
+    log_level: str,
+    default_listen: list[str] | None = None,
+):
+    """Logging, parent-death signal and the stop event, then the Zenoh options for this process.
+    ``default_listen``: where this process listens when neither a flag nor a config file says."""
     from server.process import die_with_parent, setup_logging, stop_event_on_signals
-    from server.transport import DEFAULT_ENDPOINT, ZenohOptions
+    from server.transport import config_file_in_effect
 
     setup_logging(log_level)
     die_with_parent()
-    if default_listen and mode == "peer" and not listen and not connect:
-        listen = [DEFAULT_ENDPOINT]
-    return ZenohOptions(mode=mode, listen=listen, connect=connect), stop_event_on_signals()
+    if default_listen and not config_file_in_effect(zenoh_config) and mode in (None, "peer", "router"):
+        if not listen and not connect:
+            listen = default_listen
+    return _options(mode, listen, connect, zenoh_config), stop_event_on_signals()
+
+
+def _options(mode: str | None, listen: list[str], connect: list[str], zenoh_config: Path | None):
+    from server.transport import ZenohOptions
+
+    return ZenohOptions(mode=mode, listen=listen, connect=connect, config_file=zenoh_config)
 
 
 @serve_app.command("backbone")
@@ -55,12 +85,14 @@ def backbone(
     mode: str = MODE,
     listen: list[str] = LISTEN,
     connect: list[str] = CONNECT,
+    zenoh_config: Path = ZENOH_CONFIG,
     log_level: str = LOG,
 ) -> None:
     """The backbone: tokenizer + trunk, per-robot windows, micro-batching; publishes pact/<robot>/embedding."""
     from server.backbone import BackboneConfig, run_backbone
+    from server.transport import DEFAULT_ENDPOINT
 
-    options, stop = _start(mode, listen, connect, log_level, default_listen=True)
+    options, stop = _start(mode, listen, connect, zenoh_config, log_level, default_listen=[DEFAULT_ENDPOINT])
     config = BackboneConfig(
         batch_wait_ms=batch_wait_ms,
         max_batch=max_batch,
@@ -90,6 +122,7 @@ def head(
     mode: str = MODE,
     listen: list[str] = LISTEN,
     connect: list[str] = CONNECT,
+    zenoh_config: Path = ZENOH_CONFIG,
     log_level: str = LOG,
 ) -> None:
     """A head worker: loads only its heads' graphs; replicas of one kind share robots by rendezvous hashing."""
@@ -99,7 +132,7 @@ def head(
     unknown = sorted(set(kinds) - set(HEAD_KINDS))
     if unknown or len(set(kinds)) != len(kinds):
         raise typer.BadParameter(f"heads must be distinct, among {', '.join(HEAD_KINDS)}; got {' '.join(kinds)}")
-    options, stop = _start(mode, listen, connect, log_level)
+    options, stop = _start(mode, listen, connect, zenoh_config, log_level)
     run_head(kinds, bundle, options, threads, stop, state_ttl_s)
 
 
@@ -112,47 +145,60 @@ def monitor(
     mode: str = MODE,
     listen: list[str] = LISTEN,
     connect: list[str] = CONNECT,
+    zenoh_config: Path = ZENOH_CONFIG,
     log_level: str = LOG,
 ) -> None:
     """Latency-budget monitor: per robot and stage p50/p95/p99, misses, rate; publishes pact/monitor/status."""
     from server.monitor import MonitorConfig, run_monitor
 
-    options, stop = _start(mode, listen, connect, log_level)
+    options, stop = _start(mode, listen, connect, zenoh_config, log_level)
     run_monitor(options, MonitorConfig(rate_hz=rate_hz, window_s=window_s), metrics_host, metrics_port, stop)
 
 
 @serve_app.command("gateway")
 def gateway(
-    host: str = typer.Option("127.0.0.1", help="HTTP bind address."),
+    host: str = typer.Option("127.0.0.1", help="HTTP bind address (beyond loopback a bearer token is required)."),
     port: int = typer.Option(8000, help="HTTP port."),
     timeout_s: float = typer.Option(2.0, help="How long /predict waits for the backbone and heads (s)."),
+    token_file: Path = typer.Option(
+        None, "--token-file", exists=True, dir_okay=False, help="Bearer token (first line); else $PACT_GATEWAY_TOKEN."
+    ),
     mode: str = MODE,
     listen: list[str] = LISTEN,
     connect: list[str] = CONNECT,
+    zenoh_config: Path = ZENOH_CONFIG,
     log_level: str = LOG,
 ) -> None:
     """HTTP gateway: POST /predict, GET /healthz, /metrics, /model (asks the running servers over Zenoh)."""
     from server.gateway import run_gateway
     from server.process import die_with_parent, setup_logging, stop_event_on_signals
-    from server.transport import ZenohOptions
+    from server.security.token import required_token
 
     setup_logging(log_level)
+    try:
+        token = required_token(host, token_file)
+    except ValueError as err:
+        raise typer.BadParameter(str(err)) from None
     die_with_parent()
     # uvicorn handles SIGINT/SIGTERM itself, then re-raises the signal to the handler it found.
     # Finding this one, a requested stop exits 0 like every other server (not killed by SIGTERM, -15).
     stop_event_on_signals()
-    run_gateway(ZenohOptions(mode=mode, listen=listen, connect=connect), host, port, timeout_s)
+    run_gateway(_options(mode, listen, connect, zenoh_config), host, port, timeout_s, token)
 
 
 @serve_app.command("router")
 def router(
-    listen: list[str] = typer.Option(["tcp/0.0.0.0:7447"], "--listen", help="Endpoint(s) to listen on."),
+    listen: list[str] = typer.Option(
+        [], "--listen", help="Endpoint(s) to listen on [default: the config file's, or tcp/0.0.0.0:7447]."
+    ),
+    zenoh_config: Path = ZENOH_CONFIG,
     log_level: str = LOG,
 ) -> None:
-    """A Zenoh router for multi-host deployments (no zenohd needed): servers and robots connect in client mode."""
+    """A Zenoh router for multi-host deployments (no zenohd needed): servers and robots connect in client mode.
+    With a `pact security init` config it is where the access control is enforced."""
     from server.router import run_router
 
-    options, stop = _start("router", listen, [], log_level)
+    options, stop = _start("router", listen, [], zenoh_config, log_level, default_listen=["tcp/0.0.0.0:7447"])
     run_router(options, stop)
 
 
@@ -165,12 +211,13 @@ def health(
     timeout_s: float = typer.Option(2.0, help="How long to wait for liveliness replies (s)."),
     mode: str = typer.Option("client", "--mode", help="Zenoh mode of the probe session."),
     connect: list[str] = CONNECT,
+    zenoh_config: Path = ZENOH_CONFIG,
 ) -> None:
     """Exit 0 when a process of ROLE on this host is alive on the Zenoh network (a container HEALTHCHECK)."""
     from server.health import is_healthy
     from server.transport import ZenohOptions
 
-    options = ZenohOptions(mode=mode, connect=connect)
+    options = ZenohOptions(mode=mode, connect=connect, config_file=zenoh_config)
     if not is_healthy(options, role, this_host=not any_host, timeout_s=timeout_s):
         typer.echo(f"unhealthy: no live {role} instance{'' if any_host else ' on this host'}", err=True)
         raise typer.Exit(1)
@@ -179,7 +226,12 @@ def health(
 
 def up(
     bundle: Path = BUNDLE,
-    endpoint: str = typer.Option("tcp/127.0.0.1:7447", help="Zenoh endpoint the backbone listens on."),
+    endpoint: str = typer.Option(
+        None,
+        help="Zenoh endpoint the backbone listens on (with --secure: the router) [default: tcp/127.0.0.1:7447; "
+        "with --secure tls/localhost:7447].",
+        show_default=False,
+    ),
     gateway_port: int = typer.Option(8000, help="Gateway HTTP port (127.0.0.1)."),
     metrics_port: int = typer.Option(9464, help="Monitor's Prometheus port (127.0.0.1)."),
     threads: int = typer.Option(1, help="Backbone's ONNX Runtime intra-op threads per graph."),
@@ -195,25 +247,42 @@ def up(
         help="on-failure: restart a server that exits on its own (backoff from 0.5 s doubling to 10 s, at most 5 "
         "restarts in 120 s, then stop everything); never: stop everything when one exits.",
     ),
+    zenoh_config: Path = typer.Option(
+        None, "--zenoh-config", exists=True, dir_okay=False, help="A Zenoh config file every server reads."
+    ),
+    secure: Path = typer.Option(
+        None,
+        "--secure",
+        exists=True,
+        file_okay=False,
+        help="A `pact security init` directory: a router enforcing its access control, every server its client "
+        "over mTLS (docs/security.md).",
+    ),
     log_level: str = LOG,
 ) -> None:
-    """Run backbone, policy/odometry/mapping heads, monitor and gateway on this machine (no router),
-    restarting any that fails."""
+    """Run backbone, policy/odometry/mapping heads, monitor and gateway on this machine (no router;
+    with --secure, behind a router over mTLS), restarting any that fails."""
     from server.launch import StackPlan
     from server.process import setup_logging, stop_event_on_signals
+    from server.security.layout import DEFAULT_ROUTER_ENDPOINT
     from server.supervisor import RestartPolicy
+    from server.transport import DEFAULT_ENDPOINT
     from server.up import run_up
 
     if restart not in ("on-failure", "never"):
         raise typer.BadParameter(f"--restart must be on-failure or never, got {restart!r}")
+    if secure is not None and zenoh_config is not None:
+        raise typer.BadParameter("--secure gives each server its own config; it cannot take --zenoh-config as well")
     setup_logging(log_level)
     plan = StackPlan(
         bundle,
-        endpoint,
+        endpoint or (DEFAULT_ROUTER_ENDPOINT if secure is not None else DEFAULT_ENDPOINT),
         heads_together=heads_together,
         metrics_port=metrics_port,
         gateway_port=gateway_port,
         backbone_args=("--threads", str(threads), "--variant", variant),
+        zenoh_config=zenoh_config,
+        security=secure,
     )
     stop = stop_event_on_signals()
     raise typer.Exit(run_up(plan, stop, RestartPolicy(mode=restart)))

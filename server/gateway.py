@@ -4,13 +4,15 @@ It holds no model: ``/predict`` asks the running backbone (``pact/service/backbo
 for the window's embeddings and then every head's queryable for its output, over Zenoh. Bodies
 are JSON or msgpack (``Content-Type: application/msgpack``); answers are JSON unless the client
 sends ``Accept: application/msgpack``. Bad input answers 4xx with a reason; a backbone or head
-that does not answer is a 503/504 with the reason, never a 500.
+that does not answer is a 503/504 with the reason, never a 500. With a bearer token (required
+beyond loopback, :mod:`server.security.token`) every route but ``/healthz`` answers 401 without it.
 """
 
 from __future__ import annotations
 
 import base64
 import binascii
+import hmac
 import json
 import logging
 import time
@@ -19,9 +21,10 @@ from typing import Any, Literal
 
 import msgpack
 import numpy as np
-from fastapi import FastAPI, HTTPException, Request
+from fastapi import Depends, FastAPI, HTTPException, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, Response
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel, Field, ValidationError, field_validator, model_validator
 
 from server import protocol as p
@@ -120,8 +123,29 @@ class Health(BaseModel):
     monitor: list[str]
 
 
-def create_app(zenoh_options: Any, timeout_s: float = 2.0, max_body_bytes: int = p.MAX_PREDICT_BYTES) -> FastAPI:
-    """The gateway app; its Zenoh session opens at start-up (after uvicorn is running)."""
+UNAUTHORIZED = {401: {"description": "missing or wrong bearer token (a gateway started with one)"}}
+
+
+def bearer_guard(token: str | None):
+    """A route dependency: with a token, the request must carry ``Authorization: Bearer <token>``
+    (compared in constant time); without one, everything passes (loopback only)."""
+    scheme = HTTPBearer(auto_error=False, description="the gateway's token (--token-file or $PACT_GATEWAY_TOKEN)")
+
+    def check(credentials: HTTPAuthorizationCredentials | None = Depends(scheme)) -> None:
+        if token is None:
+            return
+        given = credentials.credentials if credentials is not None else ""
+        if not hmac.compare_digest(given.encode(), token.encode()):
+            raise HTTPException(401, "missing or wrong bearer token", headers={"WWW-Authenticate": "Bearer"})
+
+    return Depends(check)
+
+
+def create_app(
+    zenoh_options: Any, timeout_s: float = 2.0, max_body_bytes: int = p.MAX_PREDICT_BYTES, token: str | None = None
+) -> FastAPI:
+    """The gateway app; its Zenoh session opens at start-up (after uvicorn is running).
+    ``token``: the bearer token every route but ``/healthz`` requires (None: none required)."""
     from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Histogram, generate_latest
 
     from server.process import instance_id
@@ -145,6 +169,7 @@ def create_app(zenoh_options: Any, timeout_s: float = 2.0, max_body_bytes: int =
             session.close()
 
     app = FastAPI(title="PACT gateway", version=str(p.SCHEMA_VERSION), lifespan=lifespan)
+    guarded: dict[str, Any] = {"dependencies": [bearer_guard(token)], "responses": UNAUTHORIZED}
 
     @app.middleware("http")
     async def limit_and_time(request: Request, call_next):
@@ -208,6 +233,7 @@ def create_app(zenoh_options: Any, timeout_s: float = 2.0, max_body_bytes: int =
     @app.post(
         "/predict",
         response_model=PredictResponse,
+        **guarded,
         openapi_extra={
             "requestBody": {
                 "required": True,
@@ -255,12 +281,12 @@ def create_app(zenoh_options: Any, timeout_s: float = 2.0, max_body_bytes: int =
         )
         return health if health.ok else JSONResponse(health.model_dump(), status_code=503)
 
-    @app.get("/model")
+    @app.get("/model", **guarded)
     def model() -> dict[str, Any]:
         """The manifest of the bundle the running backbone serves."""
         return p.decode_status(query(p.BACKBONE_MODEL_KEY))["manifest"]
 
-    @app.get("/metrics")
+    @app.get("/metrics", **guarded)
     def metrics() -> Response:
         """Prometheus metrics of the gateway itself (the monitor serves the serving stages')."""
         return Response(generate_latest(registry), media_type=CONTENT_TYPE_LATEST)
@@ -268,7 +294,13 @@ def create_app(zenoh_options: Any, timeout_s: float = 2.0, max_body_bytes: int =
     return app
 
 
-def run_gateway(zenoh_options: Any, host: str, port: int, timeout_s: float) -> None:
+def run_gateway(zenoh_options: Any, host: str, port: int, timeout_s: float, token: str | None = None) -> None:
+    """Serve until stopped; says at start-up whether requests need the bearer token."""
     import uvicorn
 
-    uvicorn.run(create_app(zenoh_options, timeout_s=timeout_s), host=host, port=port, log_level="info")
+    if token is None:
+        log.warning("gateway on %s:%d without a bearer token: anyone on this host may call it", host, port)
+    else:
+        log.info("gateway on %s:%d: every route but /healthz requires the bearer token", host, port)
+    app = create_app(zenoh_options, timeout_s=timeout_s, token=token)
+    uvicorn.run(app, host=host, port=port, log_level="info")

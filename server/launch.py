@@ -5,6 +5,10 @@ listens on the stack's endpoint (the hub everyone connects to: no router on one 
 head workers (one process per kind, or all kinds in one), the monitor and the gateway, each a
 ``pact serve ...`` process. :class:`StackPlan` says which and with what options;
 :mod:`server.supervisor` starts and watches them.
+
+Secure (``security``: a `pact security init` directory): a router listens on the endpoint with
+the access control, and every server is its client over mTLS with its role's certificate and
+config (docs/security.md): the router is where the access control holds.
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from server.protocol import HEAD_KINDS
+from server.security.layout import SecurityDir
 from server.supervisor import python_command
 from server.transport import DEFAULT_ENDPOINT, EPHEMERAL_ENDPOINT
 
@@ -25,6 +30,8 @@ class StackPlan:
     the layout a small machine wants). ``gateway_port`` / ``metrics_port`` None: no gateway /
     no monitor. ``listen_ephemeral``: every process but the backbone also listens on a free
     loopback port, so peers reach each other directly instead of through the backbone.
+    ``zenoh_config``: one Zenoh config file for every process; ``security``: a `pact security
+    init` directory (a router first, each role with its own config; ``endpoint`` is the router's).
     """
 
     bundle: Path
@@ -36,6 +43,14 @@ class StackPlan:
     backbone_args: tuple[str, ...] = ()
     monitor_args: tuple[str, ...] = ()
     listen_ephemeral: bool = False
+    zenoh_config: Path | None = None
+    security: Path | None = None
+
+    def _config(self, identity: str) -> list[str]:
+        """The ``--zenoh-config`` flag of the process with certificate ``identity``."""
+        if self.security is not None:
+            return ["--zenoh-config", str(SecurityDir(self.security).config(identity))]
+        return ["--zenoh-config", str(self.zenoh_config)] if self.zenoh_config is not None else []
 
     def head_processes(self) -> dict[str, tuple[str, ...]]:
         """Process name -> the head kinds it serves."""
@@ -43,7 +58,8 @@ class StackPlan:
 
     def names(self) -> list[str]:
         """Every process, in start order (the backbone first: the others connect to it)."""
-        names = ["backbone", *self.head_processes()]
+        names = ["router"] if self.security is not None else []
+        names += ["backbone", *self.head_processes()]
         if self.metrics_port is not None:
             names.append("monitor")
         if self.gateway_port is not None:
@@ -53,19 +69,26 @@ class StackPlan:
     def command(self, name: str) -> list[str]:
         """The ``pact serve`` command line of process ``name``: ``backbone``, ``heads`` (all of
         :attr:`heads` in one process), a head kind alone (also beside a ``heads`` process, as a
-        second replica), ``monitor`` or ``gateway``."""
+        second replica), ``monitor``, ``gateway`` or (secure) ``router``."""
+        secure = self.security is not None
+        if name == "router" and secure:
+            return python_command("pact", "serve", "router", "--listen", self.endpoint, *self._config("router"))
         if name == "backbone":
-            backbone = ["--bundle", str(self.bundle), "--listen", self.endpoint, *self.backbone_args]
+            hub = ["--connect" if secure else "--listen", self.endpoint]
+            backbone = ["--bundle", str(self.bundle), *hub, *self.backbone_args, *self._config("backbone")]
             return python_command("pact", "serve", "backbone", *backbone)
-        peer = ["--connect", self.endpoint, *(["--listen", EPHEMERAL_ENDPOINT] if self.listen_ephemeral else [])]
+        ephemeral = self.listen_ephemeral and not secure  # a client of the router listens on nothing
+        peer = ["--connect", self.endpoint, *(["--listen", EPHEMERAL_ENDPOINT] if ephemeral else [])]
         kinds = self.heads if name == "heads" else (name,) if name in HEAD_KINDS else None
         if kinds is not None:
-            return python_command("pact", "serve", "head", *kinds, "--bundle", str(self.bundle), *peer)
+            head = [*kinds, "--bundle", str(self.bundle), *peer, *self._config("head")]
+            return python_command("pact", "serve", "head", *head)
         if name == "monitor":
             return python_command("pact", "serve", "monitor", "--metrics-port", str(self.metrics_port),
-                                  *self.monitor_args, *peer)  # fmt: skip
+                                  *self.monitor_args, *peer, *self._config("monitor"))  # fmt: skip
         if name == "gateway":
-            return python_command("pact", "serve", "gateway", "--port", str(self.gateway_port), *peer)
+            gateway = ["--port", str(self.gateway_port), *peer, *self._config("gateway")]
+            return python_command("pact", "serve", "gateway", *gateway)
         raise ValueError(f"no process {name!r} in this stack; it has {self.names()}")
 
     def commands(self) -> dict[str, list[str]]:

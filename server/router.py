@@ -22,7 +22,7 @@ def run_router(options: ZenohOptions, stop: threading.Event) -> None:
     session = open_session(options)
     try:
         token = session.liveliness().declare_token(p.liveliness_key("router", instance_id("router")))
-        log.info("zenoh router listening on %s", ", ".join(options.listen))
+        log.info("zenoh router listening on %s", ", ".join(options.listen) or "its config file's endpoints")
         wait_until_stopped(stop)
         token.undeclare()
     finally:

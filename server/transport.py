@@ -9,14 +9,23 @@ Modes (DESIGN.md section 4):
 - ``client``: connect to a router (``connect`` endpoints); nothing is listened on.
 - ``router``: a Python process can be the router for multi-host deployments.
 
+A Zenoh config file (``--zenoh-config FILE`` or the ``ZENOH_CONFIG`` environment variable, any
+Zenoh 1.x JSON5 config: TLS, access control, ...) is merged in this order, later wins:
+the embedded defaults above < the file < explicit flags (``mode``, ``listen``, ``connect``).
+An embedded default applies only where the file leaves the key unset. ``pact security init``
+writes such files (docs/security.md).
+
 Zenoh's runtime does not survive ``fork()``: open sessions in the process that uses them
 (``pact up`` starts subprocesses, never forks a process that already holds a session).
 """
 
 from __future__ import annotations
 
+import json
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
 if TYPE_CHECKING:
@@ -26,52 +35,83 @@ Mode = Literal["peer", "client", "router"]
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 EPHEMERAL_ENDPOINT = "tcp/127.0.0.1:0"
+CONFIG_ENV = "ZENOH_CONFIG"  # Zenoh's own name for it (zenoh.Config.from_env)
 
 
 @dataclass
 class ZenohOptions:
-    """What a process needs to join the PACT Zenoh network (the CLI's --mode/--listen/--connect)."""
+    """What a process needs to join the PACT Zenoh network (the CLI's --mode/--listen/--connect
+    and --zenoh-config). ``mode`` None: the config file's, or peer."""
 
-    mode: Mode = "peer"
+    mode: Mode | None = None
     listen: Sequence[str] = field(default_factory=list)
     connect: Sequence[str] = field(default_factory=list)
     # Client mode only: how long opening the session waits for the router (None = until it is
     # up, so a server started before its router waits instead of exiting).
     router_timeout_s: float | None = None
+    # None: $ZENOH_CONFIG when set, else none (the embedded defaults alone).
+    config_file: Path | None = None
 
     def config(self) -> zenoh.Config:
-        return zenoh_config(self.mode, listen=self.listen, connect=self.connect, router_timeout_s=self.router_timeout_s)
+        return zenoh_config(
+            self.mode,
+            listen=self.listen,
+            connect=self.connect,
+            router_timeout_s=self.router_timeout_s,
+            config_file=self.config_file,
+        )
+
+
+def config_file_in_effect(config_file: Path | str | None = None) -> Path | None:
+    """The config file a session will read: the one given, else ``$ZENOH_CONFIG``, else none."""
+    path = config_file or os.environ.get(CONFIG_ENV)
+    return Path(path) if path else None
+
+
+def _file_value(conf: zenoh.Config, key: str) -> object:
+    """What the file set at ``key`` (None when it left the key unset)."""
+    return json.loads(conf.get_json(key))
 
 
 def zenoh_config(
-    mode: Mode = "peer", listen: Sequence[str] = (), connect: Sequence[str] = (), router_timeout_s: float | None = None
+    mode: Mode | None = None,
+    listen: Sequence[str] = (),
+    connect: Sequence[str] = (),
+    router_timeout_s: float | None = None,
+    config_file: Path | str | None = None,
 ) -> zenoh.Config:
-    """A Zenoh config with explicit endpoints and multicast scouting off.
+    """A Zenoh config: embedded defaults < config file < explicit arguments (module docstring).
 
-    Peer mode with neither endpoint given listens on an ephemeral loopback port and connects
-    to ``DEFAULT_ENDPOINT``, which is what every process except the backbone wants locally.
+    Peer mode with no endpoint given (by argument or file) listens on an ephemeral loopback
+    port and connects to ``DEFAULT_ENDPOINT``, which is what every process except the backbone
+    wants locally.
     """
-    import json
-
     import zenoh
 
+    path = config_file_in_effect(config_file)
+    conf = zenoh.Config.from_file(str(path)) if path else zenoh.Config()
+    mode = mode or _file_value(conf, "mode") or "peer"
     if mode not in ("peer", "client", "router"):
         raise ValueError(f"zenoh mode must be peer, client or router, got {mode!r}")
-    listen, connect = list(listen), list(connect)
+    # An unset listen/endpoints reads as Zenoh's per-mode default (a map), not a list.
+    file_listen = _file_value(conf, "listen/endpoints")
+    listen = list(listen) or (file_listen if isinstance(file_listen, list) else [])
+    connect = list(connect) or list(_file_value(conf, "connect/endpoints") or [])
     if mode == "peer" and not listen and not connect:
         listen, connect = [EPHEMERAL_ENDPOINT], [DEFAULT_ENDPOINT]
     if mode == "client" and not connect:
         connect = [DEFAULT_ENDPOINT]
     if mode == "client" and listen:
         raise ValueError("a client-mode session cannot listen; use peer or router mode")
-    conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
-    conf.insert_json5("scouting/multicast/enabled", "false")
+    if _file_value(conf, "scouting/multicast/enabled") is None:
+        conf.insert_json5("scouting/multicast/enabled", "false")
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(listen))
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
-    if mode == "client":  # Zenoh's client default is to fail at once when no router answers
+    # Zenoh's client default is to fail at once when no router answers.
+    if mode == "client" and (router_timeout_s is not None or _file_value(conf, "connect/timeout_ms") is None):
         timeout_ms = -1 if router_timeout_s is None else int(router_timeout_s * 1000)
         conf.insert_json5("connect/timeout_ms", json.dumps(timeout_ms))
     return conf

@@ -29,6 +29,6 @@ def run_up(plan: StackPlan, stop: threading.Event, policy: RestartPolicy = Resta
     with ServiceGroup(None, grace_s=10.0) as group:
         for name, command in plan.commands().items():
             log.info("started %s (pid %d)", name, group.start(name, command).process.pid)
-            if name == "backbone":
-                time.sleep(0.5)  # let it bind the endpoint before the others connect
+            if name == plan.names()[0]:
+                time.sleep(0.5)  # let the hub (the backbone, or the router) bind before the others connect
         return group.supervise(stop, policy)

@@ -59,14 +59,24 @@ class Stack:
     The command lines are `pact up`'s (:class:`server.launch.StackPlan`), with a short session
     expiry and monitor window so tests can watch them; the processes are started by the one
     supervisor (:class:`server.supervisor.ServiceGroup`), logs in ``tmp/<name>.log``.
+    ``security``: a `pact security init` directory whose router listens on ``endpoint`` (the
+    secure stack: a router first, every server its client over mTLS).
     """
 
-    def __init__(self, bundle: Path, tmp: Path, batch_wait_ms: float = 2.0, backbone_args: tuple[str, ...] = ()):
+    def __init__(
+        self,
+        bundle: Path,
+        tmp: Path,
+        batch_wait_ms: float = 2.0,
+        backbone_args: tuple[str, ...] = (),
+        security: Path | None = None,
+        endpoint: str | None = None,
+    ):
         self.gateway_port = free_port()
         self.metrics_port = free_port()
         self.plan = StackPlan(
             bundle,
-            f"tcp/127.0.0.1:{free_port()}",
+            endpoint or f"tcp/127.0.0.1:{free_port()}",
             metrics_port=self.metrics_port,
             gateway_port=self.gateway_port,
             backbone_args=(
@@ -79,6 +89,7 @@ class Stack:
                 *backbone_args,
             ),  # fmt: skip
             monitor_args=("--window-s", "5"),
+            security=security,
         )
         self.endpoint = self.plan.endpoint
         self.tmp = tmp
@@ -94,6 +105,9 @@ class Stack:
         return proc.wait(20)
 
     def start_all(self, heads: tuple[str, ...] = p.HEAD_KINDS) -> None:
+        if "router" in self.plan.names():
+            self.start("router")
+            time.sleep(0.3)
         self.start("backbone")
         time.sleep(0.3)
         for name in (*heads, "monitor", "gateway"):

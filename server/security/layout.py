@@ -1,0 +1,88 @@
+"""The files of one secure deployment (`pact security init --out DIR`) and their Zenoh configs.
+
+    DIR/ca/ca.pem, ca.key               the CA (keep ca.key offline once the fleet is issued)
+    DIR/<identity>/cert.pem, key.pem    one per server role and per robot (common name = identity)
+    DIR/<identity>/zenoh.json5          its Zenoh config: mTLS, TLS links only; the router's also
+                                        holds the access control (server.security.acl)
+    DIR/robots.json                     the robots the access control admits
+
+Every identity but the router is a Zenoh client of the router: the router is the one place the
+access control is enforced, and a client cannot open links that bypass it. This module does
+not import ``cryptography`` (only ``certs`` does), so `pact up --secure` needs only paths.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from server.security.acl import SERVER_ROLES, access_control, check_robot_ids
+
+DEFAULT_ROUTER_ENDPOINT = "tls/localhost:7447"
+
+
+@dataclass(frozen=True)
+class KeyPair:
+    """Where one identity's PEM files lie."""
+
+    certificate: Path
+    private_key: Path
+
+
+@dataclass(frozen=True)
+class SecurityDir:
+    """Paths inside one deployment directory. ``mount``: where processes will see ``root``
+    (a container's bind mount); the configs name files under it. Default: ``root`` itself."""
+
+    root: Path
+    mount: Path | None = None
+
+    @property
+    def ca(self) -> KeyPair:
+        return KeyPair(self.root / "ca" / "ca.pem", self.root / "ca" / "ca.key")
+
+    def identity(self, name: str) -> KeyPair:
+        return KeyPair(self.root / name / "cert.pem", self.root / name / "key.pem")
+
+    def config(self, name: str) -> Path:
+        return self.root / name / "zenoh.json5"
+
+    @property
+    def robots_file(self) -> Path:
+        return self.root / "robots.json"
+
+    def robots(self) -> list[str]:
+        return json.loads(self.robots_file.read_text()) if self.robots_file.exists() else []
+
+    def seen(self, path: Path) -> str:
+        """``path`` as the processes see it."""
+        base = self.mount or self.root.resolve()
+        return str(base / path.resolve().relative_to(self.root.resolve()))
+
+
+def zenoh_config(layout: SecurityDir, name: str, router_endpoint: str, robots: list[str]) -> dict[str, Any]:
+    """Identity ``name``'s Zenoh config: the router listens on ``router_endpoint`` with the access
+    control; every other identity connects to it in client mode, waiting until it is up."""
+    pair = layout.identity(name)
+    tls = {"root_ca_certificate": layout.seen(layout.ca.certificate), "enable_mtls": True}
+    link = {"protocols": ["tls"], "tls": tls}
+    conf: dict[str, Any] = {"scouting": {"multicast": {"enabled": False}}, "transport": {"link": link}}
+    if name == "router":
+        tls.update(listen_certificate=layout.seen(pair.certificate), listen_private_key=layout.seen(pair.private_key))
+        conf.update(mode="router", listen={"endpoints": [router_endpoint]}, access_control=access_control(robots))
+    else:
+        tls.update(connect_certificate=layout.seen(pair.certificate), connect_private_key=layout.seen(pair.private_key))
+        tls["verify_name_on_connect"] = True
+        conf.update(mode="client", connect={"endpoints": [router_endpoint], "timeout_ms": -1})
+    return conf
+
+
+def write_configs(layout: SecurityDir, robots: list[str], router_endpoint: str = DEFAULT_ROUTER_ENDPOINT) -> None:
+    """Every identity's config and the robot list (the router's access control names them all)."""
+    check_robot_ids(robots)
+    for name in (*SERVER_ROLES, *robots):
+        text = json.dumps(zenoh_config(layout, name, router_endpoint, robots), indent=2)
+        layout.config(name).write_text(text + "\n")
+    layout.robots_file.write_text(json.dumps(robots) + "\n")
