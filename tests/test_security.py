@@ -1,0 +1,242 @@
+"""Security (#22, docs/security.md): certificates made by `pact security init` in a temporary
+folder, real TLS on loopback, real `pact serve` processes behind the router that enforces the
+access control.
+
+- r1 is served end to end; r1 publishing on r2's scan and control keys, or subscribing to r2's
+  outputs, gets nothing through, and r2's outputs equal those of r3, a robot fed the same
+  scans at the same time that nobody attacks;
+- a client without a certificate, with one from another CA, or over plain TCP cannot connect;
+- the gateway beyond loopback refuses to start without a token, answers 401 without it and
+  serves with it; the OpenAPI schema documents the 401.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import stat
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+import zenoh
+from server_fixtures import ROOT, Stack, free_port, make_scan, post_predict, small_bundle, wait_until  # noqa: F401
+from typer.testing import CliRunner
+
+from clients.client import PactClient
+from pact.cli import build_app
+from server import protocol as p
+from server.security.layout import SecurityDir
+from server.transport import ZenohOptions, zenoh_config
+
+pytestmark = pytest.mark.timeout(180)
+ROBOTS = ["r1", "r2", "r3"]
+
+
+def security_init(out: Path, *args: str) -> str:
+    result = CliRunner().invoke(build_app("security"), ["security", "init", "--out", str(out), *args])
+    assert result.exit_code == 0, result.output
+    return result.output
+
+
+@pytest.fixture(scope="module")
+def secure(small_bundle, tmp_path_factory):  # noqa: F811
+    """The secure stack (`pact up --secure`'s StackPlan) and its deployment directory."""
+    tmp = tmp_path_factory.mktemp("secure")
+    endpoint = f"tls/localhost:{free_port()}"
+    security_init(tmp / "sec", "--robots", ",".join(ROBOTS), "--router-endpoint", endpoint)
+    stack = Stack(small_bundle, tmp / "logs", security=tmp / "sec", endpoint=endpoint)
+    stack.start_all()
+    yield stack, SecurityDir(tmp / "sec")
+    codes = stack.stop_all()
+    assert all(code == 0 for code in codes.values()), f"servers exited with {codes}"
+
+
+def identity(layout: SecurityDir, name: str) -> ZenohOptions:
+    return ZenohOptions(config_file=layout.config(name))
+
+
+def test_init_issues_one_identity_each_with_private_keys_0600(tmp_path):
+    from cryptography import x509
+
+    out = tmp_path / "sec"
+    security_init(out, "--robots", "r1,r2")
+    layout = SecurityDir(out)
+    names = ["router", "backbone", "head", "monitor", "gateway", "r1", "r2"]
+    for name in names:
+        pair = layout.identity(name)
+        cert = x509.load_pem_x509_certificate(pair.certificate.read_bytes())
+        assert cert.subject.rfc4514_string() == f"CN={name}"
+        assert stat.S_IMODE(pair.private_key.stat().st_mode) == 0o600
+    assert stat.S_IMODE(layout.ca.private_key.stat().st_mode) == 0o600
+    acl = json.loads(layout.config("router").read_text())["access_control"]
+    assert acl["default_permission"] == "deny" and {s["id"] for s in acl["subjects"]} == set(names)
+    r1_keys = {k for rule in acl["rules"] if rule["id"].startswith("r1/") for k in rule["key_exprs"]}
+    assert {k for k in r1_keys if "/r2/" in k} == set()
+    assert {"pact/r1/scan", "pact/r1/action", "pact/monitor/status"} <= r1_keys
+
+    # Rotation: --reissue replaces one robot's key and certificate under the same CA; a robot
+    # left out of --robots loses its directory and its place in the access control.
+    old = layout.identity("r1").certificate.read_bytes()
+    ca = layout.ca.certificate.read_bytes()
+    security_init(out, "--robots", "r1", "--reissue", "r1")
+    assert layout.identity("r1").certificate.read_bytes() != old and layout.ca.certificate.read_bytes() == ca
+    assert not (out / "r2").exists()
+    acl = json.loads(layout.config("router").read_text())["access_control"]
+    assert "r2" not in {s["id"] for s in acl["subjects"]}
+    result = CliRunner().invoke(build_app("security"), ["security", "init", "--out", str(out), "--robots", "monitor"])
+    assert result.exit_code != 0 and "reserved" in str(result.exception)
+
+
+def test_config_file_is_merged_between_embedded_defaults_and_flags(tmp_path, monkeypatch):
+    path = tmp_path / "z.json5"
+    path.write_text('{mode: "client", connect: {endpoints: ["tcp/127.0.0.1:9"]}} // JSON5 comments are fine\n')
+    conf = zenoh_config(config_file=path)
+    assert json.loads(conf.get_json("mode")) == "client"
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:9"]
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False  # embedded default, unset in the file
+    conf = zenoh_config("peer", listen=["tcp/127.0.0.1:0"], connect=["tcp/127.0.0.1:8"], config_file=path)
+    assert json.loads(conf.get_json("mode")) == "peer"  # flags win over the file
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:8"]
+    monkeypatch.setenv("ZENOH_CONFIG", str(path))
+    assert json.loads(zenoh_config().get_json("mode")) == "client"
+    monkeypatch.delenv("ZENOH_CONFIG")
+    assert json.loads(zenoh_config().get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]  # as before
+
+
+class Recorder:
+    """Samples received on a session's subscriptions, by key."""
+
+    def __init__(self, session, keys: list[str]):
+        self.lock = threading.Lock()
+        self.got: list[str] = []
+        self.subs = [session.declare_subscriber(k, self.record) for k in keys]
+
+    def record(self, sample) -> None:
+        with self.lock:
+            self.got.append(str(sample.key_expr))
+
+    def keys(self) -> list[str]:
+        with self.lock:
+            return list(self.got)
+
+
+def test_a_robot_is_served_and_cannot_touch_another_robots_keys(secure):
+    stack, layout = secure
+    rng = np.random.default_rng(3)
+    scans = [make_scan(seq, rng, action=0.02 * math.sin(seq)) for seq in range(16)]
+    forged = [make_scan(seq, np.random.default_rng(99)) for seq in range(16)]
+    with (
+        PactClient("r1", identity(layout, "r1")) as r1,
+        PactClient("r2", identity(layout, "r2")) as r2,
+        PactClient("r3", identity(layout, "r3")) as r3,
+    ):
+        # r1's own session, used as an attacker: r2's keys, and everything under pact/.
+        spy = Recorder(r1.session, [p.output_key("r2", "policy"), p.output_key("r2", "odometry"), "pact/**"])
+        forge_scan = r1.session.declare_publisher(p.scan_key("r2"))
+        time.sleep(1.0)
+        for seq, scan in enumerate(scans):
+            for robot in (r2, r3):  # r2 and r3: the same scans, at the same time
+                robot.publish_scan(seq, scan.ranges, scan.action)
+            r1.publish_scan(seq, scan.ranges, scan.action)
+            forge_scan.put(p.encode_scan(forged[seq]))
+            r1.session.put(p.control_key("r2"), p.encode_control(p.Control("reset", (5.0, 5.0, 1.0))))
+            time.sleep(1 / 13)
+        last = len(scans) - 1
+        for robot in (r1, r2, r3):
+            for topic in ("action", "pose", "map"):
+                assert robot.wait(topic, last, 10.0) is not None, f"{robot.robot_id} got no {topic} for scan {last}"
+        time.sleep(0.5)
+        poses = {r.robot_id: [r.replies("pose")[s].message for s in range(len(scans))] for r in (r2, r3)}
+        actions = {r.robot_id: [r.replies("action")[s].message for s in range(len(scans))] for r in (r2, r3)}
+        assert r2.errors == [] and r3.errors == []
+        for mine, twin in zip(poses["r2"], poses["r3"], strict=True):
+            np.testing.assert_allclose([mine.x, mine.y, mine.theta], [twin.x, twin.y, twin.theta], atol=1e-5)
+        for mine, twin in zip(actions["r2"], actions["r3"], strict=True):
+            np.testing.assert_allclose(mine.action, twin.action, atol=1e-5)
+        assert sum(q.message.steps for q in r2.replies("pose").values()) == last  # no injected step, no reset
+        assert len(r2.replies("action")) == len(scans)  # no output for a forged scan
+        # What r1 hears of others is its own forged puts, delivered inside its own session.
+        assert {k for k in spy.keys() if "/r2/" in k or "/r3/" in k} <= {p.scan_key("r2"), p.control_key("r2")}
+
+
+def open_fails(config: zenoh.Config) -> bool:
+    try:
+        zenoh.open(config).close()
+    except zenoh.ZError:
+        return True
+    return False
+
+
+def client_config(endpoint: str, tls: dict | None) -> zenoh.Config:
+    conf = {"mode": "client", "connect": {"endpoints": [endpoint], "timeout_ms": 3000}}
+    if tls is not None:
+        conf["transport"] = {"link": {"tls": tls}}
+    return zenoh.Config.from_json5(json.dumps(conf))
+
+
+def test_no_certificate_another_ca_or_plain_tcp_cannot_connect(secure, tmp_path):
+    stack, layout = secure
+    endpoint = stack.endpoint
+    assert not open_fails(identity(layout, "r1").config())  # the real r1 can
+    assert open_fails(client_config(endpoint, {"root_ca_certificate": str(layout.ca.certificate)}))
+    security_init(tmp_path / "other", "--robots", "r1")  # another CA, the same common name
+    other = SecurityDir(tmp_path / "other").identity("r1")
+    foreign = {"root_ca_certificate": str(layout.ca.certificate), "enable_mtls": True}
+    foreign.update(connect_certificate=str(other.certificate), connect_private_key=str(other.private_key))
+    assert open_fails(client_config(endpoint, foreign))
+    assert open_fails(client_config(endpoint.replace("tls/", "tcp/"), None))
+
+
+def gateway_process(layout: SecurityDir, port: int, token: str | None, log: Path) -> subprocess.Popen:
+    env = {k: v for k, v in os.environ.items() if k != "PACT_GATEWAY_TOKEN"}
+    if token is not None:
+        env["PACT_GATEWAY_TOKEN"] = token
+    argv = [sys.executable, "-m", "pact", "serve", "gateway", "--host", "0.0.0.0", "--port", str(port)]
+    argv += ["--zenoh-config", str(layout.config("gateway"))]
+    return subprocess.Popen(argv, cwd=ROOT, env=env, stdout=log.open("wb"), stderr=subprocess.STDOUT)
+
+
+def test_gateway_beyond_loopback_requires_its_token(secure, tmp_path):
+    stack, layout = secure
+    refused = gateway_process(layout, free_port(), None, tmp_path / "refused.log")
+    assert refused.wait(60) != 0
+    said = "".join((tmp_path / "refused.log").read_text().replace("│", "").split())  # rich wraps it in a box
+    assert "beyondloopback:giveitabearertoken" in said
+
+    port, token = free_port(), "s3cret-token-for-the-test"
+    gateway = gateway_process(layout, port, token, tmp_path / "gateway.log")
+    url = f"http://127.0.0.1:{port}"
+    try:
+        wait_until(lambda: gateway.poll() is None and _status(f"{url}/healthz") == 200, 60, "the gateway on 0.0.0.0")
+        log = (tmp_path / "gateway.log").read_text()
+        assert "requires the bearer token" in log
+        window = [make_scan(seq, np.random.default_rng(seq)) for seq in range(3)]
+        assert post_predict(url, window).status_code == 401
+        assert httpx.get(f"{url}/model", timeout=5, headers={"authorization": "Bearer wrong"}).status_code == 401
+        headers = {"content-type": "application/msgpack", "authorization": f"Bearer {token}"}
+        body = {"ranges": [s.ranges.tolist() for s in window], "actions": [s.action.tolist() for s in window]}
+        import msgpack
+
+        ok = httpx.post(f"{url}/predict", content=msgpack.packb(body), headers=headers, timeout=10)
+        assert ok.status_code == 200, ok.text
+        assert ok.json()["missing_heads"] == [] and ok.json()["step"] == 2
+        schema = httpx.get(f"{url}/openapi.json", timeout=5).json()
+        assert "401" in schema["paths"]["/predict"]["post"]["responses"]
+        assert "HTTPBearer" in schema["components"]["securitySchemes"]
+    finally:
+        gateway.terminate()
+        gateway.wait(20)
+
+
+def _status(url: str) -> int | None:
+    try:
+        return httpx.get(url, timeout=2).status_code
+    except httpx.HTTPError:
+        return None
