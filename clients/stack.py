@@ -5,6 +5,10 @@ Every service is a separate ``pact serve ...`` process started through
 never meets another run's processes; only 127.0.0.1 is used). The stack counts as ready only
 when a probe robot gets its action, pose and map back: the whole pipeline answers, not merely
 "the processes started".
+
+``security`` (a `pact security init` directory admitting the robots that will join): the same
+stack behind a router over mTLS with the access control (docs/security.md); each robot then
+joins with its own certificate (:func:`join_options`).
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ import numpy as np
 from clients.client import PactClient
 from server.launch import StackPlan
 from server.protocol import HEAD_KINDS, HEAD_OUTPUT_TOPICS, image_message
+from server.security.layout import SecurityDir
 from server.supervisor import ServiceGroup
 from server.transport import ZenohOptions, open_session
 
@@ -31,13 +36,22 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def endpoint(port: int) -> str:
-    return f"tcp/127.0.0.1:{port}"
+def endpoint(port: int, secure: bool = False) -> str:
+    """The hub's endpoint: the backbone's, or (``secure``) the router's TLS one."""
+    return f"tls/localhost:{port}" if secure else f"tcp/127.0.0.1:{port}"
 
 
 def peer_options(port: int) -> ZenohOptions:
     """How a robot or tool joins: a peer on an ephemeral loopback port, connected to the hub."""
     return ZenohOptions(listen=["tcp/127.0.0.1:0"], connect=[endpoint(port)])
+
+
+def join_options(port: int, security: Path | None = None, robot: str = "probe") -> ZenohOptions:
+    """How ``robot`` joins: a peer (:func:`peer_options`), or with ``security`` a client of the
+    router with its own certificate and config."""
+    if security is None:
+        return peer_options(port)
+    return ZenohOptions(config_file=SecurityDir(security).config(robot), connect=[endpoint(port, secure=True)])
 
 
 def stack_plan(
@@ -47,13 +61,14 @@ def stack_plan(
     heads: tuple[str, ...],
     backbone_args: tuple[str, ...] = (),
     heads_together: bool = False,
+    security: Path | None = None,
 ) -> StackPlan:
-    """Backbone (the hub on ``port``), ``heads`` (in one process with ``heads_together``) and the
-    monitor at ``rate_hz``; no gateway. ``backbone_args`` are extra ``pact serve backbone``
-    options (e.g. ``--threads 1``)."""
+    """Backbone (the hub on ``port``; with ``security`` the router is), ``heads`` (in one process
+    with ``heads_together``) and the monitor at ``rate_hz``; no gateway. ``backbone_args`` are
+    extra ``pact serve backbone`` options (e.g. ``--threads 1``)."""
     return StackPlan(
         bundle,
-        endpoint(port),
+        endpoint(port, secure=security is not None),
         heads,
         heads_together,
         metrics_port=free_port(),  # never the default 9464
@@ -61,6 +76,7 @@ def stack_plan(
         backbone_args=backbone_args,
         monitor_args=("--rate-hz", str(rate_hz)),
         listen_ephemeral=True,
+        security=security,
     )
 
 
@@ -70,6 +86,7 @@ def wait_for_pipeline(
     topics: tuple[str, ...],
     timeout_s: float = READY_TIMEOUT_S,
     image_size: int | None = None,
+    security: Path | None = None,
 ) -> None:
     """Publish probe scans (grey ``image_size`` frames for an rgb model) until one probe's replies
     on every topic come back (the probe robot's window then expires on the server like any
@@ -79,7 +96,7 @@ def wait_for_pipeline(
     ranges = np.full(NUM_BEAMS, 4.0, dtype=np.float32)
     grey = None if image_size is None else np.full((image_size, image_size, 3), 128, np.uint8)
     seq = 0
-    with PactClient("probe", peer_options(port), outputs=topics) as probe:
+    with PactClient("probe", join_options(port, security), outputs=topics) as probe:
 
         def answered() -> bool:
             nonlocal seq
@@ -104,6 +121,7 @@ def serving(
     nice: int = 0,
     image_size: int | None = None,
     heads_together: bool = False,
+    security: Path | None = None,
 ) -> Iterator[tuple[ServiceGroup, int]]:
     """Start backbone, ``heads`` (in one process with ``heads_together``) and monitor (at
     scheduling priority ``nice``); yield (the service group, the hub's port) once the pipeline
@@ -111,12 +129,14 @@ def serving(
     everything on exit, however the block ends."""
     port = free_port()
     with ServiceGroup(log_dir, nice=nice) as group:
-        for name, command in stack_plan(bundle, port, rate_hz, heads, backbone_args, heads_together).commands().items():
+        plan = stack_plan(bundle, port, rate_hz, heads, backbone_args, heads_together, security)
+        for name, command in plan.commands().items():
             group.start(name, command)
-        wait_for_pipeline(group, port, tuple(HEAD_OUTPUT_TOPICS[h] for h in heads), image_size=image_size)
+        topics = tuple(HEAD_OUTPUT_TOPICS[h] for h in heads)
+        wait_for_pipeline(group, port, topics, image_size=image_size, security=security)
         yield group, port
 
 
-def open_peer(port: int):
-    """A Zenoh session joined to the stack on ``port``."""
-    return open_session(peer_options(port))
+def open_peer(port: int, security: Path | None = None):
+    """A Zenoh session joined to the stack on ``port`` (with ``security``: as the probe robot)."""
+    return open_session(join_options(port, security))

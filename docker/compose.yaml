@@ -5,6 +5,9 @@
 #   docker compose -f docker/compose.yaml up -d                  # the server
 #   docker compose -f docker/compose.yaml --profile smoke up     # + a simulated robot
 #   docker compose -f docker/compose.yaml up -d --scale head-policy=2
+#   ... -f docker/compose.secure.yaml           # mTLS + access control (docs/security.md)
+#
+# The gateway requires a bearer token (PACT_GATEWAY_TOKEN) since it binds beyond loopback.
 #
 # Robots on the LAN connect to tcp/<this host>:7447 (see docs/deploy.md). The image serves the
 # bundle exported from the checked-in default model; to serve your own, give the backbone and
@@ -91,6 +94,9 @@ services:
 
   gateway:
     <<: *pact
+    environment:  # it binds beyond loopback in its container, so it requires a bearer token
+      PYTHONUNBUFFERED: "1"
+      PACT_GATEWAY_TOKEN: ${PACT_GATEWAY_TOKEN:?the gateway binds beyond loopback in its container; set a token}
     command: ["serve", "gateway", "--host", "0.0.0.0", "--port", "8000", "--mode", "client",
               "--connect", "tcp/router:7447"]
     ports:

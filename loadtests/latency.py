@@ -144,8 +144,9 @@ def with_variant(bundle: Path, checkpoint: Path | None, variant: str) -> Path:
 # One measurement against running services.
 
 
-def measure(session, services, pool, args, robots: int, tag: str) -> dict:
-    """Drive ``robots`` robots for warmup + duration seconds and summarise what came back."""
+def measure(session, services, pool, args, robots: int, tag: str, options_for=None) -> dict:
+    """Drive ``robots`` robots for warmup + duration seconds and summarise what came back
+    (``options_for``: each robot on its own session, as its own identity)."""
     import psutil
     from tqdm import tqdm
 
@@ -162,7 +163,8 @@ def measure(session, services, pool, args, robots: int, tag: str) -> dict:
             pass
 
     status_sub = session.declare_subscriber(protocol.MONITOR_STATUS_KEY, on_status)
-    fleet = Fleet(session, [f"{tag}-{i}" for i in range(robots)], pool, args.rate, seed=args.seed, aligned=args.aligned)
+    names = robot_names(tag, robots)
+    fleet = Fleet(session, names, pool, args.rate, seed=args.seed, aligned=args.aligned, options_for=options_for)
     total = args.warmup + args.duration
     watched = {s.name: psutil.Process(s.process.pid) for s in services.services}
     watched["loadgen"] = psutil.Process()  # this process: robots, encoding, receiving
@@ -186,6 +188,10 @@ def measure(session, services, pool, args, robots: int, tag: str) -> dict:
     if statuses:
         result["monitor"] = {k: statuses[-1].get(k) for k in ("batch", "alerts") if k in statuses[-1]}
     return result
+
+
+def robot_names(tag: str, robots: int) -> list[str]:
+    return [f"{tag}-{i}" for i in range(robots)]
 
 
 def _cpu_s(process) -> float:
@@ -230,23 +236,29 @@ def capacity_search(run, budget_ms: float, start: int, max_robots: int) -> tuple
 # Whole runs.
 
 
-def run_serving(bundle: Path, pool, args, robot_counts, log_dir: Path, search: bool = False) -> dict:
-    """Start the services once; measure each robot count, then (``search``) find the capacity."""
-    from clients.stack import open_peer, serving
+def run_serving(
+    bundle: Path, pool, args, robot_counts, log_dir: Path, search: bool = False, security: Path | None = None
+) -> dict:
+    """Start the services once; measure each robot count, then (``search``) find the capacity.
+    ``security``: the secure stack (`pact security init` admitting :func:`secure_robots`), each
+    robot joining with its own certificate."""
+    from clients.stack import join_options, open_peer, serving
 
     backbone_args = ("--threads", str(args.backbone_threads)) if args.backbone_threads else ()
     backbone_args += ("--variant", args.variant, *shlex.split(args.backbone_args))
     cfg = bundle_config(bundle)
     image_size = cfg.image_size if cfg.observation == "rgb" else None
     stack = {"backbone_args": backbone_args, "nice": args.nice, "image_size": image_size}
-    with serving(bundle, log_dir, args.rate, **stack, heads_together=args.heads_together) as (services, port):
-        session = open_peer(port)
+    stack["heads_together"], stack["security"] = args.heads_together, security
+    with serving(bundle, log_dir, args.rate, **stack) as (services, port):
+        session = open_peer(port, security)
+        options_for = None if security is None else (lambda robot: join_options(port, security, robot))
         trials = 0
 
         def run(n: int) -> dict:
             nonlocal trials
             trials += 1
-            r = measure(session, services, pool, args, n, tag=f"t{trials}")
+            r = measure(session, services, pool, args, n, tag=f"t{trials}", options_for=options_for)
             verdict = "within budget" if meets_budget(r, args.budget_ms) else "MISSED"
             print(f"  {n:3d} robot(s): e2e p50 {r['e2e_ms']['p50']} p99 {r['e2e_ms']['p99']} ms, "
                   f"misses {r['deadline_misses']}/{r['messages']['sent']}: {verdict} (load {r['load_average_1m']})",
@@ -262,6 +274,20 @@ def run_serving(bundle: Path, pool, args, robot_counts, log_dir: Path, search: b
             return result
         finally:
             session.close()
+
+
+def secure_robots(robot_counts) -> list[str]:
+    """Every robot id a run over ``robot_counts`` uses (one trial each), and the probe."""
+    return ["probe", *(r for t, n in enumerate(robot_counts, 1) for r in robot_names(f"t{t}", n))]
+
+
+def run_secure(bundle: Path, pool, args, robots: int, work: Path) -> dict:
+    """The same run on the secure stack: certificates for this run's robots, made in ``work``."""
+    from server.security.deployment import init_deployment
+
+    out = work / "security"
+    init_deployment(out, secure_robots([robots]))
+    return run_serving(bundle, pool, args, [robots], work / "secure", security=out)["runs"][0]
 
 
 def run_baseline(checkpoint: Path | None, layers: int, pool, args, robots: int, log_dir: Path) -> dict:
@@ -346,6 +372,10 @@ def print_summary(results: dict) -> None:
         b = results["baseline"]
         print(f"  baseline e2e p50 {b['e2e_ms']['p50']}  p99 {b['e2e_ms']['p99']}  misses {b['deadline_misses']}")
         print(f"  speed-up (baseline / serving) p50 x{b['ratio_p50']}  p99 x{b['ratio_p99']}")
+    if "secure" in results:
+        s = results["secure"]
+        print(f"  secure (mTLS + access control through the router): e2e p50 {s['e2e_ms']['p50']}  "
+              f"p99 {s['e2e_ms']['p99']}  misses {s['deadline_misses']}/{s['messages']['sent']}")  # fmt: skip
     if "capacity" in results:
         print(f"  capacity {results['capacity']}  (FLOP-bound limit {results.get('flop_bound_robots')})")
 
@@ -372,6 +402,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--bundle", type=Path, help="serve this bundle instead of a random model")
     p.add_argument("--checkpoint", type=Path, help="export and serve this run directory (also used by --baseline)")
     p.add_argument("--baseline", action="store_true", help="also run the paper-style PyTorch eager path")
+    p.add_argument(
+        "--secure",
+        action="store_true",
+        help="also run the same robots on the secure stack (router with access control, mTLS; docs/security.md)",
+    )
     p.add_argument("--sweep", action="store_true", help=f"capacity search over layers {SWEEP_LAYERS}")
     p.add_argument("--sweep-layers", type=lambda s: tuple(int(x) for x in s.split(",")), default=SWEEP_LAYERS)
     p.add_argument("--start-robots", type=int, default=4, help="first robot count of the capacity search")
@@ -419,6 +454,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         p.error("--layers and --robots must be >= 1, --rate and --duration > 0, --warmup >= 0")
     if args.bundle is not None and args.sweep:
         p.error("--sweep builds its own models; it cannot take --bundle")
+    if args.secure and args.sweep:
+        p.error("--secure measures the main run only; it cannot take --sweep")
     if args.baseline and args.modality != "lidar":
         p.error("--baseline (the paper-style PyTorch server) speaks LaserScans only")
     args.preset = args.preset or DEFAULT_PRESET[args.modality]
@@ -458,6 +495,8 @@ def main(argv: list[str] | None = None) -> int:
         base = None
         if args.baseline:
             base = run_baseline(checkpoint, args.layers, pool, args, args.robots, work / "baseline")
+    # Right after the plain run: the same robots and traffic on the secure stack.
+    secure = run_secure(bundle, pool, args, args.robots, work) if args.secure else None
     results = {
         "layers": cfg.n_layer,  # the served model's (--layers only shapes a random model)
         "rate_hz": args.rate,
@@ -479,6 +518,8 @@ def main(argv: list[str] | None = None) -> int:
     }
     if base is not None:
         results["baseline"] = base if "ratio_p50" in base else _with_ratio(base, main_run)
+    if secure is not None:
+        results["secure"] = secure
     results.update(swept)
     print_summary(results)
     if args.json:

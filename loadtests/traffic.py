@@ -17,12 +17,14 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from clients.client import PactClient, Reply
 from server import protocol
+from server.transport import ZenohOptions
 
 
 @dataclass
@@ -135,7 +137,8 @@ class RobotLog:
 
 
 class Fleet:
-    """M robots on one Zenoh session, publishing at ``rate_hz`` and collecting their actions."""
+    """M robots on one Zenoh session (or, with ``options_for``, each on its own: a robot with its
+    own certificate), publishing at ``rate_hz`` and collecting their actions."""
 
     def __init__(
         self,
@@ -145,6 +148,7 @@ class Fleet:
         rate_hz: float,
         seed: int = 0,
         aligned: bool = False,
+        options_for: Callable[[str], ZenohOptions] | None = None,
     ):
         """``aligned``: every robot publishes at the same instant (a synchronised fleet, the best
         case for micro-batching) instead of at a random phase."""
@@ -155,7 +159,11 @@ class Fleet:
         self.streams = [pool.robot_stream(i, int(rng.integers(steps))) for i in range(len(robot_ids))]
         phases = rng.uniform(0.0, 1.0 / rate_hz, len(robot_ids))
         self.phases = np.zeros_like(phases) if aligned else phases
-        self.clients = [PactClient(r, session=session, outputs=("action",), keep=1 << 16) for r in robot_ids]
+        own = options_for or (lambda _: None)
+        self.clients = [
+            PactClient(r, own(r), session=None if options_for else session, outputs=("action",), keep=1 << 16)
+            for r in robot_ids
+        ]
         self.logs = [RobotLog(r) for r in robot_ids]
 
     def reset(self) -> None:

@@ -93,9 +93,10 @@ def zenoh_config(
     mode = mode or _file_value(conf, "mode") or "peer"
     if mode not in ("peer", "client", "router"):
         raise ValueError(f"zenoh mode must be peer, client or router, got {mode!r}")
-    # An unset listen/endpoints reads as Zenoh's per-mode default (a map), not a list.
+    # An unset listen/endpoints reads as Zenoh's per-mode default (a map), not a list; a client
+    # listens on nothing (e.g. a health probe with the router's own config).
     file_listen = _file_value(conf, "listen/endpoints")
-    listen = list(listen) or (file_listen if isinstance(file_listen, list) else [])
+    listen = list(listen) or (file_listen if isinstance(file_listen, list) and mode != "client" else [])
     connect = list(connect) or list(_file_value(conf, "connect/endpoints") or [])
     if mode == "peer" and not listen and not connect:
         listen, connect = [EPHEMERAL_ENDPOINT], [DEFAULT_ENDPOINT]
@@ -106,7 +107,7 @@ def zenoh_config(
     conf.insert_json5("mode", json.dumps(mode))
     if _file_value(conf, "scouting/multicast/enabled") is None:
         conf.insert_json5("scouting/multicast/enabled", "false")
-    if listen:
+    if listen or (mode == "client" and isinstance(file_listen, list)):
         conf.insert_json5("listen/endpoints", json.dumps(listen))
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(connect))

@@ -4,7 +4,10 @@
 - every compose service's command exists (`pact <command> --help` exits 0);
 - the compose topology itself, run as local processes: the router service's command, then
   every server service's command with the router's address pointed at loopback, their
-  healthcheck commands, and a robot in client mode that gets an action back for each scan.
+  healthcheck commands, and a robot in client mode that gets an action back for each scan;
+- the same for the secure variant (compose.secure.yaml over compose.yaml): identities from
+  `pact security init` in a temporary folder standing in for the /security mount, each
+  service's $ZENOH_CONFIG, mTLS to the router and its access control.
 """
 
 from __future__ import annotations
@@ -26,6 +29,10 @@ DOCKER = ROOT / "docker"
 COMPOSE = yaml.safe_load((DOCKER / "compose.yaml").read_text())
 SERVICES = COMPOSE["services"]
 ROUTER_ADDRESS = "tcp/router:7447"
+# compose.secure.yaml's services override compose.yaml's keys (compose merges them so).
+SECURE = yaml.safe_load((DOCKER / "compose.secure.yaml").read_text())["services"]
+SECURE_SERVICES = {name: {**service, **SECURE.get(name, {})} for name, service in SERVICES.items()}
+SECURE_ROUTER_ADDRESS = "tls/router:7447"
 
 
 def pact_argv(args: list[str]) -> list[str]:
@@ -61,11 +68,22 @@ def test_each_service_command_exists(name):
     assert "Usage" in result.stdout
 
 
+def test_secure_variant_gives_every_service_its_identity_and_tls():
+    assert set(SECURE) == set(SERVICES)
+    for name, service in SECURE.items():
+        assert service["volumes"] == ["./security:/security:ro"], name
+        assert service["environment"]["ZENOH_CONFIG"].startswith("/security/"), name
+        assert not any(arg.startswith("tcp/") for arg in service["command"]), name
+    assert "PACT_GATEWAY_TOKEN" in SECURE["gateway"]["environment"]
+
+
 def local_command(command: list[str], router: str, bundle: Path, ports: dict[str, int]) -> list[str]:
     """A compose command as it runs on this machine: loopback router, test bundle, free ports."""
     out = []
     for arg in command:
         for address in (ROUTER_ADDRESS, "tcp/0.0.0.0:7447", "tcp/127.0.0.1:7447"):
+            arg = arg.replace(address, router)
+        for address in (SECURE_ROUTER_ADDRESS, "tls/0.0.0.0:7447", "tls/localhost:7447"):
             arg = arg.replace(address, router)
         arg = {"/bundle": str(bundle), "0.0.0.0": "127.0.0.1"}.get(arg, arg)
         out.append(arg)
@@ -78,20 +96,47 @@ def local_command(command: list[str], router: str, bundle: Path, ports: dict[str
 @pytest.mark.timeout(150)
 def test_compose_topology_as_local_processes_serves_a_robot(small_bundle, tmp_path):  # noqa: F811
     router = f"tcp/127.0.0.1:{free_port()}"
+    robot = ZenohOptions(mode="client", connect=[router])
+    run_topology(SERVICES, router, small_bundle, tmp_path, robot, lambda name: {})
+
+
+@pytest.mark.timeout(150)
+def test_secure_compose_topology_as_local_processes_serves_a_robot(small_bundle, tmp_path):  # noqa: F811
+    from server.security.deployment import init_deployment
+
+    router = f"tls/localhost:{free_port()}"
+    layout = init_deployment(tmp_path / "security", ["robot1", "lan-robot"], router)
+
+    def env(name: str) -> dict[str, str]:
+        """The service's $ZENOH_CONFIG, its /security mount pointed at the temporary folder."""
+        config = SECURE_SERVICES[name]["environment"]["ZENOH_CONFIG"]
+        return {"ZENOH_CONFIG": config.replace("/security", str(layout.root), 1)}
+
+    robot = ZenohOptions(mode="client", connect=[router], config_file=layout.config("lan-robot"))
+    run_topology(SECURE_SERVICES, router, small_bundle, tmp_path, robot, env)
+
+
+def run_topology(services: dict, router: str, bundle: Path, tmp_path: Path, robot_options, env) -> None:
+    """Every service of a compose file as a local process (``env(name)``: its extra environment),
+    healthy by its own healthcheck, then a robot that gets an action back for each scan."""
+    import os
+
     ports = {"--port": free_port(), "--metrics-port": free_port()}
     names = ["router", "backbone", "head-policy", "head-odometry", "head-mapping", "monitor", "gateway"]
     procs: dict[str, subprocess.Popen] = {}
 
     def start(name: str) -> None:
-        argv = pact_argv(local_command(SERVICES[name]["command"], router, small_bundle, ports))
+        argv = pact_argv(local_command(services[name]["command"], router, bundle, ports))
         log = open(tmp_path / f"{name}.log", "wb")
-        procs[name] = subprocess.Popen(argv, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+        environ = {**os.environ, **env(name)}
+        procs[name] = subprocess.Popen(argv, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=environ)
 
     def healthy(name: str) -> bool:
-        test = SERVICES[name]["healthcheck"]["test"]
+        test = services[name]["healthcheck"]["test"]
         assert test[0] == "CMD" and test[1] == "pact"
-        argv = pact_argv(local_command(test[2:], router, small_bundle, ports))
-        return subprocess.run(argv, cwd=ROOT, capture_output=True, timeout=30).returncode == 0
+        argv = pact_argv(local_command(test[2:], router, bundle, ports))
+        environ = {**os.environ, **env(name)}
+        return subprocess.run(argv, cwd=ROOT, capture_output=True, timeout=30, env=environ).returncode == 0
 
     try:
         # Compose starts the router first (`depends_on: service_healthy`); the backbone is started
@@ -105,7 +150,7 @@ def test_compose_topology_as_local_processes_serves_a_robot(small_bundle, tmp_pa
         for name in names:
             wait_until(lambda name=name: healthy(name), 60, f"{name} healthcheck", every=0.5)
 
-        with PactClient("lan-robot", ZenohOptions(mode="client", connect=[router]), outputs=("action",)) as robot:
+        with PactClient("lan-robot", robot_options, outputs=("action",)) as robot:
             rng = np.random.default_rng(0)
             got = []
             for seq in range(5):

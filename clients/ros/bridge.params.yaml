@@ -5,6 +5,7 @@ pact_bridge:
   ros__parameters:
     robot_id: robot1                   # the robot's id on PACT: pact/<robot_id>/scan, ...
     connect: tcp/127.0.0.1:7447        # Zenoh endpoint(s) of the PACT stack, comma-separated
+    zenoh_config: ""                   # Zenoh config file (mTLS identity, docs/security.md); "" = $ZENOH_CONFIG or none
     scan_topic: scan                   # sensor_msgs/LaserScan in (sensor-data QoS), any geometry
     cmd_vel_topic: cmd_vel             # geometry_msgs/TwistStamped out
     cmd_vel_stamped: true              # false: geometry_msgs/Twist (bases of ROS 2 Humble)

@@ -31,9 +31,9 @@ from sensor_msgs.msg import LaserScan
 from clients.client import PactClient, Reply
 from clients.ros import convert
 from clients.ros.failsafe import FailSafe
-from clients.ros.params import NODE_NAME, declare
+from clients.ros.params import NODE_NAME, BridgeParams, declare
 from server import protocol
-from server.transport import EPHEMERAL_ENDPOINT, ZenohOptions
+from server.transport import EPHEMERAL_ENDPOINT, ZenohOptions, config_file_in_effect
 from sim.sensor import BeamLayout, resample_ranges
 
 try:  # a system ROS install has these; the PyPI wheels do not
@@ -64,6 +64,15 @@ def fetch_model_layout(client: PactClient) -> BeamLayout:
                 )
             return BeamLayout.from_config(config["scan"])
     raise TimeoutError("no backbone answered the model query")
+
+
+def bridge_options(params: BridgeParams) -> ZenohOptions:
+    """A peer on an ephemeral port towards ``connect``; with a config file (a secure deployment's
+    robot identity: a client of the router), the file's mode, with ``connect`` if set."""
+    config = config_file_in_effect(params.zenoh_config or None)
+    if config is None:
+        return ZenohOptions(listen=[EPHEMERAL_ENDPOINT], connect=params.endpoints)
+    return ZenohOptions(connect=params.endpoints, config_file=config)
 
 
 class PactBridge(Node):
@@ -103,7 +112,7 @@ class PactBridge(Node):
         self.map_pub = self.create_publisher(OccupancyGrid, params.map_topic, QoSProfile(depth=1))
         self.diag_pub = self.create_publisher(DiagnosticArray, params.diagnostics_topic, QoSProfile(depth=10))
 
-        options = ZenohOptions(listen=[EPHEMERAL_ENDPOINT], connect=params.endpoints)
+        options = bridge_options(params)
         self.client = PactClient(params.robot_id, options, keep=64, on_reply=self._on_reply)
         self.client.follow_status()
         self.create_subscription(LaserScan, params.scan_topic, self._on_scan, qos_profile_sensor_data)

@@ -25,6 +25,9 @@ def register(app: typer.Typer) -> None:
         connect: list[str] = typer.Option(
             None, "--connect", help="Zenoh endpoint of the PACT stack, e.g. tcp/10.0.0.5:7447 (repeatable)."
         ),
+        zenoh_config: Path = typer.Option(
+            None, "--zenoh-config", exists=True, dir_okay=False, help="Zenoh config file (parameter zenoh_config)."
+        ),
         params_file: Path = typer.Option(
             None, "--params-file", exists=True, dir_okay=False, help="A ROS 2 params YAML for the node pact_bridge."
         ),
@@ -46,4 +49,6 @@ def register(app: typer.Typer) -> None:
             overrides["robot_id"] = robot
         if connect:
             overrides["connect"] = ",".join(connect)
+        if zenoh_config is not None:
+            overrides["zenoh_config"] = str(zenoh_config)
         run(overrides, ros_args)

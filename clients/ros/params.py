@@ -23,6 +23,9 @@ class BridgeParams:
 
     robot_id: str = "robot1"
     connect: str = DEFAULT_ENDPOINT  # Zenoh endpoint(s) of the PACT stack, comma-separated
+    # A Zenoh config file (this robot's mTLS identity from `pact security init`, docs/security.md);
+    # "" = $ZENOH_CONFIG or none. Its endpoints are used where ``connect`` is "".
+    zenoh_config: str = ""
     scan_topic: str = "scan"
     cmd_vel_topic: str = "cmd_vel"
     cmd_vel_stamped: bool = True  # TwistStamped (Nav2 on Jazzy and later); False: Twist (Humble bases)

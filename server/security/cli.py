@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 import typer
@@ -23,23 +22,10 @@ def init(
 ) -> None:
     """Issue what a secure deployment needs (docs/security.md): identities that exist are kept,
     --reissue replaces one, robots no longer listed lose their directory and their access."""
-    from server.security.acl import SERVER_ROLES, check_robot_ids
-    from server.security.certs import ROUTER_HOSTS, create_ca, issue
-    from server.security.layout import SecurityDir, write_configs
+    from server.security.deployment import init_deployment
 
-    fleet = check_robot_ids([r.strip() for r in robots.split(",") if r.strip()])
-    layout = SecurityDir(out, mount)
-    if not layout.ca.private_key.exists():
-        create_ca(layout.ca, days)
-        typer.echo(f"new CA: {layout.ca.certificate}")
-    for gone in sorted(set(layout.robots()) - set(fleet)):
-        shutil.rmtree(out / gone, ignore_errors=True)
-        typer.echo(f"removed robot {gone}: the access control no longer admits it")
-    for name in (*SERVER_ROLES, *fleet):
-        if name in reissue or not layout.identity(name).certificate.exists():
-            issue(layout.ca, name, layout.identity(name), (*ROUTER_HOSTS, *hosts) if name == "router" else (), days)
-            typer.echo(f"issued {name}")
-    write_configs(layout, fleet, router_endpoint)
+    fleet = [r.strip() for r in robots.split(",") if r.strip()]
+    init_deployment(out, fleet, router_endpoint, hosts, mount, reissue, days, say=typer.echo)
     typer.echo(f"configs: {out}/<identity>/zenoh.json5 (router: {router_endpoint}); private keys are mode 0600")
 
 
