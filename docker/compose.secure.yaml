@@ -19,7 +19,8 @@ services:
     environment: { PYTHONUNBUFFERED: "1", ZENOH_CONFIG: /security/router/zenoh.json5 }
     command: ["serve", "router", "--listen", "tls/0.0.0.0:7447"]
     healthcheck:
-      test: ["CMD", "pact", "serve", "health", "router", "--connect", "tls/localhost:7447"]
+      test: ["CMD", "pact", "serve", "health", "router", "--connect", "tls/localhost:7447",
+             "--zenoh-config", "/security/router/probe.json5"]
 
   backbone:
     <<: *secure

@@ -77,10 +77,15 @@ def test_secure_variant_gives_every_service_its_identity_and_tls():
     assert "PACT_GATEWAY_TOKEN" in SECURE["gateway"]["environment"]
 
 
-def local_command(command: list[str], router: str, bundle: Path, ports: dict[str, int]) -> list[str]:
-    """A compose command as it runs on this machine: loopback router, test bundle, free ports."""
+def local_command(
+    command: list[str], router: str, bundle: Path, ports: dict[str, int], security: Path | None = None
+) -> list[str]:
+    """A compose command as it runs on this machine: loopback router, test bundle, free ports,
+    (``security``) the /security mount's files in this folder."""
     out = []
     for arg in command:
+        if security is not None and arg.startswith("/security/"):
+            arg = str(security) + arg[len("/security") :]
         for address in (ROUTER_ADDRESS, "tcp/0.0.0.0:7447", "tcp/127.0.0.1:7447"):
             arg = arg.replace(address, router)
         for address in (SECURE_ROUTER_ADDRESS, "tls/0.0.0.0:7447", "tls/localhost:7447"):
@@ -97,7 +102,7 @@ def local_command(command: list[str], router: str, bundle: Path, ports: dict[str
 def test_compose_topology_as_local_processes_serves_a_robot(small_bundle, tmp_path):  # noqa: F811
     router = f"tcp/127.0.0.1:{free_port()}"
     robot = ZenohOptions(mode="client", connect=[router])
-    run_topology(SERVICES, router, small_bundle, tmp_path, robot, lambda name: {})
+    run_topology(SERVICES, router, small_bundle, tmp_path, robot, lambda name: {}, None)
 
 
 @pytest.mark.timeout(150)
@@ -113,10 +118,12 @@ def test_secure_compose_topology_as_local_processes_serves_a_robot(small_bundle,
         return {"ZENOH_CONFIG": config.replace("/security", str(layout.root), 1)}
 
     robot = ZenohOptions(mode="client", connect=[router], config_file=layout.config("lan-robot"))
-    run_topology(SECURE_SERVICES, router, small_bundle, tmp_path, robot, env)
+    run_topology(SECURE_SERVICES, router, small_bundle, tmp_path, robot, env, layout.root)
 
 
-def run_topology(services: dict, router: str, bundle: Path, tmp_path: Path, robot_options, env) -> None:
+def run_topology(
+    services: dict, router: str, bundle: Path, tmp_path: Path, robot_options, env, security: Path | None
+) -> None:
     """Every service of a compose file as a local process (``env(name)``: its extra environment),
     healthy by its own healthcheck, then a robot that gets an action back for each scan."""
     import os
@@ -134,7 +141,7 @@ def run_topology(services: dict, router: str, bundle: Path, tmp_path: Path, robo
     def healthy(name: str) -> bool:
         test = services[name]["healthcheck"]["test"]
         assert test[0] == "CMD" and test[1] == "pact"
-        argv = pact_argv(local_command(test[2:], router, bundle, ports))
+        argv = pact_argv(local_command(test[2:], router, bundle, ports, security))
         environ = {**os.environ, **env(name)}
         return subprocess.run(argv, cwd=ROOT, capture_output=True, timeout=30, env=environ).returncode == 0
 

@@ -4,6 +4,8 @@
     DIR/<identity>/cert.pem, key.pem    one per server role and per robot (common name = identity)
     DIR/<identity>/zenoh.json5          its Zenoh config: mTLS, TLS links only; the router's also
                                         holds the access control (server.security.acl)
+    DIR/router/probe.json5              the router's identity as a client, for its health check (the
+                                        access control in a client would filter its own queries)
     DIR/robots.json                     the robots the access control admits
 
 Every identity but the router is a Zenoh client of the router: the router is the one place the
@@ -50,6 +52,10 @@ class SecurityDir:
         return self.root / name / "zenoh.json5"
 
     @property
+    def router_probe_config(self) -> Path:
+        return self.root / "router" / "probe.json5"
+
+    @property
     def robots_file(self) -> Path:
         return self.root / "robots.json"
 
@@ -62,19 +68,26 @@ class SecurityDir:
         return str(base / path.resolve().relative_to(self.root.resolve()))
 
 
-def zenoh_config(layout: SecurityDir, name: str, router_endpoint: str, robots: list[str]) -> dict[str, Any]:
-    """Identity ``name``'s Zenoh config: the router listens on ``router_endpoint`` with the access
-    control; every other identity connects to it in client mode, waiting until it is up."""
+def zenoh_config(
+    layout: SecurityDir, name: str, router_endpoint: str, robots: list[str], client: bool = True
+) -> dict[str, Any]:
+    """Identity ``name``'s Zenoh config: a client of the router at ``router_endpoint``, waiting
+    until it is up; or (``client`` False, the router) listening there with the access control."""
     pair = layout.identity(name)
-    tls = {"root_ca_certificate": layout.seen(layout.ca.certificate), "enable_mtls": True}
+    tls = {
+        "root_ca_certificate": layout.seen(layout.ca.certificate),
+        "enable_mtls": True,
+        # Every identity can connect (the router too: its health probe is a client).
+        "connect_certificate": layout.seen(pair.certificate),
+        "connect_private_key": layout.seen(pair.private_key),
+        "verify_name_on_connect": True,
+    }
     link = {"protocols": ["tls"], "tls": tls}
     conf: dict[str, Any] = {"scouting": {"multicast": {"enabled": False}}, "transport": {"link": link}}
-    if name == "router":
+    if not client:
         tls.update(listen_certificate=layout.seen(pair.certificate), listen_private_key=layout.seen(pair.private_key))
         conf.update(mode="router", listen={"endpoints": [router_endpoint]}, access_control=access_control(robots))
     else:
-        tls.update(connect_certificate=layout.seen(pair.certificate), connect_private_key=layout.seen(pair.private_key))
-        tls["verify_name_on_connect"] = True
         conf.update(mode="client", connect={"endpoints": [router_endpoint], "timeout_ms": -1})
     return conf
 
@@ -82,7 +95,11 @@ def zenoh_config(layout: SecurityDir, name: str, router_endpoint: str, robots: l
 def write_configs(layout: SecurityDir, robots: list[str], router_endpoint: str = DEFAULT_ROUTER_ENDPOINT) -> None:
     """Every identity's config and the robot list (the router's access control names them all)."""
     check_robot_ids(robots)
+
+    def write(path: Path, conf: dict[str, Any]) -> None:
+        path.write_text(json.dumps(conf, indent=2) + "\n")
+
     for name in (*SERVER_ROLES, *robots):
-        text = json.dumps(zenoh_config(layout, name, router_endpoint, robots), indent=2)
-        layout.config(name).write_text(text + "\n")
+        write(layout.config(name), zenoh_config(layout, name, router_endpoint, robots, client=name != "router"))
+    write(layout.router_probe_config, zenoh_config(layout, "router", router_endpoint, robots))
     layout.robots_file.write_text(json.dumps(robots) + "\n")
