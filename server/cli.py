@@ -18,7 +18,7 @@ serve_app = typer.Typer(help="Run one serving process (see `pact up` to run them
 MODE = typer.Option(
     None,
     "--mode",
-    help="Zenoh mode: peer (no router), client (towards a router) or router [default: the config file's, or peer].",
+    help="Zenoh mode: peer (no router), client (towards a router) or router (default: the config file's, or peer).",
     show_default=False,
 )
 LISTEN = typer.Option([], "--listen", help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable).")
@@ -189,7 +189,7 @@ def gateway(
 @serve_app.command("router")
 def router(
     listen: list[str] = typer.Option(
-        [], "--listen", help="Endpoint(s) to listen on [default: the config file's, or tcp/0.0.0.0:7447]."
+        [], "--listen", help="Endpoint(s) to listen on (default: the config file's, or tcp/0.0.0.0:7447)."
     ),
     zenoh_config: Path = ZENOH_CONFIG,
     log_level: str = LOG,
@@ -228,8 +228,8 @@ def up(
     bundle: Path = BUNDLE,
     endpoint: str = typer.Option(
         None,
-        help="Zenoh endpoint the backbone listens on (with --secure: the router) [default: tcp/127.0.0.1:7447; "
-        "with --secure tls/localhost:7447].",
+        help="Zenoh endpoint the backbone listens on (with --secure: the router) (default: tcp/127.0.0.1:7447; "
+        "with --secure tls/localhost:7447).",
         show_default=False,
     ),
     gateway_port: int = typer.Option(8000, help="Gateway HTTP port (127.0.0.1)."),
