@@ -407,6 +407,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         action="store_true",
         help="also run the same robots on the secure stack (router with access control, mTLS; docs/security.md)",
     )
+    p.add_argument(
+        "--zenoh-config",
+        type=Path,
+        help="a Zenoh JSON5 config for every process of the run, the servers and the load generator (the same as "
+        "setting $ZENOH_CONFIG; the run's own endpoints win over it, as every pact command's flags do)",
+    )
     p.add_argument("--sweep", action="store_true", help=f"capacity search over layers {SWEEP_LAYERS}")
     p.add_argument("--sweep-layers", type=lambda s: tuple(int(x) for x in s.split(",")), default=SWEEP_LAYERS)
     p.add_argument("--start-robots", type=int, default=4, help="first robot count of the capacity search")
@@ -454,6 +460,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         p.error("--layers and --robots must be >= 1, --rate and --duration > 0, --warmup >= 0")
     if args.bundle is not None and args.sweep:
         p.error("--sweep builds its own models; it cannot take --bundle")
+    if args.zenoh_config is not None and not args.zenoh_config.is_file():
+        p.error(f"--zenoh-config {args.zenoh_config} is not a file")
     if args.secure and args.sweep:
         p.error("--secure measures the main run only; it cannot take --sweep")
     if args.baseline and args.modality != "lidar":
@@ -468,6 +476,8 @@ def main(argv: list[str] | None = None) -> int:
     from server.supervisor import handle_termination
 
     args = parse_args(argv)
+    if args.zenoh_config is not None:  # every session of the run, this one's and its children's, reads it
+        os.environ["ZENOH_CONFIG"] = str(args.zenoh_config.resolve())
     handle_termination()  # SIGTERM unwinds the `with` blocks, so every service is stopped
     if args.nice:  # before any thread starts, so Zenoh's and ONNX Runtime's threads inherit it
         os.setpriority(os.PRIO_PROCESS, 0, args.nice)
