@@ -142,7 +142,9 @@ def run(bundle: Path, robots: int, duration_s: float, log_dir: Path) -> dict:
                 f"__ns:=/{name}",
             ]
             group.start(f"bridge-{name}", python_command("pact", *bridge), env=env)
-        player = LidarPlayer(names)
+        group.start("ros-echo", [sys.executable, str(Path(__file__).with_name("ros_echo.py")), "--ros-args", "-r",
+                                 "__ns:=/echo"], env=env)  # fmt: skip
+        player = LidarPlayer([*names, "echo"])
         direct_sent: dict[int, int] = {}
         direct_received: dict[int, int] = {}
 
@@ -152,17 +154,18 @@ def run(bundle: Path, robots: int, duration_s: float, log_dir: Path) -> dict:
 
         direct = PactClient("direct", peer_options(port), outputs=("action",), on_reply=on_reply)
         try:
-            group.wait_until(lambda: _all_bridges_answer(player, names), 120, "every bridge's first command")
-            print(f"one bridged robot beside one direct Zenoh robot, {duration_s:.0f} s at 13 Hz ...", flush=True)
+            every = [*names, "echo"]
+            group.wait_until(lambda: _all_bridges_answer(player, every), 120, "every bridge's first command")
+            print(f"one bridged robot beside one direct Zenoh robot and a ROS echo, {duration_s:.0f} s ...", flush=True)
             player.sent.clear()
             player.received.clear()
-            warm = play(player, names[:1], duration_s, direct, direct_sent)
-            bridged, bridged_missed = latencies_ms(player.sent, player.received, warm)
+            warm = play(player, [names[0], "echo"], duration_s, direct, direct_sent)
             direct_ms, direct_missed = latencies_ms(direct_sent, direct_received, warm)
-            results["one_robot"] = {
-                "bridged": {**summarize_ms(bridged), "unanswered": bridged_missed},
-                "direct": {**summarize_ms(direct_ms), "unanswered": direct_missed},
-            }
+            results["one_robot"] = {"direct": {**summarize_ms(direct_ms), "unanswered": direct_missed}}
+            for path, robot in (("bridged", names[0]), ("ros_echo", "echo")):
+                mine = {k: t for k, t in player.sent.items() if k[0] == robot}
+                answered, missed = latencies_ms(mine, player.received, warm)
+                results["one_robot"][path] = {**summarize_ms(answered), "unanswered": missed}
             print(f"{robots} bridged robots, {duration_s:.0f} s at 13 Hz ...", flush=True)
             player.sent.clear()
             player.received.clear()
@@ -205,11 +208,14 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="ros-latency-") as logs:
         results = run(bundle, args.robots, args.duration, Path(logs))
     one = results["one_robot"]
-    for path in ("direct", "bridged"):
+    for path in ("direct", "bridged", "ros_echo"):
         r = one[path]
         print(f"  {path:8s} p50 {r['p50']:6.2f} ms  p99 {r['p99']:6.2f} ms  (n {r['n']}, unanswered {r['unanswered']})")
     added = {q: one["bridged"][q] - one["direct"][q] for q in ("p50", "p99")}
     print(f"  the bridge adds p50 {added['p50']:+.2f} ms, p99 {added['p99']:+.2f} ms")
+    echo = one["ros_echo"]
+    hops = f"p50 {echo['p50']:.2f} ms, p99 {echo['p99']:.2f} ms"
+    print(f"  the ROS hops alone (LaserScan -> an echo node -> cmd_vel, no PACT): {hops}")
     fleet = results["fleet"]
     print(
         f"  {fleet['robots']} bridged robots: {fleet['deadline_misses']} of {fleet['scans']} late or unanswered, "
