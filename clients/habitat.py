@@ -112,7 +112,7 @@ class HabitatAgent:
     ):
         """``image_size`` None: ask the running backbone for its model's size. ``seed``: of the first
         episode (episode i uses seed + i); ``map_seed``: of a procedural map."""
-        from sim.habitat import HabitatSim
+        from sim.habitat.simulator import HabitatSim
         from sim.simulator import load_map
 
         if encoding not in protocol.IMAGE_ENCODINGS:
@@ -143,7 +143,7 @@ class HabitatAgent:
 
     def run(self, episodes: int, on_step: Callable[[int, float, bool], None] | None = None) -> HabitatReport:
         """Drive ``episodes`` episodes; ``on_step(seq, e2e_ms_or_nan, no_reply)`` after each frame."""
-        from sim.habitat import HabitatSim
+        from sim.habitat.simulator import HabitatSim
 
         latencies: list[float] = []
         results: list[dict[str, Any]] = []

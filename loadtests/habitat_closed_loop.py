@@ -33,7 +33,7 @@ def in_process(model, occ, fov: float, distances: tuple[float, float], episodes:
     from tqdm import tqdm
 
     from model.evaluation_rgb import RGB_MAX_STEPS, RollingDiscretePolicy, navigate
-    from sim.habitat import HabitatSim
+    from sim.habitat.simulator import HabitatSim
 
     policy = RollingDiscretePolicy(model)
     runs = []

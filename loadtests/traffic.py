@@ -87,7 +87,7 @@ def image_pool(
 ) -> ImagePool:
     """Drive the Habitat-style expert for ``steps`` per trajectory (a new episode after each
     stop), rendering ``size`` x ``size`` frames, each compressed once as ``encoding``."""
-    from sim.habitat import HabitatSim
+    from sim.habitat.simulator import HabitatSim
     from sim.simulator import load_map
 
     occupancy = load_map(map_name, seed)

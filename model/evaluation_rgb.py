@@ -161,7 +161,7 @@ def evaluate_rgb_run(
     """Open-loop ATE / map MSE / action error rate on held-out trajectories and closed-loop
     PointNav, each beside its baseline (see the module docstring); ``max_steps`` is capped at 500."""
     from model.data import dataset_observation
-    from sim.habitat import HabitatSim
+    from sim.habitat.simulator import HabitatSim
     from sim.simulator import load_map
 
     if delay_s:

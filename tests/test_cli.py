@@ -32,3 +32,13 @@ def test_serve_help_imports_neither_sim_torch_nor_numba(command):
                             capture_output=True, text=True, timeout=60)  # fmt: skip
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip().splitlines()[-1] == "[]"
+
+
+def test_pact_help_loads_no_simulator_or_model_library():
+    probe = (
+        "import sys; from pact.cli import build_app; build_app(); "
+        "print([m for m in ('numba', 'scipy', 'torch', 'onnxruntime') if m in sys.modules])"
+    )
+    result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "[]"

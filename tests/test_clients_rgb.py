@@ -13,7 +13,8 @@ from rgb_fixtures import SIZE, rgb_bundle, rgb_model_bundle  # noqa: F401 - fixt
 
 from clients.habitat import HabitatAgent
 from clients.stack import peer_options, serving
-from sim.habitat import ACTIONS, HabitatSim
+from sim.habitat.agent import ACTIONS
+from sim.habitat.simulator import HabitatSim
 from sim.simulator import load_map
 
 pytestmark = pytest.mark.timeout(180)

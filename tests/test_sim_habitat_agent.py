@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from sim_fixtures import box_room
 
-from sim.habitat import ACTIONS, HabitatSim, SimError
-from sim.habitat.agent import FORWARD, FORWARD_STEP_M, GOAL_RADIUS, LEFT, RIGHT, STOP
+from sim.habitat.agent import ACTIONS, FORWARD, FORWARD_STEP_M, GOAL_RADIUS, LEFT, RIGHT, STOP
+from sim.habitat.simulator import HabitatSim, SimError
 from sim.maps import OCCUPIED, OccupancyMap, load_map_yaml
 
 OFFICE_A = Path(__file__).resolve().parents[1] / "sim" / "maps" / "office_a.yaml"
