@@ -1,11 +1,13 @@
-"""HTTP gateway for tooling: /predict, /healthz, /metrics, /model (FastAPI under uvicorn).
+"""HTTP gateway for tooling: /predict, /healthz, /v2/health/{live,ready}, /metrics, /model (FastAPI under uvicorn).
 
 It holds no model: ``/predict`` asks the running backbone (``pact/service/backbone/predict``)
 for the window's embeddings and then every head's queryable for its output, over Zenoh. Bodies
 are JSON or msgpack (``Content-Type: application/msgpack``); answers are JSON unless the client
 sends ``Accept: application/msgpack``. Bad input answers 4xx with a reason; a backbone or head
 that does not answer is a 503/504 with the reason, never a 500. With a bearer token (required
-beyond loopback, :mod:`server.security.token`) every route but ``/healthz`` answers 401 without it.
+beyond loopback, :mod:`server.security.token`) every route but the health probes (``/healthz``,
+``/v2/health/*``) answers 401 without it. ``/v2/health/ready`` follows KServe/Triton: ready
+when the backbone and every head kind are live.
 """
 
 from __future__ import annotations
@@ -123,6 +125,14 @@ class Health(BaseModel):
     monitor: list[str]
 
 
+class Liveness(BaseModel):
+    live: bool
+
+
+class Readiness(BaseModel):
+    ready: bool
+
+
 UNAUTHORIZED = {401: {"description": "missing or wrong bearer token (a gateway started with one)"}}
 
 
@@ -145,7 +155,7 @@ def create_app(
     zenoh_options: Any, timeout_s: float = 2.0, max_body_bytes: int = p.MAX_PREDICT_BYTES, token: str | None = None
 ) -> FastAPI:
     """The gateway app; its Zenoh session opens at start-up (after uvicorn is running).
-    ``token``: the bearer token every route but ``/healthz`` requires (None: none required)."""
+    ``token``: the bearer token every route but the health probes requires (None: none required)."""
     from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Histogram, generate_latest
 
     from server.process import instance_id
@@ -181,7 +191,10 @@ def create_app(
             )
         else:
             response = await call_next(request)
-        requests.labels(request.url.path, str(response.status_code)).observe(time.perf_counter() - start)
+        route = request.scope.get("route")  # the route template, so label values stay bounded
+        requests.labels(getattr(route, "path", "unmatched"), str(response.status_code)).observe(
+            time.perf_counter() - start
+        )
         return response
 
     def query(key: str, payload: bytes | None = None) -> bytes:
@@ -265,8 +278,7 @@ def create_app(
             return Response(msgpack.packb(result.model_dump(), use_bin_type=True), media_type=MSGPACK)
         return result
 
-    @app.get("/healthz", response_model=Health, responses={503: {"model": Health}})
-    def healthz():
+    def stack_health() -> Health:
         """Which backbone, head and monitor processes are alive (their Zenoh liveliness tokens)."""
         alive: dict[str, list[str]] = {}
         for reply in state["session"].liveliness().get(f"{p.LIVELINESS_PREFIX}/**", timeout=timeout_s):
@@ -279,7 +291,26 @@ def create_app(
             heads={h: sorted(alive.get(f"head/{h}", [])) for h in p.HEAD_KINDS},
             monitor=sorted(alive.get("monitor", [])),
         )
+        return health
+
+    @app.get("/healthz", response_model=Health, responses={503: {"model": Health}})
+    def healthz():
+        """Which backbone, head and monitor processes are alive (their Zenoh liveliness tokens);
+        503 unless the backbone and every head kind are."""
+        health = stack_health()
         return health if health.ok else JSONResponse(health.model_dump(), status_code=503)
+
+    @app.get("/v2/health/live", response_model=Liveness)
+    def health_live() -> Liveness:
+        """KServe/Triton liveness: this gateway process answers (restart it when it does not)."""
+        return Liveness(live=True)
+
+    @app.get("/v2/health/ready", response_model=Readiness, responses={503: {"model": Readiness}})
+    def health_ready():
+        """KServe/Triton readiness: the backbone and every head kind are live, so /predict can be
+        answered; 503 (send no traffic yet) otherwise."""
+        ready = Readiness(ready=stack_health().ok)
+        return ready if ready.ready else JSONResponse(ready.model_dump(), status_code=503)
 
     @app.get("/model", **guarded)
     def model() -> dict[str, Any]:
@@ -301,6 +332,6 @@ def run_gateway(zenoh_options: Any, host: str, port: int, timeout_s: float, toke
     if token is None:
         log.warning("gateway on %s:%d without a bearer token: anyone on this host may call it", host, port)
     else:
-        log.info("gateway on %s:%d: every route but /healthz requires the bearer token", host, port)
+        log.info("gateway on %s:%d: every route but the health probes requires the bearer token", host, port)
     app = create_app(zenoh_options, timeout_s=timeout_s, token=token)
     uvicorn.run(app, host=host, port=port, log_level="info")

@@ -185,7 +185,13 @@ def test_gateway_model_health_and_openapi(stack):
     assert health["ok"] and len(health["backbone"]) == 1 and all(len(v) == 1 for v in health["heads"].values())
     schema = httpx.get(f"{stack.url}/openapi.json", timeout=5).json()
     assert "PredictResponse" in schema["components"]["schemas"]
-    assert "pact_gateway_request_seconds" in httpx.get(f"{stack.url}/metrics", timeout=5).text
+    metrics = httpx.get(f"{stack.url}/metrics", timeout=5).text
+    assert 'path="/healthz"' in metrics and 'path="/model"' in metrics
+    httpx.get(f"{stack.url}/no/such/route/42", timeout=5)
+    assert "/no/such/route/42" not in httpx.get(f"{stack.url}/metrics", timeout=5).text  # bounded labels
+    assert httpx.get(f"{stack.url}/v2/health/live", timeout=5).json() == {"live": True}
+    assert httpx.get(f"{stack.url}/v2/health/ready", timeout=5).json() == {"ready": True}
+    assert "503" in schema["paths"]["/v2/health/ready"]["get"]["responses"]
 
 
 def test_head_replicas_share_robots_and_a_killed_head_is_taken_over_and_restarts(stack, fleet):
