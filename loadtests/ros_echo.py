@@ -8,6 +8,9 @@ carrying its stamp, and does nothing else: the cost of the ROS hops alone, the f
 from __future__ import annotations
 
 import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def main() -> None:
@@ -15,6 +18,8 @@ def main() -> None:
     from geometry_msgs.msg import TwistStamped
     from rclpy.qos import QoSProfile, qos_profile_sensor_data
     from sensor_msgs.msg import LaserScan
+
+    from clients.ros.bridge import spin_until_shutdown
 
     rclpy.init(args=sys.argv)
     node = rclpy.create_node("pact_ros_echo")
@@ -27,13 +32,7 @@ def main() -> None:
         pub.publish(reply)
 
     node.create_subscription(LaserScan, "scan", answer, qos_profile_sensor_data)
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+    spin_until_shutdown(node)
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ can use it without the simulator's compiled raycaster (``sim/lidar.py``).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import asdict, dataclass
 
@@ -78,6 +79,7 @@ class BeamLayout:
         )
 
 
+@functools.lru_cache(maxsize=16)
 def nearest_beams(sensor: BeamLayout, target: BeamLayout) -> np.ndarray:
     """For every target beam, the index of the sensor beam pointing nearest to it, or -1 when
     the sensor has no beam within half an increment of it (the angle the sensor does not see).
@@ -85,7 +87,8 @@ def nearest_beams(sensor: BeamLayout, target: BeamLayout) -> np.ndarray:
     Nearest-beam, not interpolation: a range interpolated across an edge (a wall 2 m away beside
     a doorway 8 m deep) is a return from where nothing is. Angles wrap, so a sensor whose
     ``angle_min`` is 0 covers the same circle as one starting at -pi; a negative
-    ``angle_increment`` (a clockwise scanner) works the same way.
+    ``angle_increment`` (a clockwise scanner) works the same way. A robot's sensor keeps its
+    layout, so the map is computed once per layout pair (cached, read-only).
     """
     if sensor.num_beams < 1 or sensor.angle_increment == 0 or not math.isfinite(sensor.angle_increment):
         raise ValueError(f"a scan needs beams and a non-zero angle_increment, got {sensor}")
@@ -105,6 +108,7 @@ def nearest_beams(sensor: BeamLayout, target: BeamLayout) -> np.ndarray:
         k[TWO_PI - offset <= step / 2 + 1e-9] = 0  # up to half an increment before the first beam
     if sensor.angle_increment < 0:
         k = np.where(k >= 0, sensor.num_beams - 1 - k, -1)
+    k.flags.writeable = False
     return k
 
 

@@ -18,8 +18,8 @@ LINK = re.compile(r"!?\[[^\]]*\]\(\s*<?([^)\s>]+)>?(?:\s+\"[^\"]*\")?\s*\)")
 FENCE = re.compile(r"^(```|~~~).*?^\1", re.S | re.M)
 CODE_SPAN = re.compile(r"`[^`\n]*`")
 HEADING = re.compile(r"^#{1,6}\s+(.*?)\s*#*\s*$", re.M)
-# What a design brief or notes outside the repository would be called from inside it.
-OUTSIDE = re.compile(rb"\.\./shared|shared/notes|DESIGN\.md")
+# A path that climbs directories: it must still land inside the repository.
+PARENT_PATH = re.compile(rb"(?:\.\./)+[\w.\-/]*")
 
 
 def _prose(text: str) -> str:
@@ -76,16 +76,19 @@ def test_relative_links_resolve(doc: str) -> None:
 
 
 def test_nothing_tracked_points_outside_the_repository() -> None:
+    """A clone is all a user has: no tracked file may name a path above the repository root."""
     try:
         listed = subprocess.run(["git", "ls-files", "-z"], cwd=REPO, capture_output=True, check=True).stdout
     except (OSError, subprocess.CalledProcessError):
         pytest.skip("not a git checkout")
-    me = Path(__file__).resolve().relative_to(REPO)
     offenders = []
-    for name in listed.decode().split("\0"):
+    for name in filter(None, listed.decode().split("\0")):
         path = REPO / name
-        if name and Path(name) != me and path.is_file() and OUTSIDE.search(path.read_bytes()):
-            offenders.append(name)
+        if not path.is_file():
+            continue
+        for match in PARENT_PATH.findall(path.read_bytes()):
+            if not (path.parent / match.decode(errors="replace")).resolve().is_relative_to(REPO):
+                offenders.append(f"{name}: {match.decode(errors='replace')}")
     assert offenders == []
 
 

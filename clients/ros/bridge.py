@@ -294,10 +294,8 @@ class PactBridge(Node):
         super().destroy_node()
 
 
-def run(overrides: dict[str, Any], ros_args: list[str]) -> None:
-    """Spin one bridge until SIGINT/SIGTERM (rclpy's handlers shut the context down)."""
-    rclpy.init(args=["pact_bridge", "--ros-args", *ros_args] if ros_args else None)
-    node = PactBridge(overrides)
+def spin_until_shutdown(node: Node) -> None:
+    """Spin ``node`` until SIGINT/SIGTERM (rclpy's handlers shut the context down), then clean up."""
     try:
         rclpy.spin(node)
     except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
@@ -305,5 +303,12 @@ def run(overrides: dict[str, Any], ros_args: list[str]) -> None:
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
+
+
+def run(overrides: dict[str, Any], ros_args: list[str]) -> None:
+    """Run one bridge until it is told to stop."""
+    rclpy.init(args=["pact_bridge", "--ros-args", *ros_args] if ros_args else None)
+    node = PactBridge(overrides)
+    spin_until_shutdown(node)
     if node.fatal:
         raise SystemExit(f"error: {node.fatal}")
