@@ -100,7 +100,11 @@ def register(app: typer.Typer) -> None:
         dataset: Path = typer.Argument(..., help="dataset directory (pact sim record)"),
         split: str = typer.Option("test", help="train, val, test, or 'all'"),
         episodes: int = typer.Option(None, help="replay at most this many episodes"),
-        speed: float = typer.Option(1.0, help="playback speed relative to the recorded clock"),
+        speed: float = typer.Option(
+            1.0,
+            help="playback speed relative to the recorded clock (above 2x, serve with pact serve backbone "
+            "--max-rate-hz 0: by default it rejects a robot sending faster than twice the LiDAR rate)",
+        ),
         robot_id: str = typer.Option("replay", "--robot-id", help="robot id: A-Z a-z 0-9 _ - (1-64 chars)"),
         mode: str = MODE,
         connect: list[str] = typer.Option([DEFAULT_CONNECT], help="Zenoh endpoint(s) of the server"),

@@ -43,6 +43,8 @@ ACTIVE_WINDOW_NS = 1_000_000_000  # a robot counts as "active" for batching this
 # served at 3 layers with 25 robots it missed 301-627 of 3250 deadlines against 2063-2950.
 DEFAULT_MAX_TOKENIZE = {"fp32": 1, "int8": 1, "bf16": 4}
 
+ERROR_REPLIES_HZ = 5.0  # error messages sent back per robot per second at most (every rejection is counted)
+
 
 @dataclass(frozen=True)
 class BackboneConfig:
@@ -59,6 +61,10 @@ class BackboneConfig:
     # turned 2 misses in 1560 into 126: two busy threads starve the heads of the second core.
     trunk_tokenizes: bool = False
     queue_size: int = 4096
+    # A robot's scans beyond this rate (bursts of one second's worth) are rejected as
+    # ``rate_limited`` before decoding (server/admission.py): twice the 13 Hz LiDAR, so a 20 Hz
+    # sensor passes and a flood costs at most two robots' share. 0: no limit.
+    max_rate_hz: float = 26.0
     variant: str = "fp32"  # tokenizer + trunk: fp32, or int8 / bf16 if the bundle has it (pact export --int8 / --bf16)
 
     def __post_init__(self) -> None:
@@ -70,6 +76,8 @@ class BackboneConfig:
             raise ValueError("max_batch, max_tokenize, threads and queue_size must be >= 1")
         if self.session_ttl_s <= 0 or self.max_gap < 0:
             raise ValueError("session_ttl_s must be > 0 and max_gap >= 0")
+        if self.max_rate_hz < 0:
+            raise ValueError(f"max_rate_hz must be >= 0 (0: no limit), got {self.max_rate_hz}")
 
 
 @dataclass
@@ -145,10 +153,15 @@ class BackboneCore:
 
     def _queue(self, robot: str, pending: PendingScan) -> None:
         with self.lock:
-            if self.window(robot).admit(pending.scan.seq, pending.scan.reset_pose):  # restarted: earlier ones are void
+            window = self.window(robot)
+            if window.admit(pending.scan.seq, pending.scan.reset_pose):  # restarted: earlier ones are void
                 self.pending.pop(robot, None)
                 self.ready.pop(robot, None)
-            self.pending.setdefault(robot, []).append(pending)
+            scans = self.pending.setdefault(robot, [])
+            scans.append(pending)
+            if len(scans) > self.K:  # bounded per robot: older ones would leave the window unseen
+                del scans[0]
+                window.dropped += 1
 
     def control(self, robot: str, payload: bytes) -> None:
         p.check_robot_id(robot)
@@ -201,15 +214,12 @@ class BackboneCore:
         with self.lock:
             for robot in [r for r in self.pending if r not in self.tokenizing]:
                 scans = self.pending[robot]
-                keep = scans[-self.K :]  # older ones would leave the window before the trunk sees them
-                if size and size + len(keep) > self.config.max_tokenize:
+                if size and size + len(scans) > self.config.max_tokenize:
                     break
                 del self.pending[robot]
-                window = self.window(robot)
-                window.dropped += len(scans) - len(keep)
                 self.tokenizing.add(robot)
-                work.append((robot, keep, window.epoch))
-                size += len(keep)
+                work.append((robot, scans, self.window(robot).epoch))
+                size += len(scans)
         return work
 
     def tokenize_chunk(self, batch_ns: int) -> int:
@@ -358,6 +368,7 @@ class BackboneCore:
 def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, stop: threading.Event) -> None:
     """Serve until ``stop`` is set: subscribe, batch, publish embeddings, answer queries."""
     from export.bundle import load_bundle
+    from server.admission import Admission
     from server.process import enqueue_queries, enqueue_samples, instance_id
     from server.transport import open_session
 
@@ -374,6 +385,9 @@ def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, 
     session = open_session(zenoh_options)
     try:
         logged: set[tuple[str, str]] = set()
+        inflow = Admission(config.max_rate_hz, burst=config.max_rate_hz)
+        error_replies = Admission(ERROR_REPLIES_HZ, burst=ERROR_REPLIES_HZ)
+        too_fast = p.ProtocolError("rate_limited", f"over {config.max_rate_hz:g} messages/s from one robot")
 
         def publish_error(robot: str, err: p.ProtocolError, seq: int | None = None) -> None:
             # A plain put, no publisher kept: senders of bad messages may use any number of ids.
@@ -383,7 +397,9 @@ def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, 
             if (robot, err.code) not in logged:  # log once per robot and reason, count always
                 logged.add((robot, err.code))
                 log.warning("rejected message from %r: %s", robot, err)
-            session.put(p.error_key(robot), p.encode_error(p.ErrorMsg(robot, err.code, err.reason, "backbone", seq)))
+            if error_replies.admit(robot, p.now_ns()):
+                error = p.ErrorMsg(robot, err.code, err.reason, "backbone", seq)
+                session.put(p.error_key(robot), p.encode_error(error))
 
         # One input kind per bundle: LaserScans for lidar, camera frames for rgb.
         inputs = p.IMAGE_SUBSCRIPTION if core.observation == "rgb" else p.SCAN_SUBSCRIPTION
@@ -402,6 +418,9 @@ def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, 
                 answer_query(core, kind, key_or_query, payload)
                 return
             robot = key_or_query.split("/")[1]
+            if kind != "control" and not inflow.admit(robot, recv_ns):
+                publish_error(robot, too_fast)
+                return
             try:
                 if kind == "scan":
                     core.add_scan(robot, payload, recv_ns)
@@ -431,6 +450,8 @@ def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, 
                 last_expiry = now
                 for robot in core.expire(now):
                     log.info("robot %s silent for %.1f s: session expired", robot, config.session_ttl_s)
+                inflow.forget_idle(now)
+                error_replies.forget_idle(now)
                 if getattr(q, "dropped", 0):
                     log.warning("input queue full: %d messages dropped so far", q.dropped)
         trunk.join(timeout=5)

@@ -91,6 +91,11 @@ def backbone(
     variant: str = typer.Option(
         BACKBONE.variant, help="Tokenizer/trunk variant: fp32, int8 or bf16 (see pact export --help)."
     ),
+    max_rate_hz: float = typer.Option(
+        BACKBONE.max_rate_hz,
+        help="Scans per second one robot may send (bursts of one second's worth); the excess is rejected as "
+        "rate_limited, so a flooding robot cannot slow the others. 0: no limit (e.g. replaying logs fast).",
+    ),
     mode: str = MODE,
     listen: list[str] = LISTEN,
     connect: list[str] = CONNECT,
@@ -111,6 +116,7 @@ def backbone(
         threads=threads,
         trunk_tokenizes=trunk_tokenizes,
         variant=variant,
+        max_rate_hz=max_rate_hz,
     )
     run_backbone(bundle, options, config, stop)
 
@@ -251,6 +257,14 @@ def up(
         help="The three heads as one process sharing one embedding subscription: fewer cores per robot on a "
         "small machine (docs/server.md).",
     ),
+    replica: list[str] = typer.Option(
+        [],
+        "--replica",
+        metavar="KIND",
+        help="Run one more process of head KIND (policy, odometry, mapping); repeat for more. Replicas share "
+        "the robots and take over a dead one's at once (docs/server.md).",
+        show_default=False,
+    ),
     restart: str = typer.Option(
         "on-failure",
         help="on-failure: restart a server that exits on its own (backoff from 0.5 s doubling to 10 s, at most 5 "
@@ -283,16 +297,20 @@ def up(
     if secure is not None and zenoh_config is not None:
         raise typer.BadParameter("--secure gives each server its own config; it cannot take --zenoh-config as well")
     setup_logging(log_level)
-    plan = StackPlan(
-        bundle,
-        endpoint or (DEFAULT_ROUTER_ENDPOINT if secure is not None else DEFAULT_ENDPOINT),
-        heads_together=heads_together,
-        metrics_port=metrics_port,
-        gateway_port=gateway_port,
-        backbone_args=("--threads", str(threads), "--variant", variant),
-        zenoh_config=zenoh_config,
-        security=secure,
-    )
+    try:
+        plan = StackPlan(
+            bundle,
+            endpoint or (DEFAULT_ROUTER_ENDPOINT if secure is not None else DEFAULT_ENDPOINT),
+            heads_together=heads_together,
+            replicas=tuple(replica),
+            metrics_port=metrics_port,
+            gateway_port=gateway_port,
+            backbone_args=("--threads", str(threads), "--variant", variant),
+            zenoh_config=zenoh_config,
+            security=secure,
+        )
+    except ValueError as err:
+        raise typer.BadParameter(str(err), param_hint="--replica") from None
     stop = stop_event_on_signals()
     raise typer.Exit(run_up(plan, stop, RestartPolicy(mode=restart)))
 

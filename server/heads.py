@@ -6,11 +6,17 @@ one ``pact/*/embedding`` subscription) and subscribes to the embeddings.
 Replicas: several workers of one head type may run. Every worker declares a liveliness token
 ``pact/alive/head/<kind>/<replica>`` and watches the others' tokens, and a robot belongs to the
 live replica with the highest rendezvous hash of (robot, replica) (highest-random-weight
-hashing). Only the owner publishes, so outputs are not doubled, and when a replica dies its
-robots move to the others as soon as its token disappears (while replicas join or leave, for
-the moment their views of the token set differ, a robot may get one doubled or one missing
-output). Odometry replicas integrate every robot's pose but only the owner publishes it, so a
-takeover continues the same pose instead of restarting at zero.
+hashing). Only the owner publishes, so outputs are not doubled: when a replica dies its robots
+move to the others as soon as its token disappears, and a replica that joins serves nothing for
+``JOIN_GRACE_S`` after declaring its token, by which time the others have seen it and stopped
+serving the robots it takes (a join costs those robots an output or two, never a doubled one).
+Odometry replicas integrate every robot's pose but only the owner publishes it, so a takeover
+continues the same pose instead of restarting at zero; a replica that starts while others run
+follows their published poses for ``ADOPT_S`` before it declares its token, and adopts them
+(:meth:`HeadCore.adopt`), so the robots it takes over continue their poses too.
+
+A head that fell behind (stopped, or starved of CPU) answers only each robot's newest embedding
+of what it drained: an action for a scan a second old would be applied to a robot that moved on.
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ import logging
 import math
 import queue
 import threading
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,6 +37,9 @@ import numpy as np
 from server import protocol as p
 
 log = logging.getLogger("pact.server.heads")
+
+JOIN_GRACE_S = 0.15  # a new replica's silence after joining: liveliness on a LAN takes milliseconds
+ADOPT_S = 0.5  # a new odometry replica follows the others' poses this long before it joins
 
 
 def rendezvous_owner(robot: str, replicas: set[str]) -> str | None:
@@ -61,6 +71,7 @@ class OdometryTrack:
     session: int | None = None
     last_seq: int = -1
     last_seen_ns: int = 0
+    recent: deque = field(default_factory=lambda: deque(maxlen=16))  # (seq, delta) integrated lately
 
 
 @dataclass
@@ -80,6 +91,24 @@ class HeadCore:
 
     def reset(self, robot: str, pose: tuple[float, float, float]) -> None:
         self.tracks[robot] = OdometryTrack(pose=pose, last_seen_ns=p.now_ns())
+
+    def adopt(self, out: p.PoseOut) -> bool:
+        """Take another replica's published pose as this robot's (re-applying the deltas this
+        replica integrated after it), so a replica that joined late holds the same pose as the
+        owner. Returns False when the pose cannot be placed (a window this replica has not
+        seen yet, or older than the deltas it remembers)."""
+        track = self.tracks.get(out.robot)
+        if track is None or track.session is None:
+            return False
+        later = [delta for seq, delta in track.recent if seq > out.seq]
+        if out.seq < track.last_seq and len(later) != track.last_seq - out.seq:
+            return False
+        pose = (out.x, out.y, out.theta)
+        for delta in later:
+            pose = integrate_pose(pose, delta)
+        track.pose = pose
+        track.last_seq = max(track.last_seq, out.seq)  # steps the adopted pose holds are not integrated again
+        return True
 
     def expire(self, now_ns: int, ttl_s: float) -> list[str]:
         """Forget the odometry of robots not heard from for ``ttl_s``: a robot that comes back
@@ -138,8 +167,10 @@ class HeadCore:
         for m, e in enumerate(embeddings):
             track = self.tracks[e.robot]
             steps = by_message.get(m, [])
-            for delta in steps:
+            new_seqs = [e.seqs[i] for mm, i in pairs if mm == m]
+            for seq, delta in zip(new_seqs, steps, strict=True):
                 track.pose = integrate_pose(track.pose, delta)
+                track.recent.append((seq, delta))
             last = tuple(float(v) for v in steps[-1]) if steps else (0.0, 0.0, 0.0)
             x, y, theta = track.pose
             outputs.append(
@@ -162,9 +193,16 @@ class ServedKind:
     core: HeadCore
     me: str
     replicas: set[str] = field(default_factory=set)
+    serving_from_ns: int = 2**63  # the end of the join grace (set when it joins): owns nothing before
 
-    def owns(self, robot: str, live: set[str]) -> bool:
-        return rendezvous_owner(robot, live) == self.me
+    def owns(self, robot: str, live: set[str], now_ns: int) -> bool:
+        return now_ns >= self.serving_from_ns and rendezvous_owner(robot, live) == self.me
+
+
+def newest_per_robot(embeddings: list[p.Embedding]) -> set[int]:
+    """Indices of each robot's last-arrived embedding among ``embeddings`` (arrival order, not
+    seq: a robot that restarted counts from 0 again)."""
+    return set({e.robot: i for i, e in enumerate(embeddings)}.values())
 
 
 def run_head(
@@ -216,17 +254,20 @@ def run_head(
 
     session = open_session(zenoh_options)
     try:
-        tokens = []
-        for kind, head in served.items():
-            role = f"head/{kind}"
-            tokens.append(session.liveliness().declare_token(p.liveliness_key(role, head.me)))
-            session.liveliness().declare_subscriber(
-                p.liveliness_selector(role), watch_replicas(head.replicas), history=True
-            )
-            session.declare_queryable(p.head_predict_key(kind), enqueue_queries(q, f"predict/{kind}"))
+        # Inputs first, the tokens last: once others see a replica it is already up to date.
         session.declare_subscriber(p.EMBEDDING_SUBSCRIPTION, enqueue_samples(q, "embedding"))
         if "odometry" in served:
             session.declare_subscriber(p.CONTROL_SUBSCRIPTION, enqueue_samples(q, "control"))
+        poses = None  # other odometry replicas' poses, followed while there are any (HeadCore.adopt)
+        for kind, head in served.items():
+            session.declare_queryable(p.head_predict_key(kind), enqueue_queries(q, f"predict/{kind}"))
+            session.liveliness().declare_subscriber(
+                p.liveliness_selector(f"head/{kind}"), watch_replicas(head.replicas), history=True
+            )
+        tokens: list[Any] = []
+        # An odometry replica first follows the owners' poses for a while, unseen, so the robots
+        # it takes over continue their poses.
+        announce_ns = p.now_ns() + int((ADOPT_S if "odometry" in served else 0.0) * 1e9)
         publishers: dict[tuple[str, str], Any] = {}  # (robot, kind) -> publisher
         last_seen: dict[str, int] = {}  # robot -> newest embedding's arrival, for expiry
         last_expiry = p.now_ns()
@@ -238,6 +279,10 @@ def run_head(
         )
         while not stop.is_set():
             now = p.now_ns()
+            if not tokens and now >= announce_ns:
+                for kind, head in served.items():
+                    tokens.append(session.liveliness().declare_token(p.liveliness_key(f"head/{kind}", head.me)))
+                    head.serving_from_ns = p.now_ns() + int(JOIN_GRACE_S * 1e9)
             if now - last_expiry > 1e9:
                 last_expiry = now
                 cores = [head.core for head in served.values()]
@@ -254,6 +299,12 @@ def run_head(
                     break
             with lock:
                 live = {kind: head.replicas | {head.me} for kind, head in served.items()}
+            if "odometry" in served and (len(live["odometry"]) > 1) != (poses is not None):
+                if poses is None:
+                    poses = session.declare_subscriber(p.output_subscription("odometry"), enqueue_samples(q, "pose"))
+                else:
+                    poses.undeclare()
+                    poses = None
             embeddings, recv = [], []
             for item_kind, key, payload, recv_ns in items:
                 if item_kind.startswith("predict/"):
@@ -261,6 +312,8 @@ def run_head(
                     answer_predict(core, ENCODERS[core.kind], key, payload, recv_ns)
                 elif item_kind == "control":
                     handle_control(served["odometry"].core, key, payload)
+                elif item_kind == "pose":
+                    adopt_pose(served["odometry"], payload)
                 else:
                     try:
                         e = p.decode_embedding(payload)
@@ -270,13 +323,20 @@ def run_head(
                     last_seen[e.robot] = recv_ns
                     embeddings.append(e)
                     recv.append(recv_ns)
+            newest = newest_per_robot(embeddings)
+            now = p.now_ns()
             for kind, head in served.items():
-                # Odometry keeps every robot's pose current, in case it takes the robot over.
-                mine = [i for i, e in enumerate(embeddings) if kind == "odometry" or head.owns(e.robot, live[kind])]
+                # Odometry integrates every embedding of every robot, in case it takes one over.
+                mine = [
+                    i
+                    for i, e in enumerate(embeddings)
+                    if kind == "odometry" or (i in newest and head.owns(e.robot, live[kind], now))
+                ]
                 if not mine:
                     continue
-                for out in head.core.run([embeddings[i] for i in mine], [recv[i] for i in mine]):
-                    if not head.owns(out.robot, live[kind]):
+                outputs = head.core.run([embeddings[i] for i in mine], [recv[i] for i in mine])
+                for i, out in zip(mine, outputs, strict=True):
+                    if i not in newest or not head.owns(out.robot, live[kind], now):
                         continue
                     if (out.robot, kind) not in publishers:
                         publishers[out.robot, kind] = declare_fast_publisher(session, p.output_key(out.robot, kind))
@@ -301,6 +361,16 @@ def forget_silent(
     for core in cores:
         core.expire(now, ttl_s)
     return gone
+
+
+def adopt_pose(odometry: ServedKind, payload: bytes) -> None:
+    """Another replica's pose: adopt it (ours, published by us, are skipped)."""
+    try:
+        out = p.decode_pose(payload)
+    except p.ProtocolError:
+        return
+    if out.replica != odometry.me:
+        odometry.core.adopt(out)
 
 
 def handle_control(core: HeadCore, key: str, payload: bytes) -> None:

@@ -27,7 +27,9 @@ class StackPlan:
     """Which processes a local stack runs and their options.
 
     ``heads_together``: every head kind in one process (one embedding decode per robot-step;
-    the layout a small machine wants). ``gateway_port`` / ``metrics_port`` None: no gateway /
+    the layout a small machine wants). ``replicas``: head kinds to run one more process of
+    each, named ``<kind>-2``, ``<kind>-3``...: replicas share the robots, and take over each
+    other's when one dies (server/heads.py). ``gateway_port`` / ``metrics_port`` None: no gateway /
     no monitor. ``listen_ephemeral``: every process but the backbone also listens on a free
     loopback port, so peers reach each other directly instead of through the backbone.
     ``zenoh_config``: one Zenoh config file for every process; ``security``: a `pact security
@@ -38,6 +40,7 @@ class StackPlan:
     endpoint: str = DEFAULT_ENDPOINT
     heads: tuple[str, ...] = HEAD_KINDS
     heads_together: bool = False
+    replicas: tuple[str, ...] = ()
     metrics_port: int | None = 9464
     gateway_port: int | None = 8000
     backbone_args: tuple[str, ...] = ()
@@ -52,9 +55,18 @@ class StackPlan:
             return ["--zenoh-config", str(SecurityDir(self.security).config(identity))]
         return ["--zenoh-config", str(self.zenoh_config)] if self.zenoh_config is not None else []
 
+    def __post_init__(self) -> None:
+        unknown = set(self.replicas) - set(self.heads)
+        if unknown:
+            raise ValueError(f"replicas of heads this stack does not run: {sorted(unknown)} (it runs {self.heads})")
+
     def head_processes(self) -> dict[str, tuple[str, ...]]:
         """Process name -> the head kinds it serves."""
-        return {"heads": self.heads} if self.heads_together else {head: (head,) for head in self.heads}
+        processes = {"heads": self.heads} if self.heads_together else {head: (head,) for head in self.heads}
+        for kind in HEAD_KINDS:
+            for n in range(self.replicas.count(kind)):
+                processes[f"{kind}-{n + 2}"] = (kind,)
+        return processes
 
     def names(self) -> list[str]:
         """Every process, in start order (the backbone first: the others connect to it)."""
@@ -79,7 +91,7 @@ class StackPlan:
             return python_command("pact", "serve", "backbone", *backbone)
         ephemeral = self.listen_ephemeral and not secure  # a client of the router listens on nothing
         peer = ["--connect", self.endpoint, *(["--listen", EPHEMERAL_ENDPOINT] if ephemeral else [])]
-        kinds = self.heads if name == "heads" else (name,) if name in HEAD_KINDS else None
+        kinds = self.heads if name == "heads" else self.head_processes().get(name) or self._kind(name)
         if kinds is not None:
             head = [*kinds, "--bundle", str(self.bundle), *peer, *self._config("head")]
             return python_command("pact", "serve", "head", *head)
@@ -90,6 +102,12 @@ class StackPlan:
             gateway = ["--port", str(self.gateway_port), *peer, *self._config("gateway")]
             return python_command("pact", "serve", "gateway", *gateway)
         raise ValueError(f"no process {name!r} in this stack; it has {self.names()}")
+
+    @staticmethod
+    def _kind(name: str) -> tuple[str, ...] | None:
+        """A head kind alone (``policy``), or a replica name (``policy-2``) outside the plan."""
+        kind = name.rsplit("-", 1)[0]
+        return (kind,) if kind in HEAD_KINDS else None
 
     def commands(self) -> dict[str, list[str]]:
         return {name: self.command(name) for name in self.names()}

@@ -150,6 +150,35 @@ def test_bad_input_is_rejected_with_a_reason_while_a_good_robot_keeps_its_rate(s
     assert status["robots"]["garbage"]["errors"] >= 5
 
 
+def test_a_flooding_robot_is_rate_limited_and_garbage_gets_few_replies(stack, fleet):
+    """A robot at 10x the LiDAR rate gets the backbone's limit (26/s after a burst of 26) and
+    ``rate_limited`` for the rest; one spraying garbage at ~1 kHz gets at most 5 reasons a second;
+    a steady robot beside them gets every action."""
+    for robot in ("flood", "steady", "spray"):
+        fleet.add(robot)
+    time.sleep(0.3)
+    rng = np.random.default_rng(21)
+    start, seq = time.monotonic(), 0
+    while (elapsed := time.monotonic() - start) < 2.0:
+        fleet.put("flood", p.encode_scan(make_scan(seq, rng)))
+        if seq % 10 == 0:
+            fleet.put("steady", p.encode_scan(make_scan(seq // 10, rng)))
+        for _ in range(8):
+            fleet.put("spray", rng.integers(0, 256, 64, np.uint8).tobytes())
+        seq += 1
+        time.sleep(max(0.0, seq / 130 - elapsed))
+    steady = (seq + 9) // 10
+    wait_until(lambda: fleet.count("steady", "action") >= steady, 5, "every steady action")
+    time.sleep(0.5)
+    assert [a.seq for a in fleet.outputs("steady", "action")] == list(range(steady))
+    admitted = fleet.count("flood", "action")
+    assert 26 + 2 * 26 * 0.6 < admitted < 26 + 2 * 26 * 1.4, admitted  # not the 260 it sent
+    assert {e.code for e in fleet.outputs("flood", "error")} == {"rate_limited"}
+    spray = fleet.outputs("spray", "error")
+    assert {e.code for e in spray} <= {"garbage", "rate_limited"} and 5 <= len(spray) <= 5 + 5 * 3
+    assert fleet.count("spray", "action") == 0
+
+
 def monitor_status(fleet: RobotFleet, robot: str):
     replies = []
     sub = fleet.session.declare_subscriber(p.MONITOR_STATUS_KEY, lambda s: replies.append(s.payload.to_bytes()))
