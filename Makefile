@@ -15,6 +15,9 @@ $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -c constraints.txt -e '.[all,test]'
+	@# promtool (Debian's prometheus package) checks the metrics and alert rules in the tests;
+	@# without it (no apt-get, no root) those tests skip and say why.
+	command -v promtool >/dev/null || (apt-get update -qq && apt-get install -y -qq --no-install-recommends prometheus) || true
 	touch $(STAMP)
 
 constraints:

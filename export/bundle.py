@@ -104,6 +104,11 @@ class Bundle:
         self.heads = _Heads({name: g for name, g in self.graphs.items() if name in HEAD_GRAPHS})
 
     @property
+    def manifest_sha256(self) -> str:
+        """Names the bundle: the manifest holds every graph's sha256 (what ``pact_build_info`` shows)."""
+        return sha256_file(self.path / MANIFEST_FILE)
+
+    @property
     def tokenizer(self) -> Graph:
         return self._graph("tokenizer")
 

@@ -117,6 +117,7 @@ class BackboneCore:
         self.rejected: dict[str, int] = {}  # by error code
         self.batches = 0
         self.batched_robots = 0
+        self.dropped_stale = 0  # scans pushed out of the window before the tokenizer got to them
 
     # -- input ---------------------------------------------------------------------------------
 
@@ -207,6 +208,7 @@ class BackboneCore:
                 del self.pending[robot]
                 window = self.window(robot)
                 window.dropped += len(scans) - len(keep)
+                self.dropped_stale += len(scans) - len(keep)
                 self.tokenizing.add(robot)
                 work.append((robot, keep, window.epoch))
                 size += len(keep)
@@ -358,6 +360,7 @@ class BackboneCore:
 def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, stop: threading.Event) -> None:
     """Serve until ``stop`` is set: subscribe, batch, publish embeddings, answer queries."""
     from export.bundle import load_bundle
+    from server import metrics as m
     from server.process import enqueue_queries, enqueue_samples, instance_id
     from server.transport import open_session
 
@@ -365,6 +368,7 @@ def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, 
         bundle_path, graphs=["tokenizer", "trunk"], intra_op_threads=config.threads, variant=config.variant
     )
     core = BackboneCore(bundle, config)
+    digest = bundle.manifest_sha256
     warm_up(core)
     # Move the start-up objects (modules, ORT and Zenoh bindings) out of the collector's sight: a
     # full collection over them took 3-5 ms here, a pause in whichever scan's path it falls.
@@ -433,10 +437,23 @@ def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, 
                     log.info("robot %s silent for %.1f s: session expired", robot, config.session_ttl_s)
                 if getattr(q, "dropped", 0):
                     log.warning("input queue full: %d messages dropped so far", q.dropped)
+                m.publish_counters(session, "backbone", me, digest, counters(core, q))
         trunk.join(timeout=5)
         token.undeclare()
     finally:
         session.close()
+
+
+def counters(core: BackboneCore, q: queue.Queue) -> dict[str, dict[str, int]]:
+    """The backbone's totals by metric name (:mod:`server.metrics`)."""
+    from server import metrics as m
+
+    return {
+        m.REJECTED: dict(core.rejected),
+        m.DROPPED: {"stale": core.dropped_stale, "queue_full": getattr(q, "dropped", 0)},
+        m.TRUNK_CALLS: {"": core.batches},
+        m.TRUNK_ROBOT_STEPS: {"": core.batched_robots},
+    }
 
 
 def trunk_loop(core: BackboneCore, session: Any, wanted: threading.Event, stop: threading.Event) -> None:

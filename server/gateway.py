@@ -158,20 +158,21 @@ def create_app(
     ``token``: the bearer token every route but the health probes requires (None: none required)."""
     from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Histogram, generate_latest
 
+    from server import metrics as m
     from server.process import instance_id
     from server.transport import open_session
 
+    me = instance_id("gateway")
     registry = CollectorRegistry()
-    requests = Histogram(
-        "pact_gateway_request_seconds", "gateway requests by path and status", ["path", "status"], registry=registry
-    )
+    requests = Histogram(m.GATEWAY_REQUESTS, "requests by route and status", ["path", "status"], registry=registry)
+    registry.register(m.Collected(lambda: [m.build_info([("gateway", me, m.VERSION, "")])]))
     state: dict[str, Any] = {}
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         session = open_session(zenoh_options)
         state["session"] = session
-        state["token"] = session.liveliness().declare_token(p.liveliness_key("gateway", instance_id("gateway")))
+        state["token"] = session.liveliness().declare_token(p.liveliness_key("gateway", me))
         try:
             yield
         finally:

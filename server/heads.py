@@ -20,6 +20,7 @@ import logging
 import math
 import queue
 import threading
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -186,6 +187,7 @@ def run_head(
     import zenoh
 
     from export.bundle import load_bundle
+    from server import metrics as m
     from server.process import enqueue_queries, enqueue_samples, instance_id
     from server.transport import declare_fast_publisher, open_session
 
@@ -202,6 +204,8 @@ def run_head(
         served[kind] = ServedKind(HeadCore(kind, graph, me, map_extent_m=cfg.map_extent_m, discrete=discrete), me)
     q: queue.Queue = queue.Queue(maxsize=4096)
     lock = threading.Lock()
+    rejected: Counter[str] = Counter()  # by error code
+    digest = bundle.manifest_sha256
 
     def watch_replicas(replicas: set[str]) -> Any:
         def on_replica(sample: Any) -> None:  # only a set update under a lock: no Zenoh calls here
@@ -243,6 +247,8 @@ def run_head(
                 cores = [head.core for head in served.values()]
                 for robot in forget_silent(cores, publishers, last_seen, now, state_ttl_s):
                     log.info("robot %s silent for %.0f s: its %s state is dropped", robot, state_ttl_s, "/".join(kinds))
+                totals = {m.REJECTED: dict(rejected), m.DROPPED: {"queue_full": getattr(q, "dropped", 0)}}
+                m.publish_counters(session, "head", next(iter(served.values())).me, digest, totals)
             try:
                 items = [q.get(timeout=0.1)]
             except queue.Empty:
@@ -258,13 +264,14 @@ def run_head(
             for item_kind, key, payload, recv_ns in items:
                 if item_kind.startswith("predict/"):
                     core = served[item_kind.removeprefix("predict/")].core
-                    answer_predict(core, ENCODERS[core.kind], key, payload, recv_ns)
+                    answer_predict(core, ENCODERS[core.kind], key, payload, recv_ns, rejected)
                 elif item_kind == "control":
-                    handle_control(served["odometry"].core, key, payload)
+                    handle_control(served["odometry"].core, key, payload, rejected)
                 else:
                     try:
                         e = p.decode_embedding(payload)
                     except p.ProtocolError as err:
+                        rejected[err.code] += 1
                         log.warning("dropping a bad embedding on %s: %s", key, err)
                         continue
                     last_seen[e.robot] = recv_ns
@@ -303,17 +310,20 @@ def forget_silent(
     return gone
 
 
-def handle_control(core: HeadCore, key: str, payload: bytes) -> None:
+def handle_control(core: HeadCore, key: str, payload: bytes, rejected: Counter[str]) -> None:
     try:
         robot = p.check_robot_id(p.robot_from_key(key))
         command = p.decode_control(payload)
     except p.ProtocolError as err:
+        rejected[err.code] += 1
         log.warning("ignoring a bad control message on %s: %s", key, err)  # the backbone reports it
         return
     core.reset(robot, command.pose)
 
 
-def answer_predict(core: HeadCore, encode: Any, query: Any, payload: bytes, recv_ns: int) -> None:
+def answer_predict(
+    core: HeadCore, encode: Any, query: Any, payload: bytes, recv_ns: int, rejected: Counter[str]
+) -> None:
     """Head output for an embedding sent in a query (gateway /predict); odometry integrates the
     window from (0, 0, 0) in a scratch track, leaving the robots' poses alone."""
     try:
@@ -325,6 +335,7 @@ def answer_predict(core: HeadCore, encode: Any, query: Any, payload: bytes, recv
             out = core.run([e], [recv_ns])[0]
         query.reply(p.head_predict_key(core.kind), encode(out))
     except p.ProtocolError as err:
+        rejected[err.code] += 1
         query.reply_err(p.encode_reply_error(err.code, err.reason))
     finally:
         query.drop()

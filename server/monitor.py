@@ -12,7 +12,9 @@ is this host's clock. A deadline miss is an ``e2e_policy`` over the budget (1/ra
 
 Every second it publishes ``pact/monitor/status``; when a robot's e2e p99 exceeds the budget
 or its input rate falls below ``rate_alert_fraction`` of the nominal rate it logs a warning and
-publishes an alert on ``pact/monitor/alert``. Prometheus metrics are served over HTTP.
+publishes an alert on ``pact/monitor/alert``. Prometheus metrics are served over HTTP
+(:mod:`server.metrics`): stage latency histograms, per-robot counters, live roles, and the
+totals the backbone and heads publish on ``pact/monitor/counters/<process>``.
 """
 
 from __future__ import annotations
@@ -21,11 +23,13 @@ import logging
 import queue
 import threading
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from server import metrics as m
 from server import protocol as p
 
 log = logging.getLogger("pact.server.monitor")
@@ -89,9 +93,12 @@ class RobotStats:
 class MonitorCore:
     """The statistics, fed by decoded messages (no Zenoh, so it can be tested)."""
 
-    def __init__(self, config: MonitorConfig = MonitorConfig()):
+    def __init__(self, config: MonitorConfig = MonitorConfig(), observe: Callable[[str, float], None] | None = None):
+        """``observe(stage, ms)``: told every latency as it is recorded (the Prometheus histograms)."""
         self.config = config
+        self.observe = observe
         self.robots: dict[str, RobotStats] = {}
+        self.processes: dict[str, tuple[int, p.ProcessCounters]] = {}  # process -> (arrival, its latest totals)
         self.batches: deque = deque()  # (t_ns, batch size) per embedding
         self.alerting: set[tuple[str, str]] = set()
         self.roles: dict[str, set[str]] = {}  # role -> its live instances (liveliness tokens)
@@ -99,6 +106,14 @@ class MonitorCore:
 
     def robot(self, robot: str) -> RobotStats:
         return self.robots.setdefault(robot, RobotStats())
+
+    def _add(self, r: RobotStats, stage: str, now: int, ms: float) -> None:
+        r.add(stage, now, ms)
+        if self.observe is not None:
+            self.observe(stage, ms)
+
+    def on_counters(self, c: p.ProcessCounters, now: int) -> None:
+        self.processes[c.process] = (now, c)
 
     def on_scan(self, robot: str, now: int) -> None:
         r = self.robot(robot)
@@ -112,20 +127,20 @@ class MonitorCore:
         self.batches.append((now, e.batch_size))
         for stage, start, end in BACKBONE_STAGES:
             if start in e.stamps and end in e.stamps and e.stamps[start] > 0:
-                r.add(stage, now, (e.stamps[end] - e.stamps[start]) / 1e6)
+                self._add(r, stage, now, (e.stamps[end] - e.stamps[start]) / 1e6)
 
     def on_output(self, head: str, out: p.HeadOutput, now: int) -> None:
         r = self.robot(out.robot)
         s = out.stamps
         recv, done, pub = (p.head_stamp(head, event) for event in p.HEAD_STAMP_EVENTS)
         if p.STAMP_BB_PUB in s and recv in s:
-            r.add(f"to_{head}", now, (s[recv] - s[p.STAMP_BB_PUB]) / 1e6)
-            r.add(head, now, (s[done] - s[recv]) / 1e6)
+            self._add(r, f"to_{head}", now, (s[recv] - s[p.STAMP_BB_PUB]) / 1e6)
+            self._add(r, head, now, (s[done] - s[recv]) / 1e6)
         if pub in s:
-            r.add(f"deliver_{head}", now, (now - s[pub]) / 1e6)
+            self._add(r, f"deliver_{head}", now, (now - s[pub]) / 1e6)
         if s.get(p.STAMP_SCAN_SENT, 0) > 0:
             e2e = (now - s[p.STAMP_SCAN_SENT]) / 1e6
-            r.add(f"e2e_{head}", now, e2e)
+            self._add(r, f"e2e_{head}", now, e2e)
             if head == "policy" and e2e > self.config.budget_ms:
                 r.misses += 1
 
@@ -140,6 +155,7 @@ class MonitorCore:
             live.add(instance)
         else:
             live.discard(instance)
+            self.processes.pop(instance, None)  # its totals leave the exposition with it
             if not live:
                 self.alerting.add((role, "role_down"))
                 self.role_events.append(self._role_alert(role, "role_down", f"no live {role} instance", now))
@@ -161,6 +177,8 @@ class MonitorCore:
                 r.scans.popleft()
         while self.batches and self.batches[0][0] < horizon:
             self.batches.popleft()
+        for process in [k for k, (t, _) in self.processes.items() if t < horizon]:  # silent ones
+            del self.processes[process]
         # Forget robots with nothing left in the window (ids come and go; the dict must not grow).
         for name in [n for n, r in self.robots.items() if not r.scans and not any(r.stages.values())]:
             del self.robots[name]
@@ -231,37 +249,40 @@ class MonitorCore:
 
 
 class PrometheusExporter:
-    """Gauges and counters mirroring the status map, on their own registry."""
+    """The monitor's /metrics (:mod:`server.metrics`): stage latency histograms observed as
+    messages arrive, per-robot counters and live roles from the latest status, and the
+    backbone's and heads' latest totals; on its own registry."""
 
-    def __init__(self) -> None:
-        from prometheus_client import CollectorRegistry, Gauge
+    def __init__(self, config: MonitorConfig = MonitorConfig()) -> None:
+        from prometheus_client import CollectorRegistry, Histogram
 
         self.registry = CollectorRegistry()
-        self.latency = Gauge(
-            "pact_stage_latency_ms",
-            "stage latency percentile over the window",
-            ["robot", "stage", "quantile"],
+        self.latency = Histogram(
+            m.STAGE_LATENCY,
+            "per-stage latency of every robot-step (docs/server.md, Monitor)",
+            ["stage"],
+            buckets=m.latency_buckets(config.budget_ms / 1000),
             registry=self.registry,
         )
-        self.rate = Gauge("pact_input_rate_hz", "scans per second per robot", ["robot"], registry=self.registry)
-        self.counts = Gauge(
-            "pact_robot_total",
-            "per-robot totals (scans, steps, drops, misses, errors)",
-            ["robot", "what"],
-            registry=self.registry,
-        )
-        self.batch = Gauge("pact_batch_size", "robots per trunk call over the window", ["stat"], registry=self.registry)
+        self.stages: dict[str, Any] = {}  # stage -> its histogram child (labels() costs a lookup per call)
+        self.status: dict[str, Any] = {}
+        self.processes: list[p.ProcessCounters] = []
+        self.registry.register(m.Collected(self.families))
 
-    def update(self, status: dict[str, Any]) -> None:
-        for robot, r in status["robots"].items():
-            self.rate.labels(robot).set(r["rate_hz"])
-            for what in ("scans", "steps", "drops", "misses", "errors"):
-                self.counts.labels(robot, what).set(r[what])
-            for stage, q in r["stages"].items():
-                for quantile in ("p50", "p95", "p99"):
-                    self.latency.labels(robot, stage, quantile).set(q[quantile])
-        self.batch.labels("mean").set(status["batch"]["mean"])
-        self.batch.labels("max").set(status["batch"]["max"])
+    def observe(self, stage: str, ms: float) -> None:
+        child = self.stages.get(stage)
+        if child is None:
+            child = self.stages[stage] = self.latency.labels(stage)
+        child.observe(ms / 1000)
+
+    def update(self, status: dict[str, Any], processes: list[p.ProcessCounters]) -> None:
+        """Take the latest status and process totals (swapped whole: scrapes run on another thread)."""
+        self.status, self.processes = status, processes
+
+    def families(self) -> list[Any]:
+        status, processes = self.status, self.processes
+        info = [(c.role, c.process, c.version, c.bundle) for c in processes]
+        return [*m.robot_families(status), *m.process_families(processes), m.build_info(info)]
 
 
 def run_monitor(
@@ -273,8 +294,9 @@ def run_monitor(
     from server.process import enqueue_samples, instance_id
     from server.transport import open_session
 
-    core = MonitorCore(config)
-    exporter = PrometheusExporter()
+    exporter = PrometheusExporter(config)
+    core = MonitorCore(config, observe=exporter.observe)
+    me = instance_id("monitor")
     server, thread = start_http_server(http_port, addr=http_host, registry=exporter.registry)
     q: queue.Queue = queue.Queue(maxsize=65536)
     session = open_session(zenoh_options)
@@ -283,10 +305,11 @@ def run_monitor(
         session.declare_subscriber(p.IMAGE_SUBSCRIPTION, enqueue_samples(q, "scan"))  # rgb robots' input rate
         session.declare_subscriber(p.EMBEDDING_SUBSCRIPTION, enqueue_samples(q, "embedding"))
         session.declare_subscriber(p.ERROR_SUBSCRIPTION, enqueue_samples(q, "error"))
+        session.declare_subscriber(p.COUNTERS_SUBSCRIPTION, enqueue_samples(q, "counters"))
         for head in p.HEAD_KINDS:
             session.declare_subscriber(p.output_subscription(head), enqueue_samples(q, head))
         session.liveliness().declare_subscriber(f"{p.LIVELINESS_PREFIX}/**", enqueue_liveliness(q), history=True)
-        token = session.liveliness().declare_token(p.liveliness_key("monitor", instance_id("monitor")))
+        token = session.liveliness().declare_token(p.liveliness_key("monitor", me))
         status_pub = session.declare_publisher(p.MONITOR_STATUS_KEY)
         alert_pub = session.declare_publisher(p.MONITOR_ALERT_KEY)
         log.info("monitor: budget %.1f ms, metrics on http://%s:%d/metrics", config.budget_ms, http_host, http_port)
@@ -302,7 +325,9 @@ def run_monitor(
             if p.now_ns() >= next_status:
                 next_status += int(config.publish_every_s * 1e9)
                 status, alerts = core.status(p.now_ns())
-                exporter.update(status)
+                dropped = {m.DROPPED: {"queue_full": getattr(q, "dropped", 0)}}
+                own = p.ProcessCounters("monitor", me, m.VERSION, "", dropped)
+                exporter.update(status, [c for _, c in core.processes.values()] + [own])
                 status_pub.put(p.encode_status(status))
                 for alert in alerts:
                     log.warning("ALERT %s", alert["message"])
@@ -332,6 +357,9 @@ def feed(core: MonitorCore, kind: str, key: str, payload: bytes, now: int) -> No
         core.on_liveliness(p.role_from_liveliness_key(key), p.instance_from_liveliness_key(key), bool(payload), now)
         return
     try:
+        if kind == "counters":
+            core.on_counters(p.decode_counters(payload), now)
+            return
         robot = p.robot_from_key(key)
         if kind == "scan":
             core.on_scan(robot, now)

@@ -220,6 +220,19 @@ class Driver:
         wait_until(done, timeout, f"{topics} for every scan of {robots}")
 
 
+def parse_metrics(text: str) -> dict[tuple[str, frozenset], float]:
+    """A Prometheus exposition's samples: (sample name, frozenset of label items) -> value."""
+    from prometheus_client.parser import text_string_to_metric_families
+
+    families = text_string_to_metric_families(text)
+    return {(s.name, frozenset(s.labels.items())): s.value for family in families for s in family.samples}
+
+
+def scrape(url: str) -> dict[tuple[str, frozenset], float]:
+    """The samples of ``url``/metrics."""
+    return parse_metrics(httpx.get(f"{url}/metrics", timeout=5).text)
+
+
 def post_predict(url: str, window: list[p.Scan]) -> httpx.Response:
     """POST a window of scans to the gateway's /predict as msgpack (JSON cannot hold inf; msgpack
     carries REP 117 values exactly)."""

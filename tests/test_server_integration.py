@@ -5,6 +5,9 @@ One stack is shared by the tests of this module (starting processes costs second
 that kill and restart servers come last and leave it running again.
 """
 
+import re
+import shutil
+import subprocess
 import time
 
 import httpx
@@ -12,11 +15,13 @@ import msgpack
 import numpy as np
 import pytest
 from server_fixtures import (  # noqa: F401
+    ROOT,
     Driver,
     RobotFleet,
     Stack,
     make_scan,
     post_predict,
+    scrape,
     small_bundle,
     wait_until,
 )
@@ -85,14 +90,12 @@ def test_micro_batching_batches_robots_that_arrive_together(stack, fleet):
     d.wait_outputs(robots, topics=("embedding", "action"))
     sizes = [e.batch_size for r in robots for e in fleet.outputs(r, "embedding")]
     assert max(sizes) > 1, sizes
-    time.sleep(1.5)  # the monitor publishes its metrics every second
 
-    def batch_metric():
-        text = httpx.get(f"http://127.0.0.1:{stack.metrics_port}/metrics", timeout=5).text
-        line = next((x for x in text.splitlines() if x.startswith('pact_batch_size{stat="max"}')), None)
-        return line and float(line.split()[-1]) > 1
+    def batched() -> bool:  # the backbone's totals, exported by the monitor: robots per trunk call > 1
+        got = {name: v for (name, labels), v in scrape(f"http://127.0.0.1:{stack.metrics_port}").items()}
+        return got.get("pact_trunk_robot_steps_total", 0) > got.get("pact_trunk_calls_total", 0) > 0
 
-    wait_until(batch_metric, 5, "pact_batch_size max > 1 on the monitor's /metrics")
+    wait_until(batched, 5, "pact_trunk_robot_steps_total > pact_trunk_calls_total on the monitor's /metrics")
 
 
 def nan_scan(seq: int) -> bytes:
@@ -192,6 +195,44 @@ def test_gateway_model_health_and_openapi(stack):
     assert httpx.get(f"{stack.url}/v2/health/live", timeout=5).json() == {"live": True}
     assert httpx.get(f"{stack.url}/v2/health/ready", timeout=5).json() == {"ready": True}
     assert "503" in schema["paths"]["/v2/health/ready"]["get"]["responses"]
+
+
+PROMETHEUS = ROOT / "docker" / "prometheus"
+
+
+def promtool(*args: str, stdin: str | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run(["promtool", *args], input=stdin, capture_output=True, text=True, timeout=30)
+
+
+@pytest.mark.skipif(
+    shutil.which("promtool") is None,
+    reason="promtool not found: it is Debian's prometheus package (make install adds it where apt-get works)",
+)
+def test_promtool_accepts_the_real_metrics_and_the_alert_rules(stack, fleet, tmp_path):
+    Driver(fleet, seed=3).scans(["prom"], 13)
+    fleet.session.put("pact/promjunk/scan", b"\xc1 not msgpack")  # one rejection, so its counter has a series
+    monitor = f"http://127.0.0.1:{stack.metrics_port}"
+
+    def complete() -> dict | None:  # a robot's counters, a rejection, the backbone's build info
+        got = scrape(monitor)
+        labels = [dict(labels) for name, labels in got if name in ("pact_build_info", "pact_rejected_messages_total")]
+        rejected = any(d.get("code") == "garbage" for d in labels)
+        built = any(d.get("role") == "backbone" and d.get("bundle") for d in labels)
+        return got if ("pact_scans_total", frozenset({("robot", "prom")})) in got and rejected and built else None
+
+    names = {name for name, _ in wait_until(complete, 10, "the monitor to export the robot and the backbone")}
+    for url in (monitor, stack.url):
+        checked = promtool("check", "metrics", stdin=httpx.get(f"{url}/metrics", timeout=5).text)
+        assert checked.returncode == 0, f"{url}: {checked.stdout}{checked.stderr}"
+    rules = promtool("check", "rules", str(PROMETHEUS / "alerts.yml"))
+    assert rules.returncode == 0, rules.stdout + rules.stderr
+    used = set(re.findall(r"\bpact_\w+", (PROMETHEUS / "alerts.yml").read_text()))
+    assert used <= names, f"the rules read metrics the monitor does not export: {used - names}"
+    for name in ("prometheus.yml", "alerts.yml"):
+        shutil.copy(PROMETHEUS / name, tmp_path)
+    (tmp_path / "gateway-token").write_text("token\n")  # the scrape config reads the gateway's token from it
+    config = promtool("check", "config", str(tmp_path / "prometheus.yml"))
+    assert config.returncode == 0, config.stdout + config.stderr
 
 
 def test_head_replicas_share_robots_and_a_killed_head_is_taken_over_and_restarts(stack, fleet):

@@ -1,7 +1,9 @@
 """Monitor statistics: stage percentiles from stamps, misses, rate, batch sizes, alerts."""
 
 import numpy as np
+from server_fixtures import parse_metrics
 
+from server import metrics as m
 from server import protocol as p
 from server.monitor import MonitorConfig, MonitorCore, PrometheusExporter
 
@@ -56,9 +58,46 @@ def test_stages_rate_misses_and_alerts():
     assert status["batch"]["mean"] == 3.0
     assert [a["kind"] for a in alerts] == ["p99_over_budget"]
     assert core.status(t + 26 * period)[1] == []  # an alert is raised once, not every second
-    exporter = PrometheusExporter()
-    exporter.update(status)
-    assert exporter.latency.labels("r", "trunk", "p50")._value.get() == 5.0
+
+
+def samples(exporter: PrometheusExporter) -> dict[tuple[str, frozenset], float]:
+    from prometheus_client import generate_latest
+
+    return parse_metrics(generate_latest(exporter.registry).decode())
+
+
+def test_the_exporter_histograms_stages_counts_per_robot_and_forgets_robots_and_processes():
+    config = MonitorConfig(rate_hz=13.0, window_s=10.0)
+    exporter = PrometheusExporter(config)
+    core = MonitorCore(config, observe=exporter.observe)
+    t, period = 10**18, int(1e9 / 13)
+    for i in range(26):  # the last 3 answers take 100 ms: over the 76.9 ms budget
+        t0 = t + i * period
+        core.on_scan("r", t0)
+        e = embedding(i, t0)
+        core.on_embedding(e, t0 + 8 * MS)
+        core.on_output("policy", action(e, t0), t0 + (100 if i >= 23 else 11) * MS)
+    core.on_liveliness("backbone", "bb-1", True, t)
+    core.on_counters(p.ProcessCounters("backbone", "bb-1", "0.1.0", "abc", {m.REJECTED: {"garbage": 4}}), t)
+    now = t + 26 * period
+    exporter.update(core.status(now)[0], [c for _, c in core.processes.values()])
+    got = samples(exporter)
+    e2e = frozenset({("stage", "e2e_policy")})
+    assert got[("pact_stage_latency_seconds_count", e2e)] == 26
+    assert got[("pact_stage_latency_seconds_bucket", e2e | {("le", "0.0769")})] == 23  # the budget is an edge
+    assert got[("pact_stage_latency_seconds_bucket", frozenset({("stage", "trunk"), ("le", "0.005")}))] == 26
+    assert got[("pact_deadline_misses_total", frozenset({("robot", "r")}))] == 3
+    assert got[("pact_scans_total", frozenset({("robot", "r")}))] == 26
+    rejected = frozenset({("role", "backbone"), ("process", "bb-1"), ("code", "garbage")})
+    assert got[("pact_rejected_messages_total", rejected)] == 4
+    info = frozenset({("role", "backbone"), ("process", "bb-1"), ("version", "0.1.0"), ("bundle", "abc")})
+    assert got[("pact_build_info", info)] == 1
+    assert got[("pact_live_instances", frozenset({("role", "backbone")}))] == 1
+    assert got[("pact_live_instances", frozenset({("role", "head/policy")}))] == 0  # required, never seen
+    core.on_liveliness("backbone", "bb-1", False, now)  # the process went, and the robot went quiet
+    exporter.update(core.status(now + int(11e9))[0], [c for _, c in core.processes.values()])
+    left = {labels for _, labels in samples(exporter)}
+    assert not any(("robot", "r") in labels or ("process", "bb-1") in labels for labels in left)
 
 
 def test_rate_alert_when_a_robot_slows_down():

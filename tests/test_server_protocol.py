@@ -129,3 +129,14 @@ def test_control_and_predict_request():
         p.decode_control(msgpack.packb({"v": 1, "op": "explode"}))
     r = p.decode_predict_request(p.encode_predict_request(p.PredictRequest(np.ones((3, 5)), np.zeros((3, 1)))))
     assert r.ranges.shape == (3, 5) and r.actions.shape == (3, 1)
+
+
+def test_counters_round_trip_and_bad_totals_are_rejected():
+    c = p.ProcessCounters("backbone", "bb-1", "0.1.0", "ab12", {"pact_rejected_messages_total": {"garbage": 3}})
+    assert p.decode_counters(p.encode_counters(c)) == c
+    assert p.counters_key("bb-1") == "pact/monitor/counters/bb-1" and p.COUNTERS_SUBSCRIPTION.endswith("/*")
+    bad = msgpack.unpackb(p.encode_counters(c))
+    bad["counters"] = {"pact_rejected_messages_total": {"garbage": -1}}
+    with pytest.raises(p.ProtocolError) as err:
+        p.decode_counters(msgpack.packb(bad))
+    assert err.value.code == "bad_field"

@@ -11,7 +11,7 @@ import msgpack
 import numpy as np
 import pytest
 from rgb_fixtures import SIZE, ImageFleet, frame, rgb_bundle, rgb_model_bundle  # noqa: F401 - fixtures
-from server_fixtures import Stack, wait_until
+from server_fixtures import Stack, scrape, wait_until
 
 from server import protocol as p
 
@@ -72,8 +72,9 @@ def test_an_rgb_robot_gets_a_discrete_action_pose_and_map(stack, fleet):
     assert not fleet.outputs("cam", "error")
 
     def monitor_counted_frames() -> bool:  # the monitor follows images as a robot's input
-        text = httpx.get(f"http://127.0.0.1:{stack.metrics_port}/metrics", timeout=2).text
-        return 'pact_robot_total{robot="cam",what="scans"} 12.0' in text and 'stage="e2e_policy"' in text
+        got = scrape(f"http://127.0.0.1:{stack.metrics_port}")
+        e2e = got.get(("pact_stage_latency_seconds_count", frozenset({("stage", "e2e_policy")})), 0)
+        return got.get(("pact_scans_total", frozenset({("robot", "cam")}))) == 12 and e2e >= 12
 
     wait_until(monitor_counted_frames, 10, "the monitor to count the 12 frames")
 

@@ -30,6 +30,7 @@ from server.protocol.codec import (
     f32_bytes,
 )
 from server.protocol.control import CONTROL_OPS, Control, decode_control, encode_control
+from server.protocol.counters import ProcessCounters, decode_counters, encode_counters
 from server.protocol.embedding import Embedding, decode_embedding, encode_embedding
 from server.protocol.error import ErrorMsg, decode_error, encode_error
 from server.protocol.image import (
@@ -45,6 +46,7 @@ from server.protocol.keys import (
     BACKBONE_MODEL_KEY,
     BACKBONE_PREDICT_KEY,
     CONTROL_SUBSCRIPTION,
+    COUNTERS_SUBSCRIPTION,
     EMBEDDING_SUBSCRIPTION,
     ERROR_SUBSCRIPTION,
     HEAD_GRAPHS,
@@ -67,6 +69,7 @@ from server.protocol.keys import (
     STAMP_SCAN_SENT,
     check_robot_id,
     control_key,
+    counters_key,
     embedding_key,
     error_key,
     head_predict_key,
@@ -115,6 +118,7 @@ __all__ = [
     "BACKBONE_PREDICT_KEY",
     "CONTROL_OPS",
     "CONTROL_SUBSCRIPTION",
+    "COUNTERS_SUBSCRIPTION",
     "Control",
     "DECODERS",
     "EMBEDDING_SUBSCRIPTION",
@@ -141,6 +145,7 @@ __all__ = [
     "MapOut",
     "PREFIX",
     "PoseOut",
+    "ProcessCounters",
     "PredictRequest",
     "ProtocolError",
     "ROBOT_ID_PATTERN",
@@ -158,8 +163,10 @@ __all__ = [
     "check_scan_geometry",
     "compress_pixels",
     "control_key",
+    "counters_key",
     "decode_action",
     "decode_control",
+    "decode_counters",
     "decode_embedding",
     "decode_error",
     "decode_image",
@@ -174,6 +181,7 @@ __all__ = [
     "embedding_key",
     "encode_action",
     "encode_control",
+    "encode_counters",
     "encode_embedding",
     "encode_error",
     "encode_image",

@@ -27,6 +27,9 @@ CONTROL_SUBSCRIPTION = f"{PREFIX}/*/control"
 ERROR_SUBSCRIPTION = f"{PREFIX}/*/error"
 MONITOR_STATUS_KEY = f"{PREFIX}/monitor/status"
 MONITOR_ALERT_KEY = f"{PREFIX}/monitor/alert"
+# Each backbone and head process's counters, every second, for the monitor to export (one chunk
+# deeper than ``pact/<robot>/<topic>``, so no robot subscription ever matches them).
+COUNTERS_SUBSCRIPTION = f"{PREFIX}/monitor/counters/*"
 # Queryables that /predict uses: the backbone answers a window, each head answers embeddings.
 BACKBONE_PREDICT_KEY = f"{PREFIX}/service/backbone/predict"
 BACKBONE_MODEL_KEY = f"{PREFIX}/service/backbone/model"  # replies the bundle manifest (msgpack map)
@@ -91,6 +94,11 @@ def output_subscription(head: str) -> str:
 
 def head_predict_key(head: str) -> str:
     return f"{PREFIX}/service/head/{head}/predict"
+
+
+def counters_key(process: str) -> str:
+    """Where process ``process`` (its liveliness instance id) publishes its counters."""
+    return f"{PREFIX}/monitor/counters/{process}"
 
 
 def liveliness_key(role: str, instance: str) -> str:
