@@ -4,7 +4,8 @@ It holds no model: ``/predict`` asks the running backbone (``pact/service/backbo
 for the window's embeddings and then every head's queryable for its output, over Zenoh. Bodies
 are JSON or msgpack (``Content-Type: application/msgpack``); answers are JSON unless the client
 sends ``Accept: application/msgpack``. Bad input answers 4xx with a reason; a backbone or head
-that does not answer is a 503/504 with the reason, never a 500. With a bearer token (required
+that does not answer is a 503 with the reason, never a 500; the OpenAPI schema documents every
+status, body model and content type. With a bearer token (required
 beyond loopback, :mod:`server.security.token`) every route but the health probes (``/healthz``,
 ``/v2/health/*``) answers 401 without it. ``/v2/health/ready`` follows KServe/Triton: ready
 when the backbone and every head kind are live.
@@ -25,8 +26,9 @@ import msgpack
 import numpy as np
 from fastapi import Depends, FastAPI, HTTPException, Request
 from fastapi.concurrency import run_in_threadpool
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from prometheus_client import CONTENT_TYPE_LATEST
 from pydantic import BaseModel, Field, ValidationError, field_validator, model_validator
 
 from server import protocol as p
@@ -36,9 +38,20 @@ log = logging.getLogger("pact.server.gateway")
 MSGPACK = "application/msgpack"
 
 
+class PrometheusText(PlainTextResponse):
+    """The Prometheus text format's content type, so the OpenAPI schema names it for /metrics."""
+
+    media_type = CONTENT_TYPE_LATEST
+
+
 class PredictRequest(BaseModel):
     """A window of T <= K steps, oldest first. ``actions[t]`` is the action applied after scan
-    t-1 (as in a scan message; row 0 is ignored). Ranges may hold NaN and +-Infinity (REP 117)."""
+    t-1 (as in a scan message; row 0 is ignored). Ranges may hold NaN and +-Infinity (REP 117).
+
+    Across fields (422 otherwise): ``ranges`` and ``actions`` have the same T rows, each field's
+    rows one length; T is at most the model's K (``bad_shape``), a ``ranges`` row has the model's
+    beam count (``beam_count``) and an ``actions`` row its action size; ``actions`` rows from 1
+    on are finite. A body with ``images`` is an ImagePredictRequest instead."""
 
     ranges: list[list[float]] = Field(..., min_length=1, description="[T][num_beams] metres")
     actions: list[list[float]] = Field(..., min_length=1, description="[T][action_dim]")
@@ -55,7 +68,11 @@ class PredictRequest(BaseModel):
 
 class ImagePredictRequest(BaseModel):
     """A window of T <= K camera frames, oldest first, for a backbone serving an rgb bundle.
-    ``actions[t]`` is the action index applied after frame t-1 (entry 0 is ignored)."""
+    ``actions[t]`` is the action index applied after frame t-1 (entry 0 is ignored).
+
+    Across fields (422 otherwise): ``images`` and ``actions`` have the same T entries, T at
+    most the model's K; ``width`` and ``height`` are the model's image size and every frame's
+    (``image_size``); ``actions`` from entry 1 on are indices below the model's action count."""
 
     images: list[bytes] = Field(
         ..., min_length=1, description="[T] compressed frames: base64 strings in JSON, bin in msgpack"
@@ -133,7 +150,43 @@ class Readiness(BaseModel):
     ready: bool
 
 
-UNAUTHORIZED = {401: {"description": "missing or wrong bearer token (a gateway started with one)"}}
+class ErrorBody(BaseModel):
+    detail: str = Field(..., description="what was wrong, for a person")
+
+
+class ValidationIssue(BaseModel):
+    type: str
+    loc: list[str | int]
+    msg: str
+    input: Any = None
+
+
+class ValidationErrorBody(BaseModel):
+    detail: list[ValidationIssue] | str = Field(
+        ..., description="the body's schema problems, or the backbone's ``code: reason`` (e.g. beam_count)"
+    )
+
+
+# JSON whatever the route's own content type (/metrics): ErrorBody's schema is in the document
+# through the routes that use it as a model.
+UNAUTHORIZED = {
+    401: {
+        "description": "missing or wrong bearer token (a gateway started with one)",
+        "content": {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorBody"}}},
+    }
+}
+NO_ANSWER = {503: {"model": ErrorBody, "description": "the backbone or a head did not answer within the timeout"}}
+PREDICT_RESPONSES: dict[int | str, dict[str, Any]] = {
+    200: {
+        "description": "JSON, or msgpack with `Accept: application/msgpack`",
+        "content": {MSGPACK: {"schema": {"$ref": "#/components/schemas/PredictResponse"}}},
+    },
+    400: {"model": ErrorBody, "description": "the body is not valid JSON or msgpack"},
+    413: {"model": ErrorBody, "description": "the body is over the gateway's limit (4 MiB by default)"},
+    415: {"model": ErrorBody, "description": "Content-Type is neither application/json nor application/msgpack"},
+    422: {"model": ValidationErrorBody, "description": "the window breaks the schema or a cross-field rule"},
+    **NO_ANSWER,
+}
 
 
 def bearer_guard(token: str | None):
@@ -156,7 +209,7 @@ def create_app(
 ) -> FastAPI:
     """The gateway app; its Zenoh session opens at start-up (after uvicorn is running).
     ``token``: the bearer token every route but the health probes requires (None: none required)."""
-    from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Histogram, generate_latest
+    from prometheus_client import CollectorRegistry, Histogram, generate_latest
 
     from server import metrics as m
     from server.process import instance_id
@@ -180,7 +233,7 @@ def create_app(
             session.close()
 
     app = FastAPI(title="PACT gateway", version=str(p.SCHEMA_VERSION), lifespan=lifespan)
-    guarded: dict[str, Any] = {"dependencies": [bearer_guard(token)], "responses": UNAUTHORIZED}
+    guard = [bearer_guard(token)]
 
     @app.middleware("http")
     async def limit_and_time(request: Request, call_next):
@@ -247,7 +300,8 @@ def create_app(
     @app.post(
         "/predict",
         response_model=PredictResponse,
-        **guarded,
+        dependencies=guard,
+        responses={**PREDICT_RESPONSES, **UNAUTHORIZED},
         openapi_extra={
             "requestBody": {
                 "required": True,
@@ -261,10 +315,13 @@ def create_app(
     async def predict(request: Request):
         """Embeddings of the window's last step and every head's output, from the running servers.
         A LaserScan window (``ranges``) or, for an rgb bundle, a window of frames (``images``)."""
+        media_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
+        if media_type not in ("application/json", MSGPACK):
+            raise HTTPException(415, f"Content-Type {media_type or '(none)'}: send application/json or {MSGPACK}")
         body = await request.body()
         if len(body) > max_body_bytes:
             raise HTTPException(413, f"body is {len(body)} bytes; the limit is {max_body_bytes}")
-        is_msgpack = request.headers.get("content-type", "").split(";")[0].strip() == MSGPACK
+        is_msgpack = media_type == MSGPACK
         try:
             data = msgpack.unpackb(body, raw=False) if is_msgpack else json.loads(body)
         except Exception as err:  # both parsers raise several types for garbage
@@ -313,15 +370,15 @@ def create_app(
         ready = Readiness(ready=stack_health().ok)
         return ready if ready.ready else JSONResponse(ready.model_dump(), status_code=503)
 
-    @app.get("/model", **guarded)
+    @app.get("/model", dependencies=guard, responses={**UNAUTHORIZED, **NO_ANSWER})
     def model() -> dict[str, Any]:
         """The manifest of the bundle the running backbone serves."""
         return p.decode_status(query(p.BACKBONE_MODEL_KEY))["manifest"]
 
-    @app.get("/metrics", **guarded)
-    def metrics() -> Response:
+    @app.get("/metrics", response_class=PrometheusText, dependencies=guard, responses=UNAUTHORIZED)
+    def metrics() -> PrometheusText:
         """Prometheus metrics of the gateway itself (the monitor serves the serving stages')."""
-        return Response(generate_latest(registry), media_type=CONTENT_TYPE_LATEST)
+        return PrometheusText(generate_latest(registry))
 
     return app
 

@@ -26,6 +26,7 @@ from server_fixtures import (  # noqa: F401
     wait_until,
 )
 
+from server import gateway
 from server import protocol as p
 from server.heads import rendezvous_owner
 
@@ -40,6 +41,20 @@ def stack(small_bundle, tmp_path_factory):  # noqa: F811
     codes = s.stop_all()
     assert "Application shutdown complete" in s.log("gateway")
     assert all(code == 0 for code in codes.values()), f"servers exited with {codes}"
+
+
+@pytest.fixture(scope="module")
+def openapi(stack) -> dict:
+    return httpx.get(f"{stack.url}/openapi.json", timeout=5).json()
+
+
+def assert_documented(openapi: dict, path: str, method: str, r: httpx.Response) -> None:
+    """``r``'s status is in the schema for the route, and its JSON body is the model named there."""
+    documented = openapi["paths"][path][method]["responses"]
+    assert str(r.status_code) in documented, f"{method} {path} answered {r.status_code}, not documented"
+    assert r.headers["content-type"] == "application/json"
+    model = documented[str(r.status_code)]["content"]["application/json"]["schema"]["$ref"].rsplit("/", 1)[-1]
+    getattr(gateway, model).model_validate(r.json())
 
 
 @pytest.fixture
@@ -173,12 +188,32 @@ def monitor_status(fleet: RobotFleet, robot: str):
         (b'{"ranges": [[1, 2, 3]], "actions": [[0]]}', "application/json", 422),  # 3 beams
         (b'{"ranges": [[1, 2], [1]], "actions": [[0], [0]]}', "application/json", 422),  # ragged
         (b"0" * (p.MAX_PREDICT_BYTES + 1), "application/json", 413),
+        (b'{"ranges": [[1]], "actions": [[0]]}', "text/plain", 415),
+        (b'{"ranges": [[1]], "actions": [[0]]}', "application/x-www-form-urlencoded", 415),  # curl -d
     ],
 )
-def test_predict_answers_4xx_with_a_reason(stack, body, content_type, status):
+def test_predict_answers_4xx_with_a_reason(stack, openapi, body, content_type, status):
     r = httpx.post(f"{stack.url}/predict", content=body, headers={"content-type": content_type}, timeout=10)
     assert r.status_code == status, r.text
     assert r.json()["detail"]
+    assert_documented(openapi, "/predict", "post", r)
+
+
+def test_the_openapi_schema_names_every_status_and_content_type(stack, openapi):
+    predict = openapi["paths"]["/predict"]["post"]
+    assert {"200", "400", "401", "413", "415", "422", "503"} <= set(predict["responses"])
+    kinds = {"application/json", gateway.MSGPACK}
+    assert set(predict["requestBody"]["content"]) == kinds == set(predict["responses"]["200"]["content"])
+    assert str(predict["requestBody"]).count("Across fields") == 4  # the rules of both window kinds, twice
+    metrics = openapi["paths"]["/metrics"]["get"]["responses"]["200"]["content"]
+    assert set(metrics) == {httpx.get(f"{stack.url}/metrics", timeout=5).headers["content-type"]}
+    assert "503" in openapi["paths"]["/model"]["get"]["responses"]
+    window = [make_scan(seq, np.random.default_rng(seq)) for seq in range(3)]
+    body = {"ranges": [s.ranges.tolist() for s in window], "actions": [s.action.tolist() for s in window]}
+    headers = {"content-type": gateway.MSGPACK, "accept": gateway.MSGPACK}
+    r = httpx.post(f"{stack.url}/predict", content=msgpack.packb(body), headers=headers, timeout=10)
+    assert r.status_code == 200 and r.headers["content-type"] == gateway.MSGPACK
+    gateway.PredictResponse.model_validate(msgpack.unpackb(r.content))  # the documented msgpack answer
 
 
 def test_gateway_model_health_and_openapi(stack):
@@ -195,6 +230,14 @@ def test_gateway_model_health_and_openapi(stack):
     assert httpx.get(f"{stack.url}/v2/health/live", timeout=5).json() == {"live": True}
     assert httpx.get(f"{stack.url}/v2/health/ready", timeout=5).json() == {"ready": True}
     assert "503" in schema["paths"]["/v2/health/ready"]["get"]["responses"]
+
+
+def test_32_concurrent_predict_clients_get_no_5xx(stack):
+    from loadtests.gateway_concurrency import run, server_errors
+
+    summary = run(stack.url, clients=32, seconds=3)  # the short version of the benchmark
+    assert summary["requests"] >= 32 and server_errors(summary) == 0, summary
+    assert set(summary["status"]) == {"200"} and summary["p99_ms"] > 0, summary
 
 
 PROMETHEUS = ROOT / "docker" / "prometheus"
@@ -274,11 +317,14 @@ def test_head_replicas_share_robots_and_a_killed_head_is_taken_over_and_restarts
     wait_until(lambda: all(fleet.outputs(r, "action")[-1].seq == 20 for r in robots), 10, "actions to resume")
 
 
-def test_backbone_restart_and_robots_recover(stack, fleet):
+def test_backbone_restart_and_robots_recover(stack, fleet, openapi):
     d = Driver(fleet, seed=17)
     d.scans(["phoenix"], 5)
     d.wait_outputs(["phoenix"], topics=("action",))
     assert stack.stop("backbone", sig="kill") != 0
+    r = post_predict(stack.url, d.sent["phoenix"])  # nobody answers the gateway's query
+    assert r.status_code == 503, r.text
+    assert_documented(openapi, "/predict", "post", r)
     stack.start("backbone")
     wait_until(stack.healthy, 30, "the restarted backbone")
     time.sleep(1.0)  # the robot's and heads' links to the new backbone
