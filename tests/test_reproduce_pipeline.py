@@ -11,7 +11,8 @@ from pathlib import Path
 import pytest
 
 from pact.reproduce import h1, h2, model_size
-from pact.reproduce.report import REPORT, _f
+from pact.reproduce.render import fmt as _f
+from pact.reproduce.report import REPORT
 from pact.reproduce.runner import ReproduceError, all_units, reproduce
 from pact.reproduce.scale import get_scale
 from pact.reproduce.store import ResultStore

@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from pact.reproduce.common import DEFAULT_MODEL, Context, Unit, default_model_identity
+from pact.reproduce.render import Results, model_text, pending
 from pact.reproduce.scale import Scale
 
 UNIT = "attention"
@@ -38,3 +39,23 @@ def run(ctx: Context) -> dict[str, Any]:
 
 def units(scale: Scale) -> list[Unit]:
     return [Unit(UNIT, "attention", run)]
+
+
+def section(r: Results, verdicts: list[str]) -> list[str]:
+    """The attention-map section of REPORT.md (it states no claim, so ``verdicts`` is left alone)."""
+    from pact.reproduce import plots  # matplotlib: only when a report is drawn
+
+    res = r.get(UNIT)
+    if not res:
+        return pending("Attention maps", [UNIT])
+    return [
+        "## Attention maps of the default model",
+        "",
+        f"`{res['model']}` ({model_text(res)}) over the first {res['context_steps']} steps of held-out trajectory "
+        f"`{res['window']}`; "
+        "row i attends to column j, tokens s0 a0 s1 a1 … (ticks mark the state tokens). Top: each layer averaged "
+        "over heads (the paper sums its MuSHR heads); bottom: each head of the last layer.",
+        "",
+        r.figure("attention.png", lambda p: plots.attention(res, p)),
+        "",
+    ]

@@ -10,6 +10,7 @@ from typing import Any
 from pact.reproduce import h1
 from pact.reproduce.common import Context, Unit
 from pact.reproduce.pretraining import default_pretrain_id
+from pact.reproduce.render import Results, Tally, fmt, lt, pending
 from pact.reproduce.scale import Scale
 
 OBJECTIVES = ("state", "action", "state+action")
@@ -36,3 +37,55 @@ def units(scale: Scale) -> list[Unit]:
         return {"episodes": n, "table": table}
 
     return [*cells, Unit(SUMMARY_UNIT, "h3", summary)]
+
+
+def section(r: Results, verdicts: list[str]) -> list[str]:
+    """The H3 section of REPORT.md (one row per pretraining objective); appends its verdict."""
+    res = r.get(SUMMARY_UNIT)
+    if not res:
+        verdicts.append("| H3: state+action pretraining beats state-only and action-only | pending | holds |")
+        ids = [cell_id(r.scale, o, t) for o in OBJECTIVES for t in h1.TASKS] + [SUMMARY_UNIT]
+        return pending("H3: pretraining objective", r.missing(ids))
+    t = res["table"]
+    lines = [
+        "## H3: pretraining objective (frozen representation, heads trained on it)",
+        "",
+        f"Each objective pretrained {r.scale.pretrain_steps} steps; localization and mapping heads trained "
+        f"{r.scale.finetune_steps} steps on {res['episodes']} training episodes on the frozen result.",
+        "",
+        "| objective | ATE m (ours / paper) | map MSE (ours / paper) |",
+        "|---|---|---|",
+    ]
+    for o in OBJECTIVES:
+        p = r.paper.h3_objectives[o]
+        lines.append(f"| {o} | {fmt(t[o]['ate_m'])} / {p['ate_m']:g} | {fmt(t[o]['map_mse'])} / {p['map_mse']:g} |")
+    base = {k: (r.get(cell_id(r.scale, "state", task)) or {}).get("eval", {}).get(key)
+            for k, task, key in (("ate_m", "localization", "ate_zero_motion_m"),
+                                 ("map_mse", "mapping", "map_mse_mean_map"))}  # fmt: skip
+    lines.append(f"| trivial baseline (zero motion / mean map) | {fmt(base['ate_m'])} | {fmt(base['map_mse'])} |")
+    ours, theirs = Tally(), Tally()
+    for k in ("ate_m", "map_mse"):
+        ours.add(lt(t["state+action"][k], min(t["state"][k], t["action"][k])))
+        p = r.paper.h3_objectives
+        theirs.add(lt(p["state+action"][k], min(p["state"][k], p["action"][k])))
+    best = {k: _best(t, k) for k in ("ate_m", "map_mse")}
+    lines += ["", f"Best objective on our data: localization {best['ate_m']}, mapping {best['map_mse']}.", ""]
+    trivial = [o for o in OBJECTIVES if base["ate_m"] and t[o]["ate_m"] >= 0.97 * base["ate_m"]]
+    if trivial:
+        lines += [
+            f"- {', '.join(f'`{o}`' for o in trivial)} localizes no better than integrating zero motion "
+            f"({', '.join(fmt(t[o]['ate_m']) for o in trivial)} vs {fmt(base['ate_m'])} m); our reading, not measured "
+            "separately: without the action-prediction term nothing in pretraining asks the trunk to keep the "
+            "action input readable for a frozen head.",
+            "",
+        ]
+    verdicts.append(f"| H3: state+action pretraining beats state-only and action-only | {ours.verdict()} | "
+                    f"{theirs.verdict()} |")  # fmt: skip
+    return lines
+
+
+def _best(table: dict[str, dict[str, float]], key: str) -> str:
+    """The best objective for ``key``, and the ones within TIE of it (one seed cannot order those)."""
+    best = min(OBJECTIVES, key=lambda o: table[o][key])
+    ties = [o for o in OBJECTIVES if o != best and lt(table[best][key], table[o][key]) == "tie"]
+    return f"`{best}`" + (f" (tied within 1% with {', '.join(f'`{o}`' for o in ties)})" if ties else "")

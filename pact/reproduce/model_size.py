@@ -25,8 +25,10 @@ from typing import Any
 
 import numpy as np
 
+from pact.reproduce import paper
 from pact.reproduce.common import Context, Unit, load
-from pact.reproduce.pretraining import pretrain_id
+from pact.reproduce.pretraining import default_layers_k, pretrain_id
+from pact.reproduce.render import Results, fmt, pending, verdict
 from pact.reproduce.scale import Scale
 
 LATENCY_UNIT = "model_size.latency"
@@ -148,3 +150,86 @@ def units(scale: Scale) -> list[Unit]:
     return [Unit(LATENCY_UNIT, "model_size", latency), Unit(STRAIGHT_UNIT, "model_size", straight)] + [
         _closed_loop_unit(scale, n) for n in scale.layers
     ]
+
+
+def _metres(c: dict[str, Any]) -> str:
+    return f"{fmt(c['metres_mean'])} / {fmt(c['metres_median'])} ({c['delay_steps']} scans)"
+
+
+def section(r: Results, verdicts: list[str]) -> list[str]:
+    """The model-size section of REPORT.md (MAE, latency and metres per depth, two figures); appends its verdicts."""
+    from pact.reproduce import plots  # matplotlib: only when a report is drawn
+
+    ids = [closed_loop_id(n) for n in r.scale.layers]
+    rows = [x for i in ids if (x := r.get(i))]
+    if not rows:
+        verdicts.append("| Model size: deeper models crash earlier because of their delay | pending | holds (figure) |")
+        return pending("Model size", r.missing([LATENCY_UNIT, *ids]))
+    lat = r.get(LATENCY_UNIT) or {}
+    straight = r.get(STRAIGHT_UNIT)
+    lines = [
+        f"## Model size: {' / '.join(map(str, r.scale.layers))} layers",
+        "",
+        f"Paper: {paper.MODEL_SIZE_CLAIM}; it measured {paper.PAPER_LATENCY_S[3] * 1e3:.0f} ms (3 layers) and "
+        f"{paper.PAPER_LATENCY_S[24] * 1e3:.0f} ms (24 layers) per inference on an RTX 3090.",
+        "",
+        f"Each depth: our preset with that many layers, pretrained {r.scale.pretrain_steps} steps. Latency per "
+        f"step, median of {lat.get('repeats', '—')} calls, 1 intra-op thread, load average at measurement "
+        f"{fmt((lat.get('load_average') or [None])[0], 2)}: **paper way** = our model, PyTorch eager, re-tokenizing "
+        "the whole window every step + trunk + policy head; **server** = the exported bundle in ONNX Runtime, "
+        "tokenizing only the newest scan + the trunk over the cached window (what `pact serve backbone` runs); "
+        "**paper model** = the paper-size network (12-layer preset `paper` at this depth: 720 beams, "
+        "PointNet 64-128-1024, K = 16) run the paper way, i.e. the delay the paper's own network would have on "
+        "this CPU, applied to our policy. A delay of d s holds each action ceil(d / 77 ms) scans.",
+        "",
+        "| layers | held-out action MAE rad | paper way ms | server ms | paper model ms | metres until crash, "
+        "mean / median: no delay | paper way | server | paper model |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for row in rows:
+        lm = row["latency_ms"]
+        lines.append(
+            f"| {row['layers']} | {fmt(row['action_mae_rad'])} | {fmt(lm['paper_way'])} | {fmt(lm['server'])} | "
+            f"{fmt(lm['paper_model'])} | " + " | ".join(_metres(row["closed_loop"][k]) for k in DELAYS) + " |"
+        )
+    if straight:
+        lines += ["", f"Driving straight on the same starts: {fmt(straight['metres_mean'])} / "
+                      f"{fmt(straight['metres_median'])} m."]  # fmt: skip
+    lines.append("")
+    if len(rows) >= 2:
+        mae_down = rows[-1]["action_mae_rad"] < rows[0]["action_mae_rad"]
+        first, last = rows[0]["closed_loop"]["paper_way"], rows[-1]["closed_loop"]["paper_way"]
+        same_delay = len({x["closed_loop"]["paper_way"]["delay_steps"] for x in rows}) == 1
+        lines += [
+            f"Deepest vs shallowest: action MAE {fmt(rows[-1]['action_mae_rad'])} vs {fmt(rows[0]['action_mae_rad'])} "
+            f"rad ({'lower' if mae_down else 'not lower'} for the deeper model); with its paper-way delay the deepest "
+            f"model drove {fmt(last['metres_mean'])} m vs {fmt(first['metres_mean'])} m."
+            + (
+                " Every depth's paper-way delay rounds to the same number of scans, so on our CPU with our "
+                "small tokenizer depth cannot crash a model earlier through delay; differences between depths are "
+                "the policies themselves (and deployment noise)."
+                if same_delay
+                else ""
+            ),
+            "",
+        ]
+        verdicts.append(f"| Model size: deeper models have lower action MAE | {verdict(int(mae_down), 1)} | "
+                        "holds (figure) |")  # fmt: skip
+        earlier = last["metres_mean"] < first["metres_mean"]
+        verdicts.append(f"| Model size: deeper models crash earlier with their paper-way delay | "
+                        f"{verdict(int(earlier), 1)} | holds (figure) |")  # fmt: skip
+    series = {}
+    for n in r.scale.layers:
+        pre = r.get(pretrain_id("state+action", n, default_layers_k(r.scale)[1]))
+        if pre:
+            series[f"{n} layers"] = pre.get("curve", [])
+    lines += [
+        r.figure("model_size.png", lambda p: plots.model_size(rows, straight and straight["metres_mean"], p)),
+        "",
+        r.figure("model_size_action_mae.png", lambda p: plots.metric_curves(
+            series, "action_mae_rad", "held-out action MAE (rad)", "action MAE during pretraining, by depth", p)),
+        "",
+    ]  # fmt: skip
+    if missing := r.missing(ids):
+        lines += [f"**Pending**: {', '.join(f'`{m}`' for m in missing)}.", ""]
+    return lines

@@ -10,7 +10,9 @@ from __future__ import annotations
 
 from typing import Any
 
+from pact.reproduce import paper
 from pact.reproduce.common import Context, Unit, load, open_loop, run_summary, train_run
+from pact.reproduce.render import Results, fmt, pending, verdict
 from pact.reproduce.scale import Scale
 
 DATA_UNIT = "data.record"
@@ -104,3 +106,57 @@ def units(scale: Scale) -> list[Unit]:
             seen.add(spec)
             out.append(_pretrain_unit(scale, *spec))
     return out
+
+
+def epochs(r: Results, steps: int, batch: int, episodes: int) -> float | None:
+    """Passes over the first ``episodes`` recorded episodes that ``steps`` batches of ``batch`` windows make."""
+    data = r.get(DATA_UNIT)
+    if not data:
+        return None
+    steps_per_ep = data["total_steps"] / data["episodes"]
+    return steps * batch / max(1.0, episodes * steps_per_ep)
+
+
+def section(r: Results, verdicts: list[str]) -> list[str]:
+    """The sequence-length (K sweep) section of REPORT.md; appends its verdict."""
+    from pact.reproduce import plots  # matplotlib: only when a report is drawn
+
+    layers0 = default_layers_k(r.scale)[0]
+    ids = [pretrain_id("state+action", layers0, k) for k in r.scale.contexts]
+    done = [(k, x) for k, i in zip(r.scale.contexts, ids, strict=True) if (x := r.get(i))]
+    if not done:
+        verdicts.append("| Sequence length: longer K gives lower action MAE | pending | holds (figure) |")
+        return pending("Sequence length K", r.missing(ids))
+    lines = [
+        "## Sequence length K",
+        "",
+        f"Paper: {paper.SEQ_LEN_CLAIM}. Ours: {layers0}-layer preset pretrained {r.scale.pretrain_steps} steps at "
+        f"each K with the number of scans per batch held constant (batch = {r.scale.batch_size} x "
+        f"{default_layers_k(r.scale)[1]} / K windows) so every K costs about the same CPU time per step.",
+        "",
+        "| K | batch (windows) | held-out action MAE rad | straight-driving MAE |",
+        "|---|---|---|---|",
+    ]
+    for k, x in done:
+        lines.append(f"| {k} | {pretrain_batch(r.scale, k)} | {fmt(x['eval']['action_mae_rad'])} | "
+                     f"{fmt(x['eval']['action_mae_straight_rad'])} |")  # fmt: skip
+    maes = [x["eval"]["action_mae_rad"] for _, x in done]
+    monotone = all(a >= b for a, b in zip(maes, maes[1:], strict=False))
+    lines += [
+        "",
+        r.figure("seq_len_action_mae.png", lambda p: plots.metric_curves(
+            {f"K = {k}": x.get("curve", []) for k, x in done}, "action_mae_rad", "held-out action MAE (rad)",
+            "action MAE during pretraining, by K", p)),
+        "",
+    ]  # fmt: skip
+    missing = r.missing(ids)
+    if missing:
+        lines += [f"**Pending**: {', '.join(f'`{m}`' for m in missing)}.", ""]
+    if len(done) >= 2:
+        verdicts.append(
+            f"| Sequence length: longer K gives lower action MAE | {verdict(int(monotone), 1)}"
+            f"{'' if monotone else ' (not monotone)'}{' (partial)' if missing else ''} | holds (figure) |"
+        )
+    else:
+        verdicts.append("| Sequence length: longer K gives lower action MAE | pending | holds (figure) |")
+    return lines

@@ -21,7 +21,9 @@ from typing import Any
 
 import numpy as np
 
+from pact.reproduce import paper
 from pact.reproduce.common import DEFAULT_MODEL, Context, Unit, default_model_identity, load
+from pact.reproduce.render import Results, Tally, fmt, model_text, pending, verdict
 from pact.reproduce.scale import Scale
 
 UNIT = "prompting"
@@ -112,3 +114,50 @@ def run(ctx: Context) -> dict[str, Any]:
 
 def units(scale: Scale) -> list[Unit]:
     return [Unit(UNIT, "prompting", run)]
+
+
+def section(r: Results, verdicts: list[str]) -> list[str]:
+    """The prompting section of REPORT.md (straight vs turning prompts, heatmaps); appends its verdicts."""
+    from pact.reproduce import plots  # matplotlib: only when a report is drawn
+
+    res = r.get(UNIT)
+    if not res:
+        verdicts.append("| Prompting: straight prompts give straighter courses | pending | holds (figure) |")
+        return pending("Prompting", [UNIT])
+    s, t = res["straight"], res["turning"]
+    lines = [
+        "## Prompting: the generative property",
+        "",
+        f"Paper: {paper.PROMPT_CLAIM}. Ours: `{res.get('model', 'model/default')}` ({model_text(res)}; the "
+        "few-hundred-step pretrained policy of this run is barely better than steering 0 and hits the nearest "
+        "wall whatever the prompt) drives "
+        f"{res['steps_after']} steps after "
+        f"a {res['prompt_steps']}-action prompt that the car executes, {len(s['runs'])} runs per kind, all from "
+        f"start pose {[round(v, 2) for v in res['start_pose']]}, the one with the most room ahead of "
+        f"{START_TRIES} random poses (straight prompt: N(0, 0.02) rad per step; turning: a constant "
+        f"{TURN_RAD[0]}-{TURN_RAD[1]} rad, alternating left and right).",
+        "",
+        "| prompt | the 15 generated actions after the prompt: mean abs steering (rad) | … mean steering in the "
+        "prompt's direction (rad) | mean abs lateral offset (m) | crash rate |",
+        "|---|---|---|---|---|",
+        *(
+            f"| {k} | {fmt(x['mean_abs_steer_next15_rad'])} | {fmt(x.get('mean_steer_along_prompt_next15_rad'))} | "
+            f"{fmt(x['mean_abs_lateral_m'])} | {fmt(x['crash_rate'])} |"
+            for k, x in (("straight", s), ("turning", t))
+        ),
+        "",
+        r.figure("prompting_heatmaps.png", lambda p: plots.prompting(res, p)),
+        "",
+    ]
+    straighter = s["mean_abs_lateral_m"] < t["mean_abs_lateral_m"]
+    verdicts.append(f"| Prompting: straight prompts give straighter courses (smaller mean lateral offset) | "
+                    f"{verdict(int(straighter), 1)} | holds (figure) |")  # fmt: skip
+    along = t.get("mean_steer_along_prompt_next15_rad")
+    prompt_steer = float(np.mean([abs(a) for x in t["runs"] for a in x["prompt"]]))
+    # "keeps turning" needs more than a tenth of the prompt's own steering, else it is a tie
+    keeps = None if along is None else ("tie" if abs(along) < 0.1 * prompt_steer else along > 0)
+    tally = Tally(tie_rule="steering less than 0.1 x the prompt's")
+    tally.add(keeps if keeps is not None else False)
+    claim = f"after a turning prompt the model keeps turning the same way (> 0.1 x its {fmt(prompt_steer)} rad)"
+    verdicts.append(f"| Prompting: {claim} | {tally.verdict()} | holds (figure) |")
+    return lines
