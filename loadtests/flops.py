@@ -75,6 +75,18 @@ def step_flops(cfg) -> StepFlops:
     return StepFlops(tok, trunk, heads)
 
 
+def step_numbers(cfg, rate_hz: float, peak: dict, result: dict) -> dict:
+    """FLOPs per robot-step of model ``cfg``, achieved GFLOP/s and the FLOP-bound robot limit."""
+    flops = step_flops(cfg)
+    answered_per_s = result["rate_hz_per_robot"]["mean"] * result["robots"]
+    return {
+        "gflop_per_step": flops.to_dict(cfg.context_steps),
+        "achieved_gflops": round(flops.serving * answered_per_s, 3),
+        "fraction_of_peak": round(flops.serving * answered_per_s / peak["gflops"], 4),
+        "flop_bound_robots": int(peak["gflops"] / (flops.serving * rate_hz)),
+    }
+
+
 def _one_observation(cfg):
     """[1, 1, *observation] as the tokenizer graph takes it (export.spec owns the shapes)."""
     import torch

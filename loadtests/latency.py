@@ -14,328 +14,41 @@ rgb``: rendered camera frames, compressed once, with discrete expert actions) fo
 ``--duration`` seconds; stop every process it started (also on Ctrl-C or a failed start);
 print and optionally write the results.
 Only 127.0.0.1 is ever used. See docs/loadtest.md for what each number means.
+
+This module is the command line and the wiring: the model comes from ``loadtests.bundles``, the
+traffic from ``loadtests.traffic``, each measurement from ``loadtests.measure`` (numbers by
+``loadtests.analysis``, ``loadtests.floor``, ``loadtests.flops``), the sweep plot from
+``loadtests.plots``.
 """
 
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
-import shlex
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 if __package__ in (None, ""):  # run as a script: make the repository root importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from export.spec import BUNDLE_VARIANTS  # noqa: E402 - after the path fix above
+from loadtests.bundles import (  # noqa: E402
+    CACHE,
+    DEFAULT_PRESET,
+    MODALITIES,
+    bundle_config,
+    prepare_model,
+    with_variant,
+)
+from loadtests.flops import step_numbers  # noqa: E402
+from loadtests.measure import meets_budget, run_baseline, run_secure, run_serving  # noqa: E402
 
-REPO = Path(__file__).resolve().parent.parent
-CACHE = REPO / "build" / "loadtests"
 SWEEP_LAYERS = (3, 6, 12, 24)
 # The paper's measured inference time on an RTX 3090 (Sec. 5; docs/design.md#the-model-from-the-paper).
 PAPER_RTX3090_MS = {3: 16.0, 24: 23.0}
 TARGETS = {"p99_ms_1_robot_24_layers": 10.0, "baseline_ratio": 10.0, "capacity": {24: 12, 3: 25}}
-# What a modality changes in a preset: the observation and the action space (Habitat: the four
-# discrete actions). The rgb_small preset already is rgb/discrete.
-MODALITIES = {"lidar": {}, "rgb": {"observation": "rgb", "action": "discrete"}}
-DEFAULT_PRESET = {"lidar": "paper", "rgb": "rgb_small"}
-
-
-def model_config(preset_name: str, modality: str, layers: int):
-    """The PactConfig under test: ``preset_name`` with ``layers`` layers, in ``modality``."""
-    from model.configuration_pact import preset
-
-    return preset(preset_name, n_layer=layers, **MODALITIES[modality])
-
-
-# ----------------------------------------------------------------------------------------------
-# The model under test.
-
-
-# The sources that decide what an exported bundle holds: a cached bundle written by other
-# versions of them is exported again, so an exporter change is never compared against stale graphs.
-EXPORT_SOURCES = ("export/exporter.py", "export/passes.py", "export/compiled.py", "model/modeling_pact.py")
-
-
-def export_fingerprint() -> str:
-    digest = hashlib.sha256()
-    for name in EXPORT_SOURCES:
-        digest.update((REPO / name).read_bytes())
-    return digest.hexdigest()[:16]
-
-
-def cached(bundle: Path) -> bool:
-    """``bundle`` exists and was exported by the current exporter and model code."""
-    stamp = bundle / "export.fingerprint"
-    return (bundle / "manifest.json").is_file() and stamp.is_file() and stamp.read_text() == export_fingerprint()
-
-
-def export_cached(model, bundle: Path, **kwargs) -> None:
-    from export.exporter import export_bundle
-
-    export_bundle(model, bundle, **kwargs)
-    (bundle / "export.fingerprint").write_text(export_fingerprint())
-
-
-def prepare_model(
-    layers: int,
-    seed: int,
-    bundle: Path | None,
-    checkpoint: Path | None,
-    preset_name: str = "paper",
-    modality: str = "lidar",
-) -> tuple[Path, Path | None]:
-    """(bundle, checkpoint-or-None) to serve: given ones, or a random ``preset_name`` model, cached."""
-    if bundle is not None:
-        return bundle, checkpoint
-    if checkpoint is not None:
-        out = CACHE / f"bundle-of-{checkpoint.resolve().name}"
-        if not cached(out):
-            from model.checkpoint import load_checkpoint
-
-            model, metrics = load_checkpoint(checkpoint)
-            export_cached(model, out, metrics=metrics)
-        return out, checkpoint
-    name = "paper" if (preset_name, modality) == ("paper", "lidar") else f"{preset_name}-{modality}"
-    root = CACHE / f"{name}-L{layers}-seed{seed}"
-    bundle, checkpoint = root / "bundle", root / "checkpoint"
-    if not (checkpoint / "model.safetensors").is_file():
-        import torch
-
-        from model.checkpoint import save_checkpoint
-        from model.modeling_pact import PactModel
-
-        print(f"building a random {name} model with {layers} layers ...", flush=True)
-        torch.manual_seed(seed)
-        model = PactModel(model_config(preset_name, modality, layers))
-        save_checkpoint(checkpoint, model, {"note": "random weights for the load test"})
-    if not cached(bundle):
-        from model.checkpoint import load_checkpoint
-
-        print(f"exporting {checkpoint} to {bundle} ...", flush=True)
-        export_cached(load_checkpoint(checkpoint)[0], bundle, metrics={"note": "random weights for the load test"})
-    return bundle, checkpoint
-
-
-def with_variant(bundle: Path, checkpoint: Path | None, variant: str) -> Path:
-    """``bundle`` if it holds ``variant`` (int8, bf16), else a re-export of ``checkpoint`` that
-    does, cached beside the bundle (a bf16 compile takes about a minute)."""
-    from export.bundle import read_manifest
-
-    if variant == "fp32" or variant in read_manifest(bundle).get("variants", {}):
-        return bundle
-    if checkpoint is None:
-        raise SystemExit(f"{bundle} has no {variant} variant: re-export it with `pact export --{variant}`")
-    out = bundle.parent / f"{bundle.name}-{variant}"
-    if not (cached(out) and variant in read_manifest(out).get("variants", {})):
-        from model.checkpoint import load_checkpoint
-
-        print(f"exporting {checkpoint} with its {variant} variant to {out} ...", flush=True)
-        model, metrics = load_checkpoint(checkpoint)
-        export_cached(model, out, metrics=metrics, **{variant: True})
-    return out
-
-
-# ----------------------------------------------------------------------------------------------
-# One measurement against running services.
-
-
-def measure(session, services, pool, args, robots: int, tag: str, options_for=None) -> dict:
-    """Drive ``robots`` robots for warmup + duration seconds and summarise what came back
-    (``options_for``: each robot on its own session, as its own identity)."""
-    import psutil
-    from tqdm import tqdm
-
-    from loadtests.analysis import analyze
-    from loadtests.traffic import Fleet
-    from server import protocol
-
-    statuses: list[dict] = []
-
-    def on_status(sample) -> None:
-        try:
-            statuses.append(protocol.decode_status(sample.payload.to_bytes()))
-        except protocol.ProtocolError:
-            pass
-
-    status_sub = session.declare_subscriber(protocol.MONITOR_STATUS_KEY, on_status)
-    names = robot_names(tag, robots)
-    fleet = Fleet(session, names, pool, args.rate, seed=args.seed, aligned=args.aligned, options_for=options_for)
-    total = args.warmup + args.duration
-    watched = {s.name: psutil.Process(s.process.pid) for s in services.services}
-    watched["loadgen"] = psutil.Process()  # this process: robots, encoding, receiving
-    cpu0 = {name: _cpu_s(p) for name, p in watched.items()}
-    load0 = os.getloadavg()[0]
-    wall0 = time.monotonic()
-    try:
-        with tqdm(total=round(total, 1), desc=f"{tag}: {robots} robot(s)", unit="s", leave=False, disable=None) as bar:
-            start_ns = fleet.run(total, on_tick=lambda t: bar.update(round(t, 1) - bar.n))
-        wall = time.monotonic() - wall0
-        cpu = {name: (_cpu_s(p) - cpu0[name]) / wall for name, p in watched.items()}
-        logs = fleet.collect(linger_s=args.budget_ms / 1000 + 0.25)
-    finally:
-        fleet.close()
-        status_sub.undeclare()
-    services.check_alive()
-    result = {"robots": robots, **analyze(logs, start_ns, args.warmup, total, args.budget_ms)}
-    result["cpu_cores"] = {name: round(c, 3) for name, c in cpu.items()}
-    # How busy the machine was besides us: the 1-minute load average before and after the run.
-    result["load_average_1m"] = [round(load0, 2), round(os.getloadavg()[0], 2)]
-    if statuses:
-        result["monitor"] = {k: statuses[-1].get(k) for k in ("batch", "alerts") if k in statuses[-1]}
-    return result
-
-
-def robot_names(tag: str, robots: int) -> list[str]:
-    return [f"{tag}-{i}" for i in range(robots)]
-
-
-def _cpu_s(process) -> float:
-    try:
-        t = process.cpu_times()
-        return t.user + t.system
-    except Exception:  # the process is gone; check_alive reports it
-        return 0.0
-
-
-def meets_budget(result: dict, budget_ms: float) -> bool:
-    p99 = result["e2e_ms"]["p99"]
-    return p99 is not None and p99 <= budget_ms and result["deadline_misses"] == 0
-
-
-def capacity_search(run, budget_ms: float, start: int, max_robots: int) -> tuple[int, list[dict]]:
-    """Most robots that meet the budget: double from ``start`` until a failure, then bisect."""
-    trials: list[dict] = []
-    good, bad, n = 0, None, start
-    while n <= max_robots:
-        trials.append(run(n))
-        if not meets_budget(trials[-1], budget_ms):
-            bad = n
-            break
-        good, n = n, n * 2
-    if bad is None and good < max_robots and n > max_robots:
-        trials.append(run(max_robots))
-        if meets_budget(trials[-1], budget_ms):
-            return max_robots, trials
-        bad = max_robots
-    while bad is not None and bad - good > max(1, good // 10):
-        n = (good + bad) // 2
-        trials.append(run(n))
-        if meets_budget(trials[-1], budget_ms):
-            good = n
-        else:
-            bad = n
-    return good, trials
-
-
-# ----------------------------------------------------------------------------------------------
-# Whole runs.
-
-
-def run_serving(
-    bundle: Path, pool, args, robot_counts, log_dir: Path, search: bool = False, security: Path | None = None
-) -> dict:
-    """Start the services once; measure each robot count, then (``search``) find the capacity.
-    ``security``: the secure stack (`pact security init` admitting :func:`secure_robots`), each
-    robot joining with its own certificate."""
-    from clients.stack import join_options, open_peer, serving
-
-    backbone_args = ("--threads", str(args.backbone_threads)) if args.backbone_threads else ()
-    backbone_args += ("--variant", args.variant, *shlex.split(args.backbone_args))
-    cfg = bundle_config(bundle)
-    image_size = cfg.image_size if cfg.observation == "rgb" else None
-    stack = {"backbone_args": backbone_args, "nice": args.nice, "image_size": image_size}
-    stack["heads_together"], stack["security"] = args.heads_together, security
-    with serving(bundle, log_dir, args.rate, **stack) as (services, port):
-        session = open_peer(port, security)
-        options_for = None if security is None else (lambda robot: join_options(port, security, robot))
-        trials = 0
-
-        def run(n: int) -> dict:
-            nonlocal trials
-            trials += 1
-            r = measure(session, services, pool, args, n, tag=f"t{trials}", options_for=options_for)
-            verdict = "within budget" if meets_budget(r, args.budget_ms) else "MISSED"
-            print(f"  {n:3d} robot(s): e2e p50 {r['e2e_ms']['p50']} p99 {r['e2e_ms']['p99']} ms, "
-                  f"misses {r['deadline_misses']}/{r['messages']['sent']}: {verdict} (load {r['load_average_1m']})",
-                  flush=True)  # fmt: skip
-            return r
-
-        try:
-            result: dict = {"runs": [run(n) for n in robot_counts]}
-            if search:
-                result["capacity"], result["trials"] = capacity_search(
-                    run, args.budget_ms, args.start_robots, args.max_robots
-                )
-            return result
-        finally:
-            session.close()
-
-
-def secure_robots(robot_counts) -> list[str]:
-    """Every robot id a run over ``robot_counts`` uses (one trial each), and the probe."""
-    return ["probe", *(r for t, n in enumerate(robot_counts, 1) for r in robot_names(f"t{t}", n))]
-
-
-def run_secure(bundle: Path, pool, args, robots: int, work: Path) -> dict:
-    """The same run on the secure stack: certificates for this run's robots, made in ``work``."""
-    from server.security.deployment import init_deployment
-
-    out = work / "security"
-    init_deployment(out, secure_robots([robots]))
-    return run_serving(bundle, pool, args, [robots], work / "secure", security=out)["runs"][0]
-
-
-def run_baseline(checkpoint: Path | None, layers: int, pool, args, robots: int, log_dir: Path) -> dict:
-    from clients.stack import open_peer
-    from loadtests.baseline_server import serving_baseline
-
-    with serving_baseline(checkpoint, layers, log_dir, threads=args.baseline_threads, nice=args.nice) as (
-        services,
-        port,
-    ):
-        session = open_peer(port)
-        try:
-            return measure(session, services, pool, args, robots, tag="baseline")
-        finally:
-            session.close()
-
-
-def bundle_config(bundle: Path):
-    """The PactConfig a bundle was exported from (its manifest)."""
-    from export.bundle import manifest_config, read_manifest
-
-    return manifest_config(read_manifest(bundle), bundle)
-
-
-def traffic_pool(cfg, args):
-    """Pre-simulated traffic the served model takes: LiDAR scans, or compressed camera frames."""
-    from loadtests.traffic import image_pool, scan_pool
-
-    if cfg.observation == "rgb":
-        print(
-            f"rendering and compressing {4 * args.pool_steps} {cfg.image_size}x{cfg.image_size} frames ...", flush=True
-        )
-        return image_pool(4, args.pool_steps, args.seed, size=cfg.image_size, encoding=args.encoding)
-    return scan_pool(trajectories=4, steps=args.pool_steps, seed=args.seed)
-
-
-def step_numbers(cfg, rate_hz: float, peak: dict, result: dict) -> dict:
-    """FLOPs per robot-step of model ``cfg``, achieved GFLOP/s and the FLOP-bound robot limit."""
-    from loadtests.flops import step_flops
-
-    flops = step_flops(cfg)
-    answered_per_s = result["rate_hz_per_robot"]["mean"] * result["robots"]
-    return {
-        "gflop_per_step": flops.to_dict(cfg.context_steps),
-        "achieved_gflops": round(flops.serving * answered_per_s, 3),
-        "fraction_of_peak": round(flops.serving * answered_per_s / peak["gflops"], 4),
-        "flop_bound_robots": int(peak["gflops"] / (flops.serving * rate_hz)),
-    }
 
 
 def write_json(path: Path, data: dict) -> None:
@@ -473,6 +186,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     from loadtests.floor import compute_floor, describe
     from loadtests.flops import gemm_peak_gflops
+    from loadtests.traffic import traffic_pool
     from server.supervisor import handle_termination
 
     args = parse_args(argv)
@@ -494,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = bundle_config(bundle)
     floor = compute_floor(bundle, args.variant, args.robots, args.rate)
     print(describe(floor, threads), flush=True)
-    pool = traffic_pool(cfg, args)
+    pool = traffic_pool(cfg, args.pool_steps, args.seed, args.encoding)
 
     swept = sweep(args, pool, peak, work) if args.sweep else {}
     reuse = next((r for r in swept.get("sweep", []) if r["layers"] == args.layers and args.robots == 1), None)

@@ -127,6 +127,15 @@ def scan_pool(trajectories: int = 4, steps: int = 400, seed: int = 0, map_name: 
     return ScanPool(np.stack(ranges), np.stack(actions))
 
 
+def traffic_pool(cfg, steps: int, seed: int, encoding: str = "png") -> ScanPool | ImagePool:
+    """Pre-simulated traffic the served model ``cfg`` takes (4 trajectories of ``steps``):
+    LiDAR scans, or camera frames compressed as ``encoding``."""
+    if cfg.observation == "rgb":
+        print(f"rendering and compressing {4 * steps} {cfg.image_size}x{cfg.image_size} frames ...", flush=True)
+        return image_pool(4, steps, seed, size=cfg.image_size, encoding=encoding)
+    return scan_pool(trajectories=4, steps=steps, seed=seed)
+
+
 @dataclass
 class RobotLog:
     """What one robot sent and got: sent_ns per sequence number, replies by sequence number."""

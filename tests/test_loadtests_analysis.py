@@ -7,7 +7,7 @@ import pytest
 from clients.client import Reply
 from clients.stats import summarize_ms
 from loadtests.analysis import analyze, stage_gaps
-from loadtests.latency import capacity_search, meets_budget
+from loadtests.measure import capacity_search, meets_budget
 from loadtests.traffic import RobotLog
 from server import protocol
 
