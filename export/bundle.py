@@ -47,7 +47,7 @@ from export.spec import (
     graph_specs,
     variant_file,
 )
-from model.configuration_pact import ConfigError, PactConfig
+from model.configuration_pact import ConfigError, PactConfig, current_name
 
 PROVIDERS = ["CPUExecutionProvider"]
 CACHE_ENV = "PACT_ORT_CACHE"  # where optimized graphs go when the bundle directory is read-only
@@ -153,6 +153,7 @@ def read_manifest(path: Path) -> dict[str, Any]:
     graphs = manifest["graphs"]
     if not isinstance(graphs, dict) or not all(isinstance(e, dict) for e in graphs.values()):
         raise BundleError(f"{manifest_path}: 'graphs' must map graph names to file entries")
+    manifest["graphs"] = {current_name(name): entry for name, entry in graphs.items()}  # older bundles
     if manifest["opset"] not in SUPPORTED_OPSETS:
         raise BundleError(
             f"{manifest_path} says opset {manifest['opset']}; this loader supports opsets "

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import typer
 
-HEADS_DEFAULT = "policy,localization,mapping"
+HEADS_DEFAULT = "policy,odometry,mapping"
 
 
 def _split(values: list[str]) -> list[str]:
@@ -35,7 +35,7 @@ def register(app: typer.Typer) -> None:
         ),
         out: Path = typer.Option(None, "--out", "-o", help="Bundle directory to write (replaced if it is a bundle)."),
         heads: list[str] = typer.Option(
-            [HEADS_DEFAULT], "--heads", help="Heads to export, comma-separated: policy, localization, mapping."
+            [HEADS_DEFAULT], "--heads", help="Heads to export, comma-separated: policy, odometry, mapping."
         ),
         data: Path = typer.Option(
             None, "--data", help="A dataset (pact sim record) whose recorded scans are added to the parity check."

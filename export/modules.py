@@ -13,5 +13,5 @@ from model.modeling_pact import PactModel
 
 def graph_modules(model: PactModel) -> dict[str, nn.Module]:
     """Graph name -> module: ``tokenizer(observation)``, ``trunk(state_tokens, actions)``,
-    ``policy(state)``, ``localization(prev_state, prev_action, state)``, ``mapping(state)``."""
+    ``policy(state)``, ``odometry(prev_state, prev_action, state)``, ``mapping(state)``."""
     return {"tokenizer": model.state_tokenizer, "trunk": model.trunk, **dict(model.heads.items())}

@@ -120,7 +120,7 @@ def accuracy(
 
     Reports token and embedding cosine (mean, min), the policy's action MAE when it reads the
     variant's embeddings instead of fp32's, and the ATE (RMS position error) between the paths
-    obtained by integrating the localization head with each. With a recording, also each one's
+    obtained by integrating the odometry head with each. With a recording, also each one's
     action MAE against the expert and ATE against the recorded poses.
     """
     from export.verify import chained_inputs, realistic_inputs
@@ -149,8 +149,8 @@ def accuracy(
         out = {"tokens": tokens, "embeddings": embeddings}
         if "policy" in bundle.graphs:
             out["action"] = bundle.heads["policy"](s_t)
-        if "localization" in bundle.graphs:
-            out["path"] = _integrate(bundle.heads["localization"](s_prev, a_prev, s_t))
+        if "odometry" in bundle.graphs:
+            out["path"] = _integrate(bundle.heads["odometry"](s_prev, a_prev, s_t))
         return out
 
     reference = run(bundle.tokenizer, bundle.trunk)

@@ -30,7 +30,7 @@ OPSET = 17
 SUPPORTED_OPSETS = range(17, 22)
 
 TRUNK_GRAPHS = ("tokenizer", "trunk")
-HEAD_GRAPHS = ("policy", "localization", "mapping")
+HEAD_GRAPHS = ("policy", "odometry", "mapping")
 ALL_GRAPHS = TRUNK_GRAPHS + HEAD_GRAPHS
 
 # Optional variants of the backbone's per-scan graphs a bundle may also hold, with the same
@@ -110,7 +110,7 @@ def graph_specs(cfg: PactConfig) -> dict[str, GraphSpec]:
         ),
         GraphSpec("policy", (TensorSpec("state", (b, d)),), (TensorSpec("action", (b, a)),)),
         GraphSpec(
-            "localization",
+            "odometry",
             (TensorSpec("prev_state", (b, d)), TensorSpec("prev_action", (b, d)), TensorSpec("state", (b, d))),
             (TensorSpec("pose_delta", (b, 3)),),
         ),

@@ -174,7 +174,7 @@ def chained_inputs(model: PactModel, observations: np.ndarray, actions: np.ndarr
         "tokenizer": (observations[k - 1 :],),
         "trunk": (windows, window_actions),
         "policy": (s_t,),
-        "localization": (s_prev, a_prev, s_t),
+        "odometry": (s_prev, a_prev, s_t),
         "mapping": (s_t,),
     }
 
@@ -204,7 +204,7 @@ def random_inputs(cfg: PactConfig, batch: int, rng: np.random.Generator) -> dict
         "tokenizer": (random_observations(cfg, batch, rng),),
         "trunk": (normal(batch, k, d), _actions(cfg, steering, rng)),
         "policy": (normal(batch, d),),
-        "localization": (normal(batch, d), normal(batch, d), normal(batch, d)),
+        "odometry": (normal(batch, d), normal(batch, d), normal(batch, d)),
         "mapping": (normal(batch, d),),
     }
 

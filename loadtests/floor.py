@@ -6,7 +6,7 @@ and perfect batching granted:
 
 - ``tokenize``: N scans through the tokenizer, the better of N calls of one scan and one call of N;
 - ``trunk``: one trunk call over N windows;
-- ``heads``: each head once over N embeddings (policy, localization, mapping; one process each).
+- ``heads``: each head once over N embeddings (policy, odometry, mapping; one process each).
 
 Their sum is the core-milliseconds one rate period of N robots needs; over the period it is the
 cores the model alone keeps busy (``cores_busy``), before Zenoh, the heads' and the monitor's

@@ -69,7 +69,7 @@ def step_flops(cfg) -> StepFlops:
     e = torch.zeros(1, d)
     heads = {
         "policy": count(lambda: model.heads["policy"](e))[0],
-        "localization": count(lambda: model.heads["localization"](e, e, e))[0],
+        "odometry": count(lambda: model.heads["odometry"](e, e, e))[0],
         "mapping": count(lambda: model.heads["mapping"](e))[0],
     }
     return StepFlops(tok, trunk, heads)

@@ -46,7 +46,7 @@ def time_step(cfg: PactConfig, batch_size: int = 32, repeats: int = 5) -> float:
     """Median seconds per training step of ``cfg`` (after one warm-up step)."""
     torch.manual_seed(0)
     model = PactModel(cfg).train()
-    losses = PactLosses(model, ("state", "action", "localization", "mapping"))
+    losses = PactLosses(model, ("state", "action", "odometry", "mapping"))
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
     batch = synthetic_batch(cfg, batch_size)
     times = []

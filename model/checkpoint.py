@@ -18,7 +18,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from model.configuration_pact import ConfigError, PactConfig
+from model.configuration_pact import ConfigError, PactConfig, current_name
 from model.modeling_pact import PactModel
 
 CONFIG_FILE = "config.json"
@@ -77,7 +77,7 @@ def load_checkpoint(run_dir: str | Path) -> tuple[PactModel, dict[str, Any]]:
     if not weights.is_file():
         raise CheckpointError(f"checkpoint weights not found: {weights}")
     try:
-        state = load_file(weights)
+        state = {current_name(k): v for k, v in load_file(weights).items()}
     except (SafetensorError, OSError, ValueError) as err:
         raise CheckpointError(f"checkpoint weights {weights} are unreadable: {err}") from None
     model = PactModel(cfg)

@@ -196,7 +196,7 @@ def register(app: typer.Typer) -> None:
 
     @train_app.command("finetune")
     def finetune(
-        task: str = typer.Option(..., help="policy | localization | mapping"),
+        task: str = typer.Option(..., help="policy | odometry | mapping"),
         init: str = typer.Option(..., help="a pretrained run directory, or `scratch` for random weights"),
         freeze: bool = typer.Option(True, "--freeze/--trainable", help="F: only the head trains; T: everything"),
         data: str = common["data"],
@@ -286,7 +286,7 @@ def register(app: typer.Typer) -> None:
         max_steps: int = common["max_steps"],
         publish: Path = common["publish"],
     ) -> None:
-        """Joint multi-head training from scratch: policy, localization, mapping (+ the pretraining terms)."""
+        """Joint multi-head training from scratch: policy, odometry, mapping (+ the pretraining terms)."""
         _run(*_from_scratch("joint", locals()), evaluate, deployments, max_steps, publish, eval_data)
 
     @train_app.command("dagger")
@@ -338,7 +338,7 @@ def register(app: typer.Typer) -> None:
         run: Path = typer.Argument(..., help="run directory (or model/default)"),
         data: str = typer.Option(..., "--data", help=DATA_HELP),
         splits: str = typer.Option("val,test", help="comma-separated held-out splits"),
-        trajectory_steps: int = typer.Option(100, help="steps per localization trajectory"),
+        trajectory_steps: int = typer.Option(100, help="steps per odometry trajectory"),
         max_trajectories: int = typer.Option(None, help="use only the first N trajectories"),
         deployments: int = typer.Option(10, help="closed-loop deployments (0: skip)"),
         max_steps: int = typer.Option(2600, help="closed-loop step cap per deployment"),
@@ -349,7 +349,7 @@ def register(app: typer.Typer) -> None:
         figures: Path = typer.Option(None, help="write model_*.png figures into this directory"),
         save: bool = typer.Option(False, help="store the result under `eval` in RUN/metrics.json"),
     ) -> None:
-        """Localization ATE, mapping MSE, action MAE and closed-loop metres, each beside its baseline."""
+        """Odometry ATE, mapping MSE, action MAE and closed-loop metres, each beside its baseline."""
         from model.evaluation import evaluate_run
 
         model, metrics = _load(run)

@@ -19,6 +19,17 @@ MappingDecoder = Literal["deconv", "polar"]
 MAPPING_DECODERS: tuple[str, ...] = get_args(MappingDecoder)
 
 
+# The odometry head's name until December 2026. Checkpoints, bundles and reproduction results
+# written before then still say "localization" (config keys, weight names, graph names, unit
+# ids); their readers pass each name through ``current_name``, and nothing writes the old one.
+LEGACY_ODOMETRY_NAME = "localization"
+
+
+def current_name(name: str) -> str:
+    """``name`` as it is spelled now: the odometry head's old name replaced by "odometry"."""
+    return name.replace(LEGACY_ODOMETRY_NAME, "odometry")
+
+
 class ConfigError(ValueError):
     """A config that cannot describe a working model; the message says which field and why."""
 
@@ -87,10 +98,10 @@ class PactConfig:
     policy_bins: int = 0
 
     # Heads.
-    localization_hidden: tuple[int, ...] = (64, 32)
+    odometry_hidden: tuple[int, ...] = (64, 32)
     # Typical size of one step's pose delta (dx m, dy m, dtheta rad) at 2.5 m/s and 13 Hz: the head
     # predicts in these units and multiplies back, so its output is in metres and radians.
-    localization_scale: tuple[float, float, float] = (0.2, 0.02, 0.1)
+    odometry_scale: tuple[float, float, float] = (0.2, 0.02, 0.1)
     map_size: int = 64
     map_extent_m: float = 15.0
     # How the mapping head decodes X(s_t) into the map. "deconv": a linear layer and two transposed
@@ -160,8 +171,8 @@ class PactConfig:
             (self.mapping_polar_bins >= 8, f"mapping_polar_bins must be >= 8, got {self.mapping_polar_bins}"),
             (self.mapping_range_weight >= 0, f"mapping_range_weight must be >= 0, got {self.mapping_range_weight}"),
             (
-                len(self.localization_scale) == 3 and all(v > 0 for v in self.localization_scale),
-                f"localization_scale needs 3 positive values, got {self.localization_scale}",
+                len(self.odometry_scale) == 3 and all(v > 0 for v in self.odometry_scale),
+                f"odometry_scale needs 3 positive values, got {self.odometry_scale}",
             ),
             (self.image_size >= 32 and self.bev_size >= 32, "image_size and bev_size must be >= 32"),
         ]
@@ -181,7 +192,7 @@ class PactConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PactConfig:
         """Build from a dict (a checkpoint's or bundle's config.json); unknown keys are an error."""
-        data = dict(data)
+        data = {current_name(k): v for k, v in data.items()}
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
@@ -192,7 +203,7 @@ class PactConfig:
             if scan_unknown:
                 raise ConfigError(f"unknown scan config keys: {', '.join(scan_unknown)}")
             data["scan"] = ScanConfig(**data["scan"])
-        for name in ("pointnet_point_mlp", "pointnet_head_mlp", "localization_hidden", "localization_scale"):
+        for name in ("pointnet_point_mlp", "pointnet_head_mlp", "odometry_hidden", "odometry_scale"):
             if name in data:
                 data[name] = tuple(data[name])
         return cls(**data).validate()
@@ -237,7 +248,7 @@ SMALL = PactConfig(
 # 16-32-64-128 (base 16): on this shared 2-core machine a joint training step (batch 32, K = 8,
 # so 256 frames) took ~1-3 s at base 16 and 2-4x that at base 24-32, and the ResNet is nearly all
 # of it; 64x64 still shows the goal pillar and wall edges a few metres out. The trunk is `small`'s
-# (3 layers, 128 wide, K = 8). One forward step is 0.25 m and a turn 10 deg, so the localization
+# (3 layers, 128 wide, K = 8). One forward step is 0.25 m and a turn 10 deg, so the odometry
 # head's units are those (dy is always 0 for this agent).
 RGB_SMALL = PactConfig(
     n_layer=3,
@@ -249,7 +260,7 @@ RGB_SMALL = PactConfig(
     resnet_base_width=16,
     action="discrete",
     num_discrete_actions=4,
-    localization_scale=(0.25, 0.05, 0.175),
+    odometry_scale=(0.25, 0.05, 0.175),
     preset="rgb_small",
 ).validate()
 

@@ -1,4 +1,4 @@
-"""Evaluation: localization ATE, mapping MSE, action MAE on held-out episodes, and closed-loop
+"""Evaluation: odometry ATE, mapping MSE, action MAE on held-out episodes, and closed-loop
 driving in the simulator, each next to a trivial baseline.
 
 Definitions (docs/model.md repeats them):
@@ -6,7 +6,7 @@ Definitions (docs/model.md repeats them):
 - The backbone runs as a rolling window: every scan is tokenized once; the embeddings of step t
   come from the window of the last K steps ending at t (for t < K, from the first K steps, which
   causality makes the same as a window of t + 1 steps).
-- Localization: the head's deltas are chained from the episode's true first pose. ATE of one
+- Odometry: the head's deltas are chained from the episode's true first pose. ATE of one
   trajectory = sqrt(mean_t ||p_t - p^_t||^2) over the xy positions of its first ``ate_steps``
   steps, in metres, no alignment; the reported ATE is the mean over trajectories. Baseline:
   integrating zero motion (the estimate stays at the first pose).
@@ -109,7 +109,7 @@ def evaluate_episode(model: PactModel, ep: EpisodeArrays, ate_steps: int | None 
     else:
         action_err, action_base = np.abs(actions - ep.action[:n]).mean(-1), np.abs(ep.action[:n]).mean(-1)
     deltas = np.zeros((n, 3), dtype=np.float32)
-    deltas[1:] = model.heads["localization"](out.prev_state[1:], out.prev_action[1:], out.state[1:]).numpy()
+    deltas[1:] = model.heads["odometry"](out.prev_state[1:], out.prev_action[1:], out.state[1:]).numpy()
     poses = integrate_deltas(deltas, ep.pose[0])
     true = ep.pose[:n].astype(np.float64)
     k = model.cfg.context_steps

@@ -13,6 +13,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from model.configuration_pact import current_name  # noqa: E402
 from model.evaluation import EpisodeResult  # noqa: E402
 from model.modeling_pact import PactModel  # noqa: E402
 
@@ -91,8 +92,9 @@ def attention(model: PactModel, ranges: np.ndarray, actions: np.ndarray, path: P
 
 def training_curves(metrics_jsonl: Path, path: Path) -> Path:
     """Every logged loss term against the step, log scale."""
-    rows = [json.loads(line) for line in Path(metrics_jsonl).read_text().splitlines() if line]
-    names = ("loss", "action", "state", "localization", "mapping", "mapping_range")
+    lines = Path(metrics_jsonl).read_text().splitlines()
+    rows = [{current_name(k): v for k, v in json.loads(line).items()} for line in lines if line]  # old runs too
+    names = ("loss", "action", "state", "odometry", "mapping", "mapping_range")
     terms = [k for k in names if rows and k in rows[0]]
     fig, ax = plt.subplots(figsize=(6, 4))
     for k in terms:

@@ -311,14 +311,14 @@ class StateHead(nn.Module):
         return self.net(torch.cat([state_embedding, action_embedding], dim=-1))
 
 
-class LocalizationHead(nn.Module):
+class OdometryHead(nn.Module):
     """MLP [64, 32, 3] on (X(s_{t-1}), X(a_{t-1}), X(s_t)) -> (dx, dy, dtheta) of s_t in the
     robot frame of s_{t-1}; integrating the deltas gives odometry."""
 
     def __init__(self, cfg: PactConfig):
         super().__init__()
-        self.net = mlp([3 * cfg.n_embd, *cfg.localization_hidden, 3])
-        self.register_buffer("scale", torch.tensor(cfg.localization_scale, dtype=torch.float32), persistent=False)
+        self.net = mlp([3 * cfg.n_embd, *cfg.odometry_hidden, 3])
+        self.register_buffer("scale", torch.tensor(cfg.odometry_scale, dtype=torch.float32), persistent=False)
 
     def forward(self, prev_state: torch.Tensor, prev_action: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         """Three [B, D] embeddings -> [B, 3] pose delta in metres and radians."""
@@ -445,7 +445,7 @@ def build_mapping_head(cfg: PactConfig) -> nn.Module:
     return PolarMappingHead(cfg) if cfg.mapping_decoder == "polar" else MappingHead(cfg)
 
 
-HEAD_NAMES = ("policy", "localization", "mapping")
+HEAD_NAMES = ("policy", "odometry", "mapping")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -463,7 +463,7 @@ class PactModel(nn.Module):
         self.trunk = PactTrunk(cfg)
         self.state_head = StateHead(cfg)
         self.heads = nn.ModuleDict(
-            {"policy": PolicyHead(cfg), "localization": LocalizationHead(cfg), "mapping": build_mapping_head(cfg)}
+            {"policy": PolicyHead(cfg), "odometry": OdometryHead(cfg), "mapping": build_mapping_head(cfg)}
         )
         # GPT-style N(0, 0.02) init for the transformer, the embeddings and the heads; the
         # tokenizers keep PyTorch's fan-in init so their tokens are O(1) next to the position

@@ -13,7 +13,7 @@ Losses (each O(1) at initialisation so they can be summed unweighted):
   ``mean_d relu(VAR_FLOOR - std_batch(layer_norm(token))_d)``, which a constant tokenizer pays in
   full. The variance of the raw tokens across the batch is logged as ``token_var``; a value
   falling towards zero is the sign of collapse.
-- ``localization``: MSE of the pose delta (dx, dy, dtheta) in units of ``localization_scale``.
+- ``odometry``: MSE of the pose delta (dx, dy, dtheta) in units of ``odometry_scale``.
 - ``mapping``: binary cross-entropy of the 64x64 occupancy logits of the newest half of the
   window's states (evaluation reports the paper's MSE of the probabilities at the newest state).
   Skipped for data without map labels (``"map_labels": false``, a robot log imported with no map):
@@ -27,7 +27,7 @@ by copying it and never learn to read the scan (measured: with the history zeroe
 policy is no better than driving straight, and it crashes as soon as it drives itself). With
 ``action_noise`` > 0 the trunk's *input* actions get Gaussian noise of that std (rad) during
 training, so copying stops paying; the targets stay clean. Noise goes on every other window of
-the batch only: the policy loss reads the noisy windows, the state and localization losses the
+the batch only: the policy loss reads the noisy windows, the state and odometry losses the
 clean ones (they need the true actions: odometry from a steering angle is most of the signal).
 
 A run directory holds ``config.json`` + ``model.safetensors`` + ``metrics.json`` (what
@@ -68,7 +68,7 @@ from model.modeling_pact import PactModel, PolarMappingHead
 
 MODES = ("pretrain", "finetune", "joint")
 OBJECTIVES = {"state+action": ("state", "action"), "state": ("state",), "action": ("action",)}
-TASK_LOSS = {"policy": "action", "localization": "localization", "mapping": "mapping"}
+TASK_LOSS = {"policy": "action", "odometry": "odometry", "mapping": "mapping"}
 TRAIN_STATE_FILE = "train_state.pt"
 VAR_FLOOR = 0.5  # per-dimension std (across the batch) below which normalised tokens are penalised
 METRICS_LOG_FILE = "metrics.jsonl"
@@ -83,7 +83,7 @@ class TrainSettings:
     out: str
     add_data: tuple[str, ...] = ()  # more training episodes on the same sensor (e.g. DAgger rounds)
     objective: str = "state+action"  # pretraining terms (pretrain, and joint's extra terms)
-    task: str | None = None  # finetune: policy | localization | mapping
+    task: str | None = None  # finetune: policy | odometry | mapping
     freeze: bool = False  # finetune: F (only the head trains) vs T (everything trains)
     init: str | None = None  # finetune: a run directory, or None for scratch
     steps: int = 2000
@@ -122,7 +122,7 @@ class TrainSettings:
             return OBJECTIVES[self.objective]
         if self.mode == "finetune":
             return (TASK_LOSS[self.task],)
-        return (*OBJECTIVES[self.objective], "localization", "mapping")
+        return (*OBJECTIVES[self.objective], "odometry", "mapping")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -195,10 +195,10 @@ class PactLosses(nn.Module):
         if "state" in self.terms:
             pred = model.state_head(xs_d[:, :-1], xa_d[:, :-1])
             out["state"] = F.mse_loss(pred, token_target(tokens[dynamics_rows][:, 1:])) + variance_floor(tokens)
-        if "localization" in self.terms:
-            scale = model.heads["localization"].scale
-            pred = model.heads["localization"](xs_d[:, :-1], xa_d[:, :-1], xs_d[:, 1:])
-            out["localization"] = F.mse_loss(pred / scale, batch["delta"][dynamics_rows][:, 1:] / scale)
+        if "odometry" in self.terms:
+            scale = model.heads["odometry"].scale
+            pred = model.heads["odometry"](xs_d[:, :-1], xa_d[:, :-1], xs_d[:, 1:])
+            out["odometry"] = F.mse_loss(pred / scale, batch["delta"][dynamics_rows][:, 1:] / scale)
         if "mapping" in self.terms and "local_map" in batch:
             target = batch["local_map"]  # [B, M, 64, 64]
             head, x = model.heads["mapping"], xs[:, -target.shape[1] :].flatten(0, 1)

@@ -192,12 +192,12 @@ def run_head(
     kinds = [k for k in p.HEAD_KINDS if k in kinds]
     if not kinds:
         raise ValueError(f"head kinds must be among {', '.join(p.HEAD_KINDS)}")
-    bundle = load_bundle(bundle_path, graphs=[p.HEAD_GRAPHS[k] for k in kinds], intra_op_threads=threads)
+    bundle = load_bundle(bundle_path, graphs=kinds, intra_op_threads=threads)
     cfg = bundle.config
     served: dict[str, ServedKind] = {}
     for kind in kinds:
         me = instance_id(kind)
-        graph = bundle.heads[p.HEAD_GRAPHS[kind]]
+        graph = bundle.heads[kind]
         discrete = cfg.action == "discrete"
         served[kind] = ServedKind(HeadCore(kind, graph, me, map_extent_m=cfg.map_extent_m, discrete=discrete), me)
     q: queue.Queue = queue.Queue(maxsize=4096)

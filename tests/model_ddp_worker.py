@@ -12,7 +12,7 @@ from model.data import StepBatchSampler, WindowDataset, load_episodes
 from model.modeling_pact import PactModel
 from model.training import PactLosses, TrainSettings, train
 
-TERMS = ("state", "action", "localization", "mapping")
+TERMS = ("state", "action", "odometry", "mapping")
 
 
 def global_batch(data_dir: str, k: int, batch: int, rank: int = 0, world: int = 1) -> dict:

@@ -57,7 +57,7 @@ def test_loaded_graphs_have_spec_shapes_and_agree_with_each_other(exported):
     assert embeddings.shape == (3, 2 * k, d)
     s_t, s_prev, a_prev = embeddings[:, -2], embeddings[:, -4], embeddings[:, -3]
     assert bundle.heads["policy"](s_t).shape == (3, a)
-    assert bundle.heads["localization"](s_prev, a_prev, s_t).shape == (3, 3)
+    assert bundle.heads["odometry"](s_prev, a_prev, s_t).shape == (3, 3)
     assert bundle.heads["mapping"](s_t).shape == (3, cfg.map_size, cfg.map_size)
 
 
@@ -235,3 +235,11 @@ def test_graph_entry_without_a_hash_is_rejected(bundle_dir):
     _edit_manifest(bundle_dir, lambda m: m["graphs"]["policy"].pop("sha256"))
     with pytest.raises(BundleError, match="policy.onnx lacks its bytes or sha256"):
         load_bundle(bundle_dir, graphs=["policy"], cache=False)
+
+
+def test_a_bundle_exported_with_the_odometry_heads_old_graph_name_loads(bundle_dir):
+    """Bundles from before the rename name the odometry graph "localization" in their manifest."""
+    _edit_manifest(bundle_dir, lambda m: m["graphs"].__setitem__("localization", m["graphs"].pop("odometry")))
+    bundle = load_bundle(bundle_dir, graphs=["odometry"], cache=False)
+    d = bundle.config.n_embd
+    assert bundle.heads["odometry"](*(np.zeros((2, d), np.float32),) * 3).shape == (2, 3)

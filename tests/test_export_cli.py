@@ -19,11 +19,11 @@ def _pact(*args: str, timeout: int = 180) -> subprocess.CompletedProcess:
 def test_export_checkpoint_to_bundle_then_inspect_and_detect_damage(tmp_path):
     run = save_checkpoint(tmp_path / "run", small_model(), {"val_action_mae": 0.031, "epoch": 3})
     out = tmp_path / "bundle"
-    result = _pact("export", "--checkpoint", str(run), "--out", str(out), "--heads", "policy,localization")
+    result = _pact("export", "--checkpoint", str(run), "--out", str(out), "--heads", "policy,odometry")
     assert result.returncode == 0, result.stderr
     assert "trunk" in result.stdout and "policy" in result.stdout
     manifest = json.loads((out / "manifest.json").read_text())
-    assert sorted(manifest["graphs"]) == ["localization", "policy", "tokenizer", "trunk"]
+    assert sorted(manifest["graphs"]) == ["odometry", "policy", "tokenizer", "trunk"]
     assert manifest["metrics"] == {"val_action_mae": 0.031, "epoch": 3}
     assert all(c["max_abs_diff"] <= 1e-4 for c in manifest["verification"]["cases"])
     assert load_bundle(out, cache=False).config == small_model().cfg
@@ -44,7 +44,7 @@ def test_export_missing_checkpoint_fails_with_a_message_and_writes_nothing(tmp_p
 def test_bench_prints_a_latency_table():
     result = _pact("export", "bench", "--preset", "small", "--layers", "1", "--batches", "1", "--repeats", "1")
     assert result.returncode == 0, result.stderr
-    for word in ("tokenizer", "trunk", "policy", "localization", "mapping", "torch eager", "ORT fp32"):
+    for word in ("tokenizer", "trunk", "policy", "odometry", "mapping", "torch eager", "ORT fp32"):
         assert word in result.stdout
 
 

@@ -34,8 +34,8 @@ def test_the_script_times_every_graph_and_sums_one_scan(tmp_path):
     modes = modes_for("cpu")
     assert modes == ["eager", "eager-bf16"] and report["device"] == "cpu"
     rows = {r["graph"]: r for r in report["rows"]}
-    assert set(rows) == {"tokenizer", "trunk", "policy", "localization", "mapping"}
+    assert set(rows) == {"tokenizer", "trunk", "policy", "odometry", "mapping"}
     assert all(r[m] > 0 for r in rows.values() for m in modes)
-    heads = max(rows[h]["eager"] for h in ("policy", "localization", "mapping"))
+    heads = max(rows[h]["eager"] for h in ("policy", "odometry", "mapping"))
     one_scan = rows["tokenizer"]["eager"] + rows["trunk"]["eager"] + heads
     assert abs(report["summary"]["modes"]["eager"]["one_scan_ms_L1"] - one_scan) < 1e-2

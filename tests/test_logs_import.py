@@ -134,7 +134,7 @@ def test_train_joint_and_eval_run_on_an_imported_dataset_without_map_labels(orig
     run("train", "joint", "--data", str(tmp_path / "ds"), "--out", str(tmp_path / "run"), "--layers", "1",
         "--context", "4", "--steps", "2", "--batch-size", "4", "--workers", "0")  # fmt: skip
     logged = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
-    assert logged and all("mapping" not in r and {"action", "localization"} <= r.keys() for r in logged)
+    assert logged and all("mapping" not in r and {"action", "odometry"} <= r.keys() for r in logged)
     assert json.loads((tmp_path / "run" / "metrics.json").read_text())["data"]["map_labels"] is False
     result = run("eval", str(tmp_path / "run"), "--data", str(tmp_path / "ds"), "--deployments", "0",
                  "--trajectory-steps", "20")  # fmt: skip

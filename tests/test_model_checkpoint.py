@@ -73,3 +73,21 @@ def test_checkpoint_files_are_readable_by_other_users(saved):
     run_dir, _ = saved
     for name in ("config.json", "model.safetensors", "metrics.json"):
         assert (run_dir / name).stat().st_mode & 0o044 == 0o044, name
+
+
+def test_a_checkpoint_written_with_the_odometry_heads_old_name_loads_and_saves_the_new_one(tmp_path, saved):
+    """Checkpoints from before the rename say "localization" in config keys and weight names."""
+    from safetensors.torch import load_file, save_file
+
+    run, model = saved
+    config = json.loads((run / "config.json").read_text())
+    old = {k.replace("odometry", "localization"): v for k, v in config.items()}
+    (run / "config.json").write_text(json.dumps(old))
+    weights = {k.replace("odometry", "localization"): v for k, v in load_file(run / "model.safetensors").items()}
+    save_file(weights, run / "model.safetensors")
+    loaded, _ = load_checkpoint(run)
+    assert loaded.cfg == model.cfg and list(loaded.heads) == ["policy", "odometry", "mapping"]
+    assert all(torch.equal(v, model.state_dict()[k]) for k, v in loaded.state_dict().items())
+    resaved = save_checkpoint(tmp_path / "resaved", loaded)
+    assert "localization" not in (resaved / "config.json").read_text()
+    assert not [k for k in load_file(resaved / "model.safetensors") if "localization" in k]

@@ -27,7 +27,7 @@ def test_lidar_tokenizer_trunk_and_heads_shapes(model):
     assert out.shape == (B, 2 * T, d)
     xs, xa = model.split(out)
     assert model.heads["policy"](xs[:, -1]).shape == (B, 1)
-    assert model.heads["localization"](xs[:, 0], xa[:, 0], xs[:, 1]).shape == (B, 3)
+    assert model.heads["odometry"](xs[:, 0], xa[:, 0], xs[:, 1]).shape == (B, 3)
     assert model.heads["mapping"](xs[:, -1]).shape == (B, 64, 64)
     assert model.state_head(xs[:, 0], xa[:, 0]).shape == (B, d)
     assert model(torch.rand(B, T, cfg.scan.num_beams), torch.zeros(B, T, 1)).shape == (B, 2 * T, d)

@@ -117,7 +117,7 @@ def test_tiny_end_to_end_train_and_eval(rgb_data, tmp_path):
     run = train(settings, tiny_rgb())
     assert (run / "model.safetensors").is_file()
     log = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
-    assert {"action", "state", "localization", "mapping"} <= set(log[-1])
+    assert {"action", "state", "odometry", "mapping"} <= set(log[-1])
     cli = CliRunner().invoke(app, ["eval", str(run), "--data", str(rgb_data), "--trajectory-steps", "20",
                                    "--deployments", "2", "--max-steps", "20", "--save"])  # fmt: skip
     assert cli.exit_code == 0, cli.output

@@ -110,10 +110,10 @@ def _fit(losses: PactLosses, batch: dict, steps: int) -> tuple[dict[str, float],
 def test_tiny_model_overfits_a_tiny_batch(dataset, policy_bins):
     torch.manual_seed(0)
     model = PactModel(tiny_config(policy_bins=policy_bins))
-    losses = PactLosses(model, ("state", "action", "localization", "mapping"))
+    losses = PactLosses(model, ("state", "action", "odometry", "mapping"))
     first, last = _fit(losses, _batch(dataset, model.cfg.context_steps), 150)
     assert last["loss"] < 0.4 * first["loss"], (first, last)
-    for term in ("action", "state", "localization", "mapping"):
+    for term in ("action", "state", "odometry", "mapping"):
         assert last[term] < 0.7 * first[term], (term, first[term], last[term])
 
 
@@ -133,14 +133,14 @@ def _weights(run: Path) -> dict[str, torch.Tensor]:
 def test_frozen_finetune_changes_only_the_head(dataset, tmp_path):
     common = dict(batch_size=8, workers=0, log_every=1, ckpt_every=100)
     pre = train(TrainSettings("pretrain", str(dataset), str(tmp_path / "pre"), steps=4, **common), tiny_config())
-    ft = train(TrainSettings("finetune", str(dataset), str(tmp_path / "ft"), task="localization", freeze=True,
+    ft = train(TrainSettings("finetune", str(dataset), str(tmp_path / "ft"), task="odometry", freeze=True,
                              init=str(pre), steps=4, lr=1e-3, **common))  # fmt: skip
     before, after = _weights(pre), _weights(ft)
     changed = {k for k in before if not torch.equal(before[k], after[k])}
-    assert changed and all(k.startswith("heads.localization.") for k in changed), changed
+    assert changed and all(k.startswith("heads.odometry.") for k in changed), changed
     assert all(torch.equal(before[k], after[k]) for k in before if k.startswith(("state_tokenizer.", "trunk.")))
     rows = [json.loads(line) for line in (ft / "metrics.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in rows] == [1, 2, 3, 4] and "localization" in rows[0] and rows[0]["tokens_per_s"] > 0
+    assert [r["step"] for r in rows] == [1, 2, 3, 4] and "odometry" in rows[0] and rows[0]["tokens_per_s"] > 0
     lineage = json.loads((ft / "metrics.json").read_text())["init_run"]  # how the frozen backbone was made
     assert lineage["run"] == str(pre) and lineage["settings"]["mode"] == "pretrain" and lineage["train"]["step"] == 4
 
@@ -190,15 +190,15 @@ def test_resume_after_kill_matches_an_uninterrupted_run(dataset, tmp_path):
 
 def test_action_noise_trains_the_policy_on_noisy_windows_and_odometry_on_clean_ones(dataset):
     model = PactModel(tiny_config())
-    losses = PactLosses(model, ("action", "localization"), action_noise=0.2)
+    losses = PactLosses(model, ("action", "odometry"), action_noise=0.2)
     batch = _batch(dataset, model.cfg.context_steps, n=4)
     changed = {**batch, "action": batch["action"].clone()}
-    changed["action"][1::2] += 0.1  # odd windows: clean inputs, localization only
+    changed["action"][1::2] += 0.1  # odd windows: clean inputs, odometry only
     torch.manual_seed(0)
     a = losses(batch)
     torch.manual_seed(0)
     b = losses(changed)
-    assert torch.equal(a["action"], b["action"]) and not torch.equal(a["localization"], b["localization"])
+    assert torch.equal(a["action"], b["action"]) and not torch.equal(a["odometry"], b["odometry"])
 
 
 def test_episodes_without_map_labels_train_every_term_but_mapping(dataset):
@@ -212,7 +212,7 @@ def test_episodes_without_map_labels_train_every_term_but_mapping(dataset):
     assert "local_map" not in data[0]
     batch = torch.utils.data.default_collate([data[i] for i in range(8)])
     model = PactModel(tiny_config())
-    out = PactLosses(model, ("state", "action", "localization", "mapping"))(batch)
-    assert "mapping" not in out and torch.isclose(out["loss"], out["state"] + out["action"] + out["localization"])
+    out = PactLosses(model, ("state", "action", "odometry", "mapping"))(batch)
+    assert "mapping" not in out and torch.isclose(out["loss"], out["state"] + out["action"] + out["odometry"])
     out["loss"].backward()
     assert all(p.grad is None for p in model.heads["mapping"].parameters())

@@ -63,7 +63,7 @@ def test_habitat_report_has_h1_h2_h3_tables_with_our_and_the_papers_numbers(rgb_
     data = store.get("data.record")["result"]
     assert data["record"]["image_size"] == 32 and data["episodes"] == scale.episodes  # sim.habitat's recorder
     # every H1 cell is "ours / paper" with the stored value and the paper's Habitat number
-    for task, table in (("localization", paper.HABITAT_H1_LOCALIZATION_ATE), ("mapping", paper.HABITAT_H1_MAPPING_MSE)):
+    for task, table in (("odometry", paper.HABITAT_H1_ODOMETRY_ATE), ("mapping", paper.HABITAT_H1_MAPPING_MSE)):
         for n, pn in zip(scale.data_sizes, paper.HABITAT.sizes, strict=True):
             for variant in h1.VARIANTS:
                 value = store.get(h1.unit_id(task, variant, n))["result"]["value"]

@@ -155,3 +155,12 @@ def test_cli_report_only_and_bad_scale(tiny_run, tmp_path):
     assert bad.returncode == 2 and "--scale must be" in bad.stderr
     empty = pact("--report-only", "--out", str(tmp_path))
     assert empty.returncode == 2 and "no results" in empty.stderr
+
+
+def test_results_stored_under_the_odometry_heads_old_name_are_read_under_the_new_one(tmp_path):
+    """docs/results/data keeps its files from before the rename (h1.localization.*.json)."""
+    store = ResultStore(tmp_path)
+    store.put("h1.localization.pact-F.n10", {"value": 1.5}, 2.0)
+    store.write_manifest({"units": {"h1.localization.pact-F.n10": {}}})
+    assert store.has("h1.odometry.pact-F.n10") and store.get("h1.odometry.pact-F.n10")["result"] == {"value": 1.5}
+    assert list(store.all()) == ["h1.odometry.pact-F.n10"] and list(store.manifest()["units"]) == list(store.all())

@@ -78,7 +78,7 @@ def test_a_robot_that_fell_behind_catches_up_in_one_trunk_call(bundle):
         core.add_scan("r", p.encode_scan(make_scan(seq, rng)), 0)
     (e,) = core.step(0)
     assert core.batches == 1 and e.skipped == 3 and e.seqs == [0, 1, 2, 3] and e.actions.shape[0] == 3
-    odometry = HeadCore("odometry", bundle.heads["localization"], "me")
+    odometry = HeadCore("odometry", bundle.heads["odometry"], "me")
     (pose,) = odometry.run([e], [0])
     assert pose.steps == 3  # every caught-up step is integrated
     (again,) = odometry.run([e], [0])
@@ -118,7 +118,7 @@ def test_reset_and_expiry_start_a_new_window(bundle):
 def test_a_reset_scan_restarts_the_window_and_odometry_starts_at_its_pose(bundle):
     """The reset travels inside the scan, so it is ordered with the scans by construction."""
     core = BackboneCore(bundle, BackboneConfig())
-    odometry = HeadCore("odometry", bundle.heads["localization"], "test")
+    odometry = HeadCore("odometry", bundle.heads["odometry"], "test")
     rng = np.random.default_rng(5)
     for seq in range(3):
         core.add_scan("r", p.encode_scan(make_scan(seq, rng)), 0)
@@ -140,7 +140,7 @@ def test_a_reset_scan_restarts_the_window_and_odometry_starts_at_its_pose(bundle
 
 
 def test_heads_forget_silent_robots(bundle):
-    odometry = HeadCore("odometry", bundle.heads["localization"], "test")
+    odometry = HeadCore("odometry", bundle.heads["odometry"], "test")
     core = BackboneCore(bundle, BackboneConfig())
     rng = np.random.default_rng(9)
     now = p.now_ns()

@@ -129,3 +129,9 @@ def test_control_and_predict_request():
         p.decode_control(msgpack.packb({"v": 1, "op": "explode"}))
     r = p.decode_predict_request(p.encode_predict_request(p.PredictRequest(np.ones((3, 5)), np.zeros((3, 1)))))
     assert r.ranges.shape == (3, 5) and r.actions.shape == (3, 1)
+
+
+def test_each_head_kind_is_served_from_the_bundle_graph_of_its_name():
+    from export.spec import HEAD_GRAPHS
+
+    assert p.HEAD_KINDS == HEAD_GRAPHS

@@ -1,4 +1,4 @@
-"""H1: localization ATE and mapping MSE of Scratch F / Scratch T / PACT F / PACT T at three
+"""H1: odometry ATE and mapping MSE of Scratch F / Scratch T / PACT F / PACT T at three
 finetuning data sizes (the paper's Tables I and II), with a convergence curve per run.
 
 Every variant trains the same head for the same steps at the same learning rate on the first N
@@ -17,7 +17,7 @@ from pact.reproduce.pretraining import default_pretrain_id, epochs
 from pact.reproduce.render import Results, Tally, fmt, lt, none_done
 from pact.reproduce.scale import Scale
 
-TASKS = {"localization": "ate_m", "mapping": "map_mse"}  # task -> the metric the paper reports
+TASKS = {"odometry": "ate_m", "mapping": "map_mse"}  # task -> the metric the paper reports
 VARIANTS = ("scratch-F", "scratch-T", "pact-F", "pact-T")
 
 
@@ -73,10 +73,10 @@ def section(r: Results, verdicts: list[str]) -> list[str]:
     lines = ["## H1: PACT representation vs training from scratch", "", f"Paper: {claims}.", ""]
     tally_ours = {(task, c): Tally() for task in TASKS for c, _ in H1_CLAIMS}
     tally_paper = {(task, c): Tally() for task in TASKS for c, _ in H1_CLAIMS}
-    for task, table, unit in (("localization", r.paper.h1_localization_ate, "ATE m"),
+    for task, table, unit in (("odometry", r.paper.h1_odometry_ate, "ATE m"),
                               ("mapping", r.paper.h1_mapping_mse, "MSE")):  # fmt: skip
         lines += [f"### {task} ({unit}, lower is better; ours / paper)", ""]
-        baseline_key = "ate_zero_motion_m" if task == "localization" else "map_mse_mean_map"
+        baseline_key = "ate_zero_motion_m" if task == "odometry" else "map_mse_mean_map"
         lines += ["| train episodes (ours / paper) | " + " | ".join(VARIANTS) + " | trivial baseline |",
                   "|---|" + "---|" * (len(VARIANTS) + 1)]  # fmt: skip
         for n, pn in zip(r.scale.data_sizes, r.paper.sizes, strict=True):
@@ -94,7 +94,7 @@ def section(r: Results, verdicts: list[str]) -> list[str]:
                 tally_paper[(task, claim)].add(test(table[pn]))
         lines.append("")
     lines += [
-        "Trivial baselines: localization = integrating zero motion, mapping = the per-cell mean map of the "
+        "Trivial baselines: odometry = integrating zero motion, mapping = the per-cell mean map of the "
         "held-out steps. Bold: the best of our four."
         + (
             f" The paper's {', '.join(map(str, rows))}-episode rows are not compared (no counterpart)."
@@ -130,7 +130,7 @@ def section(r: Results, verdicts: list[str]) -> list[str]:
     return lines
 
 
-# How each simulator moves (why its localization is nearly dead reckoning) and why its token does
+# How each simulator moves (why its odometry is nearly dead reckoning) and why its token does
 # not carry the local map at CPU budgets, for the H1 notes.
 _MOTION = {
     "lidar": "The car drives at a constant 2.5 m/s in every recording",
@@ -149,7 +149,7 @@ _MAP_TOKEN = {
 
 def _paper_same(r: Results) -> str:
     """The paper's rows where Scratch F also localizes better than PACT F (Habitat has them)."""
-    rows = [(n, v) for n, v in r.paper.h1_localization_ate.items() if v["scratch-F"] < v["pact-F"]]
+    rows = [(n, v) for n, v in r.paper.h1_odometry_ate.items() if v["scratch-F"] < v["pact-F"]]
     if not rows:
         return ""
     cells = ", ".join(f"{n}: {v['scratch-F']:g} vs {v['pact-F']:g}" for n, v in rows)
@@ -161,17 +161,17 @@ def _notes(r: Results) -> list[str]:
     n = r.scale.data_sizes[-1]
     get = {(t, v): x for t in TASKS for v in VARIANTS if (x := r.get(unit_id(t, v, n)))}
     notes = []
-    sf, pf = get.get(("localization", "scratch-F")), get.get(("localization", "pact-F"))
+    sf, pf = get.get(("odometry", "scratch-F")), get.get(("odometry", "pact-F"))
     if sf and pf and sf["value"] < pf["value"]:
         notes.append(
-            f"- **Localization is mostly dead reckoning here.** {_MOTION[r.scale.modality]}, so a step's pose delta "
+            f"- **Odometry is mostly dead reckoning here.** {_MOTION[r.scale.modality]}, so a step's pose delta "
             f"is {'almost ' if r.rgb else ''}a function of the {'action' if r.rgb else 'steering'} the trunk "
             f"receives as its action input. A frozen *random* trunk keeps that input readable (Scratch F: "
             f"{fmt(sf['value'])} m at {n} "
             f"episodes), the pretrained one less so (PACT F: {fmt(pf['value'])} m); our reading, not measured "
             "separately: its residual stream passes the action embedding through nearly unchanged, while "
             "pretraining (with noise on half the windows' input actions, the causal-confusion guard) reshapes it. "
-            "So on our data localization tests how well a representation keeps the action token more than "
+            "So on our data odometry tests how well a representation keeps the action token more than "
             "perception." + _paper_same(r)
         )
     maps = {v: x for (t, v), x in get.items() if t == "mapping"}

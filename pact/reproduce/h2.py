@@ -1,4 +1,4 @@
-"""H2: joint multi-head training from scratch (policy + localization + mapping + the
+"""H2: joint multi-head training from scratch (policy + odometry + mapping + the
 pretraining terms, one network) against the frozen PACT representation with lightweight heads,
 at the three data sizes (the paper's Table III).
 
@@ -35,7 +35,7 @@ def _joint_unit(scale: Scale, episodes: int) -> Unit:
             "steps": ctx.scale.joint_steps,
             "eval": metrics,
             "joint": {"ate_m": metrics["ate_m"], "map_mse": metrics["map_mse"]},
-            "pact-F": {"ate_m": frozen["localization"], "map_mse": frozen["mapping"]},
+            "pact-F": {"ate_m": frozen["odometry"], "map_mse": frozen["mapping"]},
             **run_summary(path),
         }
 
@@ -56,9 +56,9 @@ def section(r: Results, verdicts: list[str]) -> list[str]:
     lines = [
         "## H2: frozen PACT with heads vs joint multi-head training from scratch",
         "",
-        f"Joint: one network from random weights trained on policy, localization, mapping and the pretraining "
+        f"Joint: one network from random weights trained on policy, odometry, mapping and the pretraining "
         f"terms together for {r.scale.joint_steps} steps on the first N episodes. Frozen PACT: the default "
-        f"pretrained representation ({r.scale.pretrain_steps} steps on all training episodes) with a localization "
+        f"pretrained representation ({r.scale.pretrain_steps} steps on all training episodes) with an odometry "
         f"and a mapping head each trained {r.scale.finetune_steps} steps on the same N episodes (H1's PACT F).",
         "",
         "| train episodes (ours / paper) | joint ATE m | joint map MSE | frozen PACT ATE m | frozen PACT map MSE |",
@@ -85,7 +85,7 @@ def section(r: Results, verdicts: list[str]) -> list[str]:
         n0 = r.scale.data_sizes[0]
         ep = epochs(r, r.scale.joint_steps, r.scale.batch_size, n0)
         lines += [
-            f"Why joint training wins localization here: it optimises the odometry loss through the whole network "
+            f"Why joint training wins odometry here: it optimises the odometry loss through the whole network "
             f"for {r.scale.joint_steps} steps ({fmt(ep, 2)} epochs even of the {n0}-episode set), while the frozen "
             f"side gets {r.scale.finetune_steps} head steps on a representation whose action token is less "
             "readable (see the H1 note on dead reckoning); a task that is nearly a function of the action input "

@@ -1,5 +1,5 @@
 """H3: which pretraining objective gives the best frozen representation: state-only,
-action-only or state+action pretraining, each frozen, with localization and mapping heads
+action-only or state+action pretraining, each frozen, with odometry and mapping heads
 trained on all training episodes (the paper's Table IV). The state+action cell is H1's PACT F
 at the largest data size."""
 
@@ -50,7 +50,7 @@ def section(r: Results, verdicts: list[str]) -> list[str]:
     lines = [
         "## H3: pretraining objective (frozen representation, heads trained on it)",
         "",
-        f"Each objective pretrained {r.scale.pretrain_steps} steps; localization and mapping heads trained "
+        f"Each objective pretrained {r.scale.pretrain_steps} steps; odometry and mapping heads trained "
         f"{r.scale.finetune_steps} steps on {res['episodes']} training episodes on the frozen result.",
         "",
         "| objective | ATE m (ours / paper) | map MSE (ours / paper) |",
@@ -60,7 +60,7 @@ def section(r: Results, verdicts: list[str]) -> list[str]:
         p = r.paper.h3_objectives[o]
         lines.append(f"| {o} | {fmt(t[o]['ate_m'])} / {p['ate_m']:g} | {fmt(t[o]['map_mse'])} / {p['map_mse']:g} |")
     base = {k: (r.get(cell_id(r.scale, "state", task)) or {}).get("eval", {}).get(key)
-            for k, task, key in (("ate_m", "localization", "ate_zero_motion_m"),
+            for k, task, key in (("ate_m", "odometry", "ate_zero_motion_m"),
                                  ("map_mse", "mapping", "map_mse_mean_map"))}  # fmt: skip
     lines.append(f"| trivial baseline (zero motion / mean map) | {fmt(base['ate_m'])} | {fmt(base['map_mse'])} |")
     ours, theirs = Tally(), Tally()
@@ -69,7 +69,7 @@ def section(r: Results, verdicts: list[str]) -> list[str]:
         p = r.paper.h3_objectives
         theirs.add(lt(p["state+action"][k], min(p["state"][k], p["action"][k])))
     best = {k: _best(t, k) for k in ("ate_m", "map_mse")}
-    lines += ["", f"Best objective on our data: localization {best['ate_m']}, mapping {best['map_mse']}.", ""]
+    lines += ["", f"Best objective on our data: odometry {best['ate_m']}, mapping {best['map_mse']}.", ""]
     trivial = [o for o in OBJECTIVES if base["ate_m"] and t[o]["ate_m"] >= 0.97 * base["ate_m"]]
     if trivial:
         lines += [

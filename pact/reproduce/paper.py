@@ -8,8 +8,9 @@ from dataclasses import dataclass
 # Finetuning episode counts of the paper's tables (5500 = all its MuSHR data).
 PAPER_SIZES = (100, 1000, 5500)
 
-# Table "Localization ATE averaged over 30 trajectories (meters)", MuSHR: size -> variant -> ATE.
-H1_LOCALIZATION_ATE = {
+# Table "Localization ATE averaged over 30 trajectories (meters)" (the paper's name for our odometry
+# head's task), MuSHR: size -> variant -> ATE.
+H1_ODOMETRY_ATE = {
     100: {"scratch-F": 7.13, "scratch-T": 6.30, "pact-F": 5.51, "pact-T": 4.60},
     1000: {"scratch-F": 5.59, "scratch-T": 4.59, "pact-F": 4.21, "pact-T": 4.90},
     5500: {"scratch-F": 5.39, "scratch-T": 3.08, "pact-F": 4.09, "pact-T": 3.62},
@@ -53,7 +54,7 @@ CONVERGENCE_CLAIM = "pre-training offers a better starting point, even if traini
 HABITAT_SIZES = (800, 2400, 4000, 8000)
 
 # Table "Localization ATE averaged over 30 trajectories (meters)", Habitat.
-HABITAT_H1_LOCALIZATION_ATE = {
+HABITAT_H1_ODOMETRY_ATE = {
     800: {"scratch-F": 1.94, "scratch-T": 0.22, "pact-F": 2.64, "pact-T": 0.16},
     2400: {"scratch-F": 1.30, "scratch-T": 0.13, "pact-F": 1.72, "pact-T": 0.03},
     4000: {"scratch-F": 1.27, "scratch-T": 0.08, "pact-F": 1.47, "pact-T": 0.03},
@@ -98,7 +99,7 @@ class PaperTables:
     all_sizes: tuple[int, ...]  # every row the paper's tables have
     data: str  # the paper's dataset, in words
     pairs: float  # perception-action pairs of the paper's dataset (the report's "our share of it")
-    h1_localization_ate: dict[int, dict[str, float]]
+    h1_odometry_ate: dict[int, dict[str, float]]
     h1_mapping_mse: dict[int, dict[str, float]]
     h2_joint: dict[int, dict[str, dict[str, float]]]
     h3_objectives: dict[str, dict[str, float]]
@@ -106,13 +107,13 @@ class PaperTables:
 
 MUSHR = PaperTables(
     "MuSHR", PAPER_SIZES, PAPER_SIZES, "~5500 episodes, ~3M pairs", 3e6,
-    H1_LOCALIZATION_ATE, H1_MAPPING_MSE, H2_JOINT, H3_OBJECTIVES,
+    H1_ODOMETRY_ATE, H1_MAPPING_MSE, H2_JOINT, H3_OBJECTIVES,
 )  # fmt: skip
 # Our three rgb data sizes are in the ratio 1 : 3 : 9, so they face the 800 / 2400 / 8000 rows
 # (1 : 3 : 10); the 4000 row has no counterpart.
 HABITAT = PaperTables(
     "Habitat", (800, 2400, 8000), HABITAT_SIZES,
     "~8000 episodes, ~800K pairs of 224x224 RGB and 4 discrete actions in 10 environments", 8e5,
-    HABITAT_H1_LOCALIZATION_ATE, HABITAT_H1_MAPPING_MSE, HABITAT_H2_JOINT, HABITAT_H3_OBJECTIVES,
+    HABITAT_H1_ODOMETRY_ATE, HABITAT_H1_MAPPING_MSE, HABITAT_H2_JOINT, HABITAT_H3_OBJECTIVES,
 )  # fmt: skip
 TABLES = {"lidar": MUSHR, "rgb": HABITAT}

@@ -27,8 +27,8 @@ def _save(fig, path: Path) -> Path:
 
 def convergence(curves: dict[str, dict[str, list[dict]]], episodes: int, path: Path) -> Path:
     """H1: held-out metric vs finetuning step, pretrained vs scratch (task -> variant -> points)."""
-    labels = {"localization": ("ate_m", "localization ATE (m)"), "mapping": ("map_mse", "mapping MSE")}
-    baselines = {"localization": ("ate_zero_motion_m", "zero motion"), "mapping": ("map_mse_mean_map", "mean map")}
+    labels = {"odometry": ("ate_m", "odometry ATE (m)"), "mapping": ("map_mse", "mapping MSE")}
+    baselines = {"odometry": ("ate_zero_motion_m", "zero motion"), "mapping": ("map_mse_mean_map", "mean map")}
     fig, axes = plt.subplots(1, len(curves), figsize=(5.5 * len(curves), 4), squeeze=False)
     for ax, (task, by_variant) in zip(axes[0], curves.items(), strict=True):
         key, label = labels[task]

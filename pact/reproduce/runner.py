@@ -64,10 +64,10 @@ def time_training_step(cfg, kind: str, batch: int, repeats: int = 1) -> tuple[fl
     torch.manual_seed(0)
     model = PactModel(cfg).train()
     frozen = kind == "frozen"
-    terms = ("localization",) if frozen else ("state", "action", "localization", "mapping")
+    terms = ("odometry",) if frozen else ("state", "action", "odometry", "mapping")
     if frozen:
         model.requires_grad_(False)
-        model.heads["localization"].requires_grad_(True)
+        model.heads["odometry"].requires_grad_(True)
         model.state_tokenizer.eval()
         model.trunk.eval()
     losses = PactLosses(model, terms, frozen_backbone=frozen)

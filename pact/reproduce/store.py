@@ -16,6 +16,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from model.configuration_pact import LEGACY_ODOMETRY_NAME, current_name
+
 DATA_DIR = "data"
 MANIFEST = "manifest.json"
 
@@ -51,7 +53,7 @@ def hardware() -> dict[str, Any]:
 
 
 class ResultStore:
-    """The finished units of one reproduction, keyed by unit id (e.g. ``h1.localization.pact-T.n40``)."""
+    """The finished units of one reproduction, keyed by unit id (e.g. ``h1.odometry.pact-T.n40``)."""
 
     def __init__(self, out: Path):
         self.dir = Path(out) / DATA_DIR
@@ -61,12 +63,18 @@ class ResultStore:
             raise ValueError(f"bad unit id {unit_id!r}")
         return self.dir / f"{unit_id}.json"
 
+    def _stored(self, unit_id: str) -> Path:
+        """The file holding ``unit_id``: its own, or one stored under the odometry head's old name."""
+        path = self.path(unit_id)
+        legacy = path.with_name(path.name.replace("odometry", LEGACY_ODOMETRY_NAME))
+        return legacy if not path.is_file() and legacy.is_file() else path
+
     def has(self, unit_id: str) -> bool:
-        return self.path(unit_id).is_file()
+        return self._stored(unit_id).is_file()
 
     def get(self, unit_id: str) -> dict[str, Any]:
         """The stored record (``result``, ``wall_s``, ``finished``) of a finished unit."""
-        return json.loads(self.path(unit_id).read_text())
+        return json.loads(self._stored(unit_id).read_text())
 
     def put(self, unit_id: str, result: dict[str, Any], wall_s: float) -> None:
         record = {"id": unit_id, "result": result, "wall_s": round(wall_s, 2), "finished": _now()}
@@ -75,11 +83,15 @@ class ResultStore:
     def all(self) -> dict[str, dict[str, Any]]:
         if not self.dir.is_dir():
             return {}
-        return {p.stem: json.loads(p.read_text()) for p in sorted(self.dir.glob("*.json")) if p.name != MANIFEST}
+        files = sorted(self.dir.glob("*.json"))
+        return {current_name(p.stem): json.loads(p.read_text()) for p in files if p.name != MANIFEST}
 
     def manifest(self) -> dict[str, Any]:
         path = self.dir / MANIFEST
-        return json.loads(path.read_text()) if path.is_file() else {}
+        doc = json.loads(path.read_text()) if path.is_file() else {}
+        if "units" in doc:
+            doc["units"] = {current_name(u): v for u, v in doc["units"].items()}
+        return doc
 
     def write_manifest(self, doc: dict[str, Any]) -> None:
         write_json_atomic(self.dir / MANIFEST, doc)

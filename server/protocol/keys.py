@@ -13,9 +13,7 @@ PREFIX = "pact"
 # key expression (no '*', '$', '/', '?', '#') and read the same in logs, URLs and metrics.
 ROBOT_ID_PATTERN = re.compile(r"[A-Za-z0-9_-]{1,64}")
 
-HEAD_KINDS = ("policy", "odometry", "mapping")
-# The bundle names the odometry head's graph "localization".
-HEAD_GRAPHS = {"policy": "policy", "odometry": "localization", "mapping": "mapping"}
+HEAD_KINDS = ("policy", "odometry", "mapping")  # each served from the bundle graph of its name
 HEAD_OUTPUT_TOPICS = {"policy": "action", "odometry": "pose", "mapping": "map"}
 
 # Key expressions.

@@ -55,7 +55,7 @@ def rollout(sim: HabitatSim, cfg: HabitatRecordConfig, name: str = "", dart_seed
     With ``cfg.dart_prob`` > 0 (DART, as ``pact sim record --dart-noise`` for the car), each
     non-stop step executes, with that probability, a random forward/left/right instead of the
     expert's action: ``action`` holds what was executed (so every step's action explains the next
-    pose, as the trunk and the localization head need) and ``expert_action`` the expert's label
+    pose, as the trunk and the odometry head need) and ``expert_action`` the expert's label
     (what the policy learns): the data then show states off the expert's path (facing a wall,
     bumping into one) with the expert's way back. The perturbations have their own RNG
     (``dart_seed``), so they do not change the episode's start and goal."""
