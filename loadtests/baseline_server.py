@@ -2,7 +2,8 @@
 
 This is how the reference deployment runs PACT: for every new scan it re-tokenizes all K
 scans of the window, runs the trunk and the policy head in PyTorch eager mode, one robot at a
-time, and answers with the action. It speaks the same protocol as the real server (scans in
+time, and answers with the action (``model.inference.PactPolicy`` with ``retokenize=True``, one
+per robot). It speaks the same protocol as the real server (scans in
 on ``pact/*/scan``, actions out on ``pact/<robot>/action``), so the load test drives it with
 the same traffic.
 
@@ -31,26 +32,12 @@ from server.supervisor import ServiceGroup, python_command
 from server.transport import ZenohOptions, declare_fast_publisher, open_session
 
 
-class Window:
-    """One robot's last K raw scans and applied actions (a_t after scan t; the newest is 0)."""
-
-    def __init__(self, k: int, num_beams: int, action_dim: int):
-        self.ranges = np.zeros((0, num_beams), dtype=np.float32)
-        self.actions = np.zeros((0, action_dim), dtype=np.float32)
-        self.k = k
-
-    def push(self, scan: protocol.Scan) -> None:
-        if len(self.actions):
-            self.actions[-1] = scan.action  # the scan reports what was applied after the last one
-        self.ranges = np.concatenate([self.ranges, scan.ranges[None]])[-self.k :]
-        self.actions = np.concatenate([self.actions, np.zeros_like(scan.action)[None]])[-self.k :]
-
-
 def serve(checkpoint: str | None, layers: int | None, options: ZenohOptions, threads: int, stop: threading.Event):
     import torch
 
     from model.checkpoint import load_checkpoint
     from model.configuration_pact import preset
+    from model.inference import PactPolicy
     from model.modeling_pact import PactModel
 
     torch.set_num_threads(threads)
@@ -66,7 +53,7 @@ def serve(checkpoint: str | None, layers: int | None, options: ZenohOptions, thr
         lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes(), protocol.now_ns())),
     )
     publishers: dict[str, object] = {}
-    windows: dict[str, Window] = {}
+    robots: dict[str, PactPolicy] = {}
     print(f"baseline ready: paper-style PyTorch eager, {cfg.n_layer} layers, K={cfg.context_steps}", flush=True)
     while not stop.is_set():
         try:
@@ -83,16 +70,12 @@ def serve(checkpoint: str | None, layers: int | None, options: ZenohOptions, thr
             except protocol.ProtocolError as err:
                 print(f"rejected a scan on {key}: {err}", flush=True)
                 continue
-            windows.setdefault(robot, Window(cfg.context_steps, scan.num_beams, cfg.action_input_dim)).push(scan)
+            policy = robots.setdefault(robot, PactPolicy(model, heads=("policy",), retokenize=True))
+            policy.observe(scan.ranges, scan.action)  # scan.action: what was applied after the last scan
             newest[robot] = (scan, received)
         for robot, (scan, received) in newest.items():
-            w = windows[robot]
             start = protocol.now_ns()
-            with torch.no_grad():
-                ranges = torch.from_numpy(w.ranges)[None]
-                actions = torch.from_numpy(w.actions)[None]
-                states, _ = model.split(model(ranges, actions))  # tokenizes all T scans again
-                action = model.heads["policy"](states[:, -1])[0].numpy()
+            action = robots[robot].outputs().action  # tokenizes all the window's scans again
             done = protocol.now_ns()
             if robot not in publishers:
                 publishers[robot] = declare_fast_publisher(session, protocol.output_key(robot, "policy"))

@@ -36,6 +36,7 @@ import numpy as np
 import torch
 
 from model.data import EpisodeArrays, integrate_deltas
+from model.inference import PactPolicy
 from model.modeling_pact import PactModel
 from sim.localmap import scan_cells
 
@@ -182,29 +183,26 @@ def evaluate_open_loop(model: PactModel, episodes: list[EpisodeArrays], ate_step
 
 
 class RollingPolicy:
-    """Drives from raw scans: tokenizes each new scan once, keeps the last K tokens and applied
-    actions, and reads the policy head at the newest state (its action slot is a placeholder)."""
+    """The closed-loop drivers' policy (``act`` on each scan, then ``applied``): a PactPolicy
+    reading the policy head only, each scan tokenized once."""
 
     def __init__(self, model: PactModel):
-        self.model = model.eval()
-        self.k = model.cfg.context_steps
-        self.tokens: deque[torch.Tensor] = deque(maxlen=self.k)
-        self.actions: deque[torch.Tensor] = deque(maxlen=self.k)
+        self.pact = PactPolicy(model, heads=("policy",))
+        self._applied: float | int | None = None
 
     def reset(self) -> None:
-        self.tokens.clear()
-        self.actions.clear()
+        self.pact.reset()
+        self._applied = None
 
-    @torch.no_grad()
     def act(self, scan: np.ndarray) -> float:
-        self.tokens.append(self.model.state_tokenizer(torch.as_tensor(scan, dtype=torch.float32)[None])[0])
-        self.actions.append(torch.zeros(self.model.cfg.action_input_dim))
-        emb = self.model.trunk(torch.stack(list(self.tokens))[None], torch.stack(list(self.actions))[None])
-        return float(self.model.heads["policy"](emb[0, -2])[0])
+        return float(self._policy_output(scan)[0])
 
-    def applied(self, action: float) -> None:
+    def _policy_output(self, observation: np.ndarray) -> np.ndarray:
+        return self.pact.step(observation, self._applied).action
+
+    def applied(self, action: float | int) -> None:
         """Record the action the robot really applied after the newest scan."""
-        self.actions[-1] = torch.full((self.model.cfg.action_input_dim,), float(action))
+        self._applied = action
 
 
 class StraightPolicy:

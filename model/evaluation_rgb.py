@@ -17,7 +17,6 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from model.evaluation import RollingPolicy, heldout_open_loop
 from model.modeling_pact import PactModel
@@ -27,17 +26,10 @@ RGB_MAX_STEPS = 500  # Habitat PointNav's episode step limit
 
 class RollingDiscretePolicy(RollingPolicy):
     """RollingPolicy for frames and discrete actions: act() returns the argmax action index and
-    applied() records the one-hot of the action taken."""
+    applied() takes the index of the action taken."""
 
-    @torch.no_grad()
     def act(self, image: np.ndarray) -> int:
-        self.tokens.append(self.model.state_tokenizer(torch.as_tensor(np.asarray(image))[None])[0])
-        self.actions.append(torch.zeros(self.model.cfg.action_input_dim))
-        emb = self.model.trunk(torch.stack(list(self.tokens))[None], torch.stack(list(self.actions))[None])
-        return int(self.model.heads["policy"](emb[0, -2]).argmax())
-
-    def applied(self, action: int) -> None:
-        self.actions[-1] = torch.nn.functional.one_hot(torch.tensor(action), self.model.cfg.action_input_dim).float()
+        return int(self._policy_output(image).argmax())
 
 
 class RandomPolicy:

@@ -100,7 +100,7 @@ def test_rolling_policy_tokenizes_each_scan_once(model, dataset):
         a = policy.act(sim.scan())
         policy.applied(a)
         sim.step(a)
-    assert len(policy.tokens) == model.cfg.context_steps and np.isfinite(a)
+    assert policy.pact.steps_in_window == model.cfg.context_steps and np.isfinite(a)
 
 
 @pytest.mark.slow  # 13 s on a lightly loaded 2-core machine, ~60 s on a busy one

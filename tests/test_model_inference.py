@@ -1,0 +1,74 @@
+"""PactPolicy, the in-process inference surface: step by step it gives what the open-loop
+evaluation computes over a whole trajectory (policy, odometry and mapping heads), with the
+whole window re-tokenized or not, and reset() starts a new context."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from model_fixtures import record, tiny_config
+
+from model.data import load_episodes
+from model.evaluation import rolling_outputs, tokenize_all
+from model.inference import PactPolicy
+from model.modeling_pact import PactModel
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def episode(tmp_path_factory):
+    return load_episodes(record(tmp_path_factory.mktemp("data") / "ds", episodes=20, max_steps=60), "val")[0]
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    return PactModel(tiny_config()).eval()
+
+
+def _drive(policy: PactPolicy, episode, steps: int) -> list:
+    return [policy.step(episode.ranges[t], episode.action[t - 1] if t else None) for t in range(steps)]
+
+
+@pytest.mark.parametrize("retokenize", [False, True])
+def test_each_step_equals_the_rolling_evaluation(model, episode, retokenize):
+    n = model.cfg.context_steps + 3  # past the first full window
+    with torch.no_grad():
+        out = rolling_outputs(model, tokenize_all(model, episode.ranges[:n]), torch.from_numpy(episode.action[:n]))
+        actions = model.heads["policy"](out.state).numpy()
+        deltas = model.heads["odometry"](out.prev_state, out.prev_action, out.state).numpy()
+        maps = model.heads["mapping"](out.state).numpy()
+    for t, step in enumerate(_drive(PactPolicy(model, retokenize=retokenize), episode, n)):
+        np.testing.assert_allclose(step.action, actions[t], atol=1e-5)
+        np.testing.assert_allclose(step.map_logits, maps[t], atol=1e-5)
+        if t == 0:
+            assert step.pose_delta is None
+        else:
+            np.testing.assert_allclose(step.pose_delta, deltas[t], atol=1e-5)
+
+
+def test_reset_clears_the_context(model, episode):
+    policy = PactPolicy(model, heads=("policy", "odometry"))
+    first = _drive(policy, episode, 1)[0]
+    _drive(policy, episode, 5)
+    assert policy.steps_in_window == model.cfg.context_steps  # 6 steps, the window keeps K
+    policy.reset()
+    assert policy.steps_in_window == 0
+    again = policy.step(episode.ranges[0])
+    np.testing.assert_array_equal(again.action, first.action)
+    assert again.pose_delta is None and again.map_logits is None
+
+
+def test_the_checked_in_model_loads_and_steps():
+    policy = PactPolicy.from_checkpoint(REPO / "model" / "default")
+    cfg = policy.model.cfg
+    scan = np.full(cfg.scan.num_beams, 3.0, np.float32)
+    out = [policy.step(scan, applied=0.0 if t else None) for t in range(2)][-1]
+    assert out.action.shape == (1,) and out.pose_delta.shape == (3,)
+    assert out.map_logits.shape == (cfg.map_size, cfg.map_size)
+    with pytest.raises(ValueError, match="unknown head"):
+        PactPolicy(policy.model, heads=("localization",))
