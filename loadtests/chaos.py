@@ -40,7 +40,7 @@ from rich.progress import Progress
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from clients.stack import endpoint, free_port, peer_options  # noqa: E402
-from loadtests.latency import prepare_model  # noqa: E402
+from loadtests.bundles import prepare_model  # noqa: E402
 from loadtests.ledger import WRONG_KINDS, Ledger, Output, Sent  # noqa: E402
 from loadtests.traffic import ScanPool, scan_pool  # noqa: E402
 from server import protocol as p  # noqa: E402

@@ -69,10 +69,22 @@ def step_flops(cfg) -> StepFlops:
     e = torch.zeros(1, d)
     heads = {
         "policy": count(lambda: model.heads["policy"](e))[0],
-        "localization": count(lambda: model.heads["localization"](e, e, e))[0],
+        "odometry": count(lambda: model.heads["odometry"](e, e, e))[0],
         "mapping": count(lambda: model.heads["mapping"](e))[0],
     }
     return StepFlops(tok, trunk, heads)
+
+
+def step_numbers(cfg, rate_hz: float, peak: dict, result: dict) -> dict:
+    """FLOPs per robot-step of model ``cfg``, achieved GFLOP/s and the FLOP-bound robot limit."""
+    flops = step_flops(cfg)
+    answered_per_s = result["rate_hz_per_robot"]["mean"] * result["robots"]
+    return {
+        "gflop_per_step": flops.to_dict(cfg.context_steps),
+        "achieved_gflops": round(flops.serving * answered_per_s, 3),
+        "fraction_of_peak": round(flops.serving * answered_per_s / peak["gflops"], 4),
+        "flop_bound_robots": int(peak["gflops"] / (flops.serving * rate_hz)),
+    }
 
 
 def _one_observation(cfg):

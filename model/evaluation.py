@@ -1,4 +1,4 @@
-"""Evaluation: localization ATE, mapping MSE, action MAE on held-out episodes, and closed-loop
+"""Evaluation: odometry ATE, mapping MSE, action MAE on held-out episodes, and closed-loop
 driving in the simulator, each next to a trivial baseline.
 
 Definitions (docs/model.md repeats them):
@@ -6,7 +6,7 @@ Definitions (docs/model.md repeats them):
 - The backbone runs as a rolling window: every scan is tokenized once; the embeddings of step t
   come from the window of the last K steps ending at t (for t < K, from the first K steps, which
   causality makes the same as a window of t + 1 steps).
-- Localization: the head's deltas are chained from the episode's true first pose. ATE of one
+- Odometry: the head's deltas are chained from the episode's true first pose. ATE of one
   trajectory = sqrt(mean_t ||p_t - p^_t||^2) over the xy positions of its first ``ate_steps``
   steps, in metres, no alignment; the reported ATE is the mean over trajectories. Baseline:
   integrating zero motion (the estimate stays at the first pose).
@@ -36,6 +36,7 @@ import numpy as np
 import torch
 
 from model.data import EpisodeArrays, integrate_deltas
+from model.inference import PactPolicy
 from model.modeling_pact import PactModel
 from sim.localmap import scan_cells
 
@@ -109,7 +110,7 @@ def evaluate_episode(model: PactModel, ep: EpisodeArrays, ate_steps: int | None 
     else:
         action_err, action_base = np.abs(actions - ep.action[:n]).mean(-1), np.abs(ep.action[:n]).mean(-1)
     deltas = np.zeros((n, 3), dtype=np.float32)
-    deltas[1:] = model.heads["localization"](out.prev_state[1:], out.prev_action[1:], out.state[1:]).numpy()
+    deltas[1:] = model.heads["odometry"](out.prev_state[1:], out.prev_action[1:], out.state[1:]).numpy()
     poses = integrate_deltas(deltas, ep.pose[0])
     true = ep.pose[:n].astype(np.float64)
     k = model.cfg.context_steps
@@ -182,29 +183,26 @@ def evaluate_open_loop(model: PactModel, episodes: list[EpisodeArrays], ate_step
 
 
 class RollingPolicy:
-    """Drives from raw scans: tokenizes each new scan once, keeps the last K tokens and applied
-    actions, and reads the policy head at the newest state (its action slot is a placeholder)."""
+    """The closed-loop drivers' policy (``act`` on each scan, then ``applied``): a PactPolicy
+    reading the policy head only, each scan tokenized once."""
 
     def __init__(self, model: PactModel):
-        self.model = model.eval()
-        self.k = model.cfg.context_steps
-        self.tokens: deque[torch.Tensor] = deque(maxlen=self.k)
-        self.actions: deque[torch.Tensor] = deque(maxlen=self.k)
+        self.pact = PactPolicy(model, heads=("policy",))
+        self._applied: float | int | None = None
 
     def reset(self) -> None:
-        self.tokens.clear()
-        self.actions.clear()
+        self.pact.reset()
+        self._applied = None
 
-    @torch.no_grad()
     def act(self, scan: np.ndarray) -> float:
-        self.tokens.append(self.model.state_tokenizer(torch.as_tensor(scan, dtype=torch.float32)[None])[0])
-        self.actions.append(torch.zeros(self.model.cfg.action_input_dim))
-        emb = self.model.trunk(torch.stack(list(self.tokens))[None], torch.stack(list(self.actions))[None])
-        return float(self.model.heads["policy"](emb[0, -2])[0])
+        return float(self._policy_output(scan)[0])
 
-    def applied(self, action: float) -> None:
+    def _policy_output(self, observation: np.ndarray) -> np.ndarray:
+        return self.pact.step(observation, self._applied).action
+
+    def applied(self, action: float | int) -> None:
         """Record the action the robot really applied after the newest scan."""
-        self.actions[-1] = torch.full((self.model.cfg.action_input_dim,), float(action))
+        self._applied = action
 
 
 class StraightPolicy:

@@ -28,7 +28,7 @@ def embeddings_of(bundle, steps: int, seed: int = 3) -> list[p.Embedding]:
 
 
 def test_a_late_replica_adopts_the_owners_pose_and_then_keeps_it_exactly(bundle):
-    graph = bundle.heads[p.HEAD_GRAPHS["odometry"]]
+    graph = bundle.heads["odometry"]
     owner, late = HeadCore("odometry", graph, "owner"), HeadCore("odometry", graph, "late")
     stream = embeddings_of(bundle, 3 * 8)
     poses = [owner.run([e], [p.now_ns()])[0] for e in stream]
@@ -44,7 +44,7 @@ def test_a_late_replica_adopts_the_owners_pose_and_then_keeps_it_exactly(bundle)
 
 
 def test_a_pose_for_a_window_the_replica_has_not_seen_is_not_adopted(bundle):
-    late = HeadCore("odometry", bundle.heads[p.HEAD_GRAPHS["odometry"]], "late")
+    late = HeadCore("odometry", bundle.heads["odometry"], "late")
     out = p.PoseOut("r", 3, 0, "owner", {}, x=1.0, y=2.0, theta=0.5, delta=(0.0, 0.0, 0.0), steps=1)
     assert not late.adopt(out) and "r" not in late.tracks
 

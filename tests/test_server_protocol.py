@@ -140,3 +140,9 @@ def test_counters_round_trip_and_bad_totals_are_rejected():
     with pytest.raises(p.ProtocolError) as err:
         p.decode_counters(msgpack.packb(bad))
     assert err.value.code == "bad_field"
+
+
+def test_each_head_kind_is_served_from_the_bundle_graph_of_its_name():
+    from export.spec import HEAD_GRAPHS
+
+    assert p.HEAD_KINDS == HEAD_GRAPHS
