@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import signal
 import sys
 import tempfile
@@ -33,18 +32,19 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import httpx
 import numpy as np
 from rich.progress import Progress
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from clients.stack import endpoint, free_port, peer_options  # noqa: E402
+from clients.stack import peer_options  # noqa: E402
 from loadtests.bundles import prepare_model  # noqa: E402
 from loadtests.ledger import WRONG_KINDS, Ledger, Output, Sent  # noqa: E402
 from loadtests.traffic import ScanPool, scan_pool  # noqa: E402
+from loadtests.upstack import UpStack, live_instances  # noqa: E402
+from loadtests.verdict import add_report_options, check, conclude  # noqa: E402
 from server import protocol as p  # noqa: E402
-from server.supervisor import ServiceGroup, python_command  # noqa: E402
+from server.supervisor import ServiceGroup  # noqa: E402
 from server.transport import declare_fast_publisher, open_session  # noqa: E402
 from sim.sensor import SCAN_RATE_HZ, BeamLayout  # noqa: E402
 
@@ -181,59 +181,6 @@ def watch_outputs(session, ledger: Ledger) -> list:
         session.declare_subscriber(p.output_subscription(head), on_output(topic, p.DECODERS[head]))
         for head, topic in p.HEAD_OUTPUT_TOPICS.items()
     ]
-
-
-# -- the stack under test ------------------------------------------------------------------------
-
-
-class UpStack:
-    """A real `pact up` (with its supervisor) on free loopback ports, plus extra head replicas."""
-
-    def __init__(self, group: ServiceGroup, bundle: Path):
-        self.group, self.bundle = group, bundle
-        self.port, self.metrics_port, self.gateway_port = free_port(), free_port(), free_port()
-        up = ["up", "--bundle", str(bundle), "--endpoint", endpoint(self.port)]
-        up += ["--metrics-port", str(self.metrics_port), "--gateway-port", str(self.gateway_port)]
-        self.up = group.start("pact-up", python_command("pact", *up))
-
-    def children(self) -> dict[str, list[int]]:
-        """`pact up`'s servers by role (backbone, policy, ..., monitor, gateway) -> pids."""
-        roles: dict[str, list[int]] = {}
-        pid = self.up.process.pid
-        for task in Path(f"/proc/{pid}/task").iterdir():
-            for child in (task / "children").read_text().split():
-                try:
-                    argv = Path(f"/proc/{child}/cmdline").read_bytes().decode().split("\0")
-                except OSError:
-                    continue
-                if "serve" in argv:
-                    rest = argv[argv.index("serve") + 1 :]
-                    role = rest[1] if rest[0] == "head" else rest[0]
-                    roles.setdefault(role, []).append(int(child))
-        return roles
-
-    def signal(self, role: str, sig: int) -> None:
-        (pid,) = self.children()[role]
-        os.kill(pid, sig)
-
-    def add_replica(self, kind: str) -> None:
-        command = ["serve", "head", kind, "--bundle", str(self.bundle), "--connect", endpoint(self.port)]
-        self.group.start(f"{kind}-replica", python_command("pact", *command))
-
-    def remove_replica(self, kind: str) -> None:
-        service = self.group.get(f"{kind}-replica")
-        self.group.stop(service)
-        self.group.services.remove(service)
-
-    def gateway_answers(self) -> bool:
-        try:
-            return httpx.get(f"http://127.0.0.1:{self.gateway_port}/healthz", timeout=0.5).status_code == 200
-        except httpx.HTTPError:
-            return False
-
-
-def live_instances(session, role: str) -> int:
-    return sum(1 for reply in session.liveliness().get(p.liveliness_selector(role), timeout=1.0) if reply.ok)
 
 
 # -- one phase -----------------------------------------------------------------------------------
@@ -402,7 +349,6 @@ def run(robots: int, faults: list[str] | None, observe_s: float, settle_s: float
                 fleet.close()
             session.close()
     results["checks"] = checks(results["faults"])
-    results["ok"] = all(c["ok"] for c in results["checks"])
     return results
 
 
@@ -419,28 +365,28 @@ def all_answered(fleet: Fleet) -> bool:
 
 def checks(faults: dict) -> list[dict]:
     """The done-when of the reliability work, one line each."""
-    out = []
-
-    def check(name: str, ok: bool, detail: str) -> None:
-        out.append({"name": name, "ok": bool(ok), "detail": detail})
-
-    for name, f in faults.items():
+    out = [
         check(f"{name}: no wrong outputs", f["wrong_outputs"]["total"] == 0, json.dumps(f["wrong_outputs"]))
+        for name, f in faults.items()
+    ]
     if "kill-backbone" in faults:
         worst = faults["kill-backbone"]["recovery_s"]["max"]
-        check("kill-backbone: every robot acts again within 5 s", worst <= BACKBONE_RECOVERY_S, f"max {worst:.2f} s")
+        ok = worst <= BACKBONE_RECOVERY_S
+        out.append(check("kill-backbone: every robot acts again within 5 s", ok, f"max {worst:.2f} s"))
     for name, f in faults.items():
         if name.endswith("-with-replica"):
             lost = f["max_consecutive_lost"]
-            check(f"{name}: at most {REPLICA_LOST_MAX} actions lost in a row", lost <= REPLICA_LOST_MAX, f"{lost}")
-            check(f"{name}: no pose jump", f["pose_jumps"] == 0, f"{f['pose_jumps']}")
+            out.append(
+                check(f"{name}: at most {REPLICA_LOST_MAX} actions lost in a row", lost <= REPLICA_LOST_MAX, f"{lost}")
+            )
+            out.append(check(f"{name}: no pose jump", f["pose_jumps"] == 0, f"{f['pose_jumps']}"))
     calm = [f["uninvolved_misses"] / max(1, f["uninvolved_scans"]) for n, f in faults.items() if n.startswith("none")]
     for name in ("flood", "garbage"):
         if name in faults and calm:
             f = faults[name]
             rate = f["uninvolved_misses"] / max(1, f["uninvolved_scans"])
-            check(f"{name}: the other robots miss no more than without faults", rate <= max(calm),
-                  f"{rate:.4f} vs no-fault {min(calm):.4f}..{max(calm):.4f}")  # fmt: skip
+            detail = f"{rate:.4f} vs no-fault {min(calm):.4f}..{max(calm):.4f}"
+            out.append(check(f"{name}: the other robots miss no more than without faults", rate <= max(calm), detail))
     return out
 
 
@@ -453,8 +399,6 @@ def print_summary(results: dict) -> None:
               f"{f['wrong_outputs']['total']:>7}")  # fmt: skip
         if "role_recovery_s" in f:
             print(f"{'':<28}the {name.removeprefix('kill-')} was back after {f['role_recovery_s']} s")
-    for c in results["checks"]:
-        print(f"{'ok  ' if c['ok'] else 'FAIL'} {c['name']}: {c['detail']}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -466,19 +410,13 @@ def main(argv: list[str] | None = None) -> int:
                         f"default all: {', '.join(f.name for f in fault_list(['a', 'b']))})")  # fmt: skip
     parser.add_argument("--observe", type=float, default=8.0, help="seconds watched after each fault (default 8)")
     parser.add_argument("--settle", type=float, default=2.0, help="quiet seconds between faults (default 2)")
-    parser.add_argument("--json", type=Path, help="write the figures here")
-    parser.add_argument("--check", action="store_true", help="exit 1 unless every check passes")
-    parser.add_argument("--logs", type=Path, help="keep the servers' logs here (default: a temporary directory)")
+    add_report_options(parser)
     args = parser.parse_args(argv)
     if args.robots < 2:
         parser.error("--robots must be at least 2 (one floods, one restarts)")
     with tempfile.TemporaryDirectory() as tmp:
         results = run(args.robots, args.faults, args.observe, args.settle, args.logs or Path(tmp))
-    print_summary(results)
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(results, indent=2) + "\n")
-    return 0 if results["ok"] or not args.check else 1
+    return conclude(results, args, print_summary)
 
 
 if __name__ == "__main__":

@@ -196,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
     summary = summarize(rows, modes, args.rate)
     print_results(rows, summary, modes, device_name)
     if args.json:
-        from loadtests.latency import write_json
+        from clients.report import write_json
 
         meta = {"device": device_name, "torch": torch.__version__, "repeats": args.repeats}
         write_json(args.json, {**meta, "rows": rows, "summary": summary})

@@ -24,7 +24,6 @@ traffic from ``loadtests.traffic``, each measurement from ``loadtests.measure`` 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import tempfile
@@ -33,6 +32,7 @@ from pathlib import Path
 if __package__ in (None, ""):  # run as a script: make the repository root importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from clients.report import write_json  # noqa: E402
 from export.spec import BUNDLE_VARIANTS  # noqa: E402 - after the path fix above
 from loadtests.bundles import (  # noqa: E402
     CACHE,
@@ -49,16 +49,6 @@ SWEEP_LAYERS = (3, 6, 12, 24)
 # The paper's measured inference time on an RTX 3090 (Sec. 5; docs/design.md#the-model-from-the-paper).
 PAPER_RTX3090_MS = {3: 16.0, 24: 23.0}
 TARGETS = {"p99_ms_1_robot_24_layers": 10.0, "baseline_ratio": 10.0, "capacity": {24: 12, 3: 25}}
-
-
-def write_json(path: Path, data: dict) -> None:
-    """Write via a temporary file and a rename: a killed run never leaves a half JSON."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=2)
-        f.write("\n")
-    os.replace(tmp, path)
 
 
 def print_summary(results: dict) -> None:

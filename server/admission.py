@@ -4,8 +4,9 @@ Every robot's messages pass its own token bucket before any decoding: a robot ma
 to ``rate_hz`` on average with bursts of ``burst``; beyond that its messages are rejected
 (``rate_limited``) for the price of a dictionary lookup, so a robot sending at ten times its
 rate, or garbage at 1 kHz, gets only its fair share of the tokenizer and the trunk. Error
-replies are limited the same way (a robot sending garbage gets a few reasons per second, not one
-Zenoh put per message), while every rejection is still counted.
+replies are limited the same way (a robot within its rate gets a reason for every bad message, a
+robot sending garbage at 1 kHz gets as many reasons a second as the rate, not one Zenoh put per
+message), while every rejection is still counted.
 
 Buckets of robots not heard from for ``idle_s`` are dropped, so senders inventing new ids do not
 grow the table without bound.

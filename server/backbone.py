@@ -43,8 +43,6 @@ ACTIVE_WINDOW_NS = 1_000_000_000  # a robot counts as "active" for batching this
 # served at 3 layers with 25 robots it missed 301-627 of 3250 deadlines against 2063-2950.
 DEFAULT_MAX_TOKENIZE = {"fp32": 1, "int8": 1, "bf16": 4}
 
-ERROR_REPLIES_HZ = 5.0  # error messages sent back per robot per second at most (every rejection is counted)
-
 
 @dataclass(frozen=True)
 class BackboneConfig:
@@ -390,7 +388,8 @@ def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, 
     try:
         logged: set[tuple[str, str]] = set()
         inflow = Admission(config.max_rate_hz, burst=config.max_rate_hz)
-        error_replies = Admission(ERROR_REPLIES_HZ, burst=ERROR_REPLIES_HZ)
+        # A robot within its rate gets a reason for every bad message; a flood gets that many at most.
+        error_replies = Admission(config.max_rate_hz, burst=config.max_rate_hz)
         too_fast = p.ProtocolError("rate_limited", f"over {config.max_rate_hz:g} messages/s from one robot")
 
         def publish_error(robot: str, err: p.ProtocolError, seq: int | None = None) -> None:

@@ -170,8 +170,8 @@ def test_bad_input_is_rejected_with_a_reason_while_a_good_robot_keeps_its_rate(s
 
 def test_a_flooding_robot_is_rate_limited_and_garbage_gets_few_replies(stack, fleet):
     """A robot at 10x the LiDAR rate gets the backbone's limit (26/s after a burst of 26) and
-    ``rate_limited`` for the rest; one spraying garbage at ~1 kHz gets at most 5 reasons a second;
-    a steady robot beside them gets every action."""
+    ``rate_limited`` for the rest; one spraying garbage at ~1 kHz gets no more reasons a second
+    than that; a steady robot beside them gets every action."""
     for robot in ("flood", "steady", "spray"):
         fleet.add(robot)
     time.sleep(0.3)
@@ -193,7 +193,7 @@ def test_a_flooding_robot_is_rate_limited_and_garbage_gets_few_replies(stack, fl
     assert 26 + 2 * 26 * 0.6 < admitted < 26 + 2 * 26 * 1.4, admitted  # not the 260 it sent
     assert {e.code for e in fleet.outputs("flood", "error")} == {"rate_limited"}
     spray = fleet.outputs("spray", "error")
-    assert {e.code for e in spray} <= {"garbage", "rate_limited"} and 5 <= len(spray) <= 5 + 5 * 3
+    assert {e.code for e in spray} <= {"garbage", "rate_limited"} and 26 <= len(spray) <= 26 + 26 * 3
     assert fleet.count("spray", "action") == 0
 
 
