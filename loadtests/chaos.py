@@ -54,6 +54,7 @@ STOP_S = 2.0
 POSE_JUMP_M = 1.0  # a pose this far from the previous one of the same robot: odometry started over
 BACKBONE_RECOVERY_S = 5.0
 REPLICA_LOST_MAX = 2
+LINGER_S = 0.5
 
 
 # -- the fleet ---------------------------------------------------------------------------------
@@ -136,11 +137,8 @@ class Fleet:
                 robot.stream = tuple(np.roll(a, a.shape[0] // 3, axis=0) for a in robot.stream)
                 robot.lives.append(robot.stream)
                 self.ledger.file_restart(robot.name, p.now_ns(), robot.life)
-            for _ in range(FLOOD_FACTOR if robot.flood else 1):
-                self._publish(robot)
-                if robot.flood:
-                    time.sleep(period / FLOOD_FACTOR * 0.9)
-            due[i] += period
+            self._publish(robot)
+            due[i] += period / FLOOD_FACTOR if robot.flood else period
 
     def garbage(self, robot: str, until: threading.Event) -> threading.Thread:
         """Random bytes on ``pact/<robot>/scan`` at 1 kHz until ``until`` is set."""
@@ -232,6 +230,7 @@ def run_phase(stack: UpStack, fleet: Fleet, session, fault: Fault, observe_s: fl
         fleet.robots[0].flood = False
     if fault.name == "garbage":
         done.set()
+    time.sleep(LINGER_S)  # answers to the last scans of the phase are still on their way
     resumed_ns = extra.pop("resumed_ns", start_ns)
     result = {**figures(fleet.ledger, fault, start_ns, end_ns, resumed_ns), **extra}
     if fault.name == "robot-restart":

@@ -53,7 +53,7 @@ PROCESS_COUNTERS: dict[str, tuple[str, str | None]] = {
 }
 
 ROBOT_COUNTERS = {  # status-map field -> (name, help): the monitor's per-robot totals
-    "scans": (SCANS, "scans (camera frames for rgb robots) the monitor saw from each robot"),
+    "scans": (SCANS, "scans (camera frames for rgb robots) of each robot that passed the backbone's checks"),
     "steps": (STEPS, "robot-steps the trunk served, including those caught up in one call"),
     "misses": (DEADLINE_MISSES, "policy actions that arrived more than the budget after their scan"),
 }

@@ -1,7 +1,7 @@
 """Latency-budget monitor: follows each scan through the serving stages and checks the budget.
 
-It subscribes to every robot's scans (input rate), embeddings (backbone stages, batch sizes,
-drops), head outputs (head stages, delivery) and errors, and computes per robot and per stage
+It subscribes to every robot's embeddings (input rate, backbone stages, batch sizes, drops),
+head outputs (head stages, delivery) and errors, and computes per robot and per stage
 p50/p95/p99 over a sliding window. Stages come from the ``stamps`` each message carries
 (``server.protocol``): ``queue`` = bb_batch - bb_recv, ``tokenize``, ``wait_trunk`` (tokens
 ready, trunk busy), ``trunk``, ``publish``,
@@ -9,6 +9,10 @@ ready, trunk busy), ``trunk``, ``publish``,
 <head>_pub, ``e2e_<head>`` = arrival here - scan_sent. Arrival at the monitor stands in for
 arrival at the robot, exact when both are on one host; ``e2e`` also assumes the robot's clock
 is this host's clock. A deadline miss is an ``e2e_policy`` over the budget (1/rate).
+
+It does not subscribe to the robots' scans: the rate and counts of scans that reached the model
+come with the embeddings, and a robot flooding or spraying garbage must cost the monitor no more
+than it costs the backbone, which drops the excess before decoding (server/admission.py).
 
 Every second it publishes ``pact/monitor/status``; when a robot's e2e p99 exceeds the budget
 or its input rate falls below ``rate_alert_fraction`` of the nominal rate it logs a warning and
@@ -79,7 +83,7 @@ class MonitorConfig:
 @dataclass
 class RobotStats:
     stages: dict[str, deque] = field(default_factory=dict)  # stage -> deque[(t_ns, ms)]
-    scans: deque = field(default_factory=deque)  # arrival times of scans
+    scans: deque = field(default_factory=deque)  # arrival times of the scans that reached the model
     scan_total: int = 0
     steps: int = 0
     misses: int = 0
@@ -115,14 +119,14 @@ class MonitorCore:
     def on_counters(self, c: p.ProcessCounters, now: int) -> None:
         self.processes[c.process] = (now, c)
 
-    def on_scan(self, robot: str, now: int) -> None:
-        r = self.robot(robot)
-        r.scans.append(now)
-        r.scan_total += 1
-
     def on_embedding(self, e: p.Embedding, now: int) -> None:
+        """The steps it covers count as scans that reached the model now (its newest and the
+        ``skipped`` ones before it), with those the backbone dropped unseen since the last one."""
         r = self.robot(e.robot)
-        r.steps += 1 + e.skipped
+        steps = 1 + e.skipped
+        r.steps += steps
+        r.scans.extend([now] * steps)
+        r.scan_total += steps + max(0, e.dropped - r.dropped)  # a restarted backbone counts from 0
         r.dropped = e.dropped
         self.batches.append((now, e.batch_size))
         for stage, start, end in BACKBONE_STAGES:
@@ -301,8 +305,6 @@ def run_monitor(
     q: queue.Queue = queue.Queue(maxsize=65536)
     session = open_session(zenoh_options)
     try:
-        session.declare_subscriber(p.SCAN_SUBSCRIPTION, enqueue_samples(q, "scan"))
-        session.declare_subscriber(p.IMAGE_SUBSCRIPTION, enqueue_samples(q, "scan"))  # rgb robots' input rate
         session.declare_subscriber(p.EMBEDDING_SUBSCRIPTION, enqueue_samples(q, "embedding"))
         session.declare_subscriber(p.ERROR_SUBSCRIPTION, enqueue_samples(q, "error"))
         session.declare_subscriber(p.COUNTERS_SUBSCRIPTION, enqueue_samples(q, "counters"))
@@ -361,9 +363,7 @@ def feed(core: MonitorCore, kind: str, key: str, payload: bytes, now: int) -> No
             core.on_counters(p.decode_counters(payload), now)
             return
         robot = p.robot_from_key(key)
-        if kind == "scan":
-            core.on_scan(robot, now)
-        elif kind == "error":
+        if kind == "error":
             core.on_error(robot)
         elif kind == "embedding":
             core.on_embedding(p.decode_embedding(payload), now)

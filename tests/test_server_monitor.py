@@ -45,7 +45,6 @@ def test_stages_rate_misses_and_alerts():
     period = int(1e9 / 13)
     for i in range(26):  # two seconds at 13 Hz; the last 3 answers take 100 ms (over budget)
         t0 = t + i * period
-        core.on_scan("r", t0)
         e = embedding(i, t0, batch=3)
         core.on_embedding(e, t0 + 8 * MS)
         core.on_output("policy", action(e, t0), t0 + (100 if i >= 23 else 11) * MS)
@@ -73,7 +72,6 @@ def test_the_exporter_histograms_stages_counts_per_robot_and_forgets_robots_and_
     t, period = 10**18, int(1e9 / 13)
     for i in range(26):  # the last 3 answers take 100 ms: over the 76.9 ms budget
         t0 = t + i * period
-        core.on_scan("r", t0)
         e = embedding(i, t0)
         core.on_embedding(e, t0 + 8 * MS)
         core.on_output("policy", action(e, t0), t0 + (100 if i >= 23 else 11) * MS)
@@ -104,7 +102,9 @@ def test_rate_alert_when_a_robot_slows_down():
     core = MonitorCore(MonitorConfig(rate_hz=13.0, window_s=5.0))
     t = 10**18
     for i in range(10):
-        core.on_scan("slow", t + i * int(1e9 / 5))  # 5 Hz
+        e = embedding(i, t + i * int(1e9 / 5))
+        e.robot = "slow"
+        core.on_embedding(e, t + i * int(1e9 / 5))  # 5 Hz
     status, alerts = core.status(t + 10 * int(1e9 / 5))
     assert status["robots"]["slow"]["rate_hz"] < 6 and [a["kind"] for a in alerts] == ["rate_low"]
 
@@ -136,3 +136,15 @@ def test_a_role_losing_its_last_instance_raises_an_alert_and_its_return_another(
         ("backbone", "role_up", "backbone is back (bb-2)")
     ]
     assert "backbone:role_down" not in status["alerts"]
+
+
+def test_scans_and_rate_come_from_the_embeddings_with_the_skipped_and_dropped_ones():
+    core = MonitorCore(MonitorConfig(rate_hz=13.0, window_s=10.0))
+    t = 10**18
+    e = embedding(5, t)
+    e.skipped, e.dropped = 2, 3  # a robot that fell behind: 3 new steps, 3 scans dropped before tokenizing
+    core.on_embedding(e, t)
+    restarted = embedding(0, t + MS)  # a restarted backbone counts its drops from 0 again
+    core.on_embedding(restarted, t + MS)
+    r = core.status(t + 2 * MS)[0]["robots"]["r"]
+    assert (r["steps"], r["scans"], r["drops"]) == (4, 7, 0)
