@@ -88,6 +88,7 @@ class RobotStats:
     steps: int = 0
     misses: int = 0
     errors: int = 0
+    error_times: deque = field(default_factory=deque)  # arrival times of error replies in the window
     dropped: int = 0
 
     def add(self, stage: str, t_ns: int, ms: float) -> None:
@@ -168,8 +169,10 @@ class MonitorCore:
     def _role_alert(role: str, kind: str, message: str, now: int) -> dict[str, Any]:
         return {"role": role, "kind": kind, "sent_ns": now, "message": message}
 
-    def on_error(self, robot: str) -> None:
-        self.robot(robot).errors += 1
+    def on_error(self, robot: str, now: int) -> None:
+        r = self.robot(robot)
+        r.errors += 1
+        r.error_times.append(now)
 
     def _trim(self, now: int) -> None:
         horizon = now - int(self.config.window_s * 1e9)
@@ -177,14 +180,16 @@ class MonitorCore:
             for d in (*r.stages.values(),):
                 while d and d[0][0] < horizon:
                     d.popleft()
-            while r.scans and r.scans[0] < horizon:
-                r.scans.popleft()
+            for times in (r.scans, r.error_times):
+                while times and times[0] < horizon:
+                    times.popleft()
         while self.batches and self.batches[0][0] < horizon:
             self.batches.popleft()
         for process in [k for k, (t, _) in self.processes.items() if t < horizon]:  # silent ones
             del self.processes[process]
         # Forget robots with nothing left in the window (ids come and go; the dict must not grow).
-        for name in [n for n, r in self.robots.items() if not r.scans and not any(r.stages.values())]:
+        quiet = [n for n, r in self.robots.items() if not (r.scans or r.error_times or any(r.stages.values()))]
+        for name in quiet:
             del self.robots[name]
             self.alerting -= {(name, "p99_over_budget"), (name, "rate_low")}
 
@@ -364,7 +369,7 @@ def feed(core: MonitorCore, kind: str, key: str, payload: bytes, now: int) -> No
             return
         robot = p.robot_from_key(key)
         if kind == "error":
-            core.on_error(robot)
+            core.on_error(robot, now)
         elif kind == "embedding":
             core.on_embedding(p.decode_embedding(payload), now)
         else:

@@ -48,7 +48,7 @@ def test_stages_rate_misses_and_alerts():
         e = embedding(i, t0, batch=3)
         core.on_embedding(e, t0 + 8 * MS)
         core.on_output("policy", action(e, t0), t0 + (100 if i >= 23 else 11) * MS)
-    core.on_error("r")
+    core.on_error("r", t + 25 * period)
     status, alerts = core.status(t + 26 * period)
     r = status["robots"]["r"]
     assert abs(r["rate_hz"] - 13.0) < 0.1 and r["misses"] == 3 and r["errors"] == 1
