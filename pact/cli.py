@@ -3,7 +3,8 @@
 Each owning package exposes ``register(app: typer.Typer)`` in its ``cli`` module and adds its
 own subcommands there. The root imports only the package that owns the command being run, so a
 robot's computer with the base install (no torch, onnxruntime, scipy or numba) runs
-``pact ros bridge``, and a serving process does not load the simulator. ``pact --help`` lists
+``pact ros bridge``, and a serving process does not load the simulator; a head worker does not
+load typer at all (``LEAN_COMMANDS``). ``pact --help`` lists
 every command whose package is installed and names the extras that are not.
 """
 
@@ -11,8 +12,10 @@ from __future__ import annotations
 
 import importlib
 import sys
+from typing import TYPE_CHECKING
 
-import typer
+if TYPE_CHECKING:
+    import typer
 
 HELP = "PACT: simulate and record robot data, train, export to ONNX, and serve a shared backbone over Zenoh."
 
@@ -31,6 +34,9 @@ COMMAND_OWNERS = {
     "view": "clients.logs",
     "reproduce": "pact.reproduce",
 }
+# Subcommands a long-lived process parses without typer, and the module whose ``main(argv)``
+# does (server/head_cli.py says why); their ``--help`` is still typer's.
+LEAN_COMMANDS = {("serve", "head"): "server.head_cli"}
 # The pip extra that brings each package's libraries (pyproject.toml's optional-dependencies).
 OWNER_EXTRAS = {
     "sim": "train",
@@ -65,6 +71,8 @@ def build_app(command: str | None = None) -> typer.Typer:
 
     Running a command whose libraries are missing fails with the pip extra that brings them.
     """
+    import typer
+
     app = typer.Typer(name="pact", help=HELP, no_args_is_help=True, add_completion=False,
                       pretty_exceptions_show_locals=False)  # fmt: skip
     app.callback()(root)
@@ -95,7 +103,12 @@ def _command_name(argv: list[str]) -> str | None:
 
 
 def main() -> None:
-    build_app(_command_name(sys.argv[1:]))()
+    argv = sys.argv[1:]
+    lean = LEAN_COMMANDS.get(tuple(argv[:2]))
+    if lean is not None and "--help" not in argv:
+        importlib.import_module(lean).main(argv[2:])
+        return
+    build_app(_command_name(argv))()
 
 
 def __getattr__(name: str) -> typer.Typer:

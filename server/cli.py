@@ -13,7 +13,10 @@ from pathlib import Path
 
 import typer
 
+from server import head_cli
 from server.backbone import BackboneConfig
+from server.heads import DEFAULT_STATE_TTL_S
+from server.process import start_server
 
 serve_app = typer.Typer(help="Run one serving process (see `pact up` to run them all).", no_args_is_help=True)
 
@@ -36,27 +39,6 @@ ZENOH_CONFIG = typer.Option(
 )
 BUNDLE = typer.Option(..., "--bundle", exists=True, file_okay=False, help="Exported bundle directory (pact export).")
 LOG = typer.Option("INFO", "--log-level", help="Python log level.")
-
-
-def _start(
-    mode: str | None,
-    listen: list[str],
-    connect: list[str],
-    zenoh_config: Path | None,
-    log_level: str,
-    default_listen: list[str] | None = None,
-):
-    """Logging, parent-death signal and the stop event, then the Zenoh options for this process.
-    ``default_listen``: where this process listens when neither a flag nor a config file says."""
-    from server.process import die_with_parent, setup_logging, stop_event_on_signals
-    from server.transport import config_file_in_effect
-
-    setup_logging(log_level)
-    die_with_parent()
-    if default_listen and not config_file_in_effect(zenoh_config) and mode in (None, "peer", "router"):
-        if not listen and not connect:
-            listen = default_listen
-    return _options(mode, listen, connect, zenoh_config), stop_event_on_signals()
 
 
 def _options(mode: str | None, listen: list[str], connect: list[str], zenoh_config: Path | None):
@@ -106,7 +88,7 @@ def backbone(
     from server.backbone import run_backbone
     from server.transport import DEFAULT_ENDPOINT
 
-    options, stop = _start(mode, listen, connect, zenoh_config, log_level, default_listen=[DEFAULT_ENDPOINT])
+    options, stop = start_server(mode, listen, connect, zenoh_config, log_level, default_listen=[DEFAULT_ENDPOINT])
     config = BackboneConfig(
         batch_wait_ms=batch_wait_ms,
         max_batch=max_batch,
@@ -130,9 +112,11 @@ def head(
         show_default=False,
     ),
     bundle: Path = BUNDLE,
-    threads: int = typer.Option(1, help="ONNX Runtime intra-op threads."),
+    threads: int = typer.Option(head_cli.THREADS, help="ONNX Runtime intra-op threads."),
     state_ttl_s: float = typer.Option(
-        60.0, min=1.0, help="Drop a robot's state (publisher; odometry: its pose) after this long without input (s)."
+        DEFAULT_STATE_TTL_S,
+        min=1.0,
+        help="Drop a robot's state (publisher; odometry: its pose) after this long without input (s).",
     ),
     mode: str = MODE,
     listen: list[str] = LISTEN,
@@ -141,14 +125,12 @@ def head(
     log_level: str = LOG,
 ) -> None:
     """A head worker: loads only its heads' graphs; replicas of one kind share robots by rendezvous hashing."""
-    from server.heads import run_head
-    from server.protocol import HEAD_KINDS
-
-    unknown = sorted(set(kinds) - set(HEAD_KINDS))
-    if unknown or len(set(kinds)) != len(kinds):
-        raise typer.BadParameter(f"heads must be distinct, among {', '.join(HEAD_KINDS)}; got {' '.join(kinds)}")
-    options, stop = _start(mode, listen, connect, zenoh_config, log_level)
-    run_head(kinds, bundle, options, threads, stop, state_ttl_s)
+    # `pact serve head` with options is parsed by server/head_cli.py (pact.cli routes it); this is
+    # its --help, and the command of the in-process app (`pact.cli.app`).
+    error = head_cli.kinds_error(kinds)
+    if error is not None:
+        raise typer.BadParameter(error)
+    head_cli.serve(kinds, bundle, threads, state_ttl_s, mode, listen, connect, zenoh_config, log_level)
 
 
 @serve_app.command("monitor")
@@ -166,7 +148,7 @@ def monitor(
     """Latency-budget monitor: per robot and stage p50/p95/p99, misses, rate; publishes pact/monitor/status."""
     from server.monitor import MonitorConfig, run_monitor
 
-    options, stop = _start(mode, listen, connect, zenoh_config, log_level)
+    options, stop = start_server(mode, listen, connect, zenoh_config, log_level)
     run_monitor(options, MonitorConfig(rate_hz=rate_hz, window_s=window_s), metrics_host, metrics_port, stop)
 
 
@@ -213,7 +195,7 @@ def router(
     With a `pact security init` config it is where the access control is enforced."""
     from server.router import run_router
 
-    options, stop = _start("router", listen, [], zenoh_config, log_level, default_listen=["tcp/0.0.0.0:7447"])
+    options, stop = start_server("router", listen, [], zenoh_config, log_level, default_listen=["tcp/0.0.0.0:7447"])
     run_router(options, stop)
 
 

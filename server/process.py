@@ -1,5 +1,6 @@
-"""What every server process shares: stopping on SIGINT/SIGTERM, dying with its parent,
-handing Zenoh callbacks' work to a queue, and announcing itself with a liveliness token."""
+"""What every server process shares: starting up (logging, Zenoh options), stopping on
+SIGINT/SIGTERM, dying with its parent, handing Zenoh callbacks' work to a queue, and
+announcing itself with a liveliness token."""
 
 from __future__ import annotations
 
@@ -12,14 +13,39 @@ import signal
 import socket
 import threading
 import uuid
-from collections.abc import Callable
-from typing import Any
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from server.transport import ZenohOptions
 
 log = logging.getLogger("pact.server")
 
 
 def setup_logging(level: str = "INFO") -> None:
     logging.basicConfig(level=level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+
+
+def start_server(
+    mode: str | None,
+    listen: Sequence[str],
+    connect: Sequence[str],
+    zenoh_config: Path | None,
+    log_level: str,
+    default_listen: list[str] | None = None,
+) -> tuple[ZenohOptions, threading.Event]:
+    """Logging, parent-death signal and the stop event, then the Zenoh options for this process.
+    ``default_listen``: where this process listens when neither a flag nor a config file says."""
+    from server.transport import ZenohOptions, config_file_in_effect
+
+    setup_logging(log_level)
+    die_with_parent()
+    if default_listen and not config_file_in_effect(zenoh_config) and mode in (None, "peer", "router"):
+        if not listen and not connect:
+            listen = default_listen
+    options = ZenohOptions(mode=mode, listen=listen, connect=connect, config_file=zenoh_config)
+    return options, stop_event_on_signals()
 
 
 def host_chunk(hostname: str) -> str:
