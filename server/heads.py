@@ -225,13 +225,14 @@ def run_head(
 
     from export.bundle import load_bundle
     from server import metrics as m
-    from server.process import enqueue_queries, enqueue_samples, instance_id
+    from server.process import enqueue_queries, enqueue_samples, instance_id, release_free_heap
     from server.transport import declare_fast_publisher, open_session
 
     kinds = [k for k in p.HEAD_KINDS if k in kinds]
     if not kinds:
         raise ValueError(f"head kinds must be among {', '.join(p.HEAD_KINDS)}")
     bundle = load_bundle(bundle_path, graphs=kinds, intra_op_threads=threads)
+    release_free_heap()
     cfg = bundle.config
     served: dict[str, ServedKind] = {}
     for kind in kinds:

@@ -96,6 +96,19 @@ def die_with_parent() -> None:
         pass
 
 
+def release_free_heap() -> None:
+    """Give the heap memory freed so far back to the system (glibc's ``malloc_trim``).
+
+    Loading a graph frees more than it keeps (the file read for its checksum, the model proto,
+    weights before prepacking), and glibc keeps freed heap for reuse: a mapping head holds
+    ~10 MiB less once its graph is loaded and this has run. No-op without glibc.
+    """
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+
+
 def enqueue_samples(q: queue.Queue, kind: str) -> Callable[[Any], None]:
     """A Zenoh callback that only copies the sample out and queues it: no work in the callback.
 
