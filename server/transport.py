@@ -15,6 +15,13 @@ the embedded defaults above < the file < explicit flags (``mode``, ``listen``, `
 An embedded default applies only where the file leaves the key unset. ``pact security init``
 writes such files (docs/security.md).
 
+Shared memory: Zenoh 1.x by default copies every payload over 3 kB into a 16 MiB shared-memory
+pool of the publishing process (``transport/shared_memory/transport_optimization``), and each
+subscriber on the host maps that pool. PACT's messages are a few kB, so the copy saves nothing
+that matters, while the pool adds up to 17 MiB to the resident memory of a mapping head (its
+4 kB maps) and of everyone who receives them. It is off unless the file configures
+``transport/shared_memory``.
+
 Zenoh's runtime does not survive ``fork()``: open sessions in the process that uses them
 (``pact up`` starts subprocesses, never forks a process that already holds a session).
 """
@@ -107,6 +114,10 @@ def zenoh_config(
     conf.insert_json5("mode", json.dumps(mode))
     if _file_value(conf, "scouting/multicast/enabled") is None:
         conf.insert_json5("scouting/multicast/enabled", "false")
+    # Zenoh reports its defaults for an unset shared_memory section, so what the file says is read
+    # from the file itself.
+    if path is None or "shared_memory" not in path.read_text():
+        conf.insert_json5("transport/shared_memory/transport_optimization/enabled", "false")
     if listen or (mode == "client" and isinstance(file_listen, list)):
         conf.insert_json5("listen/endpoints", json.dumps(listen))
     if connect:

@@ -94,6 +94,9 @@ def test_init_issues_one_identity_each_with_private_keys_0600(tmp_path):
     assert result.exit_code != 0 and "reserved" in str(result.exception)
 
 
+SHM_COPIES = "transport/shared_memory/transport_optimization/enabled"  # off unless the file says (transport.py)
+
+
 def test_config_file_is_merged_between_embedded_defaults_and_flags(tmp_path, monkeypatch):
     path = tmp_path / "z.json5"
     path.write_text('{mode: "client", connect: {endpoints: ["tcp/127.0.0.1:9"]}} // JSON5 comments are fine\n')
@@ -101,6 +104,7 @@ def test_config_file_is_merged_between_embedded_defaults_and_flags(tmp_path, mon
     assert json.loads(conf.get_json("mode")) == "client"
     assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:9"]
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False  # embedded default, unset in the file
+    assert json.loads(conf.get_json(SHM_COPIES)) is False
     conf = zenoh_config("peer", listen=["tcp/127.0.0.1:0"], connect=["tcp/127.0.0.1:8"], config_file=path)
     assert json.loads(conf.get_json("mode")) == "peer"  # flags win over the file
     assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:8"]
@@ -108,6 +112,9 @@ def test_config_file_is_merged_between_embedded_defaults_and_flags(tmp_path, mon
     assert json.loads(zenoh_config().get_json("mode")) == "client"
     monkeypatch.delenv("ZENOH_CONFIG")
     assert json.loads(zenoh_config().get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]  # as before
+    assert json.loads(zenoh_config().get_json(SHM_COPIES)) is False
+    path.write_text("{transport: {shared_memory: {transport_optimization: {enabled: true}}}}")
+    assert json.loads(zenoh_config(config_file=path).get_json(SHM_COPIES)) is True  # the file's, when it says
 
 
 class Recorder:
