@@ -6,17 +6,22 @@ process publishes over Zenoh once a second (:func:`publish_counters`), labelled 
 ``process`` (not ``instance``: Prometheus gives that label to the scrape target). So scaling
 head replicas adds no scrape target, and a process whose liveliness token goes leaves
 the exposition with it. The gateway serves its own request metrics.
+
+prometheus_client (8 MiB resident with the http and email modules it imports) is imported only
+by what builds metric families: the backbone and the heads, which only publish their totals,
+never load it.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable
 from importlib.metadata import PackageNotFoundError, version
-from typing import Any
-
-from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
+from typing import TYPE_CHECKING, Any
 
 from server import protocol as p
+
+if TYPE_CHECKING:
+    from prometheus_client.core import GaugeMetricFamily, Metric
 
 try:
     VERSION = version("pact-serving")
@@ -74,6 +79,8 @@ def publish_counters(session: Any, role: str, process: str, bundle: str, counter
 
 def build_info(rows: Iterable[tuple[str, str, str, str]]) -> GaugeMetricFamily:
     """``pact_build_info`` = 1 per (role, process, version, bundle manifest sha256)."""
+    from prometheus_client.core import GaugeMetricFamily
+
     family = GaugeMetricFamily(
         BUILD_INFO, "what each process runs: version and bundle", labels=["role", "process", "version", "bundle"]
     )
@@ -84,6 +91,8 @@ def build_info(rows: Iterable[tuple[str, str, str, str]]) -> GaugeMetricFamily:
 
 def process_families(snapshots: list[p.ProcessCounters]) -> list[Metric]:
     """The counter families of the processes' latest totals."""
+    from prometheus_client.core import CounterMetricFamily
+
     families: list[Metric] = []
     for name, (text, label) in PROCESS_COUNTERS.items():
         family = CounterMetricFamily(name, text, labels=["role", "process", *([label] if label else [])])
@@ -97,6 +106,8 @@ def process_families(snapshots: list[p.ProcessCounters]) -> list[Metric]:
 def robot_families(status: dict[str, Any]) -> list[Metric]:
     """The per-robot counters and the live instances per role, from a monitor status map: a
     robot the monitor forgot is gone from the map, so its series leave the exposition too."""
+    from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
+
     families: list[Metric] = []
     for field, (name, text) in ROBOT_COUNTERS.items():
         family = CounterMetricFamily(name, text, labels=["robot"])
