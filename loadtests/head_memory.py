@@ -7,7 +7,9 @@ clients.stack.serving: backbone, one `pact serve head KIND` process per kind, mo
 one robot publishing pre-simulated scans at 13 Hz on loopback, and after ``--seconds`` of
 serving reads each head process's /proc/PID/status: VmRSS (what the ≤ 80 MB budget of issue
 #27 is about), VmHWM (its peak) and its parts RssAnon, RssFile (mapped files: mostly the
-shared libraries, whose pages every pact process shares) and RssShmem. Stops by itself.
+shared libraries, whose pages every pact process shares) and RssShmem; and from smaps_rollup
+Pss, the process's share of what it maps (a page shared by n processes counts 1/n). Stops by
+itself.
 """
 
 from __future__ import annotations
@@ -25,16 +27,17 @@ from loadtests.bundles import prepare_model  # noqa: E402
 from loadtests.traffic import Fleet, scan_pool  # noqa: E402
 from server.protocol import HEAD_KINDS  # noqa: E402
 
-FIELDS = ("VmRSS", "VmHWM", "RssAnon", "RssFile", "RssShmem")
+FIELDS = ("VmRSS", "VmHWM", "RssAnon", "RssFile", "RssShmem", "Pss")
 
 
 def memory_mb(pid: int) -> dict[str, float]:
-    """The ``FIELDS`` of /proc/PID/status in MiB (the kernel reports kB)."""
+    """The ``FIELDS`` of /proc/PID/status and smaps_rollup (Pss) in MiB (the kernel reports kB)."""
     values = {}
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        name, _, rest = line.partition(":")
-        if name in FIELDS:
-            values[name] = round(int(rest.split()[0]) / 1024, 1)
+    for file in ("status", "smaps_rollup"):
+        for line in Path(f"/proc/{pid}/{file}").read_text().splitlines():
+            name, _, rest = line.partition(":")
+            if name in FIELDS:
+                values[name] = round(int(rest.split()[0]) / 1024, 1)
     return values
 
 
