@@ -77,6 +77,23 @@ def test_a_robot_gets_action_pose_and_map(stack, fleet):
     assert {"bb_trunk", "policy_pub", "scan_sent"} <= set(actions[-1].stamps)
 
 
+HEAD_RSS_CEILING_MIB = 120  # ~95 MiB measured (docs/journal/serving.md): room for other machines, not for a pool
+
+
+def test_a_serving_head_holds_neither_typer_nor_a_shared_memory_pool(stack, fleet):
+    """What took a head worker's RSS past issue #27's budget stays out: pydantic (typer's
+    parameter adapters) and Zenoh's 16 MiB shared-memory pool for payloads over 3 kB (a map is 4 kB)."""
+    d = Driver(fleet, seed=3)
+    d.scans(["rss"], 10)
+    d.wait_outputs(["rss"])
+    for kind in p.HEAD_KINDS:
+        pid = stack.procs[kind].pid
+        assert "pydantic_core" not in open(f"/proc/{pid}/maps").read(), kind
+        status = dict(line.split(":", 1) for line in open(f"/proc/{pid}/status").read().splitlines())
+        mib = {name: int(status[name].split()[0]) / 1024 for name in ("VmRSS", "RssShmem")}
+        assert mib["RssShmem"] < 2 and mib["VmRSS"] < HEAD_RSS_CEILING_MIB, (kind, mib)
+
+
 def test_two_robots_stay_isolated_and_predict_matches_the_zenoh_path(stack, fleet):
     d = Driver(fleet, seed=5)
     d.scans(["alpha", "beta"], 8)
