@@ -326,6 +326,7 @@ def run(robots: int, faults: list[str] | None, observe_s: float, settle_s: float
             fleet = Fleet.start(session, pool, names)
             subscribers = watch_outputs(session, fleet.ledger)
             group.wait_until(lambda: all_answered(fleet), 180, "every robot's first action, pose and map")
+            time.sleep(settle_s)
             with Progress() as progress:
                 task = progress.add_task("faults", total=len(chosen))
                 for fault in chosen:

@@ -7,9 +7,10 @@ Replicas: several workers of one head type may run. Every worker declares a live
 ``pact/alive/head/<kind>/<replica>`` and watches the others' tokens, and a robot belongs to the
 live replica with the highest rendezvous hash of (robot, replica) (highest-random-weight
 hashing). Only the owner publishes, so outputs are not doubled: when a replica dies its robots
-move to the others as soon as its token disappears, and a replica that joins serves nothing for
-``JOIN_GRACE_S`` after declaring its token, by which time the others have seen it and stopped
-serving the robots it takes (a join costs those robots an output or two, never a doubled one).
+move to the others as soon as its token disappears, and a replica that joins (its graphs warm,
+the publishers of the robots it will take declared) serves nothing for ``JOIN_GRACE_S`` after
+declaring its token, by which time the others have seen it and stopped serving the robots it
+takes (a join costs those robots an output or two, never a doubled one).
 Odometry replicas integrate every robot's pose but only the owner publishes it, so a takeover
 continues the same pose instead of restarting at zero; a replica that starts while others run
 follows their published poses for ``ADOPT_S`` before it declares its token, and adopts them
@@ -38,7 +39,7 @@ from server import protocol as p
 
 log = logging.getLogger("pact.server.heads")
 
-JOIN_GRACE_S = 0.15  # a new replica's silence after joining: liveliness on a LAN takes milliseconds
+JOIN_GRACE_S = 0.1  # a new replica's silence after joining: liveliness on a LAN takes milliseconds
 ADOPT_S = 0.5  # a new odometry replica follows the others' poses this long before it joins
 
 
@@ -240,6 +241,8 @@ def run_head(
         graph = bundle.heads[kind]
         discrete = cfg.action == "discrete"
         served[kind] = ServedKind(HeadCore(kind, graph, me, map_extent_m=cfg.map_extent_m, discrete=discrete), me)
+    for head in served.values():  # ONNX Runtime's first call is slow: not on a robot's first output
+        head.core.graph(*(np.zeros(t.concrete_shape(1), np.float32) for t in head.core.graph.spec.inputs))
     q: queue.Queue = queue.Queue(maxsize=4096)
     lock = threading.Lock()
     rejected: Counter[str] = Counter()  # by error code
@@ -336,6 +339,10 @@ def run_head(
             superseded += len(embeddings) - len(newest)
             now = p.now_ns()
             for kind, head in served.items():
+                if now < head.serving_from_ns:  # joining: ready the publishers of the robots it will take
+                    for e in (embeddings[i] for i in newest):
+                        if (e.robot, kind) not in publishers and rendezvous_owner(e.robot, live[kind]) == head.me:
+                            publishers[e.robot, kind] = declare_fast_publisher(session, p.output_key(e.robot, kind))
                 # Odometry integrates every embedding of every robot, in case it takes one over.
                 mine = [
                     i

@@ -43,6 +43,7 @@ Mode = Literal["peer", "client", "router"]
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 EPHEMERAL_ENDPOINT = "tcp/127.0.0.1:0"
 CONFIG_ENV = "ZENOH_CONFIG"  # Zenoh's own name for it (zenoh.Config.from_env)
+RECONNECT = {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}
 
 
 @dataclass
@@ -118,6 +119,10 @@ def zenoh_config(
     # from the file itself.
     if path is None or "shared_memory" not in path.read_text():
         conf.insert_json5("transport/shared_memory/transport_optimization/enabled", "false")
+    # A peer whose hub restarts (the backbone under `pact up`) reconnects 0.1 s after, then at most
+    # every second, instead of Zenoh's 1 s doubling to 4 s: a restarted backbone is back in ~1 s.
+    if _file_value(conf, "connect/retry") is None:
+        conf.insert_json5("connect/retry", json.dumps(RECONNECT))
     if listen or (mode == "client" and isinstance(file_listen, list)):
         conf.insert_json5("listen/endpoints", json.dumps(listen))
     if connect:
