@@ -263,7 +263,8 @@ def figures(ledger: Ledger, fault: Fault, start_ns: int, end_ns: int, recover_fr
             later = [s for s in sent if s.sent_ns >= recover_from_ns]
             after = [timed[robot, s.stamp_ns] for s in later if (robot, s.stamp_ns) in timed]
             recovery.append((min(after) - recover_from_ns) / 1e9 if after else math.inf)
-        poses = ledger.of("pose", robot, start_ns, end_ns)
+        before = ledger.of("pose", robot, 0, start_ns)[-1:]  # a jump across the fault counts too
+        poses = before + ledger.of("pose", robot, start_ns, end_ns)
         jumps += sum(math.dist(a.pose[:2], b.pose[:2]) > POSE_JUMP_M for a, b in zip(poses, poses[1:], strict=False))
         if robot in fault.involved:
             continue

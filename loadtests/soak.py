@@ -6,8 +6,10 @@ Serves the default model with a real `pact up` and drives ``--robots`` simulated
 13 Hz. Every ``--churn-s`` seconds a quarter of the fleet goes silent and as many new robot ids
 join, as robots come and go in a real fleet (each id must be forgotten everywhere once it is
 gone). Between rounds it samples every server's resident memory (VmRSS) and open file
-descriptors. At the end it reports, per process, RSS after warm-up (the first round) and at the
-end, and the growth; deadline misses per round; and whether the monitor's /metrics still lists
+descriptors. At the end it reports, per process, RSS after warm-up (the first 30 % of the run:
+allocator pools and ONNX Runtime's arenas grow until they have seen the largest batch, which
+one CPU spike can make bigger) and at the end, the growth between (judged) and from the first
+sample (reported); deadline misses per round; and whether the monitor's /metrics still lists
 robots that went silent more than twice its window ago.
 
 ``--check`` exits 1 unless: every process grew at most 5 % after warm-up, no process's file
@@ -39,6 +41,7 @@ from sim.sensor import SCAN_RATE_HZ  # noqa: E402
 
 RSS_GROWTH_MAX = 0.05
 FD_GROWTH_MAX = 8  # sockets come and go with peers; a leak grows with every round
+WARMUP_FRACTION = 0.3  # the first 30 % of the run: allocators and ONNX Runtime's arenas reach their peak batch
 MONITOR_WINDOW_S = 10.0  # `pact serve monitor --window-s` default: a robot silent that long is forgotten
 
 
@@ -106,18 +109,22 @@ def run(robots: int, minutes: float, churn_s: float, log_dir: Path) -> dict:
                 fleet_ids = fleet_ids[leaving:] + [f"s{n + 1}-{i}" for i in range(leaving)]
         finally:
             session.close()
-    result["growth"] = growth(result["rounds"])
+    warmup_rounds = max(0, math.ceil(WARMUP_FRACTION * rounds) - 1)  # the sample that ends the warm-up
+    result["warmup_rounds"] = warmup_rounds + 1
+    result["growth"] = growth(result["rounds"], warmup_rounds)
     result["checks"] = checks(result)
     return result
 
 
-def growth(rounds: list[dict]) -> dict[str, dict]:
-    """Per process: RSS and fds after warm-up (the first round) and at the end."""
-    first, last = rounds[0]["processes"], rounds[-1]["processes"]
+def growth(rounds: list[dict], warmup_rounds: int) -> dict[str, dict]:
+    """Per process: RSS and fds after warm-up and at the end, the growth between (judged), and
+    the growth from the first sample (reported: what warm-up took)."""
+    first, warm, last = (rounds[i]["processes"] for i in (0, min(warmup_rounds, len(rounds) - 1), -1))
     out = {}
-    for role in first.keys() & last.keys():
-        a, b = first[role], last[role]
+    for role in first.keys() & warm.keys() & last.keys():
+        a, b = warm[role], last[role]
         out[role] = {"rss_mb": [a["rss_mb"], b["rss_mb"]], "rss_growth": round(b["rss_mb"] / a["rss_mb"] - 1, 4),
+                     "rss_growth_from_first": round(b["rss_mb"] / first[role]["rss_mb"] - 1, 4),
                      "fds": [a["fds"], b["fds"]]}  # fmt: skip
     return out
 
@@ -137,10 +144,10 @@ def checks(result: dict) -> list[dict]:
 
 
 def print_summary(result: dict) -> None:
-    print(f"\n{'process':<12}{'RSS after warm-up':>19}{'at the end':>12}{'growth':>9}{'fds':>12}")
+    print(f"\n{'process':<12}{'RSS after warm-up':>19}{'at the end':>12}{'growth':>9}{'from start':>12}{'fds':>12}")
     for role, g in sorted(result["growth"].items()):
         print(f"{role:<12}{g['rss_mb'][0]:>16.1f} MB{g['rss_mb'][1]:>9.1f} MB{g['rss_growth']:>+9.1%}"
-              f"{g['fds'][0]:>6} ->{g['fds'][1]:>3}")  # fmt: skip
+              f"{g['rss_growth_from_first']:>+12.1%}{g['fds'][0]:>6} ->{g['fds'][1]:>3}")  # fmt: skip
     misses = sum(r["misses"] for r in result["rounds"])
     scans = sum(r["scans"] for r in result["rounds"])
     print(f"deadline misses: {misses} of {scans} scans")
