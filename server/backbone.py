@@ -16,7 +16,13 @@ Batching rule: after the first item arrives the intake thread takes everything a
 then waits (at most ``batch_wait_ms``) only while some robot that sent a scan within the last
 second has nothing pending yet. A robot that is the only active one is never held back. The
 trunk batch is every robot that became ready meanwhile.
-"""
+
+Several backbones share the robots: each serves only those that rendezvous hashing over the live
+backbones' liveliness tokens gives it (server/ownership.py, as head replicas do). Another
+robot's scans are dropped before decoding (counted as ``not_mine``, never answered with an
+error), and the window of a robot whose ownership moved away is dropped with its first such
+scan. A robot that moves here (its backbone died, or this one joined) starts a new window:
+its first K - 1 embeddings come from a window shorter than K steps."""
 
 from __future__ import annotations
 
@@ -32,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from server import protocol as p
+from server.ownership import Members
 from server.window import RobotWindow
 
 log = logging.getLogger("pact.server.backbone")
@@ -124,6 +131,7 @@ class BackboneCore:
         self.batches = 0
         self.batched_robots = 0
         self.dropped_stale = 0  # scans pushed out of the window before the tokenizer got to them
+        self.not_mine = 0  # messages of robots another backbone serves, dropped undecoded
 
     # -- input ---------------------------------------------------------------------------------
 
@@ -171,6 +179,21 @@ class BackboneCore:
                 self.window(robot).reset()
                 self.ready.pop(robot, None)
                 self.pending.pop(robot, None)
+
+    def disown(self, robot: str) -> None:
+        """A message of a robot another backbone serves: counted and dropped, and the robot's
+        window (held if it was served here until now) forgotten, so a robot that comes back
+        later starts afresh instead of resuming a window with a hole in it."""
+        self.not_mine += 1
+        if robot not in self.windows:
+            return
+        with self.lock:
+            self.pending.pop(robot, None)
+            self.ready.pop(robot, None)
+            if robot in self.tokenizing:  # its tokens must not land in a new window: void them
+                self.windows[robot].reset()
+            else:
+                del self.windows[robot]
 
     def reject(self, code: str) -> None:
         self.rejected[code] = self.rejected.get(code, 0) + 1
@@ -383,6 +406,7 @@ def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, 
     # full collection over them took 3-5 ms here, a pause in whichever scan's path it falls.
     gc.freeze()
     me = instance_id("backbone")
+    members = Members(me)
     q: queue.Queue = queue.Queue(maxsize=config.queue_size)
     session = open_session(zenoh_options)
     try:
@@ -410,7 +434,9 @@ def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, 
         session.declare_subscriber(p.CONTROL_SUBSCRIPTION, enqueue_samples(q, "control"))
         session.declare_queryable(p.BACKBONE_PREDICT_KEY, enqueue_queries(q, "predict"))
         session.declare_queryable(p.BACKBONE_MODEL_KEY, enqueue_queries(q, "model"))
+        session.liveliness().declare_subscriber(p.liveliness_selector("backbone"), members.watcher(), history=True)
         token = session.liveliness().declare_token(p.liveliness_key("backbone", me))
+        members.join()
         log.info(
             "backbone %s serving %s (%s, K=%d, D=%d) on %s", me, bundle_path, config.variant, core.K, core.D, inputs
         )
@@ -421,6 +447,9 @@ def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, 
                 answer_query(core, kind, key_or_query, payload)
                 return
             robot = key_or_query.split("/")[1]
+            if not members.owns(robot, members.live(), recv_ns):
+                core.disown(robot)
+                return
             if kind != "control" and not inflow.admit(robot, recv_ns):
                 publish_error(robot, too_fast)
                 return
@@ -435,7 +464,9 @@ def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, 
                 publish_error(robot, err)
 
         trunk_wanted = threading.Event()
-        trunk = threading.Thread(target=trunk_loop, args=(core, session, trunk_wanted, stop), name="trunk", daemon=True)
+        trunk = threading.Thread(
+            target=trunk_loop, args=(core, members, session, trunk_wanted, stop), name="trunk", daemon=True
+        )
         trunk.start()
         last_expiry = p.now_ns()
         while not stop.is_set():
@@ -470,15 +501,18 @@ def counters(core: BackboneCore, q: queue.Queue) -> dict[str, dict[str, int]]:
 
     return {
         m.REJECTED: dict(core.rejected),
-        m.DROPPED: {"stale": core.dropped_stale, "queue_full": getattr(q, "dropped", 0)},
+        m.DROPPED: {"stale": core.dropped_stale, "queue_full": getattr(q, "dropped", 0), "not_mine": core.not_mine},
         m.TRUNK_CALLS: {"": core.batches},
         m.TRUNK_ROBOT_STEPS: {"": core.batched_robots},
     }
 
 
-def trunk_loop(core: BackboneCore, session: Any, wanted: threading.Event, stop: threading.Event) -> None:
+def trunk_loop(
+    core: BackboneCore, members: Members, session: Any, wanted: threading.Event, stop: threading.Event
+) -> None:
     """The trunk thread: runs while the intake thread tokenizes the next scans (ORT releases the
-    GIL), so with many robots the two stages overlap on two cores; publishes the embeddings."""
+    GIL), so with many robots the two stages overlap on two cores; publishes the embeddings of
+    the robots this backbone still owns (one whose ownership moved during the call is not)."""
     from server.transport import declare_fast_publisher
 
     publishers: dict[str, Any] = {}  # one per robot, kept: a new publisher's first put is slow
@@ -490,9 +524,11 @@ def trunk_loop(core: BackboneCore, session: Any, wanted: threading.Event, stop: 
         wanted.clear()
         while True:
             embeddings = core.run_trunk()
-            for emb in embeddings:
+            live, now = members.live(), p.now_ns()
+            for emb in (e for e in embeddings if members.owns(e.robot, live, now)):
                 if emb.robot not in publishers:
                     publishers[emb.robot] = declare_fast_publisher(session, p.embedding_key(emb.robot))
+                emb.backbone = members.me
                 emb.stamps[p.STAMP_BB_PUB] = p.now_ns()
                 publishers[emb.robot].put(p.encode_embedding(emb))
             # No trunk work: help the intake thread with the tokenizer backlog, one call at a time,

@@ -247,6 +247,12 @@ def up(
         "the robots and take over a dead one's at once (docs/server.md).",
         show_default=False,
     ),
+    backbones: int = typer.Option(
+        1,
+        min=1,
+        help="Backbone processes (backbone, backbone-2, ...): they share the robots, and a dead one's robots move "
+        "to the others (docs/server.md).",
+    ),
     restart: str = typer.Option(
         "on-failure",
         help="on-failure: restart a server that exits on its own (backoff from 0.5 s doubling to 10 s, at most 5 "
@@ -285,6 +291,7 @@ def up(
             endpoint or (DEFAULT_ROUTER_ENDPOINT if secure is not None else DEFAULT_ENDPOINT),
             heads_together=heads_together,
             replicas=tuple(replica),
+            backbones=backbones,
             metrics_port=metrics_port,
             gateway_port=gateway_port,
             backbone_args=("--threads", str(threads), "--variant", variant),

@@ -4,13 +4,11 @@ Each worker process loads only the head graphs it serves (one kind, or several k
 one ``pact/*/embedding`` subscription) and subscribes to the embeddings.
 
 Replicas: several workers of one head type may run. Every worker declares a liveliness token
-``pact/alive/head/<kind>/<replica>`` and watches the others' tokens, and a robot belongs to the
-live replica with the highest rendezvous hash of (robot, replica) (highest-random-weight
-hashing). Only the owner publishes, so outputs are not doubled: when a replica dies its robots
-move to the others as soon as its token disappears, and a replica that joins (its graphs warm,
-the publishers of the robots it will take declared) serves nothing for ``JOIN_GRACE_S`` after
-declaring its token, by which time the others have seen it and stopped serving the robots it
-takes (a join costs those robots an output or two, never a doubled one).
+``pact/alive/head/<kind>/<replica>`` and a robot belongs to one live replica by rendezvous
+hashing (server/ownership.py). Only the owner publishes, so outputs are not doubled: when a
+replica dies its robots move to the others as soon as its token disappears, and a replica that
+joins (its graphs warm, the publishers of the robots it will take declared) serves nothing for
+the join grace.
 Odometry replicas integrate every robot's pose but only the owner publishes it, so a takeover
 continues the same pose instead of restarting at zero; a replica that starts while others run
 follows their published poses for ``ADOPT_S`` before it declares its token, and adopts them
@@ -22,7 +20,6 @@ of what it drained: an action for a scan a second old would be applied to a robo
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import math
 import queue
@@ -36,20 +33,11 @@ from typing import Any
 import numpy as np
 
 from server import protocol as p
+from server.ownership import Members, rendezvous_owner
 
 log = logging.getLogger("pact.server.heads")
 
-JOIN_GRACE_S = 0.1  # a new replica's silence after joining: liveliness on a LAN takes milliseconds
 ADOPT_S = 0.5  # a new odometry replica follows the others' poses this long before it joins
-
-
-def rendezvous_owner(robot: str, replicas: set[str]) -> str | None:
-    """The replica that serves ``robot``: highest hash of (robot, replica); None if no replica."""
-
-    def weight(replica: str) -> bytes:
-        return hashlib.blake2b(f"{robot}\0{replica}".encode(), digest_size=8).digest()
-
-    return max(replicas, key=weight) if replicas else None
 
 
 def integrate_pose(pose: tuple[float, float, float], delta: np.ndarray) -> tuple[float, float, float]:
@@ -188,16 +176,11 @@ DEFAULT_STATE_TTL_S = 60.0  # per-robot state (publisher, odometry track) of a r
 
 @dataclass
 class ServedKind:
-    """One head kind in a worker process: its computation, its replica id and the live replicas
-    of its kind (updated by the liveliness callback, under the worker's lock)."""
+    """One head kind in a worker process: its computation, and its replica id with the live
+    replicas of its kind."""
 
     core: HeadCore
-    me: str
-    replicas: set[str] = field(default_factory=set)
-    serving_from_ns: int = 2**63  # the end of the join grace (set when it joins): owns nothing before
-
-    def owns(self, robot: str, live: set[str], now_ns: int) -> bool:
-        return now_ns >= self.serving_from_ns and rendezvous_owner(robot, live) == self.me
+    members: Members
 
 
 def newest_per_robot(embeddings: list[p.Embedding]) -> set[int]:
@@ -222,8 +205,6 @@ def run_head(
     so to the rest of the system it is the same as a process of its own. Kinds run in
     ``HEAD_KINDS`` order, policy first: the action is published before the map is computed.
     """
-    import zenoh
-
     from export.bundle import load_bundle
     from server import metrics as m
     from server.process import enqueue_queries, enqueue_samples, instance_id, release_free_heap
@@ -240,25 +221,14 @@ def run_head(
         me = instance_id(kind)
         graph = bundle.heads[kind]
         discrete = cfg.action == "discrete"
-        served[kind] = ServedKind(HeadCore(kind, graph, me, map_extent_m=cfg.map_extent_m, discrete=discrete), me)
+        core = HeadCore(kind, graph, me, map_extent_m=cfg.map_extent_m, discrete=discrete)
+        served[kind] = ServedKind(core, Members(me))
     for head in served.values():  # ONNX Runtime's first call is slow: not on a robot's first output
         head.core.graph(*(np.zeros(t.concrete_shape(1), np.float32) for t in head.core.graph.spec.inputs))
     q: queue.Queue = queue.Queue(maxsize=4096)
-    lock = threading.Lock()
     rejected: Counter[str] = Counter()  # by error code
     superseded = 0  # embeddings left unanswered: a newer one of the same robot came in the same drain
     digest = bundle.manifest_sha256
-
-    def watch_replicas(replicas: set[str]) -> Any:
-        def on_replica(sample: Any) -> None:  # only a set update under a lock: no Zenoh calls here
-            replica = p.instance_from_liveliness_key(sample.key_expr)
-            with lock:
-                if sample.kind == zenoh.SampleKind.PUT:
-                    replicas.add(replica)
-                else:
-                    replicas.discard(replica)
-
-        return on_replica
 
     session = open_session(zenoh_options)
     try:
@@ -270,7 +240,7 @@ def run_head(
         for kind, head in served.items():
             session.declare_queryable(p.head_predict_key(kind), enqueue_queries(q, f"predict/{kind}"))
             session.liveliness().declare_subscriber(
-                p.liveliness_selector(f"head/{kind}"), watch_replicas(head.replicas), history=True
+                p.liveliness_selector(f"head/{kind}"), head.members.watcher(), history=True
             )
         tokens: list[Any] = []
         # An odometry replica first follows the owners' poses for a while, unseen, so the robots
@@ -282,15 +252,15 @@ def run_head(
         log.info(
             "heads %s (%s) serving %s",
             ", ".join(kinds),
-            ", ".join(head.me for head in served.values()),
+            ", ".join(head.members.me for head in served.values()),
             p.EMBEDDING_SUBSCRIPTION,
         )
         while not stop.is_set():
             now = p.now_ns()
             if not tokens and now >= announce_ns:
                 for kind, head in served.items():
-                    tokens.append(session.liveliness().declare_token(p.liveliness_key(f"head/{kind}", head.me)))
-                    head.serving_from_ns = p.now_ns() + int(JOIN_GRACE_S * 1e9)
+                    tokens.append(session.liveliness().declare_token(p.liveliness_key(f"head/{kind}", head.members.me)))
+                    head.members.join()
             if now - last_expiry > 1e9:
                 last_expiry = now
                 cores = [head.core for head in served.values()]
@@ -298,7 +268,7 @@ def run_head(
                     log.info("robot %s silent for %.0f s: its %s state is dropped", robot, state_ttl_s, "/".join(kinds))
                 dropped = {"queue_full": getattr(q, "dropped", 0), "superseded": superseded}
                 totals = {m.REJECTED: dict(rejected), m.DROPPED: dropped}
-                m.publish_counters(session, "head", next(iter(served.values())).me, digest, totals)
+                m.publish_counters(session, "head", next(iter(served.values())).members.me, digest, totals)
             try:
                 items = [q.get(timeout=0.1)]
             except queue.Empty:
@@ -308,8 +278,7 @@ def run_head(
                     items.append(q.get_nowait())
                 except queue.Empty:
                     break
-            with lock:
-                live = {kind: head.replicas | {head.me} for kind, head in served.items()}
+            live = {kind: head.members.live() for kind, head in served.items()}
             if "odometry" in served and (len(live["odometry"]) > 1) != (poses is not None):
                 if poses is None:
                     poses = session.declare_subscriber(p.output_subscription("odometry"), enqueue_samples(q, "pose"))
@@ -339,21 +308,23 @@ def run_head(
             superseded += len(embeddings) - len(newest)
             now = p.now_ns()
             for kind, head in served.items():
-                if now < head.serving_from_ns:  # joining: ready the publishers of the robots it will take
+                if now < head.members.serving_from_ns:  # joining: ready the publishers of the robots it will take
                     for e in (embeddings[i] for i in newest):
-                        if (e.robot, kind) not in publishers and rendezvous_owner(e.robot, live[kind]) == head.me:
+                        if (e.robot, kind) not in publishers and rendezvous_owner(
+                            e.robot, live[kind]
+                        ) == head.members.me:
                             publishers[e.robot, kind] = declare_fast_publisher(session, p.output_key(e.robot, kind))
                 # Odometry integrates every embedding of every robot, in case it takes one over.
                 mine = [
                     i
                     for i, e in enumerate(embeddings)
-                    if kind == "odometry" or (i in newest and head.owns(e.robot, live[kind], now))
+                    if kind == "odometry" or (i in newest and head.members.owns(e.robot, live[kind], now))
                 ]
                 if not mine:
                     continue
                 outputs = head.core.run([embeddings[i] for i in mine], [recv[i] for i in mine])
                 for i, out in zip(mine, outputs, strict=True):
-                    if i not in newest or not head.owns(out.robot, live[kind], now):
+                    if i not in newest or not head.members.owns(out.robot, live[kind], now):
                         continue
                     if (out.robot, kind) not in publishers:
                         publishers[out.robot, kind] = declare_fast_publisher(session, p.output_key(out.robot, kind))
@@ -386,7 +357,7 @@ def adopt_pose(odometry: ServedKind, payload: bytes) -> None:
         out = p.decode_pose(payload)
     except p.ProtocolError:
         return
-    if out.replica != odometry.me:
+    if out.replica != odometry.members.me:
         odometry.core.adopt(out)
 
 

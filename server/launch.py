@@ -6,6 +6,11 @@ head workers (one process per kind, or all kinds in one), the monitor and the ga
 ``pact serve ...`` process. :class:`StackPlan` says which and with what options;
 :mod:`server.supervisor` starts and watches them.
 
+Several backbones (``backbones``): the first still listens on the endpoint; the others connect
+to it and listen on a free loopback port, as every peer listens on one, so gossip links each
+process to every other directly. Killing any backbone, the hub included, leaves the others
+linked to the robots and heads (docs/server.md#several-backbones).
+
 Secure (``security``: a `pact security init` directory): a router listens on the endpoint with
 the access control, and every server is its client over mTLS with its role's certificate and
 config (docs/security.md): the router is where the access control holds.
@@ -29,7 +34,9 @@ class StackPlan:
     ``heads_together``: every head kind in one process (one embedding decode per robot-step;
     the layout a small machine wants). ``replicas``: head kinds to run one more process of
     each, named ``<kind>-2``, ``<kind>-3``...: replicas share the robots, and take over each
-    other's when one dies (server/heads.py). ``gateway_port`` / ``metrics_port`` None: no gateway /
+    other's when one dies (server/heads.py). ``backbones``: how many backbone processes,
+    named ``backbone``, ``backbone-2``...; they share the robots the same way (server/backbone.py).
+    ``gateway_port`` / ``metrics_port`` None: no gateway /
     no monitor. ``listen_ephemeral``: every process but the backbone also listens on a free
     loopback port, so peers reach each other directly instead of through the backbone.
     ``zenoh_config``: one Zenoh config file for every process; ``security``: a `pact security
@@ -41,6 +48,7 @@ class StackPlan:
     heads: tuple[str, ...] = HEAD_KINDS
     heads_together: bool = False
     replicas: tuple[str, ...] = ()
+    backbones: int = 1
     metrics_port: int | None = 9464
     gateway_port: int | None = 8000
     backbone_args: tuple[str, ...] = ()
@@ -59,6 +67,12 @@ class StackPlan:
         unknown = set(self.replicas) - set(self.heads)
         if unknown:
             raise ValueError(f"replicas of heads this stack does not run: {sorted(unknown)} (it runs {self.heads})")
+        if self.backbones < 1:
+            raise ValueError(f"a stack needs at least one backbone, got {self.backbones}")
+
+    def backbone_names(self) -> list[str]:
+        """``backbone`` (the hub without ``security``), then ``backbone-2``, ``backbone-3``..."""
+        return ["backbone", *(f"backbone-{n}" for n in range(2, self.backbones + 1))]
 
     def head_processes(self) -> dict[str, tuple[str, ...]]:
         """Process name -> the head kinds it serves."""
@@ -71,7 +85,7 @@ class StackPlan:
     def names(self) -> list[str]:
         """Every process, in start order (the backbone first: the others connect to it)."""
         names = ["router"] if self.security is not None else []
-        names += ["backbone", *self.head_processes()]
+        names += [*self.backbone_names(), *self.head_processes()]
         if self.metrics_port is not None:
             names.append("monitor")
         if self.gateway_port is not None:
@@ -79,18 +93,23 @@ class StackPlan:
         return names
 
     def command(self, name: str) -> list[str]:
-        """The ``pact serve`` command line of process ``name``: ``backbone``, ``heads`` (all of
+        """The ``pact serve`` command line of process ``name``: a backbone, ``heads`` (all of
         :attr:`heads` in one process), a head kind alone (also beside a ``heads`` process, as a
         second replica), ``monitor``, ``gateway`` or (secure) ``router``."""
         secure = self.security is not None
         if name == "router" and secure:
             return python_command("pact", "serve", "router", "--listen", self.endpoint, *self._config("router"))
-        if name == "backbone":
-            hub = ["--connect" if secure else "--listen", self.endpoint]
-            backbone = ["--bundle", str(self.bundle), *hub, *self.backbone_args, *self._config("backbone")]
-            return python_command("pact", "serve", "backbone", *backbone)
         ephemeral = self.listen_ephemeral and not secure  # a client of the router listens on nothing
         peer = ["--connect", self.endpoint, *(["--listen", EPHEMERAL_ENDPOINT] if ephemeral else [])]
+        if name in self.backbone_names():
+            if secure:
+                hub = ["--connect", self.endpoint]
+            elif name == "backbone":
+                hub = ["--listen", self.endpoint]
+            else:  # its own port too, so its links do not all go through the hub
+                hub = ["--connect", self.endpoint, "--listen", EPHEMERAL_ENDPOINT]
+            backbone = ["--bundle", str(self.bundle), *hub, *self.backbone_args, *self._config("backbone")]
+            return python_command("pact", "serve", "backbone", *backbone)
         kinds = self.heads if name == "heads" else self.head_processes().get(name) or self._kind(name)
         if kinds is not None:
             head = [*kinds, "--bundle", str(self.bundle), *peer, *self._config("head")]

@@ -50,7 +50,8 @@ PROCESS_COUNTERS: dict[str, tuple[str, str | None]] = {
     REJECTED: ("messages rejected with a reason on pact/<robot>/error or to a query, by error code", "code"),
     DROPPED: (
         "messages dropped unserved: stale (older than the window when the tokenizer got to them), "
-        "superseded (a head behind answers only a robot's newest embedding) or queue_full (the input queue was full)",
+        "superseded (a head behind answers only a robot's newest embedding), queue_full (the input queue was full) "
+        "or not_mine (a robot another backbone serves)",
         "reason",
     ),
     TRUNK_CALLS: ("trunk calls (micro-batches)", None),

@@ -71,6 +71,7 @@ class Stack:
         backbone_args: tuple[str, ...] = (),
         security: Path | None = None,
         endpoint: str | None = None,
+        backbones: int = 1,
     ):
         self.gateway_port = free_port()
         self.metrics_port = free_port()
@@ -90,6 +91,7 @@ class Stack:
             ),  # fmt: skip
             monitor_args=("--window-s", "5"),
             security=security,
+            backbones=backbones,
         )
         self.endpoint = self.plan.endpoint
         self.tmp = tmp
@@ -108,8 +110,9 @@ class Stack:
         if "router" in self.plan.names():
             self.start("router")
             time.sleep(0.3)
-        self.start("backbone")
-        time.sleep(0.3)
+        for name in self.plan.backbone_names():
+            self.start(name)
+            time.sleep(0.3)
         for name in (*heads, "monitor", "gateway"):
             self.start(name)
         wait_until(self.healthy, 60, "every server to be alive (see the logs in " + str(self.tmp) + ")", 0.3)

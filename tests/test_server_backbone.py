@@ -6,7 +6,8 @@ from server_fixtures import make_scan, small_bundle  # noqa: F401 - pytest fixtu
 
 from server import protocol as p
 from server.backbone import BackboneConfig, BackboneCore
-from server.heads import HeadCore, integrate_pose, rendezvous_owner
+from server.heads import HeadCore, integrate_pose
+from server.ownership import rendezvous_owner
 from server.window import RobotWindow
 
 

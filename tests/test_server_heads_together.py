@@ -10,7 +10,7 @@ import pytest
 from server_fixtures import Driver, RobotFleet, Stack, post_predict, small_bundle, wait_until  # noqa: F401
 
 from export.bundle import manifest_config, read_manifest
-from server.heads import rendezvous_owner
+from server.ownership import rendezvous_owner
 
 pytestmark = pytest.mark.timeout(150)
 

@@ -28,7 +28,7 @@ from server_fixtures import (  # noqa: F401
 
 from server import gateway
 from server import protocol as p
-from server.heads import rendezvous_owner
+from server.ownership import rendezvous_owner
 
 pytestmark = pytest.mark.timeout(120)
 

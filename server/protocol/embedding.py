@@ -34,6 +34,8 @@ class Embedding:
     this robot's scans the backbone has dropped since it started (queue full, older than K).
     ``origin_pose`` is the pose the robot's reset scan set for this window (odometry starts the
     session there); None when the window began without one (first contact, gap, expiry).
+    ``backbone`` is the instance id of the backbone that sent it ("" in a /predict answer):
+    with several backbones, which one serves the robot.
     """
 
     robot: str
@@ -49,6 +51,7 @@ class Embedding:
     dropped: int = 0
     stamps: dict[str, int] = field(default_factory=dict)
     origin_pose: tuple[float, float, float] | None = None
+    backbone: str = ""
 
     @property
     def step(self) -> int:
@@ -73,6 +76,7 @@ def encode_embedding(e: Embedding) -> bytes:
             "skipped": int(e.skipped),
             "dropped": int(e.dropped),
             "stamps": dict(e.stamps),
+            **({"backbone": e.backbone} if e.backbone else {}),
             **({"origin_pose": [float(v) for v in e.origin_pose]} if e.origin_pose is not None else {}),
         }
     )
@@ -98,6 +102,7 @@ def decode_embedding(payload: bytes) -> Embedding:
         skipped=m.get("skipped", 0),
         dropped=m.get("dropped", 0),
         stamps=stamps_field(m, what),
+        backbone=str(m.get("backbone", "")),
         origin_pose=pose_field(m["origin_pose"], "field 'origin_pose'", what)
         if m.get("origin_pose") is not None
         else None,
