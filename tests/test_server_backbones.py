@@ -7,7 +7,7 @@ import time
 
 import httpx
 import pytest
-from server_fixtures import Driver, RobotFleet, Stack, scrape, small_bundle, wait_until  # noqa: F401
+from server_fixtures import Driver, RobotFleet, Stack, post_predict, scrape, small_bundle, wait_until  # noqa: F401
 
 from server.ownership import rendezvous_owner
 
@@ -36,6 +36,10 @@ def test_two_backbones_split_the_robots_and_one_takes_over_when_the_other_is_kil
         for r in ROBOTS:
             assert {e.backbone for e in fleet.outputs(r, "embedding")} == {owner[r]}
             assert [a.seq for a in fleet.outputs(r, "action")] == list(range(10))
+
+        # /predict and /model: both backbones' queryables answer; the gateway uses one reply.
+        assert post_predict(stack.url, d.sent[ROBOTS[0]][-4:]).status_code == 200
+        assert httpx.get(f"{stack.url}/model", timeout=5).status_code == 200
 
         def counters() -> dict[str, float]:  # per backbone process, from the monitor's exposition
             got = scrape(f"http://127.0.0.1:{stack.metrics_port}")
