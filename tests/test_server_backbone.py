@@ -199,3 +199,30 @@ def test_a_reset_during_a_tokenizer_call_voids_its_tokens(bundle):
     assert core.tokenize_chunk(0) == 3
     assert core.windows["a"].length == 0 and not core.ready and not core.tokenizing
     assert core.tokenize_chunk(0) == 0  # nothing left to take
+
+
+def test_a_disowned_robot_loses_its_window_and_starts_afresh_when_it_comes_back(bundle):
+    core = BackboneCore(bundle, BackboneConfig())
+    rng = np.random.default_rng(5)
+    for seq in range(3):
+        core.add_scan("r", p.encode_scan(make_scan(seq, rng)), p.now_ns())
+        (first,) = core.step(p.now_ns())
+    core.disown("r")  # another backbone owns it now
+    assert "r" not in core.windows and core.not_mine == 1
+    core.add_scan("r", p.encode_scan(make_scan(3, rng)), p.now_ns())  # it came back
+    (again,) = core.step(p.now_ns())
+    assert again.step == 0 and again.session != first.session and core.rejected == {}
+
+
+def test_extra_backbones_connect_to_the_hub_and_listen_on_their_own_port(tmp_path):
+    from server.launch import StackPlan
+    from server.transport import EPHEMERAL_ENDPOINT
+
+    plan = StackPlan(tmp_path, "tcp/127.0.0.1:7000", backbones=3)
+    assert plan.names()[:4] == ["backbone", "backbone-2", "backbone-3", "policy"]
+    hub, second = plan.command("backbone"), plan.command("backbone-3")
+    assert hub[hub.index("--listen") + 1] == "tcp/127.0.0.1:7000" and "--connect" not in hub
+    assert second[second.index("--connect") + 1] == "tcp/127.0.0.1:7000"
+    assert second[second.index("--listen") + 1] == EPHEMERAL_ENDPOINT
+    with pytest.raises(ValueError, match="at least one backbone"):
+        StackPlan(tmp_path, backbones=0)
