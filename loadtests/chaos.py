@@ -319,7 +319,7 @@ def run(robots: int, faults: list[str] | None, observe_s: float, settle_s: float
     pool = scan_pool(trajectories=min(robots, 4), steps=400)
     results: dict = {"robots": robots, "rate_hz": SCAN_RATE_HZ, "observe_s": observe_s, "faults": {}}
     with ServiceGroup(log_dir) as group:
-        stack = UpStack(group, bundle)
+        stack = UpStack(group, bundle, together=False)  # each head kind is killed on its own
         session = open_session(peer_options(stack.port))
         fleet = None
         try:

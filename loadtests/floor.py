@@ -70,6 +70,14 @@ def compute_floor(bundle_path: Path, variant: str, robots: int, rate_hz: float, 
     }
 
 
+def served_per_step(floor: dict, cpu_cores: dict[str, float], robots: int, rate_hz: float) -> dict:
+    """CPU per robot-step of the served stack (every server process, not the load generator)
+    beside the compute floor's, and their ratio: what moving the bytes costs over the model."""
+    served = sum(c for name, c in cpu_cores.items() if name != "loadgen") * 1000.0 / (robots * rate_hz)
+    floor_ms = floor["core_ms_per_period"] / floor["robots"]
+    return {"served_ms": round(served, 3), "floor_ms": round(floor_ms, 3), "ratio": round(served / floor_ms, 2)}
+
+
 def describe(floor: dict, cpus: int) -> str:
     """Two lines for the load test's output."""
     heads = sum(floor["heads_ms"].values())

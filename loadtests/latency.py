@@ -69,6 +69,9 @@ def print_summary(results: dict) -> None:
     print(f"  {describe(results['compute_floor'], cpus)}")
     cores = results["cpu_cores"]
     print(f"  CPU cores {sum(cores.values()):.2f} in all: " + ", ".join(f"{n} {c}" for n, c in cores.items()))
+    per_step = results["cpu_per_robot_step_ms"]
+    print(f"  CPU per robot-step: served {per_step['served_ms']} ms, compute floor {per_step['floor_ms']} ms "
+          f"(x{per_step['ratio']})")  # fmt: skip
     print(f"  backbone CPU {results['backbone_cpu_cores']} cores; achieved {results['achieved_gflops']} GFLOP/s "
           f"of a {results['gemm_peak']['gflops']:.0f} GFLOP/s GEMM peak")  # fmt: skip
     if "baseline" in results:
@@ -174,7 +177,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from loadtests.floor import compute_floor, describe
+    from loadtests.floor import compute_floor, describe, served_per_step
     from loadtests.flops import gemm_peak_gflops
     from loadtests.traffic import traffic_pool
     from server.supervisor import handle_termination
@@ -222,6 +225,7 @@ def main(argv: list[str] | None = None) -> int:
         "gemm_peak": peak,
         **step_numbers(cfg, args.rate, peak, main_run),
         "compute_floor": floor,
+        "cpu_per_robot_step_ms": served_per_step(floor, main_run["cpu_cores"], args.robots, args.rate),
         "modality": cfg.observation,
         "preset": cfg.preset,
         "phases": "aligned" if args.aligned else "random",

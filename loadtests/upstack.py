@@ -16,10 +16,12 @@ from server.supervisor import ServiceGroup, python_command
 class UpStack:
     """A real `pact up` (with its supervisor) on free loopback ports, plus extra head replicas."""
 
-    def __init__(self, group: ServiceGroup, bundle: Path):
+    def __init__(self, group: ServiceGroup, bundle: Path, together: bool | None = None):
+        """``together``: the heads' layout (None: `pact up`'s default for this machine)."""
         self.group, self.bundle = group, bundle
         self.port, self.metrics_port, self.gateway_port = free_port(), free_port(), free_port()
-        up = ["up", "--bundle", str(bundle), "--endpoint", endpoint(self.port)]
+        layout = () if together is None else ("--heads-together" if together else "--heads-apart",)
+        up = ["up", "--bundle", str(bundle), "--endpoint", endpoint(self.port), *layout]
         up += ["--metrics-port", str(self.metrics_port), "--gateway-port", str(self.gateway_port)]
         self.up = group.start("pact-up", python_command("pact", *up))
 
@@ -38,9 +40,7 @@ class UpStack:
                 except OSError:
                     continue
                 if "serve" in argv:
-                    rest = argv[argv.index("serve") + 1 :]
-                    role = rest[1] if rest[0] == "head" else rest[0]
-                    roles.setdefault(role, []).append(int(child))
+                    roles.setdefault(role_of(argv[argv.index("serve") + 1 :]), []).append(int(child))
         return roles
 
     def signal(self, role: str, sig: int) -> None:
@@ -61,6 +61,15 @@ class UpStack:
             return httpx.get(f"http://127.0.0.1:{self.gateway_port}/healthz", timeout=0.5).status_code == 200
         except httpx.HTTPError:
             return False
+
+
+def role_of(serve_args: list[str]) -> str:
+    """backbone, monitor, gateway, a head kind, or ``heads`` (one process of several kinds), from
+    what follows ``pact serve`` on a command line."""
+    if serve_args[0] != "head":
+        return serve_args[0]
+    kinds = [a for a in serve_args[1:] if a in p.HEAD_KINDS]
+    return kinds[0] if len(kinds) == 1 else "heads"
 
 
 def live_instances(session, role: str) -> int:

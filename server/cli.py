@@ -234,10 +234,12 @@ def up(
     threads: int = typer.Option(1, help="Backbone's ONNX Runtime intra-op threads per graph."),
     variant: str = typer.Option("fp32", help="Backbone's tokenizer/trunk variant: fp32, int8 or bf16."),
     heads_together: bool = typer.Option(
-        False,
-        "--heads-together",
-        help="The three heads as one process sharing one embedding subscription: fewer cores per robot on a "
-        "small machine (docs/server.md).",
+        None,
+        "--heads-together/--heads-apart",
+        help="The three heads as one process sharing one embedding subscription (fewer cores per robot), or one "
+        "process per kind (isolation). Default: together on a machine of 4 cores or fewer, apart above "
+        "(docs/server.md).",
+        show_default=False,
     ),
     replica: list[str] = typer.Option(
         [],
@@ -273,7 +275,7 @@ def up(
 ) -> None:
     """Run backbone, policy/odometry/mapping heads, monitor and gateway on this machine (no router;
     with --secure, behind a router over mTLS), restarting any that fails."""
-    from server.launch import StackPlan
+    from server.launch import StackPlan, heads_together_by_default
     from server.process import setup_logging, stop_event_on_signals
     from server.security.layout import DEFAULT_ROUTER_ENDPOINT
     from server.supervisor import RestartPolicy
@@ -289,7 +291,7 @@ def up(
         plan = StackPlan(
             bundle,
             endpoint or (DEFAULT_ROUTER_ENDPOINT if secure is not None else DEFAULT_ENDPOINT),
-            heads_together=heads_together,
+            heads_together=heads_together_by_default() if heads_together is None else heads_together,
             replicas=tuple(replica),
             backbones=backbones,
             metrics_port=metrics_port,

@@ -18,6 +18,7 @@ config (docs/security.md): the router is where the access control holds.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,6 +26,17 @@ from server.protocol import HEAD_KINDS
 from server.security.layout import SecurityDir
 from server.supervisor import python_command
 from server.transport import DEFAULT_ENDPOINT, EPHEMERAL_ENDPOINT
+
+# On this many cores or fewer `pact up` runs the three heads as one process: there, receiving
+# each embedding once instead of three times is what limits the robots served (25 robots of the
+# default model on 2 cores: 48-61 of 6500 late apart, none together; docs/loadtest.md).
+SMALL_MACHINE_CPUS = 4
+
+
+def heads_together_by_default(cpus: int | None = None) -> bool:
+    """The head layout `pact up` picks: together on a small machine, apart (isolation, one core
+    each) on a bigger one."""
+    return (cpus or os.cpu_count() or 1) <= SMALL_MACHINE_CPUS
 
 
 @dataclass(frozen=True)

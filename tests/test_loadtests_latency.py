@@ -43,3 +43,7 @@ def test_short_load_test_writes_the_promised_json(tmp_path):
     assert floor["core_ms_per_period"] == pytest.approx(parts, abs=0.01)
     assert floor["cores_busy"] == pytest.approx(floor["core_ms_per_period"] / floor["period_ms"], abs=1e-3)
     assert floor["period_ms"] == pytest.approx(1000 / 13, abs=1e-3) and floor["one_robot_ms"] > 0
+    per_step = r["cpu_per_robot_step_ms"]  # served CPU beside the floor's, per robot-step
+    served = sum(c for name, c in r["cpu_cores"].items() if name != "loadgen") * 1000 / (2 * 13)
+    assert per_step["served_ms"] == pytest.approx(served, rel=0.01) and per_step["floor_ms"] > 0
+    assert per_step["ratio"] == pytest.approx(per_step["served_ms"] / per_step["floor_ms"], rel=0.01)

@@ -9,10 +9,15 @@ import psutil
 import pytest
 from server_fixtures import ROOT, free_port, small_bundle, wait_until  # noqa: F401
 
+from server.launch import heads_together_by_default
+
 pytestmark = pytest.mark.timeout(120)
 
 
-def start_up(bundle, tmp_path, extra: tuple[str, ...] = (), processes: int = 6):
+def start_up(bundle, tmp_path, extra: tuple[str, ...] = (), processes: int | None = None):
+    """`pact up` with ``extra`` flags; ``processes``: the children it must have (default: the
+    backbone, the heads as this machine's default layout has them, monitor, gateway)."""
+    processes = processes or (4 if heads_together_by_default() else 6)
     port = free_port()
     argv = [
         sys.executable,
@@ -94,3 +99,12 @@ def test_pact_up_restart_never_stops_everything_when_one_dies(small_bundle, tmp_
     assert proc.wait(30) == 1
     gone, alive = psutil.wait_procs(children, timeout=10)
     assert not alive, f"orphans: {alive}"
+
+
+def test_the_heads_run_together_on_a_small_machine_and_apart_on_a_big_one(small_bundle, tmp_path):  # noqa: F811
+    assert heads_together_by_default(2) and heads_together_by_default(4) and not heads_together_by_default(8)
+    proc, children = start_up(small_bundle, tmp_path, ("--heads-apart",), processes=6)
+    heads = [c for c in children if "head" in c.cmdline()]
+    assert sorted(c.cmdline()[c.cmdline().index("head") + 1] for c in heads) == ["mapping", "odometry", "policy"]
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(30) == 0
