@@ -3,7 +3,8 @@ client path (scan published -> action received) in the same run, then N bridged 
 
     python loadtests/ros_latency.py --checkpoint model/default --robots 12 --duration 20
 
-Serves the checkpoint with the local stack (backbone, three heads, monitor), starts one bridge
+Serves the checkpoint with the local stack (backbone, three heads laid out as `pact up` would on
+this machine, monitor), starts one bridge
 process per robot (`pact ros bridge`, each in its own ROS namespace /rK), and plays every robot's
 LiDAR from one rclpy node in this process, robots spread over the 13 Hz period. ROS traffic stays
 on loopback in a random ROS_DOMAIN_ID. Prints p50/p99 per path and deadline misses (a /cmd_vel
@@ -31,6 +32,7 @@ from clients.client import PactClient, Reply  # noqa: E402
 from clients.stack import endpoint, peer_options, serving  # noqa: E402
 from clients.stats import summarize_ms  # noqa: E402
 from loadtests.bundles import prepare_model  # noqa: E402
+from server.launch import heads_together_by_default  # noqa: E402
 from server.supervisor import python_command  # noqa: E402
 from sim.sensor import SCAN_RATE_HZ, BeamLayout  # noqa: E402
 
@@ -127,7 +129,7 @@ def run(bundle: Path, robots: int, duration_s: float, log_dir: Path) -> dict:
     env = ros_environment()
     budget_ms = 1000.0 / SCAN_RATE_HZ
     results = {}
-    with serving(bundle, log_dir) as (group, port):
+    with serving(bundle, log_dir, heads_together=heads_together_by_default()) as (group, port):
         names = [f"r{i}" for i in range(robots)]
         for name in names:
             bridge = [
