@@ -38,6 +38,7 @@ from server.ownership import Members, rendezvous_owner
 log = logging.getLogger("pact.server.heads")
 
 ADOPT_S = 0.5  # a new odometry replica follows the others' poses this long before it joins
+MAX_GRAPH_BATCH = 32  # rows per head-graph call (ONNX Runtime's memory grows to the largest call)
 
 
 def integrate_pose(pose: tuple[float, float, float], delta: np.ndarray) -> tuple[float, float, float]:
@@ -78,6 +79,23 @@ class HeadCore:
         if self.kind not in p.HEAD_KINDS:
             raise ValueError(f"head kind must be one of {', '.join(p.HEAD_KINDS)}, got {self.kind!r}")
 
+    def call(self, *inputs: np.ndarray) -> np.ndarray:
+        """The head graph over any number of rows, in calls of at most ``MAX_GRAPH_BATCH``: ONNX
+        Runtime keeps the memory of the largest call it has run, so a backlog after a stall
+        (odometry integrates every step of every robot) must not set a new high-water mark."""
+        rows = inputs[0].shape[0]
+        if rows <= MAX_GRAPH_BATCH:
+            return self.graph(*inputs)
+        parts = [self.graph(*(x[i : i + MAX_GRAPH_BATCH] for x in inputs)) for i in range(0, rows, MAX_GRAPH_BATCH)]
+        return np.concatenate(parts)
+
+    def warm_up(self) -> None:
+        """Run the graph once at every batch size up to ``MAX_GRAPH_BATCH``: the first call is
+        slow (not on a robot's first output), and ONNX Runtime keeps memory per batch size it has
+        seen, so this sizes it now instead of later under load (the RSS a soak sees stays flat)."""
+        for batch in range(1, MAX_GRAPH_BATCH + 1):
+            self.graph(*(np.zeros(t.concrete_shape(batch), np.float32) for t in self.graph.spec.inputs))
+
     def reset(self, robot: str, pose: tuple[float, float, float]) -> None:
         self.tracks[robot] = OdometryTrack(pose=pose, last_seen_ns=p.now_ns())
 
@@ -112,7 +130,7 @@ class HeadCore:
         if self.kind == "odometry":
             return self._odometry(embeddings, recv_ns)
         newest = np.stack([e.states[-1] for e in embeddings])
-        result = self.graph(newest)
+        result = self.call(newest)
         done = p.now_ns()
         outputs: list[p.HeadOutput] = []
         for e, r, row in zip(embeddings, recv_ns, result, strict=True):
@@ -147,7 +165,7 @@ class HeadCore:
             prev = np.stack([embeddings[m].states[i - 1] for m, i in pairs])
             prev_action = np.stack([embeddings[m].actions[i - 1] for m, i in pairs])
             state = np.stack([embeddings[m].states[i] for m, i in pairs])
-            deltas = self.graph(prev, prev_action, state)
+            deltas = self.call(prev, prev_action, state)
         done = p.now_ns()
         by_message: dict[int, list[np.ndarray]] = {}
         for (m, _), delta in zip(pairs, deltas, strict=True):
@@ -214,7 +232,6 @@ def run_head(
     if not kinds:
         raise ValueError(f"head kinds must be among {', '.join(p.HEAD_KINDS)}")
     bundle = load_bundle(bundle_path, graphs=kinds, intra_op_threads=threads)
-    release_free_heap()
     cfg = bundle.config
     served: dict[str, ServedKind] = {}
     for kind in kinds:
@@ -223,8 +240,9 @@ def run_head(
         discrete = cfg.action == "discrete"
         core = HeadCore(kind, graph, me, map_extent_m=cfg.map_extent_m, discrete=discrete)
         served[kind] = ServedKind(core, Members(me))
-    for head in served.values():  # ONNX Runtime's first call is slow: not on a robot's first output
-        head.core.graph(*(np.zeros(t.concrete_shape(1), np.float32) for t in head.core.graph.spec.inputs))
+    for head in served.values():
+        head.core.warm_up()
+    release_free_heap()  # what loading and warming up freed
     q: queue.Queue = queue.Queue(maxsize=4096)
     rejected: Counter[str] = Counter()  # by error code
     superseded = 0  # embeddings left unanswered: a newer one of the same robot came in the same drain

@@ -55,3 +55,11 @@ def test_only_each_robots_newest_embedding_is_answered():
 
     drained = [emb("a", 5), emb("b", 9), emb("a", 6), emb("a", 0)]  # a restarted: 0 came last
     assert newest_per_robot(drained) == {1, 3}
+
+
+def test_a_backlog_is_run_in_bounded_calls_with_the_same_result(bundle):
+    from server.heads import MAX_GRAPH_BATCH
+
+    core = HeadCore("policy", bundle.heads["policy"], "me")
+    rows = np.random.default_rng(4).normal(size=(2 * MAX_GRAPH_BATCH + 5, bundle.config.n_embd)).astype(np.float32)
+    assert np.allclose(core.call(rows), core.graph(rows), atol=1e-6)
