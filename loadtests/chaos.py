@@ -63,13 +63,15 @@ LINGER_S = 0.5
 @dataclass
 class Robot:
     name: str
-    stream: tuple[np.ndarray, np.ndarray]
     publisher: object
     phase_s: float
+    lives: list[tuple[np.ndarray, np.ndarray]]  # the (ranges, actions) stream of each life, the last one current
     seq: int = 0
-    life: int = 0
     flood: bool = False
-    lives: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)  # the stream of each life
+
+    @property
+    def life(self) -> int:
+        return len(self.lives) - 1
 
     def scan_of(self, life: int, seq: int) -> tuple[np.ndarray, np.ndarray]:
         """(ranges, a_{t-1}) of scan ``seq`` in ``life``: what the robot sent."""
@@ -100,9 +102,7 @@ class Fleet:
         for i, name in enumerate(names):
             stream = pool.robot_stream(i, int(rng.integers(pool.steps)))
             publisher = declare_fast_publisher(session, p.scan_key(name))
-            robot = Robot(name, stream, publisher, float(rng.uniform(0, 1 / SCAN_RATE_HZ)))
-            robot.lives.append(stream)
-            fleet.robots.append(robot)
+            fleet.robots.append(Robot(name, publisher, float(rng.uniform(0, 1 / SCAN_RATE_HZ)), [stream]))
         fleet.thread = threading.Thread(target=fleet._run, name="fleet", daemon=True)
         fleet.thread.start()
         return fleet
@@ -132,10 +132,8 @@ class Fleet:
             robot = self.robots[i]
             if robot.name in self.restart_requests:  # a new life: seq 0, another place in the map
                 self.restart_requests.discard(robot.name)
-                robot.life += 1
                 robot.seq = 0
-                robot.stream = tuple(np.roll(a, a.shape[0] // 3, axis=0) for a in robot.stream)
-                robot.lives.append(robot.stream)
+                robot.lives.append(tuple(np.roll(a, a.shape[0] // 3, axis=0) for a in robot.lives[-1]))
                 self.ledger.file_restart(robot.name, p.now_ns(), robot.life)
             self._publish(robot)
             due[i] += period / FLOOD_FACTOR if robot.flood else period

@@ -29,7 +29,9 @@ def rendezvous_owner(robot: str, instances: set[str]) -> str | None:
     def weight(instance: str) -> bytes:
         return hashlib.blake2b(f"{robot}\0{instance}".encode(), digest_size=8).digest()
 
-    return max(instances, key=weight) if instances else None
+    if len(instances) <= 1:  # the common case, on every message: no hashing
+        return next(iter(instances), None)
+    return max(instances, key=weight)
 
 
 @dataclass
