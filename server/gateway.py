@@ -213,7 +213,7 @@ def create_app(
 
     from server import metrics as m
     from server.process import instance_id
-    from server.transport import open_session
+    from server.transport import close_or_exit, open_session
 
     me = instance_id("gateway")
     registry = CollectorRegistry()
@@ -230,7 +230,7 @@ def create_app(
             yield
         finally:
             state["token"].undeclare()
-            session.close()
+            close_or_exit(session)
 
     app = FastAPI(title="PACT gateway", version=str(p.SCHEMA_VERSION), lifespan=lifespan)
     guard = [bearer_guard(token)]

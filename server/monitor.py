@@ -301,7 +301,7 @@ def run_monitor(
     from prometheus_client import start_http_server
 
     from server.process import enqueue_samples, instance_id
-    from server.transport import open_session
+    from server.transport import close_or_exit, open_session
 
     exporter = PrometheusExporter(config)
     core = MonitorCore(config, observe=exporter.observe)
@@ -341,8 +341,8 @@ def run_monitor(
                     alert_pub.put(p.encode_status(alert))
         token.undeclare()
     finally:
-        session.close()
         server.shutdown()
+        close_or_exit(session)
 
 
 def enqueue_liveliness(q: queue.Queue):

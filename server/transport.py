@@ -29,7 +29,9 @@ Zenoh's runtime does not survive ``fork()``: open sessions in the process that u
 from __future__ import annotations
 
 import json
+import logging
 import os
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -138,6 +140,27 @@ def open_session(options: ZenohOptions | None = None) -> zenoh.Session:
     import zenoh
 
     return zenoh.open((options or ZenohOptions()).config())
+
+
+CLOSE_WITHIN_S = 5.0
+
+
+def close_or_exit(session: zenoh.Session, within_s: float = CLOSE_WITHIN_S) -> None:
+    """Close a stopping server's session; if Zenoh has not closed it within ``within_s``, log
+    that and end the process here.
+
+    ``Session.close`` can wait on a link it is still re-establishing (seen once in CI: a
+    monitor whose backbone had been killed and restarted took over 20 s to stop). A server told
+    to stop must stop, and a process that exits with the session still open can hang at
+    interpreter exit, so it leaves with ``os._exit``: the kernel closes its sockets.
+    """
+    closer = threading.Thread(target=session.close, name="zenoh-close", daemon=True)
+    closer.start()
+    closer.join(within_s)
+    if closer.is_alive():
+        logging.getLogger("pact.server").warning("zenoh session still closing after %.1f s; exiting", within_s)
+        logging.shutdown()
+        os._exit(0)
 
 
 def declare_fast_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:

@@ -104,7 +104,11 @@ class Stack:
     def stop(self, name: str, sig: str = "term") -> int:
         proc = self.procs.pop(name)
         proc.terminate() if sig == "term" else proc.kill()
-        return proc.wait(20)
+        try:
+            return proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            raise AssertionError(f"{name} did not stop within 20 s of SIGTERM; log: {self.log(name)[-3000:]}") from None
 
     def start_all(self, heads: tuple[str, ...] = p.HEAD_KINDS) -> None:
         if "router" in self.plan.names():

@@ -77,3 +77,21 @@ def test_each_server_stops_on_a_sigterm_delivered_to_another_thread(small_bundle
         for proc in procs.values():
             proc.kill()
             proc.wait()
+
+
+def test_a_session_that_will_not_close_does_not_keep_a_stopping_server_alive():
+    """``close_or_exit`` ends the process when ``Session.close`` blocks past its bound: the close
+    here waits on an event nobody sets, as a real close waiting on a dead link would."""
+    script = (
+        "import threading\n"
+        "from server.transport import close_or_exit\n"
+        "class Stuck:\n"
+        "    def close(self):\n"
+        "        threading.Event().wait()\n"
+        "close_or_exit(Stuck(), within_s=0.5)\n"
+        "print('unreachable')\n"
+    )
+    done = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=30)
+    assert done.returncode == 0, done.stderr
+    assert "unreachable" not in done.stdout
+    assert "zenoh session still closing after 0.5 s; exiting" in done.stderr
