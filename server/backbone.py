@@ -394,7 +394,7 @@ def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, 
     from server import metrics as m
     from server.admission import Admission
     from server.process import enqueue_queries, enqueue_samples, instance_id
-    from server.transport import close_or_exit, open_session
+    from server.transport import close_and_exit, open_session
 
     bundle = load_bundle(
         bundle_path, graphs=["tokenizer", "trunk"], intra_op_threads=config.threads, variant=config.variant
@@ -492,7 +492,7 @@ def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, 
         trunk.join(timeout=5)
         token.undeclare()
     finally:
-        close_or_exit(session)
+        close_and_exit(session)
 
 
 def counters(core: BackboneCore, q: queue.Queue) -> dict[str, dict[str, int]]:

@@ -213,7 +213,7 @@ def create_app(
 
     from server import metrics as m
     from server.process import instance_id
-    from server.transport import close_or_exit, open_session
+    from server.transport import close_within, open_session
 
     me = instance_id("gateway")
     registry = CollectorRegistry()
@@ -230,7 +230,7 @@ def create_app(
             yield
         finally:
             state["token"].undeclare()
-            close_or_exit(session)
+            close_within(session)
 
     app = FastAPI(title="PACT gateway", version=str(p.SCHEMA_VERSION), lifespan=lifespan)
     guard = [bearer_guard(token)]
@@ -387,9 +387,14 @@ def run_gateway(zenoh_options: Any, host: str, port: int, timeout_s: float, toke
     """Serve until stopped; says at start-up whether requests need the bearer token."""
     import uvicorn
 
+    from server.transport import end_process
+
     if token is None:
         log.warning("gateway on %s:%d without a bearer token: anyone on this host may call it", host, port)
     else:
         log.info("gateway on %s:%d: every route but the health probes requires the bearer token", host, port)
     app = create_app(zenoh_options, timeout_s=timeout_s, token=token)
-    uvicorn.run(app, host=host, port=port, log_level="info")
+    try:
+        uvicorn.run(app, host=host, port=port, log_level="info")
+    finally:
+        end_process()

@@ -226,7 +226,7 @@ def run_head(
     from export.bundle import load_bundle
     from server import metrics as m
     from server.process import enqueue_queries, enqueue_samples, instance_id, release_free_heap
-    from server.transport import close_or_exit, declare_fast_publisher, open_session
+    from server.transport import close_and_exit, declare_fast_publisher, open_session
 
     kinds = [k for k in p.HEAD_KINDS if k in kinds]
     if not kinds:
@@ -351,7 +351,7 @@ def run_head(
         for token in tokens:
             token.undeclare()
     finally:
-        close_or_exit(session)
+        close_and_exit(session)
 
 
 def forget_silent(

@@ -301,7 +301,7 @@ def run_monitor(
     from prometheus_client import start_http_server
 
     from server.process import enqueue_samples, instance_id
-    from server.transport import close_or_exit, open_session
+    from server.transport import close_and_exit, open_session
 
     exporter = PrometheusExporter(config)
     core = MonitorCore(config, observe=exporter.observe)
@@ -342,7 +342,7 @@ def run_monitor(
         token.undeclare()
     finally:
         server.shutdown()
-        close_or_exit(session)
+        close_and_exit(session)
 
 
 def enqueue_liveliness(q: queue.Queue):

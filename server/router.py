@@ -12,7 +12,7 @@ import threading
 
 from server import protocol as p
 from server.process import instance_id, wait_until_stopped
-from server.transport import ZenohOptions, close_or_exit, open_session
+from server.transport import ZenohOptions, close_and_exit, open_session
 
 log = logging.getLogger("pact.router")
 
@@ -26,4 +26,4 @@ def run_router(options: ZenohOptions, stop: threading.Event) -> None:
         wait_until_stopped(stop)
         token.undeclare()
     finally:
-        close_or_exit(session)
+        close_and_exit(session)

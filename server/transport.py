@@ -31,11 +31,13 @@ from __future__ import annotations
 import json
 import logging
 import os
+import sys
 import threading
+import traceback
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Literal, NoReturn
 
 if TYPE_CHECKING:
     import zenoh
@@ -145,22 +147,37 @@ def open_session(options: ZenohOptions | None = None) -> zenoh.Session:
 CLOSE_WITHIN_S = 5.0
 
 
-def close_or_exit(session: zenoh.Session, within_s: float = CLOSE_WITHIN_S) -> None:
-    """Close a stopping server's session; if Zenoh has not closed it within ``within_s``, log
-    that and end the process here.
+def close_and_exit(session: zenoh.Session, within_s: float = CLOSE_WITHIN_S) -> NoReturn:
+    """End a server process: close its Zenoh session (``close_within``), then ``end_process``.
+    Call it in the ``finally`` of the server's run."""
+    close_within(session, within_s)
+    end_process()
 
-    ``Session.close`` can wait on a link it is still re-establishing (seen once in CI: a
-    monitor whose backbone had been killed and restarted took over 20 s to stop). A server told
-    to stop must stop, and a process that exits with the session still open can hang at
-    interpreter exit, so it leaves with ``os._exit``: the kernel closes its sockets.
-    """
+
+def close_within(session: zenoh.Session, within_s: float = CLOSE_WITHIN_S) -> None:
+    """Close ``session``, waiting at most ``within_s``: ``Session.close`` can wait on a link it
+    is still re-establishing, and a server told to stop must stop."""
     closer = threading.Thread(target=session.close, name="zenoh-close", daemon=True)
     closer.start()
     closer.join(within_s)
     if closer.is_alive():
         logging.getLogger("pact.server").warning("zenoh session still closing after %.1f s; exiting", within_s)
-        logging.shutdown()
-        os._exit(0)
+
+
+def end_process() -> NoReturn:
+    """Exit now, without waiting for other threads: zenoh-python runs callbacks on non-daemon
+    threads that can outlive a closed session, and interpreter exit waits for them for ever
+    (seen in CI and here: heads and a monitor stuck in ``threading._shutdown`` after their
+    backbone was killed and restarted). The code is 0, or 1 with the traceback printed when an
+    exception is on its way out (called in a ``finally`` of a run that failed)."""
+    failed = sys.exc_info()[1]
+    if failed is not None and not isinstance(failed, SystemExit):
+        traceback.print_exception(failed)
+    code = failed.code if isinstance(failed, SystemExit) and isinstance(failed.code, int) else int(failed is not None)
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def declare_fast_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:

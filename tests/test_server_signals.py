@@ -79,19 +79,29 @@ def test_each_server_stops_on_a_sigterm_delivered_to_another_thread(small_bundle
             proc.wait()
 
 
-def test_a_session_that_will_not_close_does_not_keep_a_stopping_server_alive():
-    """``close_or_exit`` ends the process when ``Session.close`` blocks past its bound: the close
-    here waits on an event nobody sets, as a real close waiting on a dead link would."""
-    script = (
-        "import threading\n"
-        "from server.transport import close_or_exit\n"
-        "class Stuck:\n"
-        "    def close(self):\n"
-        "        threading.Event().wait()\n"
-        "close_or_exit(Stuck(), within_s=0.5)\n"
-        "print('unreachable')\n"
-    )
+STUCK = """
+import threading
+from server.transport import close_and_exit
+
+class Stuck:  # a session whose close waits on an event nobody sets, as a close on a dead link can
+    def close(self):
+        threading.Event().wait()
+
+threading.Thread(target=threading.Event().wait).start()  # a non-daemon thread that never ends
+try:
+    {body}
+finally:
+    close_and_exit(Stuck(), within_s=0.5)
+"""
+
+
+@pytest.mark.parametrize(("body", "code"), [("pass", 0), ("raise RuntimeError('the run failed')", 1)])
+def test_a_stopping_server_exits_though_its_session_will_not_close(body, code):
+    """``close_and_exit`` ends the process past a close that blocks and a thread that never ends
+    (zenoh-python's callback threads can outlive a closed session); a failed run exits 1 with
+    its traceback."""
+    script = STUCK.format(body=body)
     done = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=30)
-    assert done.returncode == 0, done.stderr
-    assert "unreachable" not in done.stdout
+    assert done.returncode == code, done.stderr
     assert "zenoh session still closing after 0.5 s; exiting" in done.stderr
+    assert ("RuntimeError: the run failed" in done.stderr) == (code == 1)
