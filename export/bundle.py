@@ -34,13 +34,13 @@ import onnxruntime as ort
 
 from export.spec import (
     ALL_GRAPHS,
-    BATCH,
     BUNDLE_VARIANTS,
     FORMAT,
     FORMAT_VERSION,
     HEAD_GRAPHS,
     MANIFEST_FILE,
     SUPPORTED_OPSETS,
+    SYMBOLIC,
     VARIANT_GRAPHS,
     GraphSpec,
     TensorSpec,
@@ -77,8 +77,12 @@ class Graph:
         return self.spec.name
 
     def __call__(self, *arrays: np.ndarray) -> np.ndarray:
+        return self.run(*arrays)[0]
+
+    def run(self, *arrays: np.ndarray) -> list[np.ndarray]:
+        """Every output, in spec order (a streaming trunk's embeddings and its new cache)."""
         feed = dict(zip(self._input_names, self.spec.checked_inputs(arrays), strict=True))
-        return self.session.run(self._output_names, feed)[0]
+        return self.session.run(self._output_names, feed)
 
 
 class _Heads(dict):
@@ -275,9 +279,9 @@ def _check_session(spec: GraphSpec, session: ort.InferenceSession, path: Path) -
         if got != want:
             raise BundleError(f"{path}: {kind} (name, dtype, rank) are {got}, expected {want}")
         for t_actual, t_expected in zip(actual, expected, strict=True):
-            # Fixed dims must match; the batch dim must be symbolic (ORT reports its name).
+            # Fixed dims must match; the batch (and steps) dims must be symbolic (ORT reports their names).
             fits = (
-                isinstance(actual_dim, str) if expected_dim == BATCH else actual_dim == expected_dim
+                isinstance(actual_dim, str) if expected_dim in SYMBOLIC else actual_dim == expected_dim
                 for actual_dim, expected_dim in zip(t_actual.shape, t_expected.shape, strict=True)
             )
             if not all(fits):

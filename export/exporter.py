@@ -38,12 +38,12 @@ from export.modules import graph_modules
 from export.optimize import VARIANT_MIN_COSINE, accuracy
 from export.passes import point_max_channels_first
 from export.spec import (
-    BATCH,
     FORMAT,
     FORMAT_VERSION,
     HEAD_GRAPHS,
     MANIFEST_FILE,
     OPSET,
+    SYMBOLIC,
     TRUNK_GRAPHS,
     VARIANT_GRAPHS,
     GraphSpec,
@@ -72,7 +72,7 @@ def export_graph(module: torch.nn.Module, spec: GraphSpec, path: Path, opset: in
     """Trace ``module`` on zero inputs of batch 2 (so the batch dimension stays symbolic), write
     it to ``path`` with the spec's tensor names and shapes, and apply the exact rewrites of
     ``export.passes``; returns how many nodes each rewrite replaced."""
-    args = tuple(torch.zeros(t.concrete_shape(2)) for t in spec.inputs)
+    args = tuple(torch.zeros(t.concrete_shape(2, 3)) for t in spec.inputs)
     tensors = spec.inputs + spec.outputs
     with warnings.catch_warnings():
         # The TorchScript exporter warns that it is deprecated in favour of dynamo; see the docstring.
@@ -84,7 +84,7 @@ def export_graph(module: torch.nn.Module, spec: GraphSpec, path: Path, opset: in
             dynamo=False,
             input_names=[t.name for t in spec.inputs],
             output_names=[t.name for t in spec.outputs],
-            dynamic_axes={t.name: {0: BATCH} for t in tensors},
+            dynamic_axes={t.name: {i: d for i, d in enumerate(t.shape) if d in SYMBOLIC} for t in tensors},
             opset_version=opset,
             do_constant_folding=True,
         )
@@ -107,8 +107,8 @@ def _stamp_shapes(model: onnx.ModelProto, spec: GraphSpec) -> None:
         for value, tensor in zip(values, tensors, strict=True):
             dims = value.type.tensor_type.shape.dim
             for dim, want in zip(dims, tensor.shape, strict=True):
-                if want == BATCH:
-                    dim.dim_param = BATCH
+                if want in SYMBOLIC:
+                    dim.dim_param = want
                 else:
                     dim.dim_value = int(want)
 
@@ -291,6 +291,8 @@ def export_bundle(
     if unknown:
         raise ExportError(f"unknown head(s) {', '.join(unknown)}; heads are {', '.join(HEAD_GRAPHS)}")
     names = [*TRUNK_GRAPHS, *heads]
+    if (int8 or bf16) and model.cfg.trunk == "streaming":
+        raise ExportError("int8 and bf16 variants are for the window trunk; this model's trunk is streaming")
     recording = None
     if data is not None:
         try:

@@ -5,8 +5,10 @@ the exporter and the tests all read the names from here. Torch-free on purpose (
 the server import it).
 
 Shapes use the string ``"B"`` for the dynamic batch dimension; every other dimension is fixed
-by the model config (the trunk's window length K included: positions are absolute within a
-window, so a shorter window is padded to K rather than exported with a dynamic length).
+by the model config (the window trunk's length K included: positions are absolute within a
+window, so a shorter window is padded to K rather than exported with a dynamic length), except
+``"T"``, the number of new steps a streaming trunk's call takes (one per robot normally, more
+for a robot that fell behind, K for a /predict window run from an empty cache).
 """
 
 from __future__ import annotations
@@ -18,6 +20,8 @@ import numpy as np
 from model.configuration_pact import PactConfig
 
 BATCH = "B"
+STEPS = "T"
+SYMBOLIC = (BATCH, STEPS)
 DTYPE = "float32"
 MANIFEST_FILE = "manifest.json"
 FORMAT = "pact-bundle"
@@ -58,8 +62,8 @@ class TensorSpec:
     def from_dict(cls, data: dict) -> TensorSpec:
         return cls(name=data["name"], shape=tuple(data["shape"]), dtype=data["dtype"])
 
-    def concrete_shape(self, batch: int) -> tuple[int, ...]:
-        return tuple(batch if dim == BATCH else int(dim) for dim in self.shape)
+    def concrete_shape(self, batch: int, steps: int = 1) -> tuple[int, ...]:
+        return tuple(batch if dim == BATCH else steps if dim == STEPS else int(dim) for dim in self.shape)
 
 
 @dataclass(frozen=True)
@@ -80,8 +84,9 @@ class GraphSpec:
             raise ValueError(f"{self.name} takes {len(self.inputs)} inputs ({names}), got {len(arrays)}")
         arrays = [np.ascontiguousarray(a, dtype=np.float32) for a in arrays]
         batch = arrays[0].shape[0] if arrays[0].ndim else 0
+        steps = arrays[0].shape[1] if STEPS in self.inputs[0].shape and arrays[0].ndim > 1 else 1
         for tensor, array in zip(self.inputs, arrays, strict=True):
-            if array.shape != tensor.concrete_shape(batch):
+            if array.shape != tensor.concrete_shape(batch, steps):
                 want = "[" + ", ".join(str(d) for d in tensor.shape) + "]"
                 raise ValueError(f"{self.name} input {tensor.name!r} must have shape {want}, got {list(array.shape)}")
         return arrays
@@ -98,16 +103,12 @@ def observation_shape(cfg: PactConfig) -> tuple[int, ...]:
 
 def graph_specs(cfg: PactConfig) -> dict[str, GraphSpec]:
     """Every graph a bundle of ``cfg`` can hold, keyed by graph name."""
-    b, k, d, a = BATCH, cfg.context_steps, cfg.n_embd, cfg.action_input_dim
+    b, d, a = BATCH, cfg.n_embd, cfg.action_input_dim
     specs = [
         GraphSpec(
             "tokenizer", (TensorSpec("observation", (b, *observation_shape(cfg))),), (TensorSpec("token", (b, d)),)
         ),
-        GraphSpec(
-            "trunk",
-            (TensorSpec("state_tokens", (b, k, d)), TensorSpec("actions", (b, k, a))),
-            (TensorSpec("embeddings", (b, 2 * k, d)),),
-        ),
+        trunk_spec(cfg),
         GraphSpec("policy", (TensorSpec("state", (b, d)),), (TensorSpec("action", (b, a)),)),
         GraphSpec(
             "odometry",
@@ -121,3 +122,41 @@ def graph_specs(cfg: PactConfig) -> dict[str, GraphSpec]:
         ),
     ]
     return {spec.name: spec for spec in specs}
+
+
+def trunk_spec(cfg: PactConfig) -> GraphSpec:
+    """The window trunk: a padded K-step window -> its 2K embeddings. The streaming trunk: T new
+    steps per robot (each a_{t-1}, then s_t's token) after that robot's cache (keys and values,
+    which slots hold a token, the next token's position) -> X(s_t), X(a_{t-1}) and the cache
+    after them (model/modeling_pact.py, StreamingTrunk). All-zero cache tensors are empty."""
+    b, k, d, a = BATCH, cfg.context_steps, cfg.n_embd, cfg.action_input_dim
+    if cfg.trunk == "window":
+        return GraphSpec(
+            "trunk",
+            (TensorSpec("state_tokens", (b, k, d)), TensorSpec("actions", (b, k, a))),
+            (TensorSpec("embeddings", (b, 2 * k, d)),),
+        )
+    t, m = STEPS, cfg.cache_tokens
+    cache = (b, cfg.n_layer, 2, cfg.n_head, m, d // cfg.n_head)
+    return GraphSpec(
+        "trunk",
+        (
+            TensorSpec("state_tokens", (b, t, d)),
+            TensorSpec("prev_actions", (b, t, a)),
+            TensorSpec("past_kv", cache),
+            TensorSpec("past_mask", (b, m)),
+            TensorSpec("past_position", (b,)),
+        ),
+        (
+            TensorSpec("states", (b, t, d)),
+            TensorSpec("actions", (b, t, d)),
+            TensorSpec("kv", cache),
+            TensorSpec("mask", (b, m)),
+            TensorSpec("position", (b,)),
+        ),
+    )
+
+
+def cache_floats(cfg: PactConfig) -> int:
+    """Floats a streaming trunk keeps per robot: layers x 2 (keys, values) x (W - 1) x width."""
+    return cfg.n_layer * 2 * cfg.cache_tokens * cfg.n_embd

@@ -24,9 +24,9 @@ import torch
 
 from export.bundle import Bundle
 from export.modules import graph_modules
-from export.spec import observation_shape
+from export.spec import observation_shape, trunk_spec
 from model.configuration_pact import PactConfig
-from model.modeling_pact import PactModel
+from model.modeling_pact import ROTARY_PERIOD, PactModel, StreamingTrunk
 
 TOLERANCE = 1e-4  # max abs difference, fp32
 BATCHES = (1, 32)
@@ -161,22 +161,65 @@ def chained_inputs(model: PactModel, observations: np.ndarray, actions: np.ndarr
     """Inputs for every graph from one trajectory of ``batch + K - 1`` observations and actions,
     chained through the PyTorch model the way the server chains the graphs: sliding K-step
     windows of the trajectory's tokens (newest action slot zero), then the trunk's embeddings
-    X(s_t), X(s_{t-1}), X(a_{t-1}) of each window's newest step for the heads."""
+    X(s_t), X(s_{t-1}), X(a_{t-1}) of each window's newest step for the heads. A streaming
+    trunk's row i is the cache after the window's first K - 1 steps, then its newest step."""
     k = model.cfg.context_steps
     batch = len(observations) - k + 1
     tokens = model.state_tokenizer(torch.from_numpy(observations)).numpy()
     windows = np.stack([tokens[i : i + k] for i in range(batch)])
     window_actions = np.stack([actions[i : i + k] for i in range(batch)]).astype(np.float32)
     window_actions[:, -1] = 0.0  # the newest action slot is a placeholder
-    embeddings = model.trunk(torch.from_numpy(windows), torch.from_numpy(window_actions)).numpy()
+    if isinstance(model.trunk, StreamingTrunk):
+        trunk_args, embeddings = _streamed_windows(model.trunk, windows, window_actions)
+    else:
+        trunk_args = (windows, window_actions)
+        embeddings = model.trunk(torch.from_numpy(windows), torch.from_numpy(window_actions)).numpy()
     s_t, s_prev, a_prev = embeddings[:, 2 * (k - 1)], embeddings[:, 2 * (k - 2)], embeddings[:, 2 * (k - 2) + 1]
     return {
         "tokenizer": (observations[k - 1 :],),
-        "trunk": (windows, window_actions),
+        "trunk": trunk_args,
         "policy": (s_t,),
         "odometry": (s_prev, a_prev, s_t),
         "mapping": (s_t,),
     }
+
+
+def _streamed_windows(trunk: StreamingTrunk, windows: np.ndarray, actions: np.ndarray) -> tuple[tuple, np.ndarray]:
+    """The step graph's inputs for each window's newest step (the cache after its first K - 1
+    steps, the action before it, its token) and the window's embeddings laid out as the window
+    trunk's, s_0, a_0, ... (the newest action's slot, which no step has computed yet, zero)."""
+    tokens, acts = torch.from_numpy(windows), torch.from_numpy(actions)
+    prev = torch.cat([torch.zeros_like(acts[:, :1]), acts[:, :-1]], dim=1)  # a_{t-1} of each step
+    s_old, a_old, *cache = trunk.step(tokens[:, :-1], prev[:, :-1], *trunk.empty_cache(len(tokens)))
+    s_new, a_new, *_ = trunk.step(tokens[:, -1:], prev[:, -1:], *cache)
+    embeddings = torch.zeros(len(tokens), 2 * tokens.shape[1], tokens.shape[2])
+    embeddings[:, 0::2] = torch.cat([s_old, s_new], dim=1)
+    embeddings[:, 1:-1:2] = torch.cat([a_old[:, 1:], a_new], dim=1)
+    return (windows[:, -1:], prev[:, -1:].numpy(), *(c.numpy() for c in cache)), embeddings.numpy()
+
+
+@torch.no_grad()
+def streamed_episode(trunk: StreamingTrunk, graph, tokens: np.ndarray, actions: np.ndarray) -> tuple[float, float]:
+    """A streaming trunk's step graph run over a whole episode (tokens [T, D], actions [T, A]:
+    a_t after s_t) one step per call, with one call of three steps in the middle, against
+    PyTorch's recomputation of the whole episode at once with the same mask. Returns (max abs
+    difference over every step's X(s) and X(a), max |PyTorch embedding|)."""
+    reference = trunk(torch.from_numpy(tokens)[None], torch.from_numpy(actions)[None])[0].numpy()
+    prev = np.concatenate([np.zeros_like(actions[:1]), actions[:-1]])
+    spec = graph.spec
+    cache = [np.zeros(t.concrete_shape(1), np.float32) for t in spec.inputs[2:]]
+    states, acts, t, middle = [], [], 0, len(tokens) // 2
+    while t < len(tokens):
+        n = 3 if t == middle else 1
+        s, a, *cache = graph.run(tokens[None, t : t + n], prev[None, t : t + n], *cache)
+        states.append(s[0])
+        acts.append(a[0])
+        t += n
+    streamed = np.empty_like(reference)
+    streamed[0::2] = np.concatenate(states)
+    streamed[1:-1:2] = np.concatenate(acts)[1:]  # X(a_{t-1}) comes with step t; the last a_t never does
+    streamed[-1] = reference[-1]
+    return max_abs_diff(reference, streamed), float(np.max(np.abs(reference), initial=0.0))
 
 
 def realistic_inputs(model: PactModel, batch: int, rng: np.random.Generator) -> dict[str, tuple[np.ndarray, ...]]:
@@ -200,9 +243,15 @@ def random_inputs(cfg: PactConfig, batch: int, rng: np.random.Generator) -> dict
     k, d = cfg.context_steps, cfg.n_embd
     normal = lambda *shape: rng.standard_normal(shape, dtype=np.float32)  # noqa: E731
     steering = rng.normal(0.0, cfg.action_scale, (batch, k))
+    trunk = (normal(batch, k, d), _actions(cfg, steering, rng))
+    if cfg.trunk == "streaming":  # three new steps after a cache with some empty slots, anywhere in the period
+        spec = trunk_spec(cfg)
+        mask = (rng.random(spec.inputs[3].concrete_shape(batch)) < 0.7).astype(np.float32)
+        position = rng.integers(0, ROTARY_PERIOD, batch).astype(np.float32)
+        trunk = (trunk[0][:, :3], trunk[1][:, :3], normal(*spec.inputs[2].concrete_shape(batch)), mask, position)
     return {
         "tokenizer": (random_observations(cfg, batch, rng),),
-        "trunk": (normal(batch, k, d), _actions(cfg, steering, rng)),
+        "trunk": trunk,
         "policy": (normal(batch, d),),
         "odometry": (normal(batch, d), normal(batch, d), normal(batch, d)),
         "mapping": (normal(batch, d),),
@@ -243,10 +292,29 @@ def check_parity(
             for case, inputs in cases.items():
                 for name, graph in bundle.graphs.items():
                     args = inputs[name]
-                    expected = modules[name](*(torch.from_numpy(a) for a in args)).numpy()
-                    diff = max_abs_diff(expected, graph(*args))
-                    scale = float(np.max(np.abs(expected), initial=0.0))
+                    expected = modules[name](*(torch.from_numpy(a) for a in args))
+                    expected = [e.numpy() for e in (expected if isinstance(expected, tuple) else (expected,))]
+                    diff = max(max_abs_diff(e, a) for e, a in zip(expected, graph.run(*args), strict=True))
+                    scale = max(float(np.max(np.abs(e), initial=0.0)) for e in expected)
                     results.append(ParityResult(name, case, batch, diff, scale))
+        if isinstance(model.trunk, StreamingTrunk) and "trunk" in bundle.graphs:
+            results.append(_episode_parity(model, bundle.graphs["trunk"], rng, recording))
     finally:
         model.train(was_training)
     return results
+
+
+def _episode_parity(model: PactModel, graph, rng: np.random.Generator, recording: Recording | None) -> ParityResult:
+    """``streamed_episode`` over four windows' worth of steps: of the recording when given, else
+    of a drive through the box room."""
+    cfg, n = model.cfg, 4 * model.cfg.context_steps
+    if recording is not None and len(recording.ranges) >= n:
+        observations, actions = recording.ranges[:n], recording.actions[:n]
+    else:
+        poses, steering = driven_poses(n, rng)
+        observations = box_room_scans(cfg, poses, rng) if cfg.observation == "lidar" else None
+        observations = random_observations(cfg, n, rng) if observations is None else observations
+        actions = _actions(cfg, steering, rng)
+    tokens = model.state_tokenizer(torch.from_numpy(observations)).numpy()
+    diff, scale = streamed_episode(model.trunk, graph, tokens, np.ascontiguousarray(actions, np.float32))
+    return ParityResult("trunk", "episode", 1, diff, scale)

@@ -17,6 +17,8 @@ Observation = Literal["lidar", "bev", "rgb"]
 ActionKind = Literal["continuous", "discrete"]
 MappingDecoder = Literal["deconv", "polar"]
 MAPPING_DECODERS: tuple[str, ...] = get_args(MappingDecoder)
+TrunkKind = Literal["window", "streaming"]
+TRUNK_KINDS: tuple[str, ...] = get_args(TrunkKind)
 
 
 # The odometry head's name until December 2026. Checkpoints, bundles and reproduction results
@@ -67,6 +69,13 @@ class PactConfig:
     n_embd: int = 128
     context_steps: int = 16  # K: the window holds K (state, action) pairs = 2K tokens
     dropout: float = 0.1
+    # "window": the paper's trunk, which re-runs the whole K-step window at every step (positions
+    # are absolute within it). "streaming": rotary (relative) positions and causal attention over
+    # the last ``attention_window`` tokens at every layer, so a served step computes only its two
+    # new tokens per layer against cached keys and values, exactly (model/modeling_pact.py).
+    # A config without the key (every checkpoint and bundle written before it existed) means "window".
+    trunk: TrunkKind = "window"
+    attention_window: int = 0  # streaming: tokens each token attends to, itself included; 0 means 2K
 
     # State tokenizer.
     observation: Observation = "lidar"
@@ -121,6 +130,16 @@ class PactConfig:
         return self.action_dim if self.action == "continuous" else self.num_discrete_actions
 
     @property
+    def window_tokens(self) -> int:
+        """Tokens a streaming trunk's token attends to (itself included): W."""
+        return self.attention_window or 2 * self.context_steps
+
+    @property
+    def cache_tokens(self) -> int:
+        """Past tokens a streaming trunk keeps per layer for each robot: W - 1."""
+        return self.window_tokens - 1
+
+    @property
     def num_points(self) -> int:
         """Number of LiDAR points PointNet sees after beam subsampling."""
         return len(range(0, self.scan.num_beams, self.beam_stride))
@@ -135,6 +154,15 @@ class PactConfig:
             ),
             (self.context_steps >= 2, f"context_steps (K) must be >= 2, got {self.context_steps}"),
             (0.0 <= self.dropout < 1.0, f"dropout must be in [0, 1), got {self.dropout}"),
+            (self.trunk in TRUNK_KINDS, f"trunk must be {'|'.join(TRUNK_KINDS)}, got {self.trunk!r}"),
+            (
+                self.attention_window == 0 or self.attention_window >= 2,
+                f"attention_window must be 0 (2K) or >= 2 tokens, got {self.attention_window}",
+            ),
+            (
+                self.trunk == "window" or (self.n_embd // max(self.n_head, 1)) % 2 == 0,
+                f"a streaming trunk's rotary positions need an even head width, got {self.n_embd}/{self.n_head}",
+            ),
             (
                 self.observation in ("lidar", "bev", "rgb"),
                 f"observation must be lidar|bev|rgb, got {self.observation!r}",

@@ -12,6 +12,7 @@ action slot of the newest step may hold anything (the server puts zeros there).
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -207,12 +208,16 @@ class CausalSelfAttention(nn.Module):
 
 
 class Block(nn.Module):
-    """Pre-LN transformer block: x + attn(ln(x)), then x + mlp(ln(x))."""
+    """Pre-LN transformer block: x + attn(ln(x)), then x + mlp(ln(x)).
 
-    def __init__(self, cfg: PactConfig):
+    ``attention`` is the window trunk's CausalSelfAttention unless given (the streaming trunk
+    passes its StreamingAttention); extra arguments go to it, and its second output (attention
+    weights, or the new keys and values) comes back beside the block's output."""
+
+    def __init__(self, cfg: PactConfig, attention: nn.Module | None = None):
         super().__init__()
         self.ln_1 = nn.LayerNorm(cfg.n_embd)
-        self.attn = CausalSelfAttention(cfg)
+        self.attn = attention or CausalSelfAttention(cfg)
         self.ln_2 = nn.LayerNorm(cfg.n_embd)
         self.mlp = nn.Sequential(
             nn.Linear(cfg.n_embd, 4 * cfg.n_embd),
@@ -221,10 +226,10 @@ class Block(nn.Module):
             nn.Dropout(cfg.dropout),
         )
 
-    def forward(self, x: torch.Tensor, need_weights: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
-        a, weights = self.attn(self.ln_1(x), need_weights)
+    def forward(self, x: torch.Tensor, *attention_args: Any) -> tuple[torch.Tensor, Any]:
+        a, extra = self.attn(self.ln_1(x), *attention_args)
         x = x + a
-        return x + self.mlp(self.ln_2(x)), weights
+        return x + self.mlp(self.ln_2(x)), extra
 
 
 class PactTrunk(nn.Module):
@@ -264,6 +269,177 @@ class PactTrunk(nn.Module):
                 maps.append(weights)
         x = self.ln_f(x)
         return (x, maps) if need_weights else x
+
+
+# ----------------------------------------------------------------------------------------------
+# Streaming trunk: the same blocks, with relative positions and a sliding attention window, so
+# what a step computed never changes and a server keeps it as a key/value cache.
+
+# Rotary positions repeat every ROTARY_PERIOD tokens exactly: every frequency is a whole number
+# of turns per period, and angles are computed from (position x turns) mod period in integers.
+# A cache's positions can then wrap (2^16 tokens = 42 minutes at 13 Hz) without the float32
+# angle error of a position that grows without bound; only differences below W ever matter.
+ROTARY_PERIOD = 2**16
+
+
+def rotary_turns(head_width: int) -> torch.Tensor:
+    """Integer turns per period of each channel pair: the usual 10000^(-i / (hd / 2)) radians
+    per token rounded to a whole number of turns in ROTARY_PERIOD tokens (int64 [hd / 2])."""
+    half = head_width // 2
+    per_token = 10000.0 ** (-torch.arange(half, dtype=torch.float64) / half)
+    return (per_token * ROTARY_PERIOD / (2 * math.pi)).round().clamp(min=1).long()
+
+
+def rotate(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """Turn each (first half, second half) channel pair of ``x`` [B, H, N, hd] by the angles
+    whose ``cos``, ``sin`` are [B, 1, N, hd / 2]: then q . k depends on positions only through
+    their difference (rotary position embedding)."""
+    x1, x2 = x.chunk(2, dim=-1)
+    return torch.cat([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1)
+
+
+class StreamingAttention(nn.Module):
+    """Causal self-attention of N new tokens over M cached ones and themselves, each query
+    seeing the last W valid tokens (itself included). ``StreamingTrunk.run`` gives every layer
+    the same additive mask and rotary angles, computed once per call; the cache holds keys
+    already rotated, so a step rotates only its new tokens."""
+
+    def __init__(self, cfg: PactConfig):
+        super().__init__()
+        self.n_head, self.head_width, self.n_embd = cfg.n_head, cfg.n_embd // cfg.n_head, cfg.n_embd
+        self.qkv = nn.Linear(cfg.n_embd, 3 * cfg.n_embd)
+        self.proj = nn.Linear(cfg.n_embd, cfg.n_embd)
+        self.attn_dropout = nn.Dropout(cfg.dropout)
+        self.resid_dropout = nn.Dropout(cfg.dropout)
+
+    def forward(
+        self, x: torch.Tensor, past_k: torch.Tensor, past_v: torch.Tensor, bias: torch.Tensor, cos_sin: tuple
+    ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+        """x [B, N, C]; past_k (rotated), past_v [B, H, M, hd]; bias [B, 1, N, M + N] (0 or -inf);
+        cos_sin: the new tokens' rotary angles -> (output [B, N, C], (new keys rotated, new
+        values) [B, H, N, hd])."""
+        h, hd = self.n_head, self.head_width
+        # Sizes from the config, not from x.shape, and q and k rotated in one go: a served step
+        # is a few thousand small ONNX nodes, whose count sets its time at a handful of robots.
+        qkv = self.qkv(x).unflatten(-1, (3 * h, hd)).transpose(1, 2)  # [B, 3H, N, hd]
+        qk, v = rotate(qkv[:, : 2 * h], *cos_sin), qkv[:, 2 * h :]
+        q, k = qk[:, :h], qk[:, h:]
+        keys, values = torch.cat([past_k, k], dim=2), torch.cat([past_v, v], dim=2)
+        scores = q @ keys.transpose(-2, -1) * (1.0 / math.sqrt(hd))
+        y = self.attn_dropout((scores + bias).softmax(dim=-1)) @ values
+        y = y.transpose(1, 2).flatten(2)
+        return self.resid_dropout(self.proj(y)), (k, v)
+
+
+Cache = tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # (kv, mask, position): see StreamingTrunk
+
+
+class StreamingTrunk(nn.Module):
+    """The trunk with an exact key/value cache (``cfg.trunk == "streaming"``).
+
+    One token sequence per robot, s_0, a_0, s_1, a_1, ... with no window boundary: every token
+    attends to the last W valid tokens at every layer, and its position enters only through
+    rotary, relative offsets (plus a learned state/action type embedding). A token's embedding
+    is therefore final once computed, and a step computes only its new tokens against the cache
+    of the last M = W - 1 tokens, a ``Cache``: ``kv`` [B, L, 2, H, M, hd] (rotated keys, values),
+    ``mask`` [B, M] (1 where a slot holds a token), ``position`` [B] (the next token's position
+    mod ROTARY_PERIOD, a whole number in float32). All zeros is the empty cache.
+
+    ``forward`` is the window trunk's call (training, evaluation: a segment of whole steps, after
+    an optional cache of what came before it); ``step`` is the served call (each step's action
+    before it, then its scan).
+    """
+
+    def __init__(self, cfg: PactConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.cache_tokens, self.window = cfg.cache_tokens, cfg.window_tokens
+        self.action_tokenizer = ActionTokenizer(cfg)
+        self.token_type = nn.Embedding(2, cfg.n_embd)  # 0: state token, 1: action token
+        self.drop = nn.Dropout(cfg.dropout)
+        self.blocks = nn.ModuleList(Block(cfg, StreamingAttention(cfg)) for _ in range(cfg.n_layer))
+        self.ln_f = nn.LayerNorm(cfg.n_embd)
+        self.register_buffer("turns", rotary_turns(cfg.n_embd // cfg.n_head), persistent=False)
+
+    def empty_cache(self, batch: int, device: torch.device | None = None) -> Cache:
+        cfg = self.cfg
+        shape = (batch, cfg.n_layer, 2, cfg.n_head, self.cache_tokens, cfg.n_embd // cfg.n_head)
+        zeros = torch.zeros(shape, device=device)
+        return zeros, torch.zeros(batch, self.cache_tokens, device=device), torch.zeros(batch, device=device)
+
+    def run(self, x: torch.Tensor, valid: torch.Tensor, cache: Cache) -> tuple[torch.Tensor, Cache]:
+        """New tokens x [B, N, D] (``valid`` [B, N] bool) after ``cache`` -> (their embeddings
+        [B, N, D], the cache after them)."""
+        kv, mask, position = cache
+        m, n = self.cache_tokens, x.shape[1]
+        key_valid = torch.cat([mask > 0.5, valid], dim=1)
+        # What every layer shares: which keys each query sees (the last W valid tokens, and
+        # always itself, so an invalid token, the missing action before an episode's first scan,
+        # gives a finite output that no valid token reads) and the new tokens' rotary angles.
+        slots = torch.arange(m + n, device=x.device)
+        query_slot, key_slot = slots[m:, None], slots[None, :]
+        band = (key_slot <= query_slot) & (key_slot > query_slot - self.window)
+        allowed = (band & key_valid[:, None, None, :]) | (key_slot == query_slot)
+        bias = torch.zeros(allowed.shape, dtype=x.dtype, device=x.device).masked_fill(~allowed, float("-inf"))
+        positions = position.long()[:, None] + slots[None, m:]  # [B, N]
+        turns = (positions[..., None] * self.turns) % ROTARY_PERIOD  # exact in int64
+        angles = (turns.to(x.dtype) * (2 * math.pi / ROTARY_PERIOD))[:, None]  # [B, 1, N, hd / 2]
+        cos_sin = (angles.cos(), angles.sin())
+        h, new = self.drop(x), []
+        for i, block in enumerate(self.blocks):
+            h, (k, v) = block(h, kv[:, i, 0], kv[:, i, 1], bias, cos_sin)
+            new.append(torch.stack([k, v], dim=1))
+        kv = torch.cat([kv, torch.stack(new, dim=1)], dim=-2)[..., -m:, :]
+        next_position = ((position.long() + n) % ROTARY_PERIOD).to(position.dtype)
+        return self.ln_f(h), (kv, key_valid[:, -m:].to(mask.dtype), next_position)
+
+    def _types(self, x: torch.Tensor, kind: int) -> torch.Tensor:
+        return x + self.token_type.weight[kind]
+
+    def forward(
+        self,
+        state_tokens: torch.Tensor,
+        actions: torch.Tensor,
+        cache: Cache | None = None,
+        valid: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """state_tokens [B, T, D], actions [B, T, A] (a_t after s_t) -> embeddings [B, 2T, D],
+        s_0, a_0, ... as the window trunk lays them out. ``cache``: what came before (default
+        empty: an episode's start); ``valid`` [B, T] bool marks steps that exist (default all)."""
+        return self.encode(state_tokens, actions, cache, valid)[0]
+
+    def encode(
+        self,
+        state_tokens: torch.Tensor,
+        actions: torch.Tensor,
+        cache: Cache | None = None,
+        valid: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, Cache]:
+        """``forward`` that also returns the cache after the segment (to carry into the next)."""
+        b, t, d = state_tokens.shape
+        x = torch.stack([self._types(state_tokens, 0), self._types(self.action_tokenizer(actions), 1)], dim=2)
+        ok = torch.ones(b, t, dtype=torch.bool, device=x.device) if valid is None else valid
+        cache = cache if cache is not None else self.empty_cache(b, x.device)
+        return self.run(x.reshape(b, 2 * t, d), ok.repeat_interleave(2, dim=1), cache)
+
+    def step(
+        self, state_tokens: torch.Tensor, prev_actions: torch.Tensor, *cache: torch.Tensor
+    ) -> tuple[torch.Tensor, ...]:
+        """T new steps of each robot, each its previous action a_{t-1} then its scan's token s_t:
+        state_tokens [B, T, D], prev_actions [B, T, A], then the cache's three tensors ->
+        X(s_t) [B, T, D], X(a_{t-1}) [B, T, D] and the new cache's three. The first step's
+        a_{t-1} counts only when the cache holds a token (an empty cache: the episode's first
+        scan, with no action before it)."""
+        b, t, d = state_tokens.shape
+        x = torch.stack([self._types(self.action_tokenizer(prev_actions), 1), self._types(state_tokens, 0)], dim=2)
+        mask = cache[1]
+        valid = torch.cat([mask[:, -1:] > 0.5, torch.ones(b, 2 * t - 1, dtype=torch.bool, device=x.device)], dim=1)
+        out, new_cache = self.run(x.reshape(b, 2 * t, d), valid, tuple(cache))
+        return out[:, 1::2], out[:, 0::2], *new_cache
+
+
+def build_trunk(cfg: PactConfig) -> nn.Module:
+    return StreamingTrunk(cfg) if cfg.trunk == "streaming" else PactTrunk(cfg)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -460,7 +636,7 @@ class PactModel(nn.Module):
         super().__init__()
         self.cfg = cfg.validate()
         self.state_tokenizer = build_state_tokenizer(cfg)
-        self.trunk = PactTrunk(cfg)
+        self.trunk = build_trunk(cfg)
         self.state_head = StateHead(cfg)
         self.heads = nn.ModuleDict(
             {"policy": PolicyHead(cfg), "odometry": OdometryHead(cfg), "mapping": build_mapping_head(cfg)}
