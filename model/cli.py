@@ -57,7 +57,7 @@ def _from_scratch(mode: str, o: dict):
                         beam_stride=o["beam_stride"], pointnet_sectors=o["sectors"], dropout=o["dropout"],
                         policy_bins=o["policy_bins"], mapping_decoder=o["mapping_decoder"],
                         mapping_range_weight=o["mapping_range_weight"],
-                        mapping_polar_bins=o["mapping_polar_bins"])  # fmt: skip
+                        mapping_polar_bins=o["mapping_polar_bins"], trunk=o["trunk"])  # fmt: skip
     return settings, cfg
 
 
@@ -152,6 +152,12 @@ def register(app: typer.Typer) -> None:
         "sectors": typer.Option(
             None, "--sectors", help="PointNet: max-pool each of S angular sectors of the scan on its own (1 = global)"
         ),
+        "trunk": typer.Option(
+            None,
+            "--trunk",
+            help="window (the paper's: re-runs the K-step window every step) | streaming (rotary positions, "
+            "sliding-window attention, an exact key/value cache: each served step computes only its new tokens)",
+        ),
         # What happens after training (joint and finetune).
         "evaluate": typer.Option(False, "--eval", help="evaluate on val+test at the end (into metrics.json)"),
         "eval_data": typer.Option(
@@ -174,6 +180,7 @@ def register(app: typer.Typer) -> None:
         context: int = typer.Option(None, "--context", help="override K, the window length in steps"),
         beam_stride: int = typer.Option(None, "--beam-stride", help="override the tokenizer's beam subsampling"),
         sectors: int = common["sectors"],
+        trunk: str = common["trunk"],
         dropout: float = typer.Option(None, "--dropout", help="override dropout"),
         policy_bins: int = common["policy_bins"],
         mapping_decoder: str = common["mapping_decoder"],
@@ -264,6 +271,7 @@ def register(app: typer.Typer) -> None:
         context: int = typer.Option(None, "--context"),
         beam_stride: int = typer.Option(None, "--beam-stride"),
         sectors: int = common["sectors"],
+        trunk: str = common["trunk"],
         dropout: float = typer.Option(None, "--dropout"),
         policy_bins: int = common["policy_bins"],
         mapping_decoder: str = common["mapping_decoder"],

@@ -137,10 +137,16 @@ class WindowDataset(Dataset):
     the newest one of a full window). Episodes without map labels (an imported robot log with no
     map) give no ``local_map``, so the mapping loss is skipped instead of fitting invented maps;
     mixing them with labelled episodes is refused (a batch would have labels for some rows only).
+
+    With ``prefix_steps`` P > 0 (a streaming trunk's training) an item also holds the P steps
+    before its window, ``prefix_<observation key>``, ``prefix_action`` and ``prefix_valid`` [P]
+    (False for steps before the episode's start, whose arrays are zeros): the trunk runs them
+    without gradients into the cache the window then attends to, as a served robot's window
+    attends to everything it sent before.
     """
 
-    def __init__(self, episodes: list[EpisodeArrays], context_steps: int):
-        self.k = context_steps
+    def __init__(self, episodes: list[EpisodeArrays], context_steps: int, prefix_steps: int = 0):
+        self.k, self.prefix = context_steps, prefix_steps
         usable = [e for e in episodes if len(e) >= context_steps]
         if not usable:
             raise ValueError(f"no episode has at least K={context_steps} steps")
@@ -154,11 +160,12 @@ class WindowDataset(Dataset):
         if len(labelled_maps) > 1:
             raise ValueError("some episodes have map labels and some do not: train them in separate runs")
         self.local_map = np.concatenate([e.local_map for e in usable]) if labelled_maps == {True} else None
-        starts, offset = [], 0
+        starts, firsts, offset = [], [], 0
         for e in usable:
             starts.append(np.arange(offset, offset + len(e) - context_steps + 1))
+            firsts.append(np.full(len(starts[-1]), offset))
             offset += len(e)
-        self.starts = np.concatenate(starts)
+        self.starts, self.episode_firsts = np.concatenate(starts), np.concatenate(firsts)
 
     def __len__(self) -> int:
         return len(self.starts)
@@ -172,6 +179,26 @@ class WindowDataset(Dataset):
             **({} if self.target is None else {"action_target": torch.from_numpy(self.target[w])}),
             "delta": torch.from_numpy(self.delta[w]),
             **({} if self.local_map is None else {"local_map": self._maps(s)}),
+            **(self._prefix(s, int(self.episode_firsts[i])) if self.prefix else {}),
+        }
+
+    def _prefix(self, s: int, first: int) -> dict[str, torch.Tensor]:
+        """The P steps before the window starting at ``s``, front-padded with zeros (invalid)
+        where they would reach before its episode's first step ``first``."""
+        p, held = self.prefix, min(self.prefix, s - first)
+        obs = np.zeros((p, *self.observations.shape[1:]), self.observations.dtype)
+        action = np.zeros((p, *self.action.shape[1:]), self.action.dtype)
+        valid = np.zeros(p, bool)
+        if held:
+            obs[p - held :], action[p - held :], valid[p - held :] = (
+                self.observations[s - held : s],
+                self.action[s - held : s],
+                True,
+            )
+        return {
+            f"prefix_{self.obs_key}": torch.from_numpy(obs),
+            "prefix_action": torch.from_numpy(action),
+            "prefix_valid": torch.from_numpy(valid),
         }
 
     def _maps(self, s: int) -> torch.Tensor:

@@ -37,7 +37,7 @@ import torch
 
 from model.data import EpisodeArrays, integrate_deltas
 from model.inference import PactPolicy
-from model.modeling_pact import PactModel
+from model.modeling_pact import PactModel, StreamingTrunk
 from sim.localmap import scan_cells
 
 
@@ -59,9 +59,14 @@ class RollingOutputs:
 
 @torch.no_grad()
 def rolling_outputs(model: PactModel, tokens: torch.Tensor, actions: torch.Tensor, chunk: int = 256) -> RollingOutputs:
-    """Run the trunk as a rolling window of K over a whole trajectory (tokens [T, D], actions [T, A])."""
+    """Run the trunk as a rolling window of K over a whole trajectory (tokens [T, D], actions [T, A]),
+    or a streaming trunk over all of it (what a served robot's cache computes, exactly)."""
     k, (t_len, d) = model.cfg.context_steps, tokens.shape
     state, prev_s, prev_a = (torch.zeros(t_len, d) for _ in range(3))
+    if isinstance(model.trunk, StreamingTrunk):
+        xs, xa = model.split(streamed(model.trunk, tokens, actions, chunk))
+        state[:], prev_s[1:], prev_a[1:] = xs[0], xs[0, :-1], xa[0, :-1]
+        return RollingOutputs(state, prev_s, prev_a)
     first = min(k, t_len)
     xs, xa = model.split(model.trunk(tokens[None, :first], actions[None, :first]))
     state[:first] = xs[0]
@@ -74,6 +79,16 @@ def rolling_outputs(model: PactModel, tokens: torch.Tensor, actions: torch.Tenso
             rows = slice(k + i, k + i + len(xs))
             state[rows], prev_s[rows], prev_a[rows] = xs[:, -1], xs[:, -2], xa[:, -2]
     return RollingOutputs(state, prev_s, prev_a)
+
+
+def streamed(trunk: StreamingTrunk, tokens: torch.Tensor, actions: torch.Tensor, chunk: int) -> torch.Tensor:
+    """A whole trajectory through a streaming trunk, ``chunk`` steps a call with the cache
+    carried between calls (bounded memory, the same embeddings as one call) -> [1, 2T, D]."""
+    cache, parts = None, []
+    for i in range(0, len(tokens), chunk):
+        out, cache = trunk.encode(tokens[None, i : i + chunk], actions[None, i : i + chunk], cache)
+        parts.append(out)
+    return torch.cat(parts, dim=1)
 
 
 def ate(pred_xy: np.ndarray, true_xy: np.ndarray) -> float:

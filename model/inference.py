@@ -11,7 +11,8 @@ action applied after the previous one (``a_{t-1}``; steering in rad, or a discre
 index). The causal window of the last K steps is kept inside: each observation is tokenized once
 (``retokenize=True``: the whole window every step, the paper's reference deployment that the
 load test's baseline measures), the trunk runs over the window, and the heads read the newest
-state token; its own action slot is a placeholder, which causality keeps unseen.
+state token; its own action slot is a placeholder, which causality keeps unseen. A streaming
+trunk (``trunk: streaming``) keeps its key/value cache instead and runs only the new steps.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from model.modeling_pact import HEAD_NAMES, PactModel
+from model.modeling_pact import HEAD_NAMES, PactModel, StreamingTrunk
 
 
 @dataclass(frozen=True)
@@ -45,10 +46,14 @@ class PactPolicy:
         unknown = sorted(set(self.heads) - set(HEAD_NAMES))
         if unknown:
             raise ValueError(f"unknown head(s) {', '.join(unknown)}; heads are {', '.join(HEAD_NAMES)}")
+        self.streaming = isinstance(model.trunk, StreamingTrunk)
+        if retokenize and self.streaming:
+            raise ValueError("retokenize re-runs a window; a streaming trunk keeps a cache instead")
         self.retokenize = retokenize
         k = model.cfg.context_steps
         self._window: deque[torch.Tensor] = deque(maxlen=k)  # tokens, or observations with retokenize
         self._actions: deque[torch.Tensor] = deque(maxlen=k)
+        self._stream = StreamState(model.trunk) if self.streaming else None
 
     @classmethod
     def from_checkpoint(cls, run_dir: str | Path, **options) -> PactPolicy:
@@ -59,36 +64,52 @@ class PactPolicy:
 
     @property
     def steps_in_window(self) -> int:
-        """How many steps the context holds now (at most K)."""
+        """How many steps the context holds now (at most K; a streaming trunk: steps in its cache's reach)."""
+        if self._stream is not None:
+            return min(self._stream.steps, self.model.cfg.context_steps)
         return len(self._window)
 
     def reset(self) -> None:
         """Forget the context: the next step starts a new trajectory."""
         self._window.clear()
         self._actions.clear()
+        if self._stream is not None:
+            self._stream = StreamState(self.model.trunk)
 
     @torch.no_grad()
     def observe(self, observation: np.ndarray, applied: float | int | np.ndarray | None = None) -> None:
         """Add a step to the window without reading the heads (a backlog nobody waits for)."""
+        if self._stream is not None:
+            self._stream.observe(self._tokenize(observation), None if applied is None else self._action_input(applied))
+            return
         if self._actions and applied is not None:
             self._actions[-1] = self._action_input(applied)
-        obs = torch.as_tensor(np.asarray(observation))
-        obs = obs if self.model.cfg.observation == "rgb" else obs.float()  # frames stay uint8
-        self._window.append(obs if self.retokenize else self.model.state_tokenizer(obs[None])[0])
+        self._window.append(self._observation(observation) if self.retokenize else self._tokenize(observation))
         self._actions.append(torch.zeros(self.model.cfg.action_input_dim))
+
+    def _observation(self, observation: np.ndarray) -> torch.Tensor:
+        obs = torch.as_tensor(np.asarray(observation))
+        return obs if self.model.cfg.observation == "rgb" else obs.float()  # frames stay uint8
+
+    def _tokenize(self, observation: np.ndarray) -> torch.Tensor:
+        return self.model.state_tokenizer(self._observation(observation)[None])[0]
 
     @torch.no_grad()
     def outputs(self) -> StepOutputs:
-        """The heads at the newest step of the window."""
-        window = torch.stack(list(self._window))
-        tokens = self.model.state_tokenizer(window) if self.retokenize else window
-        xs, xa = self.model.split(self.model.trunk(tokens[None], torch.stack(list(self._actions))[None]))
+        """The heads at the newest step of the window (a streaming trunk: of the stream)."""
+        if self._stream is not None:
+            state, prev_state, prev_action = self._stream.advance()
+        else:
+            window = torch.stack(list(self._window))
+            tokens = self.model.state_tokenizer(window) if self.retokenize else window
+            xs, xa = self.model.split(self.model.trunk(tokens[None], torch.stack(list(self._actions))[None]))
+            state, prev_state, prev_action = xs[:, -1], xs[:, -2:-1].flatten(0, 1), xa[:, -2:-1].flatten(0, 1)
         heads = self.model.heads
-        action = heads["policy"](xs[:, -1])[0].numpy() if "policy" in self.heads else None
+        action = heads["policy"](state)[0].numpy() if "policy" in self.heads else None
         pose = None
-        if "odometry" in self.heads and len(window) > 1:
-            pose = heads["odometry"](xs[:, -2], xa[:, -2], xs[:, -1])[0].numpy()
-        mapping = heads["mapping"](xs[:, -1])[0].numpy() if "mapping" in self.heads else None
+        if "odometry" in self.heads and len(prev_state):
+            pose = heads["odometry"](prev_state, prev_action, state)[0].numpy()
+        mapping = heads["mapping"](state)[0].numpy() if "mapping" in self.heads else None
         return StepOutputs(action, pose, mapping)
 
     def step(self, observation: np.ndarray, applied: float | int | np.ndarray | None = None) -> StepOutputs:
@@ -102,3 +123,32 @@ class PactPolicy:
         if self.model.cfg.action == "discrete":
             return torch.nn.functional.one_hot(torch.tensor(int(applied)), dim).float()
         return torch.from_numpy(np.broadcast_to(np.asarray(applied, np.float32), (dim,)).copy())
+
+
+class StreamState:
+    """A streaming trunk's cache for one robot, the steps observed but not yet run, and the
+    newest X(s) it computed (odometry reads X(s_{t-1}) beside X(a_{t-1}) and X(s_t))."""
+
+    def __init__(self, trunk: StreamingTrunk):
+        self.trunk = trunk
+        self.cache = trunk.empty_cache(1)
+        self.pending: list[tuple[torch.Tensor, torch.Tensor]] = []  # (token of s_t, a_{t-1})
+        self.last_state = torch.zeros(0, trunk.cfg.n_embd)  # [0 or 1, D]
+        self.steps = 0  # observed since the trajectory started
+
+    def observe(self, token: torch.Tensor, applied: torch.Tensor | None) -> None:
+        """A new step: its token and the action applied after the previous step (None: none)."""
+        self.pending.append((token, torch.zeros(self.trunk.cfg.action_input_dim) if applied is None else applied))
+        self.steps += 1
+
+    def advance(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Run the pending steps -> X(s_t) [1, D] of the newest, and X(s_{t-1}), X(a_{t-1})
+        [1, D] before it ([0, D] at a trajectory's first step)."""
+        if not self.pending:
+            raise ValueError("no new step: call observe() or step() first")
+        tokens, prev = (torch.stack(part)[None] for part in zip(*self.pending, strict=True))
+        self.pending.clear()
+        states, acts, *self.cache = self.trunk.step(tokens, prev, *self.cache)
+        history = torch.cat([self.last_state, states[0, :-1]])[-1:]
+        self.last_state = states[0, -1:]
+        return states[:, -1], history, acts[0, -1:][: len(history)]

@@ -181,7 +181,7 @@ class PactLosses(nn.Module):
             policy_rows, dynamics_rows = noisy, ~noisy
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen_backbone):
             tokens = model.tokenize(batch[OBSERVATION_KEYS[cfg.observation]])
-            xs, xa = model.split(model.trunk(tokens, actions_in))
+            xs, xa = model.split(model.trunk(tokens, actions_in, *streamed_prefix(model, batch)))
         out: dict[str, torch.Tensor] = {}
         if "action" in self.terms:
             labels = batch.get("action_target", actions)  # rgb DART data: the expert's, not the executed action
@@ -212,8 +212,26 @@ class PactLosses(nn.Module):
         return out
 
 
+@torch.no_grad()
+def streamed_prefix(model: PactModel, batch: dict[str, torch.Tensor]) -> tuple:
+    """A streaming trunk's cache after the steps before each window (``prefix_*``, from
+    WindowDataset), computed without gradients: Transformer-XL's stopped gradient at the
+    segment boundary, so the window sees a past as a served robot's does. () otherwise."""
+    if "prefix_valid" not in batch:
+        return ()
+    observations = batch[f"prefix_{OBSERVATION_KEYS[model.cfg.observation]}"]
+    tokens = model.tokenize(observations)
+    return (model.trunk.encode(tokens, batch["prefix_action"], valid=batch["prefix_valid"])[1],)
+
+
 # ----------------------------------------------------------------------------------------------
 # What trains, with which weight decay, at which learning rate.
+
+
+def stream_prefix_steps(cfg: PactConfig) -> int:
+    """Steps before each training window a streaming trunk caches first: K, one window's worth
+    (the previous segment, as in Transformer-XL); 0 for the window trunk, which sees none."""
+    return cfg.context_steps if cfg.trunk == "streaming" else 0
 
 
 def trainable_modules(model: PactModel, settings: TrainSettings) -> list[nn.Module]:
@@ -400,7 +418,7 @@ def train(
         if dataset_observation(extra)[:2] != dataset_observation(settings.data)[:2]:
             raise ValueError(f"--add-data {extra} was recorded with another sensor than {settings.data}")
         episodes += load_episodes(extra, "train")
-    data = WindowDataset(episodes, model.cfg.context_steps)
+    data = WindowDataset(episodes, model.cfg.context_steps, prefix_steps=stream_prefix_steps(model.cfg))
     if data.local_map is None and settings.loss_terms() == ("mapping",):
         raise ValueError(f"{settings.data} has no map labels (imported without --map): nothing to finetune mapping on")
     maps = data.local_map is not None

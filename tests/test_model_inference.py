@@ -30,13 +30,24 @@ def model():
     return PactModel(tiny_config()).eval()
 
 
+@pytest.fixture(scope="module")
+def streaming_model():
+    torch.manual_seed(0)
+    return PactModel(tiny_config(trunk="streaming")).eval()
+
+
 def _drive(policy: PactPolicy, episode, steps: int) -> list:
     return [policy.step(episode.ranges[t], episode.action[t - 1] if t else None) for t in range(steps)]
 
 
-@pytest.mark.parametrize("retokenize", [False, True])
-def test_each_step_equals_the_rolling_evaluation(model, episode, retokenize):
-    n = model.cfg.context_steps + 3  # past the first full window
+@pytest.mark.parametrize(
+    ("trunk", "retokenize"),
+    [("window", False), ("window", True), ("streaming", False)],
+    ids=["tokens", "retokenize", "streaming"],
+)
+def test_each_step_equals_the_rolling_evaluation(request, episode, trunk, retokenize):
+    model = request.getfixturevalue("model" if trunk == "window" else "streaming_model")
+    n = 3 * model.cfg.context_steps + 3  # past several windows: a streaming cache has slid by then
     with torch.no_grad():
         out = rolling_outputs(model, tokenize_all(model, episode.ranges[:n]), torch.from_numpy(episode.action[:n]))
         actions = model.heads["policy"](out.state).numpy()
@@ -72,3 +83,17 @@ def test_the_checked_in_model_loads_and_steps():
     assert out.map_logits.shape == (cfg.map_size, cfg.map_size)
     with pytest.raises(ValueError, match="unknown head"):
         PactPolicy(policy.model, heads=("localization",))
+
+
+def test_a_streaming_backlog_observed_then_read_at_once_equals_stepping(streaming_model, episode):
+    stepped = _drive(PactPolicy(streaming_model), episode, 6)[-1]
+    policy = PactPolicy(streaming_model)
+    for t in range(6):
+        policy.observe(episode.ranges[t], episode.action[t - 1] if t else None)
+    late = policy.outputs()  # six steps in one trunk call, as a backbone catching up runs them
+    np.testing.assert_allclose(late.action, stepped.action, atol=1e-5)
+    np.testing.assert_allclose(late.pose_delta, stepped.pose_delta, atol=1e-5)
+    policy.reset()
+    assert policy.steps_in_window == 0 and policy.step(episode.ranges[0]).pose_delta is None
+    with pytest.raises(ValueError, match="cache"):
+        PactPolicy(streaming_model, retokenize=True)

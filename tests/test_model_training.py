@@ -216,3 +216,29 @@ def test_episodes_without_map_labels_train_every_term_but_mapping(dataset):
     assert "mapping" not in out and torch.isclose(out["loss"], out["state"] + out["action"] + out["odometry"])
     out["loss"].backward()
     assert all(p.grad is None for p in model.heads["mapping"].parameters())
+
+
+def test_a_streaming_trunks_windows_carry_the_steps_before_them(dataset):
+    episodes = load_episodes(dataset, "train")
+    data = WindowDataset(episodes, 4, prefix_steps=4)
+    first, later = data[0], data[6]  # the episode's first window, and one 6 steps in
+    assert first["prefix_valid"].tolist() == [False] * 4 and not first["prefix_ranges"].any()
+    assert later["prefix_valid"].all() and first["prefix_action"].shape == (4, 1)
+    assert np.array_equal(later["prefix_ranges"].numpy(), episodes[0].ranges[2:6])
+    partial = data[2]  # two steps before it exist: front-padded
+    assert partial["prefix_valid"].tolist() == [False, False, True, True]
+    assert np.array_equal(partial["prefix_ranges"][2:].numpy(), episodes[0].ranges[:2])
+
+
+def test_a_tiny_streaming_model_trains_with_its_cached_prefix(dataset):
+    torch.manual_seed(0)
+    model = PactModel(tiny_config(trunk="streaming"))
+    k = model.cfg.context_steps
+    data = WindowDataset(load_episodes(dataset, "train"), k, prefix_steps=k)
+    batch = torch.utils.data.default_collate([data[i] for i in range(0, 128, 8)])
+    losses = PactLosses(model, ("state", "action", "odometry", "mapping"))
+    with torch.no_grad():  # the prefix is seen: the same window after another past embeds differently
+        cut = {**batch, "prefix_valid": torch.zeros_like(batch["prefix_valid"])}
+        assert losses.eval()(batch)["loss"] != losses(cut)["loss"]
+    first, last = _fit(losses.train(), batch, 150)
+    assert last["loss"] < 0.4 * first["loss"], (first, last)
