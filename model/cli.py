@@ -341,6 +341,30 @@ def register(app: typer.Typer) -> None:
 
         run(only, repeats)
 
+    @app.command("compare")
+    def compare(
+        run_a: Path = typer.Argument(..., help="the reference run directory (or model/default)"),
+        run_b: Path = typer.Argument(..., help="the run compared with it"),
+        data: str = typer.Option(..., "--data", help=DATA_HELP),
+        deployments: int = typer.Option(50, help="closed-loop deployments, the same starts for both (0: skip)"),
+        max_steps: int = typer.Option(2600, help="closed-loop step cap per deployment"),
+        map_source: str = typer.Option(
+            None, "--map", help="closed-loop map: procedural | YAML (default: the dataset's)"
+        ),
+        json_out: Path = typer.Option(None, "--json", help="also write the comparison here"),
+    ) -> None:
+        """B against A on the same trajectories and starts: each metric's paired difference, its
+        standard error, and whether B is worse beyond it."""
+        from model.compare import compare_runs
+
+        result = compare_runs(_load(run_a)[0], _load(run_b)[0], data, deployments, max_steps, map_source)
+        result |= {"a": str(run_a), "b": str(run_b)}
+        text = json.dumps(result, indent=2)
+        typer.echo(text)
+        if json_out:
+            json_out.parent.mkdir(parents=True, exist_ok=True)
+            json_out.write_text(text + "\n")
+
     @app.command("eval")
     def evaluate(
         run: Path = typer.Argument(..., help="run directory (or model/default)"),

@@ -365,7 +365,8 @@ def evaluate_run(
 
         out = Path(figures_dir)
         figures.open_loop(results, out)
-        figures.attention(model, trajs[0].ranges, trajs[0].action, out / "model_attention.png")
+        if not isinstance(model.trunk, StreamingTrunk):  # its attention has no window to draw
+            figures.attention(model, trajs[0].ranges, trajs[0].action, out / "model_attention.png")
         if "map_mse_observed" in metrics:
             figures.map_errors(metrics, out / "model_map_errors.png")
     return metrics

@@ -134,3 +134,27 @@ def test_cli_pretrain_finetune_eval_end_to_end(dataset, tmp_path):
         [*pact, "eval", str(tmp_path / "nope"), "--data", str(dataset)], capture_output=True, text=True
     )
     assert bad.returncode != 0 and "checkpoint directory not found" in bad.stderr + bad.stdout
+
+
+def test_paired_differences_say_worse_only_beyond_their_standard_error():
+    from model.compare import paired
+
+    a = [1.0, 2.0, 3.0, 4.0]
+    noisy = paired("ate_m", a, [1.1, 1.9, 3.1, 3.9])  # +0.1, -0.1, ...: no difference
+    assert noisy["diff_mean"] == pytest.approx(0.0) and not noisy["b_worse_beyond_sem"]
+    worse = paired("ate_m", a, [x + 0.5 for x in a])  # every trajectory 0.5 m worse
+    assert worse["diff_mean"] == pytest.approx(0.5) and worse["b_worse_beyond_sem"]
+    farther = paired("closed_loop_metres", a, [x + 0.5 for x in a])  # metres: higher is better
+    assert not farther["b_worse_beyond_sem"] and farther["diff_95"][0] > 0
+
+
+def test_compare_pairs_two_models_on_the_same_trajectories_and_starts(model, dataset):
+    from model.compare import compare_runs
+
+    torch.manual_seed(1)
+    streaming = PactModel(tiny_config(trunk="streaming")).eval()
+    same = compare_runs(model, model, str(dataset), deployments=2, max_steps=30)["metrics"]
+    assert set(same) == {"ate_m", "action_mae_rad", "map_mse", "closed_loop_metres"}
+    assert all(m["diff_mean"] == 0 and not m["b_worse_beyond_sem"] for m in same.values())
+    other = compare_runs(model, streaming, str(dataset), deployments=2, max_steps=30)["metrics"]
+    assert other["ate_m"]["pairs"] == same["ate_m"]["pairs"] and other["ate_m"]["diff_mean"] != 0
