@@ -9,7 +9,9 @@ all of them only queueing. Two threads do the work: the intake thread decodes, v
 tokenizes; the trunk thread runs the trunk over every robot whose tokens are ready and
 publishes. ONNX Runtime releases the GIL, so with many robots tokenizing batch n+1 overlaps the
 trunk of batch n on two cores; a robot whose scans were tokenized while the trunk was busy
-catches up in the next trunk call. With ``trunk_tokenizes`` the trunk thread also takes
+catches up in the next trunk call. A streaming trunk (``trunk: "streaming"``) keeps a key/value
+cache per robot instead of a window and computes only the new steps (server/stream.py); its
+embeddings mean the same to the heads. With ``trunk_tokenizes`` the trunk thread also takes
 tokenizer calls when it has no trunk work (for an overloaded backbone with a shallow trunk).
 
 Batching rule: after the first item arrives the intake thread takes everything already queued,
@@ -38,8 +40,9 @@ from typing import Any
 import numpy as np
 
 from server import protocol as p
+from server import stream
 from server.ownership import Members
-from server.window import RobotWindow
+from server.window import RobotSequence, RobotWindow
 
 log = logging.getLogger("pact.server.backbone")
 
@@ -120,7 +123,10 @@ class BackboneCore:
         self.observation = cfg.observation
         self.image_size = cfg.image_size
         self.scan_cfg = cfg.scan
-        self.windows: dict[str, RobotWindow] = {}
+        # A streaming trunk (cfg.trunk == "streaming") keeps a cache per robot instead of a window
+        # (server/stream.py); everything else here is the same for both.
+        self.streaming = cfg.trunk == "streaming"
+        self.windows: dict[str, RobotSequence] = {}
         self.pending: dict[str, list[PendingScan]] = {}  # validated, not yet tokenized
         self.tokenizing: set[str] = set()  # robots with a tokenizer call in flight (one at a time each)
         self.ready: dict[str, Ready] = {}  # tokenized, waiting for the trunk
@@ -135,10 +141,17 @@ class BackboneCore:
 
     # -- input ---------------------------------------------------------------------------------
 
-    def window(self, robot: str) -> RobotWindow:
-        """The robot's window, created on first use (call with ``self.lock`` held)."""
+    def window(self, robot: str) -> Any:
+        """The robot's window (a RobotWindow, or a RobotStream for a streaming trunk), created on
+        first use (call with ``self.lock`` held)."""
         if robot not in self.windows:
-            self.windows[robot] = RobotWindow(self.K, self.D, self.A, max_gap=self.config.max_gap)
+            gap = self.config.max_gap
+            held = (
+                stream.RobotStream(self.K, max_gap=gap)
+                if self.streaming
+                else RobotWindow(self.K, self.D, self.A, max_gap=gap)
+            )
+            self.windows[robot] = held
         return self.windows[robot]
 
     def add_scan(self, robot: str, payload: bytes, recv_ns: int) -> None:
@@ -281,7 +294,10 @@ class BackboneCore:
 
     def run_trunk(self) -> list[p.Embedding]:
         """One trunk call over the windows of (up to max_batch) ready robots, newest step each; a
-        robot whose several scans were tokenized since its last trunk call catches up here."""
+        robot whose several scans were tokenized since its last trunk call catches up here. A
+        streaming trunk: the same robots' new steps against their caches (``_run_streams``)."""
+        if self.streaming:
+            return self._run_streams()
         with self.lock:
             robots = list(self.ready)[: self.config.max_batch]
             if not robots:
@@ -300,33 +316,77 @@ class BackboneCore:
         for b, (robot, r, (length, seqs, session, dropped, origin)) in enumerate(zip(robots, ready, held, strict=True)):
             t = length - 1
             first = max(0, t - r.new_steps)
-            scan = r.newest.scan
-            stamps = {
-                p.STAMP_SCAN_SENT: scan.sent_ns,
-                p.STAMP_BB_RECV: r.newest.recv_ns,
-                p.STAMP_BB_BATCH: r.batch_ns,
-                p.STAMP_BB_TOKENIZED: r.tokenized_ns,
-                p.STAMP_BB_TRUNK_START: start_ns,
-                p.STAMP_BB_TRUNK: trunk_ns,
-            }
             out.append(
-                p.Embedding(
-                    robot=robot,
-                    seq=scan.seq,
-                    stamp_ns=scan.stamp_ns,
+                self._embedding(
+                    robot,
+                    r,
+                    (start_ns, trunk_ns, len(robots)),
                     session=session,
                     first_step=first,
                     seqs=seqs[first : t + 1],
                     states=embeddings[b, 2 * first : 2 * t + 1 : 2],
                     actions=embeddings[b, 2 * first + 1 : 2 * t : 2],
-                    batch_size=len(robots),
                     skipped=min(r.new_steps, length) - 1,
                     dropped=dropped,
-                    stamps=stamps,
                     origin_pose=origin,
                 )
             )
         return out
+
+    def _run_streams(self) -> list[p.Embedding]:
+        """The streaming trunk's ``run_trunk``: (up to max_batch) ready robots' new steps through
+        the step graph, robots with the same number of new steps in one call; each robot's cache
+        is kept for its next step unless it was reset, restarted or disowned meanwhile."""
+        with self.lock:
+            robots = list(self.ready)[: self.config.max_batch]
+            ready = [self.ready.pop(r) for r in robots]
+            works = [self.windows[r].take() for r in robots]
+        if not robots:
+            return []
+        outs = stream.run_streams(self.bundle.trunk, works)
+        with self.lock:
+            for robot, work, result in zip(robots, works, outs, strict=True):
+                if self.windows.get(robot) is work.stream:
+                    work.stream.commit(work, result)
+        self.batches += len({w.new_steps for w in works})  # one call per count of new steps
+        self.batched_robots += len(robots)
+        embeddings = []
+        for robot, r, work, result in zip(robots, ready, works, outs, strict=True):
+            first, seqs, states, actions = stream.embedding_steps(work, result)
+            embeddings.append(
+                self._embedding(
+                    robot,
+                    r,
+                    (result.start_ns, result.end_ns, result.batch_size),
+                    session=work.session,
+                    first_step=first,
+                    seqs=seqs,
+                    states=states,
+                    actions=actions,
+                    skipped=work.new_steps - 1,
+                    dropped=work.dropped,
+                    origin_pose=work.origin_pose,
+                )
+            )
+        return embeddings
+
+    @staticmethod
+    def _embedding(robot: str, r: Ready, call: tuple[int, int, int], **steps: Any) -> p.Embedding:
+        """The message for one robot's trunk output: ``call`` is (start, end, robots) of the
+        trunk call, ``steps`` the Embedding fields that say which steps it covers."""
+        start_ns, trunk_ns, batch_size = call
+        scan = r.newest.scan
+        stamps = {
+            p.STAMP_SCAN_SENT: scan.sent_ns,
+            p.STAMP_BB_RECV: r.newest.recv_ns,
+            p.STAMP_BB_BATCH: r.batch_ns,
+            p.STAMP_BB_TOKENIZED: r.tokenized_ns,
+            p.STAMP_BB_TRUNK_START: start_ns,
+            p.STAMP_BB_TRUNK: trunk_ns,
+        }
+        return p.Embedding(
+            robot=robot, seq=scan.seq, stamp_ns=scan.stamp_ns, batch_size=batch_size, stamps=stamps, **steps
+        )
 
     # -- /predict ------------------------------------------------------------------------------
 
@@ -336,22 +396,32 @@ class BackboneCore:
         steps = len(observations)
         if steps > self.K:
             raise p.ProtocolError("bad_shape", f"predict window has {steps} steps; the model's window is K={self.K}")
-        tokens = np.zeros((1, self.K, self.D), np.float32)
-        actions = np.zeros((1, self.K, self.A), np.float32)
-        tokens[0, :steps] = self.bundle.tokenizer(observations)
-        actions[0, : steps - 1] = applied[1:]  # step t carries a_{t-1}
-        embeddings = self.bundle.trunk(tokens, actions)[0]
-        t = steps - 1
+        states, actions = self._whole_window(self.bundle.tokenizer(observations), applied)
         return p.Embedding(
             robot="",
-            seq=t,
+            seq=steps - 1,
             stamp_ns=p.now_ns(),
             session=0,
             first_step=0,
             seqs=list(range(steps)),
-            states=embeddings[0 : 2 * t + 1 : 2],
-            actions=embeddings[1 : 2 * t : 2],
+            states=states,
+            actions=actions,
         )
+
+    def _whole_window(self, state_tokens: np.ndarray, applied: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """X(s) of every step and X(a) of all but the last, for steps [n, D] with ``applied``
+        [n, A] (each step's a_{t-1}, as scans carry it) from the window's start: a padded window
+        through the window trunk, or one call from an empty cache through a streaming trunk."""
+        if self.streaming:
+            return stream.run_segment(self.bundle.trunk, state_tokens, applied)
+        steps = len(state_tokens)
+        tokens = np.zeros((1, self.K, self.D), np.float32)
+        actions = np.zeros((1, self.K, self.A), np.float32)
+        tokens[0, :steps] = state_tokens
+        actions[0, : steps - 1] = applied[1:]  # step t carries a_{t-1}
+        embeddings = self.bundle.trunk(tokens, actions)[0]
+        t = steps - 1
+        return embeddings[0 : 2 * t + 1 : 2], embeddings[1 : 2 * t : 2]
 
     def _scan_window(self, payload: bytes) -> tuple[np.ndarray, np.ndarray]:
         request = p.decode_predict_request(payload)
@@ -572,7 +642,13 @@ def answer_query(core: BackboneCore, kind: str, query: Any, payload: bytes) -> N
 
 
 def warm_up(core: BackboneCore) -> None:
-    """Run both graphs once per batch size up to 4, so the first robots do not pay ORT's first-call cost."""
+    """Run both graphs once per batch size up to 4, so the first robots do not pay ORT's first-call
+    cost (a streaming trunk: its step graph, server/stream.py)."""
     for batch in (1, 2, 4):
         core.bundle.tokenizer(np.ones(core.bundle.tokenizer.spec.inputs[0].concrete_shape(batch), np.float32))
-        core.bundle.trunk(np.zeros((batch, core.K, core.D), np.float32), np.zeros((batch, core.K, core.A), np.float32))
+        if not core.streaming:
+            core.bundle.trunk(
+                np.zeros((batch, core.K, core.D), np.float32), np.zeros((batch, core.K, core.A), np.float32)
+            )
+    if core.streaming:
+        stream.warm_up_steps(core.bundle.trunk, core.D, core.A, core.K)

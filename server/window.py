@@ -28,16 +28,14 @@ import numpy as np
 from server.protocol import ProtocolError, now_ns
 
 
-@dataclass
-class RobotWindow:
-    """The last K state tokens and actions of one robot, plus its counters."""
+@dataclass(kw_only=True)
+class RobotSequence:
+    """One robot's sequence state and counters: the rules above, whatever the trunk keeps of
+    its past (a K-step window here, a key/value cache in server/stream.py). Subclasses forget
+    what they hold in ``_forget``; a new ``session`` id is theirs to set on the first step."""
 
-    context_steps: int
-    n_embd: int
-    action_dim: int
     max_gap: int = 3
     session: int = 0
-    length: int = 0  # steps held (0..K)
     last_seq: int | None = None
     last_seen_ns: int = 0
     gaps: int = 0
@@ -45,25 +43,18 @@ class RobotWindow:
     dropped: int = 0
     epoch: int = 0  # counts resets, so tokens of scans admitted before one are not pushed after it
     origin_pose: tuple[float, float, float] | None = None  # set by a reset scan, for odometry
-    tokens: np.ndarray = field(init=False)
-    actions: np.ndarray = field(init=False)
-    seqs: list[int] = field(default_factory=list)
 
-    def __post_init__(self) -> None:
-        self.tokens = np.zeros((self.context_steps, self.n_embd), np.float32)
-        self.actions = np.zeros((self.context_steps, self.action_dim), np.float32)
+    def _forget(self) -> None:
+        """Drop the held steps (a reset); the subclass's part of ``reset``."""
 
     def reset(self, origin_pose: tuple[float, float, float] | None = None) -> None:
         """Forget the steps; the next scan starts a new window (a new ``session`` id) whose
         odometry origin is ``origin_pose`` (None: odometry carries on from where it was)."""
         self.origin_pose = origin_pose
-        self.length = 0
         self.last_seq = None
-        self.seqs.clear()
-        self.tokens[:] = 0
-        self.actions[:] = 0
         self.session = 0
         self.epoch += 1
+        self._forget()
 
     def admit(self, seq: int, reset_pose: tuple[float, float, float] | None = None) -> bool:
         """Apply the sequence rules to a scan before it is tokenized; raises ``stale_seq``.
@@ -86,6 +77,29 @@ class RobotWindow:
         self.last_seq = seq
         self.last_seen_ns = now_ns()
         return restarted
+
+
+@dataclass
+class RobotWindow(RobotSequence):
+    """The last K state tokens and actions of one robot, plus its counters."""
+
+    context_steps: int
+    n_embd: int
+    action_dim: int
+    length: int = 0  # steps held (0..K)
+    tokens: np.ndarray = field(init=False)
+    actions: np.ndarray = field(init=False)
+    seqs: list[int] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.tokens = np.zeros((self.context_steps, self.n_embd), np.float32)
+        self.actions = np.zeros((self.context_steps, self.action_dim), np.float32)
+
+    def _forget(self) -> None:
+        self.length = 0
+        self.seqs.clear()
+        self.tokens[:] = 0
+        self.actions[:] = 0
 
     def push(self, seq: int, token: np.ndarray, action: np.ndarray) -> None:
         """Append scan ``seq``'s token; ``action`` (a_{t-1}) fills the previous step's slot."""
