@@ -16,11 +16,12 @@ MODALITIES = {"lidar": {}, "rgb": {"observation": "rgb", "action": "discrete"}}
 DEFAULT_PRESET = {"lidar": "paper", "rgb": "rgb_small"}
 
 
-def model_config(preset_name: str, modality: str, layers: int):
-    """The PactConfig under test: ``preset_name`` with ``layers`` layers, in ``modality``."""
+def model_config(preset_name: str, modality: str, layers: int, trunk: str = "window"):
+    """The PactConfig under test: ``preset_name`` with ``layers`` layers, in ``modality``, with
+    the ``trunk`` kind (window, or streaming: a per-robot key/value cache)."""
     from model.configuration_pact import preset
 
-    return preset(preset_name, n_layer=layers, **MODALITIES[modality])
+    return preset(preset_name, n_layer=layers, trunk=trunk, **MODALITIES[modality])
 
 
 # The sources that decide what an exported bundle holds: a cached bundle written by other
@@ -55,6 +56,7 @@ def prepare_model(
     checkpoint: Path | None,
     preset_name: str = "paper",
     modality: str = "lidar",
+    trunk: str = "window",
 ) -> tuple[Path, Path | None]:
     """(bundle, checkpoint-or-None) to serve: given ones, or a random ``preset_name`` model, cached."""
     if bundle is not None:
@@ -68,6 +70,7 @@ def prepare_model(
             export_cached(model, out, metrics=metrics)
         return out, checkpoint
     name = "paper" if (preset_name, modality) == ("paper", "lidar") else f"{preset_name}-{modality}"
+    name += "" if trunk == "window" else f"-{trunk}"  # the window trunk keeps the cache's old names
     root = CACHE / f"{name}-L{layers}-seed{seed}"
     bundle, checkpoint = root / "bundle", root / "checkpoint"
     if not (checkpoint / "model.safetensors").is_file():
@@ -78,7 +81,7 @@ def prepare_model(
 
         print(f"building a random {name} model with {layers} layers ...", flush=True)
         torch.manual_seed(seed)
-        model = PactModel(model_config(preset_name, modality, layers))
+        model = PactModel(model_config(preset_name, modality, layers, trunk))
         save_checkpoint(checkpoint, model, {"note": "random weights for the load test"})
     if not cached(bundle):
         from model.checkpoint import load_checkpoint

@@ -5,7 +5,8 @@ process, one intra-op thread each (the serving layout), with nothing else of the
 and perfect batching granted:
 
 - ``tokenize``: N scans through the tokenizer, the better of N calls of one scan and one call of N;
-- ``trunk``: one trunk call over N windows;
+- ``trunk``: one trunk call over N windows (a streaming trunk: one new step each after a full
+  cache, what a served step runs);
 - ``heads``: each head once over N embeddings (policy, odometry, mapping; one process each).
 
 Their sum is the core-milliseconds one rate period of N robots needs; over the period it is the
@@ -34,6 +35,7 @@ def compute_floor(bundle_path: Path, variant: str, robots: int, rate_hz: float, 
     bundle = load_bundle(bundle_path, intra_op_threads=1, cache=False, variant=variant)
     rng = np.random.default_rng(0)
     one, many = random_inputs(bundle.config, 1, rng), random_inputs(bundle.config, robots, rng)
+    one["trunk"], many["trunk"] = served_trunk_inputs(one["trunk"]), served_trunk_inputs(many["trunk"])
     graphs = bundle.graphs
 
     def tokenize_singly() -> None:
@@ -68,6 +70,56 @@ def compute_floor(bundle_path: Path, variant: str, robots: int, rate_hz: float, 
         "cores_busy": round(core_ms / period_ms, 3),
         "one_robot_ms": round(ms["tokenize_1"] + ms["trunk_1"] + max(ms[f"{h}_1"] for h in HEAD_GRAPHS), 3),
     }
+
+
+def served_trunk_inputs(inputs: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
+    """The trunk's inputs as a served step has them: a window trunk's unchanged, a streaming
+    trunk's (5 inputs: tokens, actions, cache) cut to one new step per robot."""
+    if len(inputs) == 2:
+        return inputs
+    tokens, actions, *cache = inputs
+    return (tokens[:, :1], actions[:, :1], *cache)
+
+
+def compare_trunks(window_bundle: Path, streaming_bundle: Path, robots: int, repeats: int = 15) -> dict:
+    """The trunk's compute per robot-step of a window and a streaming trunk of the same model
+    shape, timed in alternating rounds (this machine is shared, so only a side-by-side ratio
+    means anything), with each trunk's share of its whole floor per step (tokenizer and heads
+    taken from the streaming floor: they do not depend on the trunk) and the streaming trunk's
+    per-robot cache memory."""
+    from export.bench import interleaved_ms
+    from export.bundle import load_bundle
+    from export.spec import cache_floats
+    from export.verify import random_inputs
+
+    rng = np.random.default_rng(0)
+    calls, cfg = {}, None
+    for kind, path in (("window", window_bundle), ("streaming", streaming_bundle)):
+        bundle = load_bundle(path, graphs=["trunk"], intra_op_threads=1, cache=False)
+        cfg = bundle.config if kind == "streaming" else cfg
+        calls[kind] = partial(bundle.trunk, *served_trunk_inputs(random_inputs(bundle.config, robots, rng)["trunk"]))
+    ms = interleaved_ms(calls, repeats)
+    per_step = {kind: round(v / robots, 3) for kind, v in ms.items()}
+    return {
+        "robots": robots,
+        "layers": cfg.n_layer,
+        "trunk_ms_per_robot_step": per_step,
+        "ratio": round(per_step["window"] / per_step["streaming"], 2),
+        "cache_bytes_per_robot": 4 * cache_floats(cfg),
+    }
+
+
+def describe_trunks(trunks: dict, floor: dict) -> str:
+    """One line: both trunks' compute per robot-step, their shares of the floor, the ratio, the cache."""
+    rest = (floor["core_ms_per_period"] - floor["trunk_ms"]) / floor["robots"]
+    ms = trunks["trunk_ms_per_robot_step"]
+    share = {kind: 100 * v / (v + rest) for kind, v in ms.items()}
+    return (
+        f"trunk per robot-step at {trunks['layers']} layers, {trunks['robots']} robot(s) per call: window "
+        f"{ms['window']} ms ({share['window']:.0f} % of the floor), streaming {ms['streaming']} ms "
+        f"({share['streaming']:.0f} %): {trunks['ratio']}x smaller; cache "
+        f"{trunks['cache_bytes_per_robot'] / 2**20:.2f} MiB per robot"
+    )
 
 
 def served_per_step(floor: dict, cpu_cores: dict[str, float], robots: int, rate_hz: float) -> dict:

@@ -52,7 +52,7 @@ TARGETS = {"p99_ms_1_robot_24_layers": 10.0, "baseline_ratio": 10.0, "capacity":
 
 
 def print_summary(results: dict) -> None:
-    from loadtests.floor import describe
+    from loadtests.floor import describe, describe_trunks
 
     e = results["e2e_ms"]
     print(
@@ -67,6 +67,8 @@ def print_summary(results: dict) -> None:
     for stage, s in results["stages_ms"].items():
         print(f"  stage {stage:18s} p50 {s['p50']}  p99 {s['p99']}")
     print(f"  {describe(results['compute_floor'], cpus)}")
+    if "trunk_comparison" in results:
+        print(f"  {describe_trunks(results['trunk_comparison'], results['compute_floor'])}")
     cores = results["cpu_cores"]
     print(f"  CPU cores {sum(cores.values()):.2f} in all: " + ", ".join(f"{n} {c}" for n, c in cores.items()))
     per_step = results["cpu_per_robot_step_ms"]
@@ -97,6 +99,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         choices=sorted(MODALITIES),
         default="lidar",
         help="lidar: LaserScans; rgb: camera frames and discrete actions (Habitat-style agent)",
+    )
+    p.add_argument(
+        "--trunk",
+        choices=("window", "streaming"),
+        default="window",
+        help="trunk of a random model: window (K-step windows) or streaming (per-robot caches; the "
+        "compute floor then also times the window trunk of the same shape, side by side)",
     )
     p.add_argument("--preset", help="model preset (default: paper for lidar, rgb_small for rgb)")
     p.add_argument("--encoding", choices=("png", "jpeg"), default="png", help="rgb frame compression (default png)")
@@ -177,7 +186,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from loadtests.floor import compute_floor, describe, served_per_step
+    from loadtests.floor import compare_trunks, compute_floor, describe, describe_trunks, served_per_step
     from loadtests.flops import gemm_peak_gflops
     from loadtests.traffic import traffic_pool
     from server.supervisor import handle_termination
@@ -196,11 +205,16 @@ def main(argv: list[str] | None = None) -> int:
     peak = {"gflops": round(max(all_threads, one_thread), 1), "gflops_all_threads": round(all_threads, 1)}
     peak.update(gflops_1_thread=round(one_thread, 1), threads=threads)
     print(f"GEMM peak (ONNX Runtime fp32 MatMul 1024^3): {peak['gflops']} GFLOP/s on {threads} threads", flush=True)
-    bundle, checkpoint = prepare_model(args.layers, args.seed, args.bundle, args.checkpoint, args.preset, args.modality)
+    model = (args.layers, args.seed, args.bundle, args.checkpoint, args.preset, args.modality)
+    bundle, checkpoint = prepare_model(*model, args.trunk)
     bundle = with_variant(bundle, checkpoint, args.variant)
     cfg = bundle_config(bundle)
     floor = compute_floor(bundle, args.variant, args.robots, args.rate)
     print(describe(floor, threads), flush=True)
+    trunks = None
+    if cfg.trunk == "streaming" and args.bundle is None and args.checkpoint is None:
+        trunks = compare_trunks(prepare_model(*model, "window")[0], bundle, args.robots)
+        print(f"  {describe_trunks(trunks, floor)}", flush=True)
     pool = traffic_pool(cfg, args.pool_steps, args.seed, args.encoding)
 
     swept = sweep(args, pool, peak, work) if args.sweep else {}
@@ -225,6 +239,8 @@ def main(argv: list[str] | None = None) -> int:
         "gemm_peak": peak,
         **step_numbers(cfg, args.rate, peak, main_run),
         "compute_floor": floor,
+        "trunk": cfg.trunk,
+        **({"trunk_comparison": trunks} if trunks else {}),
         "cpu_per_robot_step_ms": served_per_step(floor, main_run["cpu_cores"], args.robots, args.rate),
         "modality": cfg.observation,
         "preset": cfg.preset,
@@ -263,7 +279,7 @@ def sweep(args, pool, peak: dict, work: Path) -> dict:
 
     rows = []
     for layers in args.sweep_layers:
-        bundle, checkpoint = prepare_model(layers, args.seed, None, None, args.preset, args.modality)
+        bundle, checkpoint = prepare_model(layers, args.seed, None, None, args.preset, args.modality, args.trunk)
         bundle = with_variant(bundle, checkpoint, args.variant)
         served = run_serving(bundle, pool, args, [1], work / f"L{layers}", search=True)
         one = served["runs"][0]
