@@ -84,7 +84,8 @@ def backbone(
     zenoh_config: Path = ZENOH_CONFIG,
     log_level: str = LOG,
 ) -> None:
-    """The backbone: tokenizer + trunk, per-robot windows, micro-batching; publishes pact/<robot>/embedding."""
+    """The backbone: tokenizer + trunk, per-robot windows (a streaming trunk: per-robot key/value
+    caches), micro-batching; publishes pact/<robot>/embedding."""
     from server.backbone import run_backbone
     from server.transport import DEFAULT_ENDPOINT
 
