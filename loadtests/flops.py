@@ -22,7 +22,7 @@ class StepFlops:
     """GFLOP of one robot-step, by part (``serving``: one new scan; ``baseline``: all K)."""
 
     tokenizer_one_scan: float
-    trunk_window: float
+    trunk_window: float  # the trunk's call per step: a K-step window, or a streaming trunk's one step
     heads: dict[str, float]
 
     @property
@@ -62,10 +62,14 @@ def step_flops(cfg) -> StepFlops:
     tokens = torch.zeros(1, k, d)
     actions = torch.zeros(1, k, cfg.action_input_dim)
     tok, _ = count(lambda: model.tokenize(_one_observation(cfg)))
-    trunk, ops = count(lambda: model.trunk(tokens, actions))
-    if not any("attention" in str(op) for op in ops):
-        t = 2 * k  # QK^T and AV over the 2K-token window, every layer
-        trunk += cfg.n_layer * 2 * (2 * t * t * d) / 1e9
+    if cfg.trunk == "streaming":  # a served step: two new tokens against the cache (its attention is explicit matmuls)
+        cache = model.trunk.empty_cache(1)
+        trunk, _ = count(lambda: model.trunk.step(tokens[:, :1], actions[:, :1], *cache))
+    else:
+        trunk, ops = count(lambda: model.trunk(tokens, actions))
+        if not any("attention" in str(op) for op in ops):
+            t = 2 * k  # QK^T and AV over the 2K-token window, every layer
+            trunk += cfg.n_layer * 2 * (2 * t * t * d) / 1e9
     e = torch.zeros(1, d)
     heads = {
         "policy": count(lambda: model.heads["policy"](e))[0],

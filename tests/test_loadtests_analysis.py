@@ -91,6 +91,9 @@ def test_step_flops_match_the_hand_count_for_the_paper_preset():
     actions = cfg.context_steps * 2 * (1 * d + d * d)
     assert f.trunk_window * 1e9 == pytest.approx(24 * per_layer + actions, rel=1e-3)
     assert f.baseline(cfg.context_steps) > 6 * f.serving  # the whole point of the server design
+    streaming = step_flops(preset("paper", n_layer=24, trunk="streaming"))  # two tokens against a 2K - 1 cache
+    per_layer = 2 * 2 * 12 * d * d + 2 * 2 * 2 * t * d
+    assert streaming.trunk_window * 1e9 == pytest.approx(24 * per_layer + 2 * (d + d * d), rel=2e-2)
 
 
 def test_gemm_peak_is_measured():
