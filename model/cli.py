@@ -51,7 +51,7 @@ def _from_scratch(mode: str, o: dict):
     settings = TrainSettings(mode, o["data"], str(o["out"]), objective=o["objective"], steps=o["steps"],
                              batch_size=o["batch_size"], lr=o["lr"], seed=o["seed"], workers=o["workers"],
                              ckpt_every=o["ckpt_every"], log_every=o["log_every"], max_episodes=o["max_episodes"],
-                             resume=o["resume"], action_noise=o["action_noise"],
+                             resume=o["resume"], action_noise=o["action_noise"], stream_prefix=o["stream_prefix"],
                              add_data=tuple(o["add_data"] or ()))  # fmt: skip
     cfg = _model_config(o["preset_name"], n_layer=o["layers"], context_steps=o["context"],
                         beam_stride=o["beam_stride"], pointnet_sectors=o["sectors"], dropout=o["dropout"],
@@ -152,6 +152,12 @@ def register(app: typer.Typer) -> None:
         "sectors": typer.Option(
             None, "--sectors", help="PointNet: max-pool each of S angular sectors of the scan on its own (1 = global)"
         ),
+        "stream_prefix": typer.Option(
+            None,
+            "--stream-prefix",
+            help="streaming trunk: steps before each training window run (without gradients) into the cache it "
+            "attends to, as a served robot's past (default K)",
+        ),
         "trunk": typer.Option(
             None,
             "--trunk",
@@ -181,6 +187,7 @@ def register(app: typer.Typer) -> None:
         beam_stride: int = typer.Option(None, "--beam-stride", help="override the tokenizer's beam subsampling"),
         sectors: int = common["sectors"],
         trunk: str = common["trunk"],
+        stream_prefix: int = common["stream_prefix"],
         dropout: float = typer.Option(None, "--dropout", help="override dropout"),
         policy_bins: int = common["policy_bins"],
         mapping_decoder: str = common["mapping_decoder"],
@@ -272,6 +279,7 @@ def register(app: typer.Typer) -> None:
         beam_stride: int = typer.Option(None, "--beam-stride"),
         sectors: int = common["sectors"],
         trunk: str = common["trunk"],
+        stream_prefix: int = common["stream_prefix"],
         dropout: float = typer.Option(None, "--dropout"),
         policy_bins: int = common["policy_bins"],
         mapping_decoder: str = common["mapping_decoder"],

@@ -100,6 +100,7 @@ class TrainSettings:
     ckpt_every: int = 200
     max_episodes: int | None = None
     action_noise: float = 0.0  # std (rad) of noise on the trunk's input actions (see module docstring)
+    stream_prefix: int | None = None  # streaming trunk: steps cached before each window (None: K)
     resume: bool = False
 
     def validate(self) -> TrainSettings:
@@ -111,6 +112,8 @@ class TrainSettings:
             raise ValueError(f"finetune needs --task in {tuple(TASK_LOSS)}, got {self.task!r}")
         if self.steps < 1 or self.batch_size < 1:
             raise ValueError("steps and batch_size must be >= 1")
+        if self.stream_prefix is not None and self.stream_prefix < 0:
+            raise ValueError(f"stream_prefix must be >= 0 steps, got {self.stream_prefix}")
         return self
 
     @property
@@ -228,10 +231,15 @@ def streamed_prefix(model: PactModel, batch: dict[str, torch.Tensor]) -> tuple:
 # What trains, with which weight decay, at which learning rate.
 
 
-def stream_prefix_steps(cfg: PactConfig) -> int:
-    """Steps before each training window a streaming trunk caches first: K, one window's worth
-    (the previous segment, as in Transformer-XL); 0 for the window trunk, which sees none."""
-    return cfg.context_steps if cfg.trunk == "streaming" else 0
+def stream_prefix_steps(cfg: PactConfig, settings: TrainSettings) -> int:
+    """Steps before each training window a streaming trunk caches first: ``stream_prefix``, by
+    default K, one window's worth (the previous segment, as in Transformer-XL). The cache is
+    then what a served robot's would be in the first layer; in all L layers only from a prefix
+    of L x (W - 1) tokens on, (L x (W - 1) + 1) // 2 steps (23 for `small`'s 3 layers, W = 16),
+    as block i's keys depend on i x (W - 1) tokens before them. 0 for the window trunk."""
+    if cfg.trunk != "streaming":
+        return 0
+    return cfg.context_steps if settings.stream_prefix is None else settings.stream_prefix
 
 
 def trainable_modules(model: PactModel, settings: TrainSettings) -> list[nn.Module]:
@@ -418,7 +426,7 @@ def train(
         if dataset_observation(extra)[:2] != dataset_observation(settings.data)[:2]:
             raise ValueError(f"--add-data {extra} was recorded with another sensor than {settings.data}")
         episodes += load_episodes(extra, "train")
-    data = WindowDataset(episodes, model.cfg.context_steps, prefix_steps=stream_prefix_steps(model.cfg))
+    data = WindowDataset(episodes, model.cfg.context_steps, prefix_steps=stream_prefix_steps(model.cfg, settings))
     if data.local_map is None and settings.loss_terms() == ("mapping",):
         raise ValueError(f"{settings.data} has no map labels (imported without --map): nothing to finetune mapping on")
     maps = data.local_map is not None

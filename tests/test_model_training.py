@@ -242,3 +242,15 @@ def test_a_tiny_streaming_model_trains_with_its_cached_prefix(dataset):
         assert losses.eval()(batch)["loss"] != losses(cut)["loss"]
     first, last = _fit(losses.train(), batch, 150)
     assert last["loss"] < 0.4 * first["loss"], (first, last)
+
+
+def test_the_streaming_prefix_defaults_to_one_window_and_can_be_set():
+    from model.training import stream_prefix_steps
+
+    streaming, window = tiny_config(trunk="streaming"), tiny_config()
+    settings = TrainSettings("joint", "d", "o")
+    assert stream_prefix_steps(streaming, settings) == streaming.context_steps
+    assert stream_prefix_steps(window, settings) == 0  # the window trunk sees no past beyond its window
+    assert stream_prefix_steps(streaming, TrainSettings("joint", "d", "o", stream_prefix=23)) == 23
+    with pytest.raises(ValueError, match="stream_prefix"):
+        TrainSettings("joint", "d", "o", stream_prefix=-1).validate()
