@@ -29,6 +29,8 @@ policy is no better than driving straight, and it crashes as soon as it drives i
 training, so copying stops paying; the targets stay clean. Noise goes on every other window of
 the batch only: the policy loss reads the noisy windows, the state and odometry losses the
 clean ones (they need the true actions: odometry from a steering angle is most of the signal).
+A streaming trunk's cached prefix (the steps before a window) gets the same noise in the same
+windows: a clean cached past would let the policy copy its last actions from there.
 
 A run directory holds ``config.json`` + ``model.safetensors`` + ``metrics.json`` (what
 ``load_checkpoint`` reads), ``train_state.pt`` (model, optimizer, step: what ``--resume``
@@ -178,13 +180,16 @@ class PactLosses(nn.Module):
         model, cfg = self.model, self.model.cfg
         actions, actions_in = batch["action"], batch["action"]
         policy_rows = dynamics_rows = slice(None)
+        prefix_actions = batch.get("prefix_action")
         if self.training and self.action_noise > 0 and len(actions) >= 2:
             noisy = torch.arange(len(actions)) % 2 == 0
-            actions_in = torch.where(noisy.view(-1, 1, 1), corrupt_actions(actions, self.action_noise, cfg), actions)
+            actions_in = self._corrupt(actions, noisy)
+            if prefix_actions is not None:  # the cached past too, or the policy copies its clean actions from there
+                prefix_actions = self._corrupt(prefix_actions, noisy)
             policy_rows, dynamics_rows = noisy, ~noisy
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen_backbone):
             tokens = model.tokenize(batch[OBSERVATION_KEYS[cfg.observation]])
-            xs, xa = model.split(model.trunk(tokens, actions_in, *streamed_prefix(model, batch)))
+            xs, xa = model.split(model.trunk(tokens, actions_in, *streamed_prefix(model, batch, prefix_actions)))
         out: dict[str, torch.Tensor] = {}
         if "action" in self.terms:
             labels = batch.get("action_target", actions)  # rgb DART data: the expert's, not the executed action
@@ -214,17 +219,23 @@ class PactLosses(nn.Module):
         out["token_var"] = tokens.detach().var(dim=(0, 1)).mean()
         return out
 
+    def _corrupt(self, actions: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        """``actions`` [B, T, A] with ``rows`` [B] corrupted (``corrupt_actions``)."""
+        noisy = corrupt_actions(actions, self.action_noise, self.model.cfg)
+        return torch.where(rows.view(-1, 1, 1), noisy, actions)
+
 
 @torch.no_grad()
-def streamed_prefix(model: PactModel, batch: dict[str, torch.Tensor]) -> tuple:
+def streamed_prefix(model: PactModel, batch: dict[str, torch.Tensor], actions: torch.Tensor | None) -> tuple:
     """A streaming trunk's cache after the steps before each window (``prefix_*``, from
-    WindowDataset), computed without gradients: Transformer-XL's stopped gradient at the
-    segment boundary, so the window sees a past as a served robot's does. () otherwise."""
+    WindowDataset; ``actions``: their actions as the trunk takes them), computed without
+    gradients: Transformer-XL's stopped gradient at the segment boundary, so the window sees a
+    past as a served robot's does. () otherwise."""
     if "prefix_valid" not in batch:
         return ()
     observations = batch[f"prefix_{OBSERVATION_KEYS[model.cfg.observation]}"]
     tokens = model.tokenize(observations)
-    return (model.trunk.encode(tokens, batch["prefix_action"], valid=batch["prefix_valid"])[1],)
+    return (model.trunk.encode(tokens, actions, valid=batch["prefix_valid"])[1],)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -254,3 +254,21 @@ def test_the_streaming_prefix_defaults_to_one_window_and_can_be_set():
     assert stream_prefix_steps(streaming, TrainSettings("joint", "d", "o", stream_prefix=23)) == 23
     with pytest.raises(ValueError, match="stream_prefix"):
         TrainSettings("joint", "d", "o", stream_prefix=-1).validate()
+
+
+def test_action_noise_reaches_a_streaming_trunks_cached_prefix_in_the_policy_windows(dataset):
+    torch.manual_seed(0)
+    model = PactModel(tiny_config(trunk="streaming"))
+    k = model.cfg.context_steps
+    data = WindowDataset(load_episodes(dataset, "train"), k, prefix_steps=k)
+    batch = torch.utils.data.default_collate([data[i] for i in range(10, 90, 10)])
+    seen = []
+    encode = model.trunk.encode
+    model.trunk.encode = lambda tokens, actions, *args, **kwargs: (
+        seen.append(actions) or encode(tokens, actions, *args, **kwargs)
+    )
+    PactLosses(model, ("action", "odometry"), action_noise=0.2).train()(batch)
+    prefix_in = seen[0]  # the prefix is cached first, then the window runs after it
+    clean = batch["prefix_action"]
+    assert not torch.equal(prefix_in[0::2], clean[0::2])  # the policy's windows: their past is noisy too
+    assert torch.equal(prefix_in[1::2], clean[1::2])  # the dynamics windows keep the true actions
