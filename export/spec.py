@@ -157,6 +157,12 @@ def trunk_spec(cfg: PactConfig) -> GraphSpec:
     )
 
 
+def empty_cache(spec: GraphSpec, batch: int) -> list[np.ndarray]:
+    """All-zero cache inputs (kv, mask, position) of a streaming trunk's step graph ``spec`` for
+    ``batch`` robots: an episode's start."""
+    return [np.zeros(t.concrete_shape(batch), np.float32) for t in spec.inputs[2:]]
+
+
 def cache_floats(cfg: PactConfig) -> int:
     """Floats a streaming trunk keeps per robot: layers x 2 (keys, values) x (W - 1) x width."""
     return cfg.n_layer * 2 * cfg.cache_tokens * cfg.n_embd

@@ -24,7 +24,7 @@ import torch
 
 from export.bundle import Bundle
 from export.modules import graph_modules
-from export.spec import observation_shape, trunk_spec
+from export.spec import empty_cache, observation_shape, trunk_spec
 from model.configuration_pact import PactConfig
 from model.modeling_pact import ROTARY_PERIOD, PactModel, StreamingTrunk
 
@@ -207,7 +207,7 @@ def streamed_episode(trunk: StreamingTrunk, graph, tokens: np.ndarray, actions: 
     reference = trunk(torch.from_numpy(tokens)[None], torch.from_numpy(actions)[None])[0].numpy()
     prev = np.concatenate([np.zeros_like(actions[:1]), actions[:-1]])
     spec = graph.spec
-    cache = [np.zeros(t.concrete_shape(1), np.float32) for t in spec.inputs[2:]]
+    cache = empty_cache(spec, 1)
     states, acts, t, middle = [], [], 0, len(tokens) // 2
     while t < len(tokens):
         n = 3 if t == middle else 1

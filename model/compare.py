@@ -5,7 +5,7 @@ A paired difference removes what the trajectories and starts share (a hard corri
 both), so its standard error is the honest yardstick for "is B worse than A": B is *worse beyond
 the standard error* on a metric when the mean difference in the bad direction exceeds one SE,
 the rule the streaming trunk's adoption uses; the 95 % interval (± 1.96 SE) is reported beside
-it. Deployments start from the same seeds (10000 + i) for both runs.
+it. Deployments start from the same seeds (``DEPLOYMENT_SEED`` + i) for both runs.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from model.evaluation import RollingPolicy, closed_loop, heldout_open_loop, simulator_factory
+from model.evaluation import DEPLOYMENT_SEED, RollingPolicy, closed_loop, heldout_open_loop, simulator_factory
 from model.modeling_pact import PactModel
 
 # Metric -> +1 when higher is better, -1 when lower is.
@@ -32,7 +32,7 @@ def per_item(model: PactModel, data: str, deployments: int, max_steps: int, map_
         out["map_mse"] = [float(np.mean((r.map_probs - r.map_true) ** 2)) for r in results]
     if deployments:
         make_sim = simulator_factory(data, map_source)
-        drives = closed_loop(make_sim, RollingPolicy(model), deployments, max_steps, seed=10_000)
+        drives = closed_loop(make_sim, RollingPolicy(model), deployments, max_steps, seed=DEPLOYMENT_SEED)
         out["closed_loop_metres"] = drives["metres"]
     return out
 

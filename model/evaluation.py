@@ -252,6 +252,11 @@ def drive(sim, policy, max_steps: int, delay_steps: int = 0) -> tuple[float, boo
     return metres, False
 
 
+# Closed-loop deployment i starts from the simulator seeded DEPLOYMENT_SEED + i, whatever the
+# run: two runs evaluated separately still drive from the same starts.
+DEPLOYMENT_SEED = 10_000
+
+
 def closed_loop(
     make_sim: Callable[[int], object],
     policy,
@@ -342,7 +347,7 @@ def evaluate_run(
     max_steps: int = 2600,
     delay_s: float = 0.0,
     map_source: str | None = None,
-    seed: int = 10_000,
+    seed: int = DEPLOYMENT_SEED,
     figures_dir: str | None = None,
 ) -> dict:
     """Open-loop metrics over held-out trajectories and closed-loop metres, with baselines

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from model.evaluation import RollingPolicy, heldout_open_loop
+from model.evaluation import DEPLOYMENT_SEED, RollingPolicy, heldout_open_loop
 from model.modeling_pact import PactModel
 
 RGB_MAX_STEPS = 500  # Habitat PointNav's episode step limit
@@ -147,7 +147,7 @@ def evaluate_rgb_run(
     max_steps: int = RGB_MAX_STEPS,
     delay_s: float = 0.0,
     map_source: str | None = None,
-    seed: int = 10_000,
+    seed: int = DEPLOYMENT_SEED,
     figures_dir: str | None = None,
 ) -> dict:
     """Open-loop ATE / map MSE / action error rate on held-out trajectories and closed-loop

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from export.spec import empty_cache
 from server.protocol import now_ns
 from server.window import RobotSequence
 
@@ -128,11 +129,6 @@ class RobotStream(RobotSequence):
         self.steps = work.steps + work.new_steps
 
 
-def empty_cache(trunk: Any, batch: int) -> list[np.ndarray]:
-    """All-zero cache tensors for ``batch`` robots (an episode's start), by the graph's spec."""
-    return [np.zeros(t.concrete_shape(batch), np.float32) for t in trunk.spec.inputs[2:]]
-
-
 def run_streams(trunk: Any, works: Sequence[StreamWork]) -> list[StreamOut]:
     """Trunk calls over the robots' new steps: one call per count of new steps (usually all
     robots have one), as the graph takes [B, T] with one T. Returns one result per work, in order."""
@@ -157,10 +153,10 @@ def run_streams(trunk: Any, works: Sequence[StreamWork]) -> list[StreamOut]:
 def _batched_cache(trunk: Any, group: Sequence[StreamWork]) -> list[np.ndarray]:
     """The group's caches as the graph's batched inputs (empty ones as zeros)."""
     if all(w.cache is None for w in group):
-        return empty_cache(trunk, len(group))
+        return empty_cache(trunk.spec, len(group))
     if len(group) == 1:
         return [x[None] for x in group[0].cache]  # type: ignore[index]
-    empty = empty_cache(trunk, 1)
+    empty = empty_cache(trunk.spec, 1)
     caches = [w.cache if w.cache is not None else [x[0] for x in empty] for w in group]
     return [np.stack(parts) for parts in zip(*caches, strict=True)]
 
@@ -180,7 +176,7 @@ def run_segment(trunk: Any, tokens: np.ndarray, carried: np.ndarray) -> tuple[np
     """A whole segment from an empty cache in one call (/predict): tokens [n, D] and ``carried``
     [n, A] (each step's a_{t-1}, as its scan carries it; the first is ignored) -> X(s) of every
     step [n, D] and X(a) of all but the last [n - 1, D]."""
-    states, actions, *_ = trunk.run(tokens[None], carried[None], *empty_cache(trunk, 1))
+    states, actions, *_ = trunk.run(tokens[None], carried[None], *empty_cache(trunk.spec, 1))
     return states[0], actions[0, 1:]
 
 
@@ -191,5 +187,5 @@ def warm_up_steps(trunk: Any, n_embd: int, action_dim: int, context_steps: int) 
     for batch, steps in ((1, 1), (2, 1), (4, 1), (1, context_steps)):
         tokens = np.zeros((batch, steps, n_embd), np.float32)
         actions = np.zeros((batch, steps, action_dim), np.float32)
-        _, _, *cache = trunk.run(tokens, actions, *empty_cache(trunk, batch))
+        _, _, *cache = trunk.run(tokens, actions, *empty_cache(trunk.spec, batch))
         trunk.run(tokens, actions, *cache)

@@ -11,7 +11,7 @@ from export_fixtures import small_model
 
 from export.bundle import load_bundle
 from export.exporter import ExportError, export_bundle
-from export.spec import STEPS, cache_floats
+from export.spec import STEPS, cache_floats, empty_cache
 from export.verify import TOLERANCE, streamed_episode
 from model.configuration_pact import preset
 from model.modeling_pact import PactModel
@@ -51,7 +51,7 @@ def test_the_step_graph_takes_any_number_of_new_steps_and_states_its_cache_size(
     assert spec.inputs[0].shape[1] == STEPS
     cfg = model.cfg
     for steps in (1, cfg.context_steps):
-        cache = [np.zeros(t.concrete_shape(2), np.float32) for t in spec.inputs[2:]]
+        cache = empty_cache(spec, 2)
         states, acts, kv, mask, position = bundle.trunk.run(
             np.zeros((2, steps, cfg.n_embd)), np.zeros((2, steps, 1)), *cache
         )

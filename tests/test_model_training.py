@@ -86,9 +86,14 @@ def test_constant_tokenizer_cannot_zero_the_state_loss():
     assert variance_floor(torch.randn(16, 8, 32)).item() < 0.05
 
 
-def _batch(dataset, k, n=16):
-    data = WindowDataset(load_episodes(dataset, "train"), k)
+def _batch(dataset, k, n=16, prefix_steps=0):
+    data = WindowDataset(load_episodes(dataset, "train"), k, prefix_steps=prefix_steps)
     return torch.utils.data.default_collate([data[i] for i in range(0, 8 * n, 8)])
+
+
+def _streaming_model() -> PactModel:
+    torch.manual_seed(0)
+    return PactModel(tiny_config(trunk="streaming"))
 
 
 def _fit(losses: PactLosses, batch: dict, steps: int) -> tuple[dict[str, float], dict[str, float]]:
@@ -231,11 +236,9 @@ def test_a_streaming_trunks_windows_carry_the_steps_before_them(dataset):
 
 
 def test_a_tiny_streaming_model_trains_with_its_cached_prefix(dataset):
-    torch.manual_seed(0)
-    model = PactModel(tiny_config(trunk="streaming"))
+    model = _streaming_model()
     k = model.cfg.context_steps
-    data = WindowDataset(load_episodes(dataset, "train"), k, prefix_steps=k)
-    batch = torch.utils.data.default_collate([data[i] for i in range(0, 128, 8)])
+    batch = _batch(dataset, k, prefix_steps=k)
     losses = PactLosses(model, ("state", "action", "odometry", "mapping"))
     with torch.no_grad():  # the prefix is seen: the same window after another past embeds differently
         cut = {**batch, "prefix_valid": torch.zeros_like(batch["prefix_valid"])}
@@ -257,11 +260,9 @@ def test_the_streaming_prefix_defaults_to_one_window_and_can_be_set():
 
 
 def test_action_noise_reaches_a_streaming_trunks_cached_prefix_in_the_policy_windows(dataset):
-    torch.manual_seed(0)
-    model = PactModel(tiny_config(trunk="streaming"))
+    model = _streaming_model()
     k = model.cfg.context_steps
-    data = WindowDataset(load_episodes(dataset, "train"), k, prefix_steps=k)
-    batch = torch.utils.data.default_collate([data[i] for i in range(10, 90, 10)])
+    batch = _batch(dataset, k, n=8, prefix_steps=k)
     seen = []
     encode = model.trunk.encode
     model.trunk.encode = lambda tokens, actions, *args, **kwargs: (
