@@ -7,7 +7,8 @@ and perfect batching granted:
 - ``tokenize``: N scans through the tokenizer, the better of N calls of one scan and one call of N;
 - ``trunk``: one trunk call over N windows (a streaming trunk: one new step each after a full
   cache, what a served step runs);
-- ``heads``: each head once over N embeddings (policy, odometry, mapping; one process each).
+- ``heads``: each head the served stack runs once over N embeddings (policy and odometry, and
+  mapping when the robots take maps: a head computes a map only for a subscriber).
 
 Their sum is the core-milliseconds one rate period of N robots needs; over the period it is the
 cores the model alone keeps busy (``cores_busy``), before Zenoh, the heads' and the monitor's
@@ -25,11 +26,23 @@ from pathlib import Path
 import numpy as np
 
 
-def compute_floor(bundle_path: Path, variant: str, robots: int, rate_hz: float, repeats: int = 15) -> dict:
-    """Median milliseconds of each graph for ``robots`` robots (see the module docstring)."""
+def computed_heads(outputs: tuple[str, ...]) -> tuple[str, ...]:
+    """The head graphs the served stack runs for robots that take ``outputs`` (action, pose,
+    map): a head computes a map only for a subscriber, but always an action and the odometry
+    (``server.heads.ALWAYS_COMPUTED``)."""
+    from server import protocol as p
+    from server.heads import ALWAYS_COMPUTED
+
+    return tuple(h for h in p.HEAD_KINDS if h in ALWAYS_COMPUTED or p.HEAD_OUTPUT_TOPICS[h] in outputs)
+
+
+def compute_floor(
+    bundle_path: Path, variant: str, robots: int, rate_hz: float, heads: tuple[str, ...], repeats: int = 15
+) -> dict:
+    """Median milliseconds of each graph for ``robots`` robots (see the module docstring), with
+    the head graphs ``heads`` (what the served stack computes, :func:`computed_heads`)."""
     from export.bench import interleaved_ms
     from export.bundle import load_bundle
-    from export.spec import HEAD_GRAPHS
     from export.verify import random_inputs
 
     bundle = load_bundle(bundle_path, intra_op_threads=1, cache=False, variant=variant)
@@ -49,14 +62,14 @@ def compute_floor(bundle_path: Path, variant: str, robots: int, rate_hz: float, 
         "trunk": partial(graphs["trunk"], *many["trunk"]),
         "trunk_1": partial(graphs["trunk"], *one["trunk"]),
     }
-    for head in HEAD_GRAPHS:
+    for head in heads:
         calls[head] = partial(graphs[head], *many[head])
         calls[f"{head}_1"] = partial(graphs[head], *one[head])
     ms = interleaved_ms(calls, repeats)
 
     tokenize = min(ms["tokenize_singly"], ms["tokenize_batched"])
-    heads = {head: round(ms[head], 3) for head in HEAD_GRAPHS}
-    core_ms = tokenize + ms["trunk"] + sum(heads.values())
+    heads_ms = {head: round(ms[head], 3) for head in heads}
+    core_ms = tokenize + ms["trunk"] + sum(heads_ms.values())
     period_ms = 1000.0 / rate_hz
     return {
         "robots": robots,
@@ -64,11 +77,11 @@ def compute_floor(bundle_path: Path, variant: str, robots: int, rate_hz: float, 
         "tokenize_ms": round(tokenize, 3),
         "tokenize_batched": ms["tokenize_batched"] < ms["tokenize_singly"],
         "trunk_ms": round(ms["trunk"], 3),
-        "heads_ms": heads,
+        "heads_ms": heads_ms,
         "core_ms_per_period": round(core_ms, 3),
         "period_ms": round(period_ms, 3),
         "cores_busy": round(core_ms / period_ms, 3),
-        "one_robot_ms": round(ms["tokenize_1"] + ms["trunk_1"] + max(ms[f"{h}_1"] for h in HEAD_GRAPHS), 3),
+        "one_robot_ms": round(ms["tokenize_1"] + ms["trunk_1"] + max(ms[f"{h}_1"] for h in heads), 3),
     }
 
 

@@ -166,6 +166,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         action="store_true",
         help="the three heads in one process (`pact serve head policy odometry mapping`) instead of one each",
     )
+    p.add_argument(
+        "--outputs",
+        type=lambda v: tuple(t for t in v.split(",") if t),
+        default=("action",),
+        help="what each robot subscribes to, of action,pose,map (default action: a pose or map is "
+        "sent, and a map computed, only for a subscriber; the compute floor counts what is computed)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--pool-steps", type=int, default=300, help="simulated steps per pooled trajectory")
     args = p.parse_args(argv)
@@ -186,7 +193,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from loadtests.floor import compare_trunks, compute_floor, describe, describe_trunks, served_per_step
+    from loadtests.floor import (
+        compare_trunks,
+        compute_floor,
+        computed_heads,
+        describe,
+        describe_trunks,
+        served_per_step,
+    )
     from loadtests.flops import gemm_peak_gflops
     from loadtests.traffic import traffic_pool
     from server.supervisor import handle_termination
@@ -209,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
     bundle, checkpoint = prepare_model(*model, args.trunk)
     bundle = with_variant(bundle, checkpoint, args.variant)
     cfg = bundle_config(bundle)
-    floor = compute_floor(bundle, args.variant, args.robots, args.rate)
+    floor = compute_floor(bundle, args.variant, args.robots, args.rate, computed_heads(args.outputs))
     print(describe(floor, threads), flush=True)
     trunks = None
     if cfg.trunk == "streaming" and args.bundle is None and args.checkpoint is None:
@@ -246,6 +260,7 @@ def main(argv: list[str] | None = None) -> int:
         "preset": cfg.preset,
         "phases": "aligned" if args.aligned else "random",
         "heads_together": args.heads_together,
+        "outputs": list(args.outputs),
         "backbone_args": args.backbone_args,
         "variant": args.variant,
         "machine": {"cpus": threads, "nice": args.nice, "note": "shared with other work; see docs/loadtest.md"},

@@ -5,9 +5,11 @@ secure one (mTLS, access control) and the paper-style baseline."""
 
 from __future__ import annotations
 
+import gc
 import os
 import shlex
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 from loadtests.bundles import bundle_config
@@ -33,7 +35,16 @@ def measure(session, services, pool, args, robots: int, tag: str, options_for=No
 
     status_sub = session.declare_subscriber(protocol.MONITOR_STATUS_KEY, on_status)
     names = robot_names(tag, robots)
-    fleet = Fleet(session, names, pool, args.rate, seed=args.seed, aligned=args.aligned, options_for=options_for)
+    fleet = Fleet(
+        session,
+        names,
+        pool,
+        args.rate,
+        seed=args.seed,
+        aligned=args.aligned,
+        options_for=options_for,
+        outputs=args.outputs,
+    )
     total = args.warmup + args.duration
     watched = {s.name: psutil.Process(s.process.pid) for s in services.services}
     watched["loadgen"] = psutil.Process()  # this process: robots, encoding, receiving
@@ -42,7 +53,8 @@ def measure(session, services, pool, args, robots: int, tag: str, options_for=No
     wall0 = time.monotonic()
     try:
         with tqdm(total=round(total, 1), desc=f"{tag}: {robots} robot(s)", unit="s", leave=False, disable=None) as bar:
-            start_ns = fleet.run(total, on_tick=lambda t: bar.update(round(t, 1) - bar.n))
+            with no_collector_pauses():
+                start_ns = fleet.run(total, on_tick=lambda t: bar.update(round(t, 1) - bar.n))
         wall = time.monotonic() - wall0
         cpu = {name: (_cpu_s(p) - cpu0[name]) / wall for name, p in watched.items()}
         logs = fleet.collect(linger_s=args.budget_ms / 1000 + 0.25)
@@ -57,6 +69,22 @@ def measure(session, services, pool, args, robots: int, tag: str, options_for=No
     if statuses:
         result["monitor"] = {k: statuses[-1].get(k) for k in ("batch", "alerts") if k in statuses[-1]}
     return result
+
+
+@contextmanager
+def no_collector_pauses():
+    """No full garbage collection in this process while the robots run: it keeps every reply,
+    and at 100 robots a generation-2 collection over them paused the whole fleet for 115-160 ms
+    (publishing and receiving), which read as the server's deadline misses. Nothing of the run
+    is cyclic garbage; collection resumes after it."""
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.enable()
+        gc.unfreeze()
 
 
 def robot_names(tag: str, robots: int) -> list[str]:

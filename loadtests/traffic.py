@@ -158,9 +158,13 @@ class Fleet:
         seed: int = 0,
         aligned: bool = False,
         options_for: Callable[[str], ZenohOptions] | None = None,
+        outputs: tuple[str, ...] = ("action",),
     ):
         """``aligned``: every robot publishes at the same instant (a synchronised fleet, the best
-        case for micro-batching) instead of at a random phase."""
+        case for micro-batching) instead of at a random phase. ``outputs``: what each robot
+        subscribes to (its actions are what the run measures)."""
+        if "action" not in outputs:
+            raise ValueError(f"the robots must take their actions; outputs {outputs} lack 'action'")
         self.rate_hz = rate_hz
         rng = np.random.default_rng(seed)
         steps = pool.steps
@@ -170,7 +174,7 @@ class Fleet:
         self.phases = np.zeros_like(phases) if aligned else phases
         own = options_for or (lambda _: None)
         self.clients = [
-            PactClient(r, own(r), session=None if options_for else session, outputs=("action",), keep=1 << 16)
+            PactClient(r, own(r), session=None if options_for else session, outputs=outputs, keep=1 << 16)
             for r in robot_ids
         ]
         self.logs = [RobotLog(r) for r in robot_ids]

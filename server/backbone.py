@@ -48,10 +48,11 @@ log = logging.getLogger("pact.server.backbone")
 
 ACTIVE_WINDOW_NS = 1_000_000_000  # a robot counts as "active" for batching this long after its last scan
 
-# Scans per tokenizer call unless set, by variant. ONNX Runtime: per scan, a call of 12 took
-# 1.4-1.9x one of 1. bf16 (AOTInductor): a call of 4 takes 0.6x per scan of a call of 1, and
-# served at 3 layers with 25 robots it missed 301-627 of 3250 deadlines against 2063-2950.
-DEFAULT_MAX_TOKENIZE = {"fp32": 1, "int8": 1, "bf16": 4}
+# Scans per tokenizer call unless set, by variant. fp32 (ONNX Runtime, the default model's
+# tokenizer): per scan, a call of 8 takes 0.47x and a call of 16 0.44x the time of a call of 1.
+# bf16 (AOTInductor): a call of 4 takes 0.6x per scan of a call of 1, and served at 3 layers
+# with 25 robots it missed 301-627 of 3250 deadlines against 2063-2950. int8: not measured.
+DEFAULT_MAX_TOKENIZE = {"fp32": 16, "int8": 1, "bf16": 4}
 
 
 @dataclass(frozen=True)
@@ -582,29 +583,65 @@ def trunk_loop(
 ) -> None:
     """The trunk thread: runs while the intake thread tokenizes the next scans (ORT releases the
     GIL), so with many robots the two stages overlap on two cores; publishes the embeddings of
-    the robots this backbone still owns (one whose ownership moved during the call is not)."""
-    from server.transport import declare_fast_publisher
+    the robots this backbone still owns (one whose ownership moved during the call is not), and
+    reports its stages to the monitor."""
+    from server.stages import StageRecorder, publish_stages
 
-    publishers: dict[str, Any] = {}  # one per robot, kept: a new publisher's first put is slow
+    out = EmbeddingPublisher(session, members)
+    recorder = StageRecorder("backbone", members.me)
     while not stop.is_set():
         if not wanted.wait(timeout=0.1):
-            for robot in [r for r in publishers if r not in core.windows]:  # expired robots
-                publishers.pop(robot).undeclare()
+            out.forget([r for r in out.robots if r not in core.windows])  # expired robots
+            publish_stages(session, recorder, p.now_ns())
             continue
         wanted.clear()
         while True:
             embeddings = core.run_trunk()
-            live, now = members.live(), p.now_ns()
-            for emb in (e for e in embeddings if members.owns(e.robot, live, now)):
-                if emb.robot not in publishers:
-                    publishers[emb.robot] = declare_fast_publisher(session, p.embedding_key(emb.robot))
-                emb.backbone = members.me
-                emb.stamps[p.STAMP_BB_PUB] = p.now_ns()
-                publishers[emb.robot].put(p.encode_embedding(emb))
+            for emb in out.publish(embeddings):
+                recorder.embedding(emb)
+            publish_stages(session, recorder, p.now_ns())
             # No trunk work: help the intake thread with the tokenizer backlog, one call at a time,
             # so a robot that becomes ready waits at most one tokenizer call for the trunk.
             if not embeddings and not (core.config.trunk_tokenizes and core.tokenize_chunk(p.now_ns())):
                 break
+
+
+class EmbeddingPublisher:
+    """A trunk call's embeddings out: one message for all its robots on
+    ``pact/service/embeddings/<backbone>`` (the heads' input: one delivery per call, not per
+    robot), and each robot's own ``pact/<robot>/embedding`` only while someone subscribes to it
+    (a tool, a test), so the encoding is not paid for nobody."""
+
+    def __init__(self, session: Any, members: Members):
+        from server.transport import declare_fast_publisher
+
+        self.session, self.members = session, members
+        self.batch = declare_fast_publisher(session, p.embedding_batch_key(members.me))
+        self.robots: dict[str, Any] = {}  # robot -> its OnDemandPublisher, kept: a new one's first put is slow
+
+    def publish(self, embeddings: list[p.Embedding]) -> list[p.Embedding]:
+        """Publish the embeddings of the robots this backbone still owns; returns them."""
+        from server.transport import OnDemandPublisher
+
+        live, now = self.members.live(), p.now_ns()
+        mine = [e for e in embeddings if self.members.owns(e.robot, live, now)]
+        if not mine:
+            return []
+        published = p.now_ns()
+        for e in mine:
+            e.backbone = self.members.me
+            e.stamps[p.STAMP_BB_PUB] = published
+        self.batch.put(p.encode_embedding_batch(mine))
+        for e in mine:
+            if e.robot not in self.robots:
+                self.robots[e.robot] = OnDemandPublisher(self.session, p.embedding_key(e.robot))
+            if self.robots[e.robot].wanted():
+                self.robots[e.robot].put(p.encode_embedding(e))
+        return mine
+
+    def forget(self, robots: list[str]) -> None:
+        for robot in robots:
+            self.robots.pop(robot).undeclare()
 
 
 def collect_batch(core: BackboneCore, q: queue.Queue, handle: Any, first_ns: int) -> None:

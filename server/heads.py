@@ -20,6 +20,7 @@ of what it drained: an action for a scan a second old would be applied to a robo
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import queue
@@ -36,6 +37,12 @@ from server import protocol as p
 from server.ownership import Members, rendezvous_owner
 
 log = logging.getLogger("pact.server.heads")
+
+# What a head computes and sends while nobody is known to subscribe to that robot's output: an
+# action always goes out, odometry always integrates (a pose asked for later must be right),
+# a map is computed only for a subscriber (OutputPublishers).
+ALWAYS_PUBLISHED = ("policy",)
+ALWAYS_COMPUTED = ("policy", "odometry")
 
 ADOPT_S = 0.5  # a new odometry replica follows the others' poses this long before it joins
 MAX_GRAPH_BATCH = 32  # rows per head-graph call (ONNX Runtime's memory grows to the largest call)
@@ -226,7 +233,8 @@ def run_head(
     from export.bundle import load_bundle
     from server import metrics as m
     from server.process import enqueue_queries, enqueue_samples, instance_id, release_free_heap
-    from server.transport import close_and_exit, declare_fast_publisher, open_session
+    from server.stages import StageRecorder, publish_stages
+    from server.transport import close_and_exit, open_session
 
     kinds = [k for k in p.HEAD_KINDS if k in kinds]
     if not kinds:
@@ -243,15 +251,17 @@ def run_head(
     for head in served.values():
         head.core.warm_up()
     release_free_heap()  # what loading and warming up freed
+    gc.freeze()  # the start-up objects out of the collector's sight, as the backbone does
     q: queue.Queue = queue.Queue(maxsize=4096)
     rejected: Counter[str] = Counter()  # by error code
     superseded = 0  # embeddings left unanswered: a newer one of the same robot came in the same drain
+    repeated = 0  # embeddings of a scan already taken, from a second backbone
     digest = bundle.manifest_sha256
 
     session = open_session(zenoh_options)
     try:
         # Inputs first, the tokens last: once others see a replica it is already up to date.
-        session.declare_subscriber(p.EMBEDDING_SUBSCRIPTION, enqueue_samples(q, "embedding"))
+        session.declare_subscriber(p.EMBEDDING_BATCH_SUBSCRIPTION, enqueue_samples(q, "embedding"))
         if "odometry" in served:
             session.declare_subscriber(p.CONTROL_SUBSCRIPTION, enqueue_samples(q, "control"))
         poses = None  # other odometry replicas' poses, followed while there are any (HeadCore.adopt)
@@ -264,14 +274,17 @@ def run_head(
         # An odometry replica first follows the owners' poses for a while, unseen, so the robots
         # it takes over continue their poses.
         announce_ns = p.now_ns() + int((ADOPT_S if "odometry" in served else 0.0) * 1e9)
-        publishers: dict[tuple[str, str], Any] = {}  # (robot, kind) -> publisher
-        last_seen: dict[str, int] = {}  # robot -> newest embedding's arrival, for expiry
+        outputs = OutputPublishers(session)
+        recorder = StageRecorder("head", next(iter(served.values())).members.me)
+        # robot -> (arrival, seq, stamp) of its newest embedding: for expiry, and to drop a repeat
+        # of the scan last taken (two backbones both serve a scan in flight while one dies).
+        last_seen: dict[str, tuple[int, int, int]] = {}
         last_expiry = p.now_ns()
         log.info(
             "heads %s (%s) serving %s",
             ", ".join(kinds),
             ", ".join(head.members.me for head in served.values()),
-            p.EMBEDDING_SUBSCRIPTION,
+            p.EMBEDDING_BATCH_SUBSCRIPTION,
         )
         while not stop.is_set():
             now = p.now_ns()
@@ -282,11 +295,12 @@ def run_head(
             if now - last_expiry > 1e9:
                 last_expiry = now
                 cores = [head.core for head in served.values()]
-                for robot in forget_silent(cores, publishers, last_seen, now, state_ttl_s):
+                for robot in forget_silent(cores, outputs, last_seen, now, state_ttl_s):
                     log.info("robot %s silent for %.0f s: its %s state is dropped", robot, state_ttl_s, "/".join(kinds))
-                dropped = {"queue_full": getattr(q, "dropped", 0), "superseded": superseded}
+                dropped = {"queue_full": getattr(q, "dropped", 0), "superseded": superseded, "repeated": repeated}
                 totals = {m.REJECTED: dict(rejected), m.DROPPED: dropped}
                 m.publish_counters(session, "head", next(iter(served.values())).members.me, digest, totals)
+            publish_stages(session, recorder, now)
             try:
                 items = [q.get(timeout=0.1)]
             except queue.Empty:
@@ -314,56 +328,88 @@ def run_head(
                     adopt_pose(served["odometry"], payload)
                 else:
                     try:
-                        e = p.decode_embedding(payload)
+                        batch = p.decode_embedding_batch(payload)
                     except p.ProtocolError as err:
                         rejected[err.code] += 1
-                        log.warning("dropping a bad embedding on %s: %s", key, err)
+                        log.warning("dropping a bad embedding batch on %s: %s", key, err)
                         continue
-                    last_seen[e.robot] = recv_ns
-                    embeddings.append(e)
-                    recv.append(recv_ns)
+                    for e in batch:
+                        if last_seen.get(e.robot, (0, -1, -1))[1:] == (e.seq, e.stamp_ns):
+                            repeated += 1
+                            continue
+                        last_seen[e.robot] = (recv_ns, e.seq, e.stamp_ns)
+                        embeddings.append(e)
+                        recv.append(recv_ns)
             newest = newest_per_robot(embeddings)
             superseded += len(embeddings) - len(newest)
             now = p.now_ns()
             for kind, head in served.items():
                 if now < head.members.serving_from_ns:  # joining: ready the publishers of the robots it will take
                     for e in (embeddings[i] for i in newest):
-                        if (e.robot, kind) not in publishers and rendezvous_owner(
-                            e.robot, live[kind]
-                        ) == head.members.me:
-                            publishers[e.robot, kind] = declare_fast_publisher(session, p.output_key(e.robot, kind))
-                # Odometry integrates every embedding of every robot, in case it takes one over.
+                        if rendezvous_owner(e.robot, live[kind]) == head.members.me:
+                            outputs.publisher(e.robot, kind)
+                # Odometry integrates every embedding of every robot, in case it takes one over
+                # (or is asked for the pose later); the others compute only what they publish.
                 mine = [
                     i
                     for i, e in enumerate(embeddings)
-                    if kind == "odometry" or (i in newest and head.members.owns(e.robot, live[kind], now))
+                    if kind == "odometry"
+                    or (i in newest and head.members.owns(e.robot, live[kind], now) and outputs.wanted(e.robot, kind))
                 ]
                 if not mine:
                     continue
-                outputs = head.core.run([embeddings[i] for i in mine], [recv[i] for i in mine])
-                for i, out in zip(mine, outputs, strict=True):
-                    if i not in newest or not head.members.owns(out.robot, live[kind], now):
+                results = head.core.run([embeddings[i] for i in mine], [recv[i] for i in mine])
+                for i, out in zip(mine, results, strict=True):
+                    if not (i in newest and head.members.owns(out.robot, live[kind], now)):
                         continue
-                    if (out.robot, kind) not in publishers:
-                        publishers[out.robot, kind] = declare_fast_publisher(session, p.output_key(out.robot, kind))
-                    out.stamps[p.head_stamp(kind, "pub")] = p.now_ns()
-                    publishers[out.robot, kind].put(ENCODERS[kind](out))
+                    if outputs.wanted(out.robot, kind):
+                        out.stamps[p.head_stamp(kind, "pub")] = p.now_ns()
+                        outputs.publisher(out.robot, kind).put(ENCODERS[kind](out))
+                        recorder.output(kind, out)
         for token in tokens:
             token.undeclare()
     finally:
         close_and_exit(session)
 
 
+class OutputPublishers:
+    """This process's per-robot output publishers, declared on first use and kept (a new
+    publisher's first put is slow). Actions always go out; a pose or map is computed and sent
+    only while someone subscribes to it (``server.transport.OnDemandPublisher``): a fleet that
+    takes only actions costs the odometry and mapping heads no encoding or sending."""
+
+    def __init__(self, session: Any):
+        self.session = session
+        self.publishers: dict[tuple[str, str], Any] = {}  # (robot, kind) -> OnDemandPublisher
+
+    def publisher(self, robot: str, kind: str) -> Any:
+        from server.transport import OnDemandPublisher
+
+        if (robot, kind) not in self.publishers:
+            self.publishers[robot, kind] = OnDemandPublisher(self.session, p.output_key(robot, kind))
+        return self.publishers[robot, kind]
+
+    def wanted(self, robot: str, kind: str) -> bool:
+        return kind in ALWAYS_PUBLISHED or self.publisher(robot, kind).wanted()
+
+    def forget(self, robot: str) -> None:
+        for key in [k for k in self.publishers if k[0] == robot]:
+            self.publishers.pop(key).undeclare()
+
+
 def forget_silent(
-    cores: list[HeadCore], publishers: dict[tuple[str, str], Any], last_seen: dict[str, int], now: int, ttl_s: float
+    cores: list[HeadCore],
+    outputs: OutputPublishers,
+    last_seen: dict[str, tuple[int, int, int]],
+    now: int,
+    ttl_s: float,
 ) -> list[str]:
     """Drop the publishers and odometry tracks of robots with no embedding for ``ttl_s``, so a
     head serving a changing fleet does not grow without bound; returns the robots dropped."""
-    gone = [r for r, t in last_seen.items() if now - t > ttl_s * 1e9]
+    gone = [r for r, (arrival, _, _) in last_seen.items() if now - arrival > ttl_s * 1e9]
     for robot in gone:
         del last_seen[robot]
-        for key in [k for k in publishers if k[0] == robot]:
-            publishers.pop(key).undeclare()
+        outputs.forget(robot)
     for core in cores:
         core.expire(now, ttl_s)
     return gone

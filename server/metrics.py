@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterable
 from importlib.metadata import PackageNotFoundError, version
+from itertools import accumulate
 from typing import TYPE_CHECKING, Any
 
 from server import protocol as p
@@ -50,7 +51,8 @@ PROCESS_COUNTERS: dict[str, tuple[str, str | None]] = {
     REJECTED: ("messages rejected with a reason on pact/<robot>/error or to a query, by error code", "code"),
     DROPPED: (
         "messages dropped unserved: stale (older than the window when the tokenizer got to them), "
-        "superseded (a head behind answers only a robot's newest embedding), queue_full (the input queue was full) "
+        "superseded (a head behind answers only a robot's newest embedding), repeated (a scan two backbones "
+        "both served while one died, answered once), queue_full (the input queue was full) "
         "or not_mine (a robot another backbone serves)",
         "reason",
     ),
@@ -76,6 +78,22 @@ def publish_counters(session: Any, role: str, process: str, bundle: str, counter
     """Put this process's totals where the monitor hears them (a plain put, once a second)."""
     message = p.ProcessCounters(role, process, VERSION, bundle, counters)
     session.put(p.counters_key(process), p.encode_counters(message))
+
+
+def stage_latency_family(buckets_s: list[float], histograms: dict[str, tuple[Any, float]]) -> Metric:
+    """``pact_stage_latency_seconds`` {stage} from counts per bucket (the last one +Inf) and
+    sums: the monitor counts whole reports at once, not one ``observe`` per value."""
+    from prometheus_client.core import HistogramMetricFamily
+    from prometheus_client.utils import floatToGoString
+
+    family = HistogramMetricFamily(
+        STAGE_LATENCY, "per-stage latency of every robot-step (docs/server.md, Monitor)", labels=["stage"]
+    )
+    edges = [floatToGoString(b) for b in buckets_s] + ["+Inf"]
+    for stage, (counts, total_s) in sorted(histograms.items()):
+        cumulative = list(accumulate(int(c) for c in counts))
+        family.add_metric([stage], list(zip(edges, cumulative, strict=True)), total_s)
+    return family
 
 
 def build_info(rows: Iterable[tuple[str, str, str, str]]) -> GaugeMetricFamily:

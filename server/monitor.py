@@ -1,18 +1,19 @@
-"""Latency-budget monitor: follows each scan through the serving stages and checks the budget.
+"""Latency-budget monitor: per robot and stage percentiles, deadline misses and rates.
 
-It subscribes to every robot's embeddings (input rate, backbone stages, batch sizes, drops),
-head outputs (head stages, delivery) and errors, and computes per robot and per stage
-p50/p95/p99 over a sliding window. Stages come from the ``stamps`` each message carries
-(``server.protocol``): ``queue`` = bb_batch - bb_recv, ``tokenize``, ``wait_trunk`` (tokens
-ready, trunk busy), ``trunk``, ``publish``,
-``to_head`` = <head>_recv - bb_pub, ``<head>`` = its compute, ``deliver`` = arrival here -
-<head>_pub, ``e2e_<head>`` = arrival here - scan_sent. Arrival at the monitor stands in for
-arrival at the robot, exact when both are on one host; ``e2e`` also assumes the robot's clock
-is this host's clock. A deadline miss is an ``e2e_policy`` over the budget (1/rate).
+Each backbone and head process measures the stages it finishes (``server/stages.py``) and sends
+them to the monitor a few times a second on ``pact/monitor/stages/<process>``; the monitor keeps
+them over a sliding window and computes per robot and per stage p50/p95/p99. Stages:
+``transport_in`` (scan sent -> backbone), ``queue``, ``tokenize``, ``wait_trunk`` (tokens ready,
+trunk busy), ``trunk``, ``publish``, ``to_<head>`` (backbone publish -> head), ``<head>`` (its
+compute) and ``e2e_<head>`` (scan sent -> output published, which assumes the robot's clock is
+the server's). A deadline miss is an ``e2e_policy`` over the budget (1/rate). The last hop to the
+robot is the robot's to measure: on one host it is about a quarter of a millisecond at the median.
 
-It does not subscribe to the robots' scans: the rate and counts of scans that reached the model
-come with the embeddings, and a robot flooding or spraying garbage must cost the monitor no more
-than it costs the backbone, which drops the excess before decoding (server/admission.py).
+The monitor subscribes to no per-robot traffic: one message per process per report instead of
+one delivery per robot-step and stage (at 30 robots that was 0.3 of a core, as much as the
+heads' graphs). The rate and counts of the scans that reached the model come in the backbone's
+reports; a robot flooding or spraying garbage costs the monitor nothing, since the backbone
+drops the excess before decoding (server/admission.py).
 
 Every second it publishes ``pact/monitor/status``; when a robot's e2e p99 exceeds the budget
 or its input rate falls below ``rate_alert_fraction`` of the nominal rate it logs a warning and
@@ -39,16 +40,6 @@ from server import protocol as p
 log = logging.getLogger("pact.server.monitor")
 
 DRAIN_EVERY_S = 0.05  # how often the monitor takes the messages queued since its last look
-
-# (stage, stamp where it starts, stamp where it ends)
-BACKBONE_STAGES = (
-    ("transport_in", p.STAMP_SCAN_SENT, p.STAMP_BB_RECV),
-    ("queue", p.STAMP_BB_RECV, p.STAMP_BB_BATCH),
-    ("tokenize", p.STAMP_BB_BATCH, p.STAMP_BB_TOKENIZED),
-    ("wait_trunk", p.STAMP_BB_TOKENIZED, p.STAMP_BB_TRUNK_START),
-    ("trunk", p.STAMP_BB_TRUNK_START, p.STAMP_BB_TRUNK),
-    ("publish", p.STAMP_BB_TRUNK, p.STAMP_BB_PUB),
-)
 
 
 def percentiles(values: np.ndarray, quantiles: tuple[float, ...] = (0.50, 0.95, 0.99)) -> list[float]:
@@ -82,8 +73,8 @@ class MonitorConfig:
 
 @dataclass
 class RobotStats:
-    stages: dict[str, deque] = field(default_factory=dict)  # stage -> deque[(t_ns, ms)]
-    scans: deque = field(default_factory=deque)  # arrival times of the scans that reached the model
+    stages: dict[str, deque] = field(default_factory=dict)  # stage -> deque[(arrival ns, ms array)]
+    scans: deque = field(default_factory=deque)  # int64 arrays: when the scans that reached the model were served
     scan_total: int = 0
     steps: int = 0
     misses: int = 0
@@ -91,20 +82,20 @@ class RobotStats:
     error_times: deque = field(default_factory=deque)  # arrival times of error replies in the window
     dropped: int = 0
 
-    def add(self, stage: str, t_ns: int, ms: float) -> None:
-        self.stages.setdefault(stage, deque()).append((t_ns, ms))
-
 
 class MonitorCore:
     """The statistics, fed by decoded messages (no Zenoh, so it can be tested)."""
 
-    def __init__(self, config: MonitorConfig = MonitorConfig(), observe: Callable[[str, float], None] | None = None):
-        """``observe(stage, ms)``: told every latency as it is recorded (the Prometheus histograms)."""
+    def __init__(
+        self, config: MonitorConfig = MonitorConfig(), observe: Callable[[str, np.ndarray], None] | None = None
+    ):
+        """``observe(stage, ms)``: told each report's latencies of a stage (ms array), for the
+        Prometheus histograms."""
         self.config = config
         self.observe = observe
         self.robots: dict[str, RobotStats] = {}
         self.processes: dict[str, tuple[int, p.ProcessCounters]] = {}  # process -> (arrival, its latest totals)
-        self.batches: deque = deque()  # (t_ns, batch size) per embedding
+        self.batches: deque = deque()  # (arrival ns, batch sizes): robots per trunk call, one per embedding
         self.alerting: set[tuple[str, str]] = set()
         self.roles: dict[str, set[str]] = {}  # role -> its live instances (liveliness tokens)
         self.role_events: list[dict[str, Any]] = []  # alerts about roles, published with the next status
@@ -112,42 +103,35 @@ class MonitorCore:
     def robot(self, robot: str) -> RobotStats:
         return self.robots.setdefault(robot, RobotStats())
 
-    def _add(self, r: RobotStats, stage: str, now: int, ms: float) -> None:
-        r.add(stage, now, ms)
-        if self.observe is not None:
-            self.observe(stage, ms)
-
     def on_counters(self, c: p.ProcessCounters, now: int) -> None:
         self.processes[c.process] = (now, c)
 
-    def on_embedding(self, e: p.Embedding, now: int) -> None:
-        """The steps it covers count as scans that reached the model now (its newest and the
-        ``skipped`` ones before it), with those the backbone dropped unseen since the last one."""
-        r = self.robot(e.robot)
-        steps = 1 + e.skipped
-        r.steps += steps
-        r.scans.extend([now] * steps)
-        r.scan_total += steps + max(0, e.dropped - r.dropped)  # a restarted backbone counts from 0
-        r.dropped = e.dropped
-        self.batches.append((now, e.batch_size))
-        for stage, start, end in BACKBONE_STAGES:
-            if start in e.stamps and end in e.stamps and e.stamps[start] > 0:
-                self._add(r, stage, now, (e.stamps[end] - e.stamps[start]) / 1e6)
-
-    def on_output(self, head: str, out: p.HeadOutput, now: int) -> None:
-        r = self.robot(out.robot)
-        s = out.stamps
-        recv, done, pub = (p.head_stamp(head, event) for event in p.HEAD_STAMP_EVENTS)
-        if p.STAMP_BB_PUB in s and recv in s:
-            self._add(r, f"to_{head}", now, (s[recv] - s[p.STAMP_BB_PUB]) / 1e6)
-            self._add(r, head, now, (s[done] - s[recv]) / 1e6)
-        if pub in s:
-            self._add(r, f"deliver_{head}", now, (now - s[pub]) / 1e6)
-        if s.get(p.STAMP_SCAN_SENT, 0) > 0:
-            e2e = (now - s[p.STAMP_SCAN_SENT]) / 1e6
-            self._add(r, f"e2e_{head}", now, e2e)
-            if head == "policy" and e2e > self.config.budget_ms:
-                r.misses += 1
+    def on_report(self, report: p.StageReport, now: int) -> None:
+        """One process's measurements since its last report: stage latencies, and from the
+        backbone the steps it served (its newest and the ones caught up on) with the scans it
+        dropped unseen since the last report."""
+        by_stage: dict[str, list[np.ndarray]] = {}  # for the histograms: one count per stage and report
+        for robot, got in report.robots.items():
+            r = self.robot(robot)
+            for stage, ms in got.stages.items():
+                if ms.size:
+                    r.stages.setdefault(stage, deque()).append((now, ms))
+                    by_stage.setdefault(stage, []).append(ms)
+                    if stage == "e2e_policy":
+                        r.misses += int(np.count_nonzero(ms > self.config.budget_ms))
+            steps = got.steps_ns.size
+            if steps:
+                r.steps += steps
+                r.scans.append(got.steps_ns)
+                dropped = r.dropped if got.dropped is None else got.dropped
+                r.scan_total += steps + max(0, dropped - r.dropped)  # a restarted backbone counts from 0
+            if got.dropped is not None:
+                r.dropped = got.dropped
+        if report.batch_sizes.size:
+            self.batches.append((now, report.batch_sizes))
+        if self.observe is not None:
+            for stage, parts in by_stage.items():
+                self.observe(stage, np.concatenate(parts))
 
     def on_liveliness(self, role: str, instance: str, alive: bool, now: int) -> None:
         """A server's token appeared or went. The last instance of a role going is an alert (a
@@ -177,12 +161,15 @@ class MonitorCore:
     def _trim(self, now: int) -> None:
         horizon = now - int(self.config.window_s * 1e9)
         for r in self.robots.values():
-            for d in (*r.stages.values(),):
+            for d in r.stages.values():
                 while d and d[0][0] < horizon:
                     d.popleft()
-            for times in (r.scans, r.error_times):
-                while times and times[0] < horizon:
-                    times.popleft()
+            while r.scans and r.scans[0][-1] < horizon:
+                r.scans.popleft()
+            if r.scans and r.scans[0][0] < horizon:
+                r.scans[0] = r.scans[0][r.scans[0] >= horizon]
+            while r.error_times and r.error_times[0] < horizon:
+                r.error_times.popleft()
         while self.batches and self.batches[0][0] < horizon:
             self.batches.popleft()
         for process in [k for k, (t, _) in self.processes.items() if t < horizon]:  # silent ones
@@ -202,11 +189,14 @@ class MonitorCore:
             stages = {}
             for stage, d in r.stages.items():
                 if d:
-                    p50, p95, p99 = percentiles(np.fromiter((ms for _, ms in d), float, len(d)))
-                    stages[stage] = {"p50": p50, "p95": p95, "p99": p99, "n": len(d)}
+                    values = np.concatenate([ms for _, ms in d])
+                    p50, p95, p99 = percentiles(values)
+                    stages[stage] = {"p50": p50, "p95": p95, "p99": p99, "n": int(values.size)}
             # Scans per second over the window; a robot silent for a second reads 0.
-            recent = len(r.scans) > 1 and now - r.scans[-1] < 1e9
-            rate = (len(r.scans) - 1) / ((r.scans[-1] - r.scans[0]) / 1e9) if recent else 0.0
+            served = sum(a.size for a in r.scans)
+            first, last = (int(r.scans[0][0]), int(r.scans[-1][-1])) if served else (0, 0)
+            recent = served > 1 and now - last < 1e9 and last > first
+            rate = (served - 1) / ((last - first) / 1e9) if recent else 0.0
             robots[name] = {
                 "rate_hz": rate,
                 "scans": r.scan_total,
@@ -222,7 +212,7 @@ class MonitorCore:
                 # Any robot heard from within the window, including one that went silent.
                 (
                     "rate_low",
-                    len(r.scans) >= 3 and rate < cfg.rate_alert_fraction * cfg.rate_hz,
+                    served >= 3 and rate < cfg.rate_alert_fraction * cfg.rate_hz,
                     rate,
                     cfg.rate_alert_fraction * cfg.rate_hz,
                 ),
@@ -244,13 +234,17 @@ class MonitorCore:
                     self.alerting.discard((name, kind))
         alerts += self.role_events
         self.role_events = []
-        sizes = [b for _, b in self.batches]
+        sizes = np.concatenate([b for _, b in self.batches]) if self.batches else np.zeros(0, np.int32)
         status = {
             "sent_ns": now,
             "budget_ms": cfg.budget_ms,
             "window_s": cfg.window_s,
             "robots": robots,
-            "batch": {"mean": float(np.mean(sizes)) if sizes else 0.0, "max": max(sizes, default=0), "n": len(sizes)},
+            "batch": {
+                "mean": float(np.mean(sizes)) if sizes.size else 0.0,
+                "max": int(sizes.max(initial=0)),
+                "n": int(sizes.size),
+            },
             "alerts": sorted(f"{r}:{k}" for r, k in self.alerting),
             "roles": {role: len(live) for role, live in sorted(self.roles.items())},
         }
@@ -258,31 +252,28 @@ class MonitorCore:
 
 
 class PrometheusExporter:
-    """The monitor's /metrics (:mod:`server.metrics`): stage latency histograms observed as
-    messages arrive, per-robot counters and live roles from the latest status, and the
-    backbone's and heads' latest totals; on its own registry."""
+    """The monitor's /metrics (:mod:`server.metrics`): stage latency histograms counted as the
+    reports arrive, per-robot counters and live roles from the latest status, and the backbone's
+    and heads' latest totals; on its own registry."""
 
     def __init__(self, config: MonitorConfig = MonitorConfig()) -> None:
-        from prometheus_client import CollectorRegistry, Histogram
+        from prometheus_client import CollectorRegistry
 
         self.registry = CollectorRegistry()
-        self.latency = Histogram(
-            m.STAGE_LATENCY,
-            "per-stage latency of every robot-step (docs/server.md, Monitor)",
-            ["stage"],
-            buckets=m.latency_buckets(config.budget_ms / 1000),
-            registry=self.registry,
-        )
-        self.stages: dict[str, Any] = {}  # stage -> its histogram child (labels() costs a lookup per call)
+        self.buckets = np.asarray(m.latency_buckets(config.budget_ms / 1000))
+        self.histograms: dict[str, tuple[np.ndarray, float]] = {}  # stage -> (counts per bucket, +Inf last; sum s)
+        self.lock = threading.Lock()  # scrapes read the histograms on the HTTP server's thread
         self.status: dict[str, Any] = {}
         self.processes: list[p.ProcessCounters] = []
         self.registry.register(m.Collected(self.families))
 
-    def observe(self, stage: str, ms: float) -> None:
-        child = self.stages.get(stage)
-        if child is None:
-            child = self.stages[stage] = self.latency.labels(stage)
-        child.observe(ms / 1000)
+    def observe(self, stage: str, ms: np.ndarray) -> None:
+        """Count a report's latencies of one stage (le: a value on an edge counts in that bucket)."""
+        seconds = ms.astype(np.float64) / 1000
+        counts = np.bincount(np.searchsorted(self.buckets, seconds, side="left"), minlength=self.buckets.size + 1)
+        with self.lock:
+            total, total_s = self.histograms.get(stage, (np.zeros(self.buckets.size + 1, np.int64), 0.0))
+            self.histograms[stage] = (total + counts, total_s + float(seconds.sum()))
 
     def update(self, status: dict[str, Any], processes: list[p.ProcessCounters]) -> None:
         """Take the latest status and process totals (swapped whole: scrapes run on another thread)."""
@@ -291,7 +282,10 @@ class PrometheusExporter:
     def families(self) -> list[Any]:
         status, processes = self.status, self.processes
         info = [(c.role, c.process, c.version, c.bundle) for c in processes]
-        return [*m.robot_families(status), *m.process_families(processes), m.build_info(info)]
+        with self.lock:
+            histograms = dict(self.histograms)
+        latency = m.stage_latency_family(self.buckets.tolist(), histograms)
+        return [latency, *m.robot_families(status), *m.process_families(processes), m.build_info(info)]
 
 
 def run_monitor(
@@ -310,19 +304,17 @@ def run_monitor(
     q: queue.Queue = queue.Queue(maxsize=65536)
     session = open_session(zenoh_options)
     try:
-        session.declare_subscriber(p.EMBEDDING_SUBSCRIPTION, enqueue_samples(q, "embedding"))
+        session.declare_subscriber(p.STAGES_SUBSCRIPTION, enqueue_samples(q, "stages"))
         session.declare_subscriber(p.ERROR_SUBSCRIPTION, enqueue_samples(q, "error"))
         session.declare_subscriber(p.COUNTERS_SUBSCRIPTION, enqueue_samples(q, "counters"))
-        for head in p.HEAD_KINDS:
-            session.declare_subscriber(p.output_subscription(head), enqueue_samples(q, head))
         session.liveliness().declare_subscriber(f"{p.LIVELINESS_PREFIX}/**", enqueue_liveliness(q), history=True)
         token = session.liveliness().declare_token(p.liveliness_key("monitor", me))
         status_pub = session.declare_publisher(p.MONITOR_STATUS_KEY)
         alert_pub = session.declare_publisher(p.MONITOR_ALERT_KEY)
         log.info("monitor: budget %.1f ms, metrics on http://%s:%d/metrics", config.budget_ms, http_host, http_port)
         next_status = p.now_ns() + int(config.publish_every_s * 1e9)
-        # Every message carries its arrival time from the callback, so the monitor can take them
-        # in ticks instead of waking for each one (10-25% less CPU per message here).
+        # Every message carries its arrival time from the callback, so the monitor takes them in
+        # ticks instead of waking for each one.
         while not stop.wait(DRAIN_EVERY_S):
             while True:
                 try:
@@ -366,13 +358,9 @@ def feed(core: MonitorCore, kind: str, key: str, payload: bytes, now: int) -> No
     try:
         if kind == "counters":
             core.on_counters(p.decode_counters(payload), now)
-            return
-        robot = p.robot_from_key(key)
-        if kind == "error":
-            core.on_error(robot, now)
-        elif kind == "embedding":
-            core.on_embedding(p.decode_embedding(payload), now)
+        elif kind == "stages":
+            core.on_report(p.decode_stage_report(payload), now)
         else:
-            core.on_output(kind, p.DECODERS[kind](payload), now)
+            core.on_error(p.robot_from_key(key), now)
     except p.ProtocolError as err:
         log.debug("monitor ignores a message on %s: %s", key, err)  # the backbone reports bad input

@@ -33,6 +33,7 @@ import logging
 import os
 import sys
 import threading
+import time
 import traceback
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -188,3 +189,28 @@ def declare_fast_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
     return session.declare_publisher(
         key, congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.REAL_TIME, express=True
     )
+
+
+# A new publisher's matching status is False until Zenoh has heard of its subscribers: at once
+# between peers, one round trip through a router for a client (secure mode). Sending for this
+# long after the declaration loses nothing a subscriber that was already there expects.
+LEARN_SUBSCRIBERS_S = 1.0
+
+
+class OnDemandPublisher:
+    """A fast publisher whose message is worth building only while someone subscribes."""
+
+    def __init__(self, session: zenoh.Session, key: str):
+        self.publisher = declare_fast_publisher(session, key)
+        self.learning_until = time.monotonic() + LEARN_SUBSCRIBERS_S
+
+    def wanted(self) -> bool:
+        """Someone subscribes (Zenoh's matching status, under a microsecond to ask), or this
+        publisher is too new to know."""
+        return self.publisher.matching_status.matching or time.monotonic() < self.learning_until
+
+    def put(self, payload: bytes) -> None:
+        self.publisher.put(payload)
+
+    def undeclare(self) -> None:
+        self.publisher.undeclare()

@@ -163,8 +163,9 @@ class RobotFleet:
         for robot in robots:
             self.add(robot)
 
-    def add(self, robot: str) -> None:
-        for topic in ("action", "pose", "map", "error", "embedding"):
+    def add(self, robot: str, topics: tuple[str, ...] = ("action", "pose", "map", "error", "embedding")) -> None:
+        """Publish ``robot``'s scans and record what it gets on ``topics``."""
+        for topic in topics:
             self.subscribers.append(
                 self.session.declare_subscriber(f"pact/{robot}/{topic}", self._record(robot, topic))
             )

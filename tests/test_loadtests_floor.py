@@ -8,7 +8,7 @@ from export_fixtures import small_model
 
 from export.exporter import export_bundle
 from export.spec import cache_floats
-from loadtests.floor import compare_trunks, compute_floor, describe_trunks
+from loadtests.floor import compare_trunks, compute_floor, computed_heads, describe_trunks
 
 
 @pytest.fixture(scope="module")
@@ -21,8 +21,13 @@ def bundles(tmp_path_factory):
 
 
 def test_the_floor_of_a_streaming_bundle_and_its_trunk_beside_the_window_trunk(bundles):
-    floor = compute_floor(bundles["streaming"], "fp32", robots=3, rate_hz=13.0, repeats=3)
+    floor = compute_floor(
+        bundles["streaming"], "fp32", robots=3, rate_hz=13.0, heads=computed_heads(("action",)), repeats=3
+    )
     assert floor["robots"] == 3 and floor["trunk_ms"] > 0 and floor["one_robot_ms"] > 0
+    # Robots that take only actions: no map is computed for them, so none is in the floor.
+    assert set(floor["heads_ms"]) == {"policy", "odometry"}
+    assert computed_heads(("action", "map")) == ("policy", "odometry", "mapping")
     trunks = compare_trunks(bundles["window"], bundles["streaming"], robots=3, repeats=3)
     per_step = trunks["trunk_ms_per_robot_step"]
     assert set(per_step) == {"window", "streaming"} and min(per_step.values()) > 0

@@ -38,7 +38,10 @@ def test_short_load_test_writes_the_promised_json(tmp_path):
     assert r["gemm_peak"]["gflops"] > 0 and r["gflop_per_step"]["serving_step"] > 0
     assert r["backbone_cpu_cores"] > 0
     floor = r["compute_floor"]  # timed in-process before the services started
-    assert floor["robots"] == 2 and set(floor["heads_ms"]) == {"policy", "odometry", "mapping"}
+    # The robots take only actions (the default --outputs): the floor counts the heads that then
+    # run (odometry integrates always; mapping is computed only for a subscriber).
+    assert r["outputs"] == ["action"]
+    assert floor["robots"] == 2 and set(floor["heads_ms"]) == {"policy", "odometry"}
     parts = floor["tokenize_ms"] + floor["trunk_ms"] + sum(floor["heads_ms"].values())
     assert floor["core_ms_per_period"] == pytest.approx(parts, abs=0.01)
     assert floor["cores_busy"] == pytest.approx(floor["core_ms_per_period"] / floor["period_ms"], abs=1e-3)

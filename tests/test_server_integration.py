@@ -77,6 +77,44 @@ def test_a_robot_gets_action_pose_and_map(stack, fleet):
     assert {"bb_trunk", "policy_pub", "scan_sent"} <= set(actions[-1].stamps)
 
 
+def test_pose_map_and_embedding_go_only_to_a_subscriber_and_the_monitor_sees_every_stage(stack, fleet):
+    from server.transport import LEARN_SUBSCRIBERS_S
+
+    fleet.add("actions-only", topics=("action", "error"))  # a fleet robot that takes nothing else
+    d = Driver(fleet, seed=5)
+    d.scans(["everything", "actions-only"], 8)
+    time.sleep(LEARN_SUBSCRIBERS_S)  # the heads' new publishers have learnt who listens
+    d.scans(["everything", "actions-only"], 8)
+    d.wait_outputs(["everything"], topics=("action", "pose", "map", "embedding"))
+    d.wait_outputs(["actions-only"], topics=("action",))
+    assert [a.seq for a in fleet.outputs("actions-only", "action")] == list(range(16))
+    assert fleet.count("actions-only", "embedding") == 0
+
+    def both_reported():
+        status = monitor_status(fleet, "actions-only")
+        robots = status["robots"] if status else {}
+        return status if robots.get("everything", {}).get("stages", {}).get("mapping", {}).get("n") == 16 else None
+
+    robots = wait_until(both_reported, 10, "both robots' stages in the monitor's status")["robots"]
+    for robot in ("everything", "actions-only"):  # from the backbone's and the heads' reports
+        assert {"transport_in", "tokenize", "trunk", "to_policy", "policy", "e2e_policy"} <= set(
+            robots[robot]["stages"]
+        )
+        assert robots[robot]["steps"] == 16 and robots[robot]["scans"] == 16
+        assert robots[robot]["stages"]["e2e_policy"]["n"] == 16
+    # Maps for nobody: at most while the new publishers were learning, none after.
+    assert robots["actions-only"]["stages"].get("mapping", {"n": 0})["n"] <= 8
+
+    # A tool that starts following the robot's map gets it from the next scan on.
+    fleet.subscribers.append(
+        fleet.session.declare_subscriber("pact/actions-only/map", fleet._record("actions-only", "map"))
+    )
+    time.sleep(0.3)
+    d.scans(["actions-only"], 3)
+    wait_until(lambda: fleet.count("actions-only", "map") >= 3, 10, "maps for the new subscriber")
+    assert [m.seq for m in fleet.outputs("actions-only", "map")] == [16, 17, 18]
+
+
 HEAD_RSS_CEILING_MIB = 120  # ~95 MiB measured (docs/journal/serving.md): room for other machines, not for a pool
 
 

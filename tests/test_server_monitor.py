@@ -1,4 +1,5 @@
-"""Monitor statistics: stage percentiles from stamps, misses, rate, batch sizes, alerts."""
+"""Monitor statistics: stage percentiles from the processes' stage reports (made here by the
+same recorders the backbone and heads use), misses, rate, batch sizes, alerts."""
 
 import numpy as np
 from server_fixtures import parse_metrics
@@ -6,6 +7,7 @@ from server_fixtures import parse_metrics
 from server import metrics as m
 from server import protocol as p
 from server.monitor import MonitorConfig, MonitorCore, PrometheusExporter
+from server.stages import StageRecorder
 
 MS = 1_000_000
 
@@ -34,9 +36,24 @@ def embedding(seq: int, t0: int, batch: int = 1) -> p.Embedding:
     )
 
 
-def action(e: p.Embedding, t0: int) -> p.ActionOut:
-    stamps = {**e.stamps, "policy_recv": t0 + 9 * MS, "policy_done": t0 + 10 * MS, "policy_pub": t0 + 10 * MS}
+def action(e: p.Embedding, t0: int, e2e_ms: float = 11) -> p.ActionOut:
+    """The policy's answer to ``e``, published ``e2e_ms`` after the scan was sent."""
+    pub = t0 + int(e2e_ms * MS)
+    stamps = {**e.stamps, "policy_recv": t0 + 9 * MS, "policy_done": t0 + 10 * MS, "policy_pub": pub}
     return p.ActionOut(robot="r", seq=e.seq, stamp_ns=t0, replica="x", stamps=stamps, action=np.zeros(1, np.float32))
+
+
+def feed(core: MonitorCore, t0: int, embeddings: list[p.Embedding], actions: list[p.ActionOut] = ()) -> None:
+    """What a backbone and a head would report after publishing these, through the wire."""
+    backbone, head = StageRecorder("backbone", "bb-1"), StageRecorder("head", "h-1")
+    for e in embeddings:
+        backbone.embedding(e)
+    for a in actions:
+        head.output("policy", a)
+    for recorder in (backbone, head):
+        report = recorder.take(t0)
+        if report is not None:
+            core.on_report(p.decode_stage_report(p.encode_stage_report(report)), t0)
 
 
 def test_stages_rate_misses_and_alerts():
@@ -46,8 +63,7 @@ def test_stages_rate_misses_and_alerts():
     for i in range(26):  # two seconds at 13 Hz; the last 3 answers take 100 ms (over budget)
         t0 = t + i * period
         e = embedding(i, t0, batch=3)
-        core.on_embedding(e, t0 + 8 * MS)
-        core.on_output("policy", action(e, t0), t0 + (100 if i >= 23 else 11) * MS)
+        feed(core, t0 + 11 * MS, [e], [action(e, t0, 100 if i >= 23 else 11)])
     core.on_error("r", t + 25 * period)
     status, alerts = core.status(t + 26 * period)
     r = status["robots"]["r"]
@@ -73,8 +89,7 @@ def test_the_exporter_histograms_stages_counts_per_robot_and_forgets_robots_and_
     for i in range(26):  # the last 3 answers take 100 ms: over the 76.9 ms budget
         t0 = t + i * period
         e = embedding(i, t0)
-        core.on_embedding(e, t0 + 8 * MS)
-        core.on_output("policy", action(e, t0), t0 + (100 if i >= 23 else 11) * MS)
+        feed(core, t0 + 11 * MS, [e], [action(e, t0, 100 if i >= 23 else 11)])
     core.on_liveliness("backbone", "bb-1", True, t)
     core.on_counters(p.ProcessCounters("backbone", "bb-1", "0.1.0", "abc", {m.REJECTED: {"garbage": 4}}), t)
     now = t + 26 * period
@@ -104,7 +119,7 @@ def test_rate_alert_when_a_robot_slows_down():
     for i in range(10):
         e = embedding(i, t + i * int(1e9 / 5))
         e.robot = "slow"
-        core.on_embedding(e, t + i * int(1e9 / 5))  # 5 Hz
+        feed(core, t + i * int(1e9 / 5), [e])  # 5 Hz
     status, alerts = core.status(t + 10 * int(1e9 / 5))
     assert status["robots"]["slow"]["rate_hz"] < 6 and [a["kind"] for a in alerts] == ["rate_low"]
 
@@ -138,13 +153,13 @@ def test_a_role_losing_its_last_instance_raises_an_alert_and_its_return_another(
     assert "backbone:role_down" not in status["alerts"]
 
 
-def test_scans_and_rate_come_from_the_embeddings_with_the_skipped_and_dropped_ones():
+def test_scans_and_rate_come_from_the_backbones_reports_with_the_skipped_and_dropped_ones():
     core = MonitorCore(MonitorConfig(rate_hz=13.0, window_s=10.0))
     t = 10**18
     e = embedding(5, t)
     e.skipped, e.dropped = 2, 3  # a robot that fell behind: 3 new steps, 3 scans dropped before tokenizing
-    core.on_embedding(e, t)
+    feed(core, t, [e])
     restarted = embedding(0, t + MS)  # a restarted backbone counts its drops from 0 again
-    core.on_embedding(restarted, t + MS)
+    feed(core, t + MS, [restarted])
     r = core.status(t + 2 * MS)[0]["robots"]["r"]
     assert (r["steps"], r["scans"], r["drops"]) == (4, 7, 0)

@@ -146,3 +146,49 @@ def test_each_head_kind_is_served_from_the_bundle_graph_of_its_name():
     from export.spec import HEAD_GRAPHS
 
     assert p.HEAD_KINDS == HEAD_GRAPHS
+
+
+def test_an_embedding_batch_round_trips_each_robots_fields_and_arrays_and_rejects_bad_shapes():
+    def one(robot: str, steps: int) -> p.Embedding:
+        states = np.arange(steps * 4, dtype=np.float32).reshape(steps, 4) + ord(robot[-1])
+        return p.Embedding(robot, 7, 9, 1, 0, list(range(steps)), states, states[:-1] * 2, stamps={"bb_pub": 5})
+
+    sent = [one("r1", 2), one("r2", 1), one("r3", 4)]  # a robot that caught up carries more steps
+    got = p.decode_embedding_batch(p.encode_embedding_batch(sent))
+    assert [e.robot for e in got] == ["r1", "r2", "r3"] and [e.seqs for e in got] == [e.seqs for e in sent]
+    for e, g in zip(sent, got, strict=True):
+        np.testing.assert_array_equal(e.states, g.states)
+        np.testing.assert_array_equal(e.actions, g.actions)
+        assert g.stamps == {"bb_pub": 5}
+    assert p.embedding_batch_key("bb-1") == "pact/service/embeddings/bb-1"
+    assert p.EMBEDDING_BATCH_SUBSCRIPTION.count("/") == 3  # never a pact/<robot>/<topic> key
+    bad = msgpack.unpackb(p.encode_embedding_batch(sent))
+    bad["robots"][1]["num_states"] = 2  # the blocks no longer add up
+    with pytest.raises(p.ProtocolError) as err:
+        p.decode_embedding_batch(msgpack.packb(bad))
+    assert err.value.code == "bad_shape"
+
+
+def test_a_stage_report_round_trips_and_rejects_a_bad_robot_id_or_array():
+    sent = p.StageReport(
+        "backbone",
+        "bb-1",
+        123,
+        {"r1": p.RobotStages({"trunk": np.array([1.5, 2.5])}, np.array([10, 20]), 3), "r2": p.RobotStages()},
+        np.array([2, 2]),
+    )
+    got = p.decode_stage_report(p.encode_stage_report(sent))
+    assert (got.role, got.process, got.sent_ns, got.batch_sizes.tolist()) == ("backbone", "bb-1", 123, [2, 2])
+    assert got.robots["r1"].stages["trunk"].tolist() == [1.5, 2.5] and got.robots["r1"].steps_ns.tolist() == [10, 20]
+    assert got.robots["r1"].dropped == 3 and got.robots["r2"].dropped is None and got.robots["r2"].steps_ns.size == 0
+    assert p.stages_key("bb-1") == "pact/monitor/stages/bb-1"
+    for robot, entry, code in (
+        ("bad/id", {"stages": {}}, "bad_robot_id"),
+        ("r1", {"stages": {"trunk": b"abc"}}, "bad_shape"),  # not whole float32 values
+        ("r1", {"stages": {}, "dropped": -1}, "bad_field"),
+    ):
+        bad = msgpack.unpackb(p.encode_stage_report(sent))
+        bad["robots"] = {robot: entry}
+        with pytest.raises(p.ProtocolError) as err:
+            p.decode_stage_report(msgpack.packb(bad))
+        assert err.value.code == code

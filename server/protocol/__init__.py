@@ -31,7 +31,13 @@ from server.protocol.codec import (
 )
 from server.protocol.control import CONTROL_OPS, Control, decode_control, encode_control
 from server.protocol.counters import ProcessCounters, decode_counters, encode_counters
-from server.protocol.embedding import Embedding, decode_embedding, encode_embedding
+from server.protocol.embedding import (
+    Embedding,
+    decode_embedding,
+    decode_embedding_batch,
+    encode_embedding,
+    encode_embedding_batch,
+)
 from server.protocol.error import ErrorMsg, decode_error, encode_error
 from server.protocol.image import (
     IMAGE_ENCODINGS,
@@ -47,6 +53,7 @@ from server.protocol.keys import (
     BACKBONE_PREDICT_KEY,
     CONTROL_SUBSCRIPTION,
     COUNTERS_SUBSCRIPTION,
+    EMBEDDING_BATCH_SUBSCRIPTION,
     EMBEDDING_SUBSCRIPTION,
     ERROR_SUBSCRIPTION,
     HEAD_KINDS,
@@ -59,6 +66,7 @@ from server.protocol.keys import (
     PREFIX,
     ROBOT_ID_PATTERN,
     SCAN_SUBSCRIPTION,
+    STAGES_SUBSCRIPTION,
     STAMP_BB_BATCH,
     STAMP_BB_PUB,
     STAMP_BB_RECV,
@@ -69,6 +77,7 @@ from server.protocol.keys import (
     check_robot_id,
     control_key,
     counters_key,
+    embedding_batch_key,
     embedding_key,
     error_key,
     head_predict_key,
@@ -84,6 +93,7 @@ from server.protocol.keys import (
     robot_key,
     role_from_liveliness_key,
     scan_key,
+    stages_key,
 )
 from server.protocol.outputs import (
     DECODERS,
@@ -109,6 +119,7 @@ from server.protocol.predict import (
     encode_reply_error,
 )
 from server.protocol.scan import Scan, check_scan_geometry, decode_scan, encode_scan, full_circle_scan
+from server.protocol.stages import RobotStages, StageReport, decode_stage_report, encode_stage_report
 from server.protocol.status import decode_status, encode_status
 
 __all__ = [
@@ -120,6 +131,7 @@ __all__ = [
     "COUNTERS_SUBSCRIPTION",
     "Control",
     "DECODERS",
+    "EMBEDDING_BATCH_SUBSCRIPTION",
     "EMBEDDING_SUBSCRIPTION",
     "ERROR_SUBSCRIPTION",
     "Embedding",
@@ -148,6 +160,7 @@ __all__ = [
     "ProtocolError",
     "ROBOT_ID_PATTERN",
     "SCAN_SUBSCRIPTION",
+    "STAGES_SUBSCRIPTION",
     "SCHEMA_VERSION",
     "STAMP_BB_BATCH",
     "STAMP_BB_PUB",
@@ -156,7 +169,9 @@ __all__ = [
     "STAMP_BB_TRUNK",
     "STAMP_BB_TRUNK_START",
     "STAMP_SCAN_SENT",
+    "RobotStages",
     "Scan",
+    "StageReport",
     "check_robot_id",
     "check_scan_geometry",
     "compress_pixels",
@@ -166,6 +181,7 @@ __all__ = [
     "decode_control",
     "decode_counters",
     "decode_embedding",
+    "decode_embedding_batch",
     "decode_error",
     "decode_image",
     "decode_image_predict_request",
@@ -175,12 +191,15 @@ __all__ = [
     "decode_predict_request",
     "decode_reply_error",
     "decode_scan",
+    "decode_stage_report",
     "decode_status",
+    "embedding_batch_key",
     "embedding_key",
     "encode_action",
     "encode_control",
     "encode_counters",
     "encode_embedding",
+    "encode_embedding_batch",
     "encode_error",
     "encode_image",
     "encode_image_predict_request",
@@ -189,6 +208,7 @@ __all__ = [
     "encode_predict_request",
     "encode_reply_error",
     "encode_scan",
+    "encode_stage_report",
     "encode_status",
     "error_key",
     "f32_bytes",
@@ -207,4 +227,5 @@ __all__ = [
     "robot_from_key",
     "robot_key",
     "scan_key",
+    "stages_key",
 ]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -59,36 +60,26 @@ class Embedding:
         return self.first_step + self.states.shape[0] - 1
 
 
-def encode_embedding(e: Embedding) -> bytes:
-    return pack(
-        {
-            "robot": e.robot,
-            "seq": int(e.seq),
-            "stamp_ns": int(e.stamp_ns),
-            "session": int(e.session),
-            "first_step": int(e.first_step),
-            "seqs": [int(s) for s in e.seqs],
-            "num_states": int(e.states.shape[0]),
-            "dim": int(e.states.shape[1]),
-            "states": f32_bytes(e.states),
-            "actions": f32_bytes(e.actions),
-            "batch_size": int(e.batch_size),
-            "skipped": int(e.skipped),
-            "dropped": int(e.dropped),
-            "stamps": dict(e.stamps),
-            **({"backbone": e.backbone} if e.backbone else {}),
-            **({"origin_pose": [float(v) for v in e.origin_pose]} if e.origin_pose is not None else {}),
-        }
-    )
+def _header(e: Embedding) -> dict[str, Any]:
+    """Every field of ``e`` but its arrays (one robot's entry of a batch)."""
+    return {
+        "robot": e.robot,
+        "seq": int(e.seq),
+        "stamp_ns": int(e.stamp_ns),
+        "session": int(e.session),
+        "first_step": int(e.first_step),
+        "seqs": [int(s) for s in e.seqs],
+        "num_states": int(e.states.shape[0]),
+        "batch_size": int(e.batch_size),
+        "skipped": int(e.skipped),
+        "dropped": int(e.dropped),
+        "stamps": dict(e.stamps),
+        **({"backbone": e.backbone} if e.backbone else {}),
+        **({"origin_pose": [float(v) for v in e.origin_pose]} if e.origin_pose is not None else {}),
+    }
 
 
-def decode_embedding(payload: bytes) -> Embedding:
-    what = "embedding"
-    m = unpack(payload, MAX_PREDICT_BYTES, what)
-    num_states = get_field(m, "num_states", int, what)
-    dim = get_field(m, "dim", int, what)
-    if num_states < 1 or dim < 1:
-        raise ProtocolError("bad_shape", f"embedding needs num_states >= 1 and dim >= 1, got {num_states}, {dim}")
+def _from_header(m: dict[str, Any], states: np.ndarray, actions: np.ndarray, what: str) -> Embedding:
     return Embedding(
         robot=get_field(m, "robot", str, what),
         seq=get_field(m, "seq", int, what),
@@ -96,8 +87,8 @@ def decode_embedding(payload: bytes) -> Embedding:
         session=get_field(m, "session", int, what),
         first_step=get_field(m, "first_step", int, what),
         seqs=list(get_field(m, "seqs", list, what)),
-        states=f32_array(m, "states", (num_states, dim), what),
-        actions=f32_array(m, "actions", (num_states - 1, dim), what),
+        states=states,
+        actions=actions,
         batch_size=m.get("batch_size", 1),
         skipped=m.get("skipped", 0),
         dropped=m.get("dropped", 0),
@@ -107,3 +98,63 @@ def decode_embedding(payload: bytes) -> Embedding:
         if m.get("origin_pose") is not None
         else None,
     )
+
+
+def _num_states(m: dict[str, Any], what: str) -> int:
+    num_states = get_field(m, "num_states", int, what)
+    if num_states < 1:
+        raise ProtocolError("bad_shape", f"{what} needs num_states >= 1, got {num_states}")
+    return num_states
+
+
+def _dim(m: dict[str, Any], what: str) -> int:
+    dim = get_field(m, "dim", int, what)
+    if dim < 1:
+        raise ProtocolError("bad_shape", f"{what} needs dim >= 1, got {dim}")
+    return dim
+
+
+def encode_embedding(e: Embedding) -> bytes:
+    return pack(
+        {**_header(e), "dim": int(e.states.shape[1]), "states": f32_bytes(e.states), "actions": f32_bytes(e.actions)}
+    )
+
+
+def decode_embedding(payload: bytes) -> Embedding:
+    what = "embedding"
+    m = unpack(payload, MAX_PREDICT_BYTES, what)
+    num_states, dim = _num_states(m, what), _dim(m, what)
+    states = f32_array(m, "states", (num_states, dim), what)
+    actions = f32_array(m, "actions", (num_states - 1, dim), what)
+    return _from_header(m, states, actions, what)
+
+
+def encode_embedding_batch(embeddings: list[Embedding]) -> bytes:
+    """One trunk call's embeddings as one message: the robots' fields in ``robots``, their
+    states and actions each as one float32 block in the robots' order (what the heads take)."""
+    dim = int(embeddings[0].states.shape[1])
+    return pack(
+        {
+            "robots": [_header(e) for e in embeddings],
+            "dim": dim,
+            "states": f32_bytes(np.concatenate([e.states for e in embeddings])),
+            "actions": f32_bytes(np.concatenate([e.actions for e in embeddings]).reshape(-1, dim)),
+        }
+    )
+
+
+def decode_embedding_batch(payload: bytes) -> list[Embedding]:
+    """The embeddings of :func:`encode_embedding_batch`; each robot's arrays are views of the blocks."""
+    what = "embedding batch"
+    m = unpack(payload, MAX_PREDICT_BYTES, what)
+    headers, dim = get_field(m, "robots", list, what), _dim(m, what)
+    if not headers or not all(isinstance(h, dict) for h in headers):
+        raise ProtocolError("bad_field", f"{what} field 'robots' must be a non-empty list of maps")
+    counts = [_num_states(h, what) for h in headers]
+    states = f32_array(m, "states", (sum(counts), dim), what)
+    actions = f32_array(m, "actions", (sum(counts) - len(counts), dim), what)
+    out, s, a = [], 0, 0
+    for h, n in zip(headers, counts, strict=True):
+        out.append(_from_header(h, states[s : s + n], actions[a : a + n - 1], what))
+        s, a = s + n, a + n - 1
+    return out

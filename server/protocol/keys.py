@@ -28,6 +28,12 @@ MONITOR_ALERT_KEY = f"{PREFIX}/monitor/alert"
 # Each backbone and head process's counters, every second, for the monitor to export (one chunk
 # deeper than ``pact/<robot>/<topic>``, so no robot subscription ever matches them).
 COUNTERS_SUBSCRIPTION = f"{PREFIX}/monitor/counters/*"
+# Each backbone and head process's stage latencies, a few times a second (the monitor's input:
+# one message per process per report instead of one per robot-step and stage).
+STAGES_SUBSCRIPTION = f"{PREFIX}/monitor/stages/*"
+# One message per trunk call with every robot's embeddings, backbone -> heads: the heads' input
+# (``pact/<robot>/embedding`` is still published, but only while someone subscribes to it).
+EMBEDDING_BATCH_SUBSCRIPTION = f"{PREFIX}/service/embeddings/*"
 # Queryables that /predict uses: the backbone answers a window, each head answers embeddings.
 BACKBONE_PREDICT_KEY = f"{PREFIX}/service/backbone/predict"
 BACKBONE_MODEL_KEY = f"{PREFIX}/service/backbone/model"  # replies the bundle manifest (msgpack map)
@@ -97,6 +103,16 @@ def head_predict_key(head: str) -> str:
 def counters_key(process: str) -> str:
     """Where process ``process`` (its liveliness instance id) publishes its counters."""
     return f"{PREFIX}/monitor/counters/{process}"
+
+
+def stages_key(process: str) -> str:
+    """Where process ``process`` (its liveliness instance id) publishes its stage latencies."""
+    return f"{PREFIX}/monitor/stages/{process}"
+
+
+def embedding_batch_key(backbone: str) -> str:
+    """Where backbone ``backbone`` (its liveliness instance id) publishes each trunk call's embeddings."""
+    return f"{PREFIX}/service/embeddings/{backbone}"
 
 
 def liveliness_key(role: str, instance: str) -> str:

@@ -93,20 +93,24 @@ def server_grants(role: str) -> list[Grant]:
         "backbone": [
             *subscribes(p.SCAN_SUBSCRIPTION, p.IMAGE_SUBSCRIPTION, p.CONTROL_SUBSCRIPTION),
             *serves(p.BACKBONE_PREDICT_KEY, p.BACKBONE_MODEL_KEY),
-            *publishes(p.EMBEDDING_SUBSCRIPTION, p.ERROR_SUBSCRIPTION, p.COUNTERS_SUBSCRIPTION),
+            *publishes(
+                p.EMBEDDING_BATCH_SUBSCRIPTION,
+                p.EMBEDDING_SUBSCRIPTION,
+                p.ERROR_SUBSCRIPTION,
+                p.COUNTERS_SUBSCRIPTION,
+                p.STAGES_SUBSCRIPTION,
+            ),
             *alive("backbone"),
         ],
         "head": [
-            *subscribes(p.EMBEDDING_SUBSCRIPTION, p.CONTROL_SUBSCRIPTION),
+            *subscribes(p.EMBEDDING_BATCH_SUBSCRIPTION, p.CONTROL_SUBSCRIPTION),
             *serves(*head_queries),
-            *publishes(*outputs, p.COUNTERS_SUBSCRIPTION),
+            *publishes(*outputs, p.COUNTERS_SUBSCRIPTION, p.STAGES_SUBSCRIPTION),
             *alive(*head_roles),
             *watches(*(p.liveliness_selector(role) for role in head_roles)),
         ],
         "monitor": [
-            *subscribes(
-                p.SCAN_SUBSCRIPTION, p.EMBEDDING_SUBSCRIPTION, p.ERROR_SUBSCRIPTION, p.COUNTERS_SUBSCRIPTION, *outputs
-            ),
+            *subscribes(p.STAGES_SUBSCRIPTION, p.ERROR_SUBSCRIPTION, p.COUNTERS_SUBSCRIPTION),
             *publishes(p.MONITOR_STATUS_KEY, p.MONITOR_ALERT_KEY),
             *alive("monitor"),
         ],
