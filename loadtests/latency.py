@@ -44,6 +44,7 @@ from loadtests.bundles import (  # noqa: E402
 )
 from loadtests.flops import step_numbers  # noqa: E402
 from loadtests.measure import meets_budget, run_baseline, run_secure, run_serving  # noqa: E402
+from server.launch import SMALL_MACHINE_CPUS, heads_together_by_default  # noqa: E402
 
 SWEEP_LAYERS = (3, 6, 12, 24)
 # The paper's measured inference time on an RTX 3090 (Sec. 5; docs/design.md#the-model-from-the-paper).
@@ -161,10 +162,17 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="scheduling priority of the services and the robots (e.g. -10, needs root; default 0: unchanged)",
     )
     p.add_argument("--aligned", action="store_true", help="robots publish together (best case for batching)")
-    p.add_argument(
+    layout = p.add_mutually_exclusive_group()
+    layout.add_argument(
         "--heads-together",
-        action="store_true",
-        help="the three heads in one process (`pact serve head policy odometry mapping`) instead of one each",
+        dest="heads_together",
+        action="store_const",
+        const=True,
+        help="the three heads in one process (`pact serve head policy odometry mapping`); default: "
+        f"what `pact up` runs here (together on <= {SMALL_MACHINE_CPUS} cores, else apart)",
+    )
+    layout.add_argument(
+        "--heads-apart", dest="heads_together", action="store_const", const=False, help="one process per head"
     )
     p.add_argument(
         "--outputs",
@@ -176,6 +184,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--pool-steps", type=int, default=300, help="simulated steps per pooled trajectory")
     args = p.parse_args(argv)
+    if args.heads_together is None:  # what `pact up` runs on this machine
+        args.heads_together = heads_together_by_default()
     if args.budget_ms is None:
         args.budget_ms = 1000.0 / args.rate
     if min(args.layers, args.robots) < 1 or args.rate <= 0 or args.duration <= 0 or args.warmup < 0:
