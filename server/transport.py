@@ -182,12 +182,15 @@ def end_process() -> NoReturn:
 
 
 def declare_fast_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
-    """A publisher for latency-critical outputs: express (no batching), BLOCK so nothing is
-    silently dropped on loopback, real-time priority."""
+    """A publisher for latency-critical outputs: BLOCK so nothing is silently dropped on
+    loopback, real-time priority. Not express: Zenoh's batching sends a lone message at once
+    anyway, and under load it coalesces the puts a head makes for many robots into fewer
+    writes (100 robots: heads and robots 10 % less CPU, one robot's p99 no worse;
+    docs/loadtest.md)."""
     import zenoh
 
     return session.declare_publisher(
-        key, congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.REAL_TIME, express=True
+        key, congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.REAL_TIME
     )
 
 
