@@ -14,6 +14,7 @@ and ``pact robot`` measure it from their own receive times, docs/server.md).
 from __future__ import annotations
 
 from collections import defaultdict
+from typing import Any
 
 import numpy as np
 
@@ -112,7 +113,7 @@ class StageRecorder:
         return p.StageReport(self.role, self.process, now_ns, robots, sizes)
 
 
-def publish_stages(session, recorder: StageRecorder, now_ns: int) -> None:
+def publish_stages(session: Any, recorder: StageRecorder, now_ns: int) -> None:
     """Put the recorder's report, if one is due, where the monitor hears it (a plain put)."""
     report = recorder.report(now_ns)
     if report is not None:
