@@ -398,3 +398,26 @@ def register(app: typer.Typer) -> None:
         typer.echo(json.dumps(result, indent=2))
         if save:
             _store_eval(run, metrics, result)
+
+    @app.command("probe")
+    def probe(
+        run: Path = typer.Argument(..., help="run directory (or model/default)"),
+        data: str = typer.Option(..., "--data", help=DATA_HELP),
+        train_episodes: int = typer.Option(40, help="training episodes the probes are fitted on"),
+        splits: str = typer.Option("val,test", help="comma-separated held-out splits they are scored on"),
+        seed: int = typer.Option(0, help="seeds the random model compared with RUN"),
+        json_out: Path = typer.Option(None, "--json", help="also write the result here"),
+    ) -> None:
+        """Linear probes of RUN's frozen features and a random model's, at the tokenizer and the
+        trunk: how well the pose delta and the input action read out of them (RMSE, 95 % interval)."""
+        from model.data import load_episodes
+        from model.probe import format_table, probe_models, random_like
+
+        model, _ = _load(run)
+        train = load_episodes(data, "train", limit=train_episodes)
+        heldout = [ep for split in splits.split(",") for ep in load_episodes(data, split)]
+        result = probe_models({"run": model, "random": random_like(model, seed)}, train, heldout)
+        typer.echo(format_table(result))
+        if json_out:
+            json_out.parent.mkdir(parents=True, exist_ok=True)
+            json_out.write_text(json.dumps({"run": str(run), "data": data, "probes": result}, indent=2) + "\n")
