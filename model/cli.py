@@ -33,7 +33,10 @@ NOISE_HELP = (
     "std (rad) of noise on the trunk's input actions while training (discrete actions: the probability each is "
     "swapped for a random one): stops the policy copying a_{t-1}"
 )
-OUT_HELP = "run directory: config.json, model.safetensors, metrics.json, metrics.jsonl, train_state.pt"
+OUT_HELP = (
+    "run directory: config.json, model.safetensors, metrics.json, metrics.jsonl, validation.jsonl, "
+    "training_curves.png, train_state.pt"
+)
 
 
 def _model_config(preset_name: str, **overrides: object):
@@ -351,8 +354,10 @@ def register(app: typer.Typer) -> None:
 
     @app.command("compare")
     def compare(
-        run_a: Path = typer.Argument(..., help="the reference run directory (or model/default)"),
-        run_b: Path = typer.Argument(..., help="the run compared with it"),
+        run_a: str = typer.Argument(
+            ..., help="the reference run directory (or model/default); several seeds of one setting: A1,A2,A3"
+        ),
+        run_b: str = typer.Argument(..., help="the run compared with it (likewise A1,A2,A3 for seeds)"),
         data: str = typer.Option(..., "--data", help=DATA_HELP),
         deployments: int = typer.Option(50, help="closed-loop deployments, the same starts for both (0: skip)"),
         max_steps: int = typer.Option(2600, help="closed-loop step cap per deployment"),
@@ -362,11 +367,13 @@ def register(app: typer.Typer) -> None:
         json_out: Path = typer.Option(None, "--json", help="also write the comparison here"),
     ) -> None:
         """B against A on the same trajectories and starts: each metric's paired difference, its
-        standard error, and whether B is worse beyond it."""
+        standard error, whether B is worse beyond it, and a 95 % bootstrap interval over
+        trajectories and seeds with its verdict on "B beats A" (holds | contradicted | inconclusive)."""
         from model.compare import compare_runs
 
-        result = compare_runs(_load(run_a)[0], _load(run_b)[0], data, deployments, max_steps, map_source)
-        result |= {"a": str(run_a), "b": str(run_b)}
+        sides = [[_load(Path(run))[0] for run in side.split(",")] for side in (run_a, run_b)]
+        result = compare_runs(*sides, data, deployments, max_steps, map_source)
+        result |= {"a": run_a.split(","), "b": run_b.split(",")}
         text = json.dumps(result, indent=2)
         typer.echo(text)
         if json_out:

@@ -167,6 +167,18 @@ def summarize_open_loop(results: list[EpisodeResult]) -> dict[str, float]:
     return summary
 
 
+def per_trajectory(results: list[EpisodeResult]) -> dict[str, list[float]]:
+    """Each reported metric trajectory by trajectory, in ``results``' order: what a paired
+    interval between two models on the same trajectories needs (``model.stats``)."""
+    out = {
+        "ate_m": [r.ate_m for r in results],
+        "action_mae_rad": [float(r.action_abs_err.mean()) for r in results],
+    }
+    if results and all(len(r.map_true) for r in results):
+        out["map_mse"] = [float(np.mean((r.map_probs - r.map_true) ** 2)) for r in results]
+    return out
+
+
 def _observed_map_errors(probs, truth, mean_map, cells) -> dict[str, float]:
     """Mapping error on the cells the scan observes, split into the cells a beam passes through
     (free) and those holding a return (hit), and the scan-lookup baseline (module docstring)."""

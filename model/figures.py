@@ -90,19 +90,29 @@ def attention(model: PactModel, ranges: np.ndarray, actions: np.ndarray, path: P
     return _save(fig, path)
 
 
-def training_curves(metrics_jsonl: Path, path: Path) -> Path:
-    """Every logged loss term against the step, log scale."""
-    lines = Path(metrics_jsonl).read_text().splitlines()
-    rows = [{current_name(k): v for k, v in json.loads(line).items()} for line in lines if line]  # old runs too
+def training_curves(run: Path, path: Path) -> Path:
+    """Every logged loss term against the step, log scale: training (RUN/metrics.jsonl) as lines,
+    validation at the checkpoints (RUN/validation.jsonl, where the data has a val split) dashed
+    with markers in the same colour, so a plateau, or overfitting, shows."""
+    logs = {name: Path(run) / name for name in ("metrics.jsonl", "validation.jsonl")}
+    rows = {
+        name: [{current_name(k): v for k, v in json.loads(line).items()} for line in f.read_text().splitlines() if line]
+        for name, f in logs.items()
+        if f.is_file()
+    }  # current_name: old runs too
+    train_rows, val_rows = rows.get("metrics.jsonl", []), rows.get("validation.jsonl", [])
     names = ("loss", "action", "state", "odometry", "mapping", "mapping_range")
-    terms = [k for k in names if rows and k in rows[0]]
+    terms = [k for k in names if train_rows and k in train_rows[0]]
     fig, ax = plt.subplots(figsize=(6, 4))
     for k in terms:
-        ax.plot([r["step"] for r in rows], [r[k] for r in rows], label=k)
+        (line,) = ax.plot([r["step"] for r in train_rows], [r[k] for r in train_rows], label=k, lw=0.8)
+        if val_rows and k in val_rows[0]:
+            ax.plot([r["step"] for r in val_rows], [r[k] for r in val_rows], "o--", color=line.get_color(),
+                    label=f"{k} (validation)")  # fmt: skip
     ax.set_yscale("log")
     ax.set_xlabel("step")
-    ax.set_ylabel("training loss")
-    ax.legend(fontsize=8)
+    ax.set_ylabel("loss")
+    ax.legend(fontsize=7)
     return _save(fig, path)
 
 

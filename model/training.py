@@ -34,7 +34,11 @@ windows: a clean cached past would let the policy copy its last actions from the
 
 A run directory holds ``config.json`` + ``model.safetensors`` + ``metrics.json`` (what
 ``load_checkpoint`` reads), ``train_state.pt`` (model, optimizer, step: what ``--resume``
-reads) and ``metrics.jsonl`` (one line per logged step). Batches are a function of
+reads), ``metrics.jsonl`` (one line per logged step) and, where the data has a "val" split,
+``validation.jsonl``: the same loss terms on a fixed set of validation windows at every
+checkpoint (no action noise, dropout off), the curve that says when pretraining has plateaued;
+``training_curves.png`` draws both.
+Batches are a function of
 ``(seed, step)`` and the RNG is re-seeded from ``(seed, step, rank)`` every step, so a run killed
 and resumed from its last checkpoint ends with the same weights as one that never stopped.
 """
@@ -50,6 +54,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 import torch.distributed as dist
 import torch.nn.functional as F
@@ -74,6 +79,9 @@ TASK_LOSS = {"policy": "action", "odometry": "odometry", "mapping": "mapping"}
 TRAIN_STATE_FILE = "train_state.pt"
 VAR_FLOOR = 0.5  # per-dimension std (across the batch) below which normalised tokens are penalised
 METRICS_LOG_FILE = "metrics.jsonl"
+VALIDATION_LOG_FILE = "validation.jsonl"
+CURVES_FILE = "training_curves.png"
+VALIDATION_WINDOWS = 1024  # validation windows scored at each checkpoint, evenly spread over the val split
 
 
 @dataclass(frozen=True)
@@ -238,6 +246,32 @@ def streamed_prefix(model: PactModel, batch: dict[str, torch.Tensor], actions: t
     return (model.trunk.encode(tokens, actions, valid=batch["prefix_valid"])[1],)
 
 
+def validation_windows(settings: TrainSettings, cfg: PactConfig) -> WindowDataset | None:
+    """The "val" split's windows the checkpoints are scored on; None for data without one."""
+    try:
+        episodes = load_episodes(settings.data, "val")
+        return WindowDataset(episodes, cfg.context_steps, prefix_steps=stream_prefix_steps(cfg, settings))
+    except ValueError:  # no val episodes, or none as long as a window
+        return None
+
+
+@torch.no_grad()
+def validation_losses(losses: PactLosses, data: WindowDataset, batch_size: int) -> dict[str, float]:
+    """Mean loss terms over ``VALIDATION_WINDOWS`` windows of ``data`` (the same ones every time),
+    in eval mode. Every DDP rank scores all of them: the variance floor gathers across ranks."""
+    index = np.unique(np.linspace(0, len(data) - 1, min(len(data), VALIDATION_WINDOWS)).astype(int))
+    was_training = [m.training for m in losses.modules()]
+    losses.eval()
+    sums: dict[str, float] = {}
+    for chunk in np.array_split(index, max(1, math.ceil(len(index) / batch_size))):
+        batch = torch.utils.data.default_collate([data[int(i)] for i in chunk])
+        for k, v in losses(batch).items():
+            sums[k] = sums.get(k, 0.0) + float(v) * len(chunk)
+    for m, mode in zip(losses.modules(), was_training, strict=True):
+        m.training = mode
+    return {k: float(f"{v / len(index):.5g}") for k, v in sums.items()}
+
+
 # ----------------------------------------------------------------------------------------------
 # What trains, with which weight decay, at which learning rate.
 
@@ -374,6 +408,13 @@ def _truncate_jsonl(path: Path, after_step: int) -> None:
         atomic_write_bytes(path, "".join(ln + "\n" for ln in lines).encode())
 
 
+def draw_curves(run: Path) -> None:
+    """RUN/training_curves.png, redrawn at each checkpoint so a long run shows where it is."""
+    from model import figures  # matplotlib: only once there is something to draw
+
+    figures.training_curves(run, run / CURVES_FILE)
+
+
 def init_lineage(init: str | None) -> dict | None:
     """What a finetune started from: the ``init`` run's own training record (settings, data, last
     logged step and its init's, recursively; not its evaluation, which the finetune changes), so a
@@ -387,13 +428,14 @@ def init_lineage(init: str | None) -> dict | None:
 
 def _save(
     out: Path, model: PactModel, optimizer: torch.optim.Optimizer, step: int, record: dict, settings, data: dict,
-    lineage: dict | None,
+    lineage: dict | None, validation: dict | None,
 ) -> None:  # fmt: skip
     save_torch_state(
         out / TRAIN_STATE_FILE,
         {"step": step, "model": model.state_dict(), "optimizer": optimizer.state_dict(), "config": model.cfg.to_dict()},
     )
     metrics = {"train": {"step": step, **record}, "settings": asdict(settings), "data": data}
+    metrics |= {"validation": {"step": step, **validation}} if validation else {}
     save_checkpoint(out, model, metrics | ({"init_run": lineage} if lineage else {}))
 
 
@@ -427,10 +469,11 @@ def train(
         start = state["step"]
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
-        if start:
-            _truncate_jsonl(out / METRICS_LOG_FILE, start)
-        else:
-            (out / METRICS_LOG_FILE).unlink(missing_ok=True)
+        for log in (METRICS_LOG_FILE, VALIDATION_LOG_FILE):
+            if start:
+                _truncate_jsonl(out / log, start)
+            else:
+                (out / log).unlink(missing_ok=True)
 
     episodes = load_episodes(settings.data, "train", settings.max_episodes)
     for extra in settings.add_data:
@@ -441,7 +484,9 @@ def train(
     if data.local_map is None and settings.loss_terms() == ("mapping",):
         raise ValueError(f"{settings.data} has no map labels (imported without --map): nothing to finetune mapping on")
     maps = data.local_map is not None
+    val_data = validation_windows(settings, model.cfg)
     data_summary = {"train_episodes": len(episodes), "train_windows": len(data), "map_labels": maps}
+    data_summary |= {"val_windows": min(len(val_data), VALIDATION_WINDOWS)} if val_data else {}
     sampler = StepBatchSampler(len(data), settings.batch_size, settings.steps, settings.seed, start, rank, world)
     loader = torch.utils.data.DataLoader(
         data,
@@ -485,10 +530,16 @@ def train(
                 _append_jsonl(out / METRICS_LOG_FILE, {"step": done, **record})
                 bar.set_postfix(loss=f"{record['loss']:.4f}", tok_s=f"{tok_s:.0f}")
         bar.update(1)
-        if rank == 0 and (done % settings.ckpt_every == 0 or done == settings.steps):
-            _save(out, model, optimizer, done, record, settings, data_summary, lineage)
-            if on_checkpoint is not None:
-                on_checkpoint(done, model)
+        if done % settings.ckpt_every == 0 or done == settings.steps:
+            val = validation_losses(losses, val_data, settings.batch_size) if val_data else None
+            if rank == 0:
+                if val:
+                    _append_jsonl(out / VALIDATION_LOG_FILE, {"step": done, **val})
+                    bar.write(f"step {done}: validation loss {val['loss']:.5g}")
+                _save(out, model, optimizer, done, record, settings, data_summary, lineage, val)
+                draw_curves(out)
+                if on_checkpoint is not None:
+                    on_checkpoint(done, model)
     bar.close()
     if world > 1:
         dist.barrier()

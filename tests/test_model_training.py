@@ -18,7 +18,16 @@ from safetensors.torch import load_file
 from model.checkpoint import load_checkpoint
 from model.data import StepBatchSampler, WindowDataset, integrate_deltas, load_episodes, mapped_steps, pose_deltas
 from model.modeling_pact import PactModel
-from model.training import PactLosses, TrainSettings, lr_at, param_groups, train, variance_floor
+from model.training import (
+    PactLosses,
+    TrainSettings,
+    lr_at,
+    param_groups,
+    train,
+    validation_losses,
+    validation_windows,
+    variance_floor,
+)
 
 
 @pytest.fixture(scope="module")
@@ -150,6 +159,20 @@ def test_frozen_finetune_changes_only_the_head(dataset, tmp_path):
     assert lineage["run"] == str(pre) and lineage["settings"]["mode"] == "pretrain" and lineage["train"]["step"] == 4
 
 
+def test_each_checkpoint_is_scored_on_the_validation_split(dataset, tmp_path):
+    settings = TrainSettings("pretrain", str(dataset), str(tmp_path / "pre"), steps=4, batch_size=8, workers=0,
+                             ckpt_every=2, action_noise=0.2)  # fmt: skip
+    run = train(settings, tiny_config())
+    rows = [json.loads(line) for line in (run / "validation.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [2, 4] and rows[0]["loss"] != rows[1]["loss"]
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert metrics["validation"] == rows[-1] and metrics["data"]["val_windows"] > 0
+    assert (run / "training_curves.png").read_bytes().startswith(b"\x89PNG")
+    model, _ = load_checkpoint(run)  # the logged number is the saved weights' loss on the val windows
+    again = validation_losses(PactLosses(model, ("state", "action")), validation_windows(settings, model.cfg), 8)
+    assert again["loss"] == pytest.approx(rows[-1]["loss"], rel=1e-4)
+
+
 def _losses_logged(run: Path) -> list[dict]:
     """metrics.jsonl without the wall-clock column."""
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
@@ -191,6 +214,8 @@ def test_resume_after_kill_matches_an_uninterrupted_run(dataset, tmp_path):
     a, b = _weights(tmp_path / "whole"), _weights(killed)
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert _losses_logged(tmp_path / "whole") == _losses_logged(killed)
+    validation = [(run / "validation.jsonl").read_text() for run in (tmp_path / "whole", killed)]
+    assert validation[0] == validation[1] and validation[0].count("\n") == 20
 
 
 def test_action_noise_trains_the_policy_on_noisy_windows_and_odometry_on_clean_ones(dataset):

@@ -80,12 +80,17 @@ def _finished_step(run: Path) -> int:
         return 0
 
 
-def open_loop(model, trajectories: list) -> dict[str, float]:
-    """ATE, map MSE, action MAE (and their baselines) of ``model`` on ``trajectories``."""
-    from model.evaluation import evaluate_open_loop
+def open_loop(model, trajectories: list, keep_items: bool = True) -> dict[str, Any]:
+    """ATE, map MSE, action MAE (and their baselines) of ``model`` on ``trajectories``; with
+    ``keep_items`` also ``per_trajectory``, each metric trajectory by trajectory, which the
+    report's confidence intervals are computed from."""
+    from model.evaluation import evaluate_open_loop, per_trajectory
 
-    summary, _ = evaluate_open_loop(model, trajectories)
-    return {k: (round(v, 6) if isinstance(v, float) else v) for k, v in summary.items()}
+    summary, results = evaluate_open_loop(model, trajectories)
+    out: dict[str, Any] = {k: (round(v, 6) if isinstance(v, float) else v) for k, v in summary.items()}
+    if keep_items:
+        out["per_trajectory"] = {k: [round(x, 6) for x in v] for k, v in per_trajectory(results).items()}
+    return out
 
 
 def curve_recorder(ctx: Context, run: Path) -> Callable[[int, Any], None]:
@@ -97,7 +102,7 @@ def curve_recorder(ctx: Context, run: Path) -> Callable[[int, Any], None]:
     def record(step: int, model) -> None:
         modes = {m: m.training for m in model.modules()}
         try:
-            point = {"step": step, **open_loop(model, trajectories)}
+            point = {"step": step, **open_loop(model, trajectories, keep_items=False)}
         finally:
             for m, training in modes.items():
                 m.train(training)

@@ -14,7 +14,7 @@ from typing import Any
 from pact.reproduce import paper
 from pact.reproduce.common import Context, Unit, load, open_loop, run_summary, train_run
 from pact.reproduce.pretraining import default_pretrain_id, epochs
-from pact.reproduce.render import Results, Tally, fmt, lt, none_done
+from pact.reproduce.render import Results, Side, Tally, beats, fmt, none_done, side
 from pact.reproduce.scale import Scale
 
 TASKS = {"odometry": "ate_m", "mapping": "map_mse"}  # task -> the metric the paper reports
@@ -52,11 +52,13 @@ def units(scale: Scale) -> list[Unit]:
     return [finetune_unit(scale, t, v, n) for v in order for t in TASKS for n in scale.data_sizes]
 
 
-# H1 claims, each a test on one row of a table (variant -> value): (name, test).
-H1_CLAIMS: tuple[tuple[str, Callable[[dict], bool | str | None]], ...] = (
-    ("PACT F beats Scratch F", lambda v: lt(v["pact-F"], v["scratch-F"])),
-    ("PACT T at least as good as Scratch T", lambda v: lt(v["pact-T"], v["scratch-T"], or_equal=True)),
-    ("trainable beats frozen (PACT T < PACT F)", lambda v: lt(v["pact-T"], v["pact-F"])),
+# H1 claims, each a test on one row of a table (variant -> Side, or the paper's number): (name, test).
+# "At least as good" has no margin to test non-inferiority against, so the rule reads it as
+# "beats": it holds when the interval says better, is contradicted when it says worse.
+H1_CLAIMS: tuple[tuple[str, Callable[[dict], Any]], ...] = (
+    ("PACT F beats Scratch F", lambda v: beats(v["pact-F"], v["scratch-F"])),
+    ("PACT T at least as good as Scratch T", lambda v: beats(v["pact-T"], v["scratch-T"])),
+    ("trainable beats frozen (PACT T < PACT F)", lambda v: beats(v["pact-T"], v["pact-F"])),
 )
 
 
@@ -89,8 +91,9 @@ def section(r: Results, verdicts: list[str]) -> list[str]:
                 ours = f"**{ours}**" if vals[v] is not None and vals[v] == best else ours
                 cells_txt.append(f"{ours} / {table[pn][v]:g}")
             lines.append(f"| {n} / {pn} | " + " | ".join(cells_txt) + f" | {fmt(base)} |")
+            sides = {v: side(r.get(unit_id(task, v, n)), TASKS[task]) for v in VARIANTS}
             for claim, test in H1_CLAIMS:
-                tally_ours[(task, claim)].add(test(vals))
+                tally_ours[(task, claim)].add(test(sides))
                 tally_paper[(task, claim)].add(test(table[pn]))
         lines.append("")
     lines += [
@@ -114,7 +117,7 @@ def section(r: Results, verdicts: list[str]) -> list[str]:
             for mode in ("F", "T"):
                 pact, scratch = by.get(f"pact-{mode}"), by.get(f"scratch-{mode}")
                 key = TASKS[task]
-                head_start.add(lt(pact[0][key], scratch[0][key]) if pact and scratch else None)
+                head_start.add(beats(Side(pact[0][key]), Side(scratch[0][key])) if pact and scratch else None)
         verdicts.append(f"| H1 (convergence): PACT starts better (first checkpoint, largest data size) | "
                         f"{head_start.verdict()} | holds (figure) |")  # fmt: skip
         ep = epochs(r, r.scale.finetune_steps, r.scale.batch_size, n)
@@ -168,10 +171,15 @@ def _notes(r: Results) -> list[str]:
             f"is {'almost ' if r.rgb else ''}a function of the {'action' if r.rgb else 'steering'} the trunk "
             f"receives as its action input. A frozen *random* trunk keeps that input readable (Scratch F: "
             f"{fmt(sf['value'])} m at {n} "
-            f"episodes), the pretrained one less so (PACT F: {fmt(pf['value'])} m); our reading, not measured "
-            "separately: its residual stream passes the action embedding through nearly unchanged, while "
-            "pretraining (with noise on half the windows' input actions, the causal-confusion guard) reshapes it. "
-            "So on our data odometry tests how well a representation keeps the action token more than "
+            f"episodes), the pretrained one less so (PACT F: {fmt(pf['value'])} m): a random trunk's blocks start "
+            "near zero, so its residual stream passes the action embedding through, while pretraining reshapes it"
+            + (
+                ". Linear probes measure this and rule out the causal-confusion guard's action noise as the cause "
+                "([probes.md](probes.md)). "
+                if not r.rgb
+                else ". "
+            )
+            + "So on our data odometry tests how well a representation keeps the action token more than "
             "perception." + _paper_same(r)
         )
     maps = {v: x for (t, v), x in get.items() if t == "mapping"}

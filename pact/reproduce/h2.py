@@ -13,7 +13,7 @@ from typing import Any
 from pact.reproduce import h1
 from pact.reproduce.common import Context, Unit, load, open_loop, run_summary, train_run
 from pact.reproduce.pretraining import DATA_UNIT, epochs
-from pact.reproduce.render import Results, Tally, fmt, lt, none_done, verdict
+from pact.reproduce.render import Results, Side, Tally, beats, fmt, none_done, one_run_verdict
 from pact.reproduce.scale import Scale
 
 
@@ -29,13 +29,16 @@ def _joint_unit(scale: Scale, episodes: int) -> Unit:
         path = train_run(ctx, uid, cfg=cfg, curve=False, mode="joint", steps=ctx.scale.joint_steps,
                          max_episodes=episodes, action_noise=ctx.scale.action_noise)  # fmt: skip
         metrics = open_loop(load(path), ctx.heldout())
-        frozen = {t: ctx.result(h1.unit_id(t, "pact-F", episodes))["value"] for t in h1.TASKS}
+        frozen = {h1.TASKS[t]: ctx.result(h1.unit_id(t, "pact-F", episodes)) for t in h1.TASKS}
         return {
             "episodes": episodes,
             "steps": ctx.scale.joint_steps,
             "eval": metrics,
-            "joint": {"ate_m": metrics["ate_m"], "map_mse": metrics["map_mse"]},
-            "pact-F": {"ate_m": frozen["odometry"], "map_mse": frozen["mapping"]},
+            "joint": {k: metrics[k] for k in frozen},
+            "pact-F": {k: result["value"] for k, result in frozen.items()},
+            "pact-F_per_trajectory": {
+                k: result["eval"].get("per_trajectory", {}).get(k) for k, result in frozen.items()
+            },
             **run_summary(path),
         }
 
@@ -68,8 +71,8 @@ def section(r: Results, verdicts: list[str]) -> list[str]:
     for n, pn in zip(r.scale.data_sizes, r.paper.sizes, strict=True):
         res, p = r.get(unit_id(n)), r.paper.h2_joint[pn]
         for k in ("ate_m", "map_mse"):
-            theirs.add(lt(p["pact-F"][k], p["joint"][k]))
-            ours.add(lt(res["pact-F"][k], res["joint"][k]) if res else None)
+            theirs.add(beats(p["pact-F"][k], p["joint"][k]))
+            ours.add(beats(*_sides(res, k)) if res else None)
         if not res:
             lines.append(f"| {n} / {pn} | pending | | | |")
             continue
@@ -104,13 +107,21 @@ def section(r: Results, verdicts: list[str]) -> list[str]:
         high = _gap(gaps[-1][1], "ate_m") + _gap(gaps[-1][1], "map_mse")
         paper_low = _gap(theirs_gap[0], "ate_m") + _gap(theirs_gap[0], "map_mse")
         paper_high = _gap(theirs_gap[-1], "ate_m") + _gap(theirs_gap[-1], "map_mse")
-        gap_verdict = (f"| H2: the gap is largest in the low-data regime | {verdict(int(low > high), 1)} | "
-                       f"{verdict(int(paper_low > paper_high), 1).strip('*')} |")  # fmt: skip
+        gap_verdict = (f"| H2: the gap is largest in the low-data regime | {one_run_verdict(low > high)} | "
+                       f"{one_run_verdict(paper_low > paper_high)} |")  # fmt: skip
     verdicts.append(f"| H2: frozen PACT + heads beats joint training from scratch | {ours.verdict()} | "
                     f"{theirs.verdict()} |")  # fmt: skip
     if len(gaps) >= 2:
         verdicts.append(gap_verdict)
     return lines
+
+
+def _sides(res: dict[str, Any], key: str) -> tuple[Side, Side]:
+    """Frozen PACT's and joint training's ``key`` in one H2 result, with their per-trajectory values."""
+    frozen_items = res.get("pact-F_per_trajectory", {}).get(key)
+    return Side(res["pact-F"][key], frozen_items), Side(
+        res["joint"][key], res["eval"].get("per_trajectory", {}).get(key)
+    )
 
 
 def _gap(res: dict[str, Any], key: str) -> float:

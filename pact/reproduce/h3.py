@@ -10,7 +10,7 @@ from typing import Any
 from pact.reproduce import h1
 from pact.reproduce.common import Context, Unit
 from pact.reproduce.pretraining import default_pretrain_id
-from pact.reproduce.render import Results, Tally, fmt, lt, pending
+from pact.reproduce.render import Results, Tally, beats, fmt, pending, side
 from pact.reproduce.scale import Scale
 
 OBJECTIVES = ("state", "action", "state+action")
@@ -64,11 +64,15 @@ def section(r: Results, verdicts: list[str]) -> list[str]:
                                  ("map_mse", "mapping", "map_mse_mean_map"))}  # fmt: skip
     lines.append(f"| trivial baseline (zero motion / mean map) | {fmt(base['ate_m'])} | {fmt(base['map_mse'])} |")
     ours, theirs = Tally(), Tally()
-    for k in ("ate_m", "map_mse"):
-        ours.add(lt(t["state+action"][k], min(t["state"][k], t["action"][k])))
+    cells = {
+        (o, key): side(r.get(cell_id(r.scale, o, task)), key) for o in OBJECTIVES for task, key in h1.TASKS.items()
+    }
+    for k in ("ate_m", "map_mse"):  # state+action against each single objective: two cells per metric
         p = r.paper.h3_objectives
-        theirs.add(lt(p["state+action"][k], min(p["state"][k], p["action"][k])))
-    best = {k: _best(t, k) for k in ("ate_m", "map_mse")}
+        for other in ("state", "action"):
+            ours.add(beats(cells[("state+action", k)], cells[(other, k)]))
+            theirs.add(beats(p["state+action"][k], p[other][k]))
+    best = {k: _best(t, k, cells) for k in ("ate_m", "map_mse")}
     lines += ["", f"Best objective on our data: odometry {best['ate_m']}, mapping {best['map_mse']}.", ""]
     trivial = [o for o in OBJECTIVES if base["ate_m"] and t[o]["ate_m"] >= 0.97 * base["ate_m"]]
     if trivial:
@@ -84,8 +88,10 @@ def section(r: Results, verdicts: list[str]) -> list[str]:
     return lines
 
 
-def _best(table: dict[str, dict[str, float]], key: str) -> str:
-    """The best objective for ``key``, and the ones within TIE of it (one seed cannot order those)."""
+def _best(table: dict[str, dict[str, float]], key: str, cells: dict) -> str:
+    """The objective with the lowest ``key``, and the ones its interval does not separate it from."""
     best = min(OBJECTIVES, key=lambda o: table[o][key])
-    ties = [o for o in OBJECTIVES if o != best and lt(table[best][key], table[o][key]) == "tie"]
-    return f"`{best}`" + (f" (tied within 1% with {', '.join(f'`{o}`' for o in ties)})" if ties else "")
+    unseparated = [o for o in OBJECTIVES if o != best and beats(cells[(best, key)], cells[(o, key)]).verdict != "holds"]
+    return f"`{best}`" + (
+        f" (not separated by a 95 % interval from {', '.join(f'`{o}`' for o in unseparated)})" if unseparated else ""
+    )

@@ -28,7 +28,7 @@ import numpy as np
 from pact.reproduce import paper
 from pact.reproduce.common import Context, Unit, load
 from pact.reproduce.pretraining import default_layers_k, pretrain_id
-from pact.reproduce.render import Results, fmt, pending, verdict
+from pact.reproduce.render import Results, fmt, one_run_verdict, pending
 from pact.reproduce.scale import Scale
 
 LATENCY_UNIT = "model_size.latency"
@@ -213,11 +213,11 @@ def section(r: Results, verdicts: list[str]) -> list[str]:
             ),
             "",
         ]
-        verdicts.append(f"| Model size: deeper models have lower action MAE | {verdict(int(mae_down), 1)} | "
+        verdicts.append(f"| Model size: deeper models have lower action MAE | {one_run_verdict(mae_down)} | "
                         "holds (figure) |")  # fmt: skip
         earlier = last["metres_mean"] < first["metres_mean"]
         verdicts.append(f"| Model size: deeper models crash earlier with their paper-way delay | "
-                        f"{verdict(int(earlier), 1)} | holds (figure) |")  # fmt: skip
+                        f"{one_run_verdict(earlier)} | holds (figure) |")  # fmt: skip
     series = {}
     for n in r.scale.layers:
         pre = r.get(pretrain_id("state+action", n, default_layers_k(r.scale)[1]))

@@ -50,7 +50,7 @@ PROMPT_CLAIM = (
 )
 CONVERGENCE_CLAIM = "pre-training offers a better starting point, even if training from scratch eventually surpasses it"
 
-# Habitat (first-person RGB, 4 discrete actions, PointNav expert; ~800K pairs over 10 environments).
+# Habitat (first-person RGB, 4 discrete actions, PointNav expert; ~840K tokens over 10 environments).
 HABITAT_SIZES = (800, 2400, 4000, 8000)
 
 # Table "Localization ATE averaged over 30 trajectories (meters)", Habitat.
@@ -98,7 +98,7 @@ class PaperTables:
     sizes: tuple[int, ...]  # the rows compared with our data sizes, smallest first (one per size)
     all_sizes: tuple[int, ...]  # every row the paper's tables have
     data: str  # the paper's dataset, in words
-    pairs: float  # perception-action pairs of the paper's dataset (the report's "our share of it")
+    tokens: float  # perception-action tokens of the paper's dataset, as it counts them (the report's "our share")
     h1_odometry_ate: dict[int, dict[str, float]]
     h1_mapping_mse: dict[int, dict[str, float]]
     h2_joint: dict[int, dict[str, dict[str, float]]]
@@ -106,14 +106,14 @@ class PaperTables:
 
 
 MUSHR = PaperTables(
-    "MuSHR", PAPER_SIZES, PAPER_SIZES, "~5500 episodes, ~3M pairs", 3e6,
+    "MuSHR", PAPER_SIZES, PAPER_SIZES, "~5500 episodes, ~3M perception-action tokens", 3e6,
     H1_ODOMETRY_ATE, H1_MAPPING_MSE, H2_JOINT, H3_OBJECTIVES,
 )  # fmt: skip
 # Our three rgb data sizes are in the ratio 1 : 3 : 9, so they face the 800 / 2400 / 8000 rows
 # (1 : 3 : 10); the 4000 row has no counterpart.
 HABITAT = PaperTables(
     "Habitat", (800, 2400, 8000), HABITAT_SIZES,
-    "~8000 episodes, ~800K pairs of 224x224 RGB and 4 discrete actions in 10 environments", 8e5,
+    "~10K episodes, ~840K perception-action tokens of 224x224 RGB and 4 discrete actions in 10 environments", 8.4e5,
     HABITAT_H1_ODOMETRY_ATE, HABITAT_H1_MAPPING_MSE, HABITAT_H2_JOINT, HABITAT_H3_OBJECTIVES,
 )  # fmt: skip
 TABLES = {"lidar": MUSHR, "rgb": HABITAT}

@@ -12,7 +12,7 @@ from typing import Any
 
 from pact.reproduce import paper
 from pact.reproduce.common import Context, Unit, load, open_loop, run_summary, train_run
-from pact.reproduce.render import Results, fmt, pending, verdict
+from pact.reproduce.render import Results, fmt, one_run_verdict, pending
 from pact.reproduce.scale import Scale
 
 DATA_UNIT = "data.record"
@@ -154,7 +154,7 @@ def section(r: Results, verdicts: list[str]) -> list[str]:
         lines += [f"**Pending**: {', '.join(f'`{m}`' for m in missing)}.", ""]
     if len(done) >= 2:
         verdicts.append(
-            f"| Sequence length: longer K gives lower action MAE | {verdict(int(monotone), 1)}"
+            f"| Sequence length: longer K gives lower action MAE | {one_run_verdict(monotone)}"
             f"{'' if monotone else ' (not monotone)'}{' (partial)' if missing else ''} | holds (figure) |"
         )
     else:

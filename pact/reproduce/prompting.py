@@ -23,7 +23,7 @@ import numpy as np
 
 from pact.reproduce import paper
 from pact.reproduce.common import DEFAULT_MODEL, Context, Unit, default_model_identity, load
-from pact.reproduce.render import Results, Tally, fmt, model_text, pending, verdict
+from pact.reproduce.render import Results, fmt, model_text, one_run_verdict, pending
 from pact.reproduce.scale import Scale
 
 UNIT = "prompting"
@@ -151,13 +151,11 @@ def section(r: Results, verdicts: list[str]) -> list[str]:
     ]
     straighter = s["mean_abs_lateral_m"] < t["mean_abs_lateral_m"]
     verdicts.append(f"| Prompting: straight prompts give straighter courses (smaller mean lateral offset) | "
-                    f"{verdict(int(straighter), 1)} | holds (figure) |")  # fmt: skip
+                    f"{one_run_verdict(straighter)} | holds (figure) |")  # fmt: skip
     along = t.get("mean_steer_along_prompt_next15_rad")
     prompt_steer = float(np.mean([abs(a) for x in t["runs"] for a in x["prompt"]]))
-    # "keeps turning" needs more than a tenth of the prompt's own steering, else it is a tie
-    keeps = None if along is None else ("tie" if abs(along) < 0.1 * prompt_steer else along > 0)
-    tally = Tally(tie_rule="steering less than 0.1 x the prompt's")
-    tally.add(keeps if keeps is not None else False)
+    # "keeps turning" needs more than a tenth of the prompt's own steering
+    keeps = along is not None and along > 0.1 * prompt_steer
     claim = f"after a turning prompt the model keeps turning the same way (> 0.1 x its {fmt(prompt_steer)} rad)"
-    verdicts.append(f"| Prompting: {claim} | {tally.verdict()} | holds (figure) |")
+    verdicts.append(f"| Prompting: {claim} | {one_run_verdict(keeps)} | holds (figure) |")
     return lines

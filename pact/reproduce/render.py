@@ -1,6 +1,6 @@
 """What every section of REPORT.md shares: the stored results it reads, number formatting, the
-pending marker, and the cell-by-cell verdict tally. Each experiment module renders its own
-section with these; ``report.py`` assembles the page."""
+pending marker, and the cell-by-cell verdict tally under the interval rule of ``model.stats``.
+Each experiment module renders its own section with these; ``report.py`` assembles the page."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from model.stats import CONTRADICTED, HOLDS, INCONCLUSIVE, paired_bootstrap
 from pact.reproduce import paper
 from pact.reproduce.scale import Scale
 
@@ -56,52 +57,88 @@ def pending(title: str, missing: list[str]) -> list[str]:
     return [f"## {title}", "", f"**Pending**: waiting for {len(missing)} experiment(s): {head}.", ""]
 
 
-def verdict(holds: int, total: int) -> str:
-    if total == 0:
-        return "not measured"
-    if holds == total:
-        return "**holds**"
-    return "**does not hold**" if holds == 0 else f"**holds in {holds} of {total} cells**"
+@dataclass(frozen=True)
+class Cell:
+    """One cell of a claim under the interval rule (``model.stats``).
+
+    ``verdict``: holds | contradicted | inconclusive; ``interval``: False when a side had one
+    number, not per-trajectory values (the paper's tables; results stored before they were
+    kept), which the rule cannot call anything but inconclusive; ``points``: whether the two
+    means, read without their noise, lie the claimed way (said beside the verdict, never as it).
+    """
+
+    verdict: str
+    interval: bool
+    points: bool
+
+
+@dataclass(frozen=True)
+class Side:
+    """One setting's number for a metric, and its per-trajectory values where they were kept."""
+
+    value: float | None
+    items: list[float] | None = None
+
+
+def side(result: dict[str, Any] | None, key: str) -> Side:
+    """``key`` (ate_m, map_mse, action_mae_rad) of a stored result: its ``eval`` metrics (or
+    ``value``) and, where kept, ``eval.per_trajectory``."""
+    if not result:
+        return Side(None)
+    metrics = result.get("eval", {})
+    value = metrics.get(key, result.get("value"))
+    return Side(value, metrics.get("per_trajectory", {}).get(key))
+
+
+def beats(a: Side | float | None, b: Side | float | None, higher_is_better: bool = False) -> Cell | None:
+    """The claim "a beats b" for one cell (lower is better unless ``higher_is_better``); None
+    while either side is missing. Plain numbers (the paper's) are sides without items."""
+    a, b = (x if isinstance(x, Side) else Side(x) for x in (a, b))
+    if a.value is None or b.value is None:
+        return None
+    points = a.value > b.value if higher_is_better else a.value < b.value
+    if not (a.items and b.items and len(a.items) == len(b.items)):
+        return Cell(INCONCLUSIVE, False, points)
+    interval = paired_bootstrap(b.items, a.items)  # a - b over the shared trajectories
+    return Cell(interval.verdict("higher" if higher_is_better else "lower"), True, points)
 
 
 @dataclass
 class Tally:
-    """One claim tested cell by cell: how many measured cells agree, how many are ties (within
-    TIE of each other, which one seed cannot order), how many are still pending."""
+    """One claim tested cell by cell under the interval rule: "holds" only when every measured cell
+    holds, "contradicted" only when every one is contradicted, otherwise "inconclusive", with
+    the counts, the cells that had no interval, and which way the bare numbers point."""
 
-    holds: int = 0
-    total: int = 0
-    ties: int = 0
+    cells: list[Cell] = field(default_factory=list)
     pending: int = 0
-    tie_rule: str = "within 1%"  # how a tie is defined, for the verdict text (see TIE)
 
-    def add(self, ok: bool | str | None) -> None:
-        if ok is None:
+    def add(self, cell: Cell | None) -> None:
+        if cell is None:
             self.pending += 1
-            return
-        self.total += 1
-        self.ties += ok == "tie"
-        self.holds += ok is True
+        else:
+            self.cells.append(cell)
 
     def verdict(self) -> str:
-        if self.total == 0 and self.pending:
-            return "pending"
-        notes = [f"{self.ties} of {self.total} {self.tie_rule}, a tie"] if self.ties else []
+        if not self.cells:
+            return "pending" if self.pending else "not measured"
+        n = len(self.cells)
+        counts = {v: sum(c.verdict == v for c in self.cells) for v in (HOLDS, CONTRADICTED, INCONCLUSIVE)}
+        word = next((v for v, k in counts.items() if k == n), INCONCLUSIVE)
+        notes = [] if counts[word] == n else [f"{k} of {n} cells {v}" for v, k in counts.items() if k]
+        if bare := sum(not c.interval for c in self.cells):
+            ways = sum(c.points for c in self.cells if not c.interval)
+            where = "no intervals: one number per cell" if bare == n else f"{bare} cells without an interval"
+            notes.append(f"{where}; the claimed way in {ways} of {bare}")
         notes += [f"{self.pending} cells pending"] if self.pending else []
-        return verdict(self.holds, self.total) + (f" ({'; '.join(notes)})" if notes else "")
+        return f"**{word}**" + (f" ({'; '.join(notes)})" if notes else "")
 
 
-TIE = 0.01  # relative difference below which "a beats b" is not claimed either way
-
-
-def lt(a: float | None, b: float | None, or_equal: bool = False) -> bool | str | None:
-    """a < b (a <= b with ``or_equal``); within TIE of each other: "tie" (True with ``or_equal``:
-    "at least as good" includes a tie); None while either is missing."""
-    if a is None or b is None:
-        return None
-    if abs(a - b) <= TIE * max(abs(a), abs(b)):
-        return True if or_equal else "tie"
-    return a < b
+def one_run_verdict(points: bool) -> str:
+    """The verdict of a claim read from one run per setting (a trend over depths, K, data sizes,
+    prompts): no interval, so inconclusive, with the way the numbers point."""
+    tally = Tally()
+    tally.add(Cell(INCONCLUSIVE, False, points))
+    return tally.verdict()
 
 
 def none_done(

@@ -157,7 +157,7 @@ def why_section(r: Results) -> list[str]:
     pre_ep = epochs(r, s.pretrain_steps, s.batch_size, s.data_sizes[-1])
     pre = r.get(default_pretrain_id(s))
     mean_map = pre["eval"]["map_mse_mean_map"] if pre else None
-    pairs = r.paper.pairs
+    tokens = r.paper.tokens
     if r.rgb:
         world = (
             "one procedural office map rendered by a flat-shaded 64x64 stand-in of Habitat (the paper: 10 "
@@ -186,11 +186,12 @@ def why_section(r: Results) -> list[str]:
     return [
         "## Where a claim does not hold, why it may not (read before the verdicts)",
         "",
-        f"- **Data**: {data['total_steps'] if data else '—'} pairs against the paper's ~{_count(pairs)} (~"
-        f"{(data['total_steps'] / pairs * 100) if data else 0:.1f}%), {world}",
+        f"- **Data**: {2 * data['total_steps'] if data else '—'} tokens ({data['total_steps'] if data else '—'} "
+        f"perception-action pairs) against the paper's ~{_count(tokens)} tokens (~"
+        f"{(2 * data['total_steps'] / tokens * 100) if data else 0:.1f}%), {world}",
         f"- **Training budget**: pretraining {s.pretrain_steps} steps of {s.batch_size} windows = "
         f"{fmt(pre_ep, 2)} epochs of our data; head finetuning {s.finetune_steps} steps. The paper trains for "
-        f"many epochs on {_count(pairs)} {'pairs' if r.rgb else 'tokens'}; our comparisons are at equal (small) CPU "
+        f"many epochs on {_count(tokens)} tokens; our comparisons are at equal (small) CPU "
         "budgets, where a randomly initialised network has had little time to catch up *or* to be overtaken.",
         f"- **Model**: the CPU preset (`{s.preset}`: {_model_line(s)}). {token}",
         f"- **Finetuning lr**: {s.finetune_lr:g} for every variant instead of the paper's 6e-5 (a choice, not "
@@ -199,7 +200,7 @@ def why_section(r: Results) -> list[str]:
         f"100-step pieces, {length}; the paper: 30 trajectories of a length it does not state), and map MSE depends "
         "on how much of a local map is occupied and how it is scored (our per-cell mean map already scores "
         f"{fmt(mean_map)}; {paper_maps}). Compare which variant wins, not the values.",
-        f"- **Noise**: {noise}; differences of a few percent are within run-to-run noise (one seed per cell).",
+        f"- **Noise**: {noise}; one seed per cell, so even a separated interval leaves out the seed-to-seed spread.",
         "",
     ]
 
@@ -243,8 +244,14 @@ def write_report(out: Path) -> Path:
     summary = [
         "## Verdicts",
         "",
-        "Each claim tested cell by cell on our numbers and, with the same test, on the paper's own tables "
-        '("figure": the paper shows it in a figure only, so its verdict is the paper\'s statement).',
+        "Each claim tested cell by cell on our numbers and, with the same rule, on the paper's own tables "
+        '("figure": the paper shows it in a figure only, so its verdict is the paper\'s statement). The rule '
+        "cannot overstate: a cell *holds* only when the 95 % paired bootstrap interval of the difference (over "
+        "held-out trajectories, and seeds where there are several; `model/stats.py`) excludes a tie in the "
+        "claimed direction, is *contradicted* only when it excludes one the other way, and is *inconclusive* "
+        "otherwise; a claim holds (or is contradicted) only when every cell does. One number per cell, as in the "
+        "paper's tables and in results stored without per-trajectory values, has no interval and is "
+        "inconclusive; which way its numbers point is said beside it.",
         "",
         "| claim | our data | the paper's numbers |",
         "|---|---|---|",
