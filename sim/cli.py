@@ -18,6 +18,7 @@ from sim.cli_options import (
     RANGE_NOISE,
     SEED,
     SPEED,
+    SPEED_SPREAD,
     WAYPOINT_RADIUS,
     WORKERS,
     fail,
@@ -40,6 +41,7 @@ def record(
     max_steps: int = MAX_STEPS,
     min_goal_distance: float = MIN_GOAL_DISTANCE,
     speed: float = SPEED,
+    speed_spread: float = SPEED_SPREAD,
     range_noise: float = RANGE_NOISE,
     dropout: float = DROPOUT,
     dart_noise: float = typer.Option(
@@ -59,7 +61,8 @@ def record(
 
     settings = dict(
         episodes=episodes, seed=seed, workers=workers, max_steps=max_steps, min_goal_distance=min_goal_distance,
-        speed=speed, range_noise_std=range_noise, dropout=dropout, dart_noise=dart_noise, dart_hold_s=dart_hold,
+        speed=speed, speed_spread=speed_spread, range_noise_std=range_noise, dropout=dropout, dart_noise=dart_noise,
+        dart_hold_s=dart_hold,
         waypoint_radius=waypoint_radius, expert=expert,
     )  # fmt: skip
     # The config is built inside record_car, so a setting it refuses is a usage error too.

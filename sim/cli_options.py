@@ -19,6 +19,12 @@ SEED = typer.Option(0, "--seed", help="Seeds the procedural map and the episodes
 MAX_STEPS = typer.Option(1500, "--max-steps", min=1, help="Step limit per episode (13 steps per second).")
 MIN_GOAL_DISTANCE = typer.Option(30.0, "--min-goal-distance", help="Metres between start and goal (>= 5).")
 SPEED = typer.Option(2.5, "--speed", help="Constant car speed, m/s.")
+SPEED_SPREAD = typer.Option(
+    0.0,
+    "--speed-spread",
+    help="m/s; > 0: each episode drives at its own constant speed, uniform in --speed +- this (kept in "
+    "speed.npy; the action is steering only, so odometry then needs the scans, not only dead reckoning).",
+)
 RANGE_NOISE = typer.Option(0.0, "--range-noise", help="Gaussian LiDAR range noise std, m.")
 DROPOUT = typer.Option(0.0, "--dropout", help="Probability that a beam reads no return (+inf).")
 WAYPOINT_RADIUS = typer.Option(

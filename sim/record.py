@@ -20,6 +20,11 @@ A policy deployed without a goal must keep driving; an episode that ends at its 
 teaches it the expert's last approach, which often runs straight at a wall (goals need only
 0.5 m of clearance), and never shows it turning away from a dead end.
 
+Speed: the car drives every episode at the constant ``speed``, so a step's pose change is a
+function of the steering alone and odometry is dead reckoning of the action. With
+``speed_spread`` > 0 each episode has its own constant speed (uniform in speed +- spread, kept in
+``speed.npy``), which the action does not carry: localization then needs perception too.
+
 A wandering expert (``expert="wander"``, sim/expert.py) has no goal at all: it heads for open
 space, so its every turn is one the scan explains. An episode ends at a crash or ``max_steps``.
 """
@@ -51,6 +56,7 @@ class RecordConfig:
     max_steps: int = 1500
     min_goal_distance: float = 30.0  # m between random start and goal: ~280-step episodes on an office
     speed: float = 2.5
+    speed_spread: float = 0.0  # m/s; > 0: each episode drives at its own speed, uniform in speed +- spread
     dt: float = 1 / 13
     range_noise_std: float = 0.0
     dropout: float = 0.0
@@ -70,6 +76,8 @@ class RecordConfig:
             raise ValueError(f"waypoint_radius must be >= 0 m, got {self.waypoint_radius}")
         if self.expert == "wander" and self.waypoint_radius:
             raise ValueError("the wander expert has no goal, so waypoints do not apply: leave waypoint_radius at 0")
+        if not (0 <= self.speed_spread < self.speed):
+            raise ValueError(f"need 0 <= speed_spread < speed, got {self.speed_spread} and {self.speed}")
         if not (self.dart_noise >= 0 and self.dart_hold_s > 0):
             raise ValueError(f"need dart_noise >= 0 and dart_hold_s > 0, got {self.dart_noise}, {self.dart_hold_s}")
 
@@ -105,9 +113,17 @@ class Driver(Protocol):
     def applied(self, steering: float) -> None: ...
 
 
+def episode_speed(cfg: RecordConfig, index: int) -> float:
+    """Episode ``index``'s constant speed: ``speed``, or with a spread a draw from its own stream
+    (seed, index, 2), so starts, goals and sensor noise are those of the same recording without it."""
+    if cfg.speed_spread == 0:
+        return cfg.speed
+    return float(np.random.default_rng([cfg.seed, index, 2]).uniform(-1, 1) * cfg.speed_spread + cfg.speed)
+
+
 def make_simulator(occ: OccupancyMap, cfg: RecordConfig, index: int) -> Simulator:
     return Simulator(
-        occ, speed=cfg.speed, dt=cfg.dt, range_noise_std=cfg.range_noise_std, dropout=cfg.dropout,
+        occ, speed=episode_speed(cfg, index), dt=cfg.dt, range_noise_std=cfg.range_noise_std, dropout=cfg.dropout,
         seed=[cfg.seed, index], expert=ExpertParams(objective=cfg.expert),
     )  # fmt: skip
 
@@ -203,7 +219,8 @@ def base_meta(occ: OccupancyMap, cfg: RecordConfig, map_source: str, sim: Simula
         "scan_rate_hz": 1 / cfg.dt,
         "dt": cfg.dt,
         "local_map": local_map_config(),
-        "car": sim.car.meta(),
+        "car": {**sim.car.meta(), "speed": cfg.speed}
+        | ({"speed_spread": cfg.speed_spread, "speed_per_episode": "speed.npy"} if cfg.speed_spread else {}),
         "expert": {**sim.expert_params.meta(), "replan": "every step (one decision per scan)"},
         "map": {**occ.meta(), "source": map_source, "file": "map.yaml"},
         "record": asdict(cfg),

@@ -80,10 +80,12 @@ def test_perturbation_has_the_configured_std_and_correlation_time():
         {"waypoint_radius": -1.0},
         {"expert": "explore"},
         {"expert": "wander", "waypoint_radius": 3.0},
+        {"speed_spread": -0.5},
+        {"speed_spread": 2.5},  # would reach a standstill
     ],  # fmt: skip
 )
 def test_bad_settings_are_refused(bad):
-    with pytest.raises(ValueError, match="dart|waypoint|expert"):
+    with pytest.raises(ValueError, match="dart|waypoint|expert|speed_spread"):
         RecordConfig(**bad)
 
 
@@ -107,6 +109,24 @@ def test_a_wandering_recording_says_so_and_has_no_goal_endings(tmp_path, small_o
     meta = record_dataset(small_office, tmp_path / "wander", cfg, map_source="procedural", progress=False)
     assert meta["expert"]["objective"] == "wander" and meta["record"]["expert"] == "wander"
     assert meta["status_counts"]["goal"] == 0
+
+
+def test_a_speed_spread_gives_each_episode_its_own_constant_speed_and_the_same_starts(tmp_path, small_office):
+    base = {"episodes": 3, "seed": 5, "workers": 1, "max_steps": 60, "min_goal_distance": 8.0}
+    cfg = RecordConfig(speed_spread=1.0, **base)
+    meta = record_dataset(small_office, tmp_path / "spread", cfg, map_source="procedural", progress=False)
+    record_dataset(small_office, tmp_path / "fixed", RecordConfig(**base), map_source="procedural", progress=False)
+    assert meta["car"]["speed"] == 2.5 and meta["car"]["speed_spread"] == 1.0
+    spread, fixed = open_dataset(tmp_path / "spread"), open_dataset(tmp_path / "fixed")
+    speeds = []
+    for name in spread.episode_names():
+        ep = spread.load(name)
+        assert len(set(ep.speed.tolist())) == 1 and 1.5 <= ep.speed[0] <= 3.5
+        step = np.hypot(*np.diff(np.asarray(ep.pose[:, :2], np.float64), axis=0).T)  # m per scan
+        assert step[:10] == pytest.approx(ep.speed[0] / 13, rel=0.02)  # the car really drives that fast
+        assert ep.info["start"] == fixed.load(name).info["start"]  # the speed has its own stream
+        speeds.append(float(ep.speed[0]))
+    assert len(set(speeds)) == 3 and all(fixed.load(n).speed[0] == 2.5 for n in fixed.episode_names())
 
 
 def test_training_windows_feed_the_executed_steering_and_target_the_label(dart):
