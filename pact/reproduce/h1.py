@@ -19,6 +19,11 @@ from pact.reproduce.scale import Scale
 
 TASKS = {"odometry": "ate_m", "mapping": "map_mse"}  # task -> the metric the paper reports
 VARIANTS = ("scratch-F", "scratch-T", "pact-F", "pact-T")
+# task -> the baselines its table shows: (column name, eval key)
+BASELINES = {
+    "odometry": (("zero motion", "ate_zero_motion_m"),),
+    "mapping": (("mean map", "map_mse_mean_map"), ("scan lookup", "map_mse_scan_lookup")),
+}
 
 
 def unit_id(task: str, variant: str, episodes: int) -> str:
@@ -78,27 +83,30 @@ def section(r: Results, verdicts: list[str]) -> list[str]:
     for task, table, unit in (("odometry", r.paper.h1_odometry_ate, "ATE m"),
                               ("mapping", r.paper.h1_mapping_mse, "MSE")):  # fmt: skip
         lines += [f"### {task} ({unit}, lower is better; ours / paper)", ""]
-        baseline_key = "ate_zero_motion_m" if task == "odometry" else "map_mse_mean_map"
-        lines += ["| train episodes (ours / paper) | " + " | ".join(VARIANTS) + " | trivial baseline |",
-                  "|---|" + "---|" * (len(VARIANTS) + 1)]  # fmt: skip
+        baseline_keys = BASELINES[task]
+        lines += ["| train episodes (ours / paper) | " + " | ".join(VARIANTS) + " | "
+                  + " | ".join(name for name, _ in baseline_keys) + " |",
+                  "|---|" + "---|" * (len(VARIANTS) + len(baseline_keys))]  # fmt: skip
         for n, pn in zip(r.scale.data_sizes, r.paper.sizes, strict=True):
             vals = {v: (r.get(unit_id(task, v, n)) or {}).get("value") for v in VARIANTS}
-            base = next((x["eval"][baseline_key] for v in VARIANTS if (x := r.get(unit_id(task, v, n)))), None)
+            stored = next((x["eval"] for v in VARIANTS if (x := r.get(unit_id(task, v, n)))), {})
+            base = " | ".join(fmt(stored.get(key)) for _, key in baseline_keys)
             best = min((x for x in vals.values() if x is not None), default=None)
             cells_txt = []
             for v in VARIANTS:
                 ours = fmt(vals[v])
                 ours = f"**{ours}**" if vals[v] is not None and vals[v] == best else ours
                 cells_txt.append(f"{ours} / {table[pn][v]:g}")
-            lines.append(f"| {n} / {pn} | " + " | ".join(cells_txt) + f" | {fmt(base)} |")
+            lines.append(f"| {n} / {pn} | " + " | ".join(cells_txt) + f" | {base} |")
             sides = {v: side(r.get(unit_id(task, v, n)), TASKS[task]) for v in VARIANTS}
             for claim, test in H1_CLAIMS:
                 tally_ours[(task, claim)].add(test(sides))
                 tally_paper[(task, claim)].add(test(table[pn]))
         lines.append("")
     lines += [
-        "Trivial baselines: odometry = integrating zero motion, mapping = the per-cell mean map of the "
-        "held-out steps. Bold: the best of our four."
+        "Baselines: odometry = integrating zero motion; mapping = the per-cell mean map of the held-out steps, "
+        "and the scan lookup (each cell predicted by how often cells the newest scan shows the same way, free, hit "
+        "or unobserved, are occupied; — in results stored before it was kept). Bold: the best of our four."
         + (
             f" The paper's {', '.join(map(str, rows))}-episode rows are not compared (no counterpart)."
             if (rows := [n for n in r.paper.all_sizes if n not in r.paper.sizes])
