@@ -21,7 +21,9 @@ Definitions (docs/model.md repeats them):
 - Action MAE: |policy(X(s_t)) - expert a_t| in radians; baseline: always steering 0.
 - Closed loop: metres driven until a crash (capped at ``max_steps``), averaged over deployments
   with different start poses; baseline: a policy that drives straight. An injected delay of d
-  seconds applies each action ceil(d / dt) scans late (holding the previous one meanwhile).
+  seconds = k whole scans + f seconds applies the action computed from scan t during step t + k,
+  f seconds into it (the car holds the previous action until then), inside the dynamics: a
+  delay of 20 ms and one of 70 ms differ, where rounding up to whole scans made them the same.
 """
 
 from __future__ import annotations
@@ -243,8 +245,9 @@ class StraightPolicy:
     def applied(self, action: float) -> None: ...
 
 
-def drive(sim, policy, max_steps: int, delay_steps: int = 0) -> tuple[float, bool]:
-    """One deployment: metres driven until a crash or ``max_steps``; returns (metres, crashed)."""
+def drive(sim, policy, max_steps: int, delay_steps: int = 0, within_step_s: float = 0.0) -> tuple[float, bool]:
+    """One deployment: metres driven until a crash or ``max_steps``; returns (metres, crashed).
+    The action from scan t takes over ``within_step_s`` into step t + ``delay_steps``."""
     sim.reset()
     policy.reset()
     pending: deque[float] = deque()
@@ -255,7 +258,7 @@ def drive(sim, policy, max_steps: int, delay_steps: int = 0) -> tuple[float, boo
         if len(pending) > delay_steps:
             current = pending.popleft()
         policy.applied(current)
-        result = sim.step(current)
+        result = sim.step(current, switch_after=within_step_s)
         pose = np.asarray(result.pose, dtype=np.float64)
         metres += float(np.hypot(*(pose[:2] - prev[:2])))
         prev = pose
@@ -281,8 +284,8 @@ def closed_loop(
     """Average metres-until-crash over ``deployments`` simulators built by ``make_sim(seed + i)``.
     Each deployment's metres are kept (``metres``, in seed order), so two policies run from the same
     seeds can be compared deployment by deployment; ``metres_sem`` is the mean's standard error."""
-    delay_steps = math.ceil(delay_s / dt - 1e-9) if delay_s > 0 else 0
-    runs = [drive(make_sim(seed + i), policy, max_steps, delay_steps) for i in range(deployments)]
+    delay_steps, within_step_s = split_delay(delay_s, dt)
+    runs = [drive(make_sim(seed + i), policy, max_steps, delay_steps, within_step_s) for i in range(deployments)]
     metres = [m for m, _ in runs]
     return {
         "deployments": deployments,
@@ -294,7 +297,16 @@ def closed_loop(
         "max_steps": max_steps,
         "delay_s": delay_s,
         "delay_steps": delay_steps,
+        "delay_within_step_s": within_step_s,
     }
+
+
+def split_delay(delay_s: float, dt: float) -> tuple[int, float]:
+    """A delay as (whole scans, seconds into the next step): 0.1 s at 13 Hz is (1, 0.023)."""
+    if delay_s < 0 or not math.isfinite(delay_s):
+        raise ValueError(f"delay must be a finite number of seconds >= 0, got {delay_s}")
+    steps = math.floor(delay_s / dt + 1e-9)
+    return steps, max(0.0, min(delay_s - steps * dt, math.nextafter(dt, 0)))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -266,18 +266,28 @@ class Simulator:
         )  # fmt: skip
         return float(self._steers[k])
 
-    def step(self, steering: float) -> StepResult:
-        """Drive ``dt`` with ``steering`` (clamped to the car's limit); checks the footprint on the way."""
+    def step(self, steering: float, switch_after: float = 0.0) -> StepResult:
+        """Drive ``dt`` with ``steering`` (clamped to the car's limit); checks the footprint on the way.
+
+        ``switch_after`` (s, < dt): the car keeps its previous steering that long first and takes
+        the new one only then, as when a command computed from this step's scan arrives late
+        within the step (an inference delay applied inside the dynamics, not rounded to scans)."""
         steering = float(np.clip(steering, -self.car.max_steer, self.car.max_steer))
         if not math.isfinite(steering):
             raise SimError(f"steering must be a finite number, got {steering}")
+        if not 0 <= switch_after < self.dt:
+            raise SimError(f"switch_after must be in [0, dt = {self.dt:.4f}) s, got {switch_after}")
         x, y, th = self.pose
         crashed = False
-        sub = self.dt / COLLISION_SUBSTEPS
-        for _ in range(COLLISION_SUBSTEPS):
-            x, y, th = bicycle_step(x, y, th, steering, self.car.speed, self.car.wheelbase, sub)
-            if self.footprint_clearance((x, y, th)) < 0:
-                crashed = True
+        segments = [(self.steering, switch_after), (steering, self.dt - switch_after)]
+        for steer, duration in segments:
+            substeps = math.ceil(COLLISION_SUBSTEPS * duration / self.dt - 1e-9)
+            for _ in range(substeps):
+                x, y, th = bicycle_step(x, y, th, steer, self.car.speed, self.car.wheelbase, duration / substeps)
+                if self.footprint_clearance((x, y, th)) < 0:
+                    crashed = True
+                    break
+            if crashed:
                 break
         self.pose = np.array([x, y, th])
         self.steering = steering

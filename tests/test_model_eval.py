@@ -20,6 +20,7 @@ from model.evaluation import (
     rolling_outputs,
     segments,
     simulator_factory,
+    split_delay,
     tokenize_all,
 )
 from model.modeling_pact import PactModel
@@ -87,9 +88,42 @@ def test_closed_loop_drives_until_a_crash_and_delay_holds_actions(dataset):
     drive(make_sim(3), rec, max_steps=5, delay_steps=2)
     assert rec.applied_actions == pytest.approx([0.0, 0.0, 0.01, 0.02, 0.03])
     result = closed_loop(make_sim, StraightPolicy(), deployments=2, max_steps=50, delay_s=0.03)
-    assert result["delay_steps"] == 1 and result["deployments"] == 2
+    assert result["delay_steps"] == 0 and result["delay_within_step_s"] == pytest.approx(0.03)
+    assert result["deployments"] == 2
     assert len(result["metres"]) == 2 and result["metres_mean"] == pytest.approx(np.mean(result["metres"]), abs=0.01)
     assert result["metres_sem"] == pytest.approx(np.std(result["metres"], ddof=1) / np.sqrt(2), abs=0.01)
+
+
+def test_a_delay_is_whole_scans_plus_a_switch_inside_the_next_step():
+    assert split_delay(0.0, 1 / 13) == (0, 0.0)
+    steps, within = split_delay(0.1, 1 / 13)
+    assert steps == 1 and within == pytest.approx(0.1 - 1 / 13)
+    assert split_delay(2 / 13, 1 / 13) == (2, pytest.approx(0.0, abs=1e-9))
+    with pytest.raises(ValueError, match="delay"):
+        split_delay(-0.01, 1 / 13)
+
+
+def test_a_late_command_takes_over_inside_the_step(small_office):
+    """The car holds its previous steering for switch_after s, then the new one: the pose lies
+    between driving the whole step with either, and matches the two arcs driven in turn."""
+    from sim.car import bicycle_step
+    from sim.simulator import SimError, Simulator
+
+    def after(steer: float, switch_after: float) -> np.ndarray:
+        sim = Simulator(small_office, seed=4)
+        sim.reset()
+        sim.steering = 0.0
+        start = sim.pose.copy()
+        return start, sim.step(steer, switch_after=switch_after).pose
+
+    start, late = after(0.3, 0.05)
+    _, on_time = after(0.3, 0.0)
+    x, y, th = bicycle_step(*start, 0.0, 2.5, 0.33, 0.05)
+    expected = bicycle_step(x, y, th, 0.3, 2.5, 0.33, 1 / 13 - 0.05)
+    np.testing.assert_allclose(late, expected, atol=1e-9)
+    assert 0 < late[2] - start[2] < on_time[2] - start[2]  # it turned, but less than on time
+    with pytest.raises(SimError, match="switch_after"):
+        Simulator(small_office, seed=4).step(0.1, switch_after=0.1)
 
 
 def test_rolling_policy_tokenizes_each_scan_once(model, dataset):

@@ -13,7 +13,8 @@ Delays, all measured here with one intra-op thread (the serving layout):
   PointNet 64-128-1024, K = 16, random weights: latency does not depend on them) run the paper
   way: what the paper's network would cost on this CPU, applied to our policy.
 
-At 13 Hz a delay of d seconds holds each action for ceil(d / dt) scans (`closed_loop`).
+A delay of d seconds applies each action d seconds after its scan, inside the car's dynamics
+(`closed_loop`), so 20 ms and 70 ms of latency differ.
 """
 
 from __future__ import annotations
@@ -153,7 +154,9 @@ def units(scale: Scale) -> list[Unit]:
 
 
 def _metres(c: dict[str, Any]) -> str:
-    return f"{fmt(c['metres_mean'])} / {fmt(c['metres_median'])} ({c['delay_steps']} scans)"
+    if "delay_within_step_s" in c:
+        return f"{fmt(c['metres_mean'])} / {fmt(c['metres_median'])} ({c['delay_s'] * 1e3:.0f} ms)"
+    return f"{fmt(c['metres_mean'])} / {fmt(c['metres_median'])} ({c['delay_steps']} scans)"  # made when rounded
 
 
 def section(r: Results, verdicts: list[str]) -> list[str]:
@@ -180,7 +183,8 @@ def section(r: Results, verdicts: list[str]) -> list[str]:
         "tokenizing only the newest scan + the trunk over the cached window (what `pact serve backbone` runs); "
         "**paper model** = the paper-size network (12-layer preset `paper` at this depth: 720 beams, "
         "PointNet 64-128-1024, K = 16) run the paper way, i.e. the delay the paper's own network would have on "
-        "this CPU, applied to our policy. A delay of d s holds each action ceil(d / 77 ms) scans.",
+        "this CPU, applied to our policy. A delay of d s applies each action d s after its scan, inside the "
+        "car's dynamics (results stored before that was so show whole scans instead: d rounded up to 77 ms steps).",
         "",
         "| layers | held-out action MAE rad | paper way ms | server ms | paper model ms | metres until crash, "
         "mean / median: no delay | paper way | server | paper model |",
@@ -199,15 +203,18 @@ def section(r: Results, verdicts: list[str]) -> list[str]:
     if len(rows) >= 2:
         mae_down = rows[-1]["action_mae_rad"] < rows[0]["action_mae_rad"]
         first, last = rows[0]["closed_loop"]["paper_way"], rows[-1]["closed_loop"]["paper_way"]
-        same_delay = len({x["closed_loop"]["paper_way"]["delay_steps"] for x in rows}) == 1
+        rounded = [
+            x["closed_loop"]["paper_way"] for x in rows if "delay_within_step_s" not in x["closed_loop"]["paper_way"]
+        ]
+        same_delay = len(rounded) == len(rows) and len({c["delay_steps"] for c in rounded}) == 1
         lines += [
             f"Deepest vs shallowest: action MAE {fmt(rows[-1]['action_mae_rad'])} vs {fmt(rows[0]['action_mae_rad'])} "
             f"rad ({'lower' if mae_down else 'not lower'} for the deeper model); with its paper-way delay the deepest "
             f"model drove {fmt(last['metres_mean'])} m vs {fmt(first['metres_mean'])} m."
             + (
-                " Every depth's paper-way delay rounds to the same number of scans, so on our CPU with our "
-                "small tokenizer depth cannot crash a model earlier through delay; differences between depths are "
-                "the policies themselves (and deployment noise)."
+                " These results were made when a delay was rounded up to whole scans, and every depth's paper-way "
+                "delay rounded to the same number, so depth could not crash a model earlier through delay; the "
+                "differences between depths are the policies themselves (and deployment noise)."
                 if same_delay
                 else ""
             ),
