@@ -35,3 +35,16 @@ def test_one_number_per_side_is_inconclusive_and_says_which_way_it_points():
     stored.add(None)
     assert "no intervals" in stored.verdict() and "1 cells pending" in stored.verdict()
     assert one_run_verdict(True).startswith("**inconclusive**") and Tally().verdict() == "not measured"
+
+
+def test_the_prompting_offset_counts_only_the_course_after_the_prompt():
+    from pact.reproduce.prompting import PROMPT_STEPS, lateral_after_prompt
+
+    turn = [(np.sin(a) * 2, (1 - np.cos(a)) * 2, a) for a in np.linspace(0, np.pi / 2, PROMPT_STEPS + 1)]
+    end = np.array(turn[-1])
+    straight_on = [end + [0.0, 0.2 * i, 0.0] for i in range(1, 11)]  # then straight along the new heading (+y)
+    poses = np.array(turn + straight_on)
+    assert lateral_after_prompt(poses) < 1e-9
+    bending = np.array(turn + [end + [-0.05 * i * i, 0.2 * i, 0.0] for i in range(1, 11)])
+    assert lateral_after_prompt(bending) > 0.5
+    assert lateral_after_prompt(poses[: PROMPT_STEPS + 1]) is None  # crashed before the policy drove

@@ -23,7 +23,7 @@ import numpy as np
 
 from pact.reproduce import paper
 from pact.reproduce.common import DEFAULT_MODEL, Context, Unit, default_model_identity, load
-from pact.reproduce.render import Results, fmt, model_text, one_run_verdict, pending
+from pact.reproduce.render import Results, Side, Tally, beats, fmt, model_text, one_run_verdict, pending
 from pact.reproduce.scale import Scale
 
 UNIT = "prompting"
@@ -62,7 +62,7 @@ def to_start_frame(poses: np.ndarray, start: np.ndarray) -> np.ndarray:
 
 
 def drive_prompted(sim, policy, start: np.ndarray, goal: np.ndarray, actions: np.ndarray, steps: int):
-    """Drive ``actions`` then the policy for ``steps`` more; -> (xy in start frame, policy actions, crashed)."""
+    """Drive ``actions`` then the policy for ``steps`` more; -> (world poses, policy actions, crashed)."""
     sim.reset(start=start, goal=goal)
     policy.reset()
     poses, generated = [sim.pose.copy()], []
@@ -76,8 +76,16 @@ def drive_prompted(sim, policy, start: np.ndarray, goal: np.ndarray, actions: np
         result = sim.step(a)
         poses.append(np.asarray(result.pose, dtype=np.float64))
         if result.crashed:
-            return to_start_frame(np.array(poses), start), generated, True
-    return to_start_frame(np.array(poses), start), generated, False
+            return np.array(poses), generated, True
+    return np.array(poses), generated, False
+
+
+def lateral_after_prompt(poses: np.ndarray) -> float | None:
+    """Mean |lateral offset| (m) of the poses the policy drove, from the line the car was on when
+    the prompt ended (its pose and heading then): how far the generated course bends, without
+    the prompt's own turn. None when the run crashed before the policy drove."""
+    after = to_start_frame(poses[PROMPT_STEPS:], poses[PROMPT_STEPS]) if len(poses) > PROMPT_STEPS + 1 else None
+    return None if after is None else float(np.mean(np.abs(after[1:, 1])))
 
 
 def run(ctx: Context) -> dict[str, Any]:
@@ -96,9 +104,10 @@ def run(ctx: Context) -> dict[str, Any]:
         runs = []
         for i in range(s.prompt_runs):
             p = prompt(kind, i, rng)
-            xy, generated, crashed = drive_prompted(sim, policy, start, goal, p, s.prompt_steps)
-            runs.append({"prompt": np.round(p, 4).tolist(), "xy": np.round(xy, 3).tolist(),
-                         "generated": np.round(generated, 4).tolist(), "crashed": crashed})  # fmt: skip
+            poses, generated, crashed = drive_prompted(sim, policy, start, goal, p, s.prompt_steps)
+            runs.append({"prompt": np.round(p, 4).tolist(), "xy": np.round(to_start_frame(poses, start), 3).tolist(),
+                         "generated": np.round(generated, 4).tolist(), "crashed": crashed,
+                         "lateral_after_prompt_m": lateral_after_prompt(poses)})  # fmt: skip
         gen = [abs(a) for r in runs for a in r["generated"][:PROMPT_STEPS]]
         # > 0: the model keeps steering the way the prompt did
         along = [a * np.sign(np.mean(r["prompt"])) for r in runs for a in r["generated"][:PROMPT_STEPS]]
@@ -108,6 +117,7 @@ def run(ctx: Context) -> dict[str, Any]:
             "mean_steer_along_prompt_next15_rad": float(np.mean(along)) if along else None,
             "crash_rate": float(np.mean([r["crashed"] for r in runs])),
             "mean_abs_lateral_m": float(np.mean([abs(y) for r in runs for _, y in r["xy"]])),
+            "lateral_after_prompt_m": [r["lateral_after_prompt_m"] for r in runs],
         }
     return out
 
@@ -138,20 +148,27 @@ def section(r: Results, verdicts: list[str]) -> list[str]:
         f"{TURN_RAD[0]}-{TURN_RAD[1]} rad, alternating left and right).",
         "",
         "| prompt | the 15 generated actions after the prompt: mean abs steering (rad) | … mean steering in the "
-        "prompt's direction (rad) | mean abs lateral offset (m) | crash rate |",
+        "prompt's direction (rad) | mean abs lateral offset after the prompt, from the line it ended on (m) | "
+        "crash rate |",
         "|---|---|---|---|---|",
         *(
             f"| {k} | {fmt(x['mean_abs_steer_next15_rad'])} | {fmt(x.get('mean_steer_along_prompt_next15_rad'))} | "
-            f"{fmt(x['mean_abs_lateral_m'])} | {fmt(x['crash_rate'])} |"
+            f"{fmt(_mean(x.get('lateral_after_prompt_m')))} | {fmt(x['crash_rate'])} |"
             for k, x in (("straight", s), ("turning", t))
         ),
+        "",
+        "The lateral offset counts only the poses the policy drove, measured from the pose and heading the car had "
+        "when the prompt ended, so a turning prompt's own turn is not counted as the course's (— for results stored "
+        "before it was kept; runs that crashed during the prompt are left out). The straighter-course claim compares "
+        "the runs' offsets, paired by run index (the same start pose), with the report's interval rule.",
         "",
         r.figure("prompting_heatmaps.png", lambda p: plots.prompting(res, p)),
         "",
     ]
-    straighter = s["mean_abs_lateral_m"] < t["mean_abs_lateral_m"]
-    verdicts.append(f"| Prompting: straight prompts give straighter courses (smaller mean lateral offset) | "
-                    f"{one_run_verdict(straighter)} | holds (figure) |")  # fmt: skip
+    tally = Tally()
+    tally.add(beats(*_paired_runs(s, t)))
+    verdicts.append(f"| Prompting: straight prompts give straighter courses (smaller lateral offset after the "
+                    f"prompt) | {tally.verdict()} | holds (figure) |")  # fmt: skip
     along = t.get("mean_steer_along_prompt_next15_rad")
     prompt_steer = float(np.mean([abs(a) for x in t["runs"] for a in x["prompt"]]))
     # "keeps turning" needs more than a tenth of the prompt's own steering
@@ -159,3 +176,20 @@ def section(r: Results, verdicts: list[str]) -> list[str]:
     claim = f"after a turning prompt the model keeps turning the same way (> 0.1 x its {fmt(prompt_steer)} rad)"
     verdicts.append(f"| Prompting: {claim} | {one_run_verdict(keeps)} | holds (figure) |")
     return lines
+
+
+def _paired_runs(straight: dict[str, Any], turning: dict[str, Any]) -> tuple[Side, Side]:
+    """Both kinds' lateral offsets after the prompt, run by run, dropping a pair where either run
+    crashed before the policy drove (no course to measure); no sides for results stored without them."""
+    key = "lateral_after_prompt_m"
+    both = zip(straight.get(key) or [], turning.get(key) or [], strict=False)
+    pairs = [(a, b) for a, b in both if a is not None and b is not None]
+    if not pairs:
+        return Side(None), Side(None)
+    a, b = (list(x) for x in zip(*pairs, strict=True))
+    return Side(float(np.mean(a)), a), Side(float(np.mean(b)), b)
+
+
+def _mean(values: list[float | None] | None) -> float | None:
+    kept = [v for v in values or [] if v is not None]
+    return float(np.mean(kept)) if kept else None
