@@ -105,10 +105,14 @@ def training_curves(run: Path, path: Path) -> Path:
     terms = [k for k in names if train_rows and k in train_rows[0]]
     fig, ax = plt.subplots(figsize=(6, 4))
     for k in terms:
-        (line,) = ax.plot([r["step"] for r in train_rows], [r[k] for r in train_rows], label=k, lw=0.8)
+        steps, values = np.array([r["step"] for r in train_rows]), np.array([r[k] for r in train_rows])
+        (line,) = ax.plot(steps, values, lw=0.6, alpha=0.25)
+        window = max(1, min(25, len(values) // 10))  # a running mean: one batch's loss is noisy
+        smooth = np.convolve(values, np.ones(window) / window, mode="valid")
+        ax.plot(steps[window - 1 :], smooth, color=line.get_color(), lw=1.2, label=f"{k} (training, running mean)")
         if val_rows and k in val_rows[0]:
             ax.plot([r["step"] for r in val_rows], [r[k] for r in val_rows], "o--", color=line.get_color(),
-                    label=f"{k} (validation)")  # fmt: skip
+                    markeredgecolor="black", zorder=3, label=f"{k} (validation)")  # fmt: skip
     ax.set_yscale("log")
     ax.set_xlabel("step")
     ax.set_ylabel("loss")
