@@ -116,7 +116,8 @@ def training_curves(run: Path, path: Path) -> Path:
     ax.set_yscale("log")
     ax.set_xlabel("step")
     ax.set_ylabel("loss")
-    ax.legend(fontsize=7)
+    if terms:  # before the first logged step there is nothing to name
+        ax.legend(fontsize=7)
     return _save(fig, path)
 
 
