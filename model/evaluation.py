@@ -18,6 +18,9 @@ Definitions (docs/model.md repeats them):
   baseline, the scan lookup: every cell predicted by the occupancy rate, over the same steps, of
   the cells in its class (hit / passed through / unobserved), which is what one raycast scan
   gives without learning anything.
+- Odometry's second baseline, dead reckoning: the recorded steering integrated at the car's
+  nominal speed, no scan read (``dead_reckoning``): 0 at one constant speed, the share of the
+  motion only perception can give where the speed varies.
 - Action MAE: |policy(X(s_t)) - expert a_t| in radians; baseline: always steering 0.
 - Closed loop: metres driven until a crash (capped at ``max_steps``), averaged over deployments
   with different start poses; baseline: a policy that drives straight. An injected delay of d
@@ -358,7 +361,30 @@ def heldout_open_loop(
         raise ValueError(f"no held-out trajectory of >= {min(trajectory_steps, 32)} steps in {data} {splits}")
     open_loop, results = evaluate_open_loop(model, trajs)
     metrics = {"data": str(data), "splits": list(splits), "trajectory_steps": trajectory_steps, **open_loop}
-    return metrics, trajs, results
+    return metrics | dead_reckoning(data, trajs), trajs, results
+
+
+def dead_reckoning(data: str, trajs: list[EpisodeArrays]) -> dict[str, float]:
+    """``ate_dead_reckoning_m``: the ATE of integrating each trajectory's recorded steering with
+    the car's kinematic bicycle at the recording's nominal speed, reading no scan. It is 0 on
+    constant-speed simulator data (odometry there is dead reckoning of the action) and above 0
+    where the speed varies (``pact sim record --speed-spread``): the part a head must read from
+    perception. {} for data without a simulated car's meta (robot logs, the RGB agent)."""
+    from model.data import open_sim_dataset
+    from sim.car import bicycle_step
+
+    meta = open_sim_dataset(data).meta
+    car, names = meta.get("car", {}), meta.get("action", {}).get("names")
+    if names != ["steering"] or not {"speed", "wheelbase"} <= car.keys():
+        return {}
+    errors = []
+    for t in trajs:
+        pose = np.asarray(t.pose, np.float64)
+        est = [pose[0]]
+        for steer in np.asarray(t.action[:-1, 0], np.float64):
+            est.append(bicycle_step(*est[-1], steer, car["speed"], car["wheelbase"], meta["dt"]))
+        errors.append(ate(np.asarray(est)[:, :2], pose[:, :2]))
+    return {"ate_dead_reckoning_m": float(np.mean(errors))}
 
 
 def evaluate_run(

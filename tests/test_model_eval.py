@@ -57,6 +57,7 @@ def test_open_loop_metrics_and_baselines(model, dataset):
     for key in ("ate_m", "ate_zero_motion_m", "map_mse", "map_mse_mean_map", "action_mae_rad"):
         assert np.isfinite(metrics[key]) and metrics[key] >= 0, key
     assert metrics["ate_zero_motion_m"] > 1.0  # the car really moved over 30 steps at 2.5 m/s
+    assert metrics["ate_dead_reckoning_m"] < 1e-3  # at one constant speed the steering alone gives the motion
     # The scan lookup (a raycast, calibrated on the same steps) knows the cells the scan sees.
     assert 0.1 < metrics["map_observed_fraction"] < 0.9
     assert metrics["map_mse_observed_scan_lookup"] < 0.8 * metrics["map_mse_observed_mean_map"]
@@ -92,6 +93,16 @@ def test_closed_loop_drives_until_a_crash_and_delay_holds_actions(dataset):
     assert result["deployments"] == 2
     assert len(result["metres"]) == 2 and result["metres_mean"] == pytest.approx(np.mean(result["metres"]), abs=0.01)
     assert result["metres_sem"] == pytest.approx(np.std(result["metres"], ddof=1) / np.sqrt(2), abs=0.01)
+
+
+def test_dead_reckoning_misses_what_a_per_episode_speed_adds(tmp_path, small_office):
+    from model.evaluation import dead_reckoning
+    from sim.record import RecordConfig, record_dataset
+
+    cfg = RecordConfig(episodes=20, seed=2, max_steps=40, min_goal_distance=8.0, speed_spread=1.0)
+    record_dataset(small_office, tmp_path / "spread", cfg, map_source="procedural", progress=False)
+    trajs = segments(load_episodes(tmp_path / "spread", "val") + load_episodes(tmp_path / "spread", "test"), 30)
+    assert dead_reckoning(str(tmp_path / "spread"), trajs)["ate_dead_reckoning_m"] > 0.05
 
 
 def test_a_delay_is_whole_scans_plus_a_switch_inside_the_next_step():
