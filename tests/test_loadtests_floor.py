@@ -36,3 +36,13 @@ def test_the_floor_of_a_streaming_bundle_and_its_trunk_beside_the_window_trunk(b
     assert trunks["cache_bytes_per_robot"] == 4 * cache_floats(cfg) and trunks["layers"] == 2
     line = describe_trunks(trunks, floor)
     assert "window" in line and "streaming" in line and "MiB per robot" in line
+
+
+def test_the_cold_call_benchmark_times_each_graph_after_every_gap(bundles):
+    from loadtests.cold_call import GAPS_MS, measure
+
+    result = measure(bundles["window"], repeats=3)
+    assert set(result) == {"tokenizer", "trunk"}
+    for row in result.values():
+        assert set(row) == {f"sleep {g:g} ms" for g in GAPS_MS} | {"busy-wait 10 ms"}
+        assert all(ms > 0 for ms in row.values())
