@@ -23,6 +23,7 @@ from typing import Any
 import rclpy
 from geometry_msgs.msg import Twist, TwistStamped
 from nav_msgs.msg import OccupancyGrid, Odometry
+from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, qos_profile_sensor_data
@@ -295,11 +296,19 @@ class PactBridge(Node):
 
 
 def spin_until_shutdown(node: Node) -> None:
-    """Spin ``node`` until SIGINT/SIGTERM (rclpy's handlers shut the context down), then clean up."""
+    """Spin ``node`` until SIGINT/SIGTERM (rclpy's handlers shut the context down), then clean up.
+
+    A signal's shutdown can land between the executor's check of the context and its next wait,
+    which then fails with an RCLError on the invalid context instead of ExternalShutdownException
+    (seen in CI): that is the same shutdown. An RCLError while the context is still
+    valid is a real failure and propagates."""
     try:
         rclpy.spin(node)
     except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
         pass
+    except rclpy_implementation.RCLError:
+        if rclpy.ok():
+            raise
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
