@@ -369,13 +369,14 @@ def dead_reckoning(data: str, trajs: list[EpisodeArrays]) -> dict[str, float]:
     the car's kinematic bicycle at the recording's nominal speed, reading no scan. It is 0 on
     constant-speed simulator data (odometry there is dead reckoning of the action) and above 0
     where the speed varies (``pact sim record --speed-spread``): the part a head must read from
-    perception. {} for data without a simulated car's meta (robot logs, the RGB agent)."""
+    perception. {} for anything but a simulator recording (meta ``record``): an imported robot
+    log's ``car.speed`` is a setting, not the speed the robot drove, and the RGB agent has no car."""
     from model.data import open_sim_dataset
     from sim.car import bicycle_step
 
     meta = open_sim_dataset(data).meta
     car, names = meta.get("car", {}), meta.get("action", {}).get("names")
-    if names != ["steering"] or not {"speed", "wheelbase"} <= car.keys():
+    if "record" not in meta or names != ["steering"] or not {"speed", "wheelbase"} <= car.keys():
         return {}
     errors = []
     for t in trajs:
