@@ -93,7 +93,11 @@ def test_pose_map_and_embedding_go_only_to_a_subscriber_and_the_monitor_sees_eve
     def both_reported():
         status = monitor_status(fleet, "actions-only")
         robots = status["robots"] if status else {}
-        return status if robots.get("everything", {}).get("stages", {}).get("mapping", {}).get("n") == 16 else None
+        complete = robots.get("everything", {}).get("stages", {}).get("mapping", {}).get("n") == 16 and all(
+            robots.get(r, {}).get("scans") == 16 and robots[r].get("stages", {}).get("e2e_policy", {}).get("n") == 16
+            for r in ("everything", "actions-only")
+        )  # each process reports every 0.25 s, so one robot's last steps can arrive a report later
+        return status if complete else None
 
     robots = wait_until(both_reported, 10, "both robots' stages in the monitor's status")["robots"]
     for robot in ("everything", "actions-only"):  # from the backbone's and the heads' reports
