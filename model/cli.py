@@ -60,7 +60,8 @@ def _from_scratch(mode: str, o: dict):
                         beam_stride=o["beam_stride"], pointnet_sectors=o["sectors"], dropout=o["dropout"],
                         policy_bins=o["policy_bins"], mapping_decoder=o["mapping_decoder"],
                         mapping_range_weight=o["mapping_range_weight"],
-                        mapping_polar_bins=o["mapping_polar_bins"], trunk=o["trunk"])  # fmt: skip
+                        mapping_polar_bins=o["mapping_polar_bins"], trunk=o["trunk"],
+                        state_target=o["state_target"])  # fmt: skip
     return settings, cfg
 
 
@@ -161,6 +162,12 @@ def register(app: typer.Typer) -> None:
             help="streaming trunk: steps before each training window run (without gradients) into the cache it "
             "attends to, as a served robot's past (default K)",
         ),
+        "state_target": typer.Option(
+            None,
+            "--state-target",
+            help="what the state objective predicts of s_{t+1}: token (the paper's: its tokenizer token) | scan "
+            "(lidar: its ranges, which shift with the robot's motion, so predicting them needs the speed)",
+        ),
         "trunk": typer.Option(
             None,
             "--trunk",
@@ -191,6 +198,7 @@ def register(app: typer.Typer) -> None:
         sectors: int = common["sectors"],
         trunk: str = common["trunk"],
         stream_prefix: int = common["stream_prefix"],
+        state_target: str = common["state_target"],
         dropout: float = typer.Option(None, "--dropout", help="override dropout"),
         policy_bins: int = common["policy_bins"],
         mapping_decoder: str = common["mapping_decoder"],
@@ -208,7 +216,8 @@ def register(app: typer.Typer) -> None:
         resume: bool = common["resume"],
         action_noise: float = typer.Option(0.2, help=NOISE_HELP),
     ) -> None:
-        """Self-supervised pretraining: predict a_t from X(s_t) and the token of s_{t+1} from (X(s_t), X(a_t))."""
+        """Self-supervised pretraining: predict a_t from X(s_t) and s_{t+1} (its token, or --state-target scan: its
+        ranges) from (X(s_t), X(a_t))."""
         _run(*_from_scratch("pretrain", locals()), False, 0, 0, None)
 
     @train_app.command("finetune")
@@ -283,6 +292,7 @@ def register(app: typer.Typer) -> None:
         sectors: int = common["sectors"],
         trunk: str = common["trunk"],
         stream_prefix: int = common["stream_prefix"],
+        state_target: str = common["state_target"],
         dropout: float = typer.Option(None, "--dropout"),
         policy_bins: int = common["policy_bins"],
         mapping_decoder: str = common["mapping_decoder"],

@@ -19,6 +19,8 @@ MappingDecoder = Literal["deconv", "polar"]
 MAPPING_DECODERS: tuple[str, ...] = get_args(MappingDecoder)
 TrunkKind = Literal["window", "streaming"]
 TRUNK_KINDS: tuple[str, ...] = get_args(TrunkKind)
+StateTarget = Literal["token", "scan"]
+STATE_TARGETS: tuple[str, ...] = get_args(StateTarget)
 
 
 # The odometry head's name until December 2026. Checkpoints, bundles and reproduction results
@@ -122,6 +124,13 @@ class PactConfig:
     mapping_polar_bins: int = 90
     mapping_range_weight: float = 1.0  # polar: weight of its ranges' NLL against the scan in the training loss
 
+    # What pretraining's state objective predicts from (X(s_t), X(a_t)). "token": the stop-gradient,
+    # layer-normed token of s_{t+1} (the paper). A max-pooled PointNet token barely moves with one
+    # step's 0.1-0.3 m of motion, so predicting it never needs the speed (docs/results/transfer.md).
+    # "scan": the next scan's ranges at the tokenizer's beams (lidar only), which shift with the
+    # motion: predicting them needs the speed and the turn. A config without the key means "token".
+    state_target: StateTarget = "token"
+
     preset: str = "custom"
 
     @property
@@ -195,6 +204,14 @@ class PactConfig:
             (
                 self.mapping_decoder in MAPPING_DECODERS,
                 f"mapping_decoder must be {'|'.join(MAPPING_DECODERS)}, got {self.mapping_decoder!r}",
+            ),
+            (
+                self.state_target in STATE_TARGETS,
+                f"state_target must be {'|'.join(STATE_TARGETS)}, got {self.state_target!r}",
+            ),
+            (
+                self.state_target == "token" or self.observation == "lidar",
+                f"state_target scan needs lidar observations, got {self.observation!r}",
             ),
             (self.mapping_polar_bins >= 8, f"mapping_polar_bins must be >= 8, got {self.mapping_polar_bins}"),
             (self.mapping_range_weight >= 0, f"mapping_range_weight must be >= 0, got {self.mapping_range_weight}"),

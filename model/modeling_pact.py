@@ -477,11 +477,13 @@ class PolicyHead(nn.Module):
 
 
 class StateHead(nn.Module):
-    """h_s(X(s_t), X(a_t)) -> predicted token of s_{t+1} (pretraining's dynamics objective)."""
+    """h_s(X(s_t), X(a_t)) -> a prediction of s_{t+1} (pretraining's dynamics objective): its
+    token, or with ``state_target: scan`` its ranges at the tokenizer's beams, over range_max."""
 
     def __init__(self, cfg: PactConfig):
         super().__init__()
-        self.net = mlp([2 * cfg.n_embd, cfg.n_embd, cfg.n_embd])
+        out = cfg.num_points if cfg.state_target == "scan" else cfg.n_embd
+        self.net = mlp([2 * cfg.n_embd, cfg.n_embd, out])
 
     def forward(self, state_embedding: torch.Tensor, action_embedding: torch.Tensor) -> torch.Tensor:
         return self.net(torch.cat([state_embedding, action_embedding], dim=-1))

@@ -12,7 +12,10 @@ Losses (each O(1) at initialisation so they can be summed unweighted):
   every token cannot drive the loss to zero -- and a variance floor (VICReg's hinge),
   ``mean_d relu(VAR_FLOOR - std_batch(layer_norm(token))_d)``, which a constant tokenizer pays in
   full. The variance of the raw tokens across the batch is logged as ``token_var``; a value
-  falling towards zero is the sign of collapse.
+  falling towards zero is the sign of collapse. With ``state_target: scan`` the head predicts
+  s_{t+1}'s ranges at the tokenizer's beams instead (over range_max, MSE over the beams with a
+  return): a fixed target, so nothing can collapse and no guard is needed, and one that moves
+  with the robot's motion, which a pooled token barely does.
 - ``odometry``: MSE of the pose delta (dx, dy, dtheta) in units of ``odometry_scale``.
 - ``mapping``: binary cross-entropy of the 64x64 occupancy logits of the newest half of the
   window's states (evaluation reports the paper's MSE of the probabilities at the newest state).
@@ -148,6 +151,14 @@ def token_target(tokens: torch.Tensor) -> torch.Tensor:
     return F.layer_norm(t, t.shape[-1:])
 
 
+def scan_target(ranges: torch.Tensor, cfg: PactConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """``state_target: scan``'s target: ranges [..., num_beams] at the tokenizer's beams over
+    range_max, and which of them are returns (no return, or out of range: no target)."""
+    r = ranges[..., :: cfg.beam_stride]
+    valid = torch.isfinite(r) & (r >= cfg.scan.range_min) & (r <= cfg.scan.range_max)
+    return torch.where(valid, r, torch.zeros_like(r)) / cfg.scan.range_max, valid
+
+
 def variance_floor(tokens: torch.Tensor) -> torch.Tensor:
     """Hinge on the across-batch std of each normalised token dimension: 0 for spread-out tokens,
     up to VAR_FLOOR for a tokenizer that maps every observation to the same token.
@@ -210,7 +221,11 @@ class PactLosses(nn.Module):
         xs_d, xa_d = xs[dynamics_rows], xa[dynamics_rows]
         if "state" in self.terms:
             pred = model.state_head(xs_d[:, :-1], xa_d[:, :-1])
-            out["state"] = F.mse_loss(pred, token_target(tokens[dynamics_rows][:, 1:])) + variance_floor(tokens)
+            if cfg.state_target == "scan":
+                target, valid = scan_target(batch["ranges"][dynamics_rows][:, 1:], cfg)
+                out["state"] = ((pred - target).square() * valid).sum() / valid.sum().clamp(min=1)
+            else:
+                out["state"] = F.mse_loss(pred, token_target(tokens[dynamics_rows][:, 1:])) + variance_floor(tokens)
         if "odometry" in self.terms:
             scale = model.heads["odometry"].scale
             pred = model.heads["odometry"](xs_d[:, :-1], xa_d[:, :-1], xs_d[:, 1:])

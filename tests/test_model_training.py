@@ -16,6 +16,7 @@ from model_fixtures import record, tiny_config
 from safetensors.torch import load_file
 
 from model.checkpoint import load_checkpoint
+from model.configuration_pact import ConfigError
 from model.data import StepBatchSampler, WindowDataset, integrate_deltas, load_episodes, mapped_steps, pose_deltas
 from model.modeling_pact import PactModel
 from model.training import (
@@ -129,6 +130,35 @@ def test_tiny_model_overfits_a_tiny_batch(dataset, policy_bins):
     assert last["loss"] < 0.4 * first["loss"], (first, last)
     for term in ("action", "state", "odometry", "mapping"):
         assert last[term] < 0.7 * first[term], (term, first[term], last[term])
+
+
+def test_scan_state_target_is_the_next_scan_over_its_returns_only(dataset):
+    torch.manual_seed(0)
+    model = PactModel(tiny_config(state_target="scan"))
+    cfg = model.cfg
+    batch = _batch(dataset, cfg.context_steps, n=4)
+    losses = PactLosses(model, ("state",)).eval()
+    with torch.no_grad():
+        xs, xa = model.split(model(batch["ranges"], batch["action"]))
+        pred = model.state_head(xs[:, :-1], xa[:, :-1])
+        assert pred.shape[-1] == cfg.num_points
+        ranges = batch["ranges"][:, 1:, :: cfg.beam_stride]
+        returns = torch.isfinite(ranges) & (ranges <= cfg.scan.range_max)
+        assert returns.any() and not returns.all()  # the recorded scans have beams with no return
+        error = (pred - torch.nan_to_num(ranges, posinf=0.0) / cfg.scan.range_max).square()
+        assert float(losses(batch)["state"]) == pytest.approx(float(error[returns].mean()), rel=1e-5)
+        # A return made out of range has no target either: what the head says there cannot matter.
+        blind = dict(batch, ranges=batch["ranges"].clone())
+        blind["ranges"][:, 2:, 0] = cfg.scan.range_max + 5.0
+        returns[:, 1:, 0] = False
+        assert float(losses(blind)["state"]) == pytest.approx(float(error[returns].mean()), rel=1e-5)
+    first, last = _fit(PactLosses(model, ("state", "action")), batch, 100)
+    assert last["state"] < 0.5 * first["state"], (first, last)
+
+
+def test_scan_state_target_is_for_lidar_only():
+    with pytest.raises(ConfigError, match="state_target scan needs lidar"):
+        tiny_config(observation="rgb", state_target="scan")
 
 
 def test_tiny_polar_mapping_head_fits_a_tiny_batch_through_its_renderer(dataset):
