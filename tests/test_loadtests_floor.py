@@ -46,3 +46,53 @@ def test_the_cold_call_benchmark_times_each_graph_after_every_gap(bundles):
     for row in result.values():
         assert set(row) == {f"sleep {g:g} ms" for g in GAPS_MS} | {"busy-wait 10 ms"}
         assert all(ms > 0 for ms in row.values())
+
+
+def test_the_ring_step_design_computes_what_the_whole_cache_design_does(tmp_path):
+    """The two contrib-op cost models share their weights, so on one cache they must agree: the
+    same embeddings, and the ring's new keys and values are the last slots of the new cache."""
+    import numpy as np
+    import onnx
+    import onnxruntime as ort
+
+    from loadtests.step_designs import contrib_step
+
+    layers, width, heads, cache, batch, new = 2, 32, 4, 7, 3, 2
+    hd, rng = width // heads, np.random.default_rng(0)
+    angles = rng.uniform(0, 2 * np.pi, (batch * new, hd // 2)).astype(np.float32)
+    past = rng.standard_normal((batch, layers, 2, heads, cache, hd)).astype(np.float32)
+    feeds = {
+        "x": rng.standard_normal((batch, new, width)).astype(np.float32),
+        "bias": np.where(rng.random((batch, 1, new, cache + new)) < 0.3, -np.inf, 0).astype(np.float32),
+        "positions": np.arange(batch * new).reshape(batch, new),
+        "cos": np.cos(angles),
+        "sin": np.sin(angles),
+    }
+    feeds["bias"][..., cache:] = 0.0  # each new token sees the new ones (causality is the caller's mask)
+    outputs = {}
+    for ring in (False, True):
+        path = tmp_path / f"ring-{ring}.onnx"
+        onnx.save(contrib_step(layers, width, heads, cache, ring), path)
+        session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        per_layer = {
+            f"{kv}{i}": np.ascontiguousarray(past[:, i, j]) for i in range(layers) for j, kv in enumerate("kv")
+        }
+        outputs[ring] = session.run(None, {**feeds, **(per_layer if ring else {"past_kv": past})})
+    (out, new_kv), (ring_out, *ring_kv) = outputs[False], outputs[True]
+    assert np.allclose(out, ring_out, atol=1e-5)
+    assert np.array_equal(new_kv[..., : cache - new, :], past[..., new:, :])  # the cache moved on by two
+    for i in range(layers):
+        for j in range(2):
+            as_heads = ring_kv[2 * i + j].reshape(batch, new, heads, hd).transpose(0, 2, 1, 3)
+            assert np.allclose(new_kv[:, i, j, :, -new:], as_heads, atol=1e-5)
+
+
+def test_the_step_design_benchmark_times_every_design_at_both_batches(bundles):
+    from loadtests.step_designs import describe, measure
+
+    result = measure(bundles["window"], bundles["streaming"], robots=2, repeats=3)
+    designs = {"window (exported)", "streaming (exported)", "contrib", "contrib+ring", "contrib+ring int8"}
+    for batch in ("1", "2"):
+        assert set(result[batch]) == designs
+        assert all(ms > 0 for row in result[batch].values() for ms in row.values())
+    assert "batch 2" in describe(result)
