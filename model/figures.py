@@ -101,7 +101,7 @@ def training_curves(run: Path, path: Path) -> Path:
         if f.is_file()
     }  # current_name: old runs too
     train_rows, val_rows = rows.get("metrics.jsonl", []), rows.get("validation.jsonl", [])
-    names = ("loss", "action", "state", "odometry", "mapping", "mapping_range")
+    names = ("loss", "action", "state", "state_copy", "odometry", "mapping", "mapping_range")
     terms = [k for k in names if train_rows and k in train_rows[0]]
     fig, ax = plt.subplots(figsize=(6, 4))
     for k in terms:

@@ -15,7 +15,8 @@ Losses (each O(1) at initialisation so they can be summed unweighted):
   falling towards zero is the sign of collapse. With ``state_target: scan`` the head predicts
   s_{t+1}'s ranges at the tokenizer's beams instead (over range_max, MSE over the beams with a
   return): a fixed target, so nothing can collapse and no guard is needed, and one that moves
-  with the robot's motion, which a pooled token barely does.
+  with the robot's motion, which a pooled token barely does. ``state_copy`` logs what predicting
+  the next scan as the current one would score: a head below it has learned some motion.
 - ``odometry``: MSE of the pose delta (dx, dy, dtheta) in units of ``odometry_scale``.
 - ``mapping``: binary cross-entropy of the 64x64 occupancy logits of the newest half of the
   window's states (evaluation reports the paper's MSE of the probabilities at the newest state).
@@ -222,8 +223,12 @@ class PactLosses(nn.Module):
         if "state" in self.terms:
             pred = model.state_head(xs_d[:, :-1], xa_d[:, :-1])
             if cfg.state_target == "scan":
-                target, valid = scan_target(batch["ranges"][dynamics_rows][:, 1:], cfg)
-                out["state"] = ((pred - target).square() * valid).sum() / valid.sum().clamp(min=1)
+                target, valid = scan_target(batch["ranges"][dynamics_rows], cfg)
+                target, valid, now = target[:, 1:], valid[:, 1:], target[:, :-1]
+                count = valid.sum().clamp(min=1)
+                out["state"] = ((pred - target).square() * valid).sum() / count
+                # The reference a state head must beat: the next scan predicted as this one (logged only).
+                out["state_copy"] = ((now - target).square() * valid).sum() / count
             else:
                 out["state"] = F.mse_loss(pred, token_target(tokens[dynamics_rows][:, 1:])) + variance_floor(tokens)
         if "odometry" in self.terms:

@@ -145,8 +145,14 @@ def test_scan_state_target_is_the_next_scan_over_its_returns_only(dataset):
         ranges = batch["ranges"][:, 1:, :: cfg.beam_stride]
         returns = torch.isfinite(ranges) & (ranges <= cfg.scan.range_max)
         assert returns.any() and not returns.all()  # the recorded scans have beams with no return
-        error = (pred - torch.nan_to_num(ranges, posinf=0.0) / cfg.scan.range_max).square()
-        assert float(losses(batch)["state"]) == pytest.approx(float(error[returns].mean()), rel=1e-5)
+        scans = torch.nan_to_num(batch["ranges"][..., :: cfg.beam_stride], posinf=0.0) / cfg.scan.range_max
+        error = (pred - scans[:, 1:]).square()
+        out = losses(batch)
+        assert float(out["state"]) == pytest.approx(float(error[returns].mean()), rel=1e-5)
+        # Logged beside it: predicting each next scan as the current one (a no-return beam as 0).
+        copy = (scans[:, :-1] - scans[:, 1:]).square()
+        assert float(out["state_copy"]) == pytest.approx(float(copy[returns].mean()), rel=1e-5)
+        assert float(out["loss"]) == pytest.approx(float(out["state"]))  # the reference is not trained
         # A return made out of range has no target either: what the head says there cannot matter.
         blind = dict(batch, ranges=batch["ranges"].clone())
         blind["ranges"][:, 2:, 0] = cfg.scan.range_max + 5.0
