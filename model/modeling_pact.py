@@ -64,12 +64,17 @@ class PointNetTokenizer(nn.Module):
         self.point_mlp = mlp([2, *cfg.pointnet_point_mlp], final_activation=True)
         self.head_mlp = mlp([cfg.pointnet_sectors * cfg.pointnet_point_mlp[-1], *cfg.pointnet_head_mlp, cfg.n_embd])
 
+    def returns(self, ranges: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """ranges [..., num_beams] metres -> (the kept beams over range_max, 0 where not a
+        return; which of them are returns). The tokenizer's input, and the scan state target."""
+        r = ranges[..., :: self.beam_stride]
+        valid = torch.isfinite(r) & (r >= self.range_min) & (r <= self.range_max)
+        return torch.where(valid, r, torch.zeros_like(r)) / self.range_max, valid
+
     def forward(self, ranges: torch.Tensor) -> torch.Tensor:
         """ranges: [B, num_beams] float32 metres -> [B, n_embd]."""
-        r = ranges[:, :: self.beam_stride]
+        r, valid = self.returns(ranges)
         b, n = r.shape
-        valid = torch.isfinite(r) & (r >= self.range_min) & (r <= self.range_max)
-        r = torch.where(valid, r, torch.zeros_like(r)) / self.range_max
         points = torch.stack([r * self.cos, r * self.sin], dim=-1)  # [B, N, 2], x forward, y left
         # Sectors fold into the batch: [B * S, N / S, 2], each row one sector's contiguous beams.
         points, valid = points.view(b * self.sectors, -1, 2), valid.view(b * self.sectors, -1)

@@ -152,14 +152,6 @@ def token_target(tokens: torch.Tensor) -> torch.Tensor:
     return F.layer_norm(t, t.shape[-1:])
 
 
-def scan_target(ranges: torch.Tensor, cfg: PactConfig) -> tuple[torch.Tensor, torch.Tensor]:
-    """``state_target: scan``'s target: ranges [..., num_beams] at the tokenizer's beams over
-    range_max, and which of them are returns (no return, or out of range: no target)."""
-    r = ranges[..., :: cfg.beam_stride]
-    valid = torch.isfinite(r) & (r >= cfg.scan.range_min) & (r <= cfg.scan.range_max)
-    return torch.where(valid, r, torch.zeros_like(r)) / cfg.scan.range_max, valid
-
-
 def variance_floor(tokens: torch.Tensor) -> torch.Tensor:
     """Hinge on the across-batch std of each normalised token dimension: 0 for spread-out tokens,
     up to VAR_FLOOR for a tokenizer that maps every observation to the same token.
@@ -223,7 +215,8 @@ class PactLosses(nn.Module):
         if "state" in self.terms:
             pred = model.state_head(xs_d[:, :-1], xa_d[:, :-1])
             if cfg.state_target == "scan":
-                target, valid = scan_target(batch["ranges"][dynamics_rows], cfg)
+                # The next scan as the tokenizer reads it; a beam with no return has no target.
+                target, valid = model.state_tokenizer.returns(batch["ranges"][dynamics_rows])
                 target, valid, now = target[:, 1:], valid[:, 1:], target[:, :-1]
                 count = valid.sum().clamp(min=1)
                 out["state"] = ((pred - target).square() * valid).sum() / count
