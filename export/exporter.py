@@ -291,6 +291,11 @@ def export_bundle(
     if unknown:
         raise ExportError(f"unknown head(s) {', '.join(unknown)}; heads are {', '.join(HEAD_GRAPHS)}")
     names = [*TRUNK_GRAPHS, *heads]
+    if model.cfg.pairs_scans:
+        raise ExportError(
+            "this model's tokenizer is scan_pair, which reads the previous scan with each new one; the server "
+            "tokenizes one scan per token, so only pointnet models export (docs/model.md)"
+        )
     if (int8 or bf16) and model.cfg.trunk == "streaming":
         raise ExportError("int8 and bf16 variants are for the window trunk; this model's trunk is streaming")
     recording = None

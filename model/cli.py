@@ -61,7 +61,7 @@ def _from_scratch(mode: str, o: dict):
                         policy_bins=o["policy_bins"], mapping_decoder=o["mapping_decoder"],
                         mapping_range_weight=o["mapping_range_weight"],
                         mapping_polar_bins=o["mapping_polar_bins"], trunk=o["trunk"],
-                        state_target=o["state_target"])  # fmt: skip
+                        state_target=o["state_target"], lidar_tokenizer=o["tokenizer"])  # fmt: skip
     return settings, cfg
 
 
@@ -156,6 +156,12 @@ def register(app: typer.Typer) -> None:
         "sectors": typer.Option(
             None, "--sectors", help="PointNet: max-pool each of S angular sectors of the scan on its own (1 = global)"
         ),
+        "tokenizer": typer.Option(
+            None,
+            "--tokenizer",
+            help="lidar state tokenizer: pointnet (the paper's, one scan per token) | scan_pair (a convolution over "
+            "s_{t-1} and s_t together, so the token can carry the motion; trains and evaluates, does not export)",
+        ),
         "stream_prefix": typer.Option(
             None,
             "--stream-prefix",
@@ -196,6 +202,7 @@ def register(app: typer.Typer) -> None:
         context: int = typer.Option(None, "--context", help="override K, the window length in steps"),
         beam_stride: int = typer.Option(None, "--beam-stride", help="override the tokenizer's beam subsampling"),
         sectors: int = common["sectors"],
+        tokenizer: str = common["tokenizer"],
         trunk: str = common["trunk"],
         stream_prefix: int = common["stream_prefix"],
         state_target: str = common["state_target"],
@@ -231,6 +238,7 @@ def register(app: typer.Typer) -> None:
         preset_name: str = typer.Option("small", "--preset", help="model preset for --init scratch"),
         layers: int = typer.Option(None, "--layers", help="for --init scratch: number of layers"),
         context: int = typer.Option(None, "--context", help="for --init scratch: K"),
+        tokenizer: str = common["tokenizer"],
         policy_bins: int = common["policy_bins"],
         mapping_decoder: str = common["mapping_decoder"],
         mapping_range_weight: float = common["mapping_range_weight"],
@@ -259,6 +267,7 @@ def register(app: typer.Typer) -> None:
             "--preset": preset_name != "small",
             "--layers": layers,
             "--context": context,
+            "--tokenizer": tokenizer,
             "--policy-bins": policy_bins,
             "--mapping-decoder": mapping_decoder,
             "--mapping-range-weight": mapping_range_weight,
@@ -275,7 +284,8 @@ def register(app: typer.Typer) -> None:
                           add_data=tuple(add_data or ()))  # fmt: skip
         cfg = None
         if scratch:
-            cfg = _model_config(preset_name, n_layer=layers, context_steps=context, policy_bins=policy_bins,
+            cfg = _model_config(preset_name, n_layer=layers, context_steps=context, lidar_tokenizer=tokenizer,
+                                policy_bins=policy_bins,
                                 mapping_decoder=mapping_decoder, mapping_range_weight=mapping_range_weight,
                                 mapping_polar_bins=mapping_polar_bins)  # fmt: skip
         _run(s, cfg, evaluate, deployments, max_steps, publish, eval_data)
@@ -290,6 +300,7 @@ def register(app: typer.Typer) -> None:
         context: int = typer.Option(None, "--context"),
         beam_stride: int = typer.Option(None, "--beam-stride"),
         sectors: int = common["sectors"],
+        tokenizer: str = common["tokenizer"],
         trunk: str = common["trunk"],
         stream_prefix: int = common["stream_prefix"],
         state_target: str = common["state_target"],

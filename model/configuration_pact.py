@@ -21,6 +21,8 @@ TrunkKind = Literal["window", "streaming"]
 TRUNK_KINDS: tuple[str, ...] = get_args(TrunkKind)
 StateTarget = Literal["token", "scan"]
 STATE_TARGETS: tuple[str, ...] = get_args(StateTarget)
+LidarTokenizer = Literal["pointnet", "scan_pair"]
+LIDAR_TOKENIZERS: tuple[str, ...] = get_args(LidarTokenizer)
 
 
 # The odometry head's name until December 2026. Checkpoints, bundles and reproduction results
@@ -91,6 +93,15 @@ class PactConfig:
     # the S pooled vectors, concatenated, go to the head MLP. 1 is the paper's global pool; a config
     # without the key (every checkpoint and bundle written before it existed) means 1.
     pointnet_sectors: int = 1
+    # "pointnet": the paper's, one scan per token. "scan_pair": a 1-D convolution over the kept beams
+    # of s_{t-1} and s_t stacked as channels (the first scan of a trajectory paired with itself), then
+    # flattened, so the token can carry the motion between them: two scans tokenized apart, by
+    # PointNet or by the same convolution, do not give a head one step's translation
+    # (docs/results/transfer.md). Serving takes one scan per token, so a scan_pair model trains and
+    # evaluates but does not export. A config without the key means "pointnet".
+    lidar_tokenizer: LidarTokenizer = "pointnet"
+    scan_pair_widths: tuple[int, ...] = (32, 64, 64, 128)  # conv channels; all but the first halve the beams
+    scan_pair_hidden: int = 256  # its MLP's hidden width, between the flattened features and the token
     image_size: int = 224  # rgb input side; bev uses bev_size
     bev_size: int = 200
     bev_extent_m: float = 15.0
@@ -147,6 +158,11 @@ class PactConfig:
     def cache_tokens(self) -> int:
         """Past tokens a streaming trunk keeps per layer for each robot: W - 1."""
         return self.window_tokens - 1
+
+    @property
+    def pairs_scans(self) -> bool:
+        """Whether the state tokenizer reads (s_{t-1}, s_t) instead of one observation."""
+        return self.lidar_tokenizer == "scan_pair"
 
     @property
     def num_points(self) -> int:
@@ -206,6 +222,18 @@ class PactConfig:
                 f"mapping_decoder must be {'|'.join(MAPPING_DECODERS)}, got {self.mapping_decoder!r}",
             ),
             (
+                self.lidar_tokenizer in LIDAR_TOKENIZERS,
+                f"lidar_tokenizer must be {'|'.join(LIDAR_TOKENIZERS)}, got {self.lidar_tokenizer!r}",
+            ),
+            (
+                self.lidar_tokenizer == "pointnet" or self.observation == "lidar",
+                f"lidar_tokenizer scan_pair needs lidar observations, got {self.observation!r}",
+            ),
+            (
+                len(self.scan_pair_widths) >= 1 and min(self.scan_pair_widths + (self.scan_pair_hidden,)) >= 1,
+                "scan_pair_widths needs at least one layer and every width must be >= 1",
+            ),
+            (
                 self.state_target in STATE_TARGETS,
                 f"state_target must be {'|'.join(STATE_TARGETS)}, got {self.state_target!r}",
             ),
@@ -248,7 +276,8 @@ class PactConfig:
             if scan_unknown:
                 raise ConfigError(f"unknown scan config keys: {', '.join(scan_unknown)}")
             data["scan"] = ScanConfig(**data["scan"])
-        for name in ("pointnet_point_mlp", "pointnet_head_mlp", "odometry_hidden", "odometry_scale"):
+        tuples = ("pointnet_point_mlp", "pointnet_head_mlp", "scan_pair_widths", "odometry_hidden", "odometry_scale")
+        for name in tuples:
             if name in data:
                 data[name] = tuple(data[name])
         return cls(**data).validate()

@@ -57,6 +57,15 @@ def pose_deltas(pose: np.ndarray) -> np.ndarray:
     return d.astype(np.float32)
 
 
+def tokenizer_inputs(observations: np.ndarray, scan_pairs: bool) -> np.ndarray:
+    """One trajectory's observations [T, ...] as its state tokenizer reads them: unchanged, or
+    with ``scan_pairs`` (PactConfig.pairs_scans) its scans [T, beams] as pairs [T, 2, beams] of
+    (s_{t-1}, s_t), the first scan paired with itself (no motion seen yet, as a robot's first)."""
+    if not scan_pairs:
+        return observations
+    return np.stack([np.concatenate([observations[:1], observations[:-1]]), observations], axis=1)
+
+
 def integrate_deltas(deltas: np.ndarray, start: np.ndarray) -> np.ndarray:
     """Inverse of :func:`pose_deltas`: chain [T, 3] deltas (row 0 ignored) from ``start`` -> [T, 3] poses."""
     poses = np.zeros((len(deltas), 3), dtype=np.float64)
@@ -143,15 +152,20 @@ class WindowDataset(Dataset):
     (False for steps before the episode's start, whose arrays are zeros): the trunk runs them
     without gradients into the cache the window then attends to, as a served robot's window
     attends to everything it sent before.
+
+    With ``scan_pairs`` the observations are the scan-pair tokenizer's [K, 2, beams] pairs
+    (:func:`tokenizer_inputs`), each step's scan with its episode's previous one.
     """
 
-    def __init__(self, episodes: list[EpisodeArrays], context_steps: int, prefix_steps: int = 0):
+    def __init__(
+        self, episodes: list[EpisodeArrays], context_steps: int, prefix_steps: int = 0, scan_pairs: bool = False
+    ):
         self.k, self.prefix = context_steps, prefix_steps
         usable = [e for e in episodes if len(e) >= context_steps]
         if not usable:
             raise ValueError(f"no episode has at least K={context_steps} steps")
         self.obs_key = OBSERVATION_KEYS["rgb" if usable[0].image is not None else "lidar"]
-        self.observations = np.concatenate([e.observations for e in usable])
+        self.observations = np.concatenate([tokenizer_inputs(e.observations, scan_pairs) for e in usable])
         self.action = np.concatenate([e.action for e in usable])
         labelled = any(e.target is not None for e in usable)  # then "action_target" is the policy's label
         self.target = np.concatenate([e.action if e.target is None else e.target for e in usable]) if labelled else None

@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from model.data import EpisodeArrays, integrate_deltas
+from model.data import EpisodeArrays, integrate_deltas, tokenizer_inputs
 from model.inference import PactPolicy
 from model.modeling_pact import PactModel, StreamingTrunk
 from sim.localmap import scan_cells
@@ -48,8 +48,9 @@ from sim.localmap import scan_cells
 
 @torch.no_grad()
 def tokenize_all(model: PactModel, ranges: np.ndarray, chunk: int = 512) -> torch.Tensor:
-    """[T, beams] scans -> [T, D] tokens, each scan tokenized once on its own."""
-    r = torch.from_numpy(np.ascontiguousarray(ranges, dtype=np.float32))
+    """One trajectory's [T, beams] scans -> [T, D] tokens, each step's tokenizer input (its scan,
+    or its scan pair) tokenized once on its own."""
+    r = torch.from_numpy(np.ascontiguousarray(tokenizer_inputs(ranges, model.cfg.pairs_scans), dtype=np.float32))
     return torch.cat([model.state_tokenizer(r[i : i + chunk]) for i in range(0, len(r), chunk)])
 
 

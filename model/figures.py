@@ -14,7 +14,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from model.configuration_pact import current_name  # noqa: E402
-from model.evaluation import EpisodeResult  # noqa: E402
+from model.evaluation import EpisodeResult, tokenize_all  # noqa: E402
 from model.modeling_pact import PactModel  # noqa: E402
 
 
@@ -79,7 +79,7 @@ def attention(model: PactModel, ranges: np.ndarray, actions: np.ndarray, path: P
     """Head-averaged causal attention of each layer over one K-step window (s_t, a_t interleaved)."""
     model.eval()
     k = model.cfg.context_steps
-    tokens = model.state_tokenizer(torch.from_numpy(np.ascontiguousarray(ranges[:k], dtype=np.float32)))
+    tokens = tokenize_all(model, ranges[:k])
     _, maps = model.trunk(tokens[None], torch.from_numpy(np.ascontiguousarray(actions[:k]))[None], need_weights=True)
     fig, axes = plt.subplots(1, len(maps), figsize=(3.2 * len(maps), 3.4), squeeze=False)
     for layer, (ax, w) in enumerate(zip(axes[0], maps, strict=True)):

@@ -54,6 +54,7 @@ class PactPolicy:
         self._window: deque[torch.Tensor] = deque(maxlen=k)  # tokens, or observations with retokenize
         self._actions: deque[torch.Tensor] = deque(maxlen=k)
         self._stream = StreamState(model.trunk) if self.streaming else None
+        self._previous_scan: torch.Tensor | None = None  # the scan-pair tokenizer's s_{t-1}
 
     @classmethod
     def from_checkpoint(cls, run_dir: str | Path, **options) -> PactPolicy:
@@ -73,6 +74,7 @@ class PactPolicy:
         """Forget the context: the next step starts a new trajectory."""
         self._window.clear()
         self._actions.clear()
+        self._previous_scan = None
         if self._stream is not None:
             self._stream = StreamState(self.model.trunk)
 
@@ -88,8 +90,17 @@ class PactPolicy:
         self._actions.append(torch.zeros(self.model.cfg.action_input_dim))
 
     def _observation(self, observation: np.ndarray) -> torch.Tensor:
+        """The newest observation as the tokenizer reads it (called once per step): a scan-pair
+        tokenizer's (s_{t-1}, s_t), the first scan of a trajectory paired with itself."""
         obs = torch.as_tensor(np.asarray(observation))
-        return obs if self.model.cfg.observation == "rgb" else obs.float()  # frames stay uint8
+        if self.model.cfg.observation == "rgb":
+            return obs  # frames stay uint8
+        obs = obs.float()
+        if not self.model.cfg.pairs_scans:
+            return obs
+        pair = torch.stack([obs if self._previous_scan is None else self._previous_scan, obs])
+        self._previous_scan = obs
+        return pair
 
     def _tokenize(self, observation: np.ndarray) -> torch.Tensor:
         return self.model.state_tokenizer(self._observation(observation)[None])[0]

@@ -34,7 +34,24 @@ def mlp(widths: list[int], *, final_activation: bool = False) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
-class PointNetTokenizer(nn.Module):
+class LidarTokenizer(nn.Module):
+    """What every LiDAR tokenizer shares: which beams it keeps and which of them are returns."""
+
+    def __init__(self, cfg: PactConfig):
+        super().__init__()
+        self.beam_stride = cfg.beam_stride
+        self.range_min = cfg.scan.range_min
+        self.range_max = cfg.scan.range_max
+
+    def returns(self, ranges: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """ranges [..., num_beams] metres -> (the kept beams over range_max, 0 where not a
+        return; which of them are returns). The tokenizers' input, and the scan state target."""
+        r = ranges[..., :: self.beam_stride]
+        valid = torch.isfinite(r) & (r >= self.range_min) & (r <= self.range_max)
+        return torch.where(valid, r, torch.zeros_like(r)) / self.range_max, valid
+
+
+class PointNetTokenizer(LidarTokenizer):
     """Raw LiDAR ranges -> XY points in the robot frame -> PointNet -> token.
 
     PointNet without its input/feature transform blocks, so the token keeps the scan's
@@ -51,25 +68,15 @@ class PointNetTokenizer(nn.Module):
     """
 
     def __init__(self, cfg: PactConfig):
-        super().__init__()
+        super().__init__(cfg)
         scan = cfg.scan
         angles = scan.angle_min + scan.angle_increment * torch.arange(scan.num_beams, dtype=torch.float64)
         angles = angles[:: cfg.beam_stride]
         self.register_buffer("cos", torch.cos(angles).float(), persistent=False)
         self.register_buffer("sin", torch.sin(angles).float(), persistent=False)
-        self.beam_stride = cfg.beam_stride
         self.sectors = cfg.pointnet_sectors
-        self.range_min = scan.range_min
-        self.range_max = scan.range_max
         self.point_mlp = mlp([2, *cfg.pointnet_point_mlp], final_activation=True)
         self.head_mlp = mlp([cfg.pointnet_sectors * cfg.pointnet_point_mlp[-1], *cfg.pointnet_head_mlp, cfg.n_embd])
-
-    def returns(self, ranges: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """ranges [..., num_beams] metres -> (the kept beams over range_max, 0 where not a
-        return; which of them are returns). The tokenizer's input, and the scan state target."""
-        r = ranges[..., :: self.beam_stride]
-        valid = torch.isfinite(r) & (r >= self.range_min) & (r <= self.range_max)
-        return torch.where(valid, r, torch.zeros_like(r)) / self.range_max, valid
 
     def forward(self, ranges: torch.Tensor) -> torch.Tensor:
         """ranges: [B, num_beams] float32 metres -> [B, n_embd]."""
@@ -87,6 +94,38 @@ class PointNetTokenizer(nn.Module):
         pooled = F.relu(features.amax(dim=1) + last.bias)
         pooled = pooled * valid.any(dim=1, keepdim=True).to(pooled.dtype)
         return self.head_mlp(pooled.view(b, -1))  # [B, S * C], sector by sector
+
+
+class ScanPairTokenizer(LidarTokenizer):
+    """(s_{t-1}, s_t) -> token: the two scans' kept beams and return masks as 4 channels of a 1-D
+    convolution along the beams, flattened and mapped to n_embd by an MLP.
+
+    Early fusion is the point: a convolution that sees both scans at each beam reads how far the
+    walls moved there, which a head comparing two separately pooled tokens cannot (a probe of
+    speed from token pairs: R^2 below 0 for PointNet and for this convolution on one scan,
+    0.4-0.65 for the pair; docs/results/transfer.md). Flattening, instead of pooling, keeps where
+    each feature is. A scan covering the full circle is padded circularly, so the beams at
+    -pi and +pi are neighbours.
+    """
+
+    def __init__(self, cfg: PactConfig):
+        super().__init__(cfg)
+        scan = cfg.scan
+        full_circle = abs(scan.num_beams * scan.angle_increment - 2 * math.pi) < scan.angle_increment / 2
+        layers: list[nn.Module] = []
+        channels, beams = 4, cfg.num_points
+        for i, width in enumerate(cfg.scan_pair_widths):
+            stride = 1 if i == 0 else 2
+            padding_mode = "circular" if full_circle else "zeros"
+            layers += [nn.Conv1d(channels, width, 5, stride, 2, padding_mode=padding_mode), nn.ReLU()]
+            channels, beams = width, (beams - 1) // stride + 1
+        self.conv = nn.Sequential(*layers)
+        self.head_mlp = mlp([channels * beams, cfg.scan_pair_hidden, cfg.n_embd])
+
+    def forward(self, pairs: torch.Tensor) -> torch.Tensor:
+        """pairs: [B, 2, num_beams] float32 metres, (s_{t-1}, s_t) -> [B, n_embd]."""
+        r, valid = self.returns(pairs)
+        return self.head_mlp(self.conv(torch.cat([r, valid.to(r.dtype)], dim=1)).flatten(1))
 
 
 class BasicBlock(nn.Module):
@@ -157,6 +196,8 @@ class RgbTokenizer(nn.Module):
 
 
 def build_state_tokenizer(cfg: PactConfig) -> nn.Module:
+    if cfg.pairs_scans:
+        return ScanPairTokenizer(cfg)
     if cfg.observation == "lidar":
         return PointNetTokenizer(cfg)
     if cfg.observation == "rgb":
@@ -666,7 +707,8 @@ class PactModel(nn.Module):
             nn.init.normal_(module.weight, std=0.02)
 
     def tokenize(self, observations: torch.Tensor) -> torch.Tensor:
-        """[B, T, *obs_shape] -> [B, T, D]: each observation tokenized on its own."""
+        """[B, T, *input_shape] -> [B, T, D]: each step's tokenizer input (its observation, or
+        the scan pair of model.data.tokenizer_inputs) tokenized on its own."""
         b, t = observations.shape[:2]
         tokens = self.state_tokenizer(observations.reshape(b * t, *observations.shape[2:]))
         return tokens.view(b, t, -1)

@@ -199,8 +199,10 @@ class PactLosses(nn.Module):
             if prefix_actions is not None:  # the cached past too, or the policy copies its clean actions from there
                 prefix_actions = self._corrupt(prefix_actions, noisy)
             policy_rows, dynamics_rows = noisy, ~noisy
+        observations = batch[OBSERVATION_KEYS[cfg.observation]]
+        scans = observations[..., 1, :] if cfg.pairs_scans else observations  # lidar: each step's own scan
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen_backbone):
-            tokens = model.tokenize(batch[OBSERVATION_KEYS[cfg.observation]])
+            tokens = model.tokenize(observations)
             xs, xa = model.split(model.trunk(tokens, actions_in, *streamed_prefix(model, batch, prefix_actions)))
         out: dict[str, torch.Tensor] = {}
         if "action" in self.terms:
@@ -216,7 +218,7 @@ class PactLosses(nn.Module):
             pred = model.state_head(xs_d[:, :-1], xa_d[:, :-1])
             if cfg.state_target == "scan":
                 # The next scan as the tokenizer reads it; a beam with no return has no target.
-                target, valid = model.state_tokenizer.returns(batch["ranges"][dynamics_rows])
+                target, valid = model.state_tokenizer.returns(scans[dynamics_rows])
                 target, valid, now = target[:, 1:], valid[:, 1:], target[:, :-1]
                 count = valid.sum().clamp(min=1)
                 out["state"] = ((pred - target).square() * valid).sum() / count
@@ -233,7 +235,7 @@ class PactLosses(nn.Module):
             head, x = model.heads["mapping"], xs[:, -target.shape[1] :].flatten(0, 1)
             out["mapping"] = F.binary_cross_entropy_with_logits(head(x), target.flatten(0, 1))
             if isinstance(head, PolarMappingHead) and cfg.observation == "lidar":  # its ranges also fit the scan
-                out["mapping_range"] = head.range_loss(x, batch["ranges"][:, -target.shape[1] :].flatten(0, 1))
+                out["mapping_range"] = head.range_loss(x, scans[:, -target.shape[1] :].flatten(0, 1))
         out["loss"] = sum(out[k] for k in self.terms if k in out)
         if "mapping_range" in out:
             out["loss"] = out["loss"] + cfg.mapping_range_weight * out["mapping_range"]
@@ -263,7 +265,9 @@ def validation_windows(settings: TrainSettings, cfg: PactConfig) -> WindowDatase
     """The "val" split's windows the checkpoints are scored on; None for data without one."""
     try:
         episodes = load_episodes(settings.data, "val")
-        return WindowDataset(episodes, cfg.context_steps, prefix_steps=stream_prefix_steps(cfg, settings))
+        return WindowDataset(
+            episodes, cfg.context_steps, prefix_steps=stream_prefix_steps(cfg, settings), scan_pairs=cfg.pairs_scans
+        )
     except ValueError:  # no val episodes, or none as long as a window
         return None
 
@@ -493,7 +497,12 @@ def train(
         if dataset_observation(extra)[:2] != dataset_observation(settings.data)[:2]:
             raise ValueError(f"--add-data {extra} was recorded with another sensor than {settings.data}")
         episodes += load_episodes(extra, "train")
-    data = WindowDataset(episodes, model.cfg.context_steps, prefix_steps=stream_prefix_steps(model.cfg, settings))
+    data = WindowDataset(
+        episodes,
+        model.cfg.context_steps,
+        prefix_steps=stream_prefix_steps(model.cfg, settings),
+        scan_pairs=model.cfg.pairs_scans,
+    )
     if data.local_map is None and settings.loss_terms() == ("mapping",):
         raise ValueError(f"{settings.data} has no map labels (imported without --map): nothing to finetune mapping on")
     maps = data.local_map is not None

@@ -4,9 +4,13 @@ simulator, expert and recorder (``sim.record``), so the tests read exactly the o
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from sim.record import RecordConfig, record_dataset
 from sim.simulator import load_map
+
+if TYPE_CHECKING:
+    from model.training import PactLosses
 
 
 def record(root: Path, episodes: int = 20, max_steps: int = 60, map_seed: int = 1, seed: int = 0) -> Path:
@@ -28,3 +32,20 @@ def tiny_config(**overrides):
         beam_stride=8, dropout=0.0,
     )  # fmt: skip
     return preset("small", **{**base, **overrides})
+
+
+def fit_one_batch(losses: PactLosses, batch: dict, steps: int) -> tuple[dict[str, float], dict[str, float]]:
+    """Every loss term before and after ``steps`` AdamW steps on one batch."""
+    import torch  # lazily, as tiny_config: the sim tests import this module too
+
+    opt = torch.optim.AdamW(losses.parameters(), lr=3e-3)
+    with torch.no_grad():
+        first = {k: float(v) for k, v in losses(batch).items()}
+    for _ in range(steps):
+        out = losses(batch)
+        opt.zero_grad()
+        out["loss"].backward()
+        opt.step()
+    with torch.no_grad():
+        last = {k: float(v) for k, v in losses(batch).items()}
+    return first, last

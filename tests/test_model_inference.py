@@ -31,6 +31,12 @@ def model():
 
 
 @pytest.fixture(scope="module")
+def pair_model():
+    torch.manual_seed(0)
+    return PactModel(tiny_config(lidar_tokenizer="scan_pair")).eval()
+
+
+@pytest.fixture(scope="module")
 def streaming_model():
     torch.manual_seed(0)
     return PactModel(tiny_config(trunk="streaming")).eval()
@@ -42,11 +48,12 @@ def _drive(policy: PactPolicy, episode, steps: int) -> list:
 
 @pytest.mark.parametrize(
     ("trunk", "retokenize"),
-    [("window", False), ("window", True), ("streaming", False)],
-    ids=["tokens", "retokenize", "streaming"],
+    [("window", False), ("window", True), ("streaming", False), ("scan_pair", False), ("scan_pair", True)],
+    ids=["tokens", "retokenize", "streaming", "scan-pair-tokens", "scan-pair-retokenize"],
 )
 def test_each_step_equals_the_rolling_evaluation(request, episode, trunk, retokenize):
-    model = request.getfixturevalue("model" if trunk == "window" else "streaming_model")
+    """scan_pair: the policy pairs each scan with the one it stepped before, as evaluation does."""
+    model = request.getfixturevalue({"window": "model", "streaming": "streaming_model"}.get(trunk, "pair_model"))
     n = 3 * model.cfg.context_steps + 3  # past several windows: a streaming cache has slid by then
     with torch.no_grad():
         out = rolling_outputs(model, tokenize_all(model, episode.ranges[:n]), torch.from_numpy(episode.action[:n]))

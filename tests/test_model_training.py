@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from model_fixtures import record, tiny_config
+from model_fixtures import fit_one_batch, record, tiny_config
 from safetensors.torch import load_file
 
 from model.checkpoint import load_checkpoint
@@ -106,27 +106,12 @@ def _streaming_model() -> PactModel:
     return PactModel(tiny_config(trunk="streaming"))
 
 
-def _fit(losses: PactLosses, batch: dict, steps: int) -> tuple[dict[str, float], dict[str, float]]:
-    """Every loss term before and after ``steps`` AdamW steps on one batch."""
-    opt = torch.optim.AdamW(losses.parameters(), lr=3e-3)
-    with torch.no_grad():
-        first = {k: float(v) for k, v in losses(batch).items()}
-    for _ in range(steps):
-        out = losses(batch)
-        opt.zero_grad()
-        out["loss"].backward()
-        opt.step()
-    with torch.no_grad():
-        last = {k: float(v) for k, v in losses(batch).items()}
-    return first, last
-
-
 @pytest.mark.parametrize("policy_bins", [0, 27], ids=["regressed-policy", "binned-policy"])
 def test_tiny_model_overfits_a_tiny_batch(dataset, policy_bins):
     torch.manual_seed(0)
     model = PactModel(tiny_config(policy_bins=policy_bins))
     losses = PactLosses(model, ("state", "action", "odometry", "mapping"))
-    first, last = _fit(losses, _batch(dataset, model.cfg.context_steps), 150)
+    first, last = fit_one_batch(losses, _batch(dataset, model.cfg.context_steps), 150)
     assert last["loss"] < 0.4 * first["loss"], (first, last)
     for term in ("action", "state", "odometry", "mapping"):
         assert last[term] < 0.7 * first[term], (term, first[term], last[term])
@@ -158,7 +143,7 @@ def test_scan_state_target_is_the_next_scan_over_its_returns_only(dataset):
         blind["ranges"][:, 2:, 0] = cfg.scan.range_max + 5.0
         returns[:, 1:, 0] = False
         assert float(losses(blind)["state"]) == pytest.approx(float(error[returns].mean()), rel=1e-5)
-    first, last = _fit(PactLosses(model, ("state", "action")), batch, 100)
+    first, last = fit_one_batch(PactLosses(model, ("state", "action")), batch, 100)
     assert last["state"] < 0.5 * first["state"], (first, last)
 
 
@@ -170,7 +155,7 @@ def test_scan_state_target_is_for_lidar_only():
 def test_tiny_polar_mapping_head_fits_a_tiny_batch_through_its_renderer(dataset):
     torch.manual_seed(0)
     model = PactModel(tiny_config(mapping_decoder="polar"))
-    first, last = _fit(PactLosses(model, ("mapping",)), _batch(dataset, model.cfg.context_steps, n=8), 40)
+    first, last = fit_one_batch(PactLosses(model, ("mapping",)), _batch(dataset, model.cfg.context_steps, n=8), 40)
     assert last["loss"] == pytest.approx(last["mapping"] + last["mapping_range"])  # both terms train
     assert last["mapping"] < 0.7 * first["mapping"], (first, last)
     assert last["mapping_range"] < first["mapping_range"] - 0.5, (first, last)  # nats: ranges placed, scales shrunk
@@ -304,7 +289,7 @@ def test_a_tiny_streaming_model_trains_with_its_cached_prefix(dataset):
     with torch.no_grad():  # the prefix is seen: the same window after another past embeds differently
         cut = {**batch, "prefix_valid": torch.zeros_like(batch["prefix_valid"])}
         assert losses.eval()(batch)["loss"] != losses(cut)["loss"]
-    first, last = _fit(losses.train(), batch, 150)
+    first, last = fit_one_batch(losses.train(), batch, 150)
     assert last["loss"] < 0.4 * first["loss"], (first, last)
 
 
