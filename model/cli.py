@@ -61,7 +61,8 @@ def _from_scratch(mode: str, o: dict):
                         policy_bins=o["policy_bins"], mapping_decoder=o["mapping_decoder"],
                         mapping_range_weight=o["mapping_range_weight"],
                         mapping_polar_bins=o["mapping_polar_bins"], trunk=o["trunk"],
-                        state_target=o["state_target"], lidar_tokenizer=o["tokenizer"])  # fmt: skip
+                        state_target=o["state_target"], lidar_tokenizer=o["tokenizer"],
+                        tokenizer_init=o["tokenizer_init"])  # fmt: skip
     return settings, cfg
 
 
@@ -162,6 +163,12 @@ def register(app: typer.Typer) -> None:
             help="lidar state tokenizer: pointnet (the paper's, one scan per token) | scan_pair (a convolution over "
             "s_{t-1} and s_t together, so the token can carry the motion; trains and evaluates, does not export)",
         ),
+        "tokenizer_init": typer.Option(
+            None,
+            "--tokenizer-init",
+            help="how a new model's state tokenizer starts: pytorch (PyTorch's fan-in default) | he (He normal for "
+            "ReLU, zero biases: tokens keep their scale through the stack)",
+        ),
         "stream_prefix": typer.Option(
             None,
             "--stream-prefix",
@@ -203,6 +210,7 @@ def register(app: typer.Typer) -> None:
         beam_stride: int = typer.Option(None, "--beam-stride", help="override the tokenizer's beam subsampling"),
         sectors: int = common["sectors"],
         tokenizer: str = common["tokenizer"],
+        tokenizer_init: str = common["tokenizer_init"],
         trunk: str = common["trunk"],
         stream_prefix: int = common["stream_prefix"],
         state_target: str = common["state_target"],
@@ -239,6 +247,7 @@ def register(app: typer.Typer) -> None:
         layers: int = typer.Option(None, "--layers", help="for --init scratch: number of layers"),
         context: int = typer.Option(None, "--context", help="for --init scratch: K"),
         tokenizer: str = common["tokenizer"],
+        tokenizer_init: str = common["tokenizer_init"],
         policy_bins: int = common["policy_bins"],
         mapping_decoder: str = common["mapping_decoder"],
         mapping_range_weight: float = common["mapping_range_weight"],
@@ -268,6 +277,7 @@ def register(app: typer.Typer) -> None:
             "--layers": layers,
             "--context": context,
             "--tokenizer": tokenizer,
+            "--tokenizer-init": tokenizer_init,
             "--policy-bins": policy_bins,
             "--mapping-decoder": mapping_decoder,
             "--mapping-range-weight": mapping_range_weight,
@@ -285,6 +295,7 @@ def register(app: typer.Typer) -> None:
         cfg = None
         if scratch:
             cfg = _model_config(preset_name, n_layer=layers, context_steps=context, lidar_tokenizer=tokenizer,
+                                tokenizer_init=tokenizer_init,
                                 policy_bins=policy_bins,
                                 mapping_decoder=mapping_decoder, mapping_range_weight=mapping_range_weight,
                                 mapping_polar_bins=mapping_polar_bins)  # fmt: skip
@@ -301,6 +312,7 @@ def register(app: typer.Typer) -> None:
         beam_stride: int = typer.Option(None, "--beam-stride"),
         sectors: int = common["sectors"],
         tokenizer: str = common["tokenizer"],
+        tokenizer_init: str = common["tokenizer_init"],
         trunk: str = common["trunk"],
         stream_prefix: int = common["stream_prefix"],
         state_target: str = common["state_target"],

@@ -23,6 +23,8 @@ StateTarget = Literal["token", "scan"]
 STATE_TARGETS: tuple[str, ...] = get_args(StateTarget)
 LidarTokenizer = Literal["pointnet", "scan_pair"]
 LIDAR_TOKENIZERS: tuple[str, ...] = get_args(LidarTokenizer)
+TokenizerInit = Literal["pytorch", "he"]
+TOKENIZER_INITS: tuple[str, ...] = get_args(TokenizerInit)
 
 
 # The odometry head's name until December 2026. Checkpoints, bundles and reproduction results
@@ -102,6 +104,14 @@ class PactConfig:
     lidar_tokenizer: LidarTokenizer = "pointnet"
     scan_pair_widths: tuple[int, ...] = (32, 64, 64, 128)  # conv channels; all but the first halve the beams
     scan_pair_hidden: int = 256  # its MLP's hidden width, between the flattened features and the token
+    # How the state tokenizer's convolutions and linear layers start. "pytorch": PyTorch's fan-in
+    # uniform default, which scales each layer's output by about 1/sqrt(3) of a ReLU-preserving
+    # init, so a random scan-pair token barely varies (1e-3 per feature between scans). "he": He
+    # (Kaiming) normal for ReLU with zero biases, which keeps the scale through the stack (0.2 per
+    # feature); the control for "a pretrained start is only a better-scaled one"
+    # (docs/results/transfer.md). Only a model built from scratch reads it; a config without the key
+    # means "pytorch".
+    tokenizer_init: TokenizerInit = "pytorch"
     image_size: int = 224  # rgb input side; bev uses bev_size
     bev_size: int = 200
     bev_extent_m: float = 15.0
@@ -232,6 +242,10 @@ class PactConfig:
             (
                 len(self.scan_pair_widths) >= 1 and min(self.scan_pair_widths + (self.scan_pair_hidden,)) >= 1,
                 "scan_pair_widths needs at least one layer and every width must be >= 1",
+            ),
+            (
+                self.tokenizer_init in TOKENIZER_INITS,
+                f"tokenizer_init must be {'|'.join(TOKENIZER_INITS)}, got {self.tokenizer_init!r}",
             ),
             (
                 self.state_target in STATE_TARGETS,

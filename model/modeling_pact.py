@@ -690,12 +690,15 @@ class PactModel(nn.Module):
             {"policy": PolicyHead(cfg), "odometry": OdometryHead(cfg), "mapping": build_mapping_head(cfg)}
         )
         # GPT-style N(0, 0.02) init for the transformer, the embeddings and the heads; the
-        # tokenizers keep PyTorch's fan-in init so their tokens are O(1) next to the position
-        # embeddings instead of vanishing through several 0.02-scaled layers.
+        # tokenizers keep PyTorch's fan-in init (or He's, cfg.tokenizer_init) so their tokens are
+        # O(1) next to the position embeddings instead of vanishing through several 0.02-scaled layers.
         tokenizers = {id(m) for part in (self.state_tokenizer, self.trunk.action_tokenizer) for m in part.modules()}
         for module in self.modules():
             if id(module) not in tokenizers:
                 self._init_weights(module)
+        if cfg.tokenizer_init == "he":
+            for module in self.state_tokenizer.modules():
+                self._init_he(module)
 
     @staticmethod
     def _init_weights(module: nn.Module) -> None:
@@ -705,6 +708,13 @@ class PactModel(nn.Module):
                 nn.init.zeros_(module.bias)
         elif isinstance(module, nn.Embedding):
             nn.init.normal_(module.weight, std=0.02)
+
+    @staticmethod
+    def _init_he(module: nn.Module) -> None:
+        if isinstance(module, (nn.Linear, nn.Conv1d, nn.Conv2d)):
+            nn.init.kaiming_normal_(module.weight, nonlinearity="relu")
+            if module.bias is not None:
+                nn.init.zeros_(module.bias)
 
     def tokenize(self, observations: torch.Tensor) -> torch.Tensor:
         """[B, T, *input_shape] -> [B, T, D]: each step's tokenizer input (its observation, or

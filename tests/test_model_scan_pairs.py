@@ -106,3 +106,24 @@ def test_config_checks_and_old_configs_mean_pointnet(tmp_path):
     with pytest.raises(ExportError, match="scan_pair"):
         export_bundle(_model(), tmp_path / "bundle")
     assert not (tmp_path / "bundle").exists()
+
+
+def test_he_init_keeps_the_motion_in_a_random_token_and_touches_only_the_tokenizer():
+    """PyTorch's default init shrinks every layer, so a random pair token hardly moves with the
+    scans; He's keeps the scale. The rest of the model starts the same under either."""
+    torch.manual_seed(1)
+    now = torch.rand(64, 720) * 4 + 0.5
+    pairs, still = torch.stack([now + 0.05, now], 1), torch.stack([now, now], 1)
+    models = {init: _model(tokenizer_init=init) for init in ("pytorch", "he")}
+    with torch.no_grad():
+        motion = {
+            k: (m.state_tokenizer(pairs) - m.state_tokenizer(still)).norm(dim=1).mean() for k, m in models.items()
+        }
+    assert motion["he"] > 20 * motion["pytorch"], motion
+    he, default = (dict(m.named_parameters()) for m in models.values())
+    for name, p in he.items():
+        assert torch.equal(p, default[name]) != name.startswith("state_tokenizer."), name
+    with pytest.raises(ConfigError, match="tokenizer_init"):
+        tiny_config(tokenizer_init="xavier")
+    old = {k: v for k, v in tiny_config().to_dict().items() if k != "tokenizer_init"}
+    assert PactConfig.from_dict(old).tokenizer_init == "pytorch"
