@@ -105,8 +105,8 @@ class PactConfig:
     scan_pair_widths: tuple[int, ...] = (32, 64, 64, 128)  # conv channels; all but the first halve the beams
     scan_pair_hidden: int = 256  # its MLP's hidden width, between the flattened features and the token
     # How the state tokenizer's convolutions and linear layers start. "pytorch": PyTorch's fan-in
-    # uniform default, which scales each layer's output by about 1/sqrt(3) of a ReLU-preserving
-    # init, so a random scan-pair token barely varies (1e-3 per feature between scans). "he": He
+    # uniform default, whose weights (std 1/sqrt(3 fan_in)) are 1/sqrt(6) of a ReLU-preserving
+    # init's, so a random scan-pair token barely varies (1e-3 per feature between scans). "he": He
     # (Kaiming) normal for ReLU with zero biases, which keeps the scale through the stack (0.2 per
     # feature); the control for "a pretrained start is only a better-scaled one"
     # (docs/results/transfer.md). Only a model built from scratch reads it; a config without the key
