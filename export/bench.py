@@ -80,9 +80,11 @@ def run_benchmark(
     repeats: int,
     variants: list[str],
     out: Path | None = None,
+    tokenizer: str | None = None,
 ) -> list[dict]:
     """Time every (graph, depth, batch, runtime) cell, print the table, return the rows; with
-    ``out``, also write ``bench.json`` and a plot ``bench.png`` of trunk latency vs depth there."""
+    ``out``, also write ``bench.json`` and a plot ``bench.png`` of trunk latency vs depth there.
+    ``tokenizer`` replaces the preset's LiDAR tokenizer (``PactConfig.lidar_tokenizer``)."""
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown:
         raise SystemExit(f"unknown variant(s) {', '.join(unknown)}; choose from {', '.join(VARIANTS)}")
@@ -95,7 +97,8 @@ def run_benchmark(
     with tempfile.TemporaryDirectory(prefix="pact-bench-") as tmp:
         for n_layer in layers:
             torch.manual_seed(0)
-            model = PactModel(preset(preset_name, n_layer=n_layer)).eval()
+            overrides = {} if tokenizer is None else {"lidar_tokenizer": tokenizer}
+            model = PactModel(preset(preset_name, n_layer=n_layer, **overrides)).eval()
             bundle_dir = export_bundle(model, Path(tmp) / f"L{n_layer}", verify=False, bf16="bf16" in variants)
             bundle = load_bundle(bundle_dir, intra_op_threads=threads, cache=False)
             modules = graph_modules(model)
@@ -118,10 +121,12 @@ def run_benchmark(
                     progress.update()
     progress.close()
     extra = [v for v in variants if v != "fp32"]
-    _print_table(rows, preset_name, threads, repeats, extra)
+    label = preset_name if tokenizer is None else f"{preset_name} ({tokenizer} tokenizer)"
+    _print_table(rows, label, threads, repeats, extra)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-        meta = {"preset": preset_name, "threads": threads, "repeats": repeats, "load_average": os.getloadavg()}
+        meta = {"preset": preset_name, "tokenizer": tokenizer, "threads": threads, "repeats": repeats}
+        meta["load_average"] = os.getloadavg()
         (out / "bench.json").write_text(json.dumps({**meta, "rows": rows}, indent=2) + "\n")
         _plot(rows, ["torch", "ort", *extra], out / "bench.png", preset_name)
     return rows

@@ -94,6 +94,9 @@ def register(app: typer.Typer) -> None:
         layers: str = typer.Option("3,6,12,24", help="Trunk depths of the paper preset to benchmark."),
         batches: str = typer.Option("1,8,32", help="Batch sizes."),
         preset_name: str = typer.Option("paper", "--preset", help="Model preset (random weights)."),
+        tokenizer: str = typer.Option(
+            None, "--tokenizer", help="LiDAR tokenizer instead of the preset's: pointnet | scan_pair (s_{t-1}, s_t)."
+        ),
         threads: int = typer.Option(1, help="ONNX Runtime intra-op threads and torch threads."),
         repeats: int = typer.Option(20, help="Timed runs per cell (after warm-up); the median is reported."),
         variants: str = typer.Option(
@@ -132,6 +135,7 @@ def register(app: typer.Typer) -> None:
             return
         run_benchmark(
             preset_name=preset_name,
+            tokenizer=tokenizer,
             layers=[int(x) for x in _split([layers])],
             batches=[int(x) for x in _split([batches])],
             threads=threads,

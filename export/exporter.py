@@ -48,6 +48,7 @@ from export.spec import (
     VARIANT_GRAPHS,
     GraphSpec,
     graph_specs,
+    observation_shape,
     variant_file,
 )
 from export.verify import TOLERANCE, ParityError, Recording, check_parity, load_recording
@@ -144,7 +145,7 @@ def build_manifest(
         "context_steps": cfg.context_steps,
         "n_embd": cfg.n_embd,
         "action_dim": cfg.action_input_dim,
-        "observation_shape": list(specs["tokenizer"].inputs[0].shape[1:]),
+        "observation_shape": list(observation_shape(cfg)),  # one step's, as a robot sends it
         "opset": opset,
         "exporter": "torch.onnx.export (TorchScript, dynamo=False, dynamic_axes on batch)",
         "versions": _versions(),
@@ -291,11 +292,6 @@ def export_bundle(
     if unknown:
         raise ExportError(f"unknown head(s) {', '.join(unknown)}; heads are {', '.join(HEAD_GRAPHS)}")
     names = [*TRUNK_GRAPHS, *heads]
-    if model.cfg.pairs_scans:
-        raise ExportError(
-            "this model's tokenizer is scan_pair, which reads the previous scan with each new one; the server "
-            "tokenizes one scan per token, so only pointnet models export (docs/model.md)"
-        )
     if (int8 or bf16) and model.cfg.trunk == "streaming":
         raise ExportError("int8 and bf16 variants are for the window trunk; this model's trunk is streaming")
     recording = None

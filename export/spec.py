@@ -101,12 +101,20 @@ def observation_shape(cfg: PactConfig) -> tuple[int, ...]:
     return (cfg.image_size, cfg.image_size, 3)  # rgb: a decoded frame, HWC, float32 0..255 (RgbTokenizer)
 
 
+def tokenizer_input_shape(cfg: PactConfig) -> tuple[int, ...]:
+    """What the tokenizer graph takes per row: one observation, or a scan-pair tokenizer's
+    (s_{t-1}, s_t) [2, num_beams] (model/observations.py builds them)."""
+    if cfg.pairs_scans:
+        return (2, cfg.scan.num_beams)
+    return observation_shape(cfg)
+
+
 def graph_specs(cfg: PactConfig) -> dict[str, GraphSpec]:
     """Every graph a bundle of ``cfg`` can hold, keyed by graph name."""
     b, d, a = BATCH, cfg.n_embd, cfg.action_input_dim
     specs = [
         GraphSpec(
-            "tokenizer", (TensorSpec("observation", (b, *observation_shape(cfg))),), (TensorSpec("token", (b, d)),)
+            "tokenizer", (TensorSpec("observation", (b, *tokenizer_input_shape(cfg))),), (TensorSpec("token", (b, d)),)
         ),
         trunk_spec(cfg),
         GraphSpec("policy", (TensorSpec("state", (b, d)),), (TensorSpec("action", (b, a)),)),

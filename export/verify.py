@@ -24,9 +24,10 @@ import torch
 
 from export.bundle import Bundle
 from export.modules import graph_modules
-from export.spec import empty_cache, observation_shape, trunk_spec
+from export.spec import empty_cache, observation_shape, tokenizer_input_shape, trunk_spec
 from model.configuration_pact import PactConfig
 from model.modeling_pact import ROTARY_PERIOD, PactModel, StreamingTrunk
+from model.observations import tokenizer_inputs
 
 TOLERANCE = 1e-4  # max abs difference, fp32
 BATCHES = (1, 32)
@@ -148,6 +149,14 @@ def random_observations(cfg: PactConfig, batch: int, rng: np.random.Generator) -
     return rng.random((batch, 1, cfg.bev_size, cfg.bev_size), dtype=np.float32)
 
 
+def random_tokenizer_inputs(cfg: PactConfig, batch: int, rng: np.random.Generator) -> np.ndarray:
+    """``batch`` rows of what the tokenizer graph takes: random observations, or pairs of two
+    unrelated random scans (motion no robot makes, which the graph must still get right)."""
+    if cfg.pairs_scans:
+        return random_observations(cfg, 2 * batch, rng).reshape(batch, *tokenizer_input_shape(cfg))
+    return random_observations(cfg, batch, rng)
+
+
 def _actions(cfg: PactConfig, steering: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """[..., A] actions: steering for continuous, one-hot of a random choice for discrete."""
     if cfg.action == "continuous":
@@ -159,12 +168,14 @@ def _actions(cfg: PactConfig, steering: np.ndarray, rng: np.random.Generator) ->
 @torch.no_grad()
 def chained_inputs(model: PactModel, observations: np.ndarray, actions: np.ndarray) -> dict[str, tuple]:
     """Inputs for every graph from one trajectory of ``batch + K - 1`` observations and actions,
-    chained through the PyTorch model the way the server chains the graphs: sliding K-step
+    chained through the PyTorch model the way the server chains the graphs (a scan-pair
+    tokenizer's rows: each scan with the one before, the first with itself): sliding K-step
     windows of the trajectory's tokens (newest action slot zero), then the trunk's embeddings
     X(s_t), X(s_{t-1}), X(a_{t-1}) of each window's newest step for the heads. A streaming
     trunk's row i is the cache after the window's first K - 1 steps, then its newest step."""
     k = model.cfg.context_steps
     batch = len(observations) - k + 1
+    observations = tokenizer_inputs(observations, model.cfg.pairs_scans)
     tokens = model.state_tokenizer(torch.from_numpy(observations)).numpy()
     windows = np.stack([tokens[i : i + k] for i in range(batch)])
     window_actions = np.stack([actions[i : i + k] for i in range(batch)]).astype(np.float32)
@@ -250,7 +261,7 @@ def random_inputs(cfg: PactConfig, batch: int, rng: np.random.Generator) -> dict
         position = rng.integers(0, ROTARY_PERIOD, batch).astype(np.float32)
         trunk = (trunk[0][:, :3], trunk[1][:, :3], normal(*spec.inputs[2].concrete_shape(batch)), mask, position)
     return {
-        "tokenizer": (random_observations(cfg, batch, rng),),
+        "tokenizer": (random_tokenizer_inputs(cfg, batch, rng),),
         "trunk": trunk,
         "policy": (normal(batch, d),),
         "odometry": (normal(batch, d), normal(batch, d), normal(batch, d)),
@@ -315,6 +326,6 @@ def _episode_parity(model: PactModel, graph, rng: np.random.Generator, recording
         observations = box_room_scans(cfg, poses, rng) if cfg.observation == "lidar" else None
         observations = random_observations(cfg, n, rng) if observations is None else observations
         actions = _actions(cfg, steering, rng)
-    tokens = model.state_tokenizer(torch.from_numpy(observations)).numpy()
+    tokens = model.state_tokenizer(torch.from_numpy(tokenizer_inputs(observations, cfg.pairs_scans))).numpy()
     diff, scale = streamed_episode(model.trunk, graph, tokens, np.ascontiguousarray(actions, np.float32))
     return ParityResult("trunk", "episode", 1, diff, scale)

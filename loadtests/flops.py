@@ -95,9 +95,9 @@ def _one_observation(cfg):
     """[1, 1, *observation] as the tokenizer graph takes it (export.spec owns the shapes)."""
     import torch
 
-    from export.spec import observation_shape
+    from export.spec import tokenizer_input_shape
 
-    return torch.full((1, 1, *observation_shape(cfg)), 5.0)
+    return torch.full((1, 1, *tokenizer_input_shape(cfg)), 5.0)
 
 
 def gemm_peak_gflops(threads: int, n: int = 1024, seconds: float = 1.0) -> float:

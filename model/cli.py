@@ -161,7 +161,7 @@ def register(app: typer.Typer) -> None:
             None,
             "--tokenizer",
             help="lidar state tokenizer: pointnet (the paper's, one scan per token) | scan_pair (a convolution over "
-            "s_{t-1} and s_t together, so the token can carry the motion; trains and evaluates, does not export)",
+            "s_{t-1} and s_t together, so the token can carry the motion; the server keeps each robot's previous scan)",
         ),
         "tokenizer_init": typer.Option(
             None,

@@ -99,8 +99,9 @@ class PactConfig:
     # of s_{t-1} and s_t stacked as channels (the first scan of a trajectory paired with itself), then
     # flattened, so the token can carry the motion between them: two scans tokenized apart, by
     # PointNet or by the same convolution, do not give a head one step's translation
-    # (docs/results/transfer.md). Serving takes one scan per token, so a scan_pair model trains and
-    # evaluates but does not export. A config without the key means "pointnet".
+    # (docs/results/transfer.md). Its exported tokenizer graph takes the pairs [B, 2, beams]; the
+    # backbone pairs each robot's scans as they arrive (model/observations.py). A config without
+    # the key means "pointnet".
     lidar_tokenizer: LidarTokenizer = "pointnet"
     scan_pair_widths: tuple[int, ...] = (32, 64, 64, 128)  # conv channels; all but the first halve the beams
     scan_pair_hidden: int = 256  # its MLP's hidden width, between the flattened features and the token

@@ -17,6 +17,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
+from model.observations import tokenizer_inputs
+
 OBSERVATION_KEYS = {"lidar": "ranges", "rgb": "image"}  # a batch's key for each observation kind
 
 
@@ -55,15 +57,6 @@ def pose_deltas(pose: np.ndarray) -> np.ndarray:
     d[1:, 1] = -s * dx + c * dy
     d[1:, 2] = wrap_angle(pose[1:, 2] - pose[:-1, 2])
     return d.astype(np.float32)
-
-
-def tokenizer_inputs(observations: np.ndarray, scan_pairs: bool) -> np.ndarray:
-    """One trajectory's observations [T, ...] as its state tokenizer reads them: unchanged, or
-    with ``scan_pairs`` (PactConfig.pairs_scans) its scans [T, beams] as pairs [T, 2, beams] of
-    (s_{t-1}, s_t), the first scan paired with itself (no motion seen yet, as a robot's first)."""
-    if not scan_pairs:
-        return observations
-    return np.stack([np.concatenate([observations[:1], observations[:-1]]), observations], axis=1)
 
 
 def integrate_deltas(deltas: np.ndarray, start: np.ndarray) -> np.ndarray:
@@ -154,7 +147,7 @@ class WindowDataset(Dataset):
     attends to everything it sent before.
 
     With ``scan_pairs`` the observations are the scan-pair tokenizer's [K, 2, beams] pairs
-    (:func:`tokenizer_inputs`), each step's scan with its episode's previous one.
+    (:func:`model.observations.tokenizer_inputs`), each step's scan with its episode's previous one.
     """
 
     def __init__(

@@ -40,9 +40,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from model.data import EpisodeArrays, integrate_deltas, tokenizer_inputs
+from model.data import EpisodeArrays, integrate_deltas
 from model.inference import PactPolicy
 from model.modeling_pact import PactModel, StreamingTrunk
+from model.observations import tokenizer_inputs
 from sim.localmap import scan_cells
 
 

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from model.modeling_pact import HEAD_NAMES, PactModel, StreamingTrunk
+from model.observations import pair_with_previous
 
 
 @dataclass(frozen=True)
@@ -54,7 +55,7 @@ class PactPolicy:
         self._window: deque[torch.Tensor] = deque(maxlen=k)  # tokens, or observations with retokenize
         self._actions: deque[torch.Tensor] = deque(maxlen=k)
         self._stream = StreamState(model.trunk) if self.streaming else None
-        self._previous_scan: torch.Tensor | None = None  # the scan-pair tokenizer's s_{t-1}
+        self._previous_scan: np.ndarray | None = None  # the scan-pair tokenizer's s_{t-1}
 
     @classmethod
     def from_checkpoint(cls, run_dir: str | Path, **options) -> PactPolicy:
@@ -92,15 +93,14 @@ class PactPolicy:
     def _observation(self, observation: np.ndarray) -> torch.Tensor:
         """The newest observation as the tokenizer reads it (called once per step): a scan-pair
         tokenizer's (s_{t-1}, s_t), the first scan of a trajectory paired with itself."""
-        obs = torch.as_tensor(np.asarray(observation))
         if self.model.cfg.observation == "rgb":
-            return obs  # frames stay uint8
-        obs = obs.float()
+            return torch.as_tensor(np.asarray(observation))  # frames stay uint8
+        scan = np.asarray(observation, dtype=np.float32)
         if not self.model.cfg.pairs_scans:
-            return obs
-        pair = torch.stack([obs if self._previous_scan is None else self._previous_scan, obs])
-        self._previous_scan = obs
-        return pair
+            return torch.from_numpy(scan)
+        pair = pair_with_previous(self._previous_scan, scan)
+        self._previous_scan = scan
+        return torch.from_numpy(pair)
 
     def _tokenize(self, observation: np.ndarray) -> torch.Tensor:
         return self.model.state_tokenizer(self._observation(observation)[None])[0]

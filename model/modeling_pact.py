@@ -718,7 +718,7 @@ class PactModel(nn.Module):
 
     def tokenize(self, observations: torch.Tensor) -> torch.Tensor:
         """[B, T, *input_shape] -> [B, T, D]: each step's tokenizer input (its observation, or
-        the scan pair of model.data.tokenizer_inputs) tokenized on its own."""
+        the scan pair of model.observations.tokenizer_inputs) tokenized on its own."""
         b, t = observations.shape[:2]
         tokens = self.state_tokenizer(observations.reshape(b * t, *observations.shape[2:]))
         return tokens.view(b, t, -1)

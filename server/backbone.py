@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from model.observations import pair_with_previous, tokenizer_inputs
 from server import protocol as p
 from server import stream
 from server.ownership import Members
@@ -95,7 +96,7 @@ class PendingScan:
 
     scan: p.Scan | p.Image  # the message: seq, stamps
     recv_ns: int
-    observation: np.ndarray  # what the tokenizer takes: ranges [num_beams], or pixels uint8 [H, W, 3]
+    observation: np.ndarray  # what the tokenizer takes: ranges [num_beams] or a pair [2, num_beams], or pixels
     action: np.ndarray  # a_{t-1} as the trunk takes it: [action_dim], one-hot for discrete actions
 
 
@@ -124,6 +125,7 @@ class BackboneCore:
         self.observation = cfg.observation
         self.image_size = cfg.image_size
         self.scan_cfg = cfg.scan
+        self.pairs_scans = cfg.pairs_scans  # the tokenizer reads (s_{t-1}, s_t): each robot's previous scan is kept
         # A streaming trunk (cfg.trunk == "streaming") keeps a cache per robot instead of a window
         # (server/stream.py); everything else here is the same for both.
         self.streaming = cfg.trunk == "streaming"
@@ -178,6 +180,10 @@ class BackboneCore:
             if window.admit(pending.scan.seq, pending.scan.reset_pose):  # restarted: earlier ones are void
                 self.pending.pop(robot, None)
                 self.ready.pop(robot, None)
+            if self.pairs_scans:  # paired on arrival: a scan dropped below as stale still was s_{t-1}
+                scan = pending.observation
+                pending.observation = pair_with_previous(window.previous_scan, scan)
+                window.previous_scan = scan
             scans = self.pending.setdefault(robot, [])
             scans.append(pending)
             if len(scans) > self.K:  # bounded per robot: older ones would leave the window unseen
@@ -397,7 +403,8 @@ class BackboneCore:
         steps = len(observations)
         if steps > self.K:
             raise p.ProtocolError("bad_shape", f"predict window has {steps} steps; the model's window is K={self.K}")
-        states, actions = self._whole_window(self.bundle.tokenizer(observations), applied)
+        tokens = self.bundle.tokenizer(tokenizer_inputs(observations, self.pairs_scans))
+        states, actions = self._whole_window(tokens, applied)
         return p.Embedding(
             robot="",
             seq=steps - 1,

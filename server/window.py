@@ -43,6 +43,7 @@ class RobotSequence:
     dropped: int = 0
     epoch: int = 0  # counts resets, so tokens of scans admitted before one are not pushed after it
     origin_pose: tuple[float, float, float] | None = None  # set by a reset scan, for odometry
+    previous_scan: np.ndarray | None = None  # a scan-pair tokenizer's s_{t-1}: the last scan admitted
 
     def _forget(self) -> None:
         """Drop the held steps (a reset); the subclass's part of ``reset``."""
@@ -52,6 +53,7 @@ class RobotSequence:
         odometry origin is ``origin_pose`` (None: odometry carries on from where it was)."""
         self.origin_pose = origin_pose
         self.last_seq = None
+        self.previous_scan = None
         self.session = 0
         self.epoch += 1
         self._forget()

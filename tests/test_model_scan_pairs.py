@@ -1,5 +1,5 @@
 """The scan-pair tokenizer: it reads (s_{t-1}, s_t), training windows and evaluation give it the
-episode's previous scan (the first paired with itself), it trains, and export refuses it."""
+episode's previous scan (the first paired with itself), and it trains. Served: test_server_scan_pairs.py."""
 
 from __future__ import annotations
 
@@ -10,11 +10,11 @@ import pytest
 import torch
 from model_fixtures import fit_one_batch, record, tiny_config
 
-from export.exporter import ExportError, export_bundle
 from model.configuration_pact import ConfigError, PactConfig, ScanConfig
-from model.data import WindowDataset, load_episodes, tokenizer_inputs
+from model.data import WindowDataset, load_episodes
 from model.evaluation import tokenize_all
 from model.modeling_pact import PactModel, ScanPairTokenizer
+from model.observations import tokenizer_inputs
 from model.training import PactLosses
 
 
@@ -96,16 +96,13 @@ def test_a_tiny_scan_pair_model_fits_every_term_with_the_scan_state_target(datas
         assert last[term] < 0.7 * first[term], (term, first[term], last[term])
 
 
-def test_config_checks_and_old_configs_mean_pointnet(tmp_path):
+def test_config_checks_and_old_configs_mean_pointnet():
     with pytest.raises(ConfigError, match="lidar_tokenizer"):
         tiny_config(lidar_tokenizer="voxels")
     old = {k: v for k, v in tiny_config().to_dict().items() if not k.startswith(("lidar_tokenizer", "scan_pair"))}
     assert PactConfig.from_dict(old).lidar_tokenizer == "pointnet"
     with pytest.raises(ConfigError, match="scan_pair needs lidar"):
         tiny_config(observation="rgb", lidar_tokenizer="scan_pair")
-    with pytest.raises(ExportError, match="scan_pair"):
-        export_bundle(_model(), tmp_path / "bundle")
-    assert not (tmp_path / "bundle").exists()
 
 
 def test_he_init_keeps_the_motion_in_a_random_token_and_touches_only_the_tokenizer():
