@@ -385,6 +385,48 @@ def register(app: typer.Typer) -> None:
 
         run(only, repeats)
 
+    @train_app.command("curves")
+    def curves(
+        groups: list[str] = typer.Argument(
+            ..., help="LABEL=RUN[,RUN...] per setting, e.g. scratch=runs/s0,runs/s1 pretrained=runs/p0,runs/p1"
+        ),
+        term: str = typer.Option("loss", help="validation term: loss | action | state | odometry | mapping | ..."),
+        out: Path = typer.Option(..., "--out", "-o", help="the PNG to write"),
+        json_out: Path = typer.Option(None, "--json", help="also write every run's curve here"),
+    ) -> None:
+        """Validation curves of several settings on one plot (seeds: their mean, and a band from
+        lowest to highest), and each setting's last and best checkpoint: has it plateaued, and
+        does a pretrained start learn faster than a scratch one?"""
+        import numpy as np
+        from rich.console import Console
+        from rich.table import Table
+
+        from model.figures import validation_curves
+
+        parsed = {}
+        for group in groups:
+            label, sep, runs = group.partition("=")
+            if not sep or not label or not runs:
+                raise typer.BadParameter(f"{group!r} is not LABEL=RUN[,RUN...]", param_hint="GROUPS")
+            parsed[label] = [Path(run) for run in runs.split(",")]
+        try:
+            result = validation_curves(parsed, term, out)
+        except ValueError as err:
+            raise typer.BadParameter(str(err), param_hint="GROUPS") from None
+        table = Table(title=f"validation {term} ({out})")
+        for column in ("setting", "runs", "last step", "last: mean (min-max)", "best step (mean)"):
+            table.add_column(column, justify="right")
+        for label, curve in result.items():
+            values = np.array(list(curve["runs"].values()))
+            mean, best = values.mean(0), int(np.argmin(values.mean(0)))
+            last = f"{mean[-1]:.4g} ({values[:, -1].min():.4g}-{values[:, -1].max():.4g})"
+            best_cell = f"{curve['steps'][best]} ({mean[best]:.4g})"
+            table.add_row(label, str(len(values)), str(curve["steps"][-1]), last, best_cell)
+        Console(width=120).print(table)
+        if json_out:
+            json_out.parent.mkdir(parents=True, exist_ok=True)
+            json_out.write_text(json.dumps({"term": term, "curves": result}, indent=2) + "\n")
+
     @app.command("compare")
     def compare(
         run_a: str = typer.Argument(

@@ -94,13 +94,7 @@ def training_curves(run: Path, path: Path) -> Path:
     """Every logged loss term against the step, log scale: training (RUN/metrics.jsonl) as lines,
     validation at the checkpoints (RUN/validation.jsonl, where the data has a val split) dashed
     with markers in the same colour, so a plateau, or overfitting, shows."""
-    logs = {name: Path(run) / name for name in ("metrics.jsonl", "validation.jsonl")}
-    rows = {
-        name: [{current_name(k): v for k, v in json.loads(line).items()} for line in f.read_text().splitlines() if line]
-        for name, f in logs.items()
-        if f.is_file()
-    }  # current_name: old runs too
-    train_rows, val_rows = rows.get("metrics.jsonl", []), rows.get("validation.jsonl", [])
+    train_rows, val_rows = (_log_rows(Path(run) / name) for name in ("metrics.jsonl", "validation.jsonl"))
     names = ("loss", "action", "state", "state_copy", "odometry", "mapping", "mapping_range")
     terms = [k for k in names if train_rows and k in train_rows[0]]
     fig, ax = plt.subplots(figsize=(6, 4))
@@ -119,6 +113,44 @@ def training_curves(run: Path, path: Path) -> Path:
     if terms:  # before the first logged step there is nothing to name
         ax.legend(fontsize=7)
     return _save(fig, path)
+
+
+def _log_rows(path: Path) -> list[dict]:
+    """A run's JSON-lines log (none: no rows), its terms under their current names (old runs too)."""
+    if not path.is_file():
+        return []
+    return [{current_name(k): v for k, v in json.loads(line).items()} for line in path.read_text().splitlines() if line]
+
+
+def validation_curves(groups: dict[str, list[Path]], term: str, path: Path) -> dict[str, dict]:
+    """One validation ``term`` of several settings against the step, log scale: each setting
+    (label -> its runs, e.g. seeds) as the mean over its runs with a band from their lowest to
+    highest, on the checkpoints every run has. Returns label -> {"steps", "runs": run -> values}.
+    ValueError when a run has no validation log or no such term."""
+    curves = {}
+    for label, runs in groups.items():
+        per_run = {}
+        for run in runs:
+            rows = [r for r in _log_rows(Path(run) / "validation.jsonl") if term in r]
+            if not rows:
+                raise ValueError(f"{run}: no validation {term!r} (validation.jsonl has none; terms are per objective)")
+            per_run[str(run)] = {r["step"]: r[term] for r in rows}
+        steps = sorted(set.intersection(*(set(values) for values in per_run.values())))
+        if not steps:
+            raise ValueError(f"{label}: its runs share no checkpoint step")
+        curves[label] = {"steps": steps, "runs": {run: [v[s] for s in steps] for run, v in per_run.items()}}
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for label, curve in curves.items():
+        values = np.array(list(curve["runs"].values()))
+        (line,) = ax.plot(curve["steps"], values.mean(0), "o-", ms=3, label=f"{label} ({len(values)} runs)")
+        if len(values) > 1:
+            ax.fill_between(curve["steps"], values.min(0), values.max(0), color=line.get_color(), alpha=0.2)
+    ax.set_yscale("log")
+    ax.set(xlabel="step", ylabel=f"validation {term} loss")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    _save(fig, path)
+    return curves
 
 
 def _save(fig, path: Path) -> Path:

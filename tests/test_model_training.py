@@ -194,6 +194,33 @@ def test_each_checkpoint_is_scored_on_the_validation_split(dataset, tmp_path):
     assert again["loss"] == pytest.approx(rows[-1]["loss"], rel=1e-4)
 
 
+def test_curves_plot_each_settings_seeds_and_name_what_is_missing(dataset, tmp_path):
+    from typer.testing import CliRunner
+
+    from pact.cli import build_app
+
+    runs = []
+    for seed in (0, 1, 2):
+        settings = TrainSettings("pretrain", str(dataset), str(tmp_path / f"s{seed}"), steps=4, batch_size=8,
+                                 workers=0, ckpt_every=2, seed=seed)  # fmt: skip
+        runs.append(str(train(settings, tiny_config())))
+    png, out = tmp_path / "curves.png", tmp_path / "curves.json"
+    args = ["train", "curves", f"two seeds={runs[0]},{runs[1]}", f"third={runs[2]}", "--term", "state"]
+    result = CliRunner().invoke(build_app("train"), [*args, "--out", str(png), "--json", str(out)])
+    assert result.exit_code == 0, result.output
+    curves = json.loads(out.read_text())["curves"]
+    logged = [
+        [json.loads(line)["state"] for line in (Path(r) / "validation.jsonl").read_text().splitlines()] for r in runs
+    ]
+    assert curves["two seeds"]["steps"] == [2, 4] and list(curves["two seeds"]["runs"].values()) == logged[:2]
+    assert "two seeds" in result.output and png.read_bytes().startswith(b"\x89PNG")
+    for bad, reason in ((["odometry"], "validation 'odometry'"), ([], "LABEL=RUN")):
+        argv = ["train", "curves", *(["x=" + runs[0], "--term", *bad] if bad else ["nolabel"]), "--out", str(png)]
+        result = CliRunner().invoke(build_app("train"), argv)
+        said = " ".join(result.output.replace("│", " ").split())  # the error box wraps its lines
+        assert result.exit_code == 2 and reason in said, result.output
+
+
 def _losses_logged(run: Path) -> list[dict]:
     """metrics.jsonl without the wall-clock column."""
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
