@@ -142,7 +142,8 @@ def validation_curves(groups: dict[str, list[Path]], term: str, path: Path) -> d
     fig, ax = plt.subplots(figsize=(6, 4))
     for label, curve in curves.items():
         values = np.array(list(curve["runs"].values()))
-        (line,) = ax.plot(curve["steps"], values.mean(0), "o-", ms=3, label=f"{label} ({len(values)} runs)")
+        runs = f"{len(values)} run" + "s" * (len(values) > 1)
+        (line,) = ax.plot(curve["steps"], values.mean(0), "o-", ms=3, label=f"{label} ({runs})")
         if len(values) > 1:
             ax.fill_between(curve["steps"], values.min(0), values.max(0), color=line.get_color(), alpha=0.2)
     ax.set_yscale("log")
