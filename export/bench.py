@@ -94,10 +94,10 @@ def run_benchmark(
     cells = [("tokenizer", layers[0], b) for b in batches] + [("trunk", n, b) for n in layers for b in batches]
     cells += [(h, layers[0], b) for h in HEAD_GRAPHS for b in batches]
     progress = tqdm(total=len(cells), desc="bench", unit="cell")
+    overrides = {} if tokenizer is None else {"lidar_tokenizer": tokenizer}
     with tempfile.TemporaryDirectory(prefix="pact-bench-") as tmp:
         for n_layer in layers:
             torch.manual_seed(0)
-            overrides = {} if tokenizer is None else {"lidar_tokenizer": tokenizer}
             model = PactModel(preset(preset_name, n_layer=n_layer, **overrides)).eval()
             bundle_dir = export_bundle(model, Path(tmp) / f"L{n_layer}", verify=False, bf16="bf16" in variants)
             bundle = load_bundle(bundle_dir, intra_op_threads=threads, cache=False)
