@@ -26,10 +26,11 @@ from typing import Any
 
 import numpy as np
 
+from model.stats import paired_bootstrap
 from pact.reproduce import paper
 from pact.reproduce.common import Context, Unit, load
 from pact.reproduce.pretraining import default_layers_k, pretrain_id
-from pact.reproduce.render import Results, fmt, one_run_verdict, pending
+from pact.reproduce.render import Cell, Results, Side, Tally, beats, fmt, pending, side
 from pact.reproduce.scale import Scale
 
 LATENCY_UNIT = "model_size.latency"
@@ -153,10 +154,34 @@ def units(scale: Scale) -> list[Unit]:
     ]
 
 
-def _metres(c: dict[str, Any]) -> str:
+def _metres_cell(c: dict[str, Any]) -> str:
     if "delay_within_step_s" in c:
         return f"{fmt(c['metres_mean'])} / {fmt(c['metres_median'])} ({c['delay_s'] * 1e3:.0f} ms)"
     return f"{fmt(c['metres_mean'])} / {fmt(c['metres_median'])} ({c['delay_steps']} scans)"  # made when rounded
+
+
+def _mae(r: Results, layers: int) -> Side:
+    """A depth's held-out action MAE, trajectory by trajectory where its pretraining result kept them."""
+    return side(r.get(pretrain_id("state+action", layers, default_layers_k(r.scale)[1])), "action_mae_rad")
+
+
+def _metres(c: dict[str, Any]) -> Side:
+    """Metres until a crash, deployment by deployment (the same starts at every depth and delay)."""
+    return Side(c["metres_mean"], c.get("metres"))
+
+
+def _difference(a: Side, b: Side, over: str) -> str:
+    """The difference a - b with its 95 % interval, as a parenthesis; nothing without items on both sides."""
+    if not (a.items and b.items and len(a.items) == len(b.items) >= 2):
+        return ""
+    i = paired_bootstrap(b.items, a.items)
+    return f" (difference {i.diff:+.4g} [{i.low:+.4g}, {i.high:+.4g}] over {i.items} {over})"
+
+
+def _verdict(cell: Cell | None) -> str:
+    tally = Tally()
+    tally.add(cell)
+    return tally.verdict()
 
 
 def section(r: Results, verdicts: list[str]) -> list[str]:
@@ -194,23 +219,23 @@ def section(r: Results, verdicts: list[str]) -> list[str]:
         lm = row["latency_ms"]
         lines.append(
             f"| {row['layers']} | {fmt(row['action_mae_rad'])} | {fmt(lm['paper_way'])} | {fmt(lm['server'])} | "
-            f"{fmt(lm['paper_model'])} | " + " | ".join(_metres(row["closed_loop"][k]) for k in DELAYS) + " |"
+            f"{fmt(lm['paper_model'])} | " + " | ".join(_metres_cell(row["closed_loop"][k]) for k in DELAYS) + " |"
         )
     if straight:
         lines += ["", f"Driving straight on the same starts: {fmt(straight['metres_mean'])} / "
                       f"{fmt(straight['metres_median'])} m."]  # fmt: skip
     lines.append("")
     if len(rows) >= 2:
-        mae_down = rows[-1]["action_mae_rad"] < rows[0]["action_mae_rad"]
-        first, last = rows[0]["closed_loop"]["paper_way"], rows[-1]["closed_loop"]["paper_way"]
-        rounded = [
-            x["closed_loop"]["paper_way"] for x in rows if "delay_within_step_s" not in x["closed_loop"]["paper_way"]
-        ]
+        shallow, deep = rows[0], rows[-1]
+        first, last = shallow["closed_loop"]["paper_way"], deep["closed_loop"]["paper_way"]
+        rounded = [c for x in rows if "delay_within_step_s" not in (c := x["closed_loop"]["paper_way"])]
         same_delay = len(rounded) == len(rows) and len({c["delay_steps"] for c in rounded}) == 1
+        mae_deep, mae_shallow = _mae(r, deep["layers"]), _mae(r, shallow["layers"])
         lines += [
-            f"Deepest vs shallowest: action MAE {fmt(rows[-1]['action_mae_rad'])} vs {fmt(rows[0]['action_mae_rad'])} "
-            f"rad ({'lower' if mae_down else 'not lower'} for the deeper model); with its paper-way delay the deepest "
-            f"model drove {fmt(last['metres_mean'])} m vs {fmt(first['metres_mean'])} m."
+            f"Deepest vs shallowest: action MAE {fmt(mae_deep.value)} vs {fmt(mae_shallow.value)} rad"
+            f"{_difference(mae_deep, mae_shallow, 'held-out trajectories')}; with its paper-way delay the deepest "
+            f"model drove {fmt(last['metres_mean'])} m vs {fmt(first['metres_mean'])} m"
+            f"{_difference(_metres(last), _metres(first), 'deployments from the same starts')}."
             + (
                 " These results were made when a delay was rounded up to whole scans, and every depth's paper-way "
                 "delay rounded to the same number, so depth could not crash a model earlier through delay; the "
@@ -220,11 +245,10 @@ def section(r: Results, verdicts: list[str]) -> list[str]:
             ),
             "",
         ]
-        verdicts.append(f"| Model size: deeper models have lower action MAE | {one_run_verdict(mae_down)} | "
-                        "holds (figure) |")  # fmt: skip
-        earlier = last["metres_mean"] < first["metres_mean"]
+        lower_mae, crashes_earlier = beats(mae_deep, mae_shallow), beats(_metres(last), _metres(first))
+        verdicts.append(f"| Model size: deeper models have lower action MAE | {_verdict(lower_mae)} | holds (figure) |")
         verdicts.append(f"| Model size: deeper models crash earlier with their paper-way delay | "
-                        f"{one_run_verdict(earlier)} | holds (figure) |")  # fmt: skip
+                        f"{_verdict(crashes_earlier)} | holds (figure) |")  # fmt: skip
     series = {}
     for n in r.scale.layers:
         pre = r.get(pretrain_id("state+action", n, default_layers_k(r.scale)[1]))

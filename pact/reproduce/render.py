@@ -97,7 +97,7 @@ def beats(a: Side | float | None, b: Side | float | None, higher_is_better: bool
     if a.value is None or b.value is None:
         return None
     points = a.value > b.value if higher_is_better else a.value < b.value
-    if not (a.items and b.items and len(a.items) == len(b.items)):
+    if not (a.items and b.items and len(a.items) == len(b.items) >= 2):
         return Cell(INCONCLUSIVE, False, points)
     interval = paired_bootstrap(b.items, a.items)  # a - b over the shared trajectories
     return Cell(interval.verdict("higher" if higher_is_better else "lower"), True, points)

@@ -33,7 +33,7 @@ class Scale:
     curve_points: int  # evaluations during each H1 finetune (convergence curves)
     curve_trajectories: int  # held-out trajectories per convergence point
     eval_trajectories: int | None  # held-out trajectories for the final metrics (None: all)
-    deployments: int  # closed-loop runs per model-size condition
+    deployments: int  # closed-loop runs per model-size condition (the same starts for every depth and delay)
     max_closed_loop_steps: int  # closed-loop cap (2600 steps = 200 s ~ 500 m)
     prompt_runs: int  # closed-loop runs per prompt kind
     prompt_steps: int  # steps driven after the 15-action prompt
@@ -80,7 +80,7 @@ TINY = Scale(
 DEFAULT = Scale(
     name="default", episodes=200, max_episode_steps=1500, min_goal_distance=30.0, data_sizes=(10, 40, 180),
     pretrain_steps=800, finetune_steps=300, joint_steps=800, finetune_lr=6e-4, curve_points=5,
-    curve_trajectories=16, eval_trajectories=None, deployments=10, max_closed_loop_steps=1300, prompt_runs=20,
+    curve_trajectories=16, eval_trajectories=None, deployments=50, max_closed_loop_steps=1300, prompt_runs=20,
     prompt_steps=130, latency_repeats=50,
 )  # fmt: skip
 
