@@ -164,3 +164,27 @@ def test_results_stored_under_the_odometry_heads_old_name_are_read_under_the_new
     store.write_manifest({"units": {"h1.localization.pact-F.n10": {}}})
     assert store.has("h1.odometry.pact-F.n10") and store.get("h1.odometry.pact-F.n10")["result"] == {"value": 1.5}
     assert list(store.all()) == ["h1.odometry.pact-F.n10"] and list(store.manifest()["units"]) == list(store.all())
+
+
+@pytest.mark.parametrize(("deep_offset", "word"), [(-1.0, "holds"), (+1.0, "contradicted"), (0.0, "inconclusive")])
+def test_model_size_crash_claim_is_read_from_deployments_under_the_interval_rule(tiny_run, tmp_path, deep_offset, word):
+    """The deepest depth's per-deployment metres against the shallowest's, paired by start: shorter
+    at every start holds, longer at every start is contradicted, the same metres is a tie."""
+    import shutil
+
+    from pact.reproduce.report import write_report
+
+    out, _ = tiny_run
+    copy = tmp_path / "copy"
+    shutil.copytree(out / "data", copy / "data")
+    store = ResultStore(copy)
+    shallow_metres = [4.0, 9.0, 2.5, 7.0, 5.5, 3.0]
+    for layers, offset in zip(get_scale("tiny").layers, (0.0, deep_offset), strict=True):
+        record = store.get(model_size.closed_loop_id(layers))
+        metres = [m + offset for m in shallow_metres]
+        record["result"]["closed_loop"]["paper_way"] |= {"metres": metres, "metres_mean": sum(metres) / len(metres)}
+        store.put(model_size.closed_loop_id(layers), record["result"], record["wall_s"])
+    text = write_report(copy).read_text()
+    row = next(ln for ln in text.splitlines() if ln.startswith("| Model size: deeper models crash earlier"))
+    assert f"**{word}**" in row
+    assert "over 6 deployments from the same starts" in text
