@@ -55,7 +55,7 @@ def _from_scratch(mode: str, o: dict):
                              batch_size=o["batch_size"], lr=o["lr"], seed=o["seed"], workers=o["workers"],
                              ckpt_every=o["ckpt_every"], log_every=o["log_every"], max_episodes=o["max_episodes"],
                              resume=o["resume"], action_noise=o["action_noise"], stream_prefix=o["stream_prefix"],
-                             add_data=tuple(o["add_data"] or ()))  # fmt: skip
+                             add_data=tuple(o["add_data"] or ()), device=o["device"])  # fmt: skip
     cfg = _model_config(o["preset_name"], n_layer=o["layers"], context_steps=o["context"],
                         beam_stride=o["beam_stride"], pointnet_sectors=o["sectors"], dropout=o["dropout"],
                         policy_bins=o["policy_bins"], mapping_decoder=o["mapping_decoder"],
@@ -97,8 +97,14 @@ def _store_eval(run: Path, metrics: dict, result: dict) -> None:
 def _run(
     settings, cfg, evaluate: bool, deployments: int, max_steps: int, publish: Path | None, eval_data: str | None = None
 ) -> None:
-    from model.training import train
+    from model.training import train, training_device
 
+    try:  # bad settings are the user's to fix: a one-line reason, not a traceback
+        settings.validate()
+        training_device(settings.device, int(os.environ.get("WORLD_SIZE", "1")))
+    except ValueError as err:
+        typer.echo(f"error: {err}", err=True)
+        raise typer.Exit(code=2) from None
     run = train(settings, cfg)
     if int(os.environ.get("RANK", "0")) != 0:
         return
@@ -138,6 +144,9 @@ def register(app: typer.Typer) -> None:
         "ckpt_every": typer.Option(200, help="checkpoint every N steps (atomic; --resume continues)"),
         "log_every": typer.Option(10, help="append a metrics.jsonl line every N steps"),
         "resume": typer.Option(False, help="continue from OUT/train_state.pt if it exists"),
+        "device": typer.Option(
+            "auto", help="auto (the GPU where PyTorch sees one, else the CPU) | cpu | cuda; checkpoints load anywhere"
+        ),
         "policy_bins": typer.Option(
             None,
             "--policy-bins",
@@ -229,6 +238,7 @@ def register(app: typer.Typer) -> None:
         log_every: int = common["log_every"],
         max_episodes: int = typer.Option(None, help="train on the first N training episodes only"),
         resume: bool = common["resume"],
+        device: str = common["device"],
         action_noise: float = typer.Option(0.2, help=NOISE_HELP),
     ) -> None:
         """Self-supervised pretraining: predict a_t from X(s_t) and s_{t+1} (its token, or --state-target scan: its
@@ -261,6 +271,7 @@ def register(app: typer.Typer) -> None:
         log_every: int = common["log_every"],
         max_episodes: int = typer.Option(None, help="finetune on the first N training episodes (low-data studies)"),
         resume: bool = common["resume"],
+        device: str = common["device"],
         action_noise: float = typer.Option(0.2, help=NOISE_HELP),
         evaluate: bool = common["evaluate"],
         eval_data: str = common["eval_data"],
@@ -291,7 +302,7 @@ def register(app: typer.Typer) -> None:
                           steps=steps, batch_size=batch_size, lr=lr, seed=seed, workers=workers,
                           ckpt_every=ckpt_every, log_every=log_every, max_episodes=max_episodes,
                           resume=resume, action_noise=action_noise,
-                          add_data=tuple(add_data or ()))  # fmt: skip
+                          add_data=tuple(add_data or ()), device=device)  # fmt: skip
         cfg = None
         if scratch:
             cfg = _model_config(preset_name, n_layer=layers, context_steps=context, lidar_tokenizer=tokenizer,
@@ -331,6 +342,7 @@ def register(app: typer.Typer) -> None:
         log_every: int = common["log_every"],
         max_episodes: int = typer.Option(None),
         resume: bool = common["resume"],
+        device: str = common["device"],
         action_noise: float = typer.Option(0.2, help=NOISE_HELP),
         evaluate: bool = common["evaluate"],
         eval_data: str = common["eval_data"],

@@ -45,6 +45,10 @@ checkpoint (no action noise, dropout off), the curve that says when pretraining 
 Batches are a function of
 ``(seed, step)`` and the RNG is re-seeded from ``(seed, step, rank)`` every step, so a run killed
 and resumed from its last checkpoint ends with the same weights as one that never stopped.
+
+``device``: ``auto`` trains a single-process run on the GPU when PyTorch sees one, else on the
+CPU; checkpoints are always saved as CPU tensors, so a run trained on a GPU loads anywhere.
+Multi-process runs (torchrun) train on CPUs over gloo.
 """
 
 from __future__ import annotations
@@ -78,6 +82,7 @@ from model.data import (
 from model.modeling_pact import PactModel, PolarMappingHead
 
 MODES = ("pretrain", "finetune", "joint")
+DEVICES = ("auto", "cpu", "cuda")
 OBJECTIVES = {"state+action": ("state", "action"), "state": ("state",), "action": ("action",)}
 TASK_LOSS = {"policy": "action", "odometry": "odometry", "mapping": "mapping"}
 TRAIN_STATE_FILE = "train_state.pt"
@@ -116,6 +121,7 @@ class TrainSettings:
     action_noise: float = 0.0  # std (rad) of noise on the trunk's input actions (see module docstring)
     stream_prefix: int | None = None  # streaming trunk: steps cached before each window (None: K)
     resume: bool = False
+    device: str = "auto"  # auto | cpu | cuda (see module docstring)
 
     def validate(self) -> TrainSettings:
         if self.mode not in MODES:
@@ -128,6 +134,8 @@ class TrainSettings:
             raise ValueError("steps and batch_size must be >= 1")
         if self.stream_prefix is not None and self.stream_prefix < 0:
             raise ValueError(f"stream_prefix must be >= 0 steps, got {self.stream_prefix}")
+        if self.device not in DEVICES:
+            raise ValueError(f"device must be one of {DEVICES}, got {self.device!r}")
         return self
 
     @property
@@ -194,7 +202,7 @@ class PactLosses(nn.Module):
         policy_rows = dynamics_rows = slice(None)
         prefix_actions = batch.get("prefix_action")
         if self.training and self.action_noise > 0 and len(actions) >= 2:
-            noisy = torch.arange(len(actions)) % 2 == 0
+            noisy = torch.arange(len(actions), device=actions.device) % 2 == 0
             actions_in = self._corrupt(actions, noisy)
             if prefix_actions is not None:  # the cached past too, or the policy copies its clean actions from there
                 prefix_actions = self._corrupt(prefix_actions, noisy)
@@ -277,11 +285,12 @@ def validation_losses(losses: PactLosses, data: WindowDataset, batch_size: int) 
     """Mean loss terms over ``VALIDATION_WINDOWS`` windows of ``data`` (the same ones every time),
     in eval mode. Every DDP rank scores all of them: the variance floor gathers across ranks."""
     index = np.unique(np.linspace(0, len(data) - 1, min(len(data), VALIDATION_WINDOWS)).astype(int))
+    device = next(losses.parameters()).device
     was_training = [m.training for m in losses.modules()]
     losses.eval()
     sums: dict[str, float] = {}
     for chunk in np.array_split(index, max(1, math.ceil(len(index) / batch_size))):
-        batch = torch.utils.data.default_collate([data[int(i)] for i in chunk])
+        batch = to_device(torch.utils.data.default_collate([data[int(i)] for i in chunk]), device)
         for k, v in losses(batch).items():
             sums[k] = sums.get(k, 0.0) + float(v) * len(chunk)
     for m, mode in zip(losses.modules(), was_training, strict=True):
@@ -401,6 +410,22 @@ def build_model(settings: TrainSettings, cfg: PactConfig | None) -> PactModel:
 # The loop.
 
 
+def training_device(requested: str, world: int) -> torch.device:
+    """The device a run trains on: ``auto`` is the GPU for a single-process run where PyTorch sees
+    one, else the CPU; ``cuda`` where none is seen, or under torchrun, is refused with the reason."""
+    if requested == "auto":
+        requested = "cuda" if world == 1 and torch.cuda.is_available() else "cpu"
+    if requested == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device cuda: this PyTorch sees no CUDA GPU (torch.cuda.is_available() is False)")
+    if requested == "cuda" and world > 1:
+        raise ValueError("device cuda trains one process; runs under torchrun train on CPUs (gloo)")
+    return torch.device(requested)
+
+
+def to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
 def step_seed(seed: int, step: int, rank: int) -> int:
     """The RNG seed of one step on one rank (dropout masks), so resuming needs no saved RNG state."""
     return (seed * 1_000_003 + step) * 1009 + rank
@@ -464,13 +489,15 @@ def train(
     """Run ``settings`` (with ``cfg`` for runs from scratch); returns the run directory.
 
     ``on_checkpoint(step, model)`` runs on rank 0 after each checkpoint is saved (convergence
-    curves evaluate there); it must leave the model's train/eval modes as it found them.
+    curves evaluate there), with the model on the CPU whatever it trains on; it must leave the
+    model's train/eval modes as it found them.
     """
     settings.validate()
     rank, world = _dist_info()
+    device = training_device(settings.device, world)
     out = Path(settings.out)
     torch.manual_seed(settings.seed)
-    model = build_model(settings, cfg)
+    model = build_model(settings, cfg).to(device)
     lineage = init_lineage(settings.init)
     modules = trainable_modules(model, settings)
     set_trainable(model, modules)
@@ -480,7 +507,7 @@ def train(
     start = 0
     state_path = out / TRAIN_STATE_FILE
     if settings.resume and state_path.is_file():
-        state = torch.load(state_path, weights_only=False)
+        state = torch.load(state_path, weights_only=False, map_location=device)
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         start = state["step"]
@@ -516,6 +543,7 @@ def train(
         num_workers=settings.workers,
         generator=torch.Generator().manual_seed(settings.seed),
         prefetch_factor=4 if settings.workers else None,
+        pin_memory=device.type == "cuda",
     )
     frozen = settings.mode == "finetune" and settings.freeze
     losses = PactLosses(model, settings.loss_terms(), frozen_backbone=frozen, action_noise=settings.action_noise)
@@ -535,7 +563,7 @@ def train(
         lr = lr_at(step, settings)
         for g in optimizer.param_groups:
             g["lr"] = lr
-        parts = step_fn(batch)
+        parts = step_fn(to_device(batch, device))
         optimizer.zero_grad(set_to_none=True)
         parts["loss"].backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(params, settings.grad_clip)
@@ -547,7 +575,7 @@ def train(
             tok_s = tokens_per_step * steps_since / (now - t_last)
             t_last, steps_since = now, 0
             record = {k: float(f"{float(v.detach()):.5g}") for k, v in parts.items()}
-            record.update(lr=lr, grad_norm=round(float(grad_norm), 4), tokens_per_s=round(tok_s, 1))
+            record.update(lr=lr, grad_norm=round(float(grad_norm), 4), tokens_per_s=round(tok_s, 1), device=device.type)
             if rank == 0:
                 _append_jsonl(out / METRICS_LOG_FILE, {"step": done, **record})
                 bar.set_postfix(loss=f"{record['loss']:.4f}", tok_s=f"{tok_s:.0f}")
@@ -561,7 +589,8 @@ def train(
                 _save(out, model, optimizer, done, record, settings, data_summary, lineage, val)
                 draw_curves(out)
                 if on_checkpoint is not None:
-                    on_checkpoint(done, model)
+                    on_checkpoint(done, model.cpu())
+                    model.to(device)
     bar.close()
     if world > 1:
         dist.barrier()

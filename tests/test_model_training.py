@@ -25,6 +25,7 @@ from model.training import (
     lr_at,
     param_groups,
     train,
+    training_device,
     validation_losses,
     validation_windows,
     variance_floor,
@@ -346,3 +347,28 @@ def test_action_noise_reaches_a_streaming_trunks_cached_prefix_in_the_policy_win
     clean = batch["prefix_action"]
     assert not torch.equal(prefix_in[0::2], clean[0::2])  # the policy's windows: their past is noisy too
     assert torch.equal(prefix_in[1::2], clean[1::2])  # the dynamics windows keep the true actions
+
+
+def test_auto_device_is_the_gpu_where_pytorch_sees_one_and_is_recorded(dataset, tmp_path):
+    expected = "cuda" if torch.cuda.is_available() else "cpu"
+    assert training_device("auto", 1).type == expected
+    assert training_device("auto", 2).type == "cpu"  # torchrun trains on CPUs over gloo
+    settings = TrainSettings("pretrain", str(dataset), str(tmp_path / "pre"), steps=2, batch_size=4, workers=0,
+                             ckpt_every=2, log_every=1)  # fmt: skip
+    run = train(settings, tiny_config())
+    assert json.loads((run / "metrics.json").read_text())["train"]["device"] == expected
+    model, _ = load_checkpoint(run)  # saved as CPU tensors whatever it trained on
+    assert {p.device.type for p in model.parameters()} == {"cpu"}
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a CUDA GPU")
+def test_asking_for_a_gpu_that_is_not_there_is_a_one_line_error(dataset, tmp_path):
+    from typer.testing import CliRunner
+
+    from pact.cli import build_app
+
+    argv = ["train", "pretrain", "--data", str(dataset), "--out", str(tmp_path / "pre"), "--steps", "1"]
+    result = CliRunner().invoke(build_app("train"), [*argv, "--device", "cuda"])
+    assert result.exit_code == 2 and "sees no CUDA GPU" in result.output and not (tmp_path / "pre").exists()
+    result = CliRunner().invoke(build_app("train"), [*argv, "--device", "tpu"])
+    assert result.exit_code == 2 and "device must be one of" in result.output

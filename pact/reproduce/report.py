@@ -64,7 +64,7 @@ def header(r: Results) -> list[str]:
         ),
         f"- **Hardware**: {hw.get('platform', '—')}, {hw.get('cpu_count', '—')} CPU cores, Python "
         f"{hw.get('python', '—')}, torch {hw.get('torch', '—')} with {hw.get('torch_threads', '—')} intra-op "
-        "thread(s); the cores were shared with other jobs, so wall times are upper bounds.",
+        f"thread(s){_gpu(hw)}; the cores were shared with other jobs, so wall times are upper bounds.",
         f"- **Wall time**: {total / 60:.1f} min in {len(sessions)} session(s) for {len(r.records)} finished "
         "experiments; per experiment in [Wall time](#wall-time).",
         _status(r),
@@ -80,6 +80,13 @@ def _habitat_link(r: Results) -> list[str]:
         return []
     return ["- **Habitat rows** (H1-H3 on first-person RGB): [habitat/REPORT.md](habitat/REPORT.md), written by "
             "`pact reproduce --modality rgb`."]  # fmt: skip
+
+
+def _gpu(hw: dict) -> str:
+    """Where the training ran: a manifest made before the GPU was recorded says nothing."""
+    if "gpu" not in hw:
+        return ""
+    return f", training on {hw['gpu']}" if hw["gpu"] else ", no GPU (every run trained on the CPU)"
 
 
 def _status(r: Results) -> str:
