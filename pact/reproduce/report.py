@@ -69,6 +69,7 @@ def header(r: Results) -> list[str]:
         "experiments; per experiment in [Wall time](#wall-time).",
         _status(r),
         *_habitat_link(r),
+        *_transfer_link(r),
         "",
     ]
     return lines
@@ -80,6 +81,18 @@ def _habitat_link(r: Results) -> list[str]:
         return []
     return ["- **Habitat rows** (H1-H3 on first-person RGB): [habitat/REPORT.md](habitat/REPORT.md), written by "
             "`pact reproduce --modality rgb`."]  # fmt: skip
+
+
+TRANSFER = "transfer.md"
+
+
+def _transfer_link(r: Results) -> list[str]:
+    """The lidar report points to the study at learned budgets when it sits beside it (docs/results/)."""
+    if r.rgb or not (r.figures / TRANSFER).is_file():
+        return []
+    return [f"- **H1-H3 where the models have learned** (pretraining to a plateau, heads trained five times longer, "
+            f"three seeds, two unseen offices): [{TRANSFER}]({TRANSFER}). Its verdicts are the ones to act on; this "
+            "page's H1-H3 cells are the short, one-seed runs of the scale above."]  # fmt: skip
 
 
 def _gpu(hw: dict) -> str:
