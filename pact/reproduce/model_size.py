@@ -231,11 +231,17 @@ def section(r: Results, verdicts: list[str]) -> list[str]:
         rounded = [c for x in rows if "delay_within_step_s" not in (c := x["closed_loop"]["paper_way"])]
         same_delay = len(rounded) == len(rows) and len({c["delay_steps"] for c in rounded}) == 1
         mae_deep, mae_shallow = _mae(r, deep["layers"]), _mae(r, shallow["layers"])
+        undelayed_deep, undelayed_shallow = deep["closed_loop"]["none"], shallow["closed_loop"]["none"]
+        from_starts = "deployments from the same starts"
         lines += [
             f"Deepest vs shallowest: action MAE {fmt(mae_deep.value)} vs {fmt(mae_shallow.value)} rad"
             f"{_difference(mae_deep, mae_shallow, 'held-out trajectories')}; with its paper-way delay the deepest "
             f"model drove {fmt(last['metres_mean'])} m vs {fmt(first['metres_mean'])} m"
-            f"{_difference(_metres(last), _metres(first), 'deployments from the same starts')}."
+            f"{_difference(_metres(last), _metres(first), from_starts)}. Without any delay the two drove "
+            f"{fmt(undelayed_deep['metres_mean'])} m and {fmt(undelayed_shallow['metres_mean'])} m, and the deepest "
+            f"model's own delay moved it from {fmt(undelayed_deep['metres_mean'])} m to {fmt(last['metres_mean'])} m"
+            f"{_difference(_metres(last), _metres(undelayed_deep), from_starts)}: a gap between depths that is there "
+            "without delay is the policies', not the latency's."
             + (
                 " These results were made when a delay was rounded up to whole scans, and every depth's paper-way "
                 "delay rounded to the same number, so depth could not crash a model earlier through delay; the "
@@ -246,9 +252,12 @@ def section(r: Results, verdicts: list[str]) -> list[str]:
             "",
         ]
         lower_mae, crashes_earlier = beats(mae_deep, mae_shallow), beats(_metres(last), _metres(first))
+        delay_costs = beats(_metres(last), _metres(undelayed_deep))
         verdicts.append(f"| Model size: deeper models have lower action MAE | {_verdict(lower_mae)} | holds (figure) |")
         verdicts.append(f"| Model size: deeper models crash earlier with their paper-way delay | "
                         f"{_verdict(crashes_earlier)} | holds (figure) |")  # fmt: skip
+        verdicts.append(f"| Model size: the deepest model crashes earlier because of its delay (its paper-way delay "
+                        f"vs none) | {_verdict(delay_costs)} | holds (figure) |")  # fmt: skip
     series = {}
     for n in r.scale.layers:
         pre = r.get(pretrain_id("state+action", n, default_layers_k(r.scale)[1]))
