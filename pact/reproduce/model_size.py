@@ -26,11 +26,10 @@ from typing import Any
 
 import numpy as np
 
-from model.stats import paired_bootstrap
 from pact.reproduce import paper
 from pact.reproduce.common import Context, Unit, load
 from pact.reproduce.pretraining import default_layers_k, pretrain_id
-from pact.reproduce.render import Cell, Results, Side, Tally, beats, fmt, pending, side
+from pact.reproduce.render import Results, Side, beats, cell_verdict, fmt, paired, pending, side
 from pact.reproduce.scale import Scale
 
 LATENCY_UNIT = "model_size.latency"
@@ -172,16 +171,9 @@ def _metres(c: dict[str, Any]) -> Side:
 
 def _difference(a: Side, b: Side, over: str) -> str:
     """The difference a - b with its 95 % interval, as a parenthesis; nothing without items on both sides."""
-    if not (a.items and b.items and len(a.items) == len(b.items) >= 2):
+    if (i := paired(a, b)) is None:
         return ""
-    i = paired_bootstrap(b.items, a.items)
     return f" (difference {i.diff:+.4g} [{i.low:+.4g}, {i.high:+.4g}] over {i.items} {over})"
-
-
-def _verdict(cell: Cell | None) -> str:
-    tally = Tally()
-    tally.add(cell)
-    return tally.verdict()
 
 
 def section(r: Results, verdicts: list[str]) -> list[str]:
@@ -253,11 +245,12 @@ def section(r: Results, verdicts: list[str]) -> list[str]:
         ]
         lower_mae, crashes_earlier = beats(mae_deep, mae_shallow), beats(_metres(last), _metres(first))
         delay_costs = beats(_metres(last), _metres(undelayed_deep))
-        verdicts.append(f"| Model size: deeper models have lower action MAE | {_verdict(lower_mae)} | holds (figure) |")
+        verdicts.append(f"| Model size: deeper models have lower action MAE | {cell_verdict(lower_mae)} | "
+                        "holds (figure) |")  # fmt: skip
         verdicts.append(f"| Model size: deeper models crash earlier with their paper-way delay | "
-                        f"{_verdict(crashes_earlier)} | holds (figure) |")  # fmt: skip
+                        f"{cell_verdict(crashes_earlier)} | holds (figure) |")  # fmt: skip
         verdicts.append(f"| Model size: the deepest model crashes earlier because of its delay (its paper-way delay "
-                        f"vs none) | {_verdict(delay_costs)} | holds (figure) |")  # fmt: skip
+                        f"vs none) | {cell_verdict(delay_costs)} | holds (figure) |")  # fmt: skip
     series = {}
     for n in r.scale.layers:
         pre = r.get(pretrain_id("state+action", n, default_layers_k(r.scale)[1]))

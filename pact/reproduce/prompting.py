@@ -23,7 +23,7 @@ import numpy as np
 
 from pact.reproduce import paper
 from pact.reproduce.common import DEFAULT_MODEL, Context, Unit, default_model_identity, load
-from pact.reproduce.render import Results, Side, Tally, beats, fmt, model_text, one_run_verdict, pending
+from pact.reproduce.render import Results, Side, beats, cell_verdict, fmt, model_text, one_run_verdict, pending
 from pact.reproduce.scale import Scale
 
 UNIT = "prompting"
@@ -165,10 +165,8 @@ def section(r: Results, verdicts: list[str]) -> list[str]:
         r.figure("prompting_heatmaps.png", lambda p: plots.prompting(res, p)),
         "",
     ]
-    tally = Tally()
-    tally.add(beats(*_paired_runs(s, t)))
     verdicts.append(f"| Prompting: straight prompts give straighter courses (smaller lateral offset after the "
-                    f"prompt) | {tally.verdict()} | holds (figure) |")  # fmt: skip
+                    f"prompt) | {cell_verdict(beats(*_paired_runs(s, t)))} | holds (figure) |")  # fmt: skip
     along = t.get("mean_steer_along_prompt_next15_rad")
     prompt_steer = float(np.mean([abs(a) for x in t["runs"] for a in x["prompt"]]))
     # "keeps turning" needs more than a tenth of the prompt's own steering

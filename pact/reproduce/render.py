@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from model.stats import CONTRADICTED, HOLDS, INCONCLUSIVE, paired_bootstrap
+from model.stats import CONTRADICTED, HOLDS, INCONCLUSIVE, Interval, paired_bootstrap
 from pact.reproduce import paper
 from pact.reproduce.scale import Scale
 
@@ -90,6 +90,14 @@ def side(result: dict[str, Any] | None, key: str) -> Side:
     return Side(value, metrics.get("per_trajectory", {}).get(key))
 
 
+def paired(a: Side, b: Side) -> Interval | None:
+    """The interval of a - b over the items both sides kept (trajectories, deployments); None
+    without at least two of them on each side."""
+    if not (a.items and b.items and len(a.items) == len(b.items) >= 2):
+        return None
+    return paired_bootstrap(b.items, a.items)
+
+
 def beats(a: Side | float | None, b: Side | float | None, higher_is_better: bool = False) -> Cell | None:
     """The claim "a beats b" for one cell (lower is better unless ``higher_is_better``); None
     while either side is missing. Plain numbers (the paper's) are sides without items."""
@@ -97,9 +105,8 @@ def beats(a: Side | float | None, b: Side | float | None, higher_is_better: bool
     if a.value is None or b.value is None:
         return None
     points = a.value > b.value if higher_is_better else a.value < b.value
-    if not (a.items and b.items and len(a.items) == len(b.items) >= 2):
+    if (interval := paired(a, b)) is None:
         return Cell(INCONCLUSIVE, False, points)
-    interval = paired_bootstrap(b.items, a.items)  # a - b over the shared trajectories
     return Cell(interval.verdict("higher" if higher_is_better else "lower"), True, points)
 
 
@@ -133,12 +140,17 @@ class Tally:
         return f"**{word}**" + (f" ({'; '.join(notes)})" if notes else "")
 
 
+def cell_verdict(cell: Cell | None) -> str:
+    """The verdict of a claim tested in one cell."""
+    tally = Tally()
+    tally.add(cell)
+    return tally.verdict()
+
+
 def one_run_verdict(points: bool) -> str:
     """The verdict of a claim read from one run per setting (a trend over depths, K, data sizes,
     prompts): no interval, so inconclusive, with the way the numbers point."""
-    tally = Tally()
-    tally.add(Cell(INCONCLUSIVE, False, points))
-    return tally.verdict()
+    return cell_verdict(Cell(INCONCLUSIVE, False, points))
 
 
 def none_done(

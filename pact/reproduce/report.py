@@ -20,6 +20,7 @@ from pact.reproduce.scale import Scale
 from pact.reproduce.store import ResultStore
 
 REPORT = "REPORT.md"
+TRANSFER = "transfer.md"  # the study at learned budgets, written by hand beside the report
 
 Section = Callable[[Results, list[str]], list[str]]
 
@@ -81,9 +82,6 @@ def _habitat_link(r: Results) -> list[str]:
         return []
     return ["- **Habitat rows** (H1-H3 on first-person RGB): [habitat/REPORT.md](habitat/REPORT.md), written by "
             "`pact reproduce --modality rgb`."]  # fmt: skip
-
-
-TRANSFER = "transfer.md"
 
 
 def _transfer_link(r: Results) -> list[str]:
