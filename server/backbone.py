@@ -28,6 +28,7 @@ its first K - 1 embeddings come from a window shorter than K steps."""
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import logging
 import queue
@@ -44,6 +45,7 @@ from server import protocol as p
 from server import stream
 from server.ownership import Members
 from server.window import RobotSequence, RobotWindow
+from sim.sensor import BeamLayout, resample_ranges
 
 log = logging.getLogger("pact.server.backbone")
 
@@ -125,6 +127,8 @@ class BackboneCore:
         self.observation = cfg.observation
         self.image_size = cfg.image_size
         self.scan_cfg = cfg.scan
+        # Any served scanner's beams, resampled onto the ones the model was trained on (nearest beam).
+        self.model_layout = BeamLayout.from_config(dataclasses.asdict(cfg.scan)) if cfg.observation == "lidar" else None
         self.pairs_scans = cfg.pairs_scans  # the tokenizer reads (s_{t-1}, s_t): each robot's previous scan is kept
         # A streaming trunk (cfg.trunk == "streaming") keeps a cache per robot instead of a window
         # (server/stream.py); everything else here is the same for both.
@@ -141,6 +145,7 @@ class BackboneCore:
         self.batched_robots = 0
         self.dropped_stale = 0  # scans pushed out of the window before the tokenizer got to them
         self.not_mine = 0  # messages of robots another backbone serves, dropped undecoded
+        self.adapted = 0  # scans of another layout than the model's, resampled onto its beams
 
     # -- input ---------------------------------------------------------------------------------
 
@@ -161,9 +166,11 @@ class BackboneCore:
         """Validate one scan and queue it for the next batch; raises ProtocolError with the reason."""
         p.check_robot_id(robot)
         scan = p.decode_scan(payload)
-        s = self.scan_cfg
-        p.check_scan_geometry(scan, s.num_beams, s.angle_min, s.angle_increment, self.A)
-        self._queue(robot, PendingScan(scan, recv_ns, scan.ranges, scan.action))
+        layout = p.check_scan_sensor(scan, self.A)
+        if not layout.same_beams(self.model_layout):
+            self.adapted += 1
+        ranges = resample_ranges(scan.ranges, layout, self.model_layout)
+        self._queue(robot, PendingScan(scan, recv_ns, ranges, scan.action))
 
     def add_image(self, robot: str, payload: bytes, recv_ns: int) -> None:
         """Validate and decode one camera frame (size checked before decompressing) and queue it;
@@ -582,6 +589,7 @@ def counters(core: BackboneCore, q: queue.Queue) -> dict[str, dict[str, int]]:
         m.DROPPED: {"stale": core.dropped_stale, "queue_full": getattr(q, "dropped", 0), "not_mine": core.not_mine},
         m.TRUNK_CALLS: {"": core.batches},
         m.TRUNK_ROBOT_STEPS: {"": core.batched_robots},
+        m.RESAMPLED: {"": core.adapted},
     }
 
 

@@ -16,6 +16,7 @@ import typer
 from server import head_cli
 from server.backbone import BackboneConfig
 from server.heads import DEFAULT_STATE_TTL_S
+from server.monitor import MonitorConfig
 from server.process import start_server
 
 serve_app = typer.Typer(help="Run one serving process (see `pact up` to run them all).", no_args_is_help=True)
@@ -27,6 +28,7 @@ MODE = typer.Option(
     show_default=False,
 )
 BACKBONE = BackboneConfig()  # the one owner of the backbone's defaults; its flags read them
+MONITOR = MonitorConfig()  # the monitor's, likewise
 LISTEN = typer.Option([], "--listen", help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable).")
 CONNECT = typer.Option([], "--connect", help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable).")
 ZENOH_CONFIG = typer.Option(
@@ -136,8 +138,12 @@ def head(
 
 @serve_app.command("monitor")
 def monitor(
-    rate_hz: float = typer.Option(13.0, help="Nominal LiDAR rate; the budget is 1/rate (13 Hz: 76.9 ms)."),
-    window_s: float = typer.Option(10.0, help="Sliding window of the percentiles (s)."),
+    rate_hz: float = typer.Option(
+        MONITOR.rate_hz,
+        help=f"Scan rate (Hz) for the budget of a robot whose own period is not measured yet (default "
+        f"{MONITOR.rate_hz:g} Hz: {MONITOR.budget_ms:.1f} ms); once it is, each robot's budget is its scan period.",
+    ),
+    window_s: float = typer.Option(MONITOR.window_s, help="Sliding window of the percentiles (s)."),
     metrics_host: str = typer.Option("127.0.0.1", help="Prometheus HTTP bind address."),
     metrics_port: int = typer.Option(9464, help="Prometheus HTTP port (/metrics)."),
     mode: str = MODE,
@@ -147,7 +153,7 @@ def monitor(
     log_level: str = LOG,
 ) -> None:
     """Latency-budget monitor: per robot and stage p50/p95/p99, misses, rate; publishes pact/monitor/status."""
-    from server.monitor import MonitorConfig, run_monitor
+    from server.monitor import run_monitor
 
     options, stop = start_server(mode, listen, connect, zenoh_config, log_level)
     run_monitor(options, MonitorConfig(rate_hz=rate_hz, window_s=window_s), metrics_host, metrics_port, stop)

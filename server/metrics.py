@@ -45,6 +45,7 @@ REJECTED = "pact_rejected_messages_total"
 DROPPED = "pact_dropped_messages_total"
 TRUNK_CALLS = "pact_trunk_calls_total"
 TRUNK_ROBOT_STEPS = "pact_trunk_robot_steps_total"
+RESAMPLED = "pact_resampled_scans_total"
 
 # What backbone and head processes publish: name -> (help, the label that breaks it down, if any).
 PROCESS_COUNTERS: dict[str, tuple[str, str | None]] = {
@@ -58,6 +59,7 @@ PROCESS_COUNTERS: dict[str, tuple[str, str | None]] = {
     ),
     TRUNK_CALLS: ("trunk calls (micro-batches)", None),
     TRUNK_ROBOT_STEPS: ("robots over all trunk calls; divided by the calls, the mean batch", None),
+    RESAMPLED: ("scans of another beam layout than the model's, resampled onto its beams (nearest beam)", None),
 }
 
 ROBOT_COUNTERS = {  # status-map field -> (name, help): the monitor's per-robot totals

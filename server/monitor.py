@@ -6,7 +6,9 @@ them over a sliding window and computes per robot and per stage p50/p95/p99. Sta
 ``transport_in`` (scan sent -> backbone), ``queue``, ``tokenize``, ``wait_trunk`` (tokens ready,
 trunk busy), ``trunk``, ``publish``, ``to_<head>`` (backbone publish -> head), ``<head>`` (its
 compute) and ``e2e_<head>`` (scan sent -> output published, which assumes the robot's clock is
-the server's). A deadline miss is an ``e2e_policy`` over the budget (1/rate). The last hop to the
+the server's). A deadline miss is an ``e2e_policy`` over the robot's budget: its own scan period,
+measured by the backbone from the sensor's stamps (a 40 Hz scanner has 25 ms, a 5 Hz one 200 ms),
+or 1/``rate_hz`` until that is known. The last hop to the
 robot is the robot's to measure: on one host it is about a quarter of a millisecond at the median.
 
 The monitor subscribes to no per-robot traffic: one message per process per report instead of
@@ -15,8 +17,8 @@ heads' graphs). The rate and counts of the scans that reached the model come in 
 reports; a robot flooding or spraying garbage costs the monitor nothing, since the backbone
 drops the excess before decoding (server/admission.py).
 
-Every second it publishes ``pact/monitor/status``; when a robot's e2e p99 exceeds the budget
-or its input rate falls below ``rate_alert_fraction`` of the nominal rate it logs a warning and
+Every second it publishes ``pact/monitor/status``; when a robot's e2e p99 exceeds its budget
+or its served rate falls below ``rate_alert_fraction`` of its sensor's rate it logs a warning and
 publishes an alert on ``pact/monitor/alert``. Prometheus metrics are served over HTTP
 (:mod:`server.metrics`): stage latency histograms, per-robot counters, live roles, and the
 totals the backbone and heads publish on ``pact/monitor/counters/<process>``.
@@ -36,6 +38,7 @@ import numpy as np
 
 from server import metrics as m
 from server import protocol as p
+from sim.sensor import SCAN_RATE_HZ
 
 log = logging.getLogger("pact.server.monitor")
 
@@ -57,7 +60,7 @@ def percentiles(values: np.ndarray, quantiles: tuple[float, ...] = (0.50, 0.95, 
 
 @dataclass(frozen=True)
 class MonitorConfig:
-    rate_hz: float = 13.0
+    rate_hz: float = SCAN_RATE_HZ
     window_s: float = 10.0
     rate_alert_fraction: float = 0.8
     publish_every_s: float = 1.0
@@ -81,6 +84,7 @@ class RobotStats:
     errors: int = 0
     error_times: deque = field(default_factory=deque)  # arrival times of error replies in the window
     dropped: int = 0
+    period_ms: float | None = None  # the robot's scan period, from its sensor stamps (the backbone's)
 
 
 class MonitorCore:
@@ -103,6 +107,10 @@ class MonitorCore:
     def robot(self, robot: str) -> RobotStats:
         return self.robots.setdefault(robot, RobotStats())
 
+    def budget_ms(self, r: RobotStats) -> float:
+        """A robot's deadline: its own scan period, or the configured rate's until one is known."""
+        return r.period_ms if r.period_ms is not None else self.config.budget_ms
+
     def on_counters(self, c: p.ProcessCounters, now: int) -> None:
         self.processes[c.process] = (now, c)
 
@@ -113,12 +121,14 @@ class MonitorCore:
         by_stage: dict[str, list[np.ndarray]] = {}  # for the histograms: one count per stage and report
         for robot, got in report.robots.items():
             r = self.robot(robot)
+            if got.period_ms is not None:
+                r.period_ms = got.period_ms
             for stage, ms in got.stages.items():
                 if ms.size:
                     r.stages.setdefault(stage, deque()).append((now, ms))
                     by_stage.setdefault(stage, []).append(ms)
                     if stage == "e2e_policy":
-                        r.misses += int(np.count_nonzero(ms > self.config.budget_ms))
+                        r.misses += int(np.count_nonzero(ms > self.budget_ms(r)))
             steps = got.steps_ns.size
             if steps:
                 r.steps += steps
@@ -197,8 +207,11 @@ class MonitorCore:
             first, last = (int(r.scans[0][0]), int(r.scans[-1][-1])) if served else (0, 0)
             recent = served > 1 and now - last < 1e9 and last > first
             rate = (served - 1) / ((last - first) / 1e9) if recent else 0.0
+            budget = self.budget_ms(r)
+            nominal_hz = 1000.0 / budget
             robots[name] = {
                 "rate_hz": rate,
+                "budget_ms": budget,
                 "scans": r.scan_total,
                 "steps": r.steps,
                 "drops": r.dropped,
@@ -208,13 +221,13 @@ class MonitorCore:
             }
             p99 = stages.get("e2e_policy", {}).get("p99")
             checks = [
-                ("p99_over_budget", p99 is not None and p99 > cfg.budget_ms, p99, cfg.budget_ms),
+                ("p99_over_budget", p99 is not None and p99 > budget, p99, budget),
                 # Any robot heard from within the window, including one that went silent.
                 (
                     "rate_low",
-                    served >= 3 and rate < cfg.rate_alert_fraction * cfg.rate_hz,
+                    served >= 3 and rate < cfg.rate_alert_fraction * nominal_hz,
                     rate,
-                    cfg.rate_alert_fraction * cfg.rate_hz,
+                    cfg.rate_alert_fraction * nominal_hz,
                 ),
             ]
             for kind, bad, value, limit in checks:

@@ -13,7 +13,7 @@ and ``pact robot`` measure it from their own receive times, docs/server.md).
 
 from __future__ import annotations
 
-from collections import defaultdict
+from collections import defaultdict, deque
 from typing import Any
 
 import numpy as np
@@ -21,6 +21,8 @@ import numpy as np
 from server import protocol as p
 
 REPORT_EVERY_S = 0.25  # how often each process sends what it measured
+PERIOD_STEPS = 16  # a robot's scan period is the median over this many of its newest steps
+PERIOD_FORGET_NS = 60_000_000_000  # a robot silent this long is a new sensor when it returns
 
 # (stage, stamp where it starts, stamp where it ends): the backbone's stages
 BACKBONE_STAGES = (
@@ -58,6 +60,29 @@ def head_stages(head: str, stamps: dict[str, int]) -> list[tuple[str, float]]:
     return out
 
 
+class ScanPeriod:
+    """A robot's scan period from its sensor stamps: the median over its last ``PERIOD_STEPS``
+    steps of (stamp difference / seq difference), so the scans the backbone skipped or dropped
+    do not stretch it and the network's jitter does not enter it (sensor time, not arrival)."""
+
+    def __init__(self) -> None:
+        self.last: tuple[int, int] | None = None  # (seq, stamp_ns) of the newest step seen
+        self.intervals: deque[float] = deque(maxlen=PERIOD_STEPS)  # ms per step
+        self.seen_ns = 0  # when the newest step was added (this host's clock)
+
+    def add(self, seq: int, stamp_ns: int) -> None:
+        self.seen_ns = p.now_ns()
+        if self.last is not None and seq > self.last[0] and stamp_ns > self.last[1]:
+            self.intervals.append((stamp_ns - self.last[1]) / 1e6 / (seq - self.last[0]))
+        elif self.last is not None and seq <= self.last[0]:  # restarted: a new sensor, perhaps
+            self.intervals.clear()
+        self.last = (seq, stamp_ns)
+
+    @property
+    def ms(self) -> float | None:
+        return float(np.median(self.intervals)) if self.intervals else None
+
+
 class StageRecorder:
     """What one process measured since its last report (one thread records and reports)."""
 
@@ -65,6 +90,7 @@ class StageRecorder:
         self.role, self.process = role, process
         self.every_ns = int(every_s * 1e9)
         self.next_ns = p.now_ns() + self.every_ns
+        self.periods: dict[str, ScanPeriod] = {}  # backbone: each robot's, kept across reports
         self._clear()
 
     def _clear(self) -> None:
@@ -82,6 +108,7 @@ class StageRecorder:
         self.steps[e.robot] += [e.stamps[p.STAMP_BB_PUB]] * (1 + e.skipped)
         self.dropped[e.robot] = e.dropped
         self.batch_sizes.append(e.batch_size)
+        self.periods.setdefault(e.robot, ScanPeriod()).add(e.seq, e.stamp_ns)
 
     def output(self, head: str, out: p.HeadOutput) -> None:
         """A published head output: its head stages."""
@@ -103,11 +130,14 @@ class StageRecorder:
                 stages={k: np.asarray(v, np.float32) for k, v in self.samples.get(robot, {}).items()},
                 steps_ns=np.asarray(self.steps.get(robot, []), np.int64),
                 dropped=self.dropped.get(robot),
+                period_ms=self.periods[robot].ms if robot in self.periods else None,
             )
             for robot in {*self.samples, *self.steps}
         }
         sizes = np.asarray(self.batch_sizes, np.int32)
         self._clear()
+        for robot in [r for r, period in self.periods.items() if now_ns - period.seen_ns > PERIOD_FORGET_NS]:
+            del self.periods[robot]  # robot ids come and go: the dict must not grow
         if not robots:
             return None
         return p.StageReport(self.role, self.process, now_ns, robots, sizes)

@@ -90,7 +90,7 @@ def test_a_robot_that_fell_behind_catches_up_in_one_trunk_call(bundle):
     "robot, payload, code",
     [
         ("r.1", None, "bad_robot_id"),
-        ("r", p.encode_scan(make_scan(0, np.random.default_rng(0), beams=360)), "beam_count"),
+        ("r", p.encode_scan(make_scan(0, np.random.default_rng(0), beams=90)), "beam_count"),
         ("r", b"junk", "garbage"),
     ],
 )
@@ -226,3 +226,28 @@ def test_extra_backbones_connect_to_the_hub_and_listen_on_their_own_port(tmp_pat
     assert second[second.index("--listen") + 1] == EPHEMERAL_ENDPOINT
     with pytest.raises(ValueError, match="at least one backbone"):
         StackPlan(tmp_path, backbones=0)
+
+
+def test_a_scan_of_another_scanner_is_resampled_onto_the_models_beams(bundle):
+    """A 270-degree 1081-beam scan is served as its nearest-beam resampling onto the model's
+    layout (sim.sensor.resample_ranges): the same tokens as that scan sent in the model's layout."""
+    import dataclasses
+
+    from sim.scanners import scanner
+    from sim.sensor import BeamLayout, resample_ranges
+
+    hokuyo = scanner("hokuyo-utm30lx").layout()
+    model = BeamLayout.from_config(dataclasses.asdict(bundle.config.scan))
+    ranges = np.random.default_rng(3).uniform(0.5, 25.0, hokuyo.num_beams).astype(np.float32)
+    native = p.Scan(0, 1, hokuyo.angle_min, hokuyo.angle_increment, hokuyo.range_min, hokuyo.range_max, ranges,
+                    np.zeros(1, np.float32))  # fmt: skip
+    resampled = resample_ranges(ranges, hokuyo, model)
+    as_model = p.full_circle_scan(0, resampled, [0.0], range_max=model.range_max)
+    served = []
+    for scan in (native, as_model):
+        core = BackboneCore(bundle, BackboneConfig())
+        core.add_scan("r", p.encode_scan(scan), 0)
+        served.append(core.step(0)[0].states)
+        assert core.adapted == (scan is native)
+    np.testing.assert_array_equal(served[0], served[1])
+    assert np.isnan(resampled).sum() == 720 - 541  # the 90 degrees behind it: no reading, never invented

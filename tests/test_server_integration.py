@@ -183,7 +183,7 @@ def bad_payloads() -> dict[str, tuple[str, bytes]]:
     rng = np.random.default_rng(9)
     good = msgpack.unpackb(p.encode_scan(make_scan(0, rng)))
     return {
-        "beams": ("beam_count", p.encode_scan(make_scan(0, rng, beams=360))),
+        "beams": ("beam_count", p.encode_scan(make_scan(0, rng, beams=90))),
         "oversize": ("too_large", b"\x00" * (p.MAX_SCAN_BYTES + 1)),
         "types": ("bad_field", msgpack.packb({**good, "seq": "zero"})),
         "schema": ("schema_version", msgpack.packb({**good, "v": 99})),

@@ -163,3 +163,32 @@ def test_scans_and_rate_come_from_the_backbones_reports_with_the_skipped_and_dro
     feed(core, t + MS, [restarted])
     r = core.status(t + 2 * MS)[0]["robots"]["r"]
     assert (r["steps"], r["scans"], r["drops"]) == (4, 7, 0)
+
+
+def test_each_robots_budget_is_its_own_scan_period_from_the_sensor_stamps():
+    """A 40 Hz scanner has 25 ms, a 5 Hz one 200 ms: the same 30 ms answer misses one, not the other.
+    The period comes from the stamps and seqs (a skipped scan does not stretch it)."""
+    core, t0 = MonitorCore(MonitorConfig(rate_hz=13.0)), 10_000 * MS
+    backbone, head = StageRecorder("backbone", "bb-1"), StageRecorder("head", "h-1")
+    for robot, period_ms in (("fast", 25), ("slow", 200)):
+        for seq in (0, 1, 2, 4, 5, 6):  # scan 3 never reached the model
+            e = embedding(seq, t0 + seq * period_ms * MS)
+            e.robot = robot
+            backbone.embedding(e)
+            a = action(e, e.stamp_ns, e2e_ms=30)
+            a.robot = robot
+            head.output("policy", a)
+    now = t0 + 2000 * MS
+    for recorder in (backbone, head):
+        core.on_report(p.decode_stage_report(p.encode_stage_report(recorder.take(now))), now)
+    status, _ = core.status(now)
+    assert status["robots"]["fast"]["budget_ms"] == 25 and status["robots"]["fast"]["misses"] == 6
+    assert status["robots"]["slow"]["budget_ms"] == 200 and status["robots"]["slow"]["misses"] == 0
+
+
+def test_a_robot_with_no_period_yet_is_held_to_the_configured_rate():
+    core, t0 = MonitorCore(MonitorConfig(rate_hz=13.0)), 10_000 * MS
+    e = embedding(0, t0)
+    feed(core, t0, [e], [action(e, t0, e2e_ms=80)])
+    status, _ = core.status(t0)
+    assert status["robots"]["r"]["budget_ms"] == 1000 / 13 and status["robots"]["r"]["misses"] == 1

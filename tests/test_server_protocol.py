@@ -1,6 +1,7 @@
 """The wire protocol: round trips, and every kind of bad input rejected with its reason."""
 
 import math
+from dataclasses import replace
 
 import msgpack
 import numpy as np
@@ -67,16 +68,26 @@ def test_bad_scans_are_rejected_with_a_reason(payload, code):
     assert err.value.code == code and err.value.reason
 
 
-def test_scan_geometry_is_checked_against_the_model():
+def test_any_served_scanner_passes_and_what_is_no_2d_lidar_is_refused_with_the_reason():
+    from sim.scanners import SCANNERS
+
+    for preset in SCANNERS.values():  # every preset's own layout is inside the served envelope
+        lay = preset.layout()
+        s = replace(scan(), angle_min=lay.angle_min, angle_increment=lay.angle_increment, range_max=lay.range_max,
+                    ranges=np.ones(lay.num_beams, np.float32))  # fmt: skip
+        assert p.check_scan_sensor(p.decode_scan(p.encode_scan(s)), 1) == p.scan_layout(s)
     s = p.decode_scan(p.encode_scan(scan()))
-    p.check_scan_geometry(s, 720, -math.pi, 2 * math.pi / 720, 1)
-    for args, code in [
-        ((360, -math.pi, 2 * math.pi / 720, 1), "beam_count"),
-        ((720, 0.0, 2 * math.pi / 720, 1), "geometry"),
-        ((720, -math.pi, 2 * math.pi / 720, 2), "bad_shape"),
+    for change, action_dim, code, why in [
+        ({"ranges": np.ones(90, np.float32)}, 1, "beam_count", "90 beams"),
+        ({"ranges": np.ones(2400, np.float32), "angle_increment": 2 * math.pi / 2400}, 1, "beam_count", "2400"),
+        ({"angle_increment": math.radians(0.1)}, 1, "geometry", "field of view 72.0 deg"),
+        ({"range_max": 200.0}, 1, "geometry", "range_max 200 m"),
+        ({"angle_increment": 0.0}, 1, "geometry", "angle_increment is 0"),
+        ({}, 2, "bad_shape", "action has 1 values"),
     ]:
-        with pytest.raises(p.ProtocolError, match=code):
-            p.check_scan_geometry(s, *args)
+        with pytest.raises(p.ProtocolError, match=code) as err:
+            p.check_scan_sensor(replace(s, **change), action_dim)
+        assert why in err.value.reason
 
 
 @pytest.mark.parametrize("robot", ["r1", "robot_7-b", "A" * 64])

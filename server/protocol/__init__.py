@@ -118,7 +118,7 @@ from server.protocol.predict import (
     encode_predict_request,
     encode_reply_error,
 )
-from server.protocol.scan import Scan, check_scan_geometry, decode_scan, encode_scan, full_circle_scan
+from server.protocol.scan import Scan, check_scan_sensor, decode_scan, encode_scan, full_circle_scan, scan_layout
 from server.protocol.stages import RobotStages, StageReport, decode_stage_report, encode_stage_report
 from server.protocol.status import decode_status, encode_status
 
@@ -173,7 +173,7 @@ __all__ = [
     "Scan",
     "StageReport",
     "check_robot_id",
-    "check_scan_geometry",
+    "check_scan_sensor",
     "compress_pixels",
     "control_key",
     "counters_key",
@@ -213,6 +213,7 @@ __all__ = [
     "error_key",
     "f32_bytes",
     "full_circle_scan",
+    "scan_layout",
     "head_predict_key",
     "head_stamp",
     "image_key",

@@ -18,6 +18,8 @@ from server.protocol.codec import (
     unpack,
 )
 from server.protocol.keys import now_ns
+from sim.scanners import SERVED
+from sim.sensor import BeamLayout
 
 
 @dataclass
@@ -83,7 +85,7 @@ def encode_scan(scan: Scan) -> bytes:
 
 
 def decode_scan(payload: bytes) -> Scan:
-    """Schema-level checks only; :func:`check_scan_geometry` checks it against a model."""
+    """Schema-level checks only; :func:`check_scan_sensor` checks what it measures."""
     what = "scan"
     m = unpack(payload, MAX_SCAN_BYTES, what)
     seq = get_field(m, "seq", int, what)
@@ -119,20 +121,27 @@ def decode_scan(payload: bytes) -> Scan:
     )
 
 
-def check_scan_geometry(scan: Scan, num_beams: int, angle_min: float, angle_increment: float, action_dim: int) -> None:
-    """Reject a scan the model was not trained for (beam count, angles, action width).
+def scan_layout(scan: Scan) -> BeamLayout:
+    """The geometry the scan declares (REP 103 angles, its own range limits)."""
+    return BeamLayout(scan.num_beams, scan.angle_min, scan.angle_increment, scan.range_min, scan.range_max)
+
+
+def check_scan_sensor(scan: Scan, action_dim: int) -> BeamLayout:
+    """The scan's layout, once it is a 2D LiDAR the server reads (``sim.scanners.SERVED``: FOV,
+    beam count, maximum range) and carries the model's action width; a ProtocolError with the
+    reason otherwise. A layout the model was not trained on is then resampled onto its beams.
 
     NaN and +-inf ranges are data (REP 117) and pass; the tokenizer masks them.
     """
-    if scan.num_beams != num_beams:
-        raise ProtocolError("beam_count", f"scan has {scan.num_beams} beams; the model expects {num_beams}")
-    if abs(scan.angle_min - angle_min) > 1e-4 or abs(scan.angle_increment - angle_increment) > 1e-6:
-        raise ProtocolError(
-            "geometry",
-            f"scan angle_min/angle_increment {scan.angle_min:.6f}/{scan.angle_increment:.8f} do not match the "
-            f"model's {angle_min:.6f}/{angle_increment:.8f}",
-        )
     if scan.action.shape[0] != action_dim:
         raise ProtocolError(
             "bad_shape", f"scan action has {scan.action.shape[0]} values; the model expects {action_dim}"
         )
+    layout = scan_layout(scan)
+    if scan.angle_increment == 0:
+        raise ProtocolError("geometry", "scan angle_increment is 0")
+    problem = SERVED.problem(layout)
+    if problem is not None:
+        code, reason = problem
+        raise ProtocolError("beam_count" if code == "beam_count" else "geometry", f"scan's {reason}")
+    return layout

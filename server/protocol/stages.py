@@ -3,7 +3,7 @@
 Each serving process measures the stages it passes from the stamps its messages carry
 (``server/stages.py``) and sends what it measured since its last report, a few times a second:
 per robot, every stage's latencies in milliseconds and, from the backbone, when each robot-step
-it served was published and the robot's drop total. Samples, not summaries, so the monitor's
+it served was published, the robot's drop total and its scan period (the monitor's budget). Samples, not summaries, so the monitor's
 percentiles over its window are exact; one message per process per report instead of one
 delivery per robot-step and stage, which was as much CPU as the heads' graphs at 30 robots.
 """
@@ -25,6 +25,7 @@ class RobotStages:
     stages: dict[str, np.ndarray] = field(default_factory=dict)  # stage -> float32 ms, as measured
     steps_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # backbone: each step served, when
     dropped: int | None = None  # backbone: this robot's scans dropped unserved since it started
+    period_ms: float | None = None  # backbone: the robot's scan period, from its sensor stamps
 
 
 @dataclass
@@ -52,6 +53,8 @@ def encode_stage_report(r: StageReport) -> bytes:
             entry["steps_ns"] = np.asarray(s.steps_ns, "<i8").tobytes()
         if s.dropped is not None:
             entry["dropped"] = int(s.dropped)
+        if s.period_ms is not None:
+            entry["period_ms"] = float(s.period_ms)
         robots[robot] = entry
     return pack(
         {
@@ -77,7 +80,10 @@ def decode_stage_report(payload: bytes) -> StageReport:
         dropped = entry.get("dropped")
         if dropped is not None and not (isinstance(dropped, int) and dropped >= 0):
             raise ProtocolError("bad_field", f"{what}: 'dropped' must be an int >= 0, got {dropped!r}")
-        robots[robot] = RobotStages(stages, steps, dropped)
+        period = entry.get("period_ms")
+        if period is not None and not (isinstance(period, float | int) and 0 < period < 1e6):
+            raise ProtocolError("bad_field", f"{what}: 'period_ms' must be a number of ms > 0, got {period!r}")
+        robots[robot] = RobotStages(stages, steps, dropped, None if period is None else float(period))
     return StageReport(
         role=get_field(m, "role", str, what),
         process=get_field(m, "process", str, what),

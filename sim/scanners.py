@@ -1,0 +1,96 @@
+"""Real 2D LiDARs as presets, and the envelope of scanners the model serves (the one owner of both).
+
+A preset is a scanner's geometry, range and rate as its datasheet gives them (docs/sim.md names
+the sources); the load test drives robots of a preset (``loadtests/latency.py --sensor``) and the
+monitor's budget follows each robot's own scan period. The envelope is what any served scan must
+fall inside: beyond it a scan is not a 2D LiDAR the model can read, and the backbone refuses it
+with the reason instead of feeding the model garbage. Inside it, a scan of a layout the model was
+not trained on is resampled onto the model's beams (``sim.sensor.resample_ranges``).
+
+Needs only numpy (through sim.sensor), so the ROS bridge and the server can import it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from sim.sensor import NUM_BEAMS, RANGE_MAX, SCAN_RATE_HZ, BeamLayout
+
+
+@dataclass(frozen=True)
+class Envelope:
+    """The scanners PACT serves: any FOV, beam count, maximum range and rate inside these."""
+
+    min_fov_deg: float = 180.0
+    max_fov_deg: float = 360.0
+    min_beams: int = 180
+    max_beams: int = 2000
+    min_range_max_m: float = 4.0
+    max_range_max_m: float = 80.0
+    min_rate_hz: float = 4.0
+    max_rate_hz: float = 40.0
+
+    def problem(self, layout: BeamLayout, rate_hz: float | None = None) -> tuple[str, str] | None:
+        """Why ``layout`` (at ``rate_hz``, when known) is outside the envelope, as (what, reason):
+        what is ``beam_count``, ``geometry`` (FOV), ``range`` or ``rate``; None when inside."""
+        if not self.min_beams <= layout.num_beams <= self.max_beams:
+            return "beam_count", f"{layout.num_beams} beams is outside [{self.min_beams}, {self.max_beams}]"
+        fov = math.degrees(layout.span)
+        # A layout's span counts one increment per beam, so a 180-degree scanner with 181 beams
+        # (both ends included) spans 181 degrees; half an increment of slack on either side.
+        slack = math.degrees(abs(layout.angle_increment))
+        if not self.min_fov_deg - slack <= fov <= self.max_fov_deg + slack:
+            return "geometry", f"field of view {fov:.1f} deg is outside [{self.min_fov_deg:g}, {self.max_fov_deg:g}] deg"
+        if not self.min_range_max_m <= layout.range_max <= self.max_range_max_m:
+            return "range", f"range_max {layout.range_max:g} m is outside [{self.min_range_max_m:g}, {self.max_range_max_m:g}] m"
+        if rate_hz is not None and not self.min_rate_hz <= rate_hz <= self.max_rate_hz:
+            return "rate", f"scan rate {rate_hz:.1f} Hz is outside [{self.min_rate_hz:g}, {self.max_rate_hz:g}] Hz"
+        return None
+
+
+SERVED = Envelope()
+
+
+@dataclass(frozen=True)
+class Scanner:
+    """One scanner model: what its LaserScan looks like and how often it comes."""
+
+    name: str
+    description: str
+    fov_deg: float
+    num_beams: int
+    range_min: float
+    range_max: float
+    rate_hz: float
+
+    def layout(self) -> BeamLayout:
+        """REP 103 geometry, centred on the robot's +x: beam i at angle_min + i * increment. A
+        full circle has num_beams increments; a partial FOV has both ends as beams."""
+        full = self.fov_deg >= 360.0
+        fov = math.radians(self.fov_deg)
+        increment = fov / (self.num_beams if full else self.num_beams - 1)
+        angle_min = -math.pi if full else -fov / 2
+        return BeamLayout(self.num_beams, angle_min, increment, self.range_min, self.range_max)
+
+    @property
+    def period_ms(self) -> float:
+        return 1000.0 / self.rate_hz
+
+
+SCANNERS: dict[str, Scanner] = {
+    s.name: s
+    for s in (
+        Scanner("sim", "the simulated MuSHR LiDAR", 360.0, NUM_BEAMS, 0.0, RANGE_MAX, SCAN_RATE_HZ),
+        Scanner("sick-lms5xx", "SICK LMS5xx-class, 180 deg at 0.5 deg, 25 Hz", 180.0, 361, 0.05, 80.0, 25.0),
+        Scanner("hokuyo-utm30lx", "Hokuyo UTM-30LX, 270 deg at 0.25 deg, 40 Hz", 270.0, 1081, 0.1, 30.0, 40.0),
+        Scanner("rplidar-a1", "Slamtec RPLIDAR A1, 360 deg at 1 deg, 5.5 Hz", 360.0, 360, 0.15, 12.0, 5.5),
+    )
+}
+
+
+def scanner(name: str) -> Scanner:
+    """The preset called ``name``; a ValueError naming the presets otherwise."""
+    if name not in SCANNERS:
+        raise ValueError(f"unknown sensor preset {name!r}; presets: {', '.join(SCANNERS)}")
+    return SCANNERS[name]
