@@ -41,9 +41,10 @@ class Envelope:
         # (both ends included) spans 181 degrees; half an increment of slack on either side.
         slack = math.degrees(abs(layout.angle_increment))
         if not self.min_fov_deg - slack <= fov <= self.max_fov_deg + slack:
-            return "geometry", f"field of view {fov:.1f} deg is outside [{self.min_fov_deg:g}, {self.max_fov_deg:g}] deg"
+            return "geometry", f"field of view {fov:.1f} deg is outside [{self.min_fov_deg:g}, {self.max_fov_deg:g}]"
         if not self.min_range_max_m <= layout.range_max <= self.max_range_max_m:
-            return "range", f"range_max {layout.range_max:g} m is outside [{self.min_range_max_m:g}, {self.max_range_max_m:g}] m"
+            limits = f"[{self.min_range_max_m:g}, {self.max_range_max_m:g}] m"
+            return "range", f"range_max {layout.range_max:g} m is outside {limits}"
         if rate_hz is not None and not self.min_rate_hz <= rate_hz <= self.max_rate_hz:
             return "rate", f"scan rate {rate_hz:.1f} Hz is outside [{self.min_rate_hz:g}, {self.max_rate_hz:g}] Hz"
         return None

@@ -3,9 +3,9 @@
 Each serving process measures the stages it passes from the stamps its messages carry
 (``server/stages.py``) and sends what it measured since its last report, a few times a second:
 per robot, every stage's latencies in milliseconds and, from the backbone, when each robot-step
-it served was published, the robot's drop total and its scan period (the monitor's budget). Samples, not summaries, so the monitor's
-percentiles over its window are exact; one message per process per report instead of one
-delivery per robot-step and stage, which was as much CPU as the heads' graphs at 30 robots.
+it served was published, the robot's drop total and its scan period (the monitor's budget).
+Samples, not summaries, so the monitor's percentiles over its window are exact; one message per
+process per report instead of one delivery per robot-step and stage.
 """
 
 from __future__ import annotations
