@@ -483,13 +483,28 @@ def register(app: typer.Typer) -> None:
         figures: Path = typer.Option(None, help="write model_*.png figures into this directory"),
         save: bool = typer.Option(False, help="store the result under `eval` in RUN/metrics.json"),
     ) -> None:
-        """Odometry ATE, mapping MSE, action MAE and closed-loop metres, each beside its baseline."""
+        """Odometry ATE and RPE beside zero motion, dead reckoning and ICP scan matching; mapping MSE,
+        action MAE and closed-loop metres, each beside its baseline; every trajectory's values under
+        ``per_trajectory``. Empty splits are skipped and named; a dataset without a map skips the
+        closed loop and says why (``--map`` drives on another)."""
+        import re
+
         from model.evaluation import evaluate_run
 
         model, metrics = _load(run)
-        result = evaluate_run(model, data, tuple(splits.split(",")), trajectory_steps, max_trajectories, deployments,
-                              max_steps, delay, map_source, figures_dir=str(figures) if figures else None)  # fmt: skip
-        typer.echo(json.dumps(result, indent=2))
+        try:
+            result = evaluate_run(model, data, tuple(splits.split(",")), trajectory_steps, max_trajectories,
+                                  deployments, max_steps, delay, map_source,
+                                  figures_dir=str(figures) if figures else None)  # fmt: skip
+        except ValueError as err:  # an empty or unreadable dataset, a bad split or delay: the user's to fix
+            typer.echo(f"error: {err}", err=True)
+            raise typer.Exit(code=2) from None
+        for key in ("empty_splits", "closed_loop_skipped", "action_metrics_left_out"):
+            if key in result:
+                typer.echo(f"note: {key.replace('_', ' ')}: {result[key]}", err=True)
+        # every list of numbers on one line: per_trajectory holds one number per trajectory
+        typer.echo(re.sub(r"\[\s+([^][{}]*?)\s+\]", lambda m: "[" + " ".join(m[1].split()) + "]",
+                          json.dumps(result, indent=2)))  # fmt: skip
         if save:
             _store_eval(run, metrics, result)
 
@@ -508,8 +523,8 @@ def register(app: typer.Typer) -> None:
         from model.probe import format_table, probe_models, random_like
 
         model, _ = _load(run)
-        train = load_episodes(data, "train", limit=train_episodes)
-        heldout = [ep for split in splits.split(",") for ep in load_episodes(data, split)]
+        train = load_episodes(data, "train", limit=train_episodes, scan=model.cfg.scan)
+        heldout = [ep for split in splits.split(",") for ep in load_episodes(data, split, scan=model.cfg.scan)]
         result = probe_models({"run": model, "random": random_like(model, seed)}, train, heldout)
         typer.echo(format_table(result))
         if json_out:

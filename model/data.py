@@ -9,6 +9,7 @@ and under DDP each rank takes its own slice of the same global batch.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,7 +18,9 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
+from model.configuration_pact import ScanConfig
 from model.observations import tokenizer_inputs
+from sim.sensor import BeamLayout, resample_ranges
 
 OBSERVATION_KEYS = {"lidar": "ranges", "rgb": "image"}  # a batch's key for each observation kind
 
@@ -78,9 +81,16 @@ def open_sim_dataset(path: str | Path):
     return open_dataset(path)
 
 
-def load_episodes(path: str | Path, split: str | None, limit: int | None = None) -> list[EpisodeArrays]:
-    """Read the episodes of ``split`` ("train", "val", "test" or None for all) into memory."""
+def load_episodes(
+    path: str | Path, split: str | None, limit: int | None = None, scan: ScanConfig | None = None
+) -> list[EpisodeArrays]:
+    """Read the episodes of ``split`` ("train", "val", "test" or None for all) into memory.
+
+    With ``scan`` (a model's beam layout), LiDAR scans recorded with another scanner are
+    resampled onto that model's beams (nearest beam, ``sim.sensor.resample_ranges``: the
+    backbone does the same to a served scan), so one model trains on and reads any 2D LiDAR."""
     ds = open_sim_dataset(path)
+    onto = None if scan is None or ds.observation == "rgb" else _resampling(ds.sensor, scan)
     names = list(ds.episode_names(split))
     if limit is not None:
         names = names[:limit]
@@ -94,7 +104,7 @@ def load_episodes(path: str | Path, split: str | None, limit: int | None = None)
         episodes.append(
             EpisodeArrays(
                 name=name,
-                ranges=None if rgb else np.array(ep.ranges, dtype=np.float32),
+                ranges=None if rgb else _ranges(np.array(ep.ranges, dtype=np.float32), onto),
                 action=one_hot[np.asarray(ep.action)] if rgb else np.array(ep.action, np.float32).reshape(len(ep), -1),
                 pose=np.array(ep.pose, dtype=np.float32),
                 local_map=None if ep.local_map is None else np.array(ep.local_map, dtype=np.uint8),
@@ -103,6 +113,16 @@ def load_episodes(path: str | Path, split: str | None, limit: int | None = None)
             )
         )
     return episodes
+
+
+def _resampling(sensor: dict, scan: ScanConfig) -> tuple[BeamLayout, BeamLayout] | None:
+    """(the dataset's layout, the model's) when they point different beams, else None."""
+    recorded, model = BeamLayout.from_config(sensor), BeamLayout.from_config(dataclasses.asdict(scan))
+    return None if recorded.same_beams(model) else (recorded, model)
+
+
+def _ranges(ranges: np.ndarray, onto: tuple[BeamLayout, BeamLayout] | None) -> np.ndarray:
+    return ranges if onto is None else resample_ranges(ranges, *onto)
 
 
 def _labels(expert_action: np.ndarray, one_hot: np.ndarray | None) -> np.ndarray:

@@ -78,6 +78,7 @@ from model.data import (
     dataset_observation,
     dataset_sensor,
     load_episodes,
+    open_sim_dataset,
 )
 from model.modeling_pact import PactModel, PolarMappingHead
 
@@ -272,7 +273,7 @@ def streamed_prefix(model: PactModel, batch: dict[str, torch.Tensor], actions: t
 def validation_windows(settings: TrainSettings, cfg: PactConfig) -> WindowDataset | None:
     """The "val" split's windows the checkpoints are scored on; None for data without one."""
     try:
-        episodes = load_episodes(settings.data, "val")
+        episodes = load_episodes(settings.data, "val", scan=cfg.scan if cfg.observation == "lidar" else None)
         return WindowDataset(
             episodes, cfg.context_steps, prefix_steps=stream_prefix_steps(cfg, settings), scan_pairs=cfg.pairs_scans
         )
@@ -396,14 +397,26 @@ def build_model(settings: TrainSettings, cfg: PactConfig | None) -> PactModel:
         check_rgb_dataset(cfg, settings.data)
         return PactModel(cfg)
     scan = scan_from_sensor(dataset_sensor(settings.data))
-    if settings.init:
+    if settings.init:  # its beam layout stays: the data is resampled onto it (model.data.load_episodes)
         model, _ = load_checkpoint(settings.init)
-        if model.cfg.scan != scan:
-            raise ValueError(f"{settings.init} was trained on scan {model.cfg.scan}, the dataset has {scan}")
         return model.train()
     if cfg is None:
         raise ValueError("a run from scratch needs a model config")
     return PactModel(cfg.replace(scan=scan))
+
+
+def trained_sensors(settings: TrainSettings) -> list[dict]:
+    """Every sensor and scan rate the model has learned from: its ``init`` run's (from that
+    run's metrics) and this run's datasets'. The checkpoint's metrics and the exported bundle's
+    manifest carry the list, so a user sees what a model knows before serving it a new scanner."""
+    seen = []
+    if settings.init:
+        seen += load_checkpoint(settings.init)[1].get("data", {}).get("sensors", [])
+    for data in (settings.data, *settings.add_data):
+        meta = open_sim_dataset(data).meta
+        seen.append({"sensor": dict(meta["sensor"]), "scan_rate_hz": meta.get("scan_rate_hz"), "data": str(data)})
+    unique = {json.dumps({k: v for k, v in s.items() if k != "data"}, sort_keys=True): s for s in seen}
+    return list(unique.values())
 
 
 # ----------------------------------------------------------------------------------------------
@@ -519,11 +532,14 @@ def train(
             else:
                 (out / log).unlink(missing_ok=True)
 
-    episodes = load_episodes(settings.data, "train", settings.max_episodes)
-    for extra in settings.add_data:
-        if dataset_observation(extra)[:2] != dataset_observation(settings.data)[:2]:
+    lidar = model.cfg.scan if model.cfg.observation == "lidar" else None
+    episodes = load_episodes(settings.data, "train", settings.max_episodes, scan=lidar)
+    for extra in settings.add_data:  # any LiDAR: resampled onto the model's beams; cameras must match
+        if dataset_observation(extra)[0] != dataset_observation(settings.data)[0] or (
+            lidar is None and dataset_observation(extra)[:2] != dataset_observation(settings.data)[:2]
+        ):
             raise ValueError(f"--add-data {extra} was recorded with another sensor than {settings.data}")
-        episodes += load_episodes(extra, "train")
+        episodes += load_episodes(extra, "train", scan=lidar)
     data = WindowDataset(
         episodes,
         model.cfg.context_steps,
@@ -535,6 +551,7 @@ def train(
     maps = data.local_map is not None
     val_data = validation_windows(settings, model.cfg)
     data_summary = {"train_episodes": len(episodes), "train_windows": len(data), "map_labels": maps}
+    data_summary["sensors"] = trained_sensors(settings)
     data_summary |= {"val_windows": min(len(val_data), VALIDATION_WINDOWS)} if val_data else {}
     sampler = StepBatchSampler(len(data), settings.batch_size, settings.steps, settings.seed, start, rank, world)
     loader = torch.utils.data.DataLoader(

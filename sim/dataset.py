@@ -44,7 +44,7 @@ STATUSES = ("goal", "crash", "timeout")
 SPLITS = ("train", "val", "test")
 # name -> (dtype, shape after the leading T); -1 = any size, the same in every step
 ARRAYS: dict[str, tuple[str, tuple[int, ...]]] = {
-    "ranges": ("float32", (720,)),
+    "ranges": ("float32", (-1,)),  # the sensor's own beams (meta.json "sensor": its layout)
     "action": ("float32", (1,)),
     "pose": ("float32", (3,)),
     "speed": ("float32", ()),
@@ -79,7 +79,7 @@ class Episode:
     pose: np.ndarray  # float32 [T, 3] (x, y, theta) in the map frame when observation t was taken
     time: np.ndarray  # float64 [T] s since the episode started (rgb: the step index)
     status: str  # "goal" | "crash" | "timeout"
-    ranges: np.ndarray | None = None  # lidar: float32 [T, 720]
+    ranges: np.ndarray | None = None  # lidar: float32 [T, num_beams] in the sensor's layout
     speed: np.ndarray | None = None  # lidar: float32 [T] m/s
     image: np.ndarray | None = None  # rgb: uint8 [T, H, W, 3]
     local_map: np.ndarray | None = None  # uint8 [T, 64, 64] (see sim/localmap.py); None: no map labels

@@ -113,8 +113,8 @@ def nearest_beams(sensor: BeamLayout, target: BeamLayout) -> np.ndarray:
 
 
 def resample_ranges(ranges: np.ndarray, sensor: BeamLayout, target: BeamLayout) -> np.ndarray:
-    """A scan of any geometry as ``target``'s float32 ranges (the one function the ROS bridge
-    and the bag importer share).
+    """A scan (or scans [..., beams]) of any geometry as ``target``'s float32 ranges: the one
+    resampling the ROS bridge, the backbone and the training data share.
 
     Each target beam takes the nearest sensor beam's range; target beams the sensor does not
     cover are NaN (REP 117: no valid reading), never an invented range. Finite readings outside
@@ -123,7 +123,7 @@ def resample_ranges(ranges: np.ndarray, sensor: BeamLayout, target: BeamLayout) 
     bit-exact.
     """
     values = np.asarray(ranges, dtype=np.float32)
-    if values.shape != (sensor.num_beams,):
+    if values.ndim < 1 or values.shape[-1] != sensor.num_beams:
         raise ValueError(f"{values.shape[0] if values.ndim == 1 else values.shape} ranges for {sensor.num_beams} beams")
     with np.errstate(invalid="ignore"):
         out_of_range = np.isfinite(values) & ((values < sensor.range_min) | (values > sensor.range_max))
@@ -132,4 +132,4 @@ def resample_ranges(ranges: np.ndarray, sensor: BeamLayout, target: BeamLayout) 
     if sensor.same_beams(target):
         return values.copy() if values is ranges else values
     index = nearest_beams(sensor, target)
-    return np.where(index >= 0, values[np.maximum(index, 0)], np.float32(np.nan)).astype(np.float32)
+    return np.where(index >= 0, values[..., np.maximum(index, 0)], np.float32(np.nan)).astype(np.float32)

@@ -1,6 +1,7 @@
 """Training: windows and batches, the weight-decay split, the schedule, the collapse guard,
 overfitting a tiny batch, frozen finetuning, and resuming after a kill."""
 
+import dataclasses
 import json
 import os
 import signal
@@ -372,3 +373,45 @@ def test_asking_for_a_gpu_that_is_not_there_is_a_one_line_error(dataset, tmp_pat
     assert result.exit_code == 2 and "sees no CUDA GPU" in result.output and not (tmp_path / "pre").exists()
     result = CliRunner().invoke(build_app("train"), [*argv, "--device", "tpu"])
     assert result.exit_code == 2 and "device must be one of" in result.output
+
+
+def rescanned(src: Path, dst: Path, layout, rate_hz: float) -> Path:
+    """``src``'s episodes as another scanner would have recorded them: its beams resampled onto
+    ``layout`` (exact where the beams coincide), and the dataset saying so."""
+    from sim.dataset import open_dataset, write_episode, write_meta
+    from sim.sensor import BeamLayout, resample_ranges
+
+    ds = open_dataset(src)
+    dst.mkdir()
+    meta = {**ds.meta, "sensor": dataclasses.asdict(layout), "scan_rate_hz": rate_hz}
+    for name in ds.episode_names():
+        ep = ds.load(name)
+        ranges = resample_ranges(ep.ranges, BeamLayout.from_config(ds.sensor), layout)
+        write_episode(dst, dataclasses.replace(ep, ranges=ranges), map_labels=ds.map_labels)
+    write_meta(dst, meta)
+    return dst
+
+
+def test_a_model_finetunes_on_another_scanners_data_and_says_which_sensors_it_knows(dataset, tmp_path):
+    """A 720-beam model finetuned on a 360-beam RPLIDAR's data reads it resampled onto its own
+    beams (as the backbone serves it), and its metrics list both sensors with their rates."""
+    from sim.scanners import scanner
+    from sim.sensor import BeamLayout, resample_ranges
+
+    rplidar = scanner("rplidar-a1")
+    other = rescanned(dataset, tmp_path / "rplidar", rplidar.layout(), rplidar.rate_hz)
+    common = dict(batch_size=8, workers=0, log_every=1, ckpt_every=100)
+    pre = train(TrainSettings("pretrain", str(dataset), str(tmp_path / "pre"), steps=2, **common), tiny_config())
+    ft = train(TrainSettings("finetune", str(other), str(tmp_path / "ft"), task="odometry", init=str(pre), steps=2,
+                             **common))  # fmt: skip
+    model, metrics = load_checkpoint(ft)
+    assert model.cfg.scan.num_beams == 720
+    sensors = metrics["data"]["sensors"]
+    assert [s["sensor"]["num_beams"] for s in sensors] == [720, 360] and sensors[1]["scan_rate_hz"] == 5.5
+    (read,) = load_episodes(other, "test", scan=model.cfg.scan)
+    (native,) = load_episodes(other, "test")
+    expected = resample_ranges(
+        native.ranges, rplidar.layout(), BeamLayout.from_config(dataclasses.asdict(model.cfg.scan))
+    )
+    np.testing.assert_array_equal(read.ranges, expected)
+    np.testing.assert_array_equal(read.ranges[:, ::2], native.ranges)  # 1-degree beams on the 0.5-degree grid
