@@ -103,7 +103,7 @@ def register(app: typer.Typer) -> None:
         speed: float = typer.Option(
             1.0,
             help="playback speed relative to the recorded clock (above 2x, serve with pact serve backbone "
-            "--max-rate-hz 0: by default it rejects a robot sending faster than twice the LiDAR rate)",
+            "--max-rate-hz 0: by default it rejects a robot sending faster than twice the fastest served scanner)",
         ),
         robot_id: str = typer.Option("replay", "--robot-id", help="robot id: A-Z a-z 0-9 _ - (1-64 chars)"),
         mode: str = MODE,

@@ -1,6 +1,7 @@
-"""Latency and capacity load test of the PACT server against the 13 Hz LiDAR budget.
+"""Latency and capacity load test of the PACT server against the robots' scan period.
 
     python loadtests/latency.py --layers 24                  # 1 robot, 24-layer paper preset
+    python loadtests/latency.py --bundle B --sensor hokuyo-utm30lx --robots 10   # 270 deg, 40 Hz
     python loadtests/latency.py --layers 24 --robots 12 --baseline --json out.json --check
     python loadtests/latency.py --sweep --png docs/images/loadtest_sweep.png
     python loadtests/latency.py --modality rgb --layers 3 --robots 4   # camera frames, rgb_small preset
@@ -9,7 +10,8 @@ What one run does: build the ``--preset`` (``paper`` for LiDAR, ``rgb_small`` fo
 ``--layers`` layers (random weights, cached under build/loadtests/, unless ``--bundle`` or
 ``--checkpoint`` is given) and export it; measure the GEMM peak of this machine; start the
 backbone, the three head workers and the monitor as separate processes on a free loopback port;
-drive ``--robots`` simulated robots at ``--rate`` Hz with real simulated scans (``--modality
+drive ``--robots`` simulated robots with real simulated scans of the ``--sensor`` preset (its beams,
+range and rate; ``--rate`` overrides the rate, the deadline is the scan period) (``--modality
 rgb``: rendered camera frames, compressed once, with discrete expert actions) for ``--warmup`` +
 ``--duration`` seconds; stop every process it started (also on Ctrl-C or a failed start);
 print and optionally write the results.
@@ -45,6 +47,7 @@ from loadtests.bundles import (  # noqa: E402
 from loadtests.flops import step_numbers  # noqa: E402
 from loadtests.measure import meets_budget, run_baseline, run_secure, run_serving  # noqa: E402
 from server.launch import SMALL_MACHINE_CPUS, heads_together_by_default  # noqa: E402
+from sim.scanners import SCANNERS  # noqa: E402
 
 SWEEP_LAYERS = (3, 6, 12, 24)
 # The paper's measured inference time on an RTX 3090 (Sec. 5; docs/design.md#the-model-from-the-paper).
@@ -111,10 +114,17 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--preset", help="model preset (default: paper for lidar, rgb_small for rgb)")
     p.add_argument("--encoding", choices=("png", "jpeg"), default="png", help="rgb frame compression (default png)")
     p.add_argument("--robots", type=int, default=1, help="simulated robots (default 1)")
-    p.add_argument("--rate", type=float, default=13.0, help="scan rate per robot, Hz (default 13)")
+    p.add_argument(
+        "--sensor",
+        choices=sorted(SCANNERS),
+        default="sim",
+        help="the robots' scanner: its beams, range and rate (default sim); "
+        + "; ".join(f"{s.name}: {s.description}" for s in SCANNERS.values()),
+    )
+    p.add_argument("--rate", type=float, default=None, help="scan rate per robot, Hz (default: the sensor's)")
     p.add_argument("--duration", type=float, default=10.0, help="measured seconds per run (default 10)")
     p.add_argument("--warmup", type=float, default=2.0, help="seconds sent before measuring (default 2)")
-    p.add_argument("--budget-ms", type=float, default=None, help="deadline, ms (default 1000/rate)")
+    p.add_argument("--budget-ms", type=float, default=None, help="deadline, ms (default: the scan period, 1000/rate)")
     p.add_argument("--bundle", type=Path, help="serve this bundle instead of a random model")
     p.add_argument("--checkpoint", type=Path, help="export and serve this run directory (also used by --baseline)")
     p.add_argument("--baseline", action="store_true", help="also run the paper-style PyTorch eager path")
@@ -186,6 +196,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     args = p.parse_args(argv)
     if args.heads_together is None:  # what `pact up` runs on this machine
         args.heads_together = heads_together_by_default()
+    if args.rate is None:
+        args.rate = SCANNERS[args.sensor].rate_hz
     if args.budget_ms is None:
         args.budget_ms = 1000.0 / args.rate
     if min(args.layers, args.robots) < 1 or args.rate <= 0 or args.duration <= 0 or args.warmup < 0:
@@ -239,7 +251,7 @@ def main(argv: list[str] | None = None) -> int:
     if cfg.trunk == "streaming" and args.bundle is None and args.checkpoint is None:
         trunks = compare_trunks(prepare_model(*model, "window")[0], bundle, args.robots)
         print(f"  {describe_trunks(trunks, floor)}", flush=True)
-    pool = traffic_pool(cfg, args.pool_steps, args.seed, args.encoding)
+    pool = traffic_pool(cfg, args.pool_steps, args.seed, args.encoding, SCANNERS[args.sensor].layout())
 
     swept = sweep(args, pool, peak, work) if args.sweep else {}
     reuse = next((r for r in swept.get("sweep", []) if r["layers"] == args.layers and args.robots == 1), None)
@@ -254,6 +266,7 @@ def main(argv: list[str] | None = None) -> int:
     secure = run_secure(bundle, pool, args, args.robots, work) if args.secure else None
     results = {
         "layers": cfg.n_layer,  # the served model's (--layers only shapes a random model)
+        "sensor": args.sensor,
         "rate_hz": args.rate,
         "budget_ms": round(args.budget_ms, 3),
         "duration_s": args.duration,

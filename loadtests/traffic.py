@@ -25,14 +25,17 @@ import numpy as np
 from clients.client import PactClient, Reply
 from server import protocol
 from server.transport import ZenohOptions
+from sim.sensor import BeamLayout
 
 
 @dataclass
 class ScanPool:
-    """Pre-simulated trajectories: ranges [n, steps, beams] float32, actions [n, steps] float32."""
+    """Pre-simulated trajectories: ranges [n, steps, beams] float32, actions [n, steps] float32,
+    as a scanner of ``layout`` measures them (the robots publish that geometry)."""
 
     ranges: np.ndarray
     actions: np.ndarray
+    layout: BeamLayout = field(default_factory=BeamLayout.default)
 
     @property
     def steps(self) -> int:
@@ -104,36 +107,47 @@ def image_pool(
     return ImagePool(frames, actions, encoding, size)
 
 
-def scan_pool(trajectories: int = 4, steps: int = 400, seed: int = 0, map_name: str = "procedural") -> ScanPool:
-    """Drive the simulator's expert for ``steps`` per trajectory, restarting after a goal or crash."""
+def scan_pool(
+    trajectories: int = 4,
+    steps: int = 400,
+    seed: int = 0,
+    map_name: str = "procedural",
+    layout: BeamLayout | None = None,
+) -> ScanPool:
+    """Drive the simulator's expert for ``steps`` per trajectory, restarting after a goal or crash;
+    with ``layout``, scans are those of that scanner at the car's pose (``Simulator.scan_of``)."""
     from sim.simulator import Simulator, load_map
 
     occupancy = load_map(map_name, seed)
+    layout = layout or BeamLayout.default()
     ranges = []
     actions = []
     for t in range(trajectories):
         sim = Simulator(occupancy, seed=seed + t)
         sim.reset()
-        r = np.empty((steps, sim.scan().shape[0]), dtype=np.float32)
+        r = np.empty((steps, layout.num_beams), dtype=np.float32)
         a = np.empty(steps, dtype=np.float32)
         for i in range(steps):
-            r[i] = sim.scan()
+            r[i] = sim.scan() if layout == BeamLayout.default() else sim.scan_of(layout)
             a[i] = sim.expert_action()
             result = sim.step(a[i])
             if result.crashed or result.reached_goal:
                 sim.reset()
         ranges.append(r)
         actions.append(a)
-    return ScanPool(np.stack(ranges), np.stack(actions))
+    return ScanPool(np.stack(ranges), np.stack(actions), layout)
 
 
-def traffic_pool(cfg, steps: int, seed: int, encoding: str = "png") -> ScanPool | ImagePool:
+def traffic_pool(
+    cfg, steps: int, seed: int, encoding: str = "png", layout: BeamLayout | None = None
+) -> ScanPool | ImagePool:
     """Pre-simulated traffic the served model ``cfg`` takes (4 trajectories of ``steps``):
-    LiDAR scans, or camera frames compressed as ``encoding``."""
+    LiDAR scans (of the scanner ``layout``, default the simulator's), or camera frames
+    compressed as ``encoding``."""
     if cfg.observation == "rgb":
         print(f"rendering and compressing {4 * steps} {cfg.image_size}x{cfg.image_size} frames ...", flush=True)
         return image_pool(4, steps, seed, size=cfg.image_size, encoding=encoding)
-    return scan_pool(trajectories=4, steps=steps, seed=seed)
+    return scan_pool(trajectories=4, steps=steps, seed=seed, layout=layout)
 
 
 @dataclass
@@ -174,7 +188,14 @@ class Fleet:
         self.phases = np.zeros_like(phases) if aligned else phases
         own = options_for or (lambda _: None)
         self.clients = [
-            PactClient(r, own(r), session=None if options_for else session, outputs=outputs, keep=1 << 16)
+            PactClient(
+                r,
+                own(r),
+                session=None if options_for else session,
+                outputs=outputs,
+                keep=1 << 16,
+                geometry=getattr(pool, "layout", None),
+            )  # fmt: skip
             for r in robot_ids
         ]
         self.logs = [RobotLog(r) for r in robot_ids]

@@ -45,6 +45,7 @@ from server import protocol as p
 from server import stream
 from server.ownership import Members
 from server.window import RobotSequence, RobotWindow
+from sim.scanners import SERVED
 from sim.sensor import BeamLayout, resample_ranges
 
 log = logging.getLogger("pact.server.backbone")
@@ -74,9 +75,9 @@ class BackboneConfig:
     trunk_tokenizes: bool = False
     queue_size: int = 4096
     # A robot's scans beyond this rate (bursts of one second's worth) are rejected as
-    # ``rate_limited`` before decoding (server/admission.py): twice the 13 Hz LiDAR, so a 20 Hz
-    # sensor passes and a flood costs at most two robots' share. 0: no limit.
-    max_rate_hz: float = 26.0
+    # ``rate_limited`` before decoding (server/admission.py): twice the fastest served scanner
+    # (sim.scanners.SERVED), so every served sensor passes and a flood costs a bounded share. 0: no limit.
+    max_rate_hz: float = 2 * SERVED.max_rate_hz
     variant: str = "fp32"  # tokenizer + trunk: fp32, or int8 / bf16 if the bundle has it (pact export --int8 / --bf16)
 
     def __post_init__(self) -> None:

@@ -11,6 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
@@ -50,3 +51,19 @@ def test_short_load_test_writes_the_promised_json(tmp_path):
     served = sum(c for name, c in r["cpu_cores"].items() if name != "loadgen") * 1000 / (2 * 13)
     assert per_step["served_ms"] == pytest.approx(served, rel=0.01) and per_step["floor_ms"] > 0
     assert per_step["ratio"] == pytest.approx(per_step["served_ms"] / per_step["floor_ms"], rel=0.01)
+
+
+def test_a_sensor_preset_sets_the_robots_scans_rate_and_deadline():
+    """--sensor: the pool holds that scanner's beams (raycast at the car's pose), the robots send
+    at its rate and the deadline is its period; --rate still overrides the rate."""
+    from loadtests.latency import parse_args
+    from loadtests.traffic import scan_pool
+    from sim.scanners import scanner
+
+    args = parse_args(["--sensor", "hokuyo-utm30lx"])
+    assert (args.rate, args.budget_ms) == (40.0, 25.0)
+    assert parse_args(["--sensor", "rplidar-a1", "--rate", "10"]).budget_ms == 100.0
+    layout = scanner("hokuyo-utm30lx").layout()
+    pool = scan_pool(trajectories=1, steps=3, layout=layout)
+    assert pool.ranges.shape == (1, 3, 1081) and pool.layout == layout
+    assert np.isfinite(pool.ranges).any() and (pool.ranges[np.isfinite(pool.ranges)] <= 30.0).all()
