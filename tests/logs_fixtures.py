@@ -16,6 +16,15 @@ from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from sim.dataset import Episode
+from sim.sensor import BeamLayout
+
+# Real scanners' geometries (angle_min, angle_increment): a 180° SICK at 0.5°, a 270° Hokuyo
+# UTM-30LX at 0.25° (both ends inclusive), a 360° scanner at 1°.
+GEOMETRIES = {
+    "180deg-360": BeamLayout(360, -math.pi / 2, math.pi / 360, 0.0, 80.0),
+    "270deg-1081": BeamLayout(1081, -3 * math.pi / 4, 1.5 * math.pi / 1080, 0.02, 30.0),
+    "360deg-360": BeamLayout(360, -math.pi, 2 * math.pi / 360, 0.1, 12.0),
+}
 
 ACKERMANN_DRIVE_MSG = """
 ## Driving command for a car-like vehicle using Ackermann steering.
@@ -50,17 +59,34 @@ def with_rep117(ranges: np.ndarray) -> np.ndarray:
     return out
 
 
-def messages(store, episodes: list[Episode], dt: float, command: str = "ackermann", wheelbase: float = 0.33):
+def layout_ranges(layout: BeamLayout, steps: int) -> np.ndarray:
+    """float32 [steps, beams] ranges that name their beam: beam i of step t reads
+    0.5 + 0.005 i + 0.001 t m (inside every geometry's limits)."""
+    beams, t = np.meshgrid(np.arange(layout.num_beams), np.arange(steps))
+    return (0.5 + 0.005 * beams + 0.001 * t).astype(np.float32)
+
+
+def messages(
+    store,
+    episodes: list[Episode],
+    dt: float,
+    command: str = "ackermann",
+    wheelbase: float = 0.33,
+    layout: BeamLayout | None = None,
+):
     """(topic, msgtype, stamp_ns, message) of every scan, command and odometry, in time order.
 
     Scan t and odometry t are stamped at the scan's time; command t half a period later (the
-    controller answering scan t)."""
+    controller answering scan t). ``layout``: scans of that geometry with ``layout_ranges``
+    instead of the episodes' 720-beam ones."""
+    own = layout is None
+    layout = layout or BeamLayout(720, -math.pi, 2 * math.pi / 720, 0.0, 10.0)
     m = store.types
     t_, h_ = m["builtin_interfaces/msg/Time"], m["std_msgs/msg/Header"]
     p_, q_, v_ = m["geometry_msgs/msg/Point"], m["geometry_msgs/msg/Quaternion"], m["geometry_msgs/msg/Vector3"]
     out = []
     for e, ep in enumerate(episodes):
-        ranges = with_rep117(ep.ranges)
+        ranges = with_rep117(ep.ranges) if own else layout_ranges(layout, len(ep))
         for t in range(len(ep)):
             ns = BAG_START_NS + int(round((e * EPISODE_GAP_S + t * dt) * 1e9))
             cmd_ns = ns + int(dt * 0.5e9)
@@ -69,9 +95,11 @@ def messages(store, episodes: list[Episode], dt: float, command: str = "ackerman
                 return h_(stamp=t_(sec=stamp // 10**9, nanosec=stamp % 10**9), frame_id=frame)
 
             scan = m["sensor_msgs/msg/LaserScan"](
-                header=header(ns, "laser"), angle_min=-math.pi, angle_max=math.pi - 2 * math.pi / 720,
-                angle_increment=2 * math.pi / 720, time_increment=0.0, scan_time=dt, range_min=0.0,
-                range_max=10.0, ranges=ranges[t], intensities=np.zeros(0, np.float32),
+                header=header(ns, "laser"), angle_min=layout.angle_min,
+                angle_max=layout.angle_min + (layout.num_beams - 1) * layout.angle_increment,
+                angle_increment=layout.angle_increment, time_increment=0.0, scan_time=dt,
+                range_min=layout.range_min, range_max=layout.range_max, ranges=ranges[t],
+                intensities=np.zeros(0, np.float32),
             )  # fmt: skip
             out.append(("/scan", "sensor_msgs/msg/LaserScan", ns, scan))
             x, y, yaw = (float(v) for v in ep.pose[t])

@@ -165,3 +165,32 @@ def test_a_killed_import_leaves_no_dataset_and_a_rerun_deletes_its_leftover(orig
     assert done.returncode == 0, done.stderr[-3000:]
     assert json.loads(done.stdout)["episodes"] == 300 and open_dataset(tmp_path / "ds").meta["complete"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["big", "ds"]  # the killed one's folder is gone
+
+
+@pytest.mark.parametrize(
+    ("kind", "geometry"), [("mcap", "180deg-360"), ("ros1", "270deg-1081"), ("sqlite3", "360deg-360")]
+)
+def test_scans_of_another_geometry_keep_the_sensors_own_layout(kind, geometry, original, tmp_path):
+    """The dataset's sensor is the scanner's (float32 as LaserScan carries it), each range at its beam."""
+    from logs_fixtures import GEOMETRIES, layout_ranges
+
+    layout = GEOMETRIES[geometry]
+    _, _, episodes = original
+    bag = _bag(kind, tmp_path, original, layout=layout)
+    summary = import_bag(ImportSettings(bag=str(bag), out=str(tmp_path / "ds"), odom_topic="/odom"), progress=False)
+    got = open_dataset(tmp_path / "ds")
+    assert summary["sensor"] == got.sensor and got.sensor["num_beams"] == layout.num_beams
+    for key in ("angle_min", "angle_increment", "range_min", "range_max"):
+        assert got.sensor[key] == float(np.float32(getattr(layout, key)))
+    ep, want = got.load(got.episode_names()[0]), layout_ranges(layout, len(episodes[0]))
+    np.testing.assert_array_equal(ep.ranges, want[: len(ep)])
+    straight_ahead = round(-layout.angle_min / layout.angle_increment)  # the beam at 0 rad
+    assert ep.ranges[0, straight_ahead] == np.float32(0.5 + 0.005 * straight_ahead)
+
+
+def test_a_ros2_bag_folder_named_dot_bag_opens_as_ros2(original, tmp_path):
+    _, ds, episodes = original
+    bag = write_ros2(tmp_path / "run.bag", episodes[:3], ds.meta["dt"], "mcap")
+    summary = import_bag(ImportSettings(bag=str(bag), out=str(tmp_path / "ds"), odom_topic="/odom"), progress=False)
+    assert summary["episodes"] == 3 and summary["stopped"] is None
+    assert_same_steps(open_dataset(tmp_path / "ds").load("ep_000000"), episodes[0])

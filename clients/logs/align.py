@@ -12,7 +12,10 @@ are dropped like those with no command yet.
 Poses are linearly interpolated at each scan's stamp (yaw unwrapped first); scans outside the
 pose stream are dropped. An episode ends at a gap (no scan for more than ``max_gap_periods``
 scan periods), at a pose jump (more than ``max_jump_m`` between consecutive scans: a relocalised
-or reset odometry), and at every dropped scan; episodes shorter than ``min_steps`` are dropped.
+or reset odometry), and at every dropped scan. With ``episode_seconds`` each such segment is cut
+further into episodes of that many seconds from its first scan (a scan at or past the boundary
+starts the next one), so one long log gives many episodes. Episodes shorter than ``min_steps``
+are dropped.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from clients.logs.bagread import Streams
+from clients.logs.streams import Streams
 
 SPEED_SOURCES = ("cmd", "odom")
 
@@ -34,10 +37,13 @@ class AlignSettings:
     max_jump_m: float = 1.0
     min_steps: int = 8
     speed_from: str = "cmd"  # cmd: the command's speed; odom: the pose stream's (twist, or pose differences)
+    episode_seconds: float | None = None  # cut segments into episodes this long; None: one per segment
 
     def __post_init__(self) -> None:
         if self.speed_from not in SPEED_SOURCES:
             raise ValueError(f"speed must come from one of {SPEED_SOURCES}, got {self.speed_from!r}")
+        if self.episode_seconds is not None and not self.episode_seconds > 0:
+            raise ValueError(f"--episode-seconds must be > 0, got {self.episode_seconds}")
 
 
 @dataclass
@@ -50,6 +56,7 @@ class Piece:
     pose: np.ndarray
     speed: np.ndarray
     time: np.ndarray
+    end: str  # why the episode ends: "end of log segment" or "episode length"
 
 
 def scan_period_ns(scan_ns: np.ndarray) -> float:
@@ -71,7 +78,7 @@ def interpolate_poses(pose_ns: np.ndarray, pose: np.ndarray, t: np.ndarray) -> t
 
 def align(streams: Streams, settings: AlignSettings) -> tuple[list[Piece], Counter, float]:
     """(episodes, scans dropped or splits made by reason, scan period in s)."""
-    dropped: Counter = Counter()
+    dropped: Counter = Counter(streams.dropped)
     t = streams.scan_ns
     unique = np.ones(len(t), bool)
     unique[1:] = np.diff(t) > 0
@@ -101,15 +108,27 @@ def align(streams: Streams, settings: AlignSettings) -> tuple[list[Piece], Count
     segment = np.concatenate([[0], np.cumsum(cut[:-1])])
     pieces = []
     for seg in np.unique(segment[keep]):
-        rows = np.flatnonzero(keep & (segment == seg))
-        if len(rows) < settings.min_steps:
-            dropped[f"scans in episodes shorter than {settings.min_steps} steps"] += len(rows)
-            continue
-        pieces.append(_piece(streams, settings, t[rows], ranges[rows], pose[rows], idx[rows]))
+        chunks = _time_chunks(t, np.flatnonzero(keep & (segment == seg)), settings.episode_seconds)
+        for n, rows in enumerate(chunks, 1):
+            if len(rows) < settings.min_steps:
+                dropped[f"scans in episodes shorter than {settings.min_steps} steps"] += len(rows)
+                continue
+            end = "end of log segment" if n == len(chunks) else "episode length"
+            pieces.append(_piece(streams, settings, t[rows], ranges[rows], pose[rows], idx[rows], end))
+    if settings.episode_seconds is not None:
+        dropped["splits at the episode length"] = sum(p.end == "episode length" for p in pieces)
     return pieces, +dropped, period / 1e9
 
 
-def _piece(streams: Streams, settings: AlignSettings, t, ranges, pose, cmd_rows) -> Piece:
+def _time_chunks(t: np.ndarray, rows: np.ndarray, seconds: float | None) -> list[np.ndarray]:
+    """``rows`` (one segment's scans) cut every ``seconds`` from its first scan's stamp."""
+    if seconds is None or len(rows) == 0:
+        return [rows]
+    chunk = ((t[rows] - t[rows[0]]) // int(round(seconds * 1e9))).astype(np.int64)
+    return [rows[chunk == c] for c in np.unique(chunk)]
+
+
+def _piece(streams: Streams, settings: AlignSettings, t, ranges, pose, cmd_rows, end: str) -> Piece:
     steering = np.clip(streams.steering[cmd_rows], -settings.max_steer, settings.max_steer)
     if settings.speed_from == "cmd":
         speed = streams.cmd_speed[cmd_rows]
@@ -126,4 +145,5 @@ def _piece(streams: Streams, settings: AlignSettings, t, ranges, pose, cmd_rows)
         pose=pose.astype(np.float32),
         speed=speed.astype(np.float32),
         time=(t - t[0]) / 1e9,
+        end=end,
     )

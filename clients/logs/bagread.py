@@ -1,18 +1,19 @@
 """Read the scan, command and pose streams of any bag rosbags opens (ROS 1 ``.bag``, ROS 2
-sqlite3 or MCAP; one file or a folder) into arrays.
+sqlite3 or MCAP; one file or a folder, a ROS 2 folder whatever its name) into arrays.
 
-Scans are resampled onto the dataset's beam layout as they are read (``sim.sensor``, shared with
-the ROS bridge). Stamps are the messages' ``header.stamp``, or the bag's receive time for the
-types that have no header. A bag that stops being readable (truncated, corrupt chunk) gives the
-messages read so far and says where it stopped.
+Scans keep the sensor's own beam layout (clients/logs/streams.py: a bag mixing geometries keeps
+its most common one); readings outside the sensor's own range limits become NaN as they are read
+(``sim.sensor.resample_ranges``, shared with the ROS bridge). Stamps are the messages'
+``header.stamp``, or the bag's receive time for the types that have no header. A bag that stops
+being readable (truncated, corrupt chunk) gives the messages read so far and says where it stopped.
 """
 
 from __future__ import annotations
 
 import math
+import tempfile
 from collections.abc import Iterator
 from contextlib import closing
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +22,7 @@ from rosbags.highlevel import AnyReader
 from clients.frames import quaternion_yaw, stamp_ns
 from clients.logs import rosmsgs, sqlitecheck
 from clients.logs.streamread import McapStream, Ros1Stream, Topic, front_to_back
+from clients.logs.streams import Streams, build_streams, canonical
 from sim.ackermann import steering_angle
 from sim.sensor import BeamLayout, resample_ranges
 
@@ -33,26 +35,14 @@ class BagError(ValueError):
     """A bag that cannot be imported as asked; the message names the bag's topics and types."""
 
 
-@dataclass
-class Streams:
-    """What the importer needs from a bag, each stream sorted by its stamp (ns)."""
-
-    scan_ns: np.ndarray  # int64 [N]
-    ranges: np.ndarray  # float32 [N, beams] on the target layout
-    cmd_ns: np.ndarray  # int64 [C]
-    steering: np.ndarray  # float64 [C] rad, + = left
-    cmd_speed: np.ndarray  # float64 [C] m/s
-    pose_ns: np.ndarray  # int64 [P]
-    pose: np.ndarray  # float64 [P, 3] x, y, yaw
-    pose_speed: np.ndarray | None  # float64 [P] forward speed (odometry twist); None from TF
-    topics: dict[str, str] = field(default_factory=dict)  # role -> "topic (type)"
-    scan_geometries: list[dict] = field(default_factory=list)
-    stopped: str | None = None  # where and why reading ended early
+def is_ros2_folder(bag: Path) -> bool:
+    """A ROS 2 bag is a folder with metadata.yaml, whatever its name."""
+    return bag.is_dir() and (bag / "metadata.yaml").exists()
 
 
 def bag_paths(bag: Path) -> list[Path]:
     """What AnyReader opens: a ROS 2 bag (folder or file), or the ``.bag`` files of a ROS 1 folder."""
-    if bag.is_dir() and not (bag / "metadata.yaml").exists():
+    if bag.is_dir() and not is_ros2_folder(bag):
         ros1 = sorted(bag.glob("*.bag"))
         if ros1:
             return ros1
@@ -69,7 +59,13 @@ class BagSource:
         self.reader: AnyReader | None = None
         self.stream: Ros1Stream | McapStream | None = None
         self.note: str | None = None
+        self.alias: tempfile.TemporaryDirectory | None = None
         paths = bag_paths(bag)
+        if is_ros2_folder(bag) and bag.suffix == ".bag":
+            # rosbags tells ROS 1 from ROS 2 by the name (".bag" is ROS 1): open it under a name it reads as ROS 2
+            self.alias = tempfile.TemporaryDirectory(prefix="pact-ros2-bag-")
+            paths = [Path(self.alias.name) / bag.stem]
+            paths[0].symlink_to(bag.resolve(), target_is_directory=True)
         try:
             reader = AnyReader(paths, default_typestore=rosmsgs.typestore())
             reader.open()
@@ -89,6 +85,8 @@ class BagSource:
     def close(self) -> None:
         if self.reader is not None:
             self.reader.close()
+        if self.alias is not None:
+            self.alias.cleanup()
 
     def messages(self, topics: list[Topic]) -> Iterator[tuple[Topic, int, object]]:
         """(topic, receive time ns, decoded message) in the bag's order."""
@@ -127,7 +125,13 @@ def steering_of(msg: object, msgtype: str, wheelbase: float) -> tuple[float, flo
         return float(drive.steering_angle), float(drive.speed)
     twist = msg.twist if msgtype == rosmsgs.TWIST_STAMPED else msg
     v = float(twist.linear.x)
-    return steering_angle(float(twist.angular.z), v if abs(v) > 1e-6 else 0.0, wheelbase), v
+    return twist_steering(v, float(twist.angular.z), wheelbase), v
+
+
+def twist_steering(v: float, w: float, wheelbase: float) -> float:
+    """The car's steering for forward speed ``v`` and turn rate ``w``: atan(wheelbase * w / v),
+    0 when it stands (no steering follows from a turn rate at v = 0)."""
+    return steering_angle(w, v if abs(v) > 1e-6 else 0.0, wheelbase)
 
 
 def _header_ns(msg: object, fallback: int) -> int:
@@ -139,11 +143,10 @@ def _header_ns(msg: object, fallback: int) -> int:
 class _Collector:
     """Accumulates the three streams message by message."""
 
-    def __init__(self, target: BeamLayout, wheelbase: float, tf_frame: str | None):
-        self.target, self.wheelbase, self.tf_frame = target, wheelbase, tf_frame
+    def __init__(self, wheelbase: float, tf_frame: str | None):
+        self.wheelbase, self.tf_frame = wheelbase, tf_frame
         self.layouts: dict[tuple, BeamLayout] = {}
-        self.scan_ns: list[int] = []
-        self.ranges: list[np.ndarray] = []
+        self.scans: list[tuple[int, BeamLayout, np.ndarray]] = []
         self.cmd: list[tuple[int, float, float]] = []
         self.pose: list[tuple[int, float, float, float, float]] = []
 
@@ -151,9 +154,8 @@ class _Collector:
         key = (len(msg.ranges), msg.angle_min, msg.angle_increment, msg.range_min, msg.range_max)
         layout = self.layouts.get(key)
         if layout is None:
-            layout = self.layouts[key] = BeamLayout(*key)
-        self.scan_ns.append(_header_ns(msg, t))
-        self.ranges.append(resample_ranges(msg.ranges, layout, self.target))
+            layout = self.layouts[key] = canonical(BeamLayout(*key))
+        self.scans.append((_header_ns(msg, t), layout, resample_ranges(msg.ranges, layout, layout)))
 
     def command(self, msg: object, msgtype: str, t: int) -> None:
         self.cmd.append((_header_ns(msg, t), *steering_of(msg, msgtype, self.wheelbase)))
@@ -170,27 +172,8 @@ class _Collector:
                 self.pose.append((_header_ns(tf, t), p.x, p.y, quaternion_yaw(q.x, q.y, q.z, q.w), math.nan))
 
     def streams(self, topics: dict[str, str], stopped: str | None) -> Streams:
-        order = np.argsort(np.asarray(self.scan_ns, np.int64), kind="stable")
-        cmd, pose = sorted(self.cmd), sorted(self.pose)
-        cmd_values = np.asarray([c[1:] for c in cmd], np.float64).reshape(-1, 2)
-        pose_values = np.asarray([p[1:] for p in pose], np.float64).reshape(-1, 4)
-        beams = self.target.num_beams
-        ranges = np.stack(self.ranges)[order] if self.ranges else np.zeros((0, beams), np.float32)
-        return Streams(
-            scan_ns=np.asarray(self.scan_ns, np.int64)[order],
-            ranges=ranges,
-            cmd_ns=np.array([c[0] for c in cmd], np.int64),
-            steering=cmd_values[:, 0],
-            cmd_speed=cmd_values[:, 1],
-            pose_ns=np.array([p[0] for p in pose], np.int64),
-            pose=pose_values[:, :3],
-            pose_speed=None if self.tf_frame else pose_values[:, 3],
-            topics=topics,
-            scan_geometries=[
-                dict(zip(("num_beams", "angle_min", "angle_increment", "range_min", "range_max"), k, strict=True))
-                for k in self.layouts
-            ],
-            stopped=stopped,
+        return build_streams(
+            self.scans, self.cmd, self.pose, pose_speed=self.tf_frame is None, topics=topics, stopped=stopped
         )
 
 
@@ -201,7 +184,6 @@ def read_bag(
     cmd_topic: str,
     odom_topic: str | None,
     tf_frame: str | None,
-    target: BeamLayout,
     wheelbase: float,
     progress: bool = True,
 ) -> Streams:
@@ -221,7 +203,7 @@ def read_bag(
             poses = [t for t in source.topics if t.topic in TF_TOPICS and t.msgtype == rosmsgs.TF_MESSAGE]
             if not poses:
                 raise BagError(f"--tf {tf_frame}: no /tf topic; the bag's topics: {describe_topics(source.topics)}")
-        collector = _Collector(target, wheelbase, tf_frame.lstrip("/") if tf_frame else None)
+        collector = _Collector(wheelbase, tf_frame.lstrip("/") if tf_frame else None)
         handlers = {c.id: collector.scan for c in scans} | {c.id: collector.command for c in cmds}
         handlers |= {c.id: collector.odometry if odom_topic else collector.transforms for c in poses}
         counts = [c.msgcount for c in (*scans, *cmds, *poses)]

@@ -22,9 +22,16 @@ def register(app: typer.Typer) -> None:
     app.add_typer(data, name="data")
     app.add_typer(view, name="view")
 
+    from clients.logs.source import MAX_JUMP_M
+    from clients.logs.splits import FORMAT_RULE, MIN_EPISODES
+
+    jumps = ", ".join(f"{v:g} m for a {k}" for k, v in MAX_JUMP_M.items())
+
     @data.command("import")
     def import_cmd(
-        bag: Path = typer.Argument(..., help="ROS 1 .bag (or a folder of them), ROS 2 bag (sqlite3 or MCAP)"),
+        bag: Path = typer.Argument(
+            ..., help="ROS 1 .bag (or a folder of them), ROS 2 bag folder (sqlite3 or MCAP), or a CARMEN log (or .gz)"
+        ),
         out: Path = typer.Option(..., "--out", help="new dataset directory (must not exist or be empty)"),
         scan_topic: str = typer.Option("/scan", help="sensor_msgs/LaserScan topic"),
         cmd_topic: str = typer.Option("/ackermann_cmd", help="AckermannDrive(Stamped) or Twist(Stamped) topic"),
@@ -33,16 +40,26 @@ def register(app: typer.Typer) -> None:
         map_yaml: Path = typer.Option(None, "--map", help="map_server YAML to render local-map labels from"),
         speed_from: str = typer.Option("cmd", help="speed from the command (cmd) or the pose stream (odom)"),
         max_gap: float = typer.Option(3.0, help="split episodes where no scan came for this many periods"),
-        max_jump: float = typer.Option(1.0, help="split episodes where the pose jumps more than this (m)"),
+        max_jump: float = typer.Option(
+            None, help=f"split episodes where the pose jumps more than this (m; default {jumps})"
+        ),
         min_steps: int = typer.Option(8, min=1, help="drop episodes shorter than this"),
+        episode_seconds: float = typer.Option(
+            None, help="also cut episodes every this many seconds of log (default: one episode per log segment)"
+        ),
+        holdout: float = typer.Option(
+            None,
+            help=f"hold out about this fraction of the episodes each as val and test, spread evenly over the "
+            f"log (at least one each from {MIN_EPISODES} episodes; docs/data.md); default: {FORMAT_RULE}",
+        ),
         wheelbase: float = typer.Option(None, help="m, for Twist commands (default: the simulated car's)"),
         progress: bool = typer.Option(True, help="show a progress bar"),
     ) -> None:
-        """Import a bag's scans, commands and poses as a dataset (one step per scan).
+        """Import a bag's or a CARMEN log's scans, commands and poses as a dataset (one step per scan).
 
         A scan's action is the newest command stamped before the next scan; poses are
-        interpolated at each scan's stamp; scans are resampled onto the model's 720-beam
-        layout. Prints a JSON summary: episodes, steps, topics, what was dropped and why.
+        interpolated at each scan's stamp; scans keep the sensor's own beam layout. Prints a
+        JSON summary: episodes, steps, splits, topics, what was dropped and why.
         """
         from clients.logs.bagread import BagError
         from clients.logs.importer import ImportSettings, import_bag
@@ -51,7 +68,8 @@ def register(app: typer.Typer) -> None:
 
         options = dict(scan_topic=scan_topic, cmd_topic=cmd_topic, odom_topic=odom_topic, tf_frame=tf,
                        map_yaml=str(map_yaml) if map_yaml else None, speed_from=speed_from, max_gap_periods=max_gap,
-                       max_jump_m=max_jump, min_steps=min_steps)  # fmt: skip
+                       max_jump_m=max_jump, min_steps=min_steps, episode_seconds=episode_seconds,
+                       holdout=holdout)  # fmt: skip
         if wheelbase is not None:
             options["wheelbase"] = wheelbase
         try:
@@ -60,7 +78,11 @@ def register(app: typer.Typer) -> None:
             _fail(f"cannot import {bag}: {err}")
         typer.echo(json.dumps(summary, indent=2))
         if summary["stopped"]:
-            typer.secho(f"the bag is damaged: imported what was readable; {summary['stopped']}", fg="yellow", err=True)
+            typer.secho(f"the log is damaged: imported what was readable; {summary['stopped']}", fg="yellow", err=True)
+        if not summary["splits"]["val"] or not summary["splits"]["test"]:
+            typer.secho("no val or test episode: --holdout F holds some out (docs/data.md)", fg="yellow", err=True)
+        if summary["action_source"] == "none recorded":
+            typer.secho("the log records no commands or velocities: every action is zero", fg="yellow", err=True)
 
     @data.command("export")
     def export_cmd(

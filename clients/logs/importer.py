@@ -1,4 +1,5 @@
-"""``pact data import``: a ROS bag into a dataset in the project's format (sim/dataset.py).
+"""``pact data import``: a ROS bag or a CARMEN log into a dataset in the project's format
+(sim/dataset.py), its scans in the sensor's own beam layout (meta.json ``sensor``).
 
 Everything is written under ``.tmp-<name>-<pid>/`` beside the output and renamed to it in one
 step once complete, so a killed import leaves only that folder (its meta.json says
@@ -20,19 +21,22 @@ import numpy as np
 
 from clients.logs.align import AlignSettings, Piece, align
 from clients.logs.bagread import read_bag
+from clients.logs.carmen import read_carmen
+from clients.logs.source import MAX_JUMP_M, log_kind
+from clients.logs.splits import assign_splits
+from clients.logs.streams import Streams
 from sim.car import CarParams
 from sim.dataset import (
+    SPLITS,
     TMP_PREFIX,
     Episode,
     check_output_dir,
     episode_name,
-    split_of,
     summarize,
     write_episode,
     write_meta,
 )
 from sim.localmap import local_map_config
-from sim.sensor import BeamLayout, sensor_config
 
 
 @dataclass(frozen=True)
@@ -46,18 +50,48 @@ class ImportSettings:
     map_yaml: str | None = None
     speed_from: str = "cmd"
     max_gap_periods: float = 3.0
-    max_jump_m: float = 1.0
+    max_jump_m: float | None = None  # None: MAX_JUMP_M of the log's kind
     min_steps: int = 8
     wheelbase: float = CarParams().wheelbase
+    episode_seconds: float | None = None  # cut episodes this long (s); None: one per log segment
+    holdout: float | None = None  # hold out about this fraction each as val and test (clients/logs/splits.py)
 
 
-def _episode(piece: Piece, index: int, occ, map_labels) -> Episode:
+def read_log(settings: ImportSettings, kind: str, *, progress: bool) -> Streams:
+    """The streams of ``settings.bag``, read as ``kind`` ("bag" or "carmen")."""
+    if kind == "carmen":
+        return read_carmen(Path(settings.bag), wheelbase=settings.wheelbase)
+    return read_bag(
+        Path(settings.bag), scan_topic=settings.scan_topic, cmd_topic=settings.cmd_topic,
+        odom_topic=settings.odom_topic, tf_frame=settings.tf_frame, wheelbase=settings.wheelbase, progress=progress,
+    )  # fmt: skip
+
+
+def split_seconds(pieces: list[Piece], splits: list[str], period: float) -> dict[str, float]:
+    """Seconds of log in each split (each step holds one scan period)."""
+    seconds = dict.fromkeys(SPLITS, 0.0)
+    for piece, split in zip(pieces, splits, strict=True):
+        seconds[split] += float(piece.time[-1]) + period
+    return {k: round(v, 3) for k, v in seconds.items()}
+
+
+def measured_rate(scans: int, span_s: float, period: float) -> dict:
+    """The scanner's rate as the log's stamps measure it: from the median interval (what the
+    dataset's ``dt`` is) and on average over the log's span (pauses and gaps included)."""
+    return {
+        "median_hz": round(1 / period, 4),
+        "mean_hz": round((scans - 1) / span_s, 4) if span_s > 0 else None,
+        "from": "the stamps of the scans read",
+    }
+
+
+def _episode(piece: Piece, index: int, split: str, occ, map_labels) -> Episode:
     local_map = None if occ is None else np.stack([map_labels(occ.blocked, occ.origin[:2], occ.resolution, p)
                                                    for p in piece.pose])  # fmt: skip
     return Episode(
         ranges=piece.ranges, action=piece.action, pose=piece.pose, speed=piece.speed, time=piece.time,
         local_map=local_map, status="timeout", name=episode_name(index),
-        info={"index": index, "split": split_of(index), "bag_stamp_ns": piece.start_ns, "end": "end of log segment"},
+        info={"index": index, "split": split, "bag_stamp_ns": piece.start_ns, "end": piece.end},
     )  # fmt: skip
 
 
@@ -95,26 +129,28 @@ def import_bag(settings: ImportSettings, *, progress: bool = True) -> dict:
 
         occ, map_labels = load_map_yaml(settings.map_yaml), local_map_at
     car = CarParams()
-    target = BeamLayout.default()
-    streams = read_bag(
-        Path(settings.bag), scan_topic=settings.scan_topic, cmd_topic=settings.cmd_topic,
-        odom_topic=settings.odom_topic, tf_frame=settings.tf_frame, target=target, wheelbase=settings.wheelbase,
-        progress=progress,
-    )  # fmt: skip
-    align_settings = AlignSettings(car.max_steer, settings.max_gap_periods, settings.max_jump_m, settings.min_steps,
-                                   settings.speed_from)  # fmt: skip
+    kind = log_kind(Path(settings.bag))
+    max_jump = MAX_JUMP_M[kind] if settings.max_jump_m is None else settings.max_jump_m
+    align_settings = AlignSettings(car.max_steer, settings.max_gap_periods, max_jump, settings.min_steps,
+                                   settings.speed_from, settings.episode_seconds)  # fmt: skip
+    assign_splits(0, settings.holdout)  # a bad fraction fails before the log is read
+    streams = read_log(settings, kind, progress=progress)
     pieces, dropped, period = align(streams, align_settings)
     if not pieces:
         raise ValueError(f"no episode of >= {settings.min_steps} steps in {settings.bag}: dropped {dict(dropped)}"
                          + (f"; {streams.stopped}" if streams.stopped else ""))  # fmt: skip
+    splits, splits_rule = assign_splits(len(pieces), settings.holdout)
+    seconds = split_seconds(pieces, splits, period)
+    span_s = float(streams.scan_ns[-1] - streams.scan_ns[0]) / 1e9
+    rate = measured_rate(len(streams.scan_ns), span_s, period)
     out.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_temps(out)
     tmp = out.parent / f"{TMP_PREFIX}{out.name}-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
     source = {
-        "bag": str(settings.bag), "topics": streams.topics, "scan_geometries": streams.scan_geometries,
-        "settings": asdict(settings), "dropped": dict(dropped), "stopped": streams.stopped,
+        "bag": str(settings.bag), "kind": kind, "topics": streams.topics, "scan_geometries": streams.scan_geometries,
+        "settings": asdict(settings), "max_jump_m": max_jump, "dropped": dict(dropped), "stopped": streams.stopped,
     }  # fmt: skip
     try:
         if occ is not None:
@@ -122,16 +158,18 @@ def import_bag(settings: ImportSettings, *, progress: bool = True) -> dict:
 
             save_map(occ, tmp / "map.yaml")
         meta = {
-            "complete": False, "sensor": sensor_config(), "scan_rate_hz": 1 / period, "dt": period,
+            "complete": False, "sensor": asdict(streams.layout), "scan_rate_hz": 1 / period, "scan_rate": rate,
+            "dt": period,
             "local_map": local_map_config(), "map_labels": occ is not None, "car": car.meta(),
             "map": {**occ.meta(), "source": settings.map_yaml, "file": "map.yaml"} if occ is not None else None,
-            "action": {"names": ["steering"], "units": "rad", "positive": "left", "limit": car.max_steer},
-            "splits_rule": "index % 20 == 18 -> val, == 19 -> test, else train", "import": source,
+            "action": {"names": ["steering"], "units": "rad", "positive": "left", "limit": car.max_steer,
+                       "source": streams.topics["command"]},
+            "splits_rule": splits_rule, "split_seconds": seconds, "import": source,
         }  # fmt: skip
         write_meta(tmp, meta)
         summaries = []
-        for i, piece in enumerate(pieces):
-            info = write_episode(tmp, _episode(piece, i, occ, map_labels), map_labels=occ is not None)
+        for i, (piece, split) in enumerate(zip(pieces, splits, strict=True)):
+            info = write_episode(tmp, _episode(piece, i, split, occ, map_labels), map_labels=occ is not None)
             summaries.append({k: v for k, v in info.items() if k != "arrays"})
         meta |= summarize(summaries)
         meta["wall_time_s"] = round(time.perf_counter() - t0, 2)
@@ -143,9 +181,11 @@ def import_bag(settings: ImportSettings, *, progress: bool = True) -> dict:
     steps = meta["total_steps"]
     return {
         "out": str(out), "episodes": len(pieces), "steps": steps, "duration_s": round(steps * period, 2),
-        "log_span_s": round(float(streams.scan_ns[-1] - streams.scan_ns[0]) / 1e9, 2) if len(streams.scan_ns) else 0,
-        "scans_read": int(len(streams.scan_ns)), "scan_rate_hz": round(1 / period, 3), "topics": streams.topics,
+        "log_span_s": round(span_s, 2), "kind": kind, "sensor": asdict(streams.layout),
+        "scans_read": int(len(streams.scan_ns)), "scan_rate_hz": round(1 / period, 3), "scan_rate": rate,
+        "topics": streams.topics, "action_source": streams.topics["command"],
         "map_labels": occ is not None, "dropped": dict(dropped), "stopped": streams.stopped,
-        "splits": {k: len(v) for k, v in meta["splits"].items()}, "seconds": meta["wall_time_s"],
+        "splits": {k: len(v) for k, v in meta["splits"].items()}, "split_seconds": seconds,
+        "splits_rule": splits_rule, "seconds": meta["wall_time_s"],
         "scans_per_s": round(len(streams.scan_ns) / max(meta["wall_time_s"], 1e-9), 1),
     }  # fmt: skip

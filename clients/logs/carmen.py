@@ -1,0 +1,142 @@
+"""CARMEN logs (plain text or gzipped), the format of the classic public 2D LiDAR datasets
+(Radish), read into the importer's streams (clients/logs/streams.py).
+
+What is read, field by field as CARMEN's own reader (``carmen_string_to_*`` in readlog.c) reads it:
+
+- ``FLASER n r_1 … r_n x y theta odom_x odom_y odom_theta timestamp host logger_timestamp``: a
+  scan of the old format, which carries no geometry, so CARMEN guesses it from n (a SICK LMS):
+  first beam at -90° (the robot's right), 1° steps for 180/181 beams, 0.5° for 360/361, 0.25° for
+  400/401, else 180°/(n-1); 181 beams span -90°..+90°, 180 beams -90°..+89° (CARMEN: "last beam
+  ignored"), 360 beams -90°..+89.5°; maximum range 80 m.
+- ``ROBOTLASER1 type start_angle fov resolution max_range accuracy remission_mode n r_1 … r_n
+  m rem_1 … rem_m laser_x laser_y laser_theta robot_x robot_y robot_theta tv rv forward_safety
+  side_safety turn_axis timestamp host logger_timestamp``: a scan with its own geometry
+  (angle_min = start_angle, angle_increment = resolution) and the robot's velocities.
+- ``ODOM x y theta tv rv accel timestamp host logger_timestamp``: only its tv/rv.
+
+A reading at or beyond the maximum range is a SICK "no return": ``+inf`` (REP 117). The pose of
+a scan is the laser line's laser pose (in a corrected log the SLAM pose, the ground truth), so
+poses never come from the ODOM lines. The action comes from the recorded velocities (ODOM and
+ROBOTLASER1 tv/rv, steering = atan(wheelbase * rv / tv) as for a Twist); when every one is zero
+(corrected logs write no commands) the actions are zero and the source says "none recorded":
+deriving them from the ground-truth poses would hand the odometry head its answer. Stamps are the
+lines' ``timestamp``; lines are sorted by it (some logs are not in time order).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Iterator
+from pathlib import Path
+from typing import TextIO
+
+import numpy as np
+
+from clients.logs.bagread import twist_steering
+from clients.logs.source import open_text
+from clients.logs.streams import Streams, build_streams
+from sim.sensor import BeamLayout, resample_ranges
+
+LASER_MESSAGES = ("FLASER", "ROBOTLASER1")
+VELOCITY_MESSAGES = ("ODOM", "ROBOTLASER1")
+FLASER_START_ANGLE = -math.pi / 2
+FLASER_MAX_RANGE_M = 80.0  # readlog.c's maximum_range for a line without geometry
+FLASER_INCREMENTS = {180: 1.0, 181: 1.0, 360: 0.5, 361: 0.5, 400: 0.25, 401: 0.25}  # degrees, readlog.c
+
+
+class CarmenError(ValueError):
+    """A CARMEN log that cannot be imported; the message says what it holds."""
+
+
+def flaser_layout(num_beams: int) -> BeamLayout:
+    """The geometry CARMEN guesses for an old-format (FLASER) line of ``num_beams`` readings."""
+    step = FLASER_INCREMENTS.get(num_beams)
+    increment = math.radians(step) if step else math.pi / (num_beams - 1)
+    return BeamLayout(num_beams, FLASER_START_ANGLE, increment, 0.0, FLASER_MAX_RANGE_M)
+
+
+def _ns(seconds: str) -> int:
+    return int(round(float(seconds) * 1e9))
+
+
+def _scan(layout: BeamLayout, values: list[str]) -> np.ndarray:
+    """The readings as REP 117 float32: max-range readings are no return (+inf)."""
+    ranges = np.asarray(values, np.float64)
+    ranges[ranges >= layout.range_max] = np.inf
+    return resample_ranges(ranges.astype(np.float32), layout, layout)
+
+
+def _flaser(p: list[str]) -> tuple[int, BeamLayout, np.ndarray, tuple[float, float, float]]:
+    n = int(p[1])
+    tail = p[2 + n :]
+    if len(tail) < 9:
+        raise ValueError("too few fields")
+    layout = flaser_layout(n)
+    return _ns(tail[6]), layout, _scan(layout, p[2 : 2 + n]), (float(tail[0]), float(tail[1]), float(tail[2]))
+
+
+def _robotlaser(p: list[str]) -> tuple[int, BeamLayout, np.ndarray, tuple[float, float, float], tuple[float, float]]:
+    start, resolution, max_range = float(p[2]), float(p[4]), float(p[5])
+    n = int(p[8])
+    m = int(p[9 + n])
+    q = 10 + n + m
+    if len(p) < q + 13:
+        raise ValueError("too few fields")
+    layout = BeamLayout(n, start, resolution, 0.0, max_range)
+    laser_pose = (float(p[q]), float(p[q + 1]), float(p[q + 2]))
+    return _ns(p[q + 11]), layout, _scan(layout, p[9 : 9 + n]), laser_pose, (float(p[q + 6]), float(p[q + 7]))
+
+
+def _lines(f: TextIO) -> Iterator[list[str]]:
+    for line in f:
+        fields = line.split()
+        if fields and not fields[0].startswith("#"):
+            yield fields
+
+
+def read_carmen(path: Path, *, wheelbase: float) -> Streams:
+    """The scan, pose and velocity streams of the CARMEN log ``path``."""
+    scans: list[tuple[int, BeamLayout, np.ndarray]] = []
+    poses: list[tuple[int, float, float, float, float]] = []
+    velocities: list[tuple[int, float, float]] = []  # (stamp, tv, rv)
+    messages: Counter = Counter()
+    bad: Counter = Counter()
+    stopped = None
+    with open_text(path) as f:
+        try:
+            for p in _lines(f):
+                messages[p[0]] += 1
+                try:
+                    if p[0] == "FLASER":
+                        t, layout, ranges, pose = _flaser(p)
+                    elif p[0] == "ROBOTLASER1":
+                        t, layout, ranges, pose, (tv, rv) = _robotlaser(p)
+                        velocities.append((t, tv, rv))
+                    elif p[0] == "ODOM":
+                        velocities.append((_ns(p[7]), float(p[4]), float(p[5])))
+                        continue
+                    else:
+                        continue
+                except (ValueError, IndexError):
+                    bad[f"{p[0]} lines that do not parse"] += 1
+                    continue
+                scans.append((t, layout, ranges))
+                poses.append((t, *pose, math.nan))
+        except (OSError, EOFError) as err:
+            stopped = f"the file breaks off after {sum(messages.values())} lines: {type(err).__name__}: {err}"
+    held = ", ".join(f"{k} {v}" for k, v in messages.most_common()) or "no lines"
+    if not scans:
+        raise CarmenError(f"{path} is a CARMEN log with no readable {' or '.join(LASER_MESSAGES)} line ({held})")
+    recorded = any(tv or rv for _, tv, rv in velocities)
+    if recorded:
+        cmd = [(t, twist_steering(tv, rv, wheelbase), tv) for t, tv, rv in velocities]
+        source = f"{' and '.join(m for m in VELOCITY_MESSAGES if messages[m])} tv/rv (measured velocities)"
+    else:  # hold zero from every scan, so each has an action in force
+        cmd = [(t, 0.0, 0.0) for t, _, _ in scans]
+        source = "none recorded"
+    lasers = ", ".join(f"{m} ({messages[m]} lines)" for m in LASER_MESSAGES if messages[m])
+    topics = {"scan": lasers, "command": source, "pose": "the laser lines' laser pose", "messages": held}
+    streams = build_streams(scans, cmd, poses, pose_speed=False, topics=topics, stopped=stopped)
+    streams.dropped.update(bad)
+    return streams
