@@ -226,6 +226,31 @@ def test_any_scan_geometry_is_served_and_broken_scans_are_dropped_with_a_reason(
     robot.wait_for("/diagnostics", reports_drops, 5, "diagnostics with the monitor's p99 and the drops")
 
 
+def test_a_40_hz_hokuyo_gets_actions_odometry_and_maps_through_the_bridge(world):
+    """A 270-degree 1081-beam scanner at its own 40 Hz (sim.scanners' preset, raycast in the
+    simulator): the bridge resamples each scan onto the model's beams and every output comes back."""
+    from sim.scanners import scanner
+
+    stack, robot, drive, bridge_log = world
+    hokuyo = scanner("hokuyo-utm30lx")
+    layout, period = hokuyo.layout(), 1 / hokuyo.rate_hz
+    stamps, next_tick = [], time.monotonic()
+    for _ in range(80):  # two seconds of the scanner, on its own schedule
+        stamp = time.time_ns()
+        stamps.append(stamp)
+        robot.scan_pub.publish(laser_scan(drive.sim.scan_of(layout), layout, stamp))
+        next_tick += period
+        time.sleep(max(0.0, next_tick - time.monotonic()))
+    sent = set(stamps)
+
+    def answered(topic: str) -> int:
+        return len({stamp_of(m.header) for _, m in robot.messages(topic)} & sent)
+
+    wait_until(lambda: answered("cmd_vel") >= 0.9 * len(sent), 5, f"actions: {answered('cmd_vel')} of 80")
+    wait_until(lambda: answered("pact/odom") >= 0.9 * len(sent), 5, f"odometry: {answered('pact/odom')} of 80")
+    wait_until(lambda: answered("pact/local_map") >= 1, 5, "a local map for the Hokuyo's scans")
+
+
 def test_a_dead_backbone_stops_the_base_within_the_budget_and_a_restart_resumes_driving(world):
     stack, robot, drive, bridge_log = world
     for _ in range(13):
