@@ -135,7 +135,7 @@ def register(app: typer.Typer) -> None:
                     speed=speed,
                     on_scan=lambda _seq: bar.update(),
                 )
-            except DatasetError as err:
+            except (DatasetError, ValueError) as err:
                 typer.secho(f"cannot replay: {err}", fg="red", err=True)
                 raise typer.Exit(2) from None
         typer.echo(json.dumps(result.metrics(), indent=2))

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from clients.client import PactClient
-from clients.robot import Episode, map_mse, mean_map_mse, odometry_ate
+from clients.robot import Episode, map_mse, mean_map_mse, odometry_ate, zero_motion_ate
 from clients.stats import summarize_ms
 from server.transport import ZenohOptions
 
@@ -29,6 +29,7 @@ class ReplayReport:
     e2e_ms: dict
     action_mae: float | None
     ate_m: float | None
+    ate_zero_motion_m: float | None
     map_mse: float | None
     map_mse_mean_map: float | None
 
@@ -41,6 +42,7 @@ class ReplayReport:
             "e2e_ms": self.e2e_ms,
             "action_mae_rad": r(self.action_mae, 5),
             "odometry_ate_m": r(self.ate_m, 4),
+            "odometry_ate_zero_motion_m": r(self.ate_zero_motion_m, 4),
             "map_mse": r(self.map_mse, 5),
             "map_mse_mean_map": r(self.map_mse_mean_map, 5),
         }
@@ -56,16 +58,21 @@ def replay(
     speed: float = 1.0,
     on_scan: Callable[[int], None] | None = None,
 ) -> ReplayReport:
-    """Publish the episodes of ``split`` (all when None) at ``speed`` x their recorded rate."""
+    """Publish the episodes of ``split`` (all when None) at ``speed`` x their recorded rate, as
+    the recording's scanner (its own beam layout: the backbone resamples it onto the model's)."""
     from sim.dataset import open_dataset
+    from sim.sensor import BeamLayout
 
     dataset = open_dataset(dataset_path)
     names = dataset.episode_names(split)[:max_episodes]
+    if not names:
+        raise ValueError(f"{dataset_path} has no episodes in split {split or 'all'!r}")
     latencies: list[float] = []
     action_errors: list[float] = []
     episodes: list[Episode] = []
     seq = 0
-    with PactClient(robot_id, options, keep=1 << 17) as client:
+    geometry = BeamLayout.from_config(dataset.sensor)
+    with PactClient(robot_id, options, keep=1 << 17, geometry=geometry) as client:
         for name in names:
             recorded = dataset.load(name)
             episode = Episode(start_seq=seq)
@@ -80,7 +87,8 @@ def replay(
                 applied = recorded.action[t - 1] if t > 0 else np.zeros_like(recorded.action[0])
                 sent_ns[seq] = client.publish_scan(seq, recorded.ranges[t], applied)
                 episode.truth[seq] = np.asarray(recorded.pose[t], dtype=np.float64)
-                episode.maps[seq] = np.asarray(recorded.local_map[t])
+                if recorded.local_map is not None:  # an imported log may have no map labels
+                    episode.maps[seq] = np.asarray(recorded.local_map[t])
                 if on_scan is not None:
                     on_scan(seq)
                 seq += 1
@@ -94,7 +102,7 @@ def replay(
                 if s in poses:
                     p = poses[s].message
                     episode.odometry[s] = (p.x, p.y, p.theta)
-                if s in maps:
+                if s in maps and s in episode.maps:
                     episode.predicted_maps[s] = np.asarray(maps[s].message.occupancy)
             episode.end = recorded.status
     return ReplayReport(
@@ -104,6 +112,7 @@ def replay(
         e2e_ms=summarize_ms(latencies),
         action_mae=float(np.mean(action_errors)) if action_errors else None,
         ate_m=odometry_ate(episodes),
+        ate_zero_motion_m=zero_motion_ate(episodes),
         map_mse=map_mse(episodes),
         map_mse_mean_map=mean_map_mse(episodes),
     )

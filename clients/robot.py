@@ -200,6 +200,17 @@ def odometry_ate(episodes: list[Episode]) -> float | None:
     return float(np.sqrt(np.mean(np.square(errors)))) if errors else None
 
 
+def zero_motion_ate(episodes: list[Episode]) -> float | None:
+    """The baseline for :func:`odometry_ate`: integrating zero motion (every answered scan's
+    estimate is its episode's first pose)."""
+    errors = [
+        np.hypot(e.truth[s][0] - e.truth[e.start_seq][0], e.truth[s][1] - e.truth[e.start_seq][1])
+        for e in episodes
+        for s in e.odometry
+    ]
+    return float(np.sqrt(np.mean(np.square(errors)))) if errors else None
+
+
 def map_mse(episodes: list[Episode]) -> float | None:
     """Mean squared error of predicted occupancy probability (percent / 100) vs the 0/1 truth."""
     errors = [
