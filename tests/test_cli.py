@@ -13,7 +13,8 @@ def test_pact_help_runs_and_is_fast_to_import():
     assert "Usage" in result.stdout
 
 
-# Runs a command's --help in this interpreter and prints which heavy packages it imported.
+# Runs a command's --help in this interpreter and prints which heavy packages it imported: of
+# sim only its numpy-only beam layouts (sim.sensor, sim.scanners) may come in.
 HEAVY_IMPORTS = """
 import sys
 from pact.cli import main
@@ -22,12 +23,13 @@ try:
     main()
 except SystemExit:
     pass
-print(sorted(name for name in ("sim", "torch", "numba") if name in sys.modules))
+light = {"sim", "sim.sensor", "sim.scanners"}
+print(sorted(n for n in sys.modules if n in ("torch", "numba", "scipy") or (n.startswith("sim.") and n not in light)))
 """
 
 
 @pytest.mark.parametrize("command", ["backbone", "head policy", "monitor", "gateway"])
-def test_serve_help_imports_neither_sim_torch_nor_numba(command):
+def test_serve_help_imports_neither_the_simulator_torch_nor_numba(command):
     """A serving host installs only the `serve` extra: its commands must not need the training stack."""
     result = subprocess.run([sys.executable, "-c", HEAVY_IMPORTS, "serve", *command.split(), "--help"],
                             capture_output=True, text=True, timeout=60)  # fmt: skip
@@ -56,8 +58,9 @@ server.heads.run_head = run_head
 from pact.cli import main
 sys.argv = ["pact", *sys.argv[1:]]
 main()
-lean = ("typer", "click", "pydantic", "rich", "sim", "torch", "numba")
-print(sorted(name for name in lean if name in sys.modules))
+lean = ("typer", "click", "pydantic", "rich", "torch", "numba", "scipy")
+light = {"sim", "sim.sensor", "sim.scanners"}  # numpy-only beam layouts (server.protocol's scan checks)
+print(sorted(n for n in sys.modules if n in lean or (n.startswith("sim.") and n not in light)))
 """
 
 
