@@ -21,6 +21,11 @@ Definitions (docs/model.md repeats them):
 - Odometry's second baseline, dead reckoning: the recorded steering integrated at the car's
   nominal speed, no scan read (``dead_reckoning``): 0 at one constant speed, the share of the
   motion only perception can give where the speed varies.
+- Odometry's third baseline (``pact eval``), scan matching: point-to-point ICP of each scan onto
+  the previous one, on the dataset's native scans, chained from the same true first pose
+  (``model.scan_matching``), ``ate_icp_m``: what a classical pipeline gets from the same scans.
+- Relative pose error beside every ATE (``rpe_trans*_pct``, ``rpe_rot*_deg_per_m``): the KITTI
+  odometry metric, drift per metre over 2..10 m of true path (``model.rpe`` defines it).
 - Action MAE: |policy(X(s_t)) - expert a_t| in radians; baseline: always steering 0.
 - Closed loop: metres driven until a crash (capped at ``max_steps``), averaged over deployments
   with different start poses; baseline: a policy that drives straight. An injected delay of d
@@ -32,14 +37,17 @@ Definitions (docs/model.md repeats them):
 from __future__ import annotations
 
 import math
+import re
+import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from model import rpe
 from model.data import EpisodeArrays, integrate_deltas
 from model.inference import PactPolicy
 from model.modeling_pact import PactModel, StreamingTrunk
@@ -114,6 +122,12 @@ class EpisodeResult:
     map_cells: np.ndarray | None  # uint8 [N, 64, 64] what the newest scan says (sim.localmap); None for rgb
     poses_pred: np.ndarray  # [ate_steps, 3]
     poses_true: np.ndarray  # [ate_steps, 3]
+    baselines: dict[str, np.ndarray] = field(default_factory=dict)  # "icp", "dead_reckoning" -> [ate_steps, 3]
+
+    def estimates(self) -> dict[str, np.ndarray]:
+        """Every odometry estimate by its metric infix: the model's (""), zero motion's, the baselines'."""
+        zero = np.broadcast_to(self.poses_true[0], self.poses_true.shape)
+        return {"": self.poses_pred, "_zero_motion": zero, **{f"_{k}": v for k, v in self.baselines.items()}}
 
 
 @torch.no_grad()
@@ -157,8 +171,7 @@ def summarize_open_loop(results: list[EpisodeResult]) -> dict[str, float]:
     metrics for data without map labels)."""
     summary = {
         "trajectories": len(results),
-        "ate_m": float(np.mean([r.ate_m for r in results])),
-        "ate_zero_motion_m": float(np.mean([r.ate_zero_motion_m for r in results])),
+        **odometry_summary(results),
         "action_mae_rad": float(np.concatenate([r.action_abs_err for r in results]).mean()),
         "action_mae_straight_rad": float(np.concatenate([r.action_abs_zero for r in results]).mean()),
     }
@@ -174,13 +187,32 @@ def summarize_open_loop(results: list[EpisodeResult]) -> dict[str, float]:
     return summary
 
 
+def shared_estimates(results: list[EpisodeResult]) -> list[str]:
+    """The estimates' infixes every trajectory has (a baseline may exist for some data only)."""
+    return [k for k in results[0].estimates() if all(k in r.estimates() for r in results)]
+
+
+def odometry_summary(results: list[EpisodeResult], names: tuple[str, ...] = ("", "_zero_motion")) -> dict[str, float]:
+    """ATE (mean over trajectories) and RPE (pooled over pairs, ``model.rpe``) of the estimates ``names``."""
+    out = {}
+    for name in names:
+        poses = [(r.estimates()[name], r.poses_true) for r in results]
+        out[f"ate{name}_m"] = float(np.mean([ate(est[:, :2], true[:, :2]) for est, true in poses]))
+        out |= rpe.summary([rpe.relative_errors(est, true) for est, true in poses], name)
+    return out
+
+
 def per_trajectory(results: list[EpisodeResult]) -> dict[str, list[float]]:
     """Each reported metric trajectory by trajectory, in ``results``' order: what a paired
-    interval between two models on the same trajectories needs (``model.stats``)."""
-    out = {
-        "ate_m": [r.ate_m for r in results],
-        "action_mae_rad": [float(r.action_abs_err.mean()) for r in results],
-    }
+    interval between two models on the same trajectories needs (``model.stats``). RPE is left
+    out where some trajectory has no pair (it never travelled the shortest segment length)."""
+    out: dict[str, list[float]] = {}
+    for name in shared_estimates(results):
+        out[f"ate{name}_m"] = [ate(r.estimates()[name][:, :2], r.poses_true[:, :2]) for r in results]
+        each = [rpe.summary([rpe.relative_errors(r.estimates()[name], r.poses_true)], name) for r in results]
+        if all(each):
+            out |= {k: [e[k] for e in each] for k in each[0]}
+    out["action_mae_rad"] = [float(r.action_abs_err.mean()) for r in results]
     if results and all(len(r.map_true) for r in results):
         out["map_mse"] = [float(np.mean((r.map_probs - r.map_true) ** 2)) for r in results]
     return out
@@ -330,7 +362,7 @@ def segments(episodes: list[EpisodeArrays], length: int, min_length: int = 32) -
                 cut = {k: None if v is None else v[s:e] for k, v in parts}
                 out.append(
                     EpisodeArrays(
-                        f"{ep.name}[{s}:{e}]",
+                        segment_name(ep.name, s, e),
                         action=ep.action[s:e],
                         pose=ep.pose[s:e],
                         local_map=None if ep.local_map is None else ep.local_map[s:e],
@@ -338,6 +370,19 @@ def segments(episodes: list[EpisodeArrays], length: int, min_length: int = 32) -
                     )  # fmt: skip
                 )
     return out
+
+
+def segment_name(episode: str, start: int, end: int) -> str:
+    """A trajectory's name, which says where it lies in its dataset: ``ep_000018[0:100]``."""
+    return f"{episode}[{start}:{end}]"
+
+
+def segment_origin(name: str) -> tuple[str, int, int]:
+    """(episode, start, end) of a :func:`segment_name`."""
+    found = re.fullmatch(r"(.+)\[(\d+):(\d+)\]", name)
+    if found is None:
+        raise ValueError(f"{name!r} is not a trajectory cut by segments()")
+    return found[1], int(found[2]), int(found[3])
 
 
 def simulator_factory(data: str, map_source: str | None, map_seed: int = 0):
@@ -351,43 +396,102 @@ def simulator_factory(data: str, map_source: str | None, map_seed: int = 0):
 
 
 def heldout_open_loop(
-    model: PactModel, data: str, splits: tuple[str, ...], trajectory_steps: int, max_trajectories: int | None
+    model: PactModel,
+    data: str,
+    splits: tuple[str, ...],
+    trajectory_steps: int,
+    max_trajectories: int | None,
+    icp: bool = False,
 ) -> tuple[dict, list[EpisodeArrays], list[EpisodeResult]]:
     """The held-out trajectories of ``data``'s ``splits`` and the open-loop metrics on them:
-    (metrics with the data's description, trajectories, per-trajectory results)."""
-    from model.data import load_episodes
+    (metrics with the data's description, trajectories, per-trajectory results). Splits without
+    episodes are left out and named under ``empty_splits``; ValueError when all are empty. The
+    baselines' estimates (dead reckoning, and ICP with ``icp``) are kept in each result's
+    ``baselines``, their ATE and RPE in the metrics."""
+    from model.data import load_episodes, open_sim_dataset
 
-    episodes = [ep for split in splits for ep in load_episodes(data, split)]
+    ds = open_sim_dataset(data)
+    present = [split for split in dict.fromkeys(splits) if ds.episode_names(split)]
+    if not present:
+        raise ValueError(f"{data} has no episodes in split(s) {', '.join(splits)}")
+    scan = model.cfg.scan if model.cfg.observation == "lidar" else None  # another scanner's: resampled onto it
+    episodes = [ep for split in present for ep in load_episodes(data, split, scan=scan)]
     trajs = segments(episodes, trajectory_steps)[:max_trajectories]
     if not trajs:
-        raise ValueError(f"no held-out trajectory of >= {min(trajectory_steps, 32)} steps in {data} {splits}")
+        raise ValueError(f"no held-out trajectory of >= {min(trajectory_steps, 32)} steps in {data} {present}")
     open_loop, results = evaluate_open_loop(model, trajs)
-    metrics = {"data": str(data), "splits": list(splits), "trajectory_steps": trajectory_steps, **open_loop}
-    return metrics | dead_reckoning(data, trajs), trajs, results
+    metrics = {"data": str(data), "splits": present, "trajectory_steps": trajectory_steps}
+    if empty := [split for split in dict.fromkeys(splits) if split not in present]:
+        metrics["empty_splits"] = empty
+    baselines = {"dead_reckoning": dead_reckoning(data, trajs)}
+    if icp:
+        baselines["icp"], metrics["icp"] = scan_matching_poses(data, trajs)
+    for name, poses in baselines.items():
+        for r, p in zip(results, poses or (), strict=False):  # None: no such baseline for this data
+            r.baselines[name] = p
+    odometry = odometry_summary(results, tuple(shared_estimates(results)))  # the model's too, beside its baselines
+    return metrics | {"trajectories": len(results)} | odometry | open_loop, trajs, results
 
 
-def dead_reckoning(data: str, trajs: list[EpisodeArrays]) -> dict[str, float]:
-    """``ate_dead_reckoning_m``: the ATE of integrating each trajectory's recorded steering with
-    the car's kinematic bicycle at the recording's nominal speed, reading no scan. It is 0 on
-    constant-speed simulator data (odometry there is dead reckoning of the action) and above 0
-    where the speed varies (``pact sim record --speed-spread``): the part a head must read from
-    perception. {} for anything but a simulator recording (meta ``record``): an imported robot
-    log's ``car.speed`` is a setting, not the speed the robot drove, and the RGB agent has no car."""
+def dead_reckoning(data: str, trajs: list[EpisodeArrays]) -> list[np.ndarray] | None:
+    """Each trajectory's poses from integrating its recorded steering with the car's kinematic
+    bicycle at the recording's nominal speed, reading no scan (``ate_dead_reckoning_m``). Its ATE
+    is 0 on constant-speed simulator data (odometry there is dead reckoning of the action) and
+    above 0 where the speed varies (``pact sim record --speed-spread``): the part a head must read
+    from perception. None for anything but a simulator recording (meta ``record``): an imported
+    robot log's ``car.speed`` is a setting, not the speed the robot drove, and the RGB agent has no car."""
     from model.data import open_sim_dataset
     from sim.car import bicycle_step
 
     meta = open_sim_dataset(data).meta
     car, names = meta.get("car", {}), meta.get("action", {}).get("names")
     if "record" not in meta or names != ["steering"] or not {"speed", "wheelbase"} <= car.keys():
-        return {}
-    errors = []
+        return None
+    out = []
     for t in trajs:
-        pose = np.asarray(t.pose, np.float64)
-        est = [pose[0]]
+        est = [np.asarray(t.pose[0], np.float64)]
         for steer in np.asarray(t.action[:-1, 0], np.float64):
             est.append(bicycle_step(*est[-1], steer, car["speed"], car["wheelbase"], meta["dt"]))
-        errors.append(ate(np.asarray(est)[:, :2], pose[:, :2]))
-    return {"ate_dead_reckoning_m": float(np.mean(errors))}
+        out.append(np.asarray(est))
+    return out
+
+
+def scan_matching_poses(data: str, trajs: list[EpisodeArrays]) -> tuple[list[np.ndarray], dict]:
+    """Each trajectory's poses from scan-to-scan ICP (``model.scan_matching``) on the dataset's
+    scans in the sensor's own layout (not the model's, which may be resampled), chained from the
+    true first pose; and the matcher's counts: matches, failed ones (the previous motion was
+    kept), matches per second."""
+    from model.data import open_sim_dataset
+    from model.scan_matching import scan_to_scan
+    from sim.sensor import BeamLayout
+
+    ds = open_sim_dataset(data)
+    layout = BeamLayout.from_config(ds.sensor)
+    out, failed, seconds = [], 0, 0.0
+    for t in trajs:
+        episode, start, end = segment_origin(t.name)
+        ranges = np.asarray(ds.load(episode).ranges[start:end])
+        began = time.perf_counter()
+        deltas, missed = scan_to_scan(ranges, layout)
+        seconds += time.perf_counter() - began
+        failed += missed
+        out.append(integrate_deltas(deltas, t.pose[0]))
+    matches = sum(len(t) - 1 for t in trajs)
+    return out, {"matches": matches, "failed_matches": failed, "matches_per_s": round(matches / max(seconds, 1e-9), 1)}
+
+
+def actions_missing(data: str, trajs: list[EpisodeArrays]) -> str | None:
+    """Why the action metrics would be meaningless here (None: they are not): the dataset says it
+    recorded no actions (meta ``action.source`` starting "none", e.g. "none recorded": zeros
+    stand in for them), or every action of the held-out trajectories is exactly 0."""
+    from model.data import open_sim_dataset
+
+    source = str(open_sim_dataset(data).meta.get("action", {}).get("source", ""))
+    if source.startswith("none"):
+        return f"the dataset recorded no actions (meta action source {source!r}): they are zeros"
+    if all(not np.any(t.action) for t in trajs):
+        return "every held-out action is exactly 0: none were recorded"
+    return None
 
 
 def evaluate_run(
@@ -411,8 +515,19 @@ def evaluate_run(
         return evaluate_rgb_run(model, data, splits, trajectory_steps, max_trajectories, deployments, max_steps,
                                 delay_s, map_source, seed, figures_dir)  # fmt: skip
 
-    metrics, trajs, results = heldout_open_loop(model, data, splits, trajectory_steps, max_trajectories)
-    if deployments:
+    metrics, trajs, results = heldout_open_loop(model, data, splits, trajectory_steps, max_trajectories, icp=True)
+    items = per_trajectory(results)
+    if reason := actions_missing(data, trajs):
+        for key in ("action_mae_rad", "action_mae_straight_rad"):
+            metrics.pop(key)
+        items.pop("action_mae_rad")
+        metrics["action_metrics_left_out"] = reason
+    if deployments and map_source is None and not (Path(data) / "map.yaml").is_file():
+        metrics["closed_loop_skipped"] = (
+            "the dataset has no map (a robot log imported without one): --map procedural or a map_server YAML "
+            "drives the simulated car on another"
+        )
+    elif deployments:
         make_sim = simulator_factory(data, map_source)
         metrics["closed_loop"] = closed_loop(make_sim, RollingPolicy(model), deployments, max_steps, delay_s, seed=seed)
         metrics["closed_loop_straight"] = closed_loop(
@@ -427,4 +542,4 @@ def evaluate_run(
             figures.attention(model, trajs[0].ranges, trajs[0].action, out / "model_attention.png")
         if "map_mse_observed" in metrics:
             figures.map_errors(metrics, out / "model_map_errors.png")
-    return metrics
+    return metrics | {"per_trajectory": items}

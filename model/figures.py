@@ -1,9 +1,11 @@
-"""Evaluation figures (PNG): integrated odometry vs ground truth, predicted vs true local maps,
-the map error by kind of cell beside its baselines, attention maps per layer, and training curves."""
+"""Evaluation figures (PNG): integrated odometry and the scan-matching baseline vs ground truth,
+predicted vs true local maps, the map error by kind of cell beside its baselines, attention maps
+per layer, and training curves."""
 
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import matplotlib
@@ -14,21 +16,31 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from model.configuration_pact import current_name  # noqa: E402
-from model.evaluation import EpisodeResult, tokenize_all  # noqa: E402
+from model.evaluation import EpisodeResult, ate, tokenize_all  # noqa: E402
 from model.modeling_pact import PactModel  # noqa: E402
 
 
-def trajectories(results: list[EpisodeResult], path: Path, count: int = 4) -> Path:
-    """Ground-truth vs integrated-odometry xy paths of the first ``count`` episodes."""
-    fig, axes = plt.subplots(1, count, figsize=(4 * count, 4), squeeze=False)
-    for ax, r in zip(axes[0], results[:count], strict=False):
+def trajectories(results: list[EpisodeResult], path: Path, count: int = 9, columns: int = 3) -> Path:
+    """The first ``count`` trajectories, a grid of ``columns``: the true xy path, the model's
+    integrated odometry and, where it was run, the scan-matching baseline's, in one frame each
+    (metres, equal aspect)."""
+    shown = results[:count]
+    rows = math.ceil(len(shown) / columns)
+    fig, axes = plt.subplots(rows, columns, figsize=(4 * columns, 4 * rows), squeeze=False)
+    for ax, r in zip(axes.flat, shown, strict=False):
         ax.plot(r.poses_true[:, 0], r.poses_true[:, 1], "k-", label="ground truth")
         ax.plot(r.poses_pred[:, 0], r.poses_pred[:, 1], "r--", label="PACT odometry")
+        title = f"{r.name}: ATE PACT {r.ate_m:.2f} m"
+        if (icp := r.baselines.get("icp")) is not None:
+            ax.plot(icp[:, 0], icp[:, 1], "b:", label="ICP scan matching")
+            title += f", ICP {ate(icp[:, :2], r.poses_true[:, :2]):.2f} m"
         ax.plot(*r.poses_true[0, :2], "go", label="start")
-        ax.set_title(f"{r.name}: ATE {r.ate_m:.2f} m (zero motion {r.ate_zero_motion_m:.2f} m)", fontsize=8)
+        ax.set_title(f"{title}\n(zero motion {r.ate_zero_motion_m:.2f} m)", fontsize=8)
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
+    for ax in axes.flat[len(shown) :]:
+        ax.axis("off")
     axes[0][0].legend(fontsize=7)
     return _save(fig, path)
 

@@ -1,6 +1,7 @@
 """Evaluation: the rolling window, ATE, closed-loop driving with delay, and the CLI end to end."""
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -14,6 +15,7 @@ from model.data import load_episodes
 from model.evaluation import (
     RollingPolicy,
     StraightPolicy,
+    ate,
     closed_loop,
     drive,
     evaluate_run,
@@ -58,6 +60,16 @@ def test_open_loop_metrics_and_baselines(model, dataset):
         assert np.isfinite(metrics[key]) and metrics[key] >= 0, key
     assert metrics["ate_zero_motion_m"] > 1.0  # the car really moved over 30 steps at 2.5 m/s
     assert metrics["ate_dead_reckoning_m"] < 1e-3  # at one constant speed the steering alone gives the motion
+    # ICP on the same trajectories, from the same first poses; RPE beside every ATE.
+    assert metrics["ate_icp_m"] < 0.1 * metrics["ate_zero_motion_m"] and metrics["icp"]["failed_matches"] == 0
+    for name in ("", "_zero_motion", "_dead_reckoning", "_icp"):
+        assert metrics[f"rpe_trans{name}_pct"] >= 0 and metrics[f"rpe_rot{name}_deg_per_m"] >= 0, name
+    assert 80 < metrics["rpe_trans_zero_motion_pct"] < 110  # standing still misses all of each segment
+    assert metrics["rpe_trans_icp_pct"] < 5
+    items = metrics["per_trajectory"]
+    assert {"ate_m", "ate_icp_m", "rpe_trans_icp_pct", "action_mae_rad", "map_mse"} <= set(items)
+    assert all(len(v) == metrics["trajectories"] for v in items.values())
+    assert np.mean(items["ate_icp_m"]) == pytest.approx(metrics["ate_icp_m"])
     # The scan lookup (a raycast, calibrated on the same steps) knows the cells the scan sees.
     assert 0.1 < metrics["map_observed_fraction"] < 0.9
     assert metrics["map_mse_observed_scan_lookup"] < 0.8 * metrics["map_mse_observed_mean_map"]
@@ -102,7 +114,92 @@ def test_dead_reckoning_misses_what_a_per_episode_speed_adds(tmp_path, small_off
     cfg = RecordConfig(episodes=20, seed=2, max_steps=40, min_goal_distance=8.0, speed_spread=1.0)
     record_dataset(small_office, tmp_path / "spread", cfg, map_source="procedural", progress=False)
     trajs = segments(load_episodes(tmp_path / "spread", "val") + load_episodes(tmp_path / "spread", "test"), 30)
-    assert dead_reckoning(str(tmp_path / "spread"), trajs)["ate_dead_reckoning_m"] > 0.05
+    poses = dead_reckoning(str(tmp_path / "spread"), trajs)
+    assert np.mean([ate(p[:, :2], t.pose[:, :2]) for p, t in zip(poses, trajs, strict=True)]) > 0.05
+
+
+def imported_like(src: Path, dst: Path) -> Path:
+    """A copy of a recording as a robot log imported without a map and without commands looks:
+    no map.yaml, no map labels, no ``record``, actions all zero with their source saying so."""
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("map.*", "local_map.npy"))
+    meta = json.loads((dst / "meta.json").read_text())
+    del meta["record"]
+    meta |= {"map": None, "map_labels": False, "action": {**meta["action"], "source": "none recorded"}}
+    (dst / "meta.json").write_text(json.dumps(meta))
+    for action in dst.glob("episodes/*/action.npy"):
+        np.save(action, np.zeros_like(np.load(action)))
+    return dst
+
+
+def test_a_log_without_map_or_commands_skips_the_closed_loop_and_the_action_metrics(model, dataset, tmp_path):
+    data = imported_like(dataset, tmp_path / "log")
+    metrics = evaluate_run(model, str(data), trajectory_steps=30, deployments=2)
+    assert "closed_loop" not in metrics and "--map procedural" in metrics["closed_loop_skipped"]
+    assert "action_mae_rad" not in metrics and "none recorded" in metrics["action_metrics_left_out"]
+    assert "action_mae_rad" not in metrics["per_trajectory"] and "map_mse" not in metrics
+    assert "ate_dead_reckoning_m" not in metrics  # an imported log's car speed is a setting, not a measurement
+    assert metrics["ate_icp_m"] < 0.1 * metrics["ate_zero_motion_m"]
+    driven = evaluate_run(model, str(data), trajectory_steps=30, deployments=1, max_steps=20, map_source="procedural")
+    assert driven["closed_loop"]["deployments"] == 1  # --map drives it on another map
+
+
+def test_icp_reads_another_scanners_native_scans_while_the_model_reads_them_resampled(model, dataset, tmp_path):
+    """A 180-degree SICK-like scanner (361 beams, 80 m) raycast at every recorded pose: the model
+    gets its own 720 beams resampled from them, ICP the 361 as recorded."""
+    import dataclasses
+
+    from sim.dataset import open_dataset, write_episode, write_meta
+    from sim.scanners import scanner
+    from sim.simulator import Simulator, load_map
+
+    sick = scanner("sick-lms5xx").layout()
+    src, dst = open_dataset(dataset), tmp_path / "sick"
+    sim = Simulator(load_map(str(dataset / "map.yaml")))
+    dst.mkdir()
+    shutil.copy(dataset / "map.yaml", dst / "map.yaml")
+    shutil.copy(dataset / "map.png", dst / "map.png")
+    for name in src.episode_names("val") + src.episode_names("test"):
+        ep = src.load(name)
+        scans = []
+        for pose in ep.pose:
+            sim.pose = np.asarray(pose, np.float64)
+            scans.append(sim.scan_of(sick))
+        write_episode(dst, dataclasses.replace(ep, ranges=np.stack(scans)), map_labels=src.map_labels)
+    write_meta(dst, {**src.meta, "sensor": dataclasses.asdict(sick)})
+    assert open_dataset(dst).load(src.episode_names("val")[0]).ranges.shape[1] == 361
+    metrics = evaluate_run(model, str(dst), trajectory_steps=30, deployments=0)
+    assert metrics["icp"]["failed_matches"] == 0 and np.isfinite(metrics["ate_m"])
+    assert metrics["ate_icp_m"] < 0.1 * metrics["ate_zero_motion_m"]
+
+
+def test_empty_splits_are_named_and_skipped_and_all_empty_is_an_error(model, tmp_path):
+    data = record(tmp_path / "train_only", episodes=3, max_steps=40)  # episodes 0-2: all in train
+    metrics = evaluate_run(model, str(data), splits=("train", "val", "test"), trajectory_steps=30, deployments=0)
+    assert metrics["splits"] == ["train"] and metrics["empty_splits"] == ["val", "test"]
+    assert metrics["trajectories"] == len(segments(load_episodes(data, "train"), 30))
+    with pytest.raises(ValueError, match="no episodes in split"):
+        evaluate_run(model, str(data), splits=("val", "test"), deployments=0)
+
+
+@pytest.mark.timeout(120)
+def test_cli_eval_prints_icp_and_rpe_draws_the_trajectories_and_refuses_empty_splits(model, tmp_path):
+    from model.checkpoint import save_checkpoint
+
+    run = save_checkpoint(tmp_path / "run", model)
+    data = record(tmp_path / "train_only", episodes=3, max_steps=40)
+    pact = [sys.executable, "-m", "pact", "eval", str(run), "--data", str(data), "--deployments", "0"]
+    done = subprocess.run([*pact, "--splits", "train,val", "--trajectory-steps", "30", "--figures",
+                           str(tmp_path / "fig")], capture_output=True, text=True, timeout=100)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    result = json.loads(done.stdout[done.stdout.index("{") :])
+    for key in ("ate_m", "ate_icp_m", "ate_zero_motion_m", "rpe_trans_pct", "rpe_rot_icp_deg_per_m"):
+        assert np.isfinite(result[key]), key
+    assert len(result["per_trajectory"]["ate_icp_m"]) == result["trajectories"]
+    assert "note: empty splits: ['val']" in done.stderr
+    assert (tmp_path / "fig" / "model_trajectories.png").stat().st_size > 10_000
+    empty = subprocess.run([*pact, "--splits", "val,test"], capture_output=True, text=True, timeout=100)
+    assert empty.returncode == 2 and empty.stdout == ""
+    assert empty.stderr.strip().count("\n") == 0 and "no episodes in split(s) val, test" in empty.stderr
 
 
 def test_a_delay_is_whole_scans_plus_a_switch_inside_the_next_step():
