@@ -2,7 +2,6 @@
 which weights drove, and a later run trains on the union (``--add-data``)."""
 
 import json
-import shutil
 import subprocess
 import sys
 
@@ -81,13 +80,16 @@ def test_training_reads_the_added_rounds_episodes(small_office, policy_run, tmp_
     assert metrics[union]["data"]["train_windows"] > metrics[alone]["data"]["train_windows"]
 
 
-def test_added_data_from_another_sensor_is_refused(tmp_path):
+def test_added_data_from_another_kind_of_sensor_is_refused(tmp_path):
+    """Any LiDAR trains one model (its scans resampled onto the model's beams); a camera's
+    frames cannot join a LiDAR run."""
+    from sim.habitat.record import HabitatRecordConfig, record_dataset
+    from sim.simulator import load_map
+
     lidar = record(tmp_path / "lidar", episodes=2, max_steps=20)
-    other = tmp_path / "long_range"
-    shutil.copytree(lidar, other)
-    meta = json.loads((other / "meta.json").read_text())
-    meta["sensor"]["range_max"] = 30.0  # as if recorded with a longer-range LiDAR
-    (other / "meta.json").write_text(json.dumps(meta))
+    other = tmp_path / "camera"
+    cfg = HabitatRecordConfig(episodes=1, seed=3, image_size=16, max_steps=10, min_goal_distance=2.0)
+    record_dataset(load_map("procedural", seed=1), other, cfg, map_source="procedural", progress=False)
     settings = TrainSettings("joint", str(lidar), str(tmp_path / "run"), add_data=(str(other),), steps=1, workers=0)
     with pytest.raises(ValueError, match="another sensor"):
         train(settings, tiny_config())

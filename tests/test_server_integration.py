@@ -228,31 +228,35 @@ def test_bad_input_is_rejected_with_a_reason_while_a_good_robot_keeps_its_rate(s
 
 
 def test_a_flooding_robot_is_rate_limited_and_garbage_gets_few_replies(stack, fleet):
-    """A robot at 10x the LiDAR rate gets the backbone's limit (26/s after a burst of 26) and
-    ``rate_limited`` for the rest; one spraying garbage at ~1 kHz gets no more reasons a second
-    than that; a steady robot beside them gets every action."""
+    """A robot at 3x the backbone's limit gets that limit (after a burst of one second's worth)
+    and ``rate_limited`` for the rest; one spraying garbage at ~1 kHz gets no more reasons a
+    second than that; a steady robot beside them gets every action."""
+    from server.backbone import BackboneConfig
+
+    limit, seconds = BackboneConfig().max_rate_hz, 1.5
     for robot in ("flood", "steady", "spray"):
         fleet.add(robot)
     time.sleep(0.3)
     rng = np.random.default_rng(21)
     start, seq = time.monotonic(), 0
-    while (elapsed := time.monotonic() - start) < 2.0:
+    while (elapsed := time.monotonic() - start) < seconds:
         fleet.put("flood", p.encode_scan(make_scan(seq, rng)))
-        if seq % 10 == 0:
-            fleet.put("steady", p.encode_scan(make_scan(seq // 10, rng)))
-        for _ in range(8):
+        if seq % 20 == 0:
+            fleet.put("steady", p.encode_scan(make_scan(seq // 20, rng)))
+        for _ in range(4):
             fleet.put("spray", rng.integers(0, 256, 64, np.uint8).tobytes())
         seq += 1
-        time.sleep(max(0.0, seq / 130 - elapsed))
-    steady = (seq + 9) // 10
+        time.sleep(max(0.0, seq / (3 * limit) - elapsed))
+    steady = (seq + 19) // 20
     wait_until(lambda: fleet.count("steady", "action") >= steady, 5, "every steady action")
     time.sleep(0.5)
     assert [a.seq for a in fleet.outputs("steady", "action")] == list(range(steady))
-    admitted = fleet.count("flood", "action")
-    assert 26 + 2 * 26 * 0.6 < admitted < 26 + 2 * 26 * 1.4, admitted  # not the 260 it sent
+    admitted, allowed = fleet.count("flood", "action"), limit + seconds * limit
+    assert seq > 1.3 * allowed, f"the flood sent only {seq} scans: no test of the limit"
+    assert 0.7 * allowed < admitted < 1.2 * allowed, (admitted, allowed)  # not the {seq} it sent
     assert {e.code for e in fleet.outputs("flood", "error")} == {"rate_limited"}
     spray = fleet.outputs("spray", "error")
-    assert {e.code for e in spray} <= {"garbage", "rate_limited"} and 26 <= len(spray) <= 26 + 26 * 3
+    assert {e.code for e in spray} <= {"garbage", "rate_limited"} and limit <= len(spray) <= 1.2 * allowed
     assert fleet.count("spray", "action") == 0
 
 
