@@ -60,7 +60,7 @@ def replay(
 ) -> ReplayReport:
     """Publish the episodes of ``split`` (all when None) at ``speed`` x their recorded rate, as
     the recording's scanner (its own beam layout: the backbone resamples it onto the model's)."""
-    from sim.dataset import open_dataset
+    from sim.dataset import open_dataset, records_actions
     from sim.sensor import BeamLayout
 
     dataset = open_dataset(dataset_path)
@@ -72,6 +72,7 @@ def replay(
     episodes: list[Episode] = []
     seq = 0
     geometry = BeamLayout.from_config(dataset.sensor)
+    with_actions = records_actions(dataset.meta)
     with PactClient(robot_id, options, keep=1 << 17, geometry=geometry) as client:
         for name in names:
             recorded = dataset.load(name)
@@ -97,8 +98,9 @@ def replay(
             for s, sent in sent_ns.items():
                 if s in actions:
                     latencies.append((actions[s].received_ns - sent) / 1e6)
-                    expert = float(recorded.action[s - episode.start_seq][0])
-                    action_errors.append(abs(float(actions[s].message.action[0]) - expert))
+                    if with_actions:  # else there is nothing to score the policy against
+                        expert = float(recorded.action[s - episode.start_seq][0])
+                        action_errors.append(abs(float(actions[s].message.action[0]) - expert))
                 if s in poses:
                     p = poses[s].message
                     episode.odometry[s] = (p.x, p.y, p.theta)

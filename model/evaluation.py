@@ -482,13 +482,13 @@ def scan_matching_poses(data: str, trajs: list[EpisodeArrays]) -> tuple[list[np.
 
 def actions_missing(data: str, trajs: list[EpisodeArrays]) -> str | None:
     """Why the action metrics would be meaningless here (None: they are not): the dataset says it
-    recorded no actions (meta ``action.source`` starting "none", e.g. "none recorded": zeros
-    stand in for them), or every action of the held-out trajectories is exactly 0."""
+    recorded no actions (``sim.dataset.records_actions``: zeros stand in for them), or every
+    action of the held-out trajectories is exactly 0."""
     from model.data import open_sim_dataset
+    from sim.dataset import NO_ACTIONS, records_actions
 
-    source = str(open_sim_dataset(data).meta.get("action", {}).get("source", ""))
-    if source.startswith("none"):
-        return f"the dataset recorded no actions (meta action source {source!r}): they are zeros"
+    if not records_actions(open_sim_dataset(data).meta):
+        return f"the dataset recorded no actions (meta action source {NO_ACTIONS!r}): they are zeros"
     if all(not np.any(t.action) for t in trajs):
         return "every held-out action is exactly 0: none were recorded"
     return None

@@ -65,6 +65,14 @@ OPTIONAL_ARRAYS: dict[str, dict[str, tuple[str, tuple[int, ...]]]] = {
     "rgb": {"expert_action": ("int64", ())},  # DART: the expert's label when ``action`` is what was executed
 }
 TMP_PREFIX = ".tmp-"
+# meta.json ``action.source`` of a log that recorded no commands: its actions are zeros standing in
+NO_ACTIONS = "none recorded"
+
+
+def records_actions(meta: dict) -> bool:
+    """False for a dataset whose actions are placeholders (``NO_ACTIONS``): action metrics on it
+    would score a policy against zeros."""
+    return meta.get("action", {}).get("source") != NO_ACTIONS
 
 
 class DatasetError(ValueError):

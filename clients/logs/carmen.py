@@ -36,6 +36,7 @@ import numpy as np
 from clients.logs.bagread import twist_steering
 from clients.logs.source import open_text
 from clients.logs.streams import Streams, build_streams
+from sim.dataset import NO_ACTIONS
 from sim.sensor import BeamLayout, resample_ranges
 
 LASER_MESSAGES = ("FLASER", "ROBOTLASER1")
@@ -134,7 +135,7 @@ def read_carmen(path: Path, *, wheelbase: float) -> Streams:
         source = f"{' and '.join(m for m in VELOCITY_MESSAGES if messages[m])} tv/rv (measured velocities)"
     else:  # hold zero from every scan, so each has an action in force
         cmd = [(t, 0.0, 0.0) for t, _, _ in scans]
-        source = "none recorded"
+        source = NO_ACTIONS
     lasers = ", ".join(f"{m} ({messages[m]} lines)" for m in LASER_MESSAGES if messages[m])
     topics = {"scan": lasers, "command": source, "pose": "the laser lines' laser pose", "messages": held}
     streams = build_streams(scans, cmd, poses, pose_speed=False, topics=topics, stopped=stopped)

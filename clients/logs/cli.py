@@ -63,7 +63,7 @@ def register(app: typer.Typer) -> None:
         """
         from clients.logs.bagread import BagError
         from clients.logs.importer import ImportSettings, import_bag
-        from sim.dataset import DatasetError
+        from sim.dataset import NO_ACTIONS, DatasetError
         from sim.maps import MapError
 
         options = dict(scan_topic=scan_topic, cmd_topic=cmd_topic, odom_topic=odom_topic, tf_frame=tf,
@@ -81,7 +81,7 @@ def register(app: typer.Typer) -> None:
             typer.secho(f"the log is damaged: imported what was readable; {summary['stopped']}", fg="yellow", err=True)
         if not summary["splits"]["val"] or not summary["splits"]["test"]:
             typer.secho("no val or test episode: --holdout F holds some out (docs/data.md)", fg="yellow", err=True)
-        if summary["action_source"] == "none recorded":
+        if summary["action_source"] == NO_ACTIONS:
             typer.secho("the log records no commands or velocities: every action is zero", fg="yellow", err=True)
 
     @data.command("export")
