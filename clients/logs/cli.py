@@ -22,7 +22,7 @@ def register(app: typer.Typer) -> None:
     app.add_typer(data, name="data")
     app.add_typer(view, name="view")
 
-    from clients.logs.source import MAX_JUMP_M
+    from clients.logs.source import MAX_JUMP_M, MIN_DISTINCT_STAMPS
     from clients.logs.splits import FORMAT_RULE, MIN_EPISODES
 
     jumps = ", ".join(f"{v:g} m for a {k}" for k, v in MAX_JUMP_M.items())
@@ -38,6 +38,23 @@ def register(app: typer.Typer) -> None:
         odom_topic: str = typer.Option(None, help="nav_msgs/Odometry topic for the poses"),
         tf: str = typer.Option(None, "--tf", help="poses from /tf instead: the robot's frame (e.g. base_link)"),
         map_yaml: Path = typer.Option(None, "--map", help="map_server YAML to render local-map labels from"),
+        map_from_scans: bool = typer.Option(
+            False,
+            "--map-from-scans",
+            help="render the local-map labels from an occupancy grid of the log's own scans at their poses "
+            "(SLAM-corrected poses; returns and free space up to the local map's half diagonal), saved as the "
+            "dataset's map.yaml; unobserved cells stay unknown (docs/data.md)",
+        ),
+        map_resolution: float = typer.Option(
+            None, help="m, the cells of the --map-from-scans grid (default: a local-map label's cell)"
+        ),
+        scan_rate: float = typer.Option(
+            None,
+            "--scan-rate",
+            help="CARMEN logs whose stamps carry no time (fewer than "
+            f"{MIN_DISTINCT_STAMPS:.0%} of the scans with a stamp of their own): take time from the file order "
+            "instead, scan i at i / HZ seconds",
+        ),
         speed_from: str = typer.Option("cmd", help="speed from the command (cmd) or the pose stream (odom)"),
         max_gap: float = typer.Option(3.0, help="split episodes where no scan came for this many periods"),
         max_jump: float = typer.Option(
@@ -69,11 +86,13 @@ def register(app: typer.Typer) -> None:
         options = dict(scan_topic=scan_topic, cmd_topic=cmd_topic, odom_topic=odom_topic, tf_frame=tf,
                        map_yaml=str(map_yaml) if map_yaml else None, speed_from=speed_from, max_gap_periods=max_gap,
                        max_jump_m=max_jump, min_steps=min_steps, episode_seconds=episode_seconds,
-                       holdout=holdout)  # fmt: skip
+                       holdout=holdout, map_from_scans=map_from_scans, map_resolution=map_resolution,
+                       scan_rate_hz=scan_rate)  # fmt: skip
         if wheelbase is not None:
             options["wheelbase"] = wheelbase
         try:
-            summary = import_bag(ImportSettings(bag=str(bag), out=str(out), **options), progress=progress)
+            settings = ImportSettings(bag=str(bag), out=str(out), **options)
+            summary = import_bag(settings, progress=progress)
         except (BagError, DatasetError, MapError, ValueError, FileNotFoundError) as err:
             _fail(f"cannot import {bag}: {err}")
         typer.echo(json.dumps(summary, indent=2))

@@ -5,8 +5,10 @@ Everything is written under ``.tmp-<name>-<pid>/`` beside the output and renamed
 step once complete, so a killed import leaves only that folder (its meta.json says
 ``"complete": false``), never a directory that reads as a finished dataset; the next import into
 the same output deletes such leftovers of processes that are gone. Local-map labels are
-rendered from ``--map`` at each pose (sim.localmap, the poses must then be in that map's frame);
-without a map the dataset says ``"map_labels": false`` and holds no local maps.
+rendered at each pose (sim.localmap) from ``--map`` (the poses must then be in that map's frame)
+or, with ``--map-from-scans``, from the occupancy grid of the log's own scans at their poses
+(clients/logs/scanmap.py), which is saved as the dataset's map; without either the dataset says
+``"map_labels": false`` and holds no local maps.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import numpy as np
 from clients.logs.align import AlignSettings, Piece, align
 from clients.logs.bagread import read_bag
 from clients.logs.carmen import read_carmen
+from clients.logs.scanmap import RESOLUTION_M, check_resolution, map_from_scans
 from clients.logs.source import MAX_JUMP_M, log_kind
 from clients.logs.splits import assign_splits
 from clients.logs.streams import Streams
@@ -36,7 +39,8 @@ from sim.dataset import (
     write_episode,
     write_meta,
 )
-from sim.localmap import local_map_config
+from sim.localmap import local_map_at, local_map_config
+from sim.maps import OccupancyMap, load_map_yaml, save_map
 
 
 @dataclass(frozen=True)
@@ -55,16 +59,37 @@ class ImportSettings:
     wheelbase: float = CarParams().wheelbase
     episode_seconds: float | None = None  # cut episodes this long (s); None: one per log segment
     holdout: float | None = None  # hold out about this fraction each as val and test (clients/logs/splits.py)
+    map_from_scans: bool = False  # labels from the grid of the log's own scans (clients/logs/scanmap.py)
+    map_resolution: float | None = None  # m, that grid's cells; None: a label's (scanmap.RESOLUTION_M)
+    scan_rate_hz: float | None = None  # CARMEN: time from the file order at this rate, not the stamps
+
+    def __post_init__(self) -> None:
+        if self.map_yaml and self.map_from_scans:
+            raise ValueError("--map and --map-from-scans both give the labels; choose one")
+        if self.map_resolution is not None:
+            if not self.map_from_scans:
+                raise ValueError("--map-resolution is the cell size of --map-from-scans; give both or neither")
+            check_resolution(self.map_resolution)
 
 
 def read_log(settings: ImportSettings, kind: str, *, progress: bool) -> Streams:
     """The streams of ``settings.bag``, read as ``kind`` ("bag" or "carmen")."""
     if kind == "carmen":
-        return read_carmen(Path(settings.bag), wheelbase=settings.wheelbase)
+        return read_carmen(Path(settings.bag), wheelbase=settings.wheelbase, scan_rate_hz=settings.scan_rate_hz)
+    if settings.scan_rate_hz is not None:
+        raise ValueError("--scan-rate is for CARMEN logs, whose file order is their time order; a bag's "
+                         "messages carry their own stamps")  # fmt: skip
     return read_bag(
         Path(settings.bag), scan_topic=settings.scan_topic, cmd_topic=settings.cmd_topic,
         odom_topic=settings.odom_topic, tf_frame=settings.tf_frame, wheelbase=settings.wheelbase, progress=progress,
     )  # fmt: skip
+
+
+def map_source(settings: ImportSettings) -> str | None:
+    """Where the dataset's map comes from, in meta.json ``map.source``."""
+    if settings.map_from_scans:
+        return "the log's own scans at their poses (every kept scan, all splits; clients/logs/scanmap.py)"
+    return settings.map_yaml
 
 
 def split_seconds(pieces: list[Piece], splits: list[str], period: float) -> dict[str, float]:
@@ -75,18 +100,20 @@ def split_seconds(pieces: list[Piece], splits: list[str], period: float) -> dict
     return {k: round(v, 3) for k, v in seconds.items()}
 
 
-def measured_rate(scans: int, span_s: float, period: float) -> dict:
-    """The scanner's rate as the log's stamps measure it: from the median interval (what the
-    dataset's ``dt`` is) and on average over the log's span (pauses and gaps included)."""
+def measured_rate(scans: int, span_s: float, period: float, stated_hz: float | None) -> dict:
+    """The scanner's rate as the log's stamps measure it (or the file order at the stated rate):
+    from the median interval (what the dataset's ``dt`` is) and on average over the log's span
+    (pauses and gaps included)."""
     return {
         "median_hz": round(1 / period, 4),
         "mean_hz": round((scans - 1) / span_s, 4) if span_s > 0 else None,
-        "from": "the stamps of the scans read",
-    }
+        "from": "the stamps of the scans read" if stated_hz is None
+        else f"the file order at the stated --scan-rate {stated_hz:g} Hz",
+    }  # fmt: skip
 
 
-def _episode(piece: Piece, index: int, split: str, occ, map_labels) -> Episode:
-    local_map = None if occ is None else np.stack([map_labels(occ.blocked, occ.origin[:2], occ.resolution, p)
+def _episode(piece: Piece, index: int, split: str, occ: OccupancyMap | None) -> Episode:
+    local_map = None if occ is None else np.stack([local_map_at(occ.blocked, occ.origin[:2], occ.resolution, p)
                                                    for p in piece.pose])  # fmt: skip
     return Episode(
         ranges=piece.ranges, action=piece.action, pose=piece.pose, speed=piece.speed, time=piece.time,
@@ -122,12 +149,7 @@ def import_bag(settings: ImportSettings, *, progress: bool = True) -> dict:
     t0 = time.perf_counter()
     out = Path(settings.out)
     check_output_dir(out)
-    occ = map_labels = None
-    if settings.map_yaml:
-        from sim.localmap import local_map_at
-        from sim.maps import load_map_yaml
-
-        occ, map_labels = load_map_yaml(settings.map_yaml), local_map_at
+    occ = load_map_yaml(settings.map_yaml) if settings.map_yaml else None
     car = CarParams()
     kind = log_kind(Path(settings.bag))
     max_jump = MAX_JUMP_M[kind] if settings.max_jump_m is None else settings.max_jump_m
@@ -142,7 +164,10 @@ def import_bag(settings: ImportSettings, *, progress: bool = True) -> dict:
     splits, splits_rule = assign_splits(len(pieces), settings.holdout)
     seconds = split_seconds(pieces, splits, period)
     span_s = float(streams.scan_ns[-1] - streams.scan_ns[0]) / 1e9
-    rate = measured_rate(len(streams.scan_ns), span_s, period)
+    rate = measured_rate(len(streams.scan_ns), span_s, period, settings.scan_rate_hz)
+    if settings.map_from_scans:
+        occ = map_from_scans(np.concatenate([p.ranges for p in pieces]), np.concatenate([p.pose for p in pieces]),
+                             streams.layout, resolution=settings.map_resolution or RESOLUTION_M)  # fmt: skip
     out.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_temps(out)
     tmp = out.parent / f"{TMP_PREFIX}{out.name}-{os.getpid()}"
@@ -154,14 +179,12 @@ def import_bag(settings: ImportSettings, *, progress: bool = True) -> dict:
     }  # fmt: skip
     try:
         if occ is not None:
-            from sim.maps import save_map
-
             save_map(occ, tmp / "map.yaml")
         meta = {
             "complete": False, "sensor": asdict(streams.layout), "scan_rate_hz": 1 / period, "scan_rate": rate,
             "dt": period,
             "local_map": local_map_config(), "map_labels": occ is not None, "car": car.meta(),
-            "map": {**occ.meta(), "source": settings.map_yaml, "file": "map.yaml"} if occ is not None else None,
+            "map": {**occ.meta(), "source": map_source(settings), "file": "map.yaml"} if occ is not None else None,
             "action": {"names": ["steering"], "units": "rad", "positive": "left", "limit": car.max_steer,
                        "source": streams.topics["command"]},
             "splits_rule": splits_rule, "split_seconds": seconds, "import": source,
@@ -169,7 +192,7 @@ def import_bag(settings: ImportSettings, *, progress: bool = True) -> dict:
         write_meta(tmp, meta)
         summaries = []
         for i, (piece, split) in enumerate(zip(pieces, splits, strict=True)):
-            info = write_episode(tmp, _episode(piece, i, split, occ, map_labels), map_labels=occ is not None)
+            info = write_episode(tmp, _episode(piece, i, split, occ), map_labels=occ is not None)
             summaries.append({k: v for k, v in info.items() if k != "arrays"})
         meta |= summarize(summaries)
         meta["wall_time_s"] = round(time.perf_counter() - t0, 2)
@@ -184,7 +207,7 @@ def import_bag(settings: ImportSettings, *, progress: bool = True) -> dict:
         "log_span_s": round(span_s, 2), "kind": kind, "sensor": asdict(streams.layout),
         "scans_read": int(len(streams.scan_ns)), "scan_rate_hz": round(1 / period, 3), "scan_rate": rate,
         "topics": streams.topics, "action_source": streams.topics["command"],
-        "map_labels": occ is not None, "dropped": dict(dropped), "stopped": streams.stopped,
+        "map_labels": occ is not None, "map": meta["map"], "dropped": dict(dropped), "stopped": streams.stopped,
         "splits": {k: len(v) for k, v in meta["splits"].items()}, "split_seconds": seconds,
         "splits_rule": splits_rule, "seconds": meta["wall_time_s"],
         "scans_per_s": round(len(streams.scan_ns) / max(meta["wall_time_s"], 1e-9), 1),

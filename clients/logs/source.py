@@ -15,6 +15,9 @@ from clients.logs.sqlitecheck import SQLITE_MAGIC
 # Split at a pose jump of more than this between consecutive scans, by kind of log: a bag streams
 # scans (centimetres apart at 13 Hz); a corrected CARMEN log holds SLAM keyframes 0.5-1.2 m apart.
 MAX_JUMP_M = {"bag": 1.0, "carmen": 3.0}
+# A CARMEN log's stamps carry no time when fewer than this fraction of its scans have one of their
+# own (every stamp 0 or equal, printed to 6 significant digits, wrapped); --scan-rate then gives it.
+MIN_DISTINCT_STAMPS = 0.5
 MCAP_MAGIC = b"\x89MCAP"
 ROS1_MAGIC = b"#ROSBAG "
 BAG_SUFFIXES = (".bag", ".mcap", ".db3")
