@@ -16,6 +16,7 @@ from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from sim.dataset import Episode
+from sim.maps import OccupancyMap
 from sim.sensor import BeamLayout
 
 # Real scanners' geometries (angle_min, angle_increment): a 180° SICK at 0.5°, a 270° Hokuyo
@@ -155,3 +156,68 @@ def write_ros1(
     with writer:
         _fill(writer, store, store.serialize_ros1, episodes, dt, **kw)
     return path
+
+
+class Room:
+    """A W x H m room with a doorway in its top wall and a square pillar, in the map frame: what a
+    scan of it returns (exact ranges; +inf out through the doorway) and its true occupancy."""
+
+    W, H = 8.0, 6.0
+    DOOR = (3.0, 4.0)  # x span of the doorway in the wall y = H
+    PILLAR = ((5.0, 5.5), (2.0, 2.5))  # x span, y span
+
+    def ranges(self, pose, layout: BeamLayout) -> np.ndarray:
+        """float32 [num_beams] ranges of a scan taken at ``pose`` (x, y, yaw) inside the room."""
+        x, y, yaw = (float(v) for v in pose)
+        a = yaw + layout.angles()
+        c, s = np.cos(a), np.sin(a)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tx = np.where(c > 0, (self.W - x) / c, np.where(c < 0, -x / c, np.inf))
+            ty = np.where(s > 0, (self.H - y) / s, np.where(s < 0, -y / s, np.inf))
+            t = np.minimum(tx, ty)
+            exit_x = x + t * c
+            t = np.where((ty <= tx) & (s > 0) & (exit_x > self.DOOR[0]) & (exit_x < self.DOOR[1]), np.inf, t)
+            (x0, x1), (y0, y1) = self.PILLAR  # slab test
+            lo = np.maximum(np.minimum((x0 - x) / c, (x1 - x) / c), np.minimum((y0 - y) / s, (y1 - y) / s))
+            hi = np.minimum(np.maximum((x0 - x) / c, (x1 - x) / c), np.maximum((y0 - y) / s, (y1 - y) / s))
+        t = np.where((hi >= lo) & (lo > 0) & (lo < t), lo, t)
+        return t.astype(np.float32)
+
+    def segments(self) -> np.ndarray:
+        """[S, 2, 2] the wall and pillar faces as segments (the doorway is no surface)."""
+        (x0, x1), (y0, y1) = self.PILLAR
+        w, h, (d0, d1) = self.W, self.H, self.DOOR
+        ends = [(0, 0, w, 0), (w, 0, w, h), (0, 0, 0, h), (0, h, d0, h), (d1, h, w, h),
+                (x0, y0, x1, y0), (x1, y0, x1, y1), (x0, y1, x1, y1), (x0, y0, x0, y1)]  # fmt: skip
+        return np.array(ends, np.float64).reshape(-1, 2, 2)
+
+    def distance_to_surface(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Metres from points to the nearest wall or pillar face; 0 inside the (solid) pillar."""
+        pts = np.stack([x, y], -1)[..., None, :]
+        a, b = self.segments()[:, 0], self.segments()[:, 1]
+        u = np.clip(((pts - a) * (b - a)).sum(-1) / ((b - a) ** 2).sum(-1), 0, 1)
+        d = np.linalg.norm(pts - (a + u[..., None] * (b - a)), axis=-1).min(-1)
+        (x0, x1), (y0, y1) = self.PILLAR
+        return np.where((x > x0) & (x < x1) & (y > y0) & (y < y1), 0.0, d)
+
+    def occupancy(self, resolution: float) -> OccupancyMap:
+        """The true map: walls and pillar 0.1 m thick occupied, everything else free (beyond the
+        doorway the world is open)."""
+        margin = 12.0  # beyond any ray's reach
+        origin = (-margin, -margin)
+        shape = (int((self.H + 2 * margin) / resolution), int((self.W + 2 * margin) / resolution))
+        i, j = np.indices(shape)
+        x, y = origin[0] + (j + 0.5) * resolution, origin[1] + (i + 0.5) * resolution
+        grid = np.where(self.distance_to_surface(x, y) < 0.1, 100, 0)
+        return OccupancyMap(grid=grid.astype(np.int8), resolution=resolution, origin=(*origin, 0.0))
+
+    def loop(self, steps: int) -> np.ndarray:
+        """float64 [steps, 3] poses driving once around the room 1.5 m from its walls, facing ahead."""
+        corners = np.array([[1.5, 1.5], [6.5, 1.5], [6.5, 4.5], [1.5, 4.5], [1.5, 1.5]])
+        legs = np.hypot(*np.diff(corners, axis=0).T)
+        d = np.linspace(0, legs.sum(), steps, endpoint=False)
+        leg = np.searchsorted(np.cumsum(legs), d, side="right")
+        start = np.concatenate([[0], np.cumsum(legs)])[leg]
+        heading = np.diff(corners, axis=0)[leg] / legs[leg, None]
+        xy = corners[leg] + heading * (d - start)[:, None]
+        return np.column_stack([xy, np.arctan2(heading[:, 1], heading[:, 0])])

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from logs_fixtures import Room
 
 from clients.logs.carmen import CarmenError, flaser_layout
 from clients.logs.importer import ImportSettings, import_bag
@@ -21,6 +22,8 @@ from clients.logs.splits import holdout_splits
 from sim.ackermann import steering_angle
 from sim.car import CarParams
 from sim.dataset import open_dataset
+from sim.localmap import LOCAL_MAP_EXTENT_M, LOCAL_MAP_SIZE, local_map_at
+from sim.maps import load_map_yaml
 
 EXCERPT = Path(__file__).parent / "data" / "carmen" / "intel-first60.log.gz"
 
@@ -198,3 +201,75 @@ def test_the_cli_imports_the_excerpt_and_prints_its_summary(tmp_path):
     summary = json.loads(done.stdout)
     assert summary["splits"]["val"] >= 1 and summary["splits"]["test"] >= 1
     assert "every action is zero" in done.stderr
+
+
+def test_map_from_scans_labels_agree_with_the_rooms_truth_where_observed(tmp_path):
+    """A corrected log of a room (exact ranges at known poses) imported with --map-from-scans: the
+    grid is saved as map.yaml, each label is the one sim.localmap renders from it, and where the
+    log observed a label cell the label is the room's truth; unobserved cells are 1."""
+    room = Room()
+    pose = room.loop(60)
+    layout = flaser_layout(361)
+    lines = [flaser(room.ranges(p, layout), p, 100.0 + i) for i, p in enumerate(pose)]
+    summary = run(write_log(tmp_path / "room.log", lines), tmp_path / "ds", map_from_scans=True)
+    got = open_dataset(tmp_path / "ds")
+    assert summary["map_labels"] and got.map_labels and "own scans" in got.meta["map"]["source"]
+    scan_map, truth = load_map_yaml(tmp_path / "ds" / "map.yaml"), room.occupancy(0.05)
+    assert scan_map.resolution == pytest.approx(LOCAL_MAP_EXTENT_M / LOCAL_MAP_SIZE)
+    unknown = (scan_map.grid < 0).astype(np.uint8)
+    agree = observed = 0
+    for name in got.episode_names():
+        ep = got.load(name)
+        for label, p in zip(ep.local_map, ep.pose, strict=True):
+            assert np.array_equal(label, local_map_at(scan_map.blocked, scan_map.origin[:2], scan_map.resolution, p))
+            seen = local_map_at(unknown, scan_map.origin[:2], scan_map.resolution, p) == 0
+            want = local_map_at(truth.blocked, truth.origin[:2], truth.resolution, p)
+            agree += (label[seen] == want[seen]).sum()
+            observed += seen.sum()
+            assert (label[~seen] == 1).all()
+    assert observed > 0.3 * 60 * 64 * 64 and agree / observed > 0.95
+
+
+def test_a_log_with_all_zero_stamps_imports_at_the_stated_scan_rate(tmp_path):
+    """Every stamp 0: refused, naming --scan-rate; with it the file order is the time at that
+    rate (episodes of --episode-seconds hold rate * seconds scans), and a velocity line between
+    two scans is the first one's action."""
+    t, poses = walk(50)
+    lines = []
+    for i, p in enumerate(poses):
+        lines += [flaser(np.full(181, 4.0), p, 0.0), f"ODOM 0 0 0 0.5 {0.01 * i} 0 0 host 0"]
+    log = write_log(tmp_path / "zero.log", lines)
+    with pytest.raises(CarmenError, match=r"the stamps of its 50 scans carry no time \(1 distinct values; 50 at 0 s\)"):
+        run(log, tmp_path / "a")
+    summary = run(log, tmp_path / "ds", scan_rate_hz=2.0, episode_seconds=10)
+    got = open_dataset(tmp_path / "ds")
+    eps = [got.load(n) for n in got.episode_names()]
+    assert [len(e) for e in eps] == [20, 20, 10] and got.meta["dt"] == 0.5 and summary["scan_rate_hz"] == 2.0
+    assert [e.info["bag_stamp_ns"] for e in eps] == [0, 10_000_000_000, 20_000_000_000]
+    assert all(np.array_equal(e.time, np.arange(len(e)) / 2) for e in eps)
+    assert "--scan-rate 2 Hz" in got.meta["scan_rate"]["from"] and "file order" in summary["topics"]["time"]
+    steering = np.concatenate([e.action[:, 0] for e in eps])
+    car = CarParams()
+    want = [min(steering_angle(0.01 * i, 0.5, car.wheelbase), car.max_steer) for i in range(50)]
+    np.testing.assert_allclose(steering, want, rtol=1e-5)
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        ([], "carry no time (1 distinct values; 12 at 0 s); --scan-rate HZ takes time from the file order"),
+        (["--scan-rate", "0"], "--scan-rate must be a positive number of scans per second, got 0.0"),
+        (["--scan-rate", "-2"], "--scan-rate must be a positive number of scans per second, got -2.0"),
+        (["--scan-rate", "1", "--map-from-scans", "--map-resolution", "0"], "--map-resolution must be a positive"),
+        (["--scan-rate", "1", "--map-resolution", "0.1"], "--map-resolution is the cell size of --map-from-scans"),
+        (["--scan-rate", "1", "--map-from-scans", "--map", "m.yaml"], "--map and --map-from-scans both"),
+    ],
+)
+def test_bad_scan_rate_and_map_options_are_one_line_errors(args, message, tmp_path):
+    t, poses = walk(12)
+    log = write_log(tmp_path / "zero.log", [flaser(np.ones(180), p, 0.0) for p in poses])
+    argv = [sys.executable, "-m", "pact", "data", "import", str(log), "--out", str(tmp_path / "ds"), *args]
+    done = subprocess.run(argv, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "Traceback" not in done.stderr, done.stderr
+    assert message in done.stderr and len(done.stderr.strip().splitlines()) == 1, done.stderr
+    assert not (tmp_path / "ds").exists()
