@@ -22,7 +22,7 @@ from sim.maps import FREE, OCCUPIED, UNKNOWN, OccupancyMap
 from sim.sensor import BeamLayout
 
 # A label samples the map cell under each label cell's centre (sim.localmap), so a map of finer
-# cells drops thin walls from the labels: on the Intel log a 0.05 m grid's labels hold 23 % of
+# cells drops thin walls from the labels: on the Intel log a 0.05 m grid's labels hold 22 % of
 # the walls' label cells, a grid of the label's own cells 67 % (docs/data.md).
 RESOLUTION_M = LOCAL_MAP_EXTENT_M / LOCAL_MAP_SIZE
 RAY_CAP_M = LOCAL_MAP_EXTENT_M / 2 * math.sqrt(2)  # the farthest a local-map cell is from its robot
