@@ -48,7 +48,7 @@ def _chunks(n: int) -> Iterator[slice]:
         yield slice(start, min(start + SCANS_PER_CHUNK, n))
 
 
-def _evidence(rays: tuple[np.ndarray, ...], origin: np.ndarray, res: float, shape: tuple[int, int]):
+def _evidence(rays: tuple[np.ndarray, ...], origin: np.ndarray, res: float):
     """(free counts, hit counts) of one chunk's rays over the bounding box of their cells:
     (row0, col0, free [h, w], hits [h, w])."""
     x, y, c, s, length, hit = rays
@@ -65,8 +65,8 @@ def _evidence(rays: tuple[np.ndarray, ...], origin: np.ndarray, res: float, shap
     new[1:] = (ray[1:] != ray[:-1]) | (row[1:] != row[:-1]) | (col[1:] != col[:-1])
     free = new & ~(hit[ray] & (row == hit_row[ray]) & (col == hit_col[ray]))
     rows, cols = np.concatenate([row[free], hit_row[hit]]), np.concatenate([col[free], hit_col[hit]])
-    r0, c0 = max(int(rows.min()), 0), max(int(cols.min()), 0)
-    h, w = min(int(rows.max()) + 1, shape[0]) - r0, min(int(cols.max()) + 1, shape[1]) - c0
+    r0, c0 = int(rows.min()), int(cols.min())  # in the grid: it covers every pose with the cap around it
+    h, w = int(rows.max()) + 1 - r0, int(cols.max()) + 1 - c0
     box = h * w
 
     def count(rr: np.ndarray, cc: np.ndarray) -> np.ndarray:
@@ -107,7 +107,7 @@ def map_from_scans(
         rays = _rays(ranges[part], pose[part], angles, cap)
         if len(rays[0]) == 0:
             continue
-        r0, c0, free, hits = _evidence(rays, origin, resolution, shape)
+        r0, c0, free, hits = _evidence(rays, origin, resolution)
         window = np.s_[r0 : r0 + free.shape[0], c0 : c0 + free.shape[1]]
         evidence[window] += LOG_ODDS_FREE * free + LOG_ODDS_HIT * hits
         seen[window] |= (free + hits) > 0
