@@ -43,6 +43,7 @@ import numpy as np
 from model.observations import pair_with_previous, tokenizer_inputs
 from server import protocol as p
 from server import stream
+from server.admission import Admission
 from server.ownership import Members
 from server.window import RobotSequence, RobotWindow
 from sim.scanners import SERVED
@@ -478,7 +479,6 @@ def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, 
     """Serve until ``stop`` is set: subscribe, batch, publish embeddings, answer queries."""
     from export.bundle import load_bundle
     from server import metrics as m
-    from server.admission import Admission
     from server.process import enqueue_queries, enqueue_samples, instance_id
     from server.transport import close_and_exit, open_session
 
@@ -496,24 +496,7 @@ def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, 
     q: queue.Queue = queue.Queue(maxsize=config.queue_size)
     session = open_session(zenoh_options)
     try:
-        logged: set[tuple[str, str]] = set()
-        inflow = Admission(config.max_rate_hz, burst=config.max_rate_hz)
-        # A robot within its rate gets a reason for every bad message; a flood gets that many at most.
-        error_replies = Admission(config.max_rate_hz, burst=config.max_rate_hz)
-        too_fast = p.ProtocolError("rate_limited", f"over {config.max_rate_hz:g} messages/s from one robot")
-
-        def publish_error(robot: str, err: p.ProtocolError, seq: int | None = None) -> None:
-            # A plain put, no publisher kept: senders of bad messages may use any number of ids.
-            core.reject(err.code)
-            if len(logged) > 10_000:
-                logged.clear()
-            if (robot, err.code) not in logged:  # log once per robot and reason, count always
-                logged.add((robot, err.code))
-                log.warning("rejected message from %r: %s", robot, err)
-            if error_replies.admit(robot, p.now_ns()):
-                error = p.ErrorMsg(robot, err.code, err.reason, "backbone", seq)
-                session.put(p.error_key(robot), p.encode_error(error))
-
+        intake = BackboneIntake(core, members)
         # One input kind per bundle: LaserScans for lidar, camera frames for rgb.
         inputs = p.IMAGE_SUBSCRIPTION if core.observation == "rgb" else p.SCAN_SUBSCRIPTION
         session.declare_subscriber(inputs, enqueue_samples(q, "image" if core.observation == "rgb" else "scan"))
@@ -533,21 +516,9 @@ def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, 
                 answer_query(core, kind, key_or_query, payload)
                 return
             robot = key_or_query.split("/")[1]
-            if not members.owns(robot, members.live(), recv_ns):
-                core.disown(robot)
-                return
-            if kind != "control" and not inflow.admit(robot, recv_ns):
-                publish_error(robot, too_fast)
-                return
-            try:
-                if kind == "scan":
-                    core.add_scan(robot, payload, recv_ns)
-                elif kind == "image":  # decoded here on the intake thread, never on Zenoh's
-                    core.add_image(robot, payload, recv_ns)
-                else:
-                    core.control(robot, payload)
-            except p.ProtocolError as err:
-                publish_error(robot, err)
+            error = intake.take(kind, robot, payload, recv_ns)
+            if error is not None:  # a plain put, no publisher kept: senders of bad messages may use any number of ids
+                session.put(p.error_key(robot), p.encode_error(error))
 
         trunk_wanted = threading.Event()
         trunk = threading.Thread(
@@ -570,8 +541,7 @@ def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, 
                 last_expiry = now
                 for robot in core.expire(now):
                     log.info("robot %s silent for %.1f s: session expired", robot, config.session_ttl_s)
-                inflow.forget_idle(now)
-                error_replies.forget_idle(now)
+                intake.forget_idle(now)
                 if getattr(q, "dropped", 0):
                     log.warning("input queue full: %d messages dropped so far", q.dropped)
                 m.publish_counters(session, "backbone", me, digest, counters(core, q))
@@ -579,6 +549,61 @@ def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, 
         token.undeclare()
     finally:
         close_and_exit(session)
+
+
+class BackboneIntake:
+    """What the intake thread does with one robot's scan, frame or control message (no Zenoh):
+    a robot another backbone serves is dropped undecoded, one over its rate is refused before
+    decoding (server/admission.py), the rest are validated into the core. A refusal is counted
+    always, logged once per robot and reason, and answered only within the robot's rate, so a
+    robot spraying garbage gets a bounded number of replies and the log a bounded number of lines."""
+
+    MAX_LOGGED = 10_000  # (robot, reason) pairs remembered as logged; senders may invent any number of ids
+
+    def __init__(self, core: BackboneCore, members: Members):
+        rate = core.config.max_rate_hz
+        self.core, self.members = core, members
+        self.inflow = Admission(rate, burst=rate)
+        # A robot within its rate gets a reason for every bad message; a flood gets that many at most.
+        self.error_replies = Admission(rate, burst=rate)
+        self.too_fast = p.ProtocolError("rate_limited", f"over {rate:g} messages/s from one robot")
+        self.logged: set[tuple[str, str]] = set()
+
+    def take(self, kind: str, robot: str, payload: bytes, recv_ns: int) -> p.ErrorMsg | None:
+        """Take one message (``kind``: scan, image or control) of ``robot``; returns the error to
+        send the robot, or None (taken, dropped as not ours, or refused past its reply rate)."""
+        if not self.members.owns(robot, self.members.live(), recv_ns):
+            self.core.disown(robot)
+            return None
+        if kind != "control" and not self.inflow.admit(robot, recv_ns):
+            return self.refuse(robot, self.too_fast)
+        try:
+            if kind == "scan":
+                self.core.add_scan(robot, payload, recv_ns)
+            elif kind == "image":  # decoded here on the intake thread, never on Zenoh's
+                self.core.add_image(robot, payload, recv_ns)
+            else:
+                self.core.control(robot, payload)
+        except p.ProtocolError as err:
+            return self.refuse(robot, err)
+        return None
+
+    def refuse(self, robot: str, err: p.ProtocolError) -> p.ErrorMsg | None:
+        """Count a rejection and log its first of this robot and reason; the reply, if due."""
+        self.core.reject(err.code)
+        if len(self.logged) > self.MAX_LOGGED:
+            self.logged.clear()
+        if (robot, err.code) not in self.logged:
+            self.logged.add((robot, err.code))
+            log.warning("rejected message from %r: %s", robot, err)
+        if not self.error_replies.admit(robot, p.now_ns()):
+            return None
+        return p.ErrorMsg(robot, err.code, err.reason, "backbone", None)
+
+    def forget_idle(self, now_ns: int) -> None:
+        """Drop the rate buckets of robots gone quiet (senders inventing ids must not grow them)."""
+        self.inflow.forget_idle(now_ns)
+        self.error_replies.forget_idle(now_ns)
 
 
 def counters(core: BackboneCore, q: queue.Queue) -> dict[str, dict[str, int]]:
@@ -670,15 +695,21 @@ def collect_batch(core: BackboneCore, q: queue.Queue, handle: Any, first_ns: int
         except queue.Empty:
             pass
         now = p.now_ns()
-        if now >= deadline or len(core.pending) >= core.config.max_batch:
-            return
-        waiting_for = core.active_robots(now) - set(core.pending)
-        if not waiting_for:
+        if not batch_waits_for(core, now, deadline):
             return
         try:
             handle(q.get(timeout=(deadline - now) / 1e9))
         except queue.Empty:
             return
+
+
+def batch_waits_for(core: BackboneCore, now_ns: int, deadline_ns: int) -> set[str]:
+    """The robots a micro-batch still waits for: those active (a scan within the last second)
+    with nothing pending yet; none once the deadline passed or the batch is full, so a robot
+    that is the only active one is never held back."""
+    if now_ns >= deadline_ns or len(core.pending) >= core.config.max_batch:
+        return set()
+    return core.active_robots(now_ns) - set(core.pending)
 
 
 def answer_query(core: BackboneCore, kind: str, query: Any, payload: bytes) -> None:

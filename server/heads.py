@@ -26,7 +26,7 @@ import math
 import queue
 import threading
 from collections import Counter, deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -214,6 +214,102 @@ def newest_per_robot(embeddings: list[p.Embedding]) -> set[int]:
     return set({e.robot: i for i, e in enumerate(embeddings)}.values())
 
 
+# -- What one drained batch computes and publishes (no Zenoh: run_head wires these up) -------------
+
+
+def announce_at_ns(kinds: Sequence[str], start_ns: int) -> int:
+    """When a head process declares its liveliness tokens: an odometry replica first follows the
+    others' poses for ``ADOPT_S``, unseen, so the robots it takes over continue their poses."""
+    return start_ns + int((ADOPT_S if "odometry" in kinds else 0.0) * 1e9)
+
+
+def follows_poses(live_odometry: set[str]) -> bool:
+    """Whether an odometry replica listens to the published poses: only while another replica
+    is alive, whose robots it may take over (alone, it would hear only its own)."""
+    return len(live_odometry) > 1
+
+
+@dataclass
+class Drained:
+    """The embeddings a head takes from one drain of its queue, in arrival order."""
+
+    embeddings: list[p.Embedding]
+    recv_ns: list[int]
+    newest: set[int]  # indices of each robot's newest embedding: the only ones answered
+
+
+class EmbeddingIntake:
+    """Which embeddings of a drain a head takes, and when it last heard from each robot."""
+
+    def __init__(self) -> None:
+        # robot -> (arrival, seq, stamp) of its newest embedding: for expiry, and to drop a repeat
+        # of the scan last taken (two backbones both serve a scan in flight while one dies).
+        self.last_seen: dict[str, tuple[int, int, int]] = {}
+        self.repeated = 0  # embeddings of a scan already taken, from a second backbone
+        self.superseded = 0  # embeddings left unanswered: a newer one of the same robot came in the same drain
+
+    def take(self, batches: list[tuple[list[p.Embedding], int]]) -> Drained:
+        """The embeddings of ``batches`` (each decoded message with its arrival time) minus the
+        repeats; a head that fell behind answers only each robot's newest of them."""
+        embeddings, recv_ns = [], []
+        for batch, arrival in batches:
+            for e in batch:
+                if self.last_seen.get(e.robot, (0, -1, -1))[1:] == (e.seq, e.stamp_ns):
+                    self.repeated += 1
+                    continue
+                self.last_seen[e.robot] = (arrival, e.seq, e.stamp_ns)
+                embeddings.append(e)
+                recv_ns.append(arrival)
+        newest = newest_per_robot(embeddings)
+        self.superseded += len(embeddings) - len(newest)
+        return Drained(embeddings, recv_ns, newest)
+
+    def forget_silent(self, now_ns: int, ttl_s: float) -> list[str]:
+        """Forget robots with no embedding for ``ttl_s``; returns them."""
+        gone = [r for r, (arrival, _, _) in self.last_seen.items() if now_ns - arrival > ttl_s * 1e9]
+        for robot in gone:
+            del self.last_seen[robot]
+        return gone
+
+
+@dataclass
+class KindPlan:
+    """What one head kind does with a drain: which publishers to declare ahead, which
+    embeddings to run through its graph, and which of those outputs this replica publishes."""
+
+    prepare: list[str]  # robots a joining replica will take: their publishers, declared before it serves
+    compute: list[int]  # indices into Drained.embeddings
+    publish: set[int]  # of ``compute``, this replica's: each robot's newest, if it owns the robot
+
+
+def plan_kind(
+    kind: str,
+    members: Members,
+    live: set[str],
+    drained: Drained,
+    now_ns: int,
+    wanted: Callable[[str, str], bool],
+) -> KindPlan:
+    """Decide, for one kind, what a drain costs this replica. A joining replica (inside its join
+    grace) publishes nothing, but declares the publishers of the robots it will own (a new
+    publisher's first put is slow). Odometry integrates every embedding of every robot, in case
+    it takes one over or is asked for the pose later; the other kinds compute only what they
+    publish: each owned robot's newest embedding, if someone wants it (``wanted(robot, kind)``)."""
+    embeddings = drained.embeddings
+    joining = now_ns < members.serving_from_ns
+    prepare = [
+        embeddings[i].robot
+        for i in drained.newest
+        if joining and rendezvous_owner(embeddings[i].robot, live) == members.me
+    ]
+    publish = {i for i in drained.newest if members.owns(embeddings[i].robot, live, now_ns)}
+    if kind == "odometry":
+        compute = list(range(len(embeddings)))
+    else:
+        compute = [i for i in range(len(embeddings)) if i in publish and wanted(embeddings[i].robot, kind)]
+    return KindPlan(prepare, compute, publish)
+
+
 def run_head(
     kinds: Sequence[str],
     bundle_path: Path,
@@ -229,34 +325,18 @@ def run_head(
     (docs/server.md). Each kind still has its own liveliness token, replica set and queryable,
     so to the rest of the system it is the same as a process of its own. Kinds run in
     ``HEAD_KINDS`` order, policy first: the action is published before the map is computed.
+    What each drain computes and publishes is decided by :class:`EmbeddingIntake` and
+    :func:`plan_kind`; this loop only wires them to Zenoh.
     """
-    from export.bundle import load_bundle
     from server import metrics as m
-    from server.process import enqueue_queries, enqueue_samples, instance_id, release_free_heap
+    from server.process import enqueue_queries, enqueue_samples
     from server.stages import StageRecorder, publish_stages
     from server.transport import close_and_exit, open_session
 
-    kinds = [k for k in p.HEAD_KINDS if k in kinds]
-    if not kinds:
-        raise ValueError(f"head kinds must be among {', '.join(p.HEAD_KINDS)}")
-    bundle = load_bundle(bundle_path, graphs=kinds, intra_op_threads=threads)
-    cfg = bundle.config
-    served: dict[str, ServedKind] = {}
-    for kind in kinds:
-        me = instance_id(kind)
-        graph = bundle.heads[kind]
-        discrete = cfg.action == "discrete"
-        core = HeadCore(kind, graph, me, map_extent_m=cfg.map_extent_m, discrete=discrete)
-        served[kind] = ServedKind(core, Members(me))
-    for head in served.values():
-        head.core.warm_up()
-    release_free_heap()  # what loading and warming up freed
-    gc.freeze()  # the start-up objects out of the collector's sight, as the backbone does
+    served, digest = load_served(kinds, bundle_path, threads)
     q: queue.Queue = queue.Queue(maxsize=4096)
     rejected: Counter[str] = Counter()  # by error code
-    superseded = 0  # embeddings left unanswered: a newer one of the same robot came in the same drain
-    repeated = 0  # embeddings of a scan already taken, from a second backbone
-    digest = bundle.manifest_sha256
+    me = next(iter(served.values())).members.me  # the process's name to the monitor
 
     session = open_session(zenoh_options)
     try:
@@ -271,19 +351,15 @@ def run_head(
                 p.liveliness_selector(f"head/{kind}"), head.members.watcher(), history=True
             )
         tokens: list[Any] = []
-        # An odometry replica first follows the owners' poses for a while, unseen, so the robots
-        # it takes over continue their poses.
-        announce_ns = p.now_ns() + int((ADOPT_S if "odometry" in served else 0.0) * 1e9)
+        announce_ns = announce_at_ns(list(served), p.now_ns())
         outputs = OutputPublishers(session)
-        recorder = StageRecorder("head", next(iter(served.values())).members.me)
-        # robot -> (arrival, seq, stamp) of its newest embedding: for expiry, and to drop a repeat
-        # of the scan last taken (two backbones both serve a scan in flight while one dies).
-        last_seen: dict[str, tuple[int, int, int]] = {}
+        recorder = StageRecorder("head", me)
+        intake = EmbeddingIntake()
         last_expiry = p.now_ns()
         log.info(
             "heads %s (%s) serving %s",
-            ", ".join(kinds),
-            ", ".join(head.members.me for head in served.values()),
+            ", ".join(served),
+            ", ".join(h.members.me for h in served.values()),
             p.EMBEDDING_BATCH_SUBSCRIPTION,
         )
         while not stop.is_set():
@@ -294,82 +370,113 @@ def run_head(
                     head.members.join()
             if now - last_expiry > 1e9:
                 last_expiry = now
-                cores = [head.core for head in served.values()]
-                for robot in forget_silent(cores, outputs, last_seen, now, state_ttl_s):
-                    log.info("robot %s silent for %.0f s: its %s state is dropped", robot, state_ttl_s, "/".join(kinds))
-                dropped = {"queue_full": getattr(q, "dropped", 0), "superseded": superseded, "repeated": repeated}
-                totals = {m.REJECTED: dict(rejected), m.DROPPED: dropped}
-                m.publish_counters(session, "head", next(iter(served.values())).members.me, digest, totals)
+                for robot in forget_silent([h.core for h in served.values()], outputs, intake, now, state_ttl_s):
+                    log.info(
+                        "robot %s silent for %.0f s: its %s state is dropped", robot, state_ttl_s, "/".join(served)
+                    )
+                m.publish_counters(session, "head", me, digest, counters(q, rejected, intake))
             publish_stages(session, recorder, now)
-            try:
-                items = [q.get(timeout=0.1)]
-            except queue.Empty:
+            items = drain(q, timeout_s=0.1)
+            if not items:
                 continue
-            while True:
-                try:
-                    items.append(q.get_nowait())
-                except queue.Empty:
-                    break
             live = {kind: head.members.live() for kind, head in served.items()}
-            if "odometry" in served and (len(live["odometry"]) > 1) != (poses is not None):
+            if "odometry" in served and follows_poses(live["odometry"]) != (poses is not None):
                 if poses is None:
                     poses = session.declare_subscriber(p.output_subscription("odometry"), enqueue_samples(q, "pose"))
                 else:
                     poses.undeclare()
                     poses = None
-            embeddings, recv = [], []
-            for item_kind, key, payload, recv_ns in items:
-                if item_kind.startswith("predict/"):
-                    core = served[item_kind.removeprefix("predict/")].core
-                    answer_predict(core, ENCODERS[core.kind], key, payload, recv_ns, rejected)
-                elif item_kind == "control":
-                    handle_control(served["odometry"].core, key, payload, rejected)
-                elif item_kind == "pose":
-                    adopt_pose(served["odometry"], payload)
-                else:
-                    try:
-                        batch = p.decode_embedding_batch(payload)
-                    except p.ProtocolError as err:
-                        rejected[err.code] += 1
-                        log.warning("dropping a bad embedding batch on %s: %s", key, err)
-                        continue
-                    for e in batch:
-                        if last_seen.get(e.robot, (0, -1, -1))[1:] == (e.seq, e.stamp_ns):
-                            repeated += 1
-                            continue
-                        last_seen[e.robot] = (recv_ns, e.seq, e.stamp_ns)
-                        embeddings.append(e)
-                        recv.append(recv_ns)
-            newest = newest_per_robot(embeddings)
-            superseded += len(embeddings) - len(newest)
+            drained = intake.take(handle_items(items, served, rejected))
             now = p.now_ns()
             for kind, head in served.items():
-                if now < head.members.serving_from_ns:  # joining: ready the publishers of the robots it will take
-                    for e in (embeddings[i] for i in newest):
-                        if rendezvous_owner(e.robot, live[kind]) == head.members.me:
-                            outputs.publisher(e.robot, kind)
-                # Odometry integrates every embedding of every robot, in case it takes one over
-                # (or is asked for the pose later); the others compute only what they publish.
-                mine = [
-                    i
-                    for i, e in enumerate(embeddings)
-                    if kind == "odometry"
-                    or (i in newest and head.members.owns(e.robot, live[kind], now) and outputs.wanted(e.robot, kind))
-                ]
-                if not mine:
-                    continue
-                results = head.core.run([embeddings[i] for i in mine], [recv[i] for i in mine])
-                for i, out in zip(mine, results, strict=True):
-                    if not (i in newest and head.members.owns(out.robot, live[kind], now)):
-                        continue
-                    if outputs.wanted(out.robot, kind):
-                        out.stamps[p.head_stamp(kind, "pub")] = p.now_ns()
-                        outputs.publisher(out.robot, kind).put(ENCODERS[kind](out))
-                        recorder.output(kind, out)
+                plan = plan_kind(kind, head.members, live[kind], drained, now, outputs.wanted)
+                serve_plan(head.core, plan, drained, outputs, recorder)
         for token in tokens:
             token.undeclare()
     finally:
         close_and_exit(session)
+
+
+def handle_items(
+    items: list[Any], served: dict[str, ServedKind], rejected: Counter[str]
+) -> list[tuple[list[p.Embedding], int]]:
+    """Answer the drained queries, controls and poses in arrival order; returns the decoded
+    embedding messages, each with its arrival time (a bad one is counted and dropped)."""
+    batches = []
+    for item_kind, key, payload, recv_ns in items:
+        if item_kind.startswith("predict/"):
+            core = served[item_kind.removeprefix("predict/")].core
+            answer_predict(core, ENCODERS[core.kind], key, payload, recv_ns, rejected)
+        elif item_kind == "control":
+            handle_control(served["odometry"].core, key, payload, rejected)
+        elif item_kind == "pose":
+            adopt_pose(served["odometry"], payload)
+        else:
+            try:
+                batches.append((p.decode_embedding_batch(payload), recv_ns))
+            except p.ProtocolError as err:
+                rejected[err.code] += 1
+                log.warning("dropping a bad embedding batch on %s: %s", key, err)
+    return batches
+
+
+def serve_plan(core: HeadCore, plan: KindPlan, drained: Drained, outputs: OutputPublishers, recorder: Any) -> None:
+    """Carry out one kind's plan: declare the publishers it readies, run the graph once over the
+    embeddings it computes, and publish the outputs it publishes that someone still wants."""
+    for robot in plan.prepare:
+        outputs.publisher(robot, core.kind)
+    if not plan.compute:
+        return
+    results = core.run([drained.embeddings[i] for i in plan.compute], [drained.recv_ns[i] for i in plan.compute])
+    for i, out in zip(plan.compute, results, strict=True):
+        if i in plan.publish and outputs.wanted(out.robot, core.kind):
+            out.stamps[p.head_stamp(core.kind, "pub")] = p.now_ns()
+            outputs.publisher(out.robot, core.kind).put(ENCODERS[core.kind](out))
+            recorder.output(core.kind, out)
+
+
+def counters(q: queue.Queue, rejected: Counter[str], intake: EmbeddingIntake) -> dict[str, dict[str, int]]:
+    """The head process's totals by metric name (:mod:`server.metrics`)."""
+    from server import metrics as m
+
+    dropped = {"queue_full": getattr(q, "dropped", 0), "superseded": intake.superseded, "repeated": intake.repeated}
+    return {m.REJECTED: dict(rejected), m.DROPPED: dropped}
+
+
+def load_served(kinds: Sequence[str], bundle_path: Path, threads: int) -> tuple[dict[str, ServedKind], str]:
+    """The head kinds a process serves, in ``HEAD_KINDS`` order, each with its graph loaded and
+    warmed up and its replica id; and the bundle's manifest digest."""
+    from export.bundle import load_bundle
+    from server.process import instance_id, release_free_heap
+
+    kinds = [k for k in p.HEAD_KINDS if k in kinds]
+    if not kinds:
+        raise ValueError(f"head kinds must be among {', '.join(p.HEAD_KINDS)}")
+    bundle = load_bundle(bundle_path, graphs=kinds, intra_op_threads=threads)
+    cfg = bundle.config
+    served: dict[str, ServedKind] = {}
+    for kind in kinds:
+        me = instance_id(kind)
+        core = HeadCore(kind, bundle.heads[kind], me, map_extent_m=cfg.map_extent_m, discrete=cfg.action == "discrete")
+        served[kind] = ServedKind(core, Members(me))
+    for head in served.values():
+        head.core.warm_up()
+    release_free_heap()  # what loading and warming up freed
+    gc.freeze()  # the start-up objects out of the collector's sight, as the backbone does
+    return served, bundle.manifest_sha256
+
+
+def drain(q: queue.Queue, timeout_s: float) -> list[Any]:
+    """Everything queued, waiting up to ``timeout_s`` for the first item ([] if none came)."""
+    try:
+        items = [q.get(timeout=timeout_s)]
+    except queue.Empty:
+        return []
+    while True:
+        try:
+            items.append(q.get_nowait())
+        except queue.Empty:
+            return items
 
 
 class OutputPublishers:
@@ -398,17 +505,12 @@ class OutputPublishers:
 
 
 def forget_silent(
-    cores: list[HeadCore],
-    outputs: OutputPublishers,
-    last_seen: dict[str, tuple[int, int, int]],
-    now: int,
-    ttl_s: float,
+    cores: list[HeadCore], outputs: OutputPublishers, intake: EmbeddingIntake, now: int, ttl_s: float
 ) -> list[str]:
     """Drop the publishers and odometry tracks of robots with no embedding for ``ttl_s``, so a
     head serving a changing fleet does not grow without bound; returns the robots dropped."""
-    gone = [r for r, (arrival, _, _) in last_seen.items() if now - arrival > ttl_s * 1e9]
+    gone = intake.forget_silent(now, ttl_s)
     for robot in gone:
-        del last_seen[robot]
         outputs.forget(robot)
     for core in cores:
         core.expire(now, ttl_s)

@@ -5,9 +5,9 @@ import pytest
 from server_fixtures import make_scan, small_bundle  # noqa: F401 - pytest fixture
 
 from server import protocol as p
-from server.backbone import BackboneConfig, BackboneCore
+from server.backbone import BackboneConfig, BackboneCore, BackboneIntake, batch_waits_for
 from server.heads import HeadCore, integrate_pose
-from server.ownership import rendezvous_owner
+from server.ownership import Members, rendezvous_owner
 from server.window import RobotWindow
 
 
@@ -251,3 +251,51 @@ def test_a_scan_of_another_scanner_is_resampled_onto_the_models_beams(bundle):
         assert core.adapted == (scan is native)
     np.testing.assert_array_equal(served[0], served[1])
     assert np.isnan(resampled).sum() == 720 - 541  # the 90 degrees behind it: no reading, never invented
+
+
+def owned_by(me: str, live: set[str], want_mine: bool) -> str:
+    """A robot id that rendezvous hashing over ``live`` gives to ``me`` (or, if not, to another)."""
+    return next(r for r in (f"r{i}" for i in range(100)) if (rendezvous_owner(r, live) == me) == want_mine)
+
+
+def test_the_intake_drops_another_backbones_robot_undecoded_and_answers_a_bad_scan_of_its_own(bundle):
+    core = BackboneCore(bundle, BackboneConfig())
+    intake = BackboneIntake(core, Members("bb-1", {"bb-2"}, serving_from_ns=0))
+    theirs, mine = owned_by("bb-1", {"bb-1", "bb-2"}, False), owned_by("bb-1", {"bb-1", "bb-2"}, True)
+    assert intake.take("scan", theirs, b"garbage", p.now_ns()) is None  # not decoded, not answered
+    assert core.not_mine == 1 and core.rejected == {} and theirs not in core.windows
+    error = intake.take("scan", mine, b"garbage", p.now_ns())
+    assert (error.robot, error.code, error.source) == (mine, "garbage", "backbone") and core.rejected == {"garbage": 1}
+    good = p.encode_scan(make_scan(0, np.random.default_rng(0)))
+    assert intake.take("scan", mine, good, p.now_ns()) is None and len(core.pending[mine]) == 1
+
+
+def test_the_intake_refuses_a_flood_past_its_rate_lets_its_resets_through_and_bounds_replies_and_logs(bundle, caplog):
+    core = BackboneCore(bundle, BackboneConfig(max_rate_hz=1.0))  # a burst of one message
+    intake = BackboneIntake(core, Members("bb", serving_from_ns=0))
+    rng = np.random.default_rng(2)
+    now = p.now_ns()
+    assert intake.take("scan", "r", p.encode_scan(make_scan(0, rng)), now) is None
+    with caplog.at_level("WARNING", logger="pact.server.backbone"):
+        replies = [intake.take("scan", "r", p.encode_scan(make_scan(1 + i, rng)), now) for i in range(30)]
+    assert core.rejected == {"rate_limited": 30} and len(core.pending["r"]) == 1
+    sent = [e for e in replies if e is not None]
+    assert 1 <= len(sent) <= 3 and all(e.code == "rate_limited" for e in sent)  # the reply rate: 1 a second
+    assert len([r for r in caplog.records if "rejected message" in r.message]) == 1  # once per robot and reason
+    assert intake.take("control", "r", p.encode_control(p.Control("reset")), now) is None  # never rate-limited
+    assert "r" not in core.pending
+
+
+def test_a_micro_batch_waits_only_for_active_robots_with_nothing_pending(bundle):
+    core = BackboneCore(bundle, BackboneConfig(max_batch=2))
+    rng = np.random.default_rng(6)
+    for robot in ("a", "b", "c"):
+        core.add_scan(robot, p.encode_scan(make_scan(0, rng)), 0)
+    core.step(0)
+    now = p.now_ns()
+    core.add_scan("a", p.encode_scan(make_scan(1, rng)), now)
+    assert batch_waits_for(core, now, deadline_ns=now + 2_000_000) == {"b", "c"}
+    assert batch_waits_for(core, now + 2_000_000, deadline_ns=now + 2_000_000) == set()  # the deadline passed
+    assert batch_waits_for(core, now + 2_000_000_000, deadline_ns=now + 3_000_000_000) == set()  # b, c silent 2 s
+    core.add_scan("b", p.encode_scan(make_scan(1, rng)), now)
+    assert batch_waits_for(core, now, deadline_ns=now + 2_000_000) == set()  # the batch is full (max_batch 2)

@@ -1,5 +1,6 @@
-"""Head replicas (server/heads.py) without Zenoh: a late replica adopts the owner's poses, and a
-head that fell behind answers only each robot's newest embedding."""
+"""Head replicas (server/heads.py) without Zenoh: a late replica adopts the owner's poses, a
+head that fell behind answers only each robot's newest embedding, and what one drained batch
+computes and publishes (repeats, join grace, subscribers, ownership moving)."""
 
 import numpy as np
 import pytest
@@ -7,7 +8,19 @@ from server_fixtures import make_scan, small_bundle  # noqa: F401 - pytest fixtu
 
 from server import protocol as p
 from server.backbone import BackboneConfig, BackboneCore
-from server.heads import HeadCore, newest_per_robot
+from server.heads import (
+    ADOPT_S,
+    EmbeddingIntake,
+    HeadCore,
+    OutputPublishers,
+    ServedKind,
+    adopt_pose,
+    announce_at_ns,
+    follows_poses,
+    newest_per_robot,
+    plan_kind,
+)
+from server.ownership import JOIN_GRACE_S, Members, rendezvous_owner
 
 
 @pytest.fixture(scope="module")
@@ -63,3 +76,112 @@ def test_a_backlog_is_run_in_bounded_calls_with_the_same_result(bundle):
     core = HeadCore("policy", bundle.heads["policy"], "me")
     rows = np.random.default_rng(4).normal(size=(2 * MAX_GRAPH_BATCH + 5, bundle.config.n_embd)).astype(np.float32)
     assert np.allclose(core.call(rows), core.graph(rows), atol=1e-6)
+
+
+def emb(robot: str, seq: int, stamp_ns: int | None = None) -> p.Embedding:
+    """A one-step embedding of ``robot``'s scan ``seq`` (stamped ``seq`` ms unless given)."""
+    stamp = seq * 1_000_000 if stamp_ns is None else stamp_ns
+    return p.Embedding(robot, seq, stamp, 0, 0, [seq], np.zeros((1, 2), np.float32), np.zeros((0, 2), np.float32))
+
+
+def serving(me: str, others: set[str] = frozenset()) -> Members:
+    """A replica past its join grace."""
+    return Members(me, set(others), serving_from_ns=0)
+
+
+def test_a_repeated_scan_is_taken_once_and_only_each_robots_newest_is_answered():
+    intake = EmbeddingIntake()
+    # One drain: the dying backbone's last message (a5, b9), then its successor's, which serves
+    # b9 again (in flight while the first died) and then a6.
+    drained = intake.take([([emb("a", 5), emb("b", 9)], 100), ([emb("b", 9), emb("a", 6)], 200)])
+    assert [(e.robot, e.seq) for e in drained.embeddings] == [("a", 5), ("b", 9), ("a", 6)]
+    assert drained.recv_ns == [100, 100, 200]
+    assert [drained.embeddings[i].seq for i in sorted(drained.newest)] == [9, 6]
+    assert (intake.repeated, intake.superseded) == (1, 1)
+    # The next drain: a6 once more is a repeat; a6 of a restarted robot (another stamp) is not.
+    again = intake.take([([emb("a", 6), emb("a", 6, stamp_ns=1)], 300)])
+    assert [e.stamp_ns for e in again.embeddings] == [1] and intake.repeated == 2
+    assert intake.last_seen["a"] == (300, 6, 1)
+
+
+def test_policy_computes_only_each_owned_robots_newest_and_odometry_integrates_every_step():
+    live = {"h1", "h2"}
+    robots = [f"r{i}" for i in range(40)]
+    mine = next(r for r in robots if rendezvous_owner(r, live) == "h1")
+    theirs = next(r for r in robots if rendezvous_owner(r, live) == "h2")
+    drained = EmbeddingIntake().take([([emb(mine, 5), emb(theirs, 9), emb(mine, 6)], 0)])
+    always = OutputPublishers(session=None).wanted  # policy's: answered whoever listens
+    policy = plan_kind("policy", serving("h1", {"h2"}), live, drained, 1, always)
+    assert policy.compute == [2] and policy.publish == {2} and policy.prepare == []
+    odometry = plan_kind("odometry", serving("h1", {"h2"}), live, drained, 1, lambda robot, kind: False)
+    assert odometry.compute == [0, 1, 2] and odometry.publish == {2}
+
+
+def test_a_map_is_computed_only_for_a_robot_someone_listens_to():
+    drained = EmbeddingIntake().take([([emb("a", 1), emb("b", 1)], 0)])
+    asked = []
+
+    def wanted(robot: str, kind: str) -> bool:
+        asked.append((robot, kind))
+        return robot == "b"
+
+    plan = plan_kind("mapping", serving("h1"), {"h1"}, drained, 1, wanted)
+    assert [drained.embeddings[i].robot for i in plan.compute] == ["b"]
+    assert sorted(asked) == [("a", "mapping"), ("b", "mapping")]
+
+
+def test_a_replica_in_its_join_grace_readies_its_robots_publishers_and_publishes_nothing():
+    robots = [f"r{i}" for i in range(20)]
+    live = {"old", "new"}
+    drained = EmbeddingIntake().take([([emb(r, 3) for r in robots], 0)])
+    takes = {r for r in robots if rendezvous_owner(r, live) == "new"}
+    assert 0 < len(takes) < len(robots)
+    now = 10_000_000_000
+    grace_ns = int(JOIN_GRACE_S * 1e9)
+    just_joined = Members("new", {"old"}, serving_from_ns=now - int(0.05e9) + grace_ns)  # joined 0.05 s ago
+    plan = plan_kind("policy", just_joined, live, drained, now, lambda robot, kind: True)
+    assert set(plan.prepare) == takes and plan.compute == [] and plan.publish == set()
+    joined_earlier = Members("new", {"old"}, serving_from_ns=now - int(0.2e9) + grace_ns)  # 0.2 s ago
+    plan = plan_kind("policy", joined_earlier, live, drained, now, lambda robot, kind: True)
+    assert plan.prepare == [] and {drained.embeddings[i].robot for i in plan.publish} == takes
+
+
+def test_only_an_odometry_process_waits_to_announce_and_it_follows_poses_only_beside_others():
+    assert announce_at_ns(["policy", "mapping"], 7) == 7
+    assert announce_at_ns(["policy", "odometry"], 7) == 7 + int(ADOPT_S * 1e9)
+    assert not follows_poses({"me"}) and follows_poses({"me", "other"})
+
+
+def test_when_the_owner_goes_the_late_replica_publishes_the_pose_it_followed(bundle):
+    graph = bundle.heads["odometry"]
+    first, late = "h1", "h2"
+    if rendezvous_owner("r", {first, late}) != first:
+        first, late = late, first  # the replica there first owns r while both live
+    owner = ServedKind(HeadCore("odometry", graph, first), serving(first, {late}))
+    joiner = ServedKind(HeadCore("odometry", graph, late), serving(late, {first}))
+    stream = embeddings_of(bundle, 3 * 8)
+    both = {first, late}
+    published = []
+    for i, e in enumerate(stream):
+        heads = [owner] if i < 12 else [owner, joiner]  # the late one hears r from step 12
+        drained = EmbeddingIntake().take([([e], p.now_ns())])
+        for head in heads:
+            plan = plan_kind("odometry", head.members, both, drained, p.now_ns(), lambda robot, kind: True)
+            (out,) = head.core.run([drained.embeddings[j] for j in plan.compute], [0])
+            if plan.publish:
+                assert head is owner  # the joiner integrates, unpublished
+                published.append(out)
+                adopt_pose(joiner, p.encode_pose(out))
+                adopt_pose(owner, p.encode_pose(out))  # its own pose: skipped
+    # The owner goes: r moves to the late replica, whose next pose continues the owner's.
+    reference = HeadCore("odometry", graph, "ref")
+    poses = [reference.run([e], [0])[0] for e in stream]
+    assert published[-1].x == pytest.approx(poses[-1].x, abs=1e-5)
+    nxt = embeddings_of(bundle, 3 * 8 + 1)[-1]
+    drained = EmbeddingIntake().take([([nxt], p.now_ns())])
+    plan = plan_kind("odometry", joiner.members, {late}, drained, p.now_ns(), lambda robot, kind: True)
+    assert plan.publish == {0}
+    (moved,) = joiner.core.run([nxt], [0])
+    (expected,) = reference.run([nxt], [0])
+    assert (moved.x, moved.y, moved.theta) == pytest.approx((expected.x, expected.y, expected.theta), abs=1e-5)
+    assert (moved.x, moved.y) != pytest.approx((0.0, 0.0), abs=1e-3)  # not a pose restarted at zero
