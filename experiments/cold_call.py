@@ -6,7 +6,7 @@ floor times the graphs back to back. This benchmark times the tokenizer and the 
 gaps. A gap is a sleep, or a busy-wait that keeps the core awake, so it shows whether the cost
 comes from the core idling or from time passing.
 
-    python loadtests/cold_call.py --checkpoint model/default
+    python experiments/cold_call.py --checkpoint model/default
 """
 
 from __future__ import annotations
@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from collections.abc import Callable
 from functools import partial
 from pathlib import Path
 
@@ -30,22 +29,11 @@ def busy_wait(seconds: float) -> None:
         pass
 
 
-def cpu_ms_after(call: Callable[[], object], wait: Callable[[], None], repeats: int) -> float:
-    """Median thread CPU milliseconds of ``call`` when each call follows ``wait``."""
-    samples = []
-    for _ in range(repeats):
-        wait()
-        start = time.thread_time()
-        call()
-        samples.append(time.thread_time() - start)
-    return float(np.median(samples) * 1e3)
-
-
 def measure(bundle_path: Path, repeats: int) -> dict:
     """{graph: {gap name: median CPU ms}} for the tokenizer and the trunk at batch 1."""
     from export.bundle import load_bundle
     from export.verify import random_inputs
-    from loadtests.floor import served_trunk_inputs
+    from loadtests.floor import cpu_ms_after, served_trunk_inputs
 
     bundle = load_bundle(bundle_path, graphs=["tokenizer", "trunk"], intra_op_threads=1, cache=False)
     inputs = random_inputs(bundle.config, 1, np.random.default_rng(0))

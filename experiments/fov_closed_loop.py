@@ -2,7 +2,7 @@
 with its own 360-degree, 720-beam scans and with a 270-degree, 1081-beam sensor's scans put
 through the ROS bridge's resampling (the rear quarter NaN), from the same starts.
 
-    python loadtests/fov_closed_loop.py --checkpoint model/default --deployments 50
+    python experiments/fov_closed_loop.py --checkpoint model/default --deployments 50
 
 Prints metres until a crash (mean +- standard error, median) per sensor and the deployment by
 deployment difference; ``--json F`` keeps them.
@@ -13,15 +13,12 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from sim.sensor import BeamLayout, resample_ranges  # noqa: E402
+from sim.sensor import BeamLayout, resample_ranges
 
 SENSOR_270 = BeamLayout(1081, -math.radians(135), math.radians(0.25), 0.02, 30.0)
 

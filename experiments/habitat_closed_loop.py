@@ -3,7 +3,7 @@
 exported to a bundle, backbone + heads + monitor as processes, ``clients.habitat.HabitatAgent``
 over Zenoh on loopback). The issue's "reaches goals closed loop through the server".
 
-    python loadtests/habitat_closed_loop.py --checkpoint runs/rgb_default \
+    python experiments/habitat_closed_loop.py --checkpoint runs/rgb_default \
         --data data/rgb_office_dart_400 --episodes 20 --out reports/habitat
 
 Episode i is ``HabitatSim(dataset map, seed=SEED + i)`` reset within the dataset's recorded
@@ -20,9 +20,6 @@ import json
 import sys
 import time
 from pathlib import Path
-
-if __package__ in (None, ""):  # run as a script: make the repository root importable
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 SEED = 10_000  # evaluation_rgb's first deployment seed
 KEYS = ("success", "steps", "spl", "path_length", "distance_to_goal")
@@ -93,7 +90,7 @@ def compare(inproc: list[dict], report) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python loadtests/habitat_closed_loop.py", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python experiments/habitat_closed_loop.py", description=__doc__.split("\n\n")[0])
     p.add_argument("--checkpoint", type=Path, required=True, help="rgb/discrete run directory (pact train)")
     p.add_argument("--data", type=Path, required=True, help="the rgb dataset it was trained on (map, distances)")
     p.add_argument("--episodes", type=int, default=20)

@@ -1,6 +1,6 @@
 """Resident memory of each head worker while it serves one simulated robot.
 
-    python loadtests/head_memory.py [--checkpoint model/default | --bundle B] [--seconds 18] [--json F]
+    python experiments/head_memory.py [--checkpoint model/default | --bundle B] [--seconds 18] [--json F]
 
 Starts the serving stack the way `pact up` does (server.launch.StackPlan through
 clients.stack.serving: backbone, one `pact serve head KIND` process per kind, monitor), drives
@@ -20,12 +20,10 @@ import sys
 import tempfile
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from clients.stack import open_peer, serving  # noqa: E402
-from loadtests.bundles import prepare_model  # noqa: E402
-from loadtests.traffic import Fleet, scan_pool  # noqa: E402
-from server.protocol import HEAD_KINDS  # noqa: E402
+from clients.stack import open_peer, serving
+from loadtests.bundles import prepare_model
+from loadtests.traffic import Fleet, scan_pool
+from server.protocol import HEAD_KINDS
 
 FIELDS = ("VmRSS", "VmHWM", "RssAnon", "RssFile", "RssShmem", "Pss")
 

@@ -1,7 +1,7 @@
 """What other step-graph designs of the streaming trunk would cost on this CPU, beside the export's.
 
 The exported step graph (``trunk.onnx`` of a streaming bundle) is about 1,400 ONNX Runtime
-nodes at 24 layers after ORT's own fusions, and its time is not its FLOPs (docs/loadtest.md).
+nodes at 24 layers after ORT's own fusions, and its time is not its FLOPs (docs/journal/serving.md).
 This benchmark builds, for the same model shape, step graphs from ONNX Runtime's fused
 contrib ops (``RotaryEmbedding``, ``MultiHeadAttention`` with a past, ``SkipLayerNormalization``,
 ``BiasGelu``) and times them beside the exported one, so a redesign is judged before it is built:
@@ -14,9 +14,9 @@ contrib ops (``RotaryEmbedding``, ``MultiHeadAttention`` with a past, ``SkipLaye
 
 The contrib graphs carry random weights: they are cost models of a design, not a second trunk,
 and their outputs are not compared with PyTorch. Times are thread CPU ms per call, medians,
-one intra-op thread, back to back and after a 10 ms sleep (the served case; cold_call.py).
+one intra-op thread, back to back and after a 10 ms sleep (the served case; experiments/cold_call.py).
 
-    python loadtests/step_designs.py --layers 24 --robots 12
+    python experiments/step_designs.py --layers 24 --robots 12
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from loadtests.cold_call import cpu_ms_after
+from loadtests.floor import cpu_ms_after
 
 CONTRIB = "com.microsoft"
 CONTRIB_OPS = ("RotaryEmbedding", "MultiHeadAttention", "SkipLayerNormalization", "BiasGelu")

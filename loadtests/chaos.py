@@ -35,18 +35,16 @@ from pathlib import Path
 import numpy as np
 from rich.progress import Progress
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from clients.stack import peer_options  # noqa: E402
-from loadtests.bundles import prepare_model  # noqa: E402
-from loadtests.ledger import WRONG_KINDS, Ledger, Output, Sent  # noqa: E402
-from loadtests.traffic import ScanPool, scan_pool  # noqa: E402
-from loadtests.upstack import UpStack, live_instances  # noqa: E402
-from loadtests.verdict import add_report_options, check, conclude  # noqa: E402
-from server import protocol as p  # noqa: E402
-from server.supervisor import ServiceGroup  # noqa: E402
-from server.transport import declare_fast_publisher, open_session  # noqa: E402
-from sim.sensor import SCAN_RATE_HZ, BeamLayout  # noqa: E402
+from clients.stack import peer_options
+from loadtests.bundles import prepare_model
+from loadtests.ledger import WRONG_KINDS, Ledger, Output, Sent
+from loadtests.traffic import ScanPool, scan_pool
+from loadtests.upstack import UpStack, live_instances
+from loadtests.verdict import add_report_options, check, conclude
+from server import protocol as p
+from server.supervisor import ServiceGroup
+from server.transport import declare_fast_publisher, open_session
+from sim.sensor import SCAN_RATE_HZ, BeamLayout
 
 FLOOD_FACTOR = 10
 GARBAGE_HZ = 1000.0

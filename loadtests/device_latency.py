@@ -24,15 +24,11 @@ from __future__ import annotations
 
 import argparse
 import copy
-import sys
 from collections.abc import Callable
 from pathlib import Path
 
-if __package__ in (None, ""):  # run as a script: make the repository root importable
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-import numpy as np  # noqa: E402 - after the path fix above
-import torch  # noqa: E402
+import numpy as np
+import torch
 
 TARGET_ROBOTS = {24: 12, 3: 25}  # the capacity targets, by layer count
 ONE_SCAN_TARGET_MS = 10.0

@@ -20,10 +20,23 @@ numbers are the hardware's, and the load test prints them beside what it measure
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
 from functools import partial
 from pathlib import Path
 
 import numpy as np
+
+
+def cpu_ms_after(call: Callable[[], object], wait: Callable[[], None], repeats: int) -> float:
+    """Median thread CPU milliseconds of ``call`` when each call follows ``wait``."""
+    samples = []
+    for _ in range(repeats):
+        wait()
+        start = time.thread_time()
+        call()
+        samples.append(time.thread_time() - start)
+    return float(np.median(samples) * 1e3)
 
 
 def computed_heads(outputs: tuple[str, ...]) -> tuple[str, ...]:

@@ -31,12 +31,9 @@ import sys
 import tempfile
 from pathlib import Path
 
-if __package__ in (None, ""):  # run as a script: make the repository root importable
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from clients.report import write_json  # noqa: E402
-from export.spec import BUNDLE_VARIANTS  # noqa: E402 - after the path fix above
-from loadtests.bundles import (  # noqa: E402
+from clients.report import write_json
+from export.spec import BUNDLE_VARIANTS
+from loadtests.bundles import (
     CACHE,
     DEFAULT_PRESET,
     MODALITIES,
@@ -44,10 +41,10 @@ from loadtests.bundles import (  # noqa: E402
     prepare_model,
     with_variant,
 )
-from loadtests.flops import step_numbers  # noqa: E402
-from loadtests.measure import meets_budget, run_baseline, run_secure, run_serving  # noqa: E402
-from server.launch import SMALL_MACHINE_CPUS, heads_together_by_default  # noqa: E402
-from sim.scanners import SCANNERS  # noqa: E402
+from loadtests.flops import step_numbers
+from loadtests.measure import meets_budget, run_baseline, run_secure, run_serving
+from server.launch import SMALL_MACHINE_CPUS, heads_together_by_default
+from sim.scanners import SCANNERS
 
 SWEEP_LAYERS = (3, 6, 12, 24)
 # The paper's measured inference time on an RTX 3090 (Sec. 5; docs/design.md#the-model-from-the-paper).

@@ -8,9 +8,6 @@ carrying its stamp, and does nothing else: the cost of the ROS hops alone, the f
 from __future__ import annotations
 
 import sys
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def main() -> None:

@@ -26,15 +26,13 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from clients.client import PactClient, Reply  # noqa: E402
-from clients.stack import endpoint, peer_options, serving  # noqa: E402
-from clients.stats import summarize_ms  # noqa: E402
-from loadtests.bundles import prepare_model  # noqa: E402
-from server.launch import heads_together_by_default  # noqa: E402
-from server.supervisor import python_command  # noqa: E402
-from sim.sensor import SCAN_RATE_HZ, BeamLayout  # noqa: E402
+from clients.client import PactClient, Reply
+from clients.stack import endpoint, peer_options, serving
+from clients.stats import summarize_ms
+from loadtests.bundles import prepare_model
+from server.launch import heads_together_by_default
+from server.supervisor import python_command
+from sim.sensor import SCAN_RATE_HZ, BeamLayout
 
 WARMUP_S = 2.0
 

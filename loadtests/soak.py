@@ -28,16 +28,14 @@ from pathlib import Path
 
 import httpx
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from clients.stack import peer_options  # noqa: E402
-from loadtests.bundles import prepare_model  # noqa: E402
-from loadtests.traffic import Fleet, scan_pool  # noqa: E402
-from loadtests.upstack import UpStack, live_instances  # noqa: E402
-from loadtests.verdict import add_report_options, check, conclude  # noqa: E402
-from server.supervisor import ServiceGroup  # noqa: E402
-from server.transport import open_session  # noqa: E402
-from sim.sensor import SCAN_RATE_HZ  # noqa: E402
+from clients.stack import peer_options
+from loadtests.bundles import prepare_model
+from loadtests.traffic import Fleet, scan_pool
+from loadtests.upstack import UpStack, live_instances
+from loadtests.verdict import add_report_options, check, conclude
+from server.supervisor import ServiceGroup
+from server.transport import open_session
+from sim.sensor import SCAN_RATE_HZ
 
 RSS_GROWTH_MAX = 0.05
 FD_GROWTH_MAX = 8  # sockets come and go with peers; a leak grows with every round

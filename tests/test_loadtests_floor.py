@@ -1,7 +1,12 @@
 """The compute floor of a streaming bundle times what a served step runs (one new step after a
-cache), and puts its trunk beside the window trunk of the same shape, on real exported bundles."""
+cache), and puts its trunk beside the window trunk of the same shape, on real exported bundles;
+and the two studies built on it (experiments/cold_call.py, experiments/step_designs.py) still run."""
 
 from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
 
 import pytest
 from export_fixtures import small_model
@@ -9,6 +14,17 @@ from export_fixtures import small_model
 from export.exporter import export_bundle
 from export.spec import cache_floats
 from loadtests.floor import compare_trunks, compute_floor, computed_heads, describe_trunks
+
+EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
+
+
+def experiment(name: str):
+    """A study of experiments/ (not a package, not installed), loaded from its file."""
+    spec = importlib.util.spec_from_file_location(f"experiments.{name}", EXPERIMENTS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
 
 
 @pytest.fixture(scope="module")
@@ -39,12 +55,12 @@ def test_the_floor_of_a_streaming_bundle_and_its_trunk_beside_the_window_trunk(b
 
 
 def test_the_cold_call_benchmark_times_each_graph_after_every_gap(bundles):
-    from loadtests.cold_call import GAPS_MS, measure
+    cold_call = experiment("cold_call")
 
-    result = measure(bundles["window"], repeats=3)
+    result = cold_call.measure(bundles["window"], repeats=3)
     assert set(result) == {"tokenizer", "trunk"}
     for row in result.values():
-        assert set(row) == {f"sleep {g:g} ms" for g in GAPS_MS} | {"busy-wait 10 ms"}
+        assert set(row) == {f"sleep {g:g} ms" for g in cold_call.GAPS_MS} | {"busy-wait 10 ms"}
         assert all(ms > 0 for ms in row.values())
 
 
@@ -55,7 +71,7 @@ def test_the_ring_step_design_computes_what_the_whole_cache_design_does(tmp_path
     import onnx
     import onnxruntime as ort
 
-    from loadtests.step_designs import contrib_step
+    contrib_step = experiment("step_designs").contrib_step
 
     layers, width, heads, cache, batch, new = 2, 32, 4, 7, 3, 2
     hd, rng = width // heads, np.random.default_rng(0)
@@ -88,11 +104,11 @@ def test_the_ring_step_design_computes_what_the_whole_cache_design_does(tmp_path
 
 
 def test_the_step_design_benchmark_times_every_design_at_both_batches(bundles):
-    from loadtests.step_designs import describe, measure
+    step_designs = experiment("step_designs")
 
-    result = measure(bundles["window"], bundles["streaming"], robots=2, repeats=3)
+    result = step_designs.measure(bundles["window"], bundles["streaming"], robots=2, repeats=3)
     designs = {"window (exported)", "streaming (exported)", "contrib", "contrib+ring", "contrib+ring int8"}
     for batch in ("1", "2"):
         assert set(result[batch]) == designs
         assert all(ms > 0 for row in result[batch].values() for ms in row.values())
-    assert "batch 2" in describe(result)
+    assert "batch 2" in step_designs.describe(result)
