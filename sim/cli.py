@@ -16,7 +16,9 @@ from sim.cli_options import (
     MIN_GOAL_DISTANCE,
     PNG_OUT,
     RANGE_NOISE,
+    RATE,
     SEED,
+    SENSOR,
     SPEED,
     SPEED_SPREAD,
     WAYPOINT_RADIUS,
@@ -24,9 +26,11 @@ from sim.cli_options import (
     fail,
     record_car,
 )
+from sim.sensor import NUM_BEAMS
 
 sim_app = typer.Typer(
-    help="Simulated MuSHR-style car with a 720-beam LiDAR: record expert datasets, view them, benchmark.",
+    help=f"Simulated MuSHR-style car with a {NUM_BEAMS}-beam LiDAR (or a real scanner's preset, --sensor): record "
+    "expert datasets, view them, benchmark.",
     no_args_is_help=True,
 )
 
@@ -42,6 +46,8 @@ def record(
     min_goal_distance: float = MIN_GOAL_DISTANCE,
     speed: float = SPEED,
     speed_spread: float = SPEED_SPREAD,
+    sensor: str = SENSOR,
+    rate: float | None = RATE,
     range_noise: float = RANGE_NOISE,
     dropout: float = DROPOUT,
     dart_noise: float = typer.Option(
@@ -61,7 +67,8 @@ def record(
 
     settings = dict(
         episodes=episodes, seed=seed, workers=workers, max_steps=max_steps, min_goal_distance=min_goal_distance,
-        speed=speed, speed_spread=speed_spread, range_noise_std=range_noise, dropout=dropout, dart_noise=dart_noise,
+        speed=speed, speed_spread=speed_spread, sensor=sensor, dt=None if rate is None else 1 / rate,
+        range_noise_std=range_noise, dropout=dropout, dart_noise=dart_noise,
         dart_hold_s=dart_hold,
         waypoint_radius=waypoint_radius, expert=expert,
     )  # fmt: skip

@@ -9,6 +9,9 @@ from typing import Any
 
 import typer
 
+from sim.scanners import SCANNERS
+from sim.sensor import SCAN_RATE_HZ
+
 MAP = typer.Option(..., "--map", help="A map_server YAML file, or 'procedural' (a generated office).")
 EPISODES = typer.Option(..., "--episodes", min=1, help="Number of expert episodes to record.")
 DATASET_OUT = typer.Option(..., "--out", help="New (or empty) dataset directory.")
@@ -16,7 +19,9 @@ PNG_OUT = typer.Option(..., "--out", help="PNG file to write.")
 WORKERS = typer.Option(1, "--workers", min=1, help="Parallel worker processes.")
 SEED = typer.Option(0, "--seed", help="Seeds the procedural map and the episodes (episode i uses (seed, i)).")
 # The car's recordings (`pact sim record`, and a DAgger round's `pact train dagger`).
-MAX_STEPS = typer.Option(1500, "--max-steps", min=1, help="Step limit per episode (13 steps per second).")
+MAX_STEPS = typer.Option(
+    1500, "--max-steps", min=1, help=f"Step limit per episode (a step per scan: {SCAN_RATE_HZ:g} a second by default)."
+)
 MIN_GOAL_DISTANCE = typer.Option(30.0, "--min-goal-distance", help="Metres between start and goal (>= 5).")
 SPEED = typer.Option(2.5, "--speed", help="Constant car speed, m/s.")
 SPEED_SPREAD = typer.Option(
@@ -25,8 +30,18 @@ SPEED_SPREAD = typer.Option(
     help="m/s; > 0: each episode drives at its own constant speed, uniform in --speed +- this (kept in "
     "speed.npy; the action is steering only, so odometry then needs the scans, not only dead reckoning).",
 )
-RANGE_NOISE = typer.Option(0.0, "--range-noise", help="Gaussian LiDAR range noise std, m.")
-DROPOUT = typer.Option(0.0, "--dropout", help="Probability that a beam reads no return (+inf).")
+SENSOR = typer.Option(
+    "sim",
+    "--sensor",
+    help="The LiDAR preset whose scans are recorded, in its own beams, with its range errors, one step per scan: "
+    + "; ".join(f"{s.name} ({s.description})" for s in SCANNERS.values())
+    + ". One dataset holds one sensor: record one per preset to train on several (docs/sim.md).",
+)
+RATE = typer.Option(
+    None, "--rate", min=0.1, help="Scans (and steps) per second; default: the --sensor preset's rate. dt = 1 / rate."
+)
+RANGE_NOISE = typer.Option(0.0, "--range-noise", help="Gaussian LiDAR range noise std, m (on top of the preset's).")
+DROPOUT = typer.Option(0.0, "--dropout", help="Probability that a beam reads no return (+inf), on top of the preset's.")
 WAYPOINT_RADIUS = typer.Option(
     0.0,
     "--waypoint-radius",

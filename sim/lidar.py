@@ -1,6 +1,7 @@
 """The simulated 2D LiDAR: a compiled raycaster and range noise.
 
-Its beam layout (720 beams over the full circle, 10 m) is ``sim/sensor.py``'s. Ranges follow
+Its default beam layout (720 beams over the full circle, 10 m) is ``sim/sensor.py``'s; the
+raycaster casts any layout (a real scanner's, ``sim/scanners.py``). Ranges follow
 REP 117: ``+inf`` means no return within ``range_max``. The sensor sits at the robot-frame
 origin (the rear axle, see ``sim/car.py``).
 """
@@ -15,11 +16,11 @@ import numpy as np
 from sim.sensor import RANGE_MAX, RANGE_MIN
 
 
-def scan_at(blocked, clearance, origin, res, pose, angles) -> np.ndarray:
+def scan_at(blocked, clearance, origin, res, pose, angles, range_max: float = RANGE_MAX) -> np.ndarray:
     """float32 ranges of beams at robot-frame ``angles`` from ``pose`` (x, y, theta); see cast_scan."""
     out = np.empty(len(angles), dtype=np.float32)
     x, y, th = (float(v) for v in pose)
-    cast_scan(blocked, clearance, origin[0], origin[1], res, x, y, th, np.cos(angles), np.sin(angles), RANGE_MAX, out)
+    cast_scan(blocked, clearance, origin[0], origin[1], res, x, y, th, np.cos(angles), np.sin(angles), range_max, out)
     return out
 
 
@@ -95,15 +96,22 @@ def cast_scan(blocked, clearance, origin_x, origin_y, res, x, y, theta, cos_a, s
         out[k] = r
 
 
-def add_noise(ranges: np.ndarray, rng: np.random.Generator, noise_std: float, dropout: float) -> np.ndarray:
-    """Gaussian range noise on returns (clipped to [range_min, range_max]) and random dropout.
-
-    A dropped beam reads +inf, as a real LiDAR that gets no echo does (REP 117 "no return").
-    """
+def add_noise(
+    ranges: np.ndarray,
+    rng: np.random.Generator,
+    noise_std: float,
+    dropout: float,
+    range_min: float = RANGE_MIN,
+    range_max: float = RANGE_MAX,
+) -> np.ndarray:
+    """Gaussian range noise on returns (clipped to [range_min, range_max]) and random dropout:
+    the noise ``pact sim record --range-noise/--dropout`` adds on top of a preset's own errors
+    (``sim/scan_errors.py``). A dropped beam reads +inf, as a real LiDAR that gets no echo does
+    (REP 117 "no return")."""
     out = ranges.copy()
     hit = np.isfinite(out)
     if noise_std > 0:
-        out[hit] = np.clip(out[hit] + rng.normal(0.0, noise_std, int(hit.sum())), RANGE_MIN, RANGE_MAX)
+        out[hit] = np.clip(out[hit] + rng.normal(0.0, noise_std, int(hit.sum())), range_min, range_max)
     if dropout > 0:
         out[rng.random(out.shape[0]) < dropout] = np.inf
     return out.astype(np.float32, copy=False)

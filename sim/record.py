@@ -27,6 +27,10 @@ function of the steering alone and odometry is dead reckoning of the action. Wit
 
 A wandering expert (``expert="wander"``, sim/expert.py) has no goal at all: it heads for open
 space, so its every turn is one the scan explains. An episode ends at a crash or ``max_steps``.
+
+Sensor: ``sensor`` names a preset scanner (sim/scanners.py). Its scans are raycast in its own beam
+layout with its range errors and stored so (meta.json "sensor" is that layout), and one step is one
+of its scans: ``dt`` defaults to its scan period, so the car drives 1 / rate_hz between scans.
 """
 
 from __future__ import annotations
@@ -44,7 +48,7 @@ from sim.expert import OBJECTIVES, ExpertParams
 from sim.localmap import local_map_config
 from sim.maps import OccupancyMap
 from sim.recording import record_episodes
-from sim.sensor import sensor_config
+from sim.scanners import scanner
 from sim.simulator import SimError, Simulator
 
 
@@ -57,7 +61,8 @@ class RecordConfig:
     min_goal_distance: float = 30.0  # m between random start and goal: ~280-step episodes on an office
     speed: float = 2.5
     speed_spread: float = 0.0  # m/s; > 0: each episode drives at its own speed, uniform in speed +- spread
-    dt: float = 1 / 13
+    sensor: str = "sim"  # the scanner preset (sim.scanners.SCANNERS) whose scans are recorded
+    dt: float | None = None  # s per step; None: one step per scan of the sensor (1 / its rate)
     range_noise_std: float = 0.0
     dropout: float = 0.0
     dart_noise: float = 0.0  # rad std of the executed steering perturbation (0: pure expert rollouts)
@@ -66,6 +71,11 @@ class RecordConfig:
     expert: str = "goal"  # the expert's objective (sim.expert.OBJECTIVES); "wander" drives with no goal
 
     def __post_init__(self) -> None:
+        rate_hz = scanner(self.sensor).rate_hz  # a ValueError naming the presets for an unknown one
+        if self.dt is None:
+            object.__setattr__(self, "dt", 1 / rate_hz)  # frozen; the one place dt is derived
+        if not (self.dt > 0 and math.isfinite(self.dt)):
+            raise ValueError(f"dt must be a positive number of seconds, got {self.dt}")
         if self.expert not in OBJECTIVES:
             raise ValueError(f"expert must be one of {', '.join(OBJECTIVES)}, got {self.expert!r}")
         if self.episodes < 1 or self.workers < 1 or self.max_steps < 1:
@@ -124,7 +134,7 @@ def episode_speed(cfg: RecordConfig, index: int) -> float:
 def make_simulator(occ: OccupancyMap, cfg: RecordConfig, index: int) -> Simulator:
     return Simulator(
         occ, speed=episode_speed(cfg, index), dt=cfg.dt, range_noise_std=cfg.range_noise_std, dropout=cfg.dropout,
-        seed=[cfg.seed, index], expert=ExpertParams(objective=cfg.expert),
+        seed=[cfg.seed, index], expert=ExpertParams(objective=cfg.expert), scanner=scanner(cfg.sensor),
     )  # fmt: skip
 
 
@@ -142,7 +152,7 @@ def rollout(
     with ``waypoint_radius`` > 0 the goal moves on whenever the car comes that close to it."""
     start = sim.reset(min_distance=min_goal_distance)
     goals = [sim.goal.tolist()]
-    ranges = np.empty((max_steps, 720), np.float32)
+    ranges = np.empty((max_steps, sim.layout.num_beams), np.float32)
     action = np.empty((max_steps, 1), np.float32)
     label = np.empty((max_steps, 1), np.float32)
     pose = np.empty((max_steps, 3), np.float32)
@@ -215,7 +225,13 @@ def record_episode(occ: OccupancyMap, cfg: RecordConfig, index: int, name: str) 
 def base_meta(occ: OccupancyMap, cfg: RecordConfig, map_source: str, sim: Simulator) -> dict:
     return {
         "complete": False,
-        "sensor": sensor_config(),
+        "sensor": asdict(sim.layout),
+        "scanner": {
+            "preset": sim.scanner.name,
+            "description": sim.scanner.description,
+            "rate_hz": sim.scanner.rate_hz,
+            "errors": asdict(sim.scanner.errors),
+        },
         "scan_rate_hz": 1 / cfg.dt,
         "dt": cfg.dt,
         "local_map": local_map_config(),

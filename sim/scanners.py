@@ -1,13 +1,15 @@
 """Real 2D LiDARs as presets, and the envelope of scanners the model serves (the one owner of both).
 
-A preset is a scanner's geometry, range and rate as its datasheet gives them (docs/sim.md names
-the sources); the load test drives robots of a preset (``loadtests/latency.py --sensor``) and the
-monitor's budget follows each robot's own scan period. The envelope is what any served scan must
+A preset is a scanner's geometry, range, rate and range errors as its datasheet gives them
+(docs/sim.md names the sources and says which numbers are assumptions); the recorder raycasts a
+preset's beams and applies its errors (``pact sim record --sensor``), the load test drives robots
+of a preset (``loadtests/latency.py --sensor``) and the monitor's budget follows each robot's own
+scan period. The envelope is what any served scan must
 fall inside: beyond it a scan is not a 2D LiDAR the model can read, and the backbone refuses it
 with the reason instead of feeding the model garbage. Inside it, a scan of a layout the model was
 not trained on is resampled onto the model's beams (``sim.sensor.resample_ranges``).
 
-Needs only numpy (through sim.sensor), so the ROS bridge and the server can import it.
+Needs only numpy (through sim.sensor and sim.scan_errors), so the ROS bridge and the server can import it.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from sim.scan_errors import RangeErrors
 from sim.sensor import NUM_BEAMS, RANGE_MAX, SCAN_RATE_HZ, BeamLayout
 
 
@@ -55,7 +58,7 @@ SERVED = Envelope()
 
 @dataclass(frozen=True)
 class Scanner:
-    """One scanner model: what its LaserScan looks like and how often it comes."""
+    """One scanner model: what its LaserScan looks like, how often it comes and how it errs."""
 
     name: str
     description: str
@@ -64,6 +67,7 @@ class Scanner:
     range_min: float
     range_max: float
     rate_hz: float
+    errors: RangeErrors = RangeErrors()  # the default: exact ranges (the simulated LiDAR)
 
     def layout(self) -> BeamLayout:
         """REP 103 geometry, centred on the robot's +x: beam i at angle_min + i * increment. A
@@ -79,13 +83,22 @@ class Scanner:
         return 1000.0 / self.rate_hz
 
 
+# Range errors (docs/sim.md "Scanner error models"): SICK's knowledge base "Measurement Errors
+# LMSxxx" (LMS5xx SR statistical error 6 / 8 / 14 mm at 1-10 / 10-20 / 20-30 m), Hokuyo's UTM-30LX
+# specification (accuracy +-30 mm to 10 m, +-50 mm to 30 m, taken as 1 sigma), Slamtec's A1M8
+# datasheet (resolution < 1 % of the distance, taken as 1 sigma); dropout and mixed-pixel rates
+# are assumptions (no datasheet gives them).
+SICK = RangeErrors(sigma_m=((10.0, 0.006), (20.0, 0.008), (30.0, 0.014)), dropout=0.001, mixed_prob=0.3)
+HOKUYO = RangeErrors(sigma_m=((10.0, 0.03), (30.0, 0.05)), dropout=0.005, mixed_prob=0.5)
+RPLIDAR = RangeErrors(sigma_rel=0.01, dropout=0.02, mixed_prob=0.5)
+
 SCANNERS: dict[str, Scanner] = {
     s.name: s
     for s in (
         Scanner("sim", "the simulated MuSHR LiDAR", 360.0, NUM_BEAMS, 0.0, RANGE_MAX, SCAN_RATE_HZ),
-        Scanner("sick-lms5xx", "SICK LMS5xx-class, 180 deg at 0.5 deg, 25 Hz", 180.0, 361, 0.05, 80.0, 25.0),
-        Scanner("hokuyo-utm30lx", "Hokuyo UTM-30LX, 270 deg at 0.25 deg, 40 Hz", 270.0, 1081, 0.1, 30.0, 40.0),
-        Scanner("rplidar-a1", "Slamtec RPLIDAR A1, 360 deg at 1 deg, 5.5 Hz", 360.0, 360, 0.15, 12.0, 5.5),
+        Scanner("sick-lms5xx", "SICK LMS5xx-class, 180 deg at 0.5 deg, 25 Hz", 180.0, 361, 0.05, 80.0, 25.0, SICK),
+        Scanner("hokuyo-utm30lx", "Hokuyo UTM-30LX, 270 deg at 0.25 deg, 40 Hz", 270.0, 1081, 0.1, 30.0, 40.0, HOKUYO),
+        Scanner("rplidar-a1", "Slamtec RPLIDAR A1, 360 deg at 1 deg, 5.5 Hz", 360.0, 360, 0.15, 12.0, 5.5, RPLIDAR),
     )
 }
 

@@ -1,5 +1,9 @@
 """Closed-loop simulator facade: one car with a LiDAR on a map, plus its expert.
 
+The LiDAR is a preset scanner (``sim/scanners.py``): the simulated MuSHR one by default, or a real
+scanner, whose beams ``scan()`` raycasts and whose range errors it applies, so the expert and the
+recorder drive and record any of them unchanged.
+
 Used by the recorder, by model evaluation and by the simulated robot client. Per-map fields
 (clearance, spawn cells) and per-goal cost-to-go are cached, so building many simulators on
 one map, or resetting to a goal seen before, is cheap.
@@ -24,7 +28,9 @@ from sim.fields import CTG_STRIDE, clearance_field, coarse_clearance, cost_to_go
 from sim.lidar import add_noise, cast_scan
 from sim.localmap import local_map_at
 from sim.maps import OccupancyMap, load_map_yaml
-from sim.sensor import NUM_BEAMS, RANGE_MAX, SCAN_RATE_HZ, BeamLayout, beam_angles
+from sim.scan_errors import apply_errors
+from sim.scanners import SCANNERS, Scanner
+from sim.sensor import SCAN_RATE_HZ, BeamLayout
 
 SPAWN_CLEARANCE = 0.5  # m of clearance a random start or goal needs
 HARD_MARGIN = 0.05  # m added to the footprint circle radius for cells the planner may cross
@@ -85,7 +91,9 @@ def load_map(source: str | os.PathLike, seed: int = 0) -> OccupancyMap:
 class Simulator:
     """The car, its LiDAR and the expert on one map; poses are (x, y, theta) in the map frame.
 
-    ``car`` (CarParams, its own speed) replaces the default MuSHR car driving at ``speed``.
+    ``car`` (CarParams, its own speed) replaces the default MuSHR car driving at ``speed``;
+    ``scanner`` (a preset, ``sim.scanners.SCANNERS``) replaces the simulated MuSHR LiDAR. ``dt``
+    is the caller's: one step per scan is ``1 / scanner.rate_hz`` (the recorder's choice).
     """
 
     def __init__(
@@ -99,6 +107,7 @@ class Simulator:
         seed: int | Sequence[int] = 0,
         car: CarParams | None = None,
         expert: ExpertParams | None = None,
+        scanner: Scanner | None = None,
     ):
         if not (dt > 0 and math.isfinite(dt)):
             raise SimError(f"dt must be a positive number of seconds, got {dt}")
@@ -111,6 +120,8 @@ class Simulator:
         self.range_noise_std = range_noise_std
         self.dropout = dropout
         self.rng = np.random.default_rng(seed)
+        self.scanner = SCANNERS["sim"] if scanner is None else scanner
+        self.layout = self.scanner.layout()
         self._hard = self.car.circle_radius + HARD_MARGIN
         self._fields = _fields(occupancy_map, self._hard)
         if len(self._fields.spawn_cells) == 0:
@@ -118,12 +129,12 @@ class Simulator:
                 f"map {occupancy_map.name!r} has no free space where the car fits "
                 f"(no cell with {SPAWN_CLEARANCE} m clearance from obstacles and unknown space)"
             )
-        self._cos_a, self._sin_a = np.cos(beam_angles()), np.sin(beam_angles())
+        self._cos_a, self._sin_a = np.cos(self.layout.angles()), np.sin(self.layout.angles())
         self._offsets = self.car.circle_offsets
         self._radius = self.car.circle_radius
         self._steers, self._first, self._second = trajectory_library(self.car, self.expert_params)
         self._weights = self.expert_params.weights()
-        self._ranges = np.empty(NUM_BEAMS, dtype=np.float32)
+        self._ranges = np.empty(self.layout.num_beams, dtype=np.float32)
         self.pose = np.zeros(3)
         self.goal = np.zeros(2)
         self.steering = 0.0  # the steering applied by the last step
@@ -226,16 +237,20 @@ class Simulator:
 
     # --- sensing and acting -----------------------------------------------------------------
     def scan(self) -> np.ndarray:
-        """float32 [720] LiDAR ranges at the current pose (noise and dropout as configured)."""
+        """float32 [num_beams] ranges of the scanner at the current pose: its own range errors, then
+        the extra noise and dropout as configured (the simulated MuSHR LiDAR has none of its own)."""
         ox, oy, _ = self.map.origin
         x, y, th = self.pose
         cast_scan(
             self.map.blocked, self._fields.clearance, ox, oy, self.map.resolution, x, y, th, self._cos_a, self._sin_a,
-            RANGE_MAX, self._ranges,
+            self.layout.range_max, self._ranges,
         )  # fmt: skip
+        ranges = apply_errors(self._ranges, self.scanner.errors, self.layout, self.rng)
         if self.range_noise_std > 0 or self.dropout > 0:
-            return add_noise(self._ranges, self.rng, self.range_noise_std, self.dropout)
-        return self._ranges.copy()
+            return add_noise(
+                ranges, self.rng, self.range_noise_std, self.dropout, self.layout.range_min, self.layout.range_max
+            )
+        return ranges
 
     def scan_of(self, layout: BeamLayout) -> np.ndarray:
         """float32 ranges of another LiDAR at the current pose, noise-free (a robot whose sensor is
