@@ -9,13 +9,15 @@ process connects to it.
 
 from __future__ import annotations
 
+from dataclasses import fields
 from pathlib import Path
 
 import typer
 
 from server import head_cli
-from server.backbone import BackboneConfig
+from server.backbone import DEFAULT_MAX_TOKENIZE, BackboneConfig
 from server.heads import DEFAULT_STATE_TTL_S
+from server.launch import SMALL_MACHINE_CPUS, StackPlan
 from server.monitor import MonitorConfig
 from server.process import start_server
 
@@ -29,6 +31,7 @@ MODE = typer.Option(
 )
 BACKBONE = BackboneConfig()  # the one owner of the backbone's defaults; its flags read them
 MONITOR = MonitorConfig()  # the monitor's, likewise
+STACK = {f.name: f.default for f in fields(StackPlan)}  # `pact up`'s: the ports every stack serves on
 LISTEN = typer.Option([], "--listen", help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable).")
 CONNECT = typer.Option([], "--connect", help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable).")
 ZENOH_CONFIG = typer.Option(
@@ -58,8 +61,9 @@ def backbone(
     max_batch: int = typer.Option(BACKBONE.max_batch, help="Most robots in one trunk call."),
     max_tokenize: int = typer.Option(
         None,
-        help="Most scans in one tokenizer call (a robot's scans share one). Default: 1, or 4 with --variant bf16 "
-        "(per scan, ONNX Runtime is slower in big calls, the bf16 package faster).",
+        help="Most scans in one tokenizer call (a robot's scans share one). Default by --variant: "
+        + ", ".join(f"{variant} {scans}" for variant, scans in DEFAULT_MAX_TOKENIZE.items())
+        + " (why: DEFAULT_MAX_TOKENIZE in server/backbone.py).",
         show_default=False,
     ),
     session_ttl_s: float = typer.Option(BACKBONE.session_ttl_s, help="A robot silent this long loses its window (s)."),
@@ -145,7 +149,7 @@ def monitor(
     ),
     window_s: float = typer.Option(MONITOR.window_s, help="Sliding window of the percentiles (s)."),
     metrics_host: str = typer.Option("127.0.0.1", help="Prometheus HTTP bind address."),
-    metrics_port: int = typer.Option(9464, help="Prometheus HTTP port (/metrics)."),
+    metrics_port: int = typer.Option(STACK["metrics_port"], help="Prometheus HTTP port (/metrics)."),
     mode: str = MODE,
     listen: list[str] = LISTEN,
     connect: list[str] = CONNECT,
@@ -162,7 +166,7 @@ def monitor(
 @serve_app.command("gateway")
 def gateway(
     host: str = typer.Option("127.0.0.1", help="HTTP bind address (beyond loopback a bearer token is required)."),
-    port: int = typer.Option(8000, help="HTTP port."),
+    port: int = typer.Option(STACK["gateway_port"], help="HTTP port."),
     timeout_s: float = typer.Option(2.0, help="How long /predict waits for the backbone and heads (s)."),
     token_file: Path = typer.Option(
         None, "--token-file", exists=True, dir_okay=False, help="Bearer token (first line); else $PACT_GATEWAY_TOKEN."
@@ -236,16 +240,16 @@ def up(
         "with --secure tls/localhost:7447).",
         show_default=False,
     ),
-    gateway_port: int = typer.Option(8000, help="Gateway HTTP port (127.0.0.1)."),
-    metrics_port: int = typer.Option(9464, help="Monitor's Prometheus port (127.0.0.1)."),
-    threads: int = typer.Option(1, help="Backbone's ONNX Runtime intra-op threads per graph."),
-    variant: str = typer.Option("fp32", help="Backbone's tokenizer/trunk variant: fp32, int8 or bf16."),
+    gateway_port: int = typer.Option(STACK["gateway_port"], help="Gateway HTTP port (127.0.0.1)."),
+    metrics_port: int = typer.Option(STACK["metrics_port"], help="Monitor's Prometheus port (127.0.0.1)."),
+    threads: int = typer.Option(BACKBONE.threads, help="Backbone's ONNX Runtime intra-op threads per graph."),
+    variant: str = typer.Option(BACKBONE.variant, help="Backbone's tokenizer/trunk variant: fp32, int8 or bf16."),
     heads_together: bool = typer.Option(
         None,
         "--heads-together/--heads-apart",
         help="The three heads as one process sharing one embedding subscription (fewer cores per robot), or one "
-        "process per kind (isolation). Default: together on a machine of 4 cores or fewer, apart above "
-        "(docs/server.md).",
+        f"process per kind (isolation). Default: together on a machine of {SMALL_MACHINE_CPUS} cores or fewer, "
+        "apart above (docs/server.md).",
         show_default=False,
     ),
     replica: list[str] = typer.Option(
