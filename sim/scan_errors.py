@@ -1,9 +1,9 @@
 """A real scanner's range errors, applied to an exact raycast scan (one vectorized pass).
 
 The raycaster (``sim/lidar.py``) returns the true range of every beam; a real 2D LiDAR does not.
-``RangeErrors`` holds what its datasheet says about that (docs/sim.md "Scanner error models"
-gives each preset's numbers and sources) and ``apply_errors`` turns a true scan into a plausible
-reading of it, in this order:
+A preset's ``RangeErrors`` (``sim/scanners.py``) holds what its datasheet says about that
+(docs/sim.md "Scanner error models" gives each preset's numbers and sources) and ``apply_errors``
+turns a true scan into a plausible reading of it, in this order:
 
 1. mixed pixels: where two neighbouring beams' true ranges differ by more than ``edge_m`` (a
    depth edge), with probability ``mixed_prob`` one of the two, picked at random, reads a range
@@ -14,51 +14,16 @@ reading of it, in this order:
    code, a Hokuyo's error code 1, an RPLIDAR's 0 all mean that), one below ``range_min`` ``-inf``;
 4. dropouts: a return is lost (``+inf``) with probability ``dropout``.
 
-Needs only numpy, like sim/sensor.py and sim/scanners.py, so the ROS bridge and the server can
-import the presets that carry these models.
+Needs only numpy. The presets (sim/scanners.py) do not import it: the server, which imports them,
+never applies errors.
 """
 
 from __future__ import annotations
 
-import functools
-from dataclasses import dataclass
-
 import numpy as np
 
+from sim.scanners import RangeErrors
 from sim.sensor import TWO_PI, BeamLayout
-
-
-@dataclass(frozen=True)
-class RangeErrors:
-    """How a scanner's readings depart from the true ranges; the default is a perfect scanner."""
-
-    # 1-sigma range noise in bands: (up to this range in m, sigma in m), nearest band first; a
-    # range beyond the last band takes the last sigma.
-    sigma_m: tuple[tuple[float, float], ...] = ()
-    sigma_rel: float = 0.0  # more 1-sigma noise, as a fraction of the range (triangulation scanners)
-    dropout: float = 0.0  # probability that a beam with a return reads +inf instead
-    mixed_prob: float = 0.0  # probability that a depth edge gives a mixed pixel
-    edge_m: float = 0.3  # range jump between neighbouring beams that counts as a depth edge
-
-    def __post_init__(self) -> None:
-        bounds = [b for b, _ in self.sigma_m]
-        if bounds != sorted(bounds) or any(s < 0 for _, s in self.sigma_m) or self.sigma_rel < 0:
-            raise ValueError(f"sigma bands must be nearest first with sigmas >= 0, got {self.sigma_m}")
-        if not (0 <= self.dropout <= 1 and 0 <= self.mixed_prob <= 1 and self.edge_m > 0):
-            raise ValueError(f"need 0 <= dropout, mixed_prob <= 1 and edge_m > 0, got {self}")
-
-    @functools.cached_property
-    def _bands(self) -> tuple[np.ndarray, np.ndarray]:
-        """``sigma_m`` as arrays (band upper bounds, sigmas), built once per error model."""
-        return np.array([b for b, _ in self.sigma_m]), np.array([s for _, s in self.sigma_m])
-
-    def sigma(self, ranges: np.ndarray) -> np.ndarray:
-        """The 1-sigma noise (m) of a reading at each of ``ranges`` (finite, m)."""
-        sigma = self.sigma_rel * ranges
-        if self.sigma_m:
-            bounds, sigmas = self._bands
-            sigma = sigma + sigmas[np.minimum(np.searchsorted(bounds, ranges), len(bounds) - 1)]
-        return sigma
 
 
 def depth_edges(ranges: np.ndarray, layout: BeamLayout, edge_m: float) -> np.ndarray:

@@ -9,15 +9,17 @@ fall inside: beyond it a scan is not a 2D LiDAR the model can read, and the back
 with the reason instead of feeding the model garbage. Inside it, a scan of a layout the model was
 not trained on is resampled onto the model's beams (``sim.sensor.resample_ranges``).
 
-Needs only numpy (through sim.sensor and sim.scan_errors), so the ROS bridge and the server can import it.
+Needs only numpy (and sim.sensor), so the ROS bridge and the server can import it.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
-from sim.scan_errors import RangeErrors
+import numpy as np
+
 from sim.sensor import NUM_BEAMS, RANGE_MAX, SCAN_RATE_HZ, BeamLayout
 
 
@@ -54,6 +56,40 @@ class Envelope:
 
 
 SERVED = Envelope()
+
+
+@dataclass(frozen=True)
+class RangeErrors:
+    """How a scanner's readings depart from the true ranges (applied by ``sim.scan_errors.apply_errors``);
+    the default is a perfect scanner."""
+
+    # 1-sigma range noise in bands: (up to this range in m, sigma in m), nearest band first; a
+    # range beyond the last band takes the last sigma.
+    sigma_m: tuple[tuple[float, float], ...] = ()
+    sigma_rel: float = 0.0  # more 1-sigma noise, as a fraction of the range (triangulation scanners)
+    dropout: float = 0.0  # probability that a beam with a return reads +inf instead
+    mixed_prob: float = 0.0  # probability that a depth edge gives a mixed pixel
+    edge_m: float = 0.3  # range jump between neighbouring beams that counts as a depth edge
+
+    def __post_init__(self) -> None:
+        bounds = [b for b, _ in self.sigma_m]
+        if bounds != sorted(bounds) or any(s < 0 for _, s in self.sigma_m) or self.sigma_rel < 0:
+            raise ValueError(f"sigma bands must be nearest first with sigmas >= 0, got {self.sigma_m}")
+        if not (0 <= self.dropout <= 1 and 0 <= self.mixed_prob <= 1 and self.edge_m > 0):
+            raise ValueError(f"need 0 <= dropout, mixed_prob <= 1 and edge_m > 0, got {self}")
+
+    @functools.cached_property
+    def _bands(self) -> tuple[np.ndarray, np.ndarray]:
+        """``sigma_m`` as arrays (band upper bounds, sigmas), built once per error model."""
+        return np.array([b for b, _ in self.sigma_m]), np.array([s for _, s in self.sigma_m])
+
+    def sigma(self, ranges: np.ndarray) -> np.ndarray:
+        """The 1-sigma noise (m) of a reading at each of ``ranges`` (finite, m)."""
+        sigma = self.sigma_rel * ranges
+        if self.sigma_m:
+            bounds, sigmas = self._bands
+            sigma = sigma + sigmas[np.minimum(np.searchsorted(bounds, ranges), len(bounds) - 1)]
+        return sigma
 
 
 @dataclass(frozen=True)
