@@ -36,6 +36,7 @@ Definitions (docs/model.md repeats them):
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 import time
@@ -53,6 +54,7 @@ from model.inference import PactPolicy
 from model.modeling_pact import PactModel, StreamingTrunk
 from model.observations import tokenizer_inputs
 from sim.localmap import scan_cells
+from sim.sensor import BeamLayout, resample_ranges
 
 
 @torch.no_grad()
@@ -252,15 +254,22 @@ class RollingPolicy:
     """The closed-loop drivers' policy (``act`` on each scan, then ``applied``): a PactPolicy
     reading the policy head only, each scan tokenized once."""
 
-    def __init__(self, model: PactModel):
+    def __init__(self, model: PactModel, sensor: BeamLayout | None = None):
+        """``sensor``: the simulated scanner's layout (default the simulator's own), resampled
+        onto the model's beams when they differ, as the backbone resamples a served scan."""
         self.pact = PactPolicy(model, heads=("policy",))
         self._applied: float | int | None = None
+        sensor = sensor or BeamLayout.default()
+        own = BeamLayout.from_config(dataclasses.asdict(model.cfg.scan)) if model.cfg.observation == "lidar" else sensor
+        self._onto = None if sensor.same_beams(own) else (sensor, own)
 
     def reset(self) -> None:
         self.pact.reset()
         self._applied = None
 
     def act(self, scan: np.ndarray) -> float:
+        if self._onto is not None:
+            scan = resample_ranges(scan, *self._onto)
         return float(self._policy_output(scan)[0])
 
     def _policy_output(self, observation: np.ndarray) -> np.ndarray:
@@ -522,7 +531,9 @@ def evaluate_run(
             metrics.pop(key)
         items.pop("action_mae_rad")
         metrics["action_metrics_left_out"] = reason
-    if deployments and map_source is None and not (Path(data) / "map.yaml").is_file():
+    if deployments and reason:
+        metrics["closed_loop_skipped"] = f"the policy head learned from no actions ({reason})"
+    elif deployments and map_source is None and not (Path(data) / "map.yaml").is_file():
         metrics["closed_loop_skipped"] = (
             "the dataset has no map (a robot log imported without one): --map procedural or a map_server YAML "
             "drives the simulated car on another"

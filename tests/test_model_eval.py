@@ -134,13 +134,13 @@ def imported_like(src: Path, dst: Path) -> Path:
 def test_a_log_without_map_or_commands_skips_the_closed_loop_and_the_action_metrics(model, dataset, tmp_path):
     data = imported_like(dataset, tmp_path / "log")
     metrics = evaluate_run(model, str(data), trajectory_steps=30, deployments=2)
-    assert "closed_loop" not in metrics and "--map procedural" in metrics["closed_loop_skipped"]
+    assert "closed_loop" not in metrics and "learned from no actions" in metrics["closed_loop_skipped"]
     assert "action_mae_rad" not in metrics and "none recorded" in metrics["action_metrics_left_out"]
     assert "action_mae_rad" not in metrics["per_trajectory"] and "map_mse" not in metrics
     assert "ate_dead_reckoning_m" not in metrics  # an imported log's car speed is a setting, not a measurement
     assert metrics["ate_icp_m"] < 0.1 * metrics["ate_zero_motion_m"]
     driven = evaluate_run(model, str(data), trajectory_steps=30, deployments=1, max_steps=20, map_source="procedural")
-    assert driven["closed_loop"]["deployments"] == 1  # --map drives it on another map
+    assert "closed_loop" not in driven  # another map does not give its policy head anything to have learned
 
 
 def test_icp_reads_another_scanners_native_scans_while_the_model_reads_them_resampled(model, dataset, tmp_path):
@@ -243,6 +243,27 @@ def test_rolling_policy_tokenizes_each_scan_once(model, dataset):
         policy.applied(a)
         sim.step(a)
     assert policy.pact.steps_in_window == model.cfg.context_steps and np.isfinite(a)
+
+
+def test_a_model_of_another_scanner_drives_the_simulator_on_its_resampled_scans(dataset):
+    """Closed loop with a 360-beam model: the simulator's 720-beam scans reach it resampled onto
+    its beams, as a served scan would (sim.sensor.resample_ranges), and it drives."""
+    from model.configuration_pact import ScanConfig
+    from model.inference import PactPolicy
+    from sim.sensor import BeamLayout, resample_ranges
+
+    cfg = tiny_config()
+    other = PactModel(cfg.replace(scan=ScanConfig(360, cfg.scan.angle_min, 2 * cfg.scan.angle_increment)))
+    policy, direct, applied = RollingPolicy(other), PactPolicy(other, heads=("policy",)), None
+    layout = BeamLayout.from_config(vars(other.cfg.scan))
+    sim = simulator_factory(str(dataset), None)(0)
+    sim.reset()
+    for _ in range(5):
+        scan = sim.scan()
+        a = policy.act(scan)
+        assert a == direct.step(resample_ranges(scan, BeamLayout.default(), layout), applied).action[0]
+        policy.applied(applied := a)
+        sim.step(a)
 
 
 @pytest.mark.slow  # 13 s on a lightly loaded 2-core machine, ~60 s on a busy one
