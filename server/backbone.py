@@ -45,6 +45,7 @@ from server import protocol as p
 from server import stream
 from server.admission import Admission
 from server.ownership import Members
+from server.scan_rates import RateCheck, trained_rates
 from server.window import RobotSequence, RobotWindow
 from sim.scanners import SERVED
 from sim.sensor import BeamLayout, resample_ranges
@@ -148,6 +149,7 @@ class BackboneCore:
         self.dropped_stale = 0  # scans pushed out of the window before the tokenizer got to them
         self.not_mine = 0  # messages of robots another backbone serves, dropped undecoded
         self.adapted = 0  # scans of another layout than the model's, resampled onto its beams
+        self.rates = RateCheck(trained_rates(getattr(bundle, "manifest", {})))  # robots' scan rates vs the trained
 
     # -- input ---------------------------------------------------------------------------------
 
@@ -164,8 +166,10 @@ class BackboneCore:
             self.windows[robot] = held
         return self.windows[robot]
 
-    def add_scan(self, robot: str, payload: bytes, recv_ns: int) -> None:
-        """Validate one scan and queue it for the next batch; raises ProtocolError with the reason."""
+    def add_scan(self, robot: str, payload: bytes, recv_ns: int) -> p.ProtocolError | None:
+        """Validate one scan and queue it for the next batch; raises ProtocolError with the reason.
+        Returns a warning for a served scan whose robot's rate the model was not trained at
+        (server/scan_rates.py), once per session."""
         p.check_robot_id(robot)
         scan = p.decode_scan(payload)
         layout = p.check_scan_sensor(scan, self.A)
@@ -173,6 +177,7 @@ class BackboneCore:
             self.adapted += 1
         ranges = resample_ranges(scan.ranges, layout, self.model_layout)
         self._queue(robot, PendingScan(scan, recv_ns, ranges, scan.action))
+        return self.rates.observe(robot, scan.seq, scan.stamp_ns)
 
     def add_image(self, robot: str, payload: bytes, recv_ns: int) -> None:
         """Validate and decode one camera frame (size checked before decompressing) and queue it;
@@ -238,6 +243,7 @@ class BackboneCore:
             gone = [r for r, w in self.windows.items() if now - w.last_seen_ns > ttl and r not in busy]
             for robot in gone:
                 del self.windows[robot]
+                self.rates.forget(robot)
         return gone
 
     # -- one micro-batch: tokenize, then trunk ---------------------------------------------------
@@ -579,7 +585,9 @@ class BackboneIntake:
             return self.refuse(robot, self.too_fast)
         try:
             if kind == "scan":
-                self.core.add_scan(robot, payload, recv_ns)
+                warning = self.core.add_scan(robot, payload, recv_ns)
+                if warning is not None:
+                    return self.warn(robot, warning)
             elif kind == "image":  # decoded here on the intake thread, never on Zenoh's
                 self.core.add_image(robot, payload, recv_ns)
             else:
@@ -599,6 +607,14 @@ class BackboneIntake:
         if not self.error_replies.admit(robot, p.now_ns()):
             return None
         return p.ErrorMsg(robot, err.code, err.reason, "backbone", None)
+
+    def warn(self, robot: str, warning: p.ProtocolError) -> p.ErrorMsg | None:
+        """A served message's caveat (``untrained_rate``): logged, and told the robot within its
+        reply rate; not a rejection, so not counted as one."""
+        log.warning("robot %r: %s", robot, warning)
+        if not self.error_replies.admit(robot, p.now_ns()):
+            return None
+        return p.ErrorMsg(robot, warning.code, warning.reason, "backbone", None)
 
     def forget_idle(self, now_ns: int) -> None:
         """Drop the rate buckets of robots gone quiet (senders inventing ids must not grow them)."""
