@@ -30,6 +30,7 @@ lint: install
 test: lint
 	$(BIN)/python -m pytest
 
+# The long tests (about 4 min here); CI runs them after `make test` (.ci/run).
 test-slow: install
 	$(BIN)/python -m pytest -m slow
 
