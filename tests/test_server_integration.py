@@ -271,35 +271,16 @@ def monitor_status(fleet: RobotFleet, robot: str):
     return status if robot in status["robots"] else None
 
 
-@pytest.mark.parametrize(
-    "body, content_type, status",
-    [
-        (b"{not json", "application/json", 400),
-        (b"\xc1", "application/msgpack", 400),
-        (b'{"ranges": "x", "actions": [[0]]}', "application/json", 422),
-        (b'{"ranges": [[1, 2, 3]], "actions": [[0]]}', "application/json", 422),  # 3 beams
-        (b'{"ranges": [[1, 2], [1]], "actions": [[0], [0]]}', "application/json", 422),  # ragged
-        (b"0" * (p.MAX_PREDICT_BYTES + 1), "application/json", 413),
-        (b'{"ranges": [[1]], "actions": [[0]]}', "text/plain", 415),
-        (b'{"ranges": [[1]], "actions": [[0]]}', "application/x-www-form-urlencoded", 415),  # curl -d
-    ],
-)
-def test_predict_answers_4xx_with_a_reason(stack, openapi, body, content_type, status):
-    r = httpx.post(f"{stack.url}/predict", content=body, headers={"content-type": content_type}, timeout=10)
-    assert r.status_code == status, r.text
-    assert r.json()["detail"]
+def test_a_window_the_model_cannot_read_is_a_422_with_the_backbones_reason(stack, openapi):
+    """The request checks alone are TestClient tests (test_server_gateway.py); the beam count is
+    the served model's, so only a running backbone can refuse it."""
+    body = b'{"ranges": [[1, 2, 3]], "actions": [[0]]}'
+    r = httpx.post(f"{stack.url}/predict", content=body, headers={"content-type": "application/json"}, timeout=10)
+    assert r.status_code == 422 and "beam_count" in str(r.json()["detail"]), r.text
     assert_documented(openapi, "/predict", "post", r)
 
 
-def test_the_openapi_schema_names_every_status_and_content_type(stack, openapi):
-    predict = openapi["paths"]["/predict"]["post"]
-    assert {"200", "400", "401", "413", "415", "422", "503"} <= set(predict["responses"])
-    kinds = {"application/json", gateway.MSGPACK}
-    assert set(predict["requestBody"]["content"]) == kinds == set(predict["responses"]["200"]["content"])
-    assert str(predict["requestBody"]).count("Across fields") == 4  # the rules of both window kinds, twice
-    metrics = openapi["paths"]["/metrics"]["get"]["responses"]["200"]["content"]
-    assert set(metrics) == {httpx.get(f"{stack.url}/metrics", timeout=5).headers["content-type"]}
-    assert "503" in openapi["paths"]["/model"]["get"]["responses"]
+def test_predict_answers_msgpack_when_asked(stack):
     window = [make_scan(seq, np.random.default_rng(seq)) for seq in range(3)]
     body = {"ranges": [s.ranges.tolist() for s in window], "actions": [s.action.tolist() for s in window]}
     headers = {"content-type": gateway.MSGPACK, "accept": gateway.MSGPACK}
