@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -51,7 +50,7 @@ def main() -> None:
     from model.evaluation import RollingPolicy, closed_loop, simulator_factory
 
     model, _ = load_checkpoint(Path(args.checkpoint))
-    layout = BeamLayout.from_config(asdict(model.cfg.scan))
+    layout = model.cfg.scan.layout()
     make_sim = simulator_factory("", args.map, args.map_seed)
     runs = {}
     for name, make in (

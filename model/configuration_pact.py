@@ -46,8 +46,8 @@ class ConfigError(ValueError):
 class ScanConfig:
     """Geometry of the 2D LiDAR the lidar tokenizer expects (ROS LaserScan fields).
 
-    The model converts ranges to XY points itself, so a served scan is raw ranges and the
-    server can check a scan's geometry against this before it reaches the model.
+    The model converts ranges to XY points itself, so a served scan is raw ranges; a scan of
+    another layout is resampled onto this one (``layout()``, ``sim.sensor.resample_ranges``).
     """
 
     num_beams: int = 720
@@ -63,6 +63,12 @@ class ScanConfig:
             raise ConfigError(f"scan.angle_increment must be > 0, got {self.angle_increment}")
         if not 0 <= self.range_min < self.range_max:
             raise ConfigError(f"need 0 <= scan.range_min < scan.range_max, got {self.range_min}, {self.range_max}")
+
+    def layout(self):  # -> sim.sensor.BeamLayout (imported lazily: numpy stays out of a bare config)
+        """This geometry as the beam layout training data, evaluation and the server resample onto."""
+        from sim.sensor import BeamLayout
+
+        return BeamLayout.from_config(dataclasses.asdict(self))
 
 
 @dataclass(frozen=True)

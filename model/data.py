@@ -9,7 +9,6 @@ and under DDP each rank takes its own slice of the same global batch.
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -117,7 +116,7 @@ def load_episodes(
 
 def _resampling(sensor: dict, scan: ScanConfig) -> tuple[BeamLayout, BeamLayout] | None:
     """(the dataset's layout, the model's) when they point different beams, else None."""
-    recorded, model = BeamLayout.from_config(sensor), BeamLayout.from_config(dataclasses.asdict(scan))
+    recorded, model = BeamLayout.from_config(sensor), scan.layout()
     return None if recorded.same_beams(model) else (recorded, model)
 
 

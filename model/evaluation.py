@@ -36,7 +36,6 @@ Definitions (docs/model.md repeats them):
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import re
 import time
@@ -260,7 +259,7 @@ class RollingPolicy:
         self.pact = PactPolicy(model, heads=("policy",))
         self._applied: float | int | None = None
         sensor = sensor or BeamLayout.default()
-        own = BeamLayout.from_config(dataclasses.asdict(model.cfg.scan)) if model.cfg.observation == "lidar" else sensor
+        own = model.cfg.scan.layout() if model.cfg.observation == "lidar" else sensor
         self._onto = None if sensor.same_beams(own) else (sensor, own)
 
     def reset(self) -> None:

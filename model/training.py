@@ -405,13 +405,12 @@ def build_model(settings: TrainSettings, cfg: PactConfig | None) -> PactModel:
     return PactModel(cfg.replace(scan=scan))
 
 
-def trained_sensors(settings: TrainSettings) -> list[dict]:
-    """Every sensor and scan rate the model has learned from: its ``init`` run's (from that
-    run's metrics) and this run's datasets'. The checkpoint's metrics and the exported bundle's
-    manifest carry the list, so a user sees what a model knows before serving it a new scanner."""
-    seen = []
-    if settings.init:
-        seen += load_checkpoint(settings.init)[1].get("data", {}).get("sensors", [])
+def trained_sensors(settings: TrainSettings, lineage: dict | None) -> list[dict]:
+    """Every sensor and scan rate the model has learned from: its ``init`` run's (``lineage``,
+    :func:`init_lineage`) and this run's datasets'. The checkpoint's metrics and the exported
+    bundle's manifest carry the list, so a user sees what a model knows before serving it a new
+    scanner."""
+    seen = list((lineage or {}).get("data", {}).get("sensors", []))
     for data in (settings.data, *settings.add_data):
         meta = open_sim_dataset(data).meta
         seen.append({"sensor": dict(meta["sensor"]), "scan_rate_hz": meta.get("scan_rate_hz"), "data": str(data)})
@@ -551,7 +550,7 @@ def train(
     maps = data.local_map is not None
     val_data = validation_windows(settings, model.cfg)
     data_summary = {"train_episodes": len(episodes), "train_windows": len(data), "map_labels": maps}
-    data_summary["sensors"] = trained_sensors(settings)
+    data_summary["sensors"] = trained_sensors(settings, lineage)
     data_summary |= {"val_windows": min(len(val_data), VALIDATION_WINDOWS)} if val_data else {}
     sampler = StepBatchSampler(len(data), settings.batch_size, settings.steps, settings.seed, start, rank, world)
     loader = torch.utils.data.DataLoader(

@@ -28,7 +28,6 @@ its first K - 1 embeddings come from a window shorter than K steps."""
 
 from __future__ import annotations
 
-import dataclasses
 import gc
 import logging
 import queue
@@ -48,7 +47,7 @@ from server.ownership import Members
 from server.scan_rates import RateCheck, trained_rates
 from server.window import RobotSequence, RobotWindow
 from sim.scanners import SERVED
-from sim.sensor import BeamLayout, resample_ranges
+from sim.sensor import resample_ranges
 
 log = logging.getLogger("pact.server.backbone")
 
@@ -131,7 +130,7 @@ class BackboneCore:
         self.image_size = cfg.image_size
         self.scan_cfg = cfg.scan
         # Any served scanner's beams, resampled onto the ones the model was trained on (nearest beam).
-        self.model_layout = BeamLayout.from_config(dataclasses.asdict(cfg.scan)) if cfg.observation == "lidar" else None
+        self.model_layout = cfg.scan.layout() if cfg.observation == "lidar" else None
         self.pairs_scans = cfg.pairs_scans  # the tokenizer reads (s_{t-1}, s_t): each robot's previous scan is kept
         # A streaming trunk (cfg.trunk == "streaming") keeps a cache per robot instead of a window
         # (server/stream.py); everything else here is the same for both.

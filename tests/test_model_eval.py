@@ -255,7 +255,7 @@ def test_a_model_of_another_scanner_drives_the_simulator_on_its_resampled_scans(
     cfg = tiny_config()
     other = PactModel(cfg.replace(scan=ScanConfig(360, cfg.scan.angle_min, 2 * cfg.scan.angle_increment)))
     policy, direct, applied = RollingPolicy(other), PactPolicy(other, heads=("policy",)), None
-    layout = BeamLayout.from_config(vars(other.cfg.scan))
+    layout = other.cfg.scan.layout()
     sim = simulator_factory(str(dataset), None)(0)
     sim.reset()
     for _ in range(5):

@@ -396,7 +396,7 @@ def test_a_model_finetunes_on_another_scanners_data_and_says_which_sensors_it_kn
     """A 720-beam model finetuned on a 360-beam RPLIDAR's data reads it resampled onto its own
     beams (as the backbone serves it), and its metrics list both sensors with their rates."""
     from sim.scanners import scanner
-    from sim.sensor import BeamLayout, resample_ranges
+    from sim.sensor import resample_ranges
 
     rplidar = scanner("rplidar-a1")
     other = rescanned(dataset, tmp_path / "rplidar", rplidar.layout(), rplidar.rate_hz)
@@ -410,8 +410,6 @@ def test_a_model_finetunes_on_another_scanners_data_and_says_which_sensors_it_kn
     assert [s["sensor"]["num_beams"] for s in sensors] == [720, 360] and sensors[1]["scan_rate_hz"] == 5.5
     (read,) = load_episodes(other, "test", scan=model.cfg.scan)
     (native,) = load_episodes(other, "test")
-    expected = resample_ranges(
-        native.ranges, rplidar.layout(), BeamLayout.from_config(dataclasses.asdict(model.cfg.scan))
-    )
+    expected = resample_ranges(native.ranges, rplidar.layout(), model.cfg.scan.layout())
     np.testing.assert_array_equal(read.ranges, expected)
     np.testing.assert_array_equal(read.ranges[:, ::2], native.ranges)  # 1-degree beams on the 0.5-degree grid

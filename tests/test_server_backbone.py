@@ -231,13 +231,12 @@ def test_extra_backbones_connect_to_the_hub_and_listen_on_their_own_port(tmp_pat
 def test_a_scan_of_another_scanner_is_resampled_onto_the_models_beams(bundle):
     """A 270-degree 1081-beam scan is served as its nearest-beam resampling onto the model's
     layout (sim.sensor.resample_ranges): the same tokens as that scan sent in the model's layout."""
-    import dataclasses
 
     from sim.scanners import scanner
-    from sim.sensor import BeamLayout, resample_ranges
+    from sim.sensor import resample_ranges
 
     hokuyo = scanner("hokuyo-utm30lx").layout()
-    model = BeamLayout.from_config(dataclasses.asdict(bundle.config.scan))
+    model = bundle.config.scan.layout()
     ranges = np.random.default_rng(3).uniform(0.5, 25.0, hokuyo.num_beams).astype(np.float32)
     native = p.Scan(0, 1, hokuyo.angle_min, hokuyo.angle_increment, hokuyo.range_min, hokuyo.range_max, ranges,
                     np.zeros(1, np.float32))  # fmt: skip
