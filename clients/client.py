@@ -182,6 +182,21 @@ class PactClient:
 
     # -- Robot side. ----------------------------------------------------------------------------
 
+    def served(self) -> bool:
+        """A backbone subscribes to this robot's scans now (Zenoh's matching status): when False,
+        a scan published now reaches no one."""
+        return self._scan_pub.matching_status.matching
+
+    def wait_served(self, timeout_s: float) -> bool:
+        """Until a backbone subscribes to this robot's scans (True) or ``timeout_s`` passes: a
+        robot starting beside the server publishes its first scan into a live pipeline."""
+        matched = threading.Event()
+        listener = self._scan_pub.declare_matching_listener(lambda status: status.matching and matched.set())
+        try:
+            return self.served() or matched.wait(timeout_s)
+        finally:
+            listener.undeclare()
+
     def publish_scan(
         self, seq: int, ranges: np.ndarray, applied_action: np.ndarray | float, stamp_ns: int | None = None
     ) -> int:

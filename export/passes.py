@@ -2,14 +2,13 @@
 
 ``point_max_channels_first``: PointNet's last point layer and max-pool (``features =
 h @ W`` on [B, N, D] -> [B, N, C], then ``amax`` over the N points) export as ``MatMul`` +
-``ReduceMax(axes=[1])``. ONNX Runtime 1.32's CPU ReduceMax is slow over that strided axis
-(about 4.9 ms of the paper tokenizer's 7.2 ms at batch 1 in an ORT profile here), and a tree of
-``Max`` over halves of the point axis, the earlier rewrite, copies the activations it halves (63%
-of an int8 tokenizer's time at 12 scans). So the product is computed transposed,
+``ReduceMax(axes=[1])``. ONNX Runtime's CPU ReduceMax is slow over that strided axis (most of
+the paper tokenizer's time in an ORT profile), and a tree of ``Max`` over halves of the point
+axis, the earlier rewrite, copies the activations it halves. So the product is computed transposed,
 ``W^T @ h^T`` -> [B, C, N], and reduced over its contiguous last axis. Each output is the same
-dot product and the same max; the tokens measured bit-identical (docs/export.md), and the
-export's parity check compares every graph with PyTorch anyway. Training keeps the [B, N, C]
-layout, which PyTorch runs faster (1.3-1.5x for a forward + backward step of the tokenizer).
+dot product and the same max; the tokens measured bit-identical (docs/journal/export.md), and
+the export's parity check compares every graph with PyTorch anyway. Training keeps the [B, N, C]
+layout, which PyTorch runs faster.
 """
 
 from __future__ import annotations

@@ -12,8 +12,8 @@ from model.data import mapped_steps
 from model.modeling_pact import PactModel
 from model.training import PactLosses
 
-# The candidates timed for docs/model.md: the paper's model, the chosen `small`, and the knobs
-# that were tried one at a time on the way there.
+# The candidates timed for the preset table (docs/journal/model.md): the paper's model, the chosen
+# `small`, and the knobs that were tried one at a time on the way there.
 CANDIDATES: dict[str, PactConfig] = {
     "paper": preset("paper"),
     "small (K=8, stride 4, PointNet 32-64-128)": preset("small"),

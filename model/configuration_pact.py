@@ -71,6 +71,15 @@ class ScanConfig:
         return BeamLayout.from_config(dataclasses.asdict(self))
 
 
+# Fields that were measured and not adopted: kept so the studies that tried them reproduce, tagged
+# in `pact train --help` and warned about when set (model/cli/). Field -> where it was measured.
+EXPERIMENTAL: dict[str, str] = {
+    "policy_bins": "docs/journal/model.md, 'A binned policy head'",
+    "state_target": "docs/results/transfer.md, 'The fix tried: predicting the next scan'",
+    "tokenizer_init": "docs/results/transfer.md, a control for the well-scaled random trunk",
+}
+
+
 @dataclass(frozen=True)
 class PactConfig:
     """Everything needed to build a PACT model; the checkpoint and the bundle both store it."""
@@ -323,7 +332,8 @@ class PactConfig:
 PAPER = PactConfig(preset="paper").validate()
 
 # CPU-friendly preset for the default checked-in model, chosen by timing a full training step
-# (batch 32, every loss) on this 2-core machine; docs/model.md has the table. The tokenizer is
+# (batch 32, every loss) on a 2-core machine (`pact train bench`; the table is in
+# docs/journal/model.md). The tokenizer is
 # almost all of the cost (it runs on B*K scans), so: every 4th beam (180 points, 2 deg apart),
 # a narrow PointNet (32-64-128, then 128), and K = 8 (0.6 s of history at 13 Hz). The trunk
 # keeps the paper's width (128) with 3 layers, the paper's smallest deployed depth.
@@ -340,9 +350,9 @@ SMALL = PactConfig(
 
 # CPU preset for the Habitat stand-in (sim/habitat/): first-person RGB and the four discrete
 # actions. Habitat's 224x224 frames are scaled down to 64x64 and the ResNet-18 to stage widths
-# 16-32-64-128 (base 16): on this shared 2-core machine a joint training step (batch 32, K = 8,
-# so 256 frames) took ~1-3 s at base 16 and 2-4x that at base 24-32, and the ResNet is nearly all
-# of it; 64x64 still shows the goal pillar and wall edges a few metres out. The trunk is `small`'s
+# 16-32-64-128 (base 16): the ResNet is nearly all of a joint training step's cost, and a wider
+# base multiplies it (docs/journal/model.md); 64x64 still shows the goal pillar and wall edges a
+# few metres out. The trunk is `small`'s
 # (3 layers, 128 wide, K = 8). One forward step is 0.25 m and a turn 10 deg, so the odometry
 # head's units are those (dy is always 0 for this agent).
 RGB_SMALL = PactConfig(

@@ -53,10 +53,8 @@ log = logging.getLogger("pact.server.backbone")
 
 ACTIVE_WINDOW_NS = 1_000_000_000  # a robot counts as "active" for batching this long after its last scan
 
-# Scans per tokenizer call unless set, by variant. fp32 (ONNX Runtime, the default model's
-# tokenizer): per scan, a call of 8 takes 0.47x and a call of 16 0.44x the time of a call of 1.
-# bf16 (AOTInductor): a call of 4 takes 0.6x per scan of a call of 1, and served at 3 layers
-# with 25 robots it missed 301-627 of 3250 deadlines against 2063-2950. int8: not measured.
+# Scans per tokenizer call unless set, by variant: as many as batching still makes cheaper per
+# scan, and no more (docs/journal/export.md, docs/journal/serving.md "The bf16 variant, served").
 DEFAULT_MAX_TOKENIZE = {"fp32": 16, "int8": 1, "bf16": 4}
 
 
@@ -70,9 +68,9 @@ class BackboneConfig:
     session_ttl_s: float = 5.0
     max_gap: int = 3
     threads: int = 1  # per graph; the two threads already use both cores, more only contend
-    # The trunk thread tokenizes pending scans when it has no trunk work. Off by default: at 3
-    # layers, 25 robots (overloaded) it answered 7x more scans, but at 12 robots (keeping up) it
-    # turned 2 misses in 1560 into 126: two busy threads starve the heads of the second core.
+    # The trunk thread tokenizes pending scans when it has no trunk work. Off by default: it helps
+    # only an overloaded backbone, and a keeping-up one then starves the heads of the second core
+    # (docs/journal/serving.md, "Measured on a quiet machine").
     trunk_tokenizes: bool = False
     queue_size: int = 4096
     # A robot's scans beyond this rate (bursts of one second's worth) are rejected as
@@ -494,7 +492,7 @@ def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, 
     digest = bundle.manifest_sha256
     warm_up(core)
     # Move the start-up objects (modules, ORT and Zenoh bindings) out of the collector's sight: a
-    # full collection over them took 3-5 ms here, a pause in whichever scan's path it falls.
+    # full collection over them is a pause of milliseconds in whichever scan's path it falls.
     gc.freeze()
     me = instance_id("backbone")
     members = Members(me)

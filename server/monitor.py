@@ -48,8 +48,8 @@ DRAIN_EVERY_S = 0.05  # how often the monitor takes the messages queued since it
 def percentiles(values: np.ndarray, quantiles: tuple[float, ...] = (0.50, 0.95, 0.99)) -> list[float]:
     """``np.percentile``'s default (linear) percentiles of a 1-D array, from one sort.
 
-    The status makes one call per robot and stage every second (450 at 25 robots); np.percentile
-    spends ~0.2 ms a call on its own machinery here, which made the status 84 ms of a core.
+    The status makes one call per robot and stage every second (450 at 25 robots), and
+    np.percentile's own per-call machinery, not the sorting, was most of the status's CPU.
     """
     a = np.sort(values)
     positions = np.asarray(quantiles) * (a.size - 1)

@@ -185,8 +185,8 @@ def declare_fast_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
     """A publisher for latency-critical outputs: BLOCK so nothing is silently dropped on
     loopback, real-time priority. Not express: Zenoh's batching sends a lone message at once
     anyway, and under load it coalesces the puts a head makes for many robots into fewer
-    writes (100 robots: heads and robots 10 % less CPU, one robot's p99 no worse;
-    docs/loadtest.md)."""
+    writes (less CPU for heads and robots at 100 robots, no worse p99: docs/journal/serving.md,
+    "Fewer, larger messages")."""
     import zenoh
 
     return session.declare_publisher(

@@ -58,7 +58,4 @@ def frame(rng: np.random.Generator, size: int = SIZE) -> np.ndarray:
 class ImageFleet(RobotFleet):
     """RobotFleet whose robots publish on ``pact/<robot>/image`` instead of ``.../scan``."""
 
-    def add(self, robot: str) -> None:
-        super().add(robot)
-        self.publishers.pop(robot).undeclare()
-        self.publishers[robot] = self.session.declare_publisher(p.image_key(robot))
+    input_key = staticmethod(p.image_key)

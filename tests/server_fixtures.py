@@ -43,6 +43,29 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def wait_listening(endpoint: str, timeout: float, what: str) -> None:
+    """Until ``tcp/HOST:PORT`` (or ``tls/...``) accepts a connection."""
+    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+
+    def accepts() -> bool:
+        try:
+            socket.create_connection((host, int(port)), timeout=1).close()
+            return True
+        except OSError:
+            return False
+
+    wait_until(accepts, timeout, what)
+
+
+STRAY_WINDOW_S = 0.5
+
+
+def watch_for_strays() -> None:
+    """Give outputs still in flight (a doubled action, a late reply) ``STRAY_WINDOW_S`` to land
+    before a test counts them: an output that must not come cannot be waited for."""
+    time.sleep(STRAY_WINDOW_S)
+
+
 def wait_until(condition, timeout: float, what: str, every: float = 0.05):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -111,12 +134,12 @@ class Stack:
             raise AssertionError(f"{name} did not stop within 20 s of SIGTERM; log: {self.log(name)[-3000:]}") from None
 
     def start_all(self, heads: tuple[str, ...] = p.HEAD_KINDS) -> None:
-        if "router" in self.plan.names():
-            self.start("router")
-            time.sleep(0.3)
-        for name in self.plan.backbone_names():
+        # The hub (the router, or else the first backbone) listens before anyone connects to it.
+        hub, *rest = [n for n in ("router", *self.plan.backbone_names()) if n in self.plan.names()]
+        self.start(hub)
+        wait_listening(self.endpoint, 60, f"the {hub} to listen on {self.endpoint}")
+        for name in rest:
             self.start(name)
-            time.sleep(0.3)
         for name in (*heads, "monitor", "gateway"):
             self.start(name)
         wait_until(self.healthy, 60, "every server to be alive (see the logs in " + str(self.tmp) + ")", 0.3)
@@ -129,6 +152,19 @@ class Stack:
             return httpx.get(f"{self.url}/healthz", timeout=2).status_code == 200
         except httpx.HTTPError:
             return False
+
+    def fleet(self, robots: list[str] = (), kind: type[RobotFleet] | None = None) -> RobotFleet:
+        """A test fleet (``kind``, default :class:`RobotFleet`) linked to every running server, so
+        that its subscriptions reach them all."""
+        fleet = (kind or RobotFleet)(self.endpoint, [])
+        servers = 1 if "router" in self.procs else len(self.procs)
+        wait_until(lambda: fleet.links() >= servers, 60, f"the fleet's links to {servers} servers")
+        served = {k for name, kinds in self.plan.head_processes().items() if name in self.procs for k in kinds}
+        if kind is None and served:  # (an image fleet's robots cannot send scans)
+            fleet.handshake(tuple(p.HEAD_OUTPUT_TOPICS[k] for k in sorted(served)))
+        for robot in robots:
+            fleet.add(robot)
+        return fleet
 
     @property
     def url(self) -> str:
@@ -152,6 +188,8 @@ def make_scan(seq: int, rng: np.random.Generator, beams: int = 720, action: floa
 class RobotFleet:
     """One Zenoh session publishing scans for some robots and recording every output they get."""
 
+    input_key = staticmethod(p.scan_key)  # where a robot's sensor data goes
+
     def __init__(self, endpoint: str, robots: list[str]):
         import zenoh
 
@@ -163,13 +201,40 @@ class RobotFleet:
         for robot in robots:
             self.add(robot)
 
-    def add(self, robot: str, topics: tuple[str, ...] = ("action", "pose", "map", "error", "embedding")) -> None:
-        """Publish ``robot``'s scans and record what it gets on ``topics``."""
+    def add(
+        self, robot: str, topics: tuple[str, ...] = ("action", "pose", "map", "error", "embedding"), wait: bool = True
+    ) -> None:
+        """Publish ``robot``'s scans and record what it gets on ``topics``; ``wait``: until a
+        backbone subscribes to them (the subscriptions, declared first, have reached the servers
+        this session links to)."""
         for topic in topics:
             self.subscribers.append(
                 self.session.declare_subscriber(f"pact/{robot}/{topic}", self._record(robot, topic))
             )
-        self.publishers[robot] = self.session.declare_publisher(f"pact/{robot}/scan")
+        publisher = self.publishers[robot] = self.session.declare_publisher(self.input_key(robot))
+        if wait:
+            wait_until(lambda: publisher.matching_status.matching, 60, f"a backbone subscribed to {publisher.key_expr}")
+
+    def handshake(self, topics: tuple[str, ...] = ("action", "pose", "map"), timeout: float = 30) -> None:
+        """Until a probe robot gets an output on each of ``topics``: the servers have this session's
+        links on their side too (a link counted here is not yet one the heads route over, and a
+        fresh session's first outputs were lost without this)."""
+        robot, seq = f"probe-{self.session.info.zid()}"[:40], 0
+        self.add(robot)
+        rng = np.random.default_rng(0)
+
+        def answered() -> bool:
+            nonlocal seq
+            self.put(robot, p.encode_scan(make_scan(seq, rng)))
+            seq += 1
+            return all(self.count(robot, t) for t in topics)
+
+        wait_until(answered, timeout, f"a probe robot's first {'/'.join(topics)}", every=0.1)
+
+    def links(self) -> int:
+        """How many Zenoh sessions (peers and routers) this one has a link to."""
+        info = self.session.info
+        return len(list(info.peers_zid())) + len(list(info.routers_zid()))
 
     def _record(self, robot: str, topic: str):
         def callback(sample) -> None:
@@ -207,11 +272,9 @@ class Driver:
         self.fleet, self.rng, self.seq, self.sent = fleet, np.random.default_rng(seed), {}, {}
 
     def scans(self, robots: list[str], rounds: int, rate_hz: float = 13.0) -> None:
-        new = [r for r in robots if r not in self.fleet.publishers]
-        for robot in new:
-            self.fleet.add(robot)
-        if new:
-            time.sleep(0.3)  # let the new subscriptions reach the servers
+        for robot in robots:
+            if robot not in self.fleet.publishers:
+                self.fleet.add(robot)
         for _ in range(rounds):
             for robot in robots:
                 seq = self.seq.get(robot, 0)
@@ -225,7 +288,15 @@ class Driver:
         def done():
             return all(self.fleet.count(r, t) >= self.seq[r] for r in robots for t in topics)
 
-        wait_until(done, timeout, f"{topics} for every scan of {robots}")
+        try:
+            wait_until(done, timeout, f"{topics} for every scan of {robots}")
+        except AssertionError as e:
+            missing = {
+                (r, t): sorted(set(range(self.seq[r])) - {m.seq for m in self.fleet.outputs(r, t)})
+                for r in robots
+                for t in topics
+            }
+            raise AssertionError(f"{e}; missing seqs: { {k: v for k, v in missing.items() if v} }") from None
 
 
 def parse_metrics(text: str) -> dict[tuple[str, frozenset], float]:

@@ -5,6 +5,8 @@ rather than scraped from the --help text; the help texts that name a default are
 from __future__ import annotations
 
 import dataclasses
+import subprocess
+import sys
 
 import pytest
 import typer.main
@@ -111,3 +113,26 @@ def test_training_options_defaults_are_train_settings_or_the_clis_own(mode):
         assert params["stream_prefix"].default == settings["stream_prefix"]
     assert f"(default {PEAK_LR[mode]})" in params["lr"].help
     assert float(PEAK_LR[mode]) == TrainSettings(mode, "d", "o").base_lr
+
+
+def test_experimental_knobs_are_tagged_and_warned_about_and_a_missing_dataset_is_one_line(tmp_path):
+    """Each field of EXPERIMENTAL is tagged in `pact train joint --help`; setting one warns (one run
+    checks that and the error for a dataset that is not there)."""
+    from model.cli.options import CONFIG_FIELD, experimental_note, training_options
+    from model.configuration_pact import EXPERIMENTAL
+
+    flags = {name for name, field in CONFIG_FIELD.items() if field in EXPERIMENTAL}
+    assert {CONFIG_FIELD[n] for n in flags} == set(EXPERIMENTAL)  # every one has an option
+    helps = {o.name: o.default.help for o in training_options("joint")}
+    for name in flags:
+        assert helps[name].startswith("Experimental, measured and not adopted ("), name
+        assert experimental_note(name)[len("experimental") :] in helps[name], name
+    run = subprocess.run(
+        [sys.executable, "-m", "pact", "train", "joint", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "o"),
+         "--policy-bins", "27"], capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert "warning: --policy-bins is experimental, measured and not adopted" in run.stderr
+    # A missing dataset is the user's mistake: one line and exit code 2, no traceback, no run left.
+    assert run.returncode == 2 and "Traceback" not in run.stderr, run.stderr[-2000:]
+    assert run.stderr.strip().splitlines()[-1] == f"error: {tmp_path / 'none'} is not a dataset: no meta.json"
+    assert not (tmp_path / "o").exists()

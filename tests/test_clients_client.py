@@ -8,9 +8,11 @@ import time
 import numpy as np
 import pytest
 from clients_fixtures import Responder
+from server_fixtures import free_port
 
 from clients.client import AsyncPactClient, PactClient
 from server import protocol
+from server.transport import ZenohOptions
 
 RANGES = np.full(720, 3.0, dtype=np.float32)
 
@@ -47,6 +49,14 @@ def test_publish_and_wait_for_each_output(responder):
         assert scan.action.tolist() == [pytest.approx(0.1)] and scan.num_beams == 720
         assert scan.sent_ns == sent
         assert client.latest("action").seq >= 7
+
+
+def test_served_says_whether_a_backbone_takes_the_scans(responder):
+    with PactClient("r1", responder.client_options()) as client:
+        assert client.wait_served(10) and client.served()
+    alone = ZenohOptions(listen=[f"tcp/127.0.0.1:{free_port()}"])
+    with PactClient("r1", alone) as client:
+        assert not client.wait_served(0.2) and not client.served()
 
 
 def test_wait_times_out_without_an_answer():

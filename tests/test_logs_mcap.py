@@ -16,7 +16,7 @@ from clients_fixtures import Responder
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from model_fixtures import record
-from server_fixtures import Driver, RobotFleet, Stack, small_bundle, wait_until  # noqa: F401
+from server_fixtures import Driver, RobotFleet, Stack, small_bundle, wait_until, watch_for_strays  # noqa: F401
 
 from clients.client import PactClient
 from clients.logs.export import START_NS, export_episode
@@ -109,18 +109,19 @@ def test_a_recording_of_the_real_serving_stack_holds_what_the_robot_sent_and_got
     the robot sent or the reply it got, at that scan's stamp, once."""
     stack, out = Stack(small_bundle, tmp_path), tmp_path / "run.mcap"
     stack.start_all()
-    fleet = RobotFleet(stack.endpoint, ["car"])
+    fleet = stack.fleet(["car"])
+    links = fleet.links()
     try:
         recorder = subprocess.Popen(
             [sys.executable, "-m", "pact", "data", "record", "--robot", "car", "--out", str(out),
              "--connect", stack.endpoint], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )  # fmt: skip
         wait_until(lambda: list(tmp_path.glob(".tmp-run.mcap-*")), 60, "the recorder to start")
-        time.sleep(1.0)  # its subscriptions reach the stack
+        wait_until(lambda: fleet.links() > links, 60, "the recorder's link (its subscriptions reach the robot)")
         driver = Driver(fleet)
         driver.scans(["car"], 30)
         driver.wait_outputs(["car"], timeout=60)
-        time.sleep(0.5)  # the recorder gets the last replies as the robot did
+        watch_for_strays()  # the recorder gets the last replies as the robot did
         recorder.send_signal(signal.SIGINT)  # Ctrl-C finishes the file
         printed, err = recorder.communicate(timeout=60)
         replies = {t: {m.stamp_ns: m for m in fleet.outputs("car", t)} for t in ("action", "pose", "map")}

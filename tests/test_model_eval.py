@@ -29,11 +29,6 @@ from model.modeling_pact import PactModel
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory) -> Path:
-    return record(tmp_path_factory.mktemp("data") / "ds", episodes=20, max_steps=60)
-
-
-@pytest.fixture(scope="module")
 def model():
     torch.manual_seed(0)
     return PactModel(tiny_config()).eval()

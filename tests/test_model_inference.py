@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from model_fixtures import record, tiny_config
+from model_fixtures import tiny_config
 
 from model.data import load_episodes
 from model.evaluation import rolling_outputs, tokenize_all
@@ -20,8 +20,8 @@ REPO = Path(__file__).resolve().parent.parent
 
 
 @pytest.fixture(scope="module")
-def episode(tmp_path_factory):
-    return load_episodes(record(tmp_path_factory.mktemp("data") / "ds", episodes=20, max_steps=60), "val")[0]
+def episode(dataset):
+    return load_episodes(dataset, "val")[0]
 
 
 @pytest.fixture(scope="module")

@@ -7,9 +7,8 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import pytest
 import torch
-from model_fixtures import record, tiny_config
+from model_fixtures import tiny_config
 
 from model.checkpoint import save_checkpoint
 from model.data import load_episodes, pose_deltas
@@ -41,11 +40,6 @@ def test_ridge_reads_a_linear_target_and_nothing_from_noise():
     assert all(abs(r2) < 0.03 for r2 in noise["r2"])
     # No predictive power: the read-out's error is the target's own spread.
     assert all(abs(v / s - 1) < 0.02 for s, v in zip(noise["target_std"], noise["rmse"], strict=True))
-
-
-@pytest.fixture(scope="module")
-def dataset(tmp_path_factory) -> Path:
-    return record(tmp_path_factory.mktemp("data") / "ds", episodes=20, max_steps=60)
 
 
 def test_features_are_those_of_their_step(dataset):

@@ -3,12 +3,10 @@ episode's previous scan (the first paired with itself), and it trains. Served: t
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
-from model_fixtures import fit_one_batch, record, tiny_config
+from model_fixtures import fit_one_batch, tiny_config
 
 from model.configuration_pact import ConfigError, PactConfig, ScanConfig
 from model.data import WindowDataset, load_episodes
@@ -16,11 +14,6 @@ from model.evaluation import tokenize_all
 from model.modeling_pact import PactModel, ScanPairTokenizer
 from model.observations import tokenizer_inputs
 from model.training import PactLosses
-
-
-@pytest.fixture(scope="module")
-def dataset(tmp_path_factory) -> Path:
-    return record(tmp_path_factory.mktemp("data") / "ds", episodes=20, max_steps=60)
 
 
 def _model(**overrides) -> PactModel:

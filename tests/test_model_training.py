@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from model_fixtures import fit_one_batch, record, tiny_config
+from model_fixtures import fit_one_batch, tiny_config
 from safetensors.torch import load_file
 
 from model.checkpoint import load_checkpoint
@@ -31,11 +31,6 @@ from model.training import (
     validation_windows,
     variance_floor,
 )
-
-
-@pytest.fixture(scope="module")
-def dataset(tmp_path_factory) -> Path:
-    return record(tmp_path_factory.mktemp("data") / "ds", episodes=20, max_steps=60)
 
 
 def test_pose_deltas_integrate_back_to_the_trajectory():

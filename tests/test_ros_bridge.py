@@ -20,7 +20,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import pytest
 from ros_fixtures import RosRobot, isolate_ros, stamp_of
-from server_fixtures import ROOT, Stack, wait_until
+from server_fixtures import ROOT, Stack, wait_until, watch_for_strays
 
 pytest.importorskip("rclpy", reason="the ROS 2 wheels are installed by `make install` (the ros extra)")
 
@@ -132,7 +132,7 @@ def test_the_car_drives_on_cmd_vel_with_odometry_and_map_in_ros_conventions(worl
     assert drive.answered >= 0.9 * drive.steps
 
     # Odometry: REP 105 frames, and the pose is the car's motion since the first scan.
-    time.sleep(0.3)
+    watch_for_strays()
     odometry = [m for _, m in robot.messages("pact/odom")]
     assert {(m.header.frame_id, m.child_frame_id) for m in odometry} == {("odom", "base_link")}
     errors = []

@@ -7,7 +7,7 @@ import time
 
 import httpx
 import pytest
-from server_fixtures import Driver, RobotFleet, Stack, post_predict, scrape, small_bundle, wait_until  # noqa: F401
+from server_fixtures import Driver, RobotFleet, Stack, post_predict, scrape, small_bundle, wait_until, watch_for_strays  # noqa: F401
 
 from server.ownership import rendezvous_owner
 
@@ -23,14 +23,14 @@ def live_backbones(stack: Stack) -> set[str]:
 def test_two_backbones_split_the_robots_and_one_takes_over_when_the_other_is_killed(small_bundle, tmp_path):  # noqa: F811
     stack = Stack(small_bundle, tmp_path, backbones=2)
     stack.start_all()
-    fleet = RobotFleet(stack.endpoint, [])
+    fleet = stack.fleet([])
     try:
         wait_until(lambda: len(live_backbones(stack)) == 2, 30, "two live backbones")
         live = live_backbones(stack)
         d = Driver(fleet, seed=23)
         d.scans(ROBOTS, 10)
         d.wait_outputs(ROBOTS, topics=("embedding", "action"))
-        time.sleep(0.3)
+        watch_for_strays()
         owner = {r: rendezvous_owner(r, live) for r in ROBOTS}
         assert set(owner.values()) == live  # both backbones serve some robots
         for r in ROBOTS:
@@ -58,7 +58,7 @@ def test_two_backbones_split_the_robots_and_one_takes_over_when_the_other_is_kil
         load = threading.Thread(target=d.scans, args=(ROBOTS, 13 * 14))
         load.start()
         try:
-            time.sleep(1.5)
+            wait_until(lambda: min(d.seq.values()) >= 10 + 20, 30, "20 more rounds of scans (1.5 s) before the kill")
             killed = time.monotonic()
             stack.stop("backbone", sig="kill")
             at_kill = dict(d.seq)  # the next scan each robot sends
@@ -79,7 +79,7 @@ def test_two_backbones_split_the_robots_and_one_takes_over_when_the_other_is_kil
             rejoined = live_backbones(stack)
         finally:
             load.join()
-        time.sleep(0.3)
+        watch_for_strays()
         for r in ROBOTS:
             seqs = [a.seq for a in fleet.outputs(r, "action")]
             assert seqs == sorted(set(seqs)), f"{r}: doubled or reordered actions {seqs}"

@@ -6,7 +6,7 @@ import time
 import numpy as np
 import pytest
 from export_fixtures import needs_cxx, variant_bundle  # noqa: F401 - pytest fixture
-from server_fixtures import RobotFleet, Stack, make_scan, wait_until
+from server_fixtures import Stack, make_scan, wait_until
 
 from export.bundle import load_bundle
 from export.optimize import VARIANT_MIN_COSINE, cosine_rows
@@ -21,10 +21,9 @@ def test_a_bf16_backbone_serves_embeddings_close_to_fp32(variant_bundle, tmp_pat
     stack.start("backbone")
     wait_until(lambda: "(bf16, K=" in stack.log("backbone"), 60, "the backbone to load the bf16 graphs")
     stack.start("policy")  # peers connect to the backbone's endpoint, so they start once it listens
-    fleet = RobotFleet(stack.endpoint, ["r1"])
+    fleet = stack.fleet(["r1"])
     try:
         wait_until(lambda: "serving" in stack.log("policy"), 60, "the policy head")
-        time.sleep(1.0)  # let the subscriptions meet
         rng = np.random.default_rng(3)
         scans = [make_scan(seq, rng, action=0.01 * seq) for seq in range(12)]
         for scan in scans:

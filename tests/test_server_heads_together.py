@@ -7,10 +7,10 @@ import time
 import httpx
 import numpy as np
 import pytest
-from server_fixtures import Driver, RobotFleet, Stack, post_predict, small_bundle, wait_until  # noqa: F401
+from server_fixtures import Driver, RobotFleet, Stack, post_predict, small_bundle, wait_until, watch_for_strays  # noqa: F401
 
 from export.bundle import manifest_config, read_manifest
-from server.ownership import rendezvous_owner
+from server.ownership import JOIN_GRACE_S, rendezvous_owner
 
 pytestmark = pytest.mark.timeout(150)
 
@@ -26,17 +26,18 @@ def test_one_process_of_all_heads_serves_beside_a_separate_replica(small_bundle,
         stack.start_all(heads=("heads",))
         stack.start("policy")  # a second policy replica, a process of its own
         wait_until(lambda: len(heads_of(stack)["policy"]) == 2, 30, "two policy replicas")
+        time.sleep(JOIN_GRACE_S)  # the joiner owns nothing in its grace (by design: outputs lost there)
         live = heads_of(stack)
         assert len(live["odometry"]) == len(live["mapping"]) == 1
 
         # 12 robots: each gets one action per scan from its rendezvous owner among the two policy
         # replicas, and a pose and a map for every scan from the combined process.
-        fleet = RobotFleet(stack.endpoint, [])
+        fleet = stack.fleet([])
         robots = [f"t{i}" for i in range(12)]
         d = Driver(fleet, seed=21)
         d.scans(robots, 10)
         d.wait_outputs(robots)
-        time.sleep(0.3)
+        watch_for_strays()
         policy = set(live["policy"])
         for r in robots:
             actions = fleet.outputs(r, "action")

@@ -31,7 +31,7 @@ def stack(rgb_bundle, tmp_path_factory):  # noqa: F811
 
 @pytest.fixture
 def fleet(stack):
-    f = ImageFleet(stack.endpoint, [])
+    f = stack.fleet([], kind=ImageFleet)
     yield f
     f.close()
 
@@ -45,7 +45,6 @@ def send(fleet: ImageFleet, robot: str, seq: int, pixels: np.ndarray, action, en
 
 def test_an_rgb_robot_gets_a_discrete_action_pose_and_map(stack, fleet):
     fleet.add("cam")
-    time.sleep(0.3)  # let the subscriptions reach the servers
     rng = np.random.default_rng(0)
     applied = None
     for seq in range(12):
@@ -82,7 +81,6 @@ def test_an_rgb_robot_gets_a_discrete_action_pose_and_map(stack, fleet):
 def test_bad_frames_are_rejected_with_a_reason_while_a_good_robot_is_served(stack, fleet):
     for robot in ("good", "bad"):
         fleet.add(robot)
-    time.sleep(0.3)
     rng = np.random.default_rng(1)
     good = frame(rng)
     bad = [
@@ -113,12 +111,11 @@ def test_scans_do_not_reach_an_rgb_backbone(stack, fleet):
 
     fleet.add("lidar")
     scan_pub = fleet.session.declare_publisher(p.scan_key("lidar"))
-    time.sleep(0.3)
     scan_pub.put(p.encode_scan(make_scan(0, np.random.default_rng(2))))
     fleet.add("after")
-    time.sleep(0.3)
     send(fleet, "after", 0, frame(np.random.default_rng(3)), None)
     wait_until(lambda: fleet.count("after", "action") >= 1, 15, "the next rgb robot's action")
+    assert not scan_pub.matching_status.matching  # no server subscribes to scans at all
     assert fleet.count("lidar", "action") == 0 and fleet.count("lidar", "error") == 0
     scan_pub.undeclare()
 

@@ -39,11 +39,15 @@ def test_backbone_and_head_as_clients_of_a_router(small_bundle, tmp_path):  # no
     try:
         alive = lambda: {str(r.ok.key_expr).split("/")[2] for r in robot.liveliness().get("pact/alive/**") if r.ok}  # noqa: E731
         wait_until(lambda: {"backbone", "head"} <= alive(), 60, "backbone and head behind the router", 0.3)
+        rng = np.random.default_rng(0)
+        probe = []  # a first robot's scans until it is answered: the route through the router is up
+        robot.declare_subscriber(p.output_key("near", "policy"), lambda s: probe.append(s))
+        wait_until(
+            lambda: robot.put(p.scan_key("near"), p.encode_scan(make_scan(0, rng))) or probe, 30, "a first action"
+        )
         actions = []
         sub = robot.declare_subscriber(p.output_key("far", "policy"), lambda s: actions.append(s.payload.to_bytes()))
         pub = robot.declare_publisher(p.scan_key("far"))
-        time.sleep(0.5)
-        rng = np.random.default_rng(0)
         for seq in range(10):
             pub.put(p.encode_scan(make_scan(seq, rng)))
             time.sleep(1 / 13)

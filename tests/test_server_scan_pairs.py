@@ -14,7 +14,7 @@ import pytest
 import torch
 from export_fixtures import small_model
 from model_fixtures import record
-from server_fixtures import Driver, RobotFleet, Stack, make_scan
+from server_fixtures import Driver, Stack, make_scan
 
 from export.bundle import load_bundle
 from export.exporter import export_bundle
@@ -87,7 +87,7 @@ def test_the_backbone_pairs_each_robots_scans_across_the_window_and_a_reset(mode
 def test_a_served_robot_gets_the_actions_pact_policy_computes_in_process(model, bundle_dir, tmp_path):
     stack = Stack(bundle_dir, tmp_path)
     stack.start_all()
-    fleet = RobotFleet(stack.endpoint, [])
+    fleet = stack.fleet([])
     try:
         driver = Driver(fleet, seed=3)
         steps = model.cfg.context_steps + 4  # past a full window, so pairs roll with it

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 from export_fixtures import small_model
-from server_fixtures import Driver, RobotFleet, Stack, make_scan, post_predict
+from server_fixtures import Driver, Stack, make_scan, post_predict
 
 from server import protocol as p
 from server.backbone import BackboneConfig, BackboneCore, warm_up
@@ -195,7 +195,7 @@ def test_a_robot_gets_actions_poses_and_maps_from_a_streaming_stack(streaming, t
     stack = Stack(streaming[1], tmp_path)
     stack.start_all()
     try:
-        fleet = RobotFleet(stack.endpoint, [])
+        fleet = stack.fleet([])
         try:
             d = Driver(fleet)
             d.scans(["solo"], 20)

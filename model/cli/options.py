@@ -19,7 +19,7 @@ from typing import Any
 
 import typer
 
-from model.configuration_pact import PactConfig
+from model.configuration_pact import EXPERIMENTAL, PactConfig
 
 DATA_HELP = "dataset directory recorded by `pact sim record` (meta.json + episodes/)"
 NOISE_HELP = (
@@ -77,7 +77,16 @@ def settings_defaults() -> dict[str, Any]:
     return defaults
 
 
+def experimental_note(name: str) -> str | None:
+    """Why option ``name`` is experimental (measured, not adopted; :data:`EXPERIMENTAL`), else None."""
+    where = EXPERIMENTAL.get(CONFIG_FIELD.get(name, ""))
+    return f"experimental, measured and not adopted ({where})" if where else None
+
+
 def _option(name: str, annotation: type, default: Any, *decls: str, **kwargs: Any) -> inspect.Parameter:
+    note = experimental_note(name)
+    if note:
+        kwargs["help"] = f"{note[0].upper()}{note[1:]}: {kwargs['help']}"
     return inspect.Parameter(
         name, inspect.Parameter.KEYWORD_ONLY, default=typer.Option(default, *decls, **kwargs), annotation=annotation
     )

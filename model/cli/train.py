@@ -15,7 +15,7 @@ from typing import Any
 import typer
 
 from model.cli.evaluate import load_run, store_eval
-from model.cli.options import CONFIG_FIELD, LOOP_FIELDS, command, option_flag, training_options
+from model.cli.options import CONFIG_FIELD, LOOP_FIELDS, command, experimental_note, option_flag, training_options
 from sim.cli_options import (
     DATASET_OUT,
     DROPOUT,
@@ -38,6 +38,9 @@ def _model_config(o: dict[str, Any]):
     from model.configuration_pact import preset
 
     overrides = {field: o[name] for name, field in CONFIG_FIELD.items() if o.get(name) is not None}
+    for name in CONFIG_FIELD:
+        if o.get(name) is not None and (note := experimental_note(name)):
+            typer.echo(f"warning: --{name.replace('_', '-')} is {note}", err=True)
     return preset(o["preset_name"], **overrides)
 
 
@@ -74,7 +77,15 @@ def _run(settings, cfg, o: dict[str, Any]) -> None:
     except ValueError as err:
         typer.echo(f"error: {err}", err=True)
         raise typer.Exit(code=2) from None
-    run = train(settings, cfg)
+    from model.checkpoint import CheckpointError
+    from model.configuration_pact import ConfigError
+    from sim.dataset import DatasetError
+
+    try:  # data, an --init run or a config that cannot be used: found as training opens them
+        run = train(settings, cfg)
+    except (DatasetError, ConfigError, CheckpointError) as err:
+        typer.echo(f"error: {err}", err=True)
+        raise typer.Exit(code=2) from None
     if int(os.environ.get("RANK", "0")) != 0:
         return
     if o.get("evaluate"):

@@ -134,8 +134,8 @@ def reproduce(
     """Run (or resume) every unit into ``out``/data, then write ``out``/REPORT.md and figures.
 
     ``threads``: PyTorch intra-op threads. One by default: on a shared 2-core machine a 2-thread
-    step spends most of its time waiting for its descheduled twin (measured at load average 7:
-    1.05 s per `small` training step with 1 thread, 5.2 s with 2)."""
+    step spends most of its time waiting for its descheduled twin (several times slower than
+    one thread under load)."""
     import torch
 
     from pact.reproduce.report import write_report

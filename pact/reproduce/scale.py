@@ -94,9 +94,8 @@ RGB_TINY = dataclasses.replace(
 # The Habitat rows at CPU scale: the 400-episode DART recording of data/rgb_office_dart2_400
 # (expert labels, 20% random executed moves), data sizes in the paper's 800 : 2400 : 8000 ratio,
 # only the default depth and K (no depth / K sweep, prompting or attention for rgb). Steps sized so
-# the whole run takes under ~1 h on one thread of the loaded 2-core machine: a full rgb_small step
-# (batch 32 = 256 frames) measured 0.45-1.1 s wall at load average 2-3, a frozen-backbone step
-# 0.1-0.19 s, held-out evaluation ~0.25 s per 100-step trajectory.
+# the whole run takes under ~1 h on one thread of a loaded 2-core machine, from timed rgb_small
+# training steps, frozen-backbone steps and held-out evaluations.
 RGB_DEFAULT = Scale(
     name="default", episodes=400, max_episode_steps=500, min_goal_distance=3.0, data_sizes=(40, 120, 360),
     pretrain_steps=400, finetune_steps=120, joint_steps=400, finetune_lr=6e-4, curve_points=4,
