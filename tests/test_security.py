@@ -26,12 +26,23 @@ import httpx
 import numpy as np
 import pytest
 import zenoh
-from server_fixtures import ROOT, Stack, free_port, make_scan, post_predict, small_bundle, wait_until  # noqa: F401
+from server_fixtures import (  # noqa: F401
+    ROOT,
+    Stack,
+    free_port,
+    make_scan,
+    post_predict,
+    scrape,
+    small_bundle,
+    wait_until,
+    watch_for_strays,
+)
 from typer.testing import CliRunner
 
 from clients.client import PactClient
 from pact.cli import build_app
 from server import protocol as p
+from server.ownership import rendezvous_owner
 from server.security.layout import SecurityDir
 from server.transport import ZenohOptions, zenoh_config
 
@@ -147,7 +158,8 @@ def test_a_robot_is_served_and_cannot_touch_another_robots_keys(secure):
         # r1's own session, used as an attacker: r2's keys, and everything under pact/.
         spy = Recorder(r1.session, [p.output_key("r2", "policy"), p.output_key("r2", "odometry"), "pact/**"])
         forge_scan = r1.session.declare_publisher(p.scan_key("r2"))
-        time.sleep(1.0)
+        # Each client's subscriptions, declared before its scan publisher, reach the router first.
+        assert all(robot.wait_served(30) for robot in (r1, r2, r3)), "no backbone subscribed to the robots' scans"
         for seq, scan in enumerate(scans):
             for robot in (r2, r3):  # r2 and r3: the same scans, at the same time
                 robot.publish_scan(seq, scan.ranges, scan.action)
@@ -159,7 +171,7 @@ def test_a_robot_is_served_and_cannot_touch_another_robots_keys(secure):
         for robot in (r1, r2, r3):
             for topic in ("action", "pose", "map"):
                 assert robot.wait(topic, last, 10.0) is not None, f"{robot.robot_id} got no {topic} for scan {last}"
-        time.sleep(0.5)
+        watch_for_strays()
         poses = {r.robot_id: [r.replies("pose")[s].message for s in range(len(scans))] for r in (r2, r3)}
         actions = {r.robot_id: [r.replies("action")[s].message for s in range(len(scans))] for r in (r2, r3)}
         assert r2.errors == [] and r3.errors == []
@@ -247,3 +259,52 @@ def _status(url: str) -> int | None:
         return httpx.get(url, timeout=2).status_code
     except httpx.HTTPError:
         return None
+
+
+def live_roles(stack: Stack) -> dict[str, float]:
+    """The monitor's ``pact_live_instances`` by role."""
+    from server.metrics import LIVE_INSTANCES
+
+    got = scrape(f"http://127.0.0.1:{stack.metrics_port}")
+    return {dict(labels)["role"]: v for (name, labels), v in got.items() if name == LIVE_INSTANCES}
+
+
+def test_in_secure_mode_the_monitor_sees_every_role_and_two_backbones_fail_over(small_bundle, tmp_path):  # noqa: F811
+    """The ACL lets the monitor and the backbones watch liveliness: every role is counted, a
+    killed head is a ``role_down``, and a kill -9 of r1's backbone moves r1 to the other one."""
+    endpoint = f"tls/localhost:{free_port()}"
+    security_init(tmp_path / "sec", "--robots", "r1", "--router-endpoint", endpoint)
+    layout = SecurityDir(tmp_path / "sec")
+    stack = Stack(small_bundle, tmp_path / "logs", security=tmp_path / "sec", endpoint=endpoint, backbones=2)
+    stack.start_all()
+    try:
+        expected = {"router": 1, "backbone": 2, "head/policy": 1, "head/odometry": 1, "head/mapping": 1,
+                    "monitor": 1, "gateway": 1}  # fmt: skip
+        wait_until(lambda: live_roles(stack) == expected, 30, f"the monitor to count {expected}")
+        backbones = set(httpx.get(f"{stack.url}/healthz", timeout=5).json()["backbone"])
+        assert len(backbones) == 2  # each sees the other: they split the robots (ownership)
+
+        stack.stop("mapping", sig="kill")
+        wait_until(lambda: live_roles(stack).get("head/mapping", 0) == 0, 30, "the killed head to leave the count")
+        status = []
+        with PactClient("r1", identity(layout, "r1")) as r1:
+            r1.follow_status(status.append)
+            wait_until(lambda: any("head/mapping:role_down" in s["alerts"] for s in status), 30, "role_down")
+
+            owner = rendezvous_owner("r1", backbones)
+            (victim,) = (n for n in stack.plan.backbone_names() if f"-{stack.procs[n].pid}-" in owner)
+            assert r1.wait_served(30)
+            for seq in range(5):
+                r1.publish_scan(seq, make_scan(seq, np.random.default_rng(seq)).ranges, 0.0)
+                time.sleep(1 / 13)
+            assert r1.wait("action", 4, 10) is not None
+            stack.stop(victim, sig="kill")
+            seq, deadline = 5, time.monotonic() + 10
+            while r1.latest("action").seq < 5 and time.monotonic() < deadline:  # 13 Hz until the other takes r1
+                r1.publish_scan(seq, make_scan(seq, np.random.default_rng(seq)).ranges, 0.0)
+                seq += 1
+                time.sleep(1 / 13)
+            assert r1.latest("action").seq >= 5, f"r1 not served within 10 s of its backbone's kill -9 ({victim})"
+            assert r1.errors == []
+    finally:
+        stack.stop_all()

@@ -101,6 +101,7 @@ def server_grants(role: str) -> list[Grant]:
                 p.STAGES_SUBSCRIPTION,
             ),
             *alive("backbone"),
+            *watches(p.liveliness_selector("backbone")),  # the others, to share the robots and take over
         ],
         "head": [
             *subscribes(p.EMBEDDING_BATCH_SUBSCRIPTION, p.CONTROL_SUBSCRIPTION),
@@ -113,6 +114,7 @@ def server_grants(role: str) -> list[Grant]:
             *subscribes(p.STAGES_SUBSCRIPTION, p.ERROR_SUBSCRIPTION, p.COUNTERS_SUBSCRIPTION),
             *publishes(p.MONITOR_STATUS_KEY, p.MONITOR_ALERT_KEY),
             *alive("monitor"),
+            *watches(f"{p.LIVELINESS_PREFIX}/**"),  # every role's instances: pact_live_instances, role_down
         ],
         "gateway": [
             *asks(p.BACKBONE_PREDICT_KEY, p.BACKBONE_MODEL_KEY, *head_queries),
