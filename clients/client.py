@@ -98,6 +98,8 @@ class PactClient:
     ``outputs``: the reply topics to subscribe to (each costs the heads a delivery).
     ``on_reply``: called with every reply as it is filed, on a Zenoh thread (for code that acts
     on replies as they come, such as the ROS bridge; it must return quickly and not call Zenoh).
+    ``on_rejected``: called the same way with (topic, error) for a reply that does not decode, a
+    non-finite action among them (``protocol.check_finite``): the bridge stops the base on one.
     """
 
     def __init__(
@@ -110,6 +112,7 @@ class PactClient:
         geometry: BeamLayout | None = None,
         keep: int = 256,
         on_reply: Callable[[Reply], None] | None = None,
+        on_rejected: Callable[[str, protocol.ProtocolError], None] | None = None,
     ):
         self.robot_id = protocol.check_robot_id(robot_id)
         unknown = set(outputs) - set(OUTPUTS)
@@ -120,6 +123,7 @@ class PactClient:
         self.session = open_session(options) if session is None else session
         self._book = _ReplyBook(keep)
         self._on_reply = on_reply
+        self._on_rejected = on_rejected
         self.errors: list[protocol.ErrorMsg] = []
         self.decode_failures = 0
         self.status: dict[str, Any] | None = None
@@ -142,8 +146,10 @@ class PactClient:
             received = protocol.now_ns()
             try:
                 message = decode(sample.payload.to_bytes())
-            except protocol.ProtocolError:
+            except protocol.ProtocolError as err:
                 self.decode_failures += 1
+                if self._on_rejected is not None:
+                    self._on_rejected(topic, err)
                 return
             reply = Reply(topic, message.seq, message, received)
             self._book.file(reply)

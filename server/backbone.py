@@ -520,8 +520,9 @@ def run_backbone(bundle_path: Path, zenoh_options: Any, config: BackboneConfig, 
                 return
             robot = key_or_query.split("/")[1]
             error = intake.take(kind, robot, payload, recv_ns)
-            if error is not None:  # a plain put, no publisher kept: senders of bad messages may use any number of ids
-                session.put(p.error_key(robot), p.encode_error(error))
+            reply_key = p.error_reply_key(robot)
+            if error is not None and reply_key is not None:  # a plain put: bad senders may use any number of ids
+                session.put(reply_key, p.encode_error(error))
 
         trunk_wanted = threading.Event()
         trunk = threading.Thread(

@@ -390,7 +390,7 @@ def run_head(
             now = p.now_ns()
             for kind, head in served.items():
                 plan = plan_kind(kind, head.members, live[kind], drained, now, outputs.wanted)
-                serve_plan(head.core, plan, drained, outputs, recorder)
+                serve_plan(head.core, plan, drained, outputs, recorder, rejected)
         for token in tokens:
             token.undeclare()
     finally:
@@ -420,9 +420,12 @@ def handle_items(
     return batches
 
 
-def serve_plan(core: HeadCore, plan: KindPlan, drained: Drained, outputs: OutputPublishers, recorder: Any) -> None:
+def serve_plan(
+    core: HeadCore, plan: KindPlan, drained: Drained, outputs: OutputPublishers, recorder: Any, rejected: Counter[str]
+) -> None:
     """Carry out one kind's plan: declare the publishers it readies, run the graph once over the
-    embeddings it computes, and publish the outputs it publishes that someone still wants."""
+    embeddings it computes, and publish the outputs it publishes that someone still wants (a
+    non-finite one is counted in ``rejected`` instead)."""
     for robot in plan.prepare:
         outputs.publisher(robot, core.kind)
     if not plan.compute:
@@ -430,6 +433,12 @@ def serve_plan(core: HeadCore, plan: KindPlan, drained: Drained, outputs: Output
     results = core.run([drained.embeddings[i] for i in plan.compute], [drained.recv_ns[i] for i in plan.compute])
     for i, out in zip(plan.compute, results, strict=True):
         if i in plan.publish and outputs.wanted(out.robot, core.kind):
+            try:
+                p.check_finite(out)
+            except p.ProtocolError as err:  # a NaN embedding or a broken head: never sent to a robot
+                rejected[err.code] += 1
+                log.warning("not publishing %s's %s for scan %d: %s", out.robot, core.kind, out.seq, err)
+                continue
             out.stamps[p.head_stamp(core.kind, "pub")] = p.now_ns()
             outputs.publisher(out.robot, core.kind).put(ENCODERS[core.kind](out))
             recorder.output(core.kind, out)
@@ -550,7 +559,7 @@ def answer_predict(
             out = scratch.run([e], [recv_ns])[0]
         else:
             out = core.run([e], [recv_ns])[0]
-        query.reply(p.head_predict_key(core.kind), encode(out))
+        query.reply(p.head_predict_key(core.kind), encode(p.check_finite(out)))
     except p.ProtocolError as err:
         rejected[err.code] += 1
         query.reply_err(p.encode_reply_error(err.code, err.reason))

@@ -251,6 +251,45 @@ def test_a_40_hz_hokuyo_gets_actions_odometry_and_maps_through_the_bridge(world)
     wait_until(lambda: answered("pact/local_map") >= 1, 5, "a local map for the Hokuyo's scans")
 
 
+def test_a_nan_action_from_a_forged_head_stops_the_base_at_once_and_never_reaches_cmd_vel(world):
+    """A peer on the plain stack's network puts a NaN action on r1's action key, between two
+    answered scans: the bridge stops the base within a tick, long before its fail-safe would, no
+    /cmd_vel ever carries a non-finite number, and the next served action drives again."""
+    import zenoh
+
+    from server import protocol as p
+    from server.transport import zenoh_config
+
+    stack, robot, drive, bridge_log = world
+    forger = zenoh.open(zenoh_config("peer", listen=["tcp/127.0.0.1:0"], connect=[stack.endpoint]))
+    try:
+        key = p.output_key("r1", "policy")
+        pub = forger.declare_publisher(key)
+        wait_until(lambda: pub.matching_status.matching, 30, "the bridge's subscription to r1's actions")
+        for _ in range(13):
+            step(robot, drive)
+        nan = p.ActionOut("r1", 10**9, time.time_ns(), "forged", {}, np.array([np.nan], np.float32))
+        forged_at = time.monotonic()
+        pub.put(p.encode_action(nan))
+        stop_at, _ = robot.wait_for(
+            "cmd_vel", lambda a, m: a > forged_at and m.twist.linear.x == 0.0, 1.0, "a stop after the NaN action"
+        )
+        # The fail-safe alone would stop only command_timeout_s (250 ms) after the last action.
+        assert stop_at - forged_at < 0.2, f"stop {1000 * (stop_at - forged_at):.0f} ms after the NaN action"
+        assert "rejected an action (non_finite" in bridge_log()
+        before = drive.metres
+        for _ in range(13):
+            step(robot, drive)
+        assert drive.metres - before > 1.0, "the car did not drive on after the forged action"
+    finally:
+        forger.close()
+    for _, m in robot.messages("cmd_vel"):
+        t = m.twist
+        assert all(
+            math.isfinite(v) for v in (t.linear.x, t.linear.y, t.linear.z, t.angular.x, t.angular.y, t.angular.z)
+        )
+
+
 def test_a_dead_backbone_stops_the_base_within_the_budget_and_a_restart_resumes_driving(world):
     stack, robot, drive, bridge_log = world
     for _ in range(13):

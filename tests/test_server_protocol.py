@@ -203,3 +203,29 @@ def test_a_stage_report_round_trips_and_rejects_a_bad_robot_id_or_array():
         with pytest.raises(p.ProtocolError) as err:
             p.decode_stage_report(msgpack.packb(bad))
         assert err.value.code == code
+
+
+def test_non_finite_outputs_are_refused_where_they_are_decoded():
+    stamps = {}
+    nan_action = p.ActionOut("r1", 3, 1, "x", stamps, np.array([np.nan], np.float32))
+    with pytest.raises(p.ProtocolError) as err:
+        p.decode_action(p.encode_action(nan_action))
+    assert err.value.code == "non_finite" and "action" in err.value.reason
+    inf_pose = p.PoseOut("r1", 3, 1, "x", stamps, 0.0, np.inf, 0.0, (0.0, 0.0, 0.0), 1)
+    with pytest.raises(p.ProtocolError, match="non_finite|not finite"):
+        p.decode_pose(p.encode_pose(inf_pose))
+    fine = p.ActionOut("r1", 3, 1, "x", stamps, np.array([0.1], np.float32))
+    assert p.decode_action(p.encode_action(fine)).action[0] == pytest.approx(0.1)
+
+
+def test_a_wildcard_robot_chunk_gets_no_error_reply_and_names_no_head_output():
+    """An error for ``pact/*/scan`` would reach every robot; an embedding for robot ``*`` would
+    have a head declare a publisher on every robot's key."""
+    assert p.error_reply_key("r1") == "pact/r1/error"
+    assert all(p.error_reply_key(chunk) is None for chunk in ("*", "**", "a$*"))
+    e = p.Embedding("r1", 0, 1, 1, 0, [0], np.zeros((1, 4), np.float32), np.zeros((0, 4), np.float32))
+    wild = msgpack.unpackb(p.encode_embedding_batch([e]))
+    wild["robots"][0]["robot"] = "*"
+    with pytest.raises(p.ProtocolError) as err:
+        p.decode_embedding_batch(msgpack.packb(wild))
+    assert err.value.code == "bad_robot_id"

@@ -114,7 +114,14 @@ class PactBridge(Node):
         self.diag_pub = self.create_publisher(DiagnosticArray, params.diagnostics_topic, QoSProfile(depth=10))
 
         options = bridge_options(params)
-        self.client = PactClient(params.robot_id, options, outputs=("action",), keep=64, on_reply=self._on_reply)
+        self.client = PactClient(
+            params.robot_id,
+            options,
+            outputs=("action",),
+            keep=64,
+            on_reply=self._on_reply,
+            on_rejected=self._on_rejected,
+        )
         self.client.follow_status()
         self.create_subscription(LaserScan, params.scan_topic, self._on_scan, qos_profile_sensor_data)
         self.create_timer(1.0, self._publish_diagnostics)
@@ -198,7 +205,16 @@ class PactBridge(Node):
         elif reply.topic == "map":
             self.map_pub.publish(convert.occupancy_grid(message, self.params))
 
+    def _on_rejected(self, topic: str, error: protocol.ProtocolError) -> None:
+        """A reply that does not decode; a bad action (a NaN from a broken or forged head) stops the
+        base at once rather than at the fail-safe's deadline: the stack serving it is not sound."""
+        if topic == "action":
+            self._stop(f"rejected an action ({error.code}: {error.reason})")
+
     def _drive(self, action: protocol.ActionOut) -> None:
+        if not math.isfinite(float(action.action[0])):  # decoding refuses these: never a motor command
+            self._stop(f"a non-finite action for scan {action.seq}")
+            return
         if not self.failsafe.action(action.seq, time.monotonic_ns()):
             return  # stale, or still overdue: the fail-safe keeps the base stopped
         limit = self.params.max_steering
@@ -245,17 +261,17 @@ class PactBridge(Node):
             self._check_failsafe()
 
     def _check_failsafe(self) -> None:
+        if self.failsafe.stopped or self.failsafe.must_stop(time.monotonic_ns()):  # (a stop repeats while stopped)
+            self._stop(f"no action within {self.params.budget_ms:.0f} ms (PACT stack down or restarting?)")
+
+    def _stop(self, why: str) -> None:
+        """Stop the base (and keep repeating the stop at ``stop_rate_hz``) until actions return."""
         now = time.monotonic_ns()
-        if not self.failsafe.must_stop(now):
-            return
         with self._lock:
             if not self.failsafe.stopped:
                 self.failsafe.stopped = True
                 self.stops += 1
-                self.log.error(
-                    f"no action within {self.params.budget_ms:.0f} ms (PACT stack down or restarting?): "
-                    "stopping the base until actions return"
-                )
+                self.log.error(f"{why}: stopping the base until actions return")
             self.applied_steering = 0.0
             due = now >= self._next_stop_ns
             if due:

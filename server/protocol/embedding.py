@@ -18,6 +18,7 @@ from server.protocol.codec import (
     stamps_field,
     unpack,
 )
+from server.protocol.keys import check_robot_id
 
 
 @dataclass
@@ -81,7 +82,7 @@ def _header(e: Embedding) -> dict[str, Any]:
 
 def _from_header(m: dict[str, Any], states: np.ndarray, actions: np.ndarray, what: str) -> Embedding:
     return Embedding(
-        robot=get_field(m, "robot", str, what),
+        robot=check_robot_id(get_field(m, "robot", str, what)),  # it names the keys a head publishes on
         seq=get_field(m, "seq", int, what),
         stamp_ns=get_field(m, "stamp_ns", int, what),
         session=get_field(m, "session", int, what),

@@ -125,6 +125,12 @@ def liveliness_selector(role: str) -> str:
     return f"{LIVELINESS_PREFIX}/{role}/*"
 
 
+def error_reply_key(robot: str) -> str | None:
+    """Where a bad message from ``robot`` (its key's chunk, as it arrived) is answered: its error
+    key, or None for a wildcard chunk (``*``, ``**``, ``$*``), whose error key is every robot's."""
+    return None if "*" in robot else error_key(robot)
+
+
 def robot_from_key(key: str) -> str:
     """The robot chunk of ``pact/<robot>/<topic>``; not validated (see :func:`check_robot_id`)."""
     parts = str(key).split("/")

@@ -17,6 +17,7 @@ from server.protocol.codec import (
     stamps_field,
     unpack,
 )
+from server.protocol.keys import check_robot_id
 
 
 @dataclass
@@ -62,12 +63,27 @@ def _head_fields(o: HeadOutput) -> dict[str, Any]:
 
 def _decode_head_fields(m: dict[str, Any], what: str) -> dict[str, Any]:
     return {
-        "robot": get_field(m, "robot", str, what),
+        "robot": check_robot_id(get_field(m, "robot", str, what)),
         "seq": get_field(m, "seq", int, what),
         "stamp_ns": get_field(m, "stamp_ns", int, what),
         "replica": get_field(m, "replica", str, what),
         "stamps": stamps_field(m, what),
     }
+
+
+def check_finite(o: HeadOutput) -> HeadOutput:
+    """``o``, or ProtocolError ``non_finite`` if a number in it is NaN or infinite: decoders and
+    the heads refuse such an output, so no motor, odometry or map consumer ever gets one."""
+    if isinstance(o, ActionOut):
+        values = {"action": o.action}
+    elif isinstance(o, PoseOut):
+        values = {"x": o.x, "y": o.y, "theta": o.theta, "delta": o.delta}
+    else:
+        values = {"extent_m": o.extent_m}
+    for name, value in values.items():
+        if not np.isfinite(np.asarray(value, dtype=np.float64)).all():
+            raise ProtocolError("non_finite", f"{type(o).__name__} field {name!r} is not finite: {value}")
+    return o
 
 
 def encode_action(o: ActionOut) -> bytes:
@@ -79,7 +95,8 @@ def decode_action(payload: bytes) -> ActionOut:
     m = unpack(payload, MAX_PREDICT_BYTES, "action")
     dim = get_field(m, "dim", int, "action")
     index = get_field(m, "index", int, "action") if m.get("index") is not None else None
-    return ActionOut(**_decode_head_fields(m, "action"), action=f32_array(m, "action", (dim,), "action"), index=index)
+    action = f32_array(m, "action", (dim,), "action")
+    return check_finite(ActionOut(**_decode_head_fields(m, "action"), action=action, index=index))
 
 
 def encode_pose(o: PoseOut) -> bytes:
@@ -98,13 +115,15 @@ def encode_pose(o: PoseOut) -> bytes:
 def decode_pose(payload: bytes) -> PoseOut:
     what = "pose"
     m = unpack(payload, MAX_PREDICT_BYTES, what)
-    return PoseOut(
-        **_decode_head_fields(m, what),
-        x=float(get_field(m, "x", (int, float), what)),
-        y=float(get_field(m, "y", (int, float), what)),
-        theta=float(get_field(m, "theta", (int, float), what)),
-        delta=tuple(float(d) for d in get_field(m, "delta", list, what)),
-        steps=get_field(m, "steps", int, what),
+    return check_finite(
+        PoseOut(
+            **_decode_head_fields(m, what),
+            x=float(get_field(m, "x", (int, float), what)),
+            y=float(get_field(m, "y", (int, float), what)),
+            theta=float(get_field(m, "theta", (int, float), what)),
+            delta=tuple(float(d) for d in get_field(m, "delta", list, what)),
+            steps=get_field(m, "steps", int, what),
+        )
     )
 
 
@@ -127,10 +146,12 @@ def decode_map(payload: bytes) -> MapOut:
     raw = get_field(m, "occupancy", bytes, what)
     if len(raw) != size * size:
         raise ProtocolError("bad_shape", f"map occupancy has {len(raw)} bytes; size {size} needs {size * size}")
-    return MapOut(
-        **_decode_head_fields(m, what),
-        occupancy=np.frombuffer(raw, dtype=np.uint8).reshape(size, size),
-        extent_m=float(get_field(m, "extent_m", (int, float), what)),
+    return check_finite(
+        MapOut(
+            **_decode_head_fields(m, what),
+            occupancy=np.frombuffer(raw, dtype=np.uint8).reshape(size, size),
+            extent_m=float(get_field(m, "extent_m", (int, float), what)),
+        )
     )
 
 
