@@ -9,7 +9,9 @@
 #
 # The gateway requires a bearer token (PACT_GATEWAY_TOKEN) since it binds beyond loopback.
 #
-# Robots on the LAN connect to tcp/<this host>:7447 (see docs/deploy.md). The image serves the
+# Plain Zenoh has no authentication: the router's port is published on this host's loopback
+# only (PACT_ROUTER_BIND=0.0.0.0 opens it to the LAN, on a network you trust); for robots on a
+# LAN, use compose.secure.yaml (docs/security.md). The image serves the
 # bundle exported from the checked-in default model; to serve your own, give the backbone and
 # the heads a bind mount, e.g. `volumes: ["./my-bundle:/bundle:ro"]`.
 
@@ -34,9 +36,11 @@ services:
   router:
     <<: *pact
     depends_on: []
-    command: ["serve", "router", "--listen", "tcp/0.0.0.0:7447"]
+    # --insecure: inside its container the router listens on every interface, so that the port
+    # mapping below reaches it; which hosts reach that port is the mapping's choice.
+    command: ["serve", "router", "--listen", "tcp/0.0.0.0:7447", "--insecure"]
     ports:
-      - "7447:7447"
+      - "${PACT_ROUTER_BIND:-127.0.0.1}:7447:7447"
     healthcheck:
       test: ["CMD", "pact", "serve", "health", "router", "--connect", "tcp/127.0.0.1:7447"]
     deploy:

@@ -20,6 +20,9 @@ from server.heads import DEFAULT_STATE_TTL_S
 from server.launch import SMALL_MACHINE_CPUS, StackPlan
 from server.monitor import MonitorConfig
 from server.process import start_server
+from server.transport import DEFAULT_ENDPOINT, INSECURE_HELP
+
+ROUTER_ENDPOINT = DEFAULT_ENDPOINT  # plain: loopback; robots on other hosts reach a TLS router (docs/security.md)
 
 serve_app = typer.Typer(help="Run one serving process (see `pact up` to run them all).", no_args_is_help=True)
 
@@ -44,6 +47,7 @@ ZENOH_CONFIG = typer.Option(
 )
 BUNDLE = typer.Option(..., "--bundle", exists=True, file_okay=False, help="Exported bundle directory (pact export).")
 LOG = typer.Option("INFO", "--log-level", help="Python log level.")
+INSECURE = typer.Option(False, "--insecure", help=INSECURE_HELP)
 
 
 def _options(mode: str | None, listen: list[str], connect: list[str], zenoh_config: Path | None):
@@ -89,13 +93,15 @@ def backbone(
     connect: list[str] = CONNECT,
     zenoh_config: Path = ZENOH_CONFIG,
     log_level: str = LOG,
+    insecure: bool = INSECURE,
 ) -> None:
     """The backbone: tokenizer + trunk, per-robot windows (a streaming trunk: per-robot key/value
     caches), micro-batching; publishes pact/<robot>/embedding."""
     from server.backbone import run_backbone
-    from server.transport import DEFAULT_ENDPOINT
 
-    options, stop = start_server(mode, listen, connect, zenoh_config, log_level, default_listen=[DEFAULT_ENDPOINT])
+    options, stop = start_server(
+        mode, listen, connect, zenoh_config, log_level, default_listen=[DEFAULT_ENDPOINT], insecure=insecure
+    )
     config = BackboneConfig(
         batch_wait_ms=batch_wait_ms,
         max_batch=max_batch,
@@ -130,6 +136,7 @@ def head(
     connect: list[str] = CONNECT,
     zenoh_config: Path = ZENOH_CONFIG,
     log_level: str = LOG,
+    insecure: bool = INSECURE,
 ) -> None:
     """A head worker: loads only its heads' graphs; replicas of one kind share robots by rendezvous hashing."""
     # `pact serve head` with options is parsed by server/head_cli.py (pact.cli routes it); this is
@@ -137,7 +144,7 @@ def head(
     error = head_cli.kinds_error(kinds)
     if error is not None:
         raise typer.BadParameter(error)
-    head_cli.serve(kinds, bundle, threads, state_ttl_s, mode, listen, connect, zenoh_config, log_level)
+    head_cli.serve(kinds, bundle, threads, state_ttl_s, mode, listen, connect, zenoh_config, log_level, insecure)
 
 
 @serve_app.command("monitor")
@@ -155,11 +162,12 @@ def monitor(
     connect: list[str] = CONNECT,
     zenoh_config: Path = ZENOH_CONFIG,
     log_level: str = LOG,
+    insecure: bool = INSECURE,
 ) -> None:
     """Latency-budget monitor: per robot and stage p50/p95/p99, misses, rate; publishes pact/monitor/status."""
     from server.monitor import run_monitor
 
-    options, stop = start_server(mode, listen, connect, zenoh_config, log_level)
+    options, stop = start_server(mode, listen, connect, zenoh_config, log_level, insecure=insecure)
     run_monitor(options, MonitorConfig(rate_hz=rate_hz, window_s=window_s), metrics_host, metrics_port, stop)
 
 
@@ -176,13 +184,17 @@ def gateway(
     connect: list[str] = CONNECT,
     zenoh_config: Path = ZENOH_CONFIG,
     log_level: str = LOG,
+    insecure: bool = INSECURE,
 ) -> None:
     """HTTP gateway: POST /predict, GET /healthz, /metrics, /model (asks the running servers over Zenoh)."""
     from server.gateway import run_gateway
     from server.process import die_with_parent, setup_logging, stop_event_on_signals
     from server.security.token import required_token
+    from server.transport import check_exposure
 
     setup_logging(log_level)
+    options = _options(mode, listen, connect, zenoh_config)
+    check_exposure(options, insecure)
     try:
         token = required_token(host, token_file)
     except ValueError as err:
@@ -191,22 +203,25 @@ def gateway(
     # uvicorn handles SIGINT/SIGTERM itself, then re-raises the signal to the handler it found.
     # Finding this one, a requested stop exits 0 like every other server (not killed by SIGTERM, -15).
     stop_event_on_signals()
-    run_gateway(_options(mode, listen, connect, zenoh_config), host, port, timeout_s, token)
+    run_gateway(options, host, port, timeout_s, token)
 
 
 @serve_app.command("router")
 def router(
     listen: list[str] = typer.Option(
-        [], "--listen", help="Endpoint(s) to listen on (default: the config file's, or tcp/0.0.0.0:7447)."
+        [], "--listen", help=f"Endpoint(s) to listen on (default: the config file's, or {ROUTER_ENDPOINT})."
     ),
     zenoh_config: Path = ZENOH_CONFIG,
     log_level: str = LOG,
+    insecure: bool = INSECURE,
 ) -> None:
     """A Zenoh router for multi-host deployments (no zenohd needed): servers and robots connect in client mode.
     With a `pact security init` config it is where the access control is enforced."""
     from server.router import run_router
 
-    options, stop = start_server("router", listen, [], zenoh_config, log_level, default_listen=["tcp/0.0.0.0:7447"])
+    options, stop = start_server(
+        "router", listen, [], zenoh_config, log_level, default_listen=[ROUTER_ENDPOINT], insecure=insecure
+    )
     run_router(options, stop)
 
 
@@ -283,6 +298,7 @@ def up(
         "over mTLS (docs/security.md).",
     ),
     log_level: str = LOG,
+    insecure: bool = INSECURE,
 ) -> None:
     """Run backbone, policy/odometry/mapping heads, monitor and gateway on this machine (no router;
     with --secure, behind a router over mTLS), restarting any that fails."""
@@ -290,7 +306,6 @@ def up(
     from server.process import setup_logging, stop_event_on_signals
     from server.security.layout import DEFAULT_ROUTER_ENDPOINT
     from server.supervisor import RestartPolicy
-    from server.transport import DEFAULT_ENDPOINT
     from server.up import run_up
 
     if restart not in ("on-failure", "never"):
@@ -310,9 +325,11 @@ def up(
             backbone_args=("--threads", str(threads), "--variant", variant),
             zenoh_config=zenoh_config,
             security=secure,
+            insecure=insecure,
         )
     except ValueError as err:
-        raise typer.BadParameter(str(err), param_hint="--replica") from None
+        typer.echo(f"error: {err}", err=True)
+        raise typer.Exit(2) from None
     stop = stop_event_on_signals()
     raise typer.Exit(run_up(plan, stop, RestartPolicy(mode=restart)))
 

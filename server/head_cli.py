@@ -54,6 +54,7 @@ def parser() -> argparse.ArgumentParser:
     parser.add_argument("--connect", action="append", default=[])
     parser.add_argument("--zenoh-config", type=lambda path: _existing(path, directory=False))
     parser.add_argument("--log-level", default="INFO")
+    parser.add_argument("--insecure", action="store_true")
     return parser
 
 
@@ -76,12 +77,13 @@ def serve(
     connect: list[str],
     zenoh_config: Path | None,
     log_level: str,
+    insecure: bool = False,
 ) -> None:
     """Run the head worker until SIGINT or SIGTERM."""
     from server.heads import run_head
     from server.process import start_server
 
-    options, stop = start_server(mode, listen, connect, zenoh_config, log_level)
+    options, stop = start_server(mode, listen, connect, zenoh_config, log_level, insecure=insecure)
     run_head(kinds, bundle, options, threads, stop, state_ttl_s)
 
 

@@ -25,7 +25,7 @@ from pathlib import Path
 from server.protocol import HEAD_KINDS
 from server.security.layout import SecurityDir
 from server.supervisor import python_command
-from server.transport import DEFAULT_ENDPOINT, EPHEMERAL_ENDPOINT
+from server.transport import DEFAULT_ENDPOINT, EPHEMERAL_ENDPOINT, plain_beyond_loopback
 
 # On this many cores or fewer `pact up` runs the three heads as one process: there, receiving
 # each embedding once instead of three times is what limits the robots served (25 robots of the
@@ -68,6 +68,7 @@ class StackPlan:
     listen_ephemeral: bool = False
     zenoh_config: Path | None = None
     security: Path | None = None
+    insecure: bool = False  # the plain hub may listen beyond loopback (server.transport.check_exposure)
 
     def _config(self, identity: str) -> list[str]:
         """The ``--zenoh-config`` flag of the process with certificate ``identity``."""
@@ -81,6 +82,11 @@ class StackPlan:
             raise ValueError(f"replicas of heads this stack does not run: {sorted(unknown)} (it runs {self.heads})")
         if self.backbones < 1:
             raise ValueError(f"a stack needs at least one backbone, got {self.backbones}")
+        if self.security is None and not self.insecure and plain_beyond_loopback([self.endpoint]):
+            raise ValueError(
+                f"{self.endpoint} would take plain Zenoh from any machine on the network; use --secure "
+                "(docs/security.md), listen on 127.0.0.1, or pass --insecure"
+            )
 
     def backbone_names(self) -> list[str]:
         """``backbone`` (the hub without ``security``), then ``backbone-2``, ``backbone-3``..."""
@@ -117,7 +123,7 @@ class StackPlan:
             if secure:
                 hub = ["--connect", self.endpoint]
             elif name == "backbone":
-                hub = ["--listen", self.endpoint]
+                hub = ["--listen", self.endpoint, *(["--insecure"] if self.insecure else [])]
             else:  # its own port too, so its links do not all go through the hub
                 hub = ["--connect", self.endpoint, "--listen", EPHEMERAL_ENDPOINT]
             backbone = ["--bundle", str(self.bundle), *hub, *self.backbone_args, *self._config("backbone")]

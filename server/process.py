@@ -34,10 +34,12 @@ def start_server(
     zenoh_config: Path | None,
     log_level: str,
     default_listen: list[str] | None = None,
+    insecure: bool = False,
 ) -> tuple[ZenohOptions, threading.Event]:
     """Logging, parent-death signal and the stop event, then the Zenoh options for this process.
-    ``default_listen``: where this process listens when neither a flag nor a config file says."""
-    from server.transport import ZenohOptions, config_file_in_effect
+    ``default_listen``: where this process listens when neither a flag nor a config file says.
+    Plain listening beyond loopback needs ``insecure`` (:func:`server.transport.check_exposure`)."""
+    from server.transport import ZenohOptions, check_exposure, config_file_in_effect
 
     setup_logging(log_level)
     die_with_parent()
@@ -45,6 +47,7 @@ def start_server(
         if not listen and not connect:
             listen = default_listen
     options = ZenohOptions(mode=mode, listen=listen, connect=connect, config_file=zenoh_config)
+    check_exposure(options, insecure)
     return options, stop_event_on_signals()
 
 

@@ -75,6 +75,45 @@ class ZenohOptions:
         )
 
 
+# Zenoh link protocols that authenticate and encrypt, or never leave the machine.
+PROTECTED_PROTOCOLS = ("tls", "quic", "unixsock-stream", "unixpipe", "vsock")
+INSECURE_HELP = (
+    "Allow plain (unauthenticated, unencrypted) Zenoh listening beyond loopback; on a LAN use the secure "
+    "deployment instead (pact security init, docs/security.md)."
+)
+
+
+def plain_beyond_loopback(endpoints: Sequence[str]) -> list[str]:
+    """The endpoints that take plain Zenoh from other machines: any but a TLS/QUIC (or local)
+    link on an address other than loopback, ``0.0.0.0`` and ``[::]`` included."""
+    exposed = []
+    for endpoint in endpoints:
+        protocol, _, address = endpoint.partition("/")
+        host = address.split("#")[0].split("?")[0].rsplit(":", 1)[0].strip("[]")
+        if protocol in PROTECTED_PROTOCOLS or host in ("localhost", "::1") or host.startswith("127."):
+            continue
+        exposed.append(endpoint)
+    return exposed
+
+
+def check_exposure(options: ZenohOptions, insecure: bool) -> None:
+    """Refuse (SystemExit, one line) to listen with plain Zenoh beyond loopback unless
+    ``insecure``: there anyone on the network may publish any robot's scans and read its outputs."""
+    if insecure:
+        return
+    conf = options.config()
+    listen = _file_value(conf, "listen/endpoints")
+    if isinstance(listen, dict):  # unset: Zenoh's per-mode default, which is every interface
+        listen = listen.get(_file_value(conf, "mode"), [])
+    exposed = plain_beyond_loopback(listen or [])
+    if exposed:
+        raise SystemExit(
+            f"error: {', '.join(exposed)} would take plain Zenoh from any machine on the network (no authentication, "
+            "no encryption); listen on 127.0.0.1, use the secure deployment (pact security init, docs/security.md), "
+            "or pass --insecure"
+        )
+
+
 def config_file_in_effect(config_file: Path | str | None = None) -> Path | None:
     """The config file a session will read: the one given, else ``$ZENOH_CONFIG``, else none."""
     path = config_file or os.environ.get(CONFIG_ENV)

@@ -93,6 +93,8 @@ def local_command(
         for address in (SECURE_ROUTER_ADDRESS, "tls/0.0.0.0:7447", "tls/localhost:7447"):
             arg = arg.replace(address, router)
         arg = {"/bundle": str(bundle), "0.0.0.0": "127.0.0.1"}.get(arg, arg)
+        if arg == "--insecure":  # the container's all-interfaces listen: here it is loopback
+            continue
         out.append(arg)
     for flag, port in ports.items():
         if flag in out:
