@@ -25,6 +25,7 @@ import yaml
 from server_fixtures import ROOT, free_port, small_bundle, wait_until  # noqa: F401
 
 from clients.client import PactClient
+from server.security.layout import CONTAINER_GID, CONTAINER_UIDS, ROBOT_UID
 from server.transport import ZenohOptions
 
 DOCKER = ROOT / "docker"
@@ -73,9 +74,15 @@ def test_each_service_command_exists(name):
 def test_secure_variant_gives_every_service_its_identity_and_tls():
     assert set(SECURE) == set(SERVICES)
     for name, service in SECURE.items():
-        assert service["volumes"] == ["./security:/security:ro"], name
-        assert service["environment"]["ZENOH_CONFIG"].startswith("/security/"), name
+        identity = service["environment"]["ZENOH_CONFIG"].split("/")[2]  # /security/<identity>/zenoh.json5
+        # The CA certificate and its own identity, nothing else (never the CA key), as its own user.
+        assert service["volumes"] == [
+            "./security/ca/ca.pem:/security/ca/ca.pem:ro",
+            f"./security/{identity}:/security/{identity}:ro",
+        ], name
+        assert service["user"] == f"{CONTAINER_UIDS.get(identity, ROBOT_UID)}:{CONTAINER_GID}", name
         assert not any(arg.startswith("tcp/") for arg in service["command"]), name
+    assert f"--gid {CONTAINER_GID} pact" in (DOCKER / "Dockerfile").read_text()  # the image's group
     assert "PACT_GATEWAY_TOKEN" in SECURE["gateway"]["environment"]
 
 

@@ -47,7 +47,7 @@ from server.security.layout import SecurityDir
 from server.transport import ZenohOptions, zenoh_config
 
 pytestmark = pytest.mark.timeout(180)
-ROBOTS = ["r1", "r2", "r3"]
+ROBOTS = ["r1", "r2", "r3", "r4"]  # r4: the short-lived certificate
 
 
 def security_init(out: Path, *args: str) -> str:
@@ -102,7 +102,7 @@ def test_init_issues_one_identity_each_with_private_keys_0600(tmp_path):
     acl = json.loads(layout.config("router").read_text())["access_control"]
     assert "r2" not in {s["id"] for s in acl["subjects"]}
     result = CliRunner().invoke(build_app("security"), ["security", "init", "--out", str(out), "--robots", "monitor"])
-    assert result.exit_code != 0 and "reserved" in str(result.exception)
+    assert result.exit_code == 2 and result.output.startswith("error: robot id 'monitor' is reserved")
 
 
 SHM_COPIES = "transport/shared_memory/transport_optimization/enabled"  # off unless the file says (transport.py)
@@ -308,3 +308,28 @@ def test_in_secure_mode_the_monitor_sees_every_role_and_two_backbones_fail_over(
             assert r1.errors == []
     finally:
         stack.stop_all()
+
+
+def test_a_link_ends_when_its_certificate_does(secure):
+    """close_link_on_expiration: r4, served on a certificate that ends in seconds, loses its link
+    to the router then and cannot open a new one (renewing before the end is the operator's job:
+    `pact security renew`)."""
+    import datetime as dt
+
+    from server.security.certs import expires, issue
+
+    stack, layout = secure
+    issue(layout.ca, "r4", layout.identity("r4"), valid_for=dt.timedelta(seconds=12))
+    ends = expires(layout.identity("r4").certificate).timestamp()
+    with PactClient("r4", identity(layout, "r4")) as r4:
+        assert r4.wait_served(30)
+        rng = np.random.default_rng(4)
+
+        def answered(seq: int) -> bool:
+            r4.publish_scan(seq, make_scan(seq, rng).ranges, 0.0)
+            return r4.wait("action", seq, 0.5) is not None
+
+        assert any(answered(seq) for seq in range(10)), "r4 was not served on its valid certificate"
+        assert time.time() < ends - 2, "the test took too long to be served before the end"
+        wait_until(lambda: time.time() > ends + 1 and not list(r4.session.info.routers_zid()), 30, "r4's link to end")
+        assert not any(answered(seq) for seq in range(100, 104)), "served on an ended certificate"

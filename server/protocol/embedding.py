@@ -82,7 +82,7 @@ def _header(e: Embedding) -> dict[str, Any]:
 
 def _from_header(m: dict[str, Any], states: np.ndarray, actions: np.ndarray, what: str) -> Embedding:
     return Embedding(
-        robot=check_robot_id(get_field(m, "robot", str, what)),  # it names the keys a head publishes on
+        robot=get_field(m, "robot", str, what),
         seq=get_field(m, "seq", int, what),
         stamp_ns=get_field(m, "stamp_ns", int, what),
         session=get_field(m, "session", int, what),
@@ -157,5 +157,6 @@ def decode_embedding_batch(payload: bytes) -> list[Embedding]:
     out, s, a = [], 0, 0
     for h, n in zip(headers, counts, strict=True):
         out.append(_from_header(h, states[s : s + n], actions[a : a + n - 1], what))
+        check_robot_id(out[-1].robot)  # it names the keys a head publishes this robot's outputs on
         s, a = s + n, a + n - 1
     return out

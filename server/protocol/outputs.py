@@ -17,7 +17,6 @@ from server.protocol.codec import (
     stamps_field,
     unpack,
 )
-from server.protocol.keys import check_robot_id
 
 
 @dataclass
@@ -63,7 +62,7 @@ def _head_fields(o: HeadOutput) -> dict[str, Any]:
 
 def _decode_head_fields(m: dict[str, Any], what: str) -> dict[str, Any]:
     return {
-        "robot": check_robot_id(get_field(m, "robot", str, what)),
+        "robot": get_field(m, "robot", str, what),
         "seq": get_field(m, "seq", int, what),
         "stamp_ns": get_field(m, "stamp_ns", int, what),
         "replica": get_field(m, "replica", str, what),

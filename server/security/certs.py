@@ -23,7 +23,11 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 from server.security.layout import KeyPair
 
 CA_NAME = "pact-ca"
-VALID_DAYS = 365
+CA_VALID_DAYS = 3650  # the CA outlives many renewals; its key stays offline between them
+# Identities are short-lived: a stolen key is good for weeks, not years. `pact security renew`
+# re-signs those that end within RENEW_WITHIN_DAYS (keeping their keys).
+VALID_DAYS = 90
+RENEW_WITHIN_DAYS = 30
 # The router's names: loopback here, the compose service there (`--host` adds the LAN's).
 ROUTER_HOSTS = ("localhost", "127.0.0.1", "router")
 
@@ -48,17 +52,48 @@ def _load_key(path: Path) -> ec.EllipticCurvePrivateKey:
     return key
 
 
-def _validity(builder: x509.CertificateBuilder, days: int) -> x509.CertificateBuilder:
+def _validity(
+    builder: x509.CertificateBuilder, valid_for: dt.timedelta, ca: x509.Certificate | None = None
+) -> x509.CertificateBuilder:
+    """From now (less 5 minutes of clock skew) for ``valid_for``, but never past ``ca``'s end: a
+    leaf outliving its CA would only fail later, and less clearly."""
     now = dt.datetime.now(dt.UTC)
-    return builder.not_valid_before(now - dt.timedelta(minutes=5)).not_valid_after(now + dt.timedelta(days=days))
+    end = now + valid_for
+    if ca is not None:
+        end = min(end, ca.not_valid_after_utc)
+    return builder.not_valid_before(now - dt.timedelta(minutes=5)).not_valid_after(end)
 
 
-def create_ca(pair: KeyPair, days: int = VALID_DAYS) -> None:
+def load_certificate(path: Path) -> x509.Certificate:
+    return x509.load_pem_x509_certificate(path.read_bytes())
+
+
+def expires(path: Path) -> dt.datetime:
+    """When the certificate at ``path`` stops being valid (UTC)."""
+    return load_certificate(path).not_valid_after_utc
+
+
+def check_ca_key(ca: KeyPair) -> None:
+    """ValueError unless ``ca.private_key`` is the key of ``ca.certificate``."""
+    if not ca.private_key.is_file():
+        raise ValueError(f"no CA key at {ca.private_key}")
+    public = (
+        _load_key(ca.private_key)
+        .public_key()
+        .public_bytes(serialization.Encoding.DER, serialization.PublicFormat.SubjectPublicKeyInfo)
+    )
+    cert = load_certificate(ca.certificate).public_key()
+    if public != cert.public_bytes(serialization.Encoding.DER, serialization.PublicFormat.SubjectPublicKeyInfo):
+        raise ValueError(f"{ca.private_key} is not the key of {ca.certificate}")
+
+
+def create_ca(pair: KeyPair, days: int = CA_VALID_DAYS) -> None:
     """A self-signed CA that may sign leaf certificates only (path length 0)."""
     pair.certificate.parent.mkdir(parents=True, exist_ok=True)
     key = ec.generate_private_key(ec.SECP256R1())
     builder = x509.CertificateBuilder().subject_name(_name(CA_NAME)).issuer_name(_name(CA_NAME))
-    builder = _validity(builder.public_key(key.public_key()).serial_number(x509.random_serial_number()), days)
+    builder = builder.public_key(key.public_key()).serial_number(x509.random_serial_number())
+    builder = _validity(builder, dt.timedelta(days=days))
     builder = builder.add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
     usage = dict.fromkeys(("content_commitment", "key_encipherment", "data_encipherment", "key_agreement"), False)
     builder = builder.add_extension(
@@ -77,15 +112,23 @@ def _alt_name(host: str) -> x509.GeneralName:
         return x509.DNSName(host)
 
 
-def issue(ca: KeyPair, common_name: str, pair: KeyPair, hosts: Sequence[str] = (), days: int = VALID_DAYS) -> None:
-    """A fresh key and a certificate for ``common_name`` signed by ``ca``, usable as TLS server
-    and client; ``hosts`` (the router's) are the names a client may dial it by, which Zenoh
-    checks (``verify_name_on_connect``)."""
-    ca_cert = x509.load_pem_x509_certificate(ca.certificate.read_bytes())
+def issue(
+    ca: KeyPair,
+    common_name: str,
+    pair: KeyPair,
+    hosts: Sequence[str] = (),
+    valid_for: dt.timedelta = dt.timedelta(days=VALID_DAYS),
+    keep_key: bool = False,
+) -> None:
+    """A certificate for ``common_name`` signed by ``ca``, usable as TLS server and client, with a
+    fresh key (``keep_key``: the key already at ``pair``, a renewal); ``hosts`` (the router's)
+    are the names a client may dial it by, which Zenoh checks (``verify_name_on_connect``)."""
+    ca_cert = load_certificate(ca.certificate)
     pair.certificate.parent.mkdir(parents=True, exist_ok=True)
-    key = ec.generate_private_key(ec.SECP256R1())
+    key = _load_key(pair.private_key) if keep_key else ec.generate_private_key(ec.SECP256R1())
     builder = x509.CertificateBuilder().subject_name(_name(common_name)).issuer_name(ca_cert.subject)
-    builder = _validity(builder.public_key(key.public_key()).serial_number(x509.random_serial_number()), days)
+    builder = builder.public_key(key.public_key()).serial_number(x509.random_serial_number())
+    builder = _validity(builder, valid_for, ca_cert)
     builder = builder.add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
     builder = builder.add_extension(
         x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False
@@ -93,5 +136,26 @@ def issue(ca: KeyPair, common_name: str, pair: KeyPair, hosts: Sequence[str] = (
     if hosts:
         builder = builder.add_extension(x509.SubjectAlternativeName([_alt_name(h) for h in hosts]), critical=False)
     cert = builder.sign(_load_key(ca.private_key), hashes.SHA256())
-    pair.certificate.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
-    _write_key(key, pair.private_key)
+    _write_atomically(pair.certificate, cert.public_bytes(serialization.Encoding.PEM))
+    if not keep_key:
+        _write_key(key, pair.private_key)
+
+
+def renew(ca: KeyPair, pair: KeyPair, valid_for: dt.timedelta = dt.timedelta(days=VALID_DAYS)) -> None:
+    """The certificate at ``pair`` signed again for ``valid_for`` from now: same key, name and
+    host names (a process picks it up when it next opens its links)."""
+    old = load_certificate(pair.certificate)
+    common_name = old.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value
+    try:
+        names = old.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+        hosts = [str(n.value) for n in names]
+    except x509.ExtensionNotFound:
+        hosts = []
+    issue(ca, str(common_name), pair, hosts, valid_for, keep_key=True)
+
+
+def _write_atomically(path: Path, data: bytes) -> None:
+    """A reader (a process opening a link) sees the old file or the new one, never half of one."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_bytes(data)
+    tmp.replace(path)

@@ -1,4 +1,5 @@
-"""`pact security init`: a CA, a certificate per server role and robot, and their Zenoh configs."""
+"""`pact security init|renew`: a CA, a certificate per server role and robot, their Zenoh
+configs, and renewing the short-lived certificates before they end."""
 
 from __future__ import annotations
 
@@ -6,7 +7,17 @@ from pathlib import Path
 
 import typer
 
+from server.security.certs import RENEW_WITHIN_DAYS, VALID_DAYS
 from server.security.layout import DEFAULT_ROUTER_ENDPOINT
+
+CA_KEY = typer.Option(
+    None,
+    "--ca-key",
+    exists=True,
+    dir_okay=False,
+    help="The CA's private key where it is kept offline (needed only to sign; default: DIR/ca/ca.key).",
+)
+DAYS = typer.Option(VALID_DAYS, min=1, help="Validity of new certificates (days; never past the CA's own end).")
 
 
 def init(
@@ -18,19 +29,49 @@ def init(
     reissue: list[str] = typer.Option(
         [], "--reissue", help="Identity whose key and certificate are replaced: rotation (repeatable)."
     ),
-    days: int = typer.Option(365, min=1, help="Validity of new certificates (days)."),
+    days: int = DAYS,
+    ca_key: Path = CA_KEY,
+    chown: bool = typer.Option(
+        False, "--chown", help="Give each identity's directory to its container user (root only; compose.secure.yaml)."
+    ),
 ) -> None:
     """Issue what a secure deployment needs (docs/security.md): identities that exist are kept,
     --reissue replaces one, robots no longer listed lose their directory and their access."""
     from server.security.deployment import init_deployment
 
     fleet = [r.strip() for r in robots.split(",") if r.strip()]
-    init_deployment(out, fleet, router_endpoint, hosts, mount, reissue, days, say=typer.echo)
+    try:
+        layout = init_deployment(out, fleet, router_endpoint, hosts, mount, reissue, days, ca_key, say=typer.echo)
+        if chown:
+            layout.chown_for_containers()
+    except (ValueError, PermissionError) as err:
+        typer.echo(f"error: {err}", err=True)
+        raise typer.Exit(2) from None
     typer.echo(f"configs: {out}/<identity>/zenoh.json5 (router: {router_endpoint}); private keys are mode 0600")
+
+
+def renew(
+    out: Path = typer.Option(..., "--out", exists=True, file_okay=False, help="Deployment directory."),
+    within_days: float = typer.Option(RENEW_WITHIN_DAYS, "--within", help="Renew certificates ending within (days)."),
+    days: int = DAYS,
+    ca_key: Path = CA_KEY,
+) -> None:
+    """Re-sign the certificates that end soon, keeping their keys (run it from cron). Processes use
+    a renewed certificate from their next link; a link whose certificate ends is closed."""
+    from server.security.deployment import renew_deployment
+
+    try:
+        renewed = renew_deployment(out, within_days, days, ca_key, say=typer.echo)
+    except ValueError as err:
+        typer.echo(f"error: {err}", err=True)
+        raise typer.Exit(2) from None
+    if not renewed:
+        typer.echo(f"nothing ends within {within_days:g} days")
 
 
 def register(app: typer.Typer) -> None:
     """Add `pact security ...` to the root app."""
     security = typer.Typer(help="mTLS identities and access control for the Zenoh network.", no_args_is_help=True)
     security.command("init")(init)
+    security.command("renew")(renew)
     app.add_typer(security, name="security")

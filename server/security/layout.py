@@ -16,6 +16,7 @@ not import ``cryptography`` (only ``certs`` does), so `pact up --secure` needs o
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -23,6 +24,11 @@ from typing import Any
 from server.security.acl import SERVER_ROLES, access_control, check_robot_ids
 
 DEFAULT_ROUTER_ENDPOINT = "tls/localhost:7447"
+# Each identity's user id in the containers (docker/compose.secure.yaml runs each service as its
+# identity's): a process can read its own private key and no other. Robots share one.
+CONTAINER_UIDS = {"router": 10010, "backbone": 10011, "head": 10012, "monitor": 10013, "gateway": 10014}
+ROBOT_UID = 10020
+CONTAINER_GID = 10001  # the image's `pact` group (docker/Dockerfile)
 
 
 @dataclass(frozen=True)
@@ -62,6 +68,16 @@ class SecurityDir:
     def robots(self) -> list[str]:
         return json.loads(self.robots_file.read_text()) if self.robots_file.exists() else []
 
+    def chown_for_containers(self) -> None:
+        """Each identity's directory and files to its container user (:data:`CONTAINER_UIDS`,
+        robots :data:`ROBOT_UID`): the one process that may read a private key is its own. The CA
+        key stays with the user running this (and belongs offline)."""
+        for name in (*CONTAINER_UIDS, *self.robots()):
+            uid = CONTAINER_UIDS.get(name, ROBOT_UID)
+            directory = self.root / name
+            for path in (directory, *directory.iterdir()):
+                os.chown(path, uid, CONTAINER_GID)
+
     def seen(self, path: Path) -> str:
         """``path`` as the processes see it."""
         base = self.mount or self.root.resolve()
@@ -81,6 +97,7 @@ def zenoh_config(
         "connect_certificate": layout.seen(pair.certificate),
         "connect_private_key": layout.seen(pair.private_key),
         "verify_name_on_connect": True,
+        "close_link_on_expiration": True,  # an ended certificate ends its links too (renew before)
     }
     link = {"protocols": ["tls"], "tls": tls}
     conf: dict[str, Any] = {"scouting": {"multicast": {"enabled": False}}, "transport": {"link": link}}
