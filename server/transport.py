@@ -134,9 +134,9 @@ def zenoh_config(
 ) -> zenoh.Config:
     """A Zenoh config: embedded defaults < config file < explicit arguments (module docstring).
 
-    Peer mode with no endpoint given (by argument or file) listens on an ephemeral loopback
-    port and connects to ``DEFAULT_ENDPOINT``, which is what every process except the backbone
-    wants locally.
+    Peer mode with no listen endpoint given (by argument or file) listens on an ephemeral
+    loopback port, never Zenoh's every-interface default, and with no endpoint at all connects
+    to ``DEFAULT_ENDPOINT``: what every process except the backbone wants locally.
     """
     import zenoh
 
@@ -150,8 +150,8 @@ def zenoh_config(
     file_listen = _file_value(conf, "listen/endpoints")
     listen = list(listen) or (file_listen if isinstance(file_listen, list) and mode != "client" else [])
     connect = list(connect) or list(_file_value(conf, "connect/endpoints") or [])
-    if mode == "peer" and not listen and not connect:
-        listen, connect = [EPHEMERAL_ENDPOINT], [DEFAULT_ENDPOINT]
+    if mode == "peer" and not listen:  # never Zenoh's peer default, tcp/[::]:0 on every interface
+        listen, connect = [EPHEMERAL_ENDPOINT], connect or [DEFAULT_ENDPOINT]
     if mode == "client" and not connect:
         connect = [DEFAULT_ENDPOINT]
     if mode == "client" and listen:

@@ -53,3 +53,15 @@ def test_servers_refuse_it_in_one_line_and_pact_up_passes_insecure_on():
     plan = StackPlan(ROOT / "model", "tcp/0.0.0.0:7447", insecure=True)
     assert plan.command("backbone")[-1] == "--insecure"
     assert all("--insecure" not in plan.command(n) for n in plan.names() if n != "backbone")  # loopback only
+
+
+def test_a_peer_given_only_where_to_connect_listens_on_loopback_not_zenohs_default():
+    """Zenoh's peer default is tcp/[::]:0, every interface: a head or robot started with only
+    --connect would take plain Zenoh from the network."""
+    import json
+
+    from server.transport import EPHEMERAL_ENDPOINT
+
+    options = ZenohOptions(connect=["tcp/127.0.0.1:7447"])
+    assert json.loads(options.config().get_json("listen/endpoints")) == [EPHEMERAL_ENDPOINT]
+    check_exposure(options, insecure=False)
