@@ -131,11 +131,17 @@ def enqueue_samples(q: queue.Queue, kind: str) -> Callable[[Any], None]:
 
 
 def enqueue_queries(q: queue.Queue, kind: str) -> Callable[[Any], None]:
-    """A queryable callback that queues the query; the worker replies and then drops it."""
+    """A queryable callback that queues the query; the worker replies and then drops it. A full
+    queue answers at once with no reply (dropping the query ends it: the asker gets none) and
+    counts it, as for samples: a flood of queries never blocks Zenoh's thread."""
     from server.protocol import now_ns
 
     def callback(query: Any) -> None:
         payload = query.payload.to_bytes() if query.payload is not None else b""
-        q.put((kind, query, payload, now_ns()))
+        try:
+            q.put_nowait((kind, query, payload, now_ns()))
+        except queue.Full:
+            q.dropped = getattr(q, "dropped", 0) + 1
+            query.drop()
 
     return callback

@@ -333,3 +333,54 @@ def test_a_link_ends_when_its_certificate_does(secure):
         assert time.time() < ends - 2, "the test took too long to be served before the end"
         wait_until(lambda: time.time() > ends + 1 and not list(r4.session.info.routers_zid()), 30, "r4's link to end")
         assert not any(answered(seq) for seq in range(100, 104)), "served on an ended certificate"
+
+
+def backbone_rejected(stack: Stack) -> dict[str, float]:
+    """The backbones' rejected-message totals by code, from the monitor's exposition (each scan
+    that reaches a backbone and is not served is rejected with one)."""
+    from server.metrics import REJECTED
+
+    totals: dict[str, float] = {}
+    for (name, labels), v in scrape(f"http://127.0.0.1:{stack.metrics_port}").items():
+        labels = dict(labels)
+        if name == f"{REJECTED}_total" or name == REJECTED:
+            if labels.get("role", labels.get("process", "")).startswith("backbone"):
+                totals[labels["code"]] = totals.get(labels["code"], 0) + v
+    return totals
+
+
+def test_the_router_cuts_oversize_and_too_fast_inputs_before_the_backbone(secure):
+    """server/security/limits.py: r1's oversize scans never reach the backbone (no too_large
+    there), and of a flood of valid scans the backbone sees at most the router's per-robot rate;
+    r1 is served again right after."""
+    from server.security.limits import RATE_FACTOR
+    from sim.scanners import SERVED
+
+    stack, layout = secure
+    with PactClient("r1", identity(layout, "r1")) as r1:
+        assert r1.wait_served(30)
+        rng = np.random.default_rng(8)
+        before = backbone_rejected(stack)
+        pub = r1.session.declare_publisher(p.scan_key("r1"))
+        for _ in range(20):
+            pub.put(b"\x00" * (p.MAX_SCAN_BYTES + 1))
+        scan = p.encode_scan(make_scan(0, rng))
+        sent, start = 0, time.monotonic()
+        while time.monotonic() - start < 1.0:
+            pub.put(scan)
+            sent += 1
+        seconds = time.monotonic() - start
+        served_during = len(r1.replies("action"))
+        time.sleep(1.5)  # the backbone's counters reach the monitor (every 0.25 s), the flood drains
+        after = backbone_rejected(stack)
+        reached = sum(after.values()) - sum(before.values()) + served_during  # every code: stale_seq, rate_limited
+        passed = RATE_FACTOR * SERVED.max_rate_hz * seconds
+        print(f"flood: sent {sent} valid scans in {seconds:.2f} s; the backbone saw {reached:.0f}: {after}")
+        assert after.get("too_large", 0) == before.get("too_large", 0), "an oversize scan reached the backbone"
+        assert sent > 3 * passed, f"sent only {sent}: no test of the router's rate"
+        assert reached <= 1.25 * passed + 10, f"{reached} of {sent} reached the backbone; the router passes {passed}"
+        seq = 10_000
+        assert any(
+            r1.publish_scan(seq + i, make_scan(seq + i, rng).ranges, 0.0) and r1.wait("action", seq + i, 0.5)
+            for i in range(10)
+        ), "r1 not served after its flood"

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from server.security.acl import SERVER_ROLES, access_control, check_robot_ids
+from server.security.limits import router_limits, router_link_rx
 
 DEFAULT_ROUTER_ENDPOINT = "tls/localhost:7447"
 # Each identity's user id in the containers (docker/compose.secure.yaml runs each service as its
@@ -103,7 +104,9 @@ def zenoh_config(
     conf: dict[str, Any] = {"scouting": {"multicast": {"enabled": False}}, "transport": {"link": link}}
     if not client:
         tls.update(listen_certificate=layout.seen(pair.certificate), listen_private_key=layout.seen(pair.private_key))
+        link["rx"] = router_link_rx()
         conf.update(mode="router", listen={"endpoints": [router_endpoint]}, access_control=access_control(robots))
+        conf.update(router_limits(robots))  # sizes and rates cut at the router (server.security.limits)
     else:
         conf.update(mode="client", connect={"endpoints": [router_endpoint], "timeout_ms": -1})
     return conf
