@@ -85,6 +85,8 @@ def print_summary(results: dict) -> None:
         s = results["secure"]
         print(f"  secure (mTLS + access control through the router): e2e p50 {s['e2e_ms']['p50']}  "
               f"p99 {s['e2e_ms']['p99']}  misses {s['deadline_misses']}/{s['messages']['sent']}")  # fmt: skip
+        for robot, f in s.get("beside", {}).items():
+            print(f"    beside them {robot}: {f['sent']} messages of {f['bytes']} B at {f['rate_hz']} Hz")
     if "capacity" in results:
         print(f"  capacity {results['capacity']}  (FLOP-bound limit {results.get('flop_bound_robots')})")
 
@@ -129,6 +131,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--secure",
         action="store_true",
         help="also run the same robots on the secure stack (router with access control, mTLS; docs/security.md)",
+    )
+    p.add_argument(
+        "--flood",
+        action="store_true",
+        help="with --secure: two robots flood the secure stack beside the measured ones, 1 MiB junk at 100 Hz and "
+        "valid scans at 2 kHz (loadtests/flood.py; docs/security.md)",
     )
     p.add_argument(
         "--zenoh-config",
@@ -203,6 +211,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         p.error("--sweep builds its own models; it cannot take --bundle")
     if args.zenoh_config is not None and not args.zenoh_config.is_file():
         p.error(f"--zenoh-config {args.zenoh_config} is not a file")
+    if args.flood and not args.secure:
+        p.error("--flood floods the secure stack; it needs --secure")
     if args.secure and args.sweep:
         p.error("--secure measures the main run only; it cannot take --sweep")
     if args.baseline and args.modality != "lidar":

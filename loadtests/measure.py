@@ -5,6 +5,7 @@ secure one (mTLS, access control) and the paper-style baseline."""
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import os
 import shlex
@@ -130,11 +131,20 @@ def capacity_search(run, budget_ms: float, start: int, max_robots: int) -> tuple
 
 
 def run_serving(
-    bundle: Path, pool, args, robot_counts, log_dir: Path, search: bool = False, security: Path | None = None
+    bundle: Path,
+    pool,
+    args,
+    robot_counts,
+    log_dir: Path,
+    search: bool = False,
+    security: Path | None = None,
+    beside=None,
 ) -> dict:
     """Start the services once; measure each robot count, then (``search``) find the capacity.
     ``security``: the secure stack (`pact security init` admitting :func:`secure_robots`), each
-    robot joining with its own certificate."""
+    robot joining with its own certificate. ``beside(port)``: a context manager running during
+    each measurement (the flooding robots); what it yields goes into the run's result as
+    ``beside``."""
     from clients.stack import join_options, open_peer, serving
 
     backbone_args = ("--threads", str(args.backbone_threads)) if args.backbone_threads else ()
@@ -151,7 +161,10 @@ def run_serving(
         def run(n: int) -> dict:
             nonlocal trials
             trials += 1
-            r = measure(session, services, pool, args, n, tag=f"t{trials}", options_for=options_for)
+            with beside(port) if beside else contextlib.nullcontext() as extra:
+                r = measure(session, services, pool, args, n, tag=f"t{trials}", options_for=options_for)
+            if extra is not None:
+                r["beside"] = extra
             verdict = "within budget" if meets_budget(r, args.budget_ms) else "MISSED"
             print(f"  {n:3d} robot(s): e2e p50 {r['e2e_ms']['p50']} p99 {r['e2e_ms']['p99']} ms, "
                   f"misses {r['deadline_misses']}/{r['messages']['sent']}: {verdict} (load {r['load_average_1m']})",
@@ -175,12 +188,15 @@ def secure_robots(robot_counts) -> list[str]:
 
 
 def run_secure(bundle: Path, pool, args, robots: int, work: Path) -> dict:
-    """The same run on the secure stack: certificates for this run's robots, made in ``work``."""
+    """The same run on the secure stack: certificates for this run's robots, made in ``work``;
+    with ``args.flood``, beside the robots flooding it (loadtests/flood.py)."""
+    from loadtests.flood import FLOODERS, flooding
     from server.security.deployment import init_deployment
 
     out = work / "security"
-    init_deployment(out, secure_robots([robots]))
-    return run_serving(bundle, pool, args, [robots], work / "secure", security=out)["runs"][0]
+    init_deployment(out, [*secure_robots([robots]), *(FLOODERS if args.flood else ())])
+    beside = (lambda port: flooding(port, out)) if args.flood else None
+    return run_serving(bundle, pool, args, [robots], work / "secure", security=out, beside=beside)["runs"][0]
 
 
 def run_baseline(checkpoint: Path | None, layers: int, pool, args, robots: int, log_dir: Path) -> dict:
