@@ -13,29 +13,46 @@ when the backbone and every head kind are live.
 
 from __future__ import annotations
 
+import asyncio
 import base64
 import binascii
 import hmac
 import json
 import logging
 import time
+from collections.abc import Sequence
 from contextlib import asynccontextmanager
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import msgpack
 import numpy as np
 from fastapi import Depends, FastAPI, HTTPException, Request
 from fastapi.concurrency import run_in_threadpool
+from fastapi.middleware.trustedhost import TrustedHostMiddleware
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from prometheus_client import CONTENT_TYPE_LATEST
-from pydantic import BaseModel, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, Field, ValidationError, WithJsonSchema, field_validator, model_validator
 
 from server import protocol as p
+from sim.scanners import SERVED
 
 log = logging.getLogger("pact.server.gateway")
 
 MSGPACK = "application/msgpack"
+# Bounds the schema states, so a body is refused before it is read into a model: no model's window
+# is near MAX_STEPS long, and no served scanner has more beams than SERVED's.
+MAX_STEPS = 64
+MAX_ACTION_DIM = 16
+MAX_CONCURRENT = 64  # /predict calls in flight; more answer 503 at once (each holds a thread and queries)
+# Host names a token-less gateway answers to: it binds loopback, and a browser page on another
+# site that resolves its own name to 127.0.0.1 (DNS rebinding) must not reach it.
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1", "[::1]")
+
+Beams = Annotated[list[float], Field(min_length=1, max_length=SERVED.max_beams)]
+ActionRow = Annotated[list[float], Field(min_length=1, max_length=MAX_ACTION_DIM)]
+# JSON carries a frame as base64 (OpenAPI's ``format: byte``); msgpack as bin.
+Frame = Annotated[bytes, WithJsonSchema({"type": "string", "format": "byte", "contentEncoding": "base64"})]
 
 
 class PrometheusText(PlainTextResponse):
@@ -53,8 +70,8 @@ class PredictRequest(BaseModel):
     beam count (``beam_count``) and an ``actions`` row its action size; ``actions`` rows from 1
     on are finite. A body with ``images`` is an ImagePredictRequest instead."""
 
-    ranges: list[list[float]] = Field(..., min_length=1, description="[T][num_beams] metres")
-    actions: list[list[float]] = Field(..., min_length=1, description="[T][action_dim]")
+    ranges: list[Beams] = Field(..., min_length=1, max_length=MAX_STEPS, description="[T][num_beams] metres")
+    actions: list[ActionRow] = Field(..., min_length=1, max_length=MAX_STEPS, description="[T][action_dim]")
 
     @model_validator(mode="after")
     def rectangular(self) -> PredictRequest:
@@ -74,13 +91,18 @@ class ImagePredictRequest(BaseModel):
     most the model's K; ``width`` and ``height`` are the model's image size and every frame's
     (``image_size``); ``actions`` from entry 1 on are indices below the model's action count."""
 
-    images: list[bytes] = Field(
-        ..., min_length=1, description="[T] compressed frames: base64 strings in JSON, bin in msgpack"
+    images: list[Frame] = Field(
+        ...,
+        min_length=1,
+        max_length=MAX_STEPS,
+        description="[T] compressed frames: base64 strings in JSON, bin in msgpack",
     )
     encoding: Literal["png", "jpeg"] = "png"
     width: int = Field(..., ge=1, description="frame width in pixels (the model's image_size)")
     height: int = Field(..., ge=1, description="frame height in pixels (the model's image_size)")
-    actions: list[int | None] = Field(..., description="[T] action index applied after frame t-1; entry 0 ignored")
+    actions: list[int | None] = Field(
+        ..., max_length=MAX_STEPS, description="[T] action index applied after frame t-1; entry 0 ignored"
+    )
 
     @field_validator("images", mode="before")
     @classmethod
@@ -155,10 +177,11 @@ class ErrorBody(BaseModel):
 
 
 class ValidationIssue(BaseModel):
+    """One schema problem: where and what, without the input (a 422 never echoes the body back)."""
+
     type: str
     loc: list[str | int]
     msg: str
-    input: Any = None
 
 
 class ValidationErrorBody(BaseModel):
@@ -175,7 +198,13 @@ UNAUTHORIZED = {
         "content": {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorBody"}}},
     }
 }
-NO_ANSWER = {503: {"model": ErrorBody, "description": "the backbone or a head did not answer within the timeout"}}
+NO_ANSWER = {
+    503: {
+        "model": ErrorBody,
+        "description": "the backbone or a head did not answer within the timeout, or (/predict) "
+        f"{MAX_CONCURRENT} calls are already in flight (Retry-After)",
+    }
+}
 PREDICT_RESPONSES: dict[int | str, dict[str, Any]] = {
     200: {
         "description": "JSON, or msgpack with `Accept: application/msgpack`",
@@ -189,26 +218,43 @@ PREDICT_RESPONSES: dict[int | str, dict[str, Any]] = {
 }
 
 
-def bearer_guard(token: str | None):
-    """A route dependency: with a token, the request must carry ``Authorization: Bearer <token>``
-    (compared in constant time); without one, everything passes (loopback only)."""
+def bearer_guard(token: str | None) -> list[Any]:
+    """The routes' dependencies: with a token, the request must carry ``Authorization: Bearer
+    <token>`` (compared in constant time); without one (loopback only) none, so the schema asks
+    for no token either."""
+    if token is None:
+        return []
     scheme = HTTPBearer(auto_error=False, description="the gateway's token (--token-file or $PACT_GATEWAY_TOKEN)")
 
     def check(credentials: HTTPAuthorizationCredentials | None = Depends(scheme)) -> None:
-        if token is None:
-            return
         given = credentials.credentials if credentials is not None else ""
         if not hmac.compare_digest(given.encode(), token.encode()):
             raise HTTPException(401, "missing or wrong bearer token", headers={"WWW-Authenticate": "Bearer"})
 
-    return Depends(check)
+    return [Depends(check)]
+
+
+async def read_limited(request: Request, max_bytes: int) -> bytes:
+    """The body, read until ``max_bytes`` and no further (413): a chunked body names no length."""
+    body = bytearray()
+    async for chunk in request.stream():
+        body += chunk
+        if len(body) > max_bytes:
+            raise HTTPException(413, f"body is over the limit of {max_bytes} bytes")
+    return bytes(body)
 
 
 def create_app(
-    zenoh_options: Any, timeout_s: float = 2.0, max_body_bytes: int = p.MAX_PREDICT_BYTES, token: str | None = None
+    zenoh_options: Any,
+    timeout_s: float = 2.0,
+    max_body_bytes: int = p.MAX_PREDICT_BYTES,
+    token: str | None = None,
+    trusted_hosts: Sequence[str] = LOOPBACK_HOSTS,
+    max_concurrent: int = MAX_CONCURRENT,
 ) -> FastAPI:
     """The gateway app; its Zenoh session opens at start-up (after uvicorn is running).
-    ``token``: the bearer token every route but the health probes requires (None: none required)."""
+    ``token``: the bearer token every route but the health probes requires (None: none required,
+    and then only requests to ``trusted_hosts`` are answered)."""
     from prometheus_client import CollectorRegistry, Histogram, generate_latest
 
     from server import metrics as m
@@ -233,7 +279,9 @@ def create_app(
             close_within(session)
 
     app = FastAPI(title="PACT gateway", version=str(p.SCHEMA_VERSION), lifespan=lifespan)
-    guard = [bearer_guard(token)]
+    guard = bearer_guard(token)
+    unauthorized = UNAUTHORIZED if token is not None else {}
+    in_flight = asyncio.Semaphore(max_concurrent)
 
     @app.middleware("http")
     async def limit_and_time(request: Request, call_next):
@@ -251,6 +299,9 @@ def create_app(
         )
         return response
 
+    if token is None:  # added last, so it runs first: a foreign Host header is answered 400
+        app.add_middleware(TrustedHostMiddleware, allowed_hosts=list(trusted_hosts))
+
     def query(key: str, payload: bytes | None = None) -> bytes:
         """The first good reply to a Zenoh query, or an HTTPException saying what went wrong."""
         replies = state["session"].get(key, payload=payload, timeout=timeout_s)
@@ -258,6 +309,8 @@ def create_app(
             if reply.ok is not None:
                 return reply.ok.payload.to_bytes()
             err = p.decode_reply_error(reply.err.payload.to_bytes())
+            if err is None:  # Zenoh's (a timeout), not the server's: no answer
+                break
             raise HTTPException(422 if err.code != "garbage" else 400, f"{err.code}: {err.reason}")
         raise HTTPException(503, f"no answer on {key} within {timeout_s:.1f} s (is it running? see /healthz)")
 
@@ -301,7 +354,7 @@ def create_app(
         "/predict",
         response_model=PredictResponse,
         dependencies=guard,
-        responses={**PREDICT_RESPONSES, **UNAUTHORIZED},
+        responses={**PREDICT_RESPONSES, **unauthorized},
         openapi_extra={
             "requestBody": {
                 "required": True,
@@ -318,9 +371,7 @@ def create_app(
         media_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
         if media_type not in ("application/json", MSGPACK):
             raise HTTPException(415, f"Content-Type {media_type or '(none)'}: send application/json or {MSGPACK}")
-        body = await request.body()
-        if len(body) > max_body_bytes:
-            raise HTTPException(413, f"body is {len(body)} bytes; the limit is {max_body_bytes}")
+        body = await read_limited(request, max_body_bytes)
         is_msgpack = media_type == MSGPACK
         try:
             data = msgpack.unpackb(body, raw=False) if is_msgpack else json.loads(body)
@@ -330,8 +381,13 @@ def create_app(
             kind = ImagePredictRequest if isinstance(data, dict) and "images" in data else PredictRequest
             window = kind.model_validate(data)
         except ValidationError as err:
-            raise HTTPException(422, err.errors(include_url=False, include_context=False)) from None
-        result = await run_in_threadpool(predict_window, window)
+            raise HTTPException(
+                422, err.errors(include_url=False, include_context=False, include_input=False)
+            ) from None
+        if in_flight.locked():
+            raise HTTPException(503, f"{max_concurrent} calls in flight; retry", headers={"Retry-After": "1"})
+        async with in_flight:
+            result = await run_in_threadpool(predict_window, window)
         if MSGPACK in request.headers.get("accept", ""):
             return Response(msgpack.packb(result.model_dump(), use_bin_type=True), media_type=MSGPACK)
         return result
@@ -370,12 +426,12 @@ def create_app(
         ready = Readiness(ready=stack_health().ok)
         return ready if ready.ready else JSONResponse(ready.model_dump(), status_code=503)
 
-    @app.get("/model", dependencies=guard, responses={**UNAUTHORIZED, **NO_ANSWER})
+    @app.get("/model", dependencies=guard, responses={**unauthorized, **NO_ANSWER})
     def model() -> dict[str, Any]:
         """The manifest of the bundle the running backbone serves."""
         return p.decode_status(query(p.BACKBONE_MODEL_KEY))["manifest"]
 
-    @app.get("/metrics", response_class=PrometheusText, dependencies=guard, responses=UNAUTHORIZED)
+    @app.get("/metrics", response_class=PrometheusText, dependencies=guard, responses=unauthorized)
     def metrics() -> PrometheusText:
         """Prometheus metrics of the gateway itself (the monitor serves the serving stages')."""
         return PrometheusText(generate_latest(registry))

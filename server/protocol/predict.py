@@ -90,9 +90,12 @@ def encode_reply_error(code: str, reason: str) -> bytes:
     return pack({"code": code, "reason": reason})
 
 
-def decode_reply_error(payload: bytes) -> ProtocolError:
+def decode_reply_error(payload: bytes) -> ProtocolError | None:
+    """A server's error reply (``code``, ``reason``), or None when the payload is not one: Zenoh's
+    own error replies (``Timeout`` when a queryable holds a query past the timeout) are not
+    msgpack maps, and mean the server did not answer."""
     try:
         m = unpack(payload, MAX_CONTROL_BYTES, "reply error")
-        return ProtocolError(str(m.get("code", "error")), str(m.get("reason", "")))
-    except ProtocolError as err:
-        return err
+    except ProtocolError:
+        return None
+    return ProtocolError(str(m.get("code", "error")), str(m.get("reason", "")))
