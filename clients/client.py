@@ -90,6 +90,14 @@ class _ReplyBook:
             self.latest = dict.fromkeys(OUTPUTS)
 
 
+def _within(payload: bytes, limit: int, what: str) -> bytes:
+    """``payload``, or ProtocolError ``too_large``: the router drops an oversize message without a
+    word (server/security/limits.py), so the client says it here, before sending."""
+    if len(payload) > limit:
+        raise protocol.ProtocolError("too_large", f"this {what} is {len(payload)} bytes; the server takes {limit}")
+    return payload
+
+
 class PactClient:
     """One robot's connection: publish scans, await that scan's action/pose/map, follow status.
 
@@ -222,7 +230,7 @@ class PactClient:
             sent_ns=sent,
             reset_pose=self._reset_pose,
         )
-        self._scan_pub.put(protocol.encode_scan(scan))
+        self._scan_pub.put(_within(protocol.encode_scan(scan), protocol.MAX_SCAN_BYTES, "scan"))
         self._reset_pose = None
         return sent
 
@@ -233,7 +241,8 @@ class PactClient:
             self._image_pub = declare_fast_publisher(self.session, protocol.image_key(self.robot_id))
         sent = protocol.now_ns()
         reset_pose = self._reset_pose if self._reset_pose is not None else image.reset_pose
-        self._image_pub.put(protocol.encode_image(replace(image, sent_ns=sent, reset_pose=reset_pose)))
+        payload = protocol.encode_image(replace(image, sent_ns=sent, reset_pose=reset_pose))
+        self._image_pub.put(_within(payload, protocol.MAX_IMAGE_BYTES, "image"))
         self._reset_pose = None
         return sent
 

@@ -135,3 +135,11 @@ def test_garbage_reply_is_counted_not_fatal(responder):
 def test_bad_robot_id_is_rejected_before_any_network():
     with pytest.raises(protocol.ProtocolError, match="bad_robot_id"):
         PactClient("robot/../*")
+
+
+def test_an_oversize_scan_is_refused_before_it_is_sent(responder):
+    """The router drops it silently, so the client says why instead."""
+    with PactClient("r1", responder.client_options()) as client:
+        with pytest.raises(protocol.ProtocolError) as err:
+            client.publish_scan(0, np.ones(protocol.MAX_SCAN_BYTES // 4 + 1, np.float32), 0.0)
+        assert err.value.code == "too_large" and "the server takes" in err.value.reason
