@@ -7,6 +7,7 @@ import asyncio
 import base64
 import json
 import struct
+import time
 
 import numpy as np
 import pytest
@@ -31,16 +32,21 @@ def decoder(channel: dict):
 
 
 async def first_messages(port: int, topics: list[str], publish) -> tuple[str, dict[str, object]]:
-    """(the negotiated subprotocol, topic -> its first decoded message) for channels ``topics``."""
+    """(the negotiated subprotocol, topic -> its first decoded message) for channels ``topics``;
+    ``publish`` is called at 13 Hz meanwhile, as a robot's LiDAR would (not once per frame
+    received: on a loaded machine that fed back into thousands of scans a second)."""
     url = f"ws://127.0.0.1:{port}"
     async with websockets.connect(url, subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"]) as ws:
         channels: dict[str, dict] = {}
         got: dict[str, object] = {}
         subscribed: dict[int, str] = {}
+        next_scan = time.monotonic()
         while len(got) < len(topics):
-            publish()  # the robot's channels appear with its first message
+            if time.monotonic() >= next_scan:  # the robot's channels appear with its first message
+                publish()
+                next_scan += 1 / 13
             try:
-                frame = await asyncio.wait_for(ws.recv(), 0.2)
+                frame = await asyncio.wait_for(ws.recv(), max(0.0, next_scan - time.monotonic()))
             except TimeoutError:
                 continue
             if isinstance(frame, str) and json.loads(frame).get("op") == "advertise":
