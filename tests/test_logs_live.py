@@ -37,9 +37,8 @@ async def first_messages(port: int, topics: list[str], publish) -> tuple[str, di
     received: on a loaded machine that fed back into thousands of scans a second)."""
     url = f"ws://127.0.0.1:{port}"
     async with websockets.connect(url, subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"]) as ws:
-        channels: dict[str, dict] = {}
         got: dict[str, object] = {}
-        subscribed: dict[int, str] = {}
+        subscribed: dict[int, dict] = {}  # subscription id -> the channel it follows
         next_scan = time.monotonic()
         while len(got) < len(topics):
             if time.monotonic() >= next_scan:  # the robot's channels appear with its first message
@@ -50,16 +49,18 @@ async def first_messages(port: int, topics: list[str], publish) -> tuple[str, di
             except TimeoutError:
                 continue
             if isinstance(frame, str) and json.loads(frame).get("op") == "advertise":
-                channels |= {c["topic"]: c for c in json.loads(frame)["channels"]}
-                new = [t for t in topics if t in channels and t not in subscribed.values()]
-                subs = [{"id": len(subscribed) + i, "channelId": channels[t]["id"]} for i, t in enumerate(new)]
-                subscribed |= {s["id"]: t for s, t in zip(subs, new, strict=True)}
+                # Every advertised channel of a wanted topic, also one advertised again under a new
+                # id (the SDK's channels are per process: a closed view's may still be listed).
+                known = {c["id"] for c in subscribed.values()}
+                new = [c for c in json.loads(frame)["channels"] if c["topic"] in topics and c["id"] not in known]
+                subs = [{"id": len(subscribed) + i, "channelId": c["id"]} for i, c in enumerate(new)]
+                subscribed |= {sub["id"]: c for sub, c in zip(subs, new, strict=True)}
                 if subs:
                     await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
             elif isinstance(frame, bytes) and frame[0] == MESSAGE_DATA:
                 sub, _log_time = struct.unpack_from("<IQ", frame, 1)
-                topic = subscribed[sub]
-                got.setdefault(topic, decoder(channels[topic]).FromString(frame[13:]))
+                channel = subscribed[sub]
+                got.setdefault(channel["topic"], decoder(channel).FromString(frame[13:]))
         return ws.subprotocol, got
 
 

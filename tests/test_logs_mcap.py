@@ -22,6 +22,7 @@ from clients.client import PactClient
 from clients.logs.export import START_NS, export_episode
 from clients.stack import endpoint
 from server.protocol import STAMP_SCAN_SENT
+from server.transport import LEARN_SUBSCRIBERS_S
 from sim.dataset import open_dataset
 
 
@@ -110,14 +111,14 @@ def test_a_recording_of_the_real_serving_stack_holds_what_the_robot_sent_and_got
     stack, out = Stack(small_bundle, tmp_path), tmp_path / "run.mcap"
     stack.start_all()
     fleet = stack.fleet(["car"])
-    links = fleet.links()
     try:
         recorder = subprocess.Popen(
             [sys.executable, "-m", "pact", "data", "record", "--robot", "car", "--out", str(out),
              "--connect", stack.endpoint], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )  # fmt: skip
         wait_until(lambda: list(tmp_path.glob(".tmp-run.mcap-*")), 60, "the recorder to start")
-        wait_until(lambda: fleet.links() > links, 60, "the recorder's link (its subscriptions reach the robot)")
+        # The recorder's subscriptions must reach the heads, which nothing outside them shows.
+        time.sleep(LEARN_SUBSCRIBERS_S)
         driver = Driver(fleet)
         driver.scans(["car"], 30)
         driver.wait_outputs(["car"], timeout=60)

@@ -44,6 +44,7 @@ from pact.cli import build_app
 from server import protocol as p
 from server.ownership import rendezvous_owner
 from server.security.layout import SecurityDir
+from server.security.limits import SUGGESTED_RATE_HZ
 from server.transport import ZenohOptions, zenoh_config
 
 pytestmark = pytest.mark.timeout(180)
@@ -61,7 +62,8 @@ def secure(small_bundle, tmp_path_factory):  # noqa: F811
     """The secure stack (`pact up --secure`'s StackPlan) and its deployment directory."""
     tmp = tmp_path_factory.mktemp("secure")
     endpoint = f"tls/localhost:{free_port()}"
-    security_init(tmp / "sec", "--robots", ",".join(ROBOTS), "--router-endpoint", endpoint)
+    rate = str(SUGGESTED_RATE_HZ)  # the router's per-robot rate limit on (opt-in)
+    security_init(tmp / "sec", "--robots", ",".join(ROBOTS), "--router-endpoint", endpoint, "--router-rate-limit", rate)
     stack = Stack(small_bundle, tmp / "logs", security=tmp / "sec", endpoint=endpoint)
     stack.start_all()
     yield stack, SecurityDir(tmp / "sec")
@@ -351,11 +353,8 @@ def backbone_rejected(stack: Stack) -> dict[str, float]:
 
 def test_the_router_cuts_oversize_and_too_fast_inputs_before_the_backbone(secure):
     """server/security/limits.py: r1's oversize scans never reach the backbone (no too_large
-    there), and of a flood of valid scans the backbone sees at most the router's per-robot rate;
-    r1 is served again right after."""
-    from server.security.limits import RATE_FACTOR
-    from sim.scanners import SERVED
-
+    there), and of a flood of valid scans the backbone sees at most the router's per-robot rate
+    (`--router-rate-limit`, on in this deployment); r1 is served again right after."""
     stack, layout = secure
     with PactClient("r1", identity(layout, "r1")) as r1:
         assert r1.wait_served(30)
@@ -374,7 +373,7 @@ def test_the_router_cuts_oversize_and_too_fast_inputs_before_the_backbone(secure
         time.sleep(1.5)  # the backbone's counters reach the monitor (every 0.25 s), the flood drains
         after = backbone_rejected(stack)
         reached = sum(after.values()) - sum(before.values()) + served_during  # every code: stale_seq, rate_limited
-        passed = RATE_FACTOR * SERVED.max_rate_hz * seconds
+        passed = SUGGESTED_RATE_HZ * seconds
         print(f"flood: sent {sent} valid scans in {seconds:.2f} s; the backbone saw {reached:.0f}: {after}")
         assert after.get("too_large", 0) == before.get("too_large", 0), "an oversize scan reached the backbone"
         assert sent > 3 * passed, f"sent only {sent}: no test of the router's rate"

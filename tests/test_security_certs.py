@@ -94,3 +94,18 @@ def test_chown_gives_each_identity_to_its_container_user(tmp_path):
         pair = layout.identity(name)
         assert pair.private_key.stat().st_uid == uid and pair.private_key.stat().st_mode & 0o077 == 0, name
     assert layout.ca.private_key.stat().st_uid == os.geteuid()  # the CA key stays with its owner
+
+
+def test_the_routers_rate_limit_is_opt_in_and_kept_by_later_runs(tmp_path):
+    import json
+
+    out = tmp_path / "sec"
+    router = lambda: json.loads((out / "router" / "zenoh.json5").read_text())  # noqa: E731
+    assert security("init", "--robots", "r1", "--out", str(out)).exit_code == 0
+    assert router()["downsampling"] == [] and router()["low_pass_filter"]  # sizes always, rates not
+    assert security("init", "--robots", "r1", "--out", str(out), "--router-rate-limit", "160").exit_code == 0
+    assert security("init", "--robots", "r1,r2", "--out", str(out)).exit_code == 0  # a later run keeps it
+    (rule,) = router()["downsampling"]
+    assert {(r["key_expr"], r["freq"]) for r in rule["rules"]} >= {("pact/r1/scan", 160.0), ("pact/r2/scan", 160.0)}
+    assert security("init", "--robots", "r1,r2", "--out", str(out), "--router-rate-limit", "0").exit_code == 0
+    assert router()["downsampling"] == []

@@ -9,6 +9,7 @@ import typer
 
 from server.security.certs import RENEW_WITHIN_DAYS, VALID_DAYS
 from server.security.layout import DEFAULT_ROUTER_ENDPOINT
+from server.security.limits import SUGGESTED_RATE_HZ
 
 CA_KEY = typer.Option(
     None,
@@ -34,6 +35,15 @@ def init(
     chown: bool = typer.Option(
         False, "--chown", help="Give each identity's directory to its container user (root only; compose.secure.yaml)."
     ),
+    router_rate_limit: float = typer.Option(
+        None,
+        "--router-rate-limit",
+        min=0.0,
+        help=f"Messages a second each robot's scan and image keys pass at the router (e.g. {SUGGESTED_RATE_HZ:g}); "
+        "0: none. By interval, so scans arriving bunched lose all but the first (docs/security.md). "
+        "Default: the deployment's (none for a new one).",
+        show_default=False,
+    ),
 ) -> None:
     """Issue what a secure deployment needs (docs/security.md): identities that exist are kept,
     --reissue replaces one, robots no longer listed lose their directory and their access."""
@@ -41,7 +51,9 @@ def init(
 
     fleet = [r.strip() for r in robots.split(",") if r.strip()]
     try:
-        layout = init_deployment(out, fleet, router_endpoint, hosts, mount, reissue, days, ca_key, say=typer.echo)
+        layout = init_deployment(
+            out, fleet, router_endpoint, hosts, mount, reissue, days, ca_key, router_rate_limit, say=typer.echo
+        )
         if chown:
             layout.chown_for_containers()
     except (ValueError, PermissionError) as err:

@@ -54,10 +54,12 @@ def init_deployment(
     reissue: Sequence[str] = (),
     days: int = VALID_DAYS,
     ca_key: Path | None = None,
+    router_rate_hz: float | None = None,
     say: Callable[[str], None] = lambda _: None,
 ) -> SecurityDir:
     """A CA (kept when ``out`` has one), a certificate per server role and robot (kept when
-    present, replaced for ``reissue``), and every identity's config. Robots no longer listed lose
+    present, replaced for ``reissue``), and every identity's config (``router_rate_hz``: the
+    router's per-robot rate limit; None keeps the deployment's). Robots no longer listed lose
     their directory and their place in the access control. The CA key is read only when there is
     something to sign."""
     fleet = check_robot_ids(list(robots))
@@ -74,7 +76,7 @@ def init_deployment(
         names = (*ROUTER_HOSTS, *hosts) if name == "router" else ()
         issue(ca, name, layout.identity(name), names, dt.timedelta(days=days))
         say(f"issued {name} (until {expires(layout.identity(name).certificate):%Y-%m-%d})")
-    write_configs(layout, fleet, router_endpoint)
+    write_configs(layout, fleet, router_endpoint, router_rate_hz)
     return layout
 
 

@@ -69,6 +69,14 @@ class SecurityDir:
     def robots(self) -> list[str]:
         return json.loads(self.robots_file.read_text()) if self.robots_file.exists() else []
 
+    @property
+    def router_rate_file(self) -> Path:
+        return self.root / "router-rate.json"
+
+    def router_rate(self) -> float:
+        """The router's per-robot rate limit, Hz (0: none; server.security.limits)."""
+        return json.loads(self.router_rate_file.read_text()) if self.router_rate_file.exists() else 0.0
+
     def chown_for_containers(self) -> None:
         """Each identity's directory and files to its container user (:data:`CONTAINER_UIDS`,
         robots :data:`ROBOT_UID`): the one process that may read a private key is its own. The CA
@@ -86,10 +94,16 @@ class SecurityDir:
 
 
 def zenoh_config(
-    layout: SecurityDir, name: str, router_endpoint: str, robots: list[str], client: bool = True
+    layout: SecurityDir,
+    name: str,
+    router_endpoint: str,
+    robots: list[str],
+    client: bool = True,
+    router_rate_hz: float = 0.0,
 ) -> dict[str, Any]:
     """Identity ``name``'s Zenoh config: a client of the router at ``router_endpoint``, waiting
-    until it is up; or (``client`` False, the router) listening there with the access control."""
+    until it is up; or (``client`` False, the router) listening there with the access control
+    and the limits (a per-robot rate with ``router_rate_hz``)."""
     pair = layout.identity(name)
     tls = {
         "root_ca_certificate": layout.seen(layout.ca.certificate),
@@ -106,20 +120,30 @@ def zenoh_config(
         tls.update(listen_certificate=layout.seen(pair.certificate), listen_private_key=layout.seen(pair.private_key))
         link["rx"] = router_link_rx()
         conf.update(mode="router", listen={"endpoints": [router_endpoint]}, access_control=access_control(robots))
-        conf.update(router_limits(robots))  # sizes and rates cut at the router (server.security.limits)
+        conf.update(router_limits(robots, router_rate_hz))  # cut at the router (server.security.limits)
     else:
         conf.update(mode="client", connect={"endpoints": [router_endpoint], "timeout_ms": -1})
     return conf
 
 
-def write_configs(layout: SecurityDir, robots: list[str], router_endpoint: str = DEFAULT_ROUTER_ENDPOINT) -> None:
-    """Every identity's config and the robot list (the router's access control names them all)."""
+def write_configs(
+    layout: SecurityDir,
+    robots: list[str],
+    router_endpoint: str = DEFAULT_ROUTER_ENDPOINT,
+    router_rate_hz: float | None = None,
+) -> None:
+    """Every identity's config and the robot list (the router's access control names them all);
+    ``router_rate_hz`` None keeps the deployment's router rate limit."""
     check_robot_ids(robots)
+    if router_rate_hz is not None:
+        layout.router_rate_file.write_text(json.dumps(float(router_rate_hz)) + "\n")
+    rate = layout.router_rate()
 
     def write(path: Path, conf: dict[str, Any]) -> None:
         path.write_text(json.dumps(conf, indent=2) + "\n")
 
     for name in (*SERVER_ROLES, *robots):
-        write(layout.config(name), zenoh_config(layout, name, router_endpoint, robots, client=name != "router"))
+        router = name == "router"
+        write(layout.config(name), zenoh_config(layout, name, router_endpoint, robots, not router, rate))
     write(layout.router_probe_config, zenoh_config(layout, "router", router_endpoint, robots))
     layout.robots_file.write_text(json.dumps(robots) + "\n")

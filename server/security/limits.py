@@ -2,13 +2,15 @@
 (message size) and ``downsampling`` (message rate) sections, derived from the protocol.
 
 A robot's input keys pass only messages no larger than the protocol's largest legal one of
-that kind (a scan, an image, a control), and each robot's keys at most ``RATE_FACTOR`` times
-the fastest served scanner's rate. Zenoh's downsampling is by interval (a message closer than
-1/freq to the last one passed on the same key is dropped), not a token bucket: a burst of
-scans bunched by a Wi-Fi stall is thinned, so the factor leaves room for jitter, and the
-backbone's own per-robot limit (server/admission.py) stays the fine one. The router drops
-silently: an honest robot's client refuses an oversize message itself, and a robot over its
-rate hears ``rate_limited`` from the backbone for what still gets through.
+that kind (a scan, an image, a control): always, as nothing legal is lost. A per-robot rate at
+the router is opt-in (`pact security init --router-rate-limit HZ`): Zenoh's downsampling is by
+interval (a message closer than 1/freq to the last one passed on its key is dropped), not a
+token bucket, so scans that arrive bunched (a Wi-Fi stall, then the backlog in one read) lose
+all but the first, the oldest, and a robot that sends each scan on the last one's answer loses
+one whenever the round trip is shorter than the interval. Without it the backbone's per-robot
+limit (server/admission.py, a token bucket that allows bursts) cuts a flood, after the router.
+The router drops silently: an honest robot's client refuses an oversize message itself, and a
+robot over its rate hears ``rate_limited`` from the backbone.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from typing import Any
 from server import protocol as p
 from sim.scanners import SERVED
 
-RATE_FACTOR = 4  # a robot's scans and images: at most 4 x 40 Hz = 160 a second per robot
+SUGGESTED_RATE_HZ = 4 * SERVED.max_rate_hz  # for --router-rate-limit: 4 times the fastest served scanner
 CONTROL_RATE_HZ = 10.0  # resets and other controls: a person's or a planner's pace, not a sensor's
 # The most one message may be on any router link, reassembled: above every legal message (a
 # /predict window is the largest), so a robot cannot make the router buffer Zenoh's default 1 GiB.
@@ -38,22 +40,24 @@ def input_size_limits() -> list[dict[str, Any]]:
     ]
 
 
-def input_rate_limits(robots: list[str]) -> list[dict[str, Any]]:
-    """``downsampling``: per robot (one rule per key, so one robot's flood never thins another's)."""
-    sensor_hz = RATE_FACTOR * SERVED.max_rate_hz
+def input_rate_limits(robots: list[str], rate_hz: float) -> list[dict[str, Any]]:
+    """``downsampling`` at ``rate_hz`` per robot (one rule per key, so one robot's flood never
+    thins another's); none for 0."""
+    if rate_hz <= 0:
+        return []
     rules = []
     for robot in robots:
         rules += [
-            {"key_expr": p.scan_key(robot), "freq": sensor_hz},
-            {"key_expr": p.image_key(robot), "freq": sensor_hz},
+            {"key_expr": p.scan_key(robot), "freq": rate_hz},
+            {"key_expr": p.image_key(robot), "freq": rate_hz},
             {"key_expr": p.control_key(robot), "freq": CONTROL_RATE_HZ},
         ]
     return [{"id": "robot-inputs-rate", "flows": ["ingress"], "messages": ["put"], "rules": rules}] if rules else []
 
 
-def router_limits(robots: list[str]) -> dict[str, Any]:
+def router_limits(robots: list[str], rate_hz: float = 0.0) -> dict[str, Any]:
     """The router config's ``low_pass_filter`` and ``downsampling`` sections for ``robots``."""
-    return {"low_pass_filter": input_size_limits(), "downsampling": input_rate_limits(robots)}
+    return {"low_pass_filter": input_size_limits(), "downsampling": input_rate_limits(robots, rate_hz)}
 
 
 def router_link_rx() -> dict[str, Any]:
