@@ -823,8 +823,41 @@ def test_r1_malformed_and_non_finite_input_harms_only_r1(secure, tmp_path):
     on its own keys: every other robot keeps being served, no server exits, and r1 never
     receives a non-finite or undecodable output."""
     summary = flood_beside_victim(secure, tmp_path, "bad")
-    assert summary["rejected"] == [] and summary["decode_failures"] == 0, summary
+    assert summary["rejected"] == [], summary  # outputs that did not decode (a non-finite one among them)
     assert summary["nonfinite_actions"] == 0, summary
+    # (not decode_failures: those count r1's own error replies too; see the next test)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="FOUND: a scan whose reset_pose is a list of 1000 zeros is refused with a bad_field error whose reason "
+    "echoes the whole list: 5145 bytes, over the protocol's own 4096-byte error limit, so the robot's PactClient "
+    "cannot decode it (too_large) and the robot never gets the reason",
+)
+def test_every_bad_message_gets_a_decodable_reason(secure):
+    """protocol.md: "a robot within its rate gets a reason for every bad message" on
+    `pact/<robot>/error`. r1, well within its rate, sends one scan whose `reset_pose` is 1000
+    numbers (legal msgpack, under the 64 KiB scan limit): the error reply it gets decodes."""
+    stack, layout = secure
+    session = attacker_session(layout)
+    raw: list[bytes] = []
+    try:
+        sub = session.declare_subscriber(p.error_key("r1"), lambda sample: raw.append(sample.payload.to_bytes()))
+        pub = session.declare_publisher(p.scan_key("r1"))
+        wait_until(lambda: pub.matching_status.matching, 30, "a backbone subscribed to r1's scans")
+        body = msgpack.unpackb(p.encode_scan(make_scan(0, np.random.default_rng(0))))
+        time.sleep(0.5)
+        pub.put(msgpack.packb({**body, "seq": 5000, "reset_pose": [0.0] * 1000}))
+        wait_until(lambda: raw, 10, "r1's error reply")
+        try:
+            error = p.decode_error(raw[0])
+        except p.ProtocolError as err:
+            raise AssertionError(f"r1's error reply ({len(raw[0])} bytes) does not decode: {err}") from None
+        assert error.code == "bad_field", error
+        sub.undeclare()
+    finally:
+        session.close()
+    assert_servers_up(stack)
 
 
 def test_r1_non_finite_data_within_its_rate_never_yields_a_non_finite_output(secure, tmp_path):
@@ -833,7 +866,7 @@ def test_r1_non_finite_data_within_its_rate_never_yields_a_non_finite_output(sec
     that overflow float32 (1e39, 3e38) or are NaN, and a 3e38 applied action: whatever r1 gets
     back decodes and is finite; r2 meanwhile misses nothing."""
     summary = flood_beside_victim(secure, tmp_path, "nonfinite", seconds=6.0)
-    assert summary["rejected"] == [] and summary["decode_failures"] == 0, summary
+    assert summary["rejected"] == [], summary
     assert summary["nonfinite_actions"] == 0 and summary["actions"] > 0, summary
 
 
