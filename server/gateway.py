@@ -7,7 +7,8 @@ sends ``Accept: application/msgpack``. Bad input answers 4xx with a reason; a ba
 that does not answer is a 503 with the reason, never a 500; the OpenAPI schema documents every
 status, body model and content type. With a bearer token (required
 beyond loopback, :mod:`server.security.token`) every route but the health probes (``/healthz``,
-``/v2/health/*``) answers 401 without it. ``/v2/health/ready`` follows KServe/Triton: ready
+``/v2/health/*``) and the schema (``/openapi.json``) answers 401 without it, and the interactive
+docs pages are off. ``/v2/health/ready`` follows KServe/Triton: ready
 when the backbone and every head kind are live.
 """
 
@@ -253,7 +254,7 @@ def create_app(
     max_concurrent: int = MAX_CONCURRENT,
 ) -> FastAPI:
     """The gateway app; its Zenoh session opens at start-up (after uvicorn is running).
-    ``token``: the bearer token every route but the health probes requires (None: none required,
+    ``token``: the bearer token every route but the health probes and the schema requires (None: none required,
     and then only requests to ``trusted_hosts`` are answered)."""
     from prometheus_client import CollectorRegistry, Histogram, generate_latest
 
@@ -278,7 +279,9 @@ def create_app(
             state["token"].undeclare()
             close_within(session)
 
-    app = FastAPI(title="PACT gateway", version=str(p.SCHEMA_VERSION), lifespan=lifespan)
+    # With a token (a gateway on the network) no interactive docs pages; the schema stays public.
+    pages = {} if token is None else {"docs_url": None, "redoc_url": None}
+    app = FastAPI(title="PACT gateway", version=str(p.SCHEMA_VERSION), lifespan=lifespan, **pages)
     guard = bearer_guard(token)
     unauthorized = UNAUTHORIZED if token is not None else {}
     in_flight = asyncio.Semaphore(max_concurrent)
@@ -448,7 +451,7 @@ def run_gateway(zenoh_options: Any, host: str, port: int, timeout_s: float, toke
     if token is None:
         log.warning("gateway on %s:%d without a bearer token: anyone on this host may call it", host, port)
     else:
-        log.info("gateway on %s:%d: every route but the health probes requires the bearer token", host, port)
+        log.info("gateway on %s:%d: every route but the health probes and the schema requires the token", host, port)
     app = create_app(zenoh_options, timeout_s=timeout_s, token=token)
     try:
         uvicorn.run(app, host=host, port=port, log_level="info")

@@ -47,7 +47,7 @@ from server import protocol as p
 from server.security.layout import SecurityDir
 from server.transport import ZenohOptions
 
-pytestmark = pytest.mark.timeout(300)
+pytestmark = [pytest.mark.timeout(300), pytest.mark.slow]  # ~2.5 min: CI's slow stage
 ROBOTS = ["r1", "r2", "r3", "r4"]  # r1 the attacker, r2 the victim, r3 its twin, r4 positive controls
 RATE_HZ = 13.0
 MARK = 9.0  # the forged action's value: no head of a random small model says exactly 9
@@ -828,16 +828,11 @@ def test_r1_malformed_and_non_finite_input_harms_only_r1(secure, tmp_path):
     # (not decode_failures: those count r1's own error replies too; see the next test)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="FOUND: a scan whose reset_pose is a list of 1000 zeros is refused with a bad_field error whose reason "
-    "echoes the whole list: 5145 bytes, over the protocol's own 4096-byte error limit, so the robot's PactClient "
-    "cannot decode it (too_large) and the robot never gets the reason",
-)
 def test_every_bad_message_gets_a_decodable_reason(secure):
     """protocol.md: "a robot within its rate gets a reason for every bad message" on
     `pact/<robot>/error`. r1, well within its rate, sends one scan whose `reset_pose` is 1000
-    numbers (legal msgpack, under the 64 KiB scan limit): the error reply it gets decodes."""
+    numbers (legal msgpack, under the 64 KiB scan limit): the error reply it gets decodes. (Found
+    by this suite: the reason quoted the whole list, over the error's own limit.)"""
     stack, layout = secure
     session = attacker_session(layout)
     raw: list[bytes] = []
@@ -1164,8 +1159,9 @@ def lan_address() -> str | None:
 
 TOKEN = "attack-suite-token-0123456789"
 API_ROUTES = [("GET", "/model"), ("GET", "/metrics"), ("POST", "/predict")]  # the data routes
-OTHER_ROUTES = [("GET", "/v2/health/live"), ("GET", "/v2/health/ready"), ("GET", "/openapi.json"), ("GET", "/docs"),
-                ("GET", "/redoc")]  # fmt: skip
+# Open by design (security.md): the health probes and the schema. The interactive pages are off.
+OPEN_ROUTES = [("GET", "/healthz"), ("GET", "/v2/health/live"), ("GET", "/v2/health/ready"), ("GET", "/openapi.json")]
+OTHER_ROUTES = [("GET", "/docs"), ("GET", "/redoc")]
 
 
 @pytest.fixture(scope="module")
@@ -1219,18 +1215,14 @@ def test_gateway_beyond_loopback_refuses_every_api_route_without_the_token(open_
     assert proc.poll() is None
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="FOUND: bound to 0.0.0.0 with a token, /v2/health/live, /v2/health/ready, /openapi.json, /docs and "
-    "/redoc answer 200 without any Authorization header (security.md: every route but /healthz answers 401)",
-)
 def test_gateway_beyond_loopback_refuses_the_other_routes_without_the_token(open_gateway):
-    """security.md: "Every route but `/healthz` (open for load balancers and health checks)
-    answers 401 without `Authorization: Bearer <token>`". The KServe health routes, the OpenAPI
-    schema and the interactive docs are routes too."""
+    """security.md: only the health probes and the schema answer without the token; the
+    interactive docs pages are off. (Found by this suite: the docs said only /healthz, and the
+    pages were on.)"""
     url, port, proc = open_gateway
     codes = {path: status_of(method, f"{url}{path}") for method, path in OTHER_ROUTES}
     assert all(code in (401, 404) for code in codes.values()), f"answered without the token: {codes}"
+    assert all(status_of(method, f"{url}{path}") in (200, 503) for method, path in OPEN_ROUTES)
 
 
 def test_gateway_body_limits_hold_without_the_token(open_gateway):

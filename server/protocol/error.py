@@ -7,6 +7,10 @@ from dataclasses import dataclass
 from server.protocol.codec import MAX_CONTROL_BYTES, get_field, pack, unpack
 from server.protocol.keys import now_ns
 
+# A reason is for a person and may quote the input (a field's value): cut here, so every error
+# fits the error message's own limit and its robot can always read why.
+MAX_REASON_CHARS = 512
+
 
 @dataclass
 class ErrorMsg:
@@ -23,7 +27,7 @@ def encode_error(e: ErrorMsg) -> bytes:
         {
             "robot": e.robot,
             "code": e.code,
-            "reason": e.reason,
+            "reason": e.reason if len(e.reason) <= MAX_REASON_CHARS else e.reason[: MAX_REASON_CHARS - 1] + "…",
             "source": e.source,
             "seq": e.seq,
             "stamp_ns": int(e.stamp_ns or now_ns()),
