@@ -451,7 +451,8 @@ def run_gateway(zenoh_options: Any, host: str, port: int, timeout_s: float, toke
     if token is None:
         log.warning("gateway on %s:%d without a bearer token: anyone on this host may call it", host, port)
     else:
-        log.info("gateway on %s:%d: every route but the health probes and the schema requires the token", host, port)
+        log.info("gateway on %s:%d: the health probes and the schema are open; the rest requires the bearer token",
+                 host, port)  # fmt: skip
     app = create_app(zenoh_options, timeout_s=timeout_s, token=token)
     try:
         uvicorn.run(app, host=host, port=port, log_level="info")

@@ -26,6 +26,7 @@ import httpx
 import numpy as np
 import pytest
 import zenoh
+from security_fixtures import identity, secure_stack, security_init
 from server_fixtures import (  # noqa: F401
     ROOT,
     Stack,
@@ -45,34 +46,18 @@ from server import protocol as p
 from server.ownership import rendezvous_owner
 from server.security.layout import SecurityDir
 from server.security.limits import SUGGESTED_RATE_HZ
-from server.transport import ZenohOptions, zenoh_config
+from server.transport import zenoh_config
 
 pytestmark = pytest.mark.timeout(180)
 ROBOTS = ["r1", "r2", "r3", "r4"]  # r4: the short-lived certificate
 
 
-def security_init(out: Path, *args: str) -> str:
-    result = CliRunner().invoke(build_app("security"), ["security", "init", "--out", str(out), *args])
-    assert result.exit_code == 0, result.output
-    return result.output
-
-
 @pytest.fixture(scope="module")
 def secure(small_bundle, tmp_path_factory):  # noqa: F811
-    """The secure stack (`pact up --secure`'s StackPlan) and its deployment directory."""
+    """The secure stack with the router's per-robot rate limit on (opt-in)."""
     tmp = tmp_path_factory.mktemp("secure")
-    endpoint = f"tls/localhost:{free_port()}"
-    rate = str(SUGGESTED_RATE_HZ)  # the router's per-robot rate limit on (opt-in)
-    security_init(tmp / "sec", "--robots", ",".join(ROBOTS), "--router-endpoint", endpoint, "--router-rate-limit", rate)
-    stack = Stack(small_bundle, tmp / "logs", security=tmp / "sec", endpoint=endpoint)
-    stack.start_all()
-    yield stack, SecurityDir(tmp / "sec")
-    codes = stack.stop_all()
-    assert all(code == 0 for code in codes.values()), f"servers exited with {codes}"
-
-
-def identity(layout: SecurityDir, name: str) -> ZenohOptions:
-    return ZenohOptions(config_file=layout.config(name))
+    with secure_stack(small_bundle, tmp, ROBOTS, "--router-rate-limit", str(SUGGESTED_RATE_HZ)) as stack_and_layout:
+        yield stack_and_layout
 
 
 def test_init_issues_one_identity_each_with_private_keys_0600(tmp_path):

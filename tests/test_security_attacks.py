@@ -28,6 +28,7 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
+from security_fixtures import identity, secure_stack, security_init
 from server_fixtures import (  # noqa: F401
     ROOT,
     Stack,
@@ -39,10 +40,8 @@ from server_fixtures import (  # noqa: F401
     wait_until,
     watch_for_strays,
 )
-from typer.testing import CliRunner
 
 from clients.client import PactClient
-from pact.cli import build_app
 from server import protocol as p
 from server.security.layout import SecurityDir
 from server.transport import ZenohOptions
@@ -56,26 +55,10 @@ MARK = 9.0  # the forged action's value: no head of a random small model says ex
 # -- scaffolding: the secure stack (as tests/test_security.py starts it) -----------------------
 
 
-def security_init(out: Path, *args: str) -> str:
-    result = CliRunner().invoke(build_app("security"), ["security", "init", "--out", str(out), *args])
-    assert result.exit_code == 0, result.output
-    return result.output
-
-
 @pytest.fixture(scope="module")
 def secure(small_bundle, tmp_path_factory):  # noqa: F811
-    tmp = tmp_path_factory.mktemp("attacks")
-    endpoint = f"tls/localhost:{free_port()}"
-    security_init(tmp / "sec", "--robots", ",".join(ROBOTS), "--router-endpoint", endpoint)
-    stack = Stack(small_bundle, tmp / "logs", security=tmp / "sec", endpoint=endpoint)
-    stack.start_all()
-    yield stack, SecurityDir(tmp / "sec")
-    codes = stack.stop_all()
-    assert all(code == 0 for code in codes.values()), f"servers exited with {codes}"
-
-
-def identity(layout: SecurityDir, name: str) -> ZenohOptions:
-    return ZenohOptions(config_file=layout.config(name))
+    with secure_stack(small_bundle, tmp_path_factory.mktemp("attacks"), ROBOTS) as stack_and_layout:
+        yield stack_and_layout
 
 
 def attacker_session(layout: SecurityDir, name: str = "r1", **overrides) -> zenoh.Session:
