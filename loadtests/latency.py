@@ -85,8 +85,12 @@ def print_summary(results: dict) -> None:
         s = results["secure"]
         print(f"  secure (mTLS + access control through the router): e2e p50 {s['e2e_ms']['p50']}  "
               f"p99 {s['e2e_ms']['p99']}  misses {s['deadline_misses']}/{s['messages']['sent']}")  # fmt: skip
+    if "secure_flooded" in results:
+        s = results["secure_flooded"]
+        print(f"  secure, two robots flooding beside them: e2e p50 {s['e2e_ms']['p50']}  "
+              f"p99 {s['e2e_ms']['p99']}  misses {s['deadline_misses']}/{s['messages']['sent']}")  # fmt: skip
         for robot, f in s.get("beside", {}).items():
-            print(f"    beside them {robot}: {f['sent']} messages of {f['bytes']} B at {f['rate_hz']} Hz")
+            print(f"    {robot}: {f['sent']} messages of {f['bytes']} B at {f['rate_hz']} Hz")
     if "capacity" in results:
         print(f"  capacity {results['capacity']}  (FLOP-bound limit {results.get('flop_bound_robots')})")
 
@@ -135,8 +139,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument(
         "--flood",
         action="store_true",
-        help="with --secure: two robots flood the secure stack beside the measured ones, 1 MiB junk at 100 Hz and "
-        "valid scans at 2 kHz (loadtests/flood.py; docs/security.md)",
+        help="with --secure: then the secure stack again with two robots flooding it beside the measured ones, 1 MiB "
+        "junk at 100 Hz and valid scans at 2 kHz (loadtests/flood.py; docs/security.md)",
     )
     p.add_argument(
         "--zenoh-config",
@@ -271,6 +275,7 @@ def main(argv: list[str] | None = None) -> int:
             base = run_baseline(checkpoint, args.layers, pool, args, args.robots, work / "baseline")
     # Right after the plain run: the same robots and traffic on the secure stack.
     secure = run_secure(bundle, pool, args, args.robots, work) if args.secure else None
+    flooded = run_secure(bundle, pool, args, args.robots, work, flood=True) if args.flood else None
     results = {
         "layers": cfg.n_layer,  # the served model's (--layers only shapes a random model)
         "sensor": args.sensor,
@@ -299,6 +304,8 @@ def main(argv: list[str] | None = None) -> int:
         results["baseline"] = base if "ratio_p50" in base else _with_ratio(base, main_run)
     if secure is not None:
         results["secure"] = secure
+    if flooded is not None:
+        results["secure_flooded"] = flooded
     results.update(swept)
     print_summary(results)
     if args.json:

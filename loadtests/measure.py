@@ -187,16 +187,17 @@ def secure_robots(robot_counts) -> list[str]:
     return ["probe", *(r for t, n in enumerate(robot_counts, 1) for r in robot_names(f"t{t}", n))]
 
 
-def run_secure(bundle: Path, pool, args, robots: int, work: Path) -> dict:
+def run_secure(bundle: Path, pool, args, robots: int, work: Path, flood: bool = False) -> dict:
     """The same run on the secure stack: certificates for this run's robots, made in ``work``;
-    with ``args.flood``, beside the robots flooding it (loadtests/flood.py)."""
+    with ``flood``, beside the robots flooding it (loadtests/flood.py)."""
     from loadtests.flood import FLOODERS, flooding
     from server.security.deployment import init_deployment
 
-    out = work / "security"
-    init_deployment(out, [*secure_robots([robots]), *(FLOODERS if args.flood else ())])
-    beside = (lambda port: flooding(port, out)) if args.flood else None
-    return run_serving(bundle, pool, args, [robots], work / "secure", security=out, beside=beside)["runs"][0]
+    out = work / ("security-flooded" if flood else "security")
+    init_deployment(out, [*secure_robots([robots]), *(FLOODERS if flood else ())])
+    beside = (lambda port: flooding(port, out)) if flood else None
+    log_dir = work / ("secure-flooded" if flood else "secure")
+    return run_serving(bundle, pool, args, [robots], log_dir, security=out, beside=beside)["runs"][0]
 
 
 def run_baseline(checkpoint: Path | None, layers: int, pool, args, robots: int, log_dir: Path) -> dict:
