@@ -26,7 +26,7 @@ import httpx
 import numpy as np
 import pytest
 import zenoh
-from security_fixtures import identity, secure_stack, security_init
+from security_fixtures import identity, secure_stack, security_init, served_end_to_end
 from server_fixtures import (  # noqa: F401
     ROOT,
     Stack,
@@ -145,8 +145,10 @@ def test_a_robot_is_served_and_cannot_touch_another_robots_keys(secure):
         # r1's own session, used as an attacker: r2's keys, and everything under pact/.
         spy = Recorder(r1.session, [p.output_key("r2", "policy"), p.output_key("r2", "odometry"), "pact/**"])
         forge_scan = r1.session.declare_publisher(p.scan_key("r2"))
-        # Each client's subscriptions, declared before its scan publisher, reach the router first.
         assert all(robot.wait_served(30) for robot in (r1, r2, r3)), "no backbone subscribed to the robots' scans"
+        for robot in (r1, r2, r3):
+            served_end_to_end(robot)
+        wait_until(lambda: spy.keys(), 10, "the spy to hear r1's own outputs (its subscriptions are live)")
         for seq, scan in enumerate(scans):
             for robot in (r2, r3):  # r2 and r3: the same scans, at the same time
                 robot.publish_scan(seq, scan.ranges, scan.action)
