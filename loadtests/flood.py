@@ -3,8 +3,8 @@
 load generator's robots keep their pace. What the others see is the measurement.
 
 - ``flood-junk`` sends 1 MiB of zeros 100 times a second (the router's size limit drops it);
-- ``flood-fast`` sends valid scans, numbered, at 2 kHz (the router's rate limit thins it to
-  its per-robot rate, the backbone's admission to the robot's limit).
+- ``flood-fast`` sends valid scans, numbered, at 2 kHz (the backbone's per-robot limit rejects
+  the excess as ``rate_limited``; the router's rate limit is off in this deployment, as by default).
 """
 
 from __future__ import annotations
