@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install test test-slow lint demo bench default-model clean constraints
+.PHONY: install test test-slow lint demo bench default-model images clean constraints
 
 install: $(STAMP)
 
@@ -64,6 +64,11 @@ default-model: install $(OFFICES) data/office_200
 # baseline; minutes. Results in reports/loadtest/ and docs/images/loadtest_sweep.png.
 bench: install
 	$(BIN)/python loadtests/latency.py --sweep --baseline --json reports/loadtest/sweep.json --png docs/images/loadtest_sweep.png
+
+# The two container images, pact-train and pact-serving, with docker or podman; sizes printed.
+# docker/images.sh lists its settings (ENGINE, BASE_IMAGE, CA_BUNDLE, WHEELHOUSE, TAG).
+images:
+	docker/images.sh
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache build *.egg-info
