@@ -18,6 +18,10 @@ $(STAMP): pyproject.toml constraints.txt
 	@# promtool (Debian's prometheus package) checks the metrics and alert rules in the tests;
 	@# without it (no apt-get, no root) those tests skip and say why.
 	command -v promtool >/dev/null || (apt-get update -qq && apt-get install -y -qq --no-install-recommends prometheus) || true
+	@# podman builds and runs the images in the tests (tests/test_images.py, docs/deploy.md): runc
+	@# (crun refuses hybrid cgroups), catatonit for `init: true`, netavark/aardvark-dns for the
+	@# compose network and its service names, debootstrap for a base image without a registry.
+	command -v podman >/dev/null || (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends podman runc catatonit netavark aardvark-dns iptables debootstrap) || true
 	touch $(STAMP)
 
 constraints:

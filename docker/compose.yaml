@@ -40,7 +40,7 @@ services:
     # mapping below reaches it; which hosts reach that port is the mapping's choice.
     command: ["serve", "router", "--listen", "tcp/0.0.0.0:7447", "--insecure"]
     ports:
-      - "${PACT_ROUTER_BIND:-127.0.0.1}:7447:7447"
+      - "${PACT_ROUTER_BIND:-127.0.0.1}:${PACT_ROUTER_PORT:-7447}:7447"
     healthcheck:
       test: ["CMD", "pact", "serve", "health", "router", "--connect", "tcp/127.0.0.1:7447"]
     deploy:
@@ -89,7 +89,7 @@ services:
     command: ["serve", "monitor", "--mode", "client", "--connect", "tcp/router:7447",
               "--metrics-host", "0.0.0.0", "--metrics-port", "9464"]
     ports:
-      - "127.0.0.1:9464:9464"
+      - "127.0.0.1:${PACT_METRICS_PORT:-9464}:9464"
     healthcheck:
       test: ["CMD", "pact", "serve", "health", "monitor", "--connect", "tcp/router:7447"]
     deploy:
@@ -104,7 +104,7 @@ services:
     command: ["serve", "gateway", "--host", "0.0.0.0", "--port", "8000", "--mode", "client",
               "--connect", "tcp/router:7447"]
     ports:
-      - "127.0.0.1:8000:8000"
+      - "127.0.0.1:${PACT_GATEWAY_PORT:-8000}:8000"
     healthcheck:
       test: ["CMD", "pact", "serve", "health", "gateway", "--connect", "tcp/router:7447"]
     deploy:

@@ -1,0 +1,181 @@
+"""The container images built and run for real, with podman (slow: CI runs them).
+
+- `docker/images.sh` (what `make images` runs) builds pact-train and pact-serving; the serving
+  image is at most 400 MB and its own check (docker/check_serving.py) passes inside it;
+- docker/compose.yaml runs under podman-compose: a robot on this host is served every scan for
+  10 s, the HEALTHCHECKs say healthy, then unhealthy once the backbone stops serving (frozen),
+  and a `kill -9` of the backbone's process is restarted by the restart policy and the robot is
+  served again.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import shutil
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from server_fixtures import ROOT, Driver, RobotFleet, free_port, wait_until
+
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(shutil.which("podman") is None, reason="podman is not installed (make install adds it as root)"),
+]
+SERVING_IMAGE = "pact-serving:latest"
+MAX_SERVING_BYTES = 400e6
+SERVING_SERVICES = ["router", "backbone", "head-policy", "head-odometry", "head-mapping", "monitor", "gateway"]
+
+
+def podman_env() -> dict[str, str]:
+    return {**os.environ, "CONTAINERS_CONF": os.environ.get("CONTAINERS_CONF", str(ROOT / "docker" / "podman.conf"))}
+
+
+def podman(*args: str, check: bool = True, timeout: float = 120) -> subprocess.CompletedProcess:
+    result = subprocess.run(["podman", *args], capture_output=True, text=True, timeout=timeout, env=podman_env())
+    if check and result.returncode != 0:
+        raise AssertionError(f"podman {' '.join(args)}: {result.stdout}{result.stderr}")
+    return result
+
+
+@pytest.fixture(scope="module")
+def images() -> None:
+    """Both images, built as `make images` builds them (cached layers make a rebuild quick)."""
+    result = subprocess.run(
+        ["bash", "docker/images.sh"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=1500,
+        env={**podman_env(), "ENGINE": "podman"},
+    )
+    assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-4000:]
+    assert "images: pact-serving:latest" in result.stdout
+
+
+@pytest.mark.timeout(1800)
+def test_serving_image_is_slim_and_holds_no_torch_or_simulator(images):
+    size = int(podman("image", "inspect", "--format", "{{.Size}}", SERVING_IMAGE).stdout)
+    assert size <= MAX_SERVING_BYTES, f"pact-serving is {size / 1e6:.0f} MB"
+    check = podman("run", "--rm", "--entrypoint", "python", SERVING_IMAGE, "/opt/pact/check_serving.py", check=False)
+    assert check.returncode == 0, check.stdout + check.stderr
+    torch = podman("run", "--rm", "--entrypoint", "python", SERVING_IMAGE, "-c", "import torch", check=False)
+    assert "No module named 'torch'" in torch.stderr
+    # The train image has what the serving one leaves out, and exported the bundle the serving one serves.
+    train = podman("run", "--rm", "--entrypoint", "python", "pact-train:latest", "-c", "import torch, sim.simulator")
+    assert train.returncode == 0
+
+
+class ComposeStack:
+    """docker/compose.yaml under podman-compose, on free host ports, removed at the end."""
+
+    def __init__(self, tmp_path: Path):
+        self.project = f"pact-test-{secrets.token_hex(3)}"
+        self.router_port = free_port()
+        self.env = {
+            **podman_env(),
+            "PACT_GATEWAY_TOKEN": secrets.token_hex(16),
+            "PACT_ROUTER_PORT": str(self.router_port),
+            "PACT_METRICS_PORT": str(free_port()),
+            "PACT_GATEWAY_PORT": str(free_port()),
+        }
+        self.log = tmp_path / "compose.log"
+
+    def compose(self, *args: str) -> None:
+        argv = [
+            str(Path(sys.executable).parent / "podman-compose"),
+            "-p",
+            self.project,
+            "-f",
+            str(ROOT / "docker" / "compose.yaml"),
+            *args,
+        ]
+        with open(self.log, "a") as log:
+            subprocess.run(argv, check=True, stdout=log, stderr=subprocess.STDOUT, timeout=180, env=self.env)
+
+    def container(self, service: str) -> str:
+        return f"{self.project}_{service}_1"
+
+    def healthy(self, service: str) -> bool:
+        """Run the service's HEALTHCHECK now (podman schedules it with systemd timers, which this
+        host has not) and say whether the container is healthy."""
+        podman("healthcheck", "run", self.container(service), check=False)
+        return self.health(service) == "healthy"
+
+    def health(self, service: str) -> str:
+        return podman("inspect", "--format", "{{.State.Health.Status}}", self.container(service)).stdout.strip()
+
+    def restarts(self, service: str) -> int:
+        return int(podman("inspect", "--format", "{{.RestartCount}}", self.container(service)).stdout)
+
+    def main_process(self, service: str) -> int:
+        """The host pid of the `pact` process in ``service``'s container (under its init)."""
+        init = int(podman("inspect", "--format", "{{.State.Pid}}", self.container(service)).stdout)
+        children = Path(f"/proc/{init}/task/{init}/children").read_text().split()
+        assert len(children) == 1, f"{service}'s init has children {children}"
+        return int(children[0])
+
+    def logs(self) -> str:
+        out = [self.log.read_text() if self.log.exists() else ""]
+        for service in SERVING_SERVICES:
+            tail = podman("logs", "--tail", "20", self.container(service), check=False)
+            out.append(f"--- {service}\n{tail.stdout}{tail.stderr}")
+        return "\n".join(out)
+
+
+@pytest.fixture
+def compose_stack(images, tmp_path):
+    stack = ComposeStack(tmp_path)
+    try:
+        stack.compose("up", "-d", "--no-build")
+        yield stack
+    finally:
+        stack.compose("down", "-t", "2")
+
+
+def drive(fleet: RobotFleet, driver: Driver, robot: str, seconds: float, rate_hz: float = 13.0) -> None:
+    """``seconds`` of scans at ``rate_hz``, then every one of them answered with an action."""
+    driver.scans([robot], rounds=int(seconds * rate_hz), rate_hz=rate_hz)
+    driver.wait_outputs([robot], topics=("action",), timeout=15)
+
+
+@pytest.mark.timeout(1800)
+def test_compose_stack_under_podman_serves_a_robot_and_restarts_a_killed_backbone(compose_stack):
+    stack = compose_stack
+    try:
+        for service in SERVING_SERVICES:
+            wait_until(lambda s=service: stack.healthy(s), 90, f"{service} healthy", every=1.0)
+        fleet = RobotFleet(f"tcp/127.0.0.1:{stack.router_port}", ["r1"])
+        fleet.handshake(topics=("action",))
+        driver = Driver(fleet)
+        drive(fleet, driver, "r1", seconds=10)  # 130 scans, each answered
+
+        # Frozen, the backbone still runs but serves nothing: its health check turns unhealthy.
+        backbone = stack.main_process("backbone")
+        os.kill(backbone, signal.SIGSTOP)
+        wait_until(
+            lambda: stack.healthy("backbone") is False and stack.health("backbone") == "unhealthy",
+            90,
+            "the frozen backbone reported unhealthy",
+            every=1.0,
+        )
+
+        # kill -9: the restart policy brings it back, and the robot is served again.
+        restarts = stack.restarts("backbone")
+        os.kill(backbone, signal.SIGKILL)
+        wait_until(lambda: stack.restarts("backbone") > restarts, 60, "the backbone container restarted", every=0.5)
+        wait_until(lambda: stack.healthy("backbone"), 90, "the restarted backbone healthy", every=1.0)
+        fleet.handshake(topics=("action",))
+        first = driver.seq["r1"]
+        driver.scans(["r1"], rounds=26)
+        wait_until(
+            lambda: {a.seq for a in fleet.outputs("r1", "action")} >= set(range(first, driver.seq["r1"])),
+            15,
+            "every scan after the restart answered",
+        )
+        fleet.close()
+    except AssertionError as err:
+        raise AssertionError(f"{err}\n{stack.logs()}") from None
