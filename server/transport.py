@@ -83,13 +83,18 @@ INSECURE_HELP = (
 )
 
 
+def endpoint_host(endpoint: str) -> str:
+    """The host of a Zenoh endpoint: ``tls/pact-router:7447#...`` -> ``pact-router``, ``[::1]`` -> ``::1``."""
+    address = endpoint.partition("/")[2]
+    return address.split("#")[0].split("?")[0].rsplit(":", 1)[0].strip("[]")
+
+
 def plain_beyond_loopback(endpoints: Sequence[str]) -> list[str]:
     """The endpoints that take plain Zenoh from other machines: any but a TLS/QUIC (or local)
     link on an address other than loopback, ``0.0.0.0`` and ``[::]`` included."""
     exposed = []
     for endpoint in endpoints:
-        protocol, _, address = endpoint.partition("/")
-        host = address.split("#")[0].split("?")[0].rsplit(":", 1)[0].strip("[]")
+        protocol, host = endpoint.partition("/")[0], endpoint_host(endpoint)
         if protocol in PROTECTED_PROTOCOLS or host in ("localhost", "::1") or host.startswith("127."):
             continue
         exposed.append(endpoint)

@@ -2,6 +2,8 @@
 
 - `docker/images.sh` (what `make images` runs) builds pact-train and pact-serving; the serving
   image is at most 400 MB and its own check (docker/check_serving.py) passes inside it;
+- deploy/k8s/ runs under `podman kube play` over mTLS with its Secrets, and a robot on this host
+  is answered every scan for 10 s through it;
 - docker/compose.yaml runs under podman-compose: a robot on this host is served every scan for
   10 s, the HEALTHCHECKs say healthy, then unhealthy once the backbone stops serving (frozen),
   and a `kill -9` of the backbone's process is restarted by the restart policy and the robot is
@@ -10,15 +12,20 @@
 
 from __future__ import annotations
 
+import base64
+import json
 import os
 import secrets
 import shutil
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
+import numpy as np
 import pytest
+import yaml
 from server_fixtures import ROOT, Driver, RobotFleet, free_port, wait_until
 
 pytestmark = [
@@ -179,3 +186,108 @@ def test_compose_stack_under_podman_serves_a_robot_and_restarts_a_killed_backbon
         fleet.close()
     except AssertionError as err:
         raise AssertionError(f"{err}\n{stack.logs()}") from None
+
+
+class KubeStack:
+    """deploy/k8s/ under `podman kube play` on a network of its own. podman has no Services: each
+    manifest is played with its Service's name as its pods' network alias, and the router gets
+    a fixed address, which its certificate names, so a robot on this host can dial it. podman
+    4.3 re-encodes a Secret's data into its volume (the files read as base64), so each Secret
+    `pact security k8s-secrets` makes is written out as a folder of its files and mounted from
+    there: the Pods see the same files at the same paths."""
+
+    FILES = {
+        "router.yaml": "pact-router",
+        "backbone.yaml": None,
+        "heads.yaml": None,
+        "monitor.yaml": "pact-monitor",
+        "gateway.yaml": "pact-gateway",
+    }
+
+    def __init__(self, tmp_path: Path):
+        from server.security.deployment import init_deployment
+        from server.security.kubernetes import K8S_MOUNT, secret, secret_manifests
+
+        a, b = secrets.randbelow(100) + 100, secrets.randbelow(250) + 1
+        self.network, self.subnet = f"pact-kube-{secrets.token_hex(3)}", f"10.{a}.{b}.0/24"
+        self.router_ip = f"10.{a}.{b}.10"
+        self.layout = init_deployment(tmp_path / "sec", ["robot1"], "tls/pact-router:7447", [self.router_ip], K8S_MOUNT)
+        token = secret("pact-gateway-token", {"token": secrets.token_hex(16).encode()})
+        self.secrets = tmp_path / "secrets"
+        for doc in [*secret_manifests(self.layout), token]:
+            folder = self.secrets / doc["metadata"]["name"]
+            folder.mkdir(parents=True)
+            for key, value in doc["data"].items():
+                (folder / key).write_bytes(base64.b64decode(value))
+        self.manifests = tmp_path / "k8s"
+        self.manifests.mkdir()
+        for name in self.FILES:
+            docs = list(yaml.safe_load_all((ROOT / "deploy" / "k8s" / name).read_text()))
+            for doc in docs:
+                for volume in doc["spec"].get("template", {}).get("spec", {}).get("volumes", []):
+                    secret_name = volume.pop("secret")["secretName"]
+                    volume["hostPath"] = {"path": str(self.secrets / secret_name), "type": "Directory"}
+            (self.manifests / name).write_text(yaml.safe_dump_all(docs))
+
+    def up(self) -> None:
+        podman("network", "create", "--subnet", self.subnet, self.network)
+        for name, alias in self.FILES.items():
+            network = f"{self.network}:alias={alias}" if alias else self.network
+            extra = ["--ip", self.router_ip] if name == "router.yaml" else []
+            podman("kube", "play", "--network", network, *extra, str(self.manifests / name), timeout=180)
+
+    def down(self) -> None:
+        for name in reversed(self.FILES):
+            podman("kube", "down", str(self.manifests / name), check=False)
+        podman("network", "rm", "-f", self.network, check=False)
+
+    def robot_options(self, tmp_path: Path):
+        """robot1's identity as this host sees its files, dialling the router's address."""
+        from server.security.layout import SecurityDir, zenoh_config
+        from server.transport import ZenohOptions
+
+        config = zenoh_config(SecurityDir(self.layout.root), "robot1", f"tls/{self.router_ip}:7447", ["robot1"])
+        path = tmp_path / "robot1.json5"
+        path.write_text(json.dumps(config))
+        return ZenohOptions(config_file=path)
+
+    def logs(self) -> str:
+        pods = podman("pod", "ps", "--format", "{{.Name}}", check=False).stdout.split()
+        out = []
+        for pod in pods:
+            for container in podman(
+                "ps", "-a", "--filter", f"pod={pod}", "--format", "{{.Names}}", check=False
+            ).stdout.split():
+                tail = podman("logs", "--tail", "15", container, check=False)
+                out.append(f"--- {container}\n{tail.stdout}{tail.stderr}")
+        return "\n".join(out)
+
+
+@pytest.mark.timeout(1800)
+def test_kubernetes_manifests_under_podman_kube_play_serve_a_robot(images, tmp_path):
+    from security_fixtures import served_end_to_end
+
+    from clients.client import PactClient
+
+    stack, client = KubeStack(tmp_path), None
+    try:
+        stack.up()
+        client = PactClient("robot1", stack.robot_options(tmp_path), outputs=("action",))
+        assert client.wait_served(120), "no backbone subscribed to robot1's scans"
+        served_end_to_end(client, topics=("action",), timeout_s=60)
+        ranges, rate_hz = np.full(720, 4.0, np.float32), 13.0
+        seqs = range(int(10 * rate_hz))  # 10 s of scans, each answered
+        for seq in seqs:
+            client.publish_scan(seq, ranges, 0.0)
+            time.sleep(1 / rate_hz)
+        wait_until(lambda: set(seqs) <= set(client.replies("action")), 15, "an action for every scan")
+        for pod in ("pact-router-pod-0", "pact-backbone-pod-0", "pact-head-policy-pod-0", "pact-monitor-pod-0"):
+            container = podman("ps", "--filter", f"pod={pod}", "--format", "{{.Names}}").stdout.split()
+            health = [c for c in container if not c.endswith("-infra")]
+            assert health and all(podman("healthcheck", "run", c, check=False).returncode == 0 for c in health), pod
+    except AssertionError as err:
+        raise AssertionError(f"{err}\n{stack.logs()}") from None
+    finally:
+        if client is not None:
+            client.close()
+        stack.down()

@@ -109,3 +109,15 @@ def test_the_routers_rate_limit_is_opt_in_and_kept_by_later_runs(tmp_path):
     assert {(r["key_expr"], r["freq"]) for r in rule["rules"]} >= {("pact/r1/scan", 160.0), ("pact/r2/scan", 160.0)}
     assert security("init", "--robots", "r1,r2", "--out", str(out), "--router-rate-limit", "0").exit_code == 0
     assert router()["downsampling"] == []
+
+
+def test_the_routers_certificate_names_the_host_its_endpoint_dials(tmp_path):
+    from server.security.deployment import init_deployment
+
+    layout = init_deployment(tmp_path / "sec", ["r1"], "tls/pact-router:7447", hosts=["10.1.2.3"])
+    san = load_certificate(layout.identity("router").certificate).extensions.get_extension_for_class(
+        x509.SubjectAlternativeName
+    )
+    names = set(san.value.get_values_for_type(x509.DNSName))
+    assert {"pact-router", "localhost", "router"} <= names
+    assert "10.1.2.3" in {str(ip) for ip in san.value.get_values_for_type(x509.IPAddress)}

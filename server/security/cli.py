@@ -1,5 +1,6 @@
-"""`pact security init|renew`: a CA, a certificate per server role and robot, their Zenoh
-configs, and renewing the short-lived certificates before they end."""
+"""`pact security init|renew|k8s-secrets`: a CA, a certificate per server role and robot, their
+Zenoh configs, renewing the short-lived certificates before they end, and the same identities as
+Kubernetes Secrets."""
 
 from __future__ import annotations
 
@@ -81,9 +82,25 @@ def renew(
         typer.echo(f"nothing ends within {within_days:g} days")
 
 
+def k8s_secrets(
+    out: Path = typer.Option(..., "--out", exists=True, file_okay=False, help="Deployment directory."),
+) -> None:
+    """Print the Kubernetes Secrets deploy/k8s/ mounts: the CA certificate (never its key) and one
+    per server identity. Issue DIR with --mount /security; then `... | kubectl apply -f -`."""
+    from server.security.kubernetes import secrets_yaml
+    from server.security.layout import SecurityDir
+
+    try:
+        typer.echo(secrets_yaml(SecurityDir(out)), nl=False)
+    except ValueError as err:
+        typer.echo(f"error: {err}", err=True)
+        raise typer.Exit(2) from None
+
+
 def register(app: typer.Typer) -> None:
     """Add `pact security ...` to the root app."""
     security = typer.Typer(help="mTLS identities and access control for the Zenoh network.", no_args_is_help=True)
     security.command("init")(init)
     security.command("renew")(renew)
+    security.command("k8s-secrets")(k8s_secrets)
     app.add_typer(security, name="security")

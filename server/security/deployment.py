@@ -25,6 +25,7 @@ from server.security.certs import (
     renew,
 )
 from server.security.layout import DEFAULT_ROUTER_ENDPOINT, KeyPair, SecurityDir, write_configs
+from server.transport import endpoint_host
 
 
 def signing_ca(layout: SecurityDir, ca_key: Path | None) -> KeyPair:
@@ -73,7 +74,10 @@ def init_deployment(
         shutil.rmtree(out / gone, ignore_errors=True)
         say(f"removed robot {gone}: the access control no longer admits it")
     for name in to_issue:
-        names = (*ROUTER_HOSTS, *hosts) if name == "router" else ()
+        # The router's certificate names every host it is dialled by: the endpoint's own too.
+        names = (
+            tuple(dict.fromkeys((*ROUTER_HOSTS, endpoint_host(router_endpoint), *hosts))) if name == "router" else ()
+        )
         issue(ca, name, layout.identity(name), names, dt.timedelta(days=days))
         say(f"issued {name} (until {expires(layout.identity(name).certificate):%Y-%m-%d})")
     write_configs(layout, fleet, router_endpoint, router_rate_hz)
