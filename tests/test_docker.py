@@ -29,13 +29,21 @@ from server.security.layout import CONTAINER_GID, CONTAINER_UIDS, ROBOT_UID
 from server.transport import ZenohOptions
 
 DOCKER = ROOT / "docker"
+
+
+class ComposeLoader(yaml.SafeLoader):
+    """YAML with Compose's merge tags: ``!override`` replaces what the file below set."""
+
+
+ComposeLoader.add_constructor("!override", lambda loader, node: loader.construct_sequence(node))
 COMPOSE = yaml.safe_load((DOCKER / "compose.yaml").read_text())
 SERVICES = COMPOSE["services"]
 ROUTER_ADDRESS = "tcp/router:7447"
 # compose.secure.yaml's services override compose.yaml's keys (compose merges them so).
-SECURE = yaml.safe_load((DOCKER / "compose.secure.yaml").read_text())["services"]
+SECURE = yaml.load((DOCKER / "compose.secure.yaml").read_text(), ComposeLoader)["services"]
 SECURE_SERVICES = {name: {**service, **SECURE.get(name, {})} for name, service in SERVICES.items()}
 SECURE_ROUTER_ADDRESS = "tls/router:7447"
+SECURITY_DIR = "${PACT_SECURITY_DIR:-./security}"  # the host folder compose.secure.yaml mounts
 
 
 def pact_argv(args: list[str]) -> list[str]:
@@ -77,8 +85,8 @@ def test_secure_variant_gives_every_service_its_identity_and_tls():
         identity = service["environment"]["ZENOH_CONFIG"].split("/")[2]  # /security/<identity>/zenoh.json5
         # The CA certificate and its own identity, nothing else (never the CA key), as its own user.
         assert service["volumes"] == [
-            "./security/ca/ca.pem:/security/ca/ca.pem:ro",
-            f"./security/{identity}:/security/{identity}:ro",
+            f"{SECURITY_DIR}/ca/ca.pem:/security/ca/ca.pem:ro",
+            f"{SECURITY_DIR}/{identity}:/security/{identity}:ro",
         ], name
         assert service["user"] == f"{CONTAINER_UIDS.get(identity, ROBOT_UID)}:{CONTAINER_GID}", name
         assert not any(arg.startswith("tcp/") for arg in service["command"]), name

@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import base64
+import contextlib
 import json
 import os
 import secrets
@@ -21,6 +22,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -79,8 +81,9 @@ def test_serving_image_is_slim_and_holds_no_torch_or_simulator(images):
 class ComposeStack:
     """docker/compose.yaml under podman-compose, on free host ports, removed at the end."""
 
-    def __init__(self, tmp_path: Path):
+    def __init__(self, tmp_path: Path, files: tuple[str, ...] = ("compose.yaml",), **env: str):
         self.project = f"pact-test-{secrets.token_hex(3)}"
+        self.files = [arg for name in files for arg in ("-f", str(ROOT / "docker" / name))]
         self.router_port = free_port()
         self.env = {
             **podman_env(),
@@ -88,18 +91,12 @@ class ComposeStack:
             "PACT_ROUTER_PORT": str(self.router_port),
             "PACT_METRICS_PORT": str(free_port()),
             "PACT_GATEWAY_PORT": str(free_port()),
+            **env,
         }
         self.log = tmp_path / "compose.log"
 
     def compose(self, *args: str) -> None:
-        argv = [
-            str(Path(sys.executable).parent / "podman-compose"),
-            "-p",
-            self.project,
-            "-f",
-            str(ROOT / "docker" / "compose.yaml"),
-            *args,
-        ]
+        argv = [str(Path(sys.executable).parent / "podman-compose"), "-p", self.project, *self.files, *args]
         with open(self.log, "a") as log:
             subprocess.run(argv, check=True, stdout=log, stderr=subprocess.STDOUT, timeout=180, env=self.env)
 
@@ -133,14 +130,19 @@ class ComposeStack:
         return "\n".join(out)
 
 
-@pytest.fixture
-def compose_stack(images, tmp_path):
-    stack = ComposeStack(tmp_path)
+@contextlib.contextmanager
+def running(stack: ComposeStack) -> Iterator[ComposeStack]:
     try:
         stack.compose("up", "-d", "--no-build")
         yield stack
     finally:
         stack.compose("down", "-t", "2")
+
+
+@pytest.fixture
+def compose_stack(images, tmp_path):
+    with running(ComposeStack(tmp_path)) as stack:
+        yield stack
 
 
 def drive(fleet: RobotFleet, driver: Driver, robot: str, seconds: float, rate_hz: float = 13.0) -> None:
@@ -291,3 +293,39 @@ def test_kubernetes_manifests_under_podman_kube_play_serve_a_robot(images, tmp_p
         if client is not None:
             client.close()
         stack.down()
+
+
+@pytest.mark.timeout(1800)
+def test_secure_compose_stack_under_podman_serves_a_robot_over_mtls(images, tmp_path):
+    """compose.yaml + compose.secure.yaml: each service as its identity's user with only its own
+    files mounted (`pact security init --chown`), a host robot on its own certificate."""
+    from security_fixtures import served_end_to_end
+
+    from clients.client import PactClient
+    from server.security.deployment import init_deployment
+    from server.security.layout import SecurityDir, zenoh_config
+    from server.transport import ZenohOptions
+
+    layout = init_deployment(tmp_path / "security", ["robot1"], "tls/router:7447", mount=Path("/security"))
+    layout.chown_for_containers()
+    stack = ComposeStack(tmp_path, ("compose.yaml", "compose.secure.yaml"), PACT_SECURITY_DIR=str(layout.root))
+    robot = tmp_path / "robot1.json5"  # robot1's identity as this host sees its files
+    config = zenoh_config(SecurityDir(layout.root), "robot1", f"tls/localhost:{stack.router_port}", ["robot1"])
+    robot.write_text(json.dumps(config))
+    with running(stack):
+        client = PactClient("robot1", ZenohOptions(config_file=robot), outputs=("action",))
+        try:
+            for service in SERVING_SERVICES:
+                wait_until(lambda s=service: stack.healthy(s), 90, f"{service} healthy", every=1.0)
+            assert client.wait_served(60), "no backbone subscribed to robot1's scans"
+            served_end_to_end(client, topics=("action",), timeout_s=60)
+            ranges, rate_hz = np.full(720, 4.0, np.float32), 13.0
+            seqs = range(int(10 * rate_hz))
+            for seq in seqs:
+                client.publish_scan(seq, ranges, 0.0)
+                time.sleep(1 / rate_hz)
+            wait_until(lambda: set(seqs) <= set(client.replies("action")), 15, "an action for every scan")
+        except AssertionError as err:
+            raise AssertionError(f"{err}\n{stack.logs()}") from None
+        finally:
+            client.close()
