@@ -49,7 +49,8 @@ def main() -> int:
     for failure in failures:
         print(f"check_serving: {failure}", file=sys.stderr)
     if not failures:
-        print(f"check_serving: {len(SERVING_MODULES)} serving modules load without torch or the simulator; {bundle} loads")
+        modules = len(SERVING_MODULES)
+        print(f"check_serving: {modules} serving modules load without torch or the simulator; {bundle} loads")
     return 1 if failures else 0
 
 

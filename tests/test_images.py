@@ -7,28 +7,27 @@
 - docker/compose.yaml runs under podman-compose: a robot on this host is served every scan for
   10 s, the HEALTHCHECKs say healthy, then unhealthy once the backbone stops serving (frozen),
   and a `kill -9` of the backbone's process is restarted by the restart policy and the robot is
-  served again.
+  served again; with compose.secure.yaml over it, a robot with its own certificate is served.
 """
 
 from __future__ import annotations
 
 import base64
-import contextlib
 import json
 import os
 import secrets
 import shutil
 import signal
 import subprocess
-import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
-from server_fixtures import ROOT, Driver, RobotFleet, free_port, wait_until
+from server_fixtures import ROOT, Driver, RobotFleet, wait_until
+
+from loadtests.containers import ComposeStack, podman, podman_env
 
 pytestmark = [
     pytest.mark.slow,
@@ -36,18 +35,6 @@ pytestmark = [
 ]
 SERVING_IMAGE = "pact-serving:latest"
 MAX_SERVING_BYTES = 400e6
-SERVING_SERVICES = ["router", "backbone", "head-policy", "head-odometry", "head-mapping", "monitor", "gateway"]
-
-
-def podman_env() -> dict[str, str]:
-    return {**os.environ, "CONTAINERS_CONF": os.environ.get("CONTAINERS_CONF", str(ROOT / "docker" / "podman.conf"))}
-
-
-def podman(*args: str, check: bool = True, timeout: float = 120) -> subprocess.CompletedProcess:
-    result = subprocess.run(["podman", *args], capture_output=True, text=True, timeout=timeout, env=podman_env())
-    if check and result.returncode != 0:
-        raise AssertionError(f"podman {' '.join(args)}: {result.stdout}{result.stderr}")
-    return result
 
 
 @pytest.fixture(scope="module")
@@ -78,70 +65,9 @@ def test_serving_image_is_slim_and_holds_no_torch_or_simulator(images):
     assert train.returncode == 0
 
 
-class ComposeStack:
-    """docker/compose.yaml under podman-compose, on free host ports, removed at the end."""
-
-    def __init__(self, tmp_path: Path, files: tuple[str, ...] = ("compose.yaml",), **env: str):
-        self.project = f"pact-test-{secrets.token_hex(3)}"
-        self.files = [arg for name in files for arg in ("-f", str(ROOT / "docker" / name))]
-        self.router_port = free_port()
-        self.env = {
-            **podman_env(),
-            "PACT_GATEWAY_TOKEN": secrets.token_hex(16),
-            "PACT_ROUTER_PORT": str(self.router_port),
-            "PACT_METRICS_PORT": str(free_port()),
-            "PACT_GATEWAY_PORT": str(free_port()),
-            **env,
-        }
-        self.log = tmp_path / "compose.log"
-
-    def compose(self, *args: str) -> None:
-        argv = [str(Path(sys.executable).parent / "podman-compose"), "-p", self.project, *self.files, *args]
-        with open(self.log, "a") as log:
-            subprocess.run(argv, check=True, stdout=log, stderr=subprocess.STDOUT, timeout=180, env=self.env)
-
-    def container(self, service: str) -> str:
-        return f"{self.project}_{service}_1"
-
-    def healthy(self, service: str) -> bool:
-        """Run the service's HEALTHCHECK now (podman schedules it with systemd timers, which this
-        host has not) and say whether the container is healthy."""
-        podman("healthcheck", "run", self.container(service), check=False)
-        return self.health(service) == "healthy"
-
-    def health(self, service: str) -> str:
-        return podman("inspect", "--format", "{{.State.Health.Status}}", self.container(service)).stdout.strip()
-
-    def restarts(self, service: str) -> int:
-        return int(podman("inspect", "--format", "{{.RestartCount}}", self.container(service)).stdout)
-
-    def main_process(self, service: str) -> int:
-        """The host pid of the `pact` process in ``service``'s container (under its init)."""
-        init = int(podman("inspect", "--format", "{{.State.Pid}}", self.container(service)).stdout)
-        children = Path(f"/proc/{init}/task/{init}/children").read_text().split()
-        assert len(children) == 1, f"{service}'s init has children {children}"
-        return int(children[0])
-
-    def logs(self) -> str:
-        out = [self.log.read_text() if self.log.exists() else ""]
-        for service in SERVING_SERVICES:
-            tail = podman("logs", "--tail", "20", self.container(service), check=False)
-            out.append(f"--- {service}\n{tail.stdout}{tail.stderr}")
-        return "\n".join(out)
-
-
-@contextlib.contextmanager
-def running(stack: ComposeStack) -> Iterator[ComposeStack]:
-    try:
-        stack.compose("up", "-d", "--no-build")
-        yield stack
-    finally:
-        stack.compose("down", "-t", "2")
-
-
 @pytest.fixture
 def compose_stack(images, tmp_path):
-    with running(ComposeStack(tmp_path)) as stack:
+    with ComposeStack(tmp_path) as stack:
         yield stack
 
 
@@ -155,8 +81,7 @@ def drive(fleet: RobotFleet, driver: Driver, robot: str, seconds: float, rate_hz
 def test_compose_stack_under_podman_serves_a_robot_and_restarts_a_killed_backbone(compose_stack):
     stack = compose_stack
     try:
-        for service in SERVING_SERVICES:
-            wait_until(lambda s=service: stack.healthy(s), 90, f"{service} healthy", every=1.0)
+        stack.wait_healthy()
         fleet = RobotFleet(f"tcp/127.0.0.1:{stack.router_port}", ["r1"])
         fleet.handshake(topics=("action",))
         driver = Driver(fleet)
@@ -312,11 +237,10 @@ def test_secure_compose_stack_under_podman_serves_a_robot_over_mtls(images, tmp_
     robot = tmp_path / "robot1.json5"  # robot1's identity as this host sees its files
     config = zenoh_config(SecurityDir(layout.root), "robot1", f"tls/localhost:{stack.router_port}", ["robot1"])
     robot.write_text(json.dumps(config))
-    with running(stack):
+    with stack:
         client = PactClient("robot1", ZenohOptions(config_file=robot), outputs=("action",))
         try:
-            for service in SERVING_SERVICES:
-                wait_until(lambda s=service: stack.healthy(s), 90, f"{service} healthy", every=1.0)
+            stack.wait_healthy()
             assert client.wait_served(60), "no backbone subscribed to robot1's scans"
             served_end_to_end(client, topics=("action",), timeout_s=60)
             ranges, rate_hz = np.full(720, 4.0, np.float32), 13.0

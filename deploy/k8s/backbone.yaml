@@ -32,8 +32,9 @@ spec:
             timeoutSeconds: 5
             failureThreshold: 3
           readinessProbe: *health
+          # Requests: the peak measured beside 25 robots at 13 Hz, with headroom (docs/deploy.md).
           resources:
-            requests: {cpu: "1", memory: 256Mi}
+            requests: {cpu: 500m, memory: 128Mi}
             limits: {cpu: "2", memory: 1Gi}
           volumeMounts:
             - {name: ca, mountPath: /security/ca, readOnly: true}

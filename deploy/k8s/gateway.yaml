@@ -35,8 +35,9 @@ spec:
             httpGet: {path: /v2/health/ready, port: http}
             periodSeconds: 5
             timeoutSeconds: 5
+          # Requests: the peak measured beside 25 robots at 13 Hz, with headroom (docs/deploy.md).
           resources:
-            requests: {cpu: 100m, memory: 128Mi}
+            requests: {cpu: 100m, memory: 96Mi}
             limits: {cpu: 500m, memory: 512Mi}
           volumeMounts:
             - {name: ca, mountPath: /security/ca, readOnly: true}

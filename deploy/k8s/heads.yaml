@@ -29,8 +29,9 @@ spec:
             timeoutSeconds: 5
             failureThreshold: 3
           readinessProbe: *health
+          # Requests: the peak measured beside 25 robots at 13 Hz, with headroom (docs/deploy.md).
           resources:
-            requests: {cpu: 100m, memory: 128Mi}
+            requests: {cpu: 100m, memory: 96Mi}
             limits: {cpu: 500m, memory: 512Mi}
           volumeMounts:
             - {name: ca, mountPath: /security/ca, readOnly: true}
@@ -68,8 +69,9 @@ spec:
             timeoutSeconds: 5
             failureThreshold: 3
           readinessProbe: *health
+          # Requests: the peak measured beside 25 robots at 13 Hz, with headroom (docs/deploy.md).
           resources:
-            requests: {cpu: 100m, memory: 128Mi}
+            requests: {cpu: 100m, memory: 96Mi}
             limits: {cpu: 500m, memory: 512Mi}
           volumeMounts:
             - {name: ca, mountPath: /security/ca, readOnly: true}
@@ -107,8 +109,9 @@ spec:
             timeoutSeconds: 5
             failureThreshold: 3
           readinessProbe: *health
+          # Requests: the peak measured beside 25 robots at 13 Hz, with headroom (docs/deploy.md).
           resources:
-            requests: {cpu: 100m, memory: 128Mi}
+            requests: {cpu: 100m, memory: 96Mi}
             limits: {cpu: 500m, memory: 512Mi}
           volumeMounts:
             - {name: ca, mountPath: /security/ca, readOnly: true}

@@ -36,8 +36,9 @@ spec:
             timeoutSeconds: 5
             failureThreshold: 3
           readinessProbe: *health
+          # Requests: the peak measured beside 25 robots at 13 Hz, with headroom (docs/deploy.md).
           resources:
-            requests: {cpu: 50m, memory: 96Mi}
+            requests: {cpu: 50m, memory: 64Mi}
             limits: {cpu: 250m, memory: 256Mi}
           volumeMounts:
             - {name: ca, mountPath: /security/ca, readOnly: true}

@@ -33,6 +33,7 @@ spec:
             timeoutSeconds: 5
             failureThreshold: 3
           readinessProbe: *health
+          # Requests: the peak measured beside 25 robots at 13 Hz, with headroom (docs/deploy.md).
           resources:
             requests: {cpu: 100m, memory: 64Mi}
             limits: {cpu: 500m, memory: 256Mi}
