@@ -24,5 +24,8 @@ rm -f "$ROOTFS.log"
 # What an image never needs: downloaded packages, package lists, docs, manuals, translations.
 rm -rf "$ROOTFS"/var/cache/apt/archives/*.deb "$ROOTFS"/var/lib/apt/lists/* "$ROOTFS"/usr/share/doc/* \
   "$ROOTFS"/usr/share/man/* "$ROOTFS"/usr/share/info/* "$ROOTFS"/usr/share/locale/* "$ROOTFS"/var/log/*
-tar -C "$ROOTFS" --numeric-owner -c . | "$ENGINE" import --change 'CMD ["python3"]' - "$NAME" >/dev/null
+# An imported image has no environment: PATH as Debian's (and python:3.11-slim's) images set it.
+tar -C "$ROOTFS" --numeric-owner -c . | "$ENGINE" import --change 'CMD ["python3"]' \
+  --change 'ENV PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin' --change 'ENV LANG=C.UTF-8' \
+  - "$NAME" >/dev/null
 echo "base.sh: $NAME ($("$ENGINE" image inspect --format '{{.Size}}' "$NAME" | awk '{printf "%.0f MB", $1/1e6}'))"
