@@ -190,6 +190,18 @@ class KubeStack:
         return "\n".join(out)
 
 
+def keeps_answering(client, first: int, seconds: float, within_s: float, rate_hz: float = 13.0) -> int:
+    """Publish ``seconds`` of scans from seq ``first``; every one published more than
+    ``within_s`` after the first is answered. Returns the next seq."""
+    ranges, seqs = np.full(720, 4.0, np.float32), range(first, first + int(seconds * rate_hz))
+    for seq in seqs:
+        client.publish_scan(seq, ranges, 0.0)
+        time.sleep(1 / rate_hz)
+    late = set(range(first + int(within_s * rate_hz), seqs.stop))
+    wait_until(lambda: late <= set(client.replies("action")), 10, f"an action for scans {min(late)}..{max(late)}")
+    return seqs.stop
+
+
 @pytest.mark.timeout(1800)
 def test_kubernetes_manifests_under_podman_kube_play_serve_a_robot(images, tmp_path):
     from security_fixtures import served_end_to_end
@@ -212,6 +224,18 @@ def test_kubernetes_manifests_under_podman_kube_play_serve_a_robot(images, tmp_p
             container = podman("ps", "--filter", f"pod={pod}", "--format", "{{.Names}}").stdout.split()
             health = [c for c in container if not c.endswith("-infra")]
             assert health and all(podman("healthcheck", "run", c, check=False).returncode == 0 for c in health), pod
+        # The two backbone replicas fail over: kill -9 each in turn (one of them serves robot1),
+        # and robot1 is answered again within 3 s while the killed one restarts.
+        seq = seqs.stop
+        for replica in ("pact-backbone-pod-0-backbone", "pact-backbone-pod-1-backbone"):
+            podman("kill", "--signal", "KILL", replica)
+            seq = keeps_answering(client, seq, seconds=6.0, within_s=3.0)
+            wait_until(
+                lambda r=replica: podman("healthcheck", "run", r, check=False).returncode == 0,
+                90,
+                f"{replica} restarted and healthy",
+                every=1.0,
+            )
     except AssertionError as err:
         raise AssertionError(f"{err}\n{stack.logs()}") from None
     finally:
