@@ -113,6 +113,11 @@ class Bundle:
         return sha256_file(self.path / MANIFEST_FILE)
 
     @property
+    def trunk_id(self) -> str:
+        """Names the trunk this bundle's embeddings come from and its heads read (:func:`trunk_id`)."""
+        return trunk_id(self.manifest)
+
+    @property
     def tokenizer(self) -> Graph:
         return self._graph("tokenizer")
 
@@ -128,6 +133,16 @@ class Bundle:
 
 # ----------------------------------------------------------------------------------------------
 # Validation.
+
+
+def trunk_id(manifest: dict[str, Any]) -> str:
+    """The identity of a bundle's tokenizer and trunk: 16 hex digits of a hash of their fp32
+    graphs' sha256 (a variant of them serves the same weights). The backbone stamps every
+    embedding with it, and a head computes only on embeddings of its own bundle's trunk: a head
+    trained on another trunk's embeddings would compute a confident, wrong output."""
+    graphs = manifest["graphs"]
+    both = f"{graphs['tokenizer']['sha256']}:{graphs['trunk']['sha256']}"
+    return hashlib.sha256(both.encode()).hexdigest()[:16]
 
 
 def sha256_file(path: Path) -> str:

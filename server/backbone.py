@@ -124,6 +124,7 @@ class BackboneCore:
         if cfg.observation == "rgb" and cfg.action != "discrete":
             raise ValueError("image messages carry a discrete action index; this rgb bundle's actions are continuous")
         self.K, self.D, self.A = cfg.context_steps, cfg.n_embd, cfg.action_input_dim
+        self.trunk = bundle.trunk_id  # stamped on every embedding: the heads check it
         self.observation = cfg.observation
         self.image_size = cfg.image_size
         self.scan_cfg = cfg.scan
@@ -389,8 +390,7 @@ class BackboneCore:
             )
         return embeddings
 
-    @staticmethod
-    def _embedding(robot: str, r: Ready, call: tuple[int, int, int], **steps: Any) -> p.Embedding:
+    def _embedding(self, robot: str, r: Ready, call: tuple[int, int, int], **steps: Any) -> p.Embedding:
         """The message for one robot's trunk output: ``call`` is (start, end, robots) of the
         trunk call, ``steps`` the Embedding fields that say which steps it covers."""
         start_ns, trunk_ns, batch_size = call
@@ -404,7 +404,13 @@ class BackboneCore:
             p.STAMP_BB_TRUNK: trunk_ns,
         }
         return p.Embedding(
-            robot=robot, seq=scan.seq, stamp_ns=scan.stamp_ns, batch_size=batch_size, stamps=stamps, **steps
+            robot=robot,
+            seq=scan.seq,
+            stamp_ns=scan.stamp_ns,
+            batch_size=batch_size,
+            stamps=stamps,
+            trunk=self.trunk,
+            **steps,
         )
 
     # -- /predict ------------------------------------------------------------------------------
@@ -426,6 +432,7 @@ class BackboneCore:
             seqs=list(range(steps)),
             states=states,
             actions=actions,
+            trunk=self.trunk,
         )
 
     def _whole_window(self, state_tokens: np.ndarray, applied: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -80,6 +80,7 @@ class HeadCore:
     replica: str
     map_extent_m: float = 15.0
     discrete: bool = False  # policy of a discrete-action bundle: the logits and their argmax index
+    trunk: str = ""  # the trunk whose embeddings the graph reads (export.bundle.trunk_id)
     tracks: dict[str, OdometryTrack] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -401,8 +402,10 @@ def handle_items(
     items: list[Any], served: dict[str, ServedKind], rejected: Counter[str]
 ) -> list[tuple[list[p.Embedding], int]]:
     """Answer the drained queries, controls and poses in arrival order; returns the decoded
-    embedding messages, each with its arrival time (a bad one is counted and dropped)."""
+    embedding messages, each with its arrival time (a bad one is counted and dropped, and so is
+    each embedding of another trunk than the served heads', :func:`own_trunk`)."""
     batches = []
+    trunk = next(iter(served.values())).core.trunk
     for item_kind, key, payload, recv_ns in items:
         if item_kind.startswith("predict/"):
             core = served[item_kind.removeprefix("predict/")].core
@@ -413,11 +416,31 @@ def handle_items(
             adopt_pose(served["odometry"], payload)
         else:
             try:
-                batches.append((p.decode_embedding_batch(payload), recv_ns))
+                embeddings = own_trunk(p.decode_embedding_batch(payload), trunk, rejected)
             except p.ProtocolError as err:
                 rejected[err.code] += 1
                 log.warning("dropping a bad embedding batch on %s: %s", key, err)
+                continue
+            if embeddings:
+                batches.append((embeddings, recv_ns))
     return batches
+
+
+def own_trunk(embeddings: list[p.Embedding], trunk: str, rejected: Counter[str]) -> list[p.Embedding]:
+    """The embeddings computed by ``trunk``; the others are counted as ``trunk_mismatch`` (and
+    logged the first time) and never computed: a head on another trunk's embeddings would
+    publish a confident, wrong output."""
+    foreign = [e for e in embeddings if e.trunk != trunk]
+    if not foreign:
+        return embeddings
+    if not rejected[p.TRUNK_MISMATCH]:
+        e = foreign[0]
+        log.warning(
+            "not computing on embeddings of trunk %s from %s (these heads read trunk %s): a backbone serves "
+            "another bundle", e.trunk or "(unnamed)", e.backbone or "a backbone", trunk,
+        )  # fmt: skip
+    rejected[p.TRUNK_MISMATCH] += len(foreign)
+    return [e for e in embeddings if e.trunk == trunk]
 
 
 def serve_plan(
@@ -466,7 +489,8 @@ def load_served(kinds: Sequence[str], bundle_path: Path, threads: int) -> tuple[
     served: dict[str, ServedKind] = {}
     for kind in kinds:
         me = instance_id(kind)
-        core = HeadCore(kind, bundle.heads[kind], me, map_extent_m=cfg.map_extent_m, discrete=cfg.action == "discrete")
+        discrete = cfg.action == "discrete"
+        core = HeadCore(kind, bundle.heads[kind], me, cfg.map_extent_m, discrete, trunk=bundle.trunk_id)
         served[kind] = ServedKind(core, Members(me))
     for head in served.values():
         head.core.warm_up()
@@ -554,6 +578,10 @@ def answer_predict(
     window from (0, 0, 0) in a scratch track, leaving the robots' poses alone."""
     try:
         e = p.decode_embedding(payload)
+        if e.trunk != core.trunk:
+            raise p.ProtocolError(
+                p.TRUNK_MISMATCH, f"the embedding is of trunk {e.trunk or '(unnamed)'}; this head reads {core.trunk}"
+            )
         if core.kind == "odometry":
             scratch = HeadCore(core.kind, core.graph, core.replica)
             out = scratch.run([e], [recv_ns])[0]

@@ -186,6 +186,7 @@ def test_a_reset_during_a_tokenizer_call_voids_its_tokens(bundle):
     class ResetWhileTokenizing:  # the real bundle, with robot "a" reset in the middle of the call
         config = bundle.config
         trunk = bundle.trunk
+        trunk_id = bundle.trunk_id
 
         def tokenizer(self, observations):
             tokens = bundle.tokenizer(observations)

@@ -18,6 +18,7 @@ from server.heads import (
     announce_at_ns,
     follows_poses,
     newest_per_robot,
+    own_trunk,
     plan_kind,
 )
 from server.ownership import JOIN_GRACE_S, Members, rendezvous_owner
@@ -185,3 +186,18 @@ def test_when_the_owner_goes_the_late_replica_publishes_the_pose_it_followed(bun
     (expected,) = reference.run([nxt], [0])
     assert (moved.x, moved.y, moved.theta) == pytest.approx((expected.x, expected.y, expected.theta), abs=1e-5)
     assert (moved.x, moved.y) != pytest.approx((0.0, 0.0), abs=1e-3)  # not a pose restarted at zero
+
+
+def test_a_head_computes_only_on_its_own_trunks_embeddings(bundle):
+    """The backbone stamps its trunk on every embedding; another trunk's (or an unnamed one) is
+    counted as trunk_mismatch and dropped, the rest pass untouched."""
+    from collections import Counter
+
+    ours = embeddings_of(bundle, 3)
+    assert {e.trunk for e in ours} == {bundle.trunk_id} and len(bundle.trunk_id) == 16
+    theirs = [p.Embedding(e.robot, e.seq, e.stamp_ns, 0, 0, e.seqs, e.states, e.actions, trunk="0" * 16) for e in ours]
+    unnamed = p.Embedding("r", 9, 0, 0, 0, [9], ours[0].states, ours[0].actions)
+    rejected: Counter[str] = Counter()
+    kept = own_trunk([theirs[0], ours[0], unnamed, ours[1], theirs[1]], bundle.trunk_id, rejected)
+    assert kept == [ours[0], ours[1]] and rejected == {p.TRUNK_MISMATCH: 3}
+    assert own_trunk(ours, bundle.trunk_id, rejected) == ours and rejected[p.TRUNK_MISMATCH] == 3

@@ -259,6 +259,38 @@ def test_a_flooding_robot_is_rate_limited_and_garbage_gets_few_replies(stack, fl
     assert fleet.count("spray", "action") == 0
 
 
+def test_a_head_computes_only_on_embeddings_of_its_own_trunk(stack, fleet, small_bundle):  # noqa: F811
+    """Embeddings stamped by another trunk (a new model's backbone beside the old heads) are
+    counted as ``trunk_mismatch`` and never computed; the bundle's own trunk's are."""
+    from export.bundle import read_manifest, trunk_id
+
+    manifest = read_manifest(small_bundle)
+    own, dim = trunk_id(manifest), manifest["n_embd"]
+    for robot in ("v1robot", "v2robot"):
+        fleet.add(robot)
+
+    def batch(robot: str, seq: int, trunk: str) -> bytes:
+        states, actions = np.full((1, dim), 0.1, np.float32), np.zeros((0, dim), np.float32)
+        return p.encode_embedding_batch(
+            [p.Embedding(robot, seq, p.now_ns(), 7, 0, [seq], states, actions, trunk=trunk)]
+        )
+
+    def mismatches() -> float:
+        samples = scrape(f"http://127.0.0.1:{stack.metrics_port}")
+        return sum(v for (name, labels), v in samples.items() if ("code", "trunk_mismatch") in labels)
+
+    before = mismatches()
+    foreign = fleet.session.declare_publisher(p.embedding_batch_key("v2-backbone"))
+    wait_until(lambda: foreign.matching_status.matching, 30, "the heads to subscribe to the v2 backbone's key")
+    for seq in range(5):
+        foreign.put(batch("v2robot", seq, "f" * 16))
+        foreign.put(batch("v1robot", seq, own))
+        time.sleep(0.1)
+    wait_until(lambda: fleet.count("v1robot", "action") >= 5, 10, "v1robot's actions from its own trunk")
+    wait_until(lambda: mismatches() >= before + 5, 15, "the 5 foreign embeddings counted as mismatches")
+    assert all(fleet.count("v2robot", topic) == 0 for topic in ("action", "pose", "map"))
+
+
 def monitor_status(fleet: RobotFleet, robot: str):
     replies = []
     sub = fleet.session.declare_subscriber(p.MONITOR_STATUS_KEY, lambda s: replies.append(s.payload.to_bytes()))

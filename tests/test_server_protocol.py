@@ -162,7 +162,9 @@ def test_each_head_kind_is_served_from_the_bundle_graph_of_its_name():
 def test_an_embedding_batch_round_trips_each_robots_fields_and_arrays_and_rejects_bad_shapes():
     def one(robot: str, steps: int) -> p.Embedding:
         states = np.arange(steps * 4, dtype=np.float32).reshape(steps, 4) + ord(robot[-1])
-        return p.Embedding(robot, 7, 9, 1, 0, list(range(steps)), states, states[:-1] * 2, stamps={"bb_pub": 5})
+        return p.Embedding(
+            robot, 7, 9, 1, 0, list(range(steps)), states, states[:-1] * 2, stamps={"bb_pub": 5}, trunk="ab12"
+        )
 
     sent = [one("r1", 2), one("r2", 1), one("r3", 4)]  # a robot that caught up carries more steps
     got = p.decode_embedding_batch(p.encode_embedding_batch(sent))
@@ -170,7 +172,7 @@ def test_an_embedding_batch_round_trips_each_robots_fields_and_arrays_and_reject
     for e, g in zip(sent, got, strict=True):
         np.testing.assert_array_equal(e.states, g.states)
         np.testing.assert_array_equal(e.actions, g.actions)
-        assert g.stamps == {"bb_pub": 5}
+        assert g.stamps == {"bb_pub": 5} and g.trunk == "ab12"
     assert p.embedding_batch_key("bb-1") == "pact/service/embeddings/bb-1"
     assert p.EMBEDDING_BATCH_SUBSCRIPTION.count("/") == 3  # never a pact/<robot>/<topic> key
     bad = msgpack.unpackb(p.encode_embedding_batch(sent))

@@ -44,6 +44,11 @@ groups:
         labels: { severity: critical }
         annotations:
           summary: "the backbone and heads serve {{ $value }} different bundles"
+      - alert: PactTrunkMismatch
+        expr: sum by (role, process) (increase(pact_rejected_messages_total{code="trunk_mismatch"}[5m])) > 0
+        labels: { severity: critical }
+        annotations:
+          summary: "{{ $labels.role }} {{ $labels.process }} receives embeddings of another trunk than its heads read (not computed)"
       - alert: PactScrapeDown
         expr: up{job=~"pact-.*"} == 0
         for: 1m

@@ -32,6 +32,7 @@ from server.protocol.codec import (
 from server.protocol.control import CONTROL_OPS, Control, decode_control, encode_control
 from server.protocol.counters import ProcessCounters, decode_counters, encode_counters
 from server.protocol.embedding import (
+    TRUNK_MISMATCH,
     Embedding,
     decode_embedding,
     decode_embedding_batch,
@@ -137,6 +138,7 @@ __all__ = [
     "EMBEDDING_SUBSCRIPTION",
     "ERROR_SUBSCRIPTION",
     "Embedding",
+    "TRUNK_MISMATCH",
     "ErrorMsg",
     "HEAD_KINDS",
     "HEAD_OUTPUT_TOPICS",

@@ -20,6 +20,9 @@ from server.protocol.codec import (
 )
 from server.protocol.keys import check_robot_id
 
+# The rejection code of an embedding whose trunk is not the head's (counted, never computed).
+TRUNK_MISMATCH = "trunk_mismatch"
+
 
 @dataclass
 class Embedding:
@@ -37,7 +40,8 @@ class Embedding:
     ``origin_pose`` is the pose the robot's reset scan set for this window (odometry starts the
     session there); None when the window began without one (first contact, gap, expiry).
     ``backbone`` is the instance id of the backbone that sent it ("" in a /predict answer):
-    with several backbones, which one serves the robot.
+    with several backbones, which one serves the robot. ``trunk`` names the tokenizer and trunk
+    that computed it (``export.bundle.trunk_id``): a head computes only on its own bundle's.
     """
 
     robot: str
@@ -54,6 +58,7 @@ class Embedding:
     stamps: dict[str, int] = field(default_factory=dict)
     origin_pose: tuple[float, float, float] | None = None
     backbone: str = ""
+    trunk: str = ""
 
     @property
     def step(self) -> int:
@@ -76,6 +81,7 @@ def _header(e: Embedding) -> dict[str, Any]:
         "dropped": int(e.dropped),
         "stamps": dict(e.stamps),
         **({"backbone": e.backbone} if e.backbone else {}),
+        **({"trunk": e.trunk} if e.trunk else {}),
         **({"origin_pose": [float(v) for v in e.origin_pose]} if e.origin_pose is not None else {}),
     }
 
@@ -95,6 +101,7 @@ def _from_header(m: dict[str, Any], states: np.ndarray, actions: np.ndarray, wha
         dropped=m.get("dropped", 0),
         stamps=stamps_field(m, what),
         backbone=str(m.get("backbone", "")),
+        trunk=str(m.get("trunk", "")),
         origin_pose=pose_field(m["origin_pose"], "field 'origin_pose'", what)
         if m.get("origin_pose") is not None
         else None,
