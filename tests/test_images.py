@@ -228,7 +228,8 @@ def test_kubernetes_manifests_under_podman_kube_play_serve_a_robot(images, tmp_p
         # and robot1 is answered again within 3 s while the killed one restarts.
         seq = seqs.stop
         for replica in ("pact-backbone-pod-0-backbone", "pact-backbone-pod-1-backbone"):
-            podman("kill", "--signal", "KILL", replica)
+            # From the host, as a crash or the OOM killer would (podman restarts no `podman kill`).
+            os.kill(int(podman("inspect", "--format", "{{.State.Pid}}", replica).stdout), signal.SIGKILL)
             seq = keeps_answering(client, seq, seconds=6.0, within_s=3.0)
             wait_until(
                 lambda r=replica: podman("healthcheck", "run", r, check=False).returncode == 0,
