@@ -18,6 +18,17 @@
 # Build secret `ca`: a CA bundle for a TLS-inspecting proxy (docker/pip-install.sh uses it).
 ARG BASE_IMAGE=docker.io/library/python:3.11-slim-bookworm
 
+# The project's sources, once for both stages that install them.
+FROM scratch AS source
+COPY pyproject.toml constraints.txt README.md /src/
+COPY pact/ /src/pact/
+COPY sim/ /src/sim/
+COPY model/ /src/model/
+COPY export/ /src/export/
+COPY server/ /src/server/
+COPY clients/ /src/clients/
+COPY loadtests/ /src/loadtests/
+
 # The serving dependencies and the project, in a venv the serving image copies.
 FROM ${BASE_IMAGE} AS serving-venv
 ARG ORT_PACKAGE=onnxruntime
@@ -25,14 +36,7 @@ WORKDIR /src
 RUN python3 -m venv /opt/venv
 ENV PATH=/opt/venv/bin:$PATH
 COPY docker/pip-install.sh /usr/local/bin/pip-install
-COPY pyproject.toml constraints.txt README.md ./
-COPY pact/ pact/
-COPY sim/ sim/
-COPY model/ model/
-COPY export/ export/
-COPY server/ server/
-COPY clients/ clients/
-COPY loadtests/ loadtests/
+COPY --from=source /src /src
 # No bytecode here: the serving stage compiles what serving imports (below), not every module of
 # every dependency (about 50 MB). Not needed to serve, so not shipped: pip and setuptools, the
 # default model's training checkpoint (the image serves its export, /bundle), and ONNX Runtime's
@@ -64,14 +68,7 @@ COPY docker/pip-install.sh /usr/local/bin/pip-install
 RUN --mount=type=secret,id=ca --mount=type=bind,source=docker/wheels,target=/wheels \
     if ls /wheels/torch-*.whl >/dev/null 2>&1; then pip-install /wheels/torch-*.whl; \
     else pip-install --index-url "${TORCH_INDEX_URL}" "torch>=2.4,<2.14"; fi
-COPY pyproject.toml constraints.txt README.md ./
-COPY pact/ pact/
-COPY sim/ sim/
-COPY model/ model/
-COPY export/ export/
-COPY server/ server/
-COPY clients/ clients/
-COPY loadtests/ loadtests/
+COPY --from=source /src /src
 RUN --mount=type=secret,id=ca --mount=type=bind,source=docker/wheels,target=/wheels \
     pip-install -c constraints.txt '.[train,logs]'
 RUN pact export --checkpoint "$(python -c 'import model, pathlib; print(pathlib.Path(model.__file__).parent / "default")')" \
