@@ -21,7 +21,7 @@ $(STAMP): pyproject.toml constraints.txt
 	@# podman builds and runs the images in the tests (tests/test_images.py, docs/deploy.md): runc
 	@# (crun refuses hybrid cgroups), catatonit for `init: true`, netavark/aardvark-dns for the
 	@# compose network and its service names, debootstrap for a base image without a registry.
-	command -v podman >/dev/null || (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends podman runc catatonit netavark aardvark-dns iptables debootstrap) || true
+	command -v podman >/dev/null || (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq podman runc catatonit netavark aardvark-dns iptables debootstrap) || true
 	touch $(STAMP)
 
 constraints:
