@@ -160,7 +160,7 @@ def test_a_reset_during_a_trunk_call_keeps_its_cache_out_of_the_new_session(bund
             return outputs
 
     class Bundle:
-        config, tokenizer = bundle.config, bundle.tokenizer
+        config, tokenizer, trunk_id = bundle.config, bundle.tokenizer, bundle.trunk_id
         trunk = ResetWhileInTheTrunk(bundle.trunk)
 
     core = BackboneCore(Bundle(), BackboneConfig())
