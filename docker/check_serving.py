@@ -40,7 +40,7 @@ def main() -> int:
     import sim
 
     simulator = {info.name for info in pkgutil.iter_modules(sim.__path__, "sim.")} - SENSOR_SPECS
-    loaded = [name for name in sys.modules if name in simulator or name.rsplit(".", 1)[0] in simulator]
+    loaded = [name for name in sys.modules if any(name == s or name.startswith(f"{s}.") for s in simulator)]
     failures += [f"{name} is imported" for name in sorted(loaded)]
     bundle = os.environ.get("PACT_BUNDLE", "/bundle")
     from export.bundle import load_bundle

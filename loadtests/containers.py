@@ -17,12 +17,13 @@ import json
 import os
 import re
 import secrets
-import socket
 import subprocess
 import sys
 import threading
 import time
 from pathlib import Path
+
+from clients.stack import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 SERVING_SERVICES = ["router", "backbone", "head-policy", "head-odometry", "head-mapping", "monitor", "gateway"]
@@ -39,12 +40,6 @@ def podman(*args: str, check: bool = True, timeout: float = 120) -> subprocess.C
     if check and result.returncode != 0:
         raise AssertionError(f"podman {' '.join(args)}: {result.stdout}{result.stderr}")
     return result
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class ComposeStack:

@@ -71,7 +71,7 @@ def compose_stack(images, tmp_path):
         yield stack
 
 
-def drive(fleet: RobotFleet, driver: Driver, robot: str, seconds: float, rate_hz: float = 13.0) -> None:
+def drive(driver: Driver, robot: str, seconds: float, rate_hz: float = 13.0) -> None:
     """``seconds`` of scans at ``rate_hz``, then every one of them answered with an action."""
     driver.scans([robot], rounds=int(seconds * rate_hz), rate_hz=rate_hz)
     driver.wait_outputs([robot], topics=("action",), timeout=15)
@@ -85,7 +85,7 @@ def test_compose_stack_under_podman_serves_a_robot_and_restarts_a_killed_backbon
         fleet = RobotFleet(f"tcp/127.0.0.1:{stack.router_port}", ["r1"])
         fleet.handshake(topics=("action",))
         driver = Driver(fleet)
-        drive(fleet, driver, "r1", seconds=10)  # 130 scans, each answered
+        drive(driver, "r1", seconds=10)  # 130 scans, each answered
 
         # Frozen, the backbone still runs but serves nothing: its health check turns unhealthy.
         backbone = stack.main_process("backbone")
