@@ -228,27 +228,34 @@ def test_any_scan_geometry_is_served_and_broken_scans_are_dropped_with_a_reason(
 
 def test_a_40_hz_hokuyo_gets_actions_odometry_and_maps_through_the_bridge(world):
     """A 270-degree 1081-beam scanner at its own 40 Hz (sim.scanners' preset, raycast in the
-    simulator): the bridge resamples each scan onto the model's beams and every output comes back."""
+    simulator): the bridge resamples each scan onto the model's beams and the outputs come back.
+    A stack that falls behind answers a robot's newest scan and folds the older ones into it, so
+    the claim is: the newest scan is always answered, answers never go back in time, and most
+    scans are answered (how many is a matter of this machine's load, measured by loadtests)."""
     from sim.scanners import scanner
 
     stack, robot, drive, bridge_log = world
     hokuyo = scanner("hokuyo-utm30lx")
     layout, period = hokuyo.layout(), 1 / hokuyo.rate_hz
+    scans = [drive.sim.scan_of(layout) for _ in range(80)]  # raycast first: two seconds of the scanner
     stamps, next_tick = [], time.monotonic()
-    for _ in range(80):  # two seconds of the scanner, on its own schedule
+    for ranges in scans:
         stamp = time.time_ns()
         stamps.append(stamp)
-        robot.scan_pub.publish(laser_scan(drive.sim.scan_of(layout), layout, stamp))
+        robot.scan_pub.publish(laser_scan(ranges, layout, stamp))
         next_tick += period
         time.sleep(max(0.0, next_tick - time.monotonic()))
     sent = set(stamps)
 
-    def answered(topic: str) -> int:
-        return len({stamp_of(m.header) for _, m in robot.messages(topic)} & sent)
+    def answered(topic: str) -> list[int]:
+        return [s for s in (stamp_of(m.header) for _, m in robot.messages(topic)) if s in sent]
 
-    wait_until(lambda: answered("cmd_vel") >= 0.9 * len(sent), 5, f"actions: {answered('cmd_vel')} of 80")
-    wait_until(lambda: answered("pact/odom") >= 0.9 * len(sent), 5, f"odometry: {answered('pact/odom')} of 80")
-    wait_until(lambda: answered("pact/local_map") >= 1, 5, "a local map for the Hokuyo's scans")
+    for topic in ("cmd_vel", "pact/odom"):
+        wait_until(lambda topic=topic: stamps[-1] in answered(topic), 5, f"{topic} for the newest scan")
+        got = answered(topic)
+        assert got == sorted(got), f"{topic} went back in time"
+        assert len(set(got)) >= len(sent) // 2, f"{topic}: {len(set(got))} of {len(sent)} scans answered"
+    wait_until(lambda: answered("pact/local_map"), 5, "a local map for the Hokuyo's scans")
 
 
 def test_a_nan_action_from_a_forged_head_stops_the_base_at_once_and_never_reaches_cmd_vel(world):
