@@ -18,7 +18,7 @@ from __future__ import annotations
 import asyncio
 import threading
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
@@ -27,9 +27,12 @@ import numpy as np
 
 from server import protocol
 from server.transport import ZenohOptions, declare_fast_publisher, open_session
-from sim.sensor import BeamLayout
+from sim.sensor import SCAN_RATE_HZ, BeamLayout
 
 # Reply topic -> (head kind, decoder). The head kinds and decoders are the protocol's.
+# A robot stops when its newest action is older than this many of its scan periods.
+STALE_PERIODS = 2.0
+
 OUTPUTS = {topic: (head, protocol.DECODERS[head]) for head, topic in protocol.HEAD_OUTPUT_TOPICS.items()}
 
 
@@ -108,6 +111,8 @@ class PactClient:
     on replies as they come, such as the ROS bridge; it must return quickly and not call Zenoh).
     ``on_rejected``: called the same way with (topic, error) for a reply that does not decode, a
     non-finite action among them (``protocol.check_finite``): the bridge stops the base on one.
+    ``deadline_s``: how old (since its scan) the newest action may be before :meth:`command`
+    says stop; None: ``STALE_PERIODS`` periods of this robot's own scans.
     """
 
     def __init__(
@@ -121,6 +126,7 @@ class PactClient:
         keep: int = 256,
         on_reply: Callable[[Reply], None] | None = None,
         on_rejected: Callable[[str, protocol.ProtocolError], None] | None = None,
+        deadline_s: float | None = None,
     ):
         self.robot_id = protocol.check_robot_id(robot_id)
         unknown = set(outputs) - set(OUTPUTS)
@@ -140,6 +146,8 @@ class PactClient:
         self._scan_pub = declare_fast_publisher(self.session, protocol.scan_key(robot_id))
         self._image_pub = None  # declared by the first publish_image (rgb robots)
         self._reset_pose: tuple[float, float, float] | None = None  # carried by the next scan
+        self._deadline_s = deadline_s
+        self._sent_ns: deque[int] = deque(maxlen=16)  # when the newest scans went out: their period
         self._outputs: dict[str, Any] = {}  # reply topic -> its subscriber
         for topic in outputs:
             self.follow(topic)
@@ -232,6 +240,7 @@ class PactClient:
         )
         self._scan_pub.put(_within(protocol.encode_scan(scan), protocol.MAX_SCAN_BYTES, "scan"))
         self._reset_pose = None
+        self._sent_ns.append(sent)
         return sent
 
     def publish_image(self, image: protocol.Image) -> int:
@@ -244,6 +253,7 @@ class PactClient:
         payload = protocol.encode_image(replace(image, sent_ns=sent, reset_pose=reset_pose))
         self._image_pub.put(_within(payload, protocol.MAX_IMAGE_BYTES, "image"))
         self._reset_pose = None
+        self._sent_ns.append(sent)
         return sent
 
     def reset(self, pose: tuple[float, float, float] = (0.0, 0.0, 0.0), forget: bool = True) -> None:
@@ -276,6 +286,33 @@ class PactClient:
     def latest(self, topic: str) -> Reply | None:
         """The newest reply on ``topic`` (by sequence number), whatever scan it answers."""
         return self._book.latest[topic]
+
+    def action_deadline_s(self) -> float:
+        """How old the newest action may be before the robot must stop: ``deadline_s``, else
+        ``STALE_PERIODS`` of this robot's scan period (the median gap of its newest scans; the
+        simulator's rate until it has sent two)."""
+        if self._deadline_s is not None:
+            return self._deadline_s
+        sent = list(self._sent_ns)
+        period_s = float(np.median(np.diff(sent))) / 1e9 if len(sent) > 1 else 1.0 / SCAN_RATE_HZ
+        return STALE_PERIODS * period_s
+
+    def action_age_s(self, now_ns: int | None = None) -> float | None:
+        """The age of the newest action: since the scan it answers was taken (its stamp), so
+        network and server delays both count. None before the first action."""
+        newest = self.latest("action")
+        if newest is None:
+            return None
+        return ((now_ns or protocol.now_ns()) - newest.message.stamp_ns) / 1e9
+
+    def command(self, now_ns: int | None = None) -> protocol.ActionOut | None:
+        """The action to apply now: the newest, while it is fresh (:meth:`action_deadline_s`);
+        None when it is stale or there is none, and the robot must stop. It drives again by
+        itself with the first fresh action after a stall."""
+        age = self.action_age_s(now_ns)
+        if age is None or age > self.action_deadline_s():
+            return None
+        return self.latest("action").message
 
     def replies(self, topic: str) -> dict[int, Reply]:
         """A copy of the kept replies on ``topic`` by sequence number (the newest ``keep``)."""

@@ -1,0 +1,206 @@
+"""A multi-host network on one machine: a server host and N robot hosts, as Linux network namespaces.
+
+Each robot host has its own link to the server host (a veth pair: ``eth0`` in the robot's
+namespace, ``r<i>`` in the server's), addressed 10.77.<i>.2 (robot) and 10.77.<i>.1 (server).
+On a robot's link, the kernel does what it can do here: random loss and outages with ``nft``
+in the robot's namespace (both directions of its ``eth0``), a bandwidth cap with ``tc tbf`` on
+both ends. This kernel has no ``netem``, so delay and jitter come from a relay in user space
+on the server host (loadtests/netrelay.py), which every robot dials instead of the router.
+
+Everything is named ``pactnb-<pid>-…`` after the process that made it: :func:`remove_stale`
+removes what a killed run left (its pid is gone), and :class:`NetBed` removes its own on exit,
+on SIGTERM and on Ctrl-C. Root is needed; :func:`check_available` says so in one line.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import shutil
+import subprocess
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+PREFIX = "pactnb-"
+ETC_NETNS = Path("/etc/netns")  # `ip netns exec NS` bind-mounts /etc/netns/NS/* over /etc/*
+ROUTER_NAME = "pact-router"  # the name robots dial (their hosts file maps it to their link's server end)
+
+
+@dataclass(frozen=True)
+class LinkProfile:
+    """What a robot's link does. ``rtt_ms`` ± ``jitter_ms``: added round trip (half each way, by
+    the relay); ``loss``: the chance that a packet is dropped, each direction; ``rate_kbit``: a
+    bandwidth cap each direction (0: none)."""
+
+    name: str
+    rtt_ms: float = 0.0
+    jitter_ms: float = 0.0
+    loss: float = 0.0
+    rate_kbit: int = 0
+    about: str = ""
+
+
+PROFILES = {
+    p.name: p
+    for p in (
+        LinkProfile("lan", rtt_ms=0.2, about="wired LAN: 0.2 ms, no loss"),
+        LinkProfile("wifi", rtt_ms=5.0, jitter_ms=2.0, loss=0.005, about="Wi-Fi: 5 ± 2 ms, 0.5 % loss"),
+        LinkProfile(
+            "poor-wifi",
+            rtt_ms=30.0,
+            jitter_ms=10.0,
+            loss=0.03,
+            about="far from the access point: 30 ± 10 ms, 3 % loss (independent: nft keeps no state for bursts)",
+        ),
+        LinkProfile("narrow", rtt_ms=5.0, jitter_ms=2.0, rate_kbit=1000, about="1 Mbit/s, Wi-Fi's delay"),
+    )
+}
+
+
+class NetBedError(RuntimeError):
+    """The test bed cannot be built here (one line: why)."""
+
+
+def run(args: Sequence[str], netns: str | None = None, check: bool = True, stdin: str | None = None) -> str:
+    """One command (in ``netns``), its stdout; NetBedError with its stderr when it fails."""
+    command = (["ip", "netns", "exec", netns] if netns else []) + list(args)
+    done = subprocess.run(command, input=stdin, capture_output=True, text=True)
+    if check and done.returncode != 0:
+        raise NetBedError(f"{' '.join(command)}: {done.stderr.strip() or done.returncode}")
+    return done.stdout
+
+
+def check_available() -> None:
+    """NetBedError unless this process may make namespaces, links and nft rules."""
+    if os.geteuid() != 0:
+        raise NetBedError("the network test bed needs root (network namespaces, veth links, nft)")
+    for tool in ("ip", "nft", "tc"):
+        if shutil.which(tool) is None:
+            raise NetBedError(f"the network test bed needs {tool!r} (Debian: iproute2, nftables)")
+
+
+def remove_stale() -> list[str]:
+    """Remove the namespaces of runs whose process is gone; returns their names."""
+    gone = []
+    for name in run(["ip", "netns", "list"]).split():
+        if not name.startswith(PREFIX):
+            continue
+        pid = name.removeprefix(PREFIX).split("-")[0]
+        if pid.isdigit() and not Path(f"/proc/{pid}").exists():
+            _remove_netns(name)
+            gone.append(name)
+    return gone
+
+
+def _remove_netns(name: str) -> None:
+    """Kill what still runs on that host (a killed run's servers and robots), then remove it."""
+    for pid in run(["ip", "netns", "pids", name], check=False).split():
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(int(pid), signal.SIGKILL)
+    run(["ip", "netns", "del", name], check=False)
+    shutil.rmtree(ETC_NETNS / name, ignore_errors=True)
+
+
+def nft_loss_rules(loss: float) -> str:
+    """An nft table dropping each packet on ``eth0`` with chance ``loss``, both ways."""
+    per_10k = round(loss * 10_000)
+    drop = f"numgen random mod 10000 < {per_10k} drop"
+    return (
+        "table inet pactnb_loss {\n"
+        f'  chain in {{ type filter hook input priority 0; iifname "eth0" {drop}; }}\n'
+        f'  chain out {{ type filter hook output priority 0; oifname "eth0" {drop}; }}\n'
+        "}\n"
+    )
+
+
+BLACKOUT_RULES = (
+    "table inet pactnb_blackout {\n"
+    '  chain in { type filter hook input priority -10; iifname "eth0" drop; }\n'
+    '  chain out { type filter hook output priority -10; oifname "eth0" drop; }\n'
+    "}\n"
+)
+
+
+@dataclass(frozen=True)
+class RobotHost:
+    index: int
+    netns: str
+    profile: LinkProfile
+
+    @property
+    def address(self) -> str:
+        return f"10.77.{self.index}.2"
+
+    @property
+    def server_address(self) -> str:
+        """The server host's end of this robot's link (the relay listens there)."""
+        return f"10.77.{self.index}.1"
+
+
+class NetBed:
+    """The namespaces and links of one run; a context manager that removes them on exit."""
+
+    def __init__(self, profiles: Sequence[LinkProfile]):
+        check_available()
+        if len(profiles) > 250:
+            raise NetBedError(f"at most 250 robot hosts, got {len(profiles)}")
+        tag = f"{PREFIX}{os.getpid()}"
+        self.server = f"{tag}-srv"
+        self.robots = [RobotHost(i + 1, f"{tag}-r{i + 1}", p) for i, p in enumerate(profiles)]
+
+    def __enter__(self) -> NetBed:
+        remove_stale()
+        try:
+            self._build()
+        except BaseException:
+            self.remove()
+            raise
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.remove()
+
+    def _build(self) -> None:
+        run(["ip", "netns", "add", self.server])
+        run(["ip", "link", "set", "lo", "up"], self.server)
+        for robot in self.robots:
+            run(["ip", "netns", "add", robot.netns])
+            run(["ip", "link", "set", "lo", "up"], robot.netns)
+            peer = f"r{robot.index}"
+            run(["ip", "link", "add", peer, "netns", self.server, "type", "veth", "peer", "name", "eth0",
+                 "netns", robot.netns])  # fmt: skip
+            run(["ip", "addr", "add", f"{robot.server_address}/24", "dev", peer], self.server)
+            run(["ip", "link", "set", peer, "up"], self.server)
+            run(["ip", "addr", "add", f"{robot.address}/24", "dev", "eth0"], robot.netns)
+            run(["ip", "link", "set", "eth0", "up"], robot.netns)
+            hosts = ETC_NETNS / robot.netns / "hosts"
+            hosts.parent.mkdir(parents=True, exist_ok=True)
+            hosts.write_text(f"127.0.0.1 localhost\n{robot.server_address} {ROUTER_NAME}\n")
+            self._shape(robot, peer)
+
+    def _shape(self, robot: RobotHost, peer: str) -> None:
+        profile = robot.profile
+        if profile.loss > 0:
+            run(["nft", "-f", "-"], robot.netns, stdin=nft_loss_rules(profile.loss))
+        if profile.rate_kbit > 0:
+            for netns, dev in ((robot.netns, "eth0"), (self.server, peer)):
+                tbf = ["rate", f"{profile.rate_kbit}kbit", "burst", "16kb", "latency", "100ms"]
+                run(["tc", "qdisc", "add", "dev", dev, "root", "tbf", *tbf], netns)
+
+    def blackout(self, robot: RobotHost, on: bool) -> None:
+        """Cut ``robot``'s link entirely (``on``), or give it back."""
+        if on:
+            run(["nft", "-f", "-"], robot.netns, stdin=BLACKOUT_RULES)
+        else:
+            run(["nft", "delete", "table", "inet", "pactnb_blackout"], robot.netns)
+
+    def remove(self) -> None:
+        for robot in self.robots:
+            _remove_netns(robot.netns)
+        _remove_netns(self.server)
+
+    def exec_prefix(self, netns: str) -> list[str]:
+        """The command prefix that runs a program on that host."""
+        return ["ip", "netns", "exec", netns]

@@ -1,0 +1,144 @@
+"""The delay of a robot's link, in user space: a TCP relay that holds each chunk for half the
+link's round trip (± jitter) each way, in order, as a slower wire would.
+
+This kernel has no ``netem``, so the network test bed (loadtests/netbed.py) puts this relay on
+the server host, listening on each robot link's server end: the robot dials it instead of the
+router and the relay forwards to the router. Per link it also answers the robot's probes: TCP
+echo through the same delay (``PROBE_PORT``: the round trip) and UDP echo (``LOSS_PORT``: the
+loss of the link itself, which nft applies below the relay).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import random
+import socket
+import threading
+from dataclasses import dataclass
+
+ZENOH_PORT = 7447  # where robots dial the router (through the relay)
+PROBE_PORT = 7448  # TCP echo through the link's delay
+LOSS_PORT = 7449  # UDP echo, no delay
+
+
+@dataclass(frozen=True)
+class Link:
+    """One robot's link as the relay serves it: its server-end address and added delay."""
+
+    address: str
+    rtt_ms: float
+    jitter_ms: float
+
+
+def one_way_s(link: Link, rng: random.Random) -> float:
+    """Half the round trip, ± half the jitter (uniform), never negative."""
+    half = link.rtt_ms / 2
+    return max(0.0, rng.uniform(half - link.jitter_ms / 2, half + link.jitter_ms / 2)) / 1000
+
+
+async def _pipe(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, link: Link, rng: random.Random) -> None:
+    """Copy ``reader`` to ``writer``, each chunk released one delay after it arrived, never
+    before the chunk ahead of it (TCP delivers in order)."""
+    loop = asyncio.get_running_loop()
+    queue: asyncio.Queue[tuple[float, bytes]] = asyncio.Queue()
+
+    async def release() -> None:
+        while True:
+            due, data = await queue.get()
+            if not data:
+                break
+            wait = due - loop.time()
+            if wait > 0:
+                await asyncio.sleep(wait)
+            writer.write(data)
+            await writer.drain()
+
+    releaser = asyncio.create_task(release())
+    last_due = 0.0
+    try:
+        while data := await reader.read(1 << 16):
+            last_due = max(loop.time() + one_way_s(link, rng), last_due)
+            queue.put_nowait((last_due, data))
+    except ConnectionError:
+        pass
+    queue.put_nowait((0.0, b""))
+    try:
+        await releaser
+    except ConnectionError:
+        pass
+    finally:
+        writer.close()
+
+
+def _nodelay(writer: asyncio.StreamWriter) -> None:
+    sock = writer.get_extra_info("socket")
+    if sock is not None:
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+
+
+def _relay_to(upstream: tuple[str, int], link: Link, rng: random.Random):
+    async def handle(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        try:
+            up_reader, up_writer = await asyncio.open_connection(*upstream)
+        except OSError:
+            writer.close()
+            return
+        _nodelay(writer)
+        _nodelay(up_writer)
+        await asyncio.gather(_pipe(reader, up_writer, link, rng), _pipe(up_reader, writer, link, rng))
+
+    return handle
+
+
+async def _echo(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+    _nodelay(writer)
+    while data := await reader.read(1 << 16):
+        writer.write(data)
+        await writer.drain()
+    writer.close()
+
+
+class _UdpEcho(asyncio.DatagramProtocol):
+    def connection_made(self, transport) -> None:
+        self.transport = transport
+
+    def datagram_received(self, data: bytes, addr) -> None:
+        self.transport.sendto(data, addr)
+
+
+async def serve_links(links: list[Link], router: tuple[str, int], seed: int = 0) -> list:
+    """Listen on every link: Zenoh to ``router`` and the TCP probe through the delay, UDP echo."""
+    loop = asyncio.get_running_loop()
+    echo = await asyncio.start_server(_echo, "127.0.0.1", 0)
+    echo_at = echo.sockets[0].getsockname()[:2]
+    servers = [echo]
+    for i, link in enumerate(links):
+        rng = random.Random(seed * 1000 + i)
+        servers.append(await asyncio.start_server(_relay_to(router, link, rng), link.address, ZENOH_PORT))
+        servers.append(await asyncio.start_server(_relay_to(echo_at, link, rng), link.address, PROBE_PORT))
+        await loop.create_datagram_endpoint(_UdpEcho, local_addr=(link.address, LOSS_PORT))
+    return servers
+
+
+def start_in_thread(links: list[Link], router: tuple[str, int], seed: int = 0) -> threading.Thread:
+    """Run the relay on its own event loop in a daemon thread (it lives as long as the process)."""
+    ready = threading.Event()
+    failed: list[BaseException] = []
+
+    def main() -> None:
+        loop = asyncio.new_event_loop()
+        try:
+            loop.run_until_complete(serve_links(links, router, seed))
+        except BaseException as err:  # reported to the starting thread
+            failed.append(err)
+            ready.set()
+            return
+        ready.set()
+        loop.run_forever()
+
+    thread = threading.Thread(target=main, name="link-relay", daemon=True)
+    thread.start()
+    ready.wait(10)
+    if failed:
+        raise failed[0]
+    return thread
