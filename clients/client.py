@@ -143,7 +143,7 @@ class PactClient:
         self.status: dict[str, Any] | None = None
         self._status_callbacks: list[Callable[[dict[str, Any]], None]] = []
         self._status_sub = None
-        self._scan_pub = declare_fast_publisher(self.session, protocol.scan_key(robot_id))
+        self._scan_pub = declare_fast_publisher(self.session, protocol.scan_key(robot_id), "scan")
         self._image_pub = None  # declared by the first publish_image (rgb robots)
         self._reset_pose: tuple[float, float, float] | None = None  # carried by the next scan
         self._deadline_s = deadline_s
@@ -247,7 +247,7 @@ class PactClient:
         """Publish a camera frame (``protocol.image_message(seq, pixels, applied_action_index)``)
         for an rgb model; returns sent_ns. After :meth:`reset` it carries the reset, as a scan does."""
         if self._image_pub is None:
-            self._image_pub = declare_fast_publisher(self.session, protocol.image_key(self.robot_id))
+            self._image_pub = declare_fast_publisher(self.session, protocol.image_key(self.robot_id), "image")
         sent = protocol.now_ns()
         reset_pose = self._reset_pose if self._reset_pose is not None else image.reset_pose
         payload = protocol.encode_image(replace(image, sent_ns=sent, reset_pose=reset_pose))
@@ -304,6 +304,14 @@ class PactClient:
         if newest is None:
             return None
         return ((now_ns or protocol.now_ns()) - newest.message.stamp_ns) / 1e9
+
+    def stale_at_ns(self) -> int | None:
+        """When the newest action goes stale (``time.time_ns``), for a control loop that wakes
+        then to stop the base; None before the first action."""
+        newest = self.latest("action")
+        if newest is None:
+            return None
+        return newest.message.stamp_ns + int(self.action_deadline_s() * 1e9)
 
     def command(self, now_ns: int | None = None) -> protocol.ActionOut | None:
         """The action to apply now: the newest, while it is fresh (:meth:`action_deadline_s`);

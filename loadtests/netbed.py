@@ -3,9 +3,9 @@
 Each robot host has its own link to the server host (a veth pair: ``eth0`` in the robot's
 namespace, ``r<i>`` in the server's), addressed 10.77.<i>.2 (robot) and 10.77.<i>.1 (server).
 On a robot's link, the kernel does what it can do here: random loss and outages with ``nft``
-in the robot's namespace (both directions of its ``eth0``), a bandwidth cap with ``tc tbf`` on
-both ends. This kernel has no ``netem``, so delay and jitter come from a relay in user space
-on the server host (loadtests/netrelay.py), which every robot dials instead of the router.
+at each end's ingress (as the air loses frames), a bandwidth cap with ``tc tbf`` on both ends.
+This kernel has no ``netem``, so delay and jitter come from a relay in user space on the server
+host (loadtests/netrelay.py), which a robot on a link with delay dials instead of the router.
 
 Everything is named ``pactnb-<pid>-…`` after the process that made it: :func:`remove_stale`
 removes what a killed run left (its pid is gone), and :class:`NetBed` removes its own on exit,
@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import contextlib
 import os
-import signal
 import shutil
+import signal
 import subprocess
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -54,9 +54,16 @@ PROFILES = {
             loss=0.03,
             about="far from the access point: 30 ± 10 ms, 3 % loss (independent: nft keeps no state for bursts)",
         ),
-        LinkProfile("narrow", rtt_ms=5.0, jitter_ms=2.0, rate_kbit=1000, about="1 Mbit/s, Wi-Fi's delay"),
+        LinkProfile("narrow", rate_kbit=1000, about="1 Mbit/s, no added delay"),
     )
 }
+
+
+# TCP on a lossy, narrow link, as docs/deploy.md#real-networks recommends for robots and the
+# server (measured with loadtests/network.py): retransmit a lost segment after about 10 ms, not
+# Linux's 200 ms floor (on Wi-Fi's 0.5 % loss that floor alone makes 0.4 % of actions late), and
+# keep at most 16 kB unsent in a socket, so a backlog waits in Zenoh's queues, by priority.
+RECOMMENDED_SYSCTLS = {"net.ipv4.tcp_rto_min_us": 10_000, "net.ipv4.tcp_notsent_lowat": 16_384}
 
 
 class NetBedError(RuntimeError):
@@ -103,24 +110,13 @@ def _remove_netns(name: str) -> None:
     shutil.rmtree(ETC_NETNS / name, ignore_errors=True)
 
 
-def nft_loss_rules(loss: float) -> str:
-    """An nft table dropping each packet on ``eth0`` with chance ``loss``, both ways."""
-    per_10k = round(loss * 10_000)
-    drop = f"numgen random mod 10000 < {per_10k} drop"
-    return (
-        "table inet pactnb_loss {\n"
-        f'  chain in {{ type filter hook input priority 0; iifname "eth0" {drop}; }}\n'
-        f'  chain out {{ type filter hook output priority 0; oifname "eth0" {drop}; }}\n'
-        "}\n"
-    )
-
-
-BLACKOUT_RULES = (
-    "table inet pactnb_blackout {\n"
-    '  chain in { type filter hook input priority -10; iifname "eth0" drop; }\n'
-    '  chain out { type filter hook output priority -10; oifname "eth0" drop; }\n'
-    "}\n"
-)
+def nft_ingress_rules(table: str, device: str, loss: float) -> str:
+    """An nft table dropping each packet that arrives on ``device`` with chance ``loss`` (1:
+    every one). On the ingress hook, before the host's IP stack, as the air loses a frame: a
+    drop on the sender's own output hook would be reported to its TCP, which no radio does."""
+    rule = "drop" if loss >= 1 else f"numgen random mod 10000 < {round(loss * 10_000)} drop"
+    hook = f'type filter hook ingress device "{device}" priority 0'
+    return f"table netdev {table} {{\n  chain in {{ {hook}; {rule}; }}\n}}\n"
 
 
 @dataclass(frozen=True)
@@ -134,6 +130,11 @@ class RobotHost:
         return f"10.77.{self.index}.2"
 
     @property
+    def server_device(self) -> str:
+        """The server host's end of this robot's link."""
+        return f"r{self.index}"
+
+    @property
     def server_address(self) -> str:
         """The server host's end of this robot's link (the relay listens there)."""
         return f"10.77.{self.index}.1"
@@ -142,8 +143,10 @@ class RobotHost:
 class NetBed:
     """The namespaces and links of one run; a context manager that removes them on exit."""
 
-    def __init__(self, profiles: Sequence[LinkProfile]):
+    def __init__(self, profiles: Sequence[LinkProfile], sysctls: dict[str, int] | None = None):
+        """``sysctls``: kernel settings every host gets (per namespace: TCP's, for instance)."""
         check_available()
+        self.sysctls = sysctls or {}
         if len(profiles) > 250:
             raise NetBedError(f"at most 250 robot hosts, got {len(profiles)}")
         tag = f"{PREFIX}{os.getpid()}"
@@ -163,12 +166,13 @@ class NetBed:
         self.remove()
 
     def _build(self) -> None:
-        run(["ip", "netns", "add", self.server])
-        run(["ip", "link", "set", "lo", "up"], self.server)
+        for netns in (self.server, *(r.netns for r in self.robots)):
+            run(["ip", "netns", "add", netns])
+            run(["ip", "link", "set", "lo", "up"], netns)
+            for key, value in self.sysctls.items():
+                run(["sysctl", "-qw", f"{key}={value}"], netns)
         for robot in self.robots:
-            run(["ip", "netns", "add", robot.netns])
-            run(["ip", "link", "set", "lo", "up"], robot.netns)
-            peer = f"r{robot.index}"
+            peer = robot.server_device
             run(["ip", "link", "add", peer, "netns", self.server, "type", "veth", "peer", "name", "eth0",
                  "netns", robot.netns])  # fmt: skip
             run(["ip", "addr", "add", f"{robot.server_address}/24", "dev", peer], self.server)
@@ -178,23 +182,34 @@ class NetBed:
             hosts = ETC_NETNS / robot.netns / "hosts"
             hosts.parent.mkdir(parents=True, exist_ok=True)
             hosts.write_text(f"127.0.0.1 localhost\n{robot.server_address} {ROUTER_NAME}\n")
-            self._shape(robot, peer)
+            self._shape(robot)
 
-    def _shape(self, robot: RobotHost, peer: str) -> None:
+    def _shape(self, robot: RobotHost) -> None:
         profile = robot.profile
         if profile.loss > 0:
-            run(["nft", "-f", "-"], robot.netns, stdin=nft_loss_rules(profile.loss))
+            self._drop(robot, "pactnb_loss", profile.loss)
         if profile.rate_kbit > 0:
-            for netns, dev in ((robot.netns, "eth0"), (self.server, peer)):
+            for netns, dev in self._ends(robot):
                 tbf = ["rate", f"{profile.rate_kbit}kbit", "burst", "16kb", "latency", "100ms"]
                 run(["tc", "qdisc", "add", "dev", dev, "root", "tbf", *tbf], netns)
 
     def blackout(self, robot: RobotHost, on: bool) -> None:
         """Cut ``robot``'s link entirely (``on``), or give it back."""
         if on:
-            run(["nft", "-f", "-"], robot.netns, stdin=BLACKOUT_RULES)
+            self._drop(robot, "pactnb_blackout", 1.0)
         else:
-            run(["nft", "delete", "table", "inet", "pactnb_blackout"], robot.netns)
+            for netns, device in self._ends(robot):
+                run(["nft", "delete", "table", "netdev", f"pactnb_blackout_{device}"], netns)
+
+    def _ends(self, robot: RobotHost) -> tuple[tuple[str, str], tuple[str, str]]:
+        """(namespace, device) of each end of ``robot``'s link."""
+        return (robot.netns, "eth0"), (self.server, robot.server_device)
+
+    def _drop(self, robot: RobotHost, table: str, loss: float) -> None:
+        """Lose ``loss`` of the packets each way on ``robot``'s link: at each end's ingress, a
+        table per device (a shared one would chain every link's rule on every packet)."""
+        for netns, device in self._ends(robot):
+            run(["nft", "-f", "-"], netns, stdin=nft_ingress_rules(f"{table}_{device}", device, loss))
 
     def remove(self) -> None:
         for robot in self.robots:

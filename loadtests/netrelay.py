@@ -19,6 +19,12 @@ from dataclasses import dataclass
 ZENOH_PORT = 7447  # where robots dial the router (through the relay)
 PROBE_PORT = 7448  # TCP echo through the link's delay
 LOSS_PORT = 7449  # UDP echo, no delay
+# asyncio sleeps at least about a millisecond (epoll's resolution): a shorter hold is sent at once.
+MIN_SLEEP_S = 0.001
+# What the relay may buffer per direction (held chunks, and each socket's receive buffer): little,
+# so that the router's own socket to the robot is where a slow link's backlog builds, as it is
+# in a deployment, not an endless queue in here.
+HOLD_BYTES = 1 << 14
 
 
 @dataclass(frozen=True)
@@ -29,6 +35,11 @@ class Link:
     rtt_ms: float
     jitter_ms: float
 
+    @property
+    def relayed(self) -> bool:
+        """Whether Zenoh goes through the relay (a link with delay) or straight to the router."""
+        return self.rtt_ms > 0 or self.jitter_ms > 0
+
 
 def one_way_s(link: Link, rng: random.Random) -> float:
     """Half the round trip, ± half the jitter (uniform), never negative."""
@@ -38,27 +49,41 @@ def one_way_s(link: Link, rng: random.Random) -> float:
 
 async def _pipe(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, link: Link, rng: random.Random) -> None:
     """Copy ``reader`` to ``writer``, each chunk released one delay after it arrived, never
-    before the chunk ahead of it (TCP delivers in order)."""
+    before the chunk ahead of it (TCP delivers in order). At most ``HOLD_BYTES`` wait in the
+    relay: beyond that it stops reading, so a slow link pushes back on the sender as a wire's
+    own buffer would, instead of hiding an endless queue in here."""
     loop = asyncio.get_running_loop()
     queue: asyncio.Queue[tuple[float, bytes]] = asyncio.Queue()
+    held = 0
+    room = asyncio.Event()
+    room.set()
+    writer.transport.set_write_buffer_limits(high=HOLD_BYTES // 4)
 
     async def release() -> None:
+        nonlocal held
         while True:
             due, data = await queue.get()
             if not data:
                 break
             wait = due - loop.time()
-            if wait > 0:
+            if wait > MIN_SLEEP_S:
                 await asyncio.sleep(wait)
             writer.write(data)
             await writer.drain()
+            held -= len(data)
+            if held < HOLD_BYTES:
+                room.set()
 
     releaser = asyncio.create_task(release())
     last_due = 0.0
     try:
-        while data := await reader.read(1 << 16):
+        while data := await reader.read(1 << 14):
             last_due = max(loop.time() + one_way_s(link, rng), last_due)
+            held += len(data)
             queue.put_nowait((last_due, data))
+            if held >= HOLD_BYTES:
+                room.clear()
+                await room.wait()
     except ConnectionError:
         pass
     queue.put_nowait((0.0, b""))
@@ -76,10 +101,26 @@ def _nodelay(writer: asyncio.StreamWriter) -> None:
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
 
 
+def _small_buffer_connection(address: tuple[str, int]) -> socket.socket:
+    sock = socket.create_connection(address)  # on this host: at once
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, HOLD_BYTES)
+    sock.setblocking(False)
+    return sock
+
+
+def _small_buffer_listener(host: str, port: int) -> socket.socket:
+    """A listening socket whose connections take at most ``HOLD_BYTES`` unread."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, HOLD_BYTES)
+    sock.bind((host, port))
+    return sock
+
+
 def _relay_to(upstream: tuple[str, int], link: Link, rng: random.Random):
     async def handle(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         try:
-            up_reader, up_writer = await asyncio.open_connection(*upstream)
+            up_reader, up_writer = await asyncio.open_connection(sock=_small_buffer_connection(upstream))
         except OSError:
             writer.close()
             return
@@ -107,15 +148,17 @@ class _UdpEcho(asyncio.DatagramProtocol):
 
 
 async def serve_links(links: list[Link], router: tuple[str, int], seed: int = 0) -> list:
-    """Listen on every link: Zenoh to ``router`` and the TCP probe through the delay, UDP echo."""
+    """Listen on every link: Zenoh to ``router`` (on links with delay) and the TCP probe through
+    the delay, UDP echo."""
     loop = asyncio.get_running_loop()
     echo = await asyncio.start_server(_echo, "127.0.0.1", 0)
     echo_at = echo.sockets[0].getsockname()[:2]
     servers = [echo]
     for i, link in enumerate(links):
         rng = random.Random(seed * 1000 + i)
-        servers.append(await asyncio.start_server(_relay_to(router, link, rng), link.address, ZENOH_PORT))
-        servers.append(await asyncio.start_server(_relay_to(echo_at, link, rng), link.address, PROBE_PORT))
+        for port, upstream in ((ZENOH_PORT, router), (PROBE_PORT, echo_at))[0 if link.relayed else 1 :]:
+            listener = _small_buffer_listener(link.address, port)
+            servers.append(await asyncio.start_server(_relay_to(upstream, link, rng), sock=listener))
         await loop.create_datagram_endpoint(_UdpEcho, local_addr=(link.address, LOSS_PORT))
     return servers
 

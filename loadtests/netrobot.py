@@ -52,47 +52,43 @@ def probe_round_trip(host: str, count: int = 100) -> list[float]:
     return rtts
 
 
-def probe_loss(host: str, count: int = 1000) -> float:
-    """The chance that a packet is lost on the link each way, from ``count`` UDP echoes."""
+def probe_loss(host: str, count: int = 1000, wait_s: float = 0.05) -> float:
+    """The chance that a packet is lost on the link each way, from ``count`` UDP echoes sent one
+    at a time (the next after the echo, or after ``wait_s``: no queue to overflow)."""
+    got = set()
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         sock.connect((host, LOSS_PORT))
-        sock.settimeout(0.0005)
-        got = set()
+        sock.settimeout(wait_s)
         for i in range(count):
-            with contextlib.suppress(PermissionError):  # nft dropped it on the way out
-                sock.send(i.to_bytes(4, "big"))
-            try:
-                while True:
-                    got.add(int.from_bytes(sock.recv(16), "big"))
-            except TimeoutError:
-                pass
-        sock.settimeout(0.5)
-        try:
-            while True:
-                got.add(int.from_bytes(sock.recv(16), "big"))
-        except TimeoutError:
-            pass
+            sock.send(i.to_bytes(4, "big"))
+            with contextlib.suppress(TimeoutError):
+                while (echo := int.from_bytes(sock.recv(16), "big")) != i:
+                    got.add(echo)  # a late echo of an earlier one
+                got.add(i)
     round_trip_loss = 1 - len(got) / count
     return 1 - (1 - round_trip_loss) ** 0.5
 
 
 def warm_up(robot: PactClient, pool: ScanPool, stream) -> int:
-    """Publish scans at the rate until one is answered; returns how many it took."""
+    """Publish scans at the rate until an action comes back (the route through the router is
+    there); returns how many scans it took."""
     deadline = time.monotonic() + WARM_TIMEOUT_S
     robot.wait_served(WARM_TIMEOUT_S)
     seq = 0
     while time.monotonic() < deadline:
         pool.publish(robot, stream, seq)
-        if robot.wait("action", seq, 1 / SCAN_RATE_HZ) is not None:
-            return seq + 1
         seq += 1
+        time.sleep(1 / SCAN_RATE_HZ)
+        if robot.latest("action") is not None:
+            return seq
     raise SystemExit(f"error: {robot.robot_id}: no action within {WARM_TIMEOUT_S:.0f} s of joining")
 
 
 def drive(robot: PactClient, pool: ScanPool, stream, rate_hz: float, duration_s: float, start_ns: int) -> dict:
     """Publish at ``rate_hz`` from ``start_ns`` for ``duration_s`` and, as a base controller
-    does, check every ``CONTROL_PERIOD_S`` whether the newest action is still fresh: the scans
-    sent, the actions received, and each stop (when, and when it drove again)."""
+    does, check every ``CONTROL_PERIOD_S`` whether the newest action is still fresh, and at the
+    moment it goes stale: the scans sent, the actions received, and each stop (when, and when it
+    drove again)."""
     period_ns = int(1e9 / rate_hz)
     end_ns = start_ns + int(duration_s * 1e9)
     sent: dict[int, int] = {}
@@ -109,8 +105,10 @@ def drive(robot: PactClient, pool: ScanPool, stream, rate_hz: float, duration_s:
         elif fresh and not driving and stops:
             stops[-1]["resumed_ns"] = now
         driving = fresh
-        next_scan = start_ns + seq * period_ns
-        time.sleep(max(0.0, min(CONTROL_PERIOD_S, (next_scan - time.time_ns()) / 1e9)))
+        wake = min(start_ns + seq * period_ns, time.time_ns() + int(CONTROL_PERIOD_S * 1e9))
+        if driving:  # wake when the action goes stale, to stop then
+            wake = min(wake, robot.stale_at_ns() + 1000)
+        time.sleep(max(0.0, (wake - time.time_ns()) / 1e9))
     time.sleep(0.5)  # answers still in flight
     actions = {
         s: {"received_ns": r.received_ns, "robot": r.message.robot, "stamp_ns": r.message.stamp_ns}
@@ -129,6 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--rate", type=float, default=SCAN_RATE_HZ)
     parser.add_argument("--duration", type=float, default=20.0)
+    parser.add_argument("--outputs", default="action", help="the outputs it takes, comma-separated (action first)")
     args = parser.parse_args(argv)
     rtts = probe_round_trip(ROUTER_NAME)
     link = {"rtt_ms_p50": statistics.median(rtts), "rtt_ms_p99": float(np.percentile(rtts, 99))}
@@ -137,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
         pool = ScanPool(data["ranges"], data["actions"], BeamLayout.default())
     stream = pool.robot_stream(args.index, (args.index * 37) % pool.steps)
     options = ZenohOptions(config_file=args.config, connect=[f"tls/{ROUTER_NAME}:{ZENOH_PORT}"])
-    with PactClient(args.robot, options, outputs=("action",), keep=1 << 16) as robot:
+    with PactClient(args.robot, options, outputs=tuple(args.outputs.split(",")), keep=1 << 16) as robot:
         warm = warm_up(robot, pool, stream)
         robot.reset()
         print("warm", flush=True)

@@ -4,7 +4,8 @@
 
 Runs what docs/deploy.md deploys on a server (router with the per-robot access control, over
 mTLS; backbone, heads, monitor) through :func:`clients.stack.serving`, then the relay
-(loadtests/netrelay.py) on every robot link's server end, forwarding to the router. Prints
+(loadtests/netrelay.py) on every robot link's server end, forwarding to the router (a link
+with no added delay is forwarded by the kernel instead). Prints
 ``ready`` once a probe robot on the host is answered, and serves until SIGTERM.
 """
 
@@ -18,8 +19,21 @@ import threading
 from pathlib import Path
 
 from clients.stack import serving
-from loadtests.netrelay import Link, start_in_thread
+from loadtests.netbed import run
+from loadtests.netrelay import ZENOH_PORT, Link, start_in_thread
 from server.launch import heads_together_by_default
+
+
+def forward_direct(links: list[Link], router_port: int) -> None:
+    """Links with no added delay reach the router through the kernel (a DNAT to its loopback
+    port), not through the relay: no user-space buffer between a narrow link and the router."""
+    if not links:
+        return
+    run(["sysctl", "-qw", "net.ipv4.conf.all.route_localnet=1"])
+    rules = [f"ip daddr {link.address} tcp dport {ZENOH_PORT} dnat to 127.0.0.1:{router_port}" for link in links]
+    body = "".join(f"    {rule}\n" for rule in rules)
+    chain = f"  chain pre {{\n    type nat hook prerouting priority -100;\n{body}  }}\n"
+    run(["nft", "-f", "-"], stdin=f"table ip pactnb_direct {{\n{chain}}}\n")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -35,7 +49,8 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     together = heads_together_by_default()
     with serving(args.bundle, args.logs, security=args.security, heads_together=together) as (_, port):
-        start_in_thread(links, ("localhost", port), args.seed)
+        start_in_thread(links, ("127.0.0.1", port), args.seed)
+        forward_direct([link for link in links if not link.relayed], port)
         print("ready", flush=True)
         stop.wait()
     return 0

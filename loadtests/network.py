@@ -35,22 +35,26 @@ from pathlib import Path
 import numpy as np
 from rich.progress import Progress
 
-from clients.report import write_json
 from loadtests.bundles import prepare_model
-from loadtests.netbed import PROFILES, ROUTER_NAME, NetBed, NetBedError, RobotHost
+from loadtests.netbed import PROFILES, RECOMMENDED_SYSCTLS, ROUTER_NAME, LinkProfile, NetBed, NetBedError
 from loadtests.traffic import scan_pool
 from loadtests.verdict import add_report_options, check, conclude
 from server.security.deployment import init_deployment
 from sim.sensor import SCAN_RATE_HZ
 
 BUDGET_MS = 1000 / SCAN_RATE_HZ
+# Room for a robot's scans (3 kB at 13 Hz: 312 kbit/s) but not for its maps coming back.
+SQUEEZED = LinkProfile("squeezed", rate_kbit=384, about="384 kbit/s")
 BLACKOUT_S = 2.0
 RESUME_WITHIN_S = 1.0
 SCENARIOS = {**{name: f"every link {p.about}" for name, p in PROFILES.items()},
-             "blackout": f"Wi-Fi links; robot 1's link cut for {BLACKOUT_S:.0f} s mid-run",
-             "mixed": "every robot on Wi-Fi, then the same with robot 1 on poor Wi-Fi"}  # fmt: skip
+             "blackout": f"LAN links; robot 1's link cut for {BLACKOUT_S:.0f} s mid-run",
+             "mixed": "every robot on Wi-Fi, then the same with robot 1 on poor Wi-Fi",
+             "squeezed": f"LAN links; robot 1 on {SQUEEZED.rate_kbit} kbit/s taking its maps and poses too, more than "
+                         "its link carries"}  # fmt: skip
 # What share of the scans must be answered within the budget (after the link's round trip).
-ANSWERED_TARGET = {"lan": 0.999, "wifi": 0.999, "blackout": 0.999, "mixed": 0.999, "poor-wifi": 0.99}
+# (blackout: the cut robot's own misses are the point; the others are held to none.)
+ANSWERED_TARGET = {"lan": 0.999, "wifi": 0.999, "mixed": 0.999, "poor-wifi": 0.99}
 MIXED_P99_WITHIN = 0.10  # the Wi-Fi robots' p99 beside a poor link, relative to the all-Wi-Fi run
 START_TIMEOUT_S = 240.0
 
@@ -59,18 +63,26 @@ def robot_names(n: int) -> list[str]:
     return [f"r{i + 1}" for i in range(n)]
 
 
-def phase_profiles(scenario: str, robots: int) -> list[tuple[str, list]]:
-    """The phases of a scenario: (name, the link profile of each robot)."""
+ALL_OUTPUTS = ("action", "pose", "map")
+
+
+def phase_profiles(scenario: str, robots: int) -> list[tuple[str, list[LinkProfile], list[tuple[str, ...]]]]:
+    """The phases of a scenario: (name, each robot's link profile, the outputs each robot takes)."""
+    actions = [("action",)] * robots
     if scenario == "mixed":
         wifi, poor = PROFILES["wifi"], PROFILES["poor-wifi"]
-        return [("wifi", [wifi] * robots), ("mixed", [poor] + [wifi] * (robots - 1))]
-    return [(scenario, [PROFILES["wifi" if scenario == "blackout" else scenario]] * robots)]
+        return [("wifi", [wifi] * robots, actions), ("mixed", [poor] + [wifi] * (robots - 1), actions)]
+    if scenario == "squeezed":
+        return [("squeezed", [SQUEEZED] + [PROFILES["lan"]] * (robots - 1), [ALL_OUTPUTS] + actions[1:])]
+    return [(scenario, [PROFILES["lan" if scenario == "blackout" else scenario]] * robots, actions)]
 
 
 class Hosts:
     """The processes of one phase: the server host's and each robot host's."""
 
-    def __init__(self, bed: NetBed, work: Path, bundle: Path, security: Path, pool: Path, duration_s: float):
+    def __init__(
+        self, bed: NetBed, work: Path, bundle: Path, security: Path, pool: Path, duration_s: float, outputs: list
+    ):
         self.bed, self.work = bed, work
         links = [
             {"address": r.server_address, "rtt_ms": r.profile.rtt_ms, "jitter_ms": r.profile.jitter_ms}
@@ -81,7 +93,7 @@ class Hosts:
                                   "--bundle", str(bundle), "--security", str(security),
                                   "--links", str(work / "links.json"), "--logs", str(work / "server-logs"))  # fmt: skip
         self.robots: dict[str, subprocess.Popen] = {}
-        self.security, self.pool, self.duration_s = security, pool, duration_s
+        self.security, self.pool, self.duration_s, self.outputs = security, pool, duration_s, outputs
 
     def _start(self, netns: str, module: str, log: str, *args: str) -> subprocess.Popen:
         command = [*self.bed.exec_prefix(netns), sys.executable, "-m", module, *args]
@@ -94,12 +106,13 @@ class Hosts:
             raise SystemExit(f"error: {what} did not start (exit {process.poll()}); see {self.work}")
 
     def start_robots(self) -> None:
-        for robot, name in zip(self.bed.robots, robot_names(len(self.bed.robots)), strict=True):
+        names = robot_names(len(self.bed.robots))
+        for robot, name, outputs in zip(self.bed.robots, names, self.outputs, strict=True):
             self.robots[name] = self._start(
                 robot.netns, "loadtests.netrobot", name, "--robot", name,
                 "--config", str(self.security / name / "zenoh.json5"), "--pool", str(self.pool),
                 "--index", str(robot.index - 1), "--out", str(self.work / f"{name}.json"),
-                "--duration", str(self.duration_s),
+                "--duration", str(self.duration_s), "--outputs", ",".join(outputs),
             )  # fmt: skip
         for name, process in self.robots.items():
             self.wait_line(process, "warm", f"robot {name}")
@@ -128,12 +141,21 @@ class Hosts:
                 process.kill()
 
 
-def run_phase(name: str, profiles: list, args, work: Path, bundle: Path, security: Path, pool: Path) -> dict:
+def host_sysctls(args) -> dict[str, int]:
+    """The TCP settings of every host (docs/deploy.md#real-networks), from the options."""
+    return {
+        "net.ipv4.tcp_rto_min_us": round(args.tcp_rto_min_ms * 1000),
+        "net.ipv4.tcp_notsent_lowat": args.tcp_notsent_lowat,
+    }
+
+
+def run_phase(phase: tuple, args, work: Path, bundle: Path, security: Path, pool: Path) -> dict:
     """One test bed, its robots driving for ``args.duration`` s; every robot's figures."""
+    name, profiles, outputs = phase
     work.mkdir(parents=True, exist_ok=True)
     blackout = args.profile == "blackout"
-    with NetBed(profiles) as bed:
-        hosts = Hosts(bed, work, bundle, security, pool, args.duration)
+    with NetBed(profiles, host_sysctls(args)) as bed:
+        hosts = Hosts(bed, work, bundle, security, pool, args.duration, outputs)
         try:
             hosts.wait_line(hosts.server, "ready", "the server host")
             hosts.start_robots()
@@ -155,7 +177,7 @@ def run_phase(name: str, profiles: list, args, work: Path, bundle: Path, securit
         finally:
             hosts.stop()
     figures = {r: robot_figures(data) for r, data in robots.items()}
-    for (r, f), host in zip(figures.items(), bed.robots, strict=True):
+    for f, host in zip(figures.values(), bed.robots, strict=True):
         f["profile"] = host.profile.name
     phase = {"robots": figures, "fleet": fleet_figures(robots), "start_ns": start_ns}
     if blackout:
@@ -220,8 +242,11 @@ def blackout_figures(robots: dict[str, dict], cut: str, down_ns: int, up_ns: int
                 others += 1
     return {
         "outage_s": (up_ns - down_ns) / 1e9,
-        "stopped_after_last_action_ms": None if first is None else (first["stopped_ns"] - first["last_action_ns"]) / 1e6,
-        "resumed_after_link_back_s": None if first is None or "resumed_ns" not in first
+        "stopped_after_last_action_ms": None
+        if first is None
+        else (first["stopped_ns"] - first["last_action_ns"]) / 1e6,
+        "resumed_after_link_back_s": None
+        if first is None or "resumed_ns" not in first
         else (first["resumed_ns"] - up_ns) / 1e9,
         "deadline_ms": robots[cut]["deadline_s"] * 1000,
         "others_missed": others,
@@ -258,6 +283,12 @@ def plot(phases: dict, png: Path) -> None:
     plt.close(fig)
 
 
+def others_share(phase: dict, but: str = "r1") -> float:
+    """The share of the other robots' scans answered within the budget."""
+    others = [f for r, f in phase["robots"].items() if r != but]
+    return sum(f["within_budget"] for f in others) / max(1, sum(f["sent"] for f in others))
+
+
 def checks(scenario: str, phases: dict) -> list[dict]:
     out = []
     for name, phase in phases.items():
@@ -270,18 +301,23 @@ def checks(scenario: str, phases: dict) -> list[dict]:
             out.append(check(f"{name}: answered in time", share >= target, f"{detail} (target {100 * target:g} %)"))
     if scenario == "blackout":
         b = phases["blackout"]["blackout"]
-        stop, resume = b["stopped_after_last_action_ms"], b["resumed_after_link_back_s"]
-        out.append(check("blackout: stopped within the deadline", stop is not None and stop <= b["deadline_ms"],
-                         f"stopped {stop} ms after the last action (deadline {b['deadline_ms']:.0f} ms)"))  # fmt: skip
-        out.append(check("blackout: drove again soon", resume is not None and resume <= RESUME_WITHIN_S,
-                         f"drove again {resume} s after the link came back (target {RESUME_WITHIN_S} s)"))  # fmt: skip
-        out.append(check("blackout: no other robot missed", b["others_missed"] == 0,
-                         f"{b['others_missed']} late or lost actions of the other robots during the outage"))  # fmt: skip
+        stop, resume, deadline = b["stopped_after_last_action_ms"], b["resumed_after_link_back_s"], b["deadline_ms"]
+        stopped = f"stopped {stop} ms after the last action (deadline {deadline:.0f} ms)"
+        out.append(check("blackout: stopped within the deadline", stop is not None and stop <= deadline, stopped))
+        resumed = f"drove again {resume} s after the link came back (target {RESUME_WITHIN_S} s)"
+        out.append(check("blackout: drove again soon", resume is not None and resume <= RESUME_WITHIN_S, resumed))
+        missed = f"{b['others_missed']} late or lost actions of the other robots during the outage"
+        out.append(check("blackout: no other robot missed", b["others_missed"] == 0, missed))
+    if scenario == "squeezed":
+        share = others_share(phases["squeezed"])
+        detail = f"{100 * share:.2f} % of their scans within {BUDGET_MS:.0f} ms beside robot 1's full link"
+        out.append(check("squeezed: the other robots answered in time", share >= ANSWERED_TARGET["lan"], detail))
     if scenario == "mixed":
         p99 = {n: np.mean([f["e2e_ms"]["p99"] for r, f in phases[n]["robots"].items() if r != "r1"]) for n in phases}
-        ratio = p99["mixed"] / p99["wifi"]
-        out.append(check("mixed: Wi-Fi robots unaffected", ratio <= 1 + MIXED_P99_WITHIN,
-                         f"their mean p99 {p99['mixed']:.1f} ms beside a poor link, {p99['wifi']:.1f} ms without"))  # fmt: skip
+        detail = f"their mean p99 {p99['mixed']:.1f} ms beside a poor link, {p99['wifi']:.1f} ms without"
+        out.append(
+            check("mixed: Wi-Fi robots unaffected", p99["mixed"] <= (1 + MIXED_P99_WITHIN) * p99["wifi"], detail)
+        )
     return out
 
 
@@ -310,8 +346,8 @@ def run(args, work: Path) -> dict:
     security = work / "security"
     init_deployment(security, ["probe", *names], router_endpoint=f"tls/{ROUTER_NAME}:7447", hosts=[ROUTER_NAME])
     phases = {}
-    for name, profiles in phase_profiles(args.profile, args.robots):
-        phases[name] = run_phase(name, profiles, args, work / name, bundle, security, work / "pool.npz")
+    for phase in phase_profiles(args.profile, args.robots):
+        phases[phase[0]] = run_phase(phase, args, work / phase[0], bundle, security, work / "pool.npz")
     result = {"robots": args.robots, "scenario": args.profile, "duration_s": args.duration, "phases": phases}
     result["checks"] = checks(args.profile, phases)
     return result
@@ -324,11 +360,30 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--robots", type=int, default=25, help="robot hosts, each on its own link (default 25)")
     parser.add_argument("--profile", choices=list(SCENARIOS), default="wifi", help="the links (default wifi)")
     parser.add_argument("--duration", type=float, default=30.0, help="seconds every robot drives (default 30)")
+    rto_ms, lowat = (
+        RECOMMENDED_SYSCTLS["net.ipv4.tcp_rto_min_us"] / 1000,
+        RECOMMENDED_SYSCTLS["net.ipv4.tcp_notsent_lowat"],
+    )
+    parser.add_argument(
+        "--tcp-rto-min-ms",
+        type=float,
+        default=rto_ms,
+        help="every host's TCP minimum retransmission "
+        f"timeout (net.ipv4.tcp_rto_min_us; default {rto_ms:g}, as recommended; Linux's own: 200)",
+    )
+    parser.add_argument(
+        "--tcp-notsent-lowat",
+        type=int,
+        default=lowat,
+        help="every host's limit of unsent bytes in "
+        f"a TCP socket (net.ipv4.tcp_notsent_lowat; default {lowat}, as recommended; Linux's own: "
+        "4294967295)",
+    )
     parser.add_argument("--png", type=Path, help="plot each robot's latency over the run here")
     add_report_options(parser)
     args = parser.parse_args(argv)
-    if args.profile == "mixed" and args.robots < 2:
-        parser.error("--profile mixed needs at least 2 robots (one on the poor link)")
+    if args.profile in ("mixed", "squeezed") and args.robots < 2:
+        parser.error(f"--profile {args.profile} needs at least 2 robots (one on the bad link)")
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # unwind: the test bed is removed
     if args.logs:
         args.logs.mkdir(parents=True, exist_ok=True)

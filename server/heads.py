@@ -526,7 +526,8 @@ class OutputPublishers:
         from server.transport import OnDemandPublisher
 
         if (robot, kind) not in self.publishers:
-            self.publishers[robot, kind] = OnDemandPublisher(self.session, p.output_key(robot, kind))
+            topic = p.HEAD_OUTPUT_TOPICS[kind]
+            self.publishers[robot, kind] = OnDemandPublisher(self.session, p.output_key(robot, kind), topic)
         return self.publishers[robot, kind]
 
     def wanted(self, robot: str, kind: str) -> bool:

@@ -225,16 +225,37 @@ def end_process() -> NoReturn:
     os._exit(code)
 
 
-def declare_fast_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
-    """A publisher for latency-critical outputs: BLOCK so nothing is silently dropped on
-    loopback, real-time priority. Not express: Zenoh's batching sends a lone message at once
-    anyway, and under load it coalesces the puts a head makes for many robots into fewer
-    writes (less CPU for heads and robots at 100 robots, no worse p99: docs/journal/serving.md,
-    "Fewer, larger messages")."""
+# How each kind of message travels (docs/deploy.md#transport, measured with loadtests/network.py):
+# kind -> (congestion control, priority). Zenoh keeps a queue per priority on every link, and a
+# router forwards a message with the congestion control it was published with.
+# - A scan or frame that cannot leave the robot now is stale by the next one: drop it rather
+#   than block the robot's loop, or send old scans in a burst when a link comes back.
+# - Embeddings stay inside the server: block, lose nothing.
+# - Outputs cross the robot's link. Dropped, not queued, when that link is full, so no output
+#   waits behind an older one; the action goes first, the map (the largest) last, so maps
+#   never hold an action back on a narrow link.
+QOS = {
+    "scan": ("drop", "REAL_TIME"),
+    "image": ("drop", "REAL_TIME"),
+    "embedding": ("block", "REAL_TIME"),
+    "action": ("drop", "REAL_TIME"),
+    "pose": ("drop", "INTERACTIVE_HIGH"),
+    "map": ("drop", "DATA"),
+}
+
+
+def declare_fast_publisher(session: zenoh.Session, key: str, kind: str = "embedding") -> zenoh.Publisher:
+    """A publisher for latency-critical messages of ``kind`` (a key of ``QOS``). Not express:
+    Zenoh's batching sends a lone message at once anyway, and under load it coalesces the puts a
+    head makes for many robots into fewer writes (less CPU for heads and robots at 100 robots,
+    no worse p99: docs/journal/serving.md, "Fewer, larger messages")."""
     import zenoh
 
+    congestion, priority = QOS[kind]
     return session.declare_publisher(
-        key, congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.REAL_TIME
+        key,
+        congestion_control=getattr(zenoh.CongestionControl, congestion.upper()),
+        priority=getattr(zenoh.Priority, priority),
     )
 
 
@@ -247,8 +268,8 @@ LEARN_SUBSCRIBERS_S = 1.0
 class OnDemandPublisher:
     """A fast publisher whose message is worth building only while someone subscribes."""
 
-    def __init__(self, session: zenoh.Session, key: str):
-        self.publisher = declare_fast_publisher(session, key)
+    def __init__(self, session: zenoh.Session, key: str, kind: str = "embedding"):
+        self.publisher = declare_fast_publisher(session, key, kind)
         self.learning_until = time.monotonic() + LEARN_SUBSCRIBERS_S
 
     def wanted(self) -> bool:
