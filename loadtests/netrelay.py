@@ -185,3 +185,27 @@ def start_in_thread(links: list[Link], router: tuple[str, int], seed: int = 0) -
     if failed:
         raise failed[0]
     return thread
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the relay alone (on a server host of the test bed) until SIGTERM."""
+    import argparse
+    import json
+    import signal
+    from pathlib import Path
+
+    parser = argparse.ArgumentParser(description="The delay relay of the network test bed (loadtests/netrelay.py).")
+    parser.add_argument("--links", type=Path, required=True, help="JSON list of {address, rtt_ms, jitter_ms}")
+    parser.add_argument("--router", required=True, help="HOST:PORT the Zenoh links are relayed to")
+    args = parser.parse_args(argv)
+    host, _, port = args.router.rpartition(":")
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    start_in_thread([Link(**link) for link in json.loads(args.links.read_text())], (host, int(port)))
+    print("ready", flush=True)
+    stop.wait()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -143,3 +143,38 @@ def test_an_oversize_scan_is_refused_before_it_is_sent(responder):
         with pytest.raises(protocol.ProtocolError) as err:
             client.publish_scan(0, np.ones(protocol.MAX_SCAN_BYTES // 4 + 1, np.float32), 0.0)
         assert err.value.code == "too_large" and "the server takes" in err.value.reason
+
+
+def test_command_is_the_fresh_action_and_none_once_it_is_older_than_the_deadline(responder):
+    """A robot asks command() each control tick: the newest action while it is younger (since
+    its scan) than the deadline, None (stop) once the server stops answering, and the next
+    answer drives again."""
+    with PactClient("r1", responder.client_options(), deadline_s=0.3) as client:
+        assert client.command() is None and client.stale_at_ns() is None  # no action yet
+        connected(client)
+        client.reset()  # a new trajectory: seq starts over, the connecting scans' replies go
+        stamp = protocol.now_ns()
+        client.publish_scan(1, RANGES, 0.0, stamp_ns=stamp)
+        assert client.wait("action", 1, 5.0) is not None
+        assert client.command().seq == 1
+        assert client.stale_at_ns() == stamp + 300_000_000
+        assert client.action_age_s() < 0.3
+        responder.answer = False
+        client.publish_scan(2, RANGES, 0.0)
+        assert client.command(stamp + 299_000_000) is not None
+        assert client.command(stamp + 301_000_000) is None  # stale: stop
+        responder.answer = True
+        client.publish_scan(3, RANGES, 0.0)
+        assert client.wait("action", 3, 5.0) is not None and client.command().seq == 3
+
+
+def test_the_default_deadline_is_two_of_the_robots_own_scan_periods(responder):
+    from clients.client import STALE_PERIODS
+    from sim.sensor import SCAN_RATE_HZ
+
+    with PactClient("r1", responder.client_options()) as client:
+        assert client.action_deadline_s() == pytest.approx(STALE_PERIODS / SCAN_RATE_HZ)
+        for seq in range(6):  # a 40 Hz scanner
+            client.publish_scan(seq, RANGES, 0.0)
+            time.sleep(0.025)
+        assert client.action_deadline_s() == pytest.approx(STALE_PERIODS * 0.025, rel=0.3)
