@@ -54,7 +54,7 @@ SCENARIOS = {**{name: f"every link {p.about}" for name, p in PROFILES.items()},
                          "its link carries"}  # fmt: skip
 # What share of the scans must be answered within the budget (after the link's round trip).
 # (blackout: the cut robot's own misses are the point; the others are held to none.)
-ANSWERED_TARGET = {"lan": 0.999, "wifi": 0.999, "mixed": 0.999, "poor-wifi": 0.99}
+ANSWERED_TARGET = {"lan": 0.999, "wifi": 0.999, "narrow": 0.999, "mixed": 0.999, "poor-wifi": 0.99}
 MIXED_P99_WITHIN = 0.10  # the Wi-Fi robots' p99 beside a poor link, relative to the all-Wi-Fi run
 START_TIMEOUT_S = 240.0
 
@@ -182,7 +182,9 @@ def run_phase(phase: tuple, args, work: Path, bundle: Path, security: Path, pool
     phase = {"robots": figures, "fleet": fleet_figures(robots), "start_ns": start_ns}
     if blackout:
         phase["blackout"] = blackout_figures(robots, "r1", link_down, link_up)
+        phase["outage_s"] = ((link_down - start_ns) / 1e9, (link_up - start_ns) / 1e9)
     phase["series"] = {r: latency_series(data, start_ns) for r, data in robots.items()}
+    phase["lost_at_s"] = {r: lost_at(data, start_ns) for r, data in robots.items()}
     return phase
 
 
@@ -258,6 +260,11 @@ def latency_series(data: dict, start_ns: int) -> list[tuple[float, float]]:
     return [((sent[s] - start_ns) / 1e9, ms) for s, ms in sorted(latencies(data).items())]
 
 
+def lost_at(data: dict, start_ns: int) -> list[float]:
+    """When (s into the run) each scan never answered was sent."""
+    return [(t - start_ns) / 1e9 for s, t in data["sent_ns"].items() if s not in data["actions"]]
+
+
 def plot(phases: dict, png: Path) -> None:
     import matplotlib
 
@@ -272,6 +279,12 @@ def plot(phases: dict, png: Path) -> None:
                 profile = phase["robots"][robot]["profile"]
                 ax.plot(t, ms, ".", markersize=2, label=f"{robot} ({profile})" if len(phase["series"]) <= 8 else None)
         ax.axhline(BUDGET_MS, color="red", linewidth=0.8, label=f"budget {BUDGET_MS:.0f} ms")
+        lost = [t for times in phase["lost_at_s"].values() for t in times]
+        if lost:
+            top = 2 * max([BUDGET_MS] + [ms for series in phase["series"].values() for _, ms in series])
+            ax.plot(lost, [top] * len(lost), "x", color="black", markersize=4, label=f"never answered ({len(lost)})")
+        if "outage_s" in phase:
+            ax.axvspan(*phase["outage_s"], color="grey", alpha=0.25, label="robot 1's link cut")
         ax.set_yscale("log")
         ax.set_xlabel("time in the run (s)")
         ax.set_ylabel("scan -> action (ms)")
@@ -397,6 +410,7 @@ def main(argv: list[str] | None = None) -> int:
         plot(result["phases"], args.png)
     for phase in result["phases"].values():
         phase.pop("series")
+        phase.pop("lost_at_s")
     return conclude(result, args, print_summary)
 
 
