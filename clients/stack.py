@@ -62,10 +62,12 @@ def stack_plan(
     backbone_args: tuple[str, ...] = (),
     heads_together: bool = False,
     security: Path | None = None,
+    quic: bool = False,
 ) -> StackPlan:
     """Backbone (the hub on ``port``; with ``security`` the router is), ``heads`` (in one process
     with ``heads_together``) and the monitor at ``rate_hz``; no gateway. ``backbone_args`` are
-    extra ``pact serve backbone`` options (e.g. ``--threads 1``)."""
+    extra ``pact serve backbone`` options (e.g. ``--threads 1``). ``quic`` (with ``security``):
+    the router also takes QUIC on the same port number (UDP)."""
     return StackPlan(
         bundle,
         endpoint(port, secure=security is not None),
@@ -77,6 +79,7 @@ def stack_plan(
         monitor_args=("--rate-hz", str(rate_hz)),
         listen_ephemeral=True,
         security=security,
+        router_also=(f"quic/localhost:{port}",) if quic and security is not None else (),
     )
 
 
@@ -122,14 +125,15 @@ def serving(
     image_size: int | None = None,
     heads_together: bool = False,
     security: Path | None = None,
+    quic: bool = False,
 ) -> Iterator[tuple[ServiceGroup, int]]:
     """Start backbone, ``heads`` (in one process with ``heads_together``) and monitor (at
     scheduling priority ``nice``); yield (the service group, the hub's port) once the pipeline
     answers (``image_size``: the bundle is an rgb model taking frames of that side); stop
-    everything on exit, however the block ends."""
+    everything on exit, however the block ends. ``quic``: see :func:`stack_plan`."""
     port = free_port()
     with ServiceGroup(log_dir, nice=nice) as group:
-        plan = stack_plan(bundle, port, rate_hz, heads, backbone_args, heads_together, security)
+        plan = stack_plan(bundle, port, rate_hz, heads, backbone_args, heads_together, security, quic)
         for name, command in plan.commands().items():
             group.start(name, command)
         topics = tuple(HEAD_OUTPUT_TOPICS[h] for h in heads)

@@ -1,5 +1,5 @@
-"""The delay of a robot's link, in user space: a TCP relay that holds each chunk for half the
-link's round trip (± jitter) each way, in order, as a slower wire would.
+"""The delay of a robot's link, in user space: a relay that holds each TCP chunk (or UDP datagram,
+for QUIC) for half the link's round trip (± jitter) each way, in order, as a slower wire would.
 
 This kernel has no ``netem``, so the network test bed (loadtests/netbed.py) puts this relay on
 the server host, listening on each robot link's server end: the robot dials it instead of the
@@ -11,6 +11,7 @@ loss of the link itself, which nft applies below the relay).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import random
 import socket
 import threading
@@ -95,6 +96,68 @@ async def _pipe(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, link
         writer.close()
 
 
+class _DelayedSender:
+    """Sends datagrams through ``send`` one delay after each arrived, in order; beyond
+    ``HOLD_BYTES`` waiting, a datagram is dropped (a full queue on the wire)."""
+
+    def __init__(self, send, link: Link, rng: random.Random):
+        self.send, self.link, self.rng = send, link, rng
+        self.loop = asyncio.get_running_loop()
+        self.last_due = 0.0
+        self.held = 0
+
+    def __call__(self, data: bytes) -> None:
+        if self.held + len(data) > HOLD_BYTES:
+            return
+        self.last_due = max(self.loop.time() + one_way_s(self.link, self.rng), self.last_due)
+        self.held += len(data)
+        self.loop.call_at(self.last_due, self._release, data)
+
+    def _release(self, data: bytes) -> None:
+        self.held -= len(data)
+        self.send(data)
+
+
+class _UdpRelay(asyncio.DatagramProtocol):
+    """QUIC (UDP) to the router: one upstream socket per robot address, both ways delayed."""
+
+    def __init__(self, router: tuple[str, int], link: Link, rng: random.Random):
+        self.router, self.link, self.rng = router, link, rng
+        self.upstreams: dict[tuple, _DelayedSender] = {}
+
+    def connection_made(self, transport) -> None:
+        self.transport = transport
+
+    def datagram_received(self, data: bytes, addr) -> None:
+        if addr not in self.upstreams:
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sock.connect(self.router)  # a UDP "connection" is immediate: nothing to wait for
+            sock.setblocking(False)
+            back = _DelayedSender(lambda reply: self.transport.sendto(reply, addr), self.link, self.rng)
+            upstream = _DirectUdp(sock, back)
+            asyncio.get_running_loop().add_reader(sock, upstream.readable)
+            self.upstreams[addr] = _DelayedSender(upstream.send, self.link, self.rng)
+        self.upstreams[addr](data)
+
+
+class _DirectUdp:
+    """One robot's socket towards the router: what it reads goes back through ``back``."""
+
+    def __init__(self, sock: socket.socket, back: _DelayedSender):
+        self.sock, self.back = sock, back
+
+    def send(self, data: bytes) -> None:
+        with contextlib.suppress(OSError):  # the router is not there (yet): lost, as on a wire
+            self.sock.send(data)
+
+    def readable(self) -> None:
+        while True:
+            try:
+                self.back(self.sock.recv(1 << 16))
+            except (BlockingIOError, OSError):
+                return
+
+
 def _nodelay(writer: asyncio.StreamWriter) -> None:
     sock = writer.get_extra_info("socket")
     if sock is not None:
@@ -159,6 +222,10 @@ async def serve_links(links: list[Link], router: tuple[str, int], seed: int = 0)
         for port, upstream in ((ZENOH_PORT, router), (PROBE_PORT, echo_at))[0 if link.relayed else 1 :]:
             listener = _small_buffer_listener(link.address, port)
             servers.append(await asyncio.start_server(_relay_to(upstream, link, rng), sock=listener))
+        if link.relayed:  # QUIC: the same port, UDP
+            await loop.create_datagram_endpoint(
+                lambda link=link, rng=rng: _UdpRelay(router, link, rng), local_addr=(link.address, ZENOH_PORT)
+            )
         await loop.create_datagram_endpoint(_UdpEcho, local_addr=(link.address, LOSS_PORT))
     return servers
 

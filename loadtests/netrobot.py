@@ -29,6 +29,7 @@ from clients.report import write_json
 from loadtests.netbed import ROUTER_NAME
 from loadtests.netrelay import LOSS_PORT, PROBE_PORT, ZENOH_PORT
 from loadtests.traffic import ScanPool
+from server.security.layout import SECURE_LINKS as LINKS
 from server.transport import ZenohOptions
 from sim.sensor import SCAN_RATE_HZ, BeamLayout
 
@@ -127,6 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--rate", type=float, default=SCAN_RATE_HZ)
     parser.add_argument("--duration", type=float, default=20.0)
+    parser.add_argument("--link", choices=LINKS, default="tls", help="the Zenoh link to the router (default tls)")
     parser.add_argument("--outputs", default="action", help="the outputs it takes, comma-separated (action first)")
     args = parser.parse_args(argv)
     rtts = probe_round_trip(ROUTER_NAME)
@@ -135,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     with np.load(args.pool) as data:
         pool = ScanPool(data["ranges"], data["actions"], BeamLayout.default())
     stream = pool.robot_stream(args.index, (args.index * 37) % pool.steps)
-    options = ZenohOptions(config_file=args.config, connect=[f"tls/{ROUTER_NAME}:{ZENOH_PORT}"])
+    options = ZenohOptions(config_file=args.config, connect=[f"{args.link}/{ROUTER_NAME}:{ZENOH_PORT}"])
     with PactClient(args.robot, options, outputs=tuple(args.outputs.split(",")), keep=1 << 16) as robot:
         warm = warm_up(robot, pool, stream)
         robot.reset()

@@ -30,7 +30,11 @@ def forward_direct(links: list[Link], router_port: int) -> None:
     if not links:
         return
     run(["sysctl", "-qw", "net.ipv4.conf.all.route_localnet=1"])
-    rules = [f"ip daddr {link.address} tcp dport {ZENOH_PORT} dnat to 127.0.0.1:{router_port}" for link in links]
+    rules = [
+        f"ip daddr {link.address} {proto} dport {ZENOH_PORT} dnat to 127.0.0.1:{router_port}"
+        for link in links
+        for proto in ("tcp", "udp")  # TLS, and QUIC on the same port number
+    ]
     body = "".join(f"    {rule}\n" for rule in rules)
     chain = f"  chain pre {{\n    type nat hook prerouting priority -100;\n{body}  }}\n"
     run(["nft", "-f", "-"], stdin=f"table ip pactnb_direct {{\n{chain}}}\n")
@@ -48,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     together = heads_together_by_default()
-    with serving(args.bundle, args.logs, security=args.security, heads_together=together) as (_, port):
+    with serving(args.bundle, args.logs, security=args.security, heads_together=together, quic=True) as (_, port):
         start_in_thread(links, ("127.0.0.1", port), args.seed)
         forward_direct([link for link in links if not link.relayed], port)
         print("ready", flush=True)

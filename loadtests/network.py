@@ -40,6 +40,7 @@ from loadtests.netbed import PROFILES, RECOMMENDED_SYSCTLS, ROUTER_NAME, LinkPro
 from loadtests.traffic import scan_pool
 from loadtests.verdict import add_report_options, check, conclude
 from server.security.deployment import init_deployment
+from server.security.layout import SECURE_LINKS as LINKS
 from sim.sensor import SCAN_RATE_HZ
 
 BUDGET_MS = 1000 / SCAN_RATE_HZ
@@ -81,7 +82,15 @@ class Hosts:
     """The processes of one phase: the server host's and each robot host's."""
 
     def __init__(
-        self, bed: NetBed, work: Path, bundle: Path, security: Path, pool: Path, duration_s: float, outputs: list
+        self,
+        bed: NetBed,
+        work: Path,
+        bundle: Path,
+        security: Path,
+        pool: Path,
+        duration_s: float,
+        outputs: list,
+        link: str,
     ):
         self.bed, self.work = bed, work
         links = [
@@ -94,6 +103,7 @@ class Hosts:
                                   "--links", str(work / "links.json"), "--logs", str(work / "server-logs"))  # fmt: skip
         self.robots: dict[str, subprocess.Popen] = {}
         self.security, self.pool, self.duration_s, self.outputs = security, pool, duration_s, outputs
+        self.link = link
 
     def _start(self, netns: str, module: str, log: str, *args: str) -> subprocess.Popen:
         command = [*self.bed.exec_prefix(netns), sys.executable, "-m", module, *args]
@@ -112,7 +122,7 @@ class Hosts:
                 robot.netns, "loadtests.netrobot", name, "--robot", name,
                 "--config", str(self.security / name / "zenoh.json5"), "--pool", str(self.pool),
                 "--index", str(robot.index - 1), "--out", str(self.work / f"{name}.json"),
-                "--duration", str(self.duration_s), "--outputs", ",".join(outputs),
+                "--duration", str(self.duration_s), "--outputs", ",".join(outputs), "--link", self.link,
             )  # fmt: skip
         for name, process in self.robots.items():
             self.wait_line(process, "warm", f"robot {name}")
@@ -155,7 +165,7 @@ def run_phase(phase: tuple, args, work: Path, bundle: Path, security: Path, pool
     work.mkdir(parents=True, exist_ok=True)
     blackout = args.profile == "blackout"
     with NetBed(profiles, host_sysctls(args)) as bed:
-        hosts = Hosts(bed, work, bundle, security, pool, args.duration, outputs)
+        hosts = Hosts(bed, work, bundle, security, pool, args.duration, outputs, args.link)
         try:
             hosts.wait_line(hosts.server, "ready", "the server host")
             hosts.start_robots()
@@ -335,7 +345,7 @@ def checks(scenario: str, phases: dict) -> list[dict]:
 
 
 def print_summary(result: dict) -> None:
-    print(f"{result['robots']} robots, {result['scenario']}: {SCENARIOS[result['scenario']]}")
+    print(f"{result['robots']} robots over {result['link']}, {result['scenario']}: {SCENARIOS[result['scenario']]}")
     for name, phase in result["phases"].items():
         print(f"\n{name}:")
         print(" robot  profile     link rtt p50/p99 (ms)  loss    answered  in budget  late  lost  e2e p50/p99 (ms)  "
@@ -361,7 +371,8 @@ def run(args, work: Path) -> dict:
     phases = {}
     for phase in phase_profiles(args.profile, args.robots):
         phases[phase[0]] = run_phase(phase, args, work / phase[0], bundle, security, work / "pool.npz")
-    result = {"robots": args.robots, "scenario": args.profile, "duration_s": args.duration, "phases": phases}
+    result = {"robots": args.robots, "scenario": args.profile, "link": args.link, "duration_s": args.duration}
+    result["phases"] = phases
     result["checks"] = checks(args.profile, phases)
     return result
 
@@ -392,6 +403,7 @@ def main(argv: list[str] | None = None) -> int:
         f"a TCP socket (net.ipv4.tcp_notsent_lowat; default {lowat}, as recommended; Linux's own: "
         "4294967295)",
     )
+    parser.add_argument("--link", choices=LINKS, default="tls", help="the robots' Zenoh link (default tls)")
     parser.add_argument("--png", type=Path, help="plot each robot's latency over the run here")
     add_report_options(parser)
     args = parser.parse_args(argv)

@@ -69,6 +69,7 @@ class StackPlan:
     zenoh_config: Path | None = None
     security: Path | None = None
     insecure: bool = False  # the plain hub may listen beyond loopback (server.transport.check_exposure)
+    router_also: tuple[str, ...] = ()  # more endpoints the router listens on (secure): a quic/ twin, say
 
     def _config(self, identity: str) -> list[str]:
         """The ``--zenoh-config`` flag of the process with certificate ``identity``."""
@@ -116,7 +117,8 @@ class StackPlan:
         second replica), ``monitor``, ``gateway`` or (secure) ``router``."""
         secure = self.security is not None
         if name == "router" and secure:
-            return python_command("pact", "serve", "router", "--listen", self.endpoint, *self._config("router"))
+            listen = [arg for endpoint in (self.endpoint, *self.router_also) for arg in ("--listen", endpoint)]
+            return python_command("pact", "serve", "router", *listen, *self._config("router"))
         ephemeral = self.listen_ephemeral and not secure  # a client of the router listens on nothing
         peer = ["--connect", self.endpoint, *(["--listen", EPHEMERAL_ENDPOINT] if ephemeral else [])]
         if name in self.backbone_names():

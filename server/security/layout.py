@@ -93,6 +93,9 @@ class SecurityDir:
         return str(base / path.resolve().relative_to(self.root.resolve()))
 
 
+SECURE_LINKS = ("tls", "quic")
+
+
 def zenoh_config(
     layout: SecurityDir,
     name: str,
@@ -114,7 +117,8 @@ def zenoh_config(
         "verify_name_on_connect": True,
         "close_link_on_expiration": True,  # an ended certificate ends its links too (renew before)
     }
-    link = {"protocols": ["tls"], "tls": tls}
+    # QUIC carries the same TLS (certificates, mTLS, names), so a robot may take either link.
+    link = {"protocols": list(SECURE_LINKS), "tls": tls}
     conf: dict[str, Any] = {"scouting": {"multicast": {"enabled": False}}, "transport": {"link": link}}
     if not client:
         tls.update(listen_certificate=layout.seen(pair.certificate), listen_private_key=layout.seen(pair.private_key))
