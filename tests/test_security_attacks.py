@@ -1344,3 +1344,39 @@ def test_a_revoked_robot_is_denied_after_the_router_restarts(small_bundle, tmp_p
         assert_servers_up(stack)
     finally:
         stack.stop_all()
+
+
+def test_over_quic_r1_is_admitted_as_itself_and_cannot_put_as_r2(tmp_path):
+    """The secure configs allow QUIC beside TLS (server.security.layout.SECURE_LINKS): the same
+    certificates, and the router's access control holds on it. A router taking both; r1 over
+    QUIC puts on its own scan key and on r2's; a backbone identity over TLS hears only r1's."""
+    port = free_port()
+    security_init(tmp_path / "sec", "--robots", "r1,r2", "--router-endpoint", f"tls/localhost:{port}")
+    layout = SecurityDir(tmp_path / "sec")
+    listen = ["--listen", f"tls/localhost:{port}", "--listen", f"quic/localhost:{port}"]
+    router = subprocess.Popen(
+        [sys.executable, "-m", "pact", "serve", "router", *listen, "--zenoh-config", str(layout.config("router"))]
+    )
+    heard: list[str] = []
+    observer = attacker_session(layout, "backbone")
+    robot = attacker_session(layout, "r1", connect={"endpoints": [f"quic/localhost:{port}"], "timeout_ms": -1})
+    try:
+        sub = observer.declare_subscriber("pact/*/scan", lambda s: heard.append(str(s.key_expr)))
+        own, other = robot.declare_publisher(p.scan_key("r1")), robot.declare_publisher(p.scan_key("r2"))
+        deadline = time.monotonic() + 30
+        while p.scan_key("r1") not in heard:
+            assert time.monotonic() < deadline, "r1's own scans never arrived over QUIC"
+            own.put(forged_scan(1))
+            other.put(forged_scan(1))
+            time.sleep(0.05)
+        for _ in range(20):
+            own.put(forged_scan(2))
+            other.put(forged_scan(2))
+        time.sleep(0.5)
+        assert p.scan_key("r2") not in heard
+        sub.undeclare()
+    finally:
+        robot.close()
+        observer.close()
+        router.terminate()
+        assert router.wait(20) == 0
