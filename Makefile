@@ -22,6 +22,9 @@ $(STAMP): pyproject.toml constraints.txt
 	@# (crun refuses hybrid cgroups), catatonit for `init: true`, netavark/aardvark-dns for the
 	@# compose network and its service names, debootstrap for a base image without a registry.
 	command -v podman >/dev/null || (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq podman runc catatonit netavark aardvark-dns iptables debootstrap) || true
+	@# The network test bed (loadtests/netbed.py, tests/test_network.py): namespaces and veth
+	@# links (iproute2: ip, tc), loss and outages (nftables), per-host TCP settings (procps: sysctl).
+	command -v nft >/dev/null && command -v tc >/dev/null && command -v sysctl >/dev/null || (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq iproute2 nftables procps) || true
 	touch $(STAMP)
 
 constraints:

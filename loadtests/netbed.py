@@ -83,9 +83,9 @@ def check_available() -> None:
     """NetBedError unless this process may make namespaces, links and nft rules."""
     if os.geteuid() != 0:
         raise NetBedError("the network test bed needs root (network namespaces, veth links, nft)")
-    for tool in ("ip", "nft", "tc"):
+    for tool, package in (("ip", "iproute2"), ("tc", "iproute2"), ("nft", "nftables"), ("sysctl", "procps")):
         if shutil.which(tool) is None:
-            raise NetBedError(f"the network test bed needs {tool!r} (Debian: iproute2, nftables)")
+            raise NetBedError(f"the network test bed needs {tool!r} (Debian: apt install {package})")
 
 
 def remove_stale() -> list[str]:

@@ -10,9 +10,12 @@ before the run (round trip and loss, printed beside the results), then all drive
 13 Hz on the default model.
 
 Scenarios (``--profile``): every link ``lan``, ``wifi``, ``poor-wifi`` or ``narrow``
-(loadtests/netbed.py's PROFILES); ``blackout``: Wi-Fi links, and robot 1's link cut for
+(loadtests/netbed.py's PROFILES); ``blackout``: LAN links, and robot 1's link cut for
 ``BLACKOUT_S`` mid-run; ``mixed``: a run with every robot on Wi-Fi, then the same with robot 1
-on poor Wi-Fi, so what one bad link does to the others is read side by side.
+on poor Wi-Fi, so what one bad link does to the others is read side by side; ``squeezed``: LAN
+links, and robot 1 on a link narrower than the outputs it takes. Every host gets the TCP
+settings docs/deploy.md recommends (``--tcp-rto-min-ms``, ``--tcp-notsent-lowat`` to compare),
+and the robots dial TLS over TCP or QUIC (``--link``).
 
 Per robot: answered scans, e2e latency (p50/p99) and the link's own round trip, scans answered
 within the budget after subtracting that round trip, late and lost actions, wrong outputs (an
@@ -25,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import select
 import signal
 import subprocess
 import sys
@@ -57,7 +61,7 @@ SCENARIOS = {**{name: f"every link {p.about}" for name, p in PROFILES.items()},
 # (blackout: the cut robot's own misses are the point; the others are held to none.)
 ANSWERED_TARGET = {"lan": 0.999, "wifi": 0.999, "narrow": 0.999, "mixed": 0.999, "poor-wifi": 0.99}
 MIXED_P99_WITHIN = 0.10  # the Wi-Fi robots' p99 beside a poor link, relative to the all-Wi-Fi run
-START_TIMEOUT_S = 240.0
+START_TIMEOUT_S = 240.0  # for a host to say it is ready (the server host loads the model)
 
 
 def robot_names(n: int) -> list[str]:
@@ -111,7 +115,10 @@ class Hosts:
         return subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=stderr, text=True)
 
     def wait_line(self, process: subprocess.Popen, word: str, what: str) -> None:
-        line = process.stdout.readline()
+        """Until ``process`` prints ``word`` (SystemExit if it prints something else, exits, or
+        says nothing for ``START_TIMEOUT_S``)."""
+        ready, _, _ = select.select([process.stdout], [], [], START_TIMEOUT_S)
+        line = process.stdout.readline() if ready else ""
         if line.strip() != word:
             raise SystemExit(f"error: {what} did not start (exit {process.poll()}); see {self.work}")
 
