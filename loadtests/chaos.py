@@ -16,6 +16,11 @@ zero is the target for every fault. After the restart, the restarted robot's fir
 also recomputed in this process from its new scans alone (``stale_window``: an action from a
 window still holding its previous life's steps).
 ``--check`` exits 1 unless the done-when of the reliability work holds (docs/loadtest.md).
+
+``--links`` (root): the stack split across the network test bed instead, router and heads on
+one host, the backbone on another, the fleet on a third behind a Wi-Fi link, and link faults
+(``LINK_FAULTS``: a loss burst, a delay spike, a blackout of the fleet's link, the backbone's
+host cut off from the router's) judged on the same ledger (loadtests/chaos_links.py).
 """
 
 from __future__ import annotations
@@ -53,6 +58,14 @@ POSE_JUMP_M = 1.0  # a pose this far from the previous one of the same robot: od
 BACKBONE_RECOVERY_S = 5.0
 REPLICA_LOST_MAX = 2
 LINGER_S = 0.5
+LINK_RECOVERY_S = 1.0  # a robot acts again this soon after its link (or the backbone's) is back
+# Faults of a link (``--links``: the stack across the network test bed), each for STOP_S.
+LINK_FAULTS = {
+    "link-loss-burst": "the fleet's Wi-Fi link loses 30 % of its packets each way",
+    "link-delay-spike": "the fleet's Wi-Fi link takes 200 ms more round trip",
+    "link-blackout": "the fleet's Wi-Fi link is cut both ways",
+    "partition-backbone": "the backbone's host is cut off from the router's",
+}
 
 
 # -- the fleet ---------------------------------------------------------------------------------
@@ -93,13 +106,14 @@ class Fleet:
     thread: threading.Thread | None = None
 
     @classmethod
-    def start(cls, session, pool: ScanPool, names: list[str], seed: int = 0) -> Fleet:
+    def start(cls, session, pool: ScanPool, names: list[str], seed: int = 0, own: dict | None = None) -> Fleet:
+        """``own``: robot -> a session of its own (its certificate), else every robot on ``session``."""
         rng = np.random.default_rng(seed)
         ledger = Ledger(set(names))
         fleet = cls(session, pool, ledger)
         for i, name in enumerate(names):
             stream = pool.robot_stream(i, int(rng.integers(pool.steps)))
-            publisher = declare_fast_publisher(session, p.scan_key(name))
+            publisher = declare_fast_publisher((own or {}).get(name, session), p.scan_key(name), "scan")
             fleet.robots.append(Robot(name, publisher, float(rng.uniform(0, 1 / SCAN_RATE_HZ)), [stream]))
         fleet.thread = threading.Thread(target=fleet._run, name="fleet", daemon=True)
         fleet.thread.start()
@@ -154,8 +168,9 @@ class Fleet:
         return thread
 
 
-def watch_outputs(session, ledger: Ledger) -> list:
-    """One subscriber per output kind over every robot, filing each output in the ledger."""
+def watch_outputs(session, ledger: Ledger, own: dict | None = None) -> list:
+    """One subscriber per output kind over every robot, filing each output in the ledger (with
+    ``own``, robot -> its session: per robot on its own, as the access control allows)."""
 
     def on_output(topic: str, decode: Callable) -> Callable:
         def callback(sample) -> None:
@@ -171,6 +186,12 @@ def watch_outputs(session, ledger: Ledger) -> list:
 
         return callback
 
+    if own:
+        return [
+            robot_session.declare_subscriber(p.robot_key(robot, topic), on_output(topic, p.DECODERS[head]))
+            for robot, robot_session in own.items()
+            for head, topic in p.HEAD_OUTPUT_TOPICS.items()
+        ]
     return [
         session.declare_subscriber(p.output_subscription(head), on_output(topic, p.DECODERS[head]))
         for head, topic in p.HEAD_OUTPUT_TOPICS.items()
@@ -199,8 +220,9 @@ def fault_list(robots: list[str]) -> list[Fault]:
     return [*faults, Fault("none-3")]
 
 
-def run_phase(stack: UpStack, fleet: Fleet, session, fault: Fault, observe_s: float) -> dict:
-    """Inject ``fault`` now; watch ``observe_s``; return its figures."""
+def run_phase(stack, fleet: Fleet, session, fault: Fault, observe_s: float) -> dict:
+    """Inject ``fault`` now; watch ``observe_s``; return its figures. ``stack``: an UpStack, or a
+    chaos_links.LinkStack for a link fault."""
     extra: dict = {}
     start_ns = p.now_ns()
     kind = fault.name.removeprefix("kill-").removesuffix("-with-replica")
@@ -220,6 +242,11 @@ def run_phase(stack: UpStack, fleet: Fleet, session, fault: Fault, observe_s: fl
         fleet.garbage("garbage0", done)
     elif fault.name == "robot-restart":
         fleet.restart_requests.add(fault.involved[0])
+    elif fault.name in LINK_FAULTS:  # a stack on the network test bed (loadtests/chaos_links.py)
+        stack.link_fault(fault.name, True)
+        time.sleep(STOP_S)
+        stack.link_fault(fault.name, False)
+        extra["resumed_ns"] = p.now_ns()  # recovery counts from the link's return
     time.sleep(observe_s)
     end_ns = p.now_ns()
     if fault.name == "flood":
@@ -371,6 +398,12 @@ def checks(faults: dict) -> list[dict]:
         ok = worst <= BACKBONE_RECOVERY_S
         out.append(check("kill-backbone: every robot acts again within 5 s", ok, f"max {worst:.2f} s"))
     for name, f in faults.items():
+        if name in LINK_FAULTS:
+            worst = f["recovery_s"]["max"]
+            detail = f"max {worst:.2f} s after the link came back"
+            out.append(
+                check(f"{name}: every robot acts again within {LINK_RECOVERY_S:g} s", worst <= LINK_RECOVERY_S, detail)
+            )
         if name.endswith("-with-replica"):
             lost = f["max_consecutive_lost"]
             out.append(
@@ -407,12 +440,28 @@ def main(argv: list[str] | None = None) -> int:
                         f"default all: {', '.join(f.name for f in fault_list(['a', 'b']))})")  # fmt: skip
     parser.add_argument("--observe", type=float, default=8.0, help="seconds watched after each fault (default 8)")
     parser.add_argument("--settle", type=float, default=2.0, help="quiet seconds between faults (default 2)")
+    link_faults = "\n".join(f"  {name}: {what}" for name, what in LINK_FAULTS.items())
+    parser.add_argument("--links", action="store_true", help="link faults instead, the stack split across the network "
+                        f"test bed (root; loadtests/chaos_links.py):\n{link_faults}")  # fmt: skip
     add_report_options(parser)
     args = parser.parse_args(argv)
-    if args.robots < 2:
+    if args.robots < 2 and not args.links:
         parser.error("--robots must be at least 2 (one floods, one restarts)")
+    if args.logs:
+        args.logs.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
-        results = run(args.robots, args.faults, args.observe, args.settle, args.logs or Path(tmp))
+        if args.links:
+            from loadtests.chaos_links import run_links
+            from loadtests.netbed import NetBedError
+
+            signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # unwind: the test bed is removed
+            try:
+                results = run_links(args.robots, args.faults, args.observe, args.settle, args.logs or Path(tmp))
+            except NetBedError as err:
+                print(f"error: {err}", file=sys.stderr)
+                return 2
+        else:
+            results = run(args.robots, args.faults, args.observe, args.settle, args.logs or Path(tmp))
     return conclude(results, args, print_summary)
 
 

@@ -66,6 +66,21 @@ PROFILES = {
 RECOMMENDED_SYSCTLS = {"net.ipv4.tcp_rto_min_us": 10_000, "net.ipv4.tcp_notsent_lowat": 16_384}
 
 
+def enter(netns: str) -> None:
+    """Move this thread (and the threads it starts later) onto that host: open Zenoh sessions
+    after this, so their runtime's threads are born there too."""
+    import ctypes
+
+    clone_newnet = 0x40000000
+    libc = ctypes.CDLL(None, use_errno=True)
+    fd = os.open(f"/run/netns/{netns}", os.O_RDONLY)
+    try:
+        if libc.setns(fd, clone_newnet) != 0:
+            raise NetBedError(f"cannot enter {netns}: {os.strerror(ctypes.get_errno())}")
+    finally:
+        os.close(fd)
+
+
 class NetBedError(RuntimeError):
     """The test bed cannot be built here (one line: why)."""
 
@@ -104,6 +119,8 @@ def remove_stale() -> list[str]:
 def _remove_netns(name: str) -> None:
     """Kill what still runs on that host (a killed run's servers and robots), then remove it."""
     for pid in run(["ip", "netns", "pids", name], check=False).split():
+        if int(pid) == os.getpid():  # this process, moved onto the host (:func:`enter`)
+            continue
         with contextlib.suppress(ProcessLookupError):
             os.kill(int(pid), signal.SIGKILL)
     run(["ip", "netns", "del", name], check=False)
@@ -195,11 +212,18 @@ class NetBed:
 
     def blackout(self, robot: RobotHost, on: bool) -> None:
         """Cut ``robot``'s link entirely (``on``), or give it back."""
-        if on:
-            self._drop(robot, "pactnb_blackout", 1.0)
+        self._fault(robot, "pactnb_blackout", 1.0 if on else None)
+
+    def loss_burst(self, robot: RobotHost, loss: float | None) -> None:
+        """Lose ``loss`` more of ``robot``'s packets each way, on top of its profile (None: stop)."""
+        self._fault(robot, "pactnb_burst", loss)
+
+    def _fault(self, robot: RobotHost, table: str, loss: float | None) -> None:
+        if loss is not None:
+            self._drop(robot, table, loss)
         else:
             for netns, device in self._ends(robot):
-                run(["nft", "delete", "table", "netdev", f"pactnb_blackout_{device}"], netns)
+                run(["nft", "delete", "table", "netdev", f"{table}_{device}"], netns)
 
     def _ends(self, robot: RobotHost) -> tuple[tuple[str, str], tuple[str, str]]:
         """(namespace, device) of each end of ``robot``'s link."""

@@ -16,6 +16,7 @@ import random
 import socket
 import threading
 from dataclasses import dataclass
+from pathlib import Path
 
 ZENOH_PORT = 7447  # where robots dial the router (through the relay)
 PROBE_PORT = 7448  # TCP echo through the link's delay
@@ -42,9 +43,14 @@ class Link:
         return self.rtt_ms > 0 or self.jitter_ms > 0
 
 
+# Round trip added on top of a link's own while a delay spike lasts (address -> ms), as set
+# through the control socket (:func:`set_spike`): a fault of loadtests/chaos.py --links.
+SPIKES_MS: dict[str, float] = {}
+
+
 def one_way_s(link: Link, rng: random.Random) -> float:
-    """Half the round trip, ± half the jitter (uniform), never negative."""
-    half = link.rtt_ms / 2
+    """Half the round trip (and of a spike's), ± half the jitter (uniform), never negative."""
+    half = (link.rtt_ms + SPIKES_MS.get(link.address, 0.0)) / 2
     return max(0.0, rng.uniform(half - link.jitter_ms / 2, half + link.jitter_ms / 2)) / 1000
 
 
@@ -210,10 +216,27 @@ class _UdpEcho(asyncio.DatagramProtocol):
         self.transport.sendto(data, addr)
 
 
-async def serve_links(links: list[Link], router: tuple[str, int], seed: int = 0) -> list:
+class _Control(asyncio.DatagramProtocol):
+    """Datagrams ``ADDRESS MS``: add MS of round trip to that link (0: the spike is over)."""
+
+    def datagram_received(self, data: bytes, addr) -> None:
+        address, ms = data.decode().split()
+        SPIKES_MS[address] = float(ms)
+
+
+def set_spike(control: Path, address: str, rtt_ms: float) -> None:
+    """Tell the relay listening on ``control`` to add ``rtt_ms`` to the link at ``address``
+    (a Unix socket: the file system is shared by every network namespace)."""
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as sock:
+        sock.sendto(f"{address} {rtt_ms}".encode(), str(control))
+
+
+async def serve_links(links: list[Link], router: tuple[str, int], seed: int = 0, control: Path | None = None) -> list:
     """Listen on every link: Zenoh to ``router`` (on links with delay) and the TCP probe through
-    the delay, UDP echo."""
+    the delay, UDP echo; and on ``control`` (a Unix socket path) for delay spikes."""
     loop = asyncio.get_running_loop()
+    if control is not None:
+        await loop.create_datagram_endpoint(_Control, local_addr=str(control), family=socket.AF_UNIX)
     echo = await asyncio.start_server(_echo, "127.0.0.1", 0)
     echo_at = echo.sockets[0].getsockname()[:2]
     servers = [echo]
@@ -230,7 +253,9 @@ async def serve_links(links: list[Link], router: tuple[str, int], seed: int = 0)
     return servers
 
 
-def start_in_thread(links: list[Link], router: tuple[str, int], seed: int = 0) -> threading.Thread:
+def start_in_thread(
+    links: list[Link], router: tuple[str, int], seed: int = 0, control: Path | None = None
+) -> threading.Thread:
     """Run the relay on its own event loop in a daemon thread (it lives as long as the process)."""
     ready = threading.Event()
     failed: list[BaseException] = []
@@ -238,7 +263,7 @@ def start_in_thread(links: list[Link], router: tuple[str, int], seed: int = 0) -
     def main() -> None:
         loop = asyncio.new_event_loop()
         try:
-            loop.run_until_complete(serve_links(links, router, seed))
+            loop.run_until_complete(serve_links(links, router, seed, control))
         except BaseException as err:  # reported to the starting thread
             failed.append(err)
             ready.set()
@@ -259,7 +284,6 @@ def main(argv: list[str] | None = None) -> int:
     import argparse
     import json
     import signal
-    from pathlib import Path
 
     parser = argparse.ArgumentParser(description="The delay relay of the network test bed (loadtests/netrelay.py).")
     parser.add_argument("--links", type=Path, required=True, help="JSON list of {address, rtt_ms, jitter_ms}")

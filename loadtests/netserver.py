@@ -6,22 +6,30 @@ Runs what docs/deploy.md deploys on a server (router with the per-robot access c
 mTLS; backbone, heads, monitor) through :func:`clients.stack.serving`, then the relay
 (loadtests/netrelay.py) on every robot link's server end, forwarding to the router (a link
 with no added delay is forwarded by the kernel instead). Prints
-``ready`` once a probe robot on the host is answered, and serves until SIGTERM.
+``ready`` once a probe robot on the host is answered, and serves until SIGTERM. With
+``--backbone-elsewhere`` the backbone is left to a host of its own (``ready``: the router
+listens), and ``--control`` takes the relay's delay spikes (loadtests/chaos_links.py).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import signal
+import socket
 import sys
 import threading
+from collections.abc import Iterator
 from pathlib import Path
 
-from clients.stack import serving
+from clients.stack import free_port, serving, stack_plan
 from loadtests.netbed import run
 from loadtests.netrelay import ZENOH_PORT, Link, start_in_thread
 from server.launch import heads_together_by_default
+from server.protocol import HEAD_KINDS
+from server.supervisor import ServiceGroup
+from sim.sensor import SCAN_RATE_HZ
 
 
 def forward_direct(links: list[Link], router_port: int) -> None:
@@ -40,6 +48,26 @@ def forward_direct(links: list[Link], router_port: int) -> None:
     run(["nft", "-f", "-"], stdin=f"table ip pactnb_direct {{\n{chain}}}\n")
 
 
+@contextlib.contextmanager
+def serving_without_backbone(bundle: Path, logs: Path, security: Path) -> Iterator[tuple[ServiceGroup, int]]:
+    """The server host of a split deployment: router, heads and monitor, the backbone on a host
+    of its own (loadtests/chaos_links.py starts it there); yields once the router listens."""
+    port = free_port()
+    with ServiceGroup(logs) as group:
+        plan = stack_plan(bundle, port, SCAN_RATE_HZ, HEAD_KINDS, (), heads_together_by_default(), security, True)
+        for name, command in plan.commands().items():
+            if name != "backbone":
+                group.start(name, command)
+        group.wait_until(lambda: _listening(port), 60, "the router")
+        yield group, port
+
+
+def _listening(port: int) -> bool:
+    with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), timeout=0.5):
+        return True
+    return False
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--bundle", type=Path, required=True)
@@ -47,13 +75,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--links", type=Path, required=True, help="JSON list of {address, rtt_ms, jitter_ms}")
     parser.add_argument("--logs", type=Path, required=True)
     parser.add_argument("--seed", type=int, default=0, help="the relay's jitter draws")
+    parser.add_argument("--control", type=Path, help="a Unix socket path the relay takes delay spikes on")
+    parser.add_argument("--backbone-elsewhere", action="store_true", help="no backbone here: it runs on its own host")
     args = parser.parse_args(argv)
     links = [Link(**link) for link in json.loads(args.links.read_text())]
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     together = heads_together_by_default()
-    with serving(args.bundle, args.logs, security=args.security, heads_together=together, quic=True) as (_, port):
-        start_in_thread(links, ("127.0.0.1", port), args.seed)
+    if args.backbone_elsewhere:
+        stack = serving_without_backbone(args.bundle, args.logs, args.security)
+    else:
+        stack = serving(args.bundle, args.logs, security=args.security, heads_together=together, quic=True)
+    with stack as (_, port):
+        start_in_thread(links, ("127.0.0.1", port), args.seed, args.control)
         forward_direct([link for link in links if not link.relayed], port)
         print("ready", flush=True)
         stop.wait()

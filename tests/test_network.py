@@ -112,3 +112,20 @@ def test_a_robot_whose_link_goes_dark_stops_and_drives_again_and_no_other_robot_
     assert b["stopped_after_last_action_ms"] <= b["deadline_ms"] + 20
     assert b["resumed_after_link_back_s"] <= network.RESUME_WITHIN_S
     assert b["others_missed"] == 0 and result["phases"]["blackout"]["fleet"]["wrong"] == 0
+
+
+@pytest.mark.slow
+def test_link_faults_leave_no_wrong_output_and_every_robot_acts_again_soon(tmp_path):
+    """chaos.py --links: a loss burst, a delay spike and a blackout of the fleet's link, and the
+    backbone's host cut off from the router's, each for 2 s; --check holds (0 wrong outputs,
+    acting again within 1 s of the link's return). Run as a process: it moves onto the fleet's
+    host (its network namespace), which this test process must not."""
+    from loadtests.chaos import LINK_FAULTS
+
+    out = tmp_path / "chaos.json"
+    command = [sys.executable, str(ROOT / "loadtests" / "chaos.py"), "--links", "--robots", "2", "--observe", "3"]
+    done = subprocess.run([*command, "--settle", "1", "--check", "--json", str(out)], capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    faults = json.loads(out.read_text())["faults"]
+    assert set(LINK_FAULTS) <= set(faults)
+    assert all(f["wrong_outputs"]["total"] == 0 for f in faults.values())
