@@ -58,7 +58,7 @@ POSE_JUMP_M = 1.0  # a pose this far from the previous one of the same robot: od
 BACKBONE_RECOVERY_S = 5.0
 REPLICA_LOST_MAX = 2
 LINGER_S = 0.5
-LINK_RECOVERY_S = 1.0  # a robot acts again this soon after its link (or the backbone's) is back
+LINK_RECOVERY_S = 1.0  # a robot acts again this soon after its link is back
 # Faults of a link (``--links``: the stack across the network test bed), each for STOP_S.
 LINK_FAULTS = {
     "link-loss-burst": "the fleet's Wi-Fi link loses 30 % of its packets each way",

@@ -60,10 +60,16 @@ PROFILES = {
 
 
 # TCP on a lossy, narrow link, as docs/deploy.md#real-networks recommends for robots and the
-# server (measured with loadtests/network.py): retransmit a lost segment after about 10 ms, not
-# Linux's 200 ms floor (on Wi-Fi's 0.5 % loss that floor alone makes 0.4 % of actions late), and
-# keep at most 16 kB unsent in a socket, so a backlog waits in Zenoh's queues, by priority.
-RECOMMENDED_SYSCTLS = {"net.ipv4.tcp_rto_min_us": 10_000, "net.ipv4.tcp_notsent_lowat": 16_384}
+# server (measured with loadtests/network.py and chaos.py --links): retransmit a lost segment
+# after about 10 ms, not Linux's 200 ms floor (on Wi-Fi's 0.5 % loss that floor alone makes
+# 0.4 % of actions late); back off to at most 1 s between retries, not 120 s, so a link that
+# comes back is used within a second (kernel 6.15 and later); keep at most 16 kB unsent in a
+# socket, so a backlog waits in Zenoh's queues, by priority.
+RECOMMENDED_SYSCTLS = {
+    "net.ipv4.tcp_rto_min_us": 10_000,
+    "net.ipv4.tcp_rto_max_ms": 1_000,
+    "net.ipv4.tcp_notsent_lowat": 16_384,
+}
 
 
 def enter(netns: str) -> None:
@@ -187,7 +193,8 @@ class NetBed:
             run(["ip", "netns", "add", netns])
             run(["ip", "link", "set", "lo", "up"], netns)
             for key, value in self.sysctls.items():
-                run(["sysctl", "-qw", f"{key}={value}"], netns)
+                if Path("/proc/sys", *key.split(".")).exists():  # (tcp_rto_max_ms: kernel 6.15+)
+                    run(["sysctl", "-qw", f"{key}={value}"], netns)
         for robot in self.robots:
             peer = robot.server_device
             run(["ip", "link", "add", peer, "netns", self.server, "type", "veth", "peer", "name", "eth0",

@@ -159,8 +159,10 @@ class Hosts:
 
 
 def host_sysctls(args) -> dict[str, int]:
-    """The TCP settings of every host (docs/deploy.md#real-networks), from the options."""
+    """The TCP settings of every host (docs/deploy.md#real-networks): the recommended ones, with
+    the options' values."""
     return {
+        **RECOMMENDED_SYSCTLS,
         "net.ipv4.tcp_rto_min_us": round(args.tcp_rto_min_ms * 1000),
         "net.ipv4.tcp_notsent_lowat": args.tcp_notsent_lowat,
     }
