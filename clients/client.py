@@ -29,10 +29,10 @@ from server import protocol
 from server.transport import ZenohOptions, declare_fast_publisher, open_session
 from sim.sensor import SCAN_RATE_HZ, BeamLayout
 
-# Reply topic -> (head kind, decoder). The head kinds and decoders are the protocol's.
 # A robot stops when its newest action is older than this many of its scan periods.
 STALE_PERIODS = 2.0
 
+# Reply topic -> (head kind, decoder). The head kinds and decoders are the protocol's.
 OUTPUTS = {topic: (head, protocol.DECODERS[head]) for head, topic in protocol.HEAD_OUTPUT_TOPICS.items()}
 
 

@@ -225,7 +225,8 @@ def end_process() -> NoReturn:
     os._exit(code)
 
 
-# How each kind of message travels (docs/deploy.md#transport, measured with loadtests/network.py):
+# How each kind of message travels (docs/deploy.md, "How each message travels"; measured with
+# loadtests/network.py):
 # kind -> (congestion control, priority). Zenoh keeps a queue per priority on every link, and a
 # router forwards a message with the congestion control it was published with.
 # - A scan or frame that cannot leave the robot now is stale by the next one: drop it rather
