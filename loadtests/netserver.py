@@ -3,7 +3,7 @@
     ip netns exec NS python -m loadtests.netserver --bundle B --security DIR --links LINKS.json --logs DIR
 
 Runs what docs/deploy.md deploys on a server (router with the per-robot access control, over
-mTLS; backbone, heads, monitor) through :func:`clients.stack.serving`, then the relay
+mTLS; backbone, heads, monitor, gateway) through :func:`clients.stack.serving`, then the relay
 (loadtests/netrelay.py) on every robot link's server end, forwarding to the router (a link
 with no added delay is forwarded by the kernel instead). Prints
 ``ready`` once a probe robot on the host is answered, and serves until SIGTERM. With
@@ -21,6 +21,7 @@ import socket
 import sys
 import threading
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 
 from clients.stack import free_port, serving, stack_plan
@@ -50,7 +51,7 @@ def forward_direct(links: list[Link], router_port: int) -> None:
 
 @contextlib.contextmanager
 def serving_without_backbone(bundle: Path, logs: Path, security: Path) -> Iterator[tuple[ServiceGroup, int]]:
-    """The server host of a split deployment: router, heads and monitor, the backbone on a host
+    """The server host of a split deployment: router, heads, monitor, the backbone on a host
     of its own (loadtests/chaos_links.py starts it there); yields once the router listens."""
     port = free_port()
     with ServiceGroup(logs) as group:
@@ -86,7 +87,9 @@ def main(argv: list[str] | None = None) -> int:
         stack = serving_without_backbone(args.bundle, args.logs, args.security)
     else:
         stack = serving(args.bundle, args.logs, security=args.security, heads_together=together, quic=True)
-    with stack as (_, port):
+    with stack as (group, port):
+        plan = stack_plan(args.bundle, port, SCAN_RATE_HZ, HEAD_KINDS, (), together, args.security, True)
+        group.start("gateway", replace(plan, gateway_port=free_port()).command("gateway"))  # for tooling, as deployed
         start_in_thread(links, ("127.0.0.1", port), args.seed, args.control)
         forward_direct([link for link in links if not link.relayed], port)
         print("ready", flush=True)

@@ -4,7 +4,7 @@
 
 Builds the test bed of loadtests/netbed.py (root: network namespaces, veth links, nft, tc):
 one server host running the deployment of docs/deploy.md (router with the per-robot access
-control over mTLS, backbone, heads, monitor; loadtests/netserver.py) and one host per robot
+control over mTLS, backbone, heads, monitor, gateway; loadtests/netserver.py) and one host per robot
 (loadtests/netrobot.py), each robot's link shaped by its profile. Each robot measures its link
 before the run (round trip and loss, printed beside the results), then all drive together at
 13 Hz on the default model.
