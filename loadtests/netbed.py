@@ -31,17 +31,13 @@ ROUTER_NAME = "pact-router"  # the name robots dial (their hosts file maps it to
 @dataclass(frozen=True)
 class LinkProfile:
     """What a robot's link does. ``rtt_ms`` ± ``jitter_ms``: added round trip (half each way, by
-    the relay); ``loss``: the chance that a packet is dropped, each direction; ``burst_ms``,
-    ``burst_loss``: a loss opens a bad spell of that long in which each packet is lost with that
-    chance (interference lasts milliseconds, whatever the packet rate); ``rate_kbit``: a
+    the relay); ``loss``: the chance that a packet is dropped, each direction; ``rate_kbit``: a
     bandwidth cap each direction (0: none)."""
 
     name: str
     rtt_ms: float = 0.0
     jitter_ms: float = 0.0
     loss: float = 0.0
-    burst_ms: float = 0.0
-    burst_loss: float = 0.0
     rate_kbit: int = 0
     about: str = ""
 
@@ -55,11 +51,8 @@ PROFILES = {
             "poor-wifi",
             rtt_ms=30.0,
             jitter_ms=10.0,
-            loss=0.015,
-            burst_ms=20.0,
-            burst_loss=0.25,
-            about="far from the access point: 30 ± 10 ms, 3 % loss in bursts (1.5 % of packets open a 20 ms spell "
-            "losing 25 %: about 3 % at 200 packets/s)",
+            loss=0.03,
+            about="far from the access point: 30 ± 10 ms, 3 % loss (independent: a burst model was not built)",
         ),
         LinkProfile("narrow", rate_kbit=1000, about="1 Mbit/s, no added delay"),
     )
@@ -140,24 +133,13 @@ def _remove_netns(name: str) -> None:
     shutil.rmtree(ETC_NETNS / name, ignore_errors=True)
 
 
-def nft_ingress_rules(table: str, device: str, loss: float, burst_ms: float = 0.0, burst_loss: float = 0.0) -> str:
+def nft_ingress_rules(table: str, device: str, loss: float) -> str:
     """An nft table dropping each packet that arrives on ``device`` with chance ``loss`` (1:
-    every one), each drop opening a spell of ``burst_ms`` in which packets are lost with chance
-    ``burst_loss`` (a dynamic set whose entry times out). On the ingress hook, before the host's
-    IP stack, as the air loses a frame: a drop on the sender's own output hook would be reported
-    to its TCP, which no radio does."""
-
-    def chance(p: float) -> str:
-        return f"numgen random mod 10000 < {round(p * 10_000)}"
-
+    every one). On the ingress hook, before the host's IP stack, as the air loses a frame: a
+    drop on the sender's own output hook would be reported to its TCP, which no radio does."""
+    rule = "drop" if loss >= 1 else f"numgen random mod 10000 < {round(loss * 10_000)} drop"
     hook = f'type filter hook ingress device "{device}" priority 0'
-    if loss >= 1:
-        return f"table netdev {table} {{\n  chain in {{ {hook}; drop; }}\n}}\n"
-    if burst_ms <= 0:
-        return f"table netdev {table} {{\n  chain in {{ {hook}; {chance(loss)} drop; }}\n}}\n"
-    spell = f"  set spell {{ type ifname; flags dynamic,timeout; timeout {burst_ms:g}ms; }}\n"
-    rules = f"iifname @spell {chance(burst_loss)} drop; {chance(loss)} add @spell {{ iifname }} drop"
-    return f"table netdev {table} {{\n{spell}  chain in {{ {hook}; {rules}; }}\n}}\n"
+    return f"table netdev {table} {{\n  chain in {{ {hook}; {rule}; }}\n}}\n"
 
 
 @dataclass(frozen=True)
@@ -229,7 +211,7 @@ class NetBed:
     def _shape(self, robot: RobotHost) -> None:
         profile = robot.profile
         if profile.loss > 0:
-            self._drop(robot, "pactnb_loss", profile.loss, profile.burst_ms, profile.burst_loss)
+            self._drop(robot, "pactnb_loss", profile.loss)
         if profile.rate_kbit > 0:
             for netns, dev in self._ends(robot):
                 tbf = ["rate", f"{profile.rate_kbit}kbit", "burst", "16kb", "latency", "100ms"]
@@ -254,12 +236,11 @@ class NetBed:
         """(namespace, device) of each end of ``robot``'s link."""
         return (robot.netns, "eth0"), (self.server, robot.server_device)
 
-    def _drop(self, robot: RobotHost, table: str, loss: float, burst_ms: float = 0.0, burst_loss: float = 0.0) -> None:
-        """Lose packets each way on ``robot``'s link (:func:`nft_ingress_rules`): at each end's
-        ingress, a table per device (a shared one would chain every link's rule on every packet)."""
+    def _drop(self, robot: RobotHost, table: str, loss: float) -> None:
+        """Lose ``loss`` of the packets each way on ``robot``'s link: at each end's ingress, a
+        table per device (a shared one would chain every link's rule on every packet)."""
         for netns, device in self._ends(robot):
-            rules = nft_ingress_rules(f"{table}_{device}", device, loss, burst_ms, burst_loss)
-            run(["nft", "-f", "-"], netns, stdin=rules)
+            run(["nft", "-f", "-"], netns, stdin=nft_ingress_rules(f"{table}_{device}", device, loss))
 
     def remove(self) -> None:
         for robot in self.robots:

@@ -34,9 +34,6 @@ from server.transport import ZenohOptions
 from sim.sensor import SCAN_RATE_HZ, BeamLayout
 
 WARM_TIMEOUT_S = 120.0
-# The loss probe's pace, 200 packets/s each way: fixed, since the share of packets a burst of
-# loss takes depends on how many fall inside it (a robot's scan is a few packets back to back).
-PROBE_EVERY_S = 0.005
 CONTROL_PERIOD_S = 0.01  # how often the robot checks its action is fresh (a base's control loop)
 
 
@@ -56,21 +53,19 @@ def probe_round_trip(host: str, count: int = 100) -> list[float]:
     return rtts
 
 
-def probe_loss(host: str, count: int = 1000, wait_s: float = 0.05, every_s: float = PROBE_EVERY_S) -> float:
+def probe_loss(host: str, count: int = 1000, wait_s: float = 0.05) -> float:
     """The chance that a packet is lost on the link each way, from ``count`` UDP echoes sent one
-    at a time, at most one each ``every_s``, waiting for each echo at most ``wait_s``."""
+    at a time (the next after the echo, or after ``wait_s``: no queue to overflow)."""
     got = set()
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         sock.connect((host, LOSS_PORT))
         sock.settimeout(wait_s)
         for i in range(count):
-            next_at = time.perf_counter() + every_s
             sock.send(i.to_bytes(4, "big"))
             with contextlib.suppress(TimeoutError):
                 while (echo := int.from_bytes(sock.recv(16), "big")) != i:
                     got.add(echo)  # a late echo of an earlier one
                 got.add(i)
-            time.sleep(max(0.0, next_at - time.perf_counter()))
     round_trip_loss = 1 - len(got) / count
     return 1 - (1 - round_trip_loss) ** 0.5
 

@@ -38,8 +38,6 @@ def test_loss_is_dropped_at_a_link_ends_ingress_never_at_a_senders_output():
     rules = nft_ingress_rules("t_r1", "r1", 0.005)
     assert 'hook ingress device "r1"' in rules and "mod 10000 < 50 drop" in rules
     assert "numgen" not in nft_ingress_rules("t_r1", "r1", 1.0)  # an outage drops every packet
-    bursty = nft_ingress_rules("t_r1", "r1", 0.015, burst_ms=20, burst_loss=0.25)
-    assert "timeout 20ms" in bursty and "mod 10000 < 150 add @spell" in bursty and "@spell numgen" in bursty
 
 
 def test_each_link_is_what_its_profile_says_and_the_bed_leaves_nothing_behind(tmp_path):
@@ -55,7 +53,7 @@ def test_each_link_is_what_its_profile_says_and_the_bed_leaves_nothing_behind(tm
                                  stdout=subprocess.PIPE, text=True, cwd=ROOT)  # fmt: skip
         try:
             assert relay.stdout.readline().strip() == "ready"
-            both = "[probe_round_trip('pact-router'), probe_loss('pact-router', 1000)]"
+            both = "[probe_round_trip('pact-router'), probe_loss('pact-router', 2000)]"
             slow_rtts, slow_loss = probe(bed, bed.robots[0].netns, both)
             plain_rtts, plain_loss = probe(bed, bed.robots[1].netns, both)
             assert 17 <= statistics.median(slow_rtts) <= 26, statistics.median(slow_rtts)
