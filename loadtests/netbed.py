@@ -31,13 +31,18 @@ ROUTER_NAME = "pact-router"  # the name robots dial (their hosts file maps it to
 @dataclass(frozen=True)
 class LinkProfile:
     """What a robot's link does. ``rtt_ms`` ± ``jitter_ms``: added round trip (half each way, by
-    the relay); ``loss``: the chance that a packet is dropped, each direction; ``rate_kbit``: a
-    bandwidth cap each direction (0: none)."""
+    the relay); ``loss``: the chance that a packet is dropped, each direction; with
+    ``burst_loss``, each such drop starts a burst (Gilbert-Elliott, counted in packets): each
+    packet after it ends the burst with chance ``burst_end``, else is lost with chance
+    ``burst_loss``, so a burst loses (1 - burst_end) x burst_loss / burst_end more packets on
+    average; ``rate_kbit``: a bandwidth cap each direction (0: none)."""
 
     name: str
     rtt_ms: float = 0.0
     jitter_ms: float = 0.0
     loss: float = 0.0
+    burst_loss: float = 0.0
+    burst_end: float = 1.0
     rate_kbit: int = 0
     about: str = ""
 
@@ -47,12 +52,16 @@ PROFILES = {
     for p in (
         LinkProfile("lan", rtt_ms=0.2, about="wired LAN: 0.2 ms, no loss"),
         LinkProfile("wifi", rtt_ms=5.0, jitter_ms=2.0, loss=0.005, about="Wi-Fi: 5 ± 2 ms, 0.5 % loss"),
+        # A burst loses 1 more packet on average (0.75 x 1/3 / 0.25): 3 % in all, and the packet
+        # after a loss is lost with 25 % (0.75 x 1/3).
         LinkProfile(
             "poor-wifi",
             rtt_ms=30.0,
             jitter_ms=10.0,
-            loss=0.03,
-            about="far from the access point: 30 ± 10 ms, 3 % loss (independent: a burst model was not built)",
+            loss=0.015,
+            burst_loss=1 / 3,
+            burst_end=0.25,
+            about="far from the access point: 30 ± 10 ms, 3 % loss in bursts (after a loss, 25 %)",
         ),
         LinkProfile("narrow", rate_kbit=1000, about="1 Mbit/s, no added delay"),
     )
@@ -133,13 +142,32 @@ def _remove_netns(name: str) -> None:
     shutil.rmtree(ETC_NETNS / name, ignore_errors=True)
 
 
-def nft_ingress_rules(table: str, device: str, loss: float) -> str:
+def nft_ingress_rules(table: str, device: str, loss: float, burst_loss: float = 0.0, burst_end: float = 1.0) -> str:
     """An nft table dropping each packet that arrives on ``device`` with chance ``loss`` (1:
-    every one). On the ingress hook, before the host's IP stack, as the air loses a frame: a
-    drop on the sender's own output hook would be reported to its TCP, which no radio does."""
-    rule = "drop" if loss >= 1 else f"numgen random mod 10000 < {round(loss * 10_000)} drop"
+    every one); with ``burst_loss``, a drop puts the link in a bad state (its name in a set)
+    where each packet ends the burst with chance ``burst_end`` (and passes), else is lost with
+    chance ``burst_loss``. On the ingress hook, before the host's IP stack, as the air loses a
+    frame: a drop on the sender's own output hook would be reported to its TCP, which no radio
+    does."""
+
+    def chance(p: float) -> str:
+        return f"numgen random mod 10000 < {round(p * 10_000)}"
+
     hook = f'type filter hook ingress device "{device}" priority 0'
-    return f"table netdev {table} {{\n  chain in {{ {hook}; {rule}; }}\n}}\n"
+    if loss >= 1:
+        rules = ["drop"]
+    elif burst_loss <= 0:
+        rules = [f"{chance(loss)} drop"]
+    else:
+        rules = [
+            f"iifname @bad {chance(burst_end)} delete @bad {{ iifname }} accept",
+            f"iifname @bad {chance(burst_loss)} drop",
+            "iifname @bad accept",
+            f"{chance(loss)} add @bad {{ iifname }} drop",
+        ]
+    body = "".join(f"    {rule}\n" for rule in [f"{hook};", *rules])
+    bad = "  set bad { type ifname; flags dynamic; }\n" if burst_loss > 0 else ""
+    return f"table netdev {table} {{\n{bad}  chain in {{\n{body}  }}\n}}\n"
 
 
 @dataclass(frozen=True)
@@ -211,7 +239,7 @@ class NetBed:
     def _shape(self, robot: RobotHost) -> None:
         profile = robot.profile
         if profile.loss > 0:
-            self._drop(robot, "pactnb_loss", profile.loss)
+            self._drop(robot, "pactnb_loss", profile.loss, profile.burst_loss, profile.burst_end)
         if profile.rate_kbit > 0:
             for netns, dev in self._ends(robot):
                 tbf = ["rate", f"{profile.rate_kbit}kbit", "burst", "16kb", "latency", "100ms"]
@@ -236,11 +264,12 @@ class NetBed:
         """(namespace, device) of each end of ``robot``'s link."""
         return (robot.netns, "eth0"), (self.server, robot.server_device)
 
-    def _drop(self, robot: RobotHost, table: str, loss: float) -> None:
-        """Lose ``loss`` of the packets each way on ``robot``'s link: at each end's ingress, a
-        table per device (a shared one would chain every link's rule on every packet)."""
+    def _drop(self, robot: RobotHost, table: str, loss: float, burst_loss: float = 0.0, burst_end: float = 1.0) -> None:
+        """Lose packets each way on ``robot``'s link (:func:`nft_ingress_rules`): at each end's
+        ingress, a table per device (a shared one would chain every link's rule on every packet)."""
         for netns, device in self._ends(robot):
-            run(["nft", "-f", "-"], netns, stdin=nft_ingress_rules(f"{table}_{device}", device, loss))
+            rules = nft_ingress_rules(f"{table}_{device}", device, loss, burst_loss, burst_end)
+            run(["nft", "-f", "-"], netns, stdin=rules)
 
     def remove(self) -> None:
         for robot in self.robots:

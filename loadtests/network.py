@@ -114,13 +114,15 @@ class Hosts:
         stderr = open(self.work / f"{log}.log", "wb")
         return subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=stderr, text=True)
 
-    def wait_line(self, process: subprocess.Popen, word: str, what: str) -> None:
-        """Until ``process`` prints ``word`` (SystemExit if it prints something else, exits, or
-        says nothing for ``START_TIMEOUT_S``)."""
+    def wait_line(self, process: subprocess.Popen, word: str, what: str, log: str) -> None:
+        """Until ``process`` prints ``word`` (SystemExit, with the last line of its ``log``, if it
+        prints something else, exits, or says nothing for ``START_TIMEOUT_S``)."""
         ready, _, _ = select.select([process.stdout], [], [], START_TIMEOUT_S)
         line = process.stdout.readline() if ready else ""
         if line.strip() != word:
-            raise SystemExit(f"error: {what} did not start (exit {process.poll()}); see {self.work}")
+            time.sleep(0.5)  # its last words
+            last = (self.work / f"{log}.log").read_text(errors="replace").strip().splitlines()[-1:] or ["(no output)"]
+            raise SystemExit(f"error: {what} did not start (exit {process.poll()}): {last[0]}")
 
     def start_robots(self) -> None:
         names = robot_names(len(self.bed.robots))
@@ -132,7 +134,7 @@ class Hosts:
                 "--duration", str(self.duration_s), "--outputs", ",".join(outputs), "--link", self.link,
             )  # fmt: skip
         for name, process in self.robots.items():
-            self.wait_line(process, "warm", f"robot {name}")
+            self.wait_line(process, "warm", f"robot {name}", name)
 
     def go(self, start_ns: int) -> None:
         for process in self.robots.values():
@@ -176,7 +178,7 @@ def run_phase(phase: tuple, args, work: Path, bundle: Path, security: Path, pool
     with NetBed(profiles, host_sysctls(args)) as bed:
         hosts = Hosts(bed, work, bundle, security, pool, args.duration, outputs, args.link)
         try:
-            hosts.wait_line(hosts.server, "ready", "the server host")
+            hosts.wait_line(hosts.server, "ready", "the server host", "server")
             hosts.start_robots()
             start_ns = time.time_ns() + int(0.5e9)
             hosts.go(start_ns)

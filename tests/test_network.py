@@ -38,12 +38,16 @@ def test_loss_is_dropped_at_a_link_ends_ingress_never_at_a_senders_output():
     rules = nft_ingress_rules("t_r1", "r1", 0.005)
     assert 'hook ingress device "r1"' in rules and "mod 10000 < 50 drop" in rules
     assert "numgen" not in nft_ingress_rules("t_r1", "r1", 1.0)  # an outage drops every packet
+    bursty = nft_ingress_rules("t_r1", "r1", 0.015, burst_loss=1 / 3, burst_end=0.25)
+    assert "mod 10000 < 150 add @bad" in bursty and "@bad numgen random mod 10000 < 3333 drop" in bursty
 
 
 def test_each_link_is_what_its_profile_says_and_the_bed_leaves_nothing_behind(tmp_path):
-    """Two robot hosts, one on a 20 ± 4 ms link losing 5 % each way, one on a plain link: the
-    robots' own probes measure that; a blackout cuts one link both ways and gives it back."""
-    profiles = [LinkProfile("slow", rtt_ms=20.0, jitter_ms=4.0, loss=0.05), LinkProfile("plain", rtt_ms=0.2)]
+    """Two robot hosts, one on a 20 ± 4 ms link losing 5 % each way in bursts (2.5 % of packets
+    start one, a burst loses one more on average), one on a plain link: the robots' own probes
+    measure that; a blackout cuts one link both ways and gives it back."""
+    slow = LinkProfile("slow", rtt_ms=20.0, jitter_ms=4.0, loss=0.025, burst_loss=1 / 3, burst_end=0.25)
+    profiles = [slow, LinkProfile("plain", rtt_ms=0.2)]
     with NetBed(profiles) as bed:
         links = [{"address": r.server_address, "rtt_ms": r.profile.rtt_ms, "jitter_ms": r.profile.jitter_ms}
                  for r in bed.robots]  # fmt: skip
