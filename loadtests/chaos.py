@@ -60,9 +60,11 @@ REPLICA_LOST_MAX = 2
 LINGER_S = 0.5
 LINK_RECOVERY_S = 1.0  # a robot acts again this soon after its link is back
 # Faults of a link (``--links``: the stack across the network test bed), each for STOP_S.
+LOSS_BURST = 0.30
+DELAY_SPIKE_MS = 200.0
 LINK_FAULTS = {
-    "link-loss-burst": "the fleet's Wi-Fi link loses 30 % of its packets each way",
-    "link-delay-spike": "the fleet's Wi-Fi link takes 200 ms more round trip",
+    "link-loss-burst": f"the fleet's Wi-Fi link loses {100 * LOSS_BURST:.0f} % more of its packets each way",
+    "link-delay-spike": f"the fleet's Wi-Fi link takes {DELAY_SPIKE_MS:.0f} ms more round trip",
     "link-blackout": "the fleet's Wi-Fi link is cut both ways",
     "partition-backbone": "the backbone's host is cut off from the router's",
 }
@@ -440,7 +442,7 @@ def main(argv: list[str] | None = None) -> int:
                         f"default all: {', '.join(f.name for f in fault_list(['a', 'b']))})")  # fmt: skip
     parser.add_argument("--observe", type=float, default=8.0, help="seconds watched after each fault (default 8)")
     parser.add_argument("--settle", type=float, default=2.0, help="quiet seconds between faults (default 2)")
-    link_faults = "\n".join(f"  {name}: {what}" for name, what in LINK_FAULTS.items())
+    link_faults = "\n".join(f"  {name}: {what}" for name, what in LINK_FAULTS.items()).replace("%", "%%")  # argparse
     parser.add_argument("--links", action="store_true", help="link faults instead, the stack split across the network "
                         f"test bed (root; loadtests/chaos_links.py):\n{link_faults}")  # fmt: skip
     add_report_options(parser)

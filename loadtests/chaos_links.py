@@ -18,6 +18,17 @@ from pathlib import Path
 from rich.progress import Progress
 
 from loadtests.bundles import prepare_model
+from loadtests.chaos import (
+    DELAY_SPIKE_MS,
+    LINK_FAULTS,
+    LOSS_BURST,
+    Fault,
+    Fleet,
+    all_answered,
+    checks,
+    run_phase,
+    watch_outputs,
+)
 from loadtests.netbed import PROFILES, RECOMMENDED_SYSCTLS, ROUTER_NAME, NetBed, enter
 from loadtests.netrelay import ZENOH_PORT, set_spike
 from loadtests.traffic import scan_pool
@@ -26,9 +37,8 @@ from server.security.deployment import init_deployment
 from server.security.layout import SecurityDir
 from server.supervisor import python_command
 from server.transport import ZenohOptions, close_within, open_session
+from sim.sensor import SCAN_RATE_HZ
 
-LOSS_BURST = 0.30
-DELAY_SPIKE_MS = 200.0
 READY_TIMEOUT_S = 180.0
 
 
@@ -111,9 +121,6 @@ class LinkStack:
 
 def run_links(robots: int, faults: list[str] | None, observe_s: float, settle_s: float, log_dir: Path) -> dict:
     """chaos.py's run, with link faults on the test bed instead of process faults."""
-    from loadtests.chaos import LINK_FAULTS, Fault, Fleet, all_answered, checks, run_phase, watch_outputs
-    from sim.sensor import SCAN_RATE_HZ
-
     names = [f"c{i}" for i in range(robots)]
     chosen = ["none-1", *(f for f in LINK_FAULTS if faults is None or f in faults), "none-2"]
     print("simulating the robots' scans and issuing their certificates ...", flush=True)

@@ -67,6 +67,22 @@ def test_a_load_test_runs_as_a_script_from_another_directory(tmp_path: Path) -> 
     assert "--layers" in done.stdout
 
 
+@pytest.mark.parametrize(
+    "script",
+    [
+        p.relative_to(REPO).as_posix()
+        for p in SCRIPTS
+        if p.parent.name == "loadtests" and is_entry_point(p) and "ArgumentParser" in p.read_text(encoding="utf-8")
+    ],  # (ros_echo.py is a ROS node that ros_latency.py starts: it takes ROS arguments, not options)
+)
+def test_every_load_test_says_its_help(script: str) -> None:
+    """``--help`` is how a user finds a load test's options; argparse fails on a help text it
+    cannot format (a bare ``%``), and only when asked."""
+    done = subprocess.run([sys.executable, str(REPO / script), "--help"], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "usage:" in done.stdout
+
+
 def test_experiments_do_not_ship() -> None:
     """pyproject's package discovery (namespaces on, as setuptools has it by default) takes
     loadtests and leaves experiments out."""
