@@ -59,7 +59,12 @@ def test_an_rgb_robot_gets_a_discrete_action_pose_and_map(stack, fleet):
         )
         applied = int(rng.integers(0, 4))
         time.sleep(1 / RATE_HZ)
-    wait_until(lambda: all(fleet.count("cam", t) >= 12 for t in ("action", "pose", "map")), 15, "12 replies each")
+    topics = ("action", "pose", "map")
+    try:
+        wait_until(lambda: all(fleet.count("cam", t) >= 12 for t in topics), 15, "12 replies each")
+    except AssertionError as err:  # which output came up short, and which frames it missed
+        missing = {t: sorted(set(range(12)) - {o.seq for o in fleet.outputs("cam", t)}) for t in topics}
+        raise AssertionError(f"{err}; missing seqs by topic: {missing}") from None
     actions = fleet.outputs("cam", "action")
     assert [a.seq for a in actions] == list(range(12))
     assert all(a.action.shape == (4,) and a.index == int(np.argmax(a.action)) for a in actions)
