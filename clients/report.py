@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from clients.robot import DriveReport
+from sim.labels import shown
 
 
 def _atomic(path: Path, write) -> None:
@@ -111,8 +112,8 @@ def _plot_local_maps(path: str, report: DriveReport, count: int = 4) -> None:
         # Rows run along +x (forward), columns along +y (left): show forward up, left to the left.
         axes[0, col].imshow(np.rot90(predicted.astype(np.float32) / 100.0, 2), cmap="Greys", vmin=0, vmax=1)
         axes[0, col].set_title(f"predicted, scan {seq}", fontsize=9)
-        axes[1, col].imshow(np.rot90(truth.astype(np.float32), 2), cmap="Greys", vmin=0, vmax=1)
-        axes[1, col].set_title("ground truth", fontsize=9)
+        axes[1, col].imshow(np.rot90(shown(truth), 2), cmap="Greys", vmin=0, vmax=1)
+        axes[1, col].set_title("ground truth (grey: unknown)", fontsize=9)
     for ax in axes.flat:
         ax.set_xticks([])
         ax.set_yticks([])

@@ -29,6 +29,7 @@ import numpy as np
 from clients.client import PactClient
 from clients.stats import summarize_ms
 from server.transport import ZenohOptions
+from sim.labels import LABEL_OCCUPIED, known, known_mse
 
 # Time the robot keeps for itself each tick (stepping the simulator, publishing).
 STEP_MARGIN_S = 0.004
@@ -212,20 +213,22 @@ def zero_motion_ate(episodes: list[Episode]) -> float | None:
 
 
 def map_mse(episodes: list[Episode]) -> float | None:
-    """Mean squared error of predicted occupancy probability (percent / 100) vs the 0/1 truth."""
-    errors = [
-        float(np.mean((e.predicted_maps[s].astype(np.float32) / 100.0 - e.maps[s].astype(np.float32)) ** 2))
-        for e in episodes
-        for s in e.predicted_maps
-    ]
+    """Mean squared error of predicted occupancy probability (percent / 100) vs the truth, over
+    the known cells of each answered scan's labels (``sim.localmap``)."""
+    errors = [known_mse(e.predicted_maps[s] / 100.0, e.maps[s]) for e in episodes for s in e.predicted_maps]
+    errors = [v for v in errors if not math.isnan(v)]
     return float(np.mean(errors)) if errors else None
 
 
 def mean_map_mse(episodes: list[Episode]) -> float | None:
     """The trivial baseline for :func:`map_mse`: the MSE of predicting every answered scan's map as
-    the per-cell mean of all their ground truths."""
+    the per-cell mean of all their known labels."""
     truth = [e.maps[s] for e in episodes for s in e.predicted_maps]
     if not truth:
         return None
-    stack = np.stack(truth).astype(np.float32)
-    return float(np.mean((stack - stack.mean(axis=0)) ** 2))
+    labels = np.stack(truth)
+    seen, occupied = known(labels), labels == LABEL_OCCUPIED
+    mean_map = (occupied & seen).sum(axis=0) / np.maximum(seen.sum(axis=0), 1)
+    errors = [known_mse(mean_map, label) for label in labels]
+    errors = [v for v in errors if not math.isnan(v)]
+    return float(np.mean(errors)) if errors else None

@@ -38,7 +38,7 @@ def synthetic_batch(cfg: PactConfig, batch_size: int) -> dict[str, torch.Tensor]
         **obs,
         "action": action,
         "delta": torch.rand(batch_size, k, 3) * 0.1,
-        "local_map": (torch.rand(batch_size, mapped_steps(k), cfg.map_size, cfg.map_size) < 0.1).float(),
+        "local_map": (torch.rand(batch_size, mapped_steps(k), cfg.map_size, cfg.map_size) < 0.1).to(torch.uint8),
     }
 
 

@@ -153,11 +153,12 @@ class WindowDataset(Dataset):
 
     ``ranges`` [K, beams] (rgb: ``image`` uint8 [K, H, W, 3]), ``action`` [K, A], ``delta`` [K, 3]
     (pose of step t in the frame of step t-1; row 0 is zero and never used as a target),
-    ``local_map`` [M, 64, 64] float of the window's last M = :func:`mapped_steps` steps (the
-    mapping head reads state embeddings with at least half a window of history; evaluation reads
-    the newest one of a full window). Episodes without map labels (an imported robot log with no
-    map) give no ``local_map``, so the mapping loss is skipped instead of fitting invented maps;
-    mixing them with labelled episodes is refused (a batch would have labels for some rows only).
+    ``local_map`` [M, 64, 64] uint8 labels (sim.localmap: free, occupied, unknown) of the
+    window's last M = :func:`mapped_steps` steps (the mapping head reads state embeddings with at
+    least half a window of history; evaluation reads the newest one of a full window). Episodes
+    without map labels (an imported robot log with no map) give no ``local_map``, so the mapping
+    loss is skipped instead of fitting invented maps; mixing them with labelled episodes is
+    refused (a batch would have labels for some rows only).
 
     With ``prefix_steps`` P > 0 (a streaming trunk's training) an item also holds the P steps
     before its window, ``prefix_<observation key>``, ``prefix_action`` and ``prefix_valid`` [P]
@@ -228,7 +229,7 @@ class WindowDataset(Dataset):
         }
 
     def _maps(self, s: int) -> torch.Tensor:
-        return torch.from_numpy(self.local_map[s + self.k - mapped_steps(self.k) : s + self.k] * 1.0).float()
+        return torch.from_numpy(self.local_map[s + self.k - mapped_steps(self.k) : s + self.k])
 
 
 class StepBatchSampler(Sampler[list[int]]):

@@ -10,9 +10,10 @@ Definitions (docs/model.md repeats them):
   trajectory = sqrt(mean_t ||p_t - p^_t||^2) over the xy positions of its first ``ate_steps``
   steps, in metres, no alignment; the reported ATE is the mean over trajectories. Baseline:
   integrating zero motion (the estimate stays at the first pose).
-- Mapping: MSE between sigmoid(logits) and the binary 64x64 ground truth, over every cell of
-  every full-window step; baseline: the per-cell mean map of the same episodes (an oracle
-  constant predictor). LiDAR models also get the error on the cells the newest scan observes
+- Mapping: MSE between sigmoid(logits) and the 64x64 ground truth (occupied 1, free 0), over
+  the known cells (``sim.localmap``: a cell no scan in the building can see is not scored) of
+  every full-window step; baseline: the per-cell mean map of the same episodes' known labels (an
+  oracle constant predictor). LiDAR models also get the error on the known cells the newest scan observes
   (a return in the cell, or a beam through it; most of the map lies behind walls), on each of
   those two kinds apart (``hit``, ``free``), and a second
   baseline, the scan lookup: every cell predicted by the occupancy rate, over the same steps, of
@@ -52,6 +53,7 @@ from model.data import EpisodeArrays, integrate_deltas
 from model.inference import PactPolicy
 from model.modeling_pact import PactModel, StreamingTrunk
 from model.observations import tokenizer_inputs
+from sim.labels import LABEL_OCCUPIED, known, known_mse
 from sim.localmap import scan_cells
 from sim.sensor import BeamLayout, resample_ranges
 
@@ -176,16 +178,26 @@ def summarize_open_loop(results: list[EpisodeResult]) -> dict[str, float]:
         "action_mae_rad": float(np.concatenate([r.action_abs_err for r in results]).mean()),
         "action_mae_straight_rad": float(np.concatenate([r.action_abs_zero for r in results]).mean()),
     }
-    truth = np.concatenate([r.map_true for r in results]).astype(np.float64)
-    if not truth.size:
+    labels = np.concatenate([r.map_true for r in results])
+    if not labels.size:
         return summary
     probs = np.concatenate([r.map_probs for r in results]).astype(np.float64)
-    mean_map = truth.mean(axis=0, keepdims=True)
-    summary["map_mse"] = float(np.mean((probs - truth) ** 2))
-    summary["map_mse_mean_map"] = float(np.mean((mean_map - truth) ** 2))
+    truth, seen = (labels == LABEL_OCCUPIED).astype(np.float64), known(labels)
+    mean_map = (truth * seen).sum(axis=0, keepdims=True) / np.maximum(seen.sum(axis=0, keepdims=True), 1)
+    summary["map_known_fraction"] = float(seen.mean())
+    summary["map_mse"] = masked_mse(probs, truth, seen)
+    summary["map_mse_mean_map"] = masked_mse(mean_map, truth, seen)
     if results and all(r.map_cells is not None for r in results):
-        summary |= _observed_map_errors(probs, truth, mean_map, np.concatenate([r.map_cells for r in results]))
+        summary |= _observed_map_errors(probs, truth, seen, mean_map, np.concatenate([r.map_cells for r in results]))
     return summary
+
+
+def masked_mse(pred: np.ndarray, truth: np.ndarray, where: np.ndarray) -> float:
+    """Mean squared error over the cells ``where`` (``pred`` broadcasts against ``truth``); NaN if none."""
+    where = np.broadcast_to(where, truth.shape)
+    if not where.any():
+        return math.nan
+    return float(np.mean((np.broadcast_to(pred, truth.shape)[where] - truth[where]) ** 2))
 
 
 def shared_estimates(results: list[EpisodeResult]) -> list[str]:
@@ -215,28 +227,27 @@ def per_trajectory(results: list[EpisodeResult]) -> dict[str, list[float]]:
             out |= {k: [e[k] for e in each] for k in each[0]}
     out["action_mae_rad"] = [float(r.action_abs_err.mean()) for r in results]
     if results and all(len(r.map_true) for r in results):
-        out["map_mse"] = [float(np.mean((r.map_probs - r.map_true) ** 2)) for r in results]
+        out["map_mse"] = [known_mse(r.map_probs, r.map_true) for r in results]
     return out
 
 
-def _observed_map_errors(probs, truth, mean_map, cells) -> dict[str, float]:
-    """Mapping error on the cells the scan observes, split into the cells a beam passes through
-    (free) and those holding a return (hit), and the scan-lookup baseline (module docstring)."""
+def _observed_map_errors(probs, truth, seen, mean_map, cells) -> dict[str, float]:
+    """Mapping error on the known cells the scan observes, split into the cells a beam passes
+    through (free) and those holding a return (hit), and the scan-lookup baseline (module docstring)."""
     from sim.localmap import FREE, HIT, UNOBSERVED
 
     rates = np.zeros(int(cells.max()) + 1)
     for c in np.unique(cells):
-        rates[c] = truth[cells == c].mean()
-    lookup, seen = rates[cells], cells != UNOBSERVED
-    mean_map = np.broadcast_to(mean_map, truth.shape)
-    kinds = (("observed", seen), ("free", cells == FREE), ("hit", cells == HIT))
-    out = {f"map_{name}_fraction": float(where.mean()) for name, where in kinds}
+        rates[c] = truth[(cells == c) & seen].mean() if ((cells == c) & seen).any() else 0.0
+    lookup = rates[cells]
+    kinds = (("observed", cells != UNOBSERVED), ("free", cells == FREE), ("hit", cells == HIT))
+    out = {f"map_{name}_fraction": float((where & seen).sum() / max(seen.sum(), 1)) for name, where in kinds}
     for name, where in kinds:
-        if where.any():
-            out[f"map_mse_{name}"] = float(np.mean((probs[where] - truth[where]) ** 2))
-            out[f"map_mse_{name}_mean_map"] = float(np.mean((mean_map[where] - truth[where]) ** 2))
-            out[f"map_mse_{name}_scan_lookup"] = float(np.mean((lookup[where] - truth[where]) ** 2))
-    return out | {"map_mse_scan_lookup": float(np.mean((lookup - truth) ** 2))}
+        if (where & seen).any():
+            out[f"map_mse_{name}"] = masked_mse(probs, truth, where & seen)
+            out[f"map_mse_{name}_mean_map"] = masked_mse(mean_map, truth, where & seen)
+            out[f"map_mse_{name}_scan_lookup"] = masked_mse(lookup, truth, where & seen)
+    return out | {"map_mse_scan_lookup": masked_mse(lookup, truth, seen)}
 
 
 def evaluate_open_loop(model: PactModel, episodes: list[EpisodeArrays], ate_steps: int | None = None):

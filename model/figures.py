@@ -18,6 +18,7 @@ import torch  # noqa: E402
 from model.configuration_pact import current_name  # noqa: E402
 from model.evaluation import EpisodeResult, ate, tokenize_all  # noqa: E402
 from model.modeling_pact import PactModel  # noqa: E402
+from sim.labels import shown  # noqa: E402
 
 
 def trajectories(results: list[EpisodeResult], path: Path, count: int = 9, columns: int = 3) -> Path:
@@ -46,20 +47,22 @@ def trajectories(results: list[EpisodeResult], path: Path, count: int = 9, colum
 
 
 def local_maps(results: list[EpisodeResult], path: Path, count: int = 5) -> Path:
-    """True (top) vs predicted (bottom) 64x64 local maps; robot at the centre, +x (forward) up."""
+    """True (top; unknown cells grey) vs predicted (bottom) 64x64 local maps; robot at the
+    centre, +x (forward) up."""
     picks = [(r, i) for r in results for i in (0, len(r.map_true) // 2) if len(r.map_true)][:count]
     fig, axes = plt.subplots(2, len(picks), figsize=(2.4 * len(picks), 5), squeeze=False)
     for col, (r, i) in enumerate(picks):
         for row, (img, label) in enumerate(((r.map_true[i], "true"), (r.map_probs[i], "predicted"))):
             ax = axes[row][col]
             # rows run along +x, columns along +y: flip both so forward is up and left is left
-            ax.imshow(np.asarray(img, dtype=np.float32)[::-1, ::-1], cmap="gray_r", vmin=0, vmax=1)
+            drawn = shown(img) if label == "true" else np.asarray(img, dtype=np.float32)
+            ax.imshow(drawn[::-1, ::-1], cmap="gray_r", vmin=0, vmax=1)
             ax.set_title(f"{r.name} {label}", fontsize=7)
             ax.axis("off")
     return _save(fig, path)
 
 
-MAP_CELLS = (("all", "all cells"), ("observed", "observed"), ("free", "a beam passes"), ("hit", "a return"))
+MAP_CELLS = (("all", "known cells"), ("observed", "observed"), ("free", "a beam passes"), ("hit", "a return"))
 
 
 def map_errors(metrics: dict, path: Path) -> Path:
@@ -74,7 +77,8 @@ def map_errors(metrics: dict, path: Path) -> Path:
         ax.bar(["model", "mean map", "scan lookup"], values, color=["tab:red", "tab:gray", "tab:blue"])
         for x, v in enumerate(values):
             ax.text(x, v, f"{v:.4f}" if v < 0.1 else f"{v:.3f}", ha="center", va="bottom", fontsize=7)
-        ax.set_title(f"{label} ({metrics.get(f'map_{key}_fraction', 1.0):.0%} of cells)", fontsize=8)
+        share = metrics.get("map_known_fraction", 1.0) if key == "all" else metrics.get(f"map_{key}_fraction", 1.0)
+        ax.set_title(f"{label} ({share:.0%} of {'all' if key == 'all' else 'known'})", fontsize=8)
         ax.tick_params(labelsize=7)
     axes[0][0].set_ylabel("local-map MSE")
     fig.suptitle(f"Local-map error by cell, {metrics['data']} ({metrics['trajectories']} trajectories)", fontsize=9)

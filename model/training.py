@@ -19,7 +19,9 @@ Losses (each O(1) at initialisation so they can be summed unweighted):
   the next scan as the current one would score: a head below it has learned some motion.
 - ``odometry``: MSE of the pose delta (dx, dy, dtheta) in units of ``odometry_scale``.
 - ``mapping``: binary cross-entropy of the 64x64 occupancy logits of the newest half of the
-  window's states (evaluation reports the paper's MSE of the probabilities at the newest state).
+  window's states, over the cells whose label is known (free or occupied, ``sim.localmap``): a
+  cell no scan can see has no target (evaluation reports the paper's MSE of the probabilities
+  at the newest state, on the same cells).
   Skipped for data without map labels (``"map_labels": false``, a robot log imported with no map):
   zeros there would teach the head that the world is empty.
 - ``mapping_range`` (polar mapping head on LiDAR only): the logistic NLL of each angle bin's
@@ -82,6 +84,7 @@ from model.data import (
 )
 from model.modeling_pact import PactModel, PolarMappingHead
 from sim.dataset import DatasetError
+from sim.labels import LABEL_OCCUPIED, LABEL_UNKNOWN
 
 MODES = ("pretrain", "finetune", "joint")
 DEVICES = ("auto", "cpu", "cuda")
@@ -177,6 +180,15 @@ def variance_floor(tokens: torch.Tensor) -> torch.Tensor:
     return F.relu(VAR_FLOOR - z.std(dim=0)).mean()
 
 
+def mapping_loss(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    """Mean binary cross-entropy of occupancy ``logits`` [N, S, S] against uint8 ``labels`` over
+    the known cells (``sim.localmap``); 0 when no cell is known."""
+    known = labels != LABEL_UNKNOWN
+    target = (labels == LABEL_OCCUPIED).to(logits.dtype)
+    bce = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
+    return (bce * known).sum() / known.sum().clamp(min=1)
+
+
 def corrupt_actions(actions: torch.Tensor, noise: float, cfg: PactConfig) -> torch.Tensor:
     """The causal-confusion guard's input actions: continuous ones plus Gaussian noise of std
     ``noise`` (rad); discrete (one-hot) ones each replaced, with probability ``noise``, by a
@@ -241,11 +253,11 @@ class PactLosses(nn.Module):
             pred = model.heads["odometry"](xs_d[:, :-1], xa_d[:, :-1], xs_d[:, 1:])
             out["odometry"] = F.mse_loss(pred / scale, batch["delta"][dynamics_rows][:, 1:] / scale)
         if "mapping" in self.terms and "local_map" in batch:
-            target = batch["local_map"]  # [B, M, 64, 64]
-            head, x = model.heads["mapping"], xs[:, -target.shape[1] :].flatten(0, 1)
-            out["mapping"] = F.binary_cross_entropy_with_logits(head(x), target.flatten(0, 1))
+            labels = batch["local_map"]  # uint8 [B, M, 64, 64]
+            head, x = model.heads["mapping"], xs[:, -labels.shape[1] :].flatten(0, 1)
+            out["mapping"] = mapping_loss(head(x), labels.flatten(0, 1))
             if isinstance(head, PolarMappingHead) and cfg.observation == "lidar":  # its ranges also fit the scan
-                out["mapping_range"] = head.range_loss(x, scans[:, -target.shape[1] :].flatten(0, 1))
+                out["mapping_range"] = head.range_loss(x, scans[:, -labels.shape[1] :].flatten(0, 1))
         out["loss"] = sum(out[k] for k in self.terms if k in out)
         if "mapping_range" in out:
             out["loss"] = out["loss"] + cfg.mapping_range_weight * out["mapping_range"]

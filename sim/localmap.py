@@ -1,18 +1,32 @@
 """Ground-truth local occupancy for the mapping head (the one owner of this convention).
 
-``local_map[r, c]`` (uint8, 1 = occupied or unknown, 0 = free) is a 64 x 64 grid covering
-15 x 15 m centred on the robot and aligned with its heading: cell (r, c) has its centre at
-robot-frame x = (r + 0.5) * res - 7.5, y = (c + 0.5) * res - 7.5 with res = 15 / 64, so rows
-run along +x (forward) and columns along +y (left). Each cell samples the map cell under its
-centre; anything off the map is unknown, hence occupied.
+``local_map[r, c]`` (uint8) is a 64 x 64 grid covering 15 x 15 m centred on the robot and
+aligned with its heading: cell (r, c) has its centre at robot-frame x = (r + 0.5) * res - 7.5,
+y = (c + 0.5) * res - 7.5 with res = 15 / 64, so rows run along +x (forward) and columns along
++y (left). Each cell samples the map cell under its centre and holds what a robot in that
+building can know there, as a ``nav_msgs/OccupancyGrid`` does with 0 / 100 / -1:
+
+- ``LABEL_FREE`` (0, values in ``sim.labels``): free space;
+- ``LABEL_OCCUPIED`` (1): an obstacle's surface, an occupied cell within one label cell of free
+  space (what a scan's return can land on);
+- ``LABEL_UNKNOWN`` (255): what no scan can see: the map's unknown cells, anything off the map,
+  and the inside of solid obstacles (the outer wall's far side, a desk's interior).
+
+Training and evaluation score the known cells only (``sim.labels.known``): a label that called the
+unknowable occupied taught the head to draw a blur behind every wall.
 """
 
 from __future__ import annotations
 
 import math
+import weakref
 
 import numba
 import numpy as np
+from scipy import ndimage
+
+from sim.labels import LABEL_FREE, LABEL_OCCUPIED, LABEL_UNKNOWN
+from sim.maps import BLOCKED_AT, OccupancyMap
 
 LOCAL_MAP_SIZE = 64
 LOCAL_MAP_EXTENT_M = 15.0
@@ -24,19 +38,38 @@ def local_map_config() -> dict:
         "extent_m": LOCAL_MAP_EXTENT_M,
         "resolution": LOCAL_MAP_EXTENT_M / LOCAL_MAP_SIZE,
         "convention": "local_map[r, c]: centre at robot-frame x=(r+0.5)*res-extent/2, y=(c+0.5)*res-extent/2; "
-        "1 = occupied or unknown",
+        f"{LABEL_FREE} = free, {LABEL_OCCUPIED} = occupied, {LABEL_UNKNOWN} = unknown",
+        "labels": {"free": LABEL_FREE, "occupied": LABEL_OCCUPIED, "unknown": LABEL_UNKNOWN},
     }
 
 
+# map -> its label grid, computed once per map object
+_LABELS: weakref.WeakKeyDictionary[OccupancyMap, np.ndarray] = weakref.WeakKeyDictionary()
+
+
+def label_grid(occ: OccupancyMap) -> np.ndarray:
+    """uint8 [H, W] of ``occ``'s cells in the labels' values (module docstring)."""
+    if occ not in _LABELS:
+        free = (occ.grid >= 0) & (occ.grid < BLOCKED_AT)
+        occupied = occ.grid >= BLOCKED_AT
+        reach = max(1, math.ceil(LOCAL_MAP_EXTENT_M / LOCAL_MAP_SIZE / occ.resolution))
+        disk = np.hypot(*np.mgrid[-reach : reach + 1, -reach : reach + 1]) <= reach + 0.5  # diagonals at 1 cell
+        surface = occupied & ndimage.binary_dilation(free, structure=disk)
+        labels = np.full(occ.grid.shape, LABEL_UNKNOWN, np.uint8)
+        labels[free], labels[surface] = LABEL_FREE, LABEL_OCCUPIED
+        _LABELS[occ] = labels
+    return _LABELS[occ]
+
+
 @numba.njit(cache=True, nogil=True)
-def fill_local_map(blocked, origin_x, origin_y, res, x, y, theta, out):
-    """Write the robot-centred, heading-aligned occupancy around pose (x, y, theta) into ``out``."""
+def fill_local_map(labels, origin_x, origin_y, res, x, y, theta, out):
+    """Write the robot-centred, heading-aligned labels around pose (x, y, theta) into ``out``."""
     n = out.shape[0]
     cell = LOCAL_MAP_EXTENT_M / n
     half = LOCAL_MAP_EXTENT_M / 2
     c = math.cos(theta)
     s = math.sin(theta)
-    h, w = blocked.shape
+    h, w = labels.shape
     for r in range(n):
         xr = (r + 0.5) * cell - half
         for q in range(n):
@@ -44,15 +77,16 @@ def fill_local_map(blocked, origin_x, origin_y, res, x, y, theta, out):
             j = int(math.floor((x + c * xr - s * yr - origin_x) / res))
             i = int(math.floor((y + s * xr + c * yr - origin_y) / res))
             if i < 0 or j < 0 or i >= h or j >= w:
-                out[r, q] = 1
+                out[r, q] = LABEL_UNKNOWN
             else:
-                out[r, q] = blocked[i, j]
+                out[r, q] = labels[i, j]
 
 
-def local_map_at(blocked: np.ndarray, origin: tuple[float, float], res: float, pose) -> np.ndarray:
-    """uint8 [64, 64] local map at ``pose`` (x, y, theta)."""
+def local_map_at(occ: OccupancyMap, pose) -> np.ndarray:
+    """uint8 [64, 64] local map of ``occ`` at ``pose`` (x, y, theta)."""
     out = np.empty((LOCAL_MAP_SIZE, LOCAL_MAP_SIZE), dtype=np.uint8)
-    fill_local_map(blocked, origin[0], origin[1], res, float(pose[0]), float(pose[1]), float(pose[2]), out)
+    ox, oy = occ.origin[:2]
+    fill_local_map(label_grid(occ), ox, oy, occ.resolution, float(pose[0]), float(pose[1]), float(pose[2]), out)
     return out
 
 

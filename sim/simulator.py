@@ -309,7 +309,7 @@ class Simulator:
 
     def local_map(self) -> np.ndarray:
         """uint8 [64, 64] ground-truth local occupancy at the current pose (see sim/localmap.py)."""
-        return local_map_at(self.map.blocked, self.map.origin[:2], self.map.resolution, self.pose)
+        return local_map_at(self.map, self.pose)
 
     def expert_action(self) -> float:
         """The expert's steering (rad, + = left) for the current pose (and goal, unless it wanders)."""

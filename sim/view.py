@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from sim.dataset import Dataset, ranges_to_bev
+from sim.labels import shown
 from sim.localmap import LOCAL_MAP_EXTENT_M
 from sim.maps import load_map_yaml
 from sim.sensor import beam_angles
@@ -50,7 +51,7 @@ def render_episode(ds: Dataset, name: str, out: Path, step: int = -1) -> Path:
 
     half = LOCAL_MAP_EXTENT_M / 2
     panels = [
-        (fig.add_subplot(grid[0, 1]), ep.local_map[t], "local map truth (15 m, heading up)"),
+        (fig.add_subplot(grid[0, 1]), shown(ep.local_map[t]), "local map truth (15 m, heading up; grey: unknown)"),
         (fig.add_subplot(grid[0, 2]), ranges_to_bev(ep.ranges[t], ds.sensor, size=200, extent_m=15.0), "BEV 200x200"),
     ]
     for ax, img, title in panels:

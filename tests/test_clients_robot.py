@@ -14,6 +14,7 @@ from PIL import Image
 
 from clients.report import write_drive_report
 from clients.robot import SimRobot
+from sim.labels import LABEL_OCCUPIED, LABEL_UNKNOWN
 
 
 @pytest.mark.timeout(120)
@@ -38,8 +39,13 @@ def test_robot_drives_on_received_actions_and_writes_a_report(tmp_path):
     assert later and all(applied[seq] == pytest.approx((seq - 1) / 1000, abs=1e-6) for seq in later)
     # Its odometry says x = seq, its maps are 50 %: ATE and MSE are computed from those replies.
     assert m["odometry_ate_m"] > 0 and m["map_mse"] == pytest.approx(0.25, abs=1e-6)
-    truth = np.stack([e.maps[s] for e in report.episodes for s in e.predicted_maps]).astype(np.float64)
-    assert m["map_mse_mean_map"] == pytest.approx(truth.var(axis=0).mean(), abs=1e-5) and m["map_mse_mean_map"] > 0
+    # The mean map's error over the known cells (the labels' unknown cells, off the map, are not scored).
+    labels = np.stack([e.maps[s] for e in report.episodes for s in e.predicted_maps])
+    seen, occupied = labels != LABEL_UNKNOWN, labels == LABEL_OCCUPIED
+    assert (~seen).any() and seen.any()
+    mean_map = (occupied & seen).sum(axis=0) / seen.sum(axis=0).clip(min=1)
+    want = np.mean([((mean_map - o) ** 2)[k].mean() for o, k in zip(occupied, seen, strict=True)])
+    assert m["map_mse_mean_map"] == pytest.approx(want, abs=1e-5) and m["map_mse_mean_map"] > 0
     out = write_drive_report(tmp_path / "report", report, occupancy, {"note": "test"})
     assert json.loads((out / "drive.json").read_text())["note"] == "test"
     for png in ("trajectory.png", "local_maps.png"):

@@ -22,8 +22,9 @@ from clients.logs.splits import holdout_splits
 from sim.ackermann import steering_angle
 from sim.car import CarParams
 from sim.dataset import open_dataset
+from sim.labels import LABEL_OCCUPIED, LABEL_UNKNOWN, known
 from sim.localmap import LOCAL_MAP_EXTENT_M, LOCAL_MAP_SIZE, local_map_at
-from sim.maps import load_map_yaml
+from sim.maps import FREE, OCCUPIED, OccupancyMap, load_map_yaml
 
 EXCERPT = Path(__file__).parent / "data" / "carmen" / "intel-first60.log.gz"
 
@@ -206,7 +207,7 @@ def test_the_cli_imports_the_excerpt_and_prints_its_summary(tmp_path):
 def test_map_from_scans_labels_agree_with_the_rooms_truth_where_observed(tmp_path):
     """A corrected log of a room (exact ranges at known poses) imported with --map-from-scans: the
     grid is saved as map.yaml, each label is the one sim.localmap renders from it, and where the
-    log observed a label cell the label is the room's truth; unobserved cells are 1."""
+    log observed a label cell the label is the room's truth; unobserved cells are unknown."""
     room = Room()
     pose = room.loop(60)
     layout = flaser_layout(361)
@@ -216,17 +217,18 @@ def test_map_from_scans_labels_agree_with_the_rooms_truth_where_observed(tmp_pat
     assert summary["map_labels"] and got.map_labels and "own scans" in got.meta["map"]["source"]
     scan_map, truth = load_map_yaml(tmp_path / "ds" / "map.yaml"), room.occupancy(0.05)
     assert scan_map.resolution == pytest.approx(LOCAL_MAP_EXTENT_M / LOCAL_MAP_SIZE)
-    unknown = (scan_map.grid < 0).astype(np.uint8)
+    unobserved = OccupancyMap(np.where(scan_map.grid < 0, OCCUPIED, FREE).astype(np.int8), scan_map.resolution,
+                              scan_map.origin)  # fmt: skip
     agree = observed = 0
     for name in got.episode_names():
         ep = got.load(name)
         for label, p in zip(ep.local_map, ep.pose, strict=True):
-            assert np.array_equal(label, local_map_at(scan_map.blocked, scan_map.origin[:2], scan_map.resolution, p))
-            seen = local_map_at(unknown, scan_map.origin[:2], scan_map.resolution, p) == 0
-            want = local_map_at(truth.blocked, truth.origin[:2], truth.resolution, p)
+            assert np.array_equal(label, local_map_at(scan_map, p))
+            seen = known(label)
+            want = local_map_at(truth, p)
             agree += (label[seen] == want[seen]).sum()
             observed += seen.sum()
-            assert (label[~seen] == 1).all()
+            assert (label[local_map_at(unobserved, p) == LABEL_OCCUPIED] == LABEL_UNKNOWN).all()
     assert observed > 0.3 * 60 * 64 * 64 and agree / observed > 0.95
 
 

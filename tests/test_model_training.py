@@ -108,7 +108,7 @@ def test_tiny_model_overfits_a_tiny_batch(dataset, policy_bins):
     torch.manual_seed(0)
     model = PactModel(tiny_config(policy_bins=policy_bins))
     losses = PactLosses(model, ("state", "action", "odometry", "mapping"))
-    first, last = fit_one_batch(losses, _batch(dataset, model.cfg.context_steps), 150)
+    first, last = fit_one_batch(losses, _batch(dataset, model.cfg.context_steps), 300)
     assert last["loss"] < 0.4 * first["loss"], (first, last)
     for term in ("action", "state", "odometry", "mapping"):
         assert last[term] < 0.7 * first[term], (term, first[term], last[term])

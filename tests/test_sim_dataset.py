@@ -51,7 +51,7 @@ def test_recorded_steps_are_consistent(recorded):
         assert np.allclose(nxt[:2], pose[t + 1, :2], atol=1e-4)
         assert abs(np.angle(np.exp(1j * (nxt[2] - pose[t + 1, 2])))) < 1e-4
     for t in range(0, len(ep), 25):
-        truth = local_map_at(occ.blocked, occ.origin[:2], occ.resolution, pose[t])
+        truth = local_map_at(occ, pose[t])
         assert (truth == ep.local_map[t]).mean() > 0.995  # float32 poses may flip a boundary cell
         ranges = np.asarray(ep.ranges[t])
         assert np.isfinite(ranges).mean() > 0.5 and np.nanmin(ranges) > 0.1

@@ -52,7 +52,7 @@ def test_round_trip_and_recorded_steps_are_consistent(recorded, small_office):
                 assert np.allclose(move[:2], 0, atol=1e-5)
                 assert np.isclose(turn, {LEFT: 1, RIGHT: -1}[int(ep.action[k])] * math.radians(10), atol=1e-5)
         k = t // 2
-        lm = local_map_at(small_office.blocked, small_office.origin[:2], small_office.resolution, pose[k])
+        lm = local_map_at(small_office, pose[k])
         assert np.array_equal(ep.local_map[k], lm)
         assert np.hypot(*(pose[-1, :2] - ep.info["goal"])) < 0.5 and ep.info["success"]
 

@@ -5,8 +5,9 @@ import math
 import numpy as np
 from sim_fixtures import box_room
 
-from sim.localmap import LOCAL_MAP_EXTENT_M, LOCAL_MAP_SIZE, local_map_at
-from sim.maps import FREE, OCCUPIED, OccupancyMap
+from sim.labels import LABEL_FREE, LABEL_OCCUPIED, LABEL_UNKNOWN, known
+from sim.localmap import LOCAL_MAP_EXTENT_M, LOCAL_MAP_SIZE, label_grid, local_map_at
+from sim.maps import FREE, OCCUPIED, UNKNOWN, OccupancyMap
 
 RES = LOCAL_MAP_EXTENT_M / LOCAL_MAP_SIZE
 
@@ -19,20 +20,38 @@ def test_obstacle_ahead_and_left_land_in_the_documented_cells():
     grid = np.full((400, 400), FREE, dtype=np.int8)  # 20 x 20 m, origin (0, 0)
     grid[195:205, 295:305] = OCCUPIED  # a 0.5 m block centred at (15, 10)
     occ = OccupancyMap(grid, 0.05)
-    facing_east = local_map_at(occ.blocked, (0.0, 0.0), 0.05, (10.0, 10.0, 0.0))
+    facing_east = local_map_at(occ, (10.0, 10.0, 0.0))
     assert facing_east[_row(5.0), _row(0.0)] == 1  # 5 m ahead
     assert facing_east.sum() in range(1, 10)
-    facing_north = local_map_at(occ.blocked, (0.0, 0.0), 0.05, (10.0, 10.0, math.pi / 2))
+    facing_north = local_map_at(occ, (10.0, 10.0, math.pi / 2))
     assert facing_north[_row(0.0), _row(-5.0)] == 1  # the block is now 5 m to the right (-y)
     np.testing.assert_array_equal(np.rot90(facing_east, k=-1), facing_north)
 
 
-def test_off_map_is_occupied_and_dtype():
+def test_off_map_is_unknown_and_dtype():
     occ = box_room(4.0, 4.0)
-    lm = local_map_at(occ.blocked, occ.origin[:2], occ.resolution, (2.0, 2.0, 0.3))
+    lm = local_map_at(occ, (2.0, 2.0, 0.3))
     assert lm.dtype == np.uint8 and lm.shape == (64, 64)
-    assert lm[0, 0] == 1 and lm[63, 63] == 1  # corners are 10 m away: outside the 4 m room
-    assert lm[32, 32] == 0  # the robot's own cell is free
+    assert lm[0, 0] == LABEL_UNKNOWN and lm[63, 63] == LABEL_UNKNOWN  # 10 m away: outside the 4 m room
+    assert lm[32, 32] == LABEL_FREE  # the robot's own cell
+    assert set(np.unique(lm)) == {LABEL_FREE, LABEL_OCCUPIED, LABEL_UNKNOWN}
+
+
+def test_labels_know_a_walls_surface_but_not_its_inside_nor_the_maps_unknown():
+    """A 2 m thick wall: its face (within one label cell of free space) is occupied, its inside
+    unknown; the grid's own unknown cells stay unknown."""
+    grid = np.full((200, 400), FREE, dtype=np.int8)  # 20 x 10 m at 0.05 m
+    grid[:, 200:240] = OCCUPIED  # x in [10, 12) m
+    grid[:, 300:] = UNKNOWN  # x >= 15 m
+    occ = OccupancyMap(grid, 0.05)
+    labels = label_grid(occ)
+    assert (labels[:, 200:204] == LABEL_OCCUPIED).all() and (labels[:, 236:240] == LABEL_OCCUPIED).all()
+    assert (labels[:, 210:230] == LABEL_UNKNOWN).all()
+    assert (labels[:, 300:] == LABEL_UNKNOWN).all() and (labels[:, :200] == LABEL_FREE).all()
+    lm = local_map_at(occ, (8.0, 5.0, 0.0))  # facing the wall 2 m ahead
+    assert lm[_row(2.2), _row(0.0)] == LABEL_OCCUPIED and lm[_row(3.0), _row(0.0)] == LABEL_UNKNOWN
+    assert lm[_row(5.0), _row(0.0)] == LABEL_FREE  # behind the wall, the free space of the next room
+    assert not known(lm)[_row(3.0), _row(0.0)] and known(lm)[_row(2.2), _row(0.0)]
 
 
 def test_scan_cells_mark_walls_hit_the_room_free_and_beyond_unobserved():
@@ -48,12 +67,12 @@ def test_scan_cells_mark_walls_hit_the_room_free_and_beyond_unobserved():
     clearance = clearance_field(occ.blocked, occ.resolution)
     ranges = scan_at(occ.blocked, clearance, occ.origin[:2], occ.resolution, pose, beam_angles())
     cells = scan_cells(ranges, ScanConfig())
-    truth = local_map_at(occ.blocked, occ.origin[:2], occ.resolution, pose)
+    truth = local_map_at(occ, pose)
     assert cells[_row(0.0), _row(0.0)] == SEEN_FREE and cells[_row(2.5), _row(0.0)] == SEEN_FREE
     assert cells[_row(2.99), _row(0.0)] == HIT and cells[_row(0.0), _row(1.99)] == HIT  # the walls' faces
     assert cells[_row(5.0), _row(0.0)] == UNOBSERVED and cells[_row(0.0), _row(-4.0)] == UNOBSERVED
     assert truth[cells == SEEN_FREE].mean() < 0.02  # what a beam passed through is free
-    assert (truth[cells == UNOBSERVED] == 1).all()  # everything outside the room is unknown
+    assert (truth[cells == UNOBSERVED] == LABEL_UNKNOWN).all()  # everything outside the room
 
 
 def test_scan_cells_follow_rep117_no_return_is_free_to_range_max_and_nan_says_nothing():

@@ -129,8 +129,7 @@ def measured_rate(scans: int, span_s: float, period: float, stated_hz: float | N
 
 
 def _episode(piece: Piece, index: int, split: str, occ: OccupancyMap | None) -> Episode:
-    local_map = None if occ is None else np.stack([local_map_at(occ.blocked, occ.origin[:2], occ.resolution, p)
-                                                   for p in piece.pose])  # fmt: skip
+    local_map = None if occ is None else np.stack([local_map_at(occ, p) for p in piece.pose])
     return Episode(
         ranges=piece.ranges, action=piece.action, pose=piece.pose, speed=piece.speed, time=piece.time,
         local_map=local_map, status="timeout", name=episode_name(index),

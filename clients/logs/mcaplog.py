@@ -92,7 +92,7 @@ class McapLog:
         self._write("tf", {"transforms": [tf]}, ns, robot)
 
     def local_map(self, ns: int, occupancy: np.ndarray, extent_m: float, robot: str = "") -> None:
-        """A local map in our convention (sim/localmap.py), values 0..100 (percent occupied)."""
+        """A local map in our convention (sim/localmap.py), values 0..100 (percent occupied), -1 unknown."""
         cells, resolution, (ox, oy) = grid_from_local_map(occupancy, extent_m)
         info = {
             "map_load_time": _header(ns, "")["stamp"], "resolution": resolution, "width": cells.shape[1],

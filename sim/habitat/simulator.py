@@ -166,7 +166,7 @@ class HabitatSim:
 
     def local_map(self) -> np.ndarray:
         """uint8 [64, 64] ground-truth local occupancy at the current pose (see sim/localmap.py)."""
-        return local_map_at(self.map.blocked, self._origin, self.map.resolution, self.pose)
+        return local_map_at(self.map, self.pose)
 
     def _check_running(self, what: str) -> None:
         if self._follower is None:
