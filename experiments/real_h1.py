@@ -32,6 +32,11 @@ HELD_OUT = ("intel", "csail", "freiburg-101", "aces")  # four buildings, three s
 IMPORT = {"episode_seconds": 120.0, "holdout": 0.1, "map_from_scans": True}
 STATED_RATE_HZ = 0.5  # for logs whose stamps carry no time: near the others' measured 0.19-0.66 Hz
 TASKS = {"odometry": "ate_m", "mapping": "map_mse"}
+# (PACT's metric, the baseline's) paired per trajectory
+VERSUS = {
+    "odometry": (("ate_m", "ate_zero_motion_m"), ("ate_m", "ate_icp_m")),
+    "mapping": (("map_mse", "map_mse_mean_map"), ("map_mse", "map_mse_scan_lookup")),
+}
 TRAJECTORY_STEPS = 30  # ~30 m of these sparse logs (one scan per 0.5-1 m)
 SEEDS = (0, 1, 2)
 STEPS, LR = 1000, 6e-4  # the CLI finetune's steps, at the joint rate: the paper's 6e-5 leaves scratch untrained
@@ -105,6 +110,23 @@ def score(run: Path, heldout: dict[str, Path], icp: bool) -> dict:
     return {"items": items, "baselines": {k: float(np.mean(v)) for k, v in baselines.items()}}
 
 
+def observed_cells(sides: dict[str, list[dict[str, list[float]]]], zero_shot: dict) -> dict:
+    """The mapping error on the known cells the newest scan observes: PACT T, Scratch T and the
+    zero-shot default beside the scan lookup and the mean map there, with PACT T's paired
+    intervals against each baseline."""
+    from model.stats import paired_bootstrap
+
+    key, out = "map_mse_observed", {}
+    for side, seeds in sides.items():
+        out[side] = float(np.mean([items[key] for items in seeds]))
+    out["zero_shot_default"] = float(np.mean(zero_shot["items"][key]))
+    for baseline in (f"{key}_scan_lookup", f"{key}_mean_map"):
+        out[baseline] = float(np.mean(zero_shot["items"][baseline]))
+        against = paired_bootstrap(zero_shot["items"][baseline], [items[key] for items in sides["pact"]])
+        out[f"pact_minus_{baseline}"] = [against.diff, against.low, against.high, against.verdict("lower")]
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     from model.stats import paired_bootstrap
 
@@ -113,6 +135,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--work", type=Path, default=Path("runs/real_h1"), help="datasets and runs (resumable)")
     p.add_argument("--out", type=Path, default=Path("docs/results"), help="where data/real_h1.json goes")
     p.add_argument("--png", type=Path, default=Path("docs/images/real_h1.png"), help="the figure")
+    p.add_argument("--tasks", nargs="+", choices=list(TASKS), default=list(TASKS),
+                   help="the tasks to (re)run; the others keep their numbers from --out's real_h1.json")  # fmt: skip
     args = p.parse_args(argv)
     datasets = import_logs(args.logs, args.work / "data")
     missing = [b for b in HELD_OUT if b not in datasets]
@@ -120,39 +144,46 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"{args.logs} lacks the held-out logs {', '.join(missing)}")
     heldout = {b: datasets[b] for b in HELD_OUT}
     train = [d for name, d in datasets.items() if name not in HELD_OUT]
-    results: dict = {"held_out": list(HELD_OUT), "trained_on": [d.name for d in train], "tasks": {}}
+    written = args.out / "data" / "real_h1.json"
+    earlier = json.loads(written.read_text()).get("tasks", {}) if written.is_file() else {}
+    kept = {task: r for task, r in earlier.items() if task not in args.tasks}  # a task not rerun keeps its numbers
+    results: dict = {"held_out": list(HELD_OUT), "trained_on": [d.name for d in train], "tasks": kept}
     zero_shot = score(DEFAULT_MODEL, heldout, icp=True)
     still = paired_bootstrap(zero_shot["items"]["ate_zero_motion_m"], zero_shot["items"]["ate_m"])
     results["zero_shot_default_minus_zero_motion_ate"] = [still.diff, still.low, still.high, still.verdict("lower")]
-    for task, metric in TASKS.items():
-        sides = {"pact": [], "scratch": []}
+    for task in args.tasks:
+        metric = TASKS[task]
+        sides: dict[str, list[dict[str, list[float]]]] = {"pact": [], "scratch": []}  # per seed: per-trajectory metrics
         for seed in SEEDS:
             scratch_init = random_like_default(args.work / f"random_s{seed}", seed)
             for side, init in (("pact", DEFAULT_MODEL), ("scratch", scratch_init)):
                 run = finetune(init, train, task, seed, args.work / f"{task}_{side}_s{seed}")
-                sides[side].append(score(run, heldout, icp=False)["items"][metric])
-        interval = paired_bootstrap(sides["scratch"], sides["pact"])
+                sides[side].append(score(run, heldout, icp=False)["items"])
+        pact, scratch = ([items[metric] for items in sides[side]] for side in ("pact", "scratch"))
+        interval = paired_bootstrap(scratch, pact)
         versus = {}  # PACT against the per-trajectory baselines, on the same trajectories
-        for baseline in ("ate_zero_motion_m", "ate_icp_m") if task == "odometry" else ():
-            against = paired_bootstrap(zero_shot["items"][baseline], sides["pact"])
+        for own, baseline in VERSUS[task]:
+            against = paired_bootstrap(zero_shot["items"][baseline], [items[own] for items in sides["pact"]])
             versus[baseline] = [against.diff, against.low, against.high, against.verdict("lower")]
         results["tasks"][task] = {
             "metric": metric,
-            "pact": float(np.mean(sides["pact"])),
-            "scratch": float(np.mean(sides["scratch"])),
+            "pact": float(np.mean(pact)),
+            "scratch": float(np.mean(scratch)),
             "zero_shot_default": float(np.mean(zero_shot["items"][metric])),
             "baselines": zero_shot["baselines"],
             "diff_pact_minus_scratch": [interval.diff, interval.low, interval.high],
             "verdict_pact_beats_scratch": interval.verdict("lower"),
             "trajectories": interval.items,
-            "per_seed": {side: [float(np.mean(v)) for v in values] for side, values in sides.items()},
+            "per_seed": {"pact": [float(np.mean(v)) for v in pact], "scratch": [float(np.mean(v)) for v in scratch]},
             "pact_minus_baseline": versus,
+            **({"observed": observed_cells(sides, zero_shot)} if task == "mapping" else {}),
         }
         print(json.dumps({task: results["tasks"][task]}, indent=1), flush=True)
-    args.out.joinpath("data").mkdir(parents=True, exist_ok=True)
-    (args.out / "data" / "real_h1.json").write_text(json.dumps(results, indent=1) + "\n")
+    results["tasks"] = {task: results["tasks"][task] for task in TASKS if task in results["tasks"]}
+    written.parent.mkdir(parents=True, exist_ok=True)
+    written.write_text(json.dumps(results, indent=1) + "\n")
     plot(results, args.png)
-    print(f"wrote {args.out / 'data' / 'real_h1.json'} and {args.png}")
+    print(f"wrote {written} and {args.png}")
     return 0
 
 

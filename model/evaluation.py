@@ -53,7 +53,7 @@ from model.data import EpisodeArrays, integrate_deltas
 from model.inference import PactPolicy
 from model.modeling_pact import PactModel, StreamingTrunk
 from model.observations import tokenizer_inputs
-from sim.labels import LABEL_OCCUPIED, known, known_mse
+from sim.labels import LABEL_OCCUPIED, known
 from sim.localmap import scan_cells
 from sim.sensor import BeamLayout, resample_ranges
 
@@ -178,17 +178,8 @@ def summarize_open_loop(results: list[EpisodeResult]) -> dict[str, float]:
         "action_mae_rad": float(np.concatenate([r.action_abs_err for r in results]).mean()),
         "action_mae_straight_rad": float(np.concatenate([r.action_abs_zero for r in results]).mean()),
     }
-    labels = np.concatenate([r.map_true for r in results])
-    if not labels.size:
-        return summary
-    probs = np.concatenate([r.map_probs for r in results]).astype(np.float64)
-    truth, seen = (labels == LABEL_OCCUPIED).astype(np.float64), known(labels)
-    mean_map = (truth * seen).sum(axis=0, keepdims=True) / np.maximum(seen.sum(axis=0, keepdims=True), 1)
-    summary["map_known_fraction"] = float(seen.mean())
-    summary["map_mse"] = masked_mse(probs, truth, seen)
-    summary["map_mse_mean_map"] = masked_mse(mean_map, truth, seen)
-    if results and all(r.map_cells is not None for r in results):
-        summary |= _observed_map_errors(probs, truth, seen, mean_map, np.concatenate([r.map_cells for r in results]))
+    if any(len(r.map_true) for r in results):
+        summary |= MapScores(results).summary()
     return summary
 
 
@@ -198,6 +189,53 @@ def masked_mse(pred: np.ndarray, truth: np.ndarray, where: np.ndarray) -> float:
     if not where.any():
         return math.nan
     return float(np.mean((np.broadcast_to(pred, truth.shape)[where] - truth[where]) ** 2))
+
+
+class MapScores:
+    """The mapping metrics of some trajectories, pooled or one trajectory at a time (module
+    docstring): the model's, the mean map's and the scan lookup's error on the known cells, and
+    on those the newest scan observes (all, free, hit; LiDAR only). The two baselines are fitted
+    once on all the trajectories' labels, so per-trajectory values of the same metric pair up."""
+
+    def __init__(self, results: list[EpisodeResult]):
+        from sim.localmap import FREE, HIT, UNOBSERVED
+
+        labels = np.concatenate([r.map_true for r in results])
+        self.rows = np.cumsum([0] + [len(r.map_true) for r in results])
+        self.truth, self.seen = (labels == LABEL_OCCUPIED).astype(np.float64), known(labels)
+        counts = self.seen.sum(axis=0, keepdims=True)
+        mean_map = (self.truth * self.seen).sum(axis=0, keepdims=True) / np.maximum(counts, 1)
+        self.estimates = {"": np.concatenate([r.map_probs for r in results]).astype(np.float64), "_mean_map": mean_map}
+        self.kinds = {"": self.seen}
+        if all(r.map_cells is not None for r in results):
+            cells = np.concatenate([r.map_cells for r in results])
+            rates = np.zeros(int(cells.max()) + 1)
+            for c in np.unique(cells):
+                where = (cells == c) & self.seen
+                rates[c] = self.truth[where].mean() if where.any() else 0.0
+            self.estimates["_scan_lookup"] = rates[cells]
+            kinds = {"_observed": cells != UNOBSERVED, "_free": cells == FREE, "_hit": cells == HIT}
+            self.kinds |= {k: where & self.seen for k, where in kinds.items()}
+
+    def metrics(self, rows: slice = slice(None)) -> dict[str, float]:
+        """``map_mse{kind}{estimate}`` over ``rows`` for every cell kind and estimate."""
+        truth = self.truth[rows]
+        return {
+            f"map_mse{kind}{name}": masked_mse(np.broadcast_to(pred, self.truth.shape)[rows], truth, where[rows])
+            for kind, where in self.kinds.items()
+            for name, pred in self.estimates.items()
+        }
+
+    def summary(self) -> dict[str, float]:
+        """The pooled metrics, NaN ones left out, and each cell kind's share (of the known cells)."""
+        seen = max(int(self.seen.sum()), 1)
+        shares = {f"map{kind}_fraction": float(where.sum() / seen) for kind, where in self.kinds.items() if kind}
+        pooled = {k: v for k, v in self.metrics().items() if not math.isnan(v)}
+        return {"map_known_fraction": float(self.seen.mean()), **shares, **pooled}
+
+    def per_trajectory(self) -> dict[str, list[float]]:
+        each = [self.metrics(slice(a, b)) for a, b in zip(self.rows[:-1], self.rows[1:], strict=True)]
+        return {k: [e[k] for e in each] for k in each[0]}
 
 
 def shared_estimates(results: list[EpisodeResult]) -> list[str]:
@@ -227,27 +265,8 @@ def per_trajectory(results: list[EpisodeResult]) -> dict[str, list[float]]:
             out |= {k: [e[k] for e in each] for k in each[0]}
     out["action_mae_rad"] = [float(r.action_abs_err.mean()) for r in results]
     if results and all(len(r.map_true) for r in results):
-        out["map_mse"] = [known_mse(r.map_probs, r.map_true) for r in results]
+        out |= MapScores(results).per_trajectory()
     return out
-
-
-def _observed_map_errors(probs, truth, seen, mean_map, cells) -> dict[str, float]:
-    """Mapping error on the known cells the scan observes, split into the cells a beam passes
-    through (free) and those holding a return (hit), and the scan-lookup baseline (module docstring)."""
-    from sim.localmap import FREE, HIT, UNOBSERVED
-
-    rates = np.zeros(int(cells.max()) + 1)
-    for c in np.unique(cells):
-        rates[c] = truth[(cells == c) & seen].mean() if ((cells == c) & seen).any() else 0.0
-    lookup = rates[cells]
-    kinds = (("observed", cells != UNOBSERVED), ("free", cells == FREE), ("hit", cells == HIT))
-    out = {f"map_{name}_fraction": float((where & seen).sum() / max(seen.sum(), 1)) for name, where in kinds}
-    for name, where in kinds:
-        if (where & seen).any():
-            out[f"map_mse_{name}"] = masked_mse(probs, truth, where & seen)
-            out[f"map_mse_{name}_mean_map"] = masked_mse(mean_map, truth, where & seen)
-            out[f"map_mse_{name}_scan_lookup"] = masked_mse(lookup, truth, where & seen)
-    return out | {"map_mse_scan_lookup": masked_mse(lookup, truth, seen)}
 
 
 def evaluate_open_loop(model: PactModel, episodes: list[EpisodeArrays], ate_steps: int | None = None):

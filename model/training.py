@@ -433,7 +433,9 @@ def trained_sensors(settings: TrainSettings, lineage: dict | None) -> list[dict]
     for data in (settings.data, *settings.add_data):
         meta = open_sim_dataset(data).meta
         seen.append({"sensor": dict(meta["sensor"]), "scan_rate_hz": meta.get("scan_rate_hz"), "data": str(data)})
-    unique = {json.dumps({k: v for k, v in s.items() if k != "data"}, sort_keys=True): s for s in seen}
+    unique: dict[str, dict] = {}  # one entry per sensor and rate: the first that names it
+    for s in seen:
+        unique.setdefault(json.dumps([s["sensor"], s.get("scan_rate_hz")], sort_keys=True), s)
     return list(unique.values())
 
 

@@ -76,6 +76,37 @@ def test_open_loop_metrics_and_baselines(model, dataset):
     assert split == pytest.approx(metrics["map_mse_observed"], rel=1e-6)
 
 
+def test_map_scores_leave_unknown_cells_out_and_pair_up_per_trajectory():
+    """Two trajectories' maps: the unknown cells are never scored, whatever is predicted there;
+    the mean map is fitted on both, so the per-trajectory lists pool back to the summary."""
+    from model.evaluation import EpisodeResult, MapScores
+    from sim.labels import LABEL_FREE, LABEL_OCCUPIED, LABEL_UNKNOWN
+    from sim.localmap import FREE, HIT, UNOBSERVED
+
+    def result(occupied: bool, probs: float) -> EpisodeResult:
+        labels = np.full((2, 64, 64), LABEL_FREE, np.uint8)
+        labels[:, :8] = LABEL_OCCUPIED if occupied else LABEL_FREE
+        labels[:, 32:] = LABEL_UNKNOWN
+        cells = np.full((2, 64, 64), FREE, np.uint8)
+        cells[:, :8], cells[:, 16:] = HIT, UNOBSERVED
+        return EpisodeResult("t", 0.0, 0.0, np.zeros(2), np.zeros(2), np.full((2, 64, 64), probs, np.float32),
+                             labels, cells, np.zeros((2, 3)), np.zeros((2, 3)))  # fmt: skip
+
+    results = [result(True, 0.0), result(False, 0.0)]
+    scores = MapScores(results)
+    pooled, each = scores.summary(), scores.per_trajectory()
+    assert pooled["map_known_fraction"] == pytest.approx(0.5)
+    # Known cells: rows 0-7 (the only cells ever occupied) and 8-31; the model says 0 everywhere.
+    assert each["map_mse"] == pytest.approx([8 / 32, 0.0]) and pooled["map_mse"] == pytest.approx(4 / 32)
+    assert each["map_mse_mean_map"] == pytest.approx([0.25 * 8 / 32, 0.25 * 8 / 32])  # rows 0-7 at 0.5
+    assert pooled["map_mse_hit_scan_lookup"] == pytest.approx(0.25)  # hit cells: occupied half the time
+    assert pooled["map_mse_observed"] == pytest.approx(8 / 16 / 2) and pooled["map_observed_fraction"] == 0.5
+    unknown_probed = [result(True, 0.0), result(False, 0.0)]
+    for r in unknown_probed:
+        r.map_probs[:, 32:] = 1.0  # confidently wrong where nothing is known: not scored
+    assert MapScores(unknown_probed).summary() == pooled
+
+
 def test_closed_loop_drives_until_a_crash_and_delay_holds_actions(dataset):
     make_sim = simulator_factory(str(dataset), None)
     metres, crashed = drive(make_sim(3), StraightPolicy(), max_steps=2000)
