@@ -47,9 +47,9 @@ demo: install
 	$(BIN)/python -m clients.demo
 
 # The checked-in model/default from nothing (docs/model.md, "The default model"): record the five
-# datasets (those already there are kept), train the joint run, then the mapping head alone on its
-# frozen backbone, evaluate and publish. Here: ~2 min of recording, ~21 min of training, 2.5 min
-# of evaluation.
+# datasets (those already there are kept), train the joint run, then a mapping head that also reads
+# the scan, alone on its frozen backbone, evaluate and publish. Here: ~2 min of recording, ~21 min
+# of training, 2.5 min of evaluation.
 OFFICES := data/office_dart_200 data/office2_dart_70 data/office3_dart_70 data/office4_dart_70
 TRAIN   := --data data/office_dart_200 $(foreach d,$(wordlist 2,4,$(OFFICES)),--add-data $(d))
 RECORD  := $(BIN)/pact sim record --map procedural --workers 2
@@ -64,8 +64,9 @@ data/office_200:
 default-model: install $(OFFICES) data/office_200
 	$(BIN)/pact train joint --preset small $(TRAIN) --sectors 36 --mapping-decoder polar \
 	    --mapping-polar-bins 180 --steps 1500 --out runs/default_joint
-	$(BIN)/pact train finetune --task mapping --init runs/default_joint --freeze $(TRAIN) --lr 1e-3 \
-	    --steps 8000 --out runs/default --eval --eval-data data/office_200 --deployments 50 --publish model/default
+	$(BIN)/pact train finetune --task mapping --init runs/default_joint --freeze --mapping-reads-scan $(TRAIN) \
+	    --lr 1e-3 --steps 8000 --out runs/default --eval --eval-data data/office_200 --deployments 50 \
+	    --publish model/default
 
 # Latency and capacity sweep over layers {3, 6, 12, 24} and robot counts, with the paper-style
 # baseline; minutes. Results in reports/loadtest/ and docs/images/loadtest_sweep.png.

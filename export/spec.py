@@ -125,11 +125,17 @@ def graph_specs(cfg: PactConfig) -> dict[str, GraphSpec]:
         ),
         GraphSpec(
             "mapping",
-            (TensorSpec("state", (b, d)),),
+            (TensorSpec("state", (b, d)), *mapping_scan_input(cfg)),
             (TensorSpec("occupancy_logits", (b, cfg.map_size, cfg.map_size)),),
         ),
     ]
     return {spec.name: spec for spec in specs}
+
+
+def mapping_scan_input(cfg: PactConfig) -> tuple[TensorSpec, ...]:
+    """A mapping head that reads the newest scan takes it, raw in the model's beam layout (REP 117
+    inf and NaN kept), as its second input."""
+    return (TensorSpec("scan", (BATCH, cfg.scan.num_beams)),) if cfg.mapping_reads_scan else ()
 
 
 def trunk_spec(cfg: PactConfig) -> GraphSpec:

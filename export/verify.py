@@ -149,6 +149,11 @@ def random_observations(cfg: PactConfig, batch: int, rng: np.random.Generator) -
     return rng.random((batch, 1, cfg.bev_size, cfg.bev_size), dtype=np.float32)
 
 
+def random_scans(cfg: PactConfig, batch: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+    """The mapping graph's second input where it reads the scan: ``batch`` random raw scans."""
+    return (random_observations(cfg, batch, rng),) if cfg.mapping_reads_scan else ()
+
+
 def random_tokenizer_inputs(cfg: PactConfig, batch: int, rng: np.random.Generator) -> np.ndarray:
     """``batch`` rows of what the tokenizer graph takes: random observations, or pairs of two
     unrelated random scans (motion no robot makes, which the graph must still get right)."""
@@ -175,6 +180,7 @@ def chained_inputs(model: PactModel, observations: np.ndarray, actions: np.ndarr
     trunk's row i is the cache after the window's first K - 1 steps, then its newest step."""
     k = model.cfg.context_steps
     batch = len(observations) - k + 1
+    newest_scans = (observations[k - 1 :],) if model.cfg.mapping_reads_scan else ()  # each window's newest scan
     observations = tokenizer_inputs(observations, model.cfg.pairs_scans)
     tokens = model.state_tokenizer(torch.from_numpy(observations)).numpy()
     windows = np.stack([tokens[i : i + k] for i in range(batch)])
@@ -191,7 +197,7 @@ def chained_inputs(model: PactModel, observations: np.ndarray, actions: np.ndarr
         "trunk": trunk_args,
         "policy": (s_t,),
         "odometry": (s_prev, a_prev, s_t),
-        "mapping": (s_t,),
+        "mapping": (s_t, *newest_scans),
     }
 
 
@@ -265,7 +271,7 @@ def random_inputs(cfg: PactConfig, batch: int, rng: np.random.Generator) -> dict
         "trunk": trunk,
         "policy": (normal(batch, d),),
         "odometry": (normal(batch, d), normal(batch, d), normal(batch, d)),
-        "mapping": (normal(batch, d),),
+        "mapping": (normal(batch, d), *random_scans(cfg, batch, rng)),
     }
 
 

@@ -160,6 +160,10 @@ class PactConfig:
     mapping_decoder: MappingDecoder = "deconv"
     mapping_polar_bins: int = 90
     mapping_range_weight: float = 1.0  # polar: weight of its ranges' NLL against the scan in the training loss
+    # polar: the head also reads the newest scan itself (its per-bin nearest return), so each
+    # direction's free distance starts from what the scan measured and the embedding corrects it
+    # and draws what the scan cannot see; the served head then takes the scan beside X(s_t).
+    mapping_reads_scan: bool = False
 
     # What pretraining's state objective predicts from (X(s_t), X(a_t)). "token": the stop-gradient,
     # layer-normed token of s_{t+1} (the paper). A max-pooled PointNet token barely moves with one
@@ -272,6 +276,10 @@ class PactConfig:
                 f"state_target scan needs lidar observations, got {self.observation!r}",
             ),
             (self.mapping_polar_bins >= 8, f"mapping_polar_bins must be >= 8, got {self.mapping_polar_bins}"),
+            (
+                not self.mapping_reads_scan or (self.mapping_decoder == "polar" and self.observation == "lidar"),
+                "mapping_reads_scan needs the polar mapping decoder and lidar observations",
+            ),
             (self.mapping_range_weight >= 0, f"mapping_range_weight must be >= 0, got {self.mapping_range_weight}"),
             (
                 len(self.odometry_scale) == 3 and all(v > 0 for v in self.odometry_scale),

@@ -154,7 +154,9 @@ def evaluate_episode(model: PactModel, ep: EpisodeArrays, ate_steps: int | None 
     true = ep.pose[:n].astype(np.float64)
     k = model.cfg.context_steps
     map_rows = np.arange(k - 1, n, map_every) if ep.local_map is not None else np.zeros(0, np.int64)
-    probs = torch.sigmoid(model.heads["mapping"](out.state[map_rows])).numpy() if len(map_rows) else np.zeros((0,))
+    head = model.heads["mapping"]
+    scans = (torch.from_numpy(ep.ranges[map_rows]),) if head.reads_scan else ()
+    probs = torch.sigmoid(head(out.state[map_rows], *scans)).numpy() if len(map_rows) else np.zeros((0,))
     return EpisodeResult(
         name=ep.name,
         ate_m=ate(poses[:, :2], true[:, :2]),

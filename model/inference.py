@@ -56,6 +56,7 @@ class PactPolicy:
         self._actions: deque[torch.Tensor] = deque(maxlen=k)
         self._stream = StreamState(model.trunk) if self.streaming else None
         self._previous_scan: np.ndarray | None = None  # the scan-pair tokenizer's s_{t-1}
+        self._newest_scan: torch.Tensor | None = None  # what a mapping head that reads the scan draws from
 
     @classmethod
     def from_checkpoint(cls, run_dir: str | Path, **options) -> PactPolicy:
@@ -75,13 +76,15 @@ class PactPolicy:
         """Forget the context: the next step starts a new trajectory."""
         self._window.clear()
         self._actions.clear()
-        self._previous_scan = None
+        self._previous_scan = self._newest_scan = None
         if self._stream is not None:
             self._stream = StreamState(self.model.trunk)
 
     @torch.no_grad()
     def observe(self, observation: np.ndarray, applied: float | int | np.ndarray | None = None) -> None:
         """Add a step to the window without reading the heads (a backlog nobody waits for)."""
+        if self.model.cfg.observation == "lidar":
+            self._newest_scan = torch.as_tensor(np.asarray(observation, dtype=np.float32))
         if self._stream is not None:
             self._stream.observe(self._tokenize(observation), None if applied is None else self._action_input(applied))
             return
@@ -120,7 +123,10 @@ class PactPolicy:
         pose = None
         if "odometry" in self.heads and len(prev_state):
             pose = heads["odometry"](prev_state, prev_action, state)[0].numpy()
-        mapping = heads["mapping"](state)[0].numpy() if "mapping" in self.heads else None
+        mapping = None
+        if "mapping" in self.heads:
+            scan = (self._newest_scan[None],) if heads["mapping"].reads_scan else ()
+            mapping = heads["mapping"](state, *scan)[0].numpy()
         return StepOutputs(action, pose, mapping)
 
     def step(self, observation: np.ndarray, applied: float | int | np.ndarray | None = None) -> StepOutputs:

@@ -553,6 +553,8 @@ class MappingHead(nn.Module):
     """X(s_t) -> logits of the 64x64 local occupancy (15x15 m, robot-centred, heading-aligned):
     a linear layer to a 16x16 feature map, then two stride-2 transposed convolutions."""
 
+    reads_scan = False  # its only input is X(s_t)
+
     def __init__(self, cfg: PactConfig, channels: int = 32):
         super().__init__()
         self.side = cfg.map_size // 4
@@ -589,6 +591,11 @@ class PolarMappingHead(nn.Module):
     docs/model.md). The scale is what the NLL learns as the range's uncertainty, so a direction the
     embedding cannot place draws a soft edge rather than a confident wrong one. r = cap *
     sigmoid(z), cap = the map's half-diagonal: "no return" (free to the edge) is r near the cap.
+
+    With ``mapping_reads_scan`` the MLP also reads the newest scan's per-bin nearest return (and
+    whether the bin has one), and z is added to that return's logit: r starts at what the scan
+    measured, so the embedding only learns corrections and the prior behind the returns. One
+    vector cannot carry 180 ranges to a tenth of a metre; the scan itself can (docs/model.md).
     """
 
     init_range_m = 3.0  # r starts here; s starts at 1 m and stays above half a cell
@@ -601,7 +608,8 @@ class PolarMappingHead(nn.Module):
         self.cap = extent / 2 * math.sqrt(2)
         self.range_offset = math.log(self.init_range_m / (self.cap - self.init_range_m))  # logit(init / cap)
         self.scale_offset = math.log(math.expm1(1.0 - self.min_scale))  # softplus^-1(1 m - min_scale)
-        self.ranges = mlp([cfg.n_embd, 2 * cfg.n_embd, 2 * n])
+        self.reads_scan = cfg.mapping_reads_scan
+        self.ranges = mlp([cfg.n_embd + (2 * n if self.reads_scan else 0), 2 * cfg.n_embd, 2 * n])
         self.prior = MappingHead(cfg)
         self.free_logit = nn.Parameter(torch.tensor(-2.0))
         self.hit_logit = nn.Parameter(torch.tensor(2.0))
@@ -619,16 +627,42 @@ class PolarMappingHead(nn.Module):
         interpolation.index_put_((lower.long().flatten() % n, cells), 1 - upper_weight, accumulate=True)
         interpolation.index_put_(((lower.long().flatten() + 1) % n, cells), upper_weight, accumulate=True)
         self.register_buffer("interpolation", interpolation.float(), persistent=False)
-        # Training only: each beam's nearest bin, for the scan's own per-bin free distance.
+        # Each beam's nearest bin, for the scan's own per-bin free distance, as each bin's beams in
+        # a padded index list (the padding points at an appended "says nothing" column): the
+        # per-bin nearest return is then a gather and a min, which ONNX opset 17 has (no scatter-min).
         scan = cfg.scan
         beams = scan.angle_min + scan.angle_increment * torch.arange(scan.num_beams, dtype=torch.float64)
-        self.register_buffer("beam_bin", ((beams + math.pi) * n / (2 * math.pi)).round().long() % n, persistent=False)
+        beam_bin = ((beams + math.pi) * n / (2 * math.pi)).round().long() % n
+        counts = torch.bincount(beam_bin, minlength=n)
+        bin_beams = torch.full((n, max(int(counts.max()), 1)), scan.num_beams, dtype=torch.long)
+        for k in torch.nonzero(counts).flatten().tolist():
+            members = torch.nonzero(beam_bin == k).flatten()
+            bin_beams[k, : len(members)] = members
+        self.register_buffer("bin_beams", bin_beams, persistent=False)
         self.range_min, self.range_max = scan.range_min, scan.range_max
 
-    def free_range(self, state_embedding: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """[B, D] -> location r and scale s (m), each [B, N], of the free distance along each bin."""
-        z_range, z_scale = self.ranges(state_embedding).chunk(2, dim=-1)
-        r = self.cap * torch.sigmoid(z_range + self.range_offset)
+    def free_range(
+        self, state_embedding: torch.Tensor, ranges: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """[B, D] (and, reading the scan, its raw ranges [B, num_beams]) -> location r and scale s
+        (m), each [B, N], of the free distance along each bin."""
+        offset, inputs = self.range_offset, state_embedding
+        if self.reads_scan:
+            if ranges is None:
+                raise ValueError("this mapping head reads the newest scan: pass its ranges")
+            measured = self.scan_range(ranges)
+            seen = torch.isfinite(measured)
+            fraction = torch.where(seen, measured, torch.zeros_like(measured)).clamp(
+                self.min_scale, self.cap - self.min_scale
+            )
+            fraction = fraction / self.cap
+            logit = torch.log(fraction / (1 - fraction))  # torch.logit has no ONNX op
+            offset = torch.where(seen, logit, torch.full_like(fraction, self.range_offset))
+            inputs = torch.cat(
+                [state_embedding, torch.where(seen, fraction, torch.zeros_like(fraction)), seen.float()], -1
+            )
+        z_range, z_scale = self.ranges(inputs).chunk(2, dim=-1)
+        r = self.cap * torch.sigmoid(z_range + offset)
         return r, self.min_scale + F.softplus(z_scale + self.scale_offset)
 
     def scan_range(self, ranges: torch.Tensor) -> torch.Tensor:
@@ -639,15 +673,15 @@ class PolarMappingHead(nn.Module):
         value = torch.where(hit, ranges, torch.full_like(ranges, math.inf))
         value = torch.where(ranges == math.inf, torch.full_like(ranges, self.range_max), value)
         value = torch.where(ranges == -math.inf, torch.full_like(ranges, self.range_min), value)
-        out = torch.full((len(ranges), self.bins), math.inf, dtype=ranges.dtype, device=ranges.device)
-        return out.scatter_reduce(1, self.beam_bin.expand_as(value), value, "amin")
+        nothing = torch.full_like(value[:, :1], math.inf)
+        return torch.cat([value, nothing], dim=1)[:, self.bin_beams].amin(dim=-1)
 
     def range_loss(self, state_embedding: torch.Tensor, ranges: torch.Tensor) -> torch.Tensor:
         """Mean logistic negative log-likelihood (nats, up to a constant) of the scan's per-bin
         free distance under the predicted (r, s), over the bins the scan says something about."""
         target = self.scan_range(ranges)
         known = torch.isfinite(target)
-        r, s = self.free_range(state_embedding)
+        r, s = self.free_range(state_embedding, ranges)
         z = (torch.where(known, target, r) - r) / s
         nll = torch.log(s) + 2 * F.softplus(z) - z
         return (nll * known).sum() / known.sum().clamp(min=1)
@@ -660,9 +694,10 @@ class PolarMappingHead(nn.Module):
         w_back = torch.sigmoid((self.distance - self.back - r_cell) / s_cell)
         return w_free * self.free_logit + (1 - w_free - w_back) * self.hit_logit + w_back * prior
 
-    def forward(self, state_embedding: torch.Tensor) -> torch.Tensor:
-        """[B, D] -> occupancy logits [B, map_size, map_size] (sigmoid gives probabilities)."""
-        return self.render(*self.free_range(state_embedding), self.prior(state_embedding))
+    def forward(self, state_embedding: torch.Tensor, ranges: torch.Tensor | None = None) -> torch.Tensor:
+        """[B, D] (and, reading the scan, its raw ranges [B, num_beams]) -> occupancy logits
+        [B, map_size, map_size] (sigmoid gives probabilities)."""
+        return self.render(*self.free_range(state_embedding, ranges), self.prior(state_embedding))
 
 
 def build_mapping_head(cfg: PactConfig) -> nn.Module:

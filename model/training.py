@@ -72,7 +72,7 @@ from torch import nn
 from tqdm import tqdm
 
 from model.checkpoint import METRICS_FILE, atomic_write_bytes, load_checkpoint, save_checkpoint, save_torch_state
-from model.configuration_pact import PactConfig, ScanConfig
+from model.configuration_pact import ConfigError, PactConfig, ScanConfig
 from model.data import (
     OBSERVATION_KEYS,
     StepBatchSampler,
@@ -110,6 +110,9 @@ class TrainSettings:
     task: str | None = None  # finetune: policy | odometry | mapping
     freeze: bool = False  # finetune: F (only the head trains) vs T (everything trains)
     init: str | None = None  # finetune: a run directory, or None for scratch
+    # finetune --task mapping from a run whose mapping head does not read the scan: give it one that
+    # does (the polar head's range MLP starts fresh, everything else is the run's; build_model)
+    mapping_reads_scan: bool = False
     steps: int = 2000
     batch_size: int = 32
     lr: float | None = None  # None: 6e-4 for pretrain/joint, 6e-5 for finetune (the paper's)
@@ -135,6 +138,8 @@ class TrainSettings:
             raise ValueError(f"objective must be one of {tuple(OBJECTIVES)}, got {self.objective!r}")
         if self.mode == "finetune" and self.task not in TASK_LOSS:
             raise ValueError(f"finetune needs --task in {tuple(TASK_LOSS)}, got {self.task!r}")
+        if self.mapping_reads_scan and not (self.mode == "finetune" and self.task == "mapping" and self.init):
+            raise ValueError("--mapping-reads-scan on an --init run is a finetune of --task mapping")
         if self.steps < 1 or self.batch_size < 1:
             raise ValueError("steps and batch_size must be >= 1")
         if self.stream_prefix is not None and self.stream_prefix < 0:
@@ -255,9 +260,10 @@ class PactLosses(nn.Module):
         if "mapping" in self.terms and "local_map" in batch:
             labels = batch["local_map"]  # uint8 [B, M, 64, 64]
             head, x = model.heads["mapping"], xs[:, -labels.shape[1] :].flatten(0, 1)
-            out["mapping"] = mapping_loss(head(x), labels.flatten(0, 1))
-            if isinstance(head, PolarMappingHead) and cfg.observation == "lidar":  # its ranges also fit the scan
-                out["mapping_range"] = head.range_loss(x, scans[:, -labels.shape[1] :].flatten(0, 1))
+            newest = scans[:, -labels.shape[1] :].flatten(0, 1) if cfg.observation == "lidar" else None
+            out["mapping"] = mapping_loss(head(x, newest) if head.reads_scan else head(x), labels.flatten(0, 1))
+            if isinstance(head, PolarMappingHead) and newest is not None:  # its ranges also fit the scan
+                out["mapping_range"] = head.range_loss(x, newest)
         out["loss"] = sum(out[k] for k in self.terms if k in out)
         if "mapping_range" in out:
             out["loss"] = out["loss"] + cfg.mapping_range_weight * out["mapping_range"]
@@ -413,6 +419,8 @@ def build_model(settings: TrainSettings, cfg: PactConfig | None) -> PactModel:
     actions = dataset_observation(settings.data)[2] or ["steering"]  # the robot's command (sim/robots.py)
     if settings.init:  # its beam layout stays: the data is resampled onto it (model.data.load_episodes)
         model, _ = load_checkpoint(settings.init)
+        if settings.mapping_reads_scan and not model.cfg.mapping_reads_scan:
+            model = with_scan_reading_mapping_head(model)
         if model.cfg.action == "continuous" and model.cfg.action_dim != len(actions):
             raise DatasetError(
                 f"{settings.init} acts with {model.cfg.action_dim} value(s) per step; {settings.data}'s robot is "
@@ -422,6 +430,19 @@ def build_model(settings: TrainSettings, cfg: PactConfig | None) -> PactModel:
     if cfg is None:
         raise ValueError("a run from scratch needs a model config")
     return PactModel(cfg.replace(scan=scan, **({"action_dim": len(actions)} if cfg.action == "continuous" else {})))
+
+
+def with_scan_reading_mapping_head(model: PactModel) -> PactModel:
+    """``model`` with a polar mapping head that reads the newest scan: every weight is the
+    model's but the head's range MLP, whose input grows by the scan's bins and which starts fresh."""
+    if model.cfg.mapping_decoder != "polar":
+        raise ConfigError(f"--mapping-reads-scan needs a polar mapping head; this run's is {model.cfg.mapping_decoder}")
+    new = PactModel(model.cfg.replace(mapping_reads_scan=True))
+    fresh = "heads.mapping.ranges."
+    kept = {k: v for k, v in model.state_dict().items() if not k.startswith(fresh)}
+    missing, unexpected = new.load_state_dict(kept, strict=False)
+    assert not unexpected and all(k.startswith(fresh) for k in missing), (missing, unexpected)
+    return new.train()
 
 
 def trained_sensors(settings: TrainSettings, lineage: dict | None) -> list[dict]:

@@ -136,6 +136,7 @@ class BackboneCore:
         # Any served scanner's beams, resampled onto the ones the model was trained on (nearest beam).
         self.model_layout = cfg.scan.layout() if cfg.observation == "lidar" else None
         self.pairs_scans = cfg.pairs_scans  # the tokenizer reads (s_{t-1}, s_t): each robot's previous scan is kept
+        self.sends_scan = cfg.mapping_reads_scan  # the mapping head draws from the newest scan: it rides along
         # A streaming trunk (cfg.trunk == "streaming") keeps a cache per robot instead of a window
         # (server/stream.py); everything else here is the same for both.
         self.streaming = cfg.trunk == "streaming"
@@ -415,8 +416,13 @@ class BackboneCore:
             batch_size=batch_size,
             stamps=stamps,
             trunk=self.trunk,
+            scan=self._scan_sent(r.newest.observation[-1] if self.pairs_scans else r.newest.observation),
             **steps,
         )
+
+    def _scan_sent(self, scan: np.ndarray) -> np.ndarray | None:
+        """The newest scan [num_beams] (model layout) where the mapping head reads it, else None."""
+        return np.asarray(scan, np.float32) if self.sends_scan else None
 
     # -- /predict ------------------------------------------------------------------------------
 
@@ -438,6 +444,7 @@ class BackboneCore:
             states=states,
             actions=actions,
             trunk=self.trunk,
+            scan=self._scan_sent(observations[-1]) if self.observation == "lidar" else None,
         )
 
     def _whole_window(self, state_tokens: np.ndarray, applied: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -157,7 +157,7 @@ class HeadCore:
         if self.kind == "odometry":
             return self._odometry(embeddings, recv_ns)
         newest = np.stack([e.states[-1] for e in embeddings])
-        result = self.call(newest)
+        result = self.call(newest, *self._scans(embeddings))
         done = p.now_ns()
         outputs: list[p.HeadOutput] = []
         for e, r, row in zip(embeddings, recv_ns, result, strict=True):
@@ -168,6 +168,19 @@ class HeadCore:
             else:
                 outputs.append(p.MapOut(**common, occupancy=occupancy_percent(row), extent_m=self.map_extent_m))
         return outputs
+
+    @property
+    def reads_scan(self) -> bool:
+        """A mapping graph that takes the newest scan beside X(s_t) (its second input)."""
+        return self.kind == "mapping" and len(self.graph.spec.inputs) == 2
+
+    def _scans(self, embeddings: list[p.Embedding]) -> tuple[np.ndarray, ...]:
+        """The newest scans, where the graph reads them."""
+        if not self.reads_scan:
+            return ()
+        if any(e.scan is None for e in embeddings):
+            raise p.ProtocolError(p.MISSING_SCAN, "this mapping head reads the scan; the embedding carries none")
+        return (np.stack([e.scan for e in embeddings]),)
 
     def _common(self, e: p.Embedding, recv_ns: int, done_ns: int) -> dict[str, Any]:
         stamps = {**e.stamps, p.head_stamp(self.kind, "recv"): recv_ns, p.head_stamp(self.kind, "done"): done_ns}
@@ -459,7 +472,7 @@ def handle_items(
             adopt_pose(served["odometry"], payload, recv_ns)
         else:
             try:
-                embeddings = own_trunk(p.decode_embedding_batch(payload), trunk, rejected)
+                embeddings = with_scans(own_trunk(p.decode_embedding_batch(payload), trunk, rejected), served, rejected)
             except p.ProtocolError as err:
                 rejected[err.code] += 1
                 log.warning("dropping a bad embedding batch on %s: %s", key, err)
@@ -467,6 +480,19 @@ def handle_items(
             if embeddings:
                 batches.append((embeddings, recv_ns))
     return batches
+
+
+def with_scans(
+    embeddings: list[p.Embedding], served: dict[str, ServedKind], rejected: Counter[str]
+) -> list[p.Embedding]:
+    """The embeddings a mapping head that reads the scan can draw (all, for any other head): one
+    without its scan is counted as ``missing_scan`` and never computed."""
+    if not any(kind.core.reads_scan for kind in served.values()):
+        return embeddings
+    kept = [e for e in embeddings if e.scan is not None]
+    if len(kept) < len(embeddings):
+        rejected[p.MISSING_SCAN] += len(embeddings) - len(kept)
+    return kept
 
 
 def own_trunk(embeddings: list[p.Embedding], trunk: str, rejected: Counter[str]) -> list[p.Embedding]:

@@ -158,6 +158,34 @@ def test_tiny_polar_mapping_head_fits_a_tiny_batch_through_its_renderer(dataset)
     assert last["mapping_range"] < first["mapping_range"] - 0.5, (first, last)  # nats: ranges placed, scales shrunk
 
 
+def test_a_mapping_head_that_reads_the_scan_fits_the_scan_at_once_and_a_finetune_gives_a_run_one(dataset, tmp_path):
+    """Reading the scan, the polar head's ranges start at the scan's returns (its range NLL is
+    already low) and the map fits; finetuning an --init run with mapping_reads_scan keeps every
+    weight but the head's range MLP, which is new."""
+    torch.manual_seed(0)
+    batch = _batch(dataset, 4, n=8)
+    plain = PactLosses(PactModel(tiny_config(mapping_decoder="polar")), ("mapping",))
+    reader = PactLosses(PactModel(tiny_config(mapping_decoder="polar", mapping_reads_scan=True)), ("mapping",))
+    with torch.no_grad():
+        assert reader(batch)["mapping_range"] < plain(batch)["mapping_range"] - 1.0  # nats: the ranges are the scan's
+    first, last = fit_one_batch(reader, batch, 40)
+    assert last["mapping"] < 0.7 * first["mapping"], (first, last)
+
+    common = dict(batch_size=8, workers=0, log_every=1, ckpt_every=100)
+    pre = train(TrainSettings("joint", str(dataset), str(tmp_path / "joint"), steps=2, **common),
+                tiny_config(mapping_decoder="polar"))  # fmt: skip
+    ft = train(TrainSettings("finetune", str(dataset), str(tmp_path / "ft"), task="mapping", freeze=True,
+                             init=str(pre), mapping_reads_scan=True, steps=2, lr=1e-3, **common))  # fmt: skip
+    assert load_checkpoint(ft)[0].cfg.mapping_reads_scan and not load_checkpoint(pre)[0].cfg.mapping_reads_scan
+    before, after = _weights(pre), _weights(ft)
+    assert set(after) == set(before)
+    grown = {k for k in before if before[k].shape != after[k].shape}
+    assert grown == {"heads.mapping.ranges.0.weight"}
+    assert all(torch.equal(before[k], after[k]) for k in before if not k.startswith("heads.mapping."))
+    with pytest.raises(ValueError, match="task mapping"):
+        TrainSettings("finetune", "d", "o", task="odometry", init=str(pre), mapping_reads_scan=True).validate()
+
+
 def _weights(run: Path) -> dict[str, torch.Tensor]:
     return load_file(run / "model.safetensors")
 

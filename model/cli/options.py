@@ -55,6 +55,7 @@ CONFIG_FIELD = {
     "mapping_decoder": "mapping_decoder",
     "mapping_range_weight": "mapping_range_weight",
     "mapping_polar_bins": "mapping_polar_bins",
+    "mapping_reads_scan": "mapping_reads_scan",
 }
 # The TrainSettings fields every training command sets from its options of the same name.
 LOOP_FIELDS = ("steps", "batch_size", "lr", "seed", "workers", "ckpt_every", "log_every", "max_episodes", "resume",
@@ -214,6 +215,14 @@ def training_options(mode: str) -> list[inspect.Parameter]:
             "--mapping-polar-bins",
             help=f"{scratch}polar mapping head: number of directions (default {config.mapping_polar_bins}, "
             f"{360 / config.mapping_polar_bins:g} deg)",
+        ),
+        _option(
+            "mapping_reads_scan",
+            bool,
+            False,
+            "--mapping-reads-scan",
+            help="polar mapping head: also read the newest scan itself (served: the scan rides with the embedding)"
+            + ("; with --init RUN and --task mapping, RUN's head gets a fresh range MLP that does" if finetune else ""),
         ),
     ]
     if not finetune:

@@ -125,13 +125,18 @@ def register(app: typer.Typer) -> None:
         """Train one head on a pretrained (or random) representation, frozen (F) or trainable (T)."""
         scratch = o["init"] == "scratch"
         given = {opt.name: o[opt.name] != "small" if opt.name == "preset_name" else o[opt.name] for opt in architecture}
+        if o["task"] == "mapping":  # a new head on the run's backbone: see TrainSettings.mapping_reads_scan
+            given["mapping_reads_scan"] = scratch and given["mapping_reads_scan"]
         ignored = [option_flag(opt) for opt in architecture if given[opt.name] not in (None, False)]
         if ignored and not scratch:
             typer.echo(
                 f"error: {', '.join(ignored)} shape a model from scratch; --init {o['init']} keeps its own", err=True
             )
             raise typer.Exit(code=2)
-        settings = _settings("finetune", o, task=o["task"], freeze=o["freeze"], init=None if scratch else o["init"])
+        settings = _settings(
+            "finetune", o, task=o["task"], freeze=o["freeze"], init=None if scratch else o["init"],
+            mapping_reads_scan=bool(o["mapping_reads_scan"]) and not scratch,
+        )  # fmt: skip
         _run(settings, _model_config(o) if scratch else None, o)
 
     @command(train_app, "joint", training_options("joint"))

@@ -33,6 +33,7 @@ from server.protocol.codec import (
 from server.protocol.control import CONTROL_OPS, Control, decode_control, encode_control
 from server.protocol.counters import ProcessCounters, decode_counters, encode_counters
 from server.protocol.embedding import (
+    MISSING_SCAN,
     TRUNK_MISMATCH,
     Embedding,
     decode_embedding,
@@ -156,6 +157,7 @@ __all__ = [
     "EMBEDDING_SUBSCRIPTION",
     "ERROR_SUBSCRIPTION",
     "Embedding",
+    "MISSING_SCAN",
     "TRUNK_MISMATCH",
     "ErrorMsg",
     "HEAD_KINDS",

@@ -1,0 +1,85 @@
+"""A mapping head that reads the newest scan (``mapping_reads_scan``) exports with the scan as its
+graph's second input, and is served: the backbone sends each robot's newest scan (model layout)
+with its embedding, and a served robot's map is what PactPolicy draws in-process from the same
+scans, over real Zenoh and a real ONNX Runtime."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from export_fixtures import small_model
+from model_fixtures import record
+from server_fixtures import Driver, Stack, make_scan
+
+from export.bundle import load_bundle
+from export.exporter import export_bundle
+from model.inference import PactPolicy
+from model.modeling_pact import PactModel
+from server import protocol as p
+from server.backbone import BackboneConfig, BackboneCore
+from server.heads import HeadCore, occupancy_percent
+
+pytestmark = pytest.mark.timeout(180)
+
+
+@pytest.fixture(scope="module")
+def model() -> PactModel:
+    return small_model(n_layer=1, mapping_decoder="polar", mapping_polar_bins=90, mapping_reads_scan=True)
+
+
+@pytest.fixture(scope="module")
+def bundle_dir(model, tmp_path_factory) -> Path:
+    data = record(tmp_path_factory.mktemp("data") / "ds", episodes=4, max_steps=60)
+    return export_bundle(model, tmp_path_factory.mktemp("bundle") / "scanmap", data=data)  # raises on parity
+
+
+def test_the_mapping_graph_takes_the_scan_and_matches_torch_on_recorded_scans(bundle_dir):
+    manifest = json.loads((bundle_dir / "manifest.json").read_text())
+    inputs = manifest["graphs"]["mapping"]["inputs"]
+    assert [(i["name"], i["shape"]) for i in inputs] == [("state", ["B", 128]), ("scan", ["B", 720])]
+    cases = [c for c in manifest["verification"]["cases"] if c["graph"] == "mapping"]
+    assert {c["inputs"] for c in cases} >= {"recorded"} and all(c["max_abs_diff"] < 1e-3 for c in cases)
+
+
+def test_the_backbone_sends_the_newest_scan_and_the_head_needs_it(model, bundle_dir):
+    bundle = load_bundle(bundle_dir)
+    core = BackboneCore(bundle, BackboneConfig())
+    rng = np.random.default_rng(0)
+    scans = [make_scan(seq, rng) for seq in range(3)]
+    for scan in scans:
+        core.add_scan("a", p.encode_scan(scan), 0)
+        (embedding,) = core.step(0)
+        np.testing.assert_array_equal(embedding.scan, scan.ranges)
+    (sent,) = p.decode_embedding_batch(p.encode_embedding_batch([embedding]))
+    np.testing.assert_array_equal(sent.scan, scans[-1].ranges)
+    head = HeadCore("mapping", bundle.heads["mapping"], "m")
+    with torch.no_grad():
+        state, scan = torch.tensor(sent.states[-1:]), torch.tensor(sent.scan[None])
+        want = model.heads["mapping"](state, scan).numpy()
+    np.testing.assert_array_equal(head.run([sent], [0])[0].occupancy, occupancy_percent(want[0]))
+    sent.scan = None  # a backbone that sends no scan (another bundle): refused with a reason, not guessed
+    with pytest.raises(p.ProtocolError, match="reads the scan"):
+        head.run([sent], [0])
+
+
+def test_a_served_robot_gets_the_map_pact_policy_draws_in_process(model, bundle_dir, tmp_path):
+    stack = Stack(bundle_dir, tmp_path)
+    stack.start_all()
+    fleet = stack.fleet([])
+    try:
+        driver = Driver(fleet, seed=5)
+        driver.scans(["mapbot"], model.cfg.context_steps + 2)
+        driver.wait_outputs(["mapbot"], topics=("map",))
+        served = {m.seq: m.occupancy for m in fleet.outputs("mapbot", "map")}
+    finally:
+        fleet.close()
+        codes = stack.stop_all()
+    assert all(code == 0 for code in codes.values()), codes
+    policy = PactPolicy(model, heads=("mapping",))
+    for scan in driver.sent["mapbot"]:
+        want = occupancy_percent(policy.step(scan.ranges, applied=scan.action).map_logits)
+        assert np.abs(served[scan.seq].astype(int) - want.astype(int)).max() <= 1, f"seq {scan.seq}"
