@@ -318,3 +318,21 @@ def post_predict(url: str, window: list[p.Scan]) -> httpx.Response:
     body = {"ranges": [s.ranges.tolist() for s in window], "actions": [s.action.tolist() for s in window]}
     headers = {"content-type": "application/msgpack"}
     return httpx.post(f"{url}/predict", content=msgpack.packb(body), headers=headers, timeout=10)
+
+
+def drive_stack(bundle_dir: Path, tmp: Path, robot: str, steps: int, topic: str, seed: int) -> tuple[list, dict]:
+    """Start a whole stack of ``bundle_dir``, send one robot ``steps`` scans and stop it: the
+    scans sent and what came back on ``topic`` by seq. Asserts every server stopped cleanly."""
+    stack = Stack(bundle_dir, tmp)
+    stack.start_all()
+    fleet = stack.fleet([])
+    try:
+        driver = Driver(fleet, seed=seed)
+        driver.scans([robot], steps)
+        driver.wait_outputs([robot], topics=(topic,))
+        served = {o.seq: o for o in fleet.outputs(robot, topic)}
+    finally:
+        fleet.close()
+        codes = stack.stop_all()
+    assert all(code == 0 for code in codes.values()), codes
+    return driver.sent[robot], served

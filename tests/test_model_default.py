@@ -28,6 +28,8 @@ def beats_baselines(
     assert m["map_mse"] < m["map_mse_mean_map"], (m["map_mse"], m["map_mse_mean_map"])
     observed, mean_map = m["map_mse_observed"], m["map_mse_observed_mean_map"]
     assert observed < observed_map_factor * mean_map, (observed, mean_map)
+    # on the known cells the scan observes, better than one raycast of it (the head reads the scan)
+    assert observed < m["map_mse_observed_scan_lookup"], (observed, m["map_mse_observed_scan_lookup"])
     assert m["action_mae_rad"] < action_factor * m["action_mae_straight_rad"]
     driven, straight = m["closed_loop"]["metres_mean"], m["closed_loop_straight"]["metres_mean"]
     assert driven > closed_loop_factor * straight, (driven, straight)
@@ -44,7 +46,7 @@ def test_checked_in_metrics_beat_the_baselines():
     assert settings["data"] == "data/office_dart_200"
     assert m["data"] == "data/office_200"  # held out: clean expert episodes the training never saw
     # measured: ATE 0.028 x zero motion, 46x the metres of driving straight, action MAE 1.00 x steering 0,
-    # observed-cell map MSE 0.82 x the mean map's
+    # observed-cell map MSE 0.52 x the mean map's and 0.89 x the scan lookup's
     beats_baselines(m, ate_factor=0.05, closed_loop_factor=10.0, action_factor=1.2, observed_map_factor=0.9)
 
 
@@ -65,5 +67,5 @@ def test_default_model_on_fresh_held_out_data(tmp_path):
     )
     assert m["trajectories"] >= 30
     # measured: ATE 0.024 x zero motion, 15x the metres of driving straight, action MAE 0.91 x steering 0,
-    # observed-cell map MSE 0.82 x the mean map's
+    # observed-cell map MSE 0.51 x the mean map's and 0.89 x the scan lookup's
     beats_baselines(m, ate_factor=0.1, closed_loop_factor=3.0, action_factor=1.1, observed_map_factor=0.9)

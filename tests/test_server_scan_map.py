@@ -13,7 +13,7 @@ import pytest
 import torch
 from export_fixtures import small_model
 from model_fixtures import record
-from server_fixtures import Driver, Stack, make_scan
+from server_fixtures import drive_stack, make_scan
 
 from export.bundle import load_bundle
 from export.exporter import export_bundle
@@ -67,19 +67,8 @@ def test_the_backbone_sends_the_newest_scan_and_the_head_needs_it(model, bundle_
 
 
 def test_a_served_robot_gets_the_map_pact_policy_draws_in_process(model, bundle_dir, tmp_path):
-    stack = Stack(bundle_dir, tmp_path)
-    stack.start_all()
-    fleet = stack.fleet([])
-    try:
-        driver = Driver(fleet, seed=5)
-        driver.scans(["mapbot"], model.cfg.context_steps + 2)
-        driver.wait_outputs(["mapbot"], topics=("map",))
-        served = {m.seq: m.occupancy for m in fleet.outputs("mapbot", "map")}
-    finally:
-        fleet.close()
-        codes = stack.stop_all()
-    assert all(code == 0 for code in codes.values()), codes
+    sent, served = drive_stack(bundle_dir, tmp_path, "mapbot", model.cfg.context_steps + 2, "map", seed=5)
     policy = PactPolicy(model, heads=("mapping",))
-    for scan in driver.sent["mapbot"]:
+    for scan in sent:
         want = occupancy_percent(policy.step(scan.ranges, applied=scan.action).map_logits)
-        assert np.abs(served[scan.seq].astype(int) - want.astype(int)).max() <= 1, f"seq {scan.seq}"
+        assert np.abs(served[scan.seq].occupancy.astype(int) - want.astype(int)).max() <= 1, f"seq {scan.seq}"

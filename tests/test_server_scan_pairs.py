@@ -14,7 +14,7 @@ import pytest
 import torch
 from export_fixtures import small_model
 from model_fixtures import record
-from server_fixtures import Driver, Stack, make_scan
+from server_fixtures import drive_stack, make_scan
 
 from export.bundle import load_bundle
 from export.exporter import export_bundle
@@ -85,21 +85,11 @@ def test_the_backbone_pairs_each_robots_scans_across_the_window_and_a_reset(mode
 
 
 def test_a_served_robot_gets_the_actions_pact_policy_computes_in_process(model, bundle_dir, tmp_path):
-    stack = Stack(bundle_dir, tmp_path)
-    stack.start_all()
-    fleet = stack.fleet([])
-    try:
-        driver = Driver(fleet, seed=3)
-        steps = model.cfg.context_steps + 4  # past a full window, so pairs roll with it
-        driver.scans(["pairbot"], steps)
-        driver.wait_outputs(["pairbot"], topics=("action",))
-        served = {a.seq: a.action for a in fleet.outputs("pairbot", "action")}
-    finally:
-        fleet.close()
-        codes = stack.stop_all()
-    assert all(code == 0 for code in codes.values()), codes
+    steps = model.cfg.context_steps + 4  # past a full window, so pairs roll with it
+    sent, outputs = drive_stack(bundle_dir, tmp_path, "pairbot", steps, "action", seed=3)
+    served = {seq: a.action for seq, a in outputs.items()}
     policy = PactPolicy(model, heads=("policy",))
-    for scan in driver.sent["pairbot"]:
+    for scan in sent:
         want = policy.step(scan.ranges, applied=scan.action).action
         np.testing.assert_allclose(served[scan.seq], want, atol=1e-4, err_msg=f"seq {scan.seq}")
     assert not math.isclose(float(served[0][0]), float(served[steps - 1][0]))  # the actions are not constant
