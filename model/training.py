@@ -186,12 +186,14 @@ def variance_floor(tokens: torch.Tensor) -> torch.Tensor:
 
 
 def mapping_loss(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
-    """Mean binary cross-entropy of occupancy ``logits`` [N, S, S] against uint8 ``labels`` over
-    the known cells (``sim.localmap``); 0 when no cell is known."""
+    """Binary cross-entropy of occupancy ``logits`` [N, S, S] against uint8 ``labels``
+    (``sim.localmap``), unknown cells contributing nothing, averaged over every cell: a divisor
+    that does not depend on how many cells of a batch are known keeps data-parallel ranks (each
+    averaging its own batch, then DDP averaging them) equal to one process."""
     known = labels != LABEL_UNKNOWN
     target = (labels == LABEL_OCCUPIED).to(logits.dtype)
     bce = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
-    return (bce * known).sum() / known.sum().clamp(min=1)
+    return (bce * known).sum() / known.numel()
 
 
 def corrupt_actions(actions: torch.Tensor, noise: float, cfg: PactConfig) -> torch.Tensor:
