@@ -30,7 +30,7 @@ def shown(local_map: np.ndarray) -> np.ndarray:
     return np.where(known(labels), labels == LABEL_OCCUPIED, 0.5).astype(np.float32)
 
 
-def occupancy_percent(local_map: np.ndarray) -> np.ndarray:
+def occupancy_grid_values(local_map: np.ndarray) -> np.ndarray:
     """int16 labels as a ``nav_msgs/OccupancyGrid``'s values: 0 free, 100 occupied, -1 unknown."""
     labels = np.asarray(local_map)
     return np.where(known(labels), labels.astype(np.int16) * 100, -1).astype(np.int16)

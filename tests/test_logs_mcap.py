@@ -24,7 +24,7 @@ from clients.stack import endpoint
 from server.protocol import STAMP_SCAN_SENT
 from server.transport import LEARN_SUBSCRIBERS_S
 from sim.dataset import open_dataset
-from sim.labels import occupancy_percent
+from sim.labels import occupancy_grid_values
 
 
 def read_back(path) -> dict[str, list]:
@@ -66,7 +66,7 @@ def test_an_exported_episode_reads_back_as_ros2_messages_with_the_same_values(tm
         assert (info.width, info.height, info.resolution) == (64, 64, pytest.approx(15 / 64))
         assert (info.origin.position.x, info.origin.position.y) == (-7.5, -7.5)
         cells = np.asarray(grid.data, np.int8).reshape(info.height, info.width)
-        np.testing.assert_array_equal(cells, occupancy_percent(ep.local_map[t]).T)  # 0 free, 100 occupied, -1 unknown
+        np.testing.assert_array_equal(cells, occupancy_grid_values(ep.local_map[t]).T)  # 0, 100, -1 unknown
         assert set(np.unique(cells)) <= {-1, 0, 100}
 
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from clients.logs.mcaplog import McapLog
 from sim.dataset import open_dataset
-from sim.labels import occupancy_percent
+from sim.labels import occupancy_grid_values
 from sim.localmap import LOCAL_MAP_EXTENT_M
 from sim.sensor import BeamLayout
 
@@ -31,6 +31,6 @@ def export_episode(dataset: str | Path, episode: int | str, out: str | Path, sta
             x, y, yaw = (float(v) for v in ep.pose[t])
             log.pose(ns, x, y, yaw, speed=float(ep.speed[t]))
             if ep.local_map is not None:
-                log.local_map(ns, occupancy_percent(ep.local_map[t]), LOCAL_MAP_EXTENT_M)
+                log.local_map(ns, occupancy_grid_values(ep.local_map[t]), LOCAL_MAP_EXTENT_M)
             log.action(ns, float(ep.action[t, 0]), float(ep.speed[t]))
     return {"episode": name, "steps": len(ep), "out": str(out), "messages": dict(log.counts)}
