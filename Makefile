@@ -65,7 +65,9 @@ default-model: install $(OFFICES) data/office_200
 	$(BIN)/pact train joint --preset small $(TRAIN) --sectors 36 --mapping-decoder polar \
 	    --mapping-polar-bins 180 --steps 1500 --out runs/default_joint
 	$(BIN)/pact train finetune --task mapping --init runs/default_joint --freeze --mapping-reads-scan $(TRAIN) \
-	    --lr 1e-3 --steps 8000 --out runs/default --eval --eval-data data/office_200 --deployments 50 \
+	    --lr 1e-3 --steps 8000 --out runs/default_map
+	$(BIN)/pact train finetune --task odometry --init runs/default_map --freeze --odometry-registers-scans $(TRAIN) \
+	    --lr 1e-3 --steps 400 --out runs/default --eval --eval-data data/office_200 --deployments 50 \
 	    --publish model/default
 
 # Latency and capacity sweep over layers {3, 6, 12, 24} and robot counts, with the paper-style

@@ -120,7 +120,12 @@ def graph_specs(cfg: PactConfig) -> dict[str, GraphSpec]:
         GraphSpec("policy", (TensorSpec("state", (b, d)),), (TensorSpec("action", (b, a)),)),
         GraphSpec(
             "odometry",
-            (TensorSpec("prev_state", (b, d)), TensorSpec("prev_action", (b, d)), TensorSpec("state", (b, d))),
+            (
+                TensorSpec("prev_state", (b, d)),
+                TensorSpec("prev_action", (b, d)),
+                TensorSpec("state", (b, d)),
+                *odometry_scan_inputs(cfg),
+            ),
             (TensorSpec("pose_delta", (b, 3)),),
         ),
         GraphSpec(
@@ -136,6 +141,14 @@ def mapping_scan_input(cfg: PactConfig) -> tuple[TensorSpec, ...]:
     """A mapping head that reads the newest scan takes it, raw in the model's beam layout (REP 117
     inf and NaN kept), as its second input."""
     return (TensorSpec("scan", (BATCH, cfg.scan.num_beams)),) if cfg.mapping_reads_scan else ()
+
+
+def odometry_scan_inputs(cfg: PactConfig) -> tuple[TensorSpec, ...]:
+    """An odometry head that registers the scans takes scans t-1 and t, raw in the model's beam
+    layout, after its three embeddings."""
+    if not cfg.odometry_registers_scans:
+        return ()
+    return TensorSpec("prev_scan", (BATCH, cfg.scan.num_beams)), TensorSpec("scan", (BATCH, cfg.scan.num_beams))
 
 
 def trunk_spec(cfg: PactConfig) -> GraphSpec:

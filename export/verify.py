@@ -154,6 +154,16 @@ def random_scans(cfg: PactConfig, batch: int, rng: np.random.Generator) -> tuple
     return (random_observations(cfg, batch, rng),) if cfg.mapping_reads_scan else ()
 
 
+def random_scan_pairs(cfg: PactConfig, batch: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+    """A registering odometry graph's scans t-1 and t: ``batch`` random raw scans, each paired
+    with itself plus 1 cm of noise (two unrelated random scans have no registration to agree on:
+    a beam rounded the other way by float error would pick another match)."""
+    if not cfg.odometry_registers_scans:
+        return ()
+    scans = random_observations(cfg, batch, rng)
+    return scans, (scans + rng.normal(0.0, 0.01, scans.shape)).astype(np.float32)
+
+
 def random_tokenizer_inputs(cfg: PactConfig, batch: int, rng: np.random.Generator) -> np.ndarray:
     """``batch`` rows of what the tokenizer graph takes: random observations, or pairs of two
     unrelated random scans (motion no robot makes, which the graph must still get right)."""
@@ -181,6 +191,7 @@ def chained_inputs(model: PactModel, observations: np.ndarray, actions: np.ndarr
     k = model.cfg.context_steps
     batch = len(observations) - k + 1
     newest_scans = (observations[k - 1 :],) if model.cfg.mapping_reads_scan else ()  # each window's newest scan
+    scan_pairs = (observations[k - 2 : -1], observations[k - 1 :]) if model.cfg.odometry_registers_scans else ()
     observations = tokenizer_inputs(observations, model.cfg.pairs_scans)
     tokens = model.state_tokenizer(torch.from_numpy(observations)).numpy()
     windows = np.stack([tokens[i : i + k] for i in range(batch)])
@@ -196,7 +207,7 @@ def chained_inputs(model: PactModel, observations: np.ndarray, actions: np.ndarr
         "tokenizer": (observations[k - 1 :],),
         "trunk": trunk_args,
         "policy": (s_t,),
-        "odometry": (s_prev, a_prev, s_t),
+        "odometry": (s_prev, a_prev, s_t, *scan_pairs),
         "mapping": (s_t, *newest_scans),
     }
 
@@ -270,7 +281,7 @@ def random_inputs(cfg: PactConfig, batch: int, rng: np.random.Generator) -> dict
         "tokenizer": (random_tokenizer_inputs(cfg, batch, rng),),
         "trunk": trunk,
         "policy": (normal(batch, d),),
-        "odometry": (normal(batch, d), normal(batch, d), normal(batch, d)),
+        "odometry": (normal(batch, d), normal(batch, d), normal(batch, d), *random_scan_pairs(cfg, batch, rng)),
         "mapping": (normal(batch, d), *random_scans(cfg, batch, rng)),
     }
 

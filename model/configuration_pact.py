@@ -150,6 +150,10 @@ class PactConfig:
     # Typical size of one step's pose delta (dx m, dy m, dtheta rad) at 2.5 m/s and 13 Hz: the head
     # predicts in these units and multiplies back, so its output is in metres and radians.
     odometry_scale: tuple[float, float, float] = (0.2, 0.02, 0.1)
+    # lidar: the head also registers scan t onto scan t-1 itself (model/registration.py), starting
+    # from and anchored to its learned estimate, so its motion is what the scans say wherever they
+    # say it, at any rate and on any robot; the served head then takes both scans.
+    odometry_registers_scans: bool = False
     map_size: int = 64
     map_extent_m: float = 15.0
     # How the mapping head decodes X(s_t) into the map. "deconv": a linear layer and two transposed
@@ -279,6 +283,10 @@ class PactConfig:
             (
                 not self.mapping_reads_scan or (self.mapping_decoder == "polar" and self.observation == "lidar"),
                 "mapping_reads_scan needs the polar mapping decoder and lidar observations",
+            ),
+            (
+                not self.odometry_registers_scans or self.observation == "lidar",
+                "odometry_registers_scans needs lidar observations",
             ),
             (self.mapping_range_weight >= 0, f"mapping_range_weight must be >= 0, got {self.mapping_range_weight}"),
             (

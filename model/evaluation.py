@@ -149,7 +149,9 @@ def evaluate_episode(model: PactModel, ep: EpisodeArrays, ate_steps: int | None 
     else:
         action_err, action_base = np.abs(actions - ep.action[:n]).mean(-1), np.abs(ep.action[:n]).mean(-1)
     deltas = np.zeros((n, 3), dtype=np.float32)
-    deltas[1:] = model.heads["odometry"](out.prev_state[1:], out.prev_action[1:], out.state[1:]).numpy()
+    registers = model.heads["odometry"].reads_scan
+    pairs = (torch.from_numpy(ep.ranges[: n - 1]), torch.from_numpy(ep.ranges[1:n])) if registers else ()
+    deltas[1:] = model.heads["odometry"](out.prev_state[1:], out.prev_action[1:], out.state[1:], *pairs).numpy()
     poses = integrate_deltas(deltas, ep.pose[0])
     true = ep.pose[:n].astype(np.float64)
     k = model.cfg.context_steps

@@ -57,6 +57,7 @@ class PactPolicy:
         self._stream = StreamState(model.trunk) if self.streaming else None
         self._previous_scan: np.ndarray | None = None  # the scan-pair tokenizer's s_{t-1}
         self._newest_scan: torch.Tensor | None = None  # what a mapping head that reads the scan draws from
+        self._scan_before: torch.Tensor | None = None  # the step before's: a registering odometry head's scan t-1
 
     @classmethod
     def from_checkpoint(cls, run_dir: str | Path, **options) -> PactPolicy:
@@ -76,7 +77,7 @@ class PactPolicy:
         """Forget the context: the next step starts a new trajectory."""
         self._window.clear()
         self._actions.clear()
-        self._previous_scan = self._newest_scan = None
+        self._previous_scan = self._newest_scan = self._scan_before = None
         if self._stream is not None:
             self._stream = StreamState(self.model.trunk)
 
@@ -84,6 +85,7 @@ class PactPolicy:
     def observe(self, observation: np.ndarray, applied: float | int | np.ndarray | None = None) -> None:
         """Add a step to the window without reading the heads (a backlog nobody waits for)."""
         if self.model.cfg.observation == "lidar":
+            self._scan_before = self._newest_scan
             self._newest_scan = torch.as_tensor(np.asarray(observation, dtype=np.float32))
         if self._stream is not None:
             self._stream.observe(self._tokenize(observation), None if applied is None else self._action_input(applied))
@@ -122,7 +124,8 @@ class PactPolicy:
         action = heads["policy"](state)[0].numpy() if "policy" in self.heads else None
         pose = None
         if "odometry" in self.heads and len(prev_state):
-            pose = heads["odometry"](prev_state, prev_action, state)[0].numpy()
+            pair = (self._scan_before[None], self._newest_scan[None]) if heads["odometry"].reads_scan else ()
+            pose = heads["odometry"](prev_state, prev_action, state, *pair)[0].numpy()
         mapping = None
         if "mapping" in self.heads:
             scan = (self._newest_scan[None],) if heads["mapping"].reads_scan else ()

@@ -19,6 +19,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from model.configuration_pact import PactConfig
+from model.registration import ScanRegistration
 
 # ----------------------------------------------------------------------------------------------
 # State tokenizers: one observation -> one n_embd token.
@@ -537,16 +538,45 @@ class StateHead(nn.Module):
 
 class OdometryHead(nn.Module):
     """MLP [64, 32, 3] on (X(s_{t-1}), X(a_{t-1}), X(s_t)) -> (dx, dy, dtheta) of s_t in the
-    robot frame of s_{t-1}; integrating the deltas gives odometry."""
+    robot frame of s_{t-1}; integrating the deltas gives odometry.
+
+    With ``odometry_registers_scans`` that estimate is a prior: the head also takes scans t-1 and
+    t (model layout) and returns the pose that lays one on the other, pulled towards the prior with
+    a learned precision (``model.registration``). An MLP on embeddings learns its training data's
+    motion at its rate; a registration measures the motion in front of it."""
 
     def __init__(self, cfg: PactConfig):
         super().__init__()
         self.net = mlp([3 * cfg.n_embd, *cfg.odometry_hidden, 3])
         self.register_buffer("scale", torch.tensor(cfg.odometry_scale, dtype=torch.float32), persistent=False)
+        self.reads_scan = cfg.odometry_registers_scans
+        if self.reads_scan:
+            scan = cfg.scan
+            self.registration = ScanRegistration(scan.num_beams, scan.angle_min, scan.angle_increment, scan.range_min)
+            # log of the prior's precision (1/m^2, 1/m^2, 1/rad^2) against one matched point's
+            # squared metres: a few points' worth at the start, so the scans decide where they can.
+            self.log_precision = nn.Parameter(torch.full((3,), math.log(4.0)))
 
-    def forward(self, prev_state: torch.Tensor, prev_action: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
-        """Three [B, D] embeddings -> [B, 3] pose delta in metres and radians."""
+    def prior(self, prev_state: torch.Tensor, prev_action: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """Three [B, D] embeddings -> [B, 3] the MLP's pose delta in metres and radians."""
         return self.net(torch.cat([prev_state, prev_action, state], dim=-1)) * self.scale
+
+    def forward(
+        self,
+        prev_state: torch.Tensor,
+        prev_action: torch.Tensor,
+        state: torch.Tensor,
+        prev_scan: torch.Tensor | None = None,
+        scan: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Three [B, D] embeddings (and, registering, scans t-1 and t [B, num_beams]) -> [B, 3]
+        pose delta in metres and radians."""
+        prior = self.prior(prev_state, prev_action, state)
+        if not self.reads_scan:
+            return prior
+        if prev_scan is None or scan is None:
+            raise ValueError("this odometry head registers the scans: pass scans t-1 and t")
+        return self.registration(prev_scan, scan, prior, self.log_precision.exp())
 
 
 class MappingHead(nn.Module):

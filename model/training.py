@@ -113,6 +113,9 @@ class TrainSettings:
     # finetune --task mapping from a run whose mapping head does not read the scan: give it one that
     # does (the polar head's range MLP starts fresh, everything else is the run's; build_model)
     mapping_reads_scan: bool = False
+    # finetune --task odometry likewise: give the run's odometry head the scan registration (its MLP
+    # becomes the prior and stays; the prior's precision starts fresh)
+    odometry_registers_scans: bool = False
     steps: int = 2000
     batch_size: int = 32
     lr: float | None = None  # None: 6e-4 for pretrain/joint, 6e-5 for finetune (the paper's)
@@ -140,6 +143,8 @@ class TrainSettings:
             raise ValueError(f"finetune needs --task in {tuple(TASK_LOSS)}, got {self.task!r}")
         if self.mapping_reads_scan and not (self.mode == "finetune" and self.task == "mapping" and self.init):
             raise ValueError("--mapping-reads-scan on an --init run is a finetune of --task mapping")
+        if self.odometry_registers_scans and not (self.mode == "finetune" and self.task == "odometry" and self.init):
+            raise ValueError("--odometry-registers-scans on an --init run is a finetune of --task odometry")
         if self.steps < 1 or self.batch_size < 1:
             raise ValueError("steps and batch_size must be >= 1")
         if self.stream_prefix is not None and self.stream_prefix < 0:
@@ -256,9 +261,17 @@ class PactLosses(nn.Module):
             else:
                 out["state"] = F.mse_loss(pred, token_target(tokens[dynamics_rows][:, 1:])) + variance_floor(tokens)
         if "odometry" in self.terms:
-            scale = model.heads["odometry"].scale
-            pred = model.heads["odometry"](xs_d[:, :-1], xa_d[:, :-1], xs_d[:, 1:])
-            out["odometry"] = F.mse_loss(pred / scale, batch["delta"][dynamics_rows][:, 1:] / scale)
+            head = model.heads["odometry"]
+            target = batch["delta"][dynamics_rows][:, 1:] / head.scale
+            prior = head.prior(xs_d[:, :-1], xa_d[:, :-1], xs_d[:, 1:])
+            out["odometry"] = F.mse_loss(prior / head.scale, target)
+            if head.reads_scan:  # the prior fits the motion, the registration's output trains its precision
+                moved = scans[dynamics_rows]
+                registered = head.registration(
+                    moved[:, :-1].flatten(0, 1), moved[:, 1:].flatten(0, 1), prior.flatten(0, 1), head.log_precision.exp()
+                )
+                out["odometry_registered"] = F.mse_loss(registered.view_as(prior) / head.scale, target)
+                out["odometry"] = out["odometry"] + out["odometry_registered"]
         if "mapping" in self.terms and "local_map" in batch:
             labels = batch["local_map"]  # uint8 [B, M, 64, 64]
             head, x = model.heads["mapping"], xs[:, -labels.shape[1] :].flatten(0, 1)
@@ -423,6 +436,8 @@ def build_model(settings: TrainSettings, cfg: PactConfig | None) -> PactModel:
         model, _ = load_checkpoint(settings.init)
         if settings.mapping_reads_scan and not model.cfg.mapping_reads_scan:
             model = with_scan_reading_mapping_head(model)
+        if settings.odometry_registers_scans and not model.cfg.odometry_registers_scans:
+            model = with_changed_config(model, "heads.odometry.log_precision", odometry_registers_scans=True)
         if model.cfg.action == "continuous" and model.cfg.action_dim != len(actions):
             raise DatasetError(
                 f"{settings.init} acts with {model.cfg.action_dim} value(s) per step; {settings.data}'s robot is "
@@ -439,8 +454,13 @@ def with_scan_reading_mapping_head(model: PactModel) -> PactModel:
     model's but the head's range MLP, whose input grows by the scan's bins and which starts fresh."""
     if model.cfg.mapping_decoder != "polar":
         raise ConfigError(f"--mapping-reads-scan needs a polar mapping head; this run's is {model.cfg.mapping_decoder}")
-    new = PactModel(model.cfg.replace(mapping_reads_scan=True))
-    fresh = "heads.mapping.ranges."
+    return with_changed_config(model, "heads.mapping.ranges.", mapping_reads_scan=True)
+
+
+def with_changed_config(model: PactModel, fresh: str, **changes: Any) -> PactModel:
+    """``model`` rebuilt with its config's ``changes``, every weight kept but those whose names
+    start with ``fresh`` (new or reshaped by the change), which start from their init."""
+    new = PactModel(model.cfg.replace(**changes))
     kept = {k: v for k, v in model.state_dict().items() if not k.startswith(fresh)}
     missing, unexpected = new.load_state_dict(kept, strict=False)
     assert not unexpected and all(k.startswith(fresh) for k in missing), (missing, unexpected)

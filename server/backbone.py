@@ -136,7 +136,9 @@ class BackboneCore:
         # Any served scanner's beams, resampled onto the ones the model was trained on (nearest beam).
         self.model_layout = cfg.scan.layout() if cfg.observation == "lidar" else None
         self.pairs_scans = cfg.pairs_scans  # the tokenizer reads (s_{t-1}, s_t): each robot's previous scan is kept
-        self.sends_scan = cfg.mapping_reads_scan  # the mapping head draws from the newest scan: it rides along
+        # the mapping head draws from the newest scan, the odometry head registers each step's on the one
+        # before: the scans of the steps an embedding covers ride along with it
+        self.sends_scan = cfg.mapping_reads_scan or cfg.odometry_registers_scans
         # A streaming trunk (cfg.trunk == "streaming") keeps a cache per robot instead of a window
         # (server/stream.py); everything else here is the same for both.
         self.streaming = cfg.trunk == "streaming"
@@ -308,6 +310,9 @@ class BackboneCore:
                     continue
                 for ps in scans:
                     window.push(ps.scan.seq, tokens[i], ps.action)
+                    if self.sends_scan:
+                        raw = ps.observation[-1] if self.pairs_scans else ps.observation
+                        window.remember_scan(ps.scan.seq, np.asarray(raw, np.float32), self.K + 1)
                     i += 1
                 previous = self.ready.get(robot)
                 self.ready[robot] = Ready(
@@ -333,6 +338,7 @@ class BackboneCore:
             state_tokens = np.stack([w.tokens for w in windows])
             actions = np.stack([w.actions for w in windows])
             held = [(w.length, list(w.seqs), w.session, w.dropped, w.origin_pose) for w in windows]
+            scans = [dict(w.recent_scans) for w in windows]
         start_ns = p.now_ns()
         embeddings = self.bundle.trunk(state_tokens, actions)
         trunk_ns = p.now_ns()
@@ -347,6 +353,7 @@ class BackboneCore:
                     robot,
                     r,
                     (start_ns, trunk_ns, len(robots)),
+                    scans[b],
                     session=session,
                     first_step=first,
                     seqs=seqs[first : t + 1],
@@ -367,6 +374,7 @@ class BackboneCore:
             robots = list(self.ready)[: self.config.max_batch]
             ready = [self.ready.pop(r) for r in robots]
             works = [self.windows[r].take() for r in robots]
+            scans = [dict(self.windows[r].recent_scans) for r in robots]
         if not robots:
             return []
         outs = stream.run_streams(self.bundle.trunk, works)
@@ -377,13 +385,14 @@ class BackboneCore:
         self.batches += len({w.new_steps for w in works})  # one call per count of new steps
         self.batched_robots += len(robots)
         embeddings = []
-        for robot, r, work, result in zip(robots, ready, works, outs, strict=True):
+        for robot, r, work, result, held in zip(robots, ready, works, outs, scans, strict=True):
             first, seqs, states, actions = stream.embedding_steps(work, result)
             embeddings.append(
                 self._embedding(
                     robot,
                     r,
                     (result.start_ns, result.end_ns, result.batch_size),
+                    held,
                     session=work.session,
                     first_step=first,
                     seqs=seqs,
@@ -396,9 +405,12 @@ class BackboneCore:
             )
         return embeddings
 
-    def _embedding(self, robot: str, r: Ready, call: tuple[int, int, int], **steps: Any) -> p.Embedding:
+    def _embedding(
+        self, robot: str, r: Ready, call: tuple[int, int, int], scans: dict[int, np.ndarray], **steps: Any
+    ) -> p.Embedding:
         """The message for one robot's trunk output: ``call`` is (start, end, robots) of the
-        trunk call, ``steps`` the Embedding fields that say which steps it covers."""
+        trunk call, ``scans`` the window's remembered scans by seq (``RobotSequence.remember_scan``),
+        ``steps`` the Embedding fields that say which steps it covers."""
         start_ns, trunk_ns, batch_size = call
         scan = r.newest.scan
         stamps = {
@@ -416,13 +428,16 @@ class BackboneCore:
             batch_size=batch_size,
             stamps=stamps,
             trunk=self.trunk,
-            scan=self._scan_sent(r.newest.observation[-1] if self.pairs_scans else r.newest.observation),
+            scans=self._scans_sent(scans, steps["seqs"]),
             **steps,
         )
 
-    def _scan_sent(self, scan: np.ndarray) -> np.ndarray | None:
-        """The newest scan [num_beams] (model layout) where the mapping head reads it, else None."""
-        return np.asarray(scan, np.float32) if self.sends_scan else None
+    def _scans_sent(self, held: dict[int, np.ndarray], seqs: list[int]) -> np.ndarray | None:
+        """The covered steps' scans [len(seqs), num_beams] (model layout) where a head reads them;
+        None otherwise, or when the window was reset while the trunk ran (its steps are void)."""
+        if not self.sends_scan or any(seq not in held for seq in seqs):
+            return None
+        return np.stack([held[seq] for seq in seqs])
 
     # -- /predict ------------------------------------------------------------------------------
 
@@ -444,7 +459,7 @@ class BackboneCore:
             states=states,
             actions=actions,
             trunk=self.trunk,
-            scan=self._scan_sent(observations[-1]) if self.observation == "lidar" else None,
+            scans=np.asarray(observations, np.float32) if self.sends_scan else None,
         )
 
     def _whole_window(self, state_tokens: np.ndarray, applied: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -171,21 +171,31 @@ class HeadCore:
 
     @property
     def reads_scan(self) -> bool:
-        """A mapping graph that takes the newest scan beside X(s_t) (its second input)."""
-        return self.kind == "mapping" and len(self.graph.spec.inputs) == 2
+        """A graph that takes scans beside the embeddings: a mapping head the newest (its second
+        input), an odometry head scans t-1 and t (its fourth and fifth)."""
+        return len(self.graph.spec.inputs) == {"mapping": 2, "odometry": 5}.get(self.kind)
 
     def _scans(self, embeddings: list[p.Embedding]) -> tuple[np.ndarray, ...]:
         """The newest scans, where the graph reads them."""
         if not self.reads_scan:
             return ()
-        if any(e.scan is None for e in embeddings):
+        if any(e.scans is None for e in embeddings):
             raise p.ProtocolError(p.MISSING_SCAN, "this mapping head reads the scan; the embedding carries none")
-        return (np.stack([e.scan for e in embeddings]),)
+        return (np.stack([e.scans[-1] for e in embeddings]),)
 
     def _common(self, e: p.Embedding, recv_ns: int, done_ns: int) -> dict[str, Any]:
         stamps = {**e.stamps, p.head_stamp(self.kind, "recv"): recv_ns, p.head_stamp(self.kind, "done"): done_ns}
         return {"robot": e.robot, "seq": e.seq, "stamp_ns": e.stamp_ns, "replica": self.replica, "stamps": stamps,
                 "trunk": e.trunk, "backbone": e.backbone}  # fmt: skip
+
+    def _scan_pairs(self, embeddings: list[p.Embedding], pairs: list[tuple[int, int]]) -> tuple[np.ndarray, ...]:
+        """Scans t-1 and t of each (message, newer state) pair, where the graph registers them."""
+        if not self.reads_scan:
+            return ()
+        if any(embeddings[m].scans is None for m, _ in pairs):
+            raise p.ProtocolError(p.MISSING_SCAN, "this odometry head registers the scans; the embedding carries none")
+        previous = np.stack([embeddings[m].scans[i - 1] for m, i in pairs])
+        return previous, np.stack([embeddings[m].scans[i] for m, i in pairs])
 
     def _odometry(self, embeddings: list[p.Embedding], recv_ns: list[int]) -> list[p.HeadOutput]:
         # Only the steps this replica has not integrated yet (a duplicate message adds nothing).
@@ -209,7 +219,7 @@ class HeadCore:
             prev = np.stack([embeddings[m].states[i - 1] for m, i in pairs])
             prev_action = np.stack([embeddings[m].actions[i - 1] for m, i in pairs])
             state = np.stack([embeddings[m].states[i] for m, i in pairs])
-            deltas = self.call(prev, prev_action, state)
+            deltas = self.call(prev, prev_action, state, *self._scan_pairs(embeddings, pairs))
         done = p.now_ns()
         by_message: dict[int, list[np.ndarray]] = {}
         for (m, _), delta in zip(pairs, deltas, strict=True):
@@ -485,11 +495,11 @@ def handle_items(
 def with_scans(
     embeddings: list[p.Embedding], served: dict[str, ServedKind], rejected: Counter[str]
 ) -> list[p.Embedding]:
-    """The embeddings a mapping head that reads the scan can draw (all, for any other head): one
-    without its scan is counted as ``missing_scan`` and never computed."""
+    """The embeddings the heads that read scans can draw (all, where no head does): one without
+    its scans is counted as ``missing_scan`` and never computed."""
     if not any(kind.core.reads_scan for kind in served.values()):
         return embeddings
-    kept = [e for e in embeddings if e.scan is not None]
+    kept = [e for e in embeddings if e.scans is not None]
     if len(kept) < len(embeddings):
         rejected[p.MISSING_SCAN] += len(embeddings) - len(kept)
     return kept

@@ -44,6 +44,8 @@ class RobotSequence:
     epoch: int = 0  # counts resets, so tokens of scans admitted before one are not pushed after it
     origin_pose: tuple[float, float, float] | None = None  # set by a reset scan, for odometry
     previous_scan: np.ndarray | None = None  # a scan-pair tokenizer's s_{t-1}: the last scan admitted
+    # (seq, scan) of the newest steps pushed, where the heads read the scans themselves
+    recent_scans: list[tuple[int, np.ndarray]] = field(default_factory=list)
 
     def _forget(self) -> None:
         """Drop the held steps (a reset); the subclass's part of ``reset``."""
@@ -54,6 +56,7 @@ class RobotSequence:
         self.origin_pose = origin_pose
         self.last_seq = None
         self.previous_scan = None
+        self.recent_scans.clear()
         self.session = 0
         self.epoch += 1
         self._forget()
@@ -79,6 +82,13 @@ class RobotSequence:
         self.last_seq = seq
         self.last_seen_ns = now_ns()
         return restarted
+
+    def remember_scan(self, seq: int, scan: np.ndarray, keep: int) -> None:
+        """Keep step ``seq``'s scan beside its token (the newest ``keep`` of them): an embedding
+        carries the scans of the steps it covers to heads that read them."""
+        self.recent_scans.append((seq, scan))
+        del self.recent_scans[:-keep]
+
 
 
 @dataclass

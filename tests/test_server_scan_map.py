@@ -53,15 +53,15 @@ def test_the_backbone_sends_the_newest_scan_and_the_head_needs_it(model, bundle_
     for scan in scans:
         core.add_scan("a", p.encode_scan(scan), 0)
         (embedding,) = core.step(0)
-        np.testing.assert_array_equal(embedding.scan, scan.ranges)
+        np.testing.assert_array_equal(embedding.scans[-1], scan.ranges)
     (sent,) = p.decode_embedding_batch(p.encode_embedding_batch([embedding]))
-    np.testing.assert_array_equal(sent.scan, scans[-1].ranges)
+    np.testing.assert_array_equal(sent.scans, [s.ranges for s in scans[-2:]])  # one per state it covers
     head = HeadCore("mapping", bundle.heads["mapping"], "m")
     with torch.no_grad():
-        state, scan = torch.tensor(sent.states[-1:]), torch.tensor(sent.scan[None])
+        state, scan = torch.tensor(sent.states[-1:]), torch.tensor(sent.scans[-1:])
         want = model.heads["mapping"](state, scan).numpy()
     np.testing.assert_array_equal(head.run([sent], [0])[0].occupancy, occupancy_percent(want[0]))
-    sent.scan = None  # a backbone that sends no scan (another bundle): refused with a reason, not guessed
+    sent.scans = None  # a backbone that sends no scan (another bundle): refused with a reason, not guessed
     with pytest.raises(p.ProtocolError, match="reads the scan"):
         head.run([sent], [0])
 

@@ -56,6 +56,7 @@ CONFIG_FIELD = {
     "mapping_range_weight": "mapping_range_weight",
     "mapping_polar_bins": "mapping_polar_bins",
     "mapping_reads_scan": "mapping_reads_scan",
+    "odometry_registers_scans": "odometry_registers_scans",
 }
 # The TrainSettings fields every training command sets from its options of the same name.
 LOOP_FIELDS = ("steps", "batch_size", "lr", "seed", "workers", "ckpt_every", "log_every", "max_episodes", "resume",
@@ -223,6 +224,15 @@ def training_options(mode: str) -> list[inspect.Parameter]:
             "--mapping-reads-scan",
             help="polar mapping head: also read the newest scan itself (served: the scan rides with the embedding)"
             + ("; with --init RUN and --task mapping, RUN's head gets a fresh range MLP that does" if finetune else ""),
+        ),
+        _option(
+            "odometry_registers_scans",
+            bool,
+            False,
+            "--odometry-registers-scans",
+            help="odometry head: also register scan t onto scan t-1 itself, from its learned estimate "
+            "(served: both scans ride with the embedding)"
+            + ("; with --init RUN and --task odometry, RUN's head gets the registration" if finetune else ""),
         ),
     ]
     if not finetune:

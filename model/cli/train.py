@@ -127,6 +127,8 @@ def register(app: typer.Typer) -> None:
         given = {opt.name: o[opt.name] != "small" if opt.name == "preset_name" else o[opt.name] for opt in architecture}
         if o["task"] == "mapping":  # a new head on the run's backbone: see TrainSettings.mapping_reads_scan
             given["mapping_reads_scan"] = scratch and given["mapping_reads_scan"]
+        if o["task"] == "odometry":  # likewise: TrainSettings.odometry_registers_scans
+            given["odometry_registers_scans"] = scratch and given["odometry_registers_scans"]
         ignored = [option_flag(opt) for opt in architecture if given[opt.name] not in (None, False)]
         if ignored and not scratch:
             typer.echo(
@@ -136,6 +138,7 @@ def register(app: typer.Typer) -> None:
         settings = _settings(
             "finetune", o, task=o["task"], freeze=o["freeze"], init=None if scratch else o["init"],
             mapping_reads_scan=bool(o["mapping_reads_scan"]) and not scratch,
+            odometry_registers_scans=bool(o["odometry_registers_scans"]) and not scratch,
         )  # fmt: skip
         _run(settings, _model_config(o) if scratch else None, o)
 

@@ -22,7 +22,7 @@ from server.protocol.keys import check_robot_id
 
 # The rejection code of an embedding whose trunk is not the head's (counted, never computed).
 TRUNK_MISMATCH = "trunk_mismatch"
-# ... and of one without the scan that the head's mapping graph reads (``Embedding.scan``).
+# ... and of one without the scans that the head's graph reads (``Embedding.scans``).
 MISSING_SCAN = "missing_scan"
 
 
@@ -44,8 +44,9 @@ class Embedding:
     ``backbone`` is the instance id of the backbone that sent it ("" in a /predict answer):
     with several backbones, which one serves the robot. ``trunk`` names the tokenizer and trunk
     that computed it (``export.bundle.trunk_id``): a head computes only on its own bundle's.
-    ``scan`` is the newest step's scan in the model's beam layout, sent only by a backbone whose
-    bundle's mapping head reads the scan itself (``mapping_reads_scan``); None otherwise.
+    ``scans`` are the covered steps' scans in the model's beam layout, one per state, sent only by
+    a backbone whose bundle's heads read them (``mapping_reads_scan``: the newest;
+    ``odometry_registers_scans``: each with the one before); None otherwise.
     """
 
     robot: str
@@ -63,7 +64,7 @@ class Embedding:
     origin_pose: tuple[float, float, float] | None = None
     backbone: str = ""
     trunk: str = ""
-    scan: np.ndarray | None = None  # [num_beams] float32
+    scans: np.ndarray | None = None  # [m, num_beams] float32
 
     @property
     def step(self) -> int:
@@ -127,29 +128,35 @@ def _dim(m: dict[str, Any], what: str) -> int:
     return dim
 
 
-def _scan_fields(scans: list[np.ndarray | None], what: str) -> dict[str, Any]:
-    """The messages' scans as one float32 block ``scans`` [n, beams] (all or none have one)."""
+def _scan_fields(embeddings: list[Embedding], what: str) -> dict[str, Any]:
+    """The messages' scans as one float32 block ``scans`` [states, beams], aligned with the
+    states block (all messages or none carry them)."""
+    scans = [e.scans for e in embeddings]
     if all(s is None for s in scans):
         return {}
     if any(s is None for s in scans):
-        raise ValueError(f"{what}: some embeddings carry a scan and some do not")
-    block = np.stack(scans)
+        raise ValueError(f"{what}: some embeddings carry scans and some do not")
+    block = np.concatenate(scans)
+    if len(block) != sum(len(e.states) for e in embeddings):
+        raise ValueError(f"{what}: {len(block)} scans for {sum(len(e.states) for e in embeddings)} states")
     return {"scan_beams": int(block.shape[1]), "scans": f32_bytes(block)}
 
 
-def _scans(m: dict[str, Any], n: int, what: str) -> np.ndarray | list[None]:
-    """The ``scans`` block of ``n`` messages, or n Nones where the message has none."""
+def _scans(m: dict[str, Any], counts: list[int], what: str) -> list[np.ndarray | None]:
+    """Each message's scans [count, beams] from the ``scans`` block, or Nones where there is none."""
     if "scans" not in m:
-        return [None] * n
+        return [None] * len(counts)
     beams = get_field(m, "scan_beams", int, what)
     if beams < 1:
         raise ProtocolError("bad_shape", f"{what} needs scan_beams >= 1, got {beams}")
-    return f32_array(m, "scans", (n, beams), what)
+    block = f32_array(m, "scans", (sum(counts), beams), what)
+    ends = np.cumsum(counts)
+    return [block[end - n : end] for n, end in zip(counts, ends, strict=True)]
 
 
 def encode_embedding(e: Embedding) -> bytes:
     arrays = {"dim": int(e.states.shape[1]), "states": f32_bytes(e.states), "actions": f32_bytes(e.actions)}
-    return pack({**_header(e), **arrays, **_scan_fields([e.scan], "embedding")})
+    return pack({**_header(e), **arrays, **_scan_fields([e], "embedding")})
 
 
 def decode_embedding(payload: bytes) -> Embedding:
@@ -159,7 +166,7 @@ def decode_embedding(payload: bytes) -> Embedding:
     states = f32_array(m, "states", (num_states, dim), what)
     actions = f32_array(m, "actions", (num_states - 1, dim), what)
     e = _from_header(m, states, actions, what)
-    e.scan = _scans(m, 1, what)[0]
+    e.scans = _scans(m, [num_states], what)[0]
     return e
 
 
@@ -174,7 +181,7 @@ def encode_embedding_batch(embeddings: list[Embedding]) -> bytes:
             "dim": dim,
             "states": f32_bytes(np.concatenate([e.states for e in embeddings])),
             "actions": f32_bytes(np.concatenate([e.actions for e in embeddings]).reshape(-1, dim)),
-            **_scan_fields([e.scan for e in embeddings], "embedding batch"),
+            **_scan_fields(embeddings, "embedding batch"),
         }
     )
 
@@ -189,11 +196,11 @@ def decode_embedding_batch(payload: bytes) -> list[Embedding]:
     counts = [_num_states(h, what) for h in headers]
     states = f32_array(m, "states", (sum(counts), dim), what)
     actions = f32_array(m, "actions", (sum(counts) - len(counts), dim), what)
-    scans = _scans(m, len(headers), what)
+    scans = _scans(m, counts, what)
     out, s, a = [], 0, 0
     for h, n, scan in zip(headers, counts, scans, strict=True):
         out.append(_from_header(h, states[s : s + n], actions[a : a + n - 1], what))
-        out[-1].scan = scan
+        out[-1].scans = scan
         check_robot_id(out[-1].robot)  # it names the keys a head publishes this robot's outputs on
         s, a = s + n, a + n - 1
     return out
