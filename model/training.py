@@ -268,7 +268,10 @@ class PactLosses(nn.Module):
             if head.reads_scan:  # the prior fits the motion, the registration's output trains its precision
                 moved = scans[dynamics_rows]
                 registered = head.registration(
-                    moved[:, :-1].flatten(0, 1), moved[:, 1:].flatten(0, 1), prior.flatten(0, 1), head.log_precision.exp()
+                    moved[:, :-1].flatten(0, 1),
+                    moved[:, 1:].flatten(0, 1),
+                    prior.flatten(0, 1),
+                    head.log_precision.exp(),
                 )
                 out["odometry_registered"] = F.mse_loss(registered.view_as(prior) / head.scale, target)
                 out["odometry"] = out["odometry"] + out["odometry_registered"]

@@ -90,7 +90,6 @@ class RobotSequence:
         del self.recent_scans[:-keep]
 
 
-
 @dataclass
 class RobotWindow(RobotSequence):
     """The last K state tokens and actions of one robot, plus its counters."""
