@@ -25,6 +25,8 @@ def beats_baselines(
     m: dict, ate_factor: float, closed_loop_factor: float, action_factor: float, observed_map_factor: float
 ) -> None:
     assert m["ate_m"] < ate_factor * m["ate_zero_motion_m"], (m["ate_m"], m["ate_zero_motion_m"])
+    # the odometry head registers the scans: under ICP on the same scans
+    assert m["ate_m"] < m["ate_icp_m"], (m["ate_m"], m["ate_icp_m"])
     assert m["map_mse"] < m["map_mse_mean_map"], (m["map_mse"], m["map_mse_mean_map"])
     observed, mean_map = m["map_mse_observed"], m["map_mse_observed_mean_map"]
     assert observed < observed_map_factor * mean_map, (observed, mean_map)
@@ -39,13 +41,14 @@ def test_checked_in_metrics_beat_the_baselines():
     metrics = json.loads((DEFAULT / "metrics.json").read_text())
     m = metrics["eval"]
     assert m["trajectories"] >= 30 and m["closed_loop"]["deployments"] >= 20
-    # The backbone and the other heads come from a joint run; the mapping head was then finetuned on
-    # that frozen backbone (docs/model.md, "The default model").
-    settings = metrics["settings"]
-    assert (settings["mode"], settings["task"], settings["freeze"]) == ("finetune", "mapping", True)
+    # The backbone and the other heads come from a joint run; the mapping head, then the odometry head
+    # (given the scan registration) were finetuned on that frozen backbone (docs/model.md, "The default model").
+    settings, before = metrics["settings"], metrics["init_run"]["settings"]
+    assert (settings["mode"], settings["task"], settings["freeze"]) == ("finetune", "odometry", True)
+    assert settings["odometry_registers_scans"] and (before["task"], before["freeze"]) == ("mapping", True)
     assert settings["data"] == "data/office_dart_200"
     assert m["data"] == "data/office_200"  # held out: clean expert episodes the training never saw
-    # measured: ATE 0.028 x zero motion, 46x the metres of driving straight, action MAE 1.00 x steering 0,
+    # measured: ATE 0.0027 x zero motion and 0.17 x ICP's, 46x the metres of driving straight, action MAE 1.00 x steering 0,
     # observed-cell map MSE 0.52 x the mean map's and 0.89 x the scan lookup's
     beats_baselines(m, ate_factor=0.05, closed_loop_factor=10.0, action_factor=1.2, observed_map_factor=0.9)
 
