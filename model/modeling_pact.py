@@ -554,8 +554,10 @@ class OdometryHead(nn.Module):
             scan = cfg.scan
             self.registration = ScanRegistration(scan.num_beams, scan.angle_min, scan.angle_increment, scan.range_min)
             # log of the prior's precision (1/m^2, 1/m^2, 1/rad^2) against one matched point's
-            # squared metres: a few points' worth at the start, so the scans decide where they can.
-            self.log_precision = nn.Parameter(torch.full((3,), math.log(4.0)))
+            # squared metres: a few hundredths of a point's worth at the start, so the scans decide
+            # wherever they constrain the motion at all (4 points' worth biased every rate but the
+            # prior's own; docs/journal/model.md).
+            self.log_precision = nn.Parameter(torch.full((3,), math.log(0.03)))
 
     def prior(self, prev_state: torch.Tensor, prev_action: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         """Three [B, D] embeddings -> [B, 3] the MLP's pose delta in metres and radians."""

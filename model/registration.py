@@ -42,6 +42,7 @@ class RegistrationSettings:
     min_match_m: float = 0.1
     shrink: float = 0.8
     gap_m: float = 0.3
+    normal_span: int = 1
     cutoff_m: float = 30.0
     search_rad: float = math.radians(30)
     search_step_beams: int = 2
@@ -111,18 +112,19 @@ class ScanRegistration(torch.nn.Module):
     def surface(self, ranges: torch.Tensor):
         """Scan t-1 -> its points [B, N, 2], unit normals [B, N, 2] and [B, N] usable."""
         points, valid = scan_points(ranges, self.angles, self.range_min, self.settings.cutoff_m)
+        k = self.settings.normal_span
         if self.full_circle:
-            after, before = points.roll(-1, 1), points.roll(1, 1)
-            valid_after, valid_before = valid.roll(-1, 1), valid.roll(1, 1)
-        else:  # the edge beams have one neighbour: never usable
-            after = torch.cat([points[:, 1:], points[:, -1:]], 1)
-            before = torch.cat([points[:, :1], points[:, :-1]], 1)
-            edge = torch.ones_like(valid[:, :1]) & False
-            valid_after = torch.cat([valid[:, 1:], edge], 1)
-            valid_before = torch.cat([edge, valid[:, :-1]], 1)
+            after, before = points.roll(-k, 1), points.roll(k, 1)
+            valid_after, valid_before = valid.roll(-k, 1), valid.roll(k, 1)
+        else:  # the edge beams lack a neighbour on one side: never usable
+            after = torch.cat([points[:, k:], points[:, -k:]], 1)
+            before = torch.cat([points[:, :k], points[:, :-k]], 1)
+            edge = torch.zeros_like(valid[:, :k])
+            valid_after = torch.cat([valid[:, k:], edge], 1)
+            valid_before = torch.cat([edge, valid[:, :-k]], 1)
         tangent = after - before
         length = torch.sqrt((tangent * tangent).sum(-1))
-        usable = valid & valid_after & valid_before & (length < 2 * self.settings.gap_m) & (length > 1e-6)
+        usable = valid & valid_after & valid_before & (length < 2 * k * self.settings.gap_m) & (length > 1e-6)
         normal = torch.stack([-tangent[..., 1], tangent[..., 0]], -1) / length.clamp(min=1e-6).unsqueeze(-1)
         return points, normal, usable
 
