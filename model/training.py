@@ -265,15 +265,18 @@ class PactLosses(nn.Module):
             target = batch["delta"][dynamics_rows][:, 1:] / head.scale
             prior = head.prior(xs_d[:, :-1], xa_d[:, :-1], xs_d[:, 1:])
             out["odometry"] = F.mse_loss(prior / head.scale, target)
-            if head.reads_scan:  # the prior fits the motion, the registration's output trains its precision
+            if head.reads_scan:
+                # The MLP fits the motion (above); the registered pose trains only the prior's precision,
+                # under a Huber loss: on a log where a match fails by metres, a squared error of that
+                # would swamp every other gradient through the norm clip.
                 moved = scans[dynamics_rows]
                 registered = head.registration(
                     moved[:, :-1].flatten(0, 1),
                     moved[:, 1:].flatten(0, 1),
-                    prior.flatten(0, 1),
+                    prior.detach().flatten(0, 1),
                     head.log_precision.exp(),
                 )
-                out["odometry_registered"] = F.mse_loss(registered.view_as(prior) / head.scale, target)
+                out["odometry_registered"] = F.smooth_l1_loss(registered.view_as(prior) / head.scale, target)
                 out["odometry"] = out["odometry"] + out["odometry_registered"]
         if "mapping" in self.terms and "local_map" in batch:
             labels = batch["local_map"]  # uint8 [B, M, 64, 64]
