@@ -71,7 +71,12 @@ def score(run: Path, data: Path, splits: tuple[str, ...]) -> dict:
     _, _, results = heldout_open_loop(model, str(data), splits, TRAJECTORY_STEPS, None, icp=True)
     items = per_trajectory(results)
     model_ate, still, icp = (np.asarray(items[k]) for k in ("ate_m", "ate_zero_motion_m", "ate_icp_m"))
-    out = {"trajectories": len(model_ate), "ate_m": model_ate.mean(), "zero_motion_m": still.mean(), "icp_m": icp.mean()}
+    out = {
+        "trajectories": len(model_ate),
+        "ate_m": model_ate.mean(),
+        "zero_motion_m": still.mean(),
+        "icp_m": icp.mean(),
+    }
     for name, reference in (("minus_zero_motion", still), ("minus_twice_icp", 2 * icp)):
         interval = paired_bootstrap(reference, model_ate)
         out[name] = [interval.diff, interval.low, interval.high, interval.verdict("lower")]

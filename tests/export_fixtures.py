@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import shutil
+from pathlib import Path
 
 import pytest
 import torch
@@ -49,3 +51,12 @@ def variant_bundle(tmp_path_factory):
 
     path = tmp_path_factory.mktemp("variants") / "bundle"
     return export_bundle(small_model(), path, int8=True, bf16=HAS_CXX, verify=False)
+
+
+def graph_inputs_and_recorded_parity(bundle_dir: Path, graph: str) -> list[tuple[str, list]]:
+    """``graph``'s (input name, shape) pairs from the bundle's manifest, after asserting that its
+    parity check ran on recorded inputs and held to 1e-3."""
+    manifest = json.loads((bundle_dir / "manifest.json").read_text())
+    cases = [c for c in manifest["verification"]["cases"] if c["graph"] == graph]
+    assert {c["inputs"] for c in cases} >= {"recorded"} and all(c["max_abs_diff"] < 1e-3 for c in cases)
+    return [(i["name"], i["shape"]) for i in manifest["graphs"][graph]["inputs"]]

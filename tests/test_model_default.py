@@ -48,8 +48,8 @@ def test_checked_in_metrics_beat_the_baselines():
     assert settings["odometry_registers_scans"] and (before["task"], before["freeze"]) == ("mapping", True)
     assert settings["data"] == "data/office_dart_200"
     assert m["data"] == "data/office_200"  # held out: clean expert episodes the training never saw
-    # measured: ATE 0.0027 x zero motion and 0.17 x ICP's, 46x the metres of driving straight, action MAE 1.00 x steering 0,
-    # observed-cell map MSE 0.52 x the mean map's and 0.89 x the scan lookup's
+    # measured: ATE 0.0009 x zero motion and 0.055 x ICP's, 46x the metres of driving straight, action MAE
+    # 1.00 x steering 0, observed-cell map MSE 0.52 x the mean map's and 0.89 x the scan lookup's
     beats_baselines(m, ate_factor=0.05, closed_loop_factor=10.0, action_factor=1.2, observed_map_factor=0.9)
 
 

@@ -186,6 +186,31 @@ def test_a_mapping_head_that_reads_the_scan_fits_the_scan_at_once_and_a_finetune
         TrainSettings("finetune", "d", "o", task="odometry", init=str(pre), mapping_reads_scan=True).validate()
 
 
+def test_a_registering_odometry_head_beats_its_prior_at_once_and_a_finetune_gives_a_run_one(dataset, tmp_path):
+    """Registering the scans, an untrained odometry head's pose is already near the recorded
+    motion (its prior is noise); its loss trains the prior and the precision; finetuning an
+    --init run with odometry_registers_scans keeps every weight and adds the precision."""
+    torch.manual_seed(0)
+    batch = _batch(dataset, 4, n=8)
+    losses = PactLosses(PactModel(tiny_config(odometry_registers_scans=True)), ("odometry",))
+    with torch.no_grad():
+        out = losses(batch)
+    assert out["odometry_registered"] < 0.1 * (out["odometry"] - out["odometry_registered"]), out
+    first, last = fit_one_batch(losses, batch, 20)
+    assert last["odometry"] < first["odometry"], (first, last)
+
+    common = dict(batch_size=8, workers=0, log_every=1, ckpt_every=100)
+    pre = train(TrainSettings("joint", str(dataset), str(tmp_path / "joint"), steps=2, **common), tiny_config())
+    ft = train(TrainSettings("finetune", str(dataset), str(tmp_path / "ft"), task="odometry", freeze=True,
+                             init=str(pre), odometry_registers_scans=True, steps=2, lr=1e-3, **common))  # fmt: skip
+    assert load_checkpoint(ft)[0].cfg.odometry_registers_scans
+    before, after = _weights(pre), _weights(ft)
+    assert set(after) - set(before) == {"heads.odometry.log_precision"}
+    assert all(torch.equal(before[k], after[k]) for k in before if not k.startswith("heads.odometry."))
+    with pytest.raises(ValueError, match="task odometry"):
+        TrainSettings("finetune", "d", "o", task="mapping", init=str(pre), odometry_registers_scans=True).validate()
+
+
 def _weights(run: Path) -> dict[str, torch.Tensor]:
     return load_file(run / "model.safetensors")
 

@@ -5,13 +5,12 @@ scans, over real Zenoh and a real ONNX Runtime."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from export_fixtures import small_model
+from export_fixtures import graph_inputs_and_recorded_parity, small_model
 from model_fixtures import record
 from server_fixtures import drive_stack, make_scan
 
@@ -38,11 +37,8 @@ def bundle_dir(model, tmp_path_factory) -> Path:
 
 
 def test_the_mapping_graph_takes_the_scan_and_matches_torch_on_recorded_scans(bundle_dir):
-    manifest = json.loads((bundle_dir / "manifest.json").read_text())
-    inputs = manifest["graphs"]["mapping"]["inputs"]
-    assert [(i["name"], i["shape"]) for i in inputs] == [("state", ["B", 128]), ("scan", ["B", 720])]
-    cases = [c for c in manifest["verification"]["cases"] if c["graph"] == "mapping"]
-    assert {c["inputs"] for c in cases} >= {"recorded"} and all(c["max_abs_diff"] < 1e-3 for c in cases)
+    inputs = graph_inputs_and_recorded_parity(bundle_dir, "mapping")
+    assert inputs == [("state", ["B", 128]), ("scan", ["B", 720])]
 
 
 def test_the_backbone_sends_the_newest_scan_and_the_head_needs_it(model, bundle_dir):

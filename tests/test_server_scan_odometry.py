@@ -7,14 +7,13 @@ over real Zenoh and a real ONNX Runtime."""
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from export_fixtures import small_model
+from export_fixtures import graph_inputs_and_recorded_parity, small_model
 from model_fixtures import record
 from server_fixtures import drive_stack, make_scan
 
@@ -84,11 +83,8 @@ def test_the_registering_head_integrates_far_closer_to_the_truth_than_its_prior(
 
 
 def test_the_odometry_graph_takes_both_scans_and_matches_torch_on_recorded_scans(bundle_dir):
-    manifest = json.loads((bundle_dir / "manifest.json").read_text())
-    inputs = manifest["graphs"]["odometry"]["inputs"]
-    assert [i["name"] for i in inputs] == ["prev_state", "prev_action", "state", "prev_scan", "scan"]
-    cases = [c for c in manifest["verification"]["cases"] if c["graph"] == "odometry"]
-    assert {c["inputs"] for c in cases} >= {"recorded"} and all(c["max_abs_diff"] < 1e-3 for c in cases)
+    inputs = graph_inputs_and_recorded_parity(bundle_dir, "odometry")
+    assert [name for name, _ in inputs] == ["prev_state", "prev_action", "state", "prev_scan", "scan"]
 
 
 def test_the_backbone_sends_every_covered_steps_scan_and_the_head_needs_them(model, bundle_dir):
@@ -101,7 +97,7 @@ def test_the_backbone_sends_every_covered_steps_scan_and_the_head_needs_them(mod
     for scan in scans[1:]:  # two scans before one trunk call: the embedding covers three steps
         core.add_scan("a", p.encode_scan(scan), 0)
     (embedding,) = core.step(0)
-    assert embedding.seqs == [0, 1, 2, 3] or len(embedding.seqs) == len(embedding.scans)
+    assert embedding.seqs == [0, 1, 2, 3] and len(embedding.scans) == 4
     (sent,) = p.decode_embedding_batch(p.encode_embedding_batch([embedding]))
     np.testing.assert_array_equal(sent.scans, [scans[s].ranges for s in sent.seqs])
     head = HeadCore("odometry", bundle.heads["odometry"], "o")
