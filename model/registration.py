@@ -15,14 +15,17 @@ over x = (dx, dy, dtheta), the pose of scan t in scan t-1's frame (``model.data.
   beam angles; invalid beams never match;
 - correspondences (projective, as in KinectFusion's ICP): a point of scan t, moved by the
   current x, is looked up at the beam of scan t-1 nearest its bearing: one gather, no KD-tree;
-- target surface: scan t-1's point there and the normal of the line through its two neighbour
-  returns, kept when those lie on one surface (closer than ``gap_m``);
+- start: the prior, its heading replaced by the best of a sweep of ``search_rad`` around it
+  (``heading_search``): projective matching converges only from near the answer;
+- target surface: scan t-1's point there and the normal of the line through the returns
+  ``normal_span`` beams either side, kept when those lie on one surface (``gap_m`` a beam apart);
 - robust weights: a pair counts while the moved point lies within a threshold of its target;
   the threshold starts at ``max_match_m`` and shrinks by ``shrink`` per iteration to ``min_match_m``;
 - update: one Gauss-Newton step of the point-to-line cost plus the prior, a 3x3 solve written
   out (ONNX has no matrix inverse), ``iterations`` times, unrolled.
 
-Gradients flow through the solve into the prior and its learned precision.
+Gradients flow through the solve into the prior and its precision (training detaches the prior
+there and fits it to the motion directly: model/training.py).
 """
 
 from __future__ import annotations
