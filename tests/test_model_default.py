@@ -69,6 +69,6 @@ def test_default_model_on_fresh_held_out_data(tmp_path):
         seed=50_000,
     )
     assert m["trajectories"] >= 30
-    # measured: ATE 0.024 x zero motion, 15x the metres of driving straight, action MAE 0.91 x steering 0,
-    # observed-cell map MSE 0.51 x the mean map's and 0.89 x the scan lookup's
+    # measured: ATE 0.0008 x zero motion and 0.037 x ICP's, 15x the metres of driving straight, action MAE
+    # 0.91 x steering 0, observed-cell map MSE 0.51 x the mean map's and 0.89 x the scan lookup's
     beats_baselines(m, ate_factor=0.1, closed_loop_factor=3.0, action_factor=1.1, observed_map_factor=0.9)
