@@ -49,9 +49,18 @@ build() {  # build TARGET NAME
   "$ENGINE" build -f docker/Dockerfile --target "$1" --build-arg "BASE_IMAGE=$BASE_IMAGE" "${SECRET[@]}" \
     -t "$2:$TAG" .
 }
+REPLACED=()
+for name in pact-train pact-serving; do
+  REPLACED+=("$("$ENGINE" image inspect --format '{{.Id}}' "$name:$TAG" 2>/dev/null || true)")
+done
 build train pact-train
 build serving pact-serving
 find docker/wheels -name '*.whl' -delete
+# The images these builds replaced, now untagged: pact-train's is ~2 GB, so a machine that rebuilds
+# often fills its disk with them. The build cache is kept.
+for old in "${REPLACED[@]}"; do
+  [ "$("$ENGINE" image inspect --format '{{len .RepoTags}}' "$old" 2>/dev/null)" = 0 ] && "$ENGINE" rmi "$old" >/dev/null 2>&1 || true
+done
 for name in pact-train pact-serving; do
   say "$name:$TAG $("$ENGINE" image inspect --format '{{.Size}}' "$name:$TAG" | awk '{printf "%.0f MB", $1/1e6}')"
 done

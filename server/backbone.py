@@ -49,6 +49,7 @@ from server import protocol as p
 from server import stream
 from server.admission import Admission
 from server.ownership import Members, follow_assignment
+from server.process import FairQueue
 from server.scan_rates import RateCheck, trained_rates
 from server.window import RobotSequence, RobotWindow
 from sim.scanners import SERVED
@@ -77,7 +78,8 @@ class BackboneConfig:
     # only an overloaded backbone, and a keeping-up one then starves the heads of the second core
     # (docs/journal/serving.md, "Measured on a quiet machine").
     trunk_tokenizes: bool = False
-    queue_size: int = 4096
+    queue_size: int = 4096  # every input waiting to be taken, all robots together
+    robot_queue_size: int = 256  # one robot's (server.process.FairQueue): seconds of its scans
     # A robot's scans beyond this rate (bursts of one second's worth) are rejected as
     # ``rate_limited`` before decoding (server/admission.py): twice the fastest served scanner
     # (sim.scanners.SERVED), so every served sensor passes and a flood costs a bounded share. 0: no limit.
@@ -89,8 +91,8 @@ class BackboneConfig:
             object.__setattr__(self, "max_tokenize", DEFAULT_MAX_TOKENIZE.get(self.variant, 1))
         if not 0 <= self.batch_wait_ms <= 50:
             raise ValueError(f"batch_wait_ms must be in [0, 50], got {self.batch_wait_ms}")
-        if min(self.max_batch, self.max_tokenize, self.threads, self.queue_size) < 1:
-            raise ValueError("max_batch, max_tokenize, threads and queue_size must be >= 1")
+        if min(self.max_batch, self.max_tokenize, self.threads, self.queue_size, self.robot_queue_size) < 1:
+            raise ValueError("max_batch, max_tokenize, threads, queue_size and robot_queue_size must be >= 1")
         if self.session_ttl_s <= 0 or self.max_gap < 0:
             raise ValueError("session_ttl_s must be > 0 and max_gap >= 0")
         if self.max_rate_hz < 0:
@@ -538,7 +540,7 @@ def run_backbone(
     gc.freeze()
     me = instance_id("backbone", model)
     members = Members(me, follows=model is not None)
-    q: queue.Queue = queue.Queue(maxsize=config.queue_size)
+    q = FairQueue(config.queue_size, config.robot_queue_size, input_flow)
     session = open_session(zenoh_options)
     try:
         if model is not None:
@@ -562,7 +564,7 @@ def run_backbone(
             if kind in ("predict", "model"):
                 answer_query(core, kind, key_or_query, payload)
                 return
-            robot = key_or_query.split("/")[1]
+            robot = input_flow(item)
             error = intake.take(kind, robot, payload, recv_ns)
             reply_key = p.error_reply_key(robot)
             if error is not None and reply_key is not None:  # a plain put: bad senders may use any number of ids
@@ -672,7 +674,7 @@ class BackboneIntake:
         self.error_replies.forget_idle(now_ns)
 
 
-def counters(core: BackboneCore, q: queue.Queue) -> dict[str, dict[str, int]]:
+def counters(core: BackboneCore, q: FairQueue) -> dict[str, dict[str, int]]:
     """The backbone's totals by metric name (:mod:`server.metrics`)."""
     from server import metrics as m
 
@@ -756,7 +758,14 @@ def embedding_switch_stamp(e: p.Embedding) -> int:
     return p.switch_stamp(e.stamp_ns, e.stamps[p.STAMP_BB_RECV])
 
 
-def collect_batch(core: BackboneCore, q: queue.Queue, handle: Any, first_ns: int) -> None:
+def input_flow(item: tuple) -> str:
+    """The intake queue's flow of an input: the robot of a scan, image or control (the chunk of
+    its key, as it arrived); a query kind's own flow for the queries."""
+    kind, key = item[0], item[1]
+    return key.split("/")[1] if kind in ("scan", "image", "control") else f"query:{kind}"
+
+
+def collect_batch(core: BackboneCore, q: FairQueue, handle: Any, first_ns: int) -> None:
     """Take what is queued; then wait (bounded) only while an active robot has nothing pending."""
     deadline = first_ns + int(core.config.batch_wait_ms * 1e6)
     while True:

@@ -132,7 +132,8 @@ def deploy(
     as_json: bool = JSON,
 ) -> None:
     """Start NAME/VERSION beside the served version, warm it, then move the chosen robots to it
-    without a missed scan; with --all the old version drains and stops."""
+    without a missed scan; with --all the old version stays up, serving nobody, as the standby
+    a rollback returns to."""
     chosen = tuple(r.strip() for r in (robots or "").split(",") if r.strip())
     request = p.ModelRequest("deploy", model, chosen, fraction, all_robots, auto_rollback)
     _show(ask(request, connect, secure), as_json)
@@ -141,5 +142,5 @@ def deploy(
 @model_app.command("rollback")
 def rollback(connect: str = CONNECT, secure: Path = SECURE, as_json: bool = JSON) -> None:
     """The canary's robots back to the stable version; with no canary, every robot back to the
-    version stable before (started again if it had stopped)."""
+    version stable before (its standby, or started again if it had stopped)."""
     _show(ask(p.ModelRequest("rollback"), connect, secure), as_json)

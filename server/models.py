@@ -16,12 +16,16 @@ A rollout (``deploy NAME/VERSION --robots r1,r2 | --fraction F | --all``):
    which time every backbone has it: each scan is served by exactly one version, none twice and
    none by nobody. A moved robot starts a new window on its new backbone (its first K - 1
    embeddings from a shorter window), and its pose continues from its old version's last one;
-3. a version no robot is assigned to any more drains for ``DRAIN_S`` and stops.
+3. a version no robot is assigned to any more drains for ``DRAIN_S`` and stops, except the one
+   ``rollback`` would return to: after ``--all`` the old stable version stays up as the standby
+   (serving nobody) until a later ``--all`` replaces it, so a rollback is as quick as a deploy
+   to a running canary.
 
 ``rollback`` returns the canary's robots to the stable version, or (no canary) every robot to
-the version that was stable before, started again if it had stopped. With ``--auto-rollback`` a
-canary is compared with the stable version on the monitor's numbers and rolled back when it is
-worse by a threshold (:class:`CanaryCheck`), or when one of its processes dies.
+the version that was stable before: the standby, or started again if it had stopped (two
+rollbacks in a row). With ``--auto-rollback`` a canary is compared with the stable version on
+the monitor's numbers and rolled back when it is worse by a threshold (:class:`CanaryCheck`), or
+when one of its processes dies.
 """
 
 from __future__ import annotations
@@ -233,6 +237,8 @@ class ModelController:
             versions = []
             for model, run in self.running.items():
                 state = "draining" if run.stop_at is not None else "starting"
+                if model == self.standby() and run.stop_at is None:
+                    state = "standby"
                 if rule is not None and model == rule.stable:
                     state = "stable"
                 elif rule is not None and model == rule.canary:
@@ -243,7 +249,7 @@ class ModelController:
                 "repository": str(self.root),
                 "assignment": None if a is None else {"epoch": a.epoch, "since_ns": a.since_ns, **a.rule.as_dict()},
                 "versions": versions,
-                "previous": self.history[-1] if self.history else "",
+                "previous": self.standby(),
                 "auto_rollback": None if self.auto is None else {k: v for k, v in self.auto.items() if k != "start"},
                 "robots": {robot: self.model_for(robot) for robot in robots},
                 "models": self.monitor.get("models", {}),
@@ -353,11 +359,15 @@ class ModelController:
             self.assignment = p.Assignment(epoch, rule, since, None if before is None else before.rule)
             self._put()
             for model, run in self.running.items():
-                if model not in rule.models() and run.stop_at is None:
+                if model not in rule.models() and model != self.standby() and run.stop_at is None:
                     run.stop_at = time.monotonic() + ROLLOUT_LEAD_S + DRAIN_S
         time.sleep(max(0.0, (since - p.now_ns()) / 1e9))
         self._event(f"assignment {epoch}: {describe(rule)}")
         return self.assignment
+
+    def standby(self) -> str:
+        """The version kept running for a quick ``rollback`` after ``--all`` ("" when none)."""
+        return self.history[-1] if self.history else ""
 
     def _put(self) -> None:
         self.publisher.put(p.encode_assignment(self.assignment))

@@ -13,6 +13,7 @@ import signal
 import socket
 import threading
 import uuid
+from collections import deque
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -115,7 +116,56 @@ def release_free_heap() -> None:
         pass
 
 
-def enqueue_samples(q: queue.Queue, kind: str) -> Callable[[Any], None]:
+class FairQueue:
+    """A bounded queue of one FIFO per flow (a robot), taken from in turn: a robot that floods
+    fills only its own FIFO and then loses its own messages, while every other robot's next
+    message is at most one turn per robot away. A plain queue shared by all would let one robot's
+    burst fill it, and drop the next robot's scan instead.
+
+    A drop-in for the ``queue.Queue`` calls the callbacks above and a consumer make:
+    ``put_nowait`` raises ``queue.Full`` when the item's flow holds ``per_flow`` items or the
+    whole queue ``maxsize`` (only many flows at once reach that: ids a stack without ACLs lets a
+    sender make up). ``flow_of(item)`` names an item's flow; one flow's items keep their order.
+    """
+
+    def __init__(self, maxsize: int, per_flow: int, flow_of: Callable[[tuple], str]) -> None:
+        self.maxsize, self.per_flow, self.flow_of = maxsize, per_flow, flow_of
+        self.flows: dict[str, deque] = {}  # non-empty FIFOs, in turn order
+        self.size = 0
+        self.ready = threading.Condition()
+
+    def put_nowait(self, item: tuple) -> None:
+        flow = self.flow_of(item)
+        with self.ready:
+            fifo = self.flows.get(flow)
+            if self.size >= self.maxsize or (fifo is not None and len(fifo) >= self.per_flow):
+                raise queue.Full
+            if fifo is None:
+                self.flows[flow] = fifo = deque()
+            fifo.append(item)
+            self.size += 1
+            self.ready.notify()
+
+    def get(self, timeout: float | None = None) -> tuple:
+        with self.ready:
+            if not self.ready.wait_for(lambda: self.size > 0, timeout):
+                raise queue.Empty
+            flow, fifo = next(iter(self.flows.items()))
+            item = fifo.popleft()
+            del self.flows[flow]
+            if fifo:
+                self.flows[flow] = fifo  # to the back of the turn
+            self.size -= 1
+            return item
+
+    def get_nowait(self) -> tuple:
+        return self.get(timeout=0)
+
+    def qsize(self) -> int:
+        return self.size
+
+
+def enqueue_samples(q: queue.Queue | FairQueue, kind: str) -> Callable[[Any], None]:
     """A Zenoh callback that only copies the sample out and queues it: no work in the callback.
 
     Items are ``(kind, key, payload bytes, received ns)``. A full queue drops the sample (the
@@ -133,7 +183,7 @@ def enqueue_samples(q: queue.Queue, kind: str) -> Callable[[Any], None]:
     return callback
 
 
-def enqueue_queries(q: queue.Queue, kind: str) -> Callable[[Any], None]:
+def enqueue_queries(q: queue.Queue | FairQueue, kind: str) -> Callable[[Any], None]:
     """A queryable callback that queues the query; the worker replies and then drops it. A full
     queue answers at once with no reply (dropping the query ends it: the asker gets none) and
     counts it, as for samples: a flood of queries never blocks Zenoh's thread."""

@@ -1,13 +1,17 @@
-"""Backbone windows, micro-batching, catch-up and /predict, on a real exported bundle (no Zenoh)."""
+"""Backbone windows, micro-batching, catch-up, the fair intake and /predict, on a real exported
+bundle (no Zenoh)."""
+
+import queue
 
 import numpy as np
 import pytest
 from server_fixtures import make_scan, small_bundle  # noqa: F401 - pytest fixture
 
 from server import protocol as p
-from server.backbone import BackboneConfig, BackboneCore, BackboneIntake, batch_waits_for
+from server.backbone import BackboneConfig, BackboneCore, BackboneIntake, batch_waits_for, input_flow
 from server.heads import HeadCore, integrate_pose
 from server.ownership import Members, rendezvous_owner
+from server.process import FairQueue
 from server.window import RobotWindow
 
 
@@ -299,3 +303,28 @@ def test_a_micro_batch_waits_only_for_active_robots_with_nothing_pending(bundle)
     assert batch_waits_for(core, now + 2_000_000_000, deadline_ns=now + 3_000_000_000) == set()  # b, c silent 2 s
     core.add_scan("b", p.encode_scan(make_scan(1, rng)), now)
     assert batch_waits_for(core, now, deadline_ns=now + 2_000_000) == set()  # the batch is full (max_batch 2)
+
+
+def test_one_robots_flood_fills_only_its_own_intake_queue_and_the_others_are_taken_in_turn():
+    """The backbone's intake (server.process.FairQueue): r1 bursts far past its share; r2's and
+    r3's scans are still accepted and each is taken within one turn, and every robot's own
+    messages (a reset control before its scan) keep their order."""
+    q = FairQueue(maxsize=100, per_flow=8, flow_of=input_flow)
+    refused = 0
+    for seq in range(50):
+        try:
+            q.put_nowait(("scan", "pact/r1/scan", seq, 0))
+        except queue.Full:
+            refused += 1
+    assert refused == 42 and q.qsize() == 8
+    q.put_nowait(("control", "pact/r2/control", "reset", 0))
+    q.put_nowait(("scan", "pact/r2/scan", 0, 0))
+    q.put_nowait(("scan", "pact/r3/scan", 0, 0))
+    q.put_nowait(("predict", object(), b"", 0))
+    taken = [q.get_nowait() for _ in range(6)]
+    assert [(input_flow(t), t[2]) for t in taken[:4]] == [("r1", 0), ("r2", "reset"), ("r3", 0), ("query:predict", b"")]
+    assert [(input_flow(t), t[2]) for t in taken[4:]] == [("r1", 1), ("r2", 0)]
+    rest = [q.get(timeout=0.01)[2] for _ in range(6)]
+    assert rest == [2, 3, 4, 5, 6, 7]
+    with pytest.raises(queue.Empty):
+        q.get(timeout=0.01)

@@ -222,14 +222,19 @@ def test_a_version_rolls_out_to_a_canary_then_to_all_then_back_and_every_scan_is
     assert {v["model"]: v["state"] for v in served["versions"]} == {"pact/1": "stable", "pact/2": "canary"}
     assert served["robots"]["r1"] == "pact/2" and served["robots"]["r2"] == "pact/1"
 
+    v1_backbone = s.backbone_pid(V1)
     full = s.model("deploy", "pact/2", "--all")
     assert full["assignment"]["stable"] == "pact/2" and full["previous"] == "pact/1"
-    mark = s.settle(3.5)  # past the drain: pact/1's processes stop
+    mark = s.settle(3.5)  # past the drain: pact/1 stays up as the standby, serving nobody
     assert all(set(s.versions_since(r, mark[r])) == {"pact/2"} for r in s.robots)
-    assert [v["model"] for v in s.model("status")["versions"]] == ["pact/2"]
+    states = {v["model"]: v["state"] for v in s.model("status")["versions"]}
+    assert states == {"pact/1": "standby", "pact/2": "stable"}
+    assert s.backbone_pid(V1) == v1_backbone
 
     back = s.model("rollback")
     assert back["assignment"]["stable"] == "pact/1" and "rolled back pact/2 to pact/1" in back["events"][-1]["message"]
+    assert s.backbone_pid(V1) == v1_backbone, "the rollback started pact/1 again"
+    assert sum("started pact/1" in e["message"] for e in back["events"]) == 1
     mark = s.settle()
     assert all(set(s.versions_since(r, mark[r])) == {"pact/1"} for r in s.robots)
     # Each robot went v1 -> (v2 ->) v1 in order: never back and forth on the way.
