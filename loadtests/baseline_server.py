@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import queue
-import signal
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -28,6 +27,7 @@ import numpy as np
 
 from clients.stack import endpoint, free_port, wait_for_pipeline
 from server import protocol
+from server.process import stop_event_on_signals
 from server.supervisor import ServiceGroup, python_command
 from server.transport import ZenohOptions, declare_fast_publisher, open_session
 
@@ -101,9 +101,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--listen", action="append", default=[], help="Zenoh endpoint to listen on")
     parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
     args = parser.parse_args(argv)
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_event_on_signals()
     serve(args.checkpoint, args.layers, ZenohOptions(listen=args.listen, connect=args.connect), args.threads, stop)
 
 

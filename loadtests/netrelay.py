@@ -285,16 +285,17 @@ def main(argv: list[str] | None = None) -> int:
     import json
     import signal
 
+    from server.process import stop_event_on_signals, wait_until_stopped
+
     parser = argparse.ArgumentParser(description="The delay relay of the network test bed (loadtests/netrelay.py).")
     parser.add_argument("--links", type=Path, required=True, help="JSON list of {address, rtt_ms, jitter_ms}")
     parser.add_argument("--router", required=True, help="HOST:PORT the Zenoh links are relayed to")
     args = parser.parse_args(argv)
     host, _, port = args.router.rpartition(":")
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop = stop_event_on_signals((signal.SIGTERM,))
     start_in_thread([Link(**link) for link in json.loads(args.links.read_text())], (host, int(port)))
     print("ready", flush=True)
-    stop.wait()
+    wait_until_stopped(stop)
     return 0
 
 

@@ -19,7 +19,6 @@ import json
 import signal
 import socket
 import sys
-import threading
 from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
@@ -28,6 +27,7 @@ from clients.stack import free_port, serving, stack_plan
 from loadtests.netbed import run
 from loadtests.netrelay import ZENOH_PORT, Link, start_in_thread
 from server.launch import heads_together_by_default
+from server.process import stop_event_on_signals, wait_until_stopped
 from server.protocol import HEAD_KINDS
 from server.supervisor import ServiceGroup
 from sim.sensor import SCAN_RATE_HZ
@@ -80,8 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--backbone-elsewhere", action="store_true", help="no backbone here: it runs on its own host")
     args = parser.parse_args(argv)
     links = [Link(**link) for link in json.loads(args.links.read_text())]
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop = stop_event_on_signals((signal.SIGTERM,))
     together = heads_together_by_default()
     if args.backbone_elsewhere:
         stack = serving_without_backbone(args.bundle, args.logs, args.security)
@@ -93,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
         start_in_thread(links, ("127.0.0.1", port), args.seed, args.control)
         forward_direct([link for link in links if not link.relayed], port)
         print("ready", flush=True)
-        stop.wait()
+        wait_until_stopped(stop)
     return 0
 
 

@@ -12,6 +12,7 @@ import re
 import signal
 import socket
 import threading
+import time
 import uuid
 from collections import deque
 from collections.abc import Callable, Sequence
@@ -24,6 +25,10 @@ if TYPE_CHECKING:
     from server.transport import ZenohOptions
 
 log = logging.getLogger("pact.server")
+
+# A server process told to stop is gone within this, however its orderly stop goes: it closes
+# its Zenoh session within server.transport.CLOSE_WITHIN_S (5 s) after the work in hand.
+STOP_WITHIN_S = 12.0
 
 
 def setup_logging(level: str = "INFO") -> None:
@@ -51,7 +56,7 @@ def start_server(
             listen = default_listen
     options = ZenohOptions(mode=mode, listen=listen, connect=connect, config_file=zenoh_config)
     check_exposure(options, insecure)
-    return options, stop_event_on_signals()
+    return options, stop_event_on_signals(exit_within_s=STOP_WITHIN_S)
 
 
 def host_chunk(hostname: str) -> str:
@@ -66,20 +71,37 @@ def instance_id(role: str, model: ModelRef | None = None) -> str:
     return tagged_instance(f"{role}-{host_chunk(socket.gethostname())}-{os.getpid()}-{uuid.uuid4().hex[:6]}", model)
 
 
-def stop_event_on_signals() -> threading.Event:
-    """An event set by SIGINT or SIGTERM, so the main thread can close Zenoh cleanly.
+def stop_event_on_signals(
+    signals: Sequence[int] = (signal.SIGINT, signal.SIGTERM), exit_within_s: float | None = None
+) -> threading.Event:
+    """An event set by ``signals``, so the main thread can close Zenoh cleanly.
 
     (A Python process that exits with a Zenoh session still open can hang at interpreter exit,
     so every process closes its session in a ``finally``.) Wait on it with a timeout, as
     `wait_until_stopped` does: the handler runs only in the main thread.
+
+    The handler sets the event from a new thread: it runs between two bytecodes of the main
+    thread, which may be inside ``stop.wait`` holding the event's own lock (not reentrant).
+    With ``exit_within_s`` that thread also ends the process (code 1, logged) if it is still
+    alive that long after the signal: an orderly stop that hangs (in a Zenoh undeclare, say)
+    must not leave a server running after its parent died (a monitor was seen alive 20 s after
+    the SIGTERM its parent's death sent it).
     """
     stop = threading.Event()
 
-    def handler(signum, frame):  # noqa: ARG001 - signal handler signature
+    def stop_now() -> None:
         stop.set()
+        if exit_within_s is not None:
+            time.sleep(exit_within_s)
+            log.warning("still stopping %.0f s after the signal: exiting now", exit_within_s)
+            logging.shutdown()
+            os._exit(1)
 
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
+    def handler(signum, frame):  # noqa: ARG001 - signal handler signature
+        threading.Thread(target=stop_now, name="stop-on-signal", daemon=True).start()
+
+    for sig in signals:
+        signal.signal(sig, handler)
     return stop
 
 

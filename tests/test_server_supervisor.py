@@ -116,6 +116,30 @@ def test_no_orphan_when_the_parent_is_signalled(tmp_path, sig):
         parent.kill()
 
 
+HANGS_ON_STOP = textwrap.dedent("""
+    import sys, time
+    from server.process import stop_event_on_signals
+    stop = stop_event_on_signals(exit_within_s=0.5)
+    print("ready", flush=True)
+    stop.wait()
+    time.sleep(120)  # an orderly stop that hangs
+""")
+
+
+def test_a_server_whose_stop_hangs_still_exits_soon_after_the_signal():
+    """server.process.stop_event_on_signals: the event is set, and a process that does not get
+    out by itself within ``exit_within_s`` is ended (code 1) rather than left running."""
+    proc = subprocess.Popen([sys.executable, "-c", HANGS_ON_STOP], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            cwd=Path(__file__).resolve().parent.parent, text=True)  # fmt: skip
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(10) == 1
+        assert "exiting now" in proc.stderr.read()
+    finally:
+        proc.kill()
+
+
 def test_python_command_uses_this_interpreter():
     assert python_command("pact", "--help") == [sys.executable, "-m", "pact", "--help"]
 
