@@ -46,13 +46,18 @@ test-slow: install
 demo: install
 	$(BIN)/python -m clients.demo
 
-# The checked-in model/default from nothing (docs/model.md, "The default model"): record the five
-# datasets (those already there are kept), train the joint run, then a mapping head that also reads
-# the scan, alone on its frozen backbone, evaluate and publish. Here: ~2 min of recording, ~21 min
-# of training, 2.5 min of evaluation.
+# The checked-in model/default from nothing (docs/model.md, "The default model"): record the
+# datasets (those already there are kept), train the joint run, then alone on its frozen backbone
+# a mapping head that also reads the scan, an odometry head that registers the scans, and the
+# mapping head again on office 0 beside six randomized scanners; evaluate and publish.
+# Here: ~4 min of recording, ~25 min of training, 2.5 min of evaluation.
 OFFICES := data/office_dart_200 data/office2_dart_70 data/office3_dart_70 data/office4_dart_70
 TRAIN   := --data data/office_dart_200 $(foreach d,$(wordlist 2,4,$(OFFICES)),--add-data $(d))
+# Randomized scanners, rates and speeds, each on its own floor plan (docs/sim.md has the presets).
+RANDOMIZED := data/rand/hokuyo10 data/rand/hokuyo40 data/rand/rplidar55 data/rand/sick25 data/rand/sick43 \
+              data/rand/sim13
 RECORD  := $(BIN)/pact sim record --map procedural --workers 2
+RAND_RECORD := $(RECORD) --episodes 20 --max-steps 500
 
 data/office_dart_200:
 	$(RECORD) --episodes 200 --out $@ --seed 0 --dart-noise 0.1 --waypoint-radius 3 --max-steps 800
@@ -60,15 +65,29 @@ data/office%_dart_70:
 	$(RECORD) --episodes 70 --out $@ --seed $* --dart-noise 0.1 --waypoint-radius 3 --max-steps 800
 data/office_200:
 	$(RECORD) --episodes 200 --out $@ --seed 0
+data/rand/hokuyo40:
+	$(RAND_RECORD) --out $@ --seed 30 --sensor hokuyo-utm30lx --rate 40 --speed 1.5 --speed-spread 1.0
+data/rand/sick25:
+	$(RAND_RECORD) --out $@ --seed 31 --sensor sick-lms5xx --rate 25 --speed 1.5 --speed-spread 1.0
+data/rand/rplidar55:
+	$(RAND_RECORD) --out $@ --seed 32 --sensor rplidar-a1 --rate 5.5 --speed 1.0 --speed-spread 0.6
+data/rand/sick43:
+	$(RAND_RECORD) --out $@ --seed 33 --sensor sick-lms5xx --rate 4.3 --speed 0.5 --speed-spread 0.3
+data/rand/sim13:
+	$(RAND_RECORD) --out $@ --seed 34 --sensor sim --rate 13 --speed 1.5 --speed-spread 1.0
+data/rand/hokuyo10:
+	$(RAND_RECORD) --out $@ --seed 35 --sensor hokuyo-utm30lx --rate 10 --speed 0.8 --speed-spread 0.5
 
-default-model: install $(OFFICES) data/office_200
+default-model: install $(OFFICES) data/office_200 $(RANDOMIZED)
 	$(BIN)/pact train joint --preset small $(TRAIN) --sectors 36 --mapping-decoder polar \
 	    --mapping-polar-bins 180 --steps 1500 --out runs/default_joint
 	$(BIN)/pact train finetune --task mapping --init runs/default_joint --freeze --mapping-reads-scan $(TRAIN) \
 	    --lr 1e-3 --steps 8000 --out runs/default_map
 	$(BIN)/pact train finetune --task odometry --init runs/default_map --freeze --odometry-registers-scans $(TRAIN) \
-	    --lr 1e-3 --steps 400 --out runs/default --eval --eval-data data/office_200 --deployments 50 \
-	    --publish model/default
+	    --lr 1e-3 --steps 400 --out runs/default_odom
+	$(BIN)/pact train finetune --task mapping --init runs/default_odom --freeze --data data/office_dart_200 \
+	    $(foreach d,$(RANDOMIZED),--add-data $(d)) --lr 5e-4 --steps 3000 --out runs/default \
+	    --eval --eval-data data/office_200 --deployments 50 --publish model/default
 
 # Latency and capacity sweep over layers {3, 6, 12, 24} and robot counts, with the paper-style
 # baseline; minutes. Results in reports/loadtest/ and docs/images/loadtest_sweep.png.

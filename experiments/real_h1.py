@@ -151,6 +151,8 @@ def main(argv: list[str] | None = None) -> int:
     zero_shot = score(DEFAULT_MODEL, heldout, icp=True)
     still = paired_bootstrap(zero_shot["items"]["ate_zero_motion_m"], zero_shot["items"]["ate_m"])
     results["zero_shot_default_minus_zero_motion_ate"] = [still.diff, still.low, still.high, still.verdict("lower")]
+    flat = paired_bootstrap(zero_shot["items"]["map_mse_mean_map"], zero_shot["items"]["map_mse"])
+    results["zero_shot_default_minus_mean_map_mse"] = [flat.diff, flat.low, flat.high, flat.verdict("lower")]
     for task in args.tasks:
         metric = TASKS[task]
         sides: dict[str, list[dict[str, list[float]]]] = {"pact": [], "scratch": []}  # per seed: per-trajectory metrics

@@ -477,11 +477,15 @@ def trained_sensors(settings: TrainSettings, lineage: dict | None) -> list[dict]
     """Every sensor and scan rate the model has learned from: its ``init`` run's (``lineage``,
     :func:`init_lineage`) and this run's datasets'. The checkpoint's metrics and the exported
     bundle's manifest carry the list, so a user sees what a model knows before serving it a new
-    scanner."""
+    scanner. ``backbone`` says whether the backbone learned from it too: not from the datasets of
+    a frozen finetune, which trained one head (the served ``untrained_rate`` warning is about the
+    backbone's rates)."""
     seen = list((lineage or {}).get("data", {}).get("sensors", []))
+    backbone = not (settings.mode == "finetune" and settings.freeze)
     for data in (settings.data, *settings.add_data):
         meta = open_sim_dataset(data).meta
-        seen.append({"sensor": dict(meta["sensor"]), "scan_rate_hz": meta.get("scan_rate_hz"), "data": str(data)})
+        seen.append({"sensor": dict(meta["sensor"]), "scan_rate_hz": meta.get("scan_rate_hz"), "data": str(data),
+                     "backbone": backbone})  # fmt: skip
     unique: dict[str, dict] = {}  # one entry per sensor and rate: the first that names it
     for s in seen:
         unique.setdefault(json.dumps([s["sensor"], s.get("scan_rate_hz")], sort_keys=True), s)

@@ -20,9 +20,11 @@ MIN_INTERVALS = 8  # scan intervals measured before a robot's rate is judged
 
 
 def trained_rates(manifest: dict) -> tuple[float, ...]:
-    """The scan rates (Hz) the bundle's model learned from; () when its metrics do not say."""
+    """The scan rates (Hz) the bundle's backbone learned from; () when its metrics do not say. A
+    rate only a frozen finetune's head saw (``backbone`` false) is not one."""
     sensors = manifest.get("metrics", {}).get("data", {}).get("sensors", [])
-    return tuple(sorted({float(s["scan_rate_hz"]) for s in sensors if s.get("scan_rate_hz")}))
+    learned = [s for s in sensors if s.get("scan_rate_hz") and s.get("backbone", True)]
+    return tuple(sorted({float(s["scan_rate_hz"]) for s in learned}))
 
 
 class RateCheck:

@@ -41,12 +41,16 @@ def test_checked_in_metrics_beat_the_baselines():
     metrics = json.loads((DEFAULT / "metrics.json").read_text())
     m = metrics["eval"]
     assert m["trajectories"] >= 30 and m["closed_loop"]["deployments"] >= 20
-    # The backbone and the other heads come from a joint run; the mapping head, then the odometry head
-    # (given the scan registration) were finetuned on that frozen backbone (docs/model.md, "The default model").
-    settings, before = metrics["settings"], metrics["init_run"]["settings"]
-    assert (settings["mode"], settings["task"], settings["freeze"]) == ("finetune", "odometry", True)
-    assert settings["odometry_registers_scans"] and (before["task"], before["freeze"]) == ("mapping", True)
-    assert settings["data"] == "data/office_dart_200"
+    # The backbone and the other heads come from a joint run; the mapping head, the odometry head (given
+    # the scan registration), then the mapping head again with randomized scanners were finetuned on
+    # that frozen backbone (model/default/README.md, "Recipe").
+    settings, odometry = metrics["settings"], metrics["init_run"]["settings"]
+    assert (settings["mode"], settings["task"], settings["freeze"]) == ("finetune", "mapping", True)
+    assert (odometry["task"], odometry["freeze"], odometry["odometry_registers_scans"]) == ("odometry", True, True)
+    assert metrics["init_run"]["init_run"]["settings"]["task"] == "mapping"
+    assert settings["data"] == "data/office_dart_200" and any("data/rand/" in d for d in settings["add_data"])
+    # only the mapping head saw the randomized rates: the backbone's are still 13 Hz alone
+    assert {s["scan_rate_hz"] for s in metrics["data"]["sensors"] if s.get("backbone", True)} == {13.0}
     assert m["data"] == "data/office_200"  # held out: clean expert episodes the training never saw
     # measured: ATE 0.0009 x zero motion and 0.055 x ICP's, 46x the metres of driving straight, action MAE
     # 1.00 x steering 0, observed-cell map MSE 0.52 x the mean map's and 0.89 x the scan lookup's

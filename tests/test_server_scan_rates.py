@@ -42,6 +42,9 @@ def test_the_trained_rates_come_from_the_manifest():
         13.0,
     )
     assert trained_rates({"metrics": {}}) == ()
+    # A rate only a frozen finetune's head learned from (model/default's randomized mapping stage).
+    head_only = [{"scan_rate_hz": 13.0}, {"scan_rate_hz": 40.0, "backbone": False}]
+    assert trained_rates({"metrics": {"data": {"sensors": head_only}}}) == (13.0,)
 
 
 def test_a_rate_is_judged_once_known_and_warned_once_per_session():
