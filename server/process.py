@@ -144,7 +144,7 @@ class FairQueue:
     message is at most one turn per robot away. A plain queue shared by all would let one robot's
     burst fill it, and drop the next robot's scan instead.
 
-    A drop-in for the ``queue.Queue`` calls the callbacks above and a consumer make:
+    A drop-in for the ``queue.Queue`` calls that the callbacks below and a consumer make:
     ``put_nowait`` raises ``queue.Full`` when the item's flow holds ``per_flow`` items or the
     whole queue ``maxsize`` (only many flows at once reach that: ids a stack without ACLs lets a
     sender make up). ``flow_of(item)`` names an item's flow; one flow's items keep their order.
@@ -182,9 +182,6 @@ class FairQueue:
 
     def get_nowait(self) -> tuple:
         return self.get(timeout=0)
-
-    def qsize(self) -> int:
-        return self.size
 
 
 def enqueue_samples(q: queue.Queue | FairQueue, kind: str) -> Callable[[Any], None]:

@@ -316,7 +316,7 @@ def test_one_robots_flood_fills_only_its_own_intake_queue_and_the_others_are_tak
             q.put_nowait(("scan", "pact/r1/scan", seq, 0))
         except queue.Full:
             refused += 1
-    assert refused == 42 and q.qsize() == 8
+    assert refused == 42 and q.size == 8
     q.put_nowait(("control", "pact/r2/control", "reset", 0))
     q.put_nowait(("scan", "pact/r2/scan", 0, 0))
     q.put_nowait(("scan", "pact/r3/scan", 0, 0))
