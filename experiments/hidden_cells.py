@@ -50,7 +50,7 @@ def head_views(checkpoint: Path, data: Path, episodes: int, split: str | None) -
         state, scans = out.state[rows], torch.from_numpy(ep.ranges[rows])
         r, s = head.free_range(state, scans)
         r_cell, s_cell = (torch.cat([r, s]) @ head.interpolation).view(2, -1, head.size, head.size)
-        views["w_back"].append(torch.sigmoid((head.distance - head.back - r_cell) / s_cell).numpy())
+        views["w_back"].append(torch.sigmoid((head.near - head.back - r_cell) / s_cell).numpy())
         views["probs"].append(torch.sigmoid(head(state, scans)).numpy())
         views["labels"].append(ep.local_map[rows])
         views["cells"].append(np.stack([scan_cells(ep.ranges[t], model.cfg.scan) for t in rows]))

@@ -19,7 +19,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from model.configuration_pact import ConfigError, PactConfig, current_name
-from model.modeling_pact import PactModel
+from model.modeling_pact import PactModel, PolarMappingHead
 
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
@@ -64,6 +64,14 @@ def save_checkpoint(run_dir: str | Path, model: PactModel, metrics: dict[str, An
     return run_dir
 
 
+# Parameters added after checkpoints were saved, which such a checkpoint gets at their starting
+# values: the scan's own cells in a polar mapping head that reads the scan (modeling_pact).
+ADDED_PARAMETERS = {
+    "heads.mapping.cell_hit_logit": PolarMappingHead.init_cell_logit,
+    "heads.mapping.cell_free_logit": -PolarMappingHead.init_cell_logit,
+}
+
+
 def load_checkpoint(run_dir: str | Path) -> tuple[PactModel, dict[str, Any]]:
     """Load a run directory into an eval-mode PactModel and its metrics, or raise CheckpointError."""
     run_dir = Path(run_dir)
@@ -81,6 +89,10 @@ def load_checkpoint(run_dir: str | Path) -> tuple[PactModel, dict[str, Any]]:
     except (SafetensorError, OSError, ValueError) as err:
         raise CheckpointError(f"checkpoint weights {weights} are unreadable: {err}") from None
     model = PactModel(cfg)
+    expected = model.state_dict()
+    for name, value in ADDED_PARAMETERS.items():  # a checkpoint saved before they existed
+        if name in expected and name not in state:
+            state[name] = torch.full_like(expected[name], value)
     try:
         model.load_state_dict(state)
     except RuntimeError as err:

@@ -74,10 +74,14 @@ def integrate_deltas(deltas: np.ndarray, start: np.ndarray) -> np.ndarray:
 
 
 def open_sim_dataset(path: str | Path):
-    """Open a recorded dataset with the sim package's reader (the one owner of the format)."""
+    """Open a recorded dataset with the sim package's reader (the one owner of the format);
+    DatasetError if its local maps were drawn with an earlier label convention."""
     from sim.dataset import open_dataset
+    from sim.relabel import check_labels
 
-    return open_dataset(path)
+    ds = open_dataset(path)
+    check_labels(ds)
+    return ds
 
 
 def load_episodes(

@@ -602,6 +602,37 @@ class MappingHead(nn.Module):
         return self.deconv2(x).squeeze(1)
 
 
+def beams_crossing_cells(scan, size: int, extent: float, most: int = 16) -> tuple[torch.Tensor, ...]:
+    """For each local-map cell, the beams of ``scan`` that cross its square and where they enter
+    and leave it (m), padded to the same count (at most ``most``, spread evenly over the beams of a
+    cell near the robot, which every beam crosses): (beam index [S*S, P], with ``num_beams`` for
+    padding; enter [S*S, P]; leave [S*S, P]). What ``sim.localmap.scan_cells`` rasterizes, as a
+    table a gather reads."""
+    res = extent / size
+    angles = scan.angle_min + scan.angle_increment * torch.arange(scan.num_beams, dtype=torch.float64)
+    c, s = torch.cos(angles), torch.sin(angles)
+    edge = torch.arange(size + 1, dtype=torch.float64) * res - extent / 2
+    x0, x1 = edge[:-1, None, None], edge[1:, None, None]  # rows along +x
+    y0, y1 = edge[None, :-1, None], edge[None, 1:, None]  # columns along +y
+    inv_c = torch.where(c.abs() > 1e-12, 1 / c, torch.full_like(c, 1e12))
+    inv_s = torch.where(s.abs() > 1e-12, 1 / s, torch.full_like(s, 1e12))
+    tx0, tx1, ty0, ty1 = x0 * inv_c, x1 * inv_c, y0 * inv_s, y1 * inv_s  # the slabs' crossings [S, S, beams]
+    enter = torch.maximum(torch.minimum(tx0, tx1), torch.minimum(ty0, ty1)).clamp(min=0).view(size * size, -1)
+    leave = torch.minimum(torch.maximum(tx0, tx1), torch.maximum(ty0, ty1)).view(size * size, -1)
+    crosses = leave > enter
+    count = crosses.sum(-1, keepdim=True)
+    width = min(most, int(count.max()))
+    k = torch.arange(width)
+    rank = torch.where(count > width, (k * (count - 1) / max(width - 1, 1)).round().long(), k)  # which crossing beams
+    beam = torch.searchsorted(crosses.long().cumsum(-1), (rank + 1).contiguous())  # the rank-th crossing beam
+    used = k < count
+    beam = torch.where(used, beam, torch.full_like(beam, scan.num_beams))
+    safe = beam.clamp(max=scan.num_beams - 1)
+    near = torch.where(used, enter.gather(1, safe), 0.0).float()
+    far = torch.where(used, leave.gather(1, safe), 0.0).float()
+    return beam, near, far
+
+
 class PolarMappingHead(nn.Module):
     """X(s_t) -> the same 64x64 occupancy logits, drawn from a predicted scan instead of decoded.
 
@@ -609,12 +640,14 @@ class PolarMappingHead(nn.Module):
     which it barely does (docs/model.md). Here an MLP predicts, along each of N directions (angle
     bins; theta_k = -pi + k 2pi/N, the scan's convention), the distance R_k to the first obstacle
     as a logistic distribution (location r_k, scale s_k), and a deconv head a prior for what the
-    scan cannot see. A fixed renderer draws each cell from its constant distance d and bin
-    position (precomputed, so no atan2 at run time) as the expected zone the cell falls in:
+    scan cannot see. A fixed renderer draws each cell from the distances of its square's near and
+    far edges along its direction, d -/+ e (e = res/2 (|cos| + |sin|) of the direction), and its bin
+    position (precomputed, so no atan2 at run time) as the expected zone the cell falls in, so that
+    the cell a return lies in is occupied, as the labels say (sim/localmap.py):
 
         r, s    = linear interpolation of r_k, s_k between the cell's two neighbouring bins
-        w_free  = P(R > d)         = sigmoid((r - d) / s)      in front of the first return
-        w_back  = P(R < d - h)     = sigmoid((d - h - r) / s)  more than h = 2 cells behind it
+        w_free  = P(R > d + e)     = sigmoid((r - d - e) / s)      the beam crosses the whole cell
+        w_back  = P(R < d - e - h) = sigmoid((d - e - h - r) / s)  more than h = 1 cell behind it
         logits  = w_free * l_free + (1 - w_free - w_back) * l_hit + w_back * prior
 
     with learned scalars l_free, l_hit. Training fits (r_k, s_k) to the scan itself (``range_loss``:
@@ -628,15 +661,19 @@ class PolarMappingHead(nn.Module):
     whether the bin has one), and z is added to that return's logit: r starts at what the scan
     measured, so the embedding only learns corrections and the prior behind the returns. One
     vector cannot carry 180 ranges to a tenth of a metre; the scan itself can (docs/model.md).
+    Reading the scan, the head also adds a learned logit to each cell a return lies in and another
+    to each cell a beam crosses whole (``scan_cells``): 2° bins and a scale of at least half a cell
+    cannot place a wall's cell as exactly as the scan does, and the labels call that cell occupied.
     """
 
     init_range_m = 3.0  # r starts here; s starts at 1 m and stays above half a cell
+    init_cell_logit = 2.0  # what the scan's own cells add at first (+ a return's, - a crossed one's)
 
     def __init__(self, cfg: PactConfig):
         super().__init__()
         n, size, extent = cfg.mapping_polar_bins, cfg.map_size, cfg.map_extent_m
         res = extent / size
-        self.bins, self.size, self.back, self.min_scale = n, size, 2 * res, res / 2
+        self.bins, self.size, self.back, self.min_scale = n, size, res, res / 2
         self.cap = extent / 2 * math.sqrt(2)
         self.range_offset = math.log(self.init_range_m / (self.cap - self.init_range_m))  # logit(init / cap)
         self.scale_offset = math.log(math.expm1(1.0 - self.min_scale))  # softplus^-1(1 m - min_scale)
@@ -650,7 +687,9 @@ class PolarMappingHead(nn.Module):
         x, y = centre[:, None].expand(size, size), centre[None, :].expand(size, size)
         position = (torch.atan2(y, x) + math.pi) * n / (2 * math.pi)  # in bins, [0, n]
         lower, upper_weight = position.floor(), (position - position.floor()).flatten()
-        self.register_buffer("distance", torch.hypot(x, y).float(), persistent=False)
+        distance, half_extent = torch.hypot(x, y), res / 2 * (x.abs() + y.abs()) / torch.hypot(x, y)
+        self.register_buffer("near", (distance - half_extent).float(), persistent=False)
+        self.register_buffer("far", (distance + half_extent).float(), persistent=False)
         # Linear interpolation between each cell's two neighbouring bins as one [N, S*S] matrix:
         # column c holds 1 - w at bin floor(position) and w at the next bin (mod N). A matrix
         # product draws all cells at once; served, two gathers and a lerp per input took 4x as long.
@@ -672,6 +711,13 @@ class PolarMappingHead(nn.Module):
             bin_beams[k, : len(members)] = members
         self.register_buffer("bin_beams", bin_beams, persistent=False)
         self.range_min, self.range_max = scan.range_min, scan.range_max
+        if self.reads_scan:  # the scan's own cells, as sim.localmap.scan_cells draws them
+            index, near, far = beams_crossing_cells(scan, size, extent)
+            self.register_buffer("cell_beams", index, persistent=False)
+            self.register_buffer("cell_enter", near, persistent=False)
+            self.register_buffer("cell_leave", far, persistent=False)
+            self.cell_hit_logit = nn.Parameter(torch.tensor(self.init_cell_logit))
+            self.cell_free_logit = nn.Parameter(torch.tensor(-self.init_cell_logit))
 
     def free_range(
         self, state_embedding: torch.Tensor, ranges: torch.Tensor | None = None
@@ -722,14 +768,34 @@ class PolarMappingHead(nn.Module):
         """[B, N] range locations and scales and [B, S, S] prior logits -> [B, S, S] logits."""
         cell = (torch.cat([r, s]) @ self.interpolation).view(2, -1, self.size, self.size)
         r_cell, s_cell = cell[0], cell[1]
-        w_free = torch.sigmoid((r_cell - self.distance) / s_cell)
-        w_back = torch.sigmoid((self.distance - self.back - r_cell) / s_cell)
+        w_free = torch.sigmoid((r_cell - self.far) / s_cell)
+        w_back = torch.sigmoid((self.near - self.back - r_cell) / s_cell)
         return w_free * self.free_logit + (1 - w_free - w_back) * self.hit_logit + w_back * prior
 
     def forward(self, state_embedding: torch.Tensor, ranges: torch.Tensor | None = None) -> torch.Tensor:
         """[B, D] (and, reading the scan, its raw ranges [B, num_beams]) -> occupancy logits
         [B, map_size, map_size] (sigmoid gives probabilities)."""
-        return self.render(*self.free_range(state_embedding, ranges), self.prior(state_embedding))
+        logits = self.render(*self.free_range(state_embedding, ranges), self.prior(state_embedding))
+        if not self.reads_scan:
+            return logits
+        hit, crossed = self.scan_cells(ranges)
+        return logits + hit * self.cell_hit_logit + crossed * self.cell_free_logit
+
+    def scan_cells(self, ranges: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """[B, num_beams] raw scan -> (hit, crossed), each 0/1 float [B, S, S]: a valid return
+        lies in the cell's square; a beam crosses the whole square (REP 117: +inf is free to
+        range_max). The cells ``sim.localmap.scan_cells`` rasterizes, as gathers and compares."""
+        valid = torch.isfinite(ranges) & (ranges >= self.range_min) & (ranges <= self.range_max)
+        none = torch.full_like(ranges, -1.0)
+        returns = torch.where(valid, ranges, none)
+        reach = torch.where(ranges == math.inf, torch.full_like(ranges, self.range_max), returns)
+        padding = none[:, :1]  # what a padded beam index reads: no return, free nowhere
+        returns = torch.cat([returns, padding], 1)[:, self.cell_beams]  # [B, S*S, P]
+        reach = torch.cat([reach, padding], 1)[:, self.cell_beams]
+        hit = ((returns >= self.cell_enter) & (returns < self.cell_leave)).float().amax(-1)
+        crossed = (reach >= self.cell_leave).float().amax(-1) * (1 - hit)
+        shape = (-1, self.size, self.size)
+        return hit.view(shape), crossed.view(shape)
 
 
 def build_mapping_head(cfg: PactConfig) -> nn.Module:

@@ -3,12 +3,15 @@
 ``local_map[r, c]`` (uint8) is a 64 x 64 grid covering 15 x 15 m centred on the robot and
 aligned with its heading: cell (r, c) has its centre at robot-frame x = (r + 0.5) * res - 7.5,
 y = (c + 0.5) * res - 7.5 with res = 15 / 64, so rows run along +x (forward) and columns along
-+y (left). Each cell samples the map cell under its centre and holds what a robot in that
-building can know there, as a ``nav_msgs/OccupancyGrid`` does with 0 / 100 / -1:
++y (left). Each cell says what its whole square holds, read from the map cells under a grid of
+points spread over it (one per map cell), as a ``nav_msgs/OccupancyGrid`` does with 0 / 100 / -1:
+occupied if any point lands on an obstacle's surface, else free if any lands on free space, else
+unknown. So the cell a scan's return lies in is occupied, as in a log-odds map of the scans
+(``clients.logs.scanmap``), whichever side of the surface the cell's centre falls.
 
 - ``LABEL_FREE`` (0, values in ``sim.labels``): free space;
-- ``LABEL_OCCUPIED`` (1): an obstacle's surface, an occupied cell within one label cell of free
-  space (what a scan's return can land on);
+- ``LABEL_OCCUPIED`` (1): an obstacle's surface, an occupied map cell next to free space (what a
+  scan's return can land on);
 - ``LABEL_UNKNOWN`` (255): what no scan can see: the map's unknown cells, anything off the map,
   and the inside of solid obstacles (the outer wall's far side, a desk's interior).
 
@@ -38,7 +41,8 @@ def local_map_config() -> dict:
         "extent_m": LOCAL_MAP_EXTENT_M,
         "resolution": LOCAL_MAP_EXTENT_M / LOCAL_MAP_SIZE,
         "convention": "local_map[r, c]: centre at robot-frame x=(r+0.5)*res-extent/2, y=(c+0.5)*res-extent/2; "
-        f"{LABEL_FREE} = free, {LABEL_OCCUPIED} = occupied, {LABEL_UNKNOWN} = unknown",
+        f"{LABEL_FREE} = free, {LABEL_OCCUPIED} = occupied, {LABEL_UNKNOWN} = unknown; "
+        "a cell is occupied if a surface lies in its square",
         "labels": {"free": LABEL_FREE, "occupied": LABEL_OCCUPIED, "unknown": LABEL_UNKNOWN},
     }
 
@@ -52,18 +56,22 @@ def label_grid(occ: OccupancyMap) -> np.ndarray:
     if occ not in _LABELS:
         free = (occ.grid >= 0) & (occ.grid < BLOCKED_AT)
         occupied = occ.grid >= BLOCKED_AT
-        reach = max(1, math.ceil(LOCAL_MAP_EXTENT_M / LOCAL_MAP_SIZE / occ.resolution))
-        disk = np.hypot(*np.mgrid[-reach : reach + 1, -reach : reach + 1]) <= reach + 0.5  # diagonals at 1 cell
-        surface = occupied & ndimage.binary_dilation(free, structure=disk)
+        surface = occupied & ndimage.binary_dilation(free, structure=np.ones((3, 3), bool))  # diagonals too
         labels = np.full(occ.grid.shape, LABEL_UNKNOWN, np.uint8)
         labels[free], labels[surface] = LABEL_FREE, LABEL_OCCUPIED
         _LABELS[occ] = labels
     return _LABELS[occ]
 
 
+def points_per_side(map_resolution: float) -> int:
+    """How many points along each side of a label cell sample the map: one per map cell."""
+    return max(1, math.ceil(LOCAL_MAP_EXTENT_M / LOCAL_MAP_SIZE / map_resolution - 1e-9))
+
+
 @numba.njit(cache=True, nogil=True)
-def fill_local_map(labels, origin_x, origin_y, res, x, y, theta, out):
-    """Write the robot-centred, heading-aligned labels around pose (x, y, theta) into ``out``."""
+def fill_local_map(labels, origin_x, origin_y, res, x, y, theta, points, out):
+    """Write the robot-centred, heading-aligned labels around pose (x, y, theta) into ``out``,
+    each cell from ``points`` x ``points`` samples of its square (module docstring)."""
     n = out.shape[0]
     cell = LOCAL_MAP_EXTENT_M / n
     half = LOCAL_MAP_EXTENT_M / 2
@@ -71,22 +79,29 @@ def fill_local_map(labels, origin_x, origin_y, res, x, y, theta, out):
     s = math.sin(theta)
     h, w = labels.shape
     for r in range(n):
-        xr = (r + 0.5) * cell - half
         for q in range(n):
-            yr = (q + 0.5) * cell - half
-            j = int(math.floor((x + c * xr - s * yr - origin_x) / res))
-            i = int(math.floor((y + s * xr + c * yr - origin_y) / res))
-            if i < 0 or j < 0 or i >= h or j >= w:
-                out[r, q] = LABEL_UNKNOWN
-            else:
-                out[r, q] = labels[i, j]
+            label = LABEL_UNKNOWN
+            for a in range(points):
+                xr = (r + (a + 0.5) / points) * cell - half
+                for b in range(points):
+                    yr = (q + (b + 0.5) / points) * cell - half
+                    j = int(math.floor((x + c * xr - s * yr - origin_x) / res))
+                    i = int(math.floor((y + s * xr + c * yr - origin_y) / res))
+                    if 0 <= i < h and 0 <= j < w:
+                        seen = labels[i, j]
+                        if seen == LABEL_OCCUPIED:
+                            label = LABEL_OCCUPIED
+                        elif seen == LABEL_FREE and label == LABEL_UNKNOWN:
+                            label = LABEL_FREE
+            out[r, q] = label
 
 
 def local_map_at(occ: OccupancyMap, pose) -> np.ndarray:
     """uint8 [64, 64] local map of ``occ`` at ``pose`` (x, y, theta)."""
     out = np.empty((LOCAL_MAP_SIZE, LOCAL_MAP_SIZE), dtype=np.uint8)
     ox, oy = occ.origin[:2]
-    fill_local_map(label_grid(occ), ox, oy, occ.resolution, float(pose[0]), float(pose[1]), float(pose[2]), out)
+    points = points_per_side(occ.resolution)
+    fill_local_map(label_grid(occ), ox, oy, occ.resolution, float(pose[0]), float(pose[1]), float(pose[2]), points, out)
     return out
 
 

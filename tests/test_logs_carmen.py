@@ -18,13 +18,14 @@ from logs_fixtures import Room
 
 from clients.logs.carmen import CarmenError, flaser_layout
 from clients.logs.importer import ImportSettings, import_bag
+from clients.logs.scanmap import RESOLUTION_M
 from clients.logs.splits import holdout_splits
 from sim.ackermann import steering_angle
 from sim.car import CarParams
 from sim.dataset import open_dataset
-from sim.labels import LABEL_OCCUPIED, LABEL_UNKNOWN, known
-from sim.localmap import LOCAL_MAP_EXTENT_M, LOCAL_MAP_SIZE, local_map_at
-from sim.maps import FREE, OCCUPIED, OccupancyMap, load_map_yaml
+from sim.labels import LABEL_UNKNOWN, known
+from sim.localmap import local_map_at
+from sim.maps import FREE, UNKNOWN, OccupancyMap, load_map_yaml
 
 EXCERPT = Path(__file__).parent / "data" / "carmen" / "intel-first60.log.gz"
 
@@ -207,7 +208,7 @@ def test_the_cli_imports_the_excerpt_and_prints_its_summary(tmp_path):
 def test_map_from_scans_labels_agree_with_the_rooms_truth_where_observed(tmp_path):
     """A corrected log of a room (exact ranges at known poses) imported with --map-from-scans: the
     grid is saved as map.yaml, each label is the one sim.localmap renders from it, and where the
-    log observed a label cell the label is the room's truth; unobserved cells are unknown."""
+    log observed a label cell the label is the room's truth; a cell no scan saw any of is unknown."""
     room = Room()
     pose = room.loop(60)
     layout = flaser_layout(361)
@@ -216,9 +217,9 @@ def test_map_from_scans_labels_agree_with_the_rooms_truth_where_observed(tmp_pat
     got = open_dataset(tmp_path / "ds")
     assert summary["map_labels"] and got.map_labels and "own scans" in got.meta["map"]["source"]
     scan_map, truth = load_map_yaml(tmp_path / "ds" / "map.yaml"), room.occupancy(0.05)
-    assert scan_map.resolution == pytest.approx(LOCAL_MAP_EXTENT_M / LOCAL_MAP_SIZE)
-    unobserved = OccupancyMap(np.where(scan_map.grid < 0, OCCUPIED, FREE).astype(np.int8), scan_map.resolution,
-                              scan_map.origin)  # fmt: skip
+    assert scan_map.resolution == pytest.approx(RESOLUTION_M)
+    observed_only = OccupancyMap(np.where(scan_map.grid < 0, UNKNOWN, FREE).astype(np.int8), scan_map.resolution,
+                                 scan_map.origin)  # fmt: skip
     agree = observed = 0
     for name in got.episode_names():
         ep = got.load(name)
@@ -228,7 +229,7 @@ def test_map_from_scans_labels_agree_with_the_rooms_truth_where_observed(tmp_pat
             want = local_map_at(truth, p)
             agree += (label[seen] == want[seen]).sum()
             observed += seen.sum()
-            assert (label[local_map_at(unobserved, p) == LABEL_OCCUPIED] == LABEL_UNKNOWN).all()
+            assert (label[local_map_at(observed_only, p) == LABEL_UNKNOWN] == LABEL_UNKNOWN).all()  # no scan, no label
     assert observed > 0.3 * 60 * 64 * 64 and agree / observed > 0.95
 
 

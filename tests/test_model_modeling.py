@@ -120,6 +120,38 @@ def test_polar_scan_range_is_the_nearest_return_of_each_bin():
     assert torch.isfinite(x.grad).all() and x.grad.abs().sum() > 0
 
 
+def test_a_scan_reading_polar_head_marks_the_scans_own_cells_as_the_scan_lookup_does():
+    """The head's gather of each cell's crossing beams gives the cells ``sim.localmap.scan_cells``
+    rasterizes (a return in the cell; a beam through it), and adds a logit to each."""
+    import numpy as np
+    from sim_fixtures import box_room
+
+    from sim.fields import clearance_field
+    from sim.lidar import scan_at
+    from sim.localmap import FREE, HIT, scan_cells
+    from sim.sensor import beam_angles
+
+    occ = box_room(6.0, 4.0)
+    clearance = clearance_field(occ.blocked, occ.resolution)
+    scans = [scan_at(occ.blocked, clearance, occ.origin[:2], occ.resolution, pose, beam_angles())
+             for pose in ((3.0, 2.0, 0.0), (1.5, 1.2, 0.7), (4.4, 2.9, -2.0))]  # fmt: skip
+    scans[1][100:140] = np.inf  # no return: free to range_max
+    scans[2][300:320] = np.nan  # says nothing
+    cfg = tiny_config(mapping_decoder="polar", mapping_polar_bins=90, mapping_reads_scan=True)
+    head = PactModel(cfg).heads["mapping"].eval()
+    hit, crossed = head.scan_cells(torch.from_numpy(np.stack(scans)))
+    want = np.stack([scan_cells(r, cfg.scan) for r in scans])
+    assert ((hit.numpy() > 0) == (want == HIT)).mean() > 0.999 and (want == HIT).sum() > 100
+    assert ((crossed.numpy() > 0) == (want == FREE)).mean() > 0.995 and (want == FREE).sum() > 1000
+    assert not (hit * crossed).any()
+    x = torch.randn(3, cfg.n_embd)
+    with torch.no_grad():
+        before = head(x, torch.from_numpy(np.stack(scans)))
+        head.cell_hit_logit += 1.0
+        after = head(x, torch.from_numpy(np.stack(scans)))
+    torch.testing.assert_close(after - before, hit)
+
+
 def test_mapping_decoder_config_defaults_to_deconv_for_old_checkpoints():
     old = {k: v for k, v in tiny_config().to_dict().items() if not k.startswith("mapping_")}
     cfg = PactConfig.from_dict(old)

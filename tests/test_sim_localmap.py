@@ -38,20 +38,42 @@ def test_off_map_is_unknown_and_dtype():
 
 
 def test_labels_know_a_walls_surface_but_not_its_inside_nor_the_maps_unknown():
-    """A 2 m thick wall: its face (within one label cell of free space) is occupied, its inside
-    unknown; the grid's own unknown cells stay unknown."""
+    """A 2 m thick wall: its faces (the occupied map cells next to free space) are occupied, its
+    inside unknown; the grid's own unknown cells stay unknown."""
     grid = np.full((200, 400), FREE, dtype=np.int8)  # 20 x 10 m at 0.05 m
     grid[:, 200:240] = OCCUPIED  # x in [10, 12) m
     grid[:, 300:] = UNKNOWN  # x >= 15 m
     occ = OccupancyMap(grid, 0.05)
     labels = label_grid(occ)
-    assert (labels[:, 200:204] == LABEL_OCCUPIED).all() and (labels[:, 236:240] == LABEL_OCCUPIED).all()
-    assert (labels[:, 210:230] == LABEL_UNKNOWN).all()
+    assert (labels[:, 200] == LABEL_OCCUPIED).all() and (labels[:, 239] == LABEL_OCCUPIED).all()
+    assert (labels[:, 201:239] == LABEL_UNKNOWN).all()
     assert (labels[:, 300:] == LABEL_UNKNOWN).all() and (labels[:, :200] == LABEL_FREE).all()
     lm = local_map_at(occ, (8.0, 5.0, 0.0))  # facing the wall 2 m ahead
-    assert lm[_row(2.2), _row(0.0)] == LABEL_OCCUPIED and lm[_row(3.0), _row(0.0)] == LABEL_UNKNOWN
+    assert lm[_row(2.0), _row(0.0)] == LABEL_OCCUPIED and lm[_row(3.0), _row(0.0)] == LABEL_UNKNOWN
     assert lm[_row(5.0), _row(0.0)] == LABEL_FREE  # behind the wall, the free space of the next room
-    assert not known(lm)[_row(3.0), _row(0.0)] and known(lm)[_row(2.2), _row(0.0)]
+    assert not known(lm)[_row(3.0), _row(0.0)] and known(lm)[_row(2.0), _row(0.0)]
+
+
+def test_the_cell_a_return_lies_in_is_occupied_whichever_side_of_the_wall_its_centre_falls():
+    """A thin wall's face at every offset within a label cell: the label cell holding the face is
+    occupied, as a log-odds map of the scans would say, and the cells before it are free."""
+    for offset in np.linspace(0.0, RES, 9, endpoint=False):
+        grid = np.full((200, 400), FREE, dtype=np.int8)  # 0.05 m cells
+        first = round((10.0 + offset) / 0.05)
+        grid[:, first : first + 2] = OCCUPIED  # a 0.1 m wall whose face is at x = first * 0.05
+        occ = OccupancyMap(grid, 0.05)
+        lm = local_map_at(occ, (8.0, 5.0, 0.0))  # the face 2 m + offset ahead
+        ahead = lm[:, _row(0.0)]
+        face_row = _row(first * 0.05 + 0.025 - 8.0)
+        assert ahead[face_row] == LABEL_OCCUPIED, offset
+        assert (ahead[_row(0.0) : face_row - 1] == LABEL_FREE).all(), offset
+
+
+def test_a_grid_as_coarse_as_the_labels_is_sampled_once_per_cell():
+    from sim.localmap import points_per_side
+
+    assert points_per_side(RES) == 1 and points_per_side(RES * 1.5) == 1
+    assert points_per_side(0.05) == 5 and points_per_side(0.1) == 3
 
 
 def test_scan_cells_mark_walls_hit_the_room_free_and_beyond_unobserved():

@@ -1,4 +1,4 @@
-"""`pact data import|export|record` and `pact view live`: robot logs in and out (docs/data.md)."""
+"""`pact data import|export|relabel|record` and `pact view live`: robot logs in and out (docs/data.md)."""
 
 from __future__ import annotations
 
@@ -22,6 +22,7 @@ def register(app: typer.Typer) -> None:
     app.add_typer(data, name="data")
     app.add_typer(view, name="view")
 
+    from clients.logs.scanmap import RESOLUTION_M
     from clients.logs.source import MAX_JUMP_M, MIN_DISTINCT_STAMPS
     from clients.logs.splits import FORMAT_RULE, MIN_EPISODES
 
@@ -46,7 +47,7 @@ def register(app: typer.Typer) -> None:
             "dataset's map.yaml; unobserved cells stay unknown (docs/data.md)",
         ),
         map_resolution: float = typer.Option(
-            None, help="m, the cells of the --map-from-scans grid (default: a local-map label's cell)"
+            None, help=f"m, the cells of the --map-from-scans grid (default {RESOLUTION_M})"
         ),
         scan_rate: float = typer.Option(
             None,
@@ -124,6 +125,21 @@ def register(app: typer.Typer) -> None:
         except (DatasetError, IndexError) as err:
             _fail(f"cannot export episode {episode} of {dataset}: {err}")
         typer.echo(json.dumps(summary, indent=2))
+
+    @data.command("relabel")
+    def relabel_cmd(
+        dataset: Path = typer.Argument(..., help="dataset directory (pact sim record or pact data import)"),
+    ) -> None:
+        """Redraw a dataset's local-map labels from its own map.yaml and poses, for a dataset drawn
+        with an earlier label convention (training and pact eval refuse one; docs/sim.md)."""
+        from sim.dataset import DatasetError
+        from sim.relabel import relabel
+
+        try:
+            drawn = relabel(dataset)
+        except DatasetError as err:
+            _fail(str(err))
+        typer.echo(json.dumps({"dataset": str(dataset), "maps": drawn}, indent=2))
 
     @data.command("record")
     def record_cmd(

@@ -61,7 +61,7 @@ class ImportSettings:
     episode_seconds: float | None = None  # cut episodes this long (s); None: one per log segment
     holdout: float | None = None  # hold out about this fraction each as val and test (clients/logs/splits.py)
     map_from_scans: bool = False  # labels from the grid of the log's own scans (clients/logs/scanmap.py)
-    map_resolution: float | None = None  # m, that grid's cells; None: a label's (scanmap.RESOLUTION_M)
+    map_resolution: float | None = None  # m, that grid's cells; None: scanmap.RESOLUTION_M
     scan_rate_hz: float | None = None  # CARMEN: time from the file order at this rate, not the stamps
     robot: str = "car"  # car: actions are steering (a twist's through the wheelbase); diffdrive: (v, omega)
 

@@ -17,14 +17,15 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from sim.localmap import LOCAL_MAP_EXTENT_M, LOCAL_MAP_SIZE
+from sim.localmap import LOCAL_MAP_EXTENT_M
 from sim.maps import FREE, OCCUPIED, UNKNOWN, OccupancyMap
 from sim.sensor import BeamLayout
 
-# A label samples the map cell under each label cell's centre (sim.localmap), so a map of finer
-# cells drops thin walls from the labels: on the Intel log a 0.05 m grid's labels hold 22 % of
-# the walls' label cells, a grid of the label's own cells 67 % (docs/data.md).
-RESOLUTION_M = LOCAL_MAP_EXTENT_M / LOCAL_MAP_SIZE
+# The simulator's floor-plan cells. A label cell reads every map cell in its square
+# (sim.localmap), so a fine grid puts a wall's face in the label cell its returns lie in: on four
+# real buildings 87 % of the cells holding a return are labelled occupied, against 66 % with a
+# grid of the label's own cells (docs/data.md).
+RESOLUTION_M = 0.05
 RAY_CAP_M = LOCAL_MAP_EXTENT_M / 2 * math.sqrt(2)  # the farthest a local-map cell is from its robot
 LOG_ODDS_HIT = 0.85  # log(0.7 / 0.3), OctoMap's hit probability
 LOG_ODDS_FREE = -0.4  # log(0.4 / 0.6), OctoMap's miss probability
