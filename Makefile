@@ -50,7 +50,7 @@ demo: install
 # datasets (those already there are kept), train the joint run, then alone on its frozen backbone
 # a mapping head that also reads the scan, an odometry head that registers the scans, and the
 # mapping head again on office 0 beside six randomized scanners; evaluate and publish.
-# Here: ~4 min of recording, ~25 min of training, 2.5 min of evaluation.
+# Here: ~4 min of recording, ~32 min of training, 2.5 min of evaluation.
 OFFICES := data/office_dart_200 data/office2_dart_70 data/office3_dart_70 data/office4_dart_70
 TRAIN   := --data data/office_dart_200 $(foreach d,$(wordlist 2,4,$(OFFICES)),--add-data $(d))
 # Randomized scanners, rates and speeds, each on its own floor plan (docs/sim.md has the presets).
