@@ -457,15 +457,16 @@ def build_model(settings: TrainSettings, cfg: PactConfig | None) -> PactModel:
 
 def with_scan_reading_mapping_head(model: PactModel) -> PactModel:
     """``model`` with a polar mapping head that reads the newest scan: every weight is the
-    model's but the head's range MLP, whose input grows by the scan's bins and which starts fresh."""
+    model's but the head's range MLP, whose input grows by the scan's bins and which starts fresh,
+    and the logits of the scan's own cells, which start at their init."""
     if model.cfg.mapping_decoder != "polar":
         raise ConfigError(f"--mapping-reads-scan needs a polar mapping head; this run's is {model.cfg.mapping_decoder}")
-    return with_changed_config(model, "heads.mapping.ranges.", mapping_reads_scan=True)
+    return with_changed_config(model, ("heads.mapping.ranges.", "heads.mapping.cell_"), mapping_reads_scan=True)
 
 
-def with_changed_config(model: PactModel, fresh: str, **changes: Any) -> PactModel:
+def with_changed_config(model: PactModel, fresh: str | tuple[str, ...], **changes: Any) -> PactModel:
     """``model`` rebuilt with its config's ``changes``, every weight kept but those whose names
-    start with ``fresh`` (new or reshaped by the change), which start from their init."""
+    start with ``fresh`` (a prefix or several: new or reshaped by the change), which start from their init."""
     new = PactModel(model.cfg.replace(**changes))
     kept = {k: v for k, v in model.state_dict().items() if not k.startswith(fresh)}
     missing, unexpected = new.load_state_dict(kept, strict=False)

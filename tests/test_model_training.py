@@ -178,7 +178,10 @@ def test_a_mapping_head_that_reads_the_scan_fits_the_scan_at_once_and_a_finetune
                              init=str(pre), mapping_reads_scan=True, steps=2, lr=1e-3, **common))  # fmt: skip
     assert load_checkpoint(ft)[0].cfg.mapping_reads_scan and not load_checkpoint(pre)[0].cfg.mapping_reads_scan
     before, after = _weights(pre), _weights(ft)
-    assert set(after) == set(before)
+    assert set(after) - set(before) == {
+        "heads.mapping.cell_hit_logit",
+        "heads.mapping.cell_free_logit",
+    }  # the scan's cells
     grown = {k for k in before if before[k].shape != after[k].shape}
     assert grown == {"heads.mapping.ranges.0.weight"}
     assert all(torch.equal(before[k], after[k]) for k in before if not k.startswith("heads.mapping."))
