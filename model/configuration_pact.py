@@ -168,6 +168,10 @@ class PactConfig:
     # direction's free distance starts from what the scan measured and the embedding corrects it
     # and draws what the scan cannot see; the served head then takes the scan beside X(s_t).
     mapping_reads_scan: bool = False
+    # reading the scan: the map also adds the robot's last mapping_memory_scans scans, placed by the
+    # odometry head's own deltas, as log-odds (model/scan_memory.py): what the newest scan cannot
+    # see, the earlier ones often did. Not learned: a served or evaluated map applies it; 0 is off.
+    mapping_memory_scans: int = 0
 
     # What pretraining's state objective predicts from (X(s_t), X(a_t)). "token": the stop-gradient,
     # layer-normed token of s_{t+1} (the paper). A max-pooled PointNet token barely moves with one
@@ -288,6 +292,11 @@ class PactConfig:
                 not self.odometry_registers_scans or self.observation == "lidar",
                 "odometry_registers_scans needs lidar observations",
             ),
+            (
+                self.mapping_memory_scans == 0 or self.mapping_reads_scan,
+                "mapping_memory_scans needs mapping_reads_scan (the served map then keeps the scans)",
+            ),
+            (self.mapping_memory_scans >= 0, f"mapping_memory_scans must be >= 0, got {self.mapping_memory_scans}"),
             (self.mapping_range_weight >= 0, f"mapping_range_weight must be >= 0, got {self.mapping_range_weight}"),
             (
                 len(self.odometry_scale) == 3 and all(v > 0 for v in self.odometry_scale),

@@ -10,7 +10,9 @@ Definitions (docs/model.md repeats them):
   trajectory = sqrt(mean_t ||p_t - p^_t||^2) over the xy positions of its first ``ate_steps``
   steps, in metres, no alignment; the reported ATE is the mean over trajectories. Baseline:
   integrating zero motion (the estimate stays at the first pose).
-- Mapping: MSE between sigmoid(logits) and the 64x64 ground truth (occupied 1, free 0), over
+- Mapping: MSE between sigmoid(logits) (plus, with ``mapping_memory_scans``, the evidence of the
+  earlier scans placed by the odometry head's chained poses: ``model.scan_memory``, as served)
+  and the 64x64 ground truth (occupied 1, free 0), over
   the known cells (``sim.localmap``: a cell no scan in the building can see is not scored) of
   every full-window step; baseline: the per-cell mean map of the same episodes' known labels (an
   oracle constant predictor). LiDAR models also get the error on the known cells the newest scan observes
@@ -53,6 +55,7 @@ from model.data import EpisodeArrays, integrate_deltas
 from model.inference import PactPolicy
 from model.modeling_pact import PactModel, StreamingTrunk
 from model.observations import tokenizer_inputs
+from model.scan_memory import CellGeometry, trajectory_evidence
 from sim.labels import LABEL_OCCUPIED, known
 from sim.localmap import scan_cells
 from sim.sensor import BeamLayout, resample_ranges
@@ -158,7 +161,11 @@ def evaluate_episode(model: PactModel, ep: EpisodeArrays, ate_steps: int | None 
     map_rows = np.arange(k - 1, n, map_every) if ep.local_map is not None else np.zeros(0, np.int64)
     head = model.heads["mapping"]
     scans = (torch.from_numpy(ep.ranges[map_rows]),) if head.reads_scan else ()
-    probs = torch.sigmoid(head(out.state[map_rows], *scans)).numpy() if len(map_rows) else np.zeros((0,))
+    logits = head(out.state[map_rows], *scans).numpy() if len(map_rows) else np.zeros((0,))
+    if model.cfg.mapping_memory_scans and len(map_rows):  # the earlier scans, placed by the odometry above
+        cells = CellGeometry(model.cfg.scan, model.cfg.map_size, model.cfg.map_extent_m)
+        logits = logits + trajectory_evidence(cells, ep.ranges[:n], poses, map_rows, model.cfg.mapping_memory_scans)
+    probs = torch.sigmoid(torch.as_tensor(logits)).numpy()
     return EpisodeResult(
         name=ep.name,
         ate_m=ate(poses[:, :2], true[:, :2]),

@@ -27,6 +27,7 @@ import torch
 
 from model.modeling_pact import HEAD_NAMES, PactModel, StreamingTrunk
 from model.observations import pair_with_previous
+from model.scan_memory import CellGeometry, ScanMemory
 
 
 @dataclass(frozen=True)
@@ -58,6 +59,10 @@ class PactPolicy:
         self._previous_scan: np.ndarray | None = None  # the scan-pair tokenizer's s_{t-1}
         self._newest_scan: torch.Tensor | None = None  # what a mapping head that reads the scan draws from
         self._scan_before: torch.Tensor | None = None  # the step before's: a registering odometry head's scan t-1
+        memory = model.cfg.mapping_memory_scans if "mapping" in self.heads else 0
+        self._memory = ScanMemory(memory) if memory else None  # the map's earlier scans (model/scan_memory.py)
+        self._cells = CellGeometry(model.cfg.scan, model.cfg.map_size, model.cfg.map_extent_m) if memory else None
+        self._steps = 0  # observed since reset: the memory's sequence numbers
 
     @classmethod
     def from_checkpoint(cls, run_dir: str | Path, **options) -> PactPolicy:
@@ -78,12 +83,16 @@ class PactPolicy:
         self._window.clear()
         self._actions.clear()
         self._previous_scan = self._newest_scan = self._scan_before = None
+        self._steps = 0
+        if self._memory is not None:
+            self._memory = ScanMemory(self.model.cfg.mapping_memory_scans)
         if self._stream is not None:
             self._stream = StreamState(self.model.trunk)
 
     @torch.no_grad()
     def observe(self, observation: np.ndarray, applied: float | int | np.ndarray | None = None) -> None:
         """Add a step to the window without reading the heads (a backlog nobody waits for)."""
+        self._steps += 1
         if self.model.cfg.observation == "lidar":
             self._scan_before = self._newest_scan
             self._newest_scan = torch.as_tensor(np.asarray(observation, dtype=np.float32))
@@ -123,14 +132,18 @@ class PactPolicy:
         heads = self.model.heads
         action = heads["policy"](state)[0].numpy() if "policy" in self.heads else None
         pose = None
-        if "odometry" in self.heads and len(prev_state):
+        if ("odometry" in self.heads or self._memory is not None) and len(prev_state):
             pair = (self._scan_before[None], self._newest_scan[None]) if heads["odometry"].reads_scan else ()
             pose = heads["odometry"](prev_state, prev_action, state, *pair)[0].numpy()
         mapping = None
         if "mapping" in self.heads:
             scan = (self._newest_scan[None],) if heads["mapping"].reads_scan else ()
             mapping = heads["mapping"](state, *scan)[0].numpy()
-        return StepOutputs(action, pose, mapping)
+            if self._memory is not None:  # a step observed without outputs is a gap: the memory starts again
+                placed = pose is not None and self._memory.last_seq == self._steps - 1
+                self._memory.add(self._steps, self._cells.points(self._newest_scan.numpy()), pose if placed else None)
+                mapping = mapping + self._memory.evidence(self._cells)
+        return StepOutputs(action, pose if "odometry" in self.heads else None, mapping)
 
     def step(self, observation: np.ndarray, applied: float | int | np.ndarray | None = None) -> StepOutputs:
         """Add the newest observation (and the action applied after the previous one); read the heads."""

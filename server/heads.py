@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from model.scan_memory import CellGeometry, ScanMemory
 from server import protocol as p
 from server.ownership import Members, rendezvous_owner
 
@@ -88,6 +89,9 @@ class HeadCore:
     trunk: str = ""  # the trunk whose embeddings the graph reads (export.bundle.trunk_id)
     tracks: dict[str, OdometryTrack] = field(default_factory=dict)
     handed: dict[str, tuple[int, p.PoseOut]] = field(default_factory=dict)  # robot -> (arrival, another version's pose)
+    # A mapping head's memory (model/scan_memory.py): the bundle's odometry graph places each
+    # robot's last ``memory.scans`` scans, and their evidence is added to the map.
+    memory: MapMemory | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in p.HEAD_KINDS:
@@ -109,6 +113,8 @@ class HeadCore:
         seen, so this sizes it now instead of later under load (the RSS a soak sees stays flat)."""
         for batch in range(1, MAX_GRAPH_BATCH + 1):
             self.graph(*(np.zeros(t.concrete_shape(batch), np.float32) for t in self.graph.spec.inputs))
+        if self.memory is not None:
+            self.memory.odometry.warm_up()
 
     def reset(self, robot: str, pose: tuple[float, float, float]) -> None:
         self.tracks[robot] = OdometryTrack(pose=pose, last_seen_ns=p.now_ns())
@@ -145,6 +151,8 @@ class HeadCore:
     def expire(self, now_ns: int, ttl_s: float) -> list[str]:
         """Forget the odometry of robots not heard from for ``ttl_s``: a robot that comes back
         after that long starts again from its reset pose or (0, 0, 0), not from a stale one."""
+        if self.memory is not None:
+            self.memory.expire(now_ns, ttl_s)
         gone = [r for r, t in self.tracks.items() if now_ns - t.last_seen_ns > ttl_s * 1e9]
         for robot in gone:
             del self.tracks[robot]
@@ -158,6 +166,8 @@ class HeadCore:
             return self._odometry(embeddings, recv_ns)
         newest = np.stack([e.states[-1] for e in embeddings])
         result = self.call(newest, *self._scans(embeddings))
+        if self.memory is not None:
+            result = result + self.memory.evidence(embeddings, recv_ns)
         done = p.now_ns()
         outputs: list[p.HeadOutput] = []
         for e, r, row in zip(embeddings, recv_ns, result, strict=True):
@@ -188,15 +198,6 @@ class HeadCore:
         return {"robot": e.robot, "seq": e.seq, "stamp_ns": e.stamp_ns, "replica": self.replica, "stamps": stamps,
                 "trunk": e.trunk, "backbone": e.backbone}  # fmt: skip
 
-    def _scan_pairs(self, embeddings: list[p.Embedding], pairs: list[tuple[int, int]]) -> tuple[np.ndarray, ...]:
-        """Scans t-1 and t of each (message, newer state) pair, where the graph registers them."""
-        if not self.reads_scan:
-            return ()
-        if any(embeddings[m].scans is None for m, _ in pairs):
-            raise p.ProtocolError(p.MISSING_SCAN, "this odometry head registers the scans; the embedding carries none")
-        previous = np.stack([embeddings[m].scans[i - 1] for m, i in pairs])
-        return previous, np.stack([embeddings[m].scans[i] for m, i in pairs])
-
     def _odometry(self, embeddings: list[p.Embedding], recv_ns: list[int]) -> list[p.HeadOutput]:
         # Only the steps this replica has not integrated yet (a duplicate message adds nothing).
         pairs: list[tuple[int, int]] = []  # (message index, index of the newer state)
@@ -214,12 +215,7 @@ class HeadCore:
                 if e.seqs[i] > track.last_seq:
                     pairs.append((m, i))
             track.last_seq = max(track.last_seq, e.seqs[-1])
-        deltas = np.zeros((0, 3), np.float32)
-        if pairs:
-            prev = np.stack([embeddings[m].states[i - 1] for m, i in pairs])
-            prev_action = np.stack([embeddings[m].actions[i - 1] for m, i in pairs])
-            state = np.stack([embeddings[m].states[i] for m, i in pairs])
-            deltas = self.call(prev, prev_action, state, *self._scan_pairs(embeddings, pairs))
+        deltas = self.call(*pair_inputs(embeddings, pairs, self.reads_scan)) if pairs else np.zeros((0, 3), np.float32)
         done = p.now_ns()
         by_message: dict[int, list[np.ndarray]] = {}
         for (m, _), delta in zip(pairs, deltas, strict=True):
@@ -238,6 +234,74 @@ class HeadCore:
                 p.PoseOut(**self._common(e, recv_ns[m], done), x=x, y=y, theta=theta, delta=last, steps=len(steps))
             )
         return outputs
+
+
+def pair_inputs(embeddings: list[p.Embedding], pairs: list[tuple[int, int]], registers: bool) -> tuple[np.ndarray, ...]:
+    """An odometry graph's inputs for each (message index, index of the newer state) pair:
+    X(s_{t-1}), X(a_{t-1}), X(s_t), and scans t-1 and t where the graph ``registers`` them."""
+    prev = np.stack([embeddings[m].states[i - 1] for m, i in pairs])
+    prev_action = np.stack([embeddings[m].actions[i - 1] for m, i in pairs])
+    state = np.stack([embeddings[m].states[i] for m, i in pairs])
+    if not registers:
+        return prev, prev_action, state
+    if any(embeddings[m].scans is None for m, _ in pairs):
+        raise p.ProtocolError(p.MISSING_SCAN, "this odometry head registers the scans; the embedding carries none")
+    previous = np.stack([embeddings[m].scans[i - 1] for m, i in pairs])
+    return prev, prev_action, state, previous, np.stack([embeddings[m].scans[i] for m, i in pairs])
+
+
+@dataclass
+class RobotScans:
+    session: int
+    scans: ScanMemory
+    last_seen_ns: int = 0
+
+
+@dataclass
+class MapMemory:
+    """A served mapping head's memory of each robot's recent scans, placed by the bundle's odometry
+    graph (run here on the same pairs the odometry head integrates), so the map adds what the
+    earlier scans saw (model/scan_memory.py). A gap in a robot's scans (a new session, or steps
+    this head did not compute: nobody wanted its map, or it fell behind) starts the memory again."""
+
+    odometry: HeadCore  # the bundle's odometry graph (its calls; the robots' poses are the odometry head's)
+    scans: int  # PactConfig.mapping_memory_scans
+    cells: CellGeometry  # the map's cells and the model's beams
+    robots: dict[str, RobotScans] = field(default_factory=dict)
+
+    def evidence(self, embeddings: list[p.Embedding], recv_ns: list[int]) -> np.ndarray:
+        """[len(embeddings), S, S] log-odds of each embedding's earlier scans, after adding its new steps."""
+        pairs, steps = [], []  # (message, newer state index) to place; every new step in order
+        for m, e in enumerate(embeddings):
+            robot = self.robots.get(e.robot)
+            if robot is None or robot.session != e.session:
+                robot = self.robots[e.robot] = RobotScans(e.session, ScanMemory(self.scans))
+            robot.last_seen_ns = recv_ns[m]
+            last = robot.scans.last_seq
+            for i, seq in enumerate(e.seqs):
+                if seq > last:
+                    placed = i > 0 and e.seqs[i - 1] == last
+                    steps.append((m, i, placed))
+                    pairs += [(m, i)] if placed else []
+                    last = seq
+        deltas = iter(self._deltas(embeddings, pairs))
+        for m, i, placed in steps:
+            e = embeddings[m]
+            self.robots[e.robot].scans.add(e.seqs[i], self.cells.points(e.scans[i]), next(deltas) if placed else None)
+        return np.stack([self.robots[e.robot].scans.evidence(self.cells) for e in embeddings])
+
+    def _deltas(self, embeddings: list[p.Embedding], pairs: list[tuple[int, int]]) -> np.ndarray:
+        if not pairs:
+            return np.zeros((0, 3), np.float32)
+        return self.odometry.call(*pair_inputs(embeddings, pairs, self.odometry.reads_scan))
+
+    def expire(self, now_ns: int, ttl_s: float) -> None:
+        for robot in [r for r, held in self.robots.items() if now_ns - held.last_seen_ns > ttl_s * 1e9]:
+            del self.robots[robot]
+
+    def scratch(self) -> MapMemory:
+        """The same graph and depth with no robot in it (a /predict query's own)."""
+        return MapMemory(self.odometry, self.scans, self.cells)
 
 
 ENCODERS = {"policy": p.encode_action, "odometry": p.encode_pose, "mapping": p.encode_map}
@@ -559,13 +623,16 @@ def load_served(
 ) -> tuple[dict[str, ServedKind], str]:
     """The head kinds a process serves, in ``HEAD_KINDS`` order, each with its graph loaded and
     warmed up and its replica id (naming ``model``'s version); and the bundle's manifest digest."""
-    from export.bundle import check_model_ref, load_bundle
+    from export.bundle import check_model_ref, load_bundle, manifest_config, read_manifest
     from server.process import instance_id, release_free_heap
 
     kinds = [k for k in p.HEAD_KINDS if k in kinds]
     if not kinds:
         raise ValueError(f"head kinds must be among {', '.join(p.HEAD_KINDS)}")
-    bundle = load_bundle(bundle_path, graphs=kinds, intra_op_threads=threads)
+    memory = manifest_config(read_manifest(bundle_path), bundle_path).mapping_memory_scans
+    remembers = "mapping" in kinds and memory > 0
+    graphs = [*kinds, "odometry"] if remembers else kinds  # a mapping head's memory places scans by odometry
+    bundle = load_bundle(bundle_path, graphs=graphs, intra_op_threads=threads)
     check_model_ref(bundle, model)
     cfg = bundle.config
     served: dict[str, ServedKind] = {}
@@ -573,6 +640,10 @@ def load_served(
         me = instance_id(kind, model)
         discrete = cfg.action == "discrete"
         core = HeadCore(kind, bundle.heads[kind], me, cfg.map_extent_m, discrete, trunk=bundle.trunk_id)
+        if kind == "mapping" and remembers:
+            cells = CellGeometry(cfg.scan, cfg.map_size, cfg.map_extent_m)
+            placing = HeadCore("odometry", bundle.heads["odometry"], me)
+            core.memory = MapMemory(placing, cfg.mapping_memory_scans, cells)
         served[kind] = ServedKind(core, Members(me))
     for head in served.values():
         head.core.warm_up()
@@ -671,8 +742,9 @@ def answer_predict(
             raise p.ProtocolError(
                 p.TRUNK_MISMATCH, f"the embedding is of trunk {e.trunk or '(unnamed)'}; this head reads {core.trunk}"
             )
-        if core.kind == "odometry":
-            scratch = HeadCore(core.kind, core.graph, core.replica)
+        if core.kind == "odometry" or core.memory is not None:  # a robot's own track or memory stays untouched
+            memory = None if core.memory is None else core.memory.scratch()
+            scratch = HeadCore(core.kind, core.graph, core.replica, core.map_extent_m, trunk=core.trunk, memory=memory)
             out = scratch.run([e], [recv_ns])[0]
         else:
             out = core.run([e], [recv_ns])[0]

@@ -25,6 +25,12 @@ SCAN_RATE_HZ = 13.0
 
 TWO_PI = 2 * math.pi
 
+# What one return says of a cell, as log-odds (the inverse sensor model): a real log's labels add
+# them up over its scans (clients.logs.scanmap), a served map over the robot's earlier scans
+# (model.scan_memory).
+LOG_ODDS_HIT = 0.85  # log(0.7 / 0.3), OctoMap's hit probability
+LOG_ODDS_FREE = -0.4  # log(0.4 / 0.6), OctoMap's miss probability
+
 
 def sensor_config() -> dict:
     """The LaserScan geometry as a plain dict; datasets store a copy and the model reads it."""

@@ -1,7 +1,9 @@
 """A mapping head that reads the newest scan (``mapping_reads_scan``) exports with the scan as its
 graph's second input, and is served: the backbone sends each robot's newest scan (model layout)
 with its embedding, and a served robot's map is what PactPolicy draws in-process from the same
-scans, over real Zenoh and a real ONNX Runtime."""
+scans, over real Zenoh and a real ONNX Runtime. With ``mapping_memory_scans`` the head also keeps
+each robot's earlier scans, placed by the bundle's odometry graph, and the map adds them as
+PactPolicy's does (model/scan_memory.py)."""
 
 from __future__ import annotations
 
@@ -18,16 +20,18 @@ from export.bundle import load_bundle
 from export.exporter import export_bundle
 from model.inference import PactPolicy
 from model.modeling_pact import PactModel
+from model.scan_memory import CellGeometry, compose, in_frame_of
 from server import protocol as p
 from server.backbone import BackboneConfig, BackboneCore
-from server.heads import HeadCore, occupancy_percent
+from server.heads import load_served, occupancy_percent
 
 pytestmark = pytest.mark.timeout(180)
 
 
-@pytest.fixture(scope="module")
-def model() -> PactModel:
-    return small_model(n_layer=1, mapping_decoder="polar", mapping_polar_bins=90, mapping_reads_scan=True)
+@pytest.fixture(scope="module", params=[0, 4], ids=["one-scan", "memory"])
+def model(request) -> PactModel:
+    memory = {"mapping_memory_scans": request.param, "odometry_registers_scans": True} if request.param else {}
+    return small_model(n_layer=1, mapping_decoder="polar", mapping_polar_bins=90, mapping_reads_scan=True, **memory)
 
 
 @pytest.fixture(scope="module")
@@ -52,11 +56,19 @@ def test_the_backbone_sends_the_newest_scan_and_the_head_needs_it(model, bundle_
         np.testing.assert_array_equal(embedding.scans[-1], scan.ranges)
     (sent,) = p.decode_embedding_batch(p.encode_embedding_batch([embedding]))
     np.testing.assert_array_equal(sent.scans, [s.ranges for s in scans[-2:]])  # one per state it covers
-    head = HeadCore("mapping", bundle.heads["mapping"], "m")
+    (head,) = [h.core for h in load_served(["mapping"], bundle_dir, threads=1)[0].values()]
     with torch.no_grad():
         state, scan = torch.tensor(sent.states[-1:]), torch.tensor(sent.scans[-1:])
-        want = model.heads["mapping"](state, scan).numpy()
-    np.testing.assert_array_equal(head.run([sent], [0])[0].occupancy, occupancy_percent(want[0]))
+        want = model.heads["mapping"](state, scan).numpy()[0]
+        if model.cfg.mapping_memory_scans:  # the scan before, where the odometry head says it was taken
+            before, pair = torch.tensor(sent.states[-2:-1]), torch.tensor(sent.scans[-2:])
+            delta = model.heads["odometry"](before, torch.tensor(sent.actions[-1:]), state, pair[:1], pair[1:])[0]
+            taken = in_frame_of(compose(np.zeros(3), delta.numpy()), np.zeros(3))
+            cells = CellGeometry(model.cfg.scan, 64, 15.0)
+            earlier = cells.log_odds(cells.points(sent.scans[-2]), taken)
+            assert earlier.any()
+            want = want + earlier
+    np.testing.assert_array_equal(head.run([sent], [0])[0].occupancy, occupancy_percent(want))
     sent.scans = None  # a backbone that sends no scan (another bundle): refused with a reason, not guessed
     with pytest.raises(p.ProtocolError, match="reads the scan"):
         head.run([sent], [0])

@@ -19,7 +19,7 @@ import numpy as np
 
 from sim.localmap import LOCAL_MAP_EXTENT_M
 from sim.maps import FREE, OCCUPIED, UNKNOWN, OccupancyMap
-from sim.sensor import BeamLayout
+from sim.sensor import LOG_ODDS_FREE, LOG_ODDS_HIT, BeamLayout
 
 # The simulator's floor-plan cells. A label cell reads every map cell in its square
 # (sim.localmap), so a fine grid puts a wall's face in the label cell its returns lie in: on four
@@ -27,8 +27,6 @@ from sim.sensor import BeamLayout
 # grid of the label's own cells (docs/data.md).
 RESOLUTION_M = 0.05
 RAY_CAP_M = LOCAL_MAP_EXTENT_M / 2 * math.sqrt(2)  # the farthest a local-map cell is from its robot
-LOG_ODDS_HIT = 0.85  # log(0.7 / 0.3), OctoMap's hit probability
-LOG_ODDS_FREE = -0.4  # log(0.4 / 0.6), OctoMap's miss probability
 SCANS_PER_CHUNK = 64  # bounds the memory of one pass (consecutive scans cover a small box)
 
 
