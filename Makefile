@@ -86,7 +86,7 @@ default-model: install $(OFFICES) data/office_200 $(RANDOMIZED)
 	$(BIN)/pact train finetune --task odometry --init runs/default_map --freeze --odometry-registers-scans $(TRAIN) \
 	    --lr 1e-3 --steps 400 --out runs/default_odom
 	$(BIN)/pact train finetune --task mapping --init runs/default_odom --freeze --data data/office_dart_200 \
-	    $(foreach d,$(RANDOMIZED),--add-data $(d)) --lr 5e-4 --steps 3000 --out runs/default \
+	    $(foreach d,$(RANDOMIZED),--add-data $(d)) --lr 5e-4 --steps 3000 --mapping-memory-scans 8 --out runs/default \
 	    --eval --eval-data data/office_200 --deployments 50 --publish model/default
 
 # Latency and capacity sweep over layers {3, 6, 12, 24} and robot counts, with the paper-style

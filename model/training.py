@@ -116,6 +116,9 @@ class TrainSettings:
     # finetune --task odometry likewise: give the run's odometry head the scan registration (its MLP
     # becomes the prior and stays; the prior's precision starts fresh)
     odometry_registers_scans: bool = False
+    # finetune of an --init run: its map's memory of earlier scans (not learned: evaluation and
+    # serving add it, model/scan_memory.py); None keeps the run's
+    mapping_memory_scans: int | None = None
     steps: int = 2000
     batch_size: int = 32
     lr: float | None = None  # None: 6e-4 for pretrain/joint, 6e-5 for finetune (the paper's)
@@ -444,6 +447,8 @@ def build_model(settings: TrainSettings, cfg: PactConfig | None) -> PactModel:
             model = with_scan_reading_mapping_head(model)
         if settings.odometry_registers_scans and not model.cfg.odometry_registers_scans:
             model = with_changed_config(model, "heads.odometry.log_precision", odometry_registers_scans=True)
+        if settings.mapping_memory_scans is not None:
+            model.cfg = model.cfg.replace(mapping_memory_scans=settings.mapping_memory_scans)
         if model.cfg.action == "continuous" and model.cfg.action_dim != len(actions):
             raise DatasetError(
                 f"{settings.init} acts with {model.cfg.action_dim} value(s) per step; {settings.data}'s robot is "

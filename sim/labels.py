@@ -8,6 +8,9 @@ import math
 import numpy as np
 
 LABEL_FREE, LABEL_OCCUPIED, LABEL_UNKNOWN = 0, 1, 255
+# The local map's grid: 64 x 64 cells over 15 x 15 m around the robot (sim.localmap's convention).
+LOCAL_MAP_SIZE = 64
+LOCAL_MAP_EXTENT_M = 15.0
 
 
 def known(local_map: np.ndarray) -> np.ndarray:

@@ -28,11 +28,8 @@ import numba
 import numpy as np
 from scipy import ndimage
 
-from sim.labels import LABEL_FREE, LABEL_OCCUPIED, LABEL_UNKNOWN
+from sim.labels import LABEL_FREE, LABEL_OCCUPIED, LABEL_UNKNOWN, LOCAL_MAP_EXTENT_M, LOCAL_MAP_SIZE
 from sim.maps import BLOCKED_AT, OccupancyMap
-
-LOCAL_MAP_SIZE = 64
-LOCAL_MAP_EXTENT_M = 15.0
 
 
 def local_map_config() -> dict:

@@ -53,7 +53,7 @@ def test_checked_in_metrics_beat_the_baselines():
     assert {s["scan_rate_hz"] for s in metrics["data"]["sensors"] if s.get("backbone", True)} == {13.0}
     assert m["data"] == "data/office_200"  # held out: clean expert episodes the training never saw
     # measured: ATE 0.0009 x zero motion and 0.055 x ICP's, 46x the metres of driving straight, action MAE
-    # 1.00 x steering 0, observed-cell map MSE 0.18 x the mean map's and 0.90 x the scan lookup's
+    # 1.00 x steering 0, observed-cell map MSE 0.15 x the mean map's and 0.79 x the scan lookup's
     beats_baselines(m, ate_factor=0.05, closed_loop_factor=10.0, action_factor=1.2, observed_map_factor=0.9)
 
 
@@ -74,5 +74,5 @@ def test_default_model_on_fresh_held_out_data(tmp_path):
     )
     assert m["trajectories"] >= 30
     # measured: ATE 0.0008 x zero motion and 0.037 x ICP's, 15x the metres of driving straight, action MAE
-    # 0.91 x steering 0, observed-cell map MSE 0.17 x the mean map's and 0.89 x the scan lookup's
+    # 0.91 x steering 0, observed-cell map MSE 0.15 x the mean map's and 0.79 x the scan lookup's
     beats_baselines(m, ate_factor=0.1, closed_loop_factor=3.0, action_factor=1.1, observed_map_factor=0.9)

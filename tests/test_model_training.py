@@ -175,8 +175,10 @@ def test_a_mapping_head_that_reads_the_scan_fits_the_scan_at_once_and_a_finetune
     pre = train(TrainSettings("joint", str(dataset), str(tmp_path / "joint"), steps=2, **common),
                 tiny_config(mapping_decoder="polar"))  # fmt: skip
     ft = train(TrainSettings("finetune", str(dataset), str(tmp_path / "ft"), task="mapping", freeze=True,
-                             init=str(pre), mapping_reads_scan=True, steps=2, lr=1e-3, **common))  # fmt: skip
+                             init=str(pre), mapping_reads_scan=True, mapping_memory_scans=3, steps=2, lr=1e-3,
+                             **common))  # fmt: skip
     assert load_checkpoint(ft)[0].cfg.mapping_reads_scan and not load_checkpoint(pre)[0].cfg.mapping_reads_scan
+    assert load_checkpoint(ft)[0].cfg.mapping_memory_scans == 3  # not learned: the published config carries it
     before, after = _weights(pre), _weights(ft)
     assert set(after) - set(before) == {
         "heads.mapping.cell_hit_logit",

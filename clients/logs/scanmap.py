@@ -17,7 +17,7 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from sim.localmap import LOCAL_MAP_EXTENT_M
+from sim.labels import LOCAL_MAP_EXTENT_M
 from sim.maps import FREE, OCCUPIED, UNKNOWN, OccupancyMap
 from sim.sensor import LOG_ODDS_FREE, LOG_ODDS_HIT, BeamLayout
 

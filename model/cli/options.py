@@ -56,6 +56,7 @@ CONFIG_FIELD = {
     "mapping_range_weight": "mapping_range_weight",
     "mapping_polar_bins": "mapping_polar_bins",
     "mapping_reads_scan": "mapping_reads_scan",
+    "mapping_memory_scans": "mapping_memory_scans",
     "odometry_registers_scans": "odometry_registers_scans",
 }
 # The TrainSettings fields every training command sets from its options of the same name.
@@ -224,6 +225,16 @@ def training_options(mode: str) -> list[inspect.Parameter]:
             "--mapping-reads-scan",
             help="polar mapping head: also read the newest scan itself (served: the scan rides with the embedding)"
             + ("; with --init RUN and --task mapping, RUN's head gets a fresh range MLP that does" if finetune else ""),
+        ),
+        _option(
+            "mapping_memory_scans",
+            int,
+            None,
+            "--mapping-memory-scans",
+            help="mapping head that reads the scan: add the robot's last N scans, placed by its odometry head, to "
+            f"the map (not learned: evaluation and serving apply it; 0 off; default {config.mapping_memory_scans}"
+            + (", or the --init run's own" if finetune else "")
+            + ")",
         ),
         _option(
             "odometry_registers_scans",

@@ -129,6 +129,8 @@ def register(app: typer.Typer) -> None:
             given["mapping_reads_scan"] = scratch and given["mapping_reads_scan"]
         if o["task"] == "odometry":  # likewise: TrainSettings.odometry_registers_scans
             given["odometry_registers_scans"] = scratch and given["odometry_registers_scans"]
+        if not scratch:  # not learned: set on the --init run itself (TrainSettings.mapping_memory_scans)
+            given["mapping_memory_scans"] = None
         ignored = [option_flag(opt) for opt in architecture if given[opt.name] not in (None, False)]
         if ignored and not scratch:
             typer.echo(
@@ -139,6 +141,7 @@ def register(app: typer.Typer) -> None:
             "finetune", o, task=o["task"], freeze=o["freeze"], init=None if scratch else o["init"],
             mapping_reads_scan=bool(o["mapping_reads_scan"]) and not scratch,
             odometry_registers_scans=bool(o["odometry_registers_scans"]) and not scratch,
+            mapping_memory_scans=None if scratch else o["mapping_memory_scans"],
         )  # fmt: skip
         _run(settings, _model_config(o) if scratch else None, o)
 
