@@ -272,22 +272,24 @@ class MapMemory:
     def evidence(self, embeddings: list[p.Embedding], recv_ns: list[int]) -> np.ndarray:
         """[len(embeddings), S, S] log-odds of each embedding's earlier scans, after adding its new steps."""
         pairs, steps = [], []  # (message, newer state index) to place; every new step in order
+        last: dict[str, int] = {}  # each robot's newest step so far, this call's included
         for m, e in enumerate(embeddings):
             robot = self.robots.get(e.robot)
             if robot is None or robot.session != e.session:
                 robot = self.robots[e.robot] = RobotScans(e.session, ScanMemory(self.scans))
+                last[e.robot] = -1
             robot.last_seen_ns = recv_ns[m]
-            last = robot.scans.last_seq
             for i, seq in enumerate(e.seqs):
-                if seq > last:
-                    placed = i > 0 and e.seqs[i - 1] == last
-                    steps.append((m, i, placed))
+                newest = last.get(e.robot, robot.scans.last_seq)
+                if seq > newest:
+                    placed = i > 0 and e.seqs[i - 1] == newest
+                    steps.append((robot.scans, m, i, placed))
                     pairs += [(m, i)] if placed else []
-                    last = seq
+                    last[e.robot] = seq
         deltas = iter(self._deltas(embeddings, pairs))
-        for m, i, placed in steps:
+        for memory, m, i, placed in steps:
             e = embeddings[m]
-            self.robots[e.robot].scans.add(e.seqs[i], self.cells.points(e.scans[i]), next(deltas) if placed else None)
+            memory.add(e.seqs[i], self.cells.points(e.scans[i]), next(deltas) if placed else None)
         return np.stack([self.robots[e.robot].scans.evidence(self.cells) for e in embeddings])
 
     def _deltas(self, embeddings: list[p.Embedding], pairs: list[tuple[int, int]]) -> np.ndarray:

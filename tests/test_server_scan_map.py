@@ -80,3 +80,21 @@ def test_a_served_robot_gets_the_map_pact_policy_draws_in_process(model, bundle_
     for scan in sent:
         want = occupancy_percent(policy.step(scan.ranges, applied=scan.action).map_logits)
         assert np.abs(served[scan.seq].occupancy.astype(int) - want.astype(int)).max() <= 1, f"seq {scan.seq}"
+
+
+def test_the_memory_keeps_the_last_scans_and_starts_again_after_a_gap(model, bundle_dir):
+    if not model.cfg.mapping_memory_scans:
+        pytest.skip("a head without memory keeps no scans")
+    core = BackboneCore(load_bundle(bundle_dir), BackboneConfig())
+    rng = np.random.default_rng(1)
+    embeddings = []
+    for seq in range(10):
+        core.add_scan("a", p.encode_scan(make_scan(seq, rng)), 0)
+        embeddings.extend(core.step(0))
+    (head,) = [h.core for h in load_served(["mapping"], bundle_dir, threads=1)[0].values()]
+    held = model.cfg.mapping_memory_scans
+    for e in embeddings[:7]:
+        head.run([e], [0])
+    assert [seq for seq, _, _ in head.memory.robots["a"].scans.steps] == list(range(7 - held - 1, 7))
+    head.run([embeddings[9]], [0])  # scans 7 and 8 never reached this head: 6 cannot place 8 or 9
+    assert [seq for seq, _, _ in head.memory.robots["a"].scans.steps] == [8, 9]
