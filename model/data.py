@@ -19,6 +19,7 @@ from torch.utils.data import Dataset, Sampler
 
 from model.configuration_pact import ScanConfig
 from model.observations import tokenizer_inputs
+from model.scan_memory import compose
 from sim.sensor import BeamLayout, resample_ranges
 
 OBSERVATION_KEYS = {"lidar": "ranges", "rgb": "image"}  # a batch's key for each observation kind
@@ -66,10 +67,8 @@ def integrate_deltas(deltas: np.ndarray, start: np.ndarray) -> np.ndarray:
     poses = np.zeros((len(deltas), 3), dtype=np.float64)
     poses[0] = start
     for t in range(1, len(deltas)):
-        x, y, th = poses[t - 1]
-        dx, dy, dth = deltas[t]
-        poses[t] = (x + np.cos(th) * dx - np.sin(th) * dy, y + np.sin(th) * dx + np.cos(th) * dy, th + dth)
-    poses[:, 2] = wrap_angle(poses[:, 2])
+        poses[t] = compose(poses[t - 1], deltas[t])
+    poses[0, 2] = wrap_angle(poses[0, 2])
     return poses
 
 

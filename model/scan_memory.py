@@ -26,12 +26,13 @@ import numpy as np
 from sim.sensor import LOG_ODDS_FREE, LOG_ODDS_HIT
 
 
-def compose(pose: np.ndarray, delta: np.ndarray) -> np.ndarray:
-    """``pose`` (x, y, theta) moved by ``delta`` given in its own frame (an odometry step)."""
+def compose(pose, delta) -> np.ndarray:
+    """``pose`` (x, y, theta) moved by ``delta`` (dx, dy, dtheta) given in its own frame (an
+    odometry step), theta kept in [-pi, pi)."""
     x, y, theta = (float(v) for v in pose)
     dx, dy, dtheta = (float(v) for v in delta)
     c, s = math.cos(theta), math.sin(theta)
-    return np.array([x + c * dx - s * dy, y + s * dx + c * dy, theta + dtheta])
+    return np.array([x + c * dx - s * dy, y + s * dx + c * dy, (theta + dtheta + math.pi) % (2 * math.pi) - math.pi])
 
 
 def in_frame_of(origin: np.ndarray, pose: np.ndarray) -> np.ndarray:
@@ -141,4 +142,4 @@ class ScanMemory:
         for _, _, delta in held[1:]:
             poses.append(compose(poses[-1], delta))
         placed = np.stack([in_frame_of(poses[-1], q) for q in poses[:-1]])
-        return cells.evidence(np.stack([scan for _, scan, _ in held[:-1]]), placed)
+        return cells.evidence([scan for _, scan, _ in held[:-1]], placed)

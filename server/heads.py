@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import gc
 import logging
-import math
 import queue
 import threading
 from collections import Counter, deque
@@ -38,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from model.scan_memory import CellGeometry, ScanMemory
+from model.scan_memory import CellGeometry, ScanMemory, compose
 from server import protocol as p
 from server.ownership import Members, rendezvous_owner
 
@@ -56,11 +55,8 @@ MAX_GRAPH_BATCH = 32  # rows per head-graph call (ONNX Runtime's memory grows to
 
 def integrate_pose(pose: tuple[float, float, float], delta: np.ndarray) -> tuple[float, float, float]:
     """Compose ``pose`` with a delta (dx, dy, dtheta) given in the robot frame of ``pose``."""
-    x, y, theta = pose
-    dx, dy, dtheta = (float(v) for v in delta)
-    c, s = math.cos(theta), math.sin(theta)
-    theta = math.atan2(math.sin(theta + dtheta), math.cos(theta + dtheta))
-    return x + c * dx - s * dy, y + s * dx + c * dy, theta
+    x, y, theta = compose(pose, delta)
+    return float(x), float(y), float(theta)
 
 
 def occupancy_percent(logits: np.ndarray) -> np.ndarray:
@@ -252,6 +248,8 @@ def pair_inputs(embeddings: list[p.Embedding], pairs: list[tuple[int, int]], reg
 
 @dataclass
 class RobotScans:
+    """One robot's memory in a mapping head, for the window (``session``) it was kept in."""
+
     session: int
     scans: ScanMemory
     last_seen_ns: int = 0
