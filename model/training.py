@@ -71,6 +71,7 @@ import torch.nn.functional as F
 from torch import nn
 from tqdm import tqdm
 
+from model.augmentation import Se2Jitter, jitter_window
 from model.checkpoint import METRICS_FILE, atomic_write_bytes, load_checkpoint, save_checkpoint, save_torch_state
 from model.configuration_pact import ConfigError, PactConfig, ScanConfig
 from model.data import (
@@ -119,6 +120,10 @@ class TrainSettings:
     # finetune of an --init run: its map's memory of earlier scans (not learned: evaluation and
     # serving add it, model/scan_memory.py); None keeps the run's
     mapping_memory_scans: int | None = None
+    # finetune --task odometry: move every training scan's pose by up to this much (uniform in x, y
+    # and heading) and re-project it, its deltas moved alike (model/augmentation.py); 0 is off
+    augment_shift_m: float = 0.0
+    augment_turn_deg: float = 0.0
     steps: int = 2000
     batch_size: int = 32
     lr: float | None = None  # None: 6e-4 for pretrain/joint, 6e-5 for finetune (the paper's)
@@ -148,6 +153,11 @@ class TrainSettings:
             raise ValueError("--mapping-reads-scan on an --init run is a finetune of --task mapping")
         if self.odometry_registers_scans and not (self.mode == "finetune" and self.task == "odometry" and self.init):
             raise ValueError("--odometry-registers-scans on an --init run is a finetune of --task odometry")
+        if self.augment_shift_m < 0 or self.augment_turn_deg < 0:
+            raise ValueError("--augment-shift-m and --augment-turn-deg are sizes: >= 0")
+        if self.jitter.active and not (self.mode == "finetune" and self.task == "odometry"):
+            raise ValueError("--augment-shift-m/--augment-turn-deg move the scans under the odometry loss alone: "
+                             "they need finetune --task odometry")  # fmt: skip
         if self.steps < 1 or self.batch_size < 1:
             raise ValueError("steps and batch_size must be >= 1")
         if self.stream_prefix is not None and self.stream_prefix < 0:
@@ -155,6 +165,10 @@ class TrainSettings:
         if self.device not in DEVICES:
             raise ValueError(f"device must be one of {DEVICES}, got {self.device!r}")
         return self
+
+    @property
+    def jitter(self) -> Se2Jitter:
+        return Se2Jitter(self.augment_shift_m, math.radians(self.augment_turn_deg))
 
     @property
     def base_lr(self) -> float:
@@ -590,6 +604,9 @@ def train(
     out = Path(settings.out)
     torch.manual_seed(settings.seed)
     model = build_model(settings, cfg).to(device)
+    jitter = settings.jitter
+    if jitter.active and model.cfg.observation != "lidar":
+        raise ConfigError(f"--augment-shift-m/--augment-turn-deg move LiDAR scans, not {model.cfg.observation}")
     lineage = init_lineage(settings.init)
     modules = trainable_modules(model, settings)
     set_trainable(model, modules)
@@ -659,7 +676,10 @@ def train(
         lr = lr_at(step, settings)
         for g in optimizer.param_groups:
             g["lr"] = lr
-        parts = step_fn(to_device(batch, device))
+        batch = to_device(batch, device)
+        if jitter.active:
+            batch = jitter_window(batch, jitter, model.cfg.scan.layout(), model.cfg.pairs_scans)
+        parts = step_fn(batch)
         optimizer.zero_grad(set_to_none=True)
         parts["loss"].backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(params, settings.grad_clip)

@@ -246,6 +246,16 @@ def training_options(mode: str) -> list[inspect.Parameter]:
             + ("; with --init RUN and --task odometry, RUN's head gets the registration" if finetune else ""),
         ),
     ]
+    if finetune:
+        options += [
+            _setting(
+                "augment_shift_m",
+                float,
+                "--task odometry: move each training scan's pose up to this far (m) along x and along y and "
+                "re-project its returns, the motion labels moved alike (SE(2) augmentation; 0 off)",
+            ),
+            _setting("augment_turn_deg", float, "--task odometry: and turn it up to this much (degrees; 0 off)"),
+        ]
     if not finetune:
         trained = " trained with the heads" if mode == "joint" else ""
         options.append(_setting("objective", str, f"pretraining terms{trained}: state+action | state | action"))

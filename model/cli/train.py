@@ -142,6 +142,7 @@ def register(app: typer.Typer) -> None:
             mapping_reads_scan=bool(o["mapping_reads_scan"]) and not scratch,
             odometry_registers_scans=bool(o["odometry_registers_scans"]) and not scratch,
             mapping_memory_scans=None if scratch else o["mapping_memory_scans"],
+            augment_shift_m=o["augment_shift_m"], augment_turn_deg=o["augment_turn_deg"],
         )  # fmt: skip
         _run(settings, _model_config(o) if scratch else None, o)
 
