@@ -135,11 +135,17 @@ class ScanMemory:
 
     def evidence(self, cells: CellGeometry) -> np.ndarray:
         """float32 [S, S] log-odds of the scans before the newest, in the newest's frame."""
+        return self.read(cells)[0]
+
+    def read(self, cells: CellGeometry) -> tuple[np.ndarray, np.ndarray]:
+        """(:meth:`evidence`, bool [S, S] the cells any held scan observed, the newest's included):
+        what a served map can call known, where an OccupancyGrid would otherwise say -1."""
         held = list(self.steps)
-        if len(held) < 2:
-            return np.zeros((cells.size, cells.size), np.float32)
+        if not held:
+            return np.zeros((cells.size, cells.size), np.float32), np.zeros((cells.size, cells.size), bool)
         poses = [np.zeros(3)]
         for _, _, delta in held[1:]:
             poses.append(compose(poses[-1], delta))
-        placed = np.stack([in_frame_of(poses[-1], q) for q in poses[:-1]])
-        return cells.evidence([scan for _, scan, _ in held[:-1]], placed)
+        each = [cells.log_odds(scan, in_frame_of(poses[-1], q)) for (_, scan, _), q in zip(held, poses, strict=True)]
+        evidence = np.sum(each[:-1], axis=0, dtype=np.float32) if len(each) > 1 else np.zeros_like(each[0])
+        return evidence, np.any(np.stack(each) != 0, axis=0)

@@ -142,6 +142,16 @@ class OccupancyMap(BaseModel):
     size: int
     extent_m: float
     occupancy: list[list[int]] = Field(..., description="percent 0..100, row-major as the mapping head outputs")
+    observed: list[list[bool]] | None = Field(
+        None, description="the cells a scan the head holds observed (a head that remembers scans); the rest are guessed"
+    )
+
+
+def map_response(grid: p.MapOut) -> OccupancyMap:
+    observed = None if grid.observed is None else grid.observed.tolist()
+    return OccupancyMap(
+        size=grid.occupancy.shape[0], extent_m=grid.extent_m, occupancy=grid.occupancy.tolist(), observed=observed
+    )
 
 
 class PredictResponse(BaseModel):
@@ -377,9 +387,7 @@ def create_app(
             action=outputs["policy"].action.tolist() if "policy" in outputs else None,
             action_index=outputs["policy"].index if "policy" in outputs else None,
             pose=Pose(x=pose.x, y=pose.y, theta=pose.theta, delta=list(pose.delta), steps=pose.steps) if pose else None,
-            map=OccupancyMap(size=grid.occupancy.shape[0], extent_m=grid.extent_m, occupancy=grid.occupancy.tolist())
-            if grid
-            else None,
+            map=map_response(grid) if grid else None,
             missing_heads=missing,
             latency_ms=(time.perf_counter() - start) * 1e3,
         )

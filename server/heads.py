@@ -162,17 +162,20 @@ class HeadCore:
             return self._odometry(embeddings, recv_ns)
         newest = np.stack([e.states[-1] for e in embeddings])
         result = self.call(newest, *self._scans(embeddings))
+        observed: list[np.ndarray | None] = [None] * len(embeddings)
         if self.memory is not None:
-            result = result + self.memory.evidence(embeddings, recv_ns)
+            evidence, observed = self.memory.evidence(embeddings, recv_ns)
+            result = result + evidence
         done = p.now_ns()
         outputs: list[p.HeadOutput] = []
-        for e, r, row in zip(embeddings, recv_ns, result, strict=True):
+        for e, r, row, seen in zip(embeddings, recv_ns, result, observed, strict=True):
             common = self._common(e, r, done)
             if self.kind == "policy":
                 index = int(np.argmax(row)) if self.discrete else None
                 outputs.append(p.ActionOut(**common, action=np.asarray(row, np.float32), index=index))
             else:
-                outputs.append(p.MapOut(**common, occupancy=occupancy_percent(row), extent_m=self.map_extent_m))
+                map_fields = dict(occupancy=occupancy_percent(row), extent_m=self.map_extent_m, observed=seen)
+                outputs.append(p.MapOut(**common, **map_fields))
         return outputs
 
     @property
@@ -267,8 +270,9 @@ class MapMemory:
     cells: CellGeometry  # the map's cells and the model's beams
     robots: dict[str, RobotScans] = field(default_factory=dict)
 
-    def evidence(self, embeddings: list[p.Embedding], recv_ns: list[int]) -> np.ndarray:
-        """[len(embeddings), S, S] log-odds of each embedding's earlier scans, after adding its new steps."""
+    def evidence(self, embeddings: list[p.Embedding], recv_ns: list[int]) -> tuple[np.ndarray, np.ndarray]:
+        """([len(embeddings), S, S] log-odds of each embedding's earlier scans, after adding its new
+        steps; the same shape of bool, the cells any of its held scans observed, the newest included)."""
         pairs, steps = [], []  # (message, newer state index) to place; every new step in order
         last: dict[str, int] = {}  # each robot's newest step so far, this call's included
         for m, e in enumerate(embeddings):
@@ -288,7 +292,8 @@ class MapMemory:
         for memory, m, i, placed in steps:
             e = embeddings[m]
             memory.add(e.seqs[i], self.cells.points(e.scans[i]), next(deltas) if placed else None)
-        return np.stack([self.robots[e.robot].scans.evidence(self.cells) for e in embeddings])
+        evidence, observed = zip(*(self.robots[e.robot].scans.read(self.cells) for e in embeddings), strict=True)
+        return np.stack(evidence), np.stack(observed)
 
     def _deltas(self, embeddings: list[p.Embedding], pairs: list[tuple[int, int]]) -> np.ndarray:
         if not pairs:

@@ -3,6 +3,7 @@ that the robot side imports none of the serving or training stack."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import subprocess
 import sys
@@ -76,6 +77,20 @@ def test_the_occupancy_grid_is_the_transpose_with_its_origin_behind_and_right():
     assert grid.header.frame_id == "base_link" and grid.info.origin.orientation.w == 1.0
 
 
+def test_cells_no_held_scan_observed_can_be_sent_as_unknown():
+    occupancy = np.full((64, 64), 30, np.uint8)
+    observed = np.zeros((64, 64), bool)
+    observed[32:, 20:40] = True  # ahead of the robot
+    out = protocol.MapOut("r1", 3, 10**9, "a", {}, occupancy=occupancy, extent_m=15.0, observed=observed)
+    guessed = np.frombuffer(convert.occupancy_grid(out, PARAMS).data, np.int8)
+    assert (guessed == 30).all()  # the default: the head's guess everywhere
+    unknown = dataclasses.replace(PARAMS, unobserved_cells="unknown")
+    grid = np.frombuffer(convert.occupancy_grid(out, unknown).data, np.int8).reshape(64, 64)
+    np.testing.assert_array_equal(grid == -1, ~observed.T)  # the grid is the transpose (REP 103 rows along +y)
+    with pytest.raises(ValueError, match="unobserved_cells"):
+        BridgeParams(unobserved_cells="blank")
+
+
 def test_odometry_covariance_grows_with_the_steps_integrated():
     pose = protocol.PoseOut("r1", 1, 0, "a", {}, x=1.0, y=2.0, theta=math.pi / 2, delta=(0.19, 0.0, 0.01), steps=4)
     odom = convert.odometry(pose, 1 / 13, PARAMS)
@@ -94,8 +109,6 @@ def test_robot_side_code_imports_no_serving_or_training_libraries():
 
 
 def test_the_example_params_file_lists_every_parameter_with_its_default():
-    import dataclasses
-
     import yaml
 
     example = yaml.safe_load((ROOT / "clients" / "ros" / "bridge.params.yaml").read_text())

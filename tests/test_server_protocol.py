@@ -117,6 +117,12 @@ def test_output_round_trips():
     grid = np.arange(64 * 64, dtype=np.uint8).reshape(64, 64) % 101
     m = p.decode_map(p.encode_map(p.MapOut(**common, occupancy=grid, extent_m=15.0)))
     np.testing.assert_array_equal(m.occupancy, grid)
+    assert m.observed is None  # a head without a memory of scans marks no cell
+    seen = np.random.default_rng(0).random((64, 64)) < 0.3
+    m = p.decode_map(p.encode_map(p.MapOut(**common, occupancy=grid, extent_m=15.0, observed=seen)))
+    np.testing.assert_array_equal(m.observed, seen)
+    with pytest.raises(p.ProtocolError, match="observed has 3 bytes"):
+        p.decode_map(msgpack.packb({**msgpack.unpackb(p.encode_map(m)), "observed": b"abc"}))
     e = p.Embedding(
         robot="r1",
         seq=4,

@@ -68,7 +68,15 @@ def test_the_backbone_sends_the_newest_scan_and_the_head_needs_it(model, bundle_
             earlier = cells.log_odds(cells.points(sent.scans[-2]), taken)
             assert earlier.any()
             want = want + earlier
-    np.testing.assert_array_equal(head.run([sent], [0])[0].occupancy, occupancy_percent(want))
+            newest = cells.log_odds(cells.points(sent.scans[-1]), np.zeros(3))
+            observed = (earlier != 0) | (newest != 0)  # the cells either held scan saw
+    out = head.run([sent], [0])[0]
+    np.testing.assert_array_equal(out.occupancy, occupancy_percent(want))
+    if model.cfg.mapping_memory_scans:
+        np.testing.assert_array_equal(out.observed, observed)
+        assert 0.05 < observed.mean() < 0.95
+    else:
+        assert out.observed is None
     sent.scans = None  # a backbone that sends no scan (another bundle): refused with a reason, not guessed
     with pytest.raises(p.ProtocolError, match="reads the scan"):
         head.run([sent], [0])

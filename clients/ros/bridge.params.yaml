@@ -12,6 +12,7 @@ pact_bridge:
     ackermann_topic: ackermann_cmd     # ackermann_msgs/AckermannDriveStamped out, where installed
     odom_topic: pact/odom              # nav_msgs/Odometry out, odom -> base_link
     map_topic: pact/local_map          # nav_msgs/OccupancyGrid out, in base_link
+    unobserved_cells: predicted        # or unknown: -1 where no scan the mapping head holds saw the cell
     diagnostics_topic: /diagnostics    # diagnostic_msgs/DiagnosticArray out, once a second
     publish_tf: true                   # odom -> base_link on /tf, where tf2_msgs is installed
     odom_frame: odom

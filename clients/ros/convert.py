@@ -180,8 +180,12 @@ def odom_transform(odom: Odometry) -> TransformStamped:
 
 def occupancy_grid(local_map: protocol.MapOut, params: BridgeParams) -> OccupancyGrid:
     """The mapping head's local map as a REP 103 grid on the robot (``clients.frames`` says how:
-    the transpose of PACT's rows-along-+x map, its origin half the extent behind and right)."""
+    the transpose of PACT's rows-along-+x map, its origin half the extent behind and right); with
+    ``unobserved_cells`` "unknown", -1 where none of the head's scans observed the cell."""
     cells, resolution, (x0, y0) = frames.grid_from_local_map(local_map.occupancy, float(local_map.extent_m))
+    cells = cells.astype(np.int8)
+    if params.unobserved_cells == "unknown" and local_map.observed is not None:
+        cells[~frames.grid_from_local_map(local_map.observed, float(local_map.extent_m))[0]] = -1
     msg = OccupancyGrid()
     msg.header.stamp = ros_time(local_map.stamp_ns)
     msg.header.frame_id = params.base_frame
@@ -190,7 +194,7 @@ def occupancy_grid(local_map: protocol.MapOut, params: BridgeParams) -> Occupanc
     msg.info.height, msg.info.width = cells.shape
     msg.info.origin.position.x, msg.info.origin.position.y = x0, y0
     msg.info.origin.orientation.w = 1.0
-    msg.data = array.array("b", cells.astype(np.int8).tobytes())
+    msg.data = array.array("b", cells.tobytes())
     return msg
 
 

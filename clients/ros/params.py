@@ -16,6 +16,9 @@ from sim.sensor import SCAN_RATE_HZ
 NODE_NAME = "pact_bridge"
 
 
+UNOBSERVED_CELLS = ("predicted", "unknown")
+
+
 @dataclass(frozen=True)
 class BridgeParams:
     """Everything the bridge reads at start-up. Topic names are relative, so a node started in
@@ -32,6 +35,10 @@ class BridgeParams:
     ackermann_topic: str = "ackermann_cmd"  # used only where ackermann_msgs is importable
     odom_topic: str = "pact/odom"
     map_topic: str = "pact/local_map"
+    # What the local map says of a cell none of the scans the mapping head holds observed: its
+    # guess ("predicted"), or -1 ("unknown", as a grid built from the scans alone would). Heads
+    # without a memory of scans (mapping_memory_scans 0) send no such cells: their map is all guess.
+    unobserved_cells: str = "predicted"  # one of UNOBSERVED_CELLS
     diagnostics_topic: str = "/diagnostics"
     publish_tf: bool = True  # odom -> base_link on /tf, where tf2_msgs is importable
     odom_frame: str = ODOM_FRAME
@@ -59,6 +66,10 @@ class BridgeParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"parameter {name} must be a positive number, got {value}")
+        if self.unobserved_cells not in UNOBSERVED_CELLS:
+            raise ValueError(
+                f"parameter unobserved_cells must be one of {UNOBSERVED_CELLS}, got {self.unobserved_cells!r}"
+            )
 
     @property
     def endpoints(self) -> list[str]:

@@ -54,10 +54,12 @@ class PoseOut(HeadOutput):
 @dataclass
 class MapOut(HeadOutput):
     """Local occupancy, row-major like the mapping head's output; values 0..100 (percent, like
-    nav_msgs/OccupancyGrid without unknown)."""
+    nav_msgs/OccupancyGrid). ``observed`` (from a head that remembers the robot's scans) marks the
+    cells one of them observed: the others are the head's guess, which a robot may call unknown."""
 
     occupancy: np.ndarray  # [size, size] uint8
     extent_m: float
+    observed: np.ndarray | None = None  # [size, size] bool
 
 
 def _head_fields(o: HeadOutput) -> dict[str, Any]:
@@ -141,6 +143,7 @@ def encode_map(o: MapOut) -> bytes:
             "size": int(occupancy.shape[0]),
             "extent_m": float(o.extent_m),
             "occupancy": occupancy.tobytes(),
+            **({} if o.observed is None else {"observed": np.packbits(o.observed.astype(bool)).tobytes()}),
         }
     )
 
@@ -152,11 +155,20 @@ def decode_map(payload: bytes) -> MapOut:
     raw = get_field(m, "occupancy", bytes, what)
     if len(raw) != size * size:
         raise ProtocolError("bad_shape", f"map occupancy has {len(raw)} bytes; size {size} needs {size * size}")
+    observed = None
+    if "observed" in m:
+        bits = get_field(m, "observed", bytes, what)
+        if len(bits) != (size * size + 7) // 8:
+            raise ProtocolError(
+                "bad_shape", f"map observed has {len(bits)} bytes; size {size} needs {(size * size + 7) // 8}"
+            )
+        observed = np.unpackbits(np.frombuffer(bits, np.uint8), count=size * size).astype(bool).reshape(size, size)
     return check_finite(
         MapOut(
             **_decode_head_fields(m, what),
             occupancy=np.frombuffer(raw, dtype=np.uint8).reshape(size, size),
             extent_m=float(get_field(m, "extent_m", (int, float), what)),
+            observed=observed,
         )
     )
 
