@@ -107,10 +107,9 @@ def main(argv: list[str] | None = None) -> int:
 
 def plot(results: dict, png: Path) -> None:
     """Per group: each setting's ATE as a multiple of ICP's on the same trajectories (log scale)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from model.figures import save_figure
 
     names, labels = list(results["groups"]), list(results["runs"])
     fig, ax = plt.subplots(figsize=(2 + 1.6 * len(names), 3.6))
@@ -133,10 +132,7 @@ def plot(results: dict, png: Path) -> None:
     ax.set_xticks(np.arange(len(names)) + width * len(labels) / 2, names)
     ax.set_ylabel("ATE / ICP's ATE (same trajectories)")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(png, dpi=110)
-    plt.close(fig)
+    save_figure(fig, png)
 
 
 if __name__ == "__main__":

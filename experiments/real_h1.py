@@ -191,10 +191,9 @@ def main(argv: list[str] | None = None) -> int:
 
 def plot(results: dict, png: Path) -> None:
     """Each task's seeds for PACT and Scratch beside the zero-shot default and the baselines."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from model.figures import save_figure
 
     lines = {"odometry": ("ate_zero_motion_m", "ate_icp_m"), "mapping": ("map_mse_mean_map", "map_mse_scan_lookup")}
     fig, axes = plt.subplots(1, len(results["tasks"]), figsize=(10, 3.6))
@@ -210,10 +209,7 @@ def plot(results: dict, png: Path) -> None:
         ax.set_title(f"{task}: {r['metric']} (PACT - Scratch [{low:+.3g}, {high:+.3g}])", fontsize=9)
         ax.legend(fontsize=7)
     fig.suptitle(f"held-out buildings {', '.join(results['held_out'])}: {r['trajectories']} trajectories", fontsize=9)
-    fig.tight_layout()
-    png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(png, dpi=110)
-    plt.close(fig)
+    save_figure(fig, png)
 
 
 if __name__ == "__main__":

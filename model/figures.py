@@ -43,7 +43,7 @@ def trajectories(results: list[EpisodeResult], path: Path, count: int = 9, colum
     for ax in axes.flat[len(shown) :]:
         ax.axis("off")
     axes[0][0].legend(fontsize=7)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def local_maps(results: list[EpisodeResult], path: Path, count: int = 5) -> Path:
@@ -59,7 +59,7 @@ def local_maps(results: list[EpisodeResult], path: Path, count: int = 5) -> Path
             ax.imshow(drawn[::-1, ::-1], cmap="gray_r", vmin=0, vmax=1)
             ax.set_title(f"{r.name} {label}", fontsize=7)
             ax.axis("off")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 MAP_CELLS = (("all", "known cells"), ("observed", "observed"), ("free", "a beam passes"), ("hit", "a return"))
@@ -82,7 +82,7 @@ def map_errors(metrics: dict, path: Path) -> Path:
         ax.tick_params(labelsize=7)
     axes[0][0].set_ylabel("local-map MSE")
     fig.suptitle(f"Local-map error by cell, {metrics['data']} ({metrics['trajectories']} trajectories)", fontsize=9)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def open_loop(results: list[EpisodeResult], out: Path) -> list[Path]:
@@ -103,7 +103,7 @@ def attention(model: PactModel, ranges: np.ndarray, actions: np.ndarray, path: P
         ax.set_title(f"layer {layer}", fontsize=8)
         ax.set_xlabel("key token (s0 a0 s1 a1 ...)", fontsize=7)
         ax.set_ylabel("query token", fontsize=7)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def training_curves(run: Path, path: Path) -> Path:
@@ -128,7 +128,7 @@ def training_curves(run: Path, path: Path) -> Path:
     ax.set_ylabel("loss")
     if terms:  # before the first logged step there is nothing to name
         ax.legend(fontsize=7)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _log_rows(path: Path) -> list[dict]:
@@ -166,11 +166,12 @@ def validation_curves(groups: dict[str, list[Path]], term: str, path: Path) -> d
     ax.set(xlabel="step", ylabel=f"validation {term} loss")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    _save(fig, path)
+    save_figure(fig, path)
     return curves
 
 
-def _save(fig, path: Path) -> Path:
+def save_figure(fig, path: Path) -> Path:
+    """Write ``fig`` to ``path`` (its folder made), laid out, at the docs' resolution, and close it."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
