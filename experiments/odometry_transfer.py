@@ -31,6 +31,7 @@ from experiments.real_h1 import HELD_OUT, TRAJECTORY_STEPS
 from model.checkpoint import load_checkpoint
 from model.evaluation import heldout_open_loop, per_trajectory
 from model.stats import paired_bootstrap
+from sim.sensor import SCAN_RATE_HZ
 
 SIM_GROUPS = {
     "office0": "data/office_200",
@@ -47,7 +48,7 @@ def groups(real: Path | None, sim: dict[str, str]) -> dict[str, list[tuple[str, 
     if real is not None:
         out["real"] = [(str(real / b), ("train", "val", "test"), TRAJECTORY_STEPS, None) for b in HELD_OUT]
     for name, data in sim.items():
-        rate = json.loads((Path(data) / "meta.json").read_text()).get("scan_rate_hz", 13.0)
+        rate = json.loads((Path(data) / "meta.json").read_text()).get("scan_rate_hz", SCAN_RATE_HZ)
         splits = ("val", "test") if name == "office0" else ("train", "val", "test")
         out[name] = [(data, splits, SLOW_SIM_STEPS if rate < SLOW_HZ else SIM_STEPS, SIM_TRAJECTORIES)]
     return out
