@@ -47,15 +47,17 @@ demo: install
 	$(BIN)/python -m clients.demo
 
 # The checked-in model/default from nothing (docs/model.md, "The default model"): record the
-# datasets (those already there are kept), train the joint run, then alone on its frozen backbone
-# a mapping head that also reads the scan, an odometry head that registers the scans, and the
-# mapping head again on office 0 beside six randomized scanners; evaluate and publish.
-# Here: ~4 min of recording, ~32 min of training, 2.5 min of evaluation.
+# datasets (those already there are kept), train the joint run on the four offices and six
+# randomized scanners, then alone on its frozen backbone a mapping head that also reads the scan
+# (the same data), an odometry head that registers the scans (the offices), and the mapping head
+# again on office 0 beside the randomized scanners; evaluate and publish.
+# Here: ~4 min of recording, ~60 min of training (2 cores), 2.5 min of evaluation.
 OFFICES := data/office_dart_200 data/office2_dart_70 data/office3_dart_70 data/office4_dart_70
 TRAIN   := --data data/office_dart_200 $(foreach d,$(wordlist 2,4,$(OFFICES)),--add-data $(d))
 # Randomized scanners, rates and speeds, each on its own floor plan (docs/sim.md has the presets).
 RANDOMIZED := data/rand/hokuyo10 data/rand/hokuyo40 data/rand/rplidar55 data/rand/sick25 data/rand/sick43 \
               data/rand/sim13
+RAND    := $(foreach d,$(RANDOMIZED),--add-data $(d))
 RECORD  := $(BIN)/pact sim record --map procedural --workers 2
 RAND_RECORD := $(RECORD) --episodes 20 --max-steps 500
 
@@ -79,14 +81,14 @@ data/rand/hokuyo10:
 	$(RAND_RECORD) --out $@ --seed 35 --sensor hokuyo-utm30lx --rate 10 --speed 0.8 --speed-spread 0.5
 
 default-model: install $(OFFICES) data/office_200 $(RANDOMIZED)
-	$(BIN)/pact train joint --preset small $(TRAIN) --sectors 36 --mapping-decoder polar \
+	$(BIN)/pact train joint --preset small $(TRAIN) $(RAND) --sectors 36 --mapping-decoder polar \
 	    --mapping-polar-bins 180 --steps 1500 --out runs/default_joint
-	$(BIN)/pact train finetune --task mapping --init runs/default_joint --freeze --mapping-reads-scan $(TRAIN) \
+	$(BIN)/pact train finetune --task mapping --init runs/default_joint --freeze --mapping-reads-scan $(TRAIN) $(RAND) \
 	    --lr 1e-3 --steps 8000 --out runs/default_map
 	$(BIN)/pact train finetune --task odometry --init runs/default_map --freeze --odometry-registers-scans $(TRAIN) \
 	    --lr 1e-3 --steps 400 --out runs/default_odom
 	$(BIN)/pact train finetune --task mapping --init runs/default_odom --freeze --data data/office_dart_200 \
-	    $(foreach d,$(RANDOMIZED),--add-data $(d)) --lr 5e-4 --steps 3000 --mapping-memory-scans 8 --out runs/default \
+	    $(RAND) --lr 5e-4 --steps 3000 --mapping-memory-scans 8 --out runs/default \
 	    --eval --eval-data data/office_200 --deployments 50 --publish model/default
 
 # Latency and capacity sweep over layers {3, 6, 12, 24} and robot counts, with the paper-style

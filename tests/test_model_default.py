@@ -41,19 +41,22 @@ def test_checked_in_metrics_beat_the_baselines():
     metrics = json.loads((DEFAULT / "metrics.json").read_text())
     m = metrics["eval"]
     assert m["trajectories"] >= 30 and m["closed_loop"]["deployments"] >= 20
-    # The backbone and the other heads come from a joint run; the mapping head, the odometry head (given
-    # the scan registration), then the mapping head again with randomized scanners were finetuned on
-    # that frozen backbone (model/default/README.md, "Recipe").
+    # The backbone and the other heads come from a joint run on the offices and the randomized scanners;
+    # the mapping head, the odometry head (given the scan registration), then the mapping head again
+    # were finetuned on that frozen backbone (model/default/README.md, "Recipe").
     settings, odometry = metrics["settings"], metrics["init_run"]["settings"]
     assert (settings["mode"], settings["task"], settings["freeze"]) == ("finetune", "mapping", True)
     assert (odometry["task"], odometry["freeze"], odometry["odometry_registers_scans"]) == ("odometry", True, True)
     assert metrics["init_run"]["init_run"]["settings"]["task"] == "mapping"
+    joint = metrics["init_run"]["init_run"]["init_run"]["settings"]
+    assert joint["mode"] == "joint" and any("data/rand/" in d for d in joint["add_data"])
     assert settings["data"] == "data/office_dart_200" and any("data/rand/" in d for d in settings["add_data"])
-    # only the mapping head saw the randomized rates: the backbone's are still 13 Hz alone
-    assert {s["scan_rate_hz"] for s in metrics["data"]["sensors"] if s.get("backbone", True)} == {13.0}
+    # the backbone learned from every randomized rate, not the simulator's 13 Hz alone
+    backbone_rates = {s["scan_rate_hz"] for s in metrics["data"]["sensors"] if s.get("backbone", True)}
+    assert backbone_rates == {4.3, 5.5, 10.0, 13.0, 25.0, 40.0}, backbone_rates
     assert m["data"] == "data/office_200"  # held out: clean expert episodes the training never saw
-    # measured: ATE 0.0009 x zero motion and 0.055 x ICP's, 46x the metres of driving straight, action MAE
-    # 1.00 x steering 0, observed-cell map MSE 0.15 x the mean map's and 0.79 x the scan lookup's
+    # measured: ATE 0.0009 x zero motion and 0.055 x ICP's, 43x the metres of driving straight, action MAE
+    # 0.95 x steering 0, observed-cell map MSE 0.15 x the mean map's and 0.78 x the scan lookup's
     beats_baselines(m, ate_factor=0.05, closed_loop_factor=10.0, action_factor=1.2, observed_map_factor=0.9)
 
 
@@ -73,6 +76,6 @@ def test_default_model_on_fresh_held_out_data(tmp_path):
         seed=50_000,
     )
     assert m["trajectories"] >= 30
-    # measured: ATE 0.0008 x zero motion and 0.037 x ICP's, 15x the metres of driving straight, action MAE
-    # 0.91 x steering 0, observed-cell map MSE 0.15 x the mean map's and 0.79 x the scan lookup's
+    # measured: ATE 0.0008 x zero motion and 0.037 x ICP's, 9.3x the metres of driving straight, action MAE
+    # 0.86 x steering 0, observed-cell map MSE 0.14 x the mean map's and 0.78 x the scan lookup's
     beats_baselines(m, ate_factor=0.1, closed_loop_factor=3.0, action_factor=1.1, observed_map_factor=0.9)

@@ -54,8 +54,10 @@ class BridgeParams:
     command_timeout_s: float = 0.25  # no action at all for this long (no scans either) -> stop
     stop_rate_hz: float = SCAN_RATE_HZ  # how often the stop is repeated while stopped
     # Odometry covariance: the integrated pose is dead reckoning, so its variance grows with
-    # every step; per-step standard deviations fitted to the default model's held-out drift
-    # (ATE 0.26 m over 100 steps). z, roll and pitch are not measured (a planar model).
+    # every step. Deliberately loose, not a fit to the simulator: there the default model drifts
+    # about 0.2 mm a step (RPE 0.08 % of 0.19 m), on a real robot's log it has never seen metres
+    # over 30 scans (model card). Set them from `pact eval` on the robot's own log (RPE x step
+    # length). z, roll and pitch are not measured (a planar model).
     odom_step_std_xy: float = 0.03  # m per step
     odom_step_std_yaw: float = 0.01  # rad per step
 
