@@ -51,7 +51,7 @@ demo: install
 # randomized scanners, then alone on its frozen backbone a mapping head that also reads the scan
 # (the same data), an odometry head that registers the scans (the offices), and the mapping head
 # again on office 0 beside the randomized scanners; evaluate and publish.
-# Here: ~4 min of recording, ~60 min of training (2 cores), 2.5 min of evaluation.
+# Here: ~4 min of recording, ~70 min of training (2 shared cores), 2.5 min of evaluation.
 OFFICES := data/office_dart_200 data/office2_dart_70 data/office3_dart_70 data/office4_dart_70
 TRAIN   := --data data/office_dart_200 $(foreach d,$(wordlist 2,4,$(OFFICES)),--add-data $(d))
 # Randomized scanners, rates and speeds, each on its own floor plan (docs/sim.md has the presets).
