@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.odometry_transfer import interval
 from experiments.real_h1 import DEFAULT_MODEL, HELD_OUT, SEEDS, finetune, import_logs, score
 
 TASK, METRIC = "odometry", "ate_m"
@@ -44,8 +45,6 @@ def record_stand_in(out: Path) -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from model.stats import paired_bootstrap
-
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--logs", type=Path, required=True, help="folder of CARMEN *.log.gz logs")
     p.add_argument("--work", type=Path, default=Path("runs/real_h1"), help="datasets and runs (resumable)")
@@ -62,10 +61,6 @@ def main(argv: list[str] | None = None) -> int:
             sides[side].append(score(run, heldout, icp=False)["items"])
     baselines = score(DEFAULT_MODEL, heldout, icp=True)["items"]
     real, both = ([items[METRIC] for items in sides[side]] for side in sides)
-
-    def interval(a, b) -> list:
-        i = paired_bootstrap(a, b)
-        return [i.diff, i.low, i.high, i.verdict("lower")]
 
     results = {
         "task": TASK, "metric": METRIC, "held_out": list(HELD_OUT), "trained_on": [d.name for d in train],
