@@ -62,17 +62,19 @@ def import_logs(logs: Path, out: Path) -> dict[str, Path]:
     return datasets
 
 
-def random_like_default(out: Path, seed: int) -> Path:
-    """``model/default``'s architecture with random weights (its own init), as a run directory."""
+def random_like_default(out: Path, seed: int, **changes) -> Path:
+    """``model/default``'s architecture (with the config ``changes``) and random weights (its own
+    init), as a run directory."""
     import torch
 
     from model.checkpoint import load_checkpoint, save_checkpoint
     from model.modeling_pact import PactModel
 
     if not (out / "model.safetensors").is_file():
-        cfg = load_checkpoint(DEFAULT_MODEL)[0].cfg
+        cfg = load_checkpoint(DEFAULT_MODEL)[0].cfg.replace(**changes)
         torch.manual_seed(seed)
-        save_checkpoint(out, PactModel(cfg), {"note": f"random weights, seed {seed}, model/default's config"})
+        note = f"random weights, seed {seed}, model/default's config" + (f" with {changes}" if changes else "")
+        save_checkpoint(out, PactModel(cfg), {"note": note})
     return out
 
 

@@ -12,6 +12,8 @@ from pathlib import Path
 
 import typer
 
+from model.configuration_pact import LIDAR_TOKENIZERS
+
 HEADS_DEFAULT = "policy,odometry,mapping"
 
 
@@ -115,7 +117,7 @@ def register(app: typer.Typer) -> None:
         batches: str = typer.Option("1,8,32", help="Batch sizes."),
         preset_name: str = typer.Option("paper", "--preset", help="Model preset (random weights)."),
         tokenizer: str = typer.Option(
-            None, "--tokenizer", help="LiDAR tokenizer instead of the preset's: pointnet | scan_pair (s_{t-1}, s_t)."
+            None, "--tokenizer", help=f"LiDAR tokenizer instead of the preset's: {' | '.join(LIDAR_TOKENIZERS)}."
         ),
         threads: int = typer.Option(1, help="ONNX Runtime intra-op threads and torch threads."),
         repeats: int = typer.Option(20, help="Timed runs per cell (after warm-up); the median is reported."),

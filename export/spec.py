@@ -96,8 +96,6 @@ def observation_shape(cfg: PactConfig) -> tuple[int, ...]:
     """Shape of one raw observation as the tokenizer takes it (without the batch dimension)."""
     if cfg.observation == "lidar":
         return (cfg.scan.num_beams,)
-    if cfg.observation == "bev":
-        return (1, cfg.bev_size, cfg.bev_size)
     return (cfg.image_size, cfg.image_size, 3)  # rgb: a decoded frame, HWC, float32 0..255 (RgbTokenizer)
 
 

@@ -144,9 +144,8 @@ def random_observations(cfg: PactConfig, batch: int, rng: np.random.Generator) -
     if cfg.observation == "lidar":
         r = rng.uniform(-0.5, 1.5 * cfg.scan.range_max, (batch, cfg.scan.num_beams))
         return _sprinkle_invalid(r, rng, 0.1).astype(np.float32)
-    if cfg.observation == "rgb":  # decoded frames: HWC, 0..255 (see model.modeling_pact.RgbTokenizer)
-        return rng.integers(0, 256, (batch, cfg.image_size, cfg.image_size, 3)).astype(np.float32)
-    return rng.random((batch, 1, cfg.bev_size, cfg.bev_size), dtype=np.float32)
+    # rgb: decoded frames, HWC, 0..255 (see model.modeling_pact.RgbTokenizer)
+    return rng.integers(0, 256, (batch, cfg.image_size, cfg.image_size, 3)).astype(np.float32)
 
 
 def random_scans(cfg: PactConfig, batch: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:

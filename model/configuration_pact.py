@@ -13,7 +13,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, get_args
 
-Observation = Literal["lidar", "bev", "rgb"]
+Observation = Literal["lidar", "rgb"]
+OBSERVATIONS: tuple[str, ...] = get_args(Observation)
 ActionKind = Literal["continuous", "discrete"]
 MappingDecoder = Literal["deconv", "polar"]
 MAPPING_DECODERS: tuple[str, ...] = get_args(MappingDecoder)
@@ -21,8 +22,16 @@ TrunkKind = Literal["window", "streaming"]
 TRUNK_KINDS: tuple[str, ...] = get_args(TrunkKind)
 StateTarget = Literal["token", "scan"]
 STATE_TARGETS: tuple[str, ...] = get_args(StateTarget)
-LidarTokenizer = Literal["pointnet", "scan_pair"]
+LidarTokenizer = Literal["pointnet", "scan_pair", "bev", "bev_pair"]
 LIDAR_TOKENIZERS: tuple[str, ...] = get_args(LidarTokenizer)
+# What each LiDAR tokenizer reads, in a few words: the CLI's help texts are built from it.
+LIDAR_TOKENIZER_HELP: dict[str, str] = {
+    "pointnet": "the paper's PointNet, one scan per token",
+    "scan_pair": "a 1-D convolution over s_{t-1} and s_t together, so the token can carry the motion",
+    "bev": "the scan drawn as a bird's-eye-view image inside the graph, read by a ResNet-18 (the paper's BEV)",
+    "bev_pair": "s_{t-1} and s_t drawn as the two channels of one bird's-eye-view image, read by a ResNet-18",
+}
+PAIRED_TOKENIZERS = ("scan_pair", "bev_pair")  # tokenizers that read (s_{t-1}, s_t); the server keeps s_{t-1}
 TokenizerInit = Literal["pytorch", "he"]
 TOKENIZER_INITS: tuple[str, ...] = get_args(TokenizerInit)
 
@@ -117,6 +126,10 @@ class PactConfig:
     # (docs/results/transfer.md). Its exported tokenizer graph takes the pairs [B, 2, beams]; the
     # backbone pairs each robot's scans as they arrive (model/observations.py). A config without
     # the key means "pointnet".
+    # "bev" / "bev_pair": the paper's bird's-eye-view tokenizer for a LiDAR. The graph takes raw ranges
+    # (pairs for "bev_pair") like the others, draws each scan's returns into a bev_size x bev_size
+    # image covering bev_extent_m (sim/bev.py's convention) and runs a ResNet-18 on it, so any
+    # scanner resampled onto ``scan`` feeds it and nothing but ranges is ever stored or served.
     lidar_tokenizer: LidarTokenizer = "pointnet"
     scan_pair_widths: tuple[int, ...] = (32, 64, 64, 128)  # conv channels; all but the first halve the beams
     scan_pair_hidden: int = 256  # its MLP's hidden width, between the flattened features and the token
@@ -128,9 +141,9 @@ class PactConfig:
     # (docs/results/transfer.md). Only a model built from scratch reads it; a config without the key
     # means "pytorch".
     tokenizer_init: TokenizerInit = "pytorch"
-    image_size: int = 224  # rgb input side; bev uses bev_size
-    bev_size: int = 200
-    bev_extent_m: float = 15.0
+    image_size: int = 224  # rgb input side
+    bev_size: int = 200  # bev tokenizers: the image's side in pixels
+    bev_extent_m: float = 15.0  # bev tokenizers: the square it covers, metres, centred on the robot
     resnet_base_width: int = 64  # ResNet-18 stage widths are 1, 2, 4, 8 times this
 
     # Action tokenizer. Continuous actions are vectors (MuSHR: steering in rad); discrete actions
@@ -200,7 +213,7 @@ class PactConfig:
     @property
     def pairs_scans(self) -> bool:
         """Whether the state tokenizer reads (s_{t-1}, s_t) instead of one observation."""
-        return self.lidar_tokenizer == "scan_pair"
+        return self.lidar_tokenizer in PAIRED_TOKENIZERS
 
     @property
     def num_points(self) -> int:
@@ -227,8 +240,8 @@ class PactConfig:
                 f"a streaming trunk's rotary positions need an even head width, got {self.n_embd}/{self.n_head}",
             ),
             (
-                self.observation in ("lidar", "bev", "rgb"),
-                f"observation must be lidar|bev|rgb, got {self.observation!r}",
+                self.observation in OBSERVATIONS,
+                f"observation must be {'|'.join(OBSERVATIONS)}, got {self.observation!r}",
             ),
             (self.action in ("continuous", "discrete"), f"action must be continuous|discrete, got {self.action!r}"),
             (self.action_dim >= 1, f"action_dim must be >= 1, got {self.action_dim}"),
@@ -265,7 +278,7 @@ class PactConfig:
             ),
             (
                 self.lidar_tokenizer == "pointnet" or self.observation == "lidar",
-                f"lidar_tokenizer scan_pair needs lidar observations, got {self.observation!r}",
+                f"lidar_tokenizer {self.lidar_tokenizer} needs lidar observations, got {self.observation!r}",
             ),
             (
                 len(self.scan_pair_widths) >= 1 and min(self.scan_pair_widths + (self.scan_pair_hidden,)) >= 1,
@@ -303,6 +316,8 @@ class PactConfig:
                 f"odometry_scale needs 3 positive values, got {self.odometry_scale}",
             ),
             (self.image_size >= 32 and self.bev_size >= 32, "image_size and bev_size must be >= 32"),
+            (self.bev_extent_m > 0, f"bev_extent_m must be > 0, got {self.bev_extent_m}"),
+            (self.resnet_base_width >= 1, f"resnet_base_width must be >= 1, got {self.resnet_base_width}"),
         ]
         for ok, message in checks:
             if not ok:

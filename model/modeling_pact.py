@@ -151,8 +151,8 @@ class BasicBlock(nn.Module):
 class ResNet18Tokenizer(nn.Module):
     """ResNet-18 (BasicBlock, [2, 2, 2, 2]) trained from scratch, global pool -> token.
 
-    Used for BEV LiDAR images (1 channel, 200x200) and first-person RGB (3 channels, 224x224);
-    images are float in [0, 1], NCHW.
+    Used for bird's-eye-view LiDAR images (:class:`BevTokenizer`, 1 or 2 channels) and
+    first-person RGB (:class:`RgbTokenizer`, 3 channels); images are float in [0, 1], NCHW.
     """
 
     def __init__(self, cfg: PactConfig, in_channels: int):
@@ -196,14 +196,59 @@ class RgbTokenizer(nn.Module):
         return self.resnet(images.permute(0, 3, 1, 2).contiguous().float() / 255.0)
 
 
+class BevTokenizer(LidarTokenizer):
+    """Raw LiDAR ranges -> bird's-eye-view hit image(s), drawn inside the graph -> ResNet-18 -> token.
+
+    The paper's BEV tokenizer, for a 2D LiDAR: pixel (r, c) of a ``bev_size`` square covering
+    ``bev_extent_m`` is 1 where a kept beam's return lands in it (sim/bev.py's convention: rows
+    along +x forward, columns along +y left). Drawing it here, not in the data, keeps ranges the
+    only thing a dataset stores and a robot sends, as for every other LiDAR tokenizer, and lets a
+    scan of any scanner (resampled onto ``cfg.scan``) in. With ``bev_pair`` the input is
+    (s_{t-1}, s_t) and the two images are the ResNet's two channels: early fusion, as in
+    :class:`ScanPairTokenizer`, so its convolutions see how far each wall moved.
+    """
+
+    def __init__(self, cfg: PactConfig):
+        super().__init__(cfg)
+        scan = cfg.scan
+        angles = scan.angle_min + scan.angle_increment * torch.arange(scan.num_beams, dtype=torch.float64)
+        angles = angles[:: cfg.beam_stride]
+        self.register_buffer("cos", torch.cos(angles).float(), persistent=False)
+        self.register_buffer("sin", torch.sin(angles).float(), persistent=False)
+        self.size = cfg.bev_size
+        self.pixel_m = cfg.bev_extent_m / cfg.bev_size
+        self.half_extent_m = cfg.bev_extent_m / 2
+        self.resnet = ResNet18Tokenizer(cfg, in_channels=2 if cfg.pairs_scans else 1)
+
+    def images(self, ranges: torch.Tensor) -> torch.Tensor:
+        """ranges [B, num_beams] or pairs [B, 2, num_beams] metres -> hit images [B, C, size, size]
+        (C = 1 or 2), 1.0 where a return lands and 0.0 elsewhere."""
+        r, valid = self.returns(ranges if ranges.dim() == 3 else ranges.unsqueeze(1))
+        r = r * self.range_max  # returns() scales by range_max; metres again
+        row = torch.floor((r * self.cos + self.half_extent_m) / self.pixel_m)
+        col = torch.floor((r * self.sin + self.half_extent_m) / self.pixel_m)
+        inside = valid & (row >= 0) & (row < self.size) & (col >= 0) & (col < self.size)
+        cells = self.size * self.size
+        index = torch.where(inside, row * self.size + col, torch.full_like(row, cells)).long()  # cells: a spare one
+        b, c, n = index.shape
+        hits = torch.zeros(b * c, cells + 1, dtype=r.dtype, device=r.device)
+        hits = hits.scatter(1, index.view(b * c, n), torch.ones_like(r).view(b * c, n))
+        return hits[:, :cells].view(b, c, self.size, self.size)
+
+    def forward(self, ranges: torch.Tensor) -> torch.Tensor:
+        """ranges: [B, num_beams], or [B, 2, num_beams] pairs for bev_pair, metres -> [B, n_embd]."""
+        return self.resnet(self.images(ranges))
+
+
 def build_state_tokenizer(cfg: PactConfig) -> nn.Module:
-    if cfg.pairs_scans:
-        return ScanPairTokenizer(cfg)
-    if cfg.observation == "lidar":
-        return PointNetTokenizer(cfg)
     if cfg.observation == "rgb":
         return RgbTokenizer(cfg)
-    return ResNet18Tokenizer(cfg, in_channels=1)
+    return {
+        "pointnet": PointNetTokenizer,
+        "scan_pair": ScanPairTokenizer,
+        "bev": BevTokenizer,
+        "bev_pair": BevTokenizer,
+    }[cfg.lidar_tokenizer](cfg)
 
 
 class ActionTokenizer(nn.Module):

@@ -114,15 +114,16 @@ def test_unknown_head_is_rejected(tmp_path):
 
 
 @pytest.mark.slow
-def test_image_observations_and_discrete_actions_export_and_match(tmp_path):
-    """The spec follows the config: a BEV tokenizer takes [B, 1, H, W], a discrete policy
-    returns [B, num_discrete_actions] logits, and both still match PyTorch."""
+def test_bev_pair_tokenizer_and_discrete_actions_export_and_match(tmp_path):
+    """The spec follows the config: a bev_pair tokenizer draws its images inside the graph, so it
+    takes scan pairs [B, 2, beams]; a discrete policy returns [B, num_discrete_actions] logits;
+    and both still match PyTorch."""
     torch.manual_seed(0)
-    cfg = preset("small", observation="bev", bev_size=32, resnet_base_width=8, action="discrete")
+    cfg = preset("small", lidar_tokenizer="bev_pair", bev_size=32, resnet_base_width=8, action="discrete")
     model = lively(PactModel(cfg))
     out = export_bundle(model, tmp_path / "bev", verify=False)  # checked below, once
     bundle = load_bundle(out, cache=False)
-    assert bundle.tokenizer.spec.inputs[0].shape == ("B", 1, 32, 32)
+    assert bundle.tokenizer.spec.inputs[0].shape == ("B", 2, cfg.scan.num_beams)
     assert bundle.heads["policy"].spec.outputs[0].shape == ("B", cfg.num_discrete_actions)
     assert all(r.ok for r in check_parity(model, bundle, seed=2))
 

@@ -1,13 +1,23 @@
 """Shapes of every tokenizer and head, invalid LiDAR returns, causality, and config validation."""
 
+import dataclasses
 import math
 
+import numpy as np
 import pytest
 import torch
 from model_fixtures import tiny_config
 
 from model.configuration_pact import ConfigError, PactConfig, preset
-from model.modeling_pact import ActionTokenizer, MappingHead, PactModel, PolarMappingHead, ResNet18Tokenizer
+from model.modeling_pact import (
+    ActionTokenizer,
+    BevTokenizer,
+    MappingHead,
+    PactModel,
+    PolarMappingHead,
+    ResNet18Tokenizer,
+)
+from sim.bev import ranges_to_bev
 
 B, T = 3, 4
 
@@ -33,12 +43,45 @@ def test_lidar_tokenizer_trunk_and_heads_shapes(model):
     assert model(torch.rand(B, T, cfg.scan.num_beams), torch.zeros(B, T, 1)).shape == (B, 2 * T, d)
 
 
-def test_resnet18_bev_tokenizer():
-    cfg = tiny_config(observation="bev", bev_size=200, resnet_base_width=8)
-    tok = PactModel(cfg).state_tokenizer
-    assert isinstance(tok, ResNet18Tokenizer)
-    assert sum(isinstance(m, torch.nn.Conv2d) for m in tok.modules()) == 1 + 16 + 3  # stem, 8 blocks, 3 shortcuts
-    assert tok(torch.rand(2, 1, 200, 200)).shape == (2, cfg.n_embd)
+def test_bev_tokenizer_draws_the_scan_as_sim_bev_does_and_reads_it_with_a_resnet18():
+    cfg = tiny_config(lidar_tokenizer="bev", beam_stride=1, bev_size=64, bev_extent_m=12.0, resnet_base_width=8)
+    tok = PactModel(cfg).state_tokenizer.eval()
+    assert isinstance(tok, BevTokenizer)
+    assert (
+        sum(isinstance(m, torch.nn.Conv2d) for m in tok.resnet.modules()) == 1 + 16 + 3
+    )  # stem, 8 blocks, 3 shortcuts
+    rng = np.random.default_rng(0)
+    scans = rng.uniform(0.2, 9.0, (3, cfg.scan.num_beams)).astype(np.float32)
+    scans[:, ::7] = np.inf  # no return
+    scans[:, 3::11] = np.nan  # invalid
+    images = tok.images(torch.from_numpy(scans)).numpy()
+    assert images.shape == (3, 1, 64, 64)
+    sensor = dataclasses.asdict(cfg.scan)
+    for image, scan in zip(images, scans, strict=True):  # the one pixel convention (sim/bev.py)
+        assert (image[0] != ranges_to_bev(scan, sensor, size=64, extent_m=12.0)).sum() <= 1  # float32 vs 64 at edges
+    assert tok(torch.from_numpy(scans)).shape == (3, cfg.n_embd)
+
+
+def test_bev_pair_tokenizer_draws_each_scan_of_the_pair_as_a_channel():
+    cfg = tiny_config(lidar_tokenizer="bev_pair", bev_size=32, resnet_base_width=8)
+    assert cfg.pairs_scans
+    tok = PactModel(cfg).state_tokenizer.eval()
+    ranges = torch.full((1, 2, cfg.scan.num_beams), math.inf)
+    ranges[0, 0, 360] = 3.0  # s_{t-1}: a wall 3 m ahead; s_t: the same wall 2 m ahead
+    ranges[0, 1, 360] = 2.0
+    images = tok.images(ranges)
+    assert images.shape == (1, 2, 32, 32) and images.sum() == 2
+    px, half = cfg.bev_extent_m / 32, cfg.bev_extent_m / 2
+    assert (
+        images[0, 0, int((3.0 + half) / px), int(half / px)] == 1
+        and images[0, 1, int((2.0 + half) / px), int(half / px)] == 1
+    )
+    assert tok(ranges).shape == (1, cfg.n_embd)
+
+
+def test_bev_tokenizers_need_lidar():
+    with pytest.raises(ConfigError, match="bev_pair needs lidar"):
+        tiny_config(observation="rgb", lidar_tokenizer="bev_pair")
 
 
 def test_rgb_tokenizer_takes_decoded_frames_and_scales_them_inside():

@@ -1,4 +1,4 @@
-"""A scan-pair model (its tokenizer reads s_{t-1} with s_t) exports, verifies and is served: the
+"""A scan-pair or bev_pair model (its tokenizer reads s_{t-1} with s_t) exports, verifies and is served: the
 backbone keeps each robot's previous scan, so a served robot gets what PactPolicy computes
 in-process from the same scans, over real Zenoh and a real ONNX Runtime."""
 
@@ -27,10 +27,16 @@ from server.backbone import BackboneConfig, BackboneCore
 pytestmark = pytest.mark.timeout(180)
 
 
-@pytest.fixture(scope="module")
-def model() -> PactModel:
-    """One layer, every weight O(1) (He init for the pair convolution), so parity means something."""
-    return small_model(n_layer=1, lidar_tokenizer="scan_pair", tokenizer_init="he")
+PAIRED = {  # each tokenizer that reads (s_{t-1}, s_t), small enough to export in seconds
+    "scan_pair": {"lidar_tokenizer": "scan_pair"},
+    "bev_pair": {"lidar_tokenizer": "bev_pair", "bev_size": 32, "bev_extent_m": 20.0, "resnet_base_width": 8},
+}
+
+
+@pytest.fixture(scope="module", params=list(PAIRED))
+def model(request) -> PactModel:
+    """One layer, every weight O(1) (He init for the pair tokenizer), so parity means something."""
+    return small_model(n_layer=1, tokenizer_init="he", **PAIRED[request.param])
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +54,7 @@ def _tokens(model: PactModel, scans: np.ndarray) -> np.ndarray:
 def test_the_bundle_takes_pairs_and_a_robot_still_sends_one_scan(bundle_dir):
     manifest = json.loads((bundle_dir / "manifest.json").read_text())
     assert manifest["graphs"]["tokenizer"]["inputs"][0]["shape"] == ["B", 2, 720]
-    assert manifest["observation_shape"] == [720] and manifest["config"]["lidar_tokenizer"] == "scan_pair"
+    assert manifest["observation_shape"] == [720] and manifest["config"]["lidar_tokenizer"] in PAIRED
     cases = manifest["verification"]["cases"]
     recorded = [c for c in cases if c["graph"] == "tokenizer" and c["inputs"] == "recorded"]
     assert recorded and all(c["max_abs_diff"] < 1e-4 < c["max_abs_output"] for c in recorded)

@@ -19,7 +19,7 @@ from typing import Any
 
 import typer
 
-from model.configuration_pact import EXPERIMENTAL, PactConfig
+from model.configuration_pact import EXPERIMENTAL, LIDAR_TOKENIZER_HELP, PAIRED_TOKENIZERS, PactConfig
 
 DATA_HELP = "dataset directory recorded by `pact sim record` (meta.json + episodes/)"
 NOISE_HELP = (
@@ -47,6 +47,9 @@ CONFIG_FIELD = {
     "beam_stride": "beam_stride",
     "sectors": "pointnet_sectors",
     "tokenizer": "lidar_tokenizer",
+    "bev_size": "bev_size",
+    "bev_extent": "bev_extent_m",
+    "resnet_width": "resnet_base_width",
     "tokenizer_init": "tokenizer_init",
     "trunk": "trunk",
     "state_target": "state_target",
@@ -145,9 +148,32 @@ def training_options(mode: str) -> list[inspect.Parameter]:
             str,
             None,
             "--tokenizer",
-            help=f"{scratch}lidar state tokenizer: pointnet (the paper's, one scan per token) | scan_pair (a "
-            "convolution over s_{t-1} and s_t together, so the token can carry the motion; the server keeps each "
-            "robot's previous scan)",
+            help=f"{scratch}lidar state tokenizer: "
+            + " | ".join(f"{name} ({what})" for name, what in LIDAR_TOKENIZER_HELP.items())
+            + f". The server keeps each robot's previous scan for {' and '.join(PAIRED_TOKENIZERS)}",
+        ),
+        _option(
+            "bev_size",
+            int,
+            None,
+            "--bev-size",
+            help=f"{scratch}bev tokenizers: the image's side in pixels (default {config.bev_size})",
+        ),
+        _option(
+            "bev_extent",
+            float,
+            None,
+            "--bev-extent",
+            help=f"{scratch}bev tokenizers: metres the image covers, "
+            f"centred on the robot (default {config.bev_extent_m:g})",
+        ),
+        _option(
+            "resnet_width",
+            int,
+            None,
+            "--resnet-width",
+            help=f"{scratch}bev and rgb tokenizers: the ResNet-18's "
+            "first stage width; the others are 2, 4 and 8 times it (default: the preset's)",
         ),
         _option(
             "tokenizer_init",
