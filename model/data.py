@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
-from model.configuration_pact import ScanConfig
+from model.configuration_pact import PactConfig, ScanConfig
 from model.observations import tokenizer_inputs
 from model.scan_memory import compose
 from sim.sensor import BeamLayout, resample_ranges
@@ -36,6 +36,10 @@ class EpisodeArrays:
     local_map: np.ndarray | None  # uint8 [T, 64, 64], 1 = occupied; None: the dataset has no map labels
     image: np.ndarray | None = None  # rgb: uint8 [T, H, W, 3]
     target: np.ndarray | None = None  # the policy's label when it is not ``action`` (rgb DART: the expert's)
+    # False: the robot's commands are not in the model's action space (another robot's, or none
+    # recorded; :func:`foreign_commands`): ``action`` is zeros, as the trunk reads a robot that
+    # sends none, and the episode trains the tokenizer, trunk, odometry and map, not the policy.
+    commanded: bool = True
 
     @property
     def observations(self) -> np.ndarray:
@@ -83,16 +87,56 @@ def open_sim_dataset(path: str | Path):
     return ds
 
 
+def foreign_commands(meta: dict, action_dim: int) -> str | None:
+    """Why a LiDAR dataset's actions cannot be a model's with ``action_dim`` continuous values
+    (None: they can): it recorded none, or its robot is commanded with another number of values
+    (a diff-drive robot's (v, omega) beside the car's steering)."""
+    from sim.dataset import NO_ACTIONS, records_actions
+
+    if not records_actions(meta):
+        return f"the dataset recorded no actions (meta action source {NO_ACTIONS!r}): they are zeros"
+    names = meta.get("action", {}).get("names") or ["steering"]
+    if len(names) != action_dim:
+        return (
+            f"its robot is commanded with {len(names)} value(s) ({', '.join(names)}) and the model acts with "
+            f"{action_dim}: its actions are read as none sent"
+        )
+    return None
+
+
+def commands_not_the_models(data: str | Path, cfg: PactConfig) -> str | None:
+    """Why ``data``'s actions are not a model of ``cfg``'s (:func:`foreign_commands`); None where they are."""
+    if cfg.observation != "lidar" or cfg.action != "continuous":
+        return None
+    return foreign_commands(open_sim_dataset(data).meta, cfg.action_dim)
+
+
+def episode_reading(cfg: PactConfig) -> dict:
+    """:func:`load_episodes`' options for a model of ``cfg``: a LiDAR's scans resampled onto its
+    beams, and a robot's commands read only where they are its action space."""
+    if cfg.observation != "lidar":
+        return {}
+    return {"scan": cfg.scan, **({"action_dim": cfg.action_dim} if cfg.action == "continuous" else {})}
+
+
 def load_episodes(
-    path: str | Path, split: str | None, limit: int | None = None, scan: ScanConfig | None = None
+    path: str | Path,
+    split: str | None,
+    limit: int | None = None,
+    scan: ScanConfig | None = None,
+    action_dim: int | None = None,
 ) -> list[EpisodeArrays]:
     """Read the episodes of ``split`` ("train", "val", "test" or None for all) into memory.
 
     With ``scan`` (a model's beam layout), LiDAR scans recorded with another scanner are
     resampled onto that model's beams (nearest beam, ``sim.sensor.resample_ranges``: the
-    backbone does the same to a served scan), so one model trains on and reads any 2D LiDAR."""
+    backbone does the same to a served scan), so one model trains on and reads any 2D LiDAR.
+    With ``action_dim`` (a continuous model's), a LiDAR dataset whose commands are not the
+    model's (:func:`foreign_commands`) gives zero actions, marked ``commanded=False``: its scans
+    and poses still teach everything but the policy, so another robot's log joins a model's data."""
     ds = open_sim_dataset(path)
     onto = None if scan is None or ds.observation == "rgb" else _resampling(ds.sensor, scan)
+    foreign = None if action_dim is None or ds.observation == "rgb" else foreign_commands(ds.meta, action_dim)
     names = list(ds.episode_names(split))
     if limit is not None:
         names = names[:limit]
@@ -103,15 +147,22 @@ def load_episodes(
     episodes = []
     for name in names:
         ep = ds.load(name)
+        if rgb:
+            action = one_hot[np.asarray(ep.action)]
+        elif foreign:
+            action = np.zeros((len(ep), action_dim), np.float32)
+        else:
+            action = np.array(ep.action, np.float32).reshape(len(ep), -1)
         episodes.append(
             EpisodeArrays(
                 name=name,
                 ranges=None if rgb else _ranges(np.array(ep.ranges, dtype=np.float32), onto),
-                action=one_hot[np.asarray(ep.action)] if rgb else np.array(ep.action, np.float32).reshape(len(ep), -1),
+                action=action,
                 pose=np.array(ep.pose, dtype=np.float32),
                 local_map=None if ep.local_map is None else np.array(ep.local_map, dtype=np.uint8),
                 image=np.array(ep.image, dtype=np.uint8) if rgb else None,
-                target=None if ep.expert_action is None else _labels(ep.expert_action, one_hot),
+                target=None if ep.expert_action is None or foreign else _labels(ep.expert_action, one_hot),
+                commanded=not foreign,
             )
         )
     return episodes
@@ -171,6 +222,9 @@ class WindowDataset(Dataset):
 
     With ``scan_pairs`` the observations are the scan-pair tokenizer's [K, 2, beams] pairs
     (:func:`model.observations.tokenizer_inputs`), each step's scan with its episode's previous one.
+
+    Where some episodes' commands are not the model's (``EpisodeArrays.commanded``), an item
+    also holds ``commanded``, whether its window's are: the policy loss leaves the others out.
     """
 
     def __init__(
@@ -186,6 +240,9 @@ class WindowDataset(Dataset):
         labelled = any(e.target is not None for e in usable)  # then "action_target" is the policy's label
         self.target = np.concatenate([e.action if e.target is None else e.target for e in usable]) if labelled else None
         self.delta = np.concatenate([pose_deltas(e.pose) for e in usable])
+        # "commanded" [B] in a batch only where some episode's commands are not the model's
+        commanded = [np.full(len(e), e.commanded) for e in usable]
+        self.commanded = None if all(e.commanded for e in usable) else np.concatenate(commanded)
         labelled_maps = {e.local_map is not None for e in usable}
         if len(labelled_maps) > 1:
             raise ValueError("some episodes have map labels and some do not: train them in separate runs")
@@ -207,6 +264,7 @@ class WindowDataset(Dataset):
             self.obs_key: torch.from_numpy(self.observations[w]),
             "action": torch.from_numpy(self.action[w]),
             **({} if self.target is None else {"action_target": torch.from_numpy(self.target[w])}),
+            **({} if self.commanded is None else {"commanded": torch.tensor(bool(self.commanded[s]))}),
             "delta": torch.from_numpy(self.delta[w]),
             **({} if self.local_map is None else {"local_map": self._maps(s)}),
             **(self._prefix(s, int(self.episode_firsts[i])) if self.prefix else {}),

@@ -51,7 +51,8 @@ import numpy as np
 import torch
 
 from model import rpe
-from model.data import EpisodeArrays, integrate_deltas
+from model.configuration_pact import PactConfig
+from model.data import EpisodeArrays, commands_not_the_models, integrate_deltas
 from model.inference import PactPolicy
 from model.modeling_pact import PactModel, StreamingTrunk
 from model.observations import tokenizer_inputs
@@ -470,14 +471,14 @@ def heldout_open_loop(
     episodes are left out and named under ``empty_splits``; ValueError when all are empty. The
     baselines' estimates (dead reckoning, and ICP with ``icp``) are kept in each result's
     ``baselines``, their ATE and RPE in the metrics."""
-    from model.data import load_episodes, open_sim_dataset
+    from model.data import episode_reading, load_episodes, open_sim_dataset
 
     ds = open_sim_dataset(data)
     present = [split for split in dict.fromkeys(splits) if ds.episode_names(split)]
     if not present:
         raise ValueError(f"{data} has no episodes in split(s) {', '.join(splits)}")
-    scan = model.cfg.scan if model.cfg.observation == "lidar" else None  # another scanner's: resampled onto it
-    episodes = [ep for split in present for ep in load_episodes(data, split, scan=scan)]
+    reading = episode_reading(model.cfg)  # another scanner's scans resampled; another robot's commands as none
+    episodes = [ep for split in present for ep in load_episodes(data, split, **reading)]
     trajs = segments(episodes, trajectory_steps)[:max_trajectories]
     if not trajs:
         raise ValueError(f"no held-out trajectory of >= {min(trajectory_steps, 32)} steps in {data} {present}")
@@ -542,15 +543,12 @@ def scan_matching_poses(data: str, trajs: list[EpisodeArrays]) -> tuple[list[np.
     return out, {"matches": matches, "failed_matches": failed, "matches_per_s": round(matches / max(seconds, 1e-9), 1)}
 
 
-def actions_missing(data: str, trajs: list[EpisodeArrays]) -> str | None:
-    """Why the action metrics would be meaningless here (None: they are not): the dataset says it
-    recorded no actions (``sim.dataset.records_actions``: zeros stand in for them), or every
-    action of the held-out trajectories is exactly 0."""
-    from model.data import open_sim_dataset
-    from sim.dataset import NO_ACTIONS, records_actions
-
-    if not records_actions(open_sim_dataset(data).meta):
-        return f"the dataset recorded no actions (meta action source {NO_ACTIONS!r}): they are zeros"
+def actions_missing(data: str, trajs: list[EpisodeArrays], cfg: PactConfig) -> str | None:
+    """Why the action metrics would be meaningless here (None: they are not): the dataset recorded
+    no actions or its robot is commanded otherwise than the model acts (``model.data.foreign_commands``:
+    zeros stand in for them), or every action of the held-out trajectories is exactly 0."""
+    if why := commands_not_the_models(data, cfg):
+        return why
     if all(not np.any(t.action) for t in trajs):
         return "every held-out action is exactly 0: none were recorded"
     return None
@@ -579,13 +577,13 @@ def evaluate_run(
 
     metrics, trajs, results = heldout_open_loop(model, data, splits, trajectory_steps, max_trajectories, icp=True)
     items = per_trajectory(results)
-    if reason := actions_missing(data, trajs):
+    if reason := actions_missing(data, trajs, model.cfg):
         for key in ("action_mae_rad", "action_mae_straight_rad"):
             metrics.pop(key)
         items.pop("action_mae_rad")
         metrics["action_metrics_left_out"] = reason
     if deployments and reason:
-        metrics["closed_loop_skipped"] = f"the policy head learned from no actions ({reason})"
+        metrics["closed_loop_skipped"] = f"the held-out actions cannot score the policy ({reason})"
     elif deployments and map_source is None and not (Path(data) / "map.yaml").is_file():
         metrics["closed_loop_skipped"] = (
             "the dataset has no map (a robot log imported without one): --map procedural or a map_server YAML "

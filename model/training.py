@@ -58,6 +58,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -78,8 +79,10 @@ from model.data import (
     OBSERVATION_KEYS,
     StepBatchSampler,
     WindowDataset,
+    commands_not_the_models,
     dataset_observation,
     dataset_sensor,
+    episode_reading,
     load_episodes,
     open_sim_dataset,
 )
@@ -250,13 +253,17 @@ class PactLosses(nn.Module):
             if prefix_actions is not None:  # the cached past too, or the policy copies its clean actions from there
                 prefix_actions = self._corrupt(prefix_actions, noisy)
             policy_rows, dynamics_rows = noisy, ~noisy
+        if (
+            "commanded" in batch
+        ):  # windows of a robot commanded otherwise (model.data.foreign_commands): no policy target
+            policy_rows = batch["commanded"] if isinstance(policy_rows, slice) else policy_rows & batch["commanded"]
         observations = batch[OBSERVATION_KEYS[cfg.observation]]
         scans = observations[..., 1, :] if cfg.pairs_scans else observations  # lidar: each step's own scan
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen_backbone):
             tokens = model.tokenize(observations)
             xs, xa = model.split(model.trunk(tokens, actions_in, *streamed_prefix(model, batch, prefix_actions)))
         out: dict[str, torch.Tensor] = {}
-        if "action" in self.terms:
+        if "action" in self.terms and (isinstance(policy_rows, slice) or bool(policy_rows.any())):
             labels = batch.get("action_target", actions)  # rgb DART data: the expert's, not the executed action
             head, x, target = model.heads["policy"], xs[policy_rows], labels[policy_rows]
             if cfg.action == "continuous" and not cfg.policy_bins:
@@ -330,7 +337,7 @@ def streamed_prefix(model: PactModel, batch: dict[str, torch.Tensor], actions: t
 def validation_windows(settings: TrainSettings, cfg: PactConfig) -> WindowDataset | None:
     """The "val" split's windows the checkpoints are scored on; None for data without one."""
     try:
-        episodes = load_episodes(settings.data, "val", scan=cfg.scan if cfg.observation == "lidar" else None)
+        episodes = load_episodes(settings.data, "val", **episode_reading(cfg))
         return WindowDataset(
             episodes, cfg.context_steps, prefix_steps=stream_prefix_steps(cfg, settings), scan_pairs=cfg.pairs_scans
         )
@@ -463,10 +470,15 @@ def build_model(settings: TrainSettings, cfg: PactConfig | None) -> PactModel:
             model = with_changed_config(model, "heads.odometry.log_precision", odometry_registers_scans=True)
         if settings.mapping_memory_scans is not None:
             model.cfg = model.cfg.replace(mapping_memory_scans=settings.mapping_memory_scans)
-        if model.cfg.action == "continuous" and model.cfg.action_dim != len(actions):
+        if (
+            model.cfg.action == "continuous"
+            and model.cfg.action_dim != len(actions)
+            and "action" in settings.loss_terms()
+        ):
             raise DatasetError(
                 f"{settings.init} acts with {model.cfg.action_dim} value(s) per step; {settings.data}'s robot is "
-                f"commanded with {len(actions)} ({', '.join(actions)}): train this robot's model from scratch"
+                f"commanded with {len(actions)} ({', '.join(actions)}): train this robot's policy from scratch, or "
+                "finetune odometry or mapping from it (the robot's actions are then read as none sent)"
             )
         return model.train()
     if cfg is None:
@@ -628,14 +640,19 @@ def train(
             else:
                 (out / log).unlink(missing_ok=True)
 
-    lidar = model.cfg.scan if model.cfg.observation == "lidar" else None
-    episodes = load_episodes(settings.data, "train", settings.max_episodes, scan=lidar)
+    reading = episode_reading(model.cfg)
+    episodes = load_episodes(settings.data, "train", settings.max_episodes, **reading)
     for extra in settings.add_data:  # any LiDAR: resampled onto the model's beams; cameras must match
         if dataset_observation(extra)[0] != dataset_observation(settings.data)[0] or (
-            lidar is None and dataset_observation(extra)[:2] != dataset_observation(settings.data)[:2]
+            model.cfg.observation != "lidar"
+            and dataset_observation(extra)[:2] != dataset_observation(settings.data)[:2]
         ):
             raise ValueError(f"--add-data {extra} was recorded with another sensor than {settings.data}")
-        episodes += load_episodes(extra, "train", scan=lidar)
+        episodes += load_episodes(extra, "train", **reading)
+    if rank == 0:
+        for data in (settings.data, *settings.add_data):
+            if "action" in settings.loss_terms() and (why := commands_not_the_models(data, model.cfg)):
+                print(f"{data}: {why}; it trains everything but the policy", file=sys.stderr)
     data = WindowDataset(
         episodes,
         model.cfg.context_steps,

@@ -160,7 +160,7 @@ def imported_like(src: Path, dst: Path) -> Path:
 def test_a_log_without_map_or_commands_skips_the_closed_loop_and_the_action_metrics(model, dataset, tmp_path):
     data = imported_like(dataset, tmp_path / "log")
     metrics = evaluate_run(model, str(data), trajectory_steps=30, deployments=2)
-    assert "closed_loop" not in metrics and "learned from no actions" in metrics["closed_loop_skipped"]
+    assert "closed_loop" not in metrics and "cannot score the policy" in metrics["closed_loop_skipped"]
     assert "action_mae_rad" not in metrics and "none recorded" in metrics["action_metrics_left_out"]
     assert "action_mae_rad" not in metrics["per_trajectory"] and "map_mse" not in metrics
     assert "ate_dead_reckoning_m" not in metrics  # an imported log's car speed is a setting, not a measurement

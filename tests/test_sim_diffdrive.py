@@ -120,6 +120,45 @@ def test_a_model_trained_on_a_diffdrive_recording_acts_with_v_and_omega(tmp_path
     assert result.exit_code == 0, result.output
     config = json.loads((tmp_path / "run" / "config.json").read_text())
     assert config["action_dim"] == 2
-    result = runner.invoke(app, ["train", "finetune", "--task", "odometry", "--init", "model/default", "--data",
+    result = runner.invoke(app, ["train", "finetune", "--task", "policy", "--init", "model/default", "--data",
                                  str(tmp_path / "dd"), "--out", str(tmp_path / "ft"), "--steps", "1"])  # fmt: skip
     assert result.exit_code == 2 and "commanded with 2 (v, omega)" in result.output
+
+
+def test_a_diffdrive_recording_trains_a_car_models_odometry_and_map_but_not_its_policy(tmp_path):
+    """Another robot's commands are not the car model's actions: its episodes join with zero
+    actions, marked uncommanded, so they train everything but the policy."""
+    import torch
+
+    from model.checkpoint import load_checkpoint
+    from model.data import WindowDataset, load_episodes
+    from model.training import PactLosses
+
+    for robot, seed in (("diffdrive", 2), ("car", 3)):
+        cfg = RecordConfig(episodes=2, seed=seed, robot=robot, max_steps=60, min_goal_distance=8.0)
+        record_dataset(generate_office(0), tmp_path / robot, cfg, map_source="procedural", progress=False)
+    model = load_checkpoint("model/default")[0]
+    dd = load_episodes(tmp_path / "diffdrive", "train", scan=model.cfg.scan, action_dim=1)
+    car = load_episodes(tmp_path / "car", "train", scan=model.cfg.scan, action_dim=1)
+    assert not any(e.commanded for e in dd) and all(e.commanded for e in car)
+    assert all(e.action.shape == (len(e), 1) and not e.action.any() for e in dd)
+    data = WindowDataset(dd + car, model.cfg.context_steps)
+    batch = {k: torch.stack([data[i][k] for i in range(len(data))]) for k in data[0]}
+    assert batch["commanded"].any() and not batch["commanded"].all()
+    losses = PactLosses(model.eval(), ("action", "odometry"))
+    with torch.no_grad():
+        both, only_dd = losses(batch), losses({k: v[~batch["commanded"]] for k, v in batch.items()})
+        only_car = losses({k: v[batch["commanded"]] for k, v in batch.items()})
+    assert "action" not in only_dd and "odometry" in only_dd  # no policy target in the diff-drive windows
+    torch.testing.assert_close(both["action"], only_car["action"])  # the policy loss reads the car's rows alone
+
+    runner, app = CliRunner(), build_app("train")
+    result = runner.invoke(app, ["train", "finetune", "--task", "odometry", "--init", "model/default", "--data",
+                                 str(tmp_path / "diffdrive"), "--out", str(tmp_path / "ft"), "--steps", "2",
+                                 "--batch-size", "4"])  # fmt: skip
+    assert result.exit_code == 0, result.output
+    result = runner.invoke(app, ["train", "joint", "--preset", "small", "--data", str(tmp_path / "car"), "--add-data",
+                                 str(tmp_path / "diffdrive"), "--out", str(tmp_path / "joint"), "--steps", "2",
+                                 "--batch-size", "4"])  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert "commanded with 2 value(s) (v, omega)" in result.output and "everything but the policy" in result.output
