@@ -43,6 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--logs", type=Path, required=True, help="folder of CARMEN *.log.gz logs")
     p.add_argument("--work", type=Path, default=Path("runs/real_h1"), help="datasets and runs (resumable)")
     p.add_argument("--out", type=Path, default=Path("docs/results"), help="where data/real_bev.json goes")
+    p.add_argument("--png", type=Path, default=Path("docs/images/real_bev.png"), help="the figure")
     p.add_argument("--sides", nargs="+", choices=list(TOKENIZERS), default=list(TOKENIZERS), help="tokenizers to run")
     args = p.parse_args(argv)
     datasets = import_logs(args.logs, args.work / "data")
@@ -75,9 +76,29 @@ def main(argv: list[str] | None = None) -> int:
     written = args.out / "data" / "real_bev.json"
     written.parent.mkdir(parents=True, exist_ok=True)
     written.write_text(json.dumps(results, indent=1) + "\n")
+    plot(results, args.png)
     print(json.dumps(results, indent=1))
-    print(f"wrote {written}")
+    print(f"wrote {written} and {args.png}")
     return 0
+
+
+def plot(results: dict, png: Path) -> None:
+    """Each tokenizer's seeds and mean beside ICP and zero motion on the same trajectories."""
+    import matplotlib.pyplot as plt
+
+    from model.figures import save_figure
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    for x, (side, r) in enumerate(results["sides"].items()):
+        ax.scatter([x] * len(r["per_seed"]), r["per_seed"], color=f"C{x}", zorder=3)
+        ax.hlines(r["ate_m"], x - 0.25, x + 0.25, color=f"C{x}")
+    ax.axhline(results["icp"], color="grey", ls="--", label="ICP")
+    ax.axhline(results["zero_motion"], color="grey", ls=":", label="zero motion")
+    ax.set_xticks(range(len(results["sides"])), list(results["sides"]))
+    ax.set_ylabel("ATE (m)")
+    ax.set_title(f"odometry from scratch on real logs: {results['trajectories']} held-out trajectories", fontsize=9)
+    ax.legend(fontsize=7)
+    save_figure(fig, png)
 
 
 if __name__ == "__main__":
