@@ -89,7 +89,7 @@ def plot(results: dict, png: Path) -> None:
     from model.figures import save_figure
 
     fig, ax = plt.subplots(figsize=(5.5, 3.6))
-    for x, (side, r) in enumerate(results["sides"].items()):
+    for x, r in enumerate(results["sides"].values()):
         ax.scatter([x] * len(r["per_seed"]), r["per_seed"], color=f"C{x}", zorder=3)
         ax.hlines(r["ate_m"], x - 0.25, x + 0.25, color=f"C{x}")
     ax.axhline(results["icp"], color="grey", ls="--", label="ICP")
