@@ -79,15 +79,6 @@ data/rand/sim13:
 	$(RAND_RECORD) --out $@ --seed 34 --sensor sim --rate 13 --speed 1.5 --speed-spread 1.0
 data/rand/hokuyo10:
 	$(RAND_RECORD) --out $@ --seed 35 --sensor hokuyo-utm30lx --rate 10 --speed 0.8 --speed-spread 0.5
-# The differential-drive robot (its own speeds, 0.2-1.5 m/s, turns on the spot and stops) with four of the scanners.
-data/rand/dd_sick43:
-	$(RAND_RECORD) --out $@ --seed 36 --robot diffdrive --sensor sick-lms5xx --rate 4.3
-data/rand/dd_hokuyo10:
-	$(RAND_RECORD) --out $@ --seed 37 --robot diffdrive --sensor hokuyo-utm30lx --rate 10
-data/rand/dd_rplidar55:
-	$(RAND_RECORD) --out $@ --seed 38 --robot diffdrive --sensor rplidar-a1 --rate 5.5
-data/rand/dd_sim13:
-	$(RAND_RECORD) --out $@ --seed 39 --robot diffdrive --sensor sim --rate 13
 
 default-model: install $(OFFICES) data/office_200 $(RANDOMIZED)
 	$(BIN)/pact train joint --preset small $(TRAIN) $(RAND) --sectors 36 --mapping-decoder polar \
