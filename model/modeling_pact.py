@@ -43,6 +43,11 @@ class LidarTokenizer(nn.Module):
         self.beam_stride = cfg.beam_stride
         self.range_min = cfg.scan.range_min
         self.range_max = cfg.scan.range_max
+        scan = cfg.scan  # the kept beams' directions in the robot frame (x forward, y left)
+        angles = scan.angle_min + scan.angle_increment * torch.arange(scan.num_beams, dtype=torch.float64)
+        angles = angles[:: cfg.beam_stride]
+        self.register_buffer("cos", torch.cos(angles).float(), persistent=False)
+        self.register_buffer("sin", torch.sin(angles).float(), persistent=False)
 
     def returns(self, ranges: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """ranges [..., num_beams] metres -> (the kept beams over range_max, 0 where not a
@@ -70,11 +75,6 @@ class PointNetTokenizer(LidarTokenizer):
 
     def __init__(self, cfg: PactConfig):
         super().__init__(cfg)
-        scan = cfg.scan
-        angles = scan.angle_min + scan.angle_increment * torch.arange(scan.num_beams, dtype=torch.float64)
-        angles = angles[:: cfg.beam_stride]
-        self.register_buffer("cos", torch.cos(angles).float(), persistent=False)
-        self.register_buffer("sin", torch.sin(angles).float(), persistent=False)
         self.sectors = cfg.pointnet_sectors
         self.point_mlp = mlp([2, *cfg.pointnet_point_mlp], final_activation=True)
         self.head_mlp = mlp([cfg.pointnet_sectors * cfg.pointnet_point_mlp[-1], *cfg.pointnet_head_mlp, cfg.n_embd])
@@ -210,11 +210,6 @@ class BevTokenizer(LidarTokenizer):
 
     def __init__(self, cfg: PactConfig):
         super().__init__(cfg)
-        scan = cfg.scan
-        angles = scan.angle_min + scan.angle_increment * torch.arange(scan.num_beams, dtype=torch.float64)
-        angles = angles[:: cfg.beam_stride]
-        self.register_buffer("cos", torch.cos(angles).float(), persistent=False)
-        self.register_buffer("sin", torch.sin(angles).float(), persistent=False)
         self.size = cfg.bev_size
         self.pixel_m = cfg.bev_extent_m / cfg.bev_size
         self.half_extent_m = cfg.bev_extent_m / 2
