@@ -75,13 +75,13 @@ def interval(a, b) -> list:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--runs", nargs="+", required=True, help="LABEL=DIR or LABEL=DIR,DIR,... (seeds); first: reference")
-    p.add_argument("--real", type=Path, default=Path("runs/real_h1/data"), help="imported real logs ('' to skip)")
+    p.add_argument("--real", default="runs/real_h1/data", help="imported real logs ('' to skip)")
     p.add_argument("--sim", nargs="*", default=[f"{k}={v}" for k, v in SIM_GROUPS.items()], help="NAME=DATASET")
     p.add_argument("--json", type=Path, default=Path("docs/results/data/odometry_transfer.json"))
     p.add_argument("--png", type=Path, default=Path("docs/images/odometry_transfer.png"))
     args = p.parse_args(argv)
     runs = {label: dirs.split(",") for label, dirs in (r.split("=", 1) for r in args.runs)}
-    real = args.real if str(args.real) else None
+    real = Path(args.real) if args.real else None  # Path("") would read as "."
     sim = dict(s.split("=", 1) for s in args.sim)
     reference = next(iter(runs))
     results: dict = {"runs": runs, "groups": {}}
