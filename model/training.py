@@ -253,9 +253,8 @@ class PactLosses(nn.Module):
             if prefix_actions is not None:  # the cached past too, or the policy copies its clean actions from there
                 prefix_actions = self._corrupt(prefix_actions, noisy)
             policy_rows, dynamics_rows = noisy, ~noisy
-        if (
-            "commanded" in batch
-        ):  # windows of a robot commanded otherwise (model.data.foreign_commands): no policy target
+        # Windows of a robot commanded otherwise (model.data.foreign_commands) have no policy target.
+        if "commanded" in batch:
             policy_rows = batch["commanded"] if isinstance(policy_rows, slice) else policy_rows & batch["commanded"]
         observations = batch[OBSERVATION_KEYS[cfg.observation]]
         scans = observations[..., 1, :] if cfg.pairs_scans else observations  # lidar: each step's own scan
@@ -309,7 +308,9 @@ class PactLosses(nn.Module):
             out["mapping"] = mapping_loss(head(x, newest) if head.reads_scan else head(x), labels.flatten(0, 1))
             if isinstance(head, PolarMappingHead) and newest is not None:  # its ranges also fit the scan
                 out["mapping_range"] = head.range_loss(x, newest)
-        out["loss"] = sum(out[k] for k in self.terms if k in out)
+        present = [out[k] for k in self.terms if k in out]
+        # A batch may hold none of ``terms`` (a policy loss over windows without commands): a zero that backward takes.
+        out["loss"] = sum(present) if present else sum(p.sum() * 0.0 for p in self.parameters() if p.requires_grad)
         if "mapping_range" in out:
             out["loss"] = out["loss"] + cfg.mapping_range_weight * out["mapping_range"]
         out["token_var"] = tokens.detach().var(dim=(0, 1)).mean()
@@ -354,13 +355,15 @@ def validation_losses(losses: PactLosses, data: WindowDataset, batch_size: int) 
     was_training = [m.training for m in losses.modules()]
     losses.eval()
     sums: dict[str, float] = {}
+    counts: dict[str, int] = {}  # windows per term: a chunk without commands has no policy term
     for chunk in np.array_split(index, max(1, math.ceil(len(index) / batch_size))):
         batch = to_device(torch.utils.data.default_collate([data[int(i)] for i in chunk]), device)
         for k, v in losses(batch).items():
             sums[k] = sums.get(k, 0.0) + float(v) * len(chunk)
+            counts[k] = counts.get(k, 0) + len(chunk)
     for m, mode in zip(losses.modules(), was_training, strict=True):
         m.training = mode
-    return {k: float(f"{v / len(index):.5g}") for k, v in sums.items()}
+    return {k: float(f"{v / counts[k]:.5g}") for k, v in sums.items()}
 
 
 # ----------------------------------------------------------------------------------------------

@@ -151,6 +151,9 @@ def test_a_diffdrive_recording_trains_a_car_models_odometry_and_map_but_not_its_
         only_car = losses({k: v[batch["commanded"]] for k, v in batch.items()})
     assert "action" not in only_dd and "odometry" in only_dd  # no policy target in the diff-drive windows
     torch.testing.assert_close(both["action"], only_car["action"])  # the policy loss reads the car's rows alone
+    nothing = PactLosses(model, ("action",))({k: v[~batch["commanded"]] for k, v in batch.items()})
+    nothing["loss"].backward()  # a batch with no policy target still steps: a zero loss
+    assert nothing["loss"].item() == 0.0
 
     runner, app = CliRunner(), build_app("train")
     result = runner.invoke(app, ["train", "finetune", "--task", "odometry", "--init", "model/default", "--data",
