@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from experiments.odometry_transfer import interval
+from experiments.real_h1 import DEFAULT_MODEL
 
-DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "model" / "default"
 RECORD = ["--map", "procedural", "--workers", "2", "--episodes", "20", "--robot", "diffdrive"]
 # name -> (pact sim record's scanner settings, trajectory steps): a SICK-class 180° at 4.3 Hz as in
 # the filed robot's log, and the simulator's 360° LiDAR at 13 Hz
@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
             "record": settings,
             "trajectories": len(items["ate_m"]),
             "trajectory_steps": steps,
-            "means": {k: round(float(np.mean(items[k])), 4) for ks in VERSUS.items() for k in (ks[0], *ks[1])},
+            "means": {k: round(float(np.mean(items[k])), 4) for m, bs in VERSUS.items() for k in (m, *bs)},
             "minus": {f"{m}-{b}": interval(items[b], items[m]) for m, bs in VERSUS.items() for b in bs},
         }
         print(name, json.dumps(results["sets"][name]), flush=True)

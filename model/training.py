@@ -473,15 +473,10 @@ def build_model(settings: TrainSettings, cfg: PactConfig | None) -> PactModel:
             model = with_changed_config(model, "heads.odometry.log_precision", odometry_registers_scans=True)
         if settings.mapping_memory_scans is not None:
             model.cfg = model.cfg.replace(mapping_memory_scans=settings.mapping_memory_scans)
-        if (
-            model.cfg.action == "continuous"
-            and model.cfg.action_dim != len(actions)
-            and "action" in settings.loss_terms()
-        ):
+        if "action" in settings.loss_terms() and (why := commands_not_the_models(settings.data, model.cfg)):
             raise DatasetError(
-                f"{settings.init} acts with {model.cfg.action_dim} value(s) per step; {settings.data}'s robot is "
-                f"commanded with {len(actions)} ({', '.join(actions)}): train this robot's policy from scratch, or "
-                "finetune odometry or mapping from it (the robot's actions are then read as none sent)"
+                f"{settings.init}'s policy cannot learn from {settings.data}: {why}. Train this robot's policy from "
+                "scratch, or finetune odometry or mapping from it"
             )
         return model.train()
     if cfg is None:

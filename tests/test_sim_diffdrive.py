@@ -122,7 +122,7 @@ def test_a_model_trained_on_a_diffdrive_recording_acts_with_v_and_omega(tmp_path
     assert config["action_dim"] == 2
     result = runner.invoke(app, ["train", "finetune", "--task", "policy", "--init", "model/default", "--data",
                                  str(tmp_path / "dd"), "--out", str(tmp_path / "ft"), "--steps", "1"])  # fmt: skip
-    assert result.exit_code == 2 and "commanded with 2 (v, omega)" in result.output
+    assert result.exit_code == 2 and "commanded with 2 value(s) (v, omega)" in result.output
 
 
 def test_a_diffdrive_recording_trains_a_car_models_odometry_and_map_but_not_its_policy(tmp_path):
