@@ -30,6 +30,7 @@ from server.transport import ZenohOptions, declare_fast_publisher, open_session
 from sim.sensor import SCAN_RATE_HZ, BeamLayout
 
 # A robot stops when its newest action is older than this many of its scan periods.
+MODEL_QUERY_TIMEOUT_S = 10.0  # how long a client waits for the backbone to say what model it serves
 STALE_PERIODS = 2.0
 
 # Reply topic -> (head kind, decoder). The head kinds and decoders are the protocol's.
@@ -219,11 +220,20 @@ class PactClient:
         finally:
             listener.undeclare()
 
+    def served_config(self, timeout_s: float) -> dict[str, Any] | None:
+        """The served model's config (the backbone's bundle manifest), None when no backbone
+        answers within ``timeout_s``: what a robot must send (its beams, its action width)."""
+        for reply in self.session.get(protocol.BACKBONE_MODEL_KEY, timeout=timeout_s):
+            if reply.ok is not None:
+                return protocol.decode_status(reply.ok.payload.to_bytes())["manifest"]["config"]
+        return None
+
     def publish_scan(
-        self, seq: int, ranges: np.ndarray, applied_action: np.ndarray | float, stamp_ns: int | None = None
+        self, seq: int, ranges: np.ndarray, applied_action: np.ndarray | float | None, stamp_ns: int | None = None
     ) -> int:
-        """Publish scan ``seq`` with the action applied after the previous scan; returns sent_ns.
-        After :meth:`reset` this scan carries the reset (and starts the new trajectory)."""
+        """Publish scan ``seq`` with the action applied after the previous scan (None: none sent,
+        a robot commanded otherwise than the model acts); returns sent_ns. After :meth:`reset`
+        this scan carries the reset (and starts the new trajectory)."""
         sent = protocol.now_ns()
         g = self.geometry
         scan = protocol.Scan(
@@ -234,7 +244,9 @@ class PactClient:
             range_min=g.range_min,
             range_max=g.range_max,
             ranges=np.asarray(ranges, dtype=np.float32),
-            action=np.atleast_1d(np.asarray(applied_action, dtype=np.float32)),
+            action=np.zeros(0, np.float32)
+            if applied_action is None
+            else np.atleast_1d(np.asarray(applied_action, dtype=np.float32)),
             sent_ns=sent,
             reset_pose=self._reset_pose,
         )

@@ -25,7 +25,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from clients.client import PactClient
+from clients.client import MODEL_QUERY_TIMEOUT_S, PactClient
 from clients.robot import Episode, attach_replies, map_mse, odometry_ate
 from clients.stats import summarize_ms
 from server import protocol
@@ -33,7 +33,6 @@ from server.transport import ZenohOptions
 
 MAX_STEPS = 500  # Habitat PointNav's episode step limit
 REPLY_TIMEOUT_S = 2.0
-MODEL_QUERY_TIMEOUT_S = 10.0
 
 
 class AgentError(RuntimeError):
@@ -43,17 +42,15 @@ class AgentError(RuntimeError):
 def served_image_size(client: PactClient, timeout_s: float = MODEL_QUERY_TIMEOUT_S) -> int:
     """The image side of the rgb/discrete model the running backbone serves (its manifest);
     AgentError when no backbone answers or its model does not take RGB frames and discrete actions."""
-    for reply in client.session.get(protocol.BACKBONE_MODEL_KEY, timeout=timeout_s):
-        if reply.ok is None:
-            continue
-        config = protocol.decode_status(reply.ok.payload.to_bytes())["manifest"]["config"]
-        if config.get("observation") != "rgb" or config.get("action") != "discrete":
-            raise AgentError(
-                f"the backbone serves a {config.get('observation')}/{config.get('action')} model; "
-                "this agent needs rgb observations and discrete actions"
-            )
-        return int(config["image_size"])
-    raise AgentError(f"no backbone answered on {protocol.BACKBONE_MODEL_KEY} within {timeout_s:.0f} s")
+    config = client.served_config(timeout_s)
+    if config is None:
+        raise AgentError(f"no backbone answered on {protocol.BACKBONE_MODEL_KEY} within {timeout_s:.0f} s")
+    if config.get("observation") != "rgb" or config.get("action") != "discrete":
+        raise AgentError(
+            f"the backbone serves a {config.get('observation')}/{config.get('action')} model; "
+            "this agent needs rgb observations and discrete actions"
+        )
+    return int(config["image_size"])
 
 
 @dataclass

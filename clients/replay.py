@@ -21,6 +21,9 @@ from clients.stats import summarize_ms
 from server.transport import ZenohOptions
 
 
+MODEL_QUERY_S = 2.0  # a backbone that is up answers at once; without an answer the log goes out as recorded
+
+
 @dataclass
 class ReplayReport:
     episodes: int
@@ -74,6 +77,11 @@ def replay(
     geometry = BeamLayout.from_config(dataset.sensor)
     with_actions = records_actions(dataset.meta)
     with PactClient(robot_id, options, keep=1 << 17, geometry=geometry) as client:
+        # A log commanded otherwise than the served model acts (a diff-drive robot's (v, omega) to a
+        # steering model) or with none recorded goes out as none sent: it is served odometry and map.
+        served = client.served_config(MODEL_QUERY_S)
+        width = None if served is None else int(served.get("action_dim", 1))
+        with_actions = with_actions and width in (None, dataset.load(names[0]).action.shape[-1])
         for name in names:
             recorded = dataset.load(name)
             episode = Episode(start_seq=seq)
@@ -85,7 +93,9 @@ def replay(
                 pause = t0 + float(recorded.time[t] - recorded.time[0]) / speed - time.perf_counter()
                 if pause > 0:
                     time.sleep(pause)
-                applied = recorded.action[t - 1] if t > 0 else np.zeros_like(recorded.action[0])
+                applied = (
+                    None if not with_actions else recorded.action[t - 1] if t > 0 else np.zeros_like(recorded.action[0])
+                )
                 sent_ns[seq] = client.publish_scan(seq, recorded.ranges[t], applied)
                 episode.truth[seq] = np.asarray(recorded.pose[t], dtype=np.float64)
                 if recorded.local_map is not None:  # an imported log may have no map labels

@@ -172,9 +172,13 @@ def random_tokenizer_inputs(cfg: PactConfig, batch: int, rng: np.random.Generato
 
 
 def _actions(cfg: PactConfig, steering: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """[..., A] actions: steering for continuous, one-hot of a random choice for discrete."""
+    """[..., A] actions: steering for continuous (every fifth step none sent, NaN, where the model
+    has a token for that), one-hot of a random choice for discrete."""
     if cfg.action == "continuous":
-        return np.repeat(steering[..., None], cfg.action_dim, axis=-1).astype(np.float32)
+        actions = np.repeat(steering[..., None], cfg.action_dim, axis=-1).astype(np.float32)
+        if cfg.action_none_token:
+            actions[..., ::5, :] = np.nan
+        return actions
     choice = rng.integers(0, cfg.num_discrete_actions, steering.shape)
     return np.eye(cfg.num_discrete_actions, dtype=np.float32)[choice]
 

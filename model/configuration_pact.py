@@ -152,6 +152,11 @@ class PactConfig:
     action_dim: int = 1
     num_discrete_actions: int = 4
     action_scale: float = 0.3796  # rad; continuous actions are divided by this before the MLP
+    # Continuous actions: a step whose action is NaN ("none sent": a robot commanded otherwise than
+    # the model acts, or a log that recorded no commands) gets a learned embedding of its own
+    # instead of the MLP's, so "no command" is not read as "steering 0" (driving straight). Off, a
+    # NaN action is read as 0, as every model before it was trained. A config without the key: off.
+    action_none_token: bool = False
     # Policy output for continuous actions. 0: regress the action with MSE (the paper). N >= 2:
     # classify over N evenly spaced steering angles in [-action_scale, action_scale] and act with
     # the most likely one. The expert picks from 27 such angles and turns left or right at a fork

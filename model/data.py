@@ -150,7 +150,7 @@ def load_episodes(
         if rgb:
             action = one_hot[np.asarray(ep.action)]
         elif foreign:
-            action = np.zeros((len(ep), action_dim), np.float32)
+            action = np.full((len(ep), action_dim), np.nan, np.float32)  # none sent (ActionTokenizer)
         else:
             action = np.array(ep.action, np.float32).reshape(len(ep), -1)
         episodes.append(

@@ -247,7 +247,10 @@ def build_state_tokenizer(cfg: PactConfig) -> nn.Module:
 
 
 class ActionTokenizer(nn.Module):
-    """Continuous action -> 2-layer MLP; discrete action (one-hot) -> linear embedding."""
+    """Continuous action -> 2-layer MLP; discrete action (one-hot) -> linear embedding.
+
+    A continuous action that is NaN means none was sent (``PactConfig.action_none_token``): with
+    the token it embeds as a learned vector of its own, without it as the action 0."""
 
     def __init__(self, cfg: PactConfig):
         super().__init__()
@@ -258,10 +261,18 @@ class ActionTokenizer(nn.Module):
             )
         else:
             self.net = nn.Linear(cfg.num_discrete_actions, cfg.n_embd, bias=False)
+        self.continuous = cfg.action == "continuous"
+        self.none = nn.Parameter(torch.zeros(cfg.n_embd)) if self.continuous and cfg.action_none_token else None
 
     def forward(self, actions: torch.Tensor) -> torch.Tensor:
-        """actions: [..., action_input_dim] -> [..., n_embd]."""
-        return self.net(actions / self.scale)
+        """actions: [..., action_input_dim] (NaN: none sent) -> [..., n_embd]."""
+        if not self.continuous:
+            return self.net(actions / self.scale)
+        missing = torch.isnan(actions)
+        embedded = self.net(torch.where(missing, torch.zeros_like(actions), actions) / self.scale)
+        if self.none is None:
+            return embedded
+        return torch.where(missing.any(-1, keepdim=True), self.none.to(embedded.dtype), embedded)
 
 
 # ----------------------------------------------------------------------------------------------

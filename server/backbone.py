@@ -131,6 +131,8 @@ class BackboneCore:
         if cfg.observation == "rgb" and cfg.action != "discrete":
             raise ValueError("image messages carry a discrete action index; this rgb bundle's actions are continuous")
         self.K, self.D, self.A = cfg.context_steps, cfg.n_embd, cfg.action_input_dim
+        # The trunk's input for a scan that carries no command (NaN: the model's no-command token, if it has one).
+        self.no_command = np.full(self.A, np.nan if cfg.action_none_token else 0.0, np.float32)
         self.trunk = bundle.trunk_id  # stamped on every embedding: the heads check it
         self.observation = cfg.observation
         self.image_size = cfg.image_size
@@ -184,7 +186,7 @@ class BackboneCore:
         if not layout.same_beams(self.model_layout):
             self.adapted += 1
         ranges = resample_ranges(scan.ranges, layout, self.model_layout)
-        self._queue(robot, PendingScan(scan, recv_ns, ranges, scan.action))
+        self._queue(robot, PendingScan(scan, recv_ns, ranges, scan.action if len(scan.action) else self.no_command))
         return self.rates.observe(robot, scan.seq, scan.stamp_ns)
 
     def add_image(self, robot: str, payload: bytes, recv_ns: int) -> None:

@@ -18,9 +18,18 @@ class Responder:
     """Listens on a free port; answers each scan of ``robot`` with action = seq / 1000, pose
     (seq, 0, 0) and an all-50 % map; records the scans. Work runs on its own thread."""
 
-    def __init__(self, robot: str, answer: bool = True):
+    def __init__(self, robot: str, answer: bool = True, config: dict | None = None):
+        """``config``: answer the backbone's model query with it, as a backbone serving that model."""
         self.port = free_port()
         self.session = open_session(ZenohOptions(listen=[endpoint(self.port)]))
+        manifest = protocol.encode_status({"manifest": {"config": config}})
+        self.model = (
+            None
+            if config is None
+            else self.session.declare_queryable(
+                protocol.BACKBONE_MODEL_KEY, lambda query: query.reply(protocol.BACKBONE_MODEL_KEY, manifest)
+            )
+        )
         self.robot = robot
         self.answer = answer
         self.scans: list[protocol.Scan] = []

@@ -86,3 +86,21 @@ def test_replay_publishes_at_the_recorded_rate(tmp_path):
     sent = np.array([s.sent_ns for s in responder.scans]) / 1e9
     assert np.median(np.diff(sent)) == pytest.approx(1 / 13, rel=0.15)
     assert m["action_mae_rad"] is not None and m["map_mse"] is not None
+
+
+def test_a_log_commanded_otherwise_than_the_served_model_replays_as_none_sent(tmp_path):
+    """A diff-drive log's (v, omega) replayed to a steering model: its scans go out with no
+    command (an empty action, which the backbone serves) instead of being refused one by one."""
+    from clients.replay import replay
+    from sim.record import RecordConfig, record_dataset
+    from sim.simulator import load_map
+
+    cfg = RecordConfig(episodes=1, max_steps=20, seed=1, robot="diffdrive", min_goal_distance=8.0)
+    record_dataset(load_map("procedural", 1), tmp_path / "dd", cfg, map_source="x", progress=False)
+    responder = Responder("replay", config={"action_dim": 1})
+    try:
+        report = replay(str(tmp_path / "dd"), options=responder.client_options(), split=None)
+    finally:
+        responder.close()
+    assert report.metrics()["answered"] >= 18 and report.metrics()["action_mae_rad"] is None
+    assert responder.scans and all(scan.action.shape == (0,) for scan in responder.scans)

@@ -128,6 +128,29 @@ def test_bev_pair_tokenizer_and_discrete_actions_export_and_match(tmp_path):
     assert all(r.ok for r in check_parity(model, bundle, seed=2))
 
 
+@pytest.mark.parametrize("trunk", ["window", "streaming"])
+def test_no_command_token_exports_and_a_nan_action_reads_as_it(tmp_path, trunk):
+    """A model with the no-command token (``action_none_token``) matches PyTorch on windows where
+    some steps sent no command (NaN; the verification's own cases hold some), and in the exported
+    trunk a NaN action is the token, not the action 0 a model without it reads."""
+    model = small_model(action_none_token=True, trunk=trunk)
+    torch.nn.init.normal_(model.trunk.action_tokenizer.none)
+    out = export_bundle(model, tmp_path / "bundle", verify=False)
+    bundle = load_bundle(out, cache=False)
+    assert all(r.ok for r in check_parity(model, bundle, seed=3))
+    if trunk == "window":
+        k, d = model.cfg.context_steps, model.cfg.n_embd
+        tokens = np.random.default_rng(0).normal(size=(1, k, d)).astype(np.float32)
+        none, zero = np.zeros((1, k, 1), np.float32), np.zeros((1, k, 1), np.float32)
+        none[0, 0] = np.nan
+        with torch.no_grad():
+            expected = model.trunk(torch.from_numpy(tokens), torch.from_numpy(none)).numpy()
+        served = bundle.trunk(tokens, none)
+        np.testing.assert_allclose(served, expected, atol=TOLERANCE)
+        assert np.isfinite(served).all()
+        assert not np.allclose(served[0, 2:], bundle.trunk(tokens, zero)[0, 2:], atol=1e-3)
+
+
 def _record(tmp_path, steps: int):
     out = tmp_path / f"ds{steps}"
     args = ["record", "--map", "procedural", "--episodes", "1", "--out", str(out), "--max-steps", str(steps)]

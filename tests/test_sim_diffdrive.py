@@ -126,8 +126,9 @@ def test_a_model_trained_on_a_diffdrive_recording_acts_with_v_and_omega(tmp_path
 
 
 def test_a_diffdrive_recording_trains_a_car_models_odometry_and_map_but_not_its_policy(tmp_path):
-    """Another robot's commands are not the car model's actions: its episodes join with zero
-    actions, marked uncommanded, so they train everything but the policy."""
+    """Another robot's commands are not the car model's actions: its episodes join with none
+    sent (NaN, which a model with the no-command token reads as it, and one without as 0), marked
+    uncommanded, so they train everything but the policy."""
     import torch
 
     from model.checkpoint import load_checkpoint
@@ -141,7 +142,7 @@ def test_a_diffdrive_recording_trains_a_car_models_odometry_and_map_but_not_its_
     dd = load_episodes(tmp_path / "diffdrive", "train", scan=model.cfg.scan, action_dim=1)
     car = load_episodes(tmp_path / "car", "train", scan=model.cfg.scan, action_dim=1)
     assert not any(e.commanded for e in dd) and all(e.commanded for e in car)
-    assert all(e.action.shape == (len(e), 1) and not e.action.any() for e in dd)
+    assert all(e.action.shape == (len(e), 1) and np.isnan(e.action).all() for e in dd)
     data = WindowDataset(dd + car, model.cfg.context_steps)
     batch = {k: torch.stack([data[i][k] for i in range(len(data))]) for k in data[0]}
     assert batch["commanded"].any() and not batch["commanded"].all()
@@ -162,6 +163,8 @@ def test_a_diffdrive_recording_trains_a_car_models_odometry_and_map_but_not_its_
     assert result.exit_code == 0, result.output
     result = runner.invoke(app, ["train", "joint", "--preset", "small", "--data", str(tmp_path / "car"), "--add-data",
                                  str(tmp_path / "diffdrive"), "--out", str(tmp_path / "joint"), "--steps", "2",
-                                 "--batch-size", "4"])  # fmt: skip
+                                 "--batch-size", "4", "--action-none-token"])  # fmt: skip
     assert result.exit_code == 0, result.output
     assert "commanded with 2 value(s) (v, omega)" in result.output and "everything but the policy" in result.output
+    joint = load_checkpoint(tmp_path / "joint")[0]
+    assert joint.cfg.action_none_token and joint.trunk.action_tokenizer.none.abs().sum() > 0  # it learned the token

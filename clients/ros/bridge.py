@@ -54,7 +54,7 @@ except ImportError:
 from diagnostic_msgs.msg import DiagnosticArray
 
 REJECT_LOG_EVERY_S = 5.0
-MODEL_QUERY_TIMEOUT_S = 2.0
+MODEL_POLL_S = 2.0  # one model query; the bridge asks again until a backbone answers
 
 
 def fetch_model_layout(client: PactClient) -> tuple[BeamLayout, int]:
@@ -62,19 +62,18 @@ def fetch_model_layout(client: PactClient) -> tuple[BeamLayout, int]:
     omega), from the backbone's manifest (so the robot needs no copy of the bundle). Raises
     TimeoutError while no backbone answers, ValueError for a model the bridge cannot serve
     (camera or discrete-action models)."""
-    for reply in client.session.get(protocol.BACKBONE_MODEL_KEY, timeout=MODEL_QUERY_TIMEOUT_S):
-        if reply.ok is not None:
-            config = protocol.decode_status(reply.ok.payload.to_bytes())["manifest"]["config"]
-            actions = int(config.get("action_dim", 1))
-            continuous = config.get("action", "continuous") == "continuous"
-            if config.get("observation", "lidar") != "lidar" or not continuous or actions not in (1, 2):
-                raise ValueError(
-                    f"the served model takes {config.get('observation')} observations and {actions} "
-                    f"{config.get('action')} action value(s); the ROS bridge serves LiDAR models that steer "
-                    "or command (v, omega)"
-                )
-            return BeamLayout.from_config(config["scan"]), actions
-    raise TimeoutError("no backbone answered the model query")
+    config = client.served_config(MODEL_POLL_S)
+    if config is None:
+        raise TimeoutError("no backbone answered the model query")
+    actions = int(config.get("action_dim", 1))
+    continuous = config.get("action", "continuous") == "continuous"
+    if config.get("observation", "lidar") != "lidar" or not continuous or actions not in (1, 2):
+        raise ValueError(
+            f"the served model takes {config.get('observation')} observations and {actions} "
+            f"{config.get('action')} action value(s); the ROS bridge serves LiDAR models that steer "
+            "or command (v, omega)"
+        )
+    return BeamLayout.from_config(config["scan"]), actions
 
 
 def bridge_options(params: BridgeParams) -> ZenohOptions:

@@ -55,6 +55,7 @@ CONFIG_FIELD = {
     "state_target": "state_target",
     "dropout": "dropout",
     "policy_bins": "policy_bins",
+    "action_none_token": "action_none_token",
     "mapping_decoder": "mapping_decoder",
     "mapping_range_weight": "mapping_range_weight",
     "mapping_polar_bins": "mapping_polar_bins",
@@ -220,6 +221,14 @@ def training_options(mode: str) -> list[inspect.Parameter]:
             "--policy-bins",
             help=f"{scratch}continuous actions: classify over N steering angles (27 = the expert's) instead of "
             "regressing",
+        ),
+        _option(
+            "action_none_token",
+            bool,
+            False,
+            "--action-none-token",
+            help=f"{scratch}continuous actions: a learned token for a step with no command (a robot commanded "
+            "otherwise, a log without commands) instead of reading it as the action 0",
         ),
         _option(
             "mapping_decoder",

@@ -26,7 +26,9 @@ from sim.sensor import BeamLayout
 class Scan:
     """One LiDAR scan (ROS LaserScan fields) and the action applied after the previous scan.
 
-    ``action`` is a_{t-1} for this scan s_t (zeros for a robot's first scan). ``stamp_ns`` is
+    ``action`` is a_{t-1} for this scan s_t (zeros for a robot's first scan), or empty: none sent
+    (a robot commanded otherwise than the model acts, or driven by something else, that uses
+    the odometry and the map only; the model reads it as such, ``PactConfig.action_none_token``). ``stamp_ns`` is
     the sensor time (LaserScan header.stamp, the robot's clock); ``sent_ns`` is when the robot
     published it (its clock too) and is what end-to-end latency is measured from.
 
@@ -43,7 +45,7 @@ class Scan:
     range_min: float
     range_max: float
     ranges: np.ndarray  # [num_beams] float32, REP 117: +inf no return, -inf too close, NaN invalid
-    action: np.ndarray  # [action_dim] float32
+    action: np.ndarray  # [action_dim] float32, or [0]: none sent
     sent_ns: int = 0
     reset_pose: tuple[float, float, float] | None = None
 
@@ -93,11 +95,14 @@ def decode_scan(payload: bytes) -> Scan:
         raise ProtocolError("bad_field", f"scan field 'seq' must be >= 0, got {seq}")
     ranges_raw = get_field(m, "ranges", bytes, what)
     action_raw = get_field(m, "action", bytes, what)
-    for name, raw in (("ranges", ranges_raw), ("action", action_raw)):
-        if len(raw) % 4 or not raw:
-            raise ProtocolError(
-                "bad_shape", f"scan field {name!r} must be non-empty float32 bytes, got {len(raw)} bytes"
-            )
+    if len(ranges_raw) % 4 or not ranges_raw:
+        raise ProtocolError(
+            "bad_shape", f"scan field 'ranges' must be non-empty float32 bytes, got {len(ranges_raw)} bytes"
+        )
+    if len(action_raw) % 4:
+        raise ProtocolError(
+            "bad_shape", f"scan field 'action' must be float32 bytes (none: empty), got {len(action_raw)} bytes"
+        )
     action = np.frombuffer(action_raw, dtype="<f4")
     if not np.all(np.isfinite(action)):
         raise ProtocolError(
@@ -133,9 +138,10 @@ def check_scan_sensor(scan: Scan, action_dim: int) -> BeamLayout:
 
     NaN and +-inf ranges are data (REP 117) and pass; the tokenizer masks them.
     """
-    if scan.action.shape[0] != action_dim:
+    if scan.action.shape[0] not in (0, action_dim):
         raise ProtocolError(
-            "bad_shape", f"scan action has {scan.action.shape[0]} values; the model expects {action_dim}"
+            "bad_shape",
+            f"scan action has {scan.action.shape[0]} values; the model expects {action_dim} (or none: empty)",
         )
     layout = scan_layout(scan)
     if scan.angle_increment == 0:
