@@ -20,7 +20,6 @@ from clients.robot import Episode, map_mse, mean_map_mse, odometry_ate, zero_mot
 from clients.stats import summarize_ms
 from server.transport import ZenohOptions
 
-
 MODEL_QUERY_S = 2.0  # a backbone that is up answers at once; without an answer the log goes out as recorded
 
 

@@ -1,5 +1,5 @@
 """Odometry checkpoints side by side against ICP, where the training data is not: real buildings
-and other scanners at their own rates.
+and other scanners at their own rates; and their local maps, where the data has map labels.
 
     python -m experiments.odometry_transfer --runs plain=runs/aug/B aug=runs/aug/C \\
         [--real runs/real_h1/data] [--sim office0=data/office_200 hokuyo40=data/scan/hokuyo40 ...] \\
@@ -16,7 +16,8 @@ the same held-out trajectories (``pact eval``'s ``heldout_open_loop``):
 
 Printed and written per group: each setting's mean ATE, ICP's and zero motion's on the same
 trajectories, and the paired 95 % intervals (``model.stats``) of each setting against ICP and
-against the reference.
+against the reference; the same for the map's MSE on the known cells and on those the newest
+scan observes, against the scan lookup and the mean map.
 """
 
 from __future__ import annotations
@@ -54,14 +55,19 @@ def groups(real: Path | None, sim: dict[str, str]) -> dict[str, list[tuple[str, 
     return out
 
 
+MAP_METRICS = ("map_mse", "map_mse_observed")  # known cells, and those the newest scan observes
+MAP_BASELINES = ("scan_lookup", "mean_map")
+
+
 def score(run: str, datasets: list, baselines: bool) -> dict[str, list[float]]:
-    """Per-trajectory ATE of ``run`` over ``datasets`` (and ICP's and zero motion's with ``baselines``)."""
+    """Per-trajectory ATE and map errors of ``run`` over ``datasets`` (and ICP's, zero motion's,
+    the scan lookup's and the mean map's with ``baselines``)."""
     model = load_checkpoint(run)[0]
     items: dict[str, list[float]] = {}
     for data, splits, steps, most in datasets:
         _, _, results = heldout_open_loop(model, data, splits, steps, most, icp=baselines)
         for key, values in per_trajectory(results).items():
-            if key.startswith("ate"):
+            if key.startswith("ate") or key.startswith(MAP_METRICS):
                 items.setdefault(key, []).extend(values)
     return items
 
@@ -87,8 +93,9 @@ def main(argv: list[str] | None = None) -> int:
     results: dict = {"runs": runs, "groups": {}}
     for group, datasets in groups(real, sim).items():
         base = score(runs[reference][0], datasets, baselines=True)
-        ate = {label: [score(d, datasets, False)["ate_m"] if (label, i) != (reference, 0) else base["ate_m"]
-                       for i, d in enumerate(dirs)] for label, dirs in runs.items()}  # fmt: skip
+        scored = {label: [score(d, datasets, False) if (label, i) != (reference, 0) else base
+                          for i, d in enumerate(dirs)] for label, dirs in runs.items()}  # fmt: skip
+        ate = {label: [s["ate_m"] for s in seeds] for label, seeds in scored.items()}
         r = {
             "trajectories": len(base["ate_m"]),
             "icp": float(np.mean(base["ate_icp_m"])),
@@ -97,6 +104,8 @@ def main(argv: list[str] | None = None) -> int:
             "minus_icp": {label: interval(base["ate_icp_m"], seeds) for label, seeds in ate.items()},
             "minus_reference": {k: interval(ate[reference], v) for k, v in ate.items() if k != reference},
         }  # fmt: skip
+        if all(m in base for m in MAP_METRICS):
+            r["map"] = map_comparison(scored, base, reference)
         results["groups"][group] = r
         print(json.dumps({group: r}), flush=True)
     args.json.parent.mkdir(parents=True, exist_ok=True)
@@ -104,6 +113,24 @@ def main(argv: list[str] | None = None) -> int:
     plot(results, args.png)
     print(f"wrote {args.json} and {args.png}")
     return 0
+
+
+def map_comparison(scored: dict[str, list[dict]], base: dict, reference: str) -> dict:
+    """Each map metric: every setting's mean (over its seeds' ``scored``) and the baselines', each
+    setting against the baselines and against the reference, paired per trajectory."""
+    out = {}
+    for metric in MAP_METRICS:
+        mine = {label: [s[metric] for s in seeds] for label, seeds in scored.items()}
+        out[metric] = {
+            "mean": {label: float(np.mean(v)) for label, v in mine.items()},
+            **{b: float(np.mean(base[f"{metric}_{b}"])) for b in MAP_BASELINES},
+            **{
+                f"minus_{b}": {label: interval(base[f"{metric}_{b}"], v) for label, v in mine.items()}
+                for b in MAP_BASELINES
+            },  # fmt: skip
+            "minus_reference": {k: interval(mine[reference], v) for k, v in mine.items() if k != reference},
+        }
+    return out
 
 
 def plot(results: dict, png: Path) -> None:

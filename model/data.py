@@ -132,8 +132,9 @@ def load_episodes(
     resampled onto that model's beams (nearest beam, ``sim.sensor.resample_ranges``: the
     backbone does the same to a served scan), so one model trains on and reads any 2D LiDAR.
     With ``action_dim`` (a continuous model's), a LiDAR dataset whose commands are not the
-    model's (:func:`foreign_commands`) gives zero actions, marked ``commanded=False``: its scans
-    and poses still teach everything but the policy, so another robot's log joins a model's data."""
+    model's (:func:`foreign_commands`) gives NaN actions, none sent (``ActionTokenizer``), marked
+    ``commanded=False``: its scans and poses still teach everything but the policy, so another
+    robot's log joins a model's data."""
     ds = open_sim_dataset(path)
     onto = None if scan is None or ds.observation == "rgb" else _resampling(ds.sensor, scan)
     foreign = None if action_dim is None or ds.observation == "rgb" else foreign_commands(ds.meta, action_dim)

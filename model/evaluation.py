@@ -546,7 +546,7 @@ def scan_matching_poses(data: str, trajs: list[EpisodeArrays]) -> tuple[list[np.
 def actions_missing(data: str, trajs: list[EpisodeArrays], cfg: PactConfig) -> str | None:
     """Why the action metrics would be meaningless here (None: they are not): the dataset recorded
     no actions or its robot is commanded otherwise than the model acts (``model.data.foreign_commands``:
-    zeros stand in for them), or every action of the held-out trajectories is exactly 0."""
+    none sent stands in for them), or every action of the held-out trajectories is exactly 0."""
     if why := commands_not_the_models(data, cfg):
         return why
     if all(not np.any(t.action) for t in trajs):
