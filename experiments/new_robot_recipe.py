@@ -2,8 +2,10 @@
 
 A user with a new robot runs ``pact train finetune --task odometry --init model/default
 --trainable --data DS`` with no other option, then ``pact eval``. This script does exactly that
-on a simulated robot shaped like the real log it stands in for (a 180-degree SICK-class scanner
-with its error model at 4.3 Hz, 0.4 m/s, ~4,000 training scans) and scores the result against
+on a simulated robot shaped like the real log it stands in for (a differential-drive robot, its
+(v, omega) commands not the default's steering, so read as none sent; a 180-degree SICK-class
+scanner with its error model at 4.3 Hz; each episode cruising at 0.2-0.8 m/s, with its stops and
+turns on the spot; ~4,000 training scans) and scores the result against
 ICP and zero motion on the same trajectories, twice: on held-out episodes of the same building
 and on a building the robot never drove. Beside it, the default model zero-shot.
 
@@ -27,7 +29,8 @@ from pathlib import Path
 import numpy as np
 
 DEFAULT_MODEL = Path("model/default")
-SENSOR, RATE_HZ, SPEED = "sick-lms5xx", 4.3, 0.4
+ROBOT, SENSOR, RATE_HZ = "diffdrive", "sick-lms5xx", 4.3
+SPEED, SPEED_SPREAD = 0.5, 0.3  # m/s: the log's 420 m in 18 min is 0.39 m/s on average, stops included
 # (out name, procedural seed, episodes): 40 episodes of 110 steps give 36 training episodes (3,960
 # scans) and 4 held out (the recorder's val and test rule); seed 12 is another building.
 DATASETS = {"same_building": ("robot_log", 11, 40), "other_building": ("robot_log_b", 12, 20)}
@@ -42,7 +45,8 @@ def record(work: Path) -> dict[str, Path]:
             subprocess.run(
                 [sys.executable, "-m", "pact", "sim", "record", "--map", "procedural", "--seed", str(seed),
                  "--episodes", str(episodes), "--max-steps", str(STEPS_PER_EPISODE), "--sensor", SENSOR,
-                 "--rate", str(RATE_HZ), "--speed", str(SPEED), "--out", str(path)],
+                 "--rate", str(RATE_HZ), "--speed", str(SPEED), "--speed-spread", str(SPEED_SPREAD), "--robot", ROBOT,
+                 "--out", str(path)],
                 check=True,
             )  # fmt: skip
         out[key] = path
@@ -93,7 +97,13 @@ def main(argv: list[str] | None = None) -> int:
     seconds = finetune(data["same_building"], run)
     held_out = {"same_building": (data["same_building"], ("val", "test")),
                 "other_building": (data["other_building"], ("train", "val", "test"))}  # fmt: skip
-    results: dict = {"sensor": SENSOR, "rate_hz": RATE_HZ, "speed_m_s": SPEED, "finetune_s": round(seconds, 1)}
+    results: dict = {
+        "robot": ROBOT,
+        "sensor": SENSOR,
+        "rate_hz": RATE_HZ,
+        "speed_m_s": [SPEED - SPEED_SPREAD, SPEED + SPEED_SPREAD],
+        "finetune_s": round(seconds, 1),
+    }
     for name, (path, splits) in held_out.items():
         results[name] = {"zero_shot_default": score(DEFAULT_MODEL, path, splits), "finetuned": score(run, path, splits)}
         print(json.dumps({name: results[name]}, indent=1), flush=True)
