@@ -30,8 +30,8 @@ from server.transport import ZenohOptions, declare_fast_publisher, open_session
 from sim.sensor import SCAN_RATE_HZ, BeamLayout
 
 # A robot stops when its newest action is older than this many of its scan periods.
-MODEL_QUERY_TIMEOUT_S = 10.0  # how long a client waits for the backbone to say what model it serves
 STALE_PERIODS = 2.0
+MODEL_QUERY_TIMEOUT_S = 10.0  # how long a client waits for the backbone to say what model it serves
 
 # Reply topic -> (head kind, decoder). The head kinds and decoders are the protocol's.
 OUTPUTS = {topic: (head, protocol.DECODERS[head]) for head, topic in protocol.HEAD_OUTPUT_TOPICS.items()}

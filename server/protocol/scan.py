@@ -28,9 +28,9 @@ class Scan:
 
     ``action`` is a_{t-1} for this scan s_t (zeros for a robot's first scan), or empty: none sent
     (a robot commanded otherwise than the model acts, or driven by something else, that uses
-    the odometry and the map only; the model reads it as such, ``PactConfig.action_none_token``). ``stamp_ns`` is
-    the sensor time (LaserScan header.stamp, the robot's clock); ``sent_ns`` is when the robot
-    published it (its clock too) and is what end-to-end latency is measured from.
+    the odometry and the map only; ``PactConfig.action_none_token`` says how the model reads
+    it). ``stamp_ns`` is the sensor time (LaserScan header.stamp, the robot's clock); ``sent_ns``
+    is when the robot published it (its clock too) and is what end-to-end latency is measured from.
 
     ``reset_pose`` makes this scan the first of a new trajectory: the backbone starts a new
     window with it and odometry restarts at that pose. Carrying the reset inside the scan keeps
