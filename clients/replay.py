@@ -62,7 +62,7 @@ def replay(
 ) -> ReplayReport:
     """Publish the episodes of ``split`` (all when None) at ``speed`` x their recorded rate, as
     the recording's scanner (its own beam layout: the backbone resamples it onto the model's)."""
-    from sim.dataset import open_dataset, records_actions
+    from sim.dataset import foreign_commands, open_dataset, records_actions
     from sim.sensor import BeamLayout
 
     dataset = open_dataset(dataset_path)
@@ -79,8 +79,8 @@ def replay(
         # A log commanded otherwise than the served model acts (a diff-drive robot's (v, omega) to a
         # steering model) or with none recorded goes out as none sent: it is served odometry and map.
         served = client.served_config(MODEL_QUERY_S)
-        width = None if served is None else int(served.get("action_dim", 1))
-        with_actions = with_actions and width in (None, dataset.load(names[0]).action.shape[-1])
+        if served is not None:
+            with_actions = foreign_commands(dataset.meta, int(served.get("action_dim", 1))) is None
         for name in names:
             recorded = dataset.load(name)
             episode = Episode(start_seq=seq)

@@ -6,7 +6,7 @@ zero-shot, on simulated diff-drive drives it never trained on.
 The robot (``pact sim record --robot diffdrive``: (v, omega) commands at 0.2-1.5 m/s, turns on
 the spot and stops) drives new procedural floor plans with two scanners (``HELD_OUT``; each set is
 recorded under data/scan/ when missing). Its commands are not the car model's action space, so
-the model reads them as none sent (``model.data.foreign_commands``) and its policy is not scored.
+the model reads them as none sent (``sim.dataset.foreign_commands``) and its policy is not scored.
 Beside the model on the same trajectories: ICP and zero motion (odometry), the mean map and the
 scan lookup (mapping, on all known cells and on those the newest scan observes), each with the
 paired 95 % interval of the model against it (``model.stats``).

@@ -86,6 +86,7 @@ EXPERIMENTAL: dict[str, str] = {
     "policy_bins": "docs/journal/model.md, 'A binned policy head'",
     "state_target": "docs/results/transfer.md, 'The fix tried: predicting the next scan'",
     "tokenizer_init": "docs/results/transfer.md, a control for the well-scaled random trunk",
+    "action_none_token": "docs/journal/model.md, 'Both robots in every stage, with a no-command token'",
 }
 
 

@@ -20,6 +20,7 @@ from torch.utils.data import Dataset, Sampler
 from model.configuration_pact import PactConfig, ScanConfig
 from model.observations import tokenizer_inputs
 from model.scan_memory import compose
+from sim.dataset import foreign_commands
 from sim.sensor import BeamLayout, resample_ranges
 
 OBSERVATION_KEYS = {"lidar": "ranges", "rgb": "image"}  # a batch's key for each observation kind
@@ -37,8 +38,8 @@ class EpisodeArrays:
     image: np.ndarray | None = None  # rgb: uint8 [T, H, W, 3]
     target: np.ndarray | None = None  # the policy's label when it is not ``action`` (rgb DART: the expert's)
     # False: the robot's commands are not in the model's action space (another robot's, or none
-    # recorded; :func:`foreign_commands`): ``action`` is zeros, as the trunk reads a robot that
-    # sends none, and the episode trains the tokenizer, trunk, odometry and map, not the policy.
+    # recorded; ``sim.dataset.foreign_commands``): ``action`` is NaN, none sent (``ActionTokenizer``),
+    # and the episode trains the tokenizer, trunk, odometry and map, not the policy.
     commanded: bool = True
 
     @property
@@ -87,25 +88,8 @@ def open_sim_dataset(path: str | Path):
     return ds
 
 
-def foreign_commands(meta: dict, action_dim: int) -> str | None:
-    """Why a LiDAR dataset's actions cannot be a model's with ``action_dim`` continuous values
-    (None: they can): it recorded none, or its robot is commanded with another number of values
-    (a diff-drive robot's (v, omega) beside the car's steering)."""
-    from sim.dataset import NO_ACTIONS, records_actions
-
-    if not records_actions(meta):
-        return f"the dataset recorded no actions (meta action source {NO_ACTIONS!r}): they are zeros"
-    names = meta.get("action", {}).get("names") or ["steering"]
-    if len(names) != action_dim:
-        return (
-            f"its robot is commanded with {len(names)} value(s) ({', '.join(names)}) and the model acts with "
-            f"{action_dim}: its actions are read as none sent"
-        )
-    return None
-
-
 def commands_not_the_models(data: str | Path, cfg: PactConfig) -> str | None:
-    """Why ``data``'s actions are not a model of ``cfg``'s (:func:`foreign_commands`); None where they are."""
+    """Why ``data``'s actions are not a model of ``cfg``'s (``sim.dataset.foreign_commands``); None where they are."""
     if cfg.observation != "lidar" or cfg.action != "continuous":
         return None
     return foreign_commands(open_sim_dataset(data).meta, cfg.action_dim)
@@ -132,7 +116,7 @@ def load_episodes(
     resampled onto that model's beams (nearest beam, ``sim.sensor.resample_ranges``: the
     backbone does the same to a served scan), so one model trains on and reads any 2D LiDAR.
     With ``action_dim`` (a continuous model's), a LiDAR dataset whose commands are not the
-    model's (:func:`foreign_commands`) gives NaN actions, none sent (``ActionTokenizer``), marked
+    model's (``sim.dataset.foreign_commands``) gives NaN actions, none sent (``ActionTokenizer``), marked
     ``commanded=False``: its scans and poses still teach everything but the policy, so another
     robot's log joins a model's data."""
     ds = open_sim_dataset(path)

@@ -545,7 +545,7 @@ def scan_matching_poses(data: str, trajs: list[EpisodeArrays]) -> tuple[list[np.
 
 def actions_missing(data: str, trajs: list[EpisodeArrays], cfg: PactConfig) -> str | None:
     """Why the action metrics would be meaningless here (None: they are not): the dataset recorded
-    no actions or its robot is commanded otherwise than the model acts (``model.data.foreign_commands``:
+    no actions or its robot is commanded otherwise than the model acts (``sim.dataset.foreign_commands``:
     none sent stands in for them), or every action of the held-out trajectories is exactly 0."""
     if why := commands_not_the_models(data, cfg):
         return why

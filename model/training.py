@@ -253,7 +253,7 @@ class PactLosses(nn.Module):
             if prefix_actions is not None:  # the cached past too, or the policy copies its clean actions from there
                 prefix_actions = self._corrupt(prefix_actions, noisy)
             policy_rows, dynamics_rows = noisy, ~noisy
-        # Windows of a robot commanded otherwise (model.data.foreign_commands) have no policy target.
+        # Windows of a robot commanded otherwise (sim.dataset.foreign_commands) have no policy target.
         if "commanded" in batch:
             policy_rows = batch["commanded"] if isinstance(policy_rows, slice) else policy_rows & batch["commanded"]
         observations = batch[OBSERVATION_KEYS[cfg.observation]]

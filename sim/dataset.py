@@ -75,6 +75,22 @@ def records_actions(meta: dict) -> bool:
     return meta.get("action", {}).get("source") != NO_ACTIONS
 
 
+def foreign_commands(meta: dict, action_dim: int) -> str | None:
+    """Why a LiDAR dataset's actions cannot be a model's with ``action_dim`` continuous values
+    (None: they can): it recorded none, or its robot is commanded with another number of values
+    (a diff-drive robot's (v, omega) beside the car's steering). Training, evaluation and
+    ``pact robot replay`` then read or send them as none sent."""
+    if not records_actions(meta):
+        return f"the dataset recorded no actions (meta action source {NO_ACTIONS!r}): they are read as none sent"
+    names = meta.get("action", {}).get("names") or ["steering"]
+    if len(names) != action_dim:
+        return (
+            f"its robot is commanded with {len(names)} value(s) ({', '.join(names)}) and the model acts with "
+            f"{action_dim}: its actions are read as none sent"
+        )
+    return None
+
+
 class DatasetError(ValueError):
     """A dataset directory that cannot be read or written as asked; the message says why."""
 

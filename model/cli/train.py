@@ -39,7 +39,7 @@ def _model_config(o: dict[str, Any]):
 
     overrides = {field: o[name] for name, field in CONFIG_FIELD.items() if o.get(name) is not None}
     for name in CONFIG_FIELD:
-        if o.get(name) is not None and (note := experimental_note(name)):
+        if o.get(name) not in (None, False) and (note := experimental_note(name)):  # a flag left off is not set
             typer.echo(f"warning: --{name.replace('_', '-')} is {note}", err=True)
     return preset(o["preset_name"], **overrides)
 
