@@ -488,9 +488,12 @@ class BackboneCore:
             raise p.ProtocolError(
                 "beam_count", f"predict window has {beams} beams; the model expects {self.scan_cfg.num_beams}"
             )
-        if request.actions.shape[1] != self.A:
-            raise p.ProtocolError("bad_shape", f"predict actions have {request.actions.shape[1]} values; need {self.A}")
-        return request.ranges, request.actions
+        width = request.actions.shape[1]
+        if width not in (0, self.A):
+            raise p.ProtocolError("bad_shape", f"predict actions have {width} values; need {self.A} (or none: 0)")
+        if width == 0:
+            return request.ranges, np.tile(self.no_command, (len(request.actions), 1))
+        return request.ranges, np.where(np.isnan(request.actions), self.no_command, request.actions)
 
     def _image_window(self, payload: bytes) -> tuple[np.ndarray, np.ndarray]:
         frames = p.decode_image_predict_request(payload).frames

@@ -64,7 +64,9 @@ class PrometheusText(PlainTextResponse):
 
 class PredictRequest(BaseModel):
     """A window of T <= K steps, oldest first. ``actions[t]`` is the action applied after scan
-    t-1 (as in a scan message; row 0 is ignored). Ranges may hold NaN and +-Infinity (REP 117).
+    t-1 (as in a scan message; row 0 is ignored), or null when the robot sent no command that
+    step (a scan's empty ``action``: commanded otherwise than the model acts, or driven by
+    something else). Ranges may hold NaN and +-Infinity (REP 117).
 
     Across fields (422 otherwise): ``ranges`` and ``actions`` have the same T rows, each field's
     rows one length; T is at most the model's K (``bad_shape``), a ``ranges`` row has the model's
@@ -72,16 +74,26 @@ class PredictRequest(BaseModel):
     on are finite. A body with ``images`` is an ImagePredictRequest instead."""
 
     ranges: list[Beams] = Field(..., min_length=1, max_length=MAX_STEPS, description="[T][num_beams] metres")
-    actions: list[ActionRow] = Field(..., min_length=1, max_length=MAX_STEPS, description="[T][action_dim]")
+    actions: list[ActionRow | None] = Field(
+        ..., min_length=1, max_length=MAX_STEPS, description="[T][action_dim]; a null row: no command sent"
+    )
 
     @model_validator(mode="after")
     def rectangular(self) -> PredictRequest:
         if len(self.ranges) != len(self.actions):
             raise ValueError(f"ranges has {len(self.ranges)} steps but actions has {len(self.actions)}")
-        for name, rows in (("ranges", self.ranges), ("actions", self.actions)):
-            if len({len(row) for row in rows}) != 1 or not rows[0]:
-                raise ValueError(f"{name} rows must all have the same non-zero length")
+        if len({len(row) for row in self.ranges}) != 1:
+            raise ValueError("ranges rows must all have the same length")
+        if len({len(row) for row in self.actions if row is not None}) > 1:
+            raise ValueError("actions rows must all have the same length (or be null)")
         return self
+
+    def action_array(self) -> np.ndarray:
+        """[T, action_dim] float32 as the predict request carries it: a null row as NaN (none
+        sent), and [T, 0] when no row sent a command."""
+        width = next((len(row) for row in self.actions if row is not None), 0)
+        rows = [[np.nan] * width if row is None else row for row in self.actions]
+        return np.array(rows, np.float32).reshape(len(rows), width)
 
 
 class ImagePredictRequest(BaseModel):
@@ -363,8 +375,8 @@ def create_app(
         if isinstance(window, ImagePredictRequest):
             request = p.encode_image_predict_request(window.to_protocol())
         else:
-            ranges, actions = np.asarray(window.ranges, np.float32), np.asarray(window.actions, np.float32)
-            request = p.encode_predict_request(p.PredictRequest(ranges=ranges, actions=actions))
+            ranges = np.asarray(window.ranges, np.float32)
+            request = p.encode_predict_request(p.PredictRequest(ranges=ranges, actions=window.action_array()))
         embedding_bytes = query(p.BACKBONE_PREDICT_KEY, request)
         embedding = p.decode_embedding(embedding_bytes)
         session = state["session"]

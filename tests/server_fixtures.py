@@ -314,8 +314,9 @@ def scrape(url: str) -> dict[tuple[str, frozenset], float]:
 
 def post_predict(url: str, window: list[p.Scan]) -> httpx.Response:
     """POST a window of scans to the gateway's /predict as msgpack (JSON cannot hold inf; msgpack
-    carries REP 117 values exactly)."""
-    body = {"ranges": [s.ranges.tolist() for s in window], "actions": [s.action.tolist() for s in window]}
+    carries REP 117 values exactly). A scan that sent no command (an empty action) is a null row."""
+    actions = [s.action.tolist() if len(s.action) else None for s in window]
+    body = {"ranges": [s.ranges.tolist() for s in window], "actions": actions}
     headers = {"content-type": "application/msgpack"}
     return httpx.post(f"{url}/predict", content=msgpack.packb(body), headers=headers, timeout=10)
 

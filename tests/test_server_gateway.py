@@ -54,6 +54,7 @@ def assert_documented(openapi: dict, path: str, method: str, r) -> None:
         (b"\xc1", "application/msgpack", 400),
         (b'{"ranges": "x", "actions": [[0]]}', "application/json", 422),
         (b'{"ranges": [[1, 2], [1]], "actions": [[0], [0]]}', "application/json", 422),  # ragged
+        (b'{"ranges": [[1], [1], [1]], "actions": [null, [0], [0, 1]]}', "application/json", 422),  # ragged
         (b"0" * (p.MAX_PREDICT_BYTES + 1), "application/json", 413),
         (b'{"ranges": [[1]], "actions": [[0]]}', "text/plain", 415),
         (b'{"ranges": [[1]], "actions": [[0]]}', "application/x-www-form-urlencoded", 415),  # curl -d

@@ -320,6 +320,24 @@ def test_predict_answers_msgpack_when_asked(stack):
     gateway.PredictResponse.model_validate(msgpack.unpackb(r.content))  # the documented msgpack answer
 
 
+def test_a_predict_row_of_null_is_a_step_that_sent_no_command(stack):
+    """The stack's model has no no-command token, so it reads a step that sent none as the action
+    0, over /predict as over Zenoh: null rows answer what rows of zeros answer."""
+    rng = np.random.default_rng(7)
+    window = [make_scan(seq, rng) for seq in range(4)]
+    ranges = [s.ranges.tolist() for s in window]
+    headers = {"content-type": gateway.MSGPACK}  # the scans hold inf, which JSON cannot
+    answers = [
+        httpx.post(f"{stack.url}/predict", content=msgpack.packb({"ranges": ranges, "actions": a}), headers=headers)
+        for a in ([None] * 4, [[0.0]] * 4, [[0.0], None, [0.0], None], [[0.3]] * 4)
+    ]
+    assert all(r.status_code == 200 for r in answers), [r.text for r in answers]
+    none, zeros, mixed, steering = (r.json()["state_embedding"] for r in answers)
+    np.testing.assert_allclose(none, zeros, atol=1e-5)
+    np.testing.assert_allclose(mixed, zeros, atol=1e-5)
+    assert not np.allclose(steering, zeros, atol=1e-3)  # the actions are read at all
+
+
 def test_gateway_model_health_and_openapi(stack):
     manifest = httpx.get(f"{stack.url}/model", timeout=5).json()
     assert manifest["config"]["n_layer"] == 1

@@ -65,3 +65,28 @@ def test_an_action_of_another_width_is_refused_with_the_reason(tmp_path):
     scan = dataclasses.replace(make_scan(0, np.random.default_rng(1)), action=np.zeros(2, np.float32))
     with pytest.raises(p.ProtocolError, match=r"2 values; the model expects 1 \(or none: empty\)"):
         core.add_scan("r", p.encode_scan(scan), 0)
+
+
+@pytest.mark.parametrize("none_token", [True, False])
+def test_a_predict_window_without_commands_is_read_as_scans_that_sent_none(tmp_path, none_token):
+    """/predict's window says "none sent" as a NaN row, or with no action columns at all; either
+    is served as scans with an empty action are."""
+    _, core = _core(tmp_path, none_token)
+    rng = np.random.default_rng(2)
+    scans = [dataclasses.replace(make_scan(seq, rng), action=np.zeros(0, np.float32)) for seq in range(4)]
+    served = _serve(core, scans)
+    ranges = np.stack([s.ranges for s in scans])
+    for actions in (np.full((4, 1), np.nan, np.float32), np.zeros((4, 0), np.float32)):
+        whole = core.predict(p.encode_predict_request(p.PredictRequest(ranges, actions)))
+        np.testing.assert_allclose(whole.states[-1], served.states[-1], atol=1e-4)
+
+
+def test_a_predict_row_partly_nan_is_refused_with_the_reason(tmp_path):
+    _, core = _core(tmp_path, True)
+    rng = np.random.default_rng(3)
+    ranges = np.stack([make_scan(seq, rng).ranges for seq in range(2)])
+    actions = np.array([[0.0, 0.0], [0.1, np.nan]], np.float32)
+    with pytest.raises(p.ProtocolError, match="finite, or a whole row NaN for none sent"):
+        core.predict(p.encode_predict_request(p.PredictRequest(ranges, actions)))
+    with pytest.raises(p.ProtocolError, match=r"2 values; need 1 \(or none: 0\)"):
+        core.predict(p.encode_predict_request(p.PredictRequest(ranges, np.zeros((2, 2), np.float32))))

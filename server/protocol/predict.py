@@ -22,7 +22,8 @@ from server.protocol.image import Image, image_from_map, image_map
 @dataclass
 class PredictRequest:
     """A window of T <= K steps, oldest first, in the scan message's convention:
-    ``actions[t]`` is the action applied after scan t-1 (row 0 is ignored)."""
+    ``actions[t]`` is the action applied after scan t-1 (row 0 is ignored). A row of NaN is a
+    step that sent no command (a scan's empty ``action``); ``action_dim`` 0, a window that sent none."""
 
     ranges: np.ndarray  # [T, num_beams]
     actions: np.ndarray  # [T, action_dim]
@@ -48,11 +49,12 @@ def decode_predict_request(payload: bytes) -> PredictRequest:
     steps = get_field(m, "steps", int, what)
     num_beams = get_field(m, "num_beams", int, what)
     action_dim = get_field(m, "action_dim", int, what)
-    if min(steps, num_beams, action_dim) < 1:
-        raise ProtocolError("bad_shape", "predict request needs steps, num_beams and action_dim >= 1")
+    if min(steps, num_beams) < 1 or action_dim < 0:
+        raise ProtocolError("bad_shape", "predict request needs steps, num_beams >= 1 and action_dim >= 0")
     actions = f32_array(m, "actions", (steps, action_dim), what)
-    if not np.all(np.isfinite(actions[1:])):
-        raise ProtocolError("bad_field", "predict request actions must be finite")
+    sent = actions[1:]
+    if not np.all(np.isfinite(sent) | np.isnan(sent).all(axis=1, keepdims=True)):
+        raise ProtocolError("bad_field", "predict request actions must be finite, or a whole row NaN for none sent")
     return PredictRequest(ranges=f32_array(m, "ranges", (steps, num_beams), what), actions=actions)
 
 
