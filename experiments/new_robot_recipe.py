@@ -11,7 +11,12 @@ and on a building the robot never drove. Beside it, the default model zero-shot.
 
     python experiments/new_robot_recipe.py --work runs/new_robot --out docs/results   # ~10 min here
 
-Writes ``data/new_robot_recipe.json`` under ``--out``: per model and held-out set the mean ATE,
+The two buildings are generated offices, or with ``--maps SAME OTHER`` floor plans drawn from real
+robots' logs (``pact data import LOG --out DS`` then ``pact data floorplan DS --out SAME.yaml``):
+the real buildings' walls, clutter and corridors, scanned by the simulated SICK.
+
+Writes ``data/new_robot_recipe.json`` under ``--out`` (``new_robot_recipe_floorplans.json`` with
+``--maps``): per model and held-out set the mean ATE,
 zero motion's and ICP's on the same trajectories, the finetune's wall time, and paired 95 %
 bootstrap intervals (``model.stats``) of model - zero motion and model - 2 x ICP (the issue's
 bar: "holds" means the model's ATE is under twice ICP's beyond the interval).
@@ -31,19 +36,20 @@ import numpy as np
 DEFAULT_MODEL = Path("model/default")
 ROBOT, SENSOR, RATE_HZ = "diffdrive", "sick-lms5xx", 4.3
 SPEED, SPEED_SPREAD = 0.5, 0.3  # m/s: the log's 420 m in 18 min is 0.39 m/s on average, stops included
-# (out name, procedural seed, episodes): 40 episodes of 110 steps give 36 training episodes (3,960
-# scans) and 4 held out (the recorder's val and test rule); seed 12 is another building.
+# (out name, seed, episodes): 40 episodes of 110 steps give 36 training episodes (3,960 scans) and
+# 4 held out (the recorder's val and test rule); the procedural seed 12 is another building.
 DATASETS = {"same_building": ("robot_log", 11, 40), "other_building": ("robot_log_b", 12, 20)}
 STEPS_PER_EPISODE, TRAJECTORY_STEPS = 110, 80
 
 
-def record(work: Path) -> dict[str, Path]:
+def record(work: Path, maps: dict[str, str]) -> dict[str, Path]:
+    """Each building's recording (kept when there); ``maps`` the floor plan of each, or "procedural"."""
     out = {}
     for key, (name, seed, episodes) in DATASETS.items():
         path = work / name
         if not (path / "meta.json").is_file():
             subprocess.run(
-                [sys.executable, "-m", "pact", "sim", "record", "--map", "procedural", "--seed", str(seed),
+                [sys.executable, "-m", "pact", "sim", "record", "--map", maps[key], "--seed", str(seed),
                  "--episodes", str(episodes), "--max-steps", str(STEPS_PER_EPISODE), "--sensor", SENSOR,
                  "--rate", str(RATE_HZ), "--speed", str(SPEED), "--speed-spread", str(SPEED_SPREAD), "--robot", ROBOT,
                  "--out", str(path)],
@@ -91,8 +97,16 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--work", type=Path, default=Path("runs/new_robot"), help="datasets and the run (resumable)")
     p.add_argument("--out", type=Path, default=Path("docs/results"), help="where data/new_robot_recipe.json goes")
+    p.add_argument(
+        "--maps",
+        nargs=2,
+        metavar=("SAME", "OTHER"),
+        help="floor plans of the two buildings "
+        "(map_server YAML, e.g. from pact data floorplan); default: two generated offices",
+    )
     args = p.parse_args(argv)
-    data = record(args.work)
+    maps = dict(zip(DATASETS, args.maps or ("procedural", "procedural"), strict=True))
+    data = record(args.work, maps)
     run = args.work / "finetuned"
     seconds = finetune(data["same_building"], run)
     held_out = {"same_building": (data["same_building"], ("val", "test")),
@@ -103,11 +117,12 @@ def main(argv: list[str] | None = None) -> int:
         "rate_hz": RATE_HZ,
         "speed_m_s": [SPEED - SPEED_SPREAD, SPEED + SPEED_SPREAD],
         "finetune_s": round(seconds, 1),
+        "maps": maps,
     }
     for name, (path, splits) in held_out.items():
         results[name] = {"zero_shot_default": score(DEFAULT_MODEL, path, splits), "finetuned": score(run, path, splits)}
         print(json.dumps({name: results[name]}, indent=1), flush=True)
-    written = args.out / "data" / "new_robot_recipe.json"
+    written = args.out / "data" / ("new_robot_recipe_floorplans.json" if args.maps else "new_robot_recipe.json")
     written.parent.mkdir(parents=True, exist_ok=True)
     written.write_text(json.dumps(results, indent=1) + "\n")
     print(f"wrote {written}")

@@ -1,4 +1,4 @@
-"""`pact data import|export|relabel|record` and `pact view live`: robot logs in and out (docs/data.md)."""
+"""`pact data import|export|floorplan|relabel|record` and `pact view live`: robot logs in and out (docs/data.md)."""
 
 from __future__ import annotations
 
@@ -124,6 +124,37 @@ def register(app: typer.Typer) -> None:
             summary = export_episode(dataset, episode, out)
         except (DatasetError, IndexError) as err:
             _fail(f"cannot export episode {episode} of {dataset}: {err}")
+        typer.echo(json.dumps(summary, indent=2))
+
+    @data.command("floorplan")
+    def floorplan_cmd(
+        dataset: Path = typer.Argument(..., help="dataset with good (SLAM) poses, e.g. from pact data import"),
+        out: Path = typer.Option(..., "--out", help="map_server YAML to write (its PNG beside it)"),
+        resolution: float = typer.Option(RESOLUTION_M, "--resolution", help="metres per cell"),
+    ) -> None:
+        """Draw the building a log was recorded in as a floor plan the simulator drives in
+        (`pact sim record --map OUT`): walls where the scans returned, free where they passed,
+        unknown (a wall to the simulator) elsewhere."""
+        from clients.logs.floorplan import floorplan_from_dataset
+        from clients.logs.scanmap import check_resolution
+        from sim.dataset import DatasetError
+        from sim.maps import FREE, OCCUPIED, save_map
+
+        try:
+            check_resolution(resolution)
+            plan, scans = floorplan_from_dataset(dataset, resolution=resolution)
+        except (DatasetError, ValueError) as err:
+            _fail(f"cannot draw a floor plan from {dataset}: {err}")
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            save_map(plan, out)
+        except OSError as err:
+            _fail(f"cannot write {out}: {err}")
+        height, width = (n * plan.resolution for n in plan.shape)
+        summary = {"map": str(out), "scans": scans, "size_m": [round(width, 2), round(height, 2)],
+                   "free": round(float((plan.grid == FREE).mean()), 3),
+                   "occupied": round(float((plan.grid == OCCUPIED).mean()), 3),
+                   "next": f"pact sim record --map {out} --episodes N --out DIR"}  # fmt: skip
         typer.echo(json.dumps(summary, indent=2))
 
     @data.command("relabel")
