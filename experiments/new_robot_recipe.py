@@ -16,7 +16,7 @@ robots' logs (``pact data import LOG --out DS`` then ``pact data floorplan DS --
 the real buildings' walls, clutter and corridors, scanned by the simulated SICK.
 
 Writes ``data/new_robot_recipe.json`` under ``--out`` (``new_robot_recipe_floorplans.json`` with
-``--maps``): per model and held-out set the mean ATE,
+``--maps``, ``_dropoutP`` added with ``--dropout P``): per model and held-out set the mean ATE,
 zero motion's and ICP's on the same trajectories, the finetune's wall time, and paired 95 %
 bootstrap intervals (``model.stats``) of model - zero motion and model - 2 x ICP (the issue's
 bar: "holds" means the model's ATE is under twice ICP's beyond the interval).
@@ -42,8 +42,9 @@ DATASETS = {"same_building": ("robot_log", 11, 40), "other_building": ("robot_lo
 STEPS_PER_EPISODE, TRAJECTORY_STEPS = 110, 80
 
 
-def record(work: Path, maps: dict[str, str]) -> dict[str, Path]:
-    """Each building's recording (kept when there); ``maps`` the floor plan of each, or "procedural"."""
+def record(work: Path, maps: dict[str, str], dropout: float) -> dict[str, Path]:
+    """Each building's recording (kept when there); ``maps`` the floor plan of each, or
+    "procedural"; ``dropout`` lost returns on top of the scanner preset's."""
     out = {}
     for key, (name, seed, episodes) in DATASETS.items():
         path = work / name
@@ -51,8 +52,8 @@ def record(work: Path, maps: dict[str, str]) -> dict[str, Path]:
             subprocess.run(
                 [sys.executable, "-m", "pact", "sim", "record", "--map", maps[key], "--seed", str(seed),
                  "--episodes", str(episodes), "--max-steps", str(STEPS_PER_EPISODE), "--sensor", SENSOR,
-                 "--rate", str(RATE_HZ), "--speed", str(SPEED), "--speed-spread", str(SPEED_SPREAD), "--robot", ROBOT,
-                 "--out", str(path)],
+                 "--rate", str(RATE_HZ), "--speed", str(SPEED), "--speed-spread", str(SPEED_SPREAD),
+                 "--robot", ROBOT, "--dropout", str(dropout), "--out", str(path)],
                 check=True,
             )  # fmt: skip
         out[key] = path
@@ -104,9 +105,16 @@ def main(argv: list[str] | None = None) -> int:
         help="floor plans of the two buildings "
         "(map_server YAML, e.g. from pact data floorplan); default: two generated offices",
     )
+    p.add_argument(
+        "--dropout",
+        type=float,
+        default=0.0,
+        help="returns lost on top of the preset's (the real "
+        "logs lose 0-10 %% where their own floor plan has a wall; docs/sim.md)",
+    )
     args = p.parse_args(argv)
     maps = dict(zip(DATASETS, args.maps or ("procedural", "procedural"), strict=True))
-    data = record(args.work, maps)
+    data = record(args.work, maps, args.dropout)
     run = args.work / "finetuned"
     seconds = finetune(data["same_building"], run)
     held_out = {"same_building": (data["same_building"], ("val", "test")),
@@ -118,11 +126,17 @@ def main(argv: list[str] | None = None) -> int:
         "speed_m_s": [SPEED - SPEED_SPREAD, SPEED + SPEED_SPREAD],
         "finetune_s": round(seconds, 1),
         "maps": maps,
+        "extra_dropout": args.dropout,
     }
     for name, (path, splits) in held_out.items():
         results[name] = {"zero_shot_default": score(DEFAULT_MODEL, path, splits), "finetuned": score(run, path, splits)}
         print(json.dumps({name: results[name]}, indent=1), flush=True)
-    written = args.out / "data" / ("new_robot_recipe_floorplans.json" if args.maps else "new_robot_recipe.json")
+    name = (
+        "new_robot_recipe"
+        + ("_floorplans" if args.maps else "")
+        + (f"_dropout{args.dropout:g}" if args.dropout else "")
+    )
+    written = args.out / "data" / f"{name}.json"
     written.parent.mkdir(parents=True, exist_ok=True)
     written.write_text(json.dumps(results, indent=1) + "\n")
     print(f"wrote {written}")

@@ -7,7 +7,8 @@ is a world to ray-cast in rather than what a robot could know:
 
 - a beam with no return clears nothing: glass, an open door or a long corridor must not become
   free space the simulated robot drives and sees through;
-- returns count out to ``FLOORPLAN_RANGE_M``, so a simulated beam meets the far wall the real one met;
+- returns count out to ``FLOORPLAN_RANGE_M``, so a simulated beam meets the far wall the real one
+  met, and a reading beyond it says nothing either (some logs write no return as 50-51 m);
 - each occupied cell grows by ``WALL_GROW_CELLS`` each way, closing the gaps a wall's samples
   leave, and the grid is cropped to what the scans observed, with a margin of unknown.
 
@@ -56,7 +57,7 @@ def floorplan_from_scans(
 ) -> OccupancyMap:
     """The floor plan of scans ``ranges`` [N, beams] (REP 117, in ``layout``) at map-frame sensor
     poses ``pose`` [N, 3]."""
-    said = np.where(np.isposinf(ranges), np.nan, ranges)  # no return: says nothing here
+    said = np.where(ranges <= FLOORPLAN_RANGE_M, ranges, np.nan)  # no return, or too far: says nothing
     occ = map_from_scans(said, pose, layout, resolution=resolution, ray_cap=FLOORPLAN_RANGE_M, name=name)
     if not (occ.grid == OCCUPIED).any():
         raise ValueError("the scans hold no return to draw a wall from")
