@@ -78,8 +78,9 @@ def messages(
     """(topic, msgtype, stamp_ns, message) of every scan, command and odometry, in time order.
 
     Scan t and odometry t are stamped at the scan's time; command t half a period later (the
-    controller answering scan t). ``layout``: scans of that geometry with ``layout_ranges``
-    instead of the episodes' 720-beam ones."""
+    controller answering scan t). ``command``: ackermann (AckermannDriveStamped on
+    /ackermann_cmd), or twist or twist_stamped on /cmd_vel. ``layout``: scans of that geometry
+    with ``layout_ranges`` instead of the episodes' 720-beam ones."""
     own = layout is None
     layout = layout or BeamLayout(720, -math.pi, 2 * math.pi / 720, 0.0, 10.0)
     m = store.types
@@ -127,6 +128,9 @@ def messages(
                 )
                 cmd = m["ackermann_msgs/msg/AckermannDriveStamped"](header=header(cmd_ns, "base_link"), drive=drive)
                 out.append(("/ackermann_cmd", "ackermann_msgs/msg/AckermannDriveStamped", cmd_ns, cmd))
+            elif command == "twist_stamped":  # ROS 2 Jazzy's default for cmd_vel
+                stamped = m["geometry_msgs/msg/TwistStamped"](header=header(cmd_ns, "base_link"), twist=twist)
+                out.append(("/cmd_vel", "geometry_msgs/msg/TwistStamped", cmd_ns, stamped))
             else:
                 out.append(("/cmd_vel", "geometry_msgs/msg/Twist", cmd_ns, twist))
     return sorted(out, key=lambda r: r[2])

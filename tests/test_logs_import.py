@@ -78,7 +78,8 @@ def test_a_map_gives_the_local_map_labels_and_twist_commands_give_the_steering(o
         assert (ep.local_map == want.local_map).mean() > 0.999  # float32 poses may move a cell on its border
 
 
-def test_a_diffdrive_robots_cmd_vel_imports_as_v_and_omega_turns_on_the_spot_and_stops_included(tmp_path):
+@pytest.mark.parametrize("command", ["twist", "twist_stamped"])
+def test_a_diffdrive_robots_cmd_vel_imports_as_v_and_omega_turns_on_the_spot_and_stops_included(command, tmp_path):
     """--robot diffdrive keeps the Twist as commanded; as a car's steering the same log loses
     every turn on the spot (no steering follows from a turn rate at v = 0) and the speed."""
     from sim.office import generate_office
@@ -89,7 +90,7 @@ def test_a_diffdrive_robots_cmd_vel_imports_as_v_and_omega_turns_on_the_spot_and
     record_dataset(generate_office(0), tmp_path / "sim", cfg, map_source="procedural", progress=False)
     ds = open_dataset(tmp_path / "sim")
     episodes = [ds.load(n) for n in ds.episode_names()]
-    bag = write_ros2(tmp_path / "dd_mcap", episodes, ds.meta["dt"], "mcap", command="twist")
+    bag = write_ros2(tmp_path / "dd_mcap", episodes, ds.meta["dt"], "mcap", command=command)
     common = dict(bag=str(bag), cmd_topic="/cmd_vel", odom_topic="/odom")
     import_bag(ImportSettings(out=str(tmp_path / "dd"), robot="diffdrive", **common), progress=False)
     got = open_dataset(tmp_path / "dd")
