@@ -229,3 +229,8 @@ class Room:
         heading = np.diff(corners, axis=0)[leg] / legs[leg, None]
         xy = corners[leg] + heading * (d - start)[:, None]
         return np.column_stack([xy, np.arctan2(heading[:, 1], heading[:, 0])])
+
+    def scanned(self, layout: BeamLayout, steps: int = 24) -> tuple[np.ndarray, np.ndarray]:
+        """The room scanned once around its loop: poses [steps, 3] and ranges [steps, beams]."""
+        pose = self.loop(steps)
+        return pose, np.stack([self.ranges(p, layout) for p in pose])

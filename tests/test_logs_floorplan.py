@@ -28,8 +28,7 @@ OFFICE = Path(__file__).resolve().parents[1] / "sim" / "maps" / "office_a.yaml"
 @pytest.fixture(scope="module")
 def room_scans():
     room = Room()
-    pose = room.loop(24)
-    return room, pose, np.stack([room.ranges(p, LAYOUT) for p in pose])
+    return room, *room.scanned(LAYOUT)
 
 
 def test_a_scanned_room_gives_back_closed_walls_and_no_free_space_beyond_a_missing_return(room_scans):

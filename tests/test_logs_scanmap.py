@@ -22,8 +22,7 @@ RES = 0.05
 @pytest.fixture(scope="module")
 def scans():
     room = Room()
-    pose = room.loop(24)
-    return room, pose, np.stack([room.ranges(p, LAYOUT) for p in pose])
+    return room, *room.scanned(LAYOUT)
 
 
 def cell_centres(occ):
