@@ -20,6 +20,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from scipy import ndimage
 
 from clients.logs.scanmap import RESOLUTION_M, map_from_scans
 from sim.dataset import open_dataset
@@ -29,17 +30,6 @@ from sim.sensor import BeamLayout
 FLOORPLAN_RANGE_M = 30.0  # indoor walls beyond this are rare, and the grid stays small
 WALL_GROW_CELLS = 1
 MARGIN_CELLS = 10
-
-
-def _grown(occupied: np.ndarray, cells: int) -> np.ndarray:
-    """``occupied`` dilated by a (2 cells + 1) square."""
-    padded = np.pad(occupied, cells)
-    out = np.zeros_like(occupied)
-    h, w = occupied.shape
-    for dy in range(2 * cells + 1):
-        for dx in range(2 * cells + 1):
-            out |= padded[dy : dy + h, dx : dx + w]
-    return out
 
 
 def _cropped(occ: OccupancyMap) -> OccupancyMap:
@@ -62,7 +52,8 @@ def floorplan_from_scans(
     if not (occ.grid == OCCUPIED).any():
         raise ValueError("the scans hold no return to draw a wall from")
     grid = occ.grid.copy()
-    grid[_grown(grid == OCCUPIED, WALL_GROW_CELLS)] = OCCUPIED
+    square = np.ones((2 * WALL_GROW_CELLS + 1,) * 2, bool)
+    grid[ndimage.binary_dilation(grid == OCCUPIED, structure=square)] = OCCUPIED
     return _cropped(OccupancyMap(grid, occ.resolution, occ.origin, name))
 
 
